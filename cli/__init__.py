@@ -1,0 +1,1 @@
+"""The ``stereorisk`` command line (typer). Installed as ``stereorisk.cli``."""

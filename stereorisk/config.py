@@ -1,0 +1,125 @@
+"""Typed model configuration and the named presets (``paper``, ``small``, ``tiny``)."""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from typing import Any
+
+HEADS = ("risk", "expectation")
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """Everything that defines a Stereo Risk network. Disparities are in full-resolution pixels.
+
+    Defaults are the ``paper`` preset (appendix tables of the paper).
+    """
+
+    # Largest disparity the coarse hypotheses cover: hypotheses are i * max_disp / coarse_hypotheses,
+    # i = 0..N-1 (192 -> 0, 1, ..., 191 px, GwcNet/PSMNet's grid).
+    max_disp: float = 192.0
+    # Feature extractor: stem width, ResNet stage widths and depths (stage 2 halves the resolution
+    # to 1/4, stage 4 is dilated), SPP pool sizes at 1/4 resolution and branch width.
+    stem_channels: int = 32
+    stage_channels: tuple[int, int, int, int] = (32, 64, 128, 128)
+    stage_blocks: tuple[int, int, int, int] = (3, 16, 3, 3)
+    spp_pools: tuple[int, ...] = (64, 32, 16, 8)
+    spp_channels: int = 32
+    fusion_channels: int = 128
+    coarse_features: int = 32  # 1/4-resolution feature map width
+    fine_features: int = 16  # 1/2-resolution feature map width
+    # Coarse stage: uniform hypotheses over [0, max_disp), 1/4-resolution matching.
+    coarse_hypotheses: int = 192
+    coarse_channels: int = 32  # C of the coarse hourglasses
+    coarse_hourglasses: int = 3
+    # Refined stage: per-pixel hypotheses spanning the coarse disparity's min..max in a window
+    # (in 1/2-resolution pixels), 1/2-resolution matching.
+    fine_hypotheses: int = 16
+    fine_channels: int = 16
+    fine_hourglasses: int = 3
+    window: int = 12
+    # Not in the paper: the refined range is widened to at least this many pixels around its centre,
+    # so a window of constant coarse disparity does not collapse all hypotheses onto one value.
+    min_range: float = 2.0
+    # Disparity head and its parameters (paper: Laplacian kernel, sigma 1.1 px, tolerance 0.1).
+    head: str = "risk"
+    kernel: str = "laplacian"
+    sigma: float = 1.1
+    tol: float = 0.1
+    iters: int | None = None  # None: adaptive bisection; K: exactly K steps (exported models)
+
+    def __post_init__(self) -> None:
+        if self.head not in HEADS:
+            raise ValueError(f"unknown head {self.head!r}; choose one of {', '.join(HEADS)}")
+        if self.coarse_hypotheses % 4 or self.fine_hypotheses % 4:
+            raise ValueError("coarse_hypotheses and fine_hypotheses must be multiples of 4 (hourglass depth)")
+        if self.iters is not None and self.iters < 1:
+            raise ValueError(f"iters must be >= 1 or None, got {self.iters}")
+        if self.max_disp <= 0:
+            raise ValueError(f"max_disp must be > 0, got {self.max_disp}")
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-Python dict (lists, numbers, strings) — safe for ``torch.load(weights_only=True)``."""
+        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "ModelConfig":
+        """Inverse of :meth:`to_dict`; unknown keys are an error (a config from a newer version)."""
+        names = {f.name: f for f in dataclasses.fields(cls)}
+        unknown = sorted(set(data) - set(names))
+        if unknown:
+            raise ValueError(f"unknown model config keys: {', '.join(unknown)}")
+        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
+        return cls(**kw)
+
+    def replace(self, **overrides: Any) -> "ModelConfig":
+        """A copy with some fields changed (validated)."""
+        return dataclasses.replace(self, **overrides)
+
+
+PRESETS: dict[str, ModelConfig] = {
+    "paper": ModelConfig(),
+    # CPU-friendly: same structure, narrower and shallower, 48 coarse hypotheses (4 px apart, i.e.
+    # one 1/4-resolution pixel) still covering 0-192 px so KITTI-size images work; one hourglass
+    # per stage.
+    "small": ModelConfig(
+        stem_channels=16,
+        stage_channels=(16, 32, 48, 48),
+        stage_blocks=(1, 3, 1, 1),
+        spp_channels=16,
+        fusion_channels=48,
+        coarse_features=16,
+        fine_features=8,
+        coarse_hypotheses=48,
+        coarse_channels=12,
+        coarse_hourglasses=1,
+        fine_hypotheses=8,
+        fine_channels=8,
+        fine_hourglasses=1,
+    ),
+    # For tests only: the smallest network of the same structure.
+    "tiny": ModelConfig(
+        max_disp=64.0,
+        stem_channels=8,
+        stage_channels=(8, 8, 16, 16),
+        stage_blocks=(1, 1, 1, 1),
+        spp_channels=4,
+        fusion_channels=16,
+        coarse_features=8,
+        fine_features=4,
+        coarse_hypotheses=16,
+        coarse_channels=4,
+        coarse_hourglasses=1,
+        fine_hypotheses=4,
+        fine_channels=4,
+        fine_hourglasses=1,
+    ),
+}
+
+
+def get_config(preset: str = "paper", **overrides: Any) -> ModelConfig:
+    """The named preset's config with ``overrides`` applied (validated)."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+    return PRESETS[preset].replace(**overrides) if overrides else PRESETS[preset]

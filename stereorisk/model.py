@@ -1,0 +1,151 @@
+"""The Stereo Risk two-stage cascade network and its builder.
+
+Pipeline (the paper's Fig. 2): shared features -> coarse concatenation volume over uniform
+hypotheses at 1/4 resolution -> hourglass aggregation -> softmax -> risk head -> per-pixel
+hypotheses around the coarse result -> refined volume at 1/2 resolution -> aggregation -> risk
+head -> bilinear upsampling to the input resolution.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from .aggregation import CostAggregation
+from .config import ModelConfig, get_config
+from .features import FeatureExtractor
+from .risk import expectation, l1_risk
+from .volume import concat_volume
+
+PAD_MULTIPLE = 32  # inputs must be a multiple of this in H and W
+_MEAN = (0.485, 0.456, 0.406)  # ImageNet statistics, applied to 0-1 RGB inside forward
+_STD = (0.229, 0.224, 0.225)
+
+
+def window_min_max(disp: Tensor, window: int) -> tuple[Tensor, Tensor]:
+    """Min and max of ``disp`` ``[B,H,W]`` over a ``window x window`` neighbourhood (replicate border)."""
+    lo_pad, hi_pad = (window - 1) // 2, window // 2
+    x = F.pad(disp.unsqueeze(1), (lo_pad, hi_pad, lo_pad, hi_pad), mode="replicate")
+
+    def pool(t: Tensor) -> Tensor:  # separable: (1 x k) then (k x 1), same result as k x k
+        return F.max_pool2d(F.max_pool2d(t, (1, window), stride=1), (window, 1), stride=1)
+
+    return -pool(-x).squeeze(1), pool(x).squeeze(1)
+
+
+class StereoRisk(nn.Module):
+    """Two-stage cascade with an L1-risk (or expectation) disparity head.
+
+    ``forward(left, right)`` takes raw RGB in 0-255 (any float or uint8 dtype), ``[B,3,H,W]`` with H and
+    W multiples of 32. In training mode it returns ``{"coarse": [B,H,W], "refined": [B,H,W]}``; in
+    eval mode the refined ``[B,H,W]`` map. Disparities are in input-resolution pixels.
+    """
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.features = FeatureExtractor(cfg)
+        self.coarse = CostAggregation(2 * cfg.coarse_features, cfg.coarse_channels, cfg.coarse_hourglasses)
+        self.fine = CostAggregation(2 * cfg.fine_features, cfg.fine_channels, cfg.fine_hourglasses)
+        self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1) * 255.0, persistent=False)
+        self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1) * 255.0, persistent=False)
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        # He initialisation as in PSMNet/GwcNet: PyTorch's default conv init shrinks activations
+        # through ~50 layers, so an untrained network's cost volumes would be almost constant.
+        for m in self.modules():
+            if isinstance(m, (nn.Conv2d, nn.Conv3d, nn.ConvTranspose2d, nn.ConvTranspose3d)):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+
+    def configure_head(self, **changes: Any) -> None:
+        """Switch ``head``, ``kernel``, ``sigma``, ``tol`` or ``iters`` at test time (same weights)."""
+        allowed = {"head", "kernel", "sigma", "tol", "iters"}
+        bad = set(changes) - allowed
+        if bad:
+            raise ValueError(f"only {sorted(allowed)} can change after building, not {sorted(bad)}")
+        self.cfg = self.cfg.replace(**changes)
+
+    def coarse_hypotheses(self, device: torch.device | None = None) -> Tensor:
+        """``[N]`` uniform hypotheses ``i * max_disp / N`` in full-resolution pixels."""
+        n = self.cfg.coarse_hypotheses
+        return torch.arange(n, device=device, dtype=torch.float32) * (self.cfg.max_disp / n)
+
+    def head(self, prob: Tensor, disp: Tensor) -> Tensor:
+        """The configured disparity head: ``prob`` ``[B,N,h,w]``, ``disp`` ``[N]`` or ``[B,N,h,w]`` -> ``[B,h,w]``."""
+        c = self.cfg
+        if c.head == "expectation":
+            return expectation(prob, disp)
+        return l1_risk(prob, disp, sigma=c.sigma, tol=c.tol, iters=c.iters, kernel=c.kernel)
+
+    def refined_hypotheses(self, coarse_half: Tensor) -> Tensor:
+        """Per-pixel hypotheses ``[B,M,H/2,W/2]`` spanning the coarse min..max in the window (full-res px)."""
+        c = self.cfg
+        lo, hi = window_min_max(coarse_half, c.window)
+        centre = 0.5 * (lo + hi)
+        half = torch.clamp(0.5 * (hi - lo), min=0.5 * c.min_range)
+        steps = torch.arange(c.fine_hypotheses, device=coarse_half.device, dtype=coarse_half.dtype)
+        steps = (steps / (c.fine_hypotheses - 1)).view(1, -1, 1, 1)
+        return (centre - half).unsqueeze(1) + (2.0 * half).unsqueeze(1) * steps
+
+    def _check_inputs(self, left: Tensor, right: Tensor) -> None:
+        if left.dim() != 4 or left.shape[1] != 3:
+            raise ValueError(f"expected RGB images [B,3,H,W], got {tuple(left.shape)}")
+        if left.shape != right.shape:
+            raise ValueError(f"left {tuple(left.shape)} and right {tuple(right.shape)} differ in shape")
+        h, w = left.shape[-2:]
+        if h % PAD_MULTIPLE or w % PAD_MULTIPLE:
+            raise ValueError(
+                f"image size {h}x{w} is not a multiple of {PAD_MULTIPLE}; pad it first "
+                "(stereorisk.padding.InputPadder)"
+            )
+
+    def forward(self, left: Tensor, right: Tensor) -> Tensor | dict[str, Tensor]:
+        self._check_inputs(left, right)
+        b = left.shape[0]
+        x = (torch.cat([left, right], dim=0).float() - self.mean) / self.std
+        f4, f2 = self.features(x)
+        l4, r4 = f4[:b], f4[b:]
+        l2, r2 = f2[:b], f2[b:]
+
+        hyp4 = self.coarse_hypotheses(left.device)
+        cost4 = self.coarse(concat_volume(l4, r4, hyp4.view(1, -1, 1, 1) / 4.0))
+        coarse = self.head(F.softmax(cost4, dim=1), hyp4)  # [B,H/4,W/4], full-res px
+
+        # Hypotheses are built from a detached coarse map, as in cascade stereo networks: the
+        # coarse stage learns from its own loss term, not through the sampling positions.
+        coarse_half = F.interpolate(coarse.detach().unsqueeze(1), scale_factor=2.0, mode="bilinear",
+                                    align_corners=False).squeeze(1)
+        hyp2 = self.refined_hypotheses(coarse_half)
+        cost2 = self.fine(concat_volume(l2, r2, hyp2 / 2.0))
+        refined = self.head(F.softmax(cost2, dim=1), hyp2)  # [B,H/2,W/2], full-res px
+
+        refined = _upsample(refined, 2)
+        if not self.training:
+            return refined
+        return {"coarse": _upsample(coarse, 4), "refined": refined}
+
+
+def _upsample(disp: Tensor, factor: int) -> Tensor:
+    """Bilinear upsampling of a ``[B,h,w]`` map whose values are already in full-resolution pixels."""
+    return F.interpolate(disp.unsqueeze(1), scale_factor=float(factor), mode="bilinear",
+                         align_corners=False).squeeze(1)
+
+
+def build_model(preset: str = "paper", **overrides: Any) -> StereoRisk:
+    """Build a Stereo Risk network from a named preset (``paper``, ``small``, ``tiny``).
+
+    ``overrides`` replace config fields, e.g. ``build_model("small", head="expectation")``.
+    Returns an ``nn.Module`` in training mode with random weights.
+    """
+    return StereoRisk(get_config(preset, **overrides))
+
+
+def model_from_config(cfg: ModelConfig | dict[str, Any]) -> StereoRisk:
+    """Build from a :class:`ModelConfig` or its ``to_dict()`` form (as stored in checkpoints)."""
+    return StereoRisk(cfg if isinstance(cfg, ModelConfig) else ModelConfig.from_dict(cfg))

@@ -1,0 +1,37 @@
+"""Concatenation cost volumes with fractional, per-pixel disparity shifts (one ``grid_sample``)."""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor
+
+
+def concat_volume(left: Tensor, right: Tensor, disp: Tensor) -> Tensor:
+    """Concatenate left features with right features shifted by every hypothesis.
+
+    Args:
+        left, right: ``[B,C,H,W]`` feature maps of one resolution.
+        disp: hypotheses in pixels *of this resolution*, broadcastable to ``[B,N,H,W]``
+            (``[1,N,1,1]`` for shared hypotheses, ``[B,N,H,W]`` per pixel); fractional values are
+            bilinearly interpolated.
+
+    Returns:
+        ``[B, 2C, N, H, W]``. Where ``x - d`` falls left of the image both halves are zero, as in
+        PSMNet's volume (the right view has no match there).
+    """
+    b, c, h, w = left.shape
+    disp = disp.to(left.dtype).expand(b, -1, h, w)
+    n = disp.shape[1]
+    # arange grids (not linspace) keep the graph exportable with symbolic H and W.
+    xs = torch.arange(w, device=left.device, dtype=left.dtype).view(1, 1, 1, w)
+    ys = torch.arange(h, device=left.device, dtype=left.dtype).view(1, 1, h, 1)
+    x_src = xs - disp  # [B,N,H,W]
+    # align_corners=True: -1 and +1 are the centres of the first and last pixel.
+    gx = 2.0 * x_src / max(w - 1, 1) - 1.0
+    gy = (2.0 * ys / max(h - 1, 1) - 1.0).expand_as(gx)
+    grid = torch.stack([gx, gy], dim=-1).reshape(b, n * h, w, 2)
+    warped = F.grid_sample(right, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    warped = warped.view(b, c, n, h, w)
+    valid = (x_src >= 0).to(left.dtype).unsqueeze(1)  # [B,1,N,H,W]
+    return torch.cat([left.unsqueeze(2) * valid, warped * valid], dim=1)

@@ -1,0 +1,46 @@
+"""Packaging and the command line: the wheel's layout, --version and --help."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+import stereorisk
+from stereorisk.cli.app import app
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_wheel_installs_subpackages_under_stereorisk(tmp_path: Path) -> None:
+    subprocess.run(
+        [sys.executable, "-m", "pip", "wheel", "--no-deps", "--no-build-isolation", "-q", "-w", str(tmp_path), str(ROOT)],
+        check=True,
+    )
+    (wheel,) = tmp_path.glob("stereorisk-*.whl")
+    names = zipfile.ZipFile(wheel).namelist()
+    tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
+    assert tops == {"stereorisk"}, tops  # no generic top-level `export` or `cli`
+    assert "stereorisk/export/__init__.py" in names and "stereorisk/cli/app.py" in names
+    entry = next(n for n in names if n.endswith("entry_points.txt"))
+    assert "stereorisk = stereorisk.cli.app:main" in zipfile.ZipFile(wheel).read(entry).decode()
+
+
+def test_console_script_version() -> None:
+    exe = Path(sys.executable).with_name("stereorisk")
+    out = subprocess.run([str(exe), "--version"], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == f"stereorisk {stereorisk.__version__}"
+
+
+def test_no_arguments_shows_help() -> None:
+    result = CliRunner().invoke(app, [])
+    assert "Usage" in result.output and "models" in result.output
+
+
+def test_models_lists_presets_with_parameter_counts() -> None:
+    result = CliRunner().invoke(app, ["models"])
+    assert result.exit_code == 0
+    assert "9,219,984" in result.output and "small" in result.output

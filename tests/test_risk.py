@@ -1,0 +1,226 @@
+"""The risk layer against float64 brute-force minimisation of the risk and finite differences."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+import stereorisk.risk as risk_mod
+from stereorisk import expectation, l1_risk
+from tests.reference import g_of, minimise
+
+N = 192
+D = np.arange(N, dtype=np.float64)  # the coarse grid: 0..191 px
+
+
+def _distributions(kind: str, n_pix: int, rng: np.random.Generator, n: int = N) -> np.ndarray:
+    """``[P, n]`` probability rows of a given family."""
+    x = np.arange(n)[None]
+    if kind == "random":  # softmax of random logits: flat-ish, the hardest case for the bracket
+        z = rng.normal(0, 2.0, (n_pix, n))
+    elif kind == "unimodal":
+        mu = rng.uniform(0.03 * n, 0.97 * n, (n_pix, 1))
+        z = -np.abs(x - mu) / rng.uniform(0.5, 4, (n_pix, 1))
+    elif kind == "bimodal":
+        mu1 = rng.uniform(0.03 * n, 0.45 * n, (n_pix, 1))
+        mu2 = rng.uniform(0.55 * n, 0.97 * n, (n_pix, 1))
+        w = rng.uniform(0.55, 0.8, (n_pix, 1))
+        pdf = w * np.exp(-((x - mu1) ** 2) / 8) + (1 - w) * np.exp(-((x - mu2) ** 2) / 8)
+        z = np.log(pdf + 1e-30)
+    else:
+        raise ValueError(kind)
+    z = z - z.max(1, keepdims=True)
+    p = np.exp(z)
+    return p / p.sum(1, keepdims=True)
+
+
+def _to_volume(p: np.ndarray) -> torch.Tensor:
+    """``[P,N]`` -> ``[1,N,1,P]`` float32."""
+    return torch.from_numpy(p.T.copy()).float().view(1, p.shape[1], 1, p.shape[0])
+
+
+@pytest.mark.parametrize("kind", ["random", "unimodal", "bimodal"])
+@pytest.mark.parametrize("kernel", ["laplacian", "gaussian"])
+def test_fixed_iterations_match_brute_force(kind: str, kernel: str) -> None:
+    rng = np.random.default_rng({"random": 0, "unimodal": 1, "bimodal": 2}[kind])
+    p = _distributions(kind, 300, rng)
+    y = l1_risk(_to_volume(p), torch.from_numpy(D).float(), iters=11, kernel=kernel)
+    ref = minimise(p, D, 1.1, kernel)
+    err = np.abs(y.numpy().ravel() - ref)
+    assert err.max() <= 0.05, f"max error {err.max():.4f} px"
+
+
+def test_bimodal_l1_takes_dominant_mode_expectation_does_not() -> None:
+    x = np.arange(N)
+    pdf = 0.65 * np.exp(-((x - 40) ** 2) / 8) + 0.35 * np.exp(-((x - 150) ** 2) / 8)
+    p = (pdf / pdf.sum())[None]
+    y = l1_risk(_to_volume(p), torch.from_numpy(D).float(), iters=11).item()
+    e = expectation(_to_volume(p), torch.from_numpy(D).float()).item()
+    # The median sits inside the dominant mode (std 2 px; at its 0.5/0.65 quantile, ~41.5 px).
+    assert abs(y - 40) < 3 and abs(y - minimise(p, D)[0]) < 0.05
+    expected_mean = float((p[0] * x).sum())  # hand-computable: ~0.65*40 + 0.35*150
+    assert abs(e - expected_mean) < 1e-3 and 70 < e < 90  # between the modes, far from both
+
+
+def test_adaptive_meets_tolerance_and_agrees_with_fixed() -> None:
+    rng = np.random.default_rng(3)
+    p = _distributions("unimodal", 200, rng)
+    vol, d = _to_volume(p), torch.from_numpy(D).float()
+    y_ad = l1_risk(vol, d, tol=0.1).numpy().ravel().astype(np.float64)
+    y_fx = l1_risk(vol, d, iters=11).numpy().ravel()
+    assert np.abs(g_of(y_ad, p, D)).max() <= 0.1 + 1e-4  # the stopping rule of Algorithm 1
+    # |G| <= tol pins y to within tol / G' of the root (G' = sum_j p_j exp(-|y-d_j|/sigma) / sigma),
+    # and 11 fixed steps to within 0.047 px: the two forms agree to the sum of both bounds.
+    y_star = minimise(p, D)
+    gprime = np.minimum(*(np.sum(p * np.exp(-np.abs(v[:, None] - D) / 1.1), 1) / 1.1 for v in (y_ad, y_star)))
+    assert (np.abs(y_ad - y_fx) <= 1.2 * 0.1 / gprime + 0.05).all()
+    assert np.median(np.abs(y_ad - y_fx)) < 0.3
+    y_tight = l1_risk(vol, d, tol=1e-4).numpy().ravel()
+    assert np.abs(y_tight - minimise(p, D)).max() < 0.01
+
+
+def test_per_pixel_hypotheses_equal_shared() -> None:
+    rng = np.random.default_rng(4)
+    p = _distributions("bimodal", 64, rng, n=16)
+    hyp = np.sort(rng.uniform(0, 30, 16))
+    vol = _to_volume(p)
+    shared = l1_risk(vol, torch.from_numpy(hyp).float(), iters=15)
+    per_pixel = l1_risk(vol, torch.from_numpy(hyp).float().view(1, 16, 1, 1).expand_as(vol).contiguous(), iters=15)
+    torch.testing.assert_close(shared, per_pixel, rtol=0, atol=0)
+    assert np.abs(shared.numpy().ravel() - minimise(p, hyp)).max() < 30 / 2**16 + 1e-4
+
+
+def test_per_pixel_non_uniform_hypotheses_match_brute_force() -> None:
+    rng = np.random.default_rng(5)
+    p = _distributions("random", 50, rng, n=16)
+    hyp = np.sort(rng.uniform(0, 20, (50, 16)), axis=1)  # a different grid for every pixel
+    d = torch.from_numpy(hyp.T.copy()).float().view(1, 16, 1, 50)
+    y = l1_risk(_to_volume(p), d, iters=20).numpy().ravel()
+    assert np.abs(y - minimise(p, hyp)).max() < 1e-3
+
+
+@pytest.mark.parametrize("kernel", ["laplacian", "gaussian"])
+def test_ift_gradient_matches_finite_differences(kernel: str) -> None:
+    rng = np.random.default_rng(6)
+    n = 24
+    hyp = np.arange(n, dtype=np.float64) * 1.0
+    p = _distributions("unimodal", 6, rng, n=n) * 0.7 + _distributions("random", 6, rng, n=n) * 0.3
+    vol = _to_volume(p).requires_grad_(True)
+    y = l1_risk(vol, torch.from_numpy(hyp).float(), iters=30, kernel=kernel)
+    y.sum().backward()
+    grad = vol.grad.view(n, -1).T.numpy().astype(np.float64)  # [P, N]
+
+    h = 1e-4  # golden section on F resolves y to ~1e-7 px (sqrt of float64 eps), so h >> 1e-7
+    fd = np.zeros_like(p)
+    for i in range(n):  # perturb one unnormalised probability at a time: dy/dp_i exactly
+        e = np.zeros(n)
+        e[i] = h
+        fd[:, i] = (minimise(p + e, hyp, 1.1, kernel) - minimise(p - e, hyp, 1.1, kernel)) / (2 * h)
+
+    # Only where the paper's clip of the denominator is inactive is the IFT gradient exact.
+    w = np.exp(-np.abs(minimise(p, hyp, 1.1, kernel)[:, None] - hyp) / 1.1) if kernel == "laplacian" else None
+    if w is not None:
+        assert ((p * w).sum(1) > 0.1).all()
+    rel = np.abs(grad - fd).max() / np.abs(fd).max()
+    assert rel <= 1e-2, f"relative error {rel:.2e}"
+
+
+def test_ift_gradient_wrt_hypotheses() -> None:
+    rng = np.random.default_rng(7)
+    n = 12
+    p = _distributions("unimodal", 4, rng, n=n)
+    hyp = np.sort(rng.uniform(0, 12, (4, n)), axis=1)
+    d = torch.from_numpy(hyp.T.copy()).float().view(1, n, 1, 4).requires_grad_(True)
+    l1_risk(_to_volume(p), d, iters=30).sum().backward()
+    grad = d.grad.view(n, 4).T.numpy()
+    h = 1e-4  # golden section on F resolves y to ~1e-7 px (sqrt of float64 eps), so h >> 1e-7
+    fd = np.zeros_like(hyp)
+    for i in range(n):
+        e = np.zeros(n)
+        e[i] = h
+        fd[:, i] = (minimise(p, hyp + e) - minimise(p, hyp - e)) / (2 * h)
+    assert np.abs(grad - fd).max() / np.abs(fd).max() <= 1e-2
+
+
+def test_clip_limits_gradient_of_flat_distribution() -> None:
+    p = np.full((1, N), 1.0 / N)  # denominator sum p_j exp(-|y-d_j|/sigma) ~ 0.011 < 0.1
+    vol = _to_volume(p).requires_grad_(True)
+    y = l1_risk(vol, torch.from_numpy(D).float(), iters=11)
+    y.sum().backward()
+    c = np.sign(D - y.item()) * (1 - np.exp(-np.abs(y.item() - D) / 1.1))
+    expected = 1.1 * c / 0.1  # the formula with the denominator clipped to 0.1, by hand
+    np.testing.assert_allclose(vol.grad.view(-1).numpy(), expected, rtol=1e-4, atol=1e-6)
+
+
+def test_no_gradient_through_bisection_steps() -> None:
+    """The backward graph is one IFT node fed straight by the input: the steps are not recorded."""
+    vol = torch.softmax(torch.randn(1, 16, 2, 2), 1).requires_grad_(True)
+    y = l1_risk(vol, torch.arange(16.0), iters=11)
+    assert type(y.grad_fn).__name__ == "_L1RiskBackward"
+    parents = [f for f, _ in y.grad_fn.next_functions if f is not None]
+    assert [type(f).__name__ for f in parents] == ["AccumulateGrad"]
+    assert parents[0].variable is vol
+
+
+def _count_steps(monkeypatch) -> list[int]:
+    calls = [0]
+    orig = risk_mod._g
+
+    def counting(*a, **k):
+        calls[0] += 1
+        return orig(*a, **k)
+
+    monkeypatch.setattr(risk_mod, "_g", counting)
+    return calls
+
+
+def test_adaptive_cap_holds_for_fp16_and_nan(monkeypatch) -> None:
+    rng = np.random.default_rng(9)
+    p = torch.from_numpy(_distributions("random", 32, rng).T.copy()).view(1, N, 4, 8)
+    p16 = p.half()
+    p16[0, :, 0, 0] = float("nan")  # a whole NaN pixel
+    p16[0, 5, 1, 1] = float("inf")  # and a single Inf entry
+    calls = _count_steps(monkeypatch)
+    y = l1_risk(p16, torch.arange(N, dtype=torch.float16), tol=0.0)  # tol 0: never met
+    assert calls[0] == risk_mod.MAX_ADAPTIVE_ITERS
+    assert y.dtype == torch.float32 and torch.isfinite(y).all()
+    # A pixel without finite mass is treated as uniform: the median of 0..191 is 95.5.
+    assert abs(y[0, 0, 0].item() - 95.5) < 1e-3
+
+
+def test_nan_pixels_give_finite_values_and_gradients() -> None:
+    rng = np.random.default_rng(10)
+    logits = torch.from_numpy(rng.normal(size=(1, 16, 2, 2))).float().requires_grad_(True)
+    prob = torch.softmax(logits, 1)
+    prob = torch.where(torch.arange(4).view(1, 1, 2, 2) == 0, torch.full_like(prob, float("nan")), prob)
+    y = l1_risk(prob, torch.arange(16.0), iters=11)
+    y.sum().backward()
+    assert torch.isfinite(y).all() and torch.isfinite(logits.grad).all()
+
+
+def test_runs_in_fp32_under_autocast() -> None:
+    rng = np.random.default_rng(11)
+    p = _to_volume(_distributions("unimodal", 40, rng))
+    d = torch.from_numpy(D).float()
+    ref = l1_risk(p, d, iters=11)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        y = l1_risk(p, d, iters=11)
+        e = expectation(p, d)
+    assert y.dtype == torch.float32 and e.dtype == torch.float32
+    torch.testing.assert_close(y, ref, rtol=0, atol=0)
+
+
+def test_expectation_is_the_mean() -> None:
+    p = torch.tensor([0.2, 0.5, 0.3]).view(1, 3, 1, 1)
+    assert expectation(p, torch.tensor([1.0, 4.0, 10.0])).item() == pytest.approx(0.2 + 2.0 + 3.0)
+
+
+def test_bad_arguments() -> None:
+    p = torch.full((1, 4, 1, 1), 0.25)
+    with pytest.raises(ValueError, match="kernel"):
+        l1_risk(p, torch.arange(4.0), kernel="cauchy")
+    with pytest.raises(ValueError, match="iters"):
+        l1_risk(p, torch.arange(4.0), iters=0)
+    with pytest.raises(ValueError, match="hypotheses"):
+        l1_risk(p, torch.arange(5.0))
