@@ -8,6 +8,8 @@ from __future__ import annotations
 
 import os
 import sys
+from pathlib import Path
+from typing import Any, Optional
 
 import typer
 from rich.console import Console
@@ -63,6 +65,140 @@ def models() -> None:
             f"{cfg.coarse_hourglasses}+{cfg.fine_hourglasses}",
         )
     console.print(table)
+
+
+def _parse_value(field_name: str, raw: str, current: Any) -> Any:
+    """Parse a ``--set`` value with the type of the recipe field it replaces."""
+    if raw.lower() in ("none", "null") and field_name in ("data", "init"):
+        return None
+    if isinstance(current, bool):
+        if raw.lower() not in ("true", "false", "1", "0", "yes", "no"):
+            raise UserError(f"--set {field_name}: expected true or false, got {raw!r}")
+        return raw.lower() in ("true", "1", "yes")
+    if isinstance(current, tuple):
+        return _parse_size(raw, f"--set {field_name}")
+    try:
+        return type(current)(raw) if current is not None else raw
+    except ValueError:
+        raise UserError(f"--set {field_name}: expected a {type(current).__name__}, got {raw!r}") from None
+
+
+def _parse_size(raw: str, what: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in raw.lower().replace(",", "x").split("x"))
+    except ValueError:
+        raise UserError(f"{what}: expected HEIGHTxWIDTH such as 256x512, got {raw!r}") from None
+    return h, w
+
+
+@app.command()
+def train(
+    recipe: str = typer.Option("synthetic", "--recipe", "-r", help="Named recipe: sceneflow, kitti15, kitti12, synthetic."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Run folder for checkpoints and TensorBoard logs [default: runs/RECIPE]."),
+    data: Optional[Path] = typer.Option(None, "--data", help="Dataset root for a benchmark recipe."),
+    preset: Optional[str] = typer.Option(None, "--preset", help="Model preset: paper, small, tiny."),
+    head: Optional[str] = typer.Option(None, "--head", help="Disparity head: risk or expectation."),
+    steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Total iterations of the schedule."),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", "-b", min=1, help="Batch size per process."),
+    crop: Optional[str] = typer.Option(None, "--crop", help="Training crop HEIGHTxWIDTH (multiples of 32)."),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Peak learning rate of the OneCycle schedule."),
+    init: Optional[Path] = typer.Option(None, "--init", help="Start from this checkpoint's weights (fine-tuning)."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of initialisation, data order and augmentation."),
+    workers: Optional[int] = typer.Option(None, "--workers", min=0, help="Data-loading worker processes."),
+    resume: Optional[Path] = typer.Option(None, "--resume", help="Continue the run of this checkpoint (its recipe is used)."),
+    stop_after: Optional[int] = typer.Option(None, "--stop-after", min=1, help="Stop with a checkpoint at this step (resume later)."),
+    set_: list[str] = typer.Option([], "--set", help="Override any recipe field: --set field=value (repeatable)."),
+) -> None:
+    """Train Stereo Risk. Multi-GPU / multi-node: launch the same command with torchrun.
+
+    Examples:
+
+      stereorisk train --recipe synthetic --preset small --steps 200 --out runs/demo
+
+      stereorisk train --resume runs/demo/last.pt
+
+      torchrun --nproc_per_node 4 -m stereorisk.cli.app train --recipe sceneflow --data datasets/SceneFlow
+
+      stereorisk train --recipe kitti15 --data datasets/KITTI2015 --init runs/sceneflow/last.pt
+    """
+    from stereorisk.train import RECIPES, Recipe, get_recipe
+    from stereorisk.train import train as run_training
+
+    if resume is not None:
+        if any(v is not None for v in (data, preset, head, steps, batch_size, crop, lr, init, seed, workers)) or set_:
+            raise UserError("--resume continues a run with its own recipe; drop the other recipe options")
+        out_dir = out or resume.parent
+        rec = None
+    else:
+        if recipe not in RECIPES:
+            raise UserError(f"unknown recipe {recipe!r}; choose one of {', '.join(RECIPES)}")
+        overrides: dict[str, Any] = {}
+        for name, value in (("data", data), ("preset", preset), ("head", head), ("steps", steps),
+                            ("batch_size", batch_size), ("lr", lr), ("init", init), ("seed", seed),
+                            ("workers", workers)):
+            if value is not None:
+                overrides[name] = str(value) if isinstance(value, Path) else value
+        if crop is not None:
+            overrides["crop"] = _parse_size(crop, "--crop")
+        defaults = RECIPES[recipe]
+        for item in set_:
+            key, sep, raw = item.partition("=")
+            if not sep or not hasattr(defaults, key):
+                raise UserError(f"--set {item!r}: expected field=value with a recipe field ({', '.join(Recipe.__dataclass_fields__)})")
+            overrides[key] = _parse_value(key, raw, getattr(defaults, key))
+        try:
+            rec = get_recipe(recipe, **overrides)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        out_dir = out or Path("runs") / recipe
+    try:
+        last = run_training(rec, out_dir, resume=resume, stop_after=stop_after, console=console) if rec else \
+            run_training(Recipe(), out_dir, resume=resume, stop_after=stop_after, console=console)
+    except (ValueError, OSError) as exc:
+        raise UserError(str(exc).splitlines()[0]) from None
+    console.print(f"checkpoint: {last}\nnext: stereorisk train --resume {last}   (to continue)")
+
+
+@app.command()
+def synthetic(
+    out: Path = typer.Option(..., "--out", "-o", help="Folder to write the pairs into (created)."),
+    count: int = typer.Option(8, "--count", "-n", min=1, help="Number of pairs."),
+    seed: int = typer.Option(0, "--seed", help="Scene seed: the same seed and index give the same scene."),
+    size: str = typer.Option("256x512", "--size", help="Image size HEIGHTxWIDTH."),
+    max_disp: float = typer.Option(64.0, "--max-disp", min=1.0, help="Exclusive upper bound of the disparities (px)."),
+    force: bool = typer.Option(False, "--force", help="Overwrite existing files."),
+) -> None:
+    """Write procedurally generated stereo pairs with exact ground truth.
+
+    Per pair: NAME_left.png, NAME_right.png, NAME_disp.png (KITTI 16-bit: value/256 px),
+    NAME_disp.pfm (float) and NAME_noc.png (255 = visible in the right view).
+
+    Example: stereorisk synthetic --out samples/synthetic --count 4 --seed 0
+    """
+    import numpy as np
+
+    from stereorisk.data import SyntheticStereo
+    from stereorisk.io import write_image, write_kitti_disparity, write_pfm
+
+    h, w = _parse_size(size, "--size")
+    try:
+        ds = SyntheticStereo(count, seed=seed, height=h, width=w, max_disp=max_disp)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    out.mkdir(parents=True, exist_ok=True)
+    for i in range(count):
+        name = f"{seed:04d}_{i:06d}"
+        targets = [out / f"{name}_{k}" for k in ("left.png", "right.png", "disp.png", "disp.pfm", "noc.png")]
+        existing = [t for t in targets if t.exists()]
+        if existing and not force:
+            raise UserError(f"{existing[0]} exists; pass --force to overwrite")
+        s = ds[i]
+        write_image(targets[0], s["left"])
+        write_image(targets[1], s["right"])
+        write_kitti_disparity(targets[2], s["disp"])
+        write_pfm(targets[3], s["disp"])
+        write_image(targets[4], (s["noc"] * 255).astype(np.uint8))
+    console.print(f"wrote {count} pairs to {out}")
 
 
 def main() -> None:

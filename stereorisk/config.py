@@ -9,6 +9,20 @@ from typing import Any
 HEADS = ("risk", "expectation")
 
 
+def plain_dict(obj: Any) -> dict[str, Any]:
+    """A dataclass as a plain dict (tuples as lists): safe for ``torch.load(weights_only=True)``."""
+    return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(obj).items()}
+
+
+def from_plain_dict(cls: type, data: dict[str, Any], *, strict: bool = True) -> Any:
+    """Inverse of :func:`plain_dict`; with ``strict`` unknown keys (a newer version's) are an error."""
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown and strict:
+        raise ValueError(f"unknown {cls.__name__} keys: {', '.join(unknown)}")
+    return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items() if k in names})
+
+
 @dataclass(frozen=True)
 class ModelConfig:
     """Everything that defines a Stereo Risk network. Disparities are in full-resolution pixels.
@@ -61,17 +75,12 @@ class ModelConfig:
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-Python dict (lists, numbers, strings) — safe for ``torch.load(weights_only=True)``."""
-        return {k: list(v) if isinstance(v, tuple) else v for k, v in dataclasses.asdict(self).items()}
+        return plain_dict(self)
 
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "ModelConfig":
         """Inverse of :meth:`to_dict`; unknown keys are an error (a config from a newer version)."""
-        names = {f.name: f for f in dataclasses.fields(cls)}
-        unknown = sorted(set(data) - set(names))
-        if unknown:
-            raise ValueError(f"unknown model config keys: {', '.join(unknown)}")
-        kw = {k: tuple(v) if isinstance(v, list) else v for k, v in data.items()}
-        return cls(**kw)
+        return from_plain_dict(cls, data)
 
     def replace(self, **overrides: Any) -> "ModelConfig":
         """A copy with some fields changed (validated)."""

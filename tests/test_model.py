@@ -175,7 +175,7 @@ def test_config_round_trip_and_validation() -> None:
         get_config("small", head="median")
     with pytest.raises(ValueError, match="preset"):
         build_model("huge")
-    with pytest.raises(ValueError, match="unknown model config keys"):
+    with pytest.raises(ValueError, match="unknown ModelConfig keys"):
         ModelConfig.from_dict({"max_disp": 192, "layers": 3})
 
 

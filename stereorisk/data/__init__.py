@@ -1,0 +1,36 @@
+"""Stereo datasets in their real on-disk layouts, and the procedural synthetic dataset.
+
+Every dataset returns a dict of numpy arrays: ``left``, ``right`` uint8 RGB ``[H,W,3]``; ``disp``
+float32 ``[H,W]`` in full-resolution pixels; ``valid`` bool ``[H,W]`` (ground truth present and
+usable); ``noc`` bool ``[H,W]`` where the dataset provides a non-occluded mask; ``name`` (str).
+"""
+
+from .base import DatasetLayoutError, StereoDataset
+from .eth3d import ETH3D
+from .kitti import KITTI2012, KITTI2015
+from .middlebury import Middlebury
+from .sceneflow import SceneFlow
+from .synthetic import SyntheticConfig, SyntheticStereo, render_scene
+
+DATASETS = {
+    "sceneflow": SceneFlow,
+    "kitti15": KITTI2015,
+    "kitti12": KITTI2012,
+    "middlebury": Middlebury,
+    "eth3d": ETH3D,
+    "synthetic": SyntheticStereo,
+}
+
+__all__ = [
+    "DATASETS",
+    "ETH3D",
+    "KITTI2012",
+    "KITTI2015",
+    "DatasetLayoutError",
+    "Middlebury",
+    "SceneFlow",
+    "StereoDataset",
+    "SyntheticConfig",
+    "SyntheticStereo",
+    "render_scene",
+]

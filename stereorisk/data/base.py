@@ -1,0 +1,81 @@
+"""The shared dataset base: an index of per-sample files, checked complete at construction."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+from torch.utils.data import Dataset
+
+from ..io import _imread, read_pfm
+
+Sample = dict[str, Any]
+
+
+class DatasetLayoutError(ValueError):
+    """A dataset folder that is missing or incomplete; the message names the first missing file."""
+
+
+class StereoDataset(Dataset):
+    """Base class: subclasses build ``self.files`` (one dict of paths per sample) and implement ``load``.
+
+    Args:
+        root: the dataset's root folder.
+        transform: optional callable applied to each sample dict (e.g. training augmentation).
+    """
+
+    name = "dataset"
+    layout = ""  # the expected layout, shown in errors
+
+    def __init__(self, root: str | Path, transform: Callable[[Sample], Sample] | None = None) -> None:
+        self.root = Path(root)
+        self.transform = transform
+        if not self.root.is_dir():
+            self.fail(f"dataset folder {self.root} does not exist")
+        self.files: list[dict[str, Path]] = self.index()
+        if not self.files:
+            self.fail(f"no samples found under {self.root}")
+        for sample in self.files:  # a half-complete download fails here, not mid-training
+            for path in sample.values():
+                if isinstance(path, Path) and not path.is_file():
+                    self.fail(f"missing {path.relative_to(self.root) if path.is_relative_to(self.root) else path} under {self.root}")
+
+    def fail(self, what: str) -> None:
+        """Raise a one-line :class:`DatasetLayoutError` with the expected layout."""
+        raise DatasetLayoutError(f"{self.name}: {what} (expected {self.layout})")
+
+    def index(self) -> list[dict[str, Path]]:
+        """One dict of file paths per sample, sorted; the ``left`` key is the sample's name source."""
+        raise NotImplementedError
+
+    def load(self, files: dict[str, Path]) -> Sample:
+        """Read one sample's files into the sample dict (see :mod:`stereorisk.data`)."""
+        raise NotImplementedError
+
+    def __len__(self) -> int:
+        return len(self.files)
+
+    def __getitem__(self, i: int) -> Sample:
+        files = self.files[i]
+        sample = self.load(files)
+        sample.setdefault("name", files["left"].stem)
+        return self.transform(sample) if self.transform else sample
+
+
+def finite_mask(disp: np.ndarray, max_disp: float | None = None) -> np.ndarray:
+    """``valid`` for float ground truth: finite, > 0 (0 and inf mean unknown) and below ``max_disp``."""
+    valid = np.isfinite(disp) & (disp > 0)
+    if max_disp is not None:
+        valid &= disp < max_disp
+    return valid
+
+
+def load_pfm_ground_truth(sample: Sample, disp_path: Path, nocc_path: Path) -> Sample:
+    """Middlebury / ETH3D ground truth: ``disp0GT.pfm`` (inf = unknown) and ``mask0nocc.png``
+    (255 = non-occluded) into ``sample``'s ``disp``, ``valid`` and ``noc``."""
+    sample["disp"] = read_pfm(disp_path)
+    sample["valid"] = finite_mask(sample["disp"])
+    sample["noc"] = (_imread(nocc_path, cv2.IMREAD_GRAYSCALE) == 255) & sample["valid"]
+    return sample

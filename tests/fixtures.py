@@ -1,0 +1,139 @@
+"""Tiny dataset trees in each benchmark's real on-disk layout, written with OpenCV (and by hand for
+big-endian PFM), with the values they hold, so loaders can be checked against what was written."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+def rgb(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
+    return rng.integers(0, 256, (h, w, 3), dtype=np.uint8)
+
+
+def write_rgb(path: Path, img: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+
+
+def write_u16(path: Path, disp: np.ndarray) -> np.ndarray:
+    """KITTI encoding; returns the raw uint16 written."""
+    raw = np.round(disp * 256).astype(np.uint16)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), raw)
+    return raw
+
+
+def write_gray(path: Path, img: np.ndarray) -> None:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), img)
+
+
+def write_pfm(path: Path, disp: np.ndarray, big_endian: bool = False) -> None:
+    """PFM by hand: header, scale sign = endianness (negative = little), rows bottom to top."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    h, w = disp.shape
+    scale = 1.0 if big_endian else -1.0
+    data = np.ascontiguousarray(disp[::-1]).astype(">f4" if big_endian else "<f4")
+    path.write_bytes(b"Pf\n%d %d\n%s\n" % (w, h, str(scale).encode()) + data.tobytes())
+
+
+def sparse_disp(rng: np.random.Generator, h: int, w: int, density: float = 0.3) -> np.ndarray:
+    d = np.round(rng.uniform(1, 100, (h, w)) * 256) / 256
+    d[rng.random((h, w)) > density] = 0
+    return d.astype(np.float32)
+
+
+def kitti15(root: Path, sizes=((40, 70), (36, 64)), test_pairs: int = 3, seed: int = 0) -> dict:
+    rng = np.random.default_rng(seed)
+    truth = {}
+    for i, (h, w) in enumerate(sizes):
+        name = f"{i:06d}_10.png"
+        left, right = rgb(rng, h, w), rgb(rng, h, w)
+        occ = sparse_disp(rng, h, w)
+        noc = occ * (rng.random((h, w)) < 0.8)
+        obj = (rng.random((h, w)) < 0.3).astype(np.uint8) * rng.integers(1, 5)
+        write_rgb(root / "training/image_2" / name, left)
+        write_rgb(root / "training/image_3" / name, right)
+        write_u16(root / "training/disp_occ_0" / name, occ)
+        write_u16(root / "training/disp_noc_0" / name, noc)
+        write_gray(root / "training/obj_map" / name, obj)
+        truth[name] = dict(left=left, right=right, occ=occ, noc=noc, obj=obj)
+    for i in range(test_pairs):
+        h, w = sizes[i % len(sizes)]
+        write_rgb(root / "testing/image_2" / f"{i:06d}_10.png", rgb(rng, h, w))
+        write_rgb(root / "testing/image_3" / f"{i:06d}_10.png", rgb(rng, h, w))
+    return truth
+
+
+def kitti12(root: Path, sizes=((40, 70), (36, 64)), seed: int = 1) -> dict:
+    rng = np.random.default_rng(seed)
+    truth = {}
+    for i, (h, w) in enumerate(sizes):
+        name = f"{i:06d}_10.png"
+        left, right, occ = rgb(rng, h, w), rgb(rng, h, w), sparse_disp(rng, h, w)
+        noc = occ * (rng.random((h, w)) < 0.8)
+        write_rgb(root / "training/colored_0" / name, left)
+        write_rgb(root / "training/colored_1" / name, right)
+        write_u16(root / "training/disp_occ" / name, occ)
+        write_u16(root / "training/disp_noc" / name, noc)
+        truth[name] = dict(left=left, right=right, occ=occ, noc=noc)
+    return truth
+
+
+def sceneflow(root: Path, seed: int = 2) -> dict:
+    """One pair per subset and split; Monkaa's PFM is big-endian, the others little-endian."""
+    rng = np.random.default_rng(seed)
+    rel = {
+        "things_train": ("FlyingThings3D", "TRAIN/A/0000", "0006", False),
+        "things_test": ("FlyingThings3D", "TEST/B/0001", "0007", False),
+        "monkaa": ("Monkaa", "a_rain_of_stones_x2", "0000", True),
+        "driving": ("Driving", "15mm_focallength/scene_forwards/fast", "0001", False),
+    }
+    truth = {}
+    for key, (subset, folder, frame, big) in rel.items():
+        left, right = rgb(rng, 32, 48), rgb(rng, 32, 48)
+        disp = rng.uniform(0.5, 250, (32, 48)).astype(np.float32)  # some >= 192: invalid
+        for p in ("frames_cleanpass", "frames_finalpass"):
+            write_rgb(root / subset / p / folder / "left" / f"{frame}.png", left)
+            write_rgb(root / subset / p / folder / "right" / f"{frame}.png", right)
+        write_pfm(root / subset / "disparity" / folder / "left" / f"{frame}.pfm", disp, big_endian=big)
+        truth[key] = dict(left=left, right=right, disp=disp)
+    return truth
+
+
+def middlebury(root: Path, res: str = "Q", seed: int = 3) -> dict:
+    rng = np.random.default_rng(seed)
+    truth = {}
+    for scene in ("Adirondack", "Jadeplant"):
+        d = root / f"training{res}" / scene
+        left, right = rgb(rng, 30, 44), rgb(rng, 30, 44)
+        disp = rng.uniform(1, 60, (30, 44)).astype(np.float32)
+        disp[rng.random((30, 44)) < 0.1] = np.inf
+        mask = rng.choice(np.array([0, 128, 255], np.uint8), (30, 44))
+        write_rgb(d / "im0.png", left)
+        write_rgb(d / "im1.png", right)
+        write_pfm(d / "disp0GT.pfm", disp, big_endian=scene == "Jadeplant")
+        write_gray(d / "mask0nocc.png", mask)
+        (d / "calib.txt").write_text("cam0=[1 0 0; 0 1 0; 0 0 1]\ndoffs=0\nbaseline=176.252\nwidth=44\nheight=30\nndisp=73\n")
+        truth[scene] = dict(left=left, right=right, disp=disp, mask=mask)
+    return truth
+
+
+def eth3d(root: Path, seed: int = 4) -> dict:
+    rng = np.random.default_rng(seed)
+    truth = {}
+    for scene in ("delivery_area_1l", "electro_1l"):
+        left = rng.integers(0, 256, (28, 40), dtype=np.uint8)  # ETH3D images are greyscale
+        right = rng.integers(0, 256, (28, 40), dtype=np.uint8)
+        disp = rng.uniform(0.5, 30, (28, 40)).astype(np.float32)
+        disp[rng.random((28, 40)) < 0.2] = np.inf
+        mask = rng.choice(np.array([0, 255], np.uint8), (28, 40))
+        write_gray(root / "two_view_training" / scene / "im0.png", left)
+        write_gray(root / "two_view_training" / scene / "im1.png", right)
+        write_pfm(root / "two_view_training_gt" / scene / "disp0GT.pfm", disp)
+        write_gray(root / "two_view_training_gt" / scene / "mask0nocc.png", mask)
+        truth[scene] = dict(left=left, right=right, disp=disp, mask=mask)
+    return truth

@@ -1,0 +1,141 @@
+"""Training on CPU with the tiny preset: loss goes down, resume is bit-exact, DDP ranks agree."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from stereorisk.checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint
+from stereorisk.train import Recipe, get_recipe, stereo_loss, train
+
+TINY = dict(preset="tiny", crop=(64, 128), batch_size=2, workers=0, synthetic_max_disp=32.0,
+            colour_aug=True, occlusion_aug=False, val_samples=2, log_every=5, lr=2e-3, final_lr=2e-7)
+
+
+def _recipe(**kw) -> Recipe:
+    return get_recipe("synthetic", **{**TINY, **kw})
+
+
+def _fixed_batch_loss(model, n: int = 4) -> float:
+    from stereorisk.data import SyntheticStereo
+    from stereorisk.train import to_tensors, training_mask
+
+    ds = SyntheticStereo(n, seed=999, height=64, width=128, max_disp=32.0)
+    batch = [to_tensors(ds[i]) for i in range(n)]
+    left = torch.stack([b["left"] for b in batch])
+    right = torch.stack([b["right"] for b in batch])
+    gt = torch.stack([b["disp"] for b in batch])
+    valid = torch.stack([b["valid"] for b in batch])
+    model.train()
+    with torch.no_grad():
+        out = model(left, right)
+    return stereo_loss(out, gt, training_mask(gt, valid, model.cfg.max_disp), _recipe())[0].item()
+
+
+def test_thirty_steps_reduce_the_loss(tmp_path: Path) -> None:
+    recipe = _recipe(steps=30, val_every=30, ckpt_every=30)
+    torch.manual_seed(recipe.seed)
+    from stereorisk import build_model
+
+    before = _fixed_batch_loss(build_model("tiny"))
+    last = train(recipe, tmp_path)
+    after = _fixed_batch_loss(model_from_checkpoint(last)[0])
+    assert after < 0.8 * before, (before, after)
+
+
+def test_resume_is_bit_exact(tmp_path: Path) -> None:
+    recipe = _recipe(steps=20, val_every=100, ckpt_every=5)
+    straight = load_checkpoint(train(recipe, tmp_path / "a"))
+    first = train(recipe, tmp_path / "b", stop_after=10)
+    assert load_checkpoint(first)["step"] == 10
+    resumed = load_checkpoint(train(recipe, tmp_path / "b", resume=first))
+    assert resumed["step"] == straight["step"] == 20
+    for k, v in straight["model"].items():
+        assert torch.equal(v, resumed["model"][k]), k
+    assert straight["optimizer"]["state"][0]["exp_avg"].equal(resumed["optimizer"]["state"][0]["exp_avg"])
+    assert sorted(p.name for p in (tmp_path / "a").glob("ckpt_*.pt")) == [f"ckpt_{s:07d}.pt" for s in (5, 10, 15, 20)]
+
+
+def test_checkpoint_is_weights_only_loadable(tmp_path: Path) -> None:
+    last = train(_recipe(steps=2, val_every=2, ckpt_every=2), tmp_path)
+    ckpt = torch.load(last, weights_only=True)  # the safe loader, directly
+    assert ckpt["format"] == "stereorisk-checkpoint" and ckpt["step"] == 2
+    assert ckpt["config"]["coarse_hypotheses"] == 16 and ckpt["recipe"]["preset"] == "tiny"
+    assert set(ckpt) >= {"model", "optimizer", "scheduler", "rng", "metrics"}
+    assert not list(tmp_path.glob("*.tmp*"))  # atomic writes leave no temporary files
+
+
+def test_learning_rate_schedule_ends_at_final_lr(tmp_path: Path) -> None:
+    recipe = _recipe(steps=12, val_every=100, ckpt_every=100)
+    ckpt = load_checkpoint(train(recipe, tmp_path))
+    last_lr = ckpt["scheduler"]["_last_lr"][0]
+    assert 0 < last_lr < 0.02 * recipe.lr  # annealed linearly to ~final_lr, never negative
+
+
+def test_not_a_checkpoint_is_one_line_error(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a zip")
+    with pytest.raises(CheckpointError, match="not a loadable stereorisk checkpoint"):
+        load_checkpoint(bad)
+    torch.save({"hello": 1}, tmp_path / "other.pt")
+    with pytest.raises(CheckpointError, match="not a stereorisk checkpoint"):
+        load_checkpoint(tmp_path / "other.pt")
+
+
+def test_recipes_are_data_and_overridable() -> None:
+    sf = get_recipe("sceneflow")
+    assert (sf.steps, sf.lr, sf.final_lr, sf.weight_decay, sf.crop) == (200_000, 2e-4, 2e-8, 1e-5, (320, 736))
+    kt = get_recipe("kitti15", data="/x")
+    assert (kt.steps, kt.lr, kt.final_lr) == (2_500, 5e-5, 5e-9)
+    assert get_recipe("synthetic", steps=7).steps == 7
+    with pytest.raises(ValueError, match="unknown recipe field"):
+        get_recipe("synthetic", stepz=7)
+    with pytest.raises(ValueError, match="multiple of 32"):
+        get_recipe("synthetic", crop=(100, 128))
+
+
+def test_cli_train_and_resume(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from stereorisk.cli.app import app
+
+    args = ["train", "--recipe", "synthetic", "--preset", "tiny", "--steps", "4", "--crop", "64x128",
+            "--batch-size", "1", "--workers", "0", "--set", "synthetic_max_disp=32", "--set", "val_samples=1",
+            "--set", "ckpt_every=2", "--out", str(tmp_path / "run")]
+    r = CliRunner().invoke(app, args + ["--stop-after", "2"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(app, ["train", "--resume", str(tmp_path / "run/last.pt")])
+    assert r.exit_code == 0, r.output
+    assert load_checkpoint(tmp_path / "run/last.pt")["step"] == 4
+    assert any((tmp_path / "run/tb").iterdir())  # TensorBoard event files
+
+
+def test_two_process_gloo_torchrun(tmp_path: Path) -> None:
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
+           "-m", "stereorisk.cli.app", "train", "--recipe", "synthetic", "--preset", "tiny", "--steps", "3",
+           "--crop", "64x128", "--batch-size", "1", "--workers", "0", "--set", "synthetic_max_disp=32",
+           "--set", "val_samples=1", "--out", str(tmp_path / "ddp")]
+    r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
+    ckpt = load_checkpoint(tmp_path / "ddp/last.pt")
+    sums = ckpt["metrics"]["rank_checksums"]
+    assert len(sums) == 2 and sums[0] == sums[1]
+    assert ckpt["step"] == 3
+
+
+def test_loss_weights_coarse_and_refined() -> None:
+    gt = torch.tensor([[[1.0, 5.0]]])
+    mask = torch.ones_like(gt, dtype=torch.bool)
+    out = {"coarse": torch.tensor([[[1.5, 5.0]]]), "refined": torch.tensor([[[1.0, 8.0]]])}
+    loss, terms = stereo_loss(out, gt, mask, _recipe())
+    # smooth L1 (beta 1): coarse mean(0.5*0.25, 0) = 0.0625; refined mean(0, 3-0.5) = 1.25
+    assert terms["loss_coarse"] == pytest.approx(0.0625) and terms["loss_refined"] == pytest.approx(1.25)
+    assert loss.item() == pytest.approx(0.1 * 0.0625 + 1.25)
+    np.testing.assert_allclose(stereo_loss(out, gt, ~mask, _recipe())[0].item(), 0.0)
