@@ -43,6 +43,10 @@ class Recipe:
     data: str | None = None  # dataset root (not used by synthetic)
     preset: str = "small"
     head: str = "risk"
+    # Train the first N steps with the expectation head, then switch to ``head`` (the expectation
+    # head's gradient reaches every hypothesis, the L1 risk's only those near the median, so it
+    # converges faster from scratch; the calibration run in the project notes).
+    expectation_warmup: int = 0
     init: str | None = None  # checkpoint whose weights start the run (fine-tuning)
     steps: int = 200_000
     batch_size: int = 8  # per process
@@ -72,6 +76,8 @@ class Recipe:
             raise ValueError(f"unknown dataset {self.dataset!r}; choose one of {', '.join(DATASETS)}")
         if self.dataset != "synthetic" and not self.data:
             raise ValueError(f"recipe '{self.name}' trains on {self.dataset}: give its root with --data")
+        if self.expectation_warmup < 0:
+            raise ValueError(f"expectation_warmup must be >= 0, got {self.expectation_warmup}")
         for f in ("steps", "batch_size", "val_every", "ckpt_every", "log_every", "val_samples"):
             if getattr(self, f) < 1:
                 raise ValueError(f"{f} must be >= 1, got {getattr(self, f)}")
@@ -348,7 +354,7 @@ def train(recipe: Recipe, out_dir: str | Path, *, resume: str | Path | None = No
 
     def payload(metrics: dict[str, float]) -> dict[str, Any]:
         return {
-            "package_version": __version__, "step": step, "model": model.state_dict(), "config": cfg.to_dict(),
+            "package_version": __version__, "step": step, "model": model.state_dict(), "config": model.cfg.to_dict(),
             "recipe": recipe.to_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
             "scaler": scaler.state_dict() if scaler.is_enabled() else None,
             "rng": {"torch": torch.get_rng_state()}, "metrics": metrics,
@@ -380,6 +386,7 @@ def train(recipe: Recipe, out_dir: str | Path, *, resume: str | Path | None = No
                 loader = DataLoader(keyed, batch_size=recipe.batch_size, sampler=sampler, drop_last=True,
                                     num_workers=recipe.workers, persistent_workers=False)
                 for batch in loader:
+                    model.configure_head(head="expectation" if step < recipe.expectation_warmup else recipe.head)
                     left, right = batch["left"].to(ctx.device), batch["right"].to(ctx.device)
                     gt, valid = batch["disp"].to(ctx.device), batch["valid"].to(ctx.device)
                     mask = training_mask(gt, valid, cfg.max_disp)

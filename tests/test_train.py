@@ -139,3 +139,10 @@ def test_loss_weights_coarse_and_refined() -> None:
     assert terms["loss_coarse"] == pytest.approx(0.0625) and terms["loss_refined"] == pytest.approx(1.25)
     assert loss.item() == pytest.approx(0.1 * 0.0625 + 1.25)
     np.testing.assert_allclose(stereo_loss(out, gt, ~mask, _recipe())[0].item(), 0.0)
+
+
+def test_expectation_warmup_switches_head(tmp_path: Path) -> None:
+    recipe = _recipe(steps=4, expectation_warmup=2, val_every=100, ckpt_every=2)
+    train(recipe, tmp_path)
+    assert load_checkpoint(tmp_path / "ckpt_0000002.pt")["config"]["head"] == "expectation"
+    assert load_checkpoint(tmp_path / "last.pt")["config"]["head"] == "risk"
