@@ -29,7 +29,7 @@ app = typer.Typer(
     pretty_exceptions_enable=False,
 )
 console = Console()
-err_console = Console(stderr=True)
+err_console = Console(stderr=True, soft_wrap=True)  # one-line errors stay one line
 
 
 class UserError(Exception):
@@ -199,6 +199,90 @@ def synthetic(
         write_pfm(targets[3], s["disp"])
         write_image(targets[4], (s["noc"] * 255).astype(np.uint8))
     console.print(f"wrote {count} pairs to {out}")
+
+
+@app.command("eval")
+def eval_(
+    dataset: str = typer.Argument(..., help="sceneflow | kitti15 | kitti12 | middlebury | eth3d | synthetic"),
+    root: Optional[Path] = typer.Argument(None, help="Dataset root (not used by synthetic)."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model file (.pt checkpoint)."),
+    predictions: Optional[Path] = typer.Option(None, "--predictions", help="Score precomputed maps (NAME.png/.pfm/.npy) instead of a model."),
+    split: Optional[str] = typer.Option(None, "--split", help="Dataset split [default: the one with ground truth]."),
+    max_disp: Optional[float] = typer.Option(None, "--max-disp", min=1.0, help="SceneFlow GT cut-off / synthetic range [192 / 64]."),
+    limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Evaluate only the first N pairs (synthetic: N scenes, default 50)."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write every number and the settings to this JSON file."),
+    head: Optional[str] = typer.Option(None, "--head", help="Test-time head: risk or expectation (same weights)."),
+    iters: Optional[int] = typer.Option(None, "--iters", min=1, help="Fixed bisection steps [default: the model's]."),
+    resolution: str = typer.Option("Q", "--resolution", help="Middlebury resolution: F, H or Q."),
+    seed: int = typer.Option(2026, "--seed", help="Synthetic: scene seed (held out from training seeds)."),
+    size: str = typer.Option("256x512", "--size", help="Synthetic: image size HEIGHTxWIDTH."),
+    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+) -> None:
+    """Score a model on a benchmark, computed the way the benchmark computes it.
+
+    Examples:
+
+      stereorisk eval kitti15 datasets/KITTI2015 --model runs/kitti15/last.pt --json kitti15.json
+
+      stereorisk eval synthetic --model runs/demo/last.pt --head expectation
+
+      stereorisk eval kitti15 datasets/KITTI2015 --predictions other_method/disp_0
+    """
+    import json
+
+    from rich.progress import Progress
+
+    from stereorisk.data import DatasetLayoutError
+    from stereorisk.evaluate import EVAL_DATASETS, evaluate, open_dataset
+    from stereorisk.predict import Predictor
+
+    if dataset not in EVAL_DATASETS:
+        raise UserError(f"unknown dataset {dataset!r}; choose one of {', '.join(EVAL_DATASETS)}")
+    if (model is None) == (predictions is None):
+        raise UserError("pass exactly one of --model (run a model) or --predictions DIR (score saved maps)")
+    if head is not None and head not in ("risk", "expectation"):
+        raise UserError(f"--head must be risk or expectation, got {head!r}")
+    cut = max_disp if max_disp is not None else (64.0 if dataset == "synthetic" else 192.0)
+    try:
+        ds = open_dataset(dataset, root, split=split, max_disp=cut, resolution=resolution, limit=limit, seed=seed,
+                          size=_parse_size(size, "--size"))
+        predictor = Predictor.from_path(model, device=device, head=head, iters=iters) if model else None
+        if predictions is not None and not predictions.is_dir():
+            raise UserError(f"--predictions {predictions}: not a folder")
+        with Progress(console=err_console, transient=True) as bar:
+            task = bar.add_task(f"eval {dataset}", total=min(len(ds), limit) if limit else len(ds))
+            result = evaluate(dataset, ds, predictor=predictor, predictions=predictions, limit=limit, max_disp=cut,
+                              progress=lambda i, n: bar.update(task, completed=i))
+    except (ValueError, FileNotFoundError, DatasetLayoutError) as exc:
+        raise UserError(str(exc).splitlines()[0]) from None
+    settings = {"dataset": dataset, "root": str(root) if root else None, "split": split, "max_disp": cut,
+                "model": str(model) if model else None, "predictions": str(predictions) if predictions else None}
+    if predictor is not None:
+        settings.update({k: predictor.info.get(k) for k in ("preset", "head", "iters", "recipe", "step")})
+    if dataset == "synthetic":
+        settings.update({"seed": seed, "size": size})
+    table = Table(title=f"{dataset} ({result['pairs']} pairs)")
+    regions = list(result["metrics"])
+    names = list(result["metrics"][regions[0]])
+    table.add_column("")
+    for n in names:
+        table.add_column(n, justify="right")
+    for r in regions:
+        table.add_row(r.capitalize() if r != "noc" else "Noc", *(f"{result['metrics'][r].get(n, float('nan')):.3f}" for n in names))
+    console.print(table)
+    extra = []
+    if "density" in result:
+        extra.append(f"density {result['density']:.2f} %")
+    if result.get("seconds_per_pair"):
+        extra.append(f"{result['seconds_per_pair']:.3f} s/pair")
+    if extra:
+        console.print(", ".join(extra))
+    if json_out is not None:
+        from stereorisk.io import atomic_path
+
+        with atomic_path(json_out) as tmp:
+            tmp.write_text(json.dumps({**result, "settings": settings}, indent=2, default=float))
+        console.print(f"wrote {json_out}")
 
 
 def main() -> None:

@@ -1,0 +1,92 @@
+"""``stereorisk eval``: run a predictor (or read precomputed maps) over a benchmark and score it
+with :mod:`stereorisk.metrics` exactly as the benchmark does."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from . import metrics
+from .data import ETH3D, KITTI2012, KITTI2015, Middlebury, SceneFlow, SyntheticStereo
+from .io import read_kitti_disparity, read_pfm
+
+EVAL_DATASETS = ("sceneflow", "kitti15", "kitti12", "middlebury", "eth3d", "synthetic")
+
+
+def open_dataset(name: str, root: str | Path | None, *, split: str | None = None, max_disp: float = 192.0,
+                 resolution: str = "Q", limit: int | None = None, seed: int = 2026,
+                 size: tuple[int, int] = (256, 512)):
+    """The evaluation split of a benchmark (training splits where GT exists only there)."""
+    if name == "synthetic":
+        h, w = size
+        return SyntheticStereo(limit or 50, seed=seed, height=h, width=w, max_disp=max_disp)
+    if root is None:
+        raise ValueError(f"eval {name} needs the dataset ROOT folder")
+    if name == "sceneflow":
+        return SceneFlow(root, split or "test", max_disp=max_disp)
+    if name == "kitti15":
+        return KITTI2015(root, split or "training")
+    if name == "kitti12":
+        return KITTI2012(root, split or "training")
+    if name == "middlebury":
+        return Middlebury(root, split or "training", resolution=resolution)
+    if name == "eth3d":
+        return ETH3D(root, split or "training")
+    raise ValueError(f"unknown dataset {name!r}; choose one of {', '.join(EVAL_DATASETS)}")
+
+
+def read_prediction(folder: Path, name: str) -> np.ndarray:
+    """A precomputed map named after the left image: ``NAME.png`` (KITTI 16-bit), ``.pfm`` or ``.npy``."""
+    for ext in (".png", ".pfm", ".npy"):
+        p = folder / f"{name}{ext}"
+        if p.is_file():
+            if ext == ".png":
+                disp, valid = read_kitti_disparity(p)
+                return np.where(valid, disp, 0.0).astype(np.float32)
+            return read_pfm(p) if ext == ".pfm" else np.load(p).astype(np.float32)
+    raise FileNotFoundError(f"no prediction for {name} in {folder} (expected {name}.png, .pfm or .npy)")
+
+
+def _metric_sample(name: str, s: dict, pred: np.ndarray) -> dict:
+    if pred.shape != s["disp"].shape:
+        raise ValueError(f"prediction for {s['name']} is {pred.shape[1]}x{pred.shape[0]}, "
+                         f"ground truth {s['disp'].shape[1]}x{s['disp'].shape[0]}")
+    if name in ("kitti15", "kitti12"):
+        out = {"pred": pred, "gt_occ": np.where(s["valid"], s["disp"], 0), "gt_noc": np.where(s["noc"], s["disp"], 0)}
+        if name == "kitti15":
+            out["obj_map"] = s["obj_map"]
+        return out
+    if name == "sceneflow":
+        return {"pred": pred, "gt": np.where(s["valid"], s["disp"], 0)}
+    return {"pred": pred, "gt": np.where(s["valid"], s["disp"], np.inf), "noc": s["noc"]}
+
+
+def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictions: Path | None = None,
+             limit: int | None = None, max_disp: float = 192.0, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Score ``dataset`` (from :func:`open_dataset`); returns the metric dict plus counts and timing."""
+    n = min(len(dataset), limit) if limit else len(dataset)
+    samples, seconds = [], 0.0
+    for i in range(n):
+        s = dataset[i]
+        if "disp" not in s:
+            raise ValueError(f"{s.get('name', i)} has no ground truth: evaluate a training split")
+        if predictor is not None:
+            t = time.perf_counter()
+            pred = predictor(s["left"], s["right"])
+            seconds += time.perf_counter() - t
+        else:
+            pred = read_prediction(predictions, s["name"])
+        samples.append(_metric_sample(name, s, pred))
+        if progress:
+            progress(i + 1, n)
+    score = {
+        "sceneflow": lambda xs: metrics.sceneflow(xs, max_disp=max_disp),
+        "kitti15": metrics.kitti15, "kitti12": metrics.kitti12, "middlebury": metrics.middlebury,
+        "eth3d": metrics.eth3d, "synthetic": metrics.synthetic,
+    }[name](samples)
+    score["pairs"] = n
+    score["seconds_per_pair"] = seconds / n if predictor is not None and n else None
+    return score

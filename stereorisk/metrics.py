@@ -1,0 +1,227 @@
+"""Benchmark metrics, computed the way each benchmark computes them. Pure functions over arrays.
+
+All disparities are ``[H,W]`` float arrays in pixels of the evaluated resolution; masks are bool.
+
+- KITTI 2015 (devkit): outlier = ``|d - gt| > 3`` AND ``|d - gt| / |gt| > 0.05``; D1-bg / D1-fg /
+  D1-all (``obj_map`` 0 = background, > 0 = foreground) for Noc (``disp_noc_0``) and All
+  (``disp_occ_0``); errors and pixel counts are **pooled over all images**, then divided. Invalid
+  predictions are filled first as the devkit's ``interpolateBackground`` does; the density of the
+  original prediction is reported as the devkit does: the share of ground-truth (All) pixels that
+  hold a valid estimate.
+- KITTI 2012 (devkit): Out-Noc / Out-All at 2, 3, 4, 5 px (``|d - gt| > t``) and Avg-Noc / Avg-All
+  (mean absolute error); **each image's value first, then the mean over images**; same hole filling.
+- SceneFlow: EPE and > 0.5 / 1 / 2 / 3 px over ``0 < gt < max_disp``; per-image values averaged over
+  images, as the public SceneFlow test loops (PSMNet, GwcNet, ACVNet) do.
+- Middlebury 2014 and ETH3D two-view: bad 0.5 / 1 / 2 / 4 (%), avgerr (and rms for ETH3D), Noc
+  (non-occluded mask) and All (finite GT), per image then averaged; scored at the resolution that
+  was evaluated (Q/H/F), with no rescaling of predictions.
+- Synthetic: EPE, bad-1/2/3 (%), Noc and All, pooled over pixels.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+
+KITTI_ABS, KITTI_REL = 3.0, 0.05
+
+
+def is_valid_prediction(pred: np.ndarray) -> np.ndarray:
+    """The devkit's notion of a valid estimate: finite and > 0 (a KITTI PNG's 0 means 'no value')."""
+    return np.isfinite(pred) & (pred > 0)
+
+
+def kitti_fill_holes(pred: np.ndarray, valid: np.ndarray | None = None) -> np.ndarray:
+    """Fill invalid disparities like the KITTI devkit's ``interpolateBackground``.
+
+    Per row: an interior gap (valid pixels on both sides) takes the *smaller* of its two bordering
+    values (background is farther, so smaller); then the row's first/last valid value is
+    extrapolated to the left/right border. Rows with no valid pixel are then filled per column from
+    the first/last valid value above/below (only towards the top and bottom borders, as the devkit
+    does; anything left is -1, the devkit's invalid value). Returns a float32 copy ``[H,W]``.
+    """
+    d = np.array(pred, dtype=np.float32, copy=True)
+    ok = is_valid_prediction(d) if valid is None else np.array(valid, dtype=bool, copy=True)
+    h, w = d.shape
+    for v in range(h):
+        row, vr = d[v], ok[v]
+        idx = np.flatnonzero(vr)
+        if idx.size == 0:
+            continue
+        gaps = np.flatnonzero(np.diff(idx) > 1)
+        for g in gaps:  # interior gap between idx[g] and idx[g+1]
+            a, b = idx[g], idx[g + 1]
+            row[a + 1 : b] = min(row[a], row[b])
+        row[: idx[0]] = row[idx[0]]
+        row[idx[-1] + 1 :] = row[idx[-1]]
+        vr[:] = True
+    for u in range(w):
+        col, vc = d[:, u], ok[:, u]
+        idx = np.flatnonzero(vc)
+        if idx.size == 0 or idx.size == h:
+            continue
+        col[: idx[0]] = col[idx[0]]
+        col[idx[-1] + 1 :] = col[idx[-1]]
+        vc[: idx[0]] = True
+        vc[idx[-1] + 1 :] = True
+    # What is still unfilled (an all-invalid row between valid rows, or an all-invalid map) stays
+    # invalid in the devkit, which marks invalid disparities -1 and scores them as such.
+    d[~ok] = -1.0
+    return d
+
+
+def kitti_outliers(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """KITTI 2015 outlier map: ``|d-gt| > 3`` and ``|d-gt| / |gt| > 5 %`` (both strict)."""
+    err = np.abs(pred - gt)
+    return (err > KITTI_ABS) & (err > KITTI_REL * np.abs(gt))
+
+
+def kitti15(samples: Iterable[dict]) -> dict:
+    """KITTI 2015 D1 metrics.
+
+    Each sample: ``pred`` (may hold invalid values: <= 0 or non-finite), ``gt_occ``, ``gt_noc``
+    (0 = no GT) and ``obj_map``. Returns ``{"metrics": {"noc": {"D1-bg", "D1-fg", "D1-all"},
+    "all": {...}}, "density": %, "pixels": {...}}`` with D1 in percent, pooled over images.
+    """
+    counts = {r: {k: [0, 0] for k in ("bg", "fg", "all")} for r in ("noc", "all")}
+    n_valid = n_total = 0
+    for s in samples:
+        pred = np.asarray(s["pred"], np.float32)
+        valid_pred = is_valid_prediction(pred)
+        n_valid, n_total = _density(valid_pred, s["gt_occ"], n_valid, n_total)
+        filled = kitti_fill_holes(pred, valid_pred)
+        fg = np.asarray(s["obj_map"]) > 0
+        for region, gt in (("noc", s["gt_noc"]), ("all", s["gt_occ"])):
+            gt = np.asarray(gt, np.float32)
+            has = gt > 0
+            out = kitti_outliers(filled, gt) & has
+            for key, sel in (("bg", has & ~fg), ("fg", has & fg), ("all", has)):
+                counts[region][key][0] += int((out & sel).sum())
+                counts[region][key][1] += int(sel.sum())
+    names = {"bg": "D1-bg", "fg": "D1-fg", "all": "D1-all"}
+    metrics = {r: {names[k]: _pct(*counts[r][k]) for k in names} for r in counts}
+    return {"metrics": metrics, "density": _pct(n_valid, n_total),
+            "pixels": {r: {names[k]: counts[r][k][1] for k in names} for r in counts}}
+
+
+def kitti12(samples: Iterable[dict], thresholds: tuple[int, ...] = (2, 3, 4, 5)) -> dict:
+    """KITTI 2012: ``Out-t`` (%) and ``Avg`` (px) for ``noc`` and ``all``; per image, then averaged.
+
+    Each sample: ``pred``, ``gt_occ``, ``gt_noc`` (0 = no GT).
+    """
+    per_image: dict[str, dict[str, list[float]]] = {r: {} for r in ("noc", "all")}
+    n_valid = n_total = 0
+    for s in samples:
+        pred = np.asarray(s["pred"], np.float32)
+        valid_pred = is_valid_prediction(pred)
+        n_valid, n_total = _density(valid_pred, s["gt_occ"], n_valid, n_total)
+        filled = kitti_fill_holes(pred, valid_pred)
+        for region, gt in (("noc", s["gt_noc"]), ("all", s["gt_occ"])):
+            gt = np.asarray(gt, np.float32)
+            has = gt > 0
+            if not has.any():
+                continue
+            err = np.abs(filled - gt)[has]
+            for t in thresholds:
+                per_image[region].setdefault(f"Out-{t}", []).append(100.0 * float((err > t).mean()))
+            per_image[region].setdefault("Avg", []).append(float(err.mean()))
+    metrics = {r: {k: float(np.mean(v)) for k, v in m.items()} for r, m in per_image.items()}
+    return {"metrics": metrics, "density": _pct(n_valid, n_total)}
+
+
+def _bad_and_avg(samples: Iterable[dict], thresholds: tuple[float, ...], *, pooled: bool, rms: bool,
+                 epe_name: str, regions: tuple[str, ...]) -> dict:
+    """Shared by SceneFlow, Middlebury, ETH3D and synthetic: ``bad-t`` (%) and mean error per region.
+
+    Each sample: ``pred``, ``gt`` and one bool mask per region name (``mask_<region>``).
+    """
+    sums: dict[str, dict[str, float]] = {r: {} for r in regions}
+    per: dict[str, dict[str, list[float]]] = {r: {} for r in regions}
+    for s in samples:
+        pred, gt = np.asarray(s["pred"], np.float64), np.asarray(s["gt"], np.float64)
+        for r in regions:
+            mask = np.asarray(s[f"mask_{r}"], bool)
+            if not mask.any():
+                continue
+            err = np.abs(pred - gt)[mask]
+            vals = {epe_name: err.sum(), "n": err.size}
+            for t in thresholds:
+                vals[f"bad-{t:g}"] = float((err > t).sum())
+            if rms:
+                vals["rms"] = float((err**2).sum())
+            for k, v in vals.items():
+                sums[r][k] = sums[r].get(k, 0.0) + float(v)
+                if k != "n":
+                    per[r].setdefault(k, []).append(_finish(k, float(v), err.size, epe_name))
+    out: dict[str, dict[str, float]] = {}
+    for r in regions:
+        if pooled:
+            n = sums[r].get("n", 0.0)
+            out[r] = {k: _finish(k, v, n, epe_name) for k, v in sums[r].items() if k != "n"}
+        else:
+            out[r] = {k: float(np.mean(v)) for k, v in per[r].items()}
+        out[r] = {k: out[r][k] for k in [epe_name] + [f"bad-{t:g}" for t in thresholds] + (["rms"] if rms else [])
+                  if k in out[r]}
+    return {"metrics": out}
+
+
+def _finish(key: str, total: float, n: float, epe_name: str) -> float:
+    if n == 0:
+        return float("nan")
+    if key == epe_name:
+        return total / n
+    if key == "rms":
+        return float(np.sqrt(total / n))
+    return 100.0 * total / n
+
+
+def sceneflow(samples: Iterable[dict], max_disp: float = 192.0) -> dict:
+    """SceneFlow: ``EPE`` (px) and ``bad-0.5/1/2/3`` (%) over ``0 < gt < max_disp``; per-image mean.
+
+    Each sample: ``pred``, ``gt``.
+    """
+    def prep(s):
+        gt = np.asarray(s["gt"], np.float32)
+        return {"pred": s["pred"], "gt": gt, "mask_all": np.isfinite(gt) & (gt > 0) & (gt < max_disp)}
+
+    return _bad_and_avg((prep(s) for s in samples), (0.5, 1, 2, 3), pooled=False, rms=False, epe_name="EPE",
+                        regions=("all",))
+
+
+def middlebury(samples: Iterable[dict]) -> dict:
+    """Middlebury 2014: ``avgerr`` (px) and ``bad-0.5/1/2/4`` (%) for ``noc`` and ``all``; per-image mean.
+
+    Each sample: ``pred``, ``gt`` (inf = unknown), ``noc`` (bool non-occluded mask).
+    """
+    return _bad_and_avg((_noc_all(s) for s in samples), (0.5, 1, 2, 4), pooled=False, rms=False,
+                        epe_name="avgerr", regions=("noc", "all"))
+
+
+def eth3d(samples: Iterable[dict]) -> dict:
+    """ETH3D two-view: ``avgerr``, ``bad-0.5/1/2/4`` (%) and ``rms`` for ``noc`` and ``all``; per-image mean."""
+    return _bad_and_avg((_noc_all(s) for s in samples), (0.5, 1, 2, 4), pooled=False, rms=True,
+                        epe_name="avgerr", regions=("noc", "all"))
+
+
+def synthetic(samples: Iterable[dict]) -> dict:
+    """Synthetic: ``EPE`` (px) and ``bad-1/2/3`` (%) for ``noc`` and ``all``, pooled over pixels."""
+    return _bad_and_avg((_noc_all(s) for s in samples), (1, 2, 3), pooled=True, rms=False, epe_name="EPE",
+                        regions=("noc", "all"))
+
+
+def _noc_all(s: dict) -> dict:
+    gt = np.asarray(s["gt"], np.float32)
+    finite = np.isfinite(gt) & (gt > 0)
+    return {"pred": s["pred"], "gt": np.where(finite, gt, 0), "mask_all": finite,
+            "mask_noc": finite & np.asarray(s["noc"], bool)}
+
+
+def _density(valid_pred: np.ndarray, gt_occ: np.ndarray, n_valid: int, n_total: int) -> tuple[int, int]:
+    """Running counts for the devkit's density: valid estimates among pixels with (All) ground truth."""
+    has = np.asarray(gt_occ) > 0
+    return n_valid + int((valid_pred & has).sum()), n_total + int(has.sum())
+
+
+def _pct(num: int, den: int) -> float:
+    return 100.0 * num / den if den else float("nan")

@@ -1,0 +1,114 @@
+"""`stereorisk eval` end to end on fixture trees of every benchmark layout."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from stereorisk import build_model
+from stereorisk.checkpoint import save_checkpoint
+from stereorisk.cli.app import UserError, app
+from stereorisk.io import write_kitti_disparity
+from tests import fixtures
+
+
+@pytest.fixture(scope="module")
+def tiny_ckpt(tmp_path_factory) -> Path:
+    torch.manual_seed(0)
+    model = build_model("tiny")
+    path = tmp_path_factory.mktemp("model") / "tiny.pt"
+    save_checkpoint(path, {"model": model.state_dict(), "config": model.cfg.to_dict(), "step": 0,
+                           "recipe": {"name": "test", "preset": "tiny"}})
+    return path
+
+
+def _eval(args: list[str]) -> tuple[int, str, object]:
+    r = CliRunner().invoke(app, ["eval", *args])
+    return r.exit_code, r.output, r.exception
+
+
+BUILDERS = {
+    "kitti15": fixtures.kitti15, "kitti12": fixtures.kitti12, "sceneflow": fixtures.sceneflow,
+    "middlebury": fixtures.middlebury, "eth3d": fixtures.eth3d,
+}
+EXPECTED = {
+    "kitti15": ({"noc", "all"}, ["D1-bg", "D1-fg", "D1-all"], 2),
+    "kitti12": ({"noc", "all"}, ["Out-2", "Out-3", "Out-4", "Out-5", "Avg"], 2),
+    "sceneflow": ({"all"}, ["EPE", "bad-0.5", "bad-1", "bad-2", "bad-3"], 1),
+    "middlebury": ({"noc", "all"}, ["avgerr", "bad-0.5", "bad-1", "bad-2", "bad-4"], 2),
+    "eth3d": ({"noc", "all"}, ["avgerr", "bad-0.5", "bad-1", "bad-2", "bad-4", "rms"], 2),
+}
+
+
+@pytest.mark.parametrize("name", list(BUILDERS))
+def test_every_benchmark_end_to_end(name: str, tmp_path: Path, tiny_ckpt: Path) -> None:
+    BUILDERS[name](tmp_path / "data")
+    out = tmp_path / "r.json"
+    code, output, exc = _eval([name, str(tmp_path / "data"), "--model", str(tiny_ckpt), "--json", str(out)])
+    assert code == 0, (output, exc)
+    r = json.loads(out.read_text())
+    regions, names, pairs = EXPECTED[name]
+    assert set(r["metrics"]) == regions and list(r["metrics"]["all"]) == names
+    assert r["pairs"] == pairs and r["settings"]["head"] == "risk" and r["seconds_per_pair"] > 0
+    assert names[0] in output  # the table uses the benchmark's column names
+
+
+def test_synthetic_both_heads(tmp_path: Path, tiny_ckpt: Path) -> None:
+    res = {}
+    for head in ("risk", "expectation"):
+        out = tmp_path / f"{head}.json"
+        code, output, exc = _eval(["synthetic", "--model", str(tiny_ckpt), "--limit", "2", "--size", "64x96",
+                                   "--head", head, "--json", str(out)])
+        assert code == 0, (output, exc)
+        res[head] = json.loads(out.read_text())
+        assert res[head]["settings"]["head"] == head
+    assert res["risk"]["metrics"]["all"]["EPE"] != res["expectation"]["metrics"]["all"]["EPE"]
+
+
+def test_predictions_folder_is_scored_like_the_devkit(tmp_path: Path) -> None:
+    truth = fixtures.kitti15(tmp_path / "data")
+    preds = tmp_path / "preds"
+    preds.mkdir()
+    out_n = out_d = 0
+    for name, t in truth.items():
+        gt = t["occ"]
+        write_kitti_disparity(preds / name, gt + 4.0)  # +4 px: an outlier exactly where 4 > 5 % of gt
+        has = gt > 0
+        out_n += int((has & (4.0 > 0.05 * gt)).sum())
+        out_d += int(has.sum())
+    code, output, exc = _eval(["kitti15", str(tmp_path / "data"), "--predictions", str(preds), "--json", str(tmp_path / "r.json")])
+    assert code == 0, (output, exc)
+    r = json.loads((tmp_path / "r.json").read_text())
+    assert r["metrics"]["all"]["D1-all"] == pytest.approx(100 * out_n / out_d, abs=1e-9)
+    assert r["density"] == pytest.approx(100.0)
+
+
+def test_bad_invocations(tmp_path: Path, tiny_ckpt: Path) -> None:
+    code, _, exc = _eval(["kitti15", str(tmp_path / "missing"), "--model", str(tiny_ckpt)])
+    assert code == 1 and isinstance(exc, UserError) and "does not exist" in str(exc)
+    code, _, exc = _eval(["kitti15", str(tmp_path)])
+    assert isinstance(exc, UserError) and "exactly one of --model" in str(exc)
+    code, _, exc = _eval(["middle-earth", str(tmp_path), "--model", str(tiny_ckpt)])
+    assert isinstance(exc, UserError) and "unknown dataset" in str(exc)
+    fixtures.kitti12(tmp_path / "k12")
+    preds = tmp_path / "empty"
+    preds.mkdir()
+    code, _, exc = _eval(["kitti12", str(tmp_path / "k12"), "--predictions", str(preds)])
+    assert isinstance(exc, UserError) and "no prediction for 000000_10" in str(exc)
+
+
+def test_console_script_error_is_one_line_exit_1(tmp_path: Path) -> None:
+    import subprocess
+    import sys
+
+    exe = Path(sys.executable).with_name("stereorisk")
+    r = subprocess.run([str(exe), "eval", "kitti15", str(tmp_path / "nope"), "--model", str(tmp_path / "m.pt")],
+                       capture_output=True, text=True)
+    assert r.returncode == 1
+    lines = [line for line in r.stderr.splitlines() if line.strip()]
+    assert len(lines) == 1 and "does not exist" in lines[0] and "Traceback" not in r.stderr

@@ -1,0 +1,120 @@
+"""Benchmark metrics on hand-built arrays whose answers are worked out by hand here."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stereorisk import metrics
+from stereorisk.io import read_kitti_disparity
+
+SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti15-devkit-demo"
+
+
+def _k15(pred, gt, obj=None, noc=None):
+    pred, gt = np.asarray(pred, np.float32), np.asarray(gt, np.float32)
+    return {"pred": pred, "gt_occ": gt, "gt_noc": gt if noc is None else np.asarray(noc, np.float32),
+            "obj_map": np.zeros(gt.shape, int) if obj is None else np.asarray(obj)}
+
+
+def test_kitti_outlier_needs_both_terms() -> None:
+    gt = np.array([[100.0, 50.0, 10.0, 40.0, 100.0]])
+    pred = np.array([[104.0, 54.0, 12.5, 43.0, 105.1]])
+    # 4 px but 4 % (no) | 4 px and 8 % (yes) | 2.5 px (no) | exactly 3 px (strict: no) | 5.1 px, 5.1 % (yes)
+    np.testing.assert_array_equal(metrics.kitti_outliers(pred, gt), [[False, True, False, False, True]])
+    r = metrics.kitti15([_k15(pred, gt)])
+    assert r["metrics"]["all"]["D1-all"] == pytest.approx(100 * 2 / 5)
+
+
+def test_kitti15_pools_pixels_over_images() -> None:
+    a = _k15([[20.0]], [[10.0]])  # 1 GT pixel, an outlier
+    b = _k15([[10.0, 10.0, 10.0]], [[10.0, 10.0, 10.0]])  # 3 GT pixels, none
+    r = metrics.kitti15([a, b])
+    assert r["metrics"]["all"]["D1-all"] == pytest.approx(25.0)  # 1/4 pooled, not (100 + 0)/2
+
+
+def test_kitti15_fg_bg_and_noc() -> None:
+    gt = np.array([[10.0, 10.0, 10.0, 10.0]])
+    pred = np.array([[20.0, 10.0, 20.0, 20.0]])
+    obj = np.array([[0, 0, 3, 1]])  # two background, two foreground pixels
+    noc = np.array([[10.0, 10.0, 0.0, 10.0]])  # pixel 2 is occluded
+    r = metrics.kitti15([_k15(pred, gt, obj, noc)])
+    assert r["metrics"]["all"] == pytest.approx({"D1-bg": 50.0, "D1-fg": 100.0, "D1-all": 75.0})
+    assert r["metrics"]["noc"] == pytest.approx({"D1-bg": 50.0, "D1-fg": 100.0, "D1-all": 100 * 2 / 3})
+
+
+def test_hole_filling_like_the_devkit() -> None:
+    pred = np.array([
+        [0, 0, 0, 0, 0, 0, 0, 0],  # no valid pixel, above every valid row: extrapolated from below
+        [0, 0, 7, 0, 0, 3, 9, 0],  # leading gap <- 7, interior gap -> min(7, 3), trailing -> 9
+        [0, 0, 0, 0, 0, 0, 0, 0],  # no valid pixel between valid rows: the devkit leaves it (-1)
+        [5, 0, 8, 8, 8, 8, 8, 2],
+    ], np.float32)
+    filled = metrics.kitti_fill_holes(pred)
+    np.testing.assert_array_equal(filled[1], [7, 7, 7, 3, 3, 3, 9, 9])
+    np.testing.assert_array_equal(filled[3], [5, 5, 8, 8, 8, 8, 8, 2])
+    np.testing.assert_array_equal(filled[0], filled[1])
+    np.testing.assert_array_equal(filled[2], -1)
+
+
+def test_density_counts_ground_truth_pixels_only() -> None:
+    gt = np.array([[10.0, 10.0, 0.0, 0.0]])
+    pred = np.array([[10.0, 0.0, 0.0, 0.0]])  # one of two GT pixels has an estimate
+    r = metrics.kitti15([_k15(pred, gt)])
+    assert r["density"] == pytest.approx(50.0)
+    # the hole at pixel 1 is filled from pixel 0 (10 px): not an outlier
+    assert r["metrics"]["all"]["D1-all"] == 0.0
+
+
+def test_kitti12_averages_per_image() -> None:
+    a = {"pred": np.array([[13.0]]), "gt_occ": np.array([[10.0]]), "gt_noc": np.array([[10.0]])}
+    b = {"pred": np.array([[10.0, 10.0, 10.0, 12.5]]), "gt_occ": np.array([[10.0] * 4]), "gt_noc": np.array([[10.0] * 4])}
+    r = metrics.kitti12([a, b])["metrics"]["all"]
+    # image a: err 3 -> Out-2 100 %, Out-3 0 % (strict); image b: err 2.5 on 1 of 4 -> Out-2 25 %
+    assert r["Out-2"] == pytest.approx((100 + 25) / 2) and r["Out-3"] == pytest.approx(0.0)
+    assert r["Avg"] == pytest.approx((3.0 + 2.5 / 4) / 2)  # per-image means, then their mean
+
+
+def test_sceneflow_excludes_max_disp_and_averages_images() -> None:
+    gt = np.array([[10.0, 200.0, 0.0, 20.0]])  # 200 >= 192 and 0 are excluded
+    pred = np.array([[10.6, 0.0, 5.0, 22.0]])
+    r = metrics.sceneflow([{"pred": pred, "gt": gt}, {"pred": np.array([[1.0]]), "gt": np.array([[2.0]])}])["metrics"]["all"]
+    assert r["EPE"] == pytest.approx(((0.6 + 2.0) / 2 + 1.0) / 2)
+    assert r["bad-0.5"] == pytest.approx((100 + 100) / 2)
+    assert r["bad-1"] == pytest.approx((50 + 0) / 2)  # err 1.0 is not > 1
+    assert r["bad-3"] == 0.0
+
+
+def test_middlebury_inf_gt_and_noc() -> None:
+    gt = np.array([[10.0, np.inf, 10.0, 10.0]])
+    pred = np.array([[10.4, 99.0, 12.0, 15.0]])
+    noc = np.array([[True, True, True, False]])
+    r = metrics.middlebury([{"pred": pred, "gt": gt, "noc": noc}])["metrics"]
+    assert r["all"]["avgerr"] == pytest.approx((0.4 + 2 + 5) / 3)
+    assert r["all"]["bad-2"] == pytest.approx(100 / 3)  # 2.0 is not > 2
+    assert r["noc"]["avgerr"] == pytest.approx((0.4 + 2) / 2) and r["noc"]["bad-4"] == 0.0
+
+
+def test_eth3d_rms() -> None:
+    r = metrics.eth3d([{"pred": np.array([[1.0, 4.0]]), "gt": np.array([[2.0, 2.0]]), "noc": np.array([[True, True]])}])
+    assert r["metrics"]["all"]["rms"] == pytest.approx(np.sqrt((1 + 4) / 2))
+    assert r["metrics"]["all"]["avgerr"] == pytest.approx(1.5)
+
+
+def test_synthetic_pools_pixels() -> None:
+    a = {"pred": np.array([[0.0]]), "gt": np.array([[5.0]]), "noc": np.array([[False]])}
+    b = {"pred": np.array([[1.0, 1.0, 1.0]]), "gt": np.array([[1.0, 1.0, 3.5]]), "noc": np.array([[True] * 3])}
+    r = metrics.synthetic([a, b])["metrics"]
+    assert r["all"]["EPE"] == pytest.approx((5 + 2.5) / 4) and r["all"]["bad-2"] == pytest.approx(50.0)
+    assert r["noc"]["EPE"] == pytest.approx(2.5 / 3) and r["noc"]["bad-3"] == 0.0
+
+
+@pytest.mark.skipif(not SHARED.is_dir(), reason="../shared (KITTI devkit demo files) not present")
+def test_devkit_demo_d1_matches_the_devkit() -> None:
+    gt, _ = read_kitti_disparity(SHARED / "disp_gt.png")
+    est, _ = read_kitti_disparity(SHARED / "disp_est.png")
+    r = metrics.kitti15([_k15(est, gt)])
+    assert r["metrics"]["all"]["D1-all"] == pytest.approx(13.621, abs=5e-4)  # the devkit's figure
+    assert r["density"] == pytest.approx(99.82, abs=5e-3)
