@@ -285,6 +285,104 @@ def eval_(
         console.print(f"wrote {json_out}")
 
 
+@app.command("export")
+def export_(
+    checkpoint: Path = typer.Option(..., "--checkpoint", "-c", help="A .pt checkpoint written by stereorisk train."),
+    onnx_: bool = typer.Option(False, "--onnx", help="Write an ONNX model (onnxruntime, TensorRT)."),
+    torchscript: bool = typer.Option(False, "--torchscript", help="Write a TorchScript model (.ts, libtorch)."),
+    pt2: bool = typer.Option(False, "--pt2", help="Write a torch.export program (.pt2)."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output path without extension [default: next to the checkpoint]."),
+    iters: int = typer.Option(11, "--iters", min=1, max=64, help="Unrolled bisection steps (11 resolve 192 px to 0.05 px)."),
+    height: int = typer.Option(384, "--height", min=32, help="Export (and check) height, a multiple of 32."),
+    width: int = typer.Option(1248, "--width", min=32, help="Export (and check) width, a multiple of 32."),
+    dynamic: bool = typer.Option(False, "--dynamic", help="Symbolic batch, height and width (multiples of 32)."),
+    opset: int = typer.Option(17, "--opset", min=16, help="ONNX opset (GridSample needs >= 16)."),
+    exporter: str = typer.Option("legacy", "--exporter", help="ONNX exporter: legacy (TorchScript-based) or dynamo."),
+    input_dtype: str = typer.Option("float32", "--input-dtype", help="Input tensor type: float32 or uint8 (both 0-255)."),
+    head: Optional[str] = typer.Option(None, "--head", help="Override the checkpoint's head: risk or expectation."),
+    strict: bool = typer.Option(False, "--strict", help="Exit 1 when verification fails (the file is kept either way)."),
+) -> None:
+    """Export a checkpoint with the bisection unrolled into static ops, then verify it against PyTorch.
+
+    Examples:
+
+      stereorisk export --onnx --checkpoint runs/demo/last.pt --out models/demo
+
+      stereorisk export --onnx --torchscript --dynamic --checkpoint runs/demo/last.pt
+    """
+    import time
+
+    from stereorisk.checkpoint import CheckpointError, model_from_checkpoint
+    from stereorisk.export import (GATE_P999, ExportError, export_onnx, export_pt2, export_torchscript,
+                                   model_metadata, verify)
+
+    formats = [f for f, on in (("onnx", onnx_), ("ts", torchscript), ("pt2", pt2)) if on]
+    if not formats:
+        raise UserError("choose at least one format: --onnx, --torchscript or --pt2")
+    if height % 32 or width % 32:
+        raise UserError(f"--height/--width must be multiples of 32, got {height}x{width}")
+    if exporter not in ("legacy", "dynamo"):
+        raise UserError(f"--exporter must be legacy or dynamo, got {exporter!r}")
+    if input_dtype not in ("float32", "uint8"):
+        raise UserError(f"--input-dtype must be float32 or uint8, got {input_dtype!r}")
+    if head is not None and head not in ("risk", "expectation"):
+        raise UserError(f"--head must be risk or expectation, got {head!r}")
+    try:
+        model, ckpt = model_from_checkpoint(checkpoint)
+    except CheckpointError as exc:
+        raise UserError(str(exc)) from None
+    model.configure_head(iters=iters, **({"head": head} if head else {}))
+    model.eval()
+    base = out if out is not None else checkpoint.with_suffix("")
+    if not base.parent.is_dir():
+        raise UserError(f"output folder {base.parent} does not exist")
+    meta = model_metadata(model, iters=iters, input_dtype=input_dtype, dynamic=dynamic, size=(height, width),
+                          recipe=ckpt.get("recipe"), step=ckpt.get("step"))
+    static_meta = model_metadata(model, iters=iters, input_dtype=input_dtype, dynamic=False, size=(height, width),
+                                 recipe=ckpt.get("recipe"), step=ckpt.get("step"))
+    # A dynamic export is also checked at a second size and batch 2, to catch frozen dimensions.
+    second = (2, max(64, height // 2 // 32 * 32), max(64, width // 2 // 32 * 32))
+    sizes = [(1, height, width)] + ([second] if dynamic else [])
+    table = Table(title=f"verification against PyTorch eager (gate: bad-1px = 0 %, p99.9 <= {GATE_P999} px)")
+    for col in ("file", "BxHxW", "export s", "size MB", "max |diff|", "mean |diff|", "p99.9", "bad-1px %", "ok"):
+        table.add_column(col, justify="left" if col == "file" else "right")
+    written, failed = [], False
+    for fmt in formats:
+        path = base.parent / f"{base.name}.{fmt}"
+        t0 = time.perf_counter()
+        try:
+            if fmt == "onnx":
+                export_onnx(model, path, height=height, width=width, dynamic=dynamic, opset=opset,
+                            exporter=exporter, input_dtype=input_dtype, metadata=meta)
+            elif fmt == "ts":
+                export_torchscript(model, path, height=height, width=width, input_dtype=input_dtype, metadata=meta)
+            else:
+                # torch.export specialises this network's batch and size under symbolic shapes
+                # (torch 2.13), so .pt2 programs are static; ONNX and TorchScript cover dynamic sizes.
+                export_pt2(model, path, height=height, width=width, input_dtype=input_dtype, dynamic=False,
+                           metadata=static_meta)
+        except ExportError as exc:
+            raise UserError(f"{fmt} export failed: {exc}") from None
+        seconds = time.perf_counter() - t0
+        written.append(path)
+        for c in verify(path, model, sizes if fmt != "pt2" else sizes[:1], input_dtype):
+            failed |= not c.passed
+            if c.error:
+                err_console.print(f"[red]{path.name} failed at {c.batch}x{c.height}x{c.width}:[/] {c.error}")
+            table.add_row(path.name, f"{c.batch}x{c.height}x{c.width}", f"{seconds:.1f}", f"{path.stat().st_size / 1e6:.2f}",
+                          f"{c.max_diff:.4f}", f"{c.mean_diff:.5f}", f"{c.p999:.4f}", f"{c.bad1:.3f}",
+                          "[green]yes[/]" if c.passed else "[red]NO[/]")
+    console.print(table)
+    if failed:
+        err_console.print("[yellow]warning:[/] verification failed; the files are kept" + (" (--strict: exit 1)" if strict else ""))
+        if strict:
+            raise typer.Exit(1)
+    console.print("next:")
+    for p in written:
+        console.print(f"  stereorisk infer left.png right.png --model {p}")
+        console.print(f"  stereorisk eval kitti15 datasets/KITTI2015 --model {p}")
+
+
 def main() -> None:
     """Console-script entry point."""
     debug = os.environ.get("STEREORISK_DEBUG", "") not in ("", "0")

@@ -1,4 +1,26 @@
-"""Exporters (ONNX, TorchScript, torch.export) for trained Stereo Risk checkpoints.
+"""Exporters (ONNX, TorchScript, torch.export) for trained Stereo Risk checkpoints, with verification.
 
-Installed as ``stereorisk.export``. The exporters themselves arrive with the export issue.
+Installed as ``stereorisk.export``. The bisection of the risk head is exported as a fixed number of
+unrolled ``torch.where`` steps: the ONNX graph holds no Loop/If/Scan node (checked on every export).
 """
+
+from .exporters import ExportError, export_onnx, export_pt2, export_torchscript
+from .metadata import FORBIDDEN_OPS, FORMAT, FORMAT_VERSION, forbidden_nodes, model_metadata
+from .verify import GATE_BAD1, GATE_P999, Check, read_metadata, verify
+
+__all__ = [
+    "FORBIDDEN_OPS",
+    "FORMAT",
+    "FORMAT_VERSION",
+    "GATE_BAD1",
+    "GATE_P999",
+    "Check",
+    "ExportError",
+    "export_onnx",
+    "export_pt2",
+    "export_torchscript",
+    "forbidden_nodes",
+    "model_metadata",
+    "read_metadata",
+    "verify",
+]

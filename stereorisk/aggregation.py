@@ -65,4 +65,4 @@ class CostAggregation(nn.Module):
         )
 
     def forward(self, volume: Tensor) -> Tensor:
-        return self.classify(self.hourglasses(self.reduce(volume))).squeeze(1)
+        return self.classify(self.hourglasses(self.reduce(volume)))[:, 0]  # [:, 0], not squeeze: no ONNX If

@@ -96,6 +96,9 @@ class _Atomic:
         fd, tmp = tempfile.mkstemp(prefix=f".{self.final.name}.", suffix=".tmp" + self.final.suffix,
                                    dir=self.final.parent)
         os.close(fd)
+        umask = os.umask(0)
+        os.umask(umask)
+        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the final file normal permissions
         self.tmp = Path(tmp)
         return self.tmp
 

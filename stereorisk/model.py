@@ -33,7 +33,7 @@ def window_min_max(disp: Tensor, window: int) -> tuple[Tensor, Tensor]:
     def pool(t: Tensor) -> Tensor:  # separable: (1 x k) then (k x 1), same result as k x k
         return F.max_pool2d(F.max_pool2d(t, (1, window), stride=1), (window, 1), stride=1)
 
-    return -pool(-x).squeeze(1), pool(x).squeeze(1)
+    return -pool(-x)[:, 0], pool(x)[:, 0]
 
 
 class StereoRisk(nn.Module):
@@ -120,7 +120,7 @@ class StereoRisk(nn.Module):
         # Hypotheses are built from a detached coarse map, as in cascade stereo networks: the
         # coarse stage learns from its own loss term, not through the sampling positions.
         coarse_half = F.interpolate(coarse.detach().unsqueeze(1), scale_factor=2.0, mode="bilinear",
-                                    align_corners=False).squeeze(1)
+                                    align_corners=False)[:, 0]
         hyp2 = self.refined_hypotheses(coarse_half)
         cost2 = self.fine(concat_volume(l2, r2, hyp2 / 2.0))
         refined = self.head(F.softmax(cost2, dim=1), hyp2)  # [B,H/2,W/2], full-res px
@@ -134,7 +134,7 @@ class StereoRisk(nn.Module):
 def _upsample(disp: Tensor, factor: int) -> Tensor:
     """Bilinear upsampling of a ``[B,h,w]`` map whose values are already in full-resolution pixels."""
     return F.interpolate(disp.unsqueeze(1), scale_factor=float(factor), mode="bilinear",
-                         align_corners=False).squeeze(1)
+                         align_corners=False)[:, 0]  # [:, 0], not squeeze(1): squeeze exports as ONNX If
 
 
 def build_model(preset: str = "paper", **overrides: Any) -> StereoRisk:

@@ -14,25 +14,40 @@ from .model import StereoRisk
 from .padding import InputPadder
 
 
+MODEL_SUFFIXES = (".pt", ".onnx", ".ts", ".pt2")
+
+
 class Predictor:
     """Wraps a network: ``predictor(left, right)`` with uint8 RGB ``[H,W,3]`` arrays of equal size
     returns float32 disparity ``[H,W]`` in pixels of the input resolution.
 
-    ``info`` describes the model (path, preset config, head, iterations) for reports.
+    ``net`` maps padded float tensors ``[1,3,H,W]`` (0-255) to ``[1,H,W]``; ``info`` describes the
+    model (path, format, preset, head, iterations) for reports.
     """
 
-    def __init__(self, model: StereoRisk, *, device: str = "cpu", info: dict[str, Any] | None = None) -> None:
+    def __init__(self, net, *, device: str = "cpu", info: dict[str, Any] | None = None) -> None:
         self.device = torch.device(device)
-        self.model = model.to(self.device).eval()
-        self.info = {"head": model.cfg.head, "iters": model.cfg.iters, "max_disp": model.cfg.max_disp, **(info or {})}
+        if isinstance(net, StereoRisk):
+            net = net.to(self.device).eval()
+            info = {"head": net.cfg.head, "iters": net.cfg.iters, "max_disp": net.cfg.max_disp, **(info or {})}
+        self.net = net
+        self.info = info or {}
 
     @classmethod
     def from_path(cls, path: str | Path, *, device: str = "cpu", head: str | None = None,
                   iters: int | None = None) -> "Predictor":
-        """Load a model file: a ``.pt`` checkpoint written by ``stereorisk train``."""
+        """Load a model file: a ``.pt`` checkpoint from ``stereorisk train``, or an exported
+        ``.onnx`` (onnxruntime), ``.ts`` (TorchScript) or ``.pt2`` (torch.export) from ``stereorisk export``."""
         path = Path(path)
+        if path.suffix not in MODEL_SUFFIXES:
+            raise ValueError(f"{path}: unsupported model file type {path.suffix!r}; pass one of {', '.join(MODEL_SUFFIXES)}")
+        if not path.is_file():
+            raise ValueError(f"{path}: no such model file")
         if path.suffix != ".pt":
-            raise ValueError(f"{path}: unsupported model file type {path.suffix!r}; pass a .pt checkpoint")
+            if head is not None or iters is not None:
+                raise ValueError("--head/--iters apply to .pt checkpoints; an exported model has them built in")
+            net, info = _load_exported(path)
+            return cls(net, device=device, info=info)
         model, ckpt = model_from_checkpoint(path)
         changes = {k: v for k, v in (("head", head), ("iters", iters)) if v is not None}
         if changes:
@@ -50,4 +65,45 @@ class Predictor:
         to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1)))[None].to(self.device)  # noqa: E731
         lt, rt = to_t(left), to_t(right)
         padder = InputPadder(*lt.shape[-2:])
-        return padder.unpad(self.model(*padder.pad(lt, rt)))[0].cpu().numpy().astype(np.float32)
+        padded = padder.pad(lt, rt)
+        fixed = self.info.get("size")
+        if fixed and tuple(padded[0].shape[-2:]) != tuple(fixed):
+            raise ValueError(f"{self.info.get('model')} was exported for {fixed[0]}x{fixed[1]} inputs only, got a "
+                             f"{lt.shape[-2]}x{lt.shape[-1]} pair (padded {padded[0].shape[-2]}x{padded[0].shape[-1]}); "
+                             "export with --dynamic or at this size")
+        out = self.net(*padded)
+        out = torch.as_tensor(out)
+        return padder.unpad(out)[0].cpu().numpy().astype(np.float32)
+
+
+def _load_exported(path: Path):
+    """``(net, info)`` for an exported model, after checking its metadata contract."""
+    from stereorisk.export import FORMAT, FORMAT_VERSION, read_metadata
+
+    try:
+        meta = read_metadata(path)
+    except Exception as exc:  # noqa: BLE001 - any decoding failure means an unusable file
+        first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"{path}: not a readable exported model ({first})") from None
+    if meta.get("format") != FORMAT:
+        raise ValueError(f"{path}: not a stereorisk export (no '{FORMAT}' metadata); export it with 'stereorisk export'")
+    if int(meta.get("format_version", "0")) > FORMAT_VERSION or meta.get("input_layout") != "NCHW RGB 0-255":
+        raise ValueError(f"{path}: model contract version {meta.get('format_version')} is not one this stereorisk "
+                         "understands; upgrade stereorisk or re-export the model")
+    dtype = torch.uint8 if meta.get("input_dtype") == "uint8" else torch.float32
+    info = {"model": str(path), "format": path.suffix.lstrip("."), "preset": meta.get("preset"),
+            "head": meta.get("head"), "iters": int(meta["iters"]), "recipe": meta.get("recipe"),
+            "step": meta.get("step"), "size": (int(meta["height"]), int(meta["width"])) if meta.get("height") else None}
+    if path.suffix == ".onnx":
+        import onnx
+        import onnxruntime as ort
+
+        onnx.checker.check_model(str(path))
+        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        np_dtype = np.uint8 if dtype == torch.uint8 else np.float32
+        net = lambda l, r: sess.run(["disparity"], {"left": l.cpu().numpy().astype(np_dtype),  # noqa: E731
+                                                    "right": r.cpu().numpy().astype(np_dtype)})[0]
+    else:
+        mod = torch.jit.load(str(path), map_location="cpu") if path.suffix == ".ts" else torch.export.load(str(path)).module()
+        net = lambda l, r: mod(l.to(dtype), r.to(dtype))  # noqa: E731
+    return net, info

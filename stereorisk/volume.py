@@ -18,7 +18,7 @@ def concat_volume(left: Tensor, right: Tensor, disp: Tensor) -> Tensor:
 
     Returns:
         ``[B, 2C, N, H, W]``. Where ``x - d`` falls left of the image both halves are zero, as in
-        PSMNet's volume (the right view has no match there).
+        PSMNet's volume (the right view has no match there), fading linearly over the last pixel.
     """
     b, c, h, w = left.shape
     disp = disp.to(left.dtype).expand(b, -1, h, w)
@@ -28,10 +28,14 @@ def concat_volume(left: Tensor, right: Tensor, disp: Tensor) -> Tensor:
     ys = torch.arange(h, device=left.device, dtype=left.dtype).view(1, 1, h, 1)
     x_src = xs - disp  # [B,N,H,W]
     # align_corners=True: -1 and +1 are the centres of the first and last pixel.
-    gx = 2.0 * x_src / max(w - 1, 1) - 1.0
-    gy = (2.0 * ys / max(h - 1, 1) - 1.0).expand_as(gx)
+    gx = 2.0 * x_src / (w - 1) - 1.0  # w, h >= 2 (multiples of 32); no Python max(): it would freeze sizes in traced graphs
+    gy = (2.0 * ys / (h - 1) - 1.0).expand_as(gx)
     grid = torch.stack([gx, gy], dim=-1).reshape(b, n * h, w, 2)
     warped = F.grid_sample(right, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
     warped = warped.view(b, c, n, h, w)
-    valid = (x_src >= 0).to(left.dtype).unsqueeze(1)  # [B,1,N,H,W]
+    # PSMNet zeroes both halves where x - d < 0. With fractional hypotheses a hard (x - d >= 0) test
+    # is discontinuous: a last-bit difference between runtimes flips it and moves the prediction.
+    # The ramp clamp(x - d + 1, 0, 1) equals PSMNet's mask at integer shifts and is continuous, with
+    # the same weight that bilinear sampling gives the last in-image pixel.
+    valid = (x_src + 1.0).clamp(0.0, 1.0).unsqueeze(1)  # [B,1,N,H,W]
     return torch.cat([left.unsqueeze(2) * valid, warped * valid], dim=1)

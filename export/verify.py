@@ -1,0 +1,105 @@
+"""Verification of exported models against PyTorch eager, gated on pixel metrics.
+
+A bisection decision that flips between two runtimes moves that pixel by a whole bracket step, so
+the gate is on the share of pixels off by more than 1 px (must be 0) and the 99.9th percentile of
+the absolute difference (<= 0.05 px for fp32), not on the maximum.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from stereorisk.model import StereoRisk
+
+from .exporters import example_inputs
+
+GATE_P999 = 0.05  # px
+GATE_BAD1 = 0.0  # %
+
+
+@dataclass
+class Check:
+    """One verified size: differences between the exported model and eager, in pixels."""
+
+    fmt: str
+    height: int
+    width: int
+    max_diff: float
+    mean_diff: float
+    p999: float
+    bad1: float  # percent of pixels with |diff| > 1 px
+    batch: int = 1
+    error: str = ""  # the runtime's error where the exported model could not run at this size
+
+    @property
+    def passed(self) -> bool:
+        return not self.error and self.bad1 <= GATE_BAD1 and self.p999 <= GATE_P999
+
+
+def read_metadata(path: str | Path) -> dict[str, str]:
+    """The stereorisk metadata of an exported ``.onnx``, ``.ts`` or ``.pt2`` file."""
+    path = Path(path)
+    if path.suffix == ".onnx":
+        import onnx
+
+        return {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
+    extra = {"stereorisk.json": ""}
+    if path.suffix == ".ts":
+        torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
+    elif path.suffix == ".pt2":
+        torch.export.load(str(path), extra_files=extra)
+    else:
+        raise ValueError(f"{path}: unknown exported-model type {path.suffix!r}")
+    return json.loads(extra["stereorisk.json"] or "{}")
+
+
+def _runner(path: Path):
+    if path.suffix == ".onnx":
+        import onnx
+        import onnxruntime as ort
+
+        onnx.checker.check_model(str(path), full_check=True)
+        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+        return lambda l, r: sess.run(["disparity"], {"left": l.numpy(), "right": r.numpy()})[0]
+    if path.suffix == ".ts":
+        mod = torch.jit.load(str(path), map_location="cpu")
+    else:
+        mod = torch.export.load(str(path)).module()
+
+    def run(l, r):
+        with torch.no_grad():
+            return mod(l, r).numpy()
+
+    return run
+
+
+def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, int]], input_dtype: str = "float32",
+           seed: int = 0) -> list[Check]:
+    """Run the exported model and ``reference`` (eval mode, same iterations) on random pairs.
+
+    ``sizes``: ``(batch, height, width)`` per check. A size the exported model cannot run at (a
+    frozen dimension) is a failed check carrying the runtime's error, not an exception.
+    """
+    path = Path(path)
+    run = _runner(path)
+    checks = []
+    fmt = path.suffix.lstrip(".")
+    for k, (b, h, w) in enumerate(sizes):
+        left, right = example_inputs(h, w, input_dtype, batch=b, seed=seed + 1 + k)
+        with torch.no_grad():
+            ref = reference(left, right).numpy()
+        try:
+            got = np.asarray(run(left, right), np.float64)
+        except Exception as exc:  # noqa: BLE001 - any runtime failure is a verification failure
+            msg = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
+            checks.append(Check(fmt, h, w, *(float("inf"),) * 3, 100.0, batch=b, error=msg))
+            continue
+        diff = np.abs(got - ref)
+        checks.append(Check(fmt, h, w, float(diff.max()), float(diff.mean()), float(np.percentile(diff, 99.9)),
+                            100.0 * float((diff > 1.0).mean()), batch=b))
+    return checks

@@ -1,0 +1,136 @@
+"""Export a tiny random-weight model to ONNX (both exporters, static and dynamic), TorchScript and
+torch.export, and check the contract: no Loop/If/Scan, symbolic dims, parity gate, metadata."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+import torch
+from onnx import TensorProto, helper
+from typer.testing import CliRunner
+
+from stereorisk import build_model
+from stereorisk.checkpoint import save_checkpoint
+from stereorisk.cli.app import UserError, app
+from stereorisk.export import FORBIDDEN_OPS, forbidden_nodes, read_metadata
+from stereorisk.predict import Predictor
+
+ITERS = 11
+
+
+@pytest.fixture(scope="module")
+def ckpt(tmp_path_factory) -> Path:
+    """A tiny model trained for 20 steps. Untrained weights can spread the refined stage's window
+    over most of the range (hypotheses 20 px apart with sigma 1.1 px): the L1 median is then
+    ill-conditioned and float-level differences between runtimes move it by tenths of a pixel, which
+    is the model's conditioning, not the export (the expectation head agrees to 0.007 px there)."""
+    from stereorisk.train import get_recipe, train
+
+    recipe = get_recipe("synthetic", preset="tiny", steps=20, crop=(64, 128), batch_size=2, workers=0,
+                        synthetic_max_disp=32.0, val_samples=1, val_every=100, ckpt_every=100, lr=2e-3,
+                        final_lr=2e-7, seed=1)
+    path = train(recipe, tmp_path_factory.mktemp("ckpt"))
+    ckpt = torch.load(path, weights_only=True)
+    ckpt["step"], ckpt["recipe"]["preset"] = 7, "tiny"  # distinctive values for the metadata test
+    save_checkpoint(path, {k: v for k, v in ckpt.items() if k not in ("format", "format_version")})
+    return path
+
+
+def _export(ckpt: Path, out: Path, *extra: str) -> str:
+    r = CliRunner().invoke(app, ["export", "--checkpoint", str(ckpt), "--out", str(out), "--height", "64",
+                                 "--width", "128", "--iters", str(ITERS), "--strict", *extra])
+    assert r.exit_code == 0, (r.output, r.exception)
+    return r.output
+
+
+@pytest.mark.parametrize("exporter", ["legacy", "dynamo"])
+@pytest.mark.parametrize("dynamic", [False, True])
+def test_onnx_export_is_static_unrolled_and_verified(ckpt: Path, tmp_path: Path, exporter: str, dynamic: bool) -> None:
+    out = _export(ckpt, tmp_path / "m", "--onnx", "--exporter", exporter, *(["--dynamic"] if dynamic else []))
+    assert "yes" in out and "NO" not in out  # the rich verification table, gate passed
+    proto = onnx.load(str(tmp_path / "m.onnx"))
+    ops = [n.op_type for n in proto.graph.node]
+    assert not set(ops) & set(FORBIDDEN_OPS)
+    # two bisection heads x ITERS steps x (hi, lo) updates: the loop really is unrolled
+    assert ops.count("Where") >= 4 * ITERS
+    dims = [[d.dim_param or d.dim_value for d in i.type.tensor_type.shape.dim] for i in proto.graph.input]
+    if dynamic:
+        assert all(isinstance(d[0], str) and isinstance(d[2], str) and isinstance(d[3], str) for d in dims), dims
+        assert out.count("yes") == 2  # checked at a second size and batch 2 as well
+    else:
+        assert dims == [[1, 3, 64, 128], [1, 3, 64, 128]]
+
+
+def test_torchscript_and_pt2_round_trip(ckpt: Path, tmp_path: Path) -> None:
+    out = _export(ckpt, tmp_path / "m", "--torchscript", "--pt2", "--dynamic")
+    assert "m.ts" in out and "m.pt2" in out and "NO" not in out
+    ts = torch.jit.load(str(tmp_path / "m.ts"))
+    left, right = (torch.rand(1, 3, 96, 160) * 255 for _ in range(2))
+    ref = build_model("tiny", iters=ITERS)
+    ref.load_state_dict(torch.load(ckpt, weights_only=True)["model"])
+    ref.eval()
+    with torch.no_grad():
+        expected = ref(left, right)
+        got = ts(left, right)
+    diff = (got - expected).abs()
+    assert float((diff > 1).float().mean()) == 0.0 and float(diff.flatten().quantile(0.999)) <= 0.05
+
+
+def test_metadata_round_trips(ckpt: Path, tmp_path: Path) -> None:
+    _export(ckpt, tmp_path / "m", "--onnx", "--torchscript", "--pt2", "--input-dtype", "uint8")
+    cfg = torch.load(ckpt, weights_only=True)["config"]
+    for suffix in ("onnx", "ts", "pt2"):
+        meta = read_metadata(tmp_path / f"m.{suffix}")
+        assert meta["format"] == "stereorisk-model" and meta["iters"] == str(ITERS)
+        assert json.loads(meta["config"]) == {**cfg, "iters": ITERS} and meta["pad_multiple"] == "32"
+        assert (meta["preset"], meta["recipe"], meta["step"], meta["input_dtype"]) == ("tiny", "synthetic", "7", "uint8")
+        assert meta["height"] == "64" and meta["width"] == "128"
+
+
+def test_exported_models_predict_like_the_checkpoint(ckpt: Path, tmp_path: Path) -> None:
+    _export(ckpt, tmp_path / "m", "--onnx", "--torchscript", "--dynamic")
+    rng = np.random.default_rng(0)
+    left, right = (rng.integers(0, 256, (50, 90, 3), dtype=np.uint8) for _ in range(2))  # padded to 64x96
+    ref = Predictor.from_path(ckpt, iters=ITERS)(left, right)
+    for suffix in ("onnx", "ts"):
+        got = Predictor.from_path(tmp_path / f"m.{suffix}")(left, right)
+        assert got.shape == (50, 90) and np.percentile(np.abs(got - ref), 99.9) <= 0.05
+
+
+def test_static_export_refuses_other_sizes(ckpt: Path, tmp_path: Path) -> None:
+    _export(ckpt, tmp_path / "m", "--onnx")
+    pred = Predictor.from_path(tmp_path / "m.onnx")
+    img = np.zeros((100, 100, 3), np.uint8)
+    with pytest.raises(ValueError, match="exported for 64x128 inputs only"):
+        pred(img, img)
+
+
+def test_forbidden_node_check_sees_subgraphs() -> None:
+    then = helper.make_graph([helper.make_node("Loop", [], [])], "then", [], [])
+    node = helper.make_node("If", ["c"], ["y"], then_branch=then, else_branch=helper.make_graph([], "e", [], []))
+    graph = helper.make_graph([node], "g", [helper.make_tensor_value_info("c", TensorProto.BOOL, [])], [])
+    assert sorted(forbidden_nodes(graph)) == ["If", "Loop"]
+
+
+def test_bad_inputs_are_one_line_errors(ckpt: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"\x00" * 100)
+    r = CliRunner().invoke(app, ["export", "--onnx", "--checkpoint", str(bad), "--out", str(tmp_path / "x")])
+    assert isinstance(r.exception, UserError) and "not a loadable stereorisk checkpoint" in str(r.exception)
+    r = CliRunner().invoke(app, ["export", "--checkpoint", str(ckpt)])
+    assert isinstance(r.exception, UserError) and "at least one format" in str(r.exception)
+    r = CliRunner().invoke(app, ["export", "--onnx", "--checkpoint", str(ckpt), "--height", "100"])
+    assert isinstance(r.exception, UserError) and "multiples of 32" in str(r.exception)
+    torch.save({"weights": 1}, tmp_path / "other.pt")
+    exe = Path(sys.executable).with_name("stereorisk")
+    p = subprocess.run([str(exe), "export", "--onnx", "--checkpoint", str(tmp_path / "other.pt")], capture_output=True, text=True)
+    assert p.returncode == 1 and "not a stereorisk checkpoint" in p.stderr and "Traceback" not in p.stderr
+    (tmp_path / "fake.onnx").write_bytes(b"junk")
+    with pytest.raises(ValueError, match="not a readable exported model"):
+        Predictor.from_path(tmp_path / "fake.onnx")
