@@ -334,8 +334,10 @@ def export_(
     model.configure_head(iters=iters, **({"head": head} if head else {}))
     model.eval()
     base = out if out is not None else checkpoint.with_suffix("")
-    if not base.parent.is_dir():
-        raise UserError(f"output folder {base.parent} does not exist")
+    try:
+        base.parent.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"cannot create the output folder {base.parent}: {exc.strerror}") from None
     meta = model_metadata(model, iters=iters, input_dtype=input_dtype, dynamic=dynamic, size=(height, width),
                           recipe=ckpt.get("recipe"), step=ckpt.get("step"))
     static_meta = model_metadata(model, iters=iters, input_dtype=input_dtype, dynamic=False, size=(height, width),
