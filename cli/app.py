@@ -380,9 +380,9 @@ def export_(
         if strict:
             raise typer.Exit(1)
     console.print("next:")
+    size_opt = "" if dynamic else f" --size {height}x{width}"  # a static export runs at its own size only
     for p in written:
-        console.print(f"  stereorisk infer left.png right.png --model {p}")
-        console.print(f"  stereorisk eval kitti15 datasets/KITTI2015 --model {p}")
+        console.print(f"  stereorisk eval synthetic --model {p}{size_opt}")
 
 
 def main() -> None:
