@@ -85,12 +85,9 @@ def kitti15(samples: Iterable[dict]) -> dict:
     "all": {...}}, "density": %, "pixels": {...}}`` with D1 in percent, pooled over images.
     """
     counts = {r: {k: [0, 0] for k in ("bg", "fg", "all")} for r in ("noc", "all")}
-    n_valid = n_total = 0
+    density = [0, 0]
     for s in samples:
-        pred = np.asarray(s["pred"], np.float32)
-        valid_pred = is_valid_prediction(pred)
-        n_valid, n_total = _density(valid_pred, s["gt_occ"], n_valid, n_total)
-        filled = kitti_fill_holes(pred, valid_pred)
+        filled = _kitti_prepare(s, density)
         fg = np.asarray(s["obj_map"]) > 0
         for region, gt in (("noc", s["gt_noc"]), ("all", s["gt_occ"])):
             gt = np.asarray(gt, np.float32)
@@ -101,7 +98,7 @@ def kitti15(samples: Iterable[dict]) -> dict:
                 counts[region][key][1] += int(sel.sum())
     names = {"bg": "D1-bg", "fg": "D1-fg", "all": "D1-all"}
     metrics = {r: {names[k]: _pct(*counts[r][k]) for k in names} for r in counts}
-    return {"metrics": metrics, "density": _pct(n_valid, n_total),
+    return {"metrics": metrics, "density": _pct(*density),
             "pixels": {r: {names[k]: counts[r][k][1] for k in names} for r in counts}}
 
 
@@ -111,12 +108,9 @@ def kitti12(samples: Iterable[dict], thresholds: tuple[int, ...] = (2, 3, 4, 5))
     Each sample: ``pred``, ``gt_occ``, ``gt_noc`` (0 = no GT).
     """
     per_image: dict[str, dict[str, list[float]]] = {r: {} for r in ("noc", "all")}
-    n_valid = n_total = 0
+    density = [0, 0]
     for s in samples:
-        pred = np.asarray(s["pred"], np.float32)
-        valid_pred = is_valid_prediction(pred)
-        n_valid, n_total = _density(valid_pred, s["gt_occ"], n_valid, n_total)
-        filled = kitti_fill_holes(pred, valid_pred)
+        filled = _kitti_prepare(s, density)
         for region, gt in (("noc", s["gt_noc"]), ("all", s["gt_occ"])):
             gt = np.asarray(gt, np.float32)
             has = gt > 0
@@ -127,7 +121,7 @@ def kitti12(samples: Iterable[dict], thresholds: tuple[int, ...] = (2, 3, 4, 5))
                 per_image[region].setdefault(f"Out-{t}", []).append(100.0 * float((err > t).mean()))
             per_image[region].setdefault("Avg", []).append(float(err.mean()))
     metrics = {r: {k: float(np.mean(v)) for k, v in m.items()} for r, m in per_image.items()}
-    return {"metrics": metrics, "density": _pct(n_valid, n_total)}
+    return {"metrics": metrics, "density": _pct(*density)}
 
 
 def _bad_and_avg(samples: Iterable[dict], thresholds: tuple[float, ...], *, pooled: bool, rms: bool,
@@ -217,10 +211,15 @@ def _noc_all(s: dict) -> dict:
             "mask_noc": finite & np.asarray(s["noc"], bool)}
 
 
-def _density(valid_pred: np.ndarray, gt_occ: np.ndarray, n_valid: int, n_total: int) -> tuple[int, int]:
-    """Running counts for the devkit's density: valid estimates among pixels with (All) ground truth."""
-    has = np.asarray(gt_occ) > 0
-    return n_valid + int((valid_pred & has).sum()), n_total + int(has.sum())
+def _kitti_prepare(s: dict, density: list[int]) -> np.ndarray:
+    """The devkit's first steps for one image: count its density (valid estimates among pixels with
+    All ground truth, accumulated into ``density = [valid, total]``) and fill its holes."""
+    pred = np.asarray(s["pred"], np.float32)
+    valid_pred = is_valid_prediction(pred)
+    has = np.asarray(s["gt_occ"]) > 0
+    density[0] += int((valid_pred & has).sum())
+    density[1] += int(has.sum())
+    return kitti_fill_holes(pred, valid_pred)
 
 
 def _pct(num: int, den: int) -> float:
