@@ -6,6 +6,7 @@ unrolled ``torch.where`` steps: the ONNX graph holds no Loop/If/Scan node (check
 
 from .exporters import ExportError, export_onnx, export_pt2, export_torchscript
 from .metadata import FORBIDDEN_OPS, FORMAT, FORMAT_VERSION, forbidden_nodes, model_metadata
+from .runtime import open_exported
 from .verify import GATE_BAD1, GATE_P999, Check, read_metadata, verify
 
 __all__ = [
@@ -21,6 +22,7 @@ __all__ = [
     "export_torchscript",
     "forbidden_nodes",
     "model_metadata",
+    "open_exported",
     "read_metadata",
     "verify",
 ]

@@ -7,7 +7,6 @@ the absolute difference (<= 0.05 px for fp32), not on the maximum.
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -17,6 +16,7 @@ import torch
 from stereorisk.model import StereoRisk
 
 from .exporters import example_inputs
+from .runtime import open_exported
 
 GATE_P999 = 0.05  # px
 GATE_BAD1 = 0.0  # %
@@ -44,38 +44,11 @@ class Check:
 def read_metadata(path: str | Path) -> dict[str, str]:
     """The stereorisk metadata of an exported ``.onnx``, ``.ts`` or ``.pt2`` file."""
     path = Path(path)
-    if path.suffix == ".onnx":
+    if path.suffix == ".onnx":  # metadata alone, without building an inference session
         import onnx
 
         return {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
-    extra = {"stereorisk.json": ""}
-    if path.suffix == ".ts":
-        torch.jit.load(str(path), map_location="cpu", _extra_files=extra)
-    elif path.suffix == ".pt2":
-        torch.export.load(str(path), extra_files=extra)
-    else:
-        raise ValueError(f"{path}: unknown exported-model type {path.suffix!r}")
-    return json.loads(extra["stereorisk.json"] or "{}")
-
-
-def _runner(path: Path):
-    if path.suffix == ".onnx":
-        import onnx
-        import onnxruntime as ort
-
-        onnx.checker.check_model(str(path), full_check=True)
-        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        return lambda l, r: sess.run(["disparity"], {"left": l.numpy(), "right": r.numpy()})[0]
-    if path.suffix == ".ts":
-        mod = torch.jit.load(str(path), map_location="cpu")
-    else:
-        mod = torch.export.load(str(path)).module()
-
-    def run(l, r):
-        with torch.no_grad():
-            return mod(l, r).numpy()
-
-    return run
+    return open_exported(path)[0]
 
 
 def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, int]], input_dtype: str = "float32",
@@ -86,7 +59,7 @@ def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, 
     frozen dimension) is a failed check carrying the runtime's error, not an exception.
     """
     path = Path(path)
-    run = _runner(path)
+    _, run = open_exported(path, full_check=True)
     checks = []
     fmt = path.suffix.lstrip(".")
     for k, (b, h, w) in enumerate(sizes):

@@ -17,6 +17,10 @@ from .padding import InputPadder
 MODEL_SUFFIXES = (".pt", ".onnx", ".ts", ".pt2")
 
 
+class ContractError(ValueError):
+    """An exported file whose metadata contract this version does not understand."""
+
+
 class Predictor:
     """Wraps a network: ``predictor(left, right)`` with uint8 RGB ``[H,W,3]`` arrays of equal size
     returns float32 disparity ``[H,W]`` in pixels of the input resolution.
@@ -78,32 +82,24 @@ class Predictor:
 
 def _load_exported(path: Path):
     """``(net, info)`` for an exported model, after checking its metadata contract."""
-    from stereorisk.export import FORMAT, FORMAT_VERSION, read_metadata
+    from stereorisk.export import FORMAT, FORMAT_VERSION
+    from stereorisk.export.runtime import open_exported
+
+    def check_contract(meta: dict[str, str]) -> None:
+        if meta.get("format") != FORMAT:
+            raise ContractError(f"{path}: not a stereorisk export (no '{FORMAT}' metadata); export it with 'stereorisk export'")
+        if int(meta.get("format_version", "0")) > FORMAT_VERSION or meta.get("input_layout") != "NCHW RGB 0-255":
+            raise ContractError(f"{path}: model contract version {meta.get('format_version')} is not one this "
+                                "stereorisk understands; upgrade stereorisk or re-export the model")
 
     try:
-        meta = read_metadata(path)
+        meta, net = open_exported(path, validate=check_contract)
+    except ContractError:
+        raise
     except Exception as exc:  # noqa: BLE001 - any decoding failure means an unusable file
         first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
         raise ValueError(f"{path}: not a readable exported model ({first})") from None
-    if meta.get("format") != FORMAT:
-        raise ValueError(f"{path}: not a stereorisk export (no '{FORMAT}' metadata); export it with 'stereorisk export'")
-    if int(meta.get("format_version", "0")) > FORMAT_VERSION or meta.get("input_layout") != "NCHW RGB 0-255":
-        raise ValueError(f"{path}: model contract version {meta.get('format_version')} is not one this stereorisk "
-                         "understands; upgrade stereorisk or re-export the model")
-    dtype = torch.uint8 if meta.get("input_dtype") == "uint8" else torch.float32
     info = {"model": str(path), "format": path.suffix.lstrip("."), "preset": meta.get("preset"),
             "head": meta.get("head"), "iters": int(meta["iters"]), "recipe": meta.get("recipe"),
             "step": meta.get("step"), "size": (int(meta["height"]), int(meta["width"])) if meta.get("height") else None}
-    if path.suffix == ".onnx":
-        import onnx
-        import onnxruntime as ort
-
-        onnx.checker.check_model(str(path))
-        sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
-        np_dtype = np.uint8 if dtype == torch.uint8 else np.float32
-        net = lambda l, r: sess.run(["disparity"], {"left": l.cpu().numpy().astype(np_dtype),  # noqa: E731
-                                                    "right": r.cpu().numpy().astype(np_dtype)})[0]
-    else:
-        mod = torch.jit.load(str(path), map_location="cpu") if path.suffix == ".ts" else torch.export.load(str(path)).module()
-        net = lambda l, r: mod(l.to(dtype), r.to(dtype))  # noqa: E731
     return net, info
