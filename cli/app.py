@@ -152,8 +152,7 @@ def train(
             raise UserError(str(exc)) from None
         out_dir = out or Path("runs") / recipe
     try:
-        last = run_training(rec, out_dir, resume=resume, stop_after=stop_after, console=console) if rec else \
-            run_training(Recipe(), out_dir, resume=resume, stop_after=stop_after, console=console)
+        last = run_training(rec, out_dir, resume=resume, stop_after=stop_after, console=console)
     except (ValueError, OSError) as exc:
         raise UserError(str(exc).splitlines()[0]) from None
     console.print(f"checkpoint: {last}\nnext: stereorisk train --resume {last}   (to continue)")
@@ -338,10 +337,10 @@ def export_(
         base.parent.mkdir(parents=True, exist_ok=True)
     except OSError as exc:
         raise UserError(f"cannot create the output folder {base.parent}: {exc.strerror}") from None
-    meta = model_metadata(model, iters=iters, input_dtype=input_dtype, dynamic=dynamic, size=(height, width),
-                          recipe=ckpt.get("recipe"), step=ckpt.get("step"))
-    static_meta = model_metadata(model, iters=iters, input_dtype=input_dtype, dynamic=False, size=(height, width),
-                                 recipe=ckpt.get("recipe"), step=ckpt.get("step"))
+    def metadata(is_dynamic: bool) -> dict[str, str]:
+        return model_metadata(model, iters=iters, input_dtype=input_dtype, dynamic=is_dynamic, size=(height, width),
+                              recipe=ckpt.get("recipe"), step=ckpt.get("step"))
+
     # A dynamic export is also checked at a second size and batch 2, to catch frozen dimensions.
     second = (2, max(64, height // 2 // 32 * 32), max(64, width // 2 // 32 * 32))
     sizes = [(1, height, width)] + ([second] if dynamic else [])
@@ -355,14 +354,15 @@ def export_(
         try:
             if fmt == "onnx":
                 export_onnx(model, path, height=height, width=width, dynamic=dynamic, opset=opset,
-                            exporter=exporter, input_dtype=input_dtype, metadata=meta)
+                            exporter=exporter, input_dtype=input_dtype, metadata=metadata(dynamic))
             elif fmt == "ts":
-                export_torchscript(model, path, height=height, width=width, input_dtype=input_dtype, metadata=meta)
+                export_torchscript(model, path, height=height, width=width, input_dtype=input_dtype,
+                                   metadata=metadata(dynamic))
             else:
                 # torch.export specialises this network's batch and size under symbolic shapes
                 # (torch 2.13), so .pt2 programs are static; ONNX and TorchScript cover dynamic sizes.
                 export_pt2(model, path, height=height, width=width, input_dtype=input_dtype, dynamic=False,
-                           metadata=static_meta)
+                           metadata=metadata(False))
         except ExportError as exc:
             raise UserError(f"{fmt} export failed: {exc}") from None
         seconds = time.perf_counter() - t0

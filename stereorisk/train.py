@@ -31,7 +31,7 @@ from .config import from_plain_dict, get_config, plain_dict
 from .data import DATASETS, SyntheticStereo
 from .data.base import Sample
 from .model import StereoRisk, build_model
-from .padding import InputPadder
+from .predict import Predictor
 
 
 @dataclass(frozen=True)
@@ -247,15 +247,14 @@ def stereo_loss(out: dict[str, torch.Tensor], gt: torch.Tensor, mask: torch.Tens
 def validate(model: StereoRisk, data: Dataset, device: torch.device, max_disp: float) -> dict[str, float]:
     """EPE (px) and bad-3 (%) of the refined output over valid pixels, pooled over the set."""
     was_training = model.training
-    model.eval()
+    predictor = Predictor(model, device=str(device))  # pads to 32 and crops back, as eval does
     err_sum, bad, count = 0.0, 0, 0
     for i in range(len(data)):
-        s = to_tensors(data[i])
-        left, right = s["left"][None].to(device), s["right"][None].to(device)
-        padder = InputPadder(*left.shape[-2:])
-        pred = padder.unpad(model(*padder.pad(left, right)))[0].cpu()
-        mask = training_mask(s["disp"], s["valid"], max_disp)
-        err = (pred - s["disp"]).abs()[mask]
+        s = data[i]
+        pred = torch.from_numpy(predictor(s["left"], s["right"]))
+        gt = torch.from_numpy(np.ascontiguousarray(s["disp"], dtype=np.float32))
+        mask = training_mask(gt, torch.from_numpy(np.asarray(s["valid"], bool)), max_disp)
+        err = (pred - gt).abs()[mask]
         err_sum += float(err.sum())
         bad += int((err > 3).sum())
         count += int(mask.sum())
@@ -291,11 +290,12 @@ def _schedule(opt: torch.optim.Optimizer, recipe: Recipe) -> torch.optim.lr_sche
     )
 
 
-def train(recipe: Recipe, out_dir: str | Path, *, resume: str | Path | None = None,
+def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | None = None,
           stop_after: int | None = None, console=None) -> Path:
     """Run (or continue) a training run; returns the path of ``last.pt``.
 
-    ``resume``: a checkpoint of this run; training continues from its step with its recipe.
+    ``resume``: a checkpoint of this run; training continues from its step with its recipe (pass
+    ``recipe=None``; a recipe given with ``resume`` is ignored).
     ``stop_after``: stop (with a checkpoint) once this global step is reached, e.g. to split a long
     CPU run into sessions; the schedule still spans ``recipe.steps``.
     """
@@ -308,6 +308,8 @@ def train(recipe: Recipe, out_dir: str | Path, *, resume: str | Path | None = No
     if resume is not None:
         state = load_checkpoint(resume)
         recipe = Recipe.from_dict(state["recipe"])
+    elif recipe is None:
+        raise ValueError("train() needs a recipe unless it resumes a checkpoint")
     out = Path(out_dir)
     if ctx.main:
         out.mkdir(parents=True, exist_ok=True)
