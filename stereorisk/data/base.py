@@ -64,6 +64,13 @@ class StereoDataset(Dataset):
         return self.transform(sample) if self.transform else sample
 
 
+def check_choice(what: str, value: str, allowed: tuple[str, ...]) -> str:
+    """``value`` if it is one of ``allowed``, else a one-line ``ValueError`` naming the choices."""
+    if value not in allowed:
+        raise ValueError(f"{what} must be {' or '.join(repr(a) for a in allowed)}, got {value!r}")
+    return value
+
+
 def finite_mask(disp: np.ndarray, max_disp: float | None = None) -> np.ndarray:
     """``valid`` for float ground truth: finite, > 0 (0 and inf mean unknown) and below ``max_disp``."""
     valid = np.isfinite(disp) & (disp > 0)

@@ -6,7 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..io import read_image
-from .base import Sample, StereoDataset, load_pfm_ground_truth
+from .base import Sample, StereoDataset, check_choice, load_pfm_ground_truth
 
 
 class ETH3D(StereoDataset):
@@ -16,8 +16,7 @@ class ETH3D(StereoDataset):
     layout = "ROOT/two_view_training/<scene>/{im0.png,im1.png} and ROOT/two_view_training_gt/<scene>/{disp0GT.pfm,mask0nocc.png}"
 
     def __init__(self, root: str | Path, split: str = "training", transform=None) -> None:
-        if split not in ("training", "test"):
-            raise ValueError(f"ETH3D split must be 'training' or 'test', got {split!r}")
+        check_choice("ETH3D split", split, ("training", "test"))
         self.split = split
         super().__init__(root, transform)
 

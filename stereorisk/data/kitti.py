@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 
 from ..io import _imread, read_image, read_kitti_disparity
-from .base import Sample, StereoDataset
+from .base import Sample, StereoDataset, check_choice
 
 
 class _KITTI(StereoDataset):
@@ -16,8 +16,7 @@ class _KITTI(StereoDataset):
     extra: dict[str, str] = {}
 
     def __init__(self, root: str | Path, split: str = "training", transform=None) -> None:
-        if split not in ("training", "testing"):
-            raise ValueError(f"KITTI split must be 'training' or 'testing', got {split!r}")
+        check_choice("KITTI split", split, ("training", "testing"))
         root = Path(root)
         if root.name == split:  # ROOT may point at the split folder itself
             root = root.parent

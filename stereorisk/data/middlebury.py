@@ -9,7 +9,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..io import read_image
-from .base import Sample, StereoDataset, load_pfm_ground_truth
+from .base import Sample, StereoDataset, check_choice, load_pfm_ground_truth
 
 
 def read_calib(path: Path) -> dict[str, str]:
@@ -29,10 +29,8 @@ class Middlebury(StereoDataset):
     layout = "ROOT/training{F,H,Q}/<scene>/{im0.png,im1.png,calib.txt,disp0GT.pfm,mask0nocc.png}"
 
     def __init__(self, root: str | Path, split: str = "training", *, resolution: str = "Q", transform=None) -> None:
-        if resolution not in ("F", "H", "Q"):
-            raise ValueError(f"Middlebury resolution must be F, H or Q, got {resolution!r}")
-        if split not in ("training", "test"):
-            raise ValueError(f"Middlebury split must be 'training' or 'test', got {split!r}")
+        check_choice("Middlebury resolution", resolution, ("F", "H", "Q"))
+        check_choice("Middlebury split", split, ("training", "test"))
         self.split, self.resolution = split, resolution
         super().__init__(root, transform)
 

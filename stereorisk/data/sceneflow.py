@@ -17,7 +17,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from ..io import read_image, read_pfm
-from .base import Sample, StereoDataset, finite_mask
+from .base import Sample, StereoDataset, check_choice, finite_mask
 
 _GLOBS = {
     "FlyingThings3D": "{split}/*/*/left/*.png",
@@ -42,10 +42,8 @@ class SceneFlow(StereoDataset):
         max_disp: float = 192.0,
         transform=None,
     ) -> None:
-        if split not in ("train", "test"):
-            raise ValueError(f"SceneFlow split must be 'train' or 'test', got {split!r}")
-        if pass_ not in ("cleanpass", "finalpass"):
-            raise ValueError(f"pass must be 'cleanpass' or 'finalpass', got {pass_!r}")
+        check_choice("SceneFlow split", split, ("train", "test"))
+        check_choice("SceneFlow pass", pass_, ("cleanpass", "finalpass"))
         self.split, self.pass_, self.max_disp = split, pass_, max_disp
         self.subsets = subsets or (("FlyingThings3D", "Monkaa", "Driving") if split == "train" else ("FlyingThings3D",))
         super().__init__(root, transform)
