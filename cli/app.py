@@ -93,7 +93,7 @@ def _parse_size(raw: str, what: str) -> tuple[int, int]:
 
 @app.command()
 def train(
-    recipe: str = typer.Option("synthetic", "--recipe", "-r", help="Named recipe: sceneflow, kitti15, kitti12, synthetic."),
+    recipe: str = typer.Option("synthetic", "--recipe", "-r", help="Named recipe: sceneflow, kitti15, kitti12, synthetic, default-model."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Run folder for checkpoints and TensorBoard logs [default: runs/RECIPE]."),
     data: Optional[Path] = typer.Option(None, "--data", help="Dataset root for a benchmark recipe."),
     preset: Optional[str] = typer.Option(None, "--preset", help="Model preset: paper, small, tiny."),
@@ -299,6 +299,7 @@ def export_(
     exporter: str = typer.Option("legacy", "--exporter", help="ONNX exporter: legacy (TorchScript-based) or dynamo."),
     input_dtype: str = typer.Option("float32", "--input-dtype", help="Input tensor type: float32 or uint8 (both 0-255)."),
     head: Optional[str] = typer.Option(None, "--head", help="Override the checkpoint's head: risk or expectation."),
+    fp16: bool = typer.Option(False, "--fp16", help="ONNX in fp16 for the CUDA provider (sampling, softmax and risk head stay fp32); writes NAME-fp16.onnx."),
     strict: bool = typer.Option(False, "--strict", help="Exit 1 when verification fails (the file is kept either way)."),
 ) -> None:
     """Export a checkpoint with the bisection unrolled into static ops, then verify it against PyTorch.
@@ -308,12 +309,14 @@ def export_(
       stereorisk export --onnx --checkpoint runs/demo/last.pt --out models/demo
 
       stereorisk export --onnx --torchscript --dynamic --checkpoint runs/demo/last.pt
+
+      stereorisk export --onnx --fp16 --dynamic --checkpoint runs/demo/last.pt
     """
     import time
 
     from stereorisk.checkpoint import CheckpointError, model_from_checkpoint
-    from stereorisk.export import (GATE_P999, ExportError, export_onnx, export_pt2, export_torchscript,
-                                   model_metadata, verify)
+    from stereorisk.export import (GATE_FP16_BAD1, GATE_P999, ExportError, export_onnx, export_pt2,
+                                   export_torchscript, half_model, model_metadata, verify)
 
     formats = [f for f, on in (("onnx", onnx_), ("ts", torchscript), ("pt2", pt2)) if on]
     if not formats:
@@ -322,8 +325,12 @@ def export_(
         raise UserError(f"--height/--width must be multiples of 32, got {height}x{width}")
     if exporter not in ("legacy", "dynamo"):
         raise UserError(f"--exporter must be legacy or dynamo, got {exporter!r}")
+    if fp16 and formats != ["onnx"]:
+        raise UserError("--fp16 applies to ONNX only (the CUDA execution provider); drop --torchscript/--pt2 or run twice")
     if input_dtype not in ("float32", "uint8"):
         raise UserError(f"--input-dtype must be float32 or uint8, got {input_dtype!r}")
+    if fp16 and formats != ["onnx"]:
+        raise UserError("--fp16 applies to ONNX only (the CUDA execution provider); drop --torchscript/--pt2 or run twice")
     if head is not None and head not in ("risk", "expectation"):
         raise UserError(f"--head must be risk or expectation, got {head!r}")
     try:
@@ -339,21 +346,23 @@ def export_(
         raise UserError(f"cannot create the output folder {base.parent}: {exc.strerror}") from None
     def metadata(is_dynamic: bool) -> dict[str, str]:
         return model_metadata(model, iters=iters, input_dtype=input_dtype, dynamic=is_dynamic, size=(height, width),
-                              recipe=ckpt.get("recipe"), step=ckpt.get("step"))
+                              recipe=ckpt.get("recipe"), step=ckpt.get("step"), precision="fp16" if fp16 else "fp32")
 
     # A dynamic export is also checked at a second size and batch 2, to catch frozen dimensions.
     second = (2, max(64, height // 2 // 32 * 32), max(64, width // 2 // 32 * 32))
     sizes = [(1, height, width)] + ([second] if dynamic else [])
-    table = Table(title=f"verification against PyTorch eager (gate: bad-1px = 0 %, p99.9 <= {GATE_P999} px)")
+    gate = (f"fp16 vs fp32 eager, gate: bad-1px <= {GATE_FP16_BAD1} %" if fp16 else
+            f"gate: bad-1px = 0 %, p99.9 <= {GATE_P999} px")
+    table = Table(title=f"verification against PyTorch eager ({gate})")
     for col in ("file", "BxHxW", "export s", "size MB", "max |diff|", "mean |diff|", "p99.9", "bad-1px %", "ok"):
         table.add_column(col, justify="left" if col == "file" else "right")
     written, failed = [], False
     for fmt in formats:
-        path = base.parent / f"{base.name}.{fmt}"
+        path = base.parent / (f"{base.name}-fp16.onnx" if fp16 else f"{base.name}.{fmt}")
         t0 = time.perf_counter()
         try:
             if fmt == "onnx":
-                export_onnx(model, path, height=height, width=width, dynamic=dynamic, opset=opset,
+                export_onnx(half_model(model) if fp16 else model, path, height=height, width=width, dynamic=dynamic, opset=opset,
                             exporter=exporter, input_dtype=input_dtype, metadata=metadata(dynamic))
             elif fmt == "ts":
                 export_torchscript(model, path, height=height, width=width, input_dtype=input_dtype,
@@ -361,6 +370,9 @@ def export_(
             else:
                 # torch.export specialises this network's batch and size under symbolic shapes
                 # (torch 2.13), so .pt2 programs are static; ONNX and TorchScript cover dynamic sizes.
+                if dynamic:
+                    err_console.print(f"note: {path.name} is static ({height}x{width}, batch 1): torch.export "
+                                      "specialises this network's sizes; use .onnx or .ts for --dynamic")
                 export_pt2(model, path, height=height, width=width, input_dtype=input_dtype, dynamic=False,
                            metadata=metadata(False))
         except ExportError as exc:

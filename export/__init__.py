@@ -4,15 +4,17 @@ Installed as ``stereorisk.export``. The bisection of the risk head is exported a
 unrolled ``torch.where`` steps: the ONNX graph holds no Loop/If/Scan node (checked on every export).
 """
 
-from .exporters import ExportError, export_onnx, export_pt2, export_torchscript
-from .metadata import FORBIDDEN_OPS, FORMAT, FORMAT_VERSION, forbidden_nodes, model_metadata
+from .exporters import ExportError, export_onnx, export_pt2, export_torchscript, half_model
+from .metadata import FORBIDDEN_OPS, FORMAT, FORMAT_VERSION, FP32_OPS, forbidden_nodes, fp16_violations, model_metadata
 from .runtime import open_exported
-from .verify import GATE_BAD1, GATE_P999, Check, read_metadata, verify
+from .verify import GATE_BAD1, GATE_FP16_BAD1, GATE_P999, Check, read_metadata, verify
 
 __all__ = [
     "FORBIDDEN_OPS",
     "FORMAT",
     "FORMAT_VERSION",
+    "FP32_OPS",
+    "GATE_FP16_BAD1",
     "GATE_BAD1",
     "GATE_P999",
     "Check",
@@ -21,6 +23,8 @@ __all__ = [
     "export_pt2",
     "export_torchscript",
     "forbidden_nodes",
+    "fp16_violations",
+    "half_model",
     "model_metadata",
     "open_exported",
     "read_metadata",

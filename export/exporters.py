@@ -8,6 +8,7 @@ Files are written to a temporary name and renamed once complete.
 from __future__ import annotations
 
 import contextlib
+import copy
 import io
 import json
 import warnings
@@ -18,7 +19,7 @@ import torch
 from stereorisk.io import atomic_path
 from stereorisk.model import StereoRisk
 
-from .metadata import forbidden_nodes
+from .metadata import forbidden_nodes, fp16_violations
 
 
 class ExportError(RuntimeError):
@@ -53,9 +54,18 @@ def dynamic_shapes() -> dict:
     return {"left": spec, "right": spec}
 
 
+def half_model(model: StereoRisk) -> StereoRisk:
+    """An fp16 copy for ``--fp16``: convolutions and activations in fp16, inputs and output stay
+    fp32/uint8; the model keeps sampling, softmax and the risk head in fp32 (``FP32_PARTS``)."""
+    return copy.deepcopy(model).half().eval()
+
+
 def export_onnx(model: StereoRisk, path: Path, *, height: int, width: int, dynamic: bool, opset: int,
                 exporter: str, input_dtype: str, metadata: dict[str, str]) -> Path:
-    """Write ``path`` (.onnx) and check it has no Loop/If/Scan nodes; returns ``path``."""
+    """Write ``path`` (.onnx) and check it has no Loop/If/Scan nodes; returns ``path``.
+
+    An fp16 ``model`` (:func:`half_model`) is also checked to keep ``FP32_OPS`` in fp32.
+    """
     import onnx
 
     inputs = example_inputs(height, width, input_dtype)
@@ -74,6 +84,10 @@ def export_onnx(model: StereoRisk, path: Path, *, height: int, width: int, dynam
         bad = forbidden_nodes(proto.graph)
         if bad:
             raise ExportError(f"the ONNX graph contains {', '.join(sorted(set(bad)))} nodes; the bisection must be unrolled")
+        if next(model.parameters()).dtype == torch.float16:
+            wrong = fp16_violations(proto)
+            if wrong:
+                raise ExportError(f"fp16 export computes {', '.join(wrong)} in fp16; these must stay fp32")
         if dynamic:
             dims = [d for i in proto.graph.input for d in i.type.tensor_type.shape.dim]
             if not all(d.dim_param for k, d in enumerate(dims) if k % 4 in (0, 2, 3)):

@@ -15,7 +15,7 @@ FORBIDDEN_OPS = ("Loop", "If", "Scan")  # the bisection must be unrolled into st
 
 def model_metadata(model: StereoRisk, *, iters: int, input_dtype: str, dynamic: bool,
                    size: tuple[int, int] | None = None, recipe: dict[str, Any] | None = None,
-                   step: int | None = None) -> dict[str, str]:
+                   step: int | None = None, precision: str = "fp32") -> dict[str, str]:
     """String key/values for ONNX ``metadata_props`` / TorchScript extra files / pt2 extra files."""
     cfg = model.cfg
     recipe = recipe or {}
@@ -33,6 +33,7 @@ def model_metadata(model: StereoRisk, *, iters: int, input_dtype: str, dynamic: 
         "kernel": cfg.kernel,
         "input_layout": "NCHW RGB 0-255",
         "input_dtype": input_dtype,
+        "precision": precision,  # fp16: convolutions in fp16, FP32_OPS and the risk head in fp32
         "inputs": "left,right",
         "outputs": "disparity",
         "dynamic": str(dynamic).lower(),
@@ -43,6 +44,22 @@ def model_metadata(model: StereoRisk, *, iters: int, input_dtype: str, dynamic: 
         "step": "" if step is None else str(step),
     }
     return meta
+
+
+# Op types whose inputs must be fp32 even in an fp16 export (why: stereorisk.model.FP32_PARTS; the
+# risk head's Where/Min/Max steps follow from the fp32 Softmax feeding them).
+FP32_OPS = ("GridSample", "Softmax")
+
+
+def fp16_violations(proto) -> list[str]:
+    """Names of :data:`FP32_OPS` nodes of an ONNX model whose first input is not fp32 (shape inference)."""
+    import onnx
+
+    inferred = onnx.shape_inference.infer_shapes(proto)
+    g = inferred.graph
+    types = {v.name: v.type.tensor_type.elem_type for v in list(g.value_info) + list(g.input) + list(g.output)}
+    return [f"{n.op_type} {n.name}" for n in g.node
+            if n.op_type in FP32_OPS and types.get(n.input[0]) != onnx.TensorProto.FLOAT]
 
 
 def forbidden_nodes(graph) -> list[str]:

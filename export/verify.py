@@ -20,6 +20,9 @@ from .runtime import open_exported
 
 GATE_P999 = 0.05  # px
 GATE_BAD1 = 0.0  # %
+# An fp16 export (CUDA) is compared with the fp32 eager model: its 3-digit convolutions move some
+# bisection decisions, so it is gated on the share of pixels off by > 1 px only.
+GATE_FP16_BAD1 = 1.0  # %
 
 
 @dataclass
@@ -35,10 +38,15 @@ class Check:
     bad1: float  # percent of pixels with |diff| > 1 px
     batch: int = 1
     error: str = ""  # the runtime's error where the exported model could not run at this size
+    precision: str = "fp32"
 
     @property
     def passed(self) -> bool:
-        return not self.error and self.bad1 <= GATE_BAD1 and self.p999 <= GATE_P999
+        if self.error:
+            return False
+        if self.precision == "fp16":
+            return self.bad1 <= GATE_FP16_BAD1
+        return self.bad1 <= GATE_BAD1 and self.p999 <= GATE_P999
 
 
 def read_metadata(path: str | Path) -> dict[str, str]:
@@ -59,7 +67,8 @@ def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, 
     frozen dimension) is a failed check carrying the runtime's error, not an exception.
     """
     path = Path(path)
-    _, run = open_exported(path, full_check=True)
+    meta, run = open_exported(path, full_check=True)
+    precision = meta.get("precision", "fp32")
     checks = []
     fmt = path.suffix.lstrip(".")
     for k, (b, h, w) in enumerate(sizes):
@@ -70,9 +79,9 @@ def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, 
             got = np.asarray(run(left, right), np.float64)
         except Exception as exc:  # noqa: BLE001 - any runtime failure is a verification failure
             msg = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
-            checks.append(Check(fmt, h, w, *(float("inf"),) * 3, 100.0, batch=b, error=msg))
+            checks.append(Check(fmt, h, w, *(float("inf"),) * 3, 100.0, batch=b, error=msg, precision=precision))
             continue
         diff = np.abs(got - ref)
         checks.append(Check(fmt, h, w, float(diff.max()), float(diff.mean()), float(np.percentile(diff, 99.9)),
-                            100.0 * float((diff > 1.0).mean()), batch=b))
+                            100.0 * float((diff > 1.0).mean()), batch=b, precision=precision))
     return checks

@@ -23,6 +23,13 @@ from .volume import concat_volume
 PAD_MULTIPLE = 32  # inputs must be a multiple of this in H and W
 _MEAN = (0.485, 0.456, 0.406)  # ImageNet statistics, applied to 0-1 RGB inside forward
 _STD = (0.229, 0.224, 0.225)
+# What stays fp32 when the network runs in fp16, and why (the --fp16 export relies on this):
+FP32_PARTS = {
+    "GridSample": "sampling coordinates: fp16 resolves x ~ 1000 px only to 0.5 px",
+    "Softmax": "a softmax over 192 hypotheses underflows and loses mass in fp16",
+    "risk head": "11 halvings of 192 px reach 0.09 px, below fp16's spacing (0.125) at 128-256 px",
+    "hypotheses": "per-pixel hypothesis arithmetic and the refined range from the coarse map",
+}
 
 
 def window_min_max(disp: Tensor, window: int) -> tuple[Tensor, Tensor]:
@@ -108,14 +115,16 @@ class StereoRisk(nn.Module):
     def forward(self, left: Tensor, right: Tensor) -> Tensor | dict[str, Tensor]:
         self._check_inputs(left, right)
         b = left.shape[0]
-        x = (torch.cat([left, right], dim=0).float() - self.mean) / self.std
+        # The network computes in its parameters' dtype (fp16 after ``.half()``, the --fp16 export);
+        # sampling positions, softmax and the disparity head always run in fp32 (see FP32_PARTS).
+        x = ((torch.cat([left, right], dim=0).float() - self.mean.float()) / self.std.float()).to(self.mean.dtype)
         f4, f2 = self.features(x)
         l4, r4 = f4[:b], f4[b:]
         l2, r2 = f2[:b], f2[b:]
 
         hyp4 = self.coarse_hypotheses(left.device)
         cost4 = self.coarse(concat_volume(l4, r4, hyp4.view(1, -1, 1, 1) / 4.0))
-        coarse = self.head(F.softmax(cost4, dim=1), hyp4)  # [B,H/4,W/4], full-res px
+        coarse = self.head(F.softmax(cost4.float(), dim=1), hyp4)  # [B,H/4,W/4], full-res px
 
         # Hypotheses are built from a detached coarse map, as in cascade stereo networks: the
         # coarse stage learns from its own loss term, not through the sampling positions.
@@ -123,7 +132,7 @@ class StereoRisk(nn.Module):
                                     align_corners=False)[:, 0]
         hyp2 = self.refined_hypotheses(coarse_half)
         cost2 = self.fine(concat_volume(l2, r2, hyp2 / 2.0))
-        refined = self.head(F.softmax(cost2, dim=1), hyp2)  # [B,H/2,W/2], full-res px
+        refined = self.head(F.softmax(cost2.float(), dim=1), hyp2)  # [B,H/2,W/2], full-res px
 
         refined = _upsample(refined, 2)
         if not self.training:

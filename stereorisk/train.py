@@ -60,6 +60,7 @@ class Recipe:
     refined_weight: float = 1.0
     colour_aug: bool = True
     occlusion_aug: bool = True
+    occlusion_size: tuple[int, int] = (50, 100)  # side range of the right-view occluders, pixels
     # The synthetic generator: disparity range of the scenes and the number of distinct scenes.
     synthetic_max_disp: float = 64.0
     synthetic_length: int = 100_000
@@ -120,6 +121,19 @@ RECIPES: dict[str, Recipe] = {
     # A quick CPU demo on the procedural generator.
     "synthetic": Recipe(name="synthetic", dataset="synthetic", preset="small", steps=2_000, batch_size=2,
                         crop=(256, 512), lr=1e-3, final_lr=1e-7, val_every=200, ckpt_every=200, val_samples=8),
+    # The model that ships inside the package (~2 h on a 2-core CPU). Why these choices:
+    # - 128x256 crops, batch 4: on this CPU, pixels per second are about the same at any crop size, so
+    #   small crops buy 4x the steps of 256x512 (docs/calibration: 128x256 learns a usable model);
+    # - occluders scaled to the crop (appendix A's 50-100 px would cover a third of a 128-px crop);
+    # - expectation head first, then L1 risk: from scratch the expectation head converges faster
+    #   (its gradient reaches every hypothesis); the last part trains the L1-risk head the model ships
+    #   with (the paper's ablation: L1 risk at test time is better on either training head);
+    # - scenes up to 64 px of disparity (a quarter of the crop width), the coarse grid still covers
+    #   0-192 px so real KITTI-size images run.
+    "default-model": Recipe(name="default-model", dataset="synthetic", preset="small", head="risk",
+                            expectation_warmup=1600, steps=2600, batch_size=4, crop=(128, 256), lr=1e-3,
+                            final_lr=1e-7, pct_start=0.02, occlusion_size=(16, 48), synthetic_max_disp=64.0,
+                            val_every=500, ckpt_every=100, val_samples=32, workers=1, seed=2024),
 }
 
 
@@ -341,7 +355,8 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
     end = min(recipe.steps, stop_after) if stop_after else recipe.steps
 
     train_set, val_set = build_datasets(recipe, cfg.max_disp)
-    augment = Augment(crop=tuple(recipe.crop), colour=recipe.colour_aug, occlusion=recipe.occlusion_aug)
+    augment = Augment(crop=tuple(recipe.crop), colour=recipe.colour_aug, occlusion=recipe.occlusion_aug,
+                      occlusion_size=tuple(recipe.occlusion_size))
     keyed = KeyedSamples(train_set, augment, recipe.seed)
     sampler = ResumableSampler(keyed, ctx, recipe.seed)
     per_epoch = len(sampler) // recipe.batch_size

@@ -42,9 +42,9 @@ def ckpt(tmp_path_factory) -> Path:
     return path
 
 
-def _export(ckpt: Path, out: Path, *extra: str) -> str:
+def _export(ckpt: Path, out: Path, *extra: str, strict: bool = True) -> str:
     r = CliRunner().invoke(app, ["export", "--checkpoint", str(ckpt), "--out", str(out), "--height", "64",
-                                 "--width", "128", "--iters", str(ITERS), "--strict", *extra])
+                                 "--width", "128", "--iters", str(ITERS), *(["--strict"] if strict else []), *extra])
     assert r.exit_code == 0, (r.output, r.exception)
     return r.output
 
@@ -134,3 +134,37 @@ def test_bad_inputs_are_one_line_errors(ckpt: Path, tmp_path: Path) -> None:
     (tmp_path / "fake.onnx").write_bytes(b"junk")
     with pytest.raises(ValueError, match="not a readable exported model"):
         Predictor.from_path(tmp_path / "fake.onnx")
+
+
+def test_fp16_export_runs_on_cpu_with_sampling_and_softmax_in_fp32(ckpt: Path, tmp_path: Path) -> None:
+    # Not --strict: a 20-step tiny model on noise images is ill-conditioned enough that fp16 moves a
+    # few % of pixels by > 1 px; the report must say so, the file must still run.
+    out = _export(ckpt, tmp_path / "m", "--onnx", "--fp16", "--dynamic", strict=False)
+    path = tmp_path / "m-fp16.onnx"
+    assert "fp16 vs fp32" in out and "bad-1" in out
+    proto = onnx.shape_inference.infer_shapes(onnx.load(str(path)))
+    g = proto.graph
+    types = {v.name: v.type.tensor_type.elem_type for v in list(g.value_info) + list(g.input) + list(g.output)}
+    first_in = {n.op_type: [] for n in g.node}
+    for n in g.node:
+        if n.input:
+            first_in[n.op_type].append(types.get(n.input[0]))
+    # Convolutions really run in fp16; sampling and softmax in fp32 (independently of fp16_violations).
+    assert set(first_in["Conv"]) == {TensorProto.FLOAT16}
+    assert first_in["GridSample"] and set(first_in["GridSample"]) == {TensorProto.FLOAT}
+    assert first_in["Softmax"] and set(first_in["Softmax"]) == {TensorProto.FLOAT}
+    # Inputs and output keep the fp32 contract; onnxruntime's CPU provider runs it.
+    assert [i.type.tensor_type.elem_type for i in g.input] == [TensorProto.FLOAT] * 2
+    assert g.output[0].type.tensor_type.elem_type == TensorProto.FLOAT
+    assert read_metadata(path)["precision"] == "fp16"
+    left = np.random.default_rng(0).integers(0, 256, (64, 128, 3), dtype=np.uint8)
+    right = np.roll(left, -6, axis=1)  # 6 px of disparity
+    ref = Predictor.from_path(ckpt)(left, right)
+    got = Predictor.from_path(path)(left, right)
+    assert got.dtype == np.float32 and got.shape == ref.shape and np.isfinite(got).all()
+    assert np.median(np.abs(got - ref)) < 1.0  # the same model at lower precision (this one is ill-conditioned)
+
+
+def test_fp16_only_for_onnx(ckpt: Path, tmp_path: Path) -> None:
+    r = CliRunner().invoke(app, ["export", "--checkpoint", str(ckpt), "--torchscript", "--fp16", "--out", str(tmp_path / "m")])
+    assert r.exit_code != 0 and isinstance(r.exception, UserError) and "ONNX only" in str(r.exception)
