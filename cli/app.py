@@ -200,11 +200,178 @@ def synthetic(
     console.print(f"wrote {count} pairs to {out}")
 
 
+def _predictor(model: Optional[Path], device: str, threads: Optional[int], **head_options: Any):
+    """Load ``model`` (the shipped default when None) as a Predictor; user-facing errors as UserError."""
+    from stereorisk.export.runtime import DeviceError
+    from stereorisk.predict import Predictor, default_model
+
+    try:
+        return Predictor.from_path(model if model is not None else default_model(), device=device,
+                                   threads=threads, **head_options)
+    except (ValueError, DeviceError) as exc:
+        raise UserError(str(exc).splitlines()[0]) from None
+
+
+def _parse_formats(raw: list[str]) -> list[str]:
+    from stereorisk.infer import FORMATS
+
+    formats = [f.strip() for item in raw for f in item.split(",") if f.strip()]
+    bad = [f for f in formats if f not in FORMATS]
+    if bad or not formats:
+        raise typer.BadParameter(f"choose from {', '.join(FORMATS)} (comma-separated or repeated), got {', '.join(bad) or 'nothing'}",
+                                 param_hint="--format")
+    return list(dict.fromkeys(formats))
+
+
+def _out_dir(path: Path) -> Path:
+    if path.exists() and not path.is_dir():
+        raise UserError(f"--out {path}: exists and is not a folder; choose a folder path")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"--out {path}: cannot create the folder ({exc.strerror}); choose a writable location") from None
+    if not os.access(path, os.W_OK):
+        raise UserError(f"--out {path}: the folder is not writable; choose another --out")
+    return path
+
+
+@app.command()
+def infer(
+    left: str = typer.Argument(..., help="Left image, a folder of left images, or a quoted glob such as 'seq/left/*.png'."),
+    right: str = typer.Argument(..., help="Right image / folder / glob (paired with the left by file name)."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model (.onnx/.ts/.pt2/.pt) [default: the shipped model]."),
+    out: Path = typer.Option(Path("disparity"), "--out", "-o", help="Output folder."),
+    format_: list[str] = typer.Option(["png16", "color"], "--format", "-f", help="png16, pfm, npy, color (comma-separated or repeated)."),
+    device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or cuda."),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="Intra-op CPU threads [default: the runtime's]."),
+    color_max: Optional[float] = typer.Option(None, "--color-max", min=1.0, help="Disparity (px) drawn white in color maps [default: each frame's max]."),
+    force: bool = typer.Option(False, "--force", help="Overwrite existing output files."),
+) -> None:
+    """Predict disparity maps for one stereo pair or many (folders or globs matched by file name).
+
+    Outputs per pair (names from the left image): NAME_disp.png (KITTI 16-bit, disparity * 256),
+    NAME_disp.pfm, NAME_disp.npy (float32 px), NAME_color.png (KITTI devkit colours).
+
+    Examples:
+
+      stereorisk infer samples/pair0/left.png samples/pair0/right.png
+
+      stereorisk infer seq/left seq/right --model model.onnx --format png16,pfm --out seq/disp
+    """
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from stereorisk.infer import PairError, find_pairs, iter_existing, output_paths, run_pairs, write_outputs
+    from stereorisk.io import ImageReadError
+
+    formats = _parse_formats(format_)
+    try:
+        pairs = find_pairs(left, right)
+    except PairError as exc:
+        raise UserError(str(exc)) from None
+    out_dir = _out_dir(out)
+    targets = {p: output_paths(p, out_dir, formats) for p in pairs}
+    if not force:
+        existing = list(iter_existing(targets.values()))
+        if existing:
+            raise UserError(f"{len(existing)} output file(s) exist already (e.g. {existing[0]}); "
+                            "pass --force to overwrite or choose another --out")
+    predictor = _predictor(model, device, threads)
+    provider = predictor.info.get("provider", "?")
+    if device == "auto":
+        err_console.print(f"running on {provider}")
+    columns = (TextColumn("infer"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    try:
+        with Progress(*columns, console=err_console, transient=True, disable=len(pairs) < 2) as bar:
+            task = bar.add_task("infer", total=len(pairs))
+            stats = run_pairs(predictor, pairs, lambda pair, disp: write_outputs(disp, targets[pair], color_max),
+                              progress=lambda n: bar.update(task, completed=n))
+    except (ImageReadError, ValueError) as exc:
+        raise UserError(str(exc).splitlines()[0]) from None
+    except OSError as exc:
+        raise UserError(f"cannot write to {out_dir}: {exc.strerror or exc}; free space or choose another --out") from None
+    if len(pairs) == 1:
+        for path in targets[pairs[0]].values():
+            console.print(f"wrote {path}")
+    else:
+        console.print(f"wrote {len(pairs) * len(formats)} files to {out_dir}")
+    console.print(f"{stats.frames} frame(s), {stats.ms_per_frame:.0f} ms/frame, {provider}")
+
+
+@app.command()
+def submit(
+    benchmark: str = typer.Argument(..., help="kitti15 or kitti12."),
+    root: Path = typer.Argument(..., help="The benchmark root (holding testing/) or its testing/ folder."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model (.onnx/.ts/.pt2/.pt) [default: the shipped model]."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Zip to write [default: BENCHMARK_submission.zip]."),
+    device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or cuda."),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="Intra-op CPU threads [default: the runtime's]."),
+    limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Dry run on the first N pairs (not uploadable)."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing zip."),
+) -> None:
+    """Write a ready-to-upload KITTI 2015 / 2012 stereo submission zip.
+
+    Examples:
+
+      stereorisk submit kitti15 datasets/KITTI2015 --model model.onnx --out kitti15.zip
+
+      stereorisk submit kitti12 datasets/KITTI2012/testing --limit 5
+    """
+    import time
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from stereorisk.infer import run_pairs
+    from stereorisk.io import ImageReadError, atomic_path
+    from stereorisk.submit import BENCHMARKS, SubmissionError, SubmissionZip, list_test_pairs
+
+    if benchmark not in BENCHMARKS:
+        raise typer.BadParameter(f"choose kitti15 or kitti12, got {benchmark!r}", param_hint="BENCHMARK")
+    bench = BENCHMARKS[benchmark]
+    zip_path = out if out is not None else Path(f"{benchmark}_submission.zip")
+    if zip_path.suffix.lower() != ".zip":
+        raise UserError(f"--out {zip_path}: the submission must be a .zip file")
+    if zip_path.exists() and not force:
+        raise UserError(f"{zip_path} exists already; pass --force to overwrite or choose another --out")
+    if not zip_path.parent.is_dir():
+        raise UserError(f"--out {zip_path}: the folder {zip_path.parent} does not exist; create it or choose another --out")
+    try:
+        pairs = list_test_pairs(bench, root, limit)
+    except SubmissionError as exc:
+        raise UserError(str(exc)) from None
+    predictor = _predictor(model, device, threads)
+    provider = predictor.info.get("provider", "?")
+    t0 = time.perf_counter()
+    columns = (TextColumn(f"{bench.name}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    try:
+        # Written under a temporary name, renamed only once every frame is in: an interrupted run
+        # never leaves a zip that looks finished.
+        with atomic_path(zip_path) as tmp, Progress(*columns, console=err_console, transient=True) as bar:
+            task = bar.add_task("submit", total=len(pairs))
+            archive = SubmissionZip(bench, tmp)
+            try:
+                stats = run_pairs(predictor, pairs, archive.add, progress=lambda n: bar.update(task, completed=n))
+            finally:
+                archive.close()
+    except (ImageReadError, ValueError) as exc:
+        raise UserError(str(exc).splitlines()[0]) from None
+    except OSError as exc:
+        raise UserError(f"cannot write {zip_path}: {exc.strerror or exc}; free space or choose another --out") from None
+    seconds = time.perf_counter() - t0
+    table = Table(title=f"{bench.name} submission", show_header=False)
+    table.add_row("pairs", f"{len(pairs)}" + (f" (dry run: --limit {limit}, not uploadable)" if limit and limit < bench.count else ""))
+    table.add_row("seconds", f"{seconds:.1f} ({stats.ms_per_frame:.0f} ms/frame in the model)")
+    table.add_row("provider", provider)
+    table.add_row("model", str(predictor.info.get("model")))
+    table.add_row("zip", str(zip_path))
+    table.add_row("upload", bench.upload)
+    console.print(table)
+
+
 @app.command("eval")
 def eval_(
     dataset: str = typer.Argument(..., help="sceneflow | kitti15 | kitti12 | middlebury | eth3d | synthetic"),
     root: Optional[Path] = typer.Argument(None, help="Dataset root (not used by synthetic)."),
-    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model file (.pt checkpoint)."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model (.pt/.onnx/.ts/.pt2) [default: the shipped model]."),
     predictions: Optional[Path] = typer.Option(None, "--predictions", help="Score precomputed maps (NAME.png/.pfm/.npy) instead of a model."),
     split: Optional[str] = typer.Option(None, "--split", help="Dataset split [default: the one with ground truth]."),
     max_disp: Optional[float] = typer.Option(None, "--max-disp", min=1.0, help="SceneFlow GT cut-off / synthetic range [192 / 64]."),
@@ -215,7 +382,8 @@ def eval_(
     resolution: str = typer.Option("Q", "--resolution", help="Middlebury resolution: F, H or Q."),
     seed: int = typer.Option(2026, "--seed", help="Synthetic: scene seed (held out from training seeds)."),
     size: str = typer.Option("256x512", "--size", help="Synthetic: image size HEIGHTxWIDTH."),
-    device: str = typer.Option("cpu", "--device", help="cpu or cuda."),
+    device: str = typer.Option("cpu", "--device", help="auto, cpu or cuda."),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="Intra-op CPU threads [default: the runtime's]."),
 ) -> None:
     """Score a model on a benchmark, computed the way the benchmark computes it.
 
@@ -233,19 +401,18 @@ def eval_(
 
     from stereorisk.data import DatasetLayoutError
     from stereorisk.evaluate import EVAL_DATASETS, evaluate, open_dataset
-    from stereorisk.predict import Predictor
 
     if dataset not in EVAL_DATASETS:
         raise UserError(f"unknown dataset {dataset!r}; choose one of {', '.join(EVAL_DATASETS)}")
-    if (model is None) == (predictions is None):
-        raise UserError("pass exactly one of --model (run a model) or --predictions DIR (score saved maps)")
+    if model is not None and predictions is not None:
+        raise UserError("pass one of --model (run a model) or --predictions DIR (score saved maps), not both")
     if head is not None and head not in ("risk", "expectation"):
         raise UserError(f"--head must be risk or expectation, got {head!r}")
     cut = max_disp if max_disp is not None else (64.0 if dataset == "synthetic" else 192.0)
     try:
         ds = open_dataset(dataset, root, split=split, max_disp=cut, resolution=resolution, limit=limit, seed=seed,
                           size=_parse_size(size, "--size"))
-        predictor = Predictor.from_path(model, device=device, head=head, iters=iters) if model else None
+        predictor = _predictor(model, device, threads, head=head, iters=iters) if predictions is None else None
         if predictions is not None and not predictions.is_dir():
             raise UserError(f"--predictions {predictions}: not a folder")
         with Progress(console=err_console, transient=True) as bar:

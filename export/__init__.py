@@ -6,10 +6,12 @@ unrolled ``torch.where`` steps: the ONNX graph holds no Loop/If/Scan node (check
 
 from .exporters import ExportError, export_onnx, export_pt2, export_torchscript, half_model
 from .metadata import FORBIDDEN_OPS, FORMAT, FORMAT_VERSION, FP32_OPS, forbidden_nodes, fp16_violations, model_metadata
-from .runtime import open_exported
+from .runtime import DEVICES, DeviceError, open_exported
 from .verify import GATE_BAD1, GATE_FP16_BAD1, GATE_P999, Check, read_metadata, verify
 
 __all__ = [
+    "DEVICES",
+    "DeviceError",
     "FORBIDDEN_OPS",
     "FORMAT",
     "FORMAT_VERSION",

@@ -56,7 +56,7 @@ def read_metadata(path: str | Path) -> dict[str, str]:
         import onnx
 
         return {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
-    return open_exported(path)[0]
+    return open_exported(path).meta
 
 
 def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, int]], input_dtype: str = "float32",
@@ -67,8 +67,8 @@ def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, 
     frozen dimension) is a failed check carrying the runtime's error, not an exception.
     """
     path = Path(path)
-    meta, run = open_exported(path, full_check=True)
-    precision = meta.get("precision", "fp32")
+    opened = open_exported(path, full_check=True)
+    run, precision = opened.run, opened.meta.get("precision", "fp32")
     checks = []
     fmt = path.suffix.lstrip(".")
     for k, (b, h, w) in enumerate(sizes):

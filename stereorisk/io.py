@@ -131,3 +131,9 @@ def write_kitti_disparity(path: str | os.PathLike, disp: np.ndarray) -> None:
 def write_pfm(path: str | os.PathLike, disp: np.ndarray) -> None:
     """Write float32 ``[H,W]`` as PFM (OpenCV: little-endian, rows bottom to top), atomically."""
     _write(path, np.ascontiguousarray(disp, dtype=np.float32))
+
+
+def write_npy(path: str | os.PathLike, disp: np.ndarray) -> None:
+    """Write float32 ``[H,W]`` as ``.npy``, atomically."""
+    with atomic_path(path) as tmp, open(tmp, "wb") as f:
+        np.save(f, np.asarray(disp, np.float32))

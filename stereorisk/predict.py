@@ -13,8 +13,14 @@ from .checkpoint import model_from_checkpoint
 from .model import StereoRisk
 from .padding import InputPadder
 
+from stereorisk.export.runtime import DeviceError, torch_device  # device rules shared with exported models
+
 
 MODEL_SUFFIXES = (".pt", ".onnx", ".ts", ".pt2")
+# The model that ships inside the package (issue 7's recipe ``default-model``), used when no model
+# is given on the command line.
+DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "default.onnx"
+MIN_SIZE = 32  # px per side: smaller images are padded to one 32x32 block and carry no usable matches
 
 
 class ContractError(ValueError):
@@ -29,19 +35,25 @@ class Predictor:
     model (path, format, preset, head, iterations) for reports.
     """
 
-    def __init__(self, net, *, device: str = "cpu", info: dict[str, Any] | None = None) -> None:
+    def __init__(self, net, *, device: str | torch.device = "cpu", info: dict[str, Any] | None = None) -> None:
         self.device = torch.device(device)
         if isinstance(net, StereoRisk):
             net = net.to(self.device).eval()
-            info = {"head": net.cfg.head, "iters": net.cfg.iters, "max_disp": net.cfg.max_disp, **(info or {})}
+            info = {"head": net.cfg.head, "iters": net.cfg.iters, "max_disp": net.cfg.max_disp,
+                    "provider": f"torch {self.device.type}", **(info or {})}
         self.net = net
         self.info = info or {}
 
     @classmethod
-    def from_path(cls, path: str | Path, *, device: str = "cpu", head: str | None = None,
-                  iters: int | None = None) -> "Predictor":
+    def from_path(cls, path: str | Path, *, device: str = "cpu", threads: int | None = None,
+                  head: str | None = None, iters: int | None = None) -> "Predictor":
         """Load a model file: a ``.pt`` checkpoint from ``stereorisk train``, or an exported
-        ``.onnx`` (onnxruntime), ``.ts`` (TorchScript) or ``.pt2`` (torch.export) from ``stereorisk export``."""
+        ``.onnx`` (onnxruntime), ``.ts`` (TorchScript) or ``.pt2`` (torch.export) from ``stereorisk export``.
+
+        ``device``: ``auto`` (CUDA when available), ``cpu`` or ``cuda`` (a :class:`DeviceError` when
+        CUDA cannot be had); ``threads``: intra-op threads (default: the runtime's choice).
+        ``info["provider"]`` says what the model runs on.
+        """
         path = Path(path)
         if path.suffix not in MODEL_SUFFIXES:
             raise ValueError(f"{path}: unsupported model file type {path.suffix!r}; pass one of {', '.join(MODEL_SUFFIXES)}")
@@ -50,14 +62,17 @@ class Predictor:
         if path.suffix != ".pt":
             if head is not None or iters is not None:
                 raise ValueError("--head/--iters apply to .pt checkpoints; an exported model has them built in")
-            net, info = _load_exported(path)
-            return cls(net, device=device, info=info)
+            net, info = _load_exported(path, device, threads)
+            return cls(net, info=info)
+        dev = torch_device(device)
+        if threads:
+            torch.set_num_threads(threads)
         model, ckpt = model_from_checkpoint(path)
         changes = {k: v for k, v in (("head", head), ("iters", iters)) if v is not None}
         if changes:
             model.configure_head(**changes)
         recipe = ckpt.get("recipe", {})
-        return cls(model, device=device, info={"model": str(path), "format": "checkpoint",
+        return cls(model, device=dev, info={"model": str(path), "format": "checkpoint",
                                                "preset": recipe.get("preset"), "recipe": recipe.get("name"),
                                                "step": ckpt.get("step")})
 
@@ -66,6 +81,9 @@ class Predictor:
         if left.shape != right.shape:
             raise ValueError(f"left image {left.shape[1]}x{left.shape[0]} and right image "
                              f"{right.shape[1]}x{right.shape[0]} differ in size; pass a rectified pair of equal size")
+        if min(left.shape[:2]) < MIN_SIZE:
+            raise ValueError(f"image {left.shape[1]}x{left.shape[0]} is smaller than the minimum "
+                             f"{MIN_SIZE}x{MIN_SIZE}; pass a larger rectified pair")
         to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1)))[None].to(self.device)  # noqa: E731
         lt, rt = to_t(left), to_t(right)
         padder = InputPadder(*lt.shape[-2:])
@@ -80,7 +98,15 @@ class Predictor:
         return padder.unpad(out)[0].cpu().numpy().astype(np.float32)
 
 
-def _load_exported(path: Path):
+def default_model() -> Path:
+    """The shipped model's path; a ``ValueError`` saying so when this install has none."""
+    if not DEFAULT_MODEL.is_file():
+        raise ValueError(f"no default model is installed with this stereorisk ({DEFAULT_MODEL} is missing); "
+                         "pass --model FILE (a .pt checkpoint or an exported .onnx/.ts/.pt2)")
+    return DEFAULT_MODEL
+
+
+def _load_exported(path: Path, device: str, threads: int | None):
     """``(net, info)`` for an exported model, after checking its metadata contract."""
     from stereorisk.export import FORMAT, FORMAT_VERSION
     from stereorisk.export.runtime import open_exported
@@ -93,13 +119,14 @@ def _load_exported(path: Path):
                                 "stereorisk understands; upgrade stereorisk or re-export the model")
 
     try:
-        meta, net = open_exported(path, validate=check_contract)
-    except ContractError:
+        opened = open_exported(path, validate=check_contract, device=device, threads=threads)
+    except (ContractError, DeviceError):
         raise
     except Exception as exc:  # noqa: BLE001 - any decoding failure means an unusable file
         first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
         raise ValueError(f"{path}: not a readable exported model ({first})") from None
-    info = {"model": str(path), "format": path.suffix.lstrip("."), "preset": meta.get("preset"),
+    meta = opened.meta
+    info = {"model": str(path), "format": path.suffix.lstrip("."), "preset": meta.get("preset"), "provider": opened.provider,
             "head": meta.get("head"), "iters": int(meta["iters"]), "recipe": meta.get("recipe"),
             "step": meta.get("step"), "size": (int(meta["height"]), int(meta["width"])) if meta.get("height") else None}
-    return net, info
+    return opened.run, info

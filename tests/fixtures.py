@@ -137,3 +137,19 @@ def eth3d(root: Path, seed: int = 4) -> dict:
         write_gray(root / "two_view_training_gt" / scene / "mask0nocc.png", mask)
         truth[scene] = dict(left=left, right=right, disp=disp, mask=mask)
     return truth
+
+
+def kitti_test_tree(root: Path, benchmark: str, count: int, sizes=((40, 70), (36, 64), (48, 90)), seed: int = 5,
+                    skip: tuple[str, ...] = ()) -> None:
+    """A KITTI 2015 (``image_2|3``) or 2012 (``colored_0|1``) ``testing/`` tree of ``count`` pairs of
+    varying sizes; ``skip`` lists ``side/name`` files to leave out."""
+    rng = np.random.default_rng(seed)
+    sides = ("image_2", "image_3") if benchmark == "kitti15" else ("colored_0", "colored_1")
+    for i in range(count):
+        h, w = sizes[i % len(sizes)]
+        left = rgb(rng, h, w)
+        right = np.roll(left, -3, axis=1)  # a constant 3 px shift: a real (if boring) stereo pair
+        for side, img in zip(sides, (left, right)):
+            name = f"{side}/{i:06d}_10.png"
+            if name not in skip:
+                write_rgb(root / "testing" / name, img)

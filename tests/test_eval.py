@@ -90,8 +90,8 @@ def test_predictions_folder_is_scored_like_the_devkit(tmp_path: Path) -> None:
 def test_bad_invocations(tmp_path: Path, tiny_ckpt: Path) -> None:
     code, _, exc = _eval(["kitti15", str(tmp_path / "missing"), "--model", str(tiny_ckpt)])
     assert code == 1 and isinstance(exc, UserError) and "does not exist" in str(exc)
-    code, _, exc = _eval(["kitti15", str(tmp_path)])
-    assert isinstance(exc, UserError) and "exactly one of --model" in str(exc)
+    code, _, exc = _eval(["kitti15", str(tmp_path), "--model", str(tiny_ckpt), "--predictions", str(tmp_path)])
+    assert isinstance(exc, UserError) and "not both" in str(exc)
     code, _, exc = _eval(["middle-earth", str(tmp_path), "--model", str(tiny_ckpt)])
     assert isinstance(exc, UserError) and "unknown dataset" in str(exc)
     fixtures.kitti12(tmp_path / "k12")

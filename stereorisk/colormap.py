@@ -1,0 +1,34 @@
+"""The KITTI devkit's disparity colour map (``disp_to_color``): the colours the field knows.
+
+Disparity is normalised by ``max_disp`` and mapped piecewise-linearly through black, blue, red,
+magenta, green, cyan, yellow and white; each segment's share of the range is the devkit's weight
+(114, 185, 114, 174, 114, 185, 114 of 1000). Far (small disparity) is dark blue, near is yellow/white.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+# (r, g, b) anchors and the width of the segment that starts at each (the devkit's table).
+_ANCHORS = np.array([[0, 0, 0], [0, 0, 1], [1, 0, 0], [1, 0, 1], [0, 1, 0], [0, 1, 1], [1, 1, 0], [1, 1, 1]],
+                    np.float64)
+_WEIGHTS = np.array([114, 185, 114, 174, 114, 185, 114], np.float64)
+_STARTS = np.concatenate([[0.0], np.cumsum(_WEIGHTS)[:-1]]) / _WEIGHTS.sum()  # segment starts in [0, 1)
+
+
+def disparity_to_color(disp: np.ndarray, max_disp: float | None = None) -> np.ndarray:
+    """uint8 RGB ``[H,W,3]`` for a disparity map ``[H,W]`` (px).
+
+    ``max_disp`` (px) maps to white; default: the map's own maximum, as the devkit does.
+    Non-finite values are drawn black.
+    """
+    d = np.asarray(disp, np.float64)
+    finite = np.isfinite(d)
+    if max_disp is None:
+        max_disp = float(d[finite].max()) if finite.any() else 1.0
+    x = np.clip(np.where(finite, d, 0.0) / max(max_disp, 1e-6), 0.0, 1.0)
+    seg = np.clip(np.searchsorted(_STARTS, x, side="left") - 1, 0, len(_WEIGHTS) - 1)
+    t = ((x - _STARTS[seg]) / (_WEIGHTS[seg] / _WEIGHTS.sum()))[..., None]
+    rgb = _ANCHORS[seg] * (1.0 - t) + _ANCHORS[seg + 1] * t
+    rgb[~finite] = 0.0
+    return np.round(np.clip(rgb, 0.0, 1.0) * 255.0).astype(np.uint8)
