@@ -169,8 +169,9 @@ def synthetic(
 ) -> None:
     """Write procedurally generated stereo pairs with exact ground truth.
 
-    Per pair: NAME_left.png, NAME_right.png, NAME_disp.png (KITTI 16-bit: value/256 px),
-    NAME_disp.pfm (float) and NAME_noc.png (255 = visible in the right view).
+    Layout (names match across folders, so `stereorisk infer OUT/left OUT/right` pairs them):
+    OUT/left/NAME.png, OUT/right/NAME.png, OUT/disp/NAME.png (KITTI 16-bit: value/256 px),
+    OUT/disp/NAME.pfm (float px) and OUT/noc/NAME.png (255 = visible in the right view).
 
     Example: stereorisk synthetic --out samples/synthetic --count 4 --seed 0
     """
@@ -184,14 +185,16 @@ def synthetic(
         ds = SyntheticStereo(count, seed=seed, height=h, width=w, max_disp=max_disp)
     except ValueError as exc:
         raise UserError(str(exc)) from None
-    out.mkdir(parents=True, exist_ok=True)
-    for i in range(count):
-        name = f"{seed:04d}_{i:06d}"
-        targets = [out / f"{name}_{k}" for k in ("left.png", "right.png", "disp.png", "disp.pfm", "noc.png")]
-        existing = [t for t in targets if t.exists()]
-        if existing and not force:
-            raise UserError(f"{existing[0]} exists; pass --force to overwrite")
+    names = [f"{seed:04d}_{i:06d}" for i in range(count)]
+    parts = ("left/{}.png", "right/{}.png", "disp/{}.png", "disp/{}.pfm", "noc/{}.png")
+    existing = [out / p.format(n) for n in names for p in parts if (out / p.format(n)).exists()]
+    if existing and not force:
+        raise UserError(f"{existing[0]} exists; pass --force to overwrite")
+    for sub in ("left", "right", "disp", "noc"):
+        _out_dir(out / sub)
+    for i, name in enumerate(names):
         s = ds[i]
+        targets = [out / p.format(name) for p in parts]
         write_image(targets[0], s["left"])
         write_image(targets[1], s["right"])
         write_kitti_disparity(targets[2], s["disp"])
@@ -457,6 +460,7 @@ def export_(
     onnx_: bool = typer.Option(False, "--onnx", help="Write an ONNX model (onnxruntime, TensorRT)."),
     torchscript: bool = typer.Option(False, "--torchscript", help="Write a TorchScript model (.ts, libtorch)."),
     pt2: bool = typer.Option(False, "--pt2", help="Write a torch.export program (.pt2)."),
+    weights: bool = typer.Option(False, "--weights", help="Also write NAME.pt: the checkpoint without optimizer state (for shipping)."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output path without extension [default: next to the checkpoint]."),
     iters: int = typer.Option(11, "--iters", min=1, max=64, help="Unrolled bisection steps (11 resolve 192 px to 0.05 px)."),
     height: int = typer.Option(384, "--height", min=32, help="Export (and check) height, a multiple of 32."),
@@ -486,8 +490,8 @@ def export_(
                                    export_torchscript, half_model, model_metadata, verify)
 
     formats = [f for f, on in (("onnx", onnx_), ("ts", torchscript), ("pt2", pt2)) if on]
-    if not formats:
-        raise UserError("choose at least one format: --onnx, --torchscript or --pt2")
+    if not formats and not weights:
+        raise UserError("choose at least one format: --onnx, --torchscript, --pt2 or --weights")
     if height % 32 or width % 32:
         raise UserError(f"--height/--width must be multiples of 32, got {height}x{width}")
     if exporter not in ("legacy", "dynamo"):
@@ -515,6 +519,14 @@ def export_(
         return model_metadata(model, iters=iters, input_dtype=input_dtype, dynamic=is_dynamic, size=(height, width),
                               recipe=ckpt.get("recipe"), step=ckpt.get("step"), precision="fp16" if fp16 else "fp32")
 
+    if weights:
+        from stereorisk.checkpoint import save_weights
+
+        slim = base.parent / f"{base.name}.pt"
+        if slim.resolve() == checkpoint.resolve():
+            raise UserError(f"--weights would overwrite the checkpoint {checkpoint}; choose another --out")
+        save_weights(checkpoint, slim)
+        console.print(f"wrote {slim} ({slim.stat().st_size / 1e6:.2f} MB, weights only)")
     # A dynamic export is also checked at a second size and batch 2, to catch frozen dimensions.
     second = (2, max(64, height // 2 // 32 * 32), max(64, width // 2 // 32 * 32))
     sizes = [(1, height, width)] + ([second] if dynamic else [])

@@ -54,6 +54,9 @@ class Augment:
     saturation: tuple[float, float] = (0.0, 1.4)
     hue: tuple[float, float] = (-0.16, 0.16)
     colour: bool = True
+    # RAFT-Stereo's scheme: one colour jitter for both views, independent jitters with this
+    # probability (always-independent jitter makes matching needlessly hard early in training).
+    asymmetric_prob: float = 0.2
     occlusion: bool = True
     occlusion_counts: tuple[float, float, float, float] = (0.5, 1 / 6, 1 / 6, 1 / 6)
     occlusion_size: tuple[int, int] = (50, 100)
@@ -63,9 +66,12 @@ class Augment:
         if self.crop is not None:
             s = self.random_crop(s, rng)
         if self.colour:
-            for key in ("left", "right"):  # independently per view
-                s[key] = adjust_colour(s[key], rng.uniform(*self.brightness), rng.uniform(*self.contrast),
-                                       rng.uniform(*self.saturation), rng.uniform(*self.hue))
+            draw = lambda: (rng.uniform(*self.brightness), rng.uniform(*self.contrast),  # noqa: E731
+                            rng.uniform(*self.saturation), rng.uniform(*self.hue))
+            shared = draw()
+            asymmetric = rng.random() < self.asymmetric_prob
+            for key in ("left", "right"):
+                s[key] = adjust_colour(s[key], *(draw() if asymmetric else shared))
         if self.occlusion:
             s["right"] = self.occlude(s["right"], rng)
         return s

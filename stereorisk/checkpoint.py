@@ -56,3 +56,14 @@ def model_from_checkpoint(path: str | Path, map_location: str | torch.device = "
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise CheckpointError(f"{path}: checkpoint does not hold a valid model ({str(exc).splitlines()[0][:160]})") from exc
     return model, ckpt
+
+
+# What a weights-only checkpoint keeps: enough to rebuild, evaluate and export the model.
+WEIGHTS_KEYS = ("model", "config", "recipe", "step", "metrics")
+
+
+def save_weights(src: str | Path, dst: str | Path) -> Path:
+    """Write ``dst``: the checkpoint ``src`` without optimizer, scheduler and RNG state (about a
+    third of the size; it can be evaluated, exported or used as ``--init``, not resumed)."""
+    ckpt = load_checkpoint(src)
+    return save_checkpoint(dst, {k: ckpt[k] for k in WEIGHTS_KEYS if k in ckpt})

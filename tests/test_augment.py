@@ -31,13 +31,21 @@ def test_colour_identity_and_hand_computed_cases() -> None:
     np.testing.assert_array_equal(adjust_colour(red, 1, 1, 1, 1 / 3), [[[0, 255, 0]]])  # 120 degrees
 
 
-def test_colour_is_independent_per_view_and_leaves_gt_alone() -> None:
+def test_colour_is_shared_or_independent_per_view_and_leaves_gt_alone() -> None:
     s = _sample()
     s["right"] = s["left"].copy()
-    out = Augment(crop=None, occlusion=False)(s, np.random.default_rng(0))
+    out = Augment(crop=None, occlusion=False, asymmetric_prob=1.0)(s, np.random.default_rng(0))
     assert not np.array_equal(out["left"], out["right"])  # the same image, different factors
     np.testing.assert_array_equal(out["disp"], s["disp"])
     np.testing.assert_array_equal(out["valid"], s["valid"])
+    same = Augment(crop=None, occlusion=False, asymmetric_prob=0.0)(s, np.random.default_rng(0))
+    np.testing.assert_array_equal(same["left"], same["right"])  # one jitter for both views
+    assert not np.array_equal(same["left"], s["left"])
+    # the default: independent jitters in about 20 % of samples (RAFT-Stereo's probability)
+    aug = Augment(crop=None, occlusion=False)
+    outs = [aug(s, np.random.default_rng(k)) for k in range(200)]
+    differ = [not np.array_equal(o["left"], o["right"]) for o in outs]
+    assert 0.1 < np.mean(differ) < 0.3
 
 
 def test_factor_ranges_follow_the_paper() -> None:

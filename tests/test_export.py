@@ -168,3 +168,16 @@ def test_fp16_export_runs_on_cpu_with_sampling_and_softmax_in_fp32(ckpt: Path, t
 def test_fp16_only_for_onnx(ckpt: Path, tmp_path: Path) -> None:
     r = CliRunner().invoke(app, ["export", "--checkpoint", str(ckpt), "--torchscript", "--fp16", "--out", str(tmp_path / "m")])
     assert r.exit_code != 0 and isinstance(r.exception, UserError) and "ONNX only" in str(r.exception)
+
+
+def test_weights_only_checkpoint_predicts_like_the_full_one(ckpt: Path, tmp_path: Path) -> None:
+    r = CliRunner().invoke(app, ["export", "--weights", "--checkpoint", str(ckpt), "--out", str(tmp_path / "slim")])
+    assert r.exit_code == 0, r.output
+    slim = torch.load(tmp_path / "slim.pt", weights_only=True)
+    full = torch.load(ckpt, weights_only=True)
+    assert "optimizer" in full and not {"optimizer", "scheduler", "rng"} & set(slim)
+    assert (tmp_path / "slim.pt").stat().st_size < ckpt.stat().st_size
+    left = np.random.default_rng(1).integers(0, 256, (64, 128, 3), dtype=np.uint8)
+    right = np.roll(left, -5, axis=1)
+    np.testing.assert_array_equal(Predictor.from_path(tmp_path / "slim.pt")(left, right),
+                                  Predictor.from_path(ckpt)(left, right))

@@ -25,6 +25,13 @@ def test_wheel_installs_subpackages_under_stereorisk(tmp_path: Path) -> None:
     tops = {n.split("/")[0] for n in names if not n.split("/")[0].endswith(".dist-info")}
     assert tops == {"stereorisk"}, tops  # no generic top-level `export` or `cli`
     assert "stereorisk/export/__init__.py" in names and "stereorisk/cli/app.py" in names
+    # every module of the source tree is in the wheel (a sub-package missing from the setuptools
+    # list would only show up after a non-editable install), and so is the shipped model
+    for src, dest in (("stereorisk", "stereorisk"), ("export", "stereorisk/export"), ("cli", "stereorisk/cli")):
+        for f in (ROOT / src).rglob("*"):
+            if f.suffix in (".py", ".onnx", ".json") or (f.suffix == ".pt" and f.parent.name == "models"):
+                rel = f"{dest}/{f.relative_to(ROOT / src).as_posix()}"
+                assert rel in names, f"{rel} is missing from the wheel"
     entry = next(n for n in names if n.endswith("entry_points.txt"))
     assert "stereorisk = stereorisk.cli.app:main" in zipfile.ZipFile(wheel).read(entry).decode()
 
