@@ -382,6 +382,7 @@ def eval_(
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write every number and the settings to this JSON file."),
     head: Optional[str] = typer.Option(None, "--head", help="Test-time head: risk or expectation (same weights)."),
     iters: Optional[int] = typer.Option(None, "--iters", min=1, help="Fixed bisection steps [default: the model's]."),
+    solver: Optional[str] = typer.Option(None, "--solver", help="L1-risk solver for .pt models: bisect or exact [default: the model's]."),
     resolution: str = typer.Option("Q", "--resolution", help="Middlebury resolution: F, H or Q."),
     seed: int = typer.Option(2026, "--seed", help="Synthetic: scene seed (held out from training seeds)."),
     size: str = typer.Option("256x512", "--size", help="Synthetic: image size HEIGHTxWIDTH."),
@@ -415,7 +416,9 @@ def eval_(
     try:
         ds = open_dataset(dataset, root, split=split, max_disp=cut, resolution=resolution, limit=limit, seed=seed,
                           size=_parse_size(size, "--size"))
-        predictor = _predictor(model, device, threads, head=head, iters=iters) if predictions is None else None
+        if solver is not None and solver not in ("bisect", "exact"):
+            raise UserError(f"--solver must be bisect or exact, got {solver!r}")
+        predictor = _predictor(model, device, threads, head=head, iters=iters, solver=solver) if predictions is None else None
         if predictions is not None and not predictions.is_dir():
             raise UserError(f"--predictions {predictions}: not a folder")
         with Progress(console=err_console, transient=True) as bar:
@@ -427,7 +430,7 @@ def eval_(
     settings = {"dataset": dataset, "root": str(root) if root else None, "split": split, "max_disp": cut,
                 "model": str(model) if model else None, "predictions": str(predictions) if predictions else None}
     if predictor is not None:
-        settings.update({k: predictor.info.get(k) for k in ("preset", "head", "iters", "recipe", "step")})
+        settings.update({k: predictor.info.get(k) for k in ("preset", "head", "iters", "solver", "recipe", "step")})
     if dataset == "synthetic":
         settings.update({"seed": seed, "size": size})
     table = Table(title=f"{dataset} ({result['pairs']} pairs)")
@@ -470,6 +473,7 @@ def export_(
     exporter: str = typer.Option("legacy", "--exporter", help="ONNX exporter: legacy (TorchScript-based) or dynamo."),
     input_dtype: str = typer.Option("float32", "--input-dtype", help="Input tensor type: float32 or uint8 (both 0-255)."),
     head: Optional[str] = typer.Option(None, "--head", help="Override the checkpoint's head: risk or expectation."),
+    solver: str = typer.Option("bisect", "--solver", help="L1-risk solver: bisect (--iters unrolled steps, the paper's) or exact (closed form)."),
     fp16: bool = typer.Option(False, "--fp16", help="ONNX in fp16 for the CUDA provider (sampling, softmax and risk head stay fp32); writes NAME-fp16.onnx."),
     strict: bool = typer.Option(False, "--strict", help="Exit 1 when verification fails (the file is kept either way)."),
 ) -> None:
@@ -508,7 +512,9 @@ def export_(
         model, ckpt = model_from_checkpoint(checkpoint)
     except CheckpointError as exc:
         raise UserError(str(exc)) from None
-    model.configure_head(iters=iters, **({"head": head} if head else {}))
+    if solver not in ("bisect", "exact"):
+        raise UserError(f"--solver must be bisect or exact, got {solver!r}")
+    model.configure_head(iters=iters, solver=solver, **({"head": head} if head else {}))
     model.eval()
     base = out if out is not None else checkpoint.with_suffix("")
     try:

@@ -30,6 +30,7 @@ def model_metadata(model: StereoRisk, *, iters: int, input_dtype: str, dynamic: 
         "iters": str(iters),
         "sigma": str(cfg.sigma),
         "head": cfg.head,
+        "solver": cfg.solver,
         "kernel": cfg.kernel,
         "input_layout": "NCHW RGB 0-255",
         "input_dtype": input_dtype,

@@ -62,12 +62,15 @@ class ModelConfig:
     sigma: float = 1.1
     tol: float = 0.1
     iters: int | None = None  # None: adaptive bisection; K: exactly K steps (exported models)
+    solver: str = "bisect"  # bisect: Algorithm 1 (the paper's); exact: closed-form minimiser (no iterations)
 
     def __post_init__(self) -> None:
         if self.head not in HEADS:
             raise ValueError(f"unknown head {self.head!r}; choose one of {', '.join(HEADS)}")
         if self.coarse_hypotheses % 4 or self.fine_hypotheses % 4:
             raise ValueError("coarse_hypotheses and fine_hypotheses must be multiples of 4 (hourglass depth)")
+        if self.solver not in ("bisect", "exact"):
+            raise ValueError(f"unknown solver {self.solver!r}; choose bisect or exact")
         if self.iters is not None and self.iters < 1:
             raise ValueError(f"iters must be >= 1 or None, got {self.iters}")
         if self.max_disp <= 0:

@@ -71,8 +71,8 @@ class StereoRisk(nn.Module):
                     nn.init.zeros_(m.bias)
 
     def configure_head(self, **changes: Any) -> None:
-        """Switch ``head``, ``kernel``, ``sigma``, ``tol`` or ``iters`` at test time (same weights)."""
-        allowed = {"head", "kernel", "sigma", "tol", "iters"}
+        """Switch ``head``, ``kernel``, ``sigma``, ``tol``, ``iters`` or ``solver`` at test time (same weights)."""
+        allowed = {"head", "kernel", "sigma", "tol", "iters", "solver"}
         bad = set(changes) - allowed
         if bad:
             raise ValueError(f"only {sorted(allowed)} can change after building, not {sorted(bad)}")
@@ -88,7 +88,7 @@ class StereoRisk(nn.Module):
         c = self.cfg
         if c.head == "expectation":
             return expectation(prob, disp)
-        return l1_risk(prob, disp, sigma=c.sigma, tol=c.tol, iters=c.iters, kernel=c.kernel)
+        return l1_risk(prob, disp, sigma=c.sigma, tol=c.tol, iters=c.iters, kernel=c.kernel, solver=c.solver)
 
     def refined_hypotheses(self, coarse_half: Tensor) -> Tensor:
         """Per-pixel hypotheses ``[B,M,H/2,W/2]`` spanning the coarse min..max in the window (full-res px)."""

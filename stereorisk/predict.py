@@ -39,14 +39,14 @@ class Predictor:
         self.device = torch.device(device)
         if isinstance(net, StereoRisk):
             net = net.to(self.device).eval()
-            info = {"head": net.cfg.head, "iters": net.cfg.iters, "max_disp": net.cfg.max_disp,
+            info = {"head": net.cfg.head, "iters": net.cfg.iters, "solver": net.cfg.solver, "max_disp": net.cfg.max_disp,
                     "provider": f"torch {self.device.type}", **(info or {})}
         self.net = net
         self.info = info or {}
 
     @classmethod
     def from_path(cls, path: str | Path, *, device: str = "cpu", threads: int | None = None,
-                  head: str | None = None, iters: int | None = None) -> "Predictor":
+                  head: str | None = None, iters: int | None = None, solver: str | None = None) -> "Predictor":
         """Load a model file: a ``.pt`` checkpoint from ``stereorisk train``, or an exported
         ``.onnx`` (onnxruntime), ``.ts`` (TorchScript) or ``.pt2`` (torch.export) from ``stereorisk export``.
 
@@ -60,15 +60,15 @@ class Predictor:
         if not path.is_file():
             raise ValueError(f"{path}: no such model file")
         if path.suffix != ".pt":
-            if head is not None or iters is not None:
-                raise ValueError("--head/--iters apply to .pt checkpoints; an exported model has them built in")
+            if head is not None or iters is not None or solver is not None:
+                raise ValueError("--head/--iters/--solver apply to .pt checkpoints; an exported model has them built in")
             net, info = _load_exported(path, device, threads)
             return cls(net, info=info)
         dev = torch_device(device)
         if threads:
             torch.set_num_threads(threads)
         model, ckpt = model_from_checkpoint(path)
-        changes = {k: v for k, v in (("head", head), ("iters", iters)) if v is not None}
+        changes = {k: v for k, v in (("head", head), ("iters", iters), ("solver", solver)) if v is not None}
         if changes:
             model.configure_head(**changes)
         recipe = ckpt.get("recipe", {})
@@ -127,6 +127,6 @@ def _load_exported(path: Path, device: str, threads: int | None):
         raise ValueError(f"{path}: not a readable exported model ({first})") from None
     meta = opened.meta
     info = {"model": str(path), "format": path.suffix.lstrip("."), "preset": meta.get("preset"), "provider": opened.provider,
-            "head": meta.get("head"), "iters": int(meta["iters"]), "recipe": meta.get("recipe"),
+            "head": meta.get("head"), "iters": int(meta["iters"]), "solver": meta.get("solver", "bisect"), "recipe": meta.get("recipe"),
             "step": meta.get("step"), "size": (int(meta["height"]), int(meta["width"])) if meta.get("height") else None}
     return opened.run, info

@@ -31,9 +31,10 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["l1_risk", "expectation", "risk_gradient_terms", "KERNELS", "MAX_ADAPTIVE_ITERS"]
+__all__ = ["l1_risk", "expectation", "risk_gradient_terms", "KERNELS", "SOLVERS", "MAX_ADAPTIVE_ITERS"]
 
 KERNELS = ("laplacian", "gaussian")
+SOLVERS = ("bisect", "exact")
 
 # Hard cap for the adaptive bisection. After ~30 halvings of a bracket of a few hundred pixels the
 # bracket is below fp32 resolution, so further steps change nothing; the cap makes the loop end
@@ -132,6 +133,59 @@ def _bisect(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | N
     return out
 
 
+def _exact(prob: Tensor, disp: Tensor, sigma: float) -> Tensor:
+    """Closed-form minimiser for the Laplacian kernel and uniformly spaced hypotheses; ``[B,H,W]``.
+
+    With ``d_k = d_0 + k D``, ``a = D / sigma``, ``r = exp(-a)``, ``C_k = sum_{i<=k} p_i``,
+    ``A_k = sum_{i<=k} p_i r^(k-i)`` and ``B_k = sum_{i>=k} p_i r^(i-k)``, on ``[d_k, d_{k+1}]``
+
+        G(y) = (2 C_k - 1) - A_k u + r B_{k+1} / u,   u = exp(-(y - d_k) / sigma) in [r, 1],
+
+    so ``G(d_k) = 2 C_k - 1 - A_k + r B_{k+1}`` at every node at once, the root's interval is
+    ``k* = #{k : G(d_k) <= 0} - 1`` (G is non-decreasing), and ``u`` is the positive root of
+    ``A u^2 - (2C - 1) u - r B = 0``, written in the form without cancellation for either sign of
+    ``2C - 1``; then ``y = d_k* - sigma ln u``. Every step is a standard tensor op (cumulative sums,
+    a gather), so exported graphs need no loop.
+
+    ``A`` and ``B`` come from cumulative sums of ``p_i exp(+-i a)``, rescaled by ``exp(-+k a)``: all
+    terms positive, so no cancellation, but the factors reach ``exp((d_N - d_1) / sigma)``, which is
+    why this runs in float64 (exact up to a range of ~700 sigma; 192 px at sigma 1.1 is 175).
+    ``disp`` ``[1,N,1,1]`` or ``[B,N,H,W]``, uniformly spaced per pixel, ``N >= 2``.
+    """
+    n = prob.shape[1]
+    p = prob.double()
+    d = disp.double()
+    d0 = d[:, :1]
+    step = d[:, 1:2] - d0  # D, per pixel or shared
+    a = step / sigma
+    k = torch.arange(n, device=prob.device, dtype=torch.float64).view(1, -1, 1, 1)
+    ka = k * a
+    c = torch.cumsum(p, dim=1)
+    big = torch.cumsum(p * torch.exp(ka), dim=1)  # sum_{i<=k} p_i e^{i a}
+    A = torch.exp(-ka) * big
+    tail = torch.flip(torch.cumsum(torch.flip(p * torch.exp(-ka), [1]), dim=1), [1])  # sum_{i>=k} p_i e^{-i a}
+    B = torch.exp(ka) * tail
+    r = torch.exp(-a)
+    b_next = torch.cat([B[:, 1:], torch.zeros_like(B[:, :1])], dim=1)  # B_{k+1}, 0 past the end
+    g_nodes = 2.0 * c - 1.0 - A + r * b_next
+    kstar = ((g_nodes <= 0).sum(dim=1, keepdim=True) - 1).clamp(0, n - 2)  # [B,1,H,W]
+    ck, ak, bk = (torch.gather(t, 1, kstar) for t in (c, A, b_next))  # [B,1,H,W] at the root's interval
+    rr = r.expand_as(ck)
+    lin = 2.0 * ck - 1.0
+    sq = torch.sqrt(lin * lin + 4.0 * ak * rr * bk)
+    u = torch.where(lin >= 0, (lin + sq) / (2.0 * ak).clamp_min(1e-300), 2.0 * rr * bk / (sq - lin).clamp_min(1e-300))
+    u = torch.minimum(torch.maximum(u, rr), torch.ones_like(u))
+    dk = d0 + kstar.to(torch.float64) * step
+    y = dk - sigma * torch.log(u)
+    return y[:, 0].float()
+
+
+def _solve(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | None, kernel: str, solver: str) -> Tensor:
+    if solver == "exact":
+        return _exact(prob, disp, sigma)
+    return _bisect(prob, disp, sigma, tol, iters, kernel)
+
+
 def risk_gradient_terms(y: Tensor, prob: Tensor, disp: Tensor, sigma: float, kernel: str) -> tuple[Tensor, Tensor]:
     """IFT derivatives ``dy/dp`` and ``dy/dd``, both ``[B,N,H,W]``, at the minimiser ``y`` ``[B,H,W]``."""
     c, w = _kernel_terms(y.unsqueeze(1) - disp, sigma, kernel)
@@ -143,10 +197,10 @@ class _L1Risk(torch.autograd.Function):
     """Bisection forward, implicit-function-theorem backward (no gradient through the steps)."""
 
     @staticmethod
-    def forward(ctx, prob, disp, sigma, tol, iters, kernel):  # noqa: D401 - autograd signature
+    def forward(ctx, prob, disp, sigma, tol, iters, kernel, solver):  # noqa: D401 - autograd signature
         p, d = _sanitize(prob.detach(), disp.detach())
         d = _as_volume(d, p)
-        y = _bisect(p, d, sigma, tol, iters, kernel)
+        y = _solve(p, d, sigma, tol, iters, kernel, solver)
         ctx.save_for_backward(y, p, d)
         ctx.cfg = (sigma, kernel, disp.dim(), tuple(disp.shape))
         return y
@@ -164,7 +218,7 @@ class _L1Risk(torch.autograd.Function):
             grad_d = g * dy_dd
             if disp_dim == 1:  # shared hypotheses: sum over batch and pixels
                 grad_d = grad_d.sum(dim=(0, 2, 3)).reshape(disp_shape)
-        return grad_p, grad_d, None, None, None, None
+        return grad_p, grad_d, None, None, None, None, None
 
 
 def l1_risk(
@@ -175,6 +229,7 @@ def l1_risk(
     tol: float = 0.1,
     iters: int | None = None,
     kernel: str = "laplacian",
+    solver: str = "bisect",
 ) -> Tensor:
     """Minimise the continuous L1 risk of each pixel's disparity distribution.
 
@@ -191,6 +246,9 @@ def l1_risk(
             a regula-falsi step in the final bracket (the exportable form; 11 steps put a 192 px
             range within 0.05 px of the minimiser).
         kernel: ``"laplacian"`` (the paper's) or ``"gaussian"`` (the paper's kernel ablation).
+        solver: ``"bisect"`` (Algorithm 1, the paper's) or ``"exact"``: the closed-form minimiser
+            (Laplacian kernel, hypotheses uniformly spaced per pixel, as both network stages use; no
+            iterations, ``tol``/``iters`` unused). Both share the IFT backward.
 
     Returns:
         ``[B,H,W]`` fp32 disparity in the unit of ``disp``, inside ``[d_1, d_N]``. Differentiable with
@@ -203,13 +261,17 @@ def l1_risk(
         raise ValueError(f"iters must be a positive integer or None, got {iters}")
     if sigma <= 0:
         raise ValueError(f"sigma must be > 0, got {sigma}")
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown solver {solver!r}; choose one of {', '.join(SOLVERS)}")
+    if solver == "exact" and (kernel != "laplacian" or prob.shape[1] < 2):
+        raise ValueError("solver='exact' needs the Laplacian kernel and at least 2 hypotheses")
     with torch.autocast(device_type=prob.device.type, enabled=False):
         needs_grad = torch.is_grad_enabled() and (prob.requires_grad or disp.requires_grad)
         if needs_grad:
-            return _L1Risk.apply(prob, disp, float(sigma), float(tol), iters, kernel)
+            return _L1Risk.apply(prob, disp, float(sigma), float(tol), iters, kernel, solver)
         # Inference / export: plain tensor ops, so tracers see (and unroll) the bisection itself.
         p, d = _sanitize(prob, disp)
-        return _bisect(p, _as_volume(d, p), float(sigma), float(tol), iters, kernel)
+        return _solve(p, _as_volume(d, p), float(sigma), float(tol), iters, kernel, solver)
 
 
 def expectation(prob: Tensor, disp: Tensor) -> Tensor:

@@ -181,3 +181,18 @@ def test_weights_only_checkpoint_predicts_like_the_full_one(ckpt: Path, tmp_path
     right = np.roll(left, -5, axis=1)
     np.testing.assert_array_equal(Predictor.from_path(tmp_path / "slim.pt")(left, right),
                                   Predictor.from_path(ckpt)(left, right))
+
+
+def test_exact_solver_exports_without_loops_and_matches_eager(ckpt: Path, tmp_path: Path) -> None:
+    out = _export(ckpt, tmp_path / "m", "--onnx", "--dynamic", "--solver", "exact")
+    assert "yes" in out and "NO" not in out
+    proto = onnx.load(str(tmp_path / "m.onnx"))
+    ops = [n.op_type for n in proto.graph.node]
+    assert not set(ops) & set(FORBIDDEN_OPS)
+    assert ops.count("CumSum") >= 4 and "GatherElements" in ops  # closed form: cumulative sums + a gather
+    assert read_metadata(tmp_path / "m.onnx")["solver"] == "exact"
+    left = np.random.default_rng(2).integers(0, 256, (64, 128, 3), dtype=np.uint8)
+    right = np.roll(left, -5, axis=1)
+    exact = Predictor.from_path(tmp_path / "m.onnx")(left, right)
+    bisect30 = Predictor.from_path(ckpt, iters=30)(left, right)
+    assert np.percentile(np.abs(exact - bisect30), 99.9) <= 0.05

@@ -224,3 +224,56 @@ def test_bad_arguments() -> None:
         l1_risk(p, torch.arange(4.0), iters=0)
     with pytest.raises(ValueError, match="hypotheses"):
         l1_risk(p, torch.arange(5.0))
+
+
+# --- the closed-form solver ---------------------------------------------------------------------
+
+@pytest.mark.parametrize("kind", ["random", "unimodal", "bimodal", "peaked"])
+def test_exact_solver_matches_brute_force_and_30_step_bisection(kind: str) -> None:
+    rng = np.random.default_rng({"random": 10, "unimodal": 11, "bimodal": 12, "peaked": 13}[kind])
+    if kind == "peaked":  # nearly one-hot, at and between grid points, also at the range ends
+        p = _distributions("unimodal", 300, rng) ** 8
+        p[:3] = 0.0
+        p[0, 0], p[1, -1], p[2, 100] = 1.0, 1.0, 1.0
+        p /= p.sum(1, keepdims=True)
+    else:
+        p = _distributions(kind, 300, rng)
+    vol = _to_volume(p)
+    y = l1_risk(vol, torch.from_numpy(D).float(), solver="exact")
+    assert y.dtype == torch.float32 and y.shape == (1, 1, 300)
+    ref = minimise(p, D, 1.1)
+    assert np.abs(y.numpy().ravel() - ref).max() <= 0.01
+    y30 = l1_risk(vol, torch.from_numpy(D).float(), iters=30)
+    assert (y - y30).abs().max() <= 0.01
+
+
+def test_exact_solver_with_per_pixel_uniform_hypotheses() -> None:
+    # the refined stage: each pixel has its own uniform grid (offset and spacing), 16 hypotheses
+    rng = np.random.default_rng(14)
+    n, pix = 16, 400
+    start = rng.uniform(0, 150, (pix, 1))
+    step = rng.uniform(0.1, 3.0, (pix, 1))
+    d = start + step * np.arange(n)[None]
+    p = _distributions("random", pix, rng, n=n)
+    dv = torch.from_numpy(d.T.copy()).float().view(1, n, 1, pix)
+    y = l1_risk(_to_volume(p), dv, solver="exact")
+    ref = minimise(p, d, 1.1)
+    assert np.abs(y.numpy().ravel() - ref).max() <= 0.01
+
+
+def test_exact_solver_shares_the_ift_gradient() -> None:
+    rng = np.random.default_rng(15)
+    p = torch.from_numpy(_distributions("unimodal", 50, rng, n=48)).float()
+    logits = torch.log(p.T.reshape(1, 48, 1, 50)).requires_grad_(True)
+    d = torch.arange(48.0) * 4.0
+    grads = []
+    for solver in ("exact", "bisect"):
+        logits.grad = None
+        y = l1_risk(torch.softmax(logits, 1), d, solver=solver, iters=30 if solver == "bisect" else None)
+        y.sum().backward()
+        grads.append(logits.grad.clone())
+    torch.testing.assert_close(grads[0], grads[1], atol=1e-3, rtol=1e-3)
+    with pytest.raises(ValueError, match="Laplacian"):
+        l1_risk(torch.softmax(logits, 1), d, solver="exact", kernel="gaussian")
+    with pytest.raises(ValueError, match="unknown solver"):
+        l1_risk(torch.softmax(logits, 1), d, solver="magic")

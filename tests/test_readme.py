@@ -1,0 +1,58 @@
+"""Every command in the README's ```bash blocks runs as written, in order, in a scratch folder that
+holds the repository's samples/ and a KITTI 2015 tree at datasets/KITTI2015. `pip install` steps are
+what CI itself runs, and `python -m pytest` is this suite, so those two are not re-run here."""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from . import fixtures
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def readme_commands() -> list[str]:
+    text = (ROOT / "README.md").read_text()
+    commands = []
+    for block in re.findall(r"```bash\n(.*?)```", text, flags=re.S):
+        for line in block.splitlines():
+            line = line.split("  #")[0].strip()
+            parts = [p.strip() for p in line.split("&&")]
+            parts = [p for p in parts if p and not p.startswith("pip ") and p != "python -m pytest"]
+            commands += parts
+    return commands
+
+
+def test_readme_has_the_commands_the_brief_asks_for() -> None:
+    cmds = readme_commands()
+    for verb in ("infer", "submit", "eval", "export", "train"):
+        assert any(c.startswith(f"stereorisk {verb}") for c in cmds), verb
+    text = (ROOT / "README.md").read_text()
+    assert 'pip install . && stereorisk infer samples/' in text and 'pip install -e ".[test]" && python -m pytest' in text
+
+
+@pytest.mark.skipif(not (ROOT / "stereorisk/models/default.onnx").is_file(), reason="no shipped model in this tree")
+def test_every_readme_command_runs(tmp_path: Path) -> None:
+    shutil.copytree(ROOT / "samples", tmp_path / "samples")
+    fixtures.kitti15(tmp_path / "datasets/KITTI2015", sizes=((64, 100), (70, 96)))
+    exe_dir = str(Path(sys.executable).parent)
+    env = {**os.environ, "PATH": exe_dir + os.pathsep + os.environ.get("PATH", "")}
+    for cmd in readme_commands():
+        r = subprocess.run(cmd, shell=True, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, f"README command failed: {cmd}\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
+        assert "Traceback" not in r.stderr, cmd
+    # the demo wrote a disparity map of the sample scene that is close to its ground truth
+    disp = cv2.imread(str(tmp_path / "demo/0007_000000_disp.png"), cv2.IMREAD_UNCHANGED) / 256.0
+    gt = cv2.imread(str(tmp_path / "samples/synthetic/disp/0007_000000.png"), cv2.IMREAD_UNCHANGED) / 256.0
+    assert disp.shape == gt.shape and (tmp_path / "demo/0007_000000_color.png").is_file()
+    assert np.median(np.abs(disp - gt)) < 2.0
+    assert (tmp_path / "kitti15_dryrun.zip").is_file()
