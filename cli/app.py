@@ -370,6 +370,58 @@ def submit(
     console.print(table)
 
 
+@app.command()
+def benchmark(
+    presets: str = typer.Option("small,paper", "--presets", help="Comma-separated presets to measure."),
+    sizes: str = typer.Option("kitti,sceneflow", "--sizes", help="kitti (384x1248) and/or sceneflow (544x960)."),
+    repeats: int = typer.Option(3, "--repeats", min=1, help="Timed runs per variant (the paper preset uses a third, at least 1)."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", "-c", help="Weights to measure [default: random weights of each preset]."),
+    device: str = typer.Option("auto", "--device", help="auto also measures onnxruntime's CUDA provider when present; cpu skips it."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write every number to this JSON file."),
+    markdown_out: Optional[Path] = typer.Option(None, "--markdown", help="Write Markdown tables for the docs to this file."),
+) -> None:
+    """Latency (median over repeats), peak memory and achieved GFLOP/s of PyTorch eager, TorchScript and
+    onnxruntime (CPU; CUDA fp32/fp16 when available) on the same weights and inputs, plus the disparity
+    head alone (expectation vs 11-step bisection vs exact solver) on the coarse stage's shape.
+
+    Example: stereorisk benchmark --presets small --sizes kitti --repeats 5 --markdown bench.md
+    """
+    import json
+
+    from stereorisk import PRESETS
+    from stereorisk.benchmark import SIZES, markdown, run
+    from stereorisk.io import atomic_path
+
+    names = [p.strip() for p in presets.split(",") if p.strip()]
+    bad = [p for p in names if p not in PRESETS] + [z for z in sizes.split(",") if z not in SIZES]
+    if bad or not names:
+        raise typer.BadParameter(f"unknown preset/size {', '.join(bad) or '(none)'}; presets: {', '.join(PRESETS)}, "
+                                 f"sizes: {', '.join(SIZES)}")
+    if checkpoint is not None and len(names) > 1:
+        raise UserError("--checkpoint fixes the weights (and so the preset): pass one preset with it")
+    reps = {p: (max(1, repeats // 3) if p == "paper" else repeats) for p in names}
+    report = run(names, sizes.split(","), reps, checkpoint=str(checkpoint) if checkpoint else None, device=device,
+                 progress=lambda msg: err_console.print(msg))
+    md = markdown(report)
+    machine_line, e2e, heads = md.split("\n\n")
+    table = Table(title="stereorisk benchmark (medians; ratios are to eager on the same preset and size)")
+    for col in ("preset", "size", "variant", "ms", "vs eager", "peak RSS MB", "GFLOP/s", "% matmul"):
+        table.add_column(col, justify="left" if col in ("preset", "size", "variant") else "right")
+    for line in e2e.splitlines()[2:]:
+        table.add_row(*[c.strip() for c in line.strip("|").split("|")])
+    console.print(machine_line)
+    console.print(table)
+    console.print(heads)
+    if json_out is not None:
+        with atomic_path(json_out) as tmp:
+            tmp.write_text(json.dumps(report.to_dict(), indent=2))
+        console.print(f"wrote {json_out}")
+    if markdown_out is not None:
+        with atomic_path(markdown_out) as tmp:
+            tmp.write_text(md + "\n")
+        console.print(f"wrote {markdown_out}")
+
+
 @app.command("eval")
 def eval_(
     dataset: str = typer.Argument(..., help="sceneflow | kitti15 | kitti12 | middlebury | eth3d | synthetic"),

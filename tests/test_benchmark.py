@@ -1,0 +1,40 @@
+"""`stereorisk benchmark` on the tiny preset: every variant measured, the JSON and Markdown agree,
+FLOP counting scales with the image area, and the head timings cover the three solvers."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from stereorisk import build_model
+from stereorisk.benchmark import model_flops
+from stereorisk.cli.app import app
+
+
+def test_flops_scale_with_pixels_and_match_a_hand_count_of_one_conv() -> None:
+    model = build_model("tiny").eval()
+    assert model_flops(model, 256, 512) == 4 * model_flops(model, 128, 256)
+    # the first stem conv alone: 2 * (3*3*3) * 8 MACs per output pixel, on 2 images of 128x256
+    stem = model.features.stem[0].conv
+    assert stem.in_channels == 3 and stem.out_channels == 8 and stem.stride == (1, 1)
+    assert model_flops(model, 128, 256) > 2 * 2 * 27 * 8 * 128 * 256
+
+
+def test_benchmark_command_writes_json_and_markdown(tmp_path: Path) -> None:
+    js, md = tmp_path / "b.json", tmp_path / "b.md"
+    r = CliRunner().invoke(app, ["benchmark", "--presets", "tiny", "--sizes", "kitti", "--repeats", "1",
+                                 "--device", "cpu", "--json", str(js), "--markdown", str(md)])
+    assert r.exit_code == 0, (r.output, r.exception)
+    data = json.loads(js.read_text())
+    variants = {row["variant"] for row in data["rows"]}
+    assert {"eager", "torchscript", "onnxruntime cpu", "eager, expectation head", "eager, exact solver"} <= variants
+    assert all(row["median_ms"] > 0 and row["size"] == "kitti 384x1248" for row in data["rows"])
+    (head,) = data["heads"]
+    assert head["shape"] == "1x16x96x312" and min(head["expectation_ms"], head["bisect11_ms"], head["exact_ms"]) > 0
+    assert data["matmul_gflops"] > 0 and data["flops"]["tiny"]["kitti"] > 0
+    text = md.read_text()
+    assert "| tiny | kitti 384x1248 | onnxruntime cpu |" in text and "exact / expectation" in text
+    bad = CliRunner().invoke(app, ["benchmark", "--presets", "huge"])
+    assert bad.exit_code == 2
