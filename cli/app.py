@@ -635,18 +635,40 @@ def export_(
 
 
 def main() -> None:
-    """Console-script entry point."""
+    """Console-script entry point.
+
+    Exit codes: 0 success; 1 a problem with the input, the files or the device, printed as one line
+    (``STEREORISK_DEBUG=1`` shows the traceback); 2 a command line that does not parse (unknown
+    option or choice, wrong type, out-of-range number; click prints the usage); 130 interrupted
+    (Ctrl-C), after cleaning up: no half-written file is left, training writes a resumable checkpoint.
+    """
     debug = os.environ.get("STEREORISK_DEBUG", "") not in ("", "0")
     try:
-        app()
+        code = app(standalone_mode=False)  # typer returns 130 itself after a KeyboardInterrupt
     except UserError as exc:
         if debug:
             raise
         err_console.print(f"[bold red]error:[/] {exc}  (set STEREORISK_DEBUG=1 for a traceback)")
         sys.exit(1)
+    except typer.TyperException as exc:  # usage errors: click's message and usage line, exit 2
+        show = getattr(exc, "show", None)
+        if show is not None:
+            show()
+        else:
+            err_console.print(f"error: {exc}")
+        sys.exit(getattr(exc, "exit_code", 2))
     except KeyboardInterrupt:
-        err_console.print("interrupted")
-        sys.exit(130)
+        code = 130
+    except OSError as exc:  # an unexpected file-system failure (disk full, permissions): one line too
+        if debug:
+            raise
+        where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
+        err_console.print(f"[bold red]error:[/] {exc.strerror or exc}{where}; check free space and permissions "
+                          "(set STEREORISK_DEBUG=1 for a traceback)")
+        sys.exit(1)
+    if code == 130:
+        err_console.print("interrupted; nothing half-written was left behind")
+    sys.exit(code if isinstance(code, int) else 0)
 
 
 if __name__ == "__main__":

@@ -54,7 +54,7 @@ def kitti15(root: Path, sizes=((40, 70), (36, 64)), test_pairs: int = 3, seed: i
         left, right = rgb(rng, h, w), rgb(rng, h, w)
         occ = sparse_disp(rng, h, w)
         noc = occ * (rng.random((h, w)) < 0.8)
-        obj = (rng.random((h, w)) < 0.3).astype(np.uint8) * rng.integers(1, 5)
+        obj = ((rng.random((h, w)) < 0.3) * rng.integers(1, 5)).astype(np.uint8)
         write_rgb(root / "training/image_2" / name, left)
         write_rgb(root / "training/image_3" / name, right)
         write_u16(root / "training/disp_occ_0" / name, occ)
