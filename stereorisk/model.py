@@ -69,6 +69,13 @@ class StereoRisk(nn.Module):
                 nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
                 if m.bias is not None:
                     nn.init.zeros_(m.bias)
+        # The classifiers' last convolution starts ~100x smaller (logit std ~0.03 instead of ~2-3):
+        # with He-sized logits the softmax over hypotheses saturated within ~40 steps on one
+        # constant hypothesis (max probability 0.98 everywhere, output independent of the right
+        # image) and the vanishing softmax gradient kept the network there for 1000+ steps
+        # (measured on the shipped model's first run). Small logits start from a flat distribution.
+        for agg in (self.coarse, self.fine):
+            agg.classify[-1].weight.data.mul_(0.01)
 
     def configure_head(self, **changes: Any) -> None:
         """Switch ``head``, ``kernel``, ``sigma``, ``tol``, ``iters`` or ``solver`` at test time (same weights)."""

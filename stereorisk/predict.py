@@ -20,7 +20,7 @@ MODEL_SUFFIXES = (".pt", ".onnx", ".ts", ".pt2")
 # The model that ships inside the package (issue 7's recipe ``default-model``), used when no model
 # is given on the command line.
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "default.onnx"
-MIN_SIZE = 32  # px per side: smaller images are padded to one 32x32 block and carry no usable matches
+MIN_SIZE = 16  # px per side: smaller images carry too few pixels to match (they would be mostly padding)
 
 
 class ContractError(ValueError):

@@ -131,7 +131,7 @@ RECIPES: dict[str, Recipe] = {
     # - scenes up to 64 px of disparity (a quarter of the crop width), the coarse grid still covers
     #   0-192 px so real KITTI-size images run.
     "default-model": Recipe(name="default-model", dataset="synthetic", preset="small", head="risk",
-                            expectation_warmup=1600, steps=2600, batch_size=4, crop=(128, 256), lr=1e-3,
+                            expectation_warmup=1000, steps=1500, batch_size=4, crop=(128, 256), lr=1e-3,
                             final_lr=1e-7, pct_start=0.02, occlusion_size=(16, 48), synthetic_max_disp=64.0,
                             val_every=500, ckpt_every=100, val_samples=32, workers=1, seed=2024),
 }

@@ -51,7 +51,7 @@ def world(tmp_path_factory) -> dict:
     fixtures.write_rgb(files["left"], left)
     fixtures.write_rgb(files["right"], np.roll(left, -3, axis=1))
     fixtures.write_rgb(root / "wide.png", fixtures.rgb(rng, 40, 72))
-    fixtures.write_rgb(root / "tiny.png", fixtures.rgb(rng, 16, 16))
+    fixtures.write_rgb(root / "tiny.png", fixtures.rgb(rng, 10, 10))
     (root / "empty.png").write_bytes(b"")
     (root / "text.png").write_text("this is not an image\n")
     (root / "trunc.png").write_bytes(files["left"].read_bytes()[:60])

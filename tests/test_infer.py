@@ -136,7 +136,7 @@ def test_infer_bad_inputs_are_one_line_errors(ckpt: Path, onnx_model: Path, tmp_
     lp, rp = _pair(tmp_path)
     out = tmp_path / "o"
     small = tmp_path / "small.png"
-    fixtures.write_rgb(small, np.zeros((20, 20, 3), np.uint8))
+    fixtures.write_rgb(small, np.zeros((12, 12, 3), np.uint8))
     other = tmp_path / "other.png"
     fixtures.write_rgb(other, np.zeros((40, 72, 3), np.uint8))
     junk = tmp_path / "junk.png"
