@@ -43,6 +43,9 @@ class Recipe:
     data: str | None = None  # dataset root (not used by synthetic)
     preset: str = "small"
     head: str = "risk"
+    # Optional changes to the preset's hypothesis grid (None: the preset's own).
+    max_disp: float | None = None
+    coarse_hypotheses: int | None = None
     # Train the first N steps with the expectation head, then switch to ``head`` (the expectation
     # head's gradient reaches every hypothesis, the L1 risk's only those near the median, so it
     # converges faster from scratch; the calibration run in the project notes).
@@ -90,7 +93,12 @@ class Recipe:
             raise ValueError(f"crop {self.crop[0]}x{self.crop[1]} must be a multiple of 32 in both sides")
         if not 0 < self.final_lr < self.lr:
             raise ValueError("need 0 < final_lr < lr")
-        get_config(self.preset, head=self.head)  # validates preset and head
+        get_config(self.preset, head=self.head, **self.model_overrides())  # validates preset, head and grid
+
+    def model_overrides(self) -> dict[str, Any]:
+        """Config fields this recipe changes in its preset."""
+        return {k: v for k, v in (("max_disp", self.max_disp), ("coarse_hypotheses", self.coarse_hypotheses))
+                if v is not None}
 
     def to_dict(self) -> dict[str, Any]:
         return plain_dict(self)
@@ -121,17 +129,23 @@ RECIPES: dict[str, Recipe] = {
     # A quick CPU demo on the procedural generator.
     "synthetic": Recipe(name="synthetic", dataset="synthetic", preset="small", steps=2_000, batch_size=2,
                         crop=(256, 512), lr=1e-3, final_lr=1e-7, val_every=200, ckpt_every=200, val_samples=8),
-    # The model that ships inside the package (~2 h on a 2-core CPU). Why these choices:
-    # - 128x256 crops, batch 4: on this CPU, pixels per second are about the same at any crop size, so
-    #   small crops buy 4x the steps of 256x512 (docs/calibration: 128x256 learns a usable model);
+    # The model that ships inside the package (~1 h on a 2-core CPU). Why these choices:
+    # - hypotheses cover exactly the training disparities (16 over 0-64 px, 4 px apart = one
+    #   1/4-resolution pixel, PSMNet's spacing): with the small preset's 0-192 px grid and scenes
+    #   below 64 px, the expectation head can only output the scenes' typical disparity by putting
+    #   all its mass on one hypothesis; the softmax saturated within ~40 steps, the output stopped
+    #   depending on the right image, and two runs stayed at EPE ~10 px for 500-1100 steps. A grid
+    #   that matches the data keeps the early distribution broad (the calibration run's setting);
+    #   the 3x smaller coarse volume also makes a step faster;
+    # - 128x256 crops, batch 4: on this CPU, pixels per second are about the same at any crop size,
+    #   so small crops buy more steps (docs/calibration: 128x256 learns a usable model);
     # - occluders scaled to the crop (appendix A's 50-100 px would cover a third of a 128-px crop);
     # - expectation head first, then L1 risk: from scratch the expectation head converges faster
     #   (its gradient reaches every hypothesis); the last part trains the L1-risk head the model ships
-    #   with (the paper's ablation: L1 risk at test time is better on either training head);
-    # - scenes up to 64 px of disparity (a quarter of the crop width), the coarse grid still covers
-    #   0-192 px so real KITTI-size images run.
+    #   with (the paper's ablation: L1 risk at test time is better on either training head).
     "default-model": Recipe(name="default-model", dataset="synthetic", preset="small", head="risk",
-                            expectation_warmup=1000, steps=1500, batch_size=4, crop=(128, 256), lr=1e-3,
+                            max_disp=64.0, coarse_hypotheses=16,
+                            expectation_warmup=700, steps=1100, batch_size=4, crop=(128, 256), lr=1e-3,
                             final_lr=1e-7, pct_start=0.02, occlusion_size=(16, 48), synthetic_max_disp=64.0,
                             val_every=500, ckpt_every=100, val_samples=32, workers=1, seed=2024),
 }
@@ -333,7 +347,7 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
         model, _ = model_from_checkpoint(recipe.init)
         model.configure_head(head=recipe.head)
     else:
-        model = build_model(recipe.preset, head=recipe.head)
+        model = build_model(recipe.preset, head=recipe.head, **recipe.model_overrides())
     model = model.to(ctx.device).train()
     cfg = model.cfg
     net: torch.nn.Module = model
