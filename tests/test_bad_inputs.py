@@ -203,6 +203,12 @@ def test_disk_full_leaves_no_partial_files(world: dict, monkeypatch, capsys, tmp
     assert sorted(p.name for p in out.iterdir()) == ["l_disp.npy"]  # complete file kept, nothing partial
 
 
+def _sigint_default() -> None:
+    # A test runner started in the background (nohup, CI shells) passes SIGINT on as ignored, and
+    # Python then installs no KeyboardInterrupt handler: restore the default in the child.
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
+
+
 def _wait_for(pred, timeout: float = 120.0) -> None:
     t0 = time.time()
     while not pred():
@@ -214,7 +220,8 @@ def _wait_for(pred, timeout: float = 120.0) -> None:
 def test_sigint_during_submit_leaves_no_zip(world: dict, tmp_path: Path) -> None:
     target = tmp_path / "k15.zip"
     p = subprocess.Popen([str(EXE), "submit", "kitti15", str(world["root"] / "k15_hole"), "--model", str(world["ckpt"]),
-                          "--out", str(target), "--limit", "150"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+                          "--out", str(target), "--limit", "150"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                         preexec_fn=_sigint_default)
     _wait_for(lambda: any(tmp_path.glob(".k15.zip.*")) or p.poll() is not None)
     assert p.poll() is None, "submit finished before it could be interrupted"
     time.sleep(0.5)
@@ -228,7 +235,7 @@ def test_sigint_during_train_writes_a_resumable_checkpoint(tmp_path: Path) -> No
     run = tmp_path / "run"
     args = [str(EXE), "train", "--recipe", "synthetic", "--preset", "tiny", "--steps", "400", "--crop", "64x128",
             "--batch-size", "2", "--workers", "0", "--out", str(run), "--set", "ckpt_every=1000", "--set", "val_every=1000"]
-    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_sigint_default)
     _wait_for(lambda: (run / "tb").exists() or p.poll() is not None)
     time.sleep(3.0)
     p.send_signal(signal.SIGINT)
