@@ -129,7 +129,7 @@ RECIPES: dict[str, Recipe] = {
     # A quick CPU demo on the procedural generator.
     "synthetic": Recipe(name="synthetic", dataset="synthetic", preset="small", steps=2_000, batch_size=2,
                         crop=(256, 512), lr=1e-3, final_lr=1e-7, val_every=200, ckpt_every=200, val_samples=8),
-    # The model that ships inside the package (~1 h on a 2-core CPU). Why these choices:
+    # The model that ships inside the package (45 min on a 2-core CPU). Why these choices:
     # - hypotheses cover exactly the training disparities (16 over 0-64 px, 4 px apart = one
     #   1/4-resolution pixel, PSMNet's spacing): with the small preset's 0-192 px grid and scenes
     #   below 64 px, the expectation head can only output the scenes' typical disparity by putting
