@@ -153,3 +153,16 @@ def kitti_test_tree(root: Path, benchmark: str, count: int, sizes=((40, 70), (36
             name = f"{side}/{i:06d}_10.png"
             if name not in skip:
                 write_rgb(root / "testing" / name, img)
+
+
+def tiny_checkpoint(path: Path) -> Path:
+    """A random-weight ``tiny`` checkpoint (seed 0) written by the library's own saver."""
+    import torch
+
+    from stereorisk import build_model
+    from stereorisk.checkpoint import save_checkpoint
+
+    torch.manual_seed(0)
+    model = build_model("tiny")
+    return save_checkpoint(path, {"model": model.state_dict(), "config": model.cfg.to_dict(), "step": 0,
+                                  "recipe": {"name": "test", "preset": "tiny"}})

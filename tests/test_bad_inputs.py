@@ -20,8 +20,6 @@ import onnx
 import pytest
 import torch
 
-from stereorisk import build_model
-from stereorisk.checkpoint import save_checkpoint
 from stereorisk.cli import app as cli
 
 from . import fixtures
@@ -40,11 +38,7 @@ def run_cli(monkeypatch, capsys, *args: str) -> tuple[int, str, str]:
 @pytest.fixture(scope="module")
 def world(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("bad")
-    torch.manual_seed(0)
-    model = build_model("tiny")
-    ckpt = root / "tiny.pt"
-    save_checkpoint(ckpt, {"model": model.state_dict(), "config": model.cfg.to_dict(), "step": 0,
-                           "recipe": {"name": "test", "preset": "tiny"}})
+    ckpt = fixtures.tiny_checkpoint(root / "tiny.pt")
     rng = np.random.default_rng(0)
     left = fixtures.rgb(rng, 40, 70)
     files = {"ckpt": ckpt, "left": root / "l.png", "right": root / "r.png"}

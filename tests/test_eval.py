@@ -6,11 +6,8 @@ import json
 from pathlib import Path
 
 import pytest
-import torch
 from typer.testing import CliRunner
 
-from stereorisk import build_model
-from stereorisk.checkpoint import save_checkpoint
 from stereorisk.cli.app import UserError, app
 from stereorisk.io import write_kitti_disparity
 from tests import fixtures
@@ -18,12 +15,7 @@ from tests import fixtures
 
 @pytest.fixture(scope="module")
 def tiny_ckpt(tmp_path_factory) -> Path:
-    torch.manual_seed(0)
-    model = build_model("tiny")
-    path = tmp_path_factory.mktemp("model") / "tiny.pt"
-    save_checkpoint(path, {"model": model.state_dict(), "config": model.cfg.to_dict(), "step": 0,
-                           "recipe": {"name": "test", "preset": "tiny"}})
-    return path
+    return fixtures.tiny_checkpoint(tmp_path_factory.mktemp("model") / "tiny.pt")
 
 
 def _eval(args: list[str]) -> tuple[int, str, object]:

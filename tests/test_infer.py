@@ -14,8 +14,6 @@ import torch
 from PIL import Image
 from typer.testing import CliRunner
 
-from stereorisk import build_model
-from stereorisk.checkpoint import save_checkpoint
 from stereorisk.cli.app import UserError, app
 from stereorisk.colormap import disparity_to_color
 from stereorisk.predict import Predictor
@@ -25,12 +23,7 @@ from . import fixtures
 
 @pytest.fixture(scope="module")
 def ckpt(tmp_path_factory) -> Path:
-    torch.manual_seed(0)
-    model = build_model("tiny")
-    path = tmp_path_factory.mktemp("model") / "tiny.pt"
-    save_checkpoint(path, {"model": model.state_dict(), "config": model.cfg.to_dict(), "step": 0,
-                           "recipe": {"name": "test", "preset": "tiny"}})
-    return path
+    return fixtures.tiny_checkpoint(tmp_path_factory.mktemp("model") / "tiny.pt")
 
 
 @pytest.fixture(scope="module")

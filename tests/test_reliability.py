@@ -3,7 +3,6 @@ weights; a crafted pickle is refused without running; memory stays flat over 500
 
 from __future__ import annotations
 
-import os
 import pickle
 import signal
 import subprocess
