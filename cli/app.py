@@ -244,7 +244,7 @@ def infer(
     right: str = typer.Argument(..., help="Right image / folder / glob (paired with the left by file name)."),
     model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model (.onnx/.ts/.pt2/.pt) [default: the shipped model]."),
     out: Path = typer.Option(Path("disparity"), "--out", "-o", help="Output folder."),
-    format_: list[str] = typer.Option(["png16", "color"], "--format", "-f", help="png16, pfm, npy, color (comma-separated or repeated)."),
+    format_: list[str] = typer.Option(["png16", "color"], "--format", "-f", help="png16, pfm, npy, color, risk (comma-separated or repeated)."),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or cuda."),
     threads: Optional[int] = typer.Option(None, "--threads", min=1, help="Intra-op CPU threads [default: the runtime's]."),
     color_max: Optional[float] = typer.Option(None, "--color-max", min=1.0, help="Disparity (px) drawn white in color maps [default: each frame's max]."),
@@ -253,7 +253,9 @@ def infer(
     """Predict disparity maps for one stereo pair or many (folders or globs matched by file name).
 
     Outputs per pair (names from the left image): NAME_disp.png (KITTI 16-bit, disparity * 256),
-    NAME_disp.pfm, NAME_disp.npy (float32 px), NAME_color.png (KITTI devkit colours).
+    NAME_disp.pfm, NAME_disp.npy (float32 px), NAME_color.png (KITTI devkit colours), NAME_risk.pfm
+    (risk: each pixel's minimum L1 risk in px, the expected absolute error under the network's own
+    distribution; needs a .pt checkpoint or a model exported with --risk).
 
     Examples:
 
@@ -278,7 +280,7 @@ def infer(
         if existing:
             raise UserError(f"{len(existing)} output file(s) exist already (e.g. {existing[0]}); "
                             "pass --force to overwrite or choose another --out")
-    predictor = _predictor(model, device, threads)
+    predictor = _predictor(model, device, threads, risk="risk" in formats)
     provider = predictor.info.get("provider", "?")
     if device == "auto":
         err_console.print(f"running on {provider}")
@@ -286,7 +288,8 @@ def infer(
     try:
         with Progress(*columns, console=err_console, transient=True, disable=len(pairs) < 2) as bar:
             task = bar.add_task("infer", total=len(pairs))
-            stats = run_pairs(predictor, pairs, lambda pair, disp: write_outputs(disp, targets[pair], color_max),
+            stats = run_pairs(predictor.predict, pairs,
+                              lambda pair, out: write_outputs(out[0], targets[pair], color_max, risk=out[1]),
                               progress=lambda n: bar.update(task, completed=n))
     except (ImageReadError, ValueError) as exc:
         raise UserError(str(exc).splitlines()[0]) from None
@@ -527,6 +530,7 @@ def export_(
     head: Optional[str] = typer.Option(None, "--head", help="Override the checkpoint's head: risk or expectation."),
     solver: str = typer.Option("bisect", "--solver", help="L1-risk solver: bisect (--iters unrolled steps, the paper's) or exact (closed form)."),
     fp16: bool = typer.Option(False, "--fp16", help="ONNX in fp16 for the CUDA provider (sampling, softmax and risk head stay fp32); writes NAME-fp16.onnx."),
+    risk: bool = typer.Option(False, "--risk", help="Second output 'risk' [B,H,W]: the refined stage's minimum L1 risk per pixel (px; a confidence map)."),
     strict: bool = typer.Option(False, "--strict", help="Exit 1 when verification fails (the file is kept either way)."),
 ) -> None:
     """Export a checkpoint with the bisection unrolled into static ops, then verify it against PyTorch.
@@ -538,6 +542,8 @@ def export_(
       stereorisk export --onnx --torchscript --dynamic --checkpoint runs/demo/last.pt
 
       stereorisk export --onnx --fp16 --dynamic --checkpoint runs/demo/last.pt
+
+      stereorisk export --onnx --dynamic --risk --checkpoint runs/demo/last.pt   (adds the risk output)
     """
     import time
 
@@ -556,8 +562,6 @@ def export_(
         raise UserError("--fp16 applies to ONNX only (the CUDA execution provider); drop --torchscript/--pt2 or run twice")
     if input_dtype not in ("float32", "uint8"):
         raise UserError(f"--input-dtype must be float32 or uint8, got {input_dtype!r}")
-    if fp16 and formats != ["onnx"]:
-        raise UserError("--fp16 applies to ONNX only (the CUDA execution provider); drop --torchscript/--pt2 or run twice")
     if head is not None and head not in ("risk", "expectation"):
         raise UserError(f"--head must be risk or expectation, got {head!r}")
     try:
@@ -568,6 +572,7 @@ def export_(
         raise UserError(f"--solver must be bisect or exact, got {solver!r}")
     model.configure_head(iters=iters, solver=solver, **({"head": head} if head else {}))
     model.eval()
+    model.return_risk = risk
     base = out if out is not None else checkpoint.with_suffix("")
     try:
         base.parent.mkdir(parents=True, exist_ok=True)
@@ -591,7 +596,7 @@ def export_(
     gate = (f"fp16 vs fp32 eager, gate: bad-1px <= {GATE_FP16_BAD1} %" if fp16 else
             f"gate: bad-1px = 0 %, p99.9 <= {GATE_P999} px")
     table = Table(title=f"verification against PyTorch eager ({gate})")
-    for col in ("file", "BxHxW", "export s", "size MB", "max |diff|", "mean |diff|", "p99.9", "bad-1px %", "ok"):
+    for col in ("file", "BxHxW", *(("output",) if risk else ()), "export s", "size MB", "max |diff|", "mean |diff|", "p99.9", "bad-1px %", "ok"):
         table.add_column(col, justify="left" if col == "file" else "right")
     written, failed = [], False
     for fmt in formats:
@@ -618,9 +623,9 @@ def export_(
         written.append(path)
         for c in verify(path, model, sizes if fmt != "pt2" else sizes[:1], input_dtype):
             failed |= not c.passed
-            if c.error:
+            if c.error and c.output == "disparity":  # one line per size, not per output
                 err_console.print(f"[red]{path.name} failed at {c.batch}x{c.height}x{c.width}:[/] {c.error}")
-            table.add_row(path.name, f"{c.batch}x{c.height}x{c.width}", f"{seconds:.1f}", f"{path.stat().st_size / 1e6:.2f}",
+            table.add_row(path.name, f"{c.batch}x{c.height}x{c.width}", *((c.output,) if risk else ()), f"{seconds:.1f}", f"{path.stat().st_size / 1e6:.2f}",
                           f"{c.max_diff:.4f}", f"{c.mean_diff:.5f}", f"{c.p999:.4f}", f"{c.bad1:.3f}",
                           "[green]yes[/]" if c.passed else "[red]NO[/]")
     console.print(table)

@@ -5,7 +5,8 @@ unrolled ``torch.where`` steps: the ONNX graph holds no Loop/If/Scan node (check
 """
 
 from .exporters import ExportError, export_onnx, export_pt2, export_torchscript, half_model
-from .metadata import FORBIDDEN_OPS, FORMAT, FORMAT_VERSION, FP32_OPS, forbidden_nodes, fp16_violations, model_metadata
+from .metadata import (FORBIDDEN_OPS, FORMAT, FORMAT_VERSION, FP32_OPS, forbidden_nodes, fp16_violations, model_metadata,
+                       output_names)
 from .runtime import DEVICES, DeviceError, open_exported
 from .verify import GATE_BAD1, GATE_FP16_BAD1, GATE_P999, Check, read_metadata, verify
 
@@ -29,6 +30,7 @@ __all__ = [
     "half_model",
     "model_metadata",
     "open_exported",
+    "output_names",
     "read_metadata",
     "verify",
 ]

@@ -19,7 +19,7 @@ import torch
 from stereorisk.io import atomic_path
 from stereorisk.model import StereoRisk
 
-from .metadata import forbidden_nodes, fp16_violations
+from .metadata import forbidden_nodes, fp16_violations, output_names
 
 
 class ExportError(RuntimeError):
@@ -69,15 +69,16 @@ def export_onnx(model: StereoRisk, path: Path, *, height: int, width: int, dynam
     import onnx
 
     inputs = example_inputs(height, width, input_dtype)
+    outputs = output_names(model)
     with atomic_path(path) as tmp, _quiet():
         if exporter == "legacy":
-            axes = {"left": {0: "batch", 2: "height", 3: "width"}, "right": {0: "batch", 2: "height", 3: "width"},
-                    "disparity": {0: "batch", 1: "height", 2: "width"}} if dynamic else None
-            torch.onnx.export(model, inputs, str(tmp), input_names=["left", "right"], output_names=["disparity"],
+            axes = ({"left": {0: "batch", 2: "height", 3: "width"}, "right": {0: "batch", 2: "height", 3: "width"}}
+                    | {name: {0: "batch", 1: "height", 2: "width"} for name in outputs}) if dynamic else None
+            torch.onnx.export(model, inputs, str(tmp), input_names=["left", "right"], output_names=outputs,
                               opset_version=opset, dynamic_axes=axes, dynamo=False, do_constant_folding=True)
         else:
             shapes = dynamic_shapes() if dynamic else None
-            prog = torch.onnx.export(model, inputs, input_names=["left", "right"], output_names=["disparity"],
+            prog = torch.onnx.export(model, inputs, input_names=["left", "right"], output_names=outputs,
                                      opset_version=opset, dynamo=True, dynamic_shapes=shapes, optimize=True)
             prog.save(str(tmp))
         proto = onnx.load(str(tmp))

@@ -13,6 +13,11 @@ FORMAT_VERSION = 1
 FORBIDDEN_OPS = ("Loop", "If", "Scan")  # the bisection must be unrolled into static ops
 
 
+def output_names(model: StereoRisk) -> list[str]:
+    """Names of the exported graph's outputs: ``disparity``, then ``risk`` when ``model.return_risk``."""
+    return ["disparity", "risk"] if model.return_risk else ["disparity"]
+
+
 def model_metadata(model: StereoRisk, *, iters: int, input_dtype: str, dynamic: bool,
                    size: tuple[int, int] | None = None, recipe: dict[str, Any] | None = None,
                    step: int | None = None, precision: str = "fp32") -> dict[str, str]:
@@ -36,7 +41,7 @@ def model_metadata(model: StereoRisk, *, iters: int, input_dtype: str, dynamic: 
         "input_dtype": input_dtype,
         "precision": precision,  # fp16: convolutions in fp16, FP32_OPS and the risk head in fp32
         "inputs": "left,right",
-        "outputs": "disparity",
+        "outputs": ",".join(output_names(model)),
         "dynamic": str(dynamic).lower(),
         # A static export runs at exactly this padded size (empty when dynamic).
         "height": "" if dynamic or size is None else str(size[0]),

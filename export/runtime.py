@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 Runner = Callable[[torch.Tensor, torch.Tensor], np.ndarray]
+AllRunner = Callable[[torch.Tensor, torch.Tensor], "dict[str, np.ndarray]"]
 DEVICES = ("auto", "cpu", "cuda")
 
 # CUDA provider options: HEURISTIC picks cuDNN convolution algorithms without benchmarking each
@@ -33,11 +34,17 @@ class DeviceError(RuntimeError):
 
 @dataclass
 class Opened:
-    """An exported model ready to run: ``run(left, right)`` -> float32 disparity ``[B,H,W]`` numpy."""
+    """An exported model ready to run: ``run(left, right)`` -> float32 disparity ``[B,H,W]`` numpy;
+    ``run_all(left, right)`` -> ``{name: array}`` for every output (``disparity``, and ``risk`` [B,H,W]
+    px when exported with ``--risk``)."""
 
     meta: dict[str, str]
-    run: Runner
+    run_all: AllRunner
     provider: str  # e.g. "CPUExecutionProvider", "CUDAExecutionProvider", "torch cpu", "torch cuda"
+    outputs: tuple[str, ...] = ("disparity",)
+
+    def run(self, left: torch.Tensor, right: torch.Tensor) -> np.ndarray:
+        return self.run_all(left, right)["disparity"]
 
 
 def check_device(device: str) -> None:
@@ -112,12 +119,13 @@ def open_exported(path: str | Path, *, full_check: bool = False, device: str = "
             validate(meta)
         sess, provider = ort_session(path, device, threads)
         np_dtype = np.uint8 if meta.get("input_dtype") == "uint8" else np.float32
+        names = tuple(o.name for o in sess.get_outputs())
 
-        def run(left: torch.Tensor, right: torch.Tensor) -> np.ndarray:
+        def run_all(left: torch.Tensor, right: torch.Tensor) -> dict[str, np.ndarray]:
             feeds = {"left": left.cpu().numpy().astype(np_dtype), "right": right.cpu().numpy().astype(np_dtype)}
-            return sess.run(["disparity"], feeds)[0]
+            return dict(zip(names, sess.run(list(names), feeds)))
 
-        return Opened(meta, run, provider)
+        return Opened(meta, run_all, provider, names)
     extra = {"stereorisk.json": ""}
     dev = torch_device(device)
     if path.suffix == ".ts":
@@ -133,8 +141,12 @@ def open_exported(path: str | Path, *, full_check: bool = False, device: str = "
     if threads:
         torch.set_num_threads(threads)
 
-    def run_torch(left: torch.Tensor, right: torch.Tensor) -> np.ndarray:
-        with torch.no_grad():
-            return module(left.to(dev, dtype), right.to(dev, dtype)).cpu().numpy()
+    names = tuple(meta.get("outputs", "disparity").split(","))
 
-    return Opened(meta, run_torch, f"torch {dev.type}")
+    def run_torch(left: torch.Tensor, right: torch.Tensor) -> dict[str, np.ndarray]:
+        with torch.no_grad():
+            out = module(left.to(dev, dtype), right.to(dev, dtype))
+        out = out if isinstance(out, (tuple, list)) else (out,)
+        return {n: t.cpu().numpy() for n, t in zip(names, out)}
+
+    return Opened(meta, run_torch, f"torch {dev.type}", names)

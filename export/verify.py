@@ -39,6 +39,7 @@ class Check:
     batch: int = 1
     error: str = ""  # the runtime's error where the exported model could not run at this size
     precision: str = "fp32"
+    output: str = "disparity"  # or "risk" (px too, same gate)
 
     @property
     def passed(self) -> bool:
@@ -63,25 +64,30 @@ def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, 
            seed: int = 0) -> list[Check]:
     """Run the exported model and ``reference`` (eval mode, same iterations) on random pairs.
 
-    ``sizes``: ``(batch, height, width)`` per check. A size the exported model cannot run at (a
-    frozen dimension) is a failed check carrying the runtime's error, not an exception.
+    ``sizes``: ``(batch, height, width)`` per check; one :class:`Check` per size and output (the
+    ``risk`` output too when the file has it; ``reference.return_risk`` must match). A size the
+    exported model cannot run at (a frozen dimension) is a failed check carrying the runtime's
+    error, not an exception.
     """
     path = Path(path)
     opened = open_exported(path, full_check=True)
-    run, precision = opened.run, opened.meta.get("precision", "fp32")
+    precision = opened.meta.get("precision", "fp32")
     checks = []
     fmt = path.suffix.lstrip(".")
     for k, (b, h, w) in enumerate(sizes):
         left, right = example_inputs(h, w, input_dtype, batch=b, seed=seed + 1 + k)
         with torch.no_grad():
-            ref = reference(left, right).numpy()
+            ref = reference(left, right)
+        refs = dict(zip(opened.outputs, (ref if isinstance(ref, tuple) else (ref,))))
         try:
-            got = np.asarray(run(left, right), np.float64)
+            got = opened.run_all(left, right)
         except Exception as exc:  # noqa: BLE001 - any runtime failure is a verification failure
             msg = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
-            checks.append(Check(fmt, h, w, *(float("inf"),) * 3, 100.0, batch=b, error=msg, precision=precision))
+            checks += [Check(fmt, h, w, *(float("inf"),) * 3, 100.0, batch=b, error=msg, precision=precision, output=name)
+                       for name in opened.outputs]
             continue
-        diff = np.abs(got - ref)
-        checks.append(Check(fmt, h, w, float(diff.max()), float(diff.mean()), float(np.percentile(diff, 99.9)),
-                            100.0 * float((diff > 1.0).mean()), batch=b, precision=precision))
+        for name in opened.outputs:
+            diff = np.abs(np.asarray(got[name], np.float64) - refs[name].numpy())
+            checks.append(Check(fmt, h, w, float(diff.max()), float(diff.mean()), float(np.percentile(diff, 99.9)),
+                                100.0 * float((diff > 1.0).mean()), batch=b, precision=precision, output=name))
     return checks

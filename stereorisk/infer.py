@@ -13,7 +13,7 @@ import time
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable, Iterable, Iterator
+from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
@@ -21,11 +21,11 @@ from .colormap import disparity_to_color
 from .io import read_image, write_image, write_kitti_disparity, write_npy, write_pfm
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
-FORMATS = ("png16", "pfm", "npy", "color")
+FORMATS = ("png16", "pfm", "npy", "color", "risk")
 # Output names derive from the left image's stem; the suffix keeps a disparity PNG from ever
 # replacing an input image when --out is the input folder.
 OUTPUT_NAMES = {"png16": "{stem}_disp.png", "pfm": "{stem}_disp.pfm", "npy": "{stem}_disp.npy",
-                "color": "{stem}_color.png"}
+                "color": "{stem}_color.png", "risk": "{stem}_risk.pfm"}
 
 
 class PairError(ValueError):
@@ -82,13 +82,18 @@ def output_paths(pair: Pair, out_dir: Path, formats: Iterable[str]) -> dict[str,
     return {f: out_dir / OUTPUT_NAMES[f].format(stem=pair.stem) for f in formats}
 
 
-def write_outputs(disp: np.ndarray, paths: dict[str, Path], color_max: float | None = None) -> None:
-    """Write ``disp`` ``[H,W]`` (px) in each requested format (each file atomically)."""
+def write_outputs(disp: np.ndarray, paths: dict[str, Path], color_max: float | None = None,
+                  risk: np.ndarray | None = None) -> None:
+    """Write ``disp`` ``[H,W]`` (px) in each requested format (each file atomically); the ``risk``
+    format writes ``risk`` ``[H,W]`` (px, the minimum L1 risk) as float PFM."""
+    if "risk" in paths and risk is None:
+        raise ValueError("the risk format needs a predictor built with risk=True")
     writers: dict[str, Callable[[Path], None]] = {
         "png16": lambda p: write_kitti_disparity(p, disp),
         "pfm": lambda p: write_pfm(p, disp),
         "npy": lambda p: write_npy(p, disp),
         "color": lambda p: write_image(p, disparity_to_color(disp, color_max)),
+        "risk": lambda p: write_pfm(p, risk),
     }
     for fmt, path in paths.items():
         writers[fmt](path)
@@ -105,10 +110,10 @@ class RunStats:
         return 1000.0 * self.compute_s / max(self.frames, 1)
 
 
-def run_pairs(predict: Callable[[np.ndarray, np.ndarray], np.ndarray], pairs: list[Pair],
-              sink: Callable[[Pair, np.ndarray], None], progress: Callable[[int], None] | None = None,
+def run_pairs(predict: Callable[[np.ndarray, np.ndarray], Any], pairs: list[Pair],
+              sink: Callable[[Pair, Any], None], progress: Callable[[int], None] | None = None,
               prefetch: int = 2) -> RunStats:
-    """Predict every pair, calling ``sink(pair, disparity)`` for each, in order.
+    """Predict every pair, calling ``sink(pair, predict(left, right))`` for each, in order.
 
     Reading the next pairs and running ``sink`` happen on helper threads while the model computes
     (OpenCV and onnxruntime release the GIL), so a run costs about its pure inference time.

@@ -17,7 +17,7 @@ from torch import Tensor, nn
 from .aggregation import CostAggregation
 from .config import ModelConfig, get_config
 from .features import FeatureExtractor
-from .risk import expectation, l1_risk
+from .risk import expectation, l1_risk, risk_value
 from .volume import concat_volume
 
 PAD_MULTIPLE = 32  # inputs must be a multiple of this in H and W
@@ -48,8 +48,13 @@ class StereoRisk(nn.Module):
 
     ``forward(left, right)`` takes raw RGB in 0-255 (any float or uint8 dtype), ``[B,3,H,W]`` with H and
     W multiples of 32. In training mode it returns ``{"coarse": [B,H,W], "refined": [B,H,W]}``; in
-    eval mode the refined ``[B,H,W]`` map. Disparities are in input-resolution pixels.
+    eval mode the refined ``[B,H,W]`` map, or with ``return_risk = True`` the tuple ``(disparity,
+    risk)``: ``risk`` ``[B,H,W]`` is the refined stage's L1 risk at its output (its minimum risk for
+    the L1 head; :func:`~stereorisk.risk.risk_value`), upsampled like the disparity. Disparities and
+    risks are in input-resolution pixels.
     """
+
+    return_risk: bool = False  # eval-mode output selection (export --risk), not part of the network
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
@@ -139,10 +144,14 @@ class StereoRisk(nn.Module):
                                     align_corners=False)[:, 0]
         hyp2 = self.refined_hypotheses(coarse_half)
         cost2 = self.fine(concat_volume(l2, r2, hyp2 / 2.0))
-        refined = self.head(F.softmax(cost2.float(), dim=1), hyp2)  # [B,H/2,W/2], full-res px
+        prob2 = F.softmax(cost2.float(), dim=1)
+        refined_half = self.head(prob2, hyp2)  # [B,H/2,W/2], full-res px
 
-        refined = _upsample(refined, 2)
+        refined = _upsample(refined_half, 2)
         if not self.training:
+            if self.return_risk:
+                c = self.cfg
+                return refined, _upsample(risk_value(refined_half, prob2, hyp2, sigma=c.sigma, kernel=c.kernel), 2)
             return refined
         return {"coarse": _upsample(coarse, 4), "refined": refined}
 

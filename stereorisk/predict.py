@@ -29,16 +29,21 @@ class ContractError(ValueError):
 
 class Predictor:
     """Wraps a network: ``predictor(left, right)`` with uint8 RGB ``[H,W,3]`` arrays of equal size
-    returns float32 disparity ``[H,W]`` in pixels of the input resolution.
+    returns float32 disparity ``[H,W]`` in pixels of the input resolution; ``predictor.predict``
+    returns ``(disparity, risk)``, ``risk`` ``[H,W]`` (px) only when built with ``risk=True``.
 
-    ``net`` maps padded float tensors ``[1,3,H,W]`` (0-255) to ``[1,H,W]``; ``info`` describes the
-    model (path, format, preset, head, iterations) for reports.
+    ``net`` maps padded float tensors ``[1,3,H,W]`` (0-255) to ``[1,H,W]`` (or, with ``risk``, to a
+    ``(disparity, risk)`` pair); ``info`` describes the model (path, format, preset, head,
+    iterations) for reports.
     """
 
-    def __init__(self, net, *, device: str | torch.device = "cpu", info: dict[str, Any] | None = None) -> None:
+    def __init__(self, net, *, device: str | torch.device = "cpu", info: dict[str, Any] | None = None,
+                 risk: bool = False) -> None:
         self.device = torch.device(device)
+        self.risk = risk
         if isinstance(net, StereoRisk):
             net = net.to(self.device).eval()
+            net.return_risk = risk
             info = {"head": net.cfg.head, "iters": net.cfg.iters, "solver": net.cfg.solver, "max_disp": net.cfg.max_disp,
                     "provider": f"torch {self.device.type}", **(info or {})}
         self.net = net
@@ -46,13 +51,15 @@ class Predictor:
 
     @classmethod
     def from_path(cls, path: str | Path, *, device: str = "cpu", threads: int | None = None,
-                  head: str | None = None, iters: int | None = None, solver: str | None = None) -> "Predictor":
+                  head: str | None = None, iters: int | None = None, solver: str | None = None,
+                  risk: bool = False) -> "Predictor":
         """Load a model file: a ``.pt`` checkpoint from ``stereorisk train``, or an exported
         ``.onnx`` (onnxruntime), ``.ts`` (TorchScript) or ``.pt2`` (torch.export) from ``stereorisk export``.
 
         ``device``: ``auto`` (CUDA when available), ``cpu`` or ``cuda`` (a :class:`DeviceError` when
         CUDA cannot be had); ``threads``: intra-op threads (default: the runtime's choice).
-        ``info["provider"]`` says what the model runs on.
+        ``info["provider"]`` says what the model runs on. ``risk``: also return the minimum-risk map
+        (a checkpoint always can; an exported model needs the output from ``export --risk``).
         """
         path = Path(path)
         if path.suffix not in MODEL_SUFFIXES:
@@ -62,8 +69,8 @@ class Predictor:
         if path.suffix != ".pt":
             if head is not None or iters is not None or solver is not None:
                 raise ValueError("--head/--iters/--solver apply to .pt checkpoints; an exported model has them built in")
-            net, info = _load_exported(path, device, threads)
-            return cls(net, info=info)
+            net, info = _load_exported(path, device, threads, risk)
+            return cls(net, info=info, risk=risk)
         dev = torch_device(device)
         if threads:
             torch.set_num_threads(threads)
@@ -72,12 +79,17 @@ class Predictor:
         if changes:
             model.configure_head(**changes)
         recipe = ckpt.get("recipe", {})
-        return cls(model, device=dev, info={"model": str(path), "format": "checkpoint",
-                                               "preset": recipe.get("preset"), "recipe": recipe.get("name"),
-                                               "step": ckpt.get("step")})
+        return cls(model, device=dev, risk=risk, info={"model": str(path), "format": "checkpoint",
+                                                         "preset": recipe.get("preset"), "recipe": recipe.get("name"),
+                                                         "step": ckpt.get("step")})
+
+    def __call__(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        return self.predict(left, right)[0]
 
     @torch.no_grad()
-    def __call__(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+    def predict(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(disparity, risk)``, both float32 ``[H,W]`` px at the input resolution; ``risk`` is None
+        unless this predictor was built with ``risk=True``."""
         if left.shape != right.shape:
             raise ValueError(f"left image {left.shape[1]}x{left.shape[0]} and right image "
                              f"{right.shape[1]}x{right.shape[0]} differ in size; pass a rectified pair of equal size")
@@ -94,8 +106,9 @@ class Predictor:
                              f"{lt.shape[-2]}x{lt.shape[-1]} pair (padded {padded[0].shape[-2]}x{padded[0].shape[-1]}); "
                              "export with --dynamic or at this size")
         out = self.net(*padded)
-        out = torch.as_tensor(out)
-        return padder.unpad(out)[0].cpu().numpy().astype(np.float32)
+        maps = [padder.unpad(torch.as_tensor(t))[0].cpu().numpy().astype(np.float32)
+                for t in (out if isinstance(out, tuple) else (out,))]
+        return maps[0], (maps[1] if self.risk else None)
 
 
 def default_model() -> Path:
@@ -106,7 +119,7 @@ def default_model() -> Path:
     return DEFAULT_MODEL
 
 
-def _load_exported(path: Path, device: str, threads: int | None):
+def _load_exported(path: Path, device: str, threads: int | None, risk: bool = False):
     """``(net, info)`` for an exported model, after checking its metadata contract."""
     from stereorisk.export import FORMAT, FORMAT_VERSION
     from stereorisk.export.runtime import open_exported
@@ -126,7 +139,11 @@ def _load_exported(path: Path, device: str, threads: int | None):
         first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
         raise ValueError(f"{path}: not a readable exported model ({first})") from None
     meta = opened.meta
+    if risk and "risk" not in opened.outputs:
+        raise ValueError(f"{path} has no risk output; re-export it with 'stereorisk export --risk' or pass the .pt checkpoint")
     info = {"model": str(path), "format": path.suffix.lstrip("."), "preset": meta.get("preset"), "provider": opened.provider,
             "head": meta.get("head"), "iters": int(meta["iters"]), "solver": meta.get("solver", "bisect"), "recipe": meta.get("recipe"),
             "step": meta.get("step"), "size": (int(meta["height"]), int(meta["width"])) if meta.get("height") else None}
+    if risk:
+        return (lambda left, right: tuple(opened.run_all(left, right)[k] for k in ("disparity", "risk"))), info
     return opened.run, info

@@ -31,7 +31,7 @@ import math
 import torch
 from torch import Tensor
 
-__all__ = ["l1_risk", "expectation", "risk_gradient_terms", "KERNELS", "SOLVERS", "MAX_ADAPTIVE_ITERS"]
+__all__ = ["l1_risk", "expectation", "risk_value", "risk_gradient_terms", "KERNELS", "SOLVERS", "MAX_ADAPTIVE_ITERS"]
 
 KERNELS = ("laplacian", "gaussian")
 SOLVERS = ("bisect", "exact")
@@ -272,6 +272,32 @@ def l1_risk(
         # Inference / export: plain tensor ops, so tracers see (and unroll) the bisection itself.
         p, d = _sanitize(prob, disp)
         return _solve(p, _as_volume(d, p), float(sigma), float(tol), iters, kernel, solver)
+
+
+def _abs_moment(t: Tensor, sigma: float, kernel: str) -> Tensor:
+    """``phi(t) = E|t - X|`` for ``X`` drawn from the kernel centred at 0 (the antiderivative of ``c``)."""
+    if kernel == "laplacian":
+        a = t.abs()
+        return a + sigma * torch.exp(-a / sigma)
+    z = t / sigma
+    return t * torch.erf(z / math.sqrt(2.0)) + sigma * math.sqrt(2.0 / math.pi) * torch.exp(-0.5 * z * z)
+
+
+def risk_value(y: Tensor, prob: Tensor, disp: Tensor, *, sigma: float = 1.1, kernel: str = "laplacian") -> Tensor:
+    """The continuous L1 risk ``F(y) = integral |y - x| p(x) dx`` at ``y`` ``[B,H,W]``; ``[B,H,W]`` fp32.
+
+    At the L1-risk minimiser (:func:`l1_risk`'s output) this is each pixel's minimum risk: the
+    expected absolute disparity error under the network's own distribution, in the unit of
+    ``disp`` (full-resolution pixels in the network). Low where one sharp mode dominates, high for
+    broad or multi-modal distributions, so it serves as a per-pixel confidence. Unlike the
+    minimiser, the minimum value is a continuous function of ``prob`` even where two modes have
+    equal mass. ``prob``/``disp`` as for :func:`l1_risk` (sanitised the same way).
+    """
+    _check_kernel(kernel)
+    with torch.autocast(device_type=prob.device.type, enabled=False):
+        p, d = _sanitize(prob, disp)
+        d = _as_volume(d, p)
+        return (p * _abs_moment(y.float().unsqueeze(1) - d, float(sigma), kernel)).sum(dim=1)
 
 
 def expectation(prob: Tensor, disp: Tensor) -> Tensor:

@@ -196,3 +196,46 @@ def test_exact_solver_exports_without_loops_and_matches_eager(ckpt: Path, tmp_pa
     exact = Predictor.from_path(tmp_path / "m.onnx")(left, right)
     bisect30 = Predictor.from_path(ckpt, iters=30)(left, right)
     assert np.percentile(np.abs(exact - bisect30), 99.9) <= 0.05
+
+
+def test_risk_output_exports_verifies_and_reaches_infer(ckpt: Path, tmp_path: Path) -> None:
+    """--risk adds a second output: named and dynamic in the graph, listed in the metadata, gated
+    like the disparity, leaves the disparity unchanged, and infer --format risk writes it."""
+    import cv2
+
+    out = _export(ckpt, tmp_path / "m", "--onnx", "--torchscript", "--pt2", "--dynamic", "--risk")
+    assert out.count("risk") >= 3 and "NO" not in out  # a verified row per size for the risk output
+    proto = onnx.load(str(tmp_path / "m.onnx"))
+    assert [o.name for o in proto.graph.output] == ["disparity", "risk"]
+    assert all(d.dim_param for d in proto.graph.output[1].type.tensor_type.shape.dim)
+    assert read_metadata(tmp_path / "m.onnx")["outputs"] == read_metadata(tmp_path / "m.ts")["outputs"] == "disparity,risk"
+    rng = np.random.default_rng(3)
+    left, right = (rng.integers(0, 256, (50, 90, 3), dtype=np.uint8) for _ in range(2))
+    plain = Predictor.from_path(ckpt, iters=ITERS)(left, right)
+    ref_disp, ref_risk = Predictor.from_path(ckpt, iters=ITERS, risk=True).predict(left, right)
+    assert np.array_equal(ref_disp, plain)  # asking for the risk does not change the disparity
+    assert ref_risk.shape == (50, 90) and (ref_risk >= 1.1 - 1e-4).all()  # >= sigma: the kernel's own spread
+    assert read_metadata(tmp_path / "m.pt2")["outputs"] == "disparity,risk"
+    for suffix in ("onnx", "ts", "pt2"):
+        if suffix == "pt2":  # static (64x128): feed it a pair of its own size
+            left, right = (rng.integers(0, 256, (64, 128, 3), dtype=np.uint8) for _ in range(2))
+            ref_disp, ref_risk = Predictor.from_path(ckpt, iters=ITERS, risk=True).predict(left, right)
+        disp, risk = Predictor.from_path(tmp_path / f"m.{suffix}", risk=True).predict(left, right)
+        assert np.percentile(np.abs(risk - ref_risk), 99.9) <= 0.05 and np.percentile(np.abs(disp - ref_disp), 99.9) <= 0.05
+    # infer --format risk through onnxruntime, decoded by OpenCV, against the checkpoint in PyTorch
+    left, right = (rng.integers(0, 256, (50, 90, 3), dtype=np.uint8) for _ in range(2))
+    ref_risk = Predictor.from_path(ckpt, iters=ITERS, risk=True).predict(left, right)[1]
+    lp, rp = tmp_path / "l.png", tmp_path / "r.png"
+    for p, img in ((lp, left), (rp, right)):
+        cv2.imwrite(str(p), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    r = CliRunner().invoke(app, ["infer", str(lp), str(rp), "--model", str(tmp_path / "m.onnx"), "--format", "risk,pfm",
+                                 "--out", str(tmp_path / "o")])
+    assert r.exit_code == 0, (r.output, r.exception)
+    decoded = cv2.imread(str(tmp_path / "o" / "l_risk.pfm"), cv2.IMREAD_UNCHANGED)
+    assert decoded.shape == (50, 90) and np.percentile(np.abs(decoded - ref_risk), 99.9) <= 0.05
+    # a model exported without the output: one line saying how to get it, nothing written
+    _export(ckpt, tmp_path / "plain", "--onnx", "--dynamic")
+    r = CliRunner().invoke(app, ["infer", str(lp), str(rp), "--model", str(tmp_path / "plain.onnx"), "--format", "risk",
+                                 "--out", str(tmp_path / "o2")])
+    assert isinstance(r.exception, UserError) and "no risk output" in str(r.exception) and "--risk" in str(r.exception)
+    assert not any((tmp_path / "o2").glob("*"))

@@ -216,3 +216,23 @@ def test_submit_refuses_incomplete_sets_and_leaves_no_zip_when_interrupted(ckpt:
     code, _, _ = _run("submit", "kitti15", str(root), "--model", str(ckpt), "--out", str(target), "--limit", "2")
     assert code != 0 and not target.exists()
     assert not [p for p in tmp_path.iterdir() if p.name.startswith(".interrupted")]  # no temp file left
+
+
+def test_shipped_model_risk_map_predicts_its_own_errors() -> None:
+    """The shipped ONNX model carries the risk output, and on the sample scenes (ground truth decoded
+    by OpenCV) pixels it rates low-risk are far more accurate than those it rates high-risk."""
+    from stereorisk.predict import DEFAULT_MODEL
+
+    root = Path(__file__).resolve().parents[1] / "samples" / "synthetic"
+    pred = Predictor.from_path(DEFAULT_MODEL, risk=True)
+    rgb = lambda p: cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)  # noqa: E731
+    low, high = [], []
+    for name in ("0007_000000.png", "0007_000001.png"):
+        disp, risk = pred.predict(rgb(root / "left" / name), rgb(root / "right" / name))
+        gt = cv2.imread(str(root / "disp" / name.replace(".png", ".pfm")), cv2.IMREAD_UNCHANGED)
+        err = np.abs(disp - gt)[gt > 0]
+        r = risk[gt > 0]
+        low.append(np.median(err[r <= np.quantile(r, 0.25)]))
+        high.append(np.median(err[r >= np.quantile(r, 0.75)]))
+    assert (risk >= 1.1 - 1e-4).all()
+    assert max(low) * 2 < min(high), (low, high)  # measured: 0.32, 0.26 px vs 1.65, 0.88 px

@@ -277,3 +277,33 @@ def test_exact_solver_shares_the_ift_gradient() -> None:
         l1_risk(torch.softmax(logits, 1), d, solver="exact", kernel="gaussian")
     with pytest.raises(ValueError, match="unknown solver"):
         l1_risk(torch.softmax(logits, 1), d, solver="magic")
+
+
+@pytest.mark.parametrize("kernel", ["laplacian", "gaussian"])
+def test_risk_value_is_the_integral_of_the_absolute_error(kernel: str) -> None:
+    """F(y) = integral |y - x| p(x) dx by dense numerical quadrature of the interpolated density
+    (not the closed form), at the minimiser and at arbitrary points; min F over y is at l1_risk's y."""
+    rng = np.random.default_rng(11)
+    n, n_pix, sigma = 24, 40, 1.1
+    p = _distributions("bimodal", n_pix // 2, rng, n=n)
+    p = np.concatenate([p, _distributions("random", n_pix // 2, rng, n=n)])
+    d = np.sort(rng.uniform(0, 60, (n_pix, n)), axis=1)  # per-pixel, non-uniform hypotheses
+    prob = torch.from_numpy(p.T.copy()).float().view(1, n, 1, n_pix)
+    disp = torch.from_numpy(d.T.copy()).float().view(1, n, 1, n_pix)
+    y_star = l1_risk(prob, disp, sigma=sigma, iters=30, kernel=kernel)
+    x = np.linspace(-40.0, 100.0, 280_001)
+    dx = x[1] - x[0]
+    for y in (y_star, torch.from_numpy(rng.uniform(0, 60, (1, 1, n_pix))).float()):
+        got = risk_mod.risk_value(y, prob, disp, sigma=sigma, kernel=kernel).numpy().ravel()
+        yv = y.numpy().ravel().astype(np.float64)
+        for j in range(0, n_pix, 7):
+            t = x[None] - d[j][:, None]
+            k = (np.exp(-np.abs(t) / sigma) / (2 * sigma) if kernel == "laplacian"
+                 else np.exp(-0.5 * (t / sigma) ** 2) / (sigma * np.sqrt(2 * np.pi)))
+            density = (p[j][:, None] * k).sum(0)
+            expected = float((np.abs(yv[j] - x) * density).sum() * dx)
+            assert got[j] == pytest.approx(expected, abs=2e-4, rel=1e-4)
+    at_min = risk_mod.risk_value(y_star, prob, disp, sigma=sigma, kernel=kernel)
+    for shift in (-0.3, 0.3):
+        assert (risk_mod.risk_value(y_star + shift, prob, disp, sigma=sigma, kernel=kernel) >= at_min - 1e-5).all()
+    assert (at_min >= sigma * (1.0 if kernel == "laplacian" else np.sqrt(2 / np.pi)) - 1e-4).all()  # kernel's own spread
