@@ -11,6 +11,7 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from pathlib import Path
 
@@ -228,12 +229,22 @@ def test_sigint_during_submit_leaves_no_zip(world: dict, tmp_path: Path) -> None
 def test_sigint_during_train_writes_a_resumable_checkpoint(tmp_path: Path) -> None:
     run = tmp_path / "run"
     args = [str(EXE), "train", "--recipe", "synthetic", "--preset", "tiny", "--steps", "400", "--crop", "64x128",
-            "--batch-size", "2", "--workers", "0", "--out", str(run), "--set", "ckpt_every=1000", "--set", "val_every=1000"]
+            "--batch-size", "2", "--workers", "0", "--out", str(run), "--set", "ckpt_every=1000", "--set", "val_every=1000",
+            "--set", "log_every=1"]
     p = subprocess.Popen(args, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, preexec_fn=_sigint_default)
-    _wait_for(lambda: (run / "tb").exists() or p.poll() is not None)
-    time.sleep(3.0)
+    lines: list[str] = []
+    errs: list[str] = []
+    readers = [threading.Thread(target=lambda f=f, acc=acc: acc.extend(iter(f.readline, "")), daemon=True)
+               for f, acc in ((p.stdout, lines), (p.stderr, errs))]
+    for t in readers:
+        t.start()
+    # Interrupt once steps are being taken (a fixed delay fails on a loaded machine: no step yet).
+    _wait_for(lambda: any("step 2/400" in ln for ln in lines) or p.poll() is not None, timeout=300)
     p.send_signal(signal.SIGINT)
-    out, err = p.communicate(timeout=120)
+    p.wait(timeout=120)
+    for t in readers:
+        t.join(timeout=10)
+    out, err = "".join(lines), "".join(errs)
     assert p.returncode == 130 and "Traceback" not in err, err
     assert "resume with" in out
     ckpt = torch.load(run / "last.pt", weights_only=True)
