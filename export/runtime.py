@@ -18,7 +18,8 @@ import numpy as np
 import torch
 
 Runner = Callable[[torch.Tensor, torch.Tensor], np.ndarray]
-AllRunner = Callable[[torch.Tensor, torch.Tensor], "dict[str, np.ndarray]"]
+# (left, right, output names) -> {name: array}
+OutputsRunner = Callable[[torch.Tensor, torch.Tensor, "tuple[str, ...]"], "dict[str, np.ndarray]"]
 DEVICES = ("auto", "cpu", "cuda")
 
 # CUDA provider options: HEURISTIC picks cuDNN convolution algorithms without benchmarking each
@@ -39,12 +40,16 @@ class Opened:
     px when exported with ``--risk``)."""
 
     meta: dict[str, str]
-    run_all: AllRunner
+    run_outputs: OutputsRunner
     provider: str  # e.g. "CPUExecutionProvider", "CUDAExecutionProvider", "torch cpu", "torch cuda"
     outputs: tuple[str, ...] = ("disparity",)
 
     def run(self, left: torch.Tensor, right: torch.Tensor) -> np.ndarray:
-        return self.run_all(left, right)["disparity"]
+        # Only the disparity is fetched: onnxruntime then skips the risk output's copy.
+        return self.run_outputs(left, right, ("disparity",))["disparity"]
+
+    def run_all(self, left: torch.Tensor, right: torch.Tensor) -> dict[str, np.ndarray]:
+        return self.run_outputs(left, right, self.outputs)
 
 
 def check_device(device: str) -> None:
@@ -121,11 +126,11 @@ def open_exported(path: str | Path, *, full_check: bool = False, device: str = "
         np_dtype = np.uint8 if meta.get("input_dtype") == "uint8" else np.float32
         names = tuple(o.name for o in sess.get_outputs())
 
-        def run_all(left: torch.Tensor, right: torch.Tensor) -> dict[str, np.ndarray]:
+        def run_outputs(left: torch.Tensor, right: torch.Tensor, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
             feeds = {"left": left.cpu().numpy().astype(np_dtype), "right": right.cpu().numpy().astype(np_dtype)}
-            return dict(zip(names, sess.run(list(names), feeds)))
+            return dict(zip(wanted, sess.run(list(wanted), feeds)))
 
-        return Opened(meta, run_all, provider, names)
+        return Opened(meta, run_outputs, provider, names)
     extra = {"stereorisk.json": ""}
     dev = torch_device(device)
     if path.suffix == ".ts":
@@ -143,10 +148,10 @@ def open_exported(path: str | Path, *, full_check: bool = False, device: str = "
 
     names = tuple(meta.get("outputs", "disparity").split(","))
 
-    def run_torch(left: torch.Tensor, right: torch.Tensor) -> dict[str, np.ndarray]:
-        with torch.no_grad():
+    def run_torch(left: torch.Tensor, right: torch.Tensor, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
+        with torch.no_grad():  # a traced module computes every output; only the wanted ones are copied
             out = module(left.to(dev, dtype), right.to(dev, dtype))
         out = out if isinstance(out, (tuple, list)) else (out,)
-        return {n: t.cpu().numpy() for n, t in zip(names, out)}
+        return {n: t.cpu().numpy() for n, t in zip(names, out) if n in wanted}
 
     return Opened(meta, run_torch, f"torch {dev.type}", names)
