@@ -164,7 +164,7 @@ def synthetic(
     count: int = typer.Option(8, "--count", "-n", min=1, help="Number of pairs."),
     seed: int = typer.Option(0, "--seed", help="Scene seed: the same seed and index give the same scene."),
     size: str = typer.Option("256x512", "--size", help="Image size HEIGHTxWIDTH."),
-    max_disp: float = typer.Option(64.0, "--max-disp", min=1.0, help="Exclusive upper bound of the disparities (px)."),
+    max_disp: float = typer.Option(192.0, "--max-disp", min=1.0, help="Exclusive upper bound of the disparities (px)."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing files."),
 ) -> None:
     """Write procedurally generated stereo pairs with exact ground truth.
@@ -242,7 +242,7 @@ def _out_dir(path: Path) -> Path:
 def infer(
     left: str = typer.Argument(..., help="Left image, a folder of left images, or a quoted glob such as 'seq/left/*.png'."),
     right: str = typer.Argument(..., help="Right image / folder / glob (paired with the left by file name)."),
-    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model (.onnx/.ts/.pt2/.pt) [default: the shipped model]."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model (.onnx/.ts/.pt2/.pt), or sgbm for OpenCV StereoSGBM [default: the shipped model]."),
     out: Path = typer.Option(Path("disparity"), "--out", "-o", help="Output folder."),
     format_: list[str] = typer.Option(["png16", "color"], "--format", "-f", help="png16, pfm, npy, color, risk (comma-separated or repeated)."),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or cuda."),
@@ -307,7 +307,7 @@ def infer(
 def submit(
     benchmark: str = typer.Argument(..., help="kitti15 or kitti12."),
     root: Path = typer.Argument(..., help="The benchmark root (holding testing/) or its testing/ folder."),
-    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model (.onnx/.ts/.pt2/.pt) [default: the shipped model]."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model (.onnx/.ts/.pt2/.pt), or sgbm for OpenCV StereoSGBM [default: the shipped model]."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Zip to write [default: BENCHMARK_submission.zip]."),
     device: str = typer.Option("auto", "--device", help="auto (CUDA when available), cpu or cuda."),
     threads: Optional[int] = typer.Option(None, "--threads", min=1, help="Intra-op CPU threads [default: the runtime's]."),
@@ -429,10 +429,10 @@ def benchmark(
 def eval_(
     dataset: str = typer.Argument(..., help="sceneflow | kitti15 | kitti12 | middlebury | eth3d | synthetic"),
     root: Optional[Path] = typer.Argument(None, help="Dataset root (not used by synthetic)."),
-    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model (.pt/.onnx/.ts/.pt2) [default: the shipped model]."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model (.pt/.onnx/.ts/.pt2), or sgbm for OpenCV StereoSGBM [default: the shipped model]."),
     predictions: Optional[Path] = typer.Option(None, "--predictions", help="Score precomputed maps (NAME.png/.pfm/.npy) instead of a model."),
     split: Optional[str] = typer.Option(None, "--split", help="Dataset split [default: the one with ground truth]."),
-    max_disp: Optional[float] = typer.Option(None, "--max-disp", min=1.0, help="SceneFlow GT cut-off / synthetic range [192 / 64]."),
+    max_disp: Optional[float] = typer.Option(None, "--max-disp", min=1.0, help="SceneFlow GT cut-off / synthetic range (px) [192]."),
     limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Evaluate only the first N pairs (synthetic: N scenes, default 50)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write every number and the settings to this JSON file."),
     head: Optional[str] = typer.Option(None, "--head", help="Test-time head: risk or expectation (same weights)."),
@@ -467,7 +467,7 @@ def eval_(
         raise UserError("pass one of --model (run a model) or --predictions DIR (score saved maps), not both")
     if head is not None and head not in ("risk", "expectation"):
         raise UserError(f"--head must be risk or expectation, got {head!r}")
-    cut = max_disp if max_disp is not None else (64.0 if dataset == "synthetic" else 192.0)
+    cut = max_disp if max_disp is not None else 192.0
     try:
         ds = open_dataset(dataset, root, split=split, max_disp=cut, resolution=resolution, limit=limit, seed=seed,
                           size=_parse_size(size, "--size"))

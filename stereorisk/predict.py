@@ -12,6 +12,7 @@ import torch
 from .checkpoint import model_from_checkpoint
 from .model import StereoRisk
 from .padding import InputPadder
+from .sgbm import NAME as SGBM_NAME, SGBM
 
 from stereorisk.export.runtime import DeviceError, torch_device  # device rules shared with exported models
 
@@ -54,13 +55,18 @@ class Predictor:
                   head: str | None = None, iters: int | None = None, solver: str | None = None,
                   risk: bool = False) -> "Predictor":
         """Load a model file: a ``.pt`` checkpoint from ``stereorisk train``, or an exported
-        ``.onnx`` (onnxruntime), ``.ts`` (TorchScript) or ``.pt2`` (torch.export) from ``stereorisk export``.
+        ``.onnx`` (onnxruntime), ``.ts`` (TorchScript) or ``.pt2`` (torch.export) from ``stereorisk export``;
+        the word ``sgbm`` gives OpenCV's StereoSGBM baseline (:class:`~stereorisk.sgbm.SGBM`, same interface).
 
         ``device``: ``auto`` (CUDA when available), ``cpu`` or ``cuda`` (a :class:`DeviceError` when
         CUDA cannot be had); ``threads``: intra-op threads (default: the runtime's choice).
         ``info["provider"]`` says what the model runs on. ``risk``: also return the minimum-risk map
         (a checkpoint always can; an exported model needs the output from ``export --risk``).
         """
+        if str(path).lower() == SGBM_NAME:  # the classical baseline, not a file
+            if head is not None or iters is not None or solver is not None or risk:
+                raise ValueError("--model sgbm is OpenCV's StereoSGBM: it has no --head/--iters/--solver and no risk map")
+            return SGBM(threads=threads)
         path = Path(path)
         if path.suffix not in MODEL_SUFFIXES:
             raise ValueError(f"{path}: unsupported model file type {path.suffix!r}; pass one of {', '.join(MODEL_SUFFIXES)}")

@@ -65,7 +65,7 @@ class Recipe:
     occlusion_aug: bool = True
     occlusion_size: tuple[int, int] = (50, 100)  # side range of the right-view occluders, pixels
     # The synthetic generator: disparity range of the scenes and the number of distinct scenes.
-    synthetic_max_disp: float = 64.0
+    synthetic_max_disp: float = 192.0
     synthetic_length: int = 100_000
     val_every: int = 1000
     val_samples: int = 16
@@ -73,7 +73,7 @@ class Recipe:
     log_every: int = 10
     workers: int = 2
     seed: int = 0
-    amp: str = "auto"  # auto (bf16/fp16 on CUDA, off on CPU) | off | bf16 | fp16
+    amp: str = "auto"  # auto (bf16/fp16 on CUDA, bf16 on CPUs with native bf16) | off | bf16 | fp16
 
     def __post_init__(self) -> None:
         if self.dataset not in DATASETS:
@@ -129,25 +129,23 @@ RECIPES: dict[str, Recipe] = {
     # A quick CPU demo on the procedural generator.
     "synthetic": Recipe(name="synthetic", dataset="synthetic", preset="small", steps=2_000, batch_size=2,
                         crop=(256, 512), lr=1e-3, final_lr=1e-7, val_every=200, ckpt_every=200, val_samples=8),
-    # The model that ships inside the package (45 min on a 2-core CPU). Why these choices:
-    # - hypotheses cover exactly the training disparities (16 over 0-64 px, 4 px apart = one
-    #   1/4-resolution pixel, PSMNet's spacing): with the small preset's 0-192 px grid and scenes
-    #   below 64 px, the expectation head can only output the scenes' typical disparity by putting
-    #   all its mass on one hypothesis; the softmax saturated within ~40 steps, the output stopped
-    #   depending on the right image, and two runs stayed at EPE ~10 px for 500-1100 steps. A grid
-    #   that matches the data keeps the early distribution broad (the calibration run's setting);
-    #   the 3x smaller coarse volume also makes a step faster;
-    # - 128x256 crops, batch 4: on this CPU, pixels per second are about the same at any crop size,
-    #   so small crops buy more steps (docs/calibration: 128x256 learns a usable model);
-    # - occluders scaled to the crop (appendix A's 50-100 px would cover a third of a 128-px crop);
+    # The model that ships inside the package: the small preset's full 0-192 px grid (48 coarse
+    # hypotheses 4 px apart, one 1/4-resolution pixel: PSMNet's spacing) on photograph-textured
+    # synthetic scenes whose disparities cover 0-192 px (most pixels below ~100 px), bf16 autocast
+    # on this project's AMX CPUs, many CPU-hours in --stop-after segments. Why these choices:
+    # - 192x384 scenes rendered at crop size: wide enough that a 190 px near object still has a
+    #   match in the right view; on this CPU pixels per second are about the same at any crop size;
+    # - batch 4 (batch-norm statistics of batch 2 were noisy in the first shipped model's trials);
     # - expectation head first, then L1 risk: from scratch the expectation head converges faster
-    #   (its gradient reaches every hypothesis); the last part trains the L1-risk head the model ships
-    #   with (the paper's ablation: L1 risk at test time is better on either training head).
+    #   (its gradient reaches every hypothesis, docs/calibration); the rest trains the L1-risk head
+    #   the model ships with (the paper's ablation: L1 risk at test time is better on either head);
+    # - occluders scaled to the crop (appendix A's 50-100 px would cover half a 192-px crop);
+    # - OneCycle over the whole budget (24k steps, ~12 h at ~1.8 s/step): the schedule must be fixed
+    #   up front, and a run can still ship early from a checkpoint if the curve flattens.
     "default-model": Recipe(name="default-model", dataset="synthetic", preset="small", head="risk",
-                            max_disp=64.0, coarse_hypotheses=16,
-                            expectation_warmup=700, steps=1100, batch_size=4, crop=(128, 256), lr=1e-3,
-                            final_lr=1e-7, pct_start=0.02, occlusion_size=(16, 48), synthetic_max_disp=64.0,
-                            val_every=500, ckpt_every=100, val_samples=32, workers=1, seed=2024),
+                            expectation_warmup=3000, steps=24_000, batch_size=4, crop=(192, 384), lr=1e-3,
+                            final_lr=1e-7, pct_start=0.02, occlusion_size=(24, 80), synthetic_max_disp=192.0,
+                            val_every=500, ckpt_every=250, val_samples=32, workers=1, seed=2024, amp="auto"),
 }
 
 
@@ -300,12 +298,34 @@ def parameter_checksum(model: torch.nn.Module) -> str:
 
 # --- the loop --------------------------------------------------------------------------------
 
-def _amp(recipe: Recipe, device: torch.device) -> torch.dtype | None:
-    if device.type != "cuda" or recipe.amp == "off":
+def cpu_supports_bf16() -> bool:
+    """Whether this CPU runs bf16 matmuls/convolutions natively (AVX512-BF16 or AMX, through oneDNN)."""
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a build without oneDNN
+        return False
+
+
+def autocast_dtype(amp: str, device: torch.device) -> torch.dtype | None:
+    """The autocast dtype for ``amp`` (auto | off | bf16 | fp16) on ``device``; None means fp32.
+
+    ``auto``: bf16 on a CUDA device that has it (else fp16), bf16 on a CPU with native bf16 (AMX /
+    AVX512-BF16: a 2-thread matmul 5x faster than fp32 on this project's CI machine), fp32 on other
+    CPUs (emulated bf16 is slower than fp32). Whatever the dtype, the network keeps sampling
+    positions, softmax and the risk head in fp32 (``model.FP32_PARTS``).
+    """
+    if amp == "off":
         return None
-    if recipe.amp == "auto":
-        return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-    return torch.bfloat16 if recipe.amp == "bf16" else torch.float16
+    if device.type == "cuda":
+        if amp == "auto":
+            return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
+        return torch.bfloat16 if amp == "bf16" else torch.float16
+    if amp == "fp16":
+        # CPU fp16 autocast has no fast kernels and fp16 gradients would need a scaler: refuse.
+        raise ValueError("amp=fp16 needs a CUDA device; on a CPU use --set amp=bf16 or --set amp=off")
+    if amp == "auto":
+        return torch.bfloat16 if cpu_supports_bf16() else None
+    return torch.bfloat16  # bf16 asked for explicitly: honoured even where it is emulated
 
 
 def _schedule(opt: torch.optim.Optimizer, recipe: Recipe) -> torch.optim.lr_scheduler.OneCycleLR:
@@ -355,7 +375,7 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None)
     opt = torch.optim.AdamW(model.parameters(), lr=recipe.lr, weight_decay=recipe.weight_decay)
     sched = _schedule(opt, recipe)
-    amp_dtype = _amp(recipe, ctx.device)
+    amp_dtype = autocast_dtype(recipe.amp, ctx.device)
     scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
     step = 0
     if state is not None:

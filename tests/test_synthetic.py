@@ -24,15 +24,16 @@ def test_shapes_dtypes_and_disparity_range() -> None:
     for s in ds:
         assert s["left"].shape == (96, 160, 3) and s["left"].dtype == np.uint8
         assert s["disp"].dtype == np.float32
-        assert s["disp"].min() >= 2.0 - 1e-4 and s["disp"].max() < 40.0
-        assert s["valid"].all() and (s["noc"] <= s["valid"]).all()
+        d = s["disp"][s["valid"]]
+        assert d.min() >= 2.0 - 1e-4 and d.max() < 40.0
+        assert s["valid"].mean() > 0.99 and (s["noc"] <= s["valid"]).all()
         assert 0.3 < s["noc"].mean() < 1.0
 
 
 def _linear_textures(monkeypatch) -> None:
     """Textures linear in x and y: bilinear resampling reproduces them exactly."""
 
-    def linear(rng, h, w):
+    def linear(rng, h, w, *_):
         yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
         g = rng.uniform(-0.3, 0.3, (2, 3)).astype(np.float32)
         base = rng.uniform(60, 200, 3).astype(np.float32)
@@ -55,7 +56,7 @@ def test_right_view_is_the_exact_warp_at_non_occluded_pixels(monkeypatch) -> Non
         # Keep pixels whose two right-view neighbours both see the same surface (bilinear is then
         # exact up to uint8 rounding): no occlusion edge within 2 px.
         noc = cv2.erode(s["noc"].astype(np.uint8), np.ones((1, 5), np.uint8)).astype(bool)
-        edge = cv2.dilate((cv2.Laplacian(s["disp"], cv2.CV_32F) != 0).astype(np.uint8), np.ones((3, 5), np.uint8))
+        edge = cv2.dilate((np.abs(cv2.Laplacian(s["disp"], cv2.CV_32F)) > 0.01).astype(np.uint8), np.ones((3, 5), np.uint8))
         keep = noc & ~edge.astype(bool) & (xs - s["disp"] > 1)
         errs_noc.append(err[keep])
         errs_occ.append(err[~s["noc"] & (xs - s["disp"] > 1)])
@@ -63,6 +64,55 @@ def test_right_view_is_the_exact_warp_at_non_occluded_pixels(monkeypatch) -> Non
     assert noc_err.size > 10_000
     assert np.percentile(noc_err, 99) <= 1.0  # uint8 rounding of each view
     assert occ_err.size > 100 and np.median(occ_err) > 5  # occluded points really differ
+
+
+def test_disparities_cover_the_full_range_with_a_depth_like_distribution() -> None:
+    """Default 0-192 px: most pixels below ~100 px, a few near surfaces above 150 px (issue 14)."""
+    ds = SyntheticStereo(24, seed=11, height=128, width=256)
+    d = np.concatenate([s["disp"][s["valid"]] for s in ds])
+    assert (d < 100).mean() > 0.7
+    assert (d > 150).mean() > 0.005 and d.max() > 170 and d.max() < 192
+    assert (d < 32).mean() > 0.1  # far background and the ground's upper part
+
+
+def test_ground_plane_grows_toward_the_bottom() -> None:
+    """A scene with only background and ground: disparity rises linearly toward the last row."""
+    cfg = SyntheticConfig(height=96, width=160, ground_prob=1.0, wall_prob=0.0, min_layers=0, max_layers=0,
+                          max_thin=0)
+    rising = 0
+    for i in range(6):
+        rng = np.random.default_rng([4, i])
+        s = syn.render_scene(cfg, rng)
+        bottom = s["disp"][-12:]
+        # Where the ground wins, disparity is linear in y: second differences along the column vanish
+        # (in most columns: a rolled horizon may cross the last rows at one side).
+        linear = np.abs(np.diff(bottom, n=2, axis=0)).max(axis=0) < 1e-3
+        assert linear.mean() > 0.9
+        rising += np.median(s["disp"][-1]) > np.median(s["disp"][0]) + 5
+    assert rising == 6
+
+
+def test_photographs_are_bundled_and_exclude_the_real_stereo_pair() -> None:
+    skimage_data = pytest.importorskip("skimage.data")
+    photos = syn._photos()
+    assert len(photos) == len(syn.PHOTOS) >= 10
+    assert all(p.ndim == 3 and p.shape[2] == 3 and p.dtype == np.float32 and p.std() > 5 for p in photos)
+    for real in skimage_data.stereo_motorcycle()[:2]:  # kept for independent evaluation only
+        assert all(p.shape != real.shape or not np.array_equal(p, real) for p in photos)
+    assert not any("motorcycle" in n for n in syn.PHOTOS)
+    # A photo texture carries a photograph's broad, natural spectrum: neither flat nor white noise.
+    rng = np.random.default_rng(0)
+    tex = syn._photo(rng, 96, 160)
+    assert tex.shape == (96, 160, 3) and np.isfinite(tex).all()
+
+
+def test_procedural_only_scenes_need_no_photographs(monkeypatch) -> None:
+    def no_photos():
+        raise AssertionError("photographs loaded although photos=False")
+
+    monkeypatch.setattr(syn, "_photos", no_photos)
+    s = SyntheticStereo(3, seed=2, height=64, width=96, photos=False)
+    assert s[0]["left"].shape == (64, 96, 3)
 
 
 def test_generator_speed_is_measurable() -> None:

@@ -146,3 +146,65 @@ def test_expectation_warmup_switches_head(tmp_path: Path) -> None:
     train(recipe, tmp_path)
     assert load_checkpoint(tmp_path / "ckpt_0000002.pt")["config"]["head"] == "expectation"
     assert load_checkpoint(tmp_path / "last.pt")["config"]["head"] == "risk"
+
+
+def test_autocast_dtype_rules() -> None:
+    from stereorisk.train import autocast_dtype, cpu_supports_bf16
+
+    cpu = torch.device("cpu")
+    assert autocast_dtype("off", cpu) is None
+    assert autocast_dtype("bf16", cpu) is torch.bfloat16
+    assert autocast_dtype("auto", cpu) is (torch.bfloat16 if cpu_supports_bf16() else None)
+    with pytest.raises(ValueError, match="CUDA"):
+        autocast_dtype("fp16", cpu)
+
+
+def test_bf16_training_runs_convolutions_in_bf16_and_the_head_in_fp32(tmp_path: Path, monkeypatch) -> None:
+    """amp=bf16 on CPU really autocasts (issue 14: it used to be a silent no-op), with the risk layer,
+    softmax and sampling positions in fp32 as on CUDA."""
+    import stereorisk.train as train_mod
+
+    seen: dict[str, set] = {"conv3d": set(), "prob": set(), "head": set(), "grid": set()}
+    real_build = train_mod.build_model
+
+    def build(*a, **kw):
+        model = real_build(*a, **kw)
+        for m in model.modules():
+            if isinstance(m, torch.nn.Conv3d):
+                m.register_forward_hook(lambda mod, i, o: seen["conv3d"].add(o.dtype) if mod.training else None)
+        real_head = model.head
+
+        def head(prob, disp):
+            seen["prob"].add(prob.dtype)
+            out = real_head(prob, disp)
+            seen["head"].add(out.dtype)
+            return out
+
+        model.head = head
+        return model
+
+    real_grid = torch.nn.functional.grid_sample
+
+    def grid_sample(inp, grid, *a, **kw):
+        seen["grid"].add((inp.dtype, grid.dtype))
+        return real_grid(inp, grid, *a, **kw)
+
+    monkeypatch.setattr(train_mod, "build_model", build)
+    monkeypatch.setattr(torch.nn.functional, "grid_sample", grid_sample)
+    train(_recipe(steps=2, val_every=100, ckpt_every=100, amp="bf16"), tmp_path)
+    assert seen["conv3d"] == {torch.bfloat16}
+    assert seen["prob"] == {torch.float32} and seen["head"] == {torch.float32}
+    assert seen["grid"] == {(torch.float32, torch.float32)}
+
+
+def test_bf16_and_fp32_training_agree_within_noise(tmp_path: Path) -> None:
+    runs = {}
+    for amp in ("off", "bf16"):
+        torch.manual_seed(0)
+        ckpt = load_checkpoint(train(_recipe(steps=12, val_every=100, ckpt_every=100, amp=amp), tmp_path / amp))
+        runs[amp] = ckpt
+    a, b = (model_from_checkpoint(tmp_path / k / "last.pt")[0] for k in ("off", "bf16"))
+    diff = [not torch.equal(pa, pb) for pa, pb in zip(a.parameters(), b.parameters())]
+    assert any(diff)  # bf16 changed the arithmetic
+    la, lb = _fixed_batch_loss(a), _fixed_batch_loss(b)
+    assert abs(la - lb) < 0.15 * la, (la, lb)

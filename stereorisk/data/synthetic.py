@@ -1,28 +1,45 @@
-"""A procedural stereo dataset with exact ground truth: layered, textured planar shapes.
+"""A procedural stereo dataset with exact ground truth: photograph-textured planar scenes.
 
-A scene is a slanted background plane plus ``K`` shapes (ellipses, convex polygons, thin bars and
-smooth star-shaped blobs), each a plane ``d = a + b*x + c*y`` in *left-image* pixel coordinates,
-with a texture painted in the left image's frame. Layers are drawn back to front in ascending
-order of disparity (closer surfaces are in front).
+A scene is a set of planar layers, each ``d = a + b*x + c*y`` in *left-image* pixel coordinates with
+a texture painted in the left image's frame, and a shape (or none: an unbounded plane):
 
-- Left view: at each integer pixel, the front-most layer whose (analytic) shape covers it.
+- a far background plane (sky-like low texture or a photograph);
+- often a ground plane slanted toward the camera (a floor or a road: disparity growing linearly
+  toward the bottom of the image, zero-crossing above the horizon so the background shows there);
+- sometimes a side wall (disparity growing toward one image side);
+- objects (ellipses, convex polygons, bars, star-shaped blobs), some standing on the ground at the
+  row where the ground has their disparity, some near the camera (large and with large disparity);
+- thin structures (poles and wires, 1-6 px wide).
+
+Visibility is a z-buffer on the exact planes (the layer with the largest disparity wins), so layers
+may intersect and slanted planes occlude correctly:
+
+- Left view: at each integer pixel, the covering layer with the largest disparity.
 - Right view, by exact inverse warping: right pixel ``x_r`` sees layer ``k``'s point at
-  ``x_l = (x_r + a + c*y) / (1 - b)`` (solving ``x_r = x_l - d(x_l, y)``); the front-most layer whose
-  shape covers ``x_l`` wins and its texture is sampled there (bilinear).
-- Ground truth: the disparity of the left pixel's front-most layer (exact), and the non-occluded mask:
-  the left point is visible in the right view iff ``x - d >= 0`` and no layer in front of it covers
-  the corresponding right pixel — evaluated on the analytic shapes, so it is exact too.
-- Photometric differences between the views (gain, bias, gamma, blur, sensor noise) are drawn
-  independently per view; textures mix multi-scale (1/f-like) noise, stripes, flat colour,
-  gradients, checkerboards and dot clutter, so a model sees textureless, repetitive and natural-ish
-  regions.
+  ``x_l = (x_r + a + c*y) / (1 - b)`` (solving ``x_r = x_l - d(x_l, y)``); among the layers whose
+  shape covers ``x_l`` the one with the largest disparity there wins, its texture sampled (bilinear).
+- Ground truth: the winning layer's disparity (exact), and the non-occluded mask: the left point is
+  visible in the right view iff ``x - d >= 0`` and no other layer covers the same right-view point
+  with a larger disparity, evaluated on the analytic shapes and planes, so it is exact too.
+
+Disparities follow a depth-like distribution: most pixels lie in the lower half of the range (far
+background, the ground's upper part, most objects), a minority of near objects and the ground's
+bottom rows reach the top of the range (with the default 0-192 px, most pixels below ~100 px, some
+up to 190). Textures mix photographs bundled with scikit-image (random crop, scale, rotation, tint
+and contrast; never its stereo pair, which is kept for independent evaluation), multi-scale
+(1/f-like) noise, flat and gradient regions (low texture), tiled patches, stripes and checkerboards
+(repeated texture) and dot clutter. Each view gets its own photometric distortions: gain, bias,
+gamma, vignetting, a low-frequency brightness field (view-dependent shading), blur and
+signal-dependent sensor noise.
 
 Everything is drawn from ``numpy.random.default_rng([seed, index])``: a scene depends only on its
-seed and index (reproducible, independent of workers and of the order of access).
+seed and index (reproducible, independent of workers and of the order of access; the photographs
+are fixed files of the installed scikit-image).
 """
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import asdict, dataclass
 from typing import Any
@@ -33,6 +50,12 @@ from torch.utils.data import Dataset
 
 from .base import Sample
 
+# scikit-image's bundled photographs (public domain / CC0, see skimage/data/README.txt) used as
+# textures. Deliberately absent: motorcycle_left/right (a real stereo pair with ground truth: real
+# pairs are for independent evaluation only) and synthetic drawings.
+PHOTOS = ("astronaut", "brick", "camera", "cell", "chelsea", "clock", "coffee", "coins", "grass", "gravel",
+          "hubble_deep_field", "immunohistochemistry", "moon", "page", "retina", "rocket", "text")
+
 
 @dataclass(frozen=True)
 class SyntheticConfig:
@@ -41,22 +64,47 @@ class SyntheticConfig:
     height: int = 256
     width: int = 512
     min_disp: float = 0.5
-    max_disp: float = 64.0  # exclusive upper bound of every disparity in the scene
-    min_layers: int = 3
+    max_disp: float = 192.0  # exclusive upper bound of every disparity in the scene
+    min_layers: int = 3  # objects (besides background, ground, wall and thin structures)
     max_layers: int = 10
-    noise: float = 3.0  # max sensor-noise std, in 0-255 units
-    photometric: bool = True  # view-dependent gain / bias / gamma / blur
+    max_thin: int = 4  # thin structures (poles, wires) per scene: 0..max_thin
+    noise: float = 3.0  # max sensor-noise std at mid-grey, in 0-255 units
+    photometric: bool = True  # view-dependent gain / bias / gamma / vignetting / shading / blur
+    photos: bool = True  # photograph textures (needs scikit-image); False: procedural only
+    ground_prob: float = 0.7  # probability of a ground plane
+    wall_prob: float = 0.25  # probability of a side wall
+    near_prob: float = 0.3  # share of objects near the camera (upper half of the range)
 
     def __post_init__(self) -> None:
         if self.height < 8 or self.width < 8:
             raise ValueError(f"synthetic images must be at least 8x8, got {self.height}x{self.width}")
         if not 0 <= self.min_disp < self.max_disp:
             raise ValueError(f"need 0 <= min_disp < max_disp, got {self.min_disp}, {self.max_disp}")
-        if not 0 <= self.min_layers <= self.max_layers:
-            raise ValueError("need 0 <= min_layers <= max_layers")
+        if not 0 <= self.min_layers <= self.max_layers or self.max_thin < 0:
+            raise ValueError("need 0 <= min_layers <= max_layers and max_thin >= 0")
+        for f in ("ground_prob", "wall_prob", "near_prob"):
+            if not 0.0 <= getattr(self, f) <= 1.0:
+                raise ValueError(f"{f} must be in [0, 1], got {getattr(self, f)}")
 
 
 # --- textures -------------------------------------------------------------------------------
+
+@functools.lru_cache(maxsize=1)
+def _photos() -> tuple[np.ndarray, ...]:
+    """scikit-image's bundled photographs as float32 RGB ``[H,W,3]`` 0-255 (read once per process)."""
+    try:
+        import skimage.data
+    except ImportError:
+        raise RuntimeError("photograph textures need scikit-image: pip install scikit-image "
+                           "(or SyntheticConfig(photos=False))") from None
+    out = []
+    for name in PHOTOS:
+        img = np.asarray(getattr(skimage.data, name)())  # files inside the wheel: nothing is downloaded
+        if img.ndim == 2:
+            img = np.repeat(img[..., None], 3, axis=-1)
+        out.append(np.ascontiguousarray(img[..., :3], dtype=np.float32))
+    return tuple(out)
+
 
 def _colour(rng: np.random.Generator) -> np.ndarray:
     return rng.uniform(0, 255, 3).astype(np.float32)
@@ -75,9 +123,50 @@ def _noise(rng: np.random.Generator, h: int, w: int, octaves: int) -> np.ndarray
     return out / total
 
 
-def _texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
-    """One layer's texture ``[h,w,3]`` float32 in 0-255."""
-    kind = rng.choice(["noise", "noise", "stripes", "flat", "gradient", "checker", "dots"])
+def _photo(rng: np.random.Generator, h: int, w: int, min_contrast: float = 0.25) -> np.ndarray:
+    """A random similarity-warped crop of a bundled photograph, re-coloured: ``[h,w,3]`` 0-255."""
+    src = _photos()[int(rng.integers(len(PHOTOS)))]
+    sh, sw = src.shape[:2]
+    scale = math.exp(rng.uniform(math.log(0.3), math.log(2.5)))  # output px per photo px
+    angle = rng.uniform(-180, 180) if rng.random() < 0.4 else rng.uniform(-15, 15)
+    m = cv2.getRotationMatrix2D((rng.uniform(0, sw), rng.uniform(0, sh)), angle, scale)
+    m[:, 2] += (w / 2 - rng.uniform(0, sw), h / 2 - rng.uniform(0, sh))  # random part of the photo
+    img = cv2.warpAffine(src, m, (w, h), flags=cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT_101)
+    if rng.random() < 0.3:
+        img = img[..., rng.permutation(3)]
+    grey = img.mean(-1, keepdims=True)
+    if rng.random() < 0.3:  # grey photograph tinted with a random colour
+        img = grey * (_colour(rng) / 255.0 * 1.5 + 0.25)
+    mean = float(img.mean())
+    contrast = rng.uniform(min_contrast, 1.3)  # low contrast gives weakly textured regions
+    img = mean + contrast * (img - mean)
+    img = img * rng.uniform(0.7, 1.3, 3) + rng.uniform(-40, 40)
+    return img.astype(np.float32)
+
+
+def _texture(rng: np.random.Generator, h: int, w: int, photos: bool = True, large: bool = False) -> np.ndarray:
+    """One layer's texture ``[h,w,3]`` float32 in 0-255.
+
+    ``large``: for surfaces that fill much of the image (ground, walls): mostly textured, as real
+    floors and roads are; a textureless plane over the whole image would teach nothing but guessing.
+    """
+    kinds = ["noise", "stripes", "flat", "gradient", "checker", "dots", "tiled"]
+    weights = np.array([0.25, 0.03, 0.01, 0.01, 0.02, 0.0, 0.1] if large else [0.2, 0.08, 0.1, 0.1, 0.05, 0.05, 0.07])
+    if photos:
+        kinds.append("photo")
+        weights = np.append(weights, 0.55 if large else 0.5)
+    kind = kinds[int(rng.choice(len(kinds), p=weights / weights.sum()))]
+    if kind == "photo":
+        tex = _photo(rng, h, w, min_contrast=0.5 if large else 0.25)
+        if rng.random() < 0.3:
+            tex = tex + rng.normal(0, rng.uniform(0, 4), (h, w, 1))
+        return np.clip(tex, 0, 255).astype(np.float32)
+    if kind == "tiled":  # a small patch repeated: the ambiguity of brick walls and fences
+        ph, pw = (int(v) for v in rng.integers(6, 40, 2))
+        patch = _photo(rng, ph, pw) if photos and rng.random() < 0.7 else _texture(rng, ph, pw, photos=False)
+        reps = (h // ph + 1, w // pw + 1, 1)
+        tex = np.tile(patch, reps)[:h, :w]
+        return np.clip(tex + rng.normal(0, rng.uniform(0, 4), (h, w, 1)), 0, 255).astype(np.float32)
     yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
     c1, c2 = _colour(rng), _colour(rng)
     if kind == "noise":
@@ -85,7 +174,7 @@ def _texture(rng: np.random.Generator, h: int, w: int) -> np.ndarray:
         t = (t - t.min()) / max(float(t.max() - t.min()), 1e-6)
         if rng.random() < 0.5:  # per-channel noise: colourful texture
             t = np.stack([t, _noise(rng, h, w, 4), _noise(rng, h, w, 4)], -1)
-            return 255.0 * np.clip(t, 0, 1) * rng.uniform(0.5, 1.0) + rng.uniform(0, 60)
+            return (255.0 * np.clip(t, 0, 1) * rng.uniform(0.5, 1.0) + rng.uniform(0, 60)).astype(np.float32)
         t = t[..., None]
     elif kind == "stripes":
         theta, period = rng.uniform(0, math.pi), rng.uniform(3, 40)
@@ -169,84 +258,157 @@ def _plane(rng: np.random.Generator, d0: float, cx: float, cy: float, extent: fl
     return d0 - b * cx - c * cy, b, c
 
 
+def _object_disparity(rng: np.random.Generator, lo: float, span: float, near_prob: float) -> float:
+    """Depth-like: most objects in the lower half of the range (denser toward far), some near."""
+    if rng.random() < near_prob:
+        return lo + span * rng.uniform(0.45, 0.99)
+    return lo + span * (0.04 + 0.5 * rng.random() ** 1.5)
+
+
+def _plane_disp(plane: tuple[float, float, float], x: np.ndarray, y: np.ndarray) -> np.ndarray:
+    a, b, c = plane
+    return a + b * x + c * y
+
+
 def _photometric(rng: np.random.Generator, img: np.ndarray, cfg: SyntheticConfig) -> np.ndarray:
+    """One view's camera: gain/bias/gamma, vignetting, view-dependent shading, blur, sensor noise."""
+    h, w = img.shape[:2]
     if cfg.photometric:
-        img = img * rng.uniform(0.85, 1.15, 3) + rng.uniform(-12, 12)
+        # Exposure differs more between two cameras than white balance does.
+        img = img * (rng.uniform(0.85, 1.15) * rng.uniform(0.96, 1.04, 3)) + rng.uniform(-12, 12)
         img = 255.0 * (np.clip(img, 0, 255) / 255.0) ** rng.uniform(0.8, 1.25)
+        if rng.random() < 0.5:  # vignetting around a slightly off-centre point
+            yy, xx = np.mgrid[0:h, 0:w].astype(np.float32)
+            cx, cy = w * rng.uniform(0.4, 0.6), h * rng.uniform(0.4, 0.6)
+            r2 = ((xx - cx) ** 2 + (yy - cy) ** 2) / (0.25 * (h * h + w * w))
+            img = img * (1.0 - rng.uniform(0.05, 0.4) * r2)[..., None]
+        if rng.random() < 0.4:  # non-Lambertian: a smooth brightness field differing between the views
+            img = img * (1.0 + rng.uniform(0.03, 0.15) * (2.0 * _noise(rng, h, w, 2) - 1.0))[..., None]
         if rng.random() < 0.3:
-            img = cv2.GaussianBlur(img, (0, 0), rng.uniform(0.3, 0.9))
-    if cfg.noise > 0:
-        img = img + rng.normal(0, rng.uniform(0, cfg.noise), img.shape)
+            img = cv2.GaussianBlur(img.astype(np.float32), (0, 0), rng.uniform(0.3, 0.9))
+    if cfg.noise > 0:  # shot + read noise: std grows with brightness, cfg.noise at mid-grey
+        std = rng.uniform(0, cfg.noise) * np.sqrt(np.clip(img, 0, 255) / 128.0 + 0.1)
+        img = img + rng.normal(0, 1, img.shape) * std
     return np.clip(np.round(img), 0, 255).astype(np.uint8)
+
+
+def _scene_layers(cfg: SyntheticConfig, rng: np.random.Generator, wc: int) -> list[dict[str, Any]]:
+    """The scene's layers: ``{"plane": (a, b, c), "shape": dict | None, "tex": [h, wc, 3]}``."""
+    h, w = cfg.height, cfg.width
+    lo, hi = cfg.min_disp, cfg.max_disp
+    span = hi - lo
+
+    def tex(large: bool = False) -> np.ndarray:
+        return _texture(rng, h, wc, cfg.photos, large)
+
+    # Far background: nearly fronto-parallel, in the range's lowest tenth; sometimes a sky-like
+    # low-texture gradient (at low disparity, where real scenes have their textureless regions).
+    d_bg = lo + 0.1 * span * rng.random()
+    bg = _plane(rng, d_bg, w / 2, h / 2, max(w, h), lo, lo + 0.1 * span + 1e-3)
+    layers = [{"plane": bg, "shape": None, "tex": tex(large=rng.random() < 0.8)}]
+
+    ground = None
+    if rng.random() < cfg.ground_prob:
+        # d = d_h at the horizon row, growing linearly to d_bottom at the last row; a slight roll.
+        y_h = h * rng.uniform(-0.1, 0.6)
+        d_bottom = lo + span * rng.uniform(0.15, 0.9)
+        c = (d_bottom - d_bg) / (h - 1 - y_h)
+        b = float(np.clip(rng.uniform(-0.3, 0.3) * c, -0.15, 0.15))  # 1 - b stays far from 0
+        a = d_bg - c * y_h - b * w / 2
+        worst = a + max(0.0, b * (w - 1)) + c * (h - 1)  # largest disparity in the image
+        if worst >= hi:
+            a -= worst - hi + 1e-3
+        ground = (a, b, c)
+        layers.append({"plane": ground, "shape": None, "tex": tex(large=True)})
+    if rng.random() < cfg.wall_prob:
+        # A side wall: disparity grows toward the left or the right image border.
+        side = rng.choice([-1.0, 1.0])
+        d_edge = lo + span * rng.uniform(0.1, 0.7)
+        b = side * rng.uniform(0.05, 0.4) * (d_edge - d_bg) / (0.5 * w)
+        x_edge = 0.0 if side < 0 else w - 1.0
+        layers.append({"plane": (d_edge - b * x_edge, b, 0.0), "shape": None, "tex": tex(large=True)})
+
+    for _ in range(int(rng.integers(cfg.min_layers, cfg.max_layers + 1))):
+        d0 = _object_disparity(rng, lo, span, cfg.near_prob)
+        r = min(h, w) * rng.uniform(0.04, 0.25) * (0.6 + 1.2 * (d0 - lo) / span)  # near objects are larger
+        cx = rng.uniform(-0.1 * w, w + 0.5 * d0)  # right-view content comes from x up to w + d
+        cy = rng.uniform(-0.1 * h, 1.1 * h)
+        if ground is not None and rng.random() < 0.5:  # stand on the ground where it has this disparity
+            a, b, c = ground
+            y_base = (d0 - a - b * cx) / c
+            if 0 <= y_base < 1.3 * h:
+                cy = y_base - 0.8 * r
+        layers.append({"plane": _plane(rng, d0, cx, cy, 2.5 * r, lo, hi), "shape": _shape(rng, cx, cy, r),
+                       "tex": tex()})
+
+    for _ in range(int(rng.integers(0, cfg.max_thin + 1))):  # thin structures: poles (near vertical) and wires
+        d0 = _object_disparity(rng, lo, span, cfg.near_prob)
+        pole = rng.random() < 0.6
+        theta = math.pi / 2 + rng.uniform(-0.15, 0.15) if pole else rng.uniform(-0.3, 0.3)
+        length, width = rng.uniform(0.3, 1.2) * (h if pole else w), rng.uniform(0.7, 3.0)
+        cx, cy = rng.uniform(0, w + 0.5 * d0), rng.uniform(0, h)
+        layers.append({"plane": _plane(rng, d0, cx, cy, length, lo, hi),
+                       "shape": {"kind": "ellipse_box", "c": (cx, cy), "theta": theta, "axes": (length, width)},
+                       "tex": tex()})
+    return layers
 
 
 def render_scene(cfg: SyntheticConfig, rng: np.random.Generator) -> Sample:
     """Render one scene: ``left``/``right`` uint8 RGB ``[H,W,3]``, exact ``disp`` float32 ``[H,W]`` (px),
-    ``valid`` (all True) and exact ``noc`` bool ``[H,W]``."""
+    ``valid`` (disparity inside ``[min_disp, max_disp)``) and exact ``noc`` bool ``[H,W]``."""
     h, w = cfg.height, cfg.width
-    lo, hi = cfg.min_disp, cfg.max_disp
-    wc = w + int(math.ceil(hi)) + 2  # texture canvas: right pixels look up to x + max_disp
-    span = hi - lo
-
-    # Background: a plane through three corner values in the far half of the range.
-    d00, d10, d01 = rng.uniform(lo, lo + 0.5 * span, 3)
-    d11 = d10 + d01 - d00
-    if not lo <= d11 < hi:
-        d10 = d01 = d11 = d00
-    b_bg, c_bg = (d10 - d00) / w, (d01 - d00) / h
-    layers = [{"plane": (d00, b_bg, c_bg), "shape": None, "tex": _texture(rng, h, wc)}]
-
-    k = int(rng.integers(cfg.min_layers, cfg.max_layers + 1))
-    base = np.sort(rng.uniform(lo + 0.15 * span, hi, k))  # ascending: later layers are closer
-    for d0 in base:
-        r = rng.uniform(0.04, 0.4) * min(h, w)
-        cx, cy = rng.uniform(-0.1 * w, wc), rng.uniform(-0.1 * h, 1.1 * h)
-        layers.append({
-            "plane": _plane(rng, float(d0), cx, cy, 2.5 * r, lo, hi),
-            "shape": _shape(rng, cx, cy, r),
-            "tex": _texture(rng, h, wc),
-        })
-
+    wc = w + int(math.ceil(cfg.max_disp)) + 2  # texture canvas: right pixels look up to x + max_disp
+    layers = _scene_layers(cfg, rng, wc)
     ys, xs = np.mgrid[0:h, 0:w].astype(np.float64)
-    # Left view: painter's algorithm at integer pixels.
+
+    # Left view: z-buffer at integer pixels (largest disparity = closest surface wins).
+    disp = np.full((h, w), -np.inf)
     top = np.zeros((h, w), np.int32)
-    for i, layer in enumerate(layers[1:], start=1):
-        top[_inside(layer["shape"], xs, ys)] = i
-    planes = np.array([layer["plane"] for layer in layers])  # [L, 3]
-    a, b, c = (planes[:, j][top] for j in range(3))
-    disp = (a + b * xs + c * ys).astype(np.float32)
+    for i, layer in enumerate(layers):
+        d = _plane_disp(layer["plane"], xs, ys)
+        win = d > disp
+        if layer["shape"] is not None:
+            win &= _inside(layer["shape"], xs, ys)
+        top[win], disp[win] = i, d[win]
     left = np.zeros((h, w, 3), np.float32)
     for i, layer in enumerate(layers):
         m = top == i
         left[m] = layer["tex"][:, :w][m]
 
-    # Right view: exact inverse warp of every layer, front-most covering layer wins.
+    # Right view: exact inverse warp of every layer, z-buffered on the disparity at the warped point.
     right = np.zeros((h, w, 3), np.float32)
+    zr = np.full((h, w), -np.inf)
     for layer in layers:
         a_k, b_k, c_k = layer["plane"]
         x_l = (xs + a_k + c_k * ys) / (1.0 - b_k)
-        cover = np.ones((h, w), bool) if layer["shape"] is None else _inside(layer["shape"], x_l, ys)
+        d = x_l - xs  # the layer's disparity at the point that lands on this right pixel
+        win = d > zr
+        if layer["shape"] is not None:
+            win &= _inside(layer["shape"], x_l, ys)
         sampled = cv2.remap(layer["tex"], x_l.astype(np.float32), ys.astype(np.float32), cv2.INTER_LINEAR,
                             borderMode=cv2.BORDER_REFLECT)
-        right[cover] = sampled[cover]
+        right[win], zr[win] = sampled[win], d[win]
 
-    # Non-occluded: the left point lands inside the right image and no closer layer covers it there.
+    # Non-occluded: the left point lands inside the right image and no other layer covers that
+    # right-view point with a larger disparity (1e-6 px: a plane never occludes itself).
     x_r = xs - disp
     noc = x_r >= 0
-    for i, layer in enumerate(layers[1:], start=1):
+    for i, layer in enumerate(layers):
         a_k, b_k, c_k = layer["plane"]
-        in_front = top < i
-        if not in_front.any():
-            continue
-        covers = _inside(layer["shape"], (x_r + a_k + c_k * ys) / (1.0 - b_k), ys)
-        noc &= ~(in_front & covers)
+        x_l = (x_r + a_k + c_k * ys) / (1.0 - b_k)
+        occ = (top != i) & (x_l - x_r > disp + 1e-6)
+        if layer["shape"] is not None:
+            occ &= _inside(layer["shape"], x_l, ys)
+        noc &= ~occ
 
+    disp = disp.astype(np.float32)
+    valid = (disp >= cfg.min_disp) & (disp < cfg.max_disp)
     return {
         "left": _photometric(rng, left, cfg),
         "right": _photometric(rng, right, cfg),
         "disp": disp,
-        "valid": disp < hi,
-        "noc": noc & (disp < hi),
+        "valid": valid,
+        "noc": noc & valid,
     }
 
 

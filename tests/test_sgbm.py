@@ -1,0 +1,84 @@
+"""The OpenCV StereoSGBM baseline behind --model sgbm: known-disparity scenes, eval and infer end to end."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+from typer.testing import CliRunner
+
+from stereorisk.cli.app import app
+from stereorisk.data import SyntheticStereo
+from stereorisk.io import write_image
+from stereorisk.predict import Predictor
+from stereorisk.sgbm import SGBM, num_disparities
+
+
+def _shifted_pair(d: int, h: int = 96, w: int = 200) -> tuple[np.ndarray, np.ndarray]:
+    """A fronto-parallel textured plane at disparity ``d`` px: right(x) = left(x + d)."""
+    rng = np.random.default_rng(1)
+    tex = cv2.GaussianBlur(rng.uniform(0, 255, (h, w + d, 3)).astype(np.float32), (0, 0), 1.0)
+    tex = np.clip((tex - tex.mean()) * 3 + 128, 0, 255).astype(np.uint8)
+    return np.ascontiguousarray(tex[:, :w]), np.ascontiguousarray(tex[:, d : d + w])
+
+
+def test_num_disparities_fits_the_input() -> None:
+    assert num_disparities(1242) == 192
+    assert num_disparities(1242, max_disp=100) == 112  # rounded up to a multiple of 16
+    assert num_disparities(200) == 160 and num_disparities(100) == 64 and num_disparities(48) == 16
+
+
+def test_recovers_a_known_plane_and_fills_every_hole() -> None:
+    left, right = _shifted_pair(24)
+    pred = SGBM()(left, right)
+    assert pred.shape == left.shape[:2] and pred.dtype == np.float32
+    assert np.isfinite(pred).all() and (pred > 0).all()  # dense: holes and the left border filled
+    err = np.abs(pred - 24.0)
+    assert np.median(err) < 0.25 and (err < 1.0).mean() > 0.95
+    assert np.abs(pred[:, :24] - 24.0).max() < 1.0  # unmatched left border: extrapolated from the row
+
+
+def test_predictor_from_path_and_option_errors() -> None:
+    sgbm = Predictor.from_path("sgbm")
+    assert isinstance(sgbm, SGBM) and "StereoSGBM" in sgbm.info["provider"]
+    for kw in ({"head": "expectation"}, {"iters": 3}, {"risk": True}):
+        try:
+            Predictor.from_path("sgbm", **kw)
+        except ValueError as exc:
+            assert "sgbm" in str(exc)
+        else:
+            raise AssertionError(f"{kw} accepted for sgbm")
+
+
+def test_eval_synthetic_scores_sgbm_as_a_hand_computed_metric(tmp_path: Path) -> None:
+    out = tmp_path / "r.json"
+    r = CliRunner().invoke(app, ["eval", "synthetic", "--model", "sgbm", "--limit", "2", "--size", "64x128",
+                                 "--json", str(out)])
+    assert r.exit_code == 0, r.output
+    got = json.loads(out.read_text())
+    assert got["settings"]["model"] == "sgbm"
+    ds = SyntheticStereo(2, seed=2026, height=64, width=128, max_disp=192.0)
+    err, n = 0.0, 0
+    for s in ds:
+        pred = SGBM()(s["left"], s["right"])
+        m = s["noc"] & s["valid"]
+        err += float(np.abs(pred - s["disp"])[m].sum())
+        n += int(m.sum())
+    assert abs(got["metrics"]["noc"]["EPE"] - err / n) < 1e-4
+
+
+def test_infer_writes_what_sgbm_computes(tmp_path: Path) -> None:
+    left, right = _shifted_pair(16, 64, 160)
+    write_image(tmp_path / "l.png", left)
+    write_image(tmp_path / "r.png", right)
+    r = CliRunner().invoke(app, ["infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "sgbm",
+                                 "--out", str(tmp_path / "out"), "--format", "png16"])
+    assert r.exit_code == 0, r.output
+    raw = cv2.imread(str(tmp_path / "out" / "l_disp.png"), cv2.IMREAD_UNCHANGED)
+    assert raw.dtype == np.uint16
+    np.testing.assert_allclose(raw / 256.0, SGBM()(left, right), atol=0.5 / 256 + 1e-6)
+    bad = CliRunner().invoke(app, ["infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "sgbm",
+                                   "--out", str(tmp_path / "out2"), "--format", "risk"])
+    assert bad.exit_code == 1 and "sgbm" in str(bad.exception)  # UserError: main() prints it as one line

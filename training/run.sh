@@ -1,0 +1,45 @@
+#!/usr/bin/env bash
+# Train the shipped model (recipe default-model) in --stop-after segments, resumable on any machine.
+#
+# The resumable state (model, optimizer, scheduler, RNG, step) lives in training/default-model/last.pt,
+# which is committed: a fresh clone continues from it. The run itself writes to runs/default-model/
+# (not committed: periodic checkpoints); after each segment its last.pt and TensorBoard logs are
+# copied back here. Usage, from the repository root, in the background:
+#   nohup bash training/run.sh > runs/train.log 2>&1 &
+# SEGMENT (steps per segment, default 500) and UNTIL (stop at this step, default: the recipe's end).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+RUN=runs/default-model
+STATE=training/default-model
+SEGMENT=${SEGMENT:-500}
+UNTIL=${UNTIL:-0}
+mkdir -p "$RUN" "$STATE"
+
+step_of() {  # the step stored in a checkpoint, 0 if there is none
+    [ -f "$1" ] || { echo 0; return; }
+    python -c "import sys; from stereorisk.checkpoint import load_checkpoint; print(load_checkpoint(sys.argv[1])['step'])" "$1"
+}
+
+# A fresh machine (or a newer committed state): continue from the committed state.
+if [ "$(step_of "$STATE/last.pt")" -gt "$(step_of "$RUN/last.pt")" ]; then
+    cp "$STATE/last.pt" "$RUN/last.pt"
+    [ -d "$STATE/tb" ] && cp -r "$STATE/tb" "$RUN/"
+fi
+
+while true; do
+    step=$(step_of "$RUN/last.pt")
+    total=$(python -c "from stereorisk.train import get_recipe; print(get_recipe('default-model').steps)")
+    end=$total
+    [ "$UNTIL" -gt 0 ] && [ "$UNTIL" -lt "$end" ] && end=$UNTIL
+    [ "$step" -ge "$end" ] && break
+    next=$(( (step / SEGMENT + 1) * SEGMENT ))
+    [ "$next" -gt "$end" ] && next=$end
+    if [ -f "$RUN/last.pt" ]; then
+        stereorisk train --resume "$RUN/last.pt" --stop-after "$next"
+    else
+        stereorisk train --recipe default-model --out "$RUN" --stop-after "$next"
+    fi
+    cp "$RUN/last.pt" "$STATE/last.pt.tmp" && mv "$STATE/last.pt.tmp" "$STATE/last.pt"
+    rm -rf "$STATE/tb.tmp" && cp -r "$RUN/tb" "$STATE/tb.tmp" && rm -rf "$STATE/tb" && mv "$STATE/tb.tmp" "$STATE/tb"
+    echo "segment done: step $next, state in $STATE/last.pt ($(date -u +%FT%TZ))"
+done
