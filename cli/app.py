@@ -36,6 +36,16 @@ class UserError(Exception):
     """A problem with the user's input: printed as one line, exit code 1."""
 
 
+def _require_torch(command: str) -> None:
+    """Commands that need PyTorch say which extra brings it when it is missing."""
+    from stereorisk.predict import require_torch
+
+    try:
+        require_torch(f"stereorisk {command}")
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+
+
 def _version(value: bool) -> None:
     if value:
         console.print(f"stereorisk {stereorisk.__version__}")
@@ -205,8 +215,8 @@ def synthetic(
 
 def _predictor(model: Optional[Path], device: str, threads: Optional[int], **head_options: Any):
     """Load ``model`` (the shipped default when None) as a Predictor; user-facing errors as UserError."""
-    from stereorisk.export.runtime import DeviceError
     from stereorisk.predict import Predictor, default_model
+    from stereorisk.runtime import DeviceError
 
     try:
         return Predictor.from_path(model if model is not None else default_model(), device=device,
@@ -392,7 +402,7 @@ def benchmark(
     import json
 
     from stereorisk import PRESETS
-    from stereorisk.benchmark import SIZES, markdown, run
+    from stereorisk.export.benchmark import SIZES, markdown, run
     from stereorisk.io import atomic_path
 
     names = [p.strip() for p in presets.split(",") if p.strip()]
@@ -519,7 +529,7 @@ def export_(
     torchscript: bool = typer.Option(False, "--torchscript", help="Write a TorchScript model (.ts, libtorch)."),
     pt2: bool = typer.Option(False, "--pt2", help="Write a torch.export program (.pt2)."),
     weights: bool = typer.Option(False, "--weights", help="Also write NAME.pt: the checkpoint without optimizer state (for shipping)."),
-    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output path without extension [default: next to the checkpoint]."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output path: NAME (writes NAME.onnx, NAME.ts, ...) or a file such as m.onnx, taken as given [default: next to the checkpoint]."),
     iters: int = typer.Option(11, "--iters", min=1, max=64, help="Unrolled bisection steps (11 resolve 192 px to 0.05 px)."),
     height: int = typer.Option(384, "--height", min=32, help="Export (and check) height, a multiple of 32."),
     width: int = typer.Option(1248, "--width", min=32, help="Export (and check) width, a multiple of 32."),
@@ -545,97 +555,49 @@ def export_(
 
       stereorisk export --onnx --dynamic --risk --checkpoint runs/demo/last.pt   (adds the risk output)
     """
-    import time
+    from stereorisk.checkpoint import CheckpointError
+    from stereorisk.export import GATE_FP16_BAD1, GATE_P999, ExportError, ExportOptions, export_checkpoint
 
-    from stereorisk.checkpoint import CheckpointError, model_from_checkpoint
-    from stereorisk.export import (GATE_FP16_BAD1, GATE_P999, ExportError, export_onnx, export_pt2,
-                                   export_torchscript, half_model, model_metadata, verify)
-
-    formats = [f for f, on in (("onnx", onnx_), ("ts", torchscript), ("pt2", pt2)) if on]
-    if not formats and not weights:
-        raise UserError("choose at least one format: --onnx, --torchscript, --pt2 or --weights")
-    if height % 32 or width % 32:
-        raise UserError(f"--height/--width must be multiples of 32, got {height}x{width}")
-    if exporter not in ("legacy", "dynamo"):
-        raise UserError(f"--exporter must be legacy or dynamo, got {exporter!r}")
-    if fp16 and formats != ["onnx"]:
-        raise UserError("--fp16 applies to ONNX only (the CUDA execution provider); drop --torchscript/--pt2 or run twice")
-    if input_dtype not in ("float32", "uint8"):
-        raise UserError(f"--input-dtype must be float32 or uint8, got {input_dtype!r}")
-    if head is not None and head not in ("risk", "expectation"):
-        raise UserError(f"--head must be risk or expectation, got {head!r}")
+    _require_torch("export")
+    formats = tuple(f for f, on in (("onnx", onnx_), ("ts", torchscript), ("pt2", pt2)) if on)
     try:
-        model, ckpt = model_from_checkpoint(checkpoint)
-    except CheckpointError as exc:
-        raise UserError(str(exc)) from None
-    if solver not in ("bisect", "exact"):
-        raise UserError(f"--solver must be bisect or exact, got {solver!r}")
-    model.configure_head(iters=iters, solver=solver, **({"head": head} if head else {}))
-    model.eval()
-    model.return_risk = risk
-    base = out if out is not None else checkpoint.with_suffix("")
-    try:
-        base.parent.mkdir(parents=True, exist_ok=True)
+        options = ExportOptions(formats=formats, out=out, weights=weights, iters=iters, height=height, width=width,
+                                dynamic=dynamic, opset=opset, exporter=exporter, input_dtype=input_dtype, head=head,
+                                solver=solver, fp16=fp16, risk=risk)
+        result = export_checkpoint(checkpoint, options, progress=lambda msg: err_console.print(msg))
+    except ExportError as exc:
+        raise UserError(f"export failed: {exc}") from None
+    except (CheckpointError, ValueError) as exc:
+        raise UserError(str(exc).splitlines()[0]) from None
     except OSError as exc:
-        raise UserError(f"cannot create the output folder {base.parent}: {exc.strerror}") from None
-    def metadata(is_dynamic: bool) -> dict[str, str]:
-        return model_metadata(model, iters=iters, input_dtype=input_dtype, dynamic=is_dynamic, size=(height, width),
-                              recipe=ckpt.get("recipe"), step=ckpt.get("step"), precision="fp16" if fp16 else "fp32")
-
-    if weights:
-        from stereorisk.checkpoint import save_weights
-
-        slim = base.parent / f"{base.name}.pt"
-        if slim.resolve() == checkpoint.resolve():
-            raise UserError(f"--weights would overwrite the checkpoint {checkpoint}; choose another --out")
-        save_weights(checkpoint, slim)
-        console.print(f"wrote {slim} ({slim.stat().st_size / 1e6:.2f} MB, weights only)")
-    # A dynamic export is also checked at a second size and batch 2, to catch frozen dimensions.
-    second = (2, max(64, height // 2 // 32 * 32), max(64, width // 2 // 32 * 32))
-    sizes = [(1, height, width)] + ([second] if dynamic else [])
+        raise UserError(f"cannot write the export ({exc.strerror or exc}): choose a writable --out") from None
+    if result.weights is not None:
+        console.print(f"wrote {result.weights} ({result.weights.stat().st_size / 1e6:.2f} MB, weights only)")
+    for note in result.notes:
+        err_console.print(f"note: {note}")
+    if not result.files:
+        return
     gate = (f"fp16 vs fp32 eager, gate: bad-1px <= {GATE_FP16_BAD1} %" if fp16 else
             f"gate: bad-1px = 0 %, p99.9 <= {GATE_P999} px")
     table = Table(title=f"verification against PyTorch eager ({gate})")
     for col in ("file", "BxHxW", *(("output",) if risk else ()), "export s", "size MB", "max |diff|", "mean |diff|", "p99.9", "bad-1px %", "ok"):
         table.add_column(col, justify="left" if col == "file" else "right")
-    written, failed = [], False
-    for fmt in formats:
-        path = base.parent / (f"{base.name}-fp16.onnx" if fp16 else f"{base.name}.{fmt}")
-        t0 = time.perf_counter()
-        try:
-            if fmt == "onnx":
-                export_onnx(half_model(model) if fp16 else model, path, height=height, width=width, dynamic=dynamic, opset=opset,
-                            exporter=exporter, input_dtype=input_dtype, metadata=metadata(dynamic))
-            elif fmt == "ts":
-                export_torchscript(model, path, height=height, width=width, input_dtype=input_dtype,
-                                   metadata=metadata(dynamic))
-            else:
-                # torch.export specialises this network's batch and size under symbolic shapes
-                # (torch 2.13), so .pt2 programs are static; ONNX and TorchScript cover dynamic sizes.
-                if dynamic:
-                    err_console.print(f"note: {path.name} is static ({height}x{width}, batch 1): torch.export "
-                                      "specialises this network's sizes; use .onnx or .ts for --dynamic")
-                export_pt2(model, path, height=height, width=width, input_dtype=input_dtype, dynamic=False,
-                           metadata=metadata(False))
-        except ExportError as exc:
-            raise UserError(f"{fmt} export failed: {exc}") from None
-        seconds = time.perf_counter() - t0
-        written.append(path)
-        for c in verify(path, model, sizes if fmt != "pt2" else sizes[:1], input_dtype):
-            failed |= not c.passed
+    for path in result.files:
+        for c in result.checks[path]:
             if c.error and c.output == "disparity":  # one line per size, not per output
                 err_console.print(f"[red]{path.name} failed at {c.batch}x{c.height}x{c.width}:[/] {c.error}")
-            table.add_row(path.name, f"{c.batch}x{c.height}x{c.width}", *((c.output,) if risk else ()), f"{seconds:.1f}", f"{path.stat().st_size / 1e6:.2f}",
+            table.add_row(path.name, f"{c.batch}x{c.height}x{c.width}", *((c.output,) if risk else ()),
+                          f"{result.seconds[path]:.1f}", f"{path.stat().st_size / 1e6:.2f}",
                           f"{c.max_diff:.4f}", f"{c.mean_diff:.5f}", f"{c.p999:.4f}", f"{c.bad1:.3f}",
                           "[green]yes[/]" if c.passed else "[red]NO[/]")
     console.print(table)
-    if failed:
+    if not result.passed:
         err_console.print("[yellow]warning:[/] verification failed; the files are kept" + (" (--strict: exit 1)" if strict else ""))
         if strict:
             raise typer.Exit(1)
     console.print("next:")
     size_opt = "" if dynamic else f" --size {height}x{width}"  # a static export runs at its own size only
-    for p in written:
+    for p in result.files:
         console.print(f"  stereorisk eval synthetic --model {p}{size_opt}")
 
 

@@ -1,18 +1,16 @@
 """Exporters (ONNX, TorchScript, torch.export) for trained Stereo Risk checkpoints, with verification.
 
-Installed as ``stereorisk.export``. The bisection of the risk head is exported as a fixed number of
+Installed as ``stereorisk.export``; it writes models (running them is :mod:`stereorisk.runtime`'s job). The bisection of the risk head is exported as a fixed number of
 unrolled ``torch.where`` steps: the ONNX graph holds no Loop/If/Scan node (checked on every export).
 """
 
 from .exporters import ExportError, export_onnx, export_pt2, export_torchscript, half_model
 from .metadata import (FORBIDDEN_OPS, FORMAT, FORMAT_VERSION, FP32_OPS, forbidden_nodes, fp16_violations, model_metadata,
                        output_names)
-from .runtime import DEVICES, DeviceError, open_exported
+from .pipeline import ExportOptions, ExportResult, export_checkpoint, output_path
 from .verify import GATE_BAD1, GATE_FP16_BAD1, GATE_P999, Check, read_metadata, verify
 
 __all__ = [
-    "DEVICES",
-    "DeviceError",
     "FORBIDDEN_OPS",
     "FORMAT",
     "FORMAT_VERSION",
@@ -22,6 +20,10 @@ __all__ = [
     "GATE_P999",
     "Check",
     "ExportError",
+    "ExportOptions",
+    "ExportResult",
+    "export_checkpoint",
+    "output_path",
     "export_onnx",
     "export_pt2",
     "export_torchscript",
@@ -29,7 +31,6 @@ __all__ = [
     "fp16_violations",
     "half_model",
     "model_metadata",
-    "open_exported",
     "output_names",
     "read_metadata",
     "verify",

@@ -1,15 +1,20 @@
-"""The contract an exported model carries: what the runtime needs to know to feed it correctly."""
+"""What an exported model carries: its contract metadata (written through
+:func:`stereorisk.runtime.contract_metadata`, the one place that also reads and checks it), derived
+from the network itself, and the graph checks every export must pass."""
 
 from __future__ import annotations
 
-import json
 from typing import Any
 
-import stereorisk
-from stereorisk.model import PAD_MULTIPLE, StereoRisk
+import torch
 
-FORMAT = "stereorisk-model"
-FORMAT_VERSION = 1
+import stereorisk
+from stereorisk.model import StereoRisk
+from stereorisk.runtime import FORMAT, FORMAT_VERSION, contract_metadata
+
+__all__ = ["FORBIDDEN_OPS", "FORMAT", "FORMAT_VERSION", "FP32_OPS", "forbidden_nodes", "fp16_violations",
+           "model_metadata", "output_names", "precision_of"]
+
 FORBIDDEN_OPS = ("Loop", "If", "Scan")  # the bisection must be unrolled into static ops
 
 
@@ -18,38 +23,24 @@ def output_names(model: StereoRisk) -> list[str]:
     return ["disparity", "risk"] if model.return_risk else ["disparity"]
 
 
-def model_metadata(model: StereoRisk, *, iters: int, input_dtype: str, dynamic: bool,
-                   size: tuple[int, int] | None = None, recipe: dict[str, Any] | None = None,
-                   step: int | None = None, precision: str = "fp32") -> dict[str, str]:
-    """String key/values for ONNX ``metadata_props`` / TorchScript extra files / pt2 extra files."""
+def precision_of(model: StereoRisk) -> str:
+    """``fp16`` for a :func:`~stereorisk.export.half_model` copy, else ``fp32``."""
+    return "fp16" if next(model.parameters()).dtype == torch.float16 else "fp32"
+
+
+def model_metadata(model: StereoRisk, *, input_dtype: str, dynamic: bool, size: tuple[int, int] | None = None,
+                   recipe: dict[str, Any] | None = None, step: int | None = None) -> dict[str, str]:
+    """The contract of an export of ``model`` (ONNX ``metadata_props`` / TorchScript and pt2 extra
+    files): head, iterations and precision come from the model, which must run a fixed-step head."""
     cfg = model.cfg
+    if cfg.iters is None and cfg.solver == "bisect" and cfg.head == "risk":
+        raise ValueError("an exported model needs a fixed-step head: model.configure_head(iters=K) first")
     recipe = recipe or {}
-    meta = {
-        "format": FORMAT,
-        "format_version": str(FORMAT_VERSION),
-        "package_version": stereorisk.__version__,
-        "preset": str(recipe.get("preset", "")),
-        "config": json.dumps(cfg.to_dict(), sort_keys=True),
-        "max_disp": str(cfg.max_disp),
-        "pad_multiple": str(PAD_MULTIPLE),
-        "iters": str(iters),
-        "sigma": str(cfg.sigma),
-        "head": cfg.head,
-        "solver": cfg.solver,
-        "kernel": cfg.kernel,
-        "input_layout": "NCHW RGB 0-255",
-        "input_dtype": input_dtype,
-        "precision": precision,  # fp16: convolutions in fp16, FP32_OPS and the risk head in fp32
-        "inputs": "left,right",
-        "outputs": ",".join(output_names(model)),
-        "dynamic": str(dynamic).lower(),
-        # A static export runs at exactly this padded size (empty when dynamic).
-        "height": "" if dynamic or size is None else str(size[0]),
-        "width": "" if dynamic or size is None else str(size[1]),
-        "recipe": str(recipe.get("name", "")),
-        "step": "" if step is None else str(step),
-    }
-    return meta
+    return contract_metadata(
+        config=cfg.to_dict(), head=cfg.head, solver=cfg.solver, kernel=cfg.kernel, sigma=cfg.sigma,
+        max_disp=cfg.max_disp, iters=cfg.iters or 0, precision=precision_of(model), outputs=tuple(output_names(model)),
+        input_dtype=input_dtype, dynamic=dynamic, size=size, package_version=stereorisk.__version__,
+        preset=str(recipe.get("preset", "")), recipe=str(recipe.get("name", "")), step=step)
 
 
 # Op types whose inputs must be fp32 even in an fp16 export (why: stereorisk.model.FP32_PARTS; the

@@ -15,8 +15,9 @@ import torch
 
 from stereorisk.model import StereoRisk
 
+from stereorisk.runtime import open_exported
+
 from .exporters import example_inputs
-from .runtime import open_exported
 
 GATE_P999 = 0.05  # px
 GATE_BAD1 = 0.0  # %
@@ -70,7 +71,11 @@ def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, 
     error, not an exception.
     """
     path = Path(path)
-    opened = open_exported(path, full_check=True)
+    if path.suffix == ".onnx":  # the full checker (with shape inference) on every file export writes
+        import onnx
+
+        onnx.checker.check_model(str(path), full_check=True)
+    opened = open_exported(path)
     precision = opened.meta.get("precision", "fp32")
     checks = []
     fmt = path.suffix.lstrip(".")
@@ -80,7 +85,7 @@ def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, 
             ref = reference(left, right)
         refs = dict(zip(opened.outputs, (ref if isinstance(ref, tuple) else (ref,))))
         try:
-            got = opened.run_all(left, right)
+            got = opened.run_all(left.numpy(), right.numpy())
         except Exception as exc:  # noqa: BLE001 - any runtime failure is a verification failure
             msg = str(exc).strip().splitlines()[0][:200] if str(exc).strip() else type(exc).__name__
             checks += [Check(fmt, h, w, *(float("inf"),) * 3, 100.0, batch=b, error=msg, precision=precision, output=name)

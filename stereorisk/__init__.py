@@ -1,15 +1,31 @@
-"""stereorisk: the Stereo Risk (ICML 2024) stereo network — train, evaluate, export, deploy."""
+"""stereorisk: the Stereo Risk (ICML 2024) stereo network — train, evaluate, export, deploy.
 
+``import stereorisk`` imports no torch: the network names below load on first use (PEP 562), so the
+runtime path (``stereorisk infer`` / ``eval`` / ``submit`` with an ``.onnx`` model) runs on an install
+without PyTorch (``pip install stereorisk``; training and export: ``pip install "stereorisk[train]"``).
+"""
+
+from importlib import import_module
 from importlib.metadata import PackageNotFoundError, version
 
-from .config import PRESETS, ModelConfig, get_config
-from .model import PAD_MULTIPLE, StereoRisk, build_model, model_from_config
-from .risk import expectation, l1_risk
+from .config import PAD_MULTIPLE, PRESETS, ModelConfig, get_config
 
 try:
     __version__ = version("stereorisk")
 except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0+unknown"
+
+_LAZY = {  # name -> module that defines it (each imports torch)
+    "StereoRisk": ".model", "build_model": ".model", "model_from_config": ".model",
+    "expectation": ".risk", "l1_risk": ".risk",
+}
+
+
+def __getattr__(name: str):
+    if name in _LAZY:
+        return getattr(import_module(_LAZY[name], __name__), name)
+    raise AttributeError(f"module 'stereorisk' has no attribute {name!r}")
+
 
 __all__ = [
     "PAD_MULTIPLE",

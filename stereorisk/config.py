@@ -7,6 +7,7 @@ from dataclasses import dataclass
 from typing import Any
 
 HEADS = ("risk", "expectation")
+PAD_MULTIPLE = 32  # network inputs must be a multiple of this in H and W (three stride-2 stages and the hourglasses)
 
 
 def plain_dict(obj: Any) -> dict[str, Any]:

@@ -15,12 +15,11 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from .aggregation import CostAggregation
-from .config import ModelConfig, get_config
+from .config import PAD_MULTIPLE, ModelConfig, get_config
 from .features import FeatureExtractor
 from .risk import expectation, l1_risk, risk_value
 from .volume import concat_volume
 
-PAD_MULTIPLE = 32  # inputs must be a multiple of this in H and W
 _MEAN = (0.485, 0.456, 0.406)  # ImageNet statistics, applied to 0-1 RGB inside forward
 _STD = (0.229, 0.224, 0.225)
 # What stays fp32 when the network runs in fp16, and why (the --fp16 export relies on this):
@@ -121,7 +120,7 @@ class StereoRisk(nn.Module):
         if h % PAD_MULTIPLE or w % PAD_MULTIPLE:
             raise ValueError(
                 f"image size {h}x{w} is not a multiple of {PAD_MULTIPLE}; pad it first "
-                "(stereorisk.padding.InputPadder)"
+                "(stereorisk.runtime.Padding)"
             )
 
     def forward(self, left: Tensor, right: Tensor) -> Tensor | dict[str, Tensor]:

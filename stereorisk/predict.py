@@ -1,31 +1,57 @@
-"""One prediction interface shared by eval (and, later, infer and submit): an RGB pair in, a
-disparity map out, padded to the model's multiple of 32 and cropped back — never resized."""
+"""One prediction interface shared by infer, eval and submit: an RGB pair in, a disparity map out,
+padded to the model's multiple of 32 and cropped back — never resized.
+
+Importing this module imports no torch: exported ``.onnx`` models run through onnxruntime on
+numpy arrays; ``.pt`` checkpoints (and ``.ts`` / ``.pt2`` files) import torch when opened.
+"""
 
 from __future__ import annotations
 
+import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import numpy as np
-import torch
 
-from .checkpoint import model_from_checkpoint
-from .model import StereoRisk
-from .padding import InputPadder
+from .runtime import EXPORTED_SUFFIXES, ContractError, DeviceError, Padding, open_exported, torch_device
 from .sgbm import NAME as SGBM_NAME, SGBM
 
-from stereorisk.export.runtime import DeviceError, torch_device  # device rules shared with exported models
-
-
-MODEL_SUFFIXES = (".pt", ".onnx", ".ts", ".pt2")
-# The model that ships inside the package (issue 7's recipe ``default-model``), used when no model
-# is given on the command line.
+MODEL_SUFFIXES = (".pt", *EXPORTED_SUFFIXES)
+# The model that ships inside the package (recipe ``default-model``), used when no model is given.
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "default.onnx"
 MIN_SIZE = 16  # px per side: smaller images carry too few pixels to match (they would be mostly padding)
+# Unrolled bisection steps of an export (``stereorisk export --iters``, 11 resolve 192 px to 0.05 px);
+# a checkpoint runs the same fixed-step head by default, so a .pt and its export agree.
+EXPORT_ITERS = 11
+TRAIN_EXTRA_HINT = "pip install 'stereorisk[train]'"
+
+__all__ = ["ContractError", "DeviceError", "Predictor", "default_model", "require_torch"]
 
 
-class ContractError(ValueError):
-    """An exported file whose metadata contract this version does not understand."""
+def require_torch(what: str):
+    """``import torch``, or a ``ValueError`` naming the extra that brings it."""
+    try:
+        import torch
+    except ImportError:
+        raise ValueError(f"{what} needs PyTorch, which this install lacks: {TRAIN_EXTRA_HINT} "
+                         "(an exported .onnx model runs without it)") from None
+    return torch
+
+
+def parse_iters(value: str | int | None) -> int | None | str:
+    """``--iters``: a positive number of fixed bisection steps, ``adaptive`` (the paper's Algorithm 1,
+    tolerance-stopped), or None (the default: the export's fixed steps)."""
+    if value is None or isinstance(value, int):
+        return value
+    if str(value).lower() == "adaptive":
+        return "adaptive"
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise ValueError(f"--iters must be a positive number of bisection steps or 'adaptive', got {value!r}")
+    return n
 
 
 class Predictor:
@@ -33,26 +59,24 @@ class Predictor:
     returns float32 disparity ``[H,W]`` in pixels of the input resolution; ``predictor.predict``
     returns ``(disparity, risk)``, ``risk`` ``[H,W]`` (px) only when built with ``risk=True``.
 
-    ``net`` maps padded float tensors ``[1,3,H,W]`` (0-255) to ``[1,H,W]`` (or, with ``risk``, to a
-    ``(disparity, risk)`` pair); ``info`` describes the model (path, format, preset, head,
-    iterations) for reports.
+    ``net``: a callable mapping padded float32 numpy arrays ``[1,3,H,W]`` (0-255) to ``[1,H,W]`` (or,
+    with ``risk``, to a ``(disparity, risk)`` pair), or a :class:`~stereorisk.model.StereoRisk`
+    network (run with torch on ``device``). ``info`` describes the model (path, format, preset,
+    head, iterations) for reports.
     """
 
-    def __init__(self, net, *, device: str | torch.device = "cpu", info: dict[str, Any] | None = None,
-                 risk: bool = False) -> None:
-        self.device = torch.device(device)
+    def __init__(self, net, *, device: Any = "cpu", info: dict[str, Any] | None = None, risk: bool = False) -> None:
         self.risk = risk
-        if isinstance(net, StereoRisk):
-            net = net.to(self.device).eval()
-            net.return_risk = risk
-            info = {"head": net.cfg.head, "iters": net.cfg.iters, "solver": net.cfg.solver, "max_disp": net.cfg.max_disp,
-                    "provider": f"torch {self.device.type}", **(info or {})}
+        torch = sys.modules.get("torch")  # a torch network implies torch is imported already
+        if torch is not None and isinstance(net, torch.nn.Module):
+            net, net_info = _torch_runner(net, torch.device(device), risk)
+            info = {**net_info, **(info or {})}
         self.net = net
         self.info = info or {}
 
     @classmethod
     def from_path(cls, path: str | Path, *, device: str = "cpu", threads: int | None = None,
-                  head: str | None = None, iters: int | None = None, solver: str | None = None,
+                  head: str | None = None, iters: int | str | None = None, solver: str | None = None,
                   risk: bool = False) -> "Predictor":
         """Load a model file: a ``.pt`` checkpoint from ``stereorisk train``, or an exported
         ``.onnx`` (onnxruntime), ``.ts`` (TorchScript) or ``.pt2`` (torch.export) from ``stereorisk export``;
@@ -60,6 +84,8 @@ class Predictor:
 
         ``device``: ``auto`` (CUDA when available), ``cpu`` or ``cuda`` (a :class:`DeviceError` when
         CUDA cannot be had); ``threads``: intra-op threads (default: the runtime's choice).
+        ``iters`` (checkpoints): fixed bisection steps, default :data:`EXPORT_ITERS` like an export,
+        or ``"adaptive"`` for the paper's tolerance-stopped Algorithm 1.
         ``info["provider"]`` says what the model runs on. ``risk``: also return the minimum-risk map
         (a checkpoint always can; an exported model needs the output from ``export --risk``).
         """
@@ -72,18 +98,23 @@ class Predictor:
             raise ValueError(f"{path}: unsupported model file type {path.suffix!r}; pass one of {', '.join(MODEL_SUFFIXES)}")
         if not path.is_file():
             raise ValueError(f"{path}: no such model file")
+        iters = parse_iters(iters)
         if path.suffix != ".pt":
             if head is not None or iters is not None or solver is not None:
-                raise ValueError("--head/--iters/--solver apply to .pt checkpoints; an exported model has them built in")
+                raise ValueError(f"--head/--iters/--solver apply to .pt checkpoints; {path.name} has them built in "
+                                 "(pass its .pt checkpoint, or re-export with other settings)")
             net, info = _load_exported(path, device, threads, risk)
             return cls(net, info=info, risk=risk)
+        torch = require_torch(f"the checkpoint {path.name}")
+        from .checkpoint import model_from_checkpoint
+
         dev = torch_device(device)
         if threads:
             torch.set_num_threads(threads)
         model, ckpt = model_from_checkpoint(path)
-        changes = {k: v for k, v in (("head", head), ("iters", iters), ("solver", solver)) if v is not None}
-        if changes:
-            model.configure_head(**changes)
+        changes: dict[str, Any] = {"iters": None if iters == "adaptive" else (iters or EXPORT_ITERS)}
+        changes.update({k: v for k, v in (("head", head), ("solver", solver)) if v is not None})
+        model.configure_head(**changes)
         recipe = ckpt.get("recipe", {})
         return cls(model, device=dev, risk=risk, info={"model": str(path), "format": "checkpoint",
                                                          "preset": recipe.get("preset"), "recipe": recipe.get("name"),
@@ -92,7 +123,6 @@ class Predictor:
     def __call__(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         return self.predict(left, right)[0]
 
-    @torch.no_grad()
     def predict(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """``(disparity, risk)``, both float32 ``[H,W]`` px at the input resolution; ``risk`` is None
         unless this predictor was built with ``risk=True``."""
@@ -102,19 +132,34 @@ class Predictor:
         if min(left.shape[:2]) < MIN_SIZE:
             raise ValueError(f"image {left.shape[1]}x{left.shape[0]} is smaller than the minimum "
                              f"{MIN_SIZE}x{MIN_SIZE}; pass a larger rectified pair")
-        to_t = lambda a: torch.from_numpy(np.ascontiguousarray(a.transpose(2, 0, 1)))[None].to(self.device)  # noqa: E731
-        lt, rt = to_t(left), to_t(right)
-        padder = InputPadder(*lt.shape[-2:])
-        padded = padder.pad(lt, rt)
+        pad = Padding(*left.shape[:2])
         fixed = self.info.get("size")
-        if fixed and tuple(padded[0].shape[-2:]) != tuple(fixed):
+        if fixed and pad.padded != tuple(fixed):
+            hp, wp = pad.padded
             raise ValueError(f"{self.info.get('model')} was exported for {fixed[0]}x{fixed[1]} inputs only, got a "
-                             f"{lt.shape[-2]}x{lt.shape[-1]} pair (padded {padded[0].shape[-2]}x{padded[0].shape[-1]}); "
+                             f"{left.shape[0]}x{left.shape[1]} pair (padded {hp}x{wp}); "
                              "export with --dynamic or at this size")
-        out = self.net(*padded)
-        maps = [padder.unpad(torch.as_tensor(t))[0].cpu().numpy().astype(np.float32)
+        out = self.net(pad.pad(left), pad.pad(right))
+        maps = [np.ascontiguousarray(pad.crop(np.asarray(t))[0], dtype=np.float32)
                 for t in (out if isinstance(out, tuple) else (out,))]
         return maps[0], (maps[1] if self.risk else None)
+
+
+def _torch_runner(model, device, risk: bool) -> tuple[Callable, dict[str, Any]]:
+    """A numpy-in, numpy-out callable running a StereoRisk network with torch on ``device``."""
+    import torch
+
+    model = model.to(device).eval()
+    model.return_risk = risk
+
+    def run(left: np.ndarray, right: np.ndarray):
+        with torch.no_grad():
+            out = model(torch.from_numpy(left).to(device), torch.from_numpy(right).to(device))
+        return tuple(t.cpu().numpy() for t in out) if isinstance(out, tuple) else out.cpu().numpy()
+
+    c = model.cfg
+    return run, {"head": c.head, "iters": c.iters, "solver": c.solver, "max_disp": c.max_disp,
+                 "provider": f"torch {device.type}"}
 
 
 def default_model() -> Path:
@@ -127,20 +172,13 @@ def default_model() -> Path:
 
 def _load_exported(path: Path, device: str, threads: int | None, risk: bool = False):
     """``(net, info)`` for an exported model, after checking its metadata contract."""
-    from stereorisk.export import FORMAT, FORMAT_VERSION
-    from stereorisk.export.runtime import open_exported
-
-    def check_contract(meta: dict[str, str]) -> None:
-        if meta.get("format") != FORMAT:
-            raise ContractError(f"{path}: not a stereorisk export (no '{FORMAT}' metadata); export it with 'stereorisk export'")
-        if int(meta.get("format_version", "0")) > FORMAT_VERSION or meta.get("input_layout") != "NCHW RGB 0-255":
-            raise ContractError(f"{path}: model contract version {meta.get('format_version')} is not one this "
-                                "stereorisk understands; upgrade stereorisk or re-export the model")
-
     try:
-        opened = open_exported(path, validate=check_contract, device=device, threads=threads)
+        opened = open_exported(path, device=device, threads=threads)
     except (ContractError, DeviceError):
         raise
+    except ImportError as exc:  # a .ts / .pt2 file on an install without torch
+        raise ValueError(f"{path.name} is a {path.suffix} file, which needs PyTorch: {TRAIN_EXTRA_HINT} "
+                         f"(or export the model to .onnx) [{exc.name}]") from None
     except Exception as exc:  # noqa: BLE001 - any decoding failure means an unusable file
         first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
         raise ValueError(f"{path}: not a readable exported model ({first})") from None

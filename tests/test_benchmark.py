@@ -9,7 +9,7 @@ from pathlib import Path
 from typer.testing import CliRunner
 
 from stereorisk import build_model
-from stereorisk.benchmark import model_flops
+from stereorisk.export.benchmark import model_flops
 from stereorisk.cli.app import app
 
 

@@ -7,7 +7,6 @@ from typing import Any, Callable
 
 import cv2
 import numpy as np
-from torch.utils.data import Dataset
 
 from ..io import _imread, read_pfm
 
@@ -18,8 +17,11 @@ class DatasetLayoutError(ValueError):
     """A dataset folder that is missing or incomplete; the message names the first missing file."""
 
 
-class StereoDataset(Dataset):
+class StereoDataset:
     """Base class: subclasses build ``self.files`` (one dict of paths per sample) and implement ``load``.
+
+    A plain map-style dataset (``__len__`` / ``__getitem__``): ``torch.utils.data.DataLoader`` takes
+    it as it is, and evaluation needs no torch.
 
     Args:
         root: the dataset's root folder.

@@ -46,8 +46,6 @@ from typing import Any
 
 import cv2
 import numpy as np
-from torch.utils.data import Dataset
-
 from .base import Sample
 
 # scikit-image's bundled photographs (public domain / CC0, see skimage/data/README.txt) used as
@@ -95,8 +93,8 @@ def _photos() -> tuple[np.ndarray, ...]:
     try:
         import skimage.data
     except ImportError:
-        raise RuntimeError("photograph textures need scikit-image: pip install scikit-image "
-                           "(or SyntheticConfig(photos=False))") from None
+        raise ValueError("the synthetic scenes' photograph textures need scikit-image: "
+                         "pip install 'stereorisk[train]' (or SyntheticConfig(photos=False))") from None
     out = []
     for name in PHOTOS:
         img = np.asarray(getattr(skimage.data, name)())  # files inside the wheel: nothing is downloaded
@@ -412,7 +410,7 @@ def render_scene(cfg: SyntheticConfig, rng: np.random.Generator) -> Sample:
     }
 
 
-class SyntheticStereo(Dataset):
+class SyntheticStereo:
     """``length`` procedurally generated scenes; item ``i`` is ``render_scene(cfg, default_rng([seed, i]))``.
 
     Any integer index is accepted (taken modulo ``length``), so samplers may use a running counter.

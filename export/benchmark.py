@@ -6,6 +6,7 @@ variants of one preset and size are measured back to back in one run; compare th
 
 from __future__ import annotations
 
+import dataclasses
 import platform
 import statistics
 import tempfile
@@ -18,8 +19,8 @@ from typing import Callable
 import numpy as np
 import torch
 
-from .model import StereoRisk, build_model
-from .risk import expectation, l1_risk
+from stereorisk.model import StereoRisk, build_model
+from stereorisk.risk import expectation, l1_risk
 
 SIZES = {"kitti": (384, 1248), "sceneflow": (544, 960)}  # padded input sizes
 
@@ -156,10 +157,10 @@ def head_timing(preset: str, size: tuple[int, int], repeats: int) -> dict:
 def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkpoint: str | None = None,
         device: str = "auto", fp16: bool = True, progress: Callable[[str], None] = print) -> Report:
     """Measure every variant; see the module docstring. ``repeats`` maps preset -> repeats."""
-    from stereorisk.export import export_onnx, export_torchscript, half_model, model_metadata
-    from stereorisk.export.runtime import ort_session
+    from stereorisk.checkpoint import model_from_checkpoint
+    from stereorisk.runtime import ort_session
 
-    from .checkpoint import model_from_checkpoint
+    from .pipeline import ExportOptions, export_model
 
     report = Report(machine=machine(), matmul_gflops=matmul_gflops())
     progress(f"matmul: {report.matmul_gflops:.1f} GFLOP/s")
@@ -178,27 +179,23 @@ def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkp
         warm = 1 if reps > 1 else 0
         report.flops[preset] = {}
         with tempfile.TemporaryDirectory() as tmp:
-            onnx_path = Path(tmp) / "m.onnx"
-            meta = model_metadata(model, iters=11, input_dtype="float32", dynamic=True)
-            t0 = time.perf_counter()
             h0, w0 = SIZES[sizes[0]]
-            export_onnx(model, onnx_path, height=h0, width=w0, dynamic=True, opset=17, exporter="legacy",
-                        input_dtype="float32", metadata=meta)
-            progress(f"{preset}: ONNX export {time.perf_counter() - t0:.0f} s")
+            opts = ExportOptions(formats=("onnx", "ts"), out=Path(tmp) / "m", iters=11, height=h0, width=w0,
+                                 dynamic=True, verify=False)
+            t0 = time.perf_counter()
+            files = export_model(model, opts, base=Path(tmp) / "m").files
+            onnx_path, ts_path = files
+            progress(f"{preset}: ONNX + TorchScript export {time.perf_counter() - t0:.0f} s")
             sessions = {"onnxruntime cpu": ort_session(onnx_path, "cpu")[0]}
             if cuda:
                 try:
                     sessions["onnxruntime cuda fp32"] = ort_session(onnx_path, "cuda")[0]
                     if fp16:
-                        f16 = Path(tmp) / "m16.onnx"
-                        export_onnx(half_model(model), f16, height=h0, width=w0, dynamic=True, opset=17,
-                                    exporter="legacy", input_dtype="float32", metadata=meta)
+                        f16 = export_model(model, dataclasses.replace(opts, formats=("onnx",), fp16=True),
+                                           base=Path(tmp) / "m").files[0]
                         sessions["onnxruntime cuda fp16"] = ort_session(f16, "cuda")[0]
                 except Exception as exc:  # noqa: BLE001 - report and measure the rest
                     progress(f"CUDA provider unavailable: {str(exc).splitlines()[0]}")
-            ts_path = Path(tmp) / "m.ts"
-            with torch.no_grad():
-                export_torchscript(model, ts_path, height=h0, width=w0, input_dtype="float32", metadata=meta)
             ts = torch.jit.load(str(ts_path))  # traced once; the trace is size-generic (checked by the exporter tests)
             for k, size_name in enumerate(sizes):
                 h, w = SIZES[size_name]

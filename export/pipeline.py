@@ -1,0 +1,166 @@
+"""Export a checkpoint and verify every file: the one library call behind ``stereorisk export``,
+the benchmark and the tests.
+
+``export_checkpoint(checkpoint, ExportOptions(...))`` loads the checkpoint, sets the fixed-step head,
+writes each requested format (ONNX, TorchScript, torch.export), verifies each against PyTorch eager
+at the export size (and, for ``dynamic``, a second size at batch 2) and returns what it wrote and
+measured. Errors are plain exceptions (:class:`~stereorisk.export.ExportError` for a failed export,
+``ValueError`` for bad options, :class:`~stereorisk.checkpoint.CheckpointError` for a bad file);
+the CLI turns them into one-line messages.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Callable
+
+from stereorisk.checkpoint import model_from_checkpoint, save_weights
+from stereorisk.model import StereoRisk
+
+from .exporters import export_onnx, export_pt2, export_torchscript, half_model
+from .metadata import model_metadata
+from .verify import Check, verify
+
+FORMATS = {"onnx": ".onnx", "ts": ".ts", "pt2": ".pt2"}
+SUFFIXES = {**FORMATS, "pt": ".pt"}  # .pt: the weights-only checkpoint (--weights)
+
+
+@dataclass(frozen=True)
+class ExportOptions:
+    """What to write. ``out``: a base path; a path ending in a format's suffix (``m.onnx``) is taken
+    as given for that format and its stem names the others. Without ``out``: next to the checkpoint."""
+
+    formats: tuple[str, ...] = ("onnx",)
+    out: Path | None = None
+    weights: bool = False  # also NAME.pt without optimizer state
+    iters: int = 11  # unrolled bisection steps (11 resolve 192 px to 0.05 px)
+    height: int = 384
+    width: int = 1248
+    dynamic: bool = False
+    opset: int = 17
+    exporter: str = "legacy"  # or dynamo
+    input_dtype: str = "float32"  # or uint8
+    head: str | None = None  # override the checkpoint's head
+    solver: str = "bisect"  # or exact
+    fp16: bool = False  # ONNX only: convolutions in fp16 for the CUDA provider
+    risk: bool = False  # second output: the minimum L1 risk per pixel
+    verify: bool = True  # check every file against PyTorch eager (the benchmark skips it)
+
+    def __post_init__(self) -> None:
+        bad = [f for f in self.formats if f not in FORMATS]
+        if bad:
+            raise ValueError(f"unknown format(s) {', '.join(bad)}; choose from {', '.join(FORMATS)}")
+        if not self.formats and not self.weights:
+            raise ValueError("choose at least one format: --onnx, --torchscript, --pt2 or --weights")
+        if self.height % 32 or self.width % 32:
+            raise ValueError(f"--height/--width must be multiples of 32, got {self.height}x{self.width}")
+        if self.exporter not in ("legacy", "dynamo"):
+            raise ValueError(f"--exporter must be legacy or dynamo, got {self.exporter!r}")
+        if self.fp16 and tuple(self.formats) != ("onnx",):
+            raise ValueError("--fp16 applies to ONNX only (the CUDA execution provider); drop --torchscript/--pt2 or run twice")
+        if self.input_dtype not in ("float32", "uint8"):
+            raise ValueError(f"--input-dtype must be float32 or uint8, got {self.input_dtype!r}")
+        if self.head is not None and self.head not in ("risk", "expectation"):
+            raise ValueError(f"--head must be risk or expectation, got {self.head!r}")
+        if self.solver not in ("bisect", "exact"):
+            raise ValueError(f"--solver must be bisect or exact, got {self.solver!r}")
+        if not 1 <= self.iters <= 64:
+            raise ValueError(f"--iters must be 1-64, got {self.iters}")
+
+    def sizes(self) -> list[tuple[int, int, int]]:
+        """``(batch, height, width)`` to verify: the export size, and for ``dynamic`` a second size at
+        batch 2 (catches frozen dimensions)."""
+        second = (2, max(64, self.height // 2 // 32 * 32), max(64, self.width // 2 // 32 * 32))
+        return [(1, self.height, self.width)] + ([second] if self.dynamic else [])
+
+
+def output_path(checkpoint: Path, options: ExportOptions, fmt: str) -> Path:
+    """Where ``fmt`` (a key of :data:`SUFFIXES`) is written (see :class:`ExportOptions`)."""
+    suffix = SUFFIXES[fmt]
+    base = options.out if options.out is not None else checkpoint.with_suffix("")
+    if base.suffix in SUFFIXES.values():
+        if base.suffix == suffix:
+            return base  # taken as given, fp16 too
+        base = base.with_suffix("")
+    fp16 = options.fp16 and fmt == "onnx"
+    return base.parent / (f"{base.name}-fp16{suffix}" if fp16 else f"{base.name}{suffix}")
+
+
+@dataclass
+class ExportResult:
+    """What :func:`export_checkpoint` wrote: files, seconds to write each, and verification checks."""
+
+    files: list[Path] = field(default_factory=list)
+    seconds: dict[Path, float] = field(default_factory=dict)
+    checks: dict[Path, list[Check]] = field(default_factory=dict)
+    weights: Path | None = None
+    notes: list[str] = field(default_factory=list)
+
+    @property
+    def passed(self) -> bool:
+        return all(c.passed for cs in self.checks.values() for c in cs)
+
+
+def configure(model: StereoRisk, options: ExportOptions) -> StereoRisk:
+    """Set the export's head on ``model`` (fixed steps, solver, head, risk output) in eval mode."""
+    model.configure_head(iters=options.iters, solver=options.solver, **({"head": options.head} if options.head else {}))
+    model.return_risk = options.risk
+    return model.eval()
+
+
+def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
+                      progress: Callable[[str], None] | None = None) -> ExportResult:
+    """Write (and verify) every format of ``options`` from a ``.pt`` checkpoint; see the module docstring."""
+    checkpoint = Path(checkpoint)
+    model, ckpt = model_from_checkpoint(checkpoint)
+    weights = None
+    if options.weights:
+        slim = output_path(checkpoint, options, "pt")
+        if slim.resolve() == checkpoint.resolve():
+            raise ValueError(f"--weights would overwrite the checkpoint {checkpoint}; choose another --out")
+        slim.parent.mkdir(parents=True, exist_ok=True)
+        weights = save_weights(checkpoint, slim)
+    result = export_model(model, options, base=checkpoint, recipe=ckpt.get("recipe"), step=ckpt.get("step"),
+                          progress=progress)
+    result.weights = weights
+    return result
+
+
+def export_model(model: StereoRisk, options: ExportOptions, *, base: Path, recipe: dict | None = None,
+                 step: int | None = None, progress: Callable[[str], None] | None = None) -> ExportResult:
+    """Write (and verify) every format of ``options`` from a network; files are named from
+    ``options.out``, else from ``base`` (a path whose suffix is replaced)."""
+    o = options
+    model = configure(model, o)
+    exported = half_model(model) if o.fp16 else model
+    result = ExportResult()
+    for fmt in o.formats:
+        path = output_path(base, o, fmt)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        static_pt2 = fmt == "pt2" and o.dynamic
+        if static_pt2:
+            # torch.export specialises this network's batch and size under symbolic shapes (torch
+            # 2.13), so .pt2 programs are static; ONNX and TorchScript cover dynamic sizes.
+            result.notes.append(f"{path.name} is static ({o.height}x{o.width}, batch 1): torch.export specialises "
+                                "this network's sizes; use .onnx or .ts for --dynamic")
+        meta = model_metadata(exported, input_dtype=o.input_dtype, dynamic=o.dynamic and not static_pt2,
+                              size=(o.height, o.width), recipe=recipe, step=step)
+        if progress:
+            progress(f"writing {path}")
+        t0 = time.perf_counter()
+        if fmt == "onnx":
+            export_onnx(exported, path, height=o.height, width=o.width, dynamic=o.dynamic, opset=o.opset,
+                        exporter=o.exporter, input_dtype=o.input_dtype, metadata=meta)
+        elif fmt == "ts":
+            export_torchscript(model, path, height=o.height, width=o.width, input_dtype=o.input_dtype, metadata=meta)
+        else:
+            export_pt2(model, path, height=o.height, width=o.width, input_dtype=o.input_dtype, dynamic=False, metadata=meta)
+        result.seconds[path] = time.perf_counter() - t0
+        result.files.append(path)
+        if o.verify:
+            if progress:
+                progress(f"verifying {path}")
+            result.checks[path] = verify(path, model, o.sizes() if fmt != "pt2" else o.sizes()[:1], o.input_dtype)
+    return result
