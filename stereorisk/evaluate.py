@@ -10,8 +10,6 @@ from typing import Any, Callable
 import numpy as np
 
 from . import metrics
-from .data import ETH3D, KITTI2012, KITTI2015, Middlebury, SceneFlow, SyntheticStereo
-from .io import read_kitti_disparity, read_pfm
 
 EVAL_DATASETS = ("sceneflow", "kitti15", "kitti12", "middlebury", "eth3d", "synthetic")
 
@@ -20,6 +18,8 @@ def open_dataset(name: str, root: str | Path | None, *, split: str | None = None
                  resolution: str = "Q", limit: int | None = None, seed: int = 2026,
                  size: tuple[int, int] = (256, 512)):
     """The evaluation split of a benchmark (training splits where GT exists only there)."""
+    from .data import ETH3D, KITTI2012, KITTI2015, Middlebury, SceneFlow, SyntheticStereo
+
     if name == "synthetic":
         h, w = size
         return SyntheticStereo(limit or 50, seed=seed, height=h, width=w, max_disp=max_disp)
@@ -39,15 +39,19 @@ def open_dataset(name: str, root: str | Path | None, *, split: str | None = None
 
 
 def read_prediction(folder: Path, name: str) -> np.ndarray:
-    """A precomputed map named after the left image: ``NAME.png`` (KITTI 16-bit), ``.pfm`` or ``.npy``."""
-    for ext in (".png", ".pfm", ".npy"):
-        p = folder / f"{name}{ext}"
+    """A precomputed map named after the left image: ``NAME.png`` (KITTI 16-bit), ``.pfm`` or ``.npy``,
+    or what ``stereorisk infer`` writes for it (``NAME_disp.png`` / ``.pfm`` / ``.npy``)."""
+    from .io import read_kitti_disparity, read_pfm
+
+    for stem, ext in ((s, e) for s in (name, f"{name}_disp") for e in (".png", ".pfm", ".npy")):
+        p = folder / f"{stem}{ext}"
         if p.is_file():
             if ext == ".png":
                 disp, valid = read_kitti_disparity(p)
                 return np.where(valid, disp, 0.0).astype(np.float32)
             return read_pfm(p) if ext == ".pfm" else np.load(p).astype(np.float32)
-    raise FileNotFoundError(f"no prediction for {name} in {folder} (expected {name}.png, .pfm or .npy)")
+    raise FileNotFoundError(f"no prediction for {name} in {folder} (expected {name}.png, .pfm or .npy, "
+                            f"or {name}_disp.png/.pfm/.npy as stereorisk infer writes them)")
 
 
 def _metric_sample(name: str, s: dict, pred: np.ndarray) -> dict:

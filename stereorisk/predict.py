@@ -101,8 +101,10 @@ class Predictor:
         iters = parse_iters(iters)
         if path.suffix != ".pt":
             if head is not None or iters is not None or solver is not None:
-                raise ValueError(f"--head/--iters/--solver apply to .pt checkpoints; {path.name} has them built in "
-                                 "(pass its .pt checkpoint, or re-export with other settings)")
+                ckpt = path.with_suffix(".pt")  # the shipped model's checkpoint lies beside its ONNX
+                where = f"--model {ckpt}" if ckpt.is_file() else "its .pt checkpoint"
+                raise ValueError(f"--head/--iters/--solver apply to .pt checkpoints; {path.name} has them built in: "
+                                 f"pass {where} (or re-export with other settings)")
             net, info = _load_exported(path, device, threads, risk)
             return cls(net, info=info, risk=risk)
         torch = require_torch(f"the checkpoint {path.name}")

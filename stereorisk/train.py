@@ -1,190 +1,39 @@
-"""Training: recipes (data, not code), the loop, DDP, AMP, atomic checkpoints and exact resume.
+"""Training: the data pipeline, mixed precision, the schedule and the loop, with atomic
+checkpoints and exact resume.
 
 Discipline follows torchvision's stereo references: one process per device under ``torchrun``,
 a ``DistributedSampler``, rank 0 alone logs and writes, and ``--resume`` restores model, optimizer,
 scheduler, step and data position. Exactness of resume rests on two things: every sample's
 augmentation is drawn from ``default_rng([seed, epoch, index])`` (independent of workers and of
-where a run started), and the sampler can start mid-epoch.
+where a run started), and the sampler can start mid-epoch. Recipes live in :mod:`stereorisk.recipes`,
+the process context and sampler in :mod:`stereorisk.distributed`, the loss in :mod:`stereorisk.loss`,
+validation in :mod:`stereorisk.validation`.
 """
 
 from __future__ import annotations
 
-import dataclasses
-import hashlib
-import itertools
-import os
 import time
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Iterator
+from typing import Any
 
 import numpy as np
 import torch
 import torch.distributed as dist
-import torch.nn.functional as F
-from torch.utils.data import DataLoader, Dataset, DistributedSampler, Subset
+from torch.utils.data import DataLoader, Dataset, Subset
 
 from . import __version__
 from .augment import Augment
 from .checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
-from .config import from_plain_dict, get_config, plain_dict
 from .data import DATASETS, SyntheticStereo
 from .data.base import Sample
-from .model import StereoRisk, build_model
-from .predict import Predictor
+from .distributed import DistContext, ResumableSampler, parameter_checksum
+from .loss import stereo_loss, training_mask
+from .model import build_model
+from .recipes import RECIPES, Recipe, get_recipe
+from .validation import validate
 
-
-@dataclass(frozen=True)
-class Recipe:
-    """Everything that defines a training run. Every field can be overridden from the command line."""
-
-    name: str = "custom"
-    dataset: str = "synthetic"  # synthetic | sceneflow | kitti15 | kitti12 | middlebury | eth3d
-    data: str | None = None  # dataset root (not used by synthetic)
-    preset: str = "small"
-    head: str = "risk"
-    # Optional changes to the preset's hypothesis grid (None: the preset's own).
-    max_disp: float | None = None
-    coarse_hypotheses: int | None = None
-    # Train the first N steps with the expectation head, then switch to ``head`` (the expectation
-    # head's gradient reaches every hypothesis, the L1 risk's only those near the median, so it
-    # converges faster from scratch; the calibration run in the project notes).
-    expectation_warmup: int = 0
-    init: str | None = None  # checkpoint whose weights start the run (fine-tuning)
-    steps: int = 200_000
-    batch_size: int = 8  # per process
-    crop: tuple[int, int] = (320, 736)
-    lr: float = 2e-4  # OneCycle peak
-    final_lr: float = 2e-8
-    pct_start: float = 0.01  # warm-up share of the OneCycle schedule (RAFT-Stereo's)
-    weight_decay: float = 1e-5
-    clip: float = 1.0  # gradient-norm clipping
-    coarse_weight: float = 0.1
-    refined_weight: float = 1.0
-    colour_aug: bool = True
-    occlusion_aug: bool = True
-    occlusion_size: tuple[int, int] = (50, 100)  # side range of the right-view occluders, pixels
-    # The synthetic generator: disparity range of the scenes and the number of distinct scenes.
-    synthetic_max_disp: float = 192.0
-    synthetic_length: int = 100_000
-    val_every: int = 1000
-    val_samples: int = 16
-    ckpt_every: int = 1000
-    log_every: int = 10
-    workers: int = 2
-    seed: int = 0
-    amp: str = "auto"  # auto (bf16/fp16 on CUDA, bf16 on CPUs with native bf16) | off | bf16 | fp16
-
-    def __post_init__(self) -> None:
-        if self.dataset not in DATASETS:
-            raise ValueError(f"unknown dataset {self.dataset!r}; choose one of {', '.join(DATASETS)}")
-        if self.dataset != "synthetic" and not self.data:
-            raise ValueError(f"recipe '{self.name}' trains on {self.dataset}: give its root with --data")
-        if self.expectation_warmup < 0:
-            raise ValueError(f"expectation_warmup must be >= 0, got {self.expectation_warmup}")
-        for f in ("steps", "batch_size", "val_every", "ckpt_every", "log_every", "val_samples"):
-            if getattr(self, f) < 1:
-                raise ValueError(f"{f} must be >= 1, got {getattr(self, f)}")
-        if self.workers < 0:
-            raise ValueError(f"workers must be >= 0, got {self.workers}")
-        if self.amp not in ("auto", "off", "bf16", "fp16"):
-            raise ValueError(f"amp must be auto, off, bf16 or fp16, got {self.amp!r}")
-        if any(c % 32 for c in self.crop):
-            raise ValueError(f"crop {self.crop[0]}x{self.crop[1]} must be a multiple of 32 in both sides")
-        if not 0 < self.final_lr < self.lr:
-            raise ValueError("need 0 < final_lr < lr")
-        get_config(self.preset, head=self.head, **self.model_overrides())  # validates preset, head and grid
-
-    def model_overrides(self) -> dict[str, Any]:
-        """Config fields this recipe changes in its preset."""
-        return {k: v for k, v in (("max_disp", self.max_disp), ("coarse_hypotheses", self.coarse_hypotheses))
-                if v is not None}
-
-    def to_dict(self) -> dict[str, Any]:
-        return plain_dict(self)
-
-    @classmethod
-    def from_dict(cls, d: dict[str, Any]) -> "Recipe":
-        return from_plain_dict(cls, d, strict=False)  # fields dropped since are ignored on resume
-
-    def override(self, **changes: Any) -> "Recipe":
-        """A copy with ``changes`` applied (unknown names are an error)."""
-        names = {f.name for f in dataclasses.fields(self)}
-        bad = sorted(set(changes) - names)
-        if bad:
-            raise ValueError(f"unknown recipe field(s): {', '.join(bad)}; known: {', '.join(sorted(names))}")
-        return dataclasses.replace(self, **changes)
-
-
-# The paper's recipes (appendix A) and CPU-sized ones. Fine-tunes need --init (a SceneFlow model).
-RECIPES: dict[str, Recipe] = {
-    "sceneflow": Recipe(name="sceneflow", dataset="sceneflow", data="datasets/SceneFlow", preset="paper",
-                        steps=200_000, batch_size=8, crop=(320, 736), lr=2e-4, final_lr=2e-8),
-    "kitti15": Recipe(name="kitti15", dataset="kitti15", data="datasets/KITTI2015", preset="paper",
-                      steps=2_500, batch_size=8, crop=(320, 736), lr=5e-5, final_lr=5e-9, val_every=500,
-                      ckpt_every=500),
-    "kitti12": Recipe(name="kitti12", dataset="kitti12", data="datasets/KITTI2012", preset="paper",
-                      steps=2_500, batch_size=8, crop=(320, 736), lr=5e-5, final_lr=5e-9, val_every=500,
-                      ckpt_every=500),
-    # A quick CPU demo on the procedural generator.
-    "synthetic": Recipe(name="synthetic", dataset="synthetic", preset="small", steps=2_000, batch_size=2,
-                        crop=(256, 512), lr=1e-3, final_lr=1e-7, val_every=200, ckpt_every=200, val_samples=8),
-    # The model that ships inside the package: the small preset's full 0-192 px grid (48 coarse
-    # hypotheses 4 px apart, one 1/4-resolution pixel: PSMNet's spacing) on photograph-textured
-    # synthetic scenes whose disparities cover 0-192 px (most pixels below ~100 px), bf16 autocast
-    # on this project's AMX CPUs, many CPU-hours in --stop-after segments. Why these choices:
-    # - 192x384 scenes rendered at crop size: wide enough that a 190 px near object still has a
-    #   match in the right view; on this CPU pixels per second are about the same at any crop size;
-    # - batch 4 (batch-norm statistics of batch 2 were noisy in the first shipped model's trials);
-    # - expectation head first, then L1 risk: from scratch the expectation head converges faster
-    #   (its gradient reaches every hypothesis, docs/calibration); the rest trains the L1-risk head
-    #   the model ships with (the paper's ablation: L1 risk at test time is better on either head);
-    # - occluders scaled to the crop (appendix A's 50-100 px would cover half a 192-px crop);
-    # - OneCycle over the whole budget (24k steps, ~12 h at ~1.8 s/step): the schedule must be fixed
-    #   up front, and a run can still ship early from a checkpoint if the curve flattens.
-    "default-model": Recipe(name="default-model", dataset="synthetic", preset="small", head="risk",
-                            expectation_warmup=3000, steps=24_000, batch_size=4, crop=(192, 384), lr=1e-3,
-                            final_lr=1e-7, pct_start=0.02, occlusion_size=(24, 80), synthetic_max_disp=192.0,
-                            val_every=500, ckpt_every=250, val_samples=32, workers=1, seed=2024, amp="auto"),
-}
-
-
-def get_recipe(name: str, **overrides: Any) -> Recipe:
-    """A named recipe with ``overrides`` applied."""
-    if name not in RECIPES:
-        raise ValueError(f"unknown recipe {name!r}; choose one of {', '.join(RECIPES)}")
-    base = RECIPES[name]
-    if "data" not in overrides and base.dataset != "synthetic":
-        overrides["data"] = base.data
-    return base.override(**overrides) if overrides else base
-
-
-# --- distributed context ---------------------------------------------------------------------
-
-@dataclass(frozen=True)
-class DistContext:
-    rank: int = 0
-    world: int = 1
-    local_rank: int = 0
-    device: torch.device = torch.device("cpu")
-
-    @property
-    def main(self) -> bool:
-        return self.rank == 0
-
-    @staticmethod
-    def from_env() -> "DistContext":
-        """Set up ``torch.distributed`` when launched by ``torchrun`` (NCCL on GPU, gloo on CPU)."""
-        world = int(os.environ.get("WORLD_SIZE", "1"))
-        local = int(os.environ.get("LOCAL_RANK", "0"))
-        cuda = torch.cuda.is_available()
-        device = torch.device("cuda", local) if cuda else torch.device("cpu")
-        if cuda:
-            torch.cuda.set_device(device)
-        if world > 1 and not dist.is_initialized():
-            dist.init_process_group(backend="nccl" if cuda else "gloo")
-        rank = dist.get_rank() if world > 1 else 0
-        return DistContext(rank, world, local, device)
+__all__ = ["RECIPES", "Recipe", "autocast_dtype", "build_datasets", "cpu_supports_bf16", "get_recipe", "stereo_loss",
+           "to_tensors", "train", "training_mask"]
 
 
 # --- data ------------------------------------------------------------------------------------
@@ -219,21 +68,6 @@ def to_tensors(s: Sample) -> dict[str, torch.Tensor]:
     return out
 
 
-class ResumableSampler(DistributedSampler):
-    """``DistributedSampler`` over keys ``epoch * len + i`` that can start at a sample offset."""
-
-    def __init__(self, dataset: Dataset, ctx: DistContext, seed: int) -> None:
-        super().__init__(dataset, num_replicas=ctx.world, rank=ctx.rank, shuffle=True, seed=seed, drop_last=True)
-        self.start = 0
-
-    def __iter__(self) -> Iterator[int]:
-        offset = self.epoch * len(self.dataset)
-        return itertools.islice((offset + i for i in super().__iter__()), self.start, None)
-
-    def __len__(self) -> int:
-        return super().__len__() - self.start
-
-
 def build_datasets(recipe: Recipe, max_disp: float) -> tuple[Dataset, Dataset]:
     """``(train, val)`` datasets of the recipe; validation pairs are never trained on."""
     if recipe.dataset == "synthetic":
@@ -249,51 +83,6 @@ def build_datasets(recipe: Recipe, max_disp: float) -> tuple[Dataset, Dataset]:
     full = cls(recipe.data)  # benchmarks: hold out the last val_samples training pairs
     n_val = min(recipe.val_samples, max(len(full) // 10, 1))
     return Subset(full, range(len(full) - n_val)), Subset(full, range(len(full) - n_val, len(full)))
-
-
-# --- loss and metrics ------------------------------------------------------------------------
-
-def training_mask(gt: torch.Tensor, valid: torch.Tensor, max_disp: float) -> torch.Tensor:
-    """Pixels that supervise: ground truth present and ``0 < gt < max_disp``."""
-    return valid & (gt > 0) & (gt < max_disp)
-
-
-def stereo_loss(out: dict[str, torch.Tensor], gt: torch.Tensor, mask: torch.Tensor, recipe: Recipe) -> tuple[torch.Tensor, dict[str, float]]:
-    """``coarse_weight * smoothL1(coarse) + refined_weight * smoothL1(refined)`` (beta 1) over ``mask``."""
-    if not mask.any():  # keep the graph (DDP needs every rank to backward)
-        zero = sum(v.sum() for v in out.values()) * 0.0
-        return zero, {"loss": 0.0, "loss_coarse": 0.0, "loss_refined": 0.0}
-    lc = F.smooth_l1_loss(out["coarse"][mask], gt[mask], beta=1.0)
-    lr = F.smooth_l1_loss(out["refined"][mask], gt[mask], beta=1.0)
-    loss = recipe.coarse_weight * lc + recipe.refined_weight * lr
-    return loss, {"loss": loss.item(), "loss_coarse": lc.item(), "loss_refined": lr.item()}
-
-
-@torch.no_grad()
-def validate(model: StereoRisk, data: Dataset, device: torch.device, max_disp: float) -> dict[str, float]:
-    """EPE (px) and bad-3 (%) of the refined output over valid pixels, pooled over the set."""
-    was_training = model.training
-    predictor = Predictor(model, device=str(device))  # pads to 32 and crops back, as eval does
-    err_sum, bad, count = 0.0, 0, 0
-    for i in range(len(data)):
-        s = data[i]
-        pred = torch.from_numpy(predictor(s["left"], s["right"]))
-        gt = torch.from_numpy(np.ascontiguousarray(s["disp"], dtype=np.float32))
-        mask = training_mask(gt, torch.from_numpy(np.asarray(s["valid"], bool)), max_disp)
-        err = (pred - gt).abs()[mask]
-        err_sum += float(err.sum())
-        bad += int((err > 3).sum())
-        count += int(mask.sum())
-    model.train(was_training)
-    return {"epe": err_sum / max(count, 1), "bad3": 100.0 * bad / max(count, 1)}
-
-
-def parameter_checksum(model: torch.nn.Module) -> str:
-    """SHA-256 of all parameters' bytes (identical weights <=> identical checksum)."""
-    h = hashlib.sha256()
-    for p in model.parameters():
-        h.update(p.detach().cpu().contiguous().numpy().tobytes())
-    return h.hexdigest()
 
 
 # --- the loop --------------------------------------------------------------------------------
@@ -336,6 +125,40 @@ def _schedule(opt: torch.optim.Optimizer, recipe: Recipe) -> torch.optim.lr_sche
         opt, max_lr=recipe.lr, total_steps=recipe.steps + 1, pct_start=recipe.pct_start, anneal_strategy="linear",
         cycle_momentum=False, div_factor=div, final_div_factor=(recipe.lr / div) / recipe.final_lr,
     )
+
+
+def _optimisation_step(net, model, batch: dict[str, torch.Tensor], recipe: Recipe, device: torch.device,
+                       amp_dtype: torch.dtype | None, opt, scaler, sched) -> dict[str, float]:
+    """Forward (under autocast), loss, backward, clipping, optimizer and schedule step.
+
+    Returns the loss terms plus ``epe`` (training-batch end-point error, px) and ``grad_norm``.
+    """
+    left, right = batch["left"].to(device), batch["right"].to(device)
+    gt, valid = batch["disp"].to(device), batch["valid"].to(device)
+    mask = training_mask(gt, valid, model.cfg.max_disp)
+    with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
+        out_maps = net(left, right)
+    loss, terms = stereo_loss(out_maps, gt, mask, recipe)
+    opt.zero_grad(set_to_none=True)
+    scaler.scale(loss).backward()
+    scaler.unscale_(opt)
+    terms["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), recipe.clip))
+    scaler.step(opt)
+    scaler.update()
+    sched.step()
+    with torch.no_grad():
+        terms["epe"] = float((out_maps["refined"].detach() - gt).abs()[mask].mean()) if mask.any() else float("nan")
+    return terms
+
+
+def _log_step(writer, console, step: int, recipe: Recipe, terms: dict[str, float], lr: float,
+              samples_per_s: float, ips: float) -> None:
+    """TensorBoard scalars ``train/*`` and one console line."""
+    for k in ("loss", "loss_coarse", "loss_refined", "epe", "grad_norm"):
+        writer.add_scalar(f"train/{k}", terms[k], step)
+    writer.add_scalar("train/lr", lr, step)
+    writer.add_scalar("train/samples_per_s", samples_per_s, step)
+    console.log(f"step {step}/{recipe.steps} loss {terms['loss']:.4f} epe {terms['epe']:.3f} lr {lr:.2e} {ips:.2f} it/s")
 
 
 def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | None = None,
@@ -387,6 +210,10 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
         torch.set_rng_state(state["rng"]["torch"])
         step = int(state["step"])
     end = min(recipe.steps, stop_after) if stop_after else recipe.steps
+    if step >= end:  # a finished run, or --stop-after at or below the checkpoint's step
+        why = "the run is complete" if step >= recipe.steps else f"--stop-after {stop_after} is not past it"
+        console.print(f"nothing to train: the checkpoint is at step {step} of {recipe.steps} ({why})")
+        return Path(resume) if resume is not None else out / "last.pt"
 
     train_set, val_set = build_datasets(recipe, cfg.max_disp)
     augment = Augment(crop=tuple(recipe.crop), colour=recipe.colour_aug, occlusion=recipe.occlusion_aug,
@@ -438,44 +265,23 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
                                     num_workers=recipe.workers, persistent_workers=False)
                 for batch in loader:
                     model.configure_head(head="expectation" if step < recipe.expectation_warmup else recipe.head)
-                    left, right = batch["left"].to(ctx.device), batch["right"].to(ctx.device)
-                    gt, valid = batch["disp"].to(ctx.device), batch["valid"].to(ctx.device)
-                    mask = training_mask(gt, valid, cfg.max_disp)
-                    with torch.autocast(ctx.device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
-                        out_maps = net(left, right)
-                    loss, terms = stereo_loss(out_maps, gt, mask, recipe)
-                    opt.zero_grad(set_to_none=True)
-                    scaler.scale(loss).backward()
-                    scaler.unscale_(opt)
-                    grad_norm = float(torch.nn.utils.clip_grad_norm_(model.parameters(), recipe.clip))
-                    scaler.step(opt)
-                    scaler.update()
-                    sched.step()
+                    terms = _optimisation_step(net, model, batch, recipe, ctx.device, amp_dtype, opt, scaler, sched)
                     step += 1
                     steps_since += 1
-                    with torch.no_grad():
-                        epe = float((out_maps["refined"].detach() - gt).abs()[mask].mean()) if mask.any() else float("nan")
                     now = time.perf_counter()
                     ips = steps_since / max(now - t_last, 1e-9)
-                    progress.update(task, completed=step, loss=terms["loss"], epe=epe, ips=ips)
+                    progress.update(task, completed=step, loss=terms["loss"], epe=terms["epe"], ips=ips)
                     if writer is not None and (step % recipe.log_every == 0 or step == end):
-                        for k, v in terms.items():
-                            writer.add_scalar(f"train/{k}", v, step)
-                        writer.add_scalar("train/epe", epe, step)
-                        writer.add_scalar("train/lr", sched.get_last_lr()[0], step)
-                        writer.add_scalar("train/grad_norm", grad_norm, step)
-                        writer.add_scalar("train/samples_per_s", ips * recipe.batch_size * ctx.world, step)
-                        console.log(f"step {step}/{recipe.steps} loss {terms['loss']:.4f} epe {epe:.3f} "
-                                    f"lr {sched.get_last_lr()[0]:.2e} {ips:.2f} it/s")
+                        _log_step(writer, console, step, recipe, terms, sched.get_last_lr()[0],
+                                  ips * recipe.batch_size * ctx.world, ips)
                         t_last, steps_since = now, 0
-                    if step % recipe.val_every == 0 or step == end:
-                        if ctx.main:
-                            metrics = {f"val_{k}": v for k, v in validate(model, val_set, ctx.device, cfg.max_disp).items()}
-                            metrics["step"] = step
-                            writer.add_scalar("val/epe", metrics["val_epe"], step)
-                            writer.add_scalar("val/bad3", metrics["val_bad3"], step)
-                            console.log(f"validation at step {step}: EPE {metrics['val_epe']:.3f} px, "
-                                        f"bad-3 {metrics['val_bad3']:.2f} %")
+                    if (step % recipe.val_every == 0 or step == end) and ctx.main:
+                        metrics = {f"val_{k}": v for k, v in validate(model, val_set, ctx.device, cfg.max_disp).items()}
+                        metrics["step"] = step
+                        writer.add_scalar("val/epe", metrics["val_epe"], step)
+                        writer.add_scalar("val/bad3", metrics["val_bad3"], step)
+                        console.log(f"validation at step {step}: EPE {metrics['val_epe']:.3f} px, "
+                                    f"bad-3 {metrics['val_bad3']:.2f} %")
                     if step % recipe.ckpt_every == 0 and step != end:
                         checkpoint(metrics, periodic=True)
                     if step >= end:

@@ -84,8 +84,8 @@ def test_bad_invocations(tmp_path: Path, tiny_ckpt: Path) -> None:
     assert code == 1 and isinstance(exc, UserError) and "does not exist" in str(exc)
     code, _, exc = _eval(["kitti15", str(tmp_path), "--model", str(tiny_ckpt), "--predictions", str(tmp_path)])
     assert isinstance(exc, UserError) and "not both" in str(exc)
-    code, _, exc = _eval(["middle-earth", str(tmp_path), "--model", str(tiny_ckpt)])
-    assert isinstance(exc, UserError) and "unknown dataset" in str(exc)
+    code, output, _ = _eval(["middle-earth", str(tmp_path), "--model", str(tiny_ckpt)])
+    assert code == 2 and "choose one of" in output  # a usage error, like any choice that does not parse
     fixtures.kitti12(tmp_path / "k12")
     preds = tmp_path / "empty"
     preds.mkdir()

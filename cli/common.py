@@ -1,0 +1,148 @@
+"""What every command shares: the typer app, the consoles, one-line user errors and argument helpers."""
+
+from __future__ import annotations
+
+import inspect
+import os
+import sys
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+from rich.console import Console
+
+app = typer.Typer(
+    name="stereorisk",
+    help=(
+        "Stereo Risk (ICML 2024): deep stereo matching with continuous L1-risk minimisation.\n\n"
+        "Train the network, evaluate it on the benchmarks, export it to ONNX / TorchScript and "
+        "run it on a GPU or CPU."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+# Piped output (a log, CI, `| tee`) has no terminal width: rich would cut tables at 80 columns and
+# numbers would read "0.00..."; a wide virtual width keeps every column (COLUMNS still wins).
+_WIDTH = None if sys.stdout.isatty() or os.environ.get("COLUMNS") else 200
+console = Console(width=_WIDTH)
+err_console = Console(stderr=True, soft_wrap=True)  # one-line errors stay one line
+
+
+class UserError(Exception):
+    """A problem with the user's input: printed as one line, exit code 1."""
+
+
+def require_torch_for(command: str) -> None:
+    """Commands that need PyTorch say which extra brings it when it is missing."""
+    from stereorisk.predict import require_torch
+
+    try:
+        require_torch(f"stereorisk {command}")
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+
+
+def parse_recipe_value(field_name: str, raw: str, current: Any) -> Any:
+    """Parse a ``--set`` value with the type of the recipe field it replaces."""
+    if raw.lower() in ("none", "null") and field_name in ("data", "init"):
+        return None
+    if isinstance(current, bool):
+        if raw.lower() not in ("true", "false", "1", "0", "yes", "no"):
+            raise UserError(f"--set {field_name}: expected true or false, got {raw!r}")
+        return raw.lower() in ("true", "1", "yes")
+    if isinstance(current, tuple):
+        return parse_size(raw, f"--set {field_name}")
+    try:
+        return type(current)(raw) if current is not None else raw
+    except ValueError:
+        raise UserError(f"--set {field_name}: expected a {type(current).__name__}, got {raw!r}") from None
+
+
+def parse_size(raw: str, what: str) -> tuple[int, int]:
+    try:
+        h, w = (int(v) for v in raw.lower().replace(",", "x").split("x"))
+    except ValueError:
+        raise UserError(f"{what}: expected HEIGHTxWIDTH such as 256x512, got {raw!r}") from None
+    return h, w
+
+
+def load_predictor(model: Optional[Path], device: str, threads: Optional[int], **head_options: Any):
+    """Load ``model`` (the shipped default when None) as a Predictor; user-facing errors as UserError."""
+    from stereorisk.predict import Predictor, default_model
+    from stereorisk.runtime import DeviceError
+
+    try:
+        return Predictor.from_path(model if model is not None else default_model(), device=device,
+                                   threads=threads, **head_options)
+    except (ValueError, DeviceError) as exc:
+        raise UserError(str(exc).splitlines()[0]) from None
+
+
+def parse_formats(raw: list[str]) -> list[str]:
+    from stereorisk.infer import FORMATS
+
+    formats = [f.strip() for item in raw for f in item.split(",") if f.strip()]
+    bad = [f for f in formats if f not in FORMATS]
+    if bad or not formats:
+        raise typer.BadParameter(f"choose from {', '.join(FORMATS)} (comma-separated or repeated), got {', '.join(bad) or 'nothing'}",
+                                 param_hint="--format")
+    return list(dict.fromkeys(formats))
+
+
+def make_out_dir(path: Path) -> Path:
+    if path.exists() and not path.is_dir():
+        raise UserError(f"--out {path}: exists and is not a folder; choose a folder path")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as exc:
+        raise UserError(f"--out {path}: cannot create the folder ({exc.strerror}); choose a writable location") from None
+    if not os.access(path, os.W_OK):
+        raise UserError(f"--out {path}: the folder is not writable; choose another --out")
+    return path
+
+
+def _help_text(doc: str) -> str:
+    """A docstring as command help: each prose paragraph on one line (rich keeps a docstring's line
+    breaks, which then wrap mid-sentence at other widths); indented example lines stay as written."""
+    out = []
+    for para in inspect.cleandoc(doc).split("\n\n"):
+        lines = para.splitlines()
+        out.append(para if any(line.startswith(" ") for line in lines) else " ".join(line.strip() for line in lines))
+    return "\n\n".join(out)
+
+
+def command(name: str | None = None):
+    """``@app.command`` with the help text taken from the docstring by :func:`_help_text`."""
+
+    def register(fn):
+        return app.command(name, help=_help_text(fn.__doc__ or ""))(fn)
+
+    return register
+
+
+def choice(*values: str, name: str = "value"):
+    """A typer callback accepting only ``values`` (None passes): a wrong choice is a usage error
+    (exit 2, like any option that does not parse)."""
+
+    def check(value):
+        if value is not None and value not in values:
+            raise typer.BadParameter(f"choose one of {', '.join(values)}, got {value!r}")
+        return value
+
+    return check
+
+
+def iters_value(value: Optional[str]):
+    """``--iters``: N fixed bisection steps or ``adaptive``; anything else is a usage error."""
+    from stereorisk.predict import parse_iters
+
+    try:
+        return parse_iters(value)
+    except ValueError as exc:
+        raise typer.BadParameter(str(exc).replace("--iters must be", "must be")) from None
+
+
+DEVICE_HELP = "auto (CUDA when available), cpu or cuda."
+ITERS_HELP = ("Risk-head bisection steps of a .pt checkpoint: N, or 'adaptive' for the paper's tolerance-stopped "
+              "Algorithm 1 (default: 11, the same fixed steps as an export, so a .pt and its ONNX agree).")

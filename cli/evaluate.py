@@ -1,0 +1,109 @@
+"""``stereorisk eval``: benchmark metrics, computed as each benchmark computes them."""
+
+from __future__ import annotations
+
+from pathlib import Path
+import math
+from typing import Any, Optional
+
+import typer
+from rich.table import Table
+
+from stereorisk.evaluate import EVAL_DATASETS
+from stereorisk.runtime import DEVICES
+
+from .common import DEVICE_HELP, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, parse_size
+
+
+def json_safe(obj: Any) -> Any:
+    """``obj`` with every non-finite float as None: strict JSON has no NaN (a metric over no pixels)."""
+    if isinstance(obj, dict):
+        return {k: json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if hasattr(obj, "item") and not isinstance(obj, (str, bytes)):  # numpy scalars
+        obj = obj.item()
+    if isinstance(obj, float) and not math.isfinite(obj):
+        return None
+    return obj
+
+
+@command("eval")
+def eval_(
+    dataset: str = typer.Argument(..., callback=choice(*EVAL_DATASETS), help="sceneflow | kitti15 | kitti12 | middlebury | eth3d | synthetic"),
+    root: Optional[Path] = typer.Argument(None, help="Dataset root (not used by synthetic)."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model (.pt/.onnx/.ts/.pt2), or sgbm for OpenCV StereoSGBM (default: the shipped model)."),
+    predictions: Optional[Path] = typer.Option(None, "--predictions", help="Score precomputed maps (NAME.png/.pfm/.npy or infer's NAME_disp.*) instead of a model."),
+    split: Optional[str] = typer.Option(None, "--split", help="Dataset split (default: the one with ground truth)."),
+    max_disp: Optional[float] = typer.Option(None, "--max-disp", min=1.0, help="SceneFlow GT cut-off / synthetic range, px (default: 192)."),
+    limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Evaluate only the first N pairs (synthetic: N scenes, default 50)."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Also write every number and the settings to this JSON file."),
+    head: Optional[str] = typer.Option(None, "--head", callback=choice("risk", "expectation"), help="Test-time head: risk or expectation (same weights)."),
+    iters: Optional[str] = typer.Option(None, "--iters", callback=iters_value, help=ITERS_HELP),
+    solver: Optional[str] = typer.Option(None, "--solver", callback=choice("bisect", "exact"), help="L1-risk solver for .pt models: bisect or exact (default: the model's)."),
+    resolution: str = typer.Option("Q", "--resolution", callback=choice("F", "H", "Q"), help="Middlebury resolution: F, H or Q."),
+    seed: int = typer.Option(2026, "--seed", help="Synthetic: scene seed (held out from training seeds)."),
+    size: str = typer.Option("256x512", "--size", help="Synthetic: image size HEIGHTxWIDTH."),
+    device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="Intra-op CPU threads (default: the runtime's)."),
+) -> None:
+    """Score a model on a benchmark, computed the way the benchmark computes it.
+
+    Examples:
+
+      stereorisk eval kitti15 datasets/KITTI2015 --model runs/kitti15/last.pt --json kitti15.json
+
+      stereorisk eval synthetic --model runs/demo/last.pt --head expectation
+
+      stereorisk eval kitti15 datasets/KITTI2015 --predictions other_method/disp_0
+    """
+    import json
+
+    from rich.progress import Progress
+
+    from stereorisk.data import DatasetLayoutError
+    from stereorisk.evaluate import evaluate, open_dataset
+
+    if model is not None and predictions is not None:
+        raise UserError("pass one of --model (run a model) or --predictions DIR (score saved maps), not both")
+    cut = max_disp if max_disp is not None else 192.0
+    try:
+        ds = open_dataset(dataset, root, split=split, max_disp=cut, resolution=resolution, limit=limit, seed=seed,
+                          size=parse_size(size, "--size"))
+        predictor = load_predictor(model, device, threads, head=head, iters=iters, solver=solver) if predictions is None else None
+        if predictions is not None and not predictions.is_dir():
+            raise UserError(f"--predictions {predictions}: not a folder")
+        with Progress(console=err_console, transient=True) as bar:
+            task = bar.add_task(f"eval {dataset}", total=min(len(ds), limit) if limit else len(ds))
+            result = evaluate(dataset, ds, predictor=predictor, predictions=predictions, limit=limit, max_disp=cut,
+                              progress=lambda i, n: bar.update(task, completed=i))
+    except (ValueError, FileNotFoundError, DatasetLayoutError) as exc:
+        raise UserError(str(exc).splitlines()[0]) from None
+    settings = {"dataset": dataset, "root": str(root) if root else None, "split": split, "max_disp": cut,
+                "model": str(model) if model else None, "predictions": str(predictions) if predictions else None}
+    if predictor is not None:
+        settings.update({k: predictor.info.get(k) for k in ("preset", "head", "iters", "solver", "recipe", "step")})
+    if dataset == "synthetic":
+        settings.update({"seed": seed, "size": size})
+    table = Table(title=f"{dataset} ({result['pairs']} pairs)")
+    regions = list(result["metrics"])
+    names = list(result["metrics"][regions[0]])
+    table.add_column("")
+    for n in names:
+        table.add_column(n, justify="right")
+    for r in regions:
+        table.add_row(r.capitalize() if r != "noc" else "Noc", *(f"{result['metrics'][r].get(n, float('nan')):.3f}" for n in names))
+    console.print(table)
+    extra = []
+    if "density" in result:
+        extra.append(f"density {result['density']:.2f} %")
+    if result.get("seconds_per_pair"):
+        extra.append(f"{result['seconds_per_pair']:.3f} s/pair")
+    if extra:
+        console.print(", ".join(extra))
+    if json_out is not None:
+        from stereorisk.io import atomic_path
+
+        with atomic_path(json_out) as tmp:
+            tmp.write_text(json.dumps(json_safe({**result, "settings": settings}), indent=2, allow_nan=False))
+        console.print(f"wrote {json_out}")

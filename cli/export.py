@@ -1,0 +1,143 @@
+"""``stereorisk export`` and ``stereorisk benchmark``: write, verify and time exported models."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from .common import UserError, choice, command, console, err_console, require_torch_for
+
+
+@command("export")
+def export_(
+    checkpoint: Path = typer.Option(..., "--checkpoint", "-c", help="A .pt checkpoint written by stereorisk train."),
+    onnx_: bool = typer.Option(False, "--onnx", help="Write an ONNX model (onnxruntime, TensorRT)."),
+    torchscript: bool = typer.Option(False, "--torchscript", help="Write a TorchScript model (.ts, libtorch)."),
+    pt2: bool = typer.Option(False, "--pt2", help="Write a torch.export program (.pt2)."),
+    weights: bool = typer.Option(False, "--weights", help="Also write NAME.pt: the checkpoint without optimizer state (for shipping)."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output path: NAME (writes NAME.onnx, NAME.ts, ...) or a file such as m.onnx, taken as given (default: next to the checkpoint)."),
+    iters: int = typer.Option(11, "--iters", min=1, max=64, help="Unrolled bisection steps (11 resolve 192 px to 0.05 px)."),
+    height: int = typer.Option(384, "--height", min=32, help="Export (and check) height, a multiple of 32."),
+    width: int = typer.Option(1248, "--width", min=32, help="Export (and check) width, a multiple of 32."),
+    dynamic: bool = typer.Option(False, "--dynamic", help="Symbolic batch, height and width (multiples of 32)."),
+    opset: int = typer.Option(17, "--opset", min=16, help="ONNX opset (GridSample needs >= 16)."),
+    exporter: str = typer.Option("legacy", "--exporter", callback=choice("legacy", "dynamo"), help="ONNX exporter: legacy (TorchScript-based) or dynamo."),
+    input_dtype: str = typer.Option("float32", "--input-dtype", callback=choice("float32", "uint8"), help="Input tensor type: float32 or uint8 (both 0-255)."),
+    head: Optional[str] = typer.Option(None, "--head", callback=choice("risk", "expectation"), help="Override the checkpoint's head: risk or expectation."),
+    solver: str = typer.Option("bisect", "--solver", callback=choice("bisect", "exact"), help="L1-risk solver: bisect (--iters unrolled steps, the paper's) or exact (closed form)."),
+    fp16: bool = typer.Option(False, "--fp16", help="ONNX in fp16 for the CUDA provider (sampling, softmax and risk head stay fp32); writes NAME-fp16.onnx."),
+    risk: bool = typer.Option(False, "--risk", help="Second output 'risk' (B x H x W): the refined stage's minimum L1 risk per pixel (px; a confidence map)."),
+    strict: bool = typer.Option(False, "--strict", help="Exit 1 when verification fails (the file is kept either way)."),
+) -> None:
+    """Export a checkpoint with the bisection unrolled into static ops, then verify it against PyTorch.
+
+    Examples:
+
+      stereorisk export --onnx --checkpoint runs/demo/last.pt --out models/demo
+
+      stereorisk export --onnx --torchscript --dynamic --checkpoint runs/demo/last.pt
+
+      stereorisk export --onnx --fp16 --dynamic --checkpoint runs/demo/last.pt
+
+      stereorisk export --onnx --dynamic --risk --checkpoint runs/demo/last.pt   (adds the risk output)
+    """
+    require_torch_for("export")
+    from stereorisk.checkpoint import CheckpointError
+    from stereorisk.export import GATE_FP16_BAD1, GATE_P999, ExportError, ExportOptions, export_checkpoint
+
+    formats = tuple(f for f, on in (("onnx", onnx_), ("ts", torchscript), ("pt2", pt2)) if on)
+    try:
+        options = ExportOptions(formats=formats, out=out, weights=weights, iters=iters, height=height, width=width,
+                                dynamic=dynamic, opset=opset, exporter=exporter, input_dtype=input_dtype, head=head,
+                                solver=solver, fp16=fp16, risk=risk)
+        result = export_checkpoint(checkpoint, options, progress=lambda msg: err_console.print(msg))
+    except ExportError as exc:
+        raise UserError(f"export failed: {exc}") from None
+    except (CheckpointError, ValueError) as exc:
+        raise UserError(str(exc).splitlines()[0]) from None
+    except OSError as exc:
+        raise UserError(f"cannot write the export ({exc.strerror or exc}): choose a writable --out") from None
+    if result.weights is not None:
+        console.print(f"wrote {result.weights} ({result.weights.stat().st_size / 1e6:.2f} MB, weights only)")
+    for note in result.notes:
+        err_console.print(f"note: {note}")
+    if not result.files:
+        return
+    gate = (f"fp16 vs fp32 eager, gate: bad-1px <= {GATE_FP16_BAD1} %" if fp16 else
+            f"gate: bad-1px = 0 %, p99.9 <= {GATE_P999} px")
+    table = Table(title=f"verification against PyTorch eager ({gate})")
+    for col in ("file", "BxHxW", *(("output",) if risk else ()), "export s", "size MB", "max |diff|", "mean |diff|", "p99.9", "bad-1px %", "ok"):
+        table.add_column(col, justify="left" if col == "file" else "right")
+    for path in result.files:
+        for c in result.checks[path]:
+            if c.error and c.output == "disparity":  # one line per size, not per output
+                err_console.print(f"[red]{path.name} failed at {c.batch}x{c.height}x{c.width}:[/] {c.error}")
+            table.add_row(path.name, f"{c.batch}x{c.height}x{c.width}", *((c.output,) if risk else ()),
+                          f"{result.seconds[path]:.1f}", f"{path.stat().st_size / 1e6:.2f}",
+                          f"{c.max_diff:.4f}", f"{c.mean_diff:.5f}", f"{c.p999:.4f}", f"{c.bad1:.3f}",
+                          "[green]yes[/]" if c.passed else "[red]NO[/]")
+    console.print(table)
+    if not result.passed:
+        err_console.print("[yellow]warning:[/] verification failed; the files are kept" + (" (--strict: exit 1)" if strict else ""))
+        if strict:
+            raise typer.Exit(1)
+    console.print("next:")
+    size_opt = "" if dynamic else f" --size {height}x{width}"  # a static export runs at its own size only
+    for p in result.files:
+        console.print(f"  stereorisk eval synthetic --model {p}{size_opt}")
+
+
+@command()
+def benchmark(
+    presets: str = typer.Option("small,paper", "--presets", help="Comma-separated presets to measure."),
+    sizes: str = typer.Option("kitti,sceneflow", "--sizes", help="kitti (384x1248) and/or sceneflow (544x960)."),
+    repeats: int = typer.Option(3, "--repeats", min=1, help="Timed runs per variant (the paper preset uses a third, at least 1)."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", "-c", help="Weights to measure (default: random weights of each preset)."),
+    device: str = typer.Option("auto", "--device", help="auto also measures onnxruntime's CUDA provider when present; cpu skips it."),
+    json_out: Optional[Path] = typer.Option(None, "--json", help="Write every number to this JSON file."),
+    markdown_out: Optional[Path] = typer.Option(None, "--markdown", help="Write Markdown tables for the docs to this file."),
+) -> None:
+    """Latency (median over repeats), peak memory and achieved GFLOP/s of PyTorch eager, TorchScript and
+    onnxruntime (CPU; CUDA fp32/fp16 when available) on the same weights and inputs, plus the disparity
+    head alone (expectation vs 11-step bisection vs exact solver) on the coarse stage's shape.
+
+    Example: stereorisk benchmark --presets small --sizes kitti --repeats 5 --markdown bench.md
+    """
+    import json
+
+    require_torch_for("benchmark")
+    from stereorisk import PRESETS
+    from stereorisk.export.benchmark import SIZES, markdown, run
+    from stereorisk.io import atomic_path
+
+    names = [p.strip() for p in presets.split(",") if p.strip()]
+    bad = [p for p in names if p not in PRESETS] + [z for z in sizes.split(",") if z not in SIZES]
+    if bad or not names:
+        raise typer.BadParameter(f"unknown preset/size {', '.join(bad) or '(none)'}; presets: {', '.join(PRESETS)}, "
+                                 f"sizes: {', '.join(SIZES)}")
+    if checkpoint is not None and len(names) > 1:
+        raise UserError("--checkpoint fixes the weights (and so the preset): pass one preset with it")
+    reps = {p: (max(1, repeats // 3) if p == "paper" else repeats) for p in names}
+    report = run(names, sizes.split(","), reps, checkpoint=str(checkpoint) if checkpoint else None, device=device,
+                 progress=lambda msg: err_console.print(msg))
+    md = markdown(report)
+    machine_line, e2e, heads = md.split("\n\n")
+    table = Table(title="stereorisk benchmark (medians; ratios are to eager on the same preset and size)")
+    for col in ("preset", "size", "variant", "ms", "vs eager", "peak RSS MB", "GFLOP/s", "% matmul"):
+        table.add_column(col, justify="left" if col in ("preset", "size", "variant") else "right")
+    for line in e2e.splitlines()[2:]:
+        table.add_row(*[c.strip() for c in line.strip("|").split("|")])
+    console.print(machine_line)
+    console.print(table)
+    console.print(heads)
+    if json_out is not None:
+        with atomic_path(json_out) as tmp:
+            tmp.write_text(json.dumps(report.to_dict(), indent=2))
+        console.print(f"wrote {json_out}")
+    if markdown_out is not None:
+        with atomic_path(markdown_out) as tmp:
+            tmp.write_text(md + "\n")
+        console.print(f"wrote {markdown_out}")

@@ -1,0 +1,86 @@
+"""``stereorisk submit``: a ready-to-upload KITTI 2015 / 2012 zip."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Optional
+
+import typer
+from rich.table import Table
+
+from stereorisk.runtime import DEVICES
+
+from .common import DEVICE_HELP, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor
+
+
+@command()
+def submit(
+    benchmark: str = typer.Argument(..., help="kitti15 or kitti12."),
+    root: Path = typer.Argument(..., help="The benchmark root (holding testing/) or its testing/ folder."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model (.onnx/.ts/.pt2/.pt), or sgbm for OpenCV StereoSGBM (default: the shipped model)."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Zip to write (default: BENCHMARK_submission.zip; with --limit N: BENCHMARK_dryrun_N.zip)."),
+    device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
+    iters: Optional[str] = typer.Option(None, "--iters", callback=iters_value, help=ITERS_HELP),
+    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="Intra-op CPU threads (default: the runtime's)."),
+    limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Dry run on the first N pairs (not uploadable)."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing zip."),
+) -> None:
+    """Write a ready-to-upload KITTI 2015 / 2012 stereo submission zip.
+
+    Examples:
+
+      stereorisk submit kitti15 datasets/KITTI2015 --model model.onnx --out kitti15.zip
+
+      stereorisk submit kitti12 datasets/KITTI2012/testing --limit 5
+    """
+    import time
+
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+    from stereorisk.infer import run_pairs
+    from stereorisk.io import ImageReadError, atomic_path
+    from stereorisk.submit import BENCHMARKS, SubmissionError, SubmissionZip, list_test_pairs
+
+    if benchmark not in BENCHMARKS:
+        raise typer.BadParameter(f"choose kitti15 or kitti12, got {benchmark!r}", param_hint="BENCHMARK")
+    bench = BENCHMARKS[benchmark]
+    # A dry run never takes the real submission's name: it could be mistaken for (and upload as) one.
+    default = f"{benchmark}_dryrun_{limit}.zip" if limit and limit < bench.count else f"{benchmark}_submission.zip"
+    zip_path = out if out is not None else Path(default)
+    if zip_path.suffix.lower() != ".zip":
+        raise UserError(f"--out {zip_path}: the submission must be a .zip file")
+    if zip_path.exists() and not force:
+        raise UserError(f"{zip_path} exists already; pass --force to overwrite or choose another --out")
+    if not zip_path.parent.is_dir():
+        raise UserError(f"--out {zip_path}: the folder {zip_path.parent} does not exist; create it or choose another --out")
+    try:
+        pairs = list_test_pairs(bench, root, limit)
+    except SubmissionError as exc:
+        raise UserError(str(exc)) from None
+    predictor = load_predictor(model, device, threads, iters=iters)
+    provider = predictor.info.get("provider", "?")
+    t0 = time.perf_counter()
+    columns = (TextColumn(f"{bench.name}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+    try:
+        # Written under a temporary name, renamed only once every frame is in: an interrupted run
+        # never leaves a zip that looks finished.
+        with atomic_path(zip_path) as tmp, Progress(*columns, console=err_console, transient=True) as bar:
+            task = bar.add_task("submit", total=len(pairs))
+            archive = SubmissionZip(bench, tmp)
+            try:
+                stats = run_pairs(predictor, pairs, archive.add, progress=lambda n: bar.update(task, completed=n))
+            finally:
+                archive.close()
+    except (ImageReadError, ValueError) as exc:
+        raise UserError(str(exc).splitlines()[0]) from None
+    except OSError as exc:
+        raise UserError(f"cannot write {zip_path}: {exc.strerror or exc}; free space or choose another --out") from None
+    seconds = time.perf_counter() - t0
+    table = Table(title=f"{bench.name} submission", show_header=False)
+    table.add_row("pairs", f"{len(pairs)}" + (f" (dry run: --limit {limit}, not uploadable)" if limit and limit < bench.count else ""))
+    table.add_row("seconds", f"{seconds:.1f} ({stats.ms_per_frame:.0f} ms/frame in the model)")
+    table.add_row("provider", provider)
+    table.add_row("model", str(predictor.info.get("model")))
+    table.add_row("zip", str(zip_path))
+    table.add_row("upload", bench.upload)
+    console.print(table)

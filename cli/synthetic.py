@@ -1,0 +1,54 @@
+"""``stereorisk synthetic``: write procedurally generated pairs with exact ground truth."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from .common import UserError, command, console, make_out_dir, parse_size
+
+
+@command()
+def synthetic(
+    out: Path = typer.Option(..., "--out", "-o", help="Folder to write the pairs into (created)."),
+    count: int = typer.Option(8, "--count", "-n", min=1, help="Number of pairs."),
+    seed: int = typer.Option(0, "--seed", help="Scene seed: the same seed and index give the same scene."),
+    size: str = typer.Option("256x512", "--size", help="Image size HEIGHTxWIDTH."),
+    max_disp: float = typer.Option(192.0, "--max-disp", min=1.0, help="Exclusive upper bound of the disparities (px)."),
+    force: bool = typer.Option(False, "--force", help="Overwrite existing files."),
+) -> None:
+    """Write procedurally generated stereo pairs with exact ground truth.
+
+    Layout (names match across folders, so `stereorisk infer OUT/left OUT/right` pairs them):
+    OUT/left/NAME.png, OUT/right/NAME.png, OUT/disp/NAME.png (KITTI 16-bit: value/256 px),
+    OUT/disp/NAME.pfm (float px) and OUT/noc/NAME.png (255 = visible in the right view).
+
+    Example: stereorisk synthetic --out samples/synthetic --count 4 --seed 0
+    """
+    import numpy as np
+
+    from stereorisk.data import SyntheticStereo
+    from stereorisk.io import write_image, write_kitti_disparity, write_pfm
+
+    h, w = parse_size(size, "--size")
+    try:
+        ds = SyntheticStereo(count, seed=seed, height=h, width=w, max_disp=max_disp)
+    except ValueError as exc:
+        raise UserError(str(exc)) from None
+    names = [f"{seed:04d}_{i:06d}" for i in range(count)]
+    parts = ("left/{}.png", "right/{}.png", "disp/{}.png", "disp/{}.pfm", "noc/{}.png")
+    existing = [out / p.format(n) for n in names for p in parts if (out / p.format(n)).exists()]
+    if existing and not force:
+        raise UserError(f"{existing[0]} exists; pass --force to overwrite")
+    for sub in ("left", "right", "disp", "noc"):
+        make_out_dir(out / sub)
+    for i, name in enumerate(names):
+        s = ds[i]
+        targets = [out / p.format(name) for p in parts]
+        write_image(targets[0], s["left"])
+        write_image(targets[1], s["right"])
+        write_kitti_disparity(targets[2], s["disp"])
+        write_pfm(targets[3], s["disp"])
+        write_image(targets[4], (s["noc"] * 255).astype(np.uint8))
+    console.print(f"wrote {count} pairs to {out}")

@@ -1,0 +1,111 @@
+"""``stereorisk train`` and ``stereorisk models``: training runs and the model presets."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+from typing import Any, Optional
+
+import typer
+from rich.table import Table
+
+from .common import UserError, choice, command, console, parse_recipe_value, parse_size, require_torch_for
+
+
+@command()
+def models() -> None:
+    """List the model presets with their parameter counts and hypothesis settings.
+
+    Example: stereorisk models
+    """
+    require_torch_for("models")
+    from stereorisk import PRESETS, model_from_config
+
+    table = Table(title="Stereo Risk presets")
+    for col in ("preset", "parameters", "max disp (px)", "coarse hyp.", "refined hyp.", "hourglasses"):
+        table.add_column(col, justify="right" if col != "preset" else "left")
+    for name, cfg in PRESETS.items():
+        n = sum(p.numel() for p in model_from_config(cfg).parameters())
+        table.add_row(
+            name, f"{n:,}", f"{cfg.max_disp:g}", str(cfg.coarse_hypotheses), str(cfg.fine_hypotheses),
+            f"{cfg.coarse_hourglasses}+{cfg.fine_hourglasses}",
+        )
+    console.print(table)
+
+
+@command()
+def train(
+    recipe: str = typer.Option("synthetic", "--recipe", "-r", help="Named recipe: sceneflow, kitti15, kitti12, synthetic, default-model."),
+    out: Optional[Path] = typer.Option(None, "--out", "-o", help="Run folder for checkpoints and TensorBoard logs (default: runs/RECIPE)."),
+    data: Optional[Path] = typer.Option(None, "--data", help="Dataset root for a benchmark recipe."),
+    preset: Optional[str] = typer.Option(None, "--preset", callback=choice("paper", "small", "tiny"), help="Model preset: paper, small, tiny."),
+    head: Optional[str] = typer.Option(None, "--head", callback=choice("risk", "expectation"), help="Disparity head: risk or expectation."),
+    steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Total iterations of the schedule."),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", "-b", min=1, help="Batch size per process."),
+    crop: Optional[str] = typer.Option(None, "--crop", help="Training crop HEIGHTxWIDTH (multiples of 32)."),
+    lr: Optional[float] = typer.Option(None, "--lr", help="Peak learning rate of the OneCycle schedule."),
+    init: Optional[Path] = typer.Option(None, "--init", help="Start from this checkpoint's weights (fine-tuning)."),
+    seed: Optional[int] = typer.Option(None, "--seed", help="Seed of initialisation, data order and augmentation."),
+    workers: Optional[int] = typer.Option(None, "--workers", min=0, help="Data-loading worker processes."),
+    resume: Optional[Path] = typer.Option(None, "--resume", help="Continue the run of this checkpoint (its recipe is used)."),
+    stop_after: Optional[int] = typer.Option(None, "--stop-after", min=1, help="Stop with a checkpoint at this step (resume later)."),
+    set_: list[str] = typer.Option([], "--set", help="Override any recipe field: --set field=value (repeatable)."),
+) -> None:
+    """Train Stereo Risk. Multi-GPU / multi-node: launch the same command with torchrun.
+
+    Examples:
+
+      stereorisk train --recipe synthetic --preset small --steps 200 --out runs/demo
+
+      stereorisk train --resume runs/demo/last.pt
+
+      torchrun --nproc_per_node 4 -m stereorisk.cli.app train --recipe sceneflow --data datasets/SceneFlow
+
+      stereorisk train --recipe kitti15 --data datasets/KITTI2015 --init runs/sceneflow/last.pt
+    """
+    require_torch_for("train")
+    from stereorisk.train import RECIPES, Recipe, get_recipe
+    from stereorisk.train import train as run_training
+
+    if resume is not None:
+        if any(v is not None for v in (data, preset, head, steps, batch_size, crop, lr, init, seed, workers)) or set_:
+            raise UserError("--resume continues a run with its own recipe; drop the other recipe options")
+        out_dir = out or resume.parent
+        rec = None
+    else:
+        if recipe not in RECIPES:
+            raise typer.BadParameter(f"choose one of {', '.join(RECIPES)}, got {recipe!r}", param_hint="--recipe")
+        overrides: dict[str, Any] = {}
+        for name, value in (("data", data), ("preset", preset), ("head", head), ("steps", steps),
+                            ("batch_size", batch_size), ("lr", lr), ("init", init), ("seed", seed),
+                            ("workers", workers)):
+            if value is not None:
+                overrides[name] = str(value) if isinstance(value, Path) else value
+        if crop is not None:
+            overrides["crop"] = parse_size(crop, "--crop")
+        defaults = RECIPES[recipe]
+        for item in set_:
+            key, sep, raw = item.partition("=")
+            if not sep or not hasattr(defaults, key):
+                raise UserError(f"--set {item!r}: expected field=value with a recipe field ({', '.join(Recipe.__dataclass_fields__)})")
+            overrides[key] = parse_recipe_value(key, raw, getattr(defaults, key))
+        try:
+            rec = get_recipe(recipe, **overrides)
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        out_dir = out or Path("runs") / recipe
+    try:
+        last = run_training(rec, out_dir, resume=resume, stop_after=stop_after, console=console)
+    except (ValueError, OSError) as exc:
+        raise UserError(str(exc).splitlines()[0]) from None
+    if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 writes and reports
+        return
+    from stereorisk.checkpoint import load_checkpoint
+
+    state = load_checkpoint(last)
+    step, total = int(state["step"]), int(state["recipe"]["steps"])
+    console.print(f"checkpoint: {last} (step {step} of {total})")
+    if step < total:
+        console.print(f"next: stereorisk train --resume {last}   (to continue)")
+    else:
+        console.print(f"the run is complete; next: stereorisk export --onnx --dynamic --checkpoint {last}")

@@ -1,0 +1,113 @@
+"""The runtime path needs no torch: infer, eval and submit with an .onnx model run with torch blocked,
+and commands that need torch say which extra brings it."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+from stereorisk.runtime import ContractError, DeviceError, Padding, check_contract, contract_metadata
+
+ROOT = Path(__file__).resolve().parents[1]
+SHIPPED = ROOT / "stereorisk/models/default.onnx"
+
+# Runs the CLI in a fresh interpreter where any import of torch (or a torch submodule) fails, as on
+# an install without the train extra.
+BLOCKED = textwrap.dedent("""
+    import importlib.abc, sys
+
+    class NoTorch(importlib.abc.MetaPathFinder):
+        def find_spec(self, name, path=None, target=None):
+            if name == "torch" or name.startswith("torch."):
+                raise ImportError(f"No module named {name!r} (blocked by the test)", name=name)
+            return None
+
+    sys.meta_path.insert(0, NoTorch())
+    sys.argv = ["stereorisk"] + sys.argv[1:]
+    from stereorisk.cli.app import main
+    main()
+""")
+
+
+def run_without_torch(*args: str, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-c", BLOCKED, *args], cwd=cwd, capture_output=True, text=True, timeout=300)
+
+
+@pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped model in this tree")
+def test_infer_eval_submit_with_onnx_never_import_torch(tmp_path: Path) -> None:
+    sample = ROOT / "samples/synthetic"
+    r = run_without_torch("infer", str(sample / "left/0007_000000.png"), str(sample / "right/0007_000000.png"),
+                          "--out", str(tmp_path / "out"), "--format", "png16,pfm", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    raw = cv2.imread(str(tmp_path / "out/0007_000000_disp.png"), cv2.IMREAD_UNCHANGED)
+    pfm = cv2.imread(str(tmp_path / "out/0007_000000_disp.pfm"), cv2.IMREAD_UNCHANGED)
+    assert raw.dtype == np.uint16 and np.abs(raw / 256.0 - pfm).max() <= 0.5 / 256 + 1e-4
+    # eval reads infer's own output names, then scores the model itself; submit writes a zip
+    r = run_without_torch("eval", "synthetic", "--limit", "1", "--size", "64x128", cwd=tmp_path)
+    assert r.returncode == 0 and "EPE" in r.stdout, r.stderr
+    r = run_without_torch("submit", "kitti15", str(ROOT / "samples/kitti15"), "--limit", "1", cwd=tmp_path)
+    assert r.returncode == 0, r.stderr
+    assert (tmp_path / "kitti15_dryrun_1.zip").is_file() and not (tmp_path / "kitti15_submission.zip").exists()
+
+
+def test_commands_that_need_torch_name_the_extra(tmp_path: Path) -> None:
+    for args in (["train", "--steps", "1"], ["models"], ["export", "--onnx", "--checkpoint", "x.pt"]):
+        r = run_without_torch(*args, cwd=tmp_path)
+        assert r.returncode == 1 and "stereorisk[train]" in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+    (tmp_path / "m.pt").write_bytes(b"not a checkpoint")
+    r = run_without_torch("infer", str(ROOT / "samples/synthetic/left/0007_000000.png"),
+                          str(ROOT / "samples/synthetic/right/0007_000000.png"), "--model", str(tmp_path / "m.pt"),
+                          "--out", str(tmp_path / "o"), cwd=tmp_path)
+    assert r.returncode == 1 and "stereorisk[train]" in r.stderr, r.stderr
+
+
+def test_help_starts_without_torch_or_onnxruntime() -> None:
+    code = "import sys; from stereorisk.cli.app import app; print(sorted(m for m in ('torch', 'onnxruntime', 'cv2') if m in sys.modules))"
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == "[]"
+
+
+def test_no_core_module_imports_export_or_cli() -> None:
+    import re
+
+    for f in (ROOT / "stereorisk").rglob("*.py"):
+        text = f.read_text()
+        assert not re.search(r"^\s*(from|import)\s+stereorisk\.(export|cli)\b", text, re.M), f
+
+
+def test_padding_replicates_right_and_bottom_and_crops_back() -> None:
+    img = np.arange(5 * 7 * 3, dtype=np.uint8).reshape(5, 7, 3)
+    pad = Padding(5, 7)
+    x = pad.pad(img)
+    assert x.shape == (1, 3, 32, 32) and x.dtype == np.float32
+    np.testing.assert_array_equal(x[0, :, :5, :7], img.transpose(2, 0, 1))
+    np.testing.assert_array_equal(x[0, :, 20, 30], img[4, 6])  # edge replication, not zeros
+    assert pad.crop(np.zeros((1, 32, 32))).shape == (1, 5, 7)
+    assert Padding(64, 96).padded == (64, 96)
+
+
+def test_contract_round_trip_and_refusals() -> None:
+    meta = contract_metadata(config={}, head="risk", solver="bisect", kernel="laplacian", sigma=1.1, max_disp=192.0,
+                             iters=11, precision="fp32", outputs=("disparity",), input_dtype="uint8", dynamic=True,
+                             size=(64, 64), package_version="0")
+    check_contract(meta, "m.onnx")
+    assert meta["height"] == "" and meta["outputs"] == "disparity"
+    for bad in ({"format": "other"}, {"format_version": "99"}, {"input_layout": "NHWC"}, {"input_dtype": "int16"}):
+        with pytest.raises(ContractError):
+            check_contract({**meta, **bad}, "m.onnx")
+
+
+def test_cuda_hint_names_the_extra(monkeypatch) -> None:
+    import onnxruntime as ort
+
+    from stereorisk import runtime
+
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["CPUExecutionProvider"])
+    with pytest.raises(DeviceError, match=r"stereorisk\[cuda\]"):
+        runtime.ort_session(SHIPPED, "cuda")
