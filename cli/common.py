@@ -43,9 +43,14 @@ def require_torch_for(command: str) -> None:
         raise UserError(str(exc)) from None
 
 
-def parse_recipe_value(field_name: str, raw: str, current: Any) -> Any:
-    """Parse a ``--set`` value with the type of the recipe field it replaces."""
-    if raw.lower() in ("none", "null") and field_name in ("data", "init"):
+def parse_recipe_value(field_name: str, raw: str, current: Any, annotation: str = "") -> Any:
+    """Parse a ``--set`` value with the type of the recipe field it replaces.
+
+    ``annotation``: the field's declared type (e.g. ``"float | None"``), which decides for fields whose
+    default is None (``max_disp``, ``coarse_hypotheses``: without it "64" would stay a string).
+    """
+    optional = current is None or "None" in annotation
+    if raw.lower() in ("none", "null") and optional:
         return None
     if isinstance(current, bool):
         if raw.lower() not in ("true", "false", "1", "0", "yes", "no"):
@@ -53,10 +58,13 @@ def parse_recipe_value(field_name: str, raw: str, current: Any) -> Any:
         return raw.lower() in ("true", "1", "yes")
     if isinstance(current, tuple):
         return parse_size(raw, f"--set {field_name}")
+    kind = type(current) if current is not None else next(
+        (t for t in (int, float) if annotation.split("|")[0].strip() == t.__name__), str)
     try:
-        return type(current)(raw) if current is not None else raw
+        return kind(raw)
     except ValueError:
-        raise UserError(f"--set {field_name}: expected a {type(current).__name__}, got {raw!r}") from None
+        article = "an" if kind.__name__[0] in "aeiou" else "a"
+        raise UserError(f"--set {field_name}: expected {article} {kind.__name__}, got {raw!r}") from None
 
 
 def parse_size(raw: str, what: str) -> tuple[int, int]:

@@ -88,7 +88,8 @@ def train(
             key, sep, raw = item.partition("=")
             if not sep or not hasattr(defaults, key):
                 raise UserError(f"--set {item!r}: expected field=value with a recipe field ({', '.join(Recipe.__dataclass_fields__)})")
-            overrides[key] = parse_recipe_value(key, raw, getattr(defaults, key))
+            overrides[key] = parse_recipe_value(key, raw, getattr(defaults, key),
+                                                str(Recipe.__dataclass_fields__[key].type))
         try:
             rec = get_recipe(recipe, **overrides)
         except ValueError as exc:

@@ -135,3 +135,17 @@ def test_resuming_a_finished_run_says_so(tmp_path: Path) -> None:
     again = CliRunner().invoke(app, ["train", "--resume", str(tmp_path / "run/last.pt")])
     assert again.exit_code == 0, again.output
     assert "nothing to train" in again.output and "loss nan" not in again.output and "--resume" not in again.output
+
+
+def test_set_parses_optional_recipe_fields_with_their_declared_types(tmp_path: Path) -> None:
+    from stereorisk.checkpoint import load_checkpoint
+
+    args = ["train", "--recipe", "synthetic", "--preset", "tiny", "--steps", "1", "--crop", "64x128", "--batch-size", "1",
+            "--workers", "0", "--set", "val_samples=1", "--set", "synthetic_max_disp=32", "--set", "max_disp=32",
+            "--set", "coarse_hypotheses=8", "--set", "init=none", "--out", str(tmp_path / "run")]
+    r = CliRunner().invoke(app, args)
+    assert r.exit_code == 0, r.output
+    cfg = load_checkpoint(tmp_path / "run/last.pt")["config"]
+    assert cfg["max_disp"] == 32.0 and isinstance(cfg["max_disp"], float) and cfg["coarse_hypotheses"] == 8
+    bad = CliRunner().invoke(app, args[:-2] + ["--set", "coarse_hypotheses=many", "--out", str(tmp_path / "r2")])
+    assert bad.exit_code == 1 and "expected an int" in str(bad.exception)
