@@ -13,19 +13,18 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .runtime import EXPORTED_SUFFIXES, ContractError, DeviceError, Padding, open_exported, torch_device
+from .runtime import EXPORTED_SUFFIXES, MIN_SIZE, ContractError, DeviceError, Padding, check_pair, open_exported, torch_device
 from .sgbm import NAME as SGBM_NAME, SGBM
 
 MODEL_SUFFIXES = (".pt", *EXPORTED_SUFFIXES)
 # The model that ships inside the package (recipe ``default-model``), used when no model is given.
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "default.onnx"
-MIN_SIZE = 16  # px per side: smaller images carry too few pixels to match (they would be mostly padding)
 # Unrolled bisection steps of an export (``stereorisk export --iters``, 11 resolve 192 px to 0.05 px);
 # a checkpoint runs the same fixed-step head by default, so a .pt and its export agree.
 EXPORT_ITERS = 11
 TRAIN_EXTRA_HINT = "pip install 'stereorisk[train]'"
 
-__all__ = ["ContractError", "DeviceError", "Predictor", "default_model", "require_torch"]
+__all__ = ["MIN_SIZE", "ContractError", "DeviceError", "Predictor", "default_model", "require_torch"]
 
 
 def require_torch(what: str):
@@ -128,12 +127,7 @@ class Predictor:
     def predict(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """``(disparity, risk)``, both float32 ``[H,W]`` px at the input resolution; ``risk`` is None
         unless this predictor was built with ``risk=True``."""
-        if left.shape != right.shape:
-            raise ValueError(f"left image {left.shape[1]}x{left.shape[0]} and right image "
-                             f"{right.shape[1]}x{right.shape[0]} differ in size; pass a rectified pair of equal size")
-        if min(left.shape[:2]) < MIN_SIZE:
-            raise ValueError(f"image {left.shape[1]}x{left.shape[0]} is smaller than the minimum "
-                             f"{MIN_SIZE}x{MIN_SIZE}; pass a larger rectified pair")
+        check_pair(left, right)
         pad = Padding(*left.shape[:2])
         fixed = self.info.get("size")
         if fixed and pad.padded != tuple(fixed):

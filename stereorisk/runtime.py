@@ -193,7 +193,6 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
     """
     path = Path(path)
     if path.suffix == ".onnx":
-        check_device(device)
         sess, provider = ort_session(path, device, threads)
         meta = dict(sess.get_modelmeta().custom_metadata_map)
         if check:
@@ -233,7 +232,22 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
     return Opened(meta, run_torch, f"torch {dev.type}", names)
 
 
-# --- padding ---------------------------------------------------------------------------------------
+# --- inputs and padding ----------------------------------------------------------------------------
+
+MIN_SIZE = 16  # px per side: smaller images carry too few pixels to match (they would be mostly padding)
+
+
+def check_pair(left: np.ndarray, right: np.ndarray, min_width: int = MIN_SIZE) -> None:
+    """A ``ValueError`` unless ``left``/``right`` ``[H,W,3]`` have one size of at least
+    ``MIN_SIZE`` x ``min_width`` px (shared by every predictor, networks and SGBM alike)."""
+    if left.shape != right.shape:
+        raise ValueError(f"left image {left.shape[1]}x{left.shape[0]} and right image "
+                         f"{right.shape[1]}x{right.shape[0]} differ in size; pass a rectified pair of equal size")
+    h, w = left.shape[:2]
+    if h < MIN_SIZE or w < max(MIN_SIZE, min_width):
+        raise ValueError(f"image {w}x{h} is smaller than the minimum {max(MIN_SIZE, min_width)}x{MIN_SIZE}; "
+                         "pass a larger rectified pair")
+
 
 @dataclass(frozen=True)
 class Padding:

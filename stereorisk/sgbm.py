@@ -24,10 +24,11 @@ import cv2
 import numpy as np
 
 from .metrics import kitti_fill_holes
+from .runtime import check_pair
 
 NAME = "sgbm"
 BLOCK = 5
-MIN_SIZE = 16  # px per side, as for the networks
+MIN_WIDTH = 48  # px: numDisparities (>= 16) plus the 32 columns left to match
 
 
 def num_disparities(width: int, max_disp: float = 192.0) -> int:
@@ -68,12 +69,8 @@ class SGBM:
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, None]:
         """``(disparity, None)``: float32 ``[H,W]`` px at the input resolution, holes filled."""
-        if left.shape != right.shape:
-            raise ValueError(f"left image {left.shape[1]}x{left.shape[0]} and right image "
-                             f"{right.shape[1]}x{right.shape[0]} differ in size; pass a rectified pair of equal size")
+        check_pair(left, right, min_width=MIN_WIDTH)
         h, w = left.shape[:2]
-        if min(h, w) < MIN_SIZE or w < 48:
-            raise ValueError(f"image {w}x{h} is too small for SGBM (at least 48x{MIN_SIZE}); pass a larger rectified pair")
         raw = self.matcher(w).compute(np.ascontiguousarray(left), np.ascontiguousarray(right))  # int16, 1/16 px
         disp = raw.astype(np.float32) / 16.0
         valid = raw > 0  # invalid is (minDisparity - 1) * 16 = -16; 0 would be a 0-px match, not valid in KITTI terms
