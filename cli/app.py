@@ -10,15 +10,16 @@ can cause to one line and a non-zero exit code; anything else is a bug and shows
 from __future__ import annotations
 
 import os
+import signal
 import sys
+import threading
 
 import typer
-from rich.markup import escape  # messages name extras such as stereorisk[train]: not markup
 
 import stereorisk
 
 from . import evaluate, export, infer, submit, synthetic, train  # noqa: F401  (registers the commands)
-from .common import UserError, app, console, err_console
+from .common import UserError, app, console, err_console, print_error
 
 __all__ = ["UserError", "app", "main"]
 
@@ -42,15 +43,27 @@ def main() -> None:
     Exit codes: 0 success; 1 a problem with the input, the files or the device, printed as one line
     (``STEREORISK_DEBUG=1`` shows the traceback); 2 a command line that does not parse (unknown
     option or choice, wrong type, out-of-range number; click prints the usage); 130 interrupted
-    (Ctrl-C), after cleaning up: no half-written file is left, training writes a resumable checkpoint.
+    (Ctrl-C) or 143 terminated (SIGTERM), after cleaning up: no half-written file is left, training writes a
+    resumable checkpoint.
     """
     debug = os.environ.get("STEREORISK_DEBUG", "") not in ("", "0")
+    for stream in (sys.stdout, sys.stderr):  # a file name that is not UTF-8 prints escaped, never crashes
+        if hasattr(stream, "reconfigure"):
+            stream.reconfigure(errors="backslashreplace")
+    terminated = []
+
+    def on_sigterm(signum, frame):  # SIGTERM cleans up like Ctrl-C (temporary files, resumable checkpoint)
+        terminated.append(signum)
+        raise KeyboardInterrupt
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGTERM, on_sigterm)
     try:
         code = app(standalone_mode=False)  # typer returns 130 itself after a KeyboardInterrupt
     except UserError as exc:
         if debug:
             raise
-        err_console.print(f"[bold red]error:[/] {escape(str(exc))}  (set STEREORISK_DEBUG=1 for a traceback)")
+        print_error(str(exc))
         sys.exit(1)
     except typer.TyperException as exc:  # usage errors: click's message and usage line, exit 2
         show = getattr(exc, "show", None)
@@ -65,11 +78,11 @@ def main() -> None:
         if debug:
             raise
         where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
-        err_console.print(f"[bold red]error:[/] {escape(str(exc.strerror or exc))}{escape(where)}; check free space and permissions "
-                          "(set STEREORISK_DEBUG=1 for a traceback)")
+        print_error(f"{exc.strerror or exc}{where}; check free space and permissions")
         sys.exit(1)
     if code == 130:
-        err_console.print("interrupted; nothing half-written was left behind")
+        err_console.print(f"{'terminated' if terminated else 'interrupted'}; nothing half-written was left behind")
+        code = 143 if terminated else 130
     sys.exit(code if isinstance(code, int) else 0)
 
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import inspect
+import math
 import os
 import sys
 from pathlib import Path
@@ -25,8 +26,25 @@ app = typer.Typer(
 # Piped output (a log, CI, `| tee`) has no terminal width: rich would cut tables at 80 columns and
 # numbers would read "0.00..."; a wide virtual width keeps every column (COLUMNS still wins).
 _WIDTH = None if sys.stdout.isatty() or os.environ.get("COLUMNS") else 200
-console = Console(width=_WIDTH)
-err_console = Console(stderr=True, soft_wrap=True)  # one-line errors stay one line
+# markup/emoji off: what is printed holds user text (paths, messages naming files), and rich would
+# read "[red]" or "[/]" in a path as markup (eating it, or failing on it) and ":x:" as an emoji;
+# styled pieces are built as rich Text instead.
+console = Console(width=_WIDTH, markup=False, emoji=False)
+err_console = Console(stderr=True, soft_wrap=True, markup=False, emoji=False)  # one-line errors stay one line
+
+
+def styled(text: str, style: str):
+    """``text`` in a rich ``style`` (the consoles interpret no markup)."""
+    from rich.text import Text
+
+    return Text(text, style=style)
+
+
+def print_error(message: str) -> None:
+    """The one error line: ``error: MESSAGE  (set STEREORISK_DEBUG=1 ...)`` on stderr."""
+    from rich.text import Text
+
+    err_console.print(Text.assemble(("error:", "bold red"), f" {message}  (set STEREORISK_DEBUG=1 for a traceback)"))
 
 
 class UserError(Exception):
@@ -67,11 +85,20 @@ def parse_recipe_value(field_name: str, raw: str, current: Any, annotation: str 
         raise UserError(f"--set {field_name}: expected {article} {kind.__name__}, got {raw!r}") from None
 
 
-def parse_size(raw: str, what: str) -> tuple[int, int]:
+MAX_GENERATED_PIXELS = 4096 * 4096  # synthetic scenes: larger ones take minutes each and GBs of memory
+
+
+def parse_size(raw: str, what: str, max_pixels: int | None = None, min_side: int = 1) -> tuple[int, int]:
+    """``HEIGHTxWIDTH`` -> ``(h, w)``; each side at least ``min_side``, ``h * w`` at most ``max_pixels``."""
     try:
         h, w = (int(v) for v in raw.lower().replace(",", "x").split("x"))
     except ValueError:
         raise UserError(f"{what}: expected HEIGHTxWIDTH such as 256x512, got {raw!r}") from None
+    if h < min_side or w < min_side:
+        raise UserError(f"{what} {raw}: each side must be at least {min_side} px")
+    if max_pixels is not None and h * w > max_pixels:
+        raise UserError(f"{what} {raw}: {h * w / 1e6:.0f} MP is more than the {max_pixels / 1e6:.1f} MP this "
+                        "command generates; pass a smaller size such as 512x1024")
     return h, w
 
 
@@ -149,6 +176,26 @@ def iters_value(value: Optional[str]):
         return parse_iters(value)
     except ValueError as exc:
         raise typer.BadParameter(str(exc).replace("--iters must be", "must be")) from None
+
+
+def threads_value(value: Optional[int]) -> Optional[int]:
+    """``--threads``: 1 up to this machine's CPU count (more threads than cores only slow a run
+    down, and thousands exhaust the process's resources)."""
+    cores = os.cpu_count() or 1
+    if value is not None and not 1 <= value <= cores:
+        raise typer.BadParameter(f"must be 1-{cores} (this machine has {cores} CPU cores), got {value}")
+    return value
+
+
+def number_in(lo: float, hi: float):
+    """A callback for float options: finite and within ``[lo, hi]`` (click's ranges let NaN through)."""
+
+    def check(value: Optional[float]) -> Optional[float]:
+        if value is not None and not (math.isfinite(value) and lo <= value <= hi):
+            raise typer.BadParameter(f"must be a number from {lo:g} to {hi:g}, got {value}")
+        return value
+
+    return check
 
 
 DEVICE_HELP = "auto (CUDA when available), cpu or cuda."

@@ -12,7 +12,7 @@ from rich.table import Table
 from stereorisk.evaluate import EVAL_DATASETS
 from stereorisk.runtime import DEVICES
 
-from .common import DEVICE_HELP, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, parse_size
+from .common import DEVICE_HELP, MAX_GENERATED_PIXELS, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, parse_size
 
 
 def json_safe(obj: Any) -> Any:
@@ -35,7 +35,7 @@ def eval_(
     model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model (.pt/.onnx/.ts/.pt2), or sgbm for OpenCV StereoSGBM (default: the shipped model)."),
     predictions: Optional[Path] = typer.Option(None, "--predictions", help="Score precomputed maps (NAME.png/.pfm/.npy or infer's NAME_disp.*) instead of a model."),
     split: Optional[str] = typer.Option(None, "--split", help="Dataset split (default: the one with ground truth)."),
-    max_disp: Optional[float] = typer.Option(None, "--max-disp", min=1.0, help="SceneFlow GT cut-off / synthetic range, px (default: 192)."),
+    max_disp: Optional[float] = typer.Option(None, "--max-disp", callback=number_in(1.0, 1024.0), help="SceneFlow GT cut-off / synthetic range, px (default: 192)."),
     limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Evaluate only the first N pairs (synthetic: N scenes, default 50)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write every number and the settings to this JSON file."),
     head: Optional[str] = typer.Option(None, "--head", callback=choice("risk", "expectation"), help="Test-time head: risk or expectation (same weights)."),
@@ -45,7 +45,8 @@ def eval_(
     seed: int = typer.Option(2026, "--seed", help="Synthetic: scene seed (held out from training seeds)."),
     size: str = typer.Option("256x512", "--size", help="Synthetic: image size HEIGHTxWIDTH."),
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
-    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="Intra-op CPU threads (default: the runtime's)."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing --json file."),
+    threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
 ) -> None:
     """Score a model on a benchmark, computed the way the benchmark computes it.
 
@@ -66,10 +67,12 @@ def eval_(
 
     if model is not None and predictions is not None:
         raise UserError("pass one of --model (run a model) or --predictions DIR (score saved maps), not both")
+    if json_out is not None and json_out.exists() and not force:  # checked before minutes of evaluation
+        raise UserError(f"--json {json_out} exists already; pass --force to overwrite or choose another file")
     cut = max_disp if max_disp is not None else 192.0
     try:
         ds = open_dataset(dataset, root, split=split, max_disp=cut, resolution=resolution, limit=limit, seed=seed,
-                          size=parse_size(size, "--size"))
+                          size=parse_size(size, "--size", MAX_GENERATED_PIXELS, min_side=16))
         predictor = load_predictor(model, device, threads, head=head, iters=iters, solver=solver) if predictions is None else None
         if predictions is not None and not predictions.is_dir():
             raise UserError(f"--predictions {predictions}: not a folder")
@@ -104,6 +107,6 @@ def eval_(
     if json_out is not None:
         from stereorisk.io import atomic_path
 
-        with atomic_path(json_out) as tmp:
+        with atomic_path(json_out, exclusive=not force) as tmp:
             tmp.write_text(json.dumps(json_safe({**result, "settings": settings}), indent=2, allow_nan=False))
         console.print(f"wrote {json_out}")

@@ -8,7 +8,7 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from .common import UserError, choice, command, console, err_console, require_torch_for
+from .common import UserError, choice, command, console, err_console, require_torch_for, styled
 
 
 @command("export")
@@ -20,10 +20,10 @@ def export_(
     weights: bool = typer.Option(False, "--weights", help="Also write NAME.pt: the checkpoint without optimizer state (for shipping)."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output path: NAME (writes NAME.onnx, NAME.ts, ...) or a file such as m.onnx, taken as given (default: next to the checkpoint)."),
     iters: int = typer.Option(11, "--iters", min=1, max=64, help="Unrolled bisection steps (11 resolve 192 px to 0.05 px)."),
-    height: int = typer.Option(384, "--height", min=32, help="Export (and check) height, a multiple of 32."),
-    width: int = typer.Option(1248, "--width", min=32, help="Export (and check) width, a multiple of 32."),
+    height: int = typer.Option(384, "--height", min=32, max=8192, help="Export (and check) height, a multiple of 32."),
+    width: int = typer.Option(1248, "--width", min=32, max=8192, help="Export (and check) width, a multiple of 32."),
     dynamic: bool = typer.Option(False, "--dynamic", help="Symbolic batch, height and width (multiples of 32)."),
-    opset: int = typer.Option(17, "--opset", min=16, help="ONNX opset (GridSample needs >= 16)."),
+    opset: int = typer.Option(17, "--opset", min=16, max=23, help="ONNX opset, 16-20 (legacy exporter) or 16-23 (dynamo); GridSample needs >= 16."),
     exporter: str = typer.Option("legacy", "--exporter", callback=choice("legacy", "dynamo"), help="ONNX exporter: legacy (TorchScript-based) or dynamo."),
     input_dtype: str = typer.Option("float32", "--input-dtype", callback=choice("float32", "uint8"), help="Input tensor type: float32 or uint8 (both 0-255)."),
     head: Optional[str] = typer.Option(None, "--head", callback=choice("risk", "expectation"), help="Override the checkpoint's head: risk or expectation."),
@@ -31,6 +31,7 @@ def export_(
     fp16: bool = typer.Option(False, "--fp16", help="ONNX in fp16 for the CUDA provider (sampling, softmax and risk head stay fp32); writes NAME-fp16.onnx."),
     risk: bool = typer.Option(False, "--risk", help="Second output 'risk' (B x H x W): the refined stage's minimum L1 risk per pixel (px; a confidence map)."),
     strict: bool = typer.Option(False, "--strict", help="Exit 1 when verification fails (the file is kept either way)."),
+    force: bool = typer.Option(False, "--force", help="Overwrite existing output files (never the checkpoint itself)."),
 ) -> None:
     """Export a checkpoint with the bisection unrolled into static ops, then verify it against PyTorch.
 
@@ -52,7 +53,7 @@ def export_(
     try:
         options = ExportOptions(formats=formats, out=out, weights=weights, iters=iters, height=height, width=width,
                                 dynamic=dynamic, opset=opset, exporter=exporter, input_dtype=input_dtype, head=head,
-                                solver=solver, fp16=fp16, risk=risk)
+                                solver=solver, fp16=fp16, risk=risk, force=force)
         result = export_checkpoint(checkpoint, options, progress=lambda msg: err_console.print(msg))
     except ExportError as exc:
         raise UserError(f"export failed: {exc}") from None
@@ -74,14 +75,14 @@ def export_(
     for path in result.files:
         for c in result.checks[path]:
             if c.error and c.output == "disparity":  # one line per size, not per output
-                err_console.print(f"[red]{path.name} failed at {c.batch}x{c.height}x{c.width}:[/] {c.error}")
+                err_console.print(styled(f"{path.name} failed at {c.batch}x{c.height}x{c.width}:", "red"), c.error)
             table.add_row(path.name, f"{c.batch}x{c.height}x{c.width}", *((c.output,) if risk else ()),
                           f"{result.seconds[path]:.1f}", f"{path.stat().st_size / 1e6:.2f}",
                           f"{c.max_diff:.4f}", f"{c.mean_diff:.5f}", f"{c.p999:.4f}", f"{c.bad1:.3f}",
-                          "[green]yes[/]" if c.passed else "[red]NO[/]")
+                          styled("yes", "green") if c.passed else styled("NO", "red"))
     console.print(table)
     if not result.passed:
-        err_console.print("[yellow]warning:[/] verification failed; the files are kept" + (" (--strict: exit 1)" if strict else ""))
+        err_console.print(styled("warning:", "yellow"), "verification failed; the files are kept" + (" (--strict: exit 1)" if strict else ""))
         if strict:
             raise typer.Exit(1)
     console.print("next:")
@@ -120,6 +121,16 @@ def benchmark(
                                  f"sizes: {', '.join(SIZES)}")
     if checkpoint is not None and len(names) > 1:
         raise UserError("--checkpoint fixes the weights (and so the preset): pass one preset with it")
+    if checkpoint is not None:  # before minutes of exporting: a file that is not a checkpoint is one line
+        from stereorisk.checkpoint import CheckpointError, model_from_checkpoint
+
+        try:
+            model_from_checkpoint(checkpoint)
+        except CheckpointError as exc:
+            raise UserError(str(exc).splitlines()[0]) from None
+    taken = [p for p in (json_out, markdown_out) if p is not None and p.exists()]
+    if taken:  # before minutes of timing
+        raise UserError(f"{taken[0]} exists already; remove it or choose another file")
     reps = {p: (max(1, repeats // 3) if p == "paper" else repeats) for p in names}
     report = run(names, sizes.split(","), reps, checkpoint=str(checkpoint) if checkpoint else None, device=device,
                  progress=lambda msg: err_console.print(msg))

@@ -9,20 +9,20 @@ import typer
 
 from stereorisk.runtime import DEVICES
 
-from .common import DEVICE_HELP, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, make_out_dir, parse_formats
+from .common import DEVICE_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, make_out_dir, parse_formats
 
 
 @command()
 def infer(
     left: str = typer.Argument(..., help="Left image, a folder of left images, or a quoted glob such as 'seq/left/*.png'."),
-    right: str = typer.Argument(..., help="Right image / folder / glob (paired with the left by file name)."),
+    right: str = typer.Argument(..., help="Right image / folder / glob (paired with the left by file name; globs by relative path)."),
     model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model (.onnx/.ts/.pt2/.pt), or sgbm for OpenCV StereoSGBM (default: the shipped model)."),
     out: Path = typer.Option(Path("disparity"), "--out", "-o", help="Output folder."),
     format_: list[str] = typer.Option(["png16", "color"], "--format", "-f", help="png16, pfm, npy, color, risk (comma-separated or repeated)."),
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
     iters: Optional[str] = typer.Option(None, "--iters", callback=iters_value, help=ITERS_HELP),
-    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="Intra-op CPU threads (default: the runtime's)."),
-    color_max: Optional[float] = typer.Option(None, "--color-max", min=1.0, help="Disparity (px) drawn white in color maps (default: each frame's max)."),
+    threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
+    color_max: Optional[float] = typer.Option(None, "--color-max", callback=number_in(1.0, 1024.0), help="Disparity (px) drawn white in color maps (default: each frame's max)."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing output files."),
 ) -> None:
     """Predict disparity maps for one stereo pair or many (folders or globs matched by file name).
@@ -40,21 +40,17 @@ def infer(
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from stereorisk.infer import PairError, find_pairs, iter_existing, output_paths, run_pairs, write_outputs
+    from stereorisk.infer import PairError, check_targets, find_pairs, output_paths, run_pairs, write_outputs
     from stereorisk.io import ImageReadError
 
     formats = parse_formats(format_)
     try:
         pairs = find_pairs(left, right)
+        targets = {p: output_paths(p, out, formats) for p in pairs}
+        check_targets(pairs, targets, force)
     except PairError as exc:
         raise UserError(str(exc)) from None
     out_dir = make_out_dir(out)
-    targets = {p: output_paths(p, out_dir, formats) for p in pairs}
-    if not force:
-        existing = list(iter_existing(targets.values()))
-        if existing:
-            raise UserError(f"{len(existing)} output file(s) exist already (e.g. {existing[0]}); "
-                            "pass --force to overwrite or choose another --out")
     predictor = load_predictor(model, device, threads, iters=iters, risk="risk" in formats)
     provider = predictor.info.get("provider", "?")
     if device == "auto":
@@ -64,12 +60,16 @@ def infer(
         with Progress(*columns, console=err_console, transient=True, disable=len(pairs) < 2) as bar:
             task = bar.add_task("infer", total=len(pairs))
             stats = run_pairs(predictor.predict, pairs,
-                              lambda pair, out: write_outputs(out[0], targets[pair], color_max, risk=out[1]),
+                              # exclusive unless --force: a file another run created meanwhile is an error
+                              lambda pair, out: write_outputs(out[0], targets[pair], color_max, risk=out[1], exclusive=not force),
                               progress=lambda n: bar.update(task, completed=n))
     except (ImageReadError, ValueError) as exc:
         raise UserError(str(exc).splitlines()[0]) from None
+    except FileExistsError as exc:
+        raise UserError(f"{exc.filename}: {exc.strerror}; another run writes into {out_dir}: give each run its own --out") from None
     except OSError as exc:
-        raise UserError(f"cannot write to {out_dir}: {exc.strerror or exc}; free space or choose another --out") from None
+        where = f" ({exc.filename})" if exc.filename else ""
+        raise UserError(f"cannot write to {out_dir}{where}: {exc.strerror or exc}; free space or choose another --out") from None
     if len(pairs) == 1:
         for path in targets[pairs[0]].values():
             console.print(f"wrote {path}")

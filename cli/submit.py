@@ -10,7 +10,7 @@ from rich.table import Table
 
 from stereorisk.runtime import DEVICES
 
-from .common import DEVICE_HELP, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor
+from .common import DEVICE_HELP, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor
 
 
 @command()
@@ -21,7 +21,7 @@ def submit(
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Zip to write (default: BENCHMARK_submission.zip; with --limit N: BENCHMARK_dryrun_N.zip)."),
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
     iters: Optional[str] = typer.Option(None, "--iters", callback=iters_value, help=ITERS_HELP),
-    threads: Optional[int] = typer.Option(None, "--threads", min=1, help="Intra-op CPU threads (default: the runtime's)."),
+    threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
     limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Dry run on the first N pairs (not uploadable)."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing zip."),
 ) -> None:
@@ -64,7 +64,7 @@ def submit(
     try:
         # Written under a temporary name, renamed only once every frame is in: an interrupted run
         # never leaves a zip that looks finished.
-        with atomic_path(zip_path) as tmp, Progress(*columns, console=err_console, transient=True) as bar:
+        with atomic_path(zip_path, exclusive=not force) as tmp, Progress(*columns, console=err_console, transient=True) as bar:
             task = bar.add_task("submit", total=len(pairs))
             archive = SubmissionZip(bench, tmp)
             try:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from .common import UserError, command, console, make_out_dir, parse_size
+from .common import MAX_GENERATED_PIXELS, UserError, number_in, command, console, make_out_dir, parse_size
 
 
 @command()
@@ -15,7 +15,7 @@ def synthetic(
     count: int = typer.Option(8, "--count", "-n", min=1, help="Number of pairs."),
     seed: int = typer.Option(0, "--seed", help="Scene seed: the same seed and index give the same scene."),
     size: str = typer.Option("256x512", "--size", help="Image size HEIGHTxWIDTH."),
-    max_disp: float = typer.Option(192.0, "--max-disp", min=1.0, help="Exclusive upper bound of the disparities (px)."),
+    max_disp: float = typer.Option(192.0, "--max-disp", callback=number_in(1.0, 1024.0), help="Exclusive upper bound of the disparities (px)."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing files."),
 ) -> None:
     """Write procedurally generated stereo pairs with exact ground truth.
@@ -31,7 +31,7 @@ def synthetic(
     from stereorisk.data import SyntheticStereo
     from stereorisk.io import write_image, write_kitti_disparity, write_pfm
 
-    h, w = parse_size(size, "--size")
+    h, w = parse_size(size, "--size", MAX_GENERATED_PIXELS, min_side=16)
     try:
         ds = SyntheticStereo(count, seed=seed, height=h, width=w, max_disp=max_disp)
     except ValueError as exc:
@@ -46,9 +46,10 @@ def synthetic(
     for i, name in enumerate(names):
         s = ds[i]
         targets = [out / p.format(name) for p in parts]
-        write_image(targets[0], s["left"])
-        write_image(targets[1], s["right"])
-        write_kitti_disparity(targets[2], s["disp"])
-        write_pfm(targets[3], s["disp"])
-        write_image(targets[4], (s["noc"] * 255).astype(np.uint8))
+        once = not force  # exclusive: a file another run created meanwhile is an error, never replaced
+        write_image(targets[0], s["left"], once)
+        write_image(targets[1], s["right"], once)
+        write_kitti_disparity(targets[2], s["disp"], once)
+        write_pfm(targets[3], s["disp"], once)
+        write_image(targets[4], (s["noc"] * 255).astype(np.uint8), once)
     console.print(f"wrote {count} pairs to {out}")

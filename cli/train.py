@@ -50,6 +50,7 @@ def train(
     resume: Optional[Path] = typer.Option(None, "--resume", help="Continue the run of this checkpoint (its recipe is used)."),
     stop_after: Optional[int] = typer.Option(None, "--stop-after", min=1, help="Stop with a checkpoint at this step (resume later)."),
     set_: list[str] = typer.Option([], "--set", help="Override any recipe field: --set field=value (repeatable)."),
+    force: bool = typer.Option(False, "--force", help="Start a new run in a folder that holds one (replaces its last.pt)."),
 ) -> None:
     """Train Stereo Risk. Multi-GPU / multi-node: launch the same command with torchrun.
 
@@ -96,7 +97,7 @@ def train(
             raise UserError(str(exc)) from None
         out_dir = out or Path("runs") / recipe
     try:
-        last = run_training(rec, out_dir, resume=resume, stop_after=stop_after, console=console)
+        last = run_training(rec, out_dir, resume=resume, stop_after=stop_after, console=console, force=force)
     except (ValueError, OSError) as exc:
         raise UserError(str(exc).splitlines()[0]) from None
     if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 writes and reports

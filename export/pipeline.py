@@ -47,6 +47,7 @@ class ExportOptions:
     fp16: bool = False  # ONNX only: convolutions in fp16 for the CUDA provider
     risk: bool = False  # second output: the minimum L1 risk per pixel
     verify: bool = True  # check every file against PyTorch eager (the benchmark skips it)
+    force: bool = False  # replace existing files (never the checkpoint being exported)
 
     def __post_init__(self) -> None:
         bad = [f for f in self.formats if f not in FORMATS]
@@ -66,6 +67,10 @@ class ExportOptions:
             raise ValueError(f"--head must be risk or expectation, got {self.head!r}")
         if self.solver not in ("bisect", "exact"):
             raise ValueError(f"--solver must be bisect or exact, got {self.solver!r}")
+        if self.exporter == "legacy" and not 16 <= self.opset <= 20:
+            raise ValueError(f"--opset {self.opset}: the legacy exporter writes opsets 16-20; pass --exporter dynamo for 21-23")
+        if not 16 <= self.opset <= 23:
+            raise ValueError(f"--opset must be 16-23, got {self.opset}")
         if not 1 <= self.iters <= 64:
             raise ValueError(f"--iters must be 1-64, got {self.iters}")
 
@@ -115,11 +120,15 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
     """Write (and verify) every format of ``options`` from a ``.pt`` checkpoint; see the module docstring."""
     checkpoint = Path(checkpoint)
     model, ckpt = model_from_checkpoint(checkpoint)
+    planned = [output_path(checkpoint, options, f) for f in (*options.formats, *(("pt",) if options.weights else ()))]
+    for path in planned:  # before anything is written: a run's last.pt or an earlier export is not ours
+        if path.resolve() == checkpoint.resolve():
+            raise ValueError(f"the export would overwrite the checkpoint it reads ({checkpoint}); choose another --out")
+        if path.exists() and not options.force:
+            raise ValueError(f"{path} exists already; pass --force to overwrite or choose another --out")
     weights = None
     if options.weights:
         slim = output_path(checkpoint, options, "pt")
-        if slim.resolve() == checkpoint.resolve():
-            raise ValueError(f"--weights would overwrite the checkpoint {checkpoint}; choose another --out")
         slim.parent.mkdir(parents=True, exist_ok=True)
         weights = save_weights(checkpoint, slim)
     result = export_model(model, options, base=checkpoint, recipe=ckpt.get("recipe"), step=ckpt.get("step"),

@@ -42,8 +42,17 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         raise CheckpointError(f"{path}: not a loadable stereorisk checkpoint ({first[:160]})") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise CheckpointError(f"{path}: not a stereorisk checkpoint (no '{FORMAT}' tag); pass a .pt written by 'stereorisk train'")
-    if ckpt.get("format_version", 0) > FORMAT_VERSION:
-        raise CheckpointError(f"{path}: checkpoint format {ckpt['format_version']} is newer than this stereorisk; upgrade it")
+    version = ckpt.get("format_version", 0)
+    if not isinstance(version, int) or isinstance(version, bool):
+        raise CheckpointError(f"{path}: format_version is {version!r}, not an integer; not a stereorisk checkpoint")
+    types = {"model": dict, "config": dict, "recipe": dict, "step": int, "metrics": dict, "optimizer": dict,
+             "scheduler": dict}
+    for key, kind in types.items():
+        if key in ckpt and ckpt[key] is not None and (not isinstance(ckpt[key], kind) or isinstance(ckpt[key], bool)):
+            raise CheckpointError(f"{path}: its {key!r} is a {type(ckpt[key]).__name__}, expected a {kind.__name__}; "
+                                  "not a checkpoint stereorisk wrote")
+    if version > FORMAT_VERSION:
+        raise CheckpointError(f"{path}: checkpoint format {version} is newer than this stereorisk; upgrade it")
     return ckpt
 
 

@@ -3,10 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
 HEADS = ("risk", "expectation")
+KERNELS = ("laplacian", "gaussian")  # the risk layer's interpolation kernels (stereorisk.risk)
 PAD_MULTIPLE = 32  # network inputs must be a multiple of this in H and W (three stride-2 stages and the hourglasses)
 
 
@@ -66,6 +68,7 @@ class ModelConfig:
     solver: str = "bisect"  # bisect: Algorithm 1 (the paper's); exact: closed-form minimiser (no iterations)
 
     def __post_init__(self) -> None:
+        self._check_types_and_ranges()
         if self.head not in HEADS:
             raise ValueError(f"unknown head {self.head!r}; choose one of {', '.join(HEADS)}")
         if self.coarse_hypotheses % 4 or self.fine_hypotheses % 4:
@@ -76,6 +79,43 @@ class ModelConfig:
             raise ValueError(f"iters must be >= 1 or None, got {self.iters}")
         if self.max_disp <= 0:
             raise ValueError(f"max_disp must be > 0, got {self.max_disp}")
+
+    def _check_types_and_ranges(self) -> None:
+        """Every field typed and bounded: a config read from an untrusted checkpoint must not hang
+        (``iters`` 1e9), over-allocate (40,000 hypotheses) or compute nonsense (NaN ``max_disp``)."""
+        def bad(name: str, what: str) -> ValueError:
+            return ValueError(f"config field {name} is {getattr(self, name)!r}, expected {what}")
+
+        def is_int(v: Any) -> bool:
+            return isinstance(v, int) and not isinstance(v, bool)
+
+        bounds = {"stem_channels": (1, 1024), "spp_channels": (1, 1024), "fusion_channels": (1, 4096),
+                  "coarse_features": (1, 1024), "fine_features": (1, 1024), "coarse_hypotheses": (4, 1024),
+                  "coarse_channels": (1, 1024), "coarse_hourglasses": (0, 16), "fine_hypotheses": (4, 256),
+                  "fine_channels": (1, 1024), "fine_hourglasses": (0, 16), "window": (1, 256)}
+        for name, (lo, hi) in bounds.items():
+            v = getattr(self, name)
+            if not is_int(v) or not lo <= v <= hi:
+                raise bad(name, f"an integer {lo}-{hi}")
+        for name, (lo, hi) in {"stage_channels": (1, 1024), "stage_blocks": (0, 64), "spp_pools": (1, 1024)}.items():
+            v = getattr(self, name)
+            if not isinstance(v, tuple) or not 1 <= len(v) <= 8 or not all(is_int(x) and lo <= x <= hi for x in v):
+                raise bad(name, f"a list of integers {lo}-{hi}")
+        if len(self.stage_channels) != 4 or len(self.stage_blocks) != 4:
+            raise bad("stage_channels", "4 stage widths and 4 stage depths")
+        for name, (lo, hi) in {"max_disp": (0.0, 1024.0), "sigma": (0.0, 100.0), "tol": (0.0, 100.0)}.items():
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or not lo < v <= hi:
+                raise bad(name, f"a number in ({lo:g}, {hi:g}]")
+        if not isinstance(self.min_range, (int, float)) or not math.isfinite(self.min_range) or not 0 <= self.min_range <= 1024:
+            raise bad("min_range", "a number in [0, 1024]")
+        if self.iters is not None and (not is_int(self.iters) or not 1 <= self.iters <= 64):
+            raise bad("iters", "None (adaptive) or an integer 1-64")
+        for name in ("head", "kernel", "solver"):
+            if not isinstance(getattr(self, name), str):
+                raise bad(name, "a name")
+        if self.kernel not in KERNELS:
+            raise bad("kernel", " or ".join(KERNELS))
 
     def to_dict(self) -> dict[str, Any]:
         """Plain-Python dict (lists, numbers, strings) — safe for ``torch.load(weights_only=True)``."""

@@ -49,7 +49,15 @@ def read_prediction(folder: Path, name: str) -> np.ndarray:
             if ext == ".png":
                 disp, valid = read_kitti_disparity(p)
                 return np.where(valid, disp, 0.0).astype(np.float32)
-            return read_pfm(p) if ext == ".pfm" else np.load(p).astype(np.float32)
+            if ext == ".pfm":
+                return read_pfm(p)
+            try:  # allow_pickle=False: a .npy holding objects is refused, never unpickled
+                arr = np.load(p, allow_pickle=False)
+            except (ValueError, OSError) as exc:
+                raise ValueError(f"{p}: not a readable .npy array ({str(exc).splitlines()[0][:120]})") from None
+            if arr.ndim != 2 or arr.dtype.kind not in "fiu":
+                raise ValueError(f"{p}: a {arr.dtype} array of shape {arr.shape}; expected a 2-D disparity map (px)")
+            return arr.astype(np.float32)
     raise FileNotFoundError(f"no prediction for {name} in {folder} (expected {name}.png, .pfm or .npy, "
                             f"or {name}_disp.png/.pfm/.npy as stereorisk infer writes them)")
 

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import glob
 import queue
+import re
 import threading
 import time
 from concurrent.futures import ThreadPoolExecutor
@@ -34,68 +35,119 @@ class PairError(ValueError):
 
 @dataclass(frozen=True)
 class Pair:
+    """A left and a right image; ``key`` is the pair's relative path (``seqA/0001.png``), which
+    names its outputs (``OUT/seqA/0001_disp.png``) and matches it with its partner."""
+
     left: Path
     right: Path
+    key: str = ""
 
     @property
     def stem(self) -> str:
-        return self.left.stem
+        return str(Path(self.key).with_suffix("")) if self.key else self.left.stem
 
 
-def _images(paths: Iterable[Path]) -> dict[str, Path]:
-    return {p.name: p for p in sorted(paths) if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES}
+_MAGIC = re.compile(r"[*?[]")
+
+
+def _is_image(p: Path) -> bool:
+    return p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES
+
+
+def _glob_keyed(pattern: str) -> tuple[dict[str, Path], int]:
+    """Images matching ``pattern``, keyed by what its wildcard components matched (``seq*/left/*.png``
+    keys ``seqA/left/0001.png`` as ``seqA/0001.png``: the literal ``left`` is not part of the key)."""
+    parts = Path(pattern).parts
+    magic = [i for i, part in enumerate(parts) if _MAGIC.search(part)]
+    found: dict[str, Path] = {}
+    for match in sorted(glob.glob(pattern)):
+        p = Path(match)
+        if not _is_image(p):
+            continue
+        mp = p.parts
+        if len(mp) != len(parts):  # cannot happen without recursive globbing; refuse rather than guess
+            raise PairError(f"cannot key {p} by the components of {pattern!r}")
+        found["/".join(mp[i] for i in magic)] = p
+    return found, len(magic)
 
 
 def find_pairs(left: str, right: str) -> list[Pair]:
-    """Stereo pairs from two files, two directories or two glob patterns (matched by file name).
+    """Stereo pairs from two files, two folders (matched by file name) or two glob patterns
+    (matched by relative path: what the wildcards matched, so frames of one name in several
+    sequence folders stay apart). A path that exists is never read as a pattern.
 
-    Raises :class:`PairError` naming what is missing or unmatched.
+    Raises :class:`PairError` naming what is missing, unmatched or ambiguous.
     """
     lp, rp = Path(left), Path(right)
-    is_glob = lambda s: any(c in s for c in "*?[")  # noqa: E731
     if lp.is_dir() or rp.is_dir():
         if not (lp.is_dir() and rp.is_dir()):
             file_, dir_ = (rp, lp) if lp.is_dir() else (lp, rp)
             raise PairError(f"{dir_} is a folder but {file_} is not; pass two files or two folders")
-        lefts, rights = _images(lp.iterdir()), _images(rp.iterdir())
-        where = f"folders {lp} and {rp}"
-    elif is_glob(left) or is_glob(right):
-        lefts = _images(Path(p) for p in glob.glob(left))
-        rights = _images(Path(p) for p in glob.glob(right))
-        where = f"patterns {left!r} and {right!r}"
+        lefts = {p.name: p for p in sorted(lp.iterdir()) if _is_image(p)}
+        rights = {p.name: p for p in sorted(rp.iterdir()) if _is_image(p)}
+        where, how = f"folders {lp} and {rp}", "name"
+    elif (not lp.exists() and _MAGIC.search(left)) or (not rp.exists() and _MAGIC.search(right)):
+        (lefts, nl), (rights, nr) = _glob_keyed(left), _glob_keyed(right)
+        if nl != nr:
+            raise PairError(f"patterns {left!r} and {right!r} have different numbers of wildcard components; "
+                            "give both sides the same structure, e.g. 'seq*/left/*.png' and 'seq*/right/*.png'")
+        where, how = f"patterns {left!r} and {right!r}", "relative path"
     else:
         for p in (lp, rp):
             if not p.exists():
                 raise PairError(f"{p}: no such file")
-        return [Pair(lp, rp)]
+        return [Pair(lp, rp, lp.name)]
     if not lefts:
         raise PairError(f"no images ({', '.join(IMAGE_SUFFIXES)}) found for the left side of the {where}")
     unmatched = sorted(set(lefts) ^ set(rights))
     if unmatched:
-        raise PairError(f"{len(unmatched)} image(s) of the {where} have no partner of the same name "
-                        f"(e.g. {', '.join(unmatched[:3])}); pairs are matched by file name")
-    return [Pair(lefts[n], rights[n]) for n in sorted(lefts)]
+        raise PairError(f"{len(unmatched)} image(s) of the {where} have no partner of the same {how} "
+                        f"(e.g. {', '.join(unmatched[:3])}); pairs are matched by {how}")
+    pairs = [Pair(lefts[k], rights[k], k) for k in sorted(lefts)]
+    stems: dict[str, str] = {}
+    for pair in pairs:  # a.png and a.jpg would write the same a_disp.png
+        other = stems.setdefault(pair.stem, pair.key)
+        if other != pair.key:
+            raise PairError(f"{other} and {pair.key} would write the same outputs ({pair.stem}_disp.*); "
+                            "rename one or run them separately")
+    return pairs
 
 
 def output_paths(pair: Pair, out_dir: Path, formats: Iterable[str]) -> dict[str, Path]:
-    """``{format: path}`` of the files written for ``pair``."""
+    """``{format: path}`` of the files written for ``pair`` (its key's folders kept under ``out_dir``)."""
     return {f: out_dir / OUTPUT_NAMES[f].format(stem=pair.stem) for f in formats}
 
 
+def check_targets(pairs: list[Pair], targets: dict[Pair, dict[str, Path]], force: bool) -> None:
+    """Refuse outputs that would replace an input image (always) or an existing file (without ``force``)."""
+    inputs = {p.resolve() for pair in pairs for p in (pair.left, pair.right)}
+    for group in targets.values():
+        for path in group.values():
+            if path.resolve() in inputs:
+                raise PairError(f"{path} is one of the input images and would be overwritten; choose another --out")
+    if not force:
+        existing = list(iter_existing(targets.values()))
+        if existing:
+            raise PairError(f"{len(existing)} output file(s) exist already (e.g. {existing[0]}); "
+                            "pass --force to overwrite or choose another --out")
+
+
 def write_outputs(disp: np.ndarray, paths: dict[str, Path], color_max: float | None = None,
-                  risk: np.ndarray | None = None) -> None:
-    """Write ``disp`` ``[H,W]`` (px) in each requested format (each file atomically); the ``risk``
+                  risk: np.ndarray | None = None, exclusive: bool = False) -> None:
+    """Write ``disp`` ``[H,W]`` (px) in each requested format (each file atomically; ``exclusive``:
+    fail if a file appeared meanwhile, see :func:`~stereorisk.io.atomic_path`); the ``risk``
     format writes ``risk`` ``[H,W]`` (px, the minimum L1 risk) as float PFM."""
     if "risk" in paths and risk is None:
         raise ValueError("the risk format needs a predictor built with risk=True")
     writers: dict[str, Callable[[Path], None]] = {
-        "png16": lambda p: write_kitti_disparity(p, disp),
-        "pfm": lambda p: write_pfm(p, disp),
-        "npy": lambda p: write_npy(p, disp),
-        "color": lambda p: write_image(p, disparity_to_color(disp, color_max)),
-        "risk": lambda p: write_pfm(p, risk),
+        "png16": lambda p: write_kitti_disparity(p, disp, exclusive),
+        "pfm": lambda p: write_pfm(p, disp, exclusive),
+        "npy": lambda p: write_npy(p, disp, exclusive),
+        "color": lambda p: write_image(p, disparity_to_color(disp, color_max), exclusive),
+        "risk": lambda p: write_pfm(p, risk, exclusive),
     }
     for fmt, path in paths.items():
+        path.parent.mkdir(parents=True, exist_ok=True)
         writers[fmt](path)
 
 

@@ -16,6 +16,10 @@ All disparities are ``[H,W]`` float arrays in pixels of the evaluated resolution
   (non-occluded mask) and All (finite GT), per image then averaged; scored at the resolution that
   was evaluated (Q/H/F), with no rescaling of predictions.
 - Synthetic: EPE, bad-1/2/3 (%), Noc and All, pooled over pixels.
+
+Non-finite predictions (NaN, inf) are errors everywhere: KITTI fills them as holes (and counts them
+against the density, as the devkit does); the other benchmarks count them as bad at every threshold,
+leave them out of the mean error and report their share as ``invalid`` (%), the Middlebury SDK's rule.
 """
 
 from __future__ import annotations
@@ -139,35 +143,39 @@ def _bad_and_avg(samples: Iterable[dict], thresholds: tuple[float, ...], *, pool
             if not mask.any():
                 continue
             err = np.abs(pred - gt)[mask]
-            vals = {epe_name: err.sum(), "n": err.size}
+            # A non-finite prediction is a wrong one (NaN > t is False, which would score it as
+            # perfect): the Middlebury SDK's rule, bad at every threshold and left out of the mean
+            # error, with its share reported as "invalid".
+            finite = np.isfinite(err)
+            ok = err[finite]
+            vals = {epe_name: ok.sum(), "n": err.size, "n_valid": ok.size, "invalid": float((~finite).sum())}
             for t in thresholds:
-                vals[f"bad-{t:g}"] = float((err > t).sum())
+                vals[f"bad-{t:g}"] = float((~finite).sum() + (ok > t).sum())
             if rms:
-                vals["rms"] = float((err**2).sum())
+                vals["rms"] = float((ok**2).sum())
             for k, v in vals.items():
                 sums[r][k] = sums[r].get(k, 0.0) + float(v)
-                if k != "n":
-                    per[r].setdefault(k, []).append(_finish(k, float(v), err.size, epe_name))
+                if k not in ("n", "n_valid"):
+                    per[r].setdefault(k, []).append(_finish(k, float(v), err.size, ok.size, epe_name))
     out: dict[str, dict[str, float]] = {}
     for r in regions:
         if pooled:
-            n = sums[r].get("n", 0.0)
-            out[r] = {k: _finish(k, v, n, epe_name) for k, v in sums[r].items() if k != "n"}
+            n, n_valid = sums[r].get("n", 0.0), sums[r].get("n_valid", 0.0)
+            out[r] = {k: _finish(k, v, n, n_valid, epe_name) for k, v in sums[r].items() if k not in ("n", "n_valid")}
         else:
-            out[r] = {k: float(np.mean(v)) for k, v in per[r].items()}
-        out[r] = {k: out[r][k] for k in [epe_name] + [f"bad-{t:g}" for t in thresholds] + (["rms"] if rms else [])
-                  if k in out[r]}
+            out[r] = {k: float(np.nanmean(v)) if not np.isnan(v).all() else float("nan") for k, v in per[r].items()}
+        keys = [epe_name] + [f"bad-{t:g}" for t in thresholds] + (["rms"] if rms else []) + ["invalid"]
+        out[r] = {k: out[r][k] for k in keys if k in out[r]}
     return {"metrics": out}
 
 
-def _finish(key: str, total: float, n: float, epe_name: str) -> float:
-    if n == 0:
-        return float("nan")
-    if key == epe_name:
-        return total / n
-    if key == "rms":
-        return float(np.sqrt(total / n))
-    return 100.0 * total / n
+def _finish(key: str, total: float, n: float, n_valid: float, epe_name: str) -> float:
+    """Mean error and rms over the finite predictions (NaN when there is none), counts as % of all."""
+    if key in (epe_name, "rms"):
+        if n_valid == 0:
+            return float("nan")
+        return total / n_valid if key == epe_name else float(np.sqrt(total / n_valid))
+    return 100.0 * total / n if n else float("nan")
 
 
 def sceneflow(samples: Iterable[dict], max_disp: float = 192.0) -> dict:

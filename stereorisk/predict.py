@@ -13,7 +13,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .runtime import EXPORTED_SUFFIXES, MIN_SIZE, ContractError, DeviceError, Padding, check_pair, open_exported, torch_device
+from .runtime import (EXPORTED_SUFFIXES, MAX_ITERS, MIN_SIZE, ContractError, DeviceError, Padding, check_memory, check_pair, open_exported,
+                      torch_device)
 from .sgbm import NAME as SGBM_NAME, SGBM
 
 MODEL_SUFFIXES = (".pt", *EXPORTED_SUFFIXES)
@@ -48,8 +49,8 @@ def parse_iters(value: str | int | None) -> int | None | str:
         n = int(value)
     except ValueError:
         n = 0
-    if n < 1:
-        raise ValueError(f"--iters must be a positive number of bisection steps or 'adaptive', got {value!r}")
+    if not 1 <= n <= MAX_ITERS:  # 11 steps resolve 192 px to 0.05 px; a huge count only hangs the run
+        raise ValueError(f"--iters must be 1-{MAX_ITERS} bisection steps or 'adaptive', got {value!r}")
     return n
 
 
@@ -135,9 +136,23 @@ class Predictor:
             raise ValueError(f"{self.info.get('model')} was exported for {fixed[0]}x{fixed[1]} inputs only, got a "
                              f"{left.shape[0]}x{left.shape[1]} pair (padded {hp}x{wp}); "
                              "export with --dynamic or at this size")
+        config, provider = self.info.get("config"), str(self.info.get("provider", ""))
+        if config and "CUDA" not in provider and "cuda" not in provider:
+            runtime = "onnxruntime" if provider.endswith("ExecutionProvider") else "torch"
+            check_memory(*left.shape[:2], config, runtime, f"{Path(str(self.info.get('model'))).name}")
         out = self.net(pad.pad(left), pad.pad(right))
-        maps = [np.ascontiguousarray(pad.crop(np.asarray(t))[0], dtype=np.float32)
-                for t in (out if isinstance(out, tuple) else (out,))]
+        maps = []
+        for name, t in zip(("disparity", "risk"), out if isinstance(out, tuple) else (out,)):
+            t = np.asarray(t)
+            if t.shape != (1, *pad.padded):  # a model of another contract: never write maps of its size
+                raise ValueError(f"{self.info.get('model')}: its {name} output is {'x'.join(map(str, t.shape))}, expected "
+                                 f"1x{pad.padded[0]}x{pad.padded[1]} for this pair; the file is not a working stereorisk model")
+            maps.append(np.ascontiguousarray(pad.crop(t)[0], dtype=np.float32))
+        bad = int(np.count_nonzero(~np.isfinite(maps[0])))
+        if bad:  # NaN/inf never becomes a map: a KITTI PNG would encode it as a plausible value
+            raise ValueError(f"{self.info.get('model')} produced {bad} non-finite disparities ({100 * bad / maps[0].size:.1f} % "
+                             "of the pair); its weights are broken (NaN) or it is not a stereorisk model; nothing "
+                             "was written for this pair")
         return maps[0], (maps[1] if self.risk else None)
 
 
@@ -155,7 +170,7 @@ def _torch_runner(model, device, risk: bool) -> tuple[Callable, dict[str, Any]]:
 
     c = model.cfg
     return run, {"head": c.head, "iters": c.iters, "solver": c.solver, "max_disp": c.max_disp,
-                 "provider": f"torch {device.type}"}
+                 "config": c.to_dict(), "provider": f"torch {device.type}"}
 
 
 def default_model() -> Path:
@@ -168,22 +183,27 @@ def default_model() -> Path:
 
 def _load_exported(path: Path, device: str, threads: int | None, risk: bool = False):
     """``(net, info)`` for an exported model, after checking its metadata contract."""
+    from .modelfile import CorruptModelFile, ModelFileError
+
     try:
         opened = open_exported(path, device=device, threads=threads)
     except (ContractError, DeviceError):
         raise
+    except CorruptModelFile as exc:
+        raise ValueError(f"{path}: not a readable exported model ({exc})") from None
+    except ModelFileError as exc:
+        raise ValueError(f"{path}: refused before loading: {exc}") from None
     except ImportError as exc:  # a .ts / .pt2 file on an install without torch
         raise ValueError(f"{path.name} is a {path.suffix} file, which needs PyTorch: {TRAIN_EXTRA_HINT} "
                          f"(or export the model to .onnx) [{exc.name}]") from None
     except Exception as exc:  # noqa: BLE001 - any decoding failure means an unusable file
         first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
         raise ValueError(f"{path}: not a readable exported model ({first})") from None
-    meta = opened.meta
+    c = opened.contract
     if risk and "risk" not in opened.outputs:
         raise ValueError(f"{path} has no risk output; re-export it with 'stereorisk export --risk' or pass the .pt checkpoint")
-    info = {"model": str(path), "format": path.suffix.lstrip("."), "preset": meta.get("preset"), "provider": opened.provider,
-            "head": meta.get("head"), "iters": int(meta["iters"]), "solver": meta.get("solver", "bisect"), "recipe": meta.get("recipe"),
-            "step": meta.get("step"), "size": (int(meta["height"]), int(meta["width"])) if meta.get("height") else None}
+    info = {"model": str(path), "format": path.suffix.lstrip("."), "provider": opened.provider,
+            **{k: c[k] for k in ("preset", "head", "iters", "solver", "recipe", "step", "size", "config", "max_disp")}}
     if risk:
         return (lambda left, right: tuple(opened.run_all(left, right)[k] for k in ("disparity", "risk"))), info
     return opened.run, info

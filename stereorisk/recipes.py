@@ -7,6 +7,7 @@ checkpoint stores its recipe, so ``--resume`` continues with exactly the same on
 from __future__ import annotations
 
 import dataclasses
+import math
 from dataclasses import dataclass
 from typing import Any
 
@@ -71,8 +72,19 @@ class Recipe:
             raise ValueError(f"amp must be auto, off, bf16 or fp16, got {self.amp!r}")
         if any(c % 32 for c in self.crop):
             raise ValueError(f"crop {self.crop[0]}x{self.crop[1]} must be a multiple of 32 in both sides")
+        for f, lo, hi in (("lr", 0.0, 10.0), ("final_lr", 0.0, 10.0), ("clip", 0.0, 1e6), ("pct_start", 0.0, 1.0),
+                          ("synthetic_max_disp", 0.0, 1024.0)):
+            v = getattr(self, f)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or not lo < v <= hi:
+                raise ValueError(f"{f} must be a number in ({lo:g}, {hi:g}], got {v!r}")
+        for f in ("weight_decay", "coarse_weight", "refined_weight"):
+            v = getattr(self, f)
+            if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
+                raise ValueError(f"{f} must be a finite number >= 0, got {v!r}")
         if not 0 < self.final_lr < self.lr:
             raise ValueError("need 0 < final_lr < lr")
+        if any(c <= 0 for c in self.crop) or not 0 < self.occlusion_size[0] <= self.occlusion_size[1]:
+            raise ValueError(f"crop and occlusion_size must be positive sizes, got {self.crop} and {self.occlusion_size}")
         get_config(self.preset, head=self.head, **self.model_overrides())  # validates preset, head and grid
 
     def model_overrides(self) -> dict[str, Any]:

@@ -31,9 +31,10 @@ import math
 import torch
 from torch import Tensor
 
+from .config import KERNELS  # one list, also used to validate configs
+
 __all__ = ["l1_risk", "expectation", "risk_value", "risk_gradient_terms", "KERNELS", "SOLVERS", "MAX_ADAPTIVE_ITERS"]
 
-KERNELS = ("laplacian", "gaussian")
 SOLVERS = ("bisect", "exact")
 
 # Hard cap for the adaptive bisection. After ~30 halvings of a bracket of a few hundred pixels the

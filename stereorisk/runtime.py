@@ -19,7 +19,8 @@ from __future__ import annotations
 import contextlib
 import io
 import json
-from dataclasses import dataclass
+import math
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
@@ -90,19 +91,70 @@ def contract_metadata(*, config: dict[str, Any], head: str, solver: str, kernel:
     }
 
 
-def check_contract(meta: dict[str, str], path: str | Path) -> None:
-    """Refuse a file whose metadata this version cannot feed correctly (:class:`ContractError`)."""
-    if meta.get("format") != FORMAT:
-        raise ContractError(f"{path}: not a stereorisk export (no '{FORMAT}' metadata); export it with 'stereorisk export'")
+MAX_ITERS = 64  # unrolled bisection steps: 11 resolve 192 px to 0.05 px; more only cost time
+MAX_DISP_LIMIT = 1024.0  # px: no stereo benchmark or camera needs more
+MAX_EXPORT_SIDE = 16384  # px, a static export's height/width
+OUTPUT_NAMES = ("disparity", "risk")
+
+
+def _parse(meta: dict[str, str], key: str, kind, ok, what: str, path, default=None):
+    raw = meta.get(key)
+    if raw is None and default is not None:
+        return default
     try:
-        version = int(meta.get("format_version", "0"))
-    except ValueError:
-        version = FORMAT_VERSION + 1
-    if version > FORMAT_VERSION or meta.get("input_layout") != INPUT_LAYOUT:
-        raise ContractError(f"{path}: model contract version {meta.get('format_version')} is not one this "
+        value = kind(raw)
+    except (TypeError, ValueError):
+        value = None
+    if value is None or not ok(value):
+        raise ContractError(f"{path}: metadata field {key!r} is {raw!r}, expected {what}; re-export the model "
+                            "with 'stereorisk export'")
+    return value
+
+
+def check_contract(meta: dict[str, str], path: str | Path) -> dict[str, Any]:
+    """Refuse a file whose metadata this version cannot feed correctly (:class:`ContractError`);
+    returns the contract's values parsed and range-checked (every field an export writes is typed,
+    bounded and required, so a crafted file cannot hang, over-allocate or mislead a run)."""
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ContractError(f"{path}: not a stereorisk export (no '{FORMAT}' metadata); export it with 'stereorisk export'")
+    meta = {str(k): v if isinstance(v, str) else None for k, v in meta.items()}
+    raw_version = meta.get("format_version")
+    if raw_version is None or not raw_version.isdigit() or int(raw_version) > FORMAT_VERSION \
+            or meta.get("input_layout") != INPUT_LAYOUT:
+        raise ContractError(f"{path}: model contract version {raw_version} is not one this "
                             "stereorisk understands; upgrade stereorisk or re-export the model")
-    if meta.get("input_dtype", "float32") not in ("float32", "uint8"):
-        raise ContractError(f"{path}: unknown input dtype {meta.get('input_dtype')!r}; re-export the model")
+    def finite(lo: float, hi: float):
+        return lambda v: math.isfinite(v) and lo < v <= hi
+
+    side = lambda v: v == "" or (v.isdigit() and 0 < int(v) <= MAX_EXPORT_SIDE and int(v) % PAD_MULTIPLE == 0)  # noqa: E731
+    c: dict[str, Any] = {
+        "input_dtype": _parse(meta, "input_dtype", str, lambda v: v in ("float32", "uint8"), "float32 or uint8", path),
+        "inputs": _parse(meta, "inputs", str, lambda v: v == ",".join(INPUTS), "left,right", path),
+        "outputs": _parse(meta, "outputs", lambda v: tuple(v.split(",")),
+                          lambda v: v[0] == "disparity" and len(set(v)) == len(v) and set(v) <= set(OUTPUT_NAMES),
+                          "disparity[,risk]", path),
+        "iters": _parse(meta, "iters", int, lambda v: 0 <= v <= MAX_ITERS, f"an integer 0-{MAX_ITERS}", path),
+        "max_disp": _parse(meta, "max_disp", float, finite(0, MAX_DISP_LIMIT), f"a number in (0, {MAX_DISP_LIMIT:g}] px", path),
+        "sigma": _parse(meta, "sigma", float, finite(0, 100), "a positive bandwidth (px)", path),
+        "head": _parse(meta, "head", str, lambda v: v in ("risk", "expectation"), "risk or expectation", path),
+        "solver": _parse(meta, "solver", str, lambda v: v in ("bisect", "exact"), "bisect or exact", path, default="bisect"),
+        "pad_multiple": _parse(meta, "pad_multiple", int, lambda v: v == PAD_MULTIPLE, str(PAD_MULTIPLE), path),
+        "dynamic": _parse(meta, "dynamic", str, lambda v: v in ("true", "false"), "true or false", path) == "true",
+        "config": _parse(meta, "config", lambda v: json.loads(v) if len(v) < 100_000 else None,
+                         lambda v: isinstance(v, dict), "a JSON object", path),
+        "step": _parse(meta, "step", lambda v: -1 if v == "" else int(v), lambda v: v >= -1, "an integer or empty", path, default=-1),
+        "height": _parse(meta, "height", str, side, f"empty or a multiple of {PAD_MULTIPLE} up to {MAX_EXPORT_SIDE}", path, default=""),
+        "width": _parse(meta, "width", str, side, f"empty or a multiple of {PAD_MULTIPLE} up to {MAX_EXPORT_SIDE}", path, default=""),
+    }
+    if c["solver"] == "bisect" and c["head"] == "risk" and c["iters"] < 1:
+        raise ContractError(f"{path}: metadata field 'iters' is 0 for a bisection head; re-export the model")
+    if not c["dynamic"] and not (c["height"] and c["width"]):
+        raise ContractError(f"{path}: a static export without its height and width; re-export the model")
+    c["size"] = (int(c["height"]), int(c["width"])) if not c["dynamic"] else None
+    c["step"] = None if c["step"] < 0 else c["step"]
+    for k in ("preset", "recipe", "precision", "kernel"):
+        c[k] = meta.get(k) or None
+    return c
 
 
 # --- devices -------------------------------------------------------------------------------------
@@ -123,8 +175,9 @@ def torch_device(device: str):
     return torch.device("cuda" if device != "cpu" and torch.cuda.is_available() else "cpu")
 
 
-def ort_session(path: Path, device: str = "cpu", threads: int | None = None):
-    """An onnxruntime session on the requested device; returns ``(session, provider)``."""
+def ort_session(model: Path | bytes, device: str = "cpu", threads: int | None = None):
+    """An onnxruntime session for a model file or its bytes on the requested device; returns
+    ``(session, provider)``."""
     import onnxruntime as ort
 
     check_device(device)
@@ -152,7 +205,7 @@ def ort_session(path: Path, device: str = "cpu", threads: int | None = None):
     # onnxruntime logs its own multi-line errors when the CUDA provider cannot load; ours is below.
     ort.set_default_logger_severity(4 if want_cuda else 3)
     try:
-        sess = ort.InferenceSession(str(path), sess_options=opts, providers=providers)
+        sess = ort.InferenceSession(model if isinstance(model, bytes) else str(model), sess_options=opts, providers=providers)
     finally:
         ort.set_default_logger_severity(2)
     got = sess.get_providers()[0]
@@ -175,6 +228,7 @@ class Opened:
     run_outputs: OutputsRunner
     provider: str  # e.g. "CPUExecutionProvider", "CUDAExecutionProvider", "torch cpu", "torch cuda"
     outputs: tuple[str, ...] = ("disparity",)
+    contract: dict[str, Any] = field(default_factory=dict)  # check_contract's parsed values
 
     def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         # Only the disparity is fetched: onnxruntime then skips the risk output's copy.
@@ -187,16 +241,25 @@ class Opened:
 def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None = None, check: bool = True) -> Opened:
     """Open an ``.onnx`` (onnxruntime, no torch), ``.ts`` (TorchScript) or ``.pt2`` (torch.export) file.
 
-    ``check``: refuse the file (:class:`ContractError`) unless its metadata passes :func:`check_contract`.
-    ONNX metadata is read from the session onnxruntime builds (the ``onnx`` package is not needed to
-    run a model; ``stereorisk export`` runs ``onnx.checker`` on every file it writes).
+    ``check``: refuse the file (:class:`ContractError`) unless its metadata passes :func:`check_contract`,
+    and (ONNX) unless its graph is the contract's (:func:`~stereorisk.modelfile.check_onnx_graph`).
+    Every file is checked by :mod:`stereorisk.modelfile` before a runtime reads it (a
+    :class:`~stereorisk.modelfile.ModelFileError` when refused): no model file can run code.
     """
+    from .modelfile import MAX_MODEL_BYTES, ModelFileError, check_onnx_graph, check_pt2, scan_onnx
+
     path = Path(path)
+    if path.stat().st_size > MAX_MODEL_BYTES:
+        raise ModelFileError(f"{path}: {path.stat().st_size / 2**30:.1f} GiB is larger than any model stereorisk writes")
     if path.suffix == ".onnx":
-        sess, provider = ort_session(path, device, threads)
-        meta = dict(sess.get_modelmeta().custom_metadata_map)
+        # Checked before onnxruntime sees it, and the session is built from the checked bytes.
+        data = path.read_bytes()
+        scan = scan_onnx(data)
+        meta = scan.metadata
+        contract = check_contract(meta, path) if check else {}
         if check:
-            check_contract(meta, path)
+            check_onnx_graph(scan, contract["input_dtype"], contract["outputs"])
+        sess, provider = ort_session(data, device, threads)
         np_dtype = np.uint8 if meta.get("input_dtype") == "uint8" else np.float32
         names = tuple(o.name for o in sess.get_outputs())
 
@@ -204,7 +267,7 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
             feeds = {"left": np.asarray(left).astype(np_dtype, copy=False), "right": np.asarray(right).astype(np_dtype, copy=False)}
             return dict(zip(wanted, sess.run(list(wanted), feeds)))
 
-        return Opened(meta, run_outputs, provider, names)
+        return Opened(meta, run_outputs, provider, names, contract)
     if path.suffix not in EXPORTED_SUFFIXES:
         raise ValueError(f"{path}: unknown exported-model type {path.suffix!r}")
     import torch
@@ -214,10 +277,13 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
     if path.suffix == ".ts":
         module = torch.jit.load(str(path), map_location=dev, _extra_files=extra)
     else:
+        check_pt2(path)  # torch.export.load can execute code from the archive: refuse such files first
         module = torch.export.load(str(path), extra_files=extra).module().to(dev)
-    meta = json.loads(extra["stereorisk.json"] or "{}")
-    if check:
-        check_contract(meta, path)
+    try:
+        meta = json.loads(extra["stereorisk.json"] or "{}")
+    except ValueError:
+        meta = {}
+    contract = check_contract(meta, path) if check else {}
     dtype = torch.uint8 if meta.get("input_dtype") == "uint8" else torch.float32
     if threads:
         torch.set_num_threads(threads)
@@ -229,7 +295,76 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
         out = out if isinstance(out, (tuple, list)) else (out,)
         return {n: t.cpu().numpy() for n, t in zip(names, out) if n in wanted}
 
-    return Opened(meta, run_torch, f"torch {dev.type}", names)
+    return Opened(meta, run_torch, f"torch {dev.type}", names, contract)
+
+
+# --- memory ------------------------------------------------------------------------------------
+
+def _volume_elements(config: dict[str, Any]) -> float:
+    """Cost-volume elements per input pixel: coarse hypotheses x channels at 1/4 resolution plus
+    refined hypotheses x channels at 1/2 resolution (what dominates the network's activations)."""
+    from .config import ModelConfig
+
+    d = ModelConfig()
+    g = lambda k: float(config.get(k, getattr(d, k)))  # noqa: E731
+    return g("coarse_hypotheses") * g("coarse_channels") / 16 + g("fine_hypotheses") * g("fine_channels") / 4
+
+
+def pair_memory_bytes(config: dict[str, Any], height: int, width: int, runtime: str = "onnxruntime") -> int:
+    """Estimated peak memory (bytes) of one pair at ``height`` x ``width`` (input px, padded here).
+
+    Calibrated on this project's CPU by peak RSS over two sizes per preset (bytes per padded pixel,
+    onnxruntime: tiny 368, small 565; PyTorch eager: tiny 2,070, small 4,980, paper 13,170) and
+    rounded up: ``400 + 6 e`` for onnxruntime and ``min(2000 + 60 e, 16000)`` for PyTorch, ``e`` the
+    cost-volume elements per pixel (:func:`_volume_elements`).
+    """
+    hp, wp = Padding(height, width).padded
+    e = _volume_elements(config)
+    per_px = 400 + 6 * e if runtime == "onnxruntime" else min(2000 + 60 * e, 16000)
+    return int(hp * wp * per_px)
+
+
+def available_memory_bytes() -> int | None:
+    """Memory this process can still allocate: the least of the system's available memory, the
+    cgroup's limit (containers) and the address-space limit (``ulimit -v``); None where unknown."""
+    import os
+    import resource
+
+    limits = []
+    try:
+        with open("/proc/meminfo") as f:
+            info = {ln.split(":")[0]: int(ln.split()[1]) * 1024 for ln in f if ln.split()[1:2] and ln.split()[1].isdigit()}
+        limits.append(info["MemAvailable"])
+    except (OSError, KeyError, ValueError, IndexError):
+        pass
+    try:
+        top = Path("/sys/fs/cgroup/memory.max").read_text().strip()
+        if top != "max":
+            limits.append(int(top) - int(Path("/sys/fs/cgroup/memory.current").read_text()))
+    except (OSError, ValueError):
+        pass
+    soft, _ = resource.getrlimit(resource.RLIMIT_AS)
+    if soft != resource.RLIM_INFINITY:
+        try:
+            with open(f"/proc/{os.getpid()}/status") as f:
+                vm = next(int(ln.split()[1]) * 1024 for ln in f if ln.startswith("VmSize:"))
+            limits.append(soft - vm)
+        except (OSError, StopIteration, ValueError):
+            limits.append(soft)
+    return max(0, min(limits)) if limits else None
+
+
+def check_memory(height: int, width: int, config: dict[str, Any], runtime: str, what: str = "this model") -> None:
+    """A ``ValueError`` (one line: what is needed, what is free, what fits) when a pair of this size
+    would not fit in the memory this process can get."""
+    need, free = pair_memory_bytes(config, height, width, runtime), available_memory_bytes()
+    if free is None or need <= free:
+        return
+    scale = math.sqrt(free / need) * 0.9
+    fit_w, fit_h = max(MIN_SIZE, int(width * scale) // 32 * 32), max(MIN_SIZE, int(height * scale) // 32 * 32)
+    raise ValueError(f"a {width}x{height} pair needs about {need / 1e9:.1f} GB with {what} ({runtime}), and "
+                     f"{free / 1e9:.1f} GB is free: downscale the pair (about {fit_w}x{fit_h} fits) or use a "
+                     "smaller model preset")
 
 
 # --- inputs and padding ----------------------------------------------------------------------------

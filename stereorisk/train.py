@@ -12,6 +12,7 @@ validation in :mod:`stereorisk.validation`.
 
 from __future__ import annotations
 
+import math
 import time
 from pathlib import Path
 from typing import Any
@@ -139,6 +140,8 @@ def _optimisation_step(net, model, batch: dict[str, torch.Tensor], recipe: Recip
     with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
         out_maps = net(left, right)
     loss, terms = stereo_loss(out_maps, gt, mask, recipe)
+    if not math.isfinite(terms["loss"]):  # stop before a NaN update reaches the weights
+        raise TrainingDiverged(f"the loss became non-finite ({terms['loss']}) at learning rate {sched.get_last_lr()[0]:.3g}")
     opt.zero_grad(set_to_none=True)
     scaler.scale(loss).backward()
     scaler.unscale_(opt)
@@ -151,6 +154,14 @@ def _optimisation_step(net, model, batch: dict[str, torch.Tensor], recipe: Recip
     return terms
 
 
+class TrainingDiverged(ValueError):
+    """Training produced a non-finite loss or non-finite weights; nothing non-finite was saved."""
+
+
+def _weights_finite(model: torch.nn.Module) -> bool:
+    return all(bool(torch.isfinite(t).all()) for t in model.state_dict().values() if t.is_floating_point())
+
+
 def _log_step(writer, console, step: int, recipe: Recipe, terms: dict[str, float], lr: float,
               samples_per_s: float, ips: float) -> None:
     """TensorBoard scalars ``train/*`` and one console line."""
@@ -161,14 +172,30 @@ def _log_step(writer, console, step: int, recipe: Recipe, terms: dict[str, float
     console.log(f"step {step}/{recipe.steps} loss {terms['loss']:.4f} epe {terms['epe']:.3f} lr {lr:.2e} {ips:.2f} it/s")
 
 
+def _check_init_matches(cfg, recipe: Recipe) -> None:
+    """The recipe records its preset and resume rebuilds the network from it: an ``--init``
+    checkpoint of another architecture would train one network and record another."""
+    from .config import get_config
+
+    want = get_config(recipe.preset, head=cfg.head, **recipe.model_overrides())
+    runtime = {"head", "iters", "solver", "tol"}  # head settings, not the architecture
+    diff = [k for k, v in want.to_dict().items() if k not in runtime and cfg.to_dict()[k] != v]
+    if diff:
+        raise ValueError(f"--init {recipe.init} holds a network that is not the recipe's preset '{recipe.preset}' "
+                         f"(differs in {', '.join(diff[:4])}); pass the --preset the checkpoint was trained with")
+
+
 def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | None = None,
-          stop_after: int | None = None, console=None) -> Path:
+          stop_after: int | None = None, console=None, force: bool = False) -> Path:
     """Run (or continue) a training run; returns the path of ``last.pt``.
 
     ``resume``: a checkpoint of this run; training continues from its step with its recipe (pass
     ``recipe=None``; a recipe given with ``resume`` is ignored).
     ``stop_after``: stop (with a checkpoint) once this global step is reached, e.g. to split a long
     CPU run into sessions; the schedule still spans ``recipe.steps``.
+    ``force``: start a new run in a folder that holds one (its ``last.pt`` is replaced); without it
+    that is a ``ValueError``. Non-finite loss or weights stop the run with :class:`TrainingDiverged`
+    (the last good ``last.pt`` is kept).
     """
     from rich.console import Console
     from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
@@ -178,10 +205,21 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
     state = None
     if resume is not None:
         state = load_checkpoint(resume)
-        recipe = Recipe.from_dict(state["recipe"])
+        missing = [k for k in ("optimizer", "scheduler", "rng", "recipe", "step") if k not in state]
+        if missing:
+            raise ValueError(f"{resume} holds weights only (no {', '.join(missing)}): it cannot be resumed; start a "
+                             f"new run from its weights with --init {resume}")
+        try:
+            recipe = Recipe.from_dict(state["recipe"])
+        except (TypeError, ValueError) as exc:
+            raise ValueError(f"{resume}: its recipe is not valid ({str(exc).splitlines()[0]})") from None
     elif recipe is None:
         raise ValueError("train() needs a recipe unless it resumes a checkpoint")
     out = Path(out_dir)
+    previous = out / "last.pt"
+    if resume is None and previous.exists() and not force:
+        raise ValueError(f"{out} already holds a run ({previous}); continue it with 'stereorisk train --resume "
+                         f"{previous}', start over there with --force, or choose another --out")
     if ctx.main:
         out.mkdir(parents=True, exist_ok=True)
 
@@ -189,6 +227,7 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
     if recipe.init and state is None:
         model, _ = model_from_checkpoint(recipe.init)
         model.configure_head(head=recipe.head)
+        _check_init_matches(model.cfg, recipe)
     else:
         model = build_model(recipe.preset, head=recipe.head, **recipe.model_overrides())
     model = model.to(ctx.device).train()
@@ -242,6 +281,8 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
     def checkpoint(metrics: dict[str, float], periodic: bool) -> None:
         if not ctx.main:
             return
+        if not _weights_finite(model):  # never save (or resume from) NaN weights
+            raise TrainingDiverged(f"the weights became non-finite by step {step}")
         if periodic:
             save_checkpoint(out / f"ckpt_{step:07d}.pt", payload(metrics))
         save_checkpoint(out / "last.pt", payload(metrics))
@@ -291,6 +332,9 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
             dist.all_gather_object(sums, parameter_checksum(model))
             metrics["rank_checksums"] = sums
         checkpoint(metrics, periodic=step % recipe.ckpt_every == 0)
+    except TrainingDiverged as exc:
+        raise TrainingDiverged(f"{exc}; stopped at step {step}, the last good checkpoint ({out / 'last.pt'}) is kept: "
+                               "lower --lr (or --set clip=...) and start again") from None
     except KeyboardInterrupt:
         checkpoint(metrics, periodic=False)  # resumable from the last completed step
         if ctx.main:

@@ -79,7 +79,70 @@ def world(tmp_path_factory) -> dict:
     ro.mkdir()
     os.chmod(ro, 0o555)
     files.update(root=root, onnx=onnx_path, odd=odd, gray=gray, rgba=rgba, u16=u16, ro=ro)
+    _round_two(root, files)
     return files
+
+
+def _round_two(root: Path, files: dict) -> None:
+    """Files for the round-two cases (issue 16): size caps, hostile model contents, pairing, overwrites."""
+    from . import crafted
+
+    big = root / "big"
+    big.mkdir()
+    crafted.png_gray_zeros(big / "16k.png", 16000, 16000)  # a valid PNG under 1 MB that decodes to 256 MP
+    crafted.png_header_only(big / "hdr.png", 40000, 30000)
+    crafted.jpeg_header_only(big / "huge.jpg", 20000, 20000)
+    crafted.ppm_header_only(big / "huge.ppm", 30000, 30000)
+    crafted.bmp_header_only(big / "huge.bmp", 20000, 12000)
+    crafted.sparse_file(big / "3gb.png", 3 << 30)
+    models = root / "models"
+    models.mkdir()
+    src, meta = files["root"] / "tiny.onnx", crafted.onnx_metadata(files["root"] / "tiny.onnx")
+    for name, change in {"no_iters": {"iters": None}, "version_word": {"format_version": "one"},
+                         "iters_1e9": {"iters": "1000000000"}, "maxdisp_nan": {"max_disp": "nan"},
+                         "outputs_foo": {"outputs": "disparity,foo"}, "config_list": {"config": "[1, 2]"},
+                         "dtype_f64": {"input_dtype": "float64"}, "static_33": {"dynamic": "false", "height": "33", "width": "96"},
+                         "head_magic": {"head": "magic"}}.items():
+        crafted.onnx_with_metadata(src, models / f"{name}.onnx", **change)
+    for kind in ("nan", "half", "if", "uint8", "rename", "external"):
+        crafted.onnx_graph(models / f"graph_{kind}.onnx", kind, meta)
+    ck = files["ckpt"]
+    for name, cfg, top in (("window_neg", {"window": -3}, {}), ("maxdisp_nan", {"max_disp": float("nan")}, {}),
+                           ("hyp_40000", {"coarse_hypotheses": 40000}, {}), ("iters_1e9", {"iters": 10**9}, {}),
+                           ("recipe_list", None, {"recipe": [1, 2]}), ("version_str", None, {"format_version": "1"})):
+        crafted.checkpoint_with(ck, models / f"ckpt_{name}.pt", cfg, **top)
+    import torch
+
+    from stereorisk import build_model
+    from stereorisk.checkpoint import save_checkpoint, save_weights
+
+    torch.manual_seed(0)
+    small = build_model("small")
+    save_checkpoint(models / "small.pt", {"model": small.state_dict(), "config": small.cfg.to_dict(), "step": 0,
+                                          "recipe": {"name": "test", "preset": "small"}})
+    save_weights(ck, models / "weights_only.pt")
+    # pairing: a.png and a.jpg in one folder; a left folder holding an earlier run's output
+    rng = np.random.default_rng(5)
+    for side in ("L", "R"):
+        img = fixtures.rgb(rng, 40, 70)
+        fixtures.write_rgb(root / "dup" / side / "a.png", img)
+        cv2.imwrite(str(root / "dup" / side / "a.jpg"), img)
+        fixtures.write_rgb(root / "inplace" / side / "a.png", img)
+        fixtures.write_rgb(root / "inplace" / side / "a_disp.png", img)
+    run = root / "run"  # a training run folder with its resumable state
+    run.mkdir()
+    crafted.checkpoint_with(ck, run / "last.pt")
+    (root / "exists.zip").write_bytes(b"not ours")
+    (root / "synth" / "left").mkdir(parents=True)
+    fixtures.write_rgb(root / "synth" / "left" / "0000_000000.png", fixtures.rgb(rng, 40, 70))
+    (root / "dirout" / "l_disp.npy").mkdir(parents=True)  # a folder where an output file goes
+    unreadable = root / "unreadable.png"
+    if os.geteuid() == 0:  # root reads any file: a path whose read fails with EIO instead
+        unreadable.symlink_to("/proc/self/mem")
+    else:
+        fixtures.write_rgb(unreadable, fixtures.rgb(rng, 40, 70))
+        os.chmod(unreadable, 0)
+    files.update(big=big, models=models, run=run, unreadable=unreadable, run_state=(run / "last.pt").read_bytes())
 
 
 def cases(w: dict) -> list[tuple[str, list[str], int, str]]:
@@ -114,6 +177,81 @@ def cases(w: dict) -> list[tuple[str, list[str], int, str]]:
         ("a corrupt checkpoint to export", ["export", "--onnx", "--checkpoint", str(r / "trunc.png")], 1, "not a loadable stereorisk checkpoint"),
         ("--resume of a missing checkpoint", ["train", "--resume", str(r / "gone.pt")], 1, "no such checkpoint"),
         ("unknown --set field", ["train", "--set", "colour=1", "--out", O], 1, "--set"),
+        *round_two(w, infer, O),
+    ]
+
+
+def round_two(w: dict, infer, O: str) -> list[tuple[str, list[str], int, str]]:
+    """Issue 16's classes: sizes, wrong results, pairing, overwrites, model contents, options, messages."""
+    r, L, R, M, big, md = w["root"], str(w["left"]), str(w["right"]), str(w["ckpt"]), w["big"], w["models"]
+    onnx_run = lambda model: ["infer", L, R, "--model", str(md / model), "--out", O]  # noqa: E731
+    ckpt_run = lambda model: ["infer", L, R, "--model", str(md / model), "--out", O]  # noqa: E731
+    tr = ["train", "--recipe", "synthetic", "--preset", "tiny", "--steps", "2", "--crop", "64x128", "--batch-size", "1",
+          "--workers", "0"]
+    return [
+        # 2. sizes: refused from the header or the file size, before anything is decoded
+        ("a valid 0.9 MB PNG that decodes to 16000x16000", infer(big / "16k.png", big / "16k.png"), 1, "16000x16000 image"),
+        ("a PNG header declaring 40000x30000", infer(big / "hdr.png", big / "hdr.png"), 1, "40000x30000 image"),
+        ("a JPEG header declaring 20000x20000", infer(big / "huge.jpg", big / "huge.jpg"), 1, "20000x20000 image"),
+        ("a PPM header declaring 30000x30000", infer(big / "huge.ppm", big / "huge.ppm"), 1, "30000x30000 image"),
+        ("a BMP header declaring 20000x12000", infer(big / "huge.bmp", big / "huge.bmp"), 1, "20000x12000 image"),
+        ("a 3 GB file named .png", infer(big / "3gb.png", big / "3gb.png"), 1, "too large for an image file"),
+        ("eval synthetic --size 60000x60000", ["eval", "synthetic", "--size", "60000x60000", "--model", M], 1, "MP is more than"),
+        ("synthetic --size 60000x60000", ["synthetic", "--size", "60000x60000", "--out", O], 1, "MP is more than"),
+        ("synthetic --size 0x128", ["synthetic", "--size", "0x128", "--out", O], 1, "at least 16 px"),
+        # 3. wrong results never exit 0
+        ("a model whose output is all NaN", onnx_run("graph_nan.onnx"), 1, "non-finite disparities"),
+        ("a model whose output is half the size", onnx_run("graph_half.onnx"), 1, "expected 1x64x96"),
+        ("--init of another preset's checkpoint", [*tr, "--init", str(md / "small.pt"), "--out", O], 1, "not the recipe's preset"),
+        ("train --lr inf", [*tr, "--lr", "inf", "--out", O], 1, "lr must be a number"),
+        ("train --lr nan", [*tr, "--lr", "nan", "--out", O], 1, "lr must be a number"),
+        ("train --set clip=nan", [*tr, "--set", "clip=nan", "--out", O], 1, "clip must be a number"),
+        # 4. pairing
+        ("a.png and a.jpg would write one a_disp.png", ["infer", str(r / "dup/L"), str(r / "dup/R"), "--model", M, "--out", O], 1, "would write the same outputs"),
+        ("globs of different structure", ["infer", str(r / "dup/*/*.png"), str(r / "dup/R/*.png"), "--model", M, "--out", O], 1, "different numbers of wildcard"),
+        # 5. never overwrite what is not ours
+        ("--force into the input folder (an input named like an output)",
+         ["infer", str(r / "inplace/L"), str(r / "inplace/R"), "--model", M, "--out", str(r / "inplace/L"), "--force"], 1, "is one of the input images"),
+        ("a new run into a folder holding a run", [*tr, "--out", str(w["run"])], 1, "already holds a run"),
+        ("export --weights --out RUN/last", ["export", "--weights", "--checkpoint", M, "--out", str(w["run"] / "last")], 1, "exists already"),
+        ("export onto the checkpoint it reads", ["export", "--weights", "--checkpoint", str(w["run"] / "last.pt"), "--out", str(w["run"] / "last"), "--force"], 1, "overwrite the checkpoint it reads"),
+        ("submit onto an existing zip", ["submit", "kitti15", str(r / "k15_hole"), "--model", M, "--limit", "1", "--out", str(r / "exists.zip")], 1, "exists already"),
+        ("synthetic onto existing files", ["synthetic", "--out", str(r / "synth"), "--count", "1", "--size", "64x128"], 1, "exists"),
+        # 6. untrusted model contents: every field typed and bounded, the graph checked, before running
+        ("contract without iters", onnx_run("no_iters.onnx"), 1, "'iters'"),
+        ("contract format_version not a number", onnx_run("version_word.onnx"), 1, "contract version one"),
+        ("contract iters 1e9", onnx_run("iters_1e9.onnx"), 1, "'iters'"),
+        ("contract max_disp NaN", onnx_run("maxdisp_nan.onnx"), 1, "'max_disp'"),
+        ("contract with an unknown output", onnx_run("outputs_foo.onnx"), 1, "'outputs'"),
+        ("contract config that is a list", onnx_run("config_list.onnx"), 1, "'config'"),
+        ("contract input dtype float64", onnx_run("dtype_f64.onnx"), 1, "'input_dtype'"),
+        ("contract static height 33", onnx_run("static_33.onnx"), 1, "'height'"),
+        ("contract head of an unknown name", onnx_run("head_magic.onnx"), 1, "'head'"),
+        ("an ONNX graph with an If node", onnx_run("graph_if.onnx"), 1, "control-flow operators (If)"),
+        ("graph input uint8 under a float32 contract", onnx_run("graph_uint8.onnx"), 1, "graph input 'left' is uint8"),
+        ("graph output named otherwise", onnx_run("graph_rename.onnx"), 1, "graph outputs are ['depth']"),
+        ("graph reading external data", onnx_run("graph_external.onnx"), 1, "external files"),
+        ("checkpoint with window -3", ckpt_run("ckpt_window_neg.pt"), 1, "config field window is -3"),
+        ("checkpoint with max_disp NaN", ckpt_run("ckpt_maxdisp_nan.pt"), 1, "config field max_disp is nan"),
+        ("checkpoint with 40000 hypotheses", ckpt_run("ckpt_hyp_40000.pt"), 1, "config field coarse_hypotheses is 40000"),
+        ("checkpoint with iters 1e9", ckpt_run("ckpt_iters_1e9.pt"), 1, "config field iters is 1000000000"),
+        ("checkpoint whose recipe is a list", ckpt_run("ckpt_recipe_list.pt"), 1, "'recipe' is a list"),
+        ("checkpoint whose format_version is a string", ckpt_run("ckpt_version_str.pt"), 1, "format_version is '1'"),
+        # 7. bounded options
+        ("eval --iters 1e9", ["eval", "synthetic", "--iters", "1000000000", "--model", M], 2, "--iters"),
+        ("infer --threads 100000", infer(L, R, "--threads", "100000"), 2, "CPU cores"),
+        ("infer --threads 0", infer(L, R, "--threads", "0"), 2, "--threads"),
+        ("eval --max-disp inf", ["eval", "synthetic", "--max-disp", "inf", "--model", M], 2, "--max-disp"),
+        ("eval --max-disp nan", ["eval", "synthetic", "--max-disp", "nan", "--model", M], 2, "--max-disp"),
+        ("infer --color-max nan", infer(L, R, "--color-max", "nan"), 2, "--color-max"),
+        ("export --opset 99", ["export", "--onnx", "--checkpoint", M, "--opset", "99"], 2, "--opset"),
+        ("export --opset 22 with the legacy exporter", ["export", "--onnx", "--checkpoint", M, "--opset", "22", "--out", O], 1, "legacy exporter writes opsets 16-20"),
+        # 8. messages
+        ("benchmark --checkpoint of a non-checkpoint", ["benchmark", "--presets", "tiny", "--checkpoint", str(r / "other.pt")], 1, "not a stereorisk checkpoint"),
+        ("train --resume of a weights-only checkpoint", ["train", "--resume", str(md / "weights_only.pt")], 1, "holds weights only"),
+        ("an unreadable input image", infer(w["unreadable"], w["unreadable"]), 1, "cannot read it"),
+        # 9. leftovers: the final rename fails (a folder is in the way)
+        ("a folder where an output file goes", infer(L, R, "--format", "npy", "--force", "--out", str(r / "dirout")), 1, "l_disp.npy"),
     ]
 
 
@@ -123,7 +261,7 @@ def test_bad_input_matrix(world: dict, monkeypatch, capsys) -> None:
         monkeypatch.setattr(os, "access", lambda p, m, **k: False if str(p).startswith(str(world["ro"])) else real(p, m, **k))
         monkeypatch.setattr(Path, "mkdir", _readonly_mkdir(Path.mkdir, world["ro"]))
     table = cases(world)
-    assert len(table) >= 25
+    assert len(table) >= 28 + 40  # issue 16 grew the matrix by 40 cases or more
     for name, args, code, message in table:
         if torch.cuda.is_available() and "cuda" in name:
             continue
@@ -140,6 +278,9 @@ def test_bad_input_matrix(world: dict, monkeypatch, capsys) -> None:
     out = world["root"] / "out"
     assert not out.exists() or not any(out.iterdir()), list(out.iterdir())
     assert not (world["root"] / "a.zip").exists() and not (world["root"] / "b.zip").exists()
+    assert (world["run"] / "last.pt").read_bytes() == world["run_state"]  # the run's resumable state is untouched
+    assert (world["root"] / "exists.zip").read_bytes() == b"not ours"
+    assert sorted(p.name for p in (world["root"] / "inplace/L").iterdir()) == ["a.png", "a_disp.png"]
 
 
 def _readonly_mkdir(real, ro: Path):
@@ -175,8 +316,8 @@ def test_disk_full_leaves_no_partial_files(world: dict, monkeypatch, capsys, tmp
     calls = {"n": 0}
 
     class Full:
-        def __init__(self, final):
-            self.cm = real(final)
+        def __init__(self, final, **kw):
+            self.cm = real(final, **kw)
 
         def __enter__(self):
             calls["n"] += 1

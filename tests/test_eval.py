@@ -30,9 +30,10 @@ BUILDERS = {
 EXPECTED = {
     "kitti15": ({"noc", "all"}, ["D1-bg", "D1-fg", "D1-all"], 2),
     "kitti12": ({"noc", "all"}, ["Out-2", "Out-3", "Out-4", "Out-5", "Avg"], 2),
-    "sceneflow": ({"all"}, ["EPE", "bad-0.5", "bad-1", "bad-2", "bad-3"], 1),
-    "middlebury": ({"noc", "all"}, ["avgerr", "bad-0.5", "bad-1", "bad-2", "bad-4"], 2),
-    "eth3d": ({"noc", "all"}, ["avgerr", "bad-0.5", "bad-1", "bad-2", "bad-4", "rms"], 2),
+    # invalid: the share of non-finite predictions (the Middlebury SDK's column), see metrics.py
+    "sceneflow": ({"all"}, ["EPE", "bad-0.5", "bad-1", "bad-2", "bad-3", "invalid"], 1),
+    "middlebury": ({"noc", "all"}, ["avgerr", "bad-0.5", "bad-1", "bad-2", "bad-4", "invalid"], 2),
+    "eth3d": ({"noc", "all"}, ["avgerr", "bad-0.5", "bad-1", "bad-2", "bad-4", "rms", "invalid"], 2),
 }
 
 
@@ -103,3 +104,29 @@ def test_console_script_error_is_one_line_exit_1(tmp_path: Path) -> None:
     assert r.returncode == 1
     lines = [line for line in r.stderr.splitlines() if line.strip()]
     assert len(lines) == 1 and "does not exist" in lines[0] and "Traceback" not in r.stderr
+
+
+def test_all_nan_prediction_files_score_as_wrong(tmp_path: Path) -> None:
+    """Saved .npy maps full of NaN (what a broken model writes) score 100 % bad, not 0 %."""
+    import numpy as np
+
+    from stereorisk.data import SyntheticStereo
+
+    ds = SyntheticStereo(2, seed=2026, height=64, width=128, max_disp=192.0)
+    preds = tmp_path / "preds"
+    preds.mkdir()
+    for i in range(2):
+        d = ds[i]["disp"].copy()
+        if i == 0:
+            d[:] = np.nan
+        else:
+            d[:, ::2] = np.nan  # half NaN, the rest exact
+        np.save(preds / f"{ds[i]['name']}.npy", d)
+    code, output, exc = _eval(["synthetic", "--predictions", str(preds), "--limit", "2", "--size", "64x128",
+                               "--json", str(tmp_path / "r.json")])
+    assert code == 0, (output, exc)
+    m = json.loads((tmp_path / "r.json").read_text())["metrics"]["all"]
+    valid = [ds[i]["valid"] & (ds[i]["disp"] > 0) for i in range(2)]  # the pixels synthetic scoring counts
+    n_nan = int(valid[0].sum() + valid[1][:, ::2].sum())
+    assert m["bad-3"] == pytest.approx(100.0 * n_nan / (valid[0].sum() + valid[1].sum()))
+    assert m["EPE"] == pytest.approx(0.0, abs=1e-6) and m["invalid"] == pytest.approx(m["bad-3"])

@@ -118,3 +118,34 @@ def test_devkit_demo_d1_matches_the_devkit() -> None:
     r = metrics.kitti15([_k15(est, gt)])
     assert r["metrics"]["all"]["D1-all"] == pytest.approx(13.621, abs=5e-4)  # the devkit's figure
     assert r["density"] == pytest.approx(99.82, abs=5e-3)
+
+
+@pytest.mark.parametrize("bench", ["synthetic", "middlebury", "eth3d"])
+def test_non_finite_predictions_are_errors_not_perfect(bench: str) -> None:
+    """NaN > t is False: without the rule an all-NaN map would score bad-t = 0 %. Hand-computed:
+    one NaN, one inf, one 0.5 px and one 3.5 px error over four pixels."""
+    gt = np.array([[10.0, 10.0, 10.0, 10.0]])
+    pred = np.array([[np.nan, np.inf, 10.5, 13.5]])
+    r = getattr(metrics, bench)([{"pred": pred, "gt": gt, "noc": np.ones_like(gt, bool)}])["metrics"]["all"]
+    epe = "EPE" if bench == "synthetic" else "avgerr"
+    assert r[epe] == pytest.approx((0.5 + 3.5) / 2)  # the mean over the finite predictions (Middlebury SDK)
+    assert r["invalid"] == pytest.approx(50.0)
+    bad1 = "bad-1"
+    assert r[bad1] == pytest.approx(75.0)  # the two non-finite + the 3.5 px one
+    nan_only = getattr(metrics, bench)([{"pred": np.full_like(gt, np.nan), "gt": gt, "noc": np.ones_like(gt, bool)}])
+    assert all(v == pytest.approx(100.0) for k, v in nan_only["metrics"]["all"].items() if k.startswith("bad-"))
+    assert np.isnan(nan_only["metrics"]["all"][epe])
+
+
+def test_sceneflow_counts_nan_as_bad_per_image() -> None:
+    gt = np.array([[10.0, 10.0]])
+    r = metrics.sceneflow([{"pred": np.array([[np.nan, 10.0]]), "gt": gt}, {"pred": np.array([[10.0, 12.5]]), "gt": gt}])
+    m = r["metrics"]["all"]
+    assert m["bad-2"] == pytest.approx((50.0 + 50.0) / 2) and m["EPE"] == pytest.approx((0.0 + 1.25) / 2)
+
+
+def test_kitti_all_nan_prediction_is_all_outliers_and_zero_density() -> None:
+    gt = np.full((4, 6), 20.0, np.float32)
+    s = {"pred": np.full_like(gt, np.nan), "gt_occ": gt, "gt_noc": gt, "obj_map": np.zeros_like(gt)}
+    r = metrics.kitti15([s])
+    assert r["metrics"]["all"]["D1-all"] == pytest.approx(100.0) and r["density"] == 0.0

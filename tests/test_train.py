@@ -208,3 +208,66 @@ def test_bf16_and_fp32_training_agree_within_noise(tmp_path: Path) -> None:
     assert any(diff)  # bf16 changed the arithmetic
     la, lb = _fixed_batch_loss(a), _fixed_batch_loss(b)
     assert abs(la - lb) < 0.15 * la, (la, lb)
+
+
+def test_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path: Path, monkeypatch) -> None:
+    import stereorisk.train as strain
+    from stereorisk.train import TrainingDiverged
+
+    real, calls = strain.stereo_loss, {"n": 0}
+
+    def nan_at_step_5(out, gt, mask, recipe):
+        calls["n"] += 1
+        loss, terms = real(out, gt, mask, recipe)
+        if calls["n"] == 5:
+            loss = loss * float("nan")
+            terms = {**terms, "loss": float("nan")}
+        return loss, terms
+
+    monkeypatch.setattr(strain, "stereo_loss", nan_at_step_5)
+    with pytest.raises(TrainingDiverged, match="non-finite.*step 4"):
+        train(_recipe(steps=10, val_every=100, ckpt_every=2), tmp_path)
+    state = load_checkpoint(tmp_path / "last.pt")
+    assert state["step"] == 4 and all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())
+
+
+def test_weights_that_become_non_finite_are_never_saved(tmp_path: Path, monkeypatch) -> None:
+    from stereorisk.train import TrainingDiverged
+
+    real, calls = torch.optim.AdamW.step, {"n": 0}
+
+    def step_then_nan_at_3(self, *a, **k):  # an update that overflows, as a huge --lr does
+        out = real(self, *a, **k)
+        calls["n"] += 1
+        if calls["n"] == 3:
+            with torch.no_grad():
+                self.param_groups[0]["params"][0].fill_(float("nan"))
+        return out
+
+    monkeypatch.setattr(torch.optim.AdamW, "step", step_then_nan_at_3)
+    with pytest.raises(TrainingDiverged, match="weights became non-finite by step 3"):
+        train(_recipe(steps=6, val_every=100, ckpt_every=1), tmp_path)
+    assert load_checkpoint(tmp_path / "last.pt")["step"] == 2
+    for ckpt in tmp_path.glob("*.pt"):
+        state = load_checkpoint(ckpt)
+        assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point()), ckpt
+
+
+def test_init_of_another_architecture_is_refused(tmp_path: Path) -> None:
+    from stereorisk import build_model
+    from stereorisk.checkpoint import save_checkpoint
+
+    small = build_model("small")
+    save_checkpoint(tmp_path / "small.pt", {"model": small.state_dict(), "config": small.cfg.to_dict(), "step": 0})
+    with pytest.raises(ValueError, match="not the recipe's preset 'tiny'"):
+        train(_recipe(steps=2, init=str(tmp_path / "small.pt")), tmp_path / "run")
+
+
+def test_a_new_run_never_replaces_an_existing_runs_state(tmp_path: Path) -> None:
+    last = train(_recipe(steps=2, val_every=100, ckpt_every=100), tmp_path)
+    before = last.read_bytes()
+    with pytest.raises(ValueError, match="already holds a run"):
+        train(_recipe(steps=2, val_every=100, ckpt_every=100), tmp_path)
+    assert last.read_bytes() == before
+    train(_recipe(steps=2, val_every=100, ckpt_every=100, seed=5), tmp_path, force=True)
+    assert load_checkpoint(last)["recipe"]["seed"] == 5

@@ -1,0 +1,281 @@
+"""Untrusted model files, read before anything runs: the ONNX graph scan and the ``.pt2`` archive check.
+
+A model file handed to ``infer``/``eval``/``submit`` is untrusted input. Nothing in it may run code
+and nothing may be fed to a runtime before it has been checked:
+
+- **ONNX**: the protobuf is read here with a small wire-format reader (the ``onnx`` package is not
+  part of the runtime install, and only a handful of fields are needed): the ``metadata_props``
+  contract, every node's operator (also inside sub-graphs and model-local functions), the graph's
+  inputs and outputs, and whether any tensor points at external data (a file path chosen by the
+  file's author). The session is then built from the very bytes that were checked, so the file
+  cannot change between check and load.
+- **.pt2** (``torch.export``): ``torch.export.load`` unpickles weights marked ``use_pickle`` and
+  sample inputs with ``weights_only=False`` as a fallback, evaluates symbolic-shape strings with
+  ``sympy.sympify`` (Python ``eval``), compiles and executes the program's ``guards_code`` and may load
+  AOTInductor shared libraries. :func:`check_pt2` refuses every one of those before the archive is
+  opened by torch: only the members a static stereorisk export writes, raw (non-pickled) tensors,
+  sample inputs that load with ``weights_only=True``, no guards, no symbolic expressions and only
+  ``torch.ops.aten`` operators.
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import re
+import zipfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+MAX_MODEL_BYTES = 2 << 30  # protobuf's own 2 GiB limit; a larger "model" is not one we wrote
+FORBIDDEN_OPS = ("Loop", "If", "Scan", "SequenceMap")  # exports unroll the bisection: no control flow
+ONNX_DTYPES = {1: "float32", 2: "uint8", 10: "float16", 11: "float64", 6: "int32", 7: "int64"}
+
+
+class ModelFileError(ValueError):
+    """A model file that is refused before it is run; the message says why."""
+
+
+class CorruptModelFile(ModelFileError):
+    """Bytes that are not a well-formed model file at all (truncated, another format)."""
+
+
+# --- ONNX ------------------------------------------------------------------------------------------
+
+def _varint(buf: bytes, i: int) -> tuple[int, int]:
+    value = shift = 0
+    while True:
+        if i >= len(buf) or shift > 63:
+            raise CorruptModelFile("truncated or corrupt protobuf (bad varint)")
+        b = buf[i]
+        i += 1
+        value |= (b & 0x7F) << shift
+        if b < 0x80:
+            return value, i
+        shift += 7
+
+
+def _fields(buf: bytes, start: int, end: int):
+    """``(field number, wire type, value)`` of one protobuf message in ``buf[start:end]``; for
+    length-delimited fields the value is the ``(begin, end)`` span, for varints the number."""
+    i = start
+    while i < end:
+        key, i = _varint(buf, i)
+        num, wire = key >> 3, key & 7
+        if wire == 0:
+            value, i = _varint(buf, i)
+            yield num, wire, value
+        elif wire == 2:
+            n, i = _varint(buf, i)
+            if i + n > end:
+                raise CorruptModelFile("truncated or corrupt protobuf (a field runs past its message)")
+            yield num, wire, (i, i + n)
+            i += n
+        elif wire in (1, 5):
+            i += 8 if wire == 1 else 4
+            if i > end:
+                raise CorruptModelFile("truncated or corrupt protobuf")
+        else:
+            raise CorruptModelFile(f"corrupt protobuf (wire type {wire})")
+
+
+def _text(buf: bytes, span: tuple[int, int]) -> str:
+    return bytes(buf[span[0]:span[1]]).decode("utf-8", "replace")
+
+
+@dataclass
+class OnnxScan:
+    """What :func:`scan_onnx` read: ``metadata`` (``metadata_props``), ``ops`` (``domain::op_type``
+    of every node, sub-graphs and functions included), graph ``inputs`` as ``(name, dtype, dims)``
+    (a dim is an int or a symbolic name), ``outputs`` names, and ``external_data``."""
+
+    metadata: dict[str, str] = field(default_factory=dict)
+    ops: set[str] = field(default_factory=set)
+    inputs: list[tuple[str, str, list]] = field(default_factory=list)
+    outputs: list[str] = field(default_factory=list)
+    external_data: bool = False
+
+
+def _tensor_is_external(buf: bytes, span) -> bool:
+    # TensorProto.data_location (14) == EXTERNAL (1)
+    return any(n == 14 and w == 0 and v == 1 for n, w, v in _fields(buf, *span))
+
+
+def _scan_node(buf: bytes, span, scan: OnnxScan, depth: int) -> None:
+    op, domain = "", ""
+    for n, w, v in _fields(buf, *span):
+        if n == 4 and w == 2:
+            op = _text(buf, v)
+        elif n == 7 and w == 2:
+            domain = _text(buf, v)
+        elif n == 5 and w == 2:  # AttributeProto: t (5), g (6), tensors (10), graphs (11)
+            for an, aw, av in _fields(buf, *v):
+                if an in (6, 11) and aw == 2:
+                    _scan_graph(buf, av, scan, depth + 1, top=False)
+                elif an in (5, 10) and aw == 2 and _tensor_is_external(buf, av):
+                    scan.external_data = True
+    scan.ops.add(f"{domain}::{op}" if domain not in ("", "ai.onnx") else op)
+
+
+def _value_info(buf: bytes, span) -> tuple[str, str, list]:
+    name, dtype, dims = "", "?", []
+    for n, w, v in _fields(buf, *span):
+        if n == 1 and w == 2:
+            name = _text(buf, v)
+        elif n == 2 and w == 2:  # TypeProto.tensor_type (1)
+            for tn, tw, tv in _fields(buf, *v):
+                if tn != 1 or tw != 2:
+                    continue
+                for sn, sw, sv in _fields(buf, *tv):
+                    if sn == 1 and sw == 0:
+                        dtype = ONNX_DTYPES.get(sv, f"onnx type {sv}")
+                    elif sn == 2 and sw == 2:  # TensorShapeProto.dim (1): dim_value (1) | dim_param (2)
+                        for dn, dw, dv in _fields(buf, *sv):
+                            if dn == 1 and dw == 2:
+                                dim: int | str = "?"
+                                for xn, xw, xv in _fields(buf, *dv):
+                                    dim = xv if (xn == 1 and xw == 0) else (_text(buf, xv) if xn == 2 and xw == 2 else dim)
+                                dims.append(dim)
+    return name, dtype, dims
+
+
+def _scan_graph(buf: bytes, span, scan: OnnxScan, depth: int, top: bool) -> None:
+    if depth > 8:
+        raise ModelFileError("graphs nested deeper than 8 levels")
+    for n, w, v in _fields(buf, *span):
+        if w != 2:
+            continue
+        if n == 1:
+            _scan_node(buf, v, scan, depth)
+        elif n == 5 and _tensor_is_external(buf, v):
+            scan.external_data = True
+        elif top and n == 11:
+            scan.inputs.append(_value_info(buf, v))
+        elif top and n == 12:
+            scan.outputs.append(_value_info(buf, v)[0])
+
+
+def scan_onnx(data: bytes) -> OnnxScan:
+    """Read the parts of an ONNX ``ModelProto`` (bytes) that decide whether it may run; a
+    :class:`ModelFileError` for bytes that are not a well-formed model."""
+    scan = OnnxScan()
+    graphs = 0
+    for n, w, v in _fields(data, 0, len(data)):
+        if n == 7 and w == 2:
+            graphs += 1
+            _scan_graph(data, v, scan, 0, top=True)
+        elif n == 14 and w == 2:  # StringStringEntryProto: key (1), value (2)
+            kv = {kn: _text(data, kv_) for kn, kw, kv_ in _fields(data, *v) if kw == 2}
+            scan.metadata[kv.get(1, "")] = kv.get(2, "")
+        elif n == 25 and w == 2:  # FunctionProto.node (7)
+            for fn, fw, fv in _fields(data, *v):
+                if fn == 7 and fw == 2:
+                    _scan_node(data, fv, scan, 1)
+    if graphs != 1:
+        raise CorruptModelFile("not an ONNX model (no graph)")
+    return scan
+
+
+def check_onnx_graph(scan: OnnxScan, input_dtype: str, outputs: tuple[str, ...]) -> None:
+    """Refuse a graph that is not the contract's: control flow, external data, other inputs or outputs."""
+    bad = sorted(op for op in scan.ops if op.split("::")[-1] in FORBIDDEN_OPS)
+    if bad:
+        raise ModelFileError(f"the graph holds control-flow operators ({', '.join(bad)}); stereorisk exports "
+                             "unroll the bisection into static ops: re-export the model with 'stereorisk export'")
+    if scan.external_data:
+        raise ModelFileError("the graph reads tensors from external files; stereorisk exports are self-contained")
+    names = [i[0] for i in scan.inputs]
+    if names != ["left", "right"]:
+        raise ModelFileError(f"graph inputs are {names}, the contract's are ['left', 'right']")
+    for name, dtype, dims in scan.inputs:
+        if dtype != input_dtype or len(dims) != 4 or dims[1] not in (3, "?"):
+            raise ModelFileError(f"graph input {name!r} is {dtype} {dims}; the contract says {input_dtype} [B,3,H,W]")
+    if tuple(scan.outputs) != tuple(outputs):
+        raise ModelFileError(f"graph outputs are {scan.outputs}, the metadata says {list(outputs)}")
+
+
+# --- torch.export archives -------------------------------------------------------------------------
+
+# The members of a static stereorisk .pt2 (torch 2.6-2.13 layout), relative to the archive's folder.
+_PT2_MEMBERS = re.compile(r"(archive_format|archive_version|byteorder|version|\.data/version|\.data/serialization_id"
+                          r"|extra/[\w.-]+|models/model\.json|data/sample_inputs/model\.pt"
+                          r"|data/weights/(weight_\d+|model_weights_config\.json)"
+                          r"|data/constants/(tensor_\d+|model_constants_config\.json))")
+_PT2_TARGETS = re.compile(r"torch\.ops\.aten\.\w+\.\w+|torch\.ops\.higher_order\.wrap_with_autocast|_operator\.getitem")
+MAX_PT2_MEMBERS = 100_000
+
+
+def _walk(obj, key: str = ""):
+    """``(key, value)`` of every entry in nested JSON (lists carry their parent's key)."""
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield k, v
+            yield from _walk(v, k)
+    elif isinstance(obj, list):
+        for v in obj:
+            yield from _walk(v, key)
+
+
+def check_pt2(path: str | Path) -> None:
+    """Refuse a ``.pt2`` archive unless loading it cannot run code (see the module docstring).
+
+    Needs torch only to try the sample inputs with ``weights_only=True`` (the safe unpickler).
+    """
+    path = Path(path)
+    if path.stat().st_size > MAX_MODEL_BYTES:
+        raise ModelFileError(f"{path.stat().st_size / 2**30:.1f} GiB is larger than any stereorisk export")
+    try:
+        zf = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise CorruptModelFile(f"not a torch.export archive ({exc})") from None
+    with zf:
+        infos = zf.infolist()
+        if len(infos) > MAX_PT2_MEMBERS or sum(i.file_size for i in infos) > MAX_MODEL_BYTES:
+            raise ModelFileError("the archive is larger than any stereorisk export")
+        roots = {i.filename.split("/", 1)[0] for i in infos}
+        if len(roots) != 1:
+            raise CorruptModelFile("not a torch.export archive (several top-level folders)")
+        root = roots.pop() + "/"
+        for info in infos:
+            rel = info.filename[len(root):]
+            if not _PT2_MEMBERS.fullmatch(rel):
+                raise ModelFileError(f"the archive holds {rel!r}, which a static stereorisk export never writes "
+                                     "(pickled objects, compiled code or a legacy layout); re-export the model")
+
+        def config(rel: str) -> dict:
+            try:
+                return json.loads(zf.read(root + rel)).get("config", {})
+            except (KeyError, ValueError, AttributeError):
+                raise ModelFileError(f"unreadable {rel}") from None
+
+        for rel, prefix in (("data/weights/model_weights_config.json", "weight_"),
+                            ("data/constants/model_constants_config.json", "tensor_")):
+            if root + rel not in zf.namelist():
+                continue
+            for name, entry in config(rel).items():
+                if not isinstance(entry, dict) or entry.get("use_pickle") is not False or \
+                        not str(entry.get("path_name", "")).startswith(prefix):
+                    raise ModelFileError(f"{name!r} is stored as a pickle, which loading would execute; "
+                                         "stereorisk exports store raw tensors: re-export the model")
+        try:
+            program = json.loads(zf.read(root + "models/model.json"))
+        except (KeyError, ValueError):
+            raise ModelFileError("no readable models/model.json") from None
+        if not isinstance(program, dict) or program.get("guards_code") or program.get("range_constraints"):
+            raise ModelFileError("the program carries guard code or symbolic shapes, which loading would execute; "
+                                 "stereorisk .pt2 exports are static: re-export the model")
+        for key, value in _walk(program):
+            if key == "expr_str":
+                raise ModelFileError("the program carries symbolic-shape expressions, which loading would evaluate; "
+                                     "stereorisk .pt2 exports are static: re-export the model")
+            if key == "target" and isinstance(value, str) and not _PT2_TARGETS.fullmatch(value):
+                raise ModelFileError(f"the program calls {value[:80]!r}; stereorisk exports call aten operators only")
+        sample = root + "data/sample_inputs/model.pt"
+        if sample in zf.namelist():
+            import torch
+
+            try:  # torch.export.load retries a failure here with weights_only=False: never let it
+                torch.load(io.BytesIO(zf.read(sample)), weights_only=True)
+            except Exception:  # noqa: BLE001 - any failure of the safe unpickler means refuse
+                raise ModelFileError("its sample inputs are not plain tensors (a pickle that loading would execute); "
+                                     "re-export the model") from None

@@ -1,0 +1,254 @@
+"""Crafted hostile or broken files for the bad-input tests: image headers that declare huge sizes,
+ONNX models with edited metadata or foreign graphs, checkpoints with out-of-range fields, and .pt2
+archives that would run code when torch loads them. Each is built from first principles (zlib,
+struct, onnx.helper, zipfile) so the test does not depend on the code it checks."""
+
+from __future__ import annotations
+
+import json
+import struct
+import zipfile
+import zlib
+from pathlib import Path
+
+import numpy as np
+
+
+def _chunk(kind: bytes, data: bytes) -> bytes:
+    return struct.pack(">I", len(data)) + kind + data + struct.pack(">I", zlib.crc32(kind + data) & 0xFFFFFFFF)
+
+
+def png_header_only(path: Path, width: int, height: int) -> Path:
+    """A PNG whose IHDR declares ``width`` x ``height`` (RGB) followed by a tiny broken IDAT."""
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 2, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + _chunk(b"IDAT", zlib.compress(b"\x00" * 64))
+                     + _chunk(b"IEND", b""))
+    return path
+
+
+def png_gray_zeros(path: Path, width: int, height: int) -> Path:
+    """A *valid* all-black 8-bit gray PNG, streamed row by row (a 16000x16000 one is under 1 MB)."""
+    z = zlib.compressobj(9)
+    row = b"\x00" * (width + 1)  # filter byte 0 + pixels
+    idat = b"".join(z.compress(row) for _ in range(height)) + z.flush()
+    ihdr = struct.pack(">IIBBBBB", width, height, 8, 0, 0, 0, 0)
+    path.write_bytes(b"\x89PNG\r\n\x1a\n" + _chunk(b"IHDR", ihdr) + _chunk(b"IDAT", idat) + _chunk(b"IEND", b""))
+    return path
+
+
+def jpeg_header_only(path: Path, width: int, height: int) -> Path:
+    """SOI, a JFIF APP0 and a baseline SOF0 declaring ``width`` x ``height``, then EOI."""
+    app0 = b"\xff\xe0" + struct.pack(">H", 16) + b"JFIF\x00\x01\x01\x00\x00\x01\x00\x01\x00\x00"
+    sof0 = b"\xff\xc0" + struct.pack(">HBHHB", 17, 8, height, width, 3) + b"\x01\x11\x00\x02\x11\x01\x03\x11\x01"
+    path.write_bytes(b"\xff\xd8" + app0 + sof0 + b"\xff\xd9")
+    return path
+
+
+def ppm_header_only(path: Path, width: int, height: int) -> Path:
+    path.write_bytes(f"P6\n# crafted\n{width} {height}\n255\n".encode() + b"\x00" * 300)
+    return path
+
+
+def bmp_header_only(path: Path, width: int, height: int) -> Path:
+    header = b"BM" + struct.pack("<IHHI", 54, 0, 0, 54) + struct.pack("<IiiHHIIiiII", 40, width, height, 1, 24, 0, 0, 0, 0, 0, 0)
+    path.write_bytes(header + b"\x00" * 64)
+    return path
+
+
+def sparse_file(path: Path, size: int) -> Path:
+    """A file of ``size`` bytes that takes no disk space (a PNG signature, then a hole)."""
+    with open(path, "wb") as f:
+        f.write(b"\x89PNG\r\n\x1a\n")
+        f.truncate(size)
+    return path
+
+
+# --- ONNX -------------------------------------------------------------------------------------------
+
+def onnx_metadata(path: Path) -> dict[str, str]:
+    import onnx
+
+    return {p.key: p.value for p in onnx.load(str(path)).metadata_props}
+
+
+def onnx_with_metadata(src: Path, dst: Path, **changes: str | None) -> Path:
+    """A copy of ``src`` with metadata keys changed (None deletes the key)."""
+    import onnx
+
+    proto = onnx.load(str(src))
+    meta = {p.key: p.value for p in proto.metadata_props}
+    for k, v in changes.items():
+        if v is None:
+            meta.pop(k, None)
+        else:
+            meta[k] = v
+    del proto.metadata_props[:]
+    onnx.helper.set_model_props(proto, meta)
+    onnx.save(proto, str(dst))
+    return dst
+
+
+def onnx_graph(dst: Path, kind: str, meta: dict[str, str]) -> Path:
+    """A small valid ONNX model carrying the stereorisk contract ``meta`` whose graph is not a
+    stereorisk network: ``nan`` (all-NaN disparity), ``half`` (output at half the input size),
+    ``if`` (an If node), ``uint8`` (graph input uint8 while the metadata says float32),
+    ``rename`` (output named ``depth``), ``external`` (an initializer stored in an external file)."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    dims = ["N", 3, "H", "W"]
+    in_type = TensorProto.UINT8 if kind == "uint8" else TensorProto.FLOAT
+    inputs = [helper.make_tensor_value_info(n, in_type, dims) for n in ("left", "right")]
+    out_name = "depth" if kind == "rename" else "disparity"
+    out_dims = ["N", "H2", "W2"] if kind == "half" else ["N", "H", "W"]
+    output = helper.make_tensor_value_info(out_name, TensorProto.FLOAT, out_dims)
+    nodes, inits = [], []
+    src = "left"
+    if kind == "uint8":
+        nodes.append(helper.make_node("Cast", ["left"], ["leftf"], to=TensorProto.FLOAT))
+        src = "leftf"
+    if kind == "nan":
+        nodes += [helper.make_node("Sub", [src, src], ["zero"]), helper.make_node("Div", ["zero", "zero"], ["pre"])]
+    elif kind == "half":
+        nodes.append(helper.make_node("MaxPool", [src], ["pre"], kernel_shape=[2, 2], strides=[2, 2]))
+    elif kind == "external":
+        inits.append(helper.make_tensor("scale", TensorProto.FLOAT, [1], np.float32([1.0]).tobytes(), raw=True))
+        nodes.append(helper.make_node("Mul", [src, "scale"], ["pre"]))
+    else:
+        nodes.append(helper.make_node("Identity", [src], ["pre"]))
+    body_out = "disp_if" if kind == "if" else out_name
+    nodes.append(helper.make_node("ReduceMean", ["pre"], [body_out], axes=[1], keepdims=0))
+    if kind == "if":
+        then_g = helper.make_graph([helper.make_node("Identity", ["disp_if"], ["t"])], "then", [],
+                                   [helper.make_tensor_value_info("t", TensorProto.FLOAT, None)])
+        else_g = helper.make_graph([helper.make_node("Identity", ["disp_if"], ["e"])], "else", [],
+                                   [helper.make_tensor_value_info("e", TensorProto.FLOAT, None)])
+        nodes += [helper.make_node("Constant", [], ["cond"], value=helper.make_tensor("c", TensorProto.BOOL, [], [True])),
+                  helper.make_node("If", ["cond"], [out_name], then_branch=then_g, else_branch=else_g)]
+    graph = helper.make_graph(nodes, kind, inputs, [output], initializer=inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.helper.set_model_props(model, meta)
+    if kind == "external":
+        onnx.save(model, str(dst), save_as_external_data=True, all_tensors_to_one_file=True,
+                  location=dst.name + ".data", size_threshold=0)
+    else:
+        onnx.checker.check_model(model)
+        onnx.save(model, str(dst))
+    return dst
+
+
+# --- checkpoints ------------------------------------------------------------------------------------
+
+def checkpoint_with(src: Path, dst: Path, config: dict | None = None, **top) -> Path:
+    """A copy of the checkpoint ``src`` with config fields and top-level keys replaced (no validation)."""
+    import torch
+
+    ckpt = torch.load(src, weights_only=True)
+    if config:
+        ckpt["config"] = {**ckpt["config"], **config}
+    ckpt.update(top)
+    torch.save(ckpt, dst)
+    return dst
+
+
+# --- .pt2 archives ----------------------------------------------------------------------------------
+
+class Payload:
+    """Unpickling this writes ``marker`` and evaluates to ``value``: a payload that runs and then
+    lets loading go on normally."""
+
+    def __init__(self, marker: str, value_expr: str = "None") -> None:
+        self.marker, self.value_expr = marker, value_expr
+
+    def __reduce__(self):
+        code = f"(open({self.marker!r}, 'w').close(), {self.value_expr})[1]"
+        return (eval, (code,))
+
+
+def rewrite_pt2(src: Path, dst: Path, edit) -> Path:
+    """Copy a ``.pt2`` zip, letting ``edit(relative_name, bytes) -> bytes | None`` change (or, with
+    None, drop) members; ``edit("", b"")`` may return ``{name: bytes}`` of members to add."""
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w", zipfile.ZIP_STORED) as zout:
+        root = zin.namelist()[0].split("/", 1)[0] + "/"
+        for info in zin.infolist():
+            rel = info.filename[len(root):]
+            data = edit(rel, zin.read(info))
+            if data is not None:
+                zout.writestr(info.filename, data)
+        for rel, data in (edit("", b"") or {}).items():
+            zout.writestr(root + rel, data)
+    return dst
+
+
+def pt2_pickled_weight(src: Path, dst: Path, marker: Path) -> Path:
+    """weight_0 stored as a pickle (``use_pickle``) whose unpickling writes ``marker`` and returns a
+    tensor of the right shape, so the model would load and run normally afterwards."""
+    import io
+
+    import torch
+
+    cfg_name = "data/weights/model_weights_config.json"
+    with zipfile.ZipFile(src) as z:
+        root = z.namelist()[0].split("/", 1)[0] + "/"
+        config = json.loads(z.read(root + cfg_name))
+    fqn, entry = next(iter(config["config"].items()))
+    shape = [d["as_int"] for d in entry["tensor_meta"]["sizes"]]
+    entry["use_pickle"] = True
+    buf = io.BytesIO()
+    torch.save(Payload(str(marker), f"__import__('torch').zeros({shape})"), buf)
+
+    def edit(rel: str, data: bytes):
+        if rel == cfg_name:
+            return json.dumps(config).encode()
+        if rel == f"data/weights/{entry['path_name']}":
+            return buf.getvalue()
+        return None if rel == "" else data
+
+    return rewrite_pt2(src, dst, edit)
+
+
+def pt2_pickled_sample_inputs(src: Path, dst: Path, marker: Path) -> Path:
+    """Sample inputs that the safe unpickler refuses, so torch.export.load retries them with
+    ``weights_only=False``, which runs the payload and yields valid ``((), {})``."""
+    import io
+
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(Payload(str(marker), "((), {})"), buf)
+    return rewrite_pt2(src, dst, lambda rel, data: buf.getvalue() if rel == "data/sample_inputs/model.pt"
+                       else (None if rel == "" else data))
+
+
+def pt2_guards_code(src: Path, dst: Path, marker: Path) -> Path:
+    """A program whose ``guards_code`` (compiled and run by ``.module()``) writes ``marker``."""
+    def edit(rel: str, data: bytes):
+        if rel == "models/model.json":
+            program = json.loads(data)
+            program["guards_code"] = [f"open({str(marker)!r}, 'w').close() is None"]
+            return json.dumps(program).encode()
+        return None if rel == "" else data
+
+    return rewrite_pt2(src, dst, edit)
+
+
+def pt2_foreign_target(src: Path, dst: Path) -> Path:
+    """A program whose first node calls ``torch.load`` instead of an aten operator."""
+    def edit(rel: str, data: bytes):
+        if rel == "models/model.json":
+            text = data.decode()
+            i = text.index('"target": "torch.ops.aten.')
+            j = text.index('"', i + len('"target": "'))
+            return (text[:i] + '"target": "torch.load' + text[j:]).encode()
+        return None if rel == "" else data
+
+    return rewrite_pt2(src, dst, edit)
+
+
+def write_pair(folder: Path, name: str, rng: np.random.Generator, h: int = 40, w: int = 70) -> None:
+    from . import fixtures
+
+    img = fixtures.rgb(rng, h, w)
+    fixtures.write_rgb(folder / "left" / name, img)
+    fixtures.write_rgb(folder / "right" / name, np.roll(img, -3, axis=1))

@@ -1,0 +1,135 @@
+"""Untrusted model files: a .pt2 that would run code when torch loads it is refused before torch
+reads it (marker-file tests, each attack first shown to be real against plain ``torch.export.load``),
+the ONNX scanner agrees with the ``onnx`` package, and an ONNX file's contract is checked before
+onnxruntime sees it."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import onnx
+import pytest
+
+from stereorisk.modelfile import ModelFileError, check_pt2, scan_onnx
+
+from . import crafted, fixtures
+
+EXE = Path(sys.executable).with_name("stereorisk")
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory) -> dict[str, Path]:
+    root = tmp_path_factory.mktemp("untrusted")
+    ckpt = fixtures.tiny_checkpoint(root / "tiny.pt")
+    for fmt in ("--pt2", "--onnx"):
+        r = subprocess.run([str(EXE), "export", fmt, "--checkpoint", str(ckpt), "--height", "64", "--width", "96",
+                            "--out", str(root / "tiny")], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+    rng = np.random.default_rng(0)
+    img = fixtures.rgb(rng, 64, 96)
+    fixtures.write_rgb(root / "l.png", img)
+    fixtures.write_rgb(root / "r.png", np.roll(img, -3, axis=1))
+    return {"root": root, "pt2": root / "tiny.pt2", "onnx": root / "tiny.onnx", "left": root / "l.png", "right": root / "r.png"}
+
+
+def _torch_load_runs_payload(path: Path, marker: Path) -> bool:
+    """Whether plain torch.export.load (and running the module) executes the file's payload."""
+    code = ("import sys, torch\n"
+            "try:\n"
+            "    m = torch.export.load(sys.argv[1]).module()\n"
+            "    m(torch.zeros(1, 3, 64, 96), torch.zeros(1, 3, 64, 96))\n"
+            "except Exception as exc:\n"
+            "    print(type(exc).__name__, exc)\n")
+    subprocess.run([sys.executable, "-c", code, str(path)], capture_output=True, text=True, timeout=300)
+    ran = marker.exists()
+    marker.unlink(missing_ok=True)
+    return ran
+
+
+ATTACKS = {
+    "pickled weight that then loads normally": crafted.pt2_pickled_weight,
+    "sample inputs only the unsafe unpickler reads": crafted.pt2_pickled_sample_inputs,
+    "guards code": crafted.pt2_guards_code,
+}
+
+
+@pytest.mark.parametrize("attack", list(ATTACKS))
+def test_pt2_that_would_run_code_is_refused_before_loading(attack: str, files: dict, tmp_path: Path) -> None:
+    marker = tmp_path / "pwned"
+    evil = ATTACKS[attack](files["pt2"], tmp_path / "evil.pt2", marker)
+    assert _torch_load_runs_payload(evil, marker), "the crafted file is not a real attack on torch.export.load"
+    with pytest.raises(ModelFileError):
+        check_pt2(evil)
+    for args in (["infer", str(files["left"]), str(files["right"]), "--out", str(tmp_path / "o")],
+                 ["eval", "synthetic", "--limit", "1", "--size", "64x96"]):
+        r = subprocess.run([str(EXE), *args, "--model", str(evil)], capture_output=True, text=True)
+        assert r.returncode == 1 and "refused before loading" in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not marker.exists()
+    assert not (tmp_path / "o").exists() or not any((tmp_path / "o").iterdir())
+
+
+def test_pt2_calling_a_non_aten_function_is_refused(files: dict, tmp_path: Path) -> None:
+    evil = crafted.pt2_foreign_target(files["pt2"], tmp_path / "foreign.pt2")
+    with pytest.raises(ModelFileError, match="torch.load"):
+        check_pt2(evil)
+
+
+def test_pt2_with_extra_members_or_not_a_zip_is_refused(files: dict, tmp_path: Path) -> None:
+    extra = crafted.rewrite_pt2(files["pt2"], tmp_path / "aoti.pt2",
+                                lambda rel, data: {"data/aotinductor/model/model.so": b"\x7fELF"} if rel == "" else data)
+    with pytest.raises(ModelFileError, match="aotinductor"):
+        check_pt2(extra)
+    (tmp_path / "text.pt2").write_text("not a zip")
+    with pytest.raises(ModelFileError, match="not a torch.export archive"):
+        check_pt2(tmp_path / "text.pt2")
+
+
+def test_clean_pt2_passes_the_check_and_runs(files: dict, tmp_path: Path) -> None:
+    check_pt2(files["pt2"])
+    r = subprocess.run([str(EXE), "infer", str(files["left"]), str(files["right"]), "--model", str(files["pt2"]),
+                        "--out", str(tmp_path / "o"), "--format", "npy"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert np.isfinite(np.load(tmp_path / "o" / "l_disp.npy")).all()
+
+
+def test_onnx_scan_agrees_with_the_onnx_package(files: dict) -> None:
+    proto = onnx.load(str(files["onnx"]))
+    scan = scan_onnx(files["onnx"].read_bytes())
+    assert scan.metadata == {p.key: p.value for p in proto.metadata_props}
+    assert scan.ops == {n.op_type for n in proto.graph.node}
+    assert [i[0] for i in scan.inputs] == [i.name for i in proto.graph.input]
+    for (name, dtype, dims), ref in zip(scan.inputs, proto.graph.input):
+        ref_dims = [d.dim_value if d.HasField("dim_value") else d.dim_param for d in ref.type.tensor_type.shape.dim]
+        assert dims == ref_dims and dtype == "float32"
+    assert scan.outputs == [o.name for o in proto.graph.output]
+    assert not scan.external_data
+
+
+def test_onnx_scan_finds_nested_control_flow_and_external_data(files: dict, tmp_path: Path) -> None:
+    meta = crafted.onnx_metadata(files["onnx"])
+    scan = scan_onnx(crafted.onnx_graph(tmp_path / "if.onnx", "if", meta).read_bytes())
+    assert "If" in scan.ops and "Identity" in scan.ops  # the branch bodies are scanned too
+    scan = scan_onnx(crafted.onnx_graph(tmp_path / "ext.onnx", "external", meta).read_bytes())
+    assert scan.external_data
+    for junk in (b"", b"\xff" * 40, files["onnx"].read_bytes()[:3000]):
+        with pytest.raises(ModelFileError):
+            scan_onnx(junk)
+
+
+def test_onnx_contract_is_checked_before_onnxruntime_builds_a_session(files: dict, tmp_path: Path, monkeypatch) -> None:
+    import onnxruntime
+
+    from stereorisk.runtime import ContractError, open_exported
+
+    bad = crafted.onnx_with_metadata(files["onnx"], tmp_path / "bad.onnx", iters="1000000000")
+    built = []
+    real = onnxruntime.InferenceSession
+    monkeypatch.setattr(onnxruntime, "InferenceSession", lambda *a, **k: built.append(1) or real(*a, **k))
+    with pytest.raises(ContractError, match="'iters'"):
+        open_exported(bad)
+    assert not built
+    assert open_exported(files["onnx"]).contract["iters"] == 11 and built
