@@ -108,10 +108,13 @@ def load_predictor(model: Optional[Path], device: str, threads: Optional[int], *
     from stereorisk.runtime import DeviceError
 
     try:
-        return Predictor.from_path(model if model is not None else default_model(), device=device,
-                                   threads=threads, **head_options)
+        predictor = Predictor.from_path(model if model is not None else default_model(), device=device,
+                                        threads=threads, **head_options)
     except (ValueError, DeviceError) as exc:
         raise UserError(str(exc).splitlines()[0]) from None
+    if device == "auto":  # say what auto picked
+        err_console.print(f"running on {predictor.info.get('provider', '?')}")
+    return predictor
 
 
 def parse_formats(raw: list[str]) -> list[str]:
@@ -198,6 +201,9 @@ def number_in(lo: float, hi: float):
     return check
 
 
-DEVICE_HELP = "auto (CUDA when available), cpu or cuda."
+DEVICE_HELP = ("auto (TensorRT or CUDA when usable, then OpenVINO on an Intel CPU where installed, then the CPU; "
+               "prints what it picked), cpu, cuda, tensorrt (fp16 engines, cached) or openvino (.onnx models).")
+PRECISION_HELP = ("fp32, or bf16 for a .pt checkpoint on a CPU with native bf16 (AMX) or CUDA: convolutions in bf16, "
+                  "sampling, softmax and the risk head in fp32.")
 ITERS_HELP = ("Risk-head bisection steps of a .pt checkpoint: N, or 'adaptive' for the paper's tolerance-stopped "
               "Algorithm 1 (default: 11, the same fixed steps as an export, so a .pt and its ONNX agree).")

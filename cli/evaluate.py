@@ -12,7 +12,7 @@ from rich.table import Table
 from stereorisk.evaluate import EVAL_DATASETS
 from stereorisk.runtime import DEVICES
 
-from .common import DEVICE_HELP, MAX_GENERATED_PIXELS, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, parse_size
+from .common import DEVICE_HELP, PRECISION_HELP, MAX_GENERATED_PIXELS, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, parse_size
 
 
 def json_safe(obj: Any) -> Any:
@@ -45,6 +45,7 @@ def eval_(
     seed: int = typer.Option(2026, "--seed", help="Synthetic: scene seed (held out from training seeds)."),
     size: str = typer.Option("256x512", "--size", help="Synthetic: image size HEIGHTxWIDTH."),
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
+    precision: str = typer.Option("fp32", "--precision", callback=choice("fp32", "bf16"), help=PRECISION_HELP),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing --json file."),
     threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
 ) -> None:
@@ -73,7 +74,7 @@ def eval_(
     try:
         ds = open_dataset(dataset, root, split=split, max_disp=cut, resolution=resolution, limit=limit, seed=seed,
                           size=parse_size(size, "--size", MAX_GENERATED_PIXELS, min_side=16))
-        predictor = load_predictor(model, device, threads, head=head, iters=iters, solver=solver) if predictions is None else None
+        predictor = load_predictor(model, device, threads, precision=precision, head=head, iters=iters, solver=solver) if predictions is None else None
         if predictions is not None and not predictions.is_dir():
             raise UserError(f"--predictions {predictions}: not a folder")
         with Progress(console=err_console, transient=True) as bar:
@@ -85,7 +86,7 @@ def eval_(
     settings = {"dataset": dataset, "root": str(root) if root else None, "split": split, "max_disp": cut,
                 "model": str(model) if model else None, "predictions": str(predictions) if predictions else None}
     if predictor is not None:
-        settings.update({k: predictor.info.get(k) for k in ("preset", "head", "iters", "solver", "recipe", "step")})
+        settings.update({k: predictor.info.get(k) for k in ("preset", "head", "iters", "solver", "recipe", "step", "provider")})
     if dataset == "synthetic":
         settings.update({"seed": seed, "size": size})
     table = Table(title=f"{dataset} ({result['pairs']} pairs)")

@@ -76,7 +76,8 @@ def export_(
         for c in result.checks[path]:
             if c.error and c.output == "disparity":  # one line per size, not per output
                 err_console.print(styled(f"{path.name} failed at {c.batch}x{c.height}x{c.width}:", "red"), c.error)
-            table.add_row(path.name, f"{c.batch}x{c.height}x{c.width}", *((c.output,) if risk else ()),
+            where = f" ({c.fmt.split('@')[1]})" if "@" in c.fmt else ""  # a second backend's check
+            table.add_row(path.name + where, f"{c.batch}x{c.height}x{c.width}", *((c.output,) if risk else ()),
                           f"{result.seconds[path]:.1f}", f"{path.stat().st_size / 1e6:.2f}",
                           f"{c.max_diff:.4f}", f"{c.mean_diff:.5f}", f"{c.p999:.4f}", f"{c.bad1:.3f}",
                           styled("yes", "green") if c.passed else styled("NO", "red"))

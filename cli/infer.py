@@ -9,7 +9,7 @@ import typer
 
 from stereorisk.runtime import DEVICES
 
-from .common import DEVICE_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, make_out_dir, parse_formats
+from .common import DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, make_out_dir, parse_formats
 
 
 @command()
@@ -20,6 +20,7 @@ def infer(
     out: Path = typer.Option(Path("disparity"), "--out", "-o", help="Output folder."),
     format_: list[str] = typer.Option(["png16", "color"], "--format", "-f", help="png16, pfm, npy, color, risk (comma-separated or repeated)."),
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
+    precision: str = typer.Option("fp32", "--precision", callback=choice("fp32", "bf16"), help=PRECISION_HELP),
     iters: Optional[str] = typer.Option(None, "--iters", callback=iters_value, help=ITERS_HELP),
     threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
     color_max: Optional[float] = typer.Option(None, "--color-max", callback=number_in(1.0, 1024.0), help="Disparity (px) drawn white in color maps (default: each frame's max)."),
@@ -51,10 +52,8 @@ def infer(
     except PairError as exc:
         raise UserError(str(exc)) from None
     out_dir = make_out_dir(out)
-    predictor = load_predictor(model, device, threads, iters=iters, risk="risk" in formats)
+    predictor = load_predictor(model, device, threads, precision=precision, iters=iters, risk="risk" in formats)
     provider = predictor.info.get("provider", "?")
-    if device == "auto":
-        err_console.print(f"running on {provider}")
     columns = (TextColumn("infer"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     try:
         with Progress(*columns, console=err_console, transient=True, disable=len(pairs) < 2) as bar:

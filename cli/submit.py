@@ -10,7 +10,7 @@ from rich.table import Table
 
 from stereorisk.runtime import DEVICES
 
-from .common import DEVICE_HELP, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor
+from .common import DEVICE_HELP, PRECISION_HELP, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor
 
 
 @command()
@@ -20,6 +20,7 @@ def submit(
     model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model (.onnx/.ts/.pt2/.pt), or sgbm for OpenCV StereoSGBM (default: the shipped model)."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Zip to write (default: BENCHMARK_submission.zip; with --limit N: BENCHMARK_dryrun_N.zip)."),
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
+    precision: str = typer.Option("fp32", "--precision", callback=choice("fp32", "bf16"), help=PRECISION_HELP),
     iters: Optional[str] = typer.Option(None, "--iters", callback=iters_value, help=ITERS_HELP),
     threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
     limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Dry run on the first N pairs (not uploadable)."),
@@ -57,7 +58,7 @@ def submit(
         pairs = list_test_pairs(bench, root, limit)
     except SubmissionError as exc:
         raise UserError(str(exc)) from None
-    predictor = load_predictor(model, device, threads, iters=iters)
+    predictor = load_predictor(model, device, threads, precision=precision, iters=iters)
     provider = predictor.info.get("provider", "?")
     t0 = time.perf_counter()
     columns = (TextColumn(f"{bench.name}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())

@@ -158,7 +158,8 @@ def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkp
         device: str = "auto", fp16: bool = True, progress: Callable[[str], None] = print) -> Report:
     """Measure every variant; see the module docstring. ``repeats`` maps preset -> repeats."""
     from stereorisk.checkpoint import model_from_checkpoint
-    from stereorisk.runtime import ort_session
+    from stereorisk.runtime import DeviceError, openvino_available, openvino_model, ort_session
+    from stereorisk.train import cpu_supports_bf16
 
     from .pipeline import ExportOptions, export_model
 
@@ -196,6 +197,13 @@ def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkp
                         sessions["onnxruntime cuda fp16"] = ort_session(f16, "cuda")[0]
                 except Exception as exc:  # noqa: BLE001 - report and measure the rest
                     progress(f"CUDA provider unavailable: {str(exc).splitlines()[0]}")
+            runners: dict[str, Callable] = {}
+            if openvino_available():  # the OpenVINO backend, as `--device openvino [--precision bf16]` runs it
+                runners["openvino cpu fp32"] = openvino_model(onnx_path.read_bytes(), "fp32")[0]
+                try:
+                    runners["openvino cpu bf16"] = openvino_model(onnx_path.read_bytes(), "bf16")[0]
+                except DeviceError as exc:  # a CPU without native bf16
+                    progress(f"OpenVINO bf16 skipped: {exc}")
             ts = torch.jit.load(str(ts_path))  # traced once; the trace is size-generic (checked by the exporter tests)
             for k, size_name in enumerate(sizes):
                 h, w = SIZES[size_name]
@@ -208,6 +216,14 @@ def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkp
                 variants: list[tuple[str, Callable[[], object]]] = [
                     ("eager", lambda: model(left, right)), ("torchscript", lambda: ts(left, right))]
                 variants += [(name, lambda s=sess: s.run(["disparity"], feeds)) for name, sess in sessions.items()]
+                variants += [(name, lambda r=run_ov: r(feeds["left"], feeds["right"], ("disparity",)))
+                             for name, run_ov in runners.items()]
+                if cpu_supports_bf16():  # `--precision bf16`: autocast, FP32_PARTS kept in fp32
+                    def eager_bf16():
+                        with torch.autocast("cpu", dtype=torch.bfloat16):
+                            return model(left, right)
+
+                    variants.append(("eager bf16", eager_bf16))
                 for name, fn in variants:
                     with torch.no_grad():
                         sec, peak = _time(fn, reps, warmup=warm)

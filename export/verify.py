@@ -62,7 +62,7 @@ def read_metadata(path: str | Path) -> dict[str, str]:
 
 
 def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, int]], input_dtype: str = "float32",
-           seed: int = 0) -> list[Check]:
+           seed: int = 0, device: str = "cpu") -> list[Check]:
     """Run the exported model and ``reference`` (eval mode, same iterations) on random pairs.
 
     ``sizes``: ``(batch, height, width)`` per check; one :class:`Check` per size and output (the
@@ -75,10 +75,10 @@ def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, 
         import onnx
 
         onnx.checker.check_model(str(path), full_check=True)
-    opened = open_exported(path)
+    opened = open_exported(path, device=device)
     precision = opened.meta.get("precision", "fp32")
     checks = []
-    fmt = path.suffix.lstrip(".")
+    fmt = path.suffix.lstrip(".") + (f"@{device}" if device != "cpu" else "")  # e.g. onnx@openvino
     for k, (b, h, w) in enumerate(sizes):
         left, right = example_inputs(h, w, input_dtype, batch=b, seed=seed + 1 + k)
         with torch.no_grad():

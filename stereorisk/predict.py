@@ -13,7 +13,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .runtime import (EXPORTED_SUFFIXES, MAX_ITERS, MIN_SIZE, ContractError, DeviceError, Padding, check_memory, check_pair, open_exported,
+from .runtime import (EXPORTED_SUFFIXES, MAX_ITERS, MIN_SIZE, PRECISIONS, ContractError, DeviceError, Padding, check_memory, check_pair, open_exported,
                       torch_device)
 from .sgbm import NAME as SGBM_NAME, SGBM
 
@@ -65,11 +65,12 @@ class Predictor:
     head, iterations) for reports.
     """
 
-    def __init__(self, net, *, device: Any = "cpu", info: dict[str, Any] | None = None, risk: bool = False) -> None:
+    def __init__(self, net, *, device: Any = "cpu", info: dict[str, Any] | None = None, risk: bool = False,
+                 precision: str = "fp32") -> None:
         self.risk = risk
         torch = sys.modules.get("torch")  # a torch network implies torch is imported already
         if torch is not None and isinstance(net, torch.nn.Module):
-            net, net_info = _torch_runner(net, torch.device(device), risk)
+            net, net_info = _torch_runner(net, torch.device(device), risk, precision)
             info = {**net_info, **(info or {})}
         self.net = net
         self.info = info or {}
@@ -77,7 +78,7 @@ class Predictor:
     @classmethod
     def from_path(cls, path: str | Path, *, device: str = "cpu", threads: int | None = None,
                   head: str | None = None, iters: int | str | None = None, solver: str | None = None,
-                  risk: bool = False) -> "Predictor":
+                  risk: bool = False, precision: str = "fp32") -> "Predictor":
         """Load a model file: a ``.pt`` checkpoint from ``stereorisk train``, or an exported
         ``.onnx`` (onnxruntime), ``.ts`` (TorchScript) or ``.pt2`` (torch.export) from ``stereorisk export``;
         the word ``sgbm`` gives OpenCV's StereoSGBM baseline (:class:`~stereorisk.sgbm.SGBM`, same interface).
@@ -88,10 +89,17 @@ class Predictor:
         or ``"adaptive"`` for the paper's tolerance-stopped Algorithm 1.
         ``info["provider"]`` says what the model runs on. ``risk``: also return the minimum-risk map
         (a checkpoint always can; an exported model needs the output from ``export --risk``).
+        ``precision``: ``fp32``, or ``bf16`` for a checkpoint (autocast: convolutions in bf16 where the
+        CPU has native bf16 or on CUDA; sampling, softmax and the risk head stay fp32, ``FP32_PARTS``).
+        ``device`` ``openvino`` / ``tensorrt`` run ``.onnx`` exports.
         """
+        if precision not in PRECISIONS:
+            raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
         if str(path).lower() == SGBM_NAME:  # the classical baseline, not a file
             if head is not None or iters is not None or solver is not None or risk:
                 raise ValueError("--model sgbm is OpenCV's StereoSGBM: it has no --head/--iters/--solver and no risk map")
+            if precision != "fp32":
+                raise ValueError("--model sgbm runs in OpenCV's own precision; drop --precision")
             return SGBM(threads=threads)
         path = Path(path)
         if path.suffix not in MODEL_SUFFIXES:
@@ -105,12 +113,17 @@ class Predictor:
                 where = f"--model {ckpt}" if ckpt.is_file() else "its .pt checkpoint"
                 raise ValueError(f"--head/--iters/--solver apply to .pt checkpoints; {path.name} has them built in: "
                                  f"pass {where} (or re-export with other settings)")
-            net, info = _load_exported(path, device, threads, risk)
+            net, info = _load_exported(path, device, threads, risk, precision)
             return cls(net, info=info, risk=risk)
         torch = require_torch(f"the checkpoint {path.name}")
         from .checkpoint import model_from_checkpoint
 
         dev = torch_device(device)
+        if precision == "bf16" and dev.type == "cpu":
+            from .train import cpu_supports_bf16
+
+            if not cpu_supports_bf16():  # emulated bf16 is slower than fp32 and no more accurate
+                raise ValueError("--precision bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use fp32")
         if threads:
             torch.set_num_threads(threads)
         model, ckpt = model_from_checkpoint(path)
@@ -118,7 +131,7 @@ class Predictor:
         changes.update({k: v for k, v in (("head", head), ("solver", solver)) if v is not None})
         model.configure_head(**changes)
         recipe = ckpt.get("recipe", {})
-        return cls(model, device=dev, risk=risk, info={"model": str(path), "format": "checkpoint",
+        return cls(model, device=dev, risk=risk, precision=precision, info={"model": str(path), "format": "checkpoint",
                                                          "preset": recipe.get("preset"), "recipe": recipe.get("name"),
                                                          "step": ckpt.get("step")})
 
@@ -138,7 +151,7 @@ class Predictor:
                              "export with --dynamic or at this size")
         config, provider = self.info.get("config"), str(self.info.get("provider", ""))
         if config and "CUDA" not in provider and "cuda" not in provider:
-            runtime = "onnxruntime" if provider.endswith("ExecutionProvider") else "torch"
+            runtime = "torch" if provider.startswith("torch") else "openvino" if provider.startswith("OpenVINO") else "onnxruntime"
             check_memory(*left.shape[:2], config, runtime, f"{Path(str(self.info.get('model'))).name}")
         out = self.net(pad.pad(left), pad.pad(right))
         maps = []
@@ -156,21 +169,25 @@ class Predictor:
         return maps[0], (maps[1] if self.risk else None)
 
 
-def _torch_runner(model, device, risk: bool) -> tuple[Callable, dict[str, Any]]:
-    """A numpy-in, numpy-out callable running a StereoRisk network with torch on ``device``."""
+def _torch_runner(model, device, risk: bool, precision: str = "fp32") -> tuple[Callable, dict[str, Any]]:
+    """A numpy-in, numpy-out callable running a StereoRisk network with torch on ``device``
+    (``precision`` bf16: under autocast, with the network's FP32_PARTS in fp32 as in training)."""
     import torch
 
     model = model.to(device).eval()
     model.return_risk = risk
+    bf16 = precision == "bf16"
 
     def run(left: np.ndarray, right: np.ndarray):
-        with torch.no_grad():
+        with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
             out = model(torch.from_numpy(left).to(device), torch.from_numpy(right).to(device))
-        return tuple(t.cpu().numpy() for t in out) if isinstance(out, tuple) else out.cpu().numpy()
+        out = out if isinstance(out, tuple) else (out,)
+        arrays = tuple(t.float().cpu().numpy() for t in out)
+        return arrays if len(arrays) > 1 else arrays[0]
 
     c = model.cfg
     return run, {"head": c.head, "iters": c.iters, "solver": c.solver, "max_disp": c.max_disp,
-                 "config": c.to_dict(), "provider": f"torch {device.type}"}
+                 "config": c.to_dict(), "provider": f"torch {device.type}" + (" bf16" if bf16 else "")}
 
 
 def default_model() -> Path:
@@ -181,12 +198,12 @@ def default_model() -> Path:
     return DEFAULT_MODEL
 
 
-def _load_exported(path: Path, device: str, threads: int | None, risk: bool = False):
+def _load_exported(path: Path, device: str, threads: int | None, risk: bool = False, precision: str = "fp32"):
     """``(net, info)`` for an exported model, after checking its metadata contract."""
     from .modelfile import CorruptModelFile, ModelFileError
 
     try:
-        opened = open_exported(path, device=device, threads=threads)
+        opened = open_exported(path, device=device, threads=threads, precision=precision)
     except (ContractError, DeviceError):
         raise
     except CorruptModelFile as exc:

@@ -32,9 +32,14 @@ FORMAT = "stereorisk-model"
 FORMAT_VERSION = 1
 INPUT_LAYOUT = "NCHW RGB 0-255"
 INPUTS = ("left", "right")
-DEVICES = ("auto", "cpu", "cuda")
+PRECISIONS = ("fp32", "bf16")  # --precision: bf16 runs the network layers in bf16, FP32_PARTS in fp32
+DEVICES = ("auto", "cpu", "cuda", "tensorrt", "openvino")
 EXPORTED_SUFFIXES = (".onnx", ".ts", ".pt2")
 CUDA_EXTRA_HINT = "pip install 'stereorisk[cuda]'"
+OPENVINO_EXTRA_HINT = "pip install 'stereorisk[openvino]'"
+# TensorRT builds an engine per input shape (minutes for a large network): cached on disk so it
+# happens once per shape and machine.
+TENSORRT_CACHE = Path.home() / ".cache" / "stereorisk" / "tensorrt"
 
 # CUDA provider options: HEURISTIC picks cuDNN convolution algorithms without benchmarking each
 # new input shape (EXHAUSTIVE re-benchmarks on every KITTI image size, seconds per new size);
@@ -167,6 +172,9 @@ def check_device(device: str) -> None:
 def torch_device(device: str):
     """The ``torch.device`` for ``auto|cpu|cuda``; ``cuda`` without a usable GPU is a :class:`DeviceError`."""
     check_device(device)
+    if device in ("tensorrt", "openvino"):
+        raise DeviceError(f"--device {device} runs exported .onnx models; export the checkpoint first "
+                          "(stereorisk export --onnx --dynamic) or use --device cpu / cuda")
     import torch
 
     if device == "cuda" and not torch.cuda.is_available():
@@ -175,7 +183,54 @@ def torch_device(device: str):
     return torch.device("cuda" if device != "cpu" and torch.cuda.is_available() else "cpu")
 
 
-def ort_session(model: Path | bytes, device: str = "cpu", threads: int | None = None):
+def openvino_available() -> bool:
+    """Whether the OpenVINO runtime is installed and sees a CPU (``stereorisk[openvino]``)."""
+    try:
+        import openvino as ov
+    except ImportError:
+        return False
+    try:
+        return "CPU" in ov.Core().available_devices
+    except Exception:  # noqa: BLE001 - a broken install counts as absent
+        return False
+
+
+def _intel_cpu() -> bool:
+    try:
+        return "GenuineIntel" in Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return False
+
+
+def _nvidia_gpu_possible() -> bool:
+    """False where there is certainly no NVIDIA driver (Linux without /dev/nvidia0): saves ``auto``
+    two sessions that would fall back to the CPU (onnxruntime-gpu lists its GPU providers anyway)."""
+    import sys
+
+    return not sys.platform.startswith("linux") or Path("/dev/nvidia0").exists() or Path("/proc/driver/nvidia/version").exists()
+
+
+def device_candidates(device: str) -> list[str]:
+    """The backends to try for ``device``, in order. ``auto``: ``tensorrt`` and ``cuda`` where
+    onnxruntime has the provider (and a GPU may be present), then ``openvino`` where it is installed
+    on an Intel CPU (about 2x onnxruntime's CPU provider on this network, docs/benchmark.md), then
+    ``cpu``; the first that starts is used. Any other value is the only candidate."""
+    check_device(device)
+    if device != "auto":
+        return [device]
+    try:
+        import onnxruntime as ort
+
+        available = ort.get_available_providers() if _nvidia_gpu_possible() else []
+    except ImportError:
+        available = []
+    out = [d for d, p in (("tensorrt", "TensorrtExecutionProvider"), ("cuda", "CUDAExecutionProvider")) if p in available]
+    if _intel_cpu() and openvino_available():
+        out.append("openvino")
+    return out + ["cpu"]
+
+
+def ort_session(model: Path | bytes, device: str = "cpu", threads: int | None = None, fp16: bool = True):
     """An onnxruntime session for a model file or its bytes on the requested device; returns
     ``(session, provider)``."""
     import onnxruntime as ort
@@ -186,7 +241,11 @@ def ort_session(model: Path | bytes, device: str = "cpu", threads: int | None = 
     if threads:
         opts.intra_op_num_threads = threads
     available = ort.get_available_providers()
-    want_cuda = device == "cuda" or (device == "auto" and "CUDAExecutionProvider" in available)
+    if device == "tensorrt" and "TensorrtExecutionProvider" not in available:
+        raise DeviceError(f"--device tensorrt: this onnxruntime ({ort.__version__}) has no TensorRT execution provider; "
+                          f"install onnxruntime-gpu with TensorRT 10 ({CUDA_EXTRA_HINT} and the tensorrt wheels), "
+                          "or use --device cuda or --device cpu")
+    want_cuda = device in ("cuda", "tensorrt") or (device == "auto" and "CUDAExecutionProvider" in available)
     if device == "cuda" and "CUDAExecutionProvider" not in available:
         raise DeviceError(f"--device cuda: this onnxruntime ({ort.__version__}) has no CUDA execution provider "
                           f"(the CPU-only build); on Linux x86-64 {CUDA_EXTRA_HINT} brings onnxruntime-gpu and "
@@ -194,6 +253,11 @@ def ort_session(model: Path | bytes, device: str = "cpu", threads: int | None = 
     providers: list = ["CPUExecutionProvider"]
     if want_cuda:
         providers.insert(0, ("CUDAExecutionProvider", CUDA_OPTIONS))
+    if device == "tensorrt":
+        TENSORRT_CACHE.mkdir(parents=True, exist_ok=True)
+        # fp16 engines: TensorRT keeps layers whose inputs need fp32 (the sampling grid) in fp32 itself.
+        providers.insert(0, ("TensorrtExecutionProvider", {"trt_fp16_enable": fp16, "trt_engine_cache_enable": True,
+                                                          "trt_engine_cache_path": str(TENSORRT_CACHE)}))
         if hasattr(ort, "preload_dlls"):  # finds CUDA/cuDNN installed as pip wheels (stereorisk[cuda])
             # It prints a line per library it cannot find; a missing library shows up as the
             # provider check below, with one message that says what to do.
@@ -209,11 +273,32 @@ def ort_session(model: Path | bytes, device: str = "cpu", threads: int | None = 
     finally:
         ort.set_default_logger_severity(2)
     got = sess.get_providers()[0]
+    if device == "tensorrt" and got != "TensorrtExecutionProvider":
+        raise DeviceError("--device tensorrt: onnxruntime could not start its TensorRT provider (no NVIDIA GPU, or the "
+                          "TensorRT 10 libraries not found); use --device cuda or --device cpu")
     if device == "cuda" and got != "CUDAExecutionProvider":
         raise DeviceError("--device cuda: onnxruntime could not start its CUDA provider (no NVIDIA GPU or driver, "
                           f"or CUDA 13 / cuDNN 9 libraries not found: {CUDA_EXTRA_HINT}); "
                           "use --device cpu or --device auto")
     return sess, got
+
+
+def openvino_model(data: bytes, precision: str = "fp32", threads: int | None = None):
+    """An OpenVINO (CPU) runner of ONNX bytes, fp32 or bf16 (:mod:`stereorisk.ov_backend`); returns
+    ``(run_outputs, provider, names)``; a :class:`DeviceError` when OpenVINO cannot run it here."""
+    try:
+        import openvino as ov
+    except ImportError:
+        raise DeviceError(f"--device openvino: OpenVINO is not installed: {OPENVINO_EXTRA_HINT}, "
+                          "or use --device cpu") from None
+    core = ov.Core()
+    if "CPU" not in core.available_devices:
+        raise DeviceError("--device openvino: OpenVINO sees no CPU device; use --device cpu")
+    if precision == "bf16" and "BF16" not in core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
+        raise DeviceError("--precision bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use --precision fp32")
+    from .ov_backend import openvino_model as build
+
+    return build(data, precision, threads)
 
 
 # --- opening a file ------------------------------------------------------------------------------
@@ -238,7 +323,45 @@ class Opened:
         return self.run_outputs(left, right, self.outputs)
 
 
-def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None = None, check: bool = True) -> Opened:
+def _open_onnx(data: bytes, meta: dict[str, str], contract: dict[str, Any], device: str, threads: int | None,
+               precision: str, np_dtype, auto: bool = False) -> Opened:
+    """An :class:`Opened` ONNX model on one backend (``cpu``, ``cuda``, ``tensorrt`` or ``openvino``)."""
+    if device == "openvino":
+        run_ov, provider, names = openvino_model(data, precision, threads)
+        # OpenVINO refuses a pooling window larger than its input, where onnxruntime and torch
+        # (ceil_mode) average one cell: the pyramid pooling needs 4 x its largest pool per side.
+        smallest = 4 * max(contract.get("config", {}).get("spp_pools", [64]) or [64])
+        fallback: list = []
+
+        def run_outputs(left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
+            left, right = np.asarray(left).astype(np_dtype, copy=False), np.asarray(right).astype(np_dtype, copy=False)
+            if min(left.shape[-2:]) >= smallest:
+                return run_ov(left, right, wanted)
+            if not auto:
+                raise ValueError(f"--device openvino needs at least {smallest} px per side for this model (its pyramid "
+                                 f"pooling), got {left.shape[-1]}x{left.shape[-2]} padded; use --device cpu or auto")
+            if not fallback:  # auto: such a pair runs on onnxruntime's CPU provider instead
+                fallback.append(ort_session(data, "cpu", threads)[0])
+            return dict(zip(wanted, fallback[0].run(list(wanted), {"left": left, "right": right})))
+
+        if auto:
+            provider += f" (onnxruntime CPU below {smallest} px)"
+        return Opened(meta, run_outputs, provider, names, contract)
+    if precision != "fp32":
+        raise DeviceError(f"--precision {precision}: onnxruntime runs an export in the precision it was exported in "
+                          "(export --fp16 for CUDA); bf16 runs .pt checkpoints on a CPU with native bf16")
+    sess, provider = ort_session(data, device, threads)
+    names = tuple(o.name for o in sess.get_outputs())
+
+    def run_outputs(left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
+        feeds = {"left": np.asarray(left).astype(np_dtype, copy=False), "right": np.asarray(right).astype(np_dtype, copy=False)}
+        return dict(zip(wanted, sess.run(list(wanted), feeds)))
+
+    return Opened(meta, run_outputs, provider, names, contract)
+
+
+def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None = None, check: bool = True,
+                  precision: str = "fp32") -> Opened:
     """Open an ``.onnx`` (onnxruntime, no torch), ``.ts`` (TorchScript) or ``.pt2`` (torch.export) file.
 
     ``check``: refuse the file (:class:`ContractError`) unless its metadata passes :func:`check_contract`,
@@ -259,20 +382,25 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
         contract = check_contract(meta, path) if check else {}
         if check:
             check_onnx_graph(scan, contract["input_dtype"], contract["outputs"])
-        sess, provider = ort_session(data, device, threads)
         np_dtype = np.uint8 if meta.get("input_dtype") == "uint8" else np.float32
-        names = tuple(o.name for o in sess.get_outputs())
-
-        def run_outputs(left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
-            feeds = {"left": np.asarray(left).astype(np_dtype, copy=False), "right": np.asarray(right).astype(np_dtype, copy=False)}
-            return dict(zip(wanted, sess.run(list(wanted), feeds)))
-
-        return Opened(meta, run_outputs, provider, names, contract)
+        candidates = device_candidates(device)
+        if precision != "fp32" and device == "auto":
+            candidates = [d for d in candidates if d != "cpu"]
+        for i, dev in enumerate(candidates):
+            try:
+                return _open_onnx(data, meta, contract, dev, threads, precision, np_dtype, auto=device == "auto")
+            except DeviceError:
+                if i == len(candidates) - 1:
+                    raise
+        raise DeviceError(f"--precision {precision}: no backend here runs it")
     if path.suffix not in EXPORTED_SUFFIXES:
         raise ValueError(f"{path}: unknown exported-model type {path.suffix!r}")
     import torch
 
     extra = {"stereorisk.json": ""}
+    if device in ("tensorrt", "openvino") or precision != "fp32":
+        raise DeviceError(f"--device {device} / --precision {precision} run .onnx exports; a {path.suffix} file runs "
+                          "with torch on --device cpu or cuda")
     dev = torch_device(device)
     if path.suffix == ".ts":
         module = torch.jit.load(str(path), map_location=dev, _extra_files=extra)
@@ -314,13 +442,14 @@ def pair_memory_bytes(config: dict[str, Any], height: int, width: int, runtime: 
     """Estimated peak memory (bytes) of one pair at ``height`` x ``width`` (input px, padded here).
 
     Calibrated on this project's CPU by peak RSS over two sizes per preset (bytes per padded pixel,
-    onnxruntime: tiny 368, small 565; PyTorch eager: tiny 2,070, small 4,980, paper 13,170) and
-    rounded up: ``400 + 6 e`` for onnxruntime and ``min(2000 + 60 e, 16000)`` for PyTorch, ``e`` the
-    cost-volume elements per pixel (:func:`_volume_elements`).
+    onnxruntime: tiny 368, small 565; OpenVINO: small 1,410; PyTorch eager: tiny 2,070, small 4,980,
+    paper 13,170) and rounded up: ``400 + 6 e`` for onnxruntime, 2.5x that for OpenVINO and
+    ``min(2000 + 60 e, 16000)`` for PyTorch, ``e`` the cost-volume elements per pixel
+    (:func:`_volume_elements`). ``runtime``: ``onnxruntime``, ``openvino`` or ``torch``.
     """
     hp, wp = Padding(height, width).padded
     e = _volume_elements(config)
-    per_px = 400 + 6 * e if runtime == "onnxruntime" else min(2000 + 60 * e, 16000)
+    per_px = {"onnxruntime": 400 + 6 * e, "openvino": 2.5 * (400 + 6 * e)}.get(runtime, min(2000 + 60 * e, 16000))
     return int(hp * wp * per_px)
 
 

@@ -1,0 +1,182 @@
+"""The OpenVINO backend (``--device openvino``, ``stereorisk[openvino]``): exported ONNX models on
+Intel CPUs, fp32, or bf16 with the precision-sensitive parts kept in fp32.
+
+**fp32** compiles the whole graph with ``INFERENCE_PRECISION_HINT=f32`` (OpenVINO would otherwise
+run bf16 everywhere on an AMX CPU, which breaks the bisection head: 27 px off on the shipped model).
+
+**bf16**: OpenVINO's CPU plugin has no per-node precision control (the ``disable_fp16_compression``
+runtime attribute is ignored for bf16; checked in 2026.5), so the graph is *split* into stages that
+alternate between the network's layers — the ONNX nodes under the modules ``features``, ``coarse``
+and ``fine`` (convolutions, batch norm, ReLU), compiled in bf16 — and everything else — sampling
+positions and ``GridSample``, the softmax, the risk head, hypothesis arithmetic, the same parts as
+``--fp16`` keeps in fp32 (``stereorisk.model.FP32_PARTS``), compiled in fp32. Helper nodes that the
+ONNX frontend adds (bias reshapes, shape arithmetic) join the stage of their inputs. The split is
+made on a model reshaped to the pair's static size and constant-folded (otherwise the cut shape
+subgraphs leave dynamic reshapes inside each stage), so one set of stages is compiled per input size
+(seconds, once per size) and cached. The shipped model splits into 7 stages.
+"""
+
+from __future__ import annotations
+
+from typing import Any, Callable
+
+import numpy as np
+
+NETWORK_MODULES = ("/features/", "/coarse/", "/fine/")  # ONNX node-name prefixes of the layers run in bf16
+PRECISIONS = ("fp32", "bf16")
+
+Runner = Callable[[np.ndarray, np.ndarray, "tuple[str, ...]"], "dict[str, np.ndarray]"]
+
+
+def _core():
+    import openvino as ov
+
+    return ov, ov.Core()
+
+
+def _config(precision: str, threads: int | None) -> dict[str, Any]:
+    config: dict[str, Any] = {"INFERENCE_PRECISION_HINT": "bf16" if precision == "bf16" else "f32",
+                              "PERFORMANCE_HINT": "LATENCY"}
+    if threads:
+        config["INFERENCE_NUM_THREADS"] = threads
+    return config
+
+
+def _kind(op) -> str | None:
+    """``bf16`` (a network layer), ``f32`` (precision-sensitive), None (a frontend helper), or
+    ``skip`` (parameters, constants, results)."""
+    if op.get_type_name() in ("Parameter", "Constant", "Result"):
+        return "skip"
+    name = op.get_friendly_name()
+    if name.startswith(NETWORK_MODULES):
+        return "bf16"
+    return "f32" if name.startswith("/") else None
+
+
+def assign_stages(model) -> tuple[dict, dict]:
+    """``(stage, kind)`` per op: a stage number that grows by one wherever the kind changes along
+    the data flow, so each stage holds ops of one kind (helpers join their inputs' stage)."""
+    stage: dict = {}
+    kind: dict = {}
+    for op in model.get_ordered_ops():
+        k = _kind(op)
+        if k == "skip":
+            continue
+        srcs = [i.get_source_output().get_node() for i in op.inputs()]
+        srcs = [s for s in srcs if s in stage]
+        if k is None:
+            s = max((stage[x] for x in srcs), default=0)
+        else:
+            s = max((stage[x] + (kind[x] is not None and kind[x] != k) for x in srcs), default=0)
+        stage[op], kind[op] = s, k
+    return stage, kind
+
+
+def split_model(model) -> list[tuple[Any, list[str], list[str], str]]:
+    """Cut ``model`` (mutated) into stage models ``(model, input names, output names, kind)``; a
+    tensor that crosses stages becomes a Result of its stage and a Parameter of each later one."""
+    from openvino import Model
+    from openvino import opset13 as ops
+
+    stage, kind = assign_stages(model)
+    n = max(stage.values()) + 1
+    params: dict[int, list] = {k: [] for k in range(n)}
+    results: dict[int, list] = {k: [] for k in range(n)}
+
+    def cut(out, key: str, consumers) -> None:
+        by_stage: dict[int, list] = {}
+        for t in consumers:
+            by_stage.setdefault(stage.get(t.get_node(), -1), []).append(t)
+        for s, targets in by_stage.items():
+            p = ops.parameter(out.get_partial_shape(), out.get_element_type(), name=key)
+            for t in targets:
+                t.replace_source_output(p.output(0))
+            params[s].append((key, p))
+
+    for p in model.get_parameters():  # the inputs: a fresh Parameter in every stage that reads them
+        out = p.output(0)
+        cut(out, p.get_friendly_name(), [t for t in out.get_target_inputs() if t.get_node().get_type_name() != "Result"])
+    count = 0
+    for op in model.get_ordered_ops():
+        if op not in stage:
+            continue
+        for out in op.outputs():
+            later = [t for t in out.get_target_inputs()
+                     if t.get_node().get_type_name() != "Result" and stage.get(t.get_node(), -1) > stage[op]]
+            if later:
+                count += 1
+                key = f"stage_tensor_{count}"
+                results[stage[op]].append((key, out))
+                cut(out, key, later)
+    finals = [(r.output(0).get_any_name(), r.input(0).get_source_output()) for r in model.get_results()]
+    stages = []
+    for s in range(n):
+        outs = list(results[s]) + [(name, src) for name, src in finals if stage.get(src.get_node(), -1) == s]
+        sub = Model([ops.result(o) for _, o in outs], [p for _, p in params[s]], f"stage{s}")
+        kinds = {kind[o] for o in stage if stage[o] == s} - {None}
+        stages.append((sub, [k for k, _ in params[s]], [k for k, _ in outs], kinds.pop() if kinds else "f32"))
+    return stages
+
+
+def runtime_precisions(compiled) -> dict[str, set[str]]:
+    """``{layer type: {runtime precisions}}`` of a compiled model (what OpenVINO really runs)."""
+    out: dict[str, set[str]] = {}
+    for op in compiled.get_runtime_model().get_ops():
+        info = op.get_rt_info()
+        if "layerType" in info and "runtimePrecision" in info:
+            out.setdefault(info["layerType"].astype(str), set()).add(info["runtimePrecision"].astype(str))
+    return out
+
+
+class StagedBF16:
+    """bf16 OpenVINO runner: per input size, the model split into fp32 and bf16 stages (cached)."""
+
+    def __init__(self, data: bytes, threads: int | None = None) -> None:
+        self.ov, self.core = _core()
+        self.data, self.threads = data, threads
+        self.cache: dict[tuple[int, ...], list] = {}
+
+    def stages(self, shape: tuple[int, ...]) -> list:
+        """The compiled stages ``(request, input names, output names, compiled, kind)`` for ``shape`` [B,3,H,W]."""
+        if shape not in self.cache:
+            from openvino import passes
+
+            model = self.core.read_model(self.data)
+            model.reshape({"left": list(shape), "right": list(shape)})
+            manager = passes.Manager()
+            manager.register_pass(passes.ConstantFolding())
+            manager.run_passes(model)
+            compiled = []
+            for sub, names_in, names_out, kind in split_model(model):
+                c = self.core.compile_model(sub, "CPU", _config("bf16" if kind == "bf16" else "fp32", self.threads))
+                compiled.append((c.create_infer_request(), names_in, names_out, c, kind))
+            self.cache[shape] = compiled
+        return self.cache[shape]
+
+    def __call__(self, left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
+        env: dict[str, np.ndarray] = {"left": np.ascontiguousarray(left), "right": np.ascontiguousarray(right)}
+        # Stage tensors are passed on without copies (each stage has its own request, whose buffers
+        # are reused only by the next call); only the outputs handed back are copied.
+        for request, names_in, names_out, compiled, _ in self.stages(tuple(left.shape)):
+            out = request.infer([env[k] for k in names_in], share_inputs=True, share_outputs=True)
+            for i, key in enumerate(names_out):
+                env[key] = out[compiled.output(i)]
+        return {k: np.array(env[k]) for k in wanted}
+
+
+def openvino_model(data: bytes, precision: str = "fp32", threads: int | None = None) -> tuple[Runner, str, tuple[str, ...]]:
+    """An OpenVINO (CPU) runner for ONNX bytes: ``(run_outputs, provider, output names)``."""
+    ov, core = _core()
+    model = core.read_model(data)
+    names = tuple(o.get_any_name() for o in model.outputs)
+    version = ov.__version__.split("-")[0]
+    if precision == "bf16":
+        return StagedBF16(data, threads), f"OpenVINO {version} CPU bf16 (sampling, softmax, risk head fp32)", names
+    compiled = core.compile_model(model, "CPU", _config("fp32", threads))
+    request = compiled.create_infer_request()
+
+    def run_outputs(left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
+        out = request.infer({"left": np.ascontiguousarray(left), "right": np.ascontiguousarray(right)})
+        return {n: np.array(out[compiled.output(n)]) for n in wanted}  # a copy: the request reuses its buffers
+
+    return run_outputs, f"OpenVINO {version} CPU fp32", names

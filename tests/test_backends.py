@@ -1,0 +1,196 @@
+"""Backends other than onnxruntime's CPU provider: OpenVINO fp32 against onnxruntime (its gate),
+bf16 eager against fp32 on trained weights (its gate), what ``--device auto`` picks, and the
+TensorRT path's errors (no TensorRT here)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from stereorisk import runtime
+from stereorisk.runtime import DeviceError, device_candidates, open_exported
+
+from . import fixtures
+
+EXE = Path(sys.executable).with_name("stereorisk")
+SHIPPED_PT = Path(__file__).resolve().parents[1] / "stereorisk" / "models" / "default.pt"
+needs_openvino = pytest.mark.skipif(not runtime.openvino_available(), reason="OpenVINO not installed (stereorisk[openvino])")
+
+
+@pytest.fixture(scope="module")
+def onnx_model(tmp_path_factory) -> Path:
+    root = tmp_path_factory.mktemp("backends")
+    ckpt = fixtures.tiny_checkpoint(root / "tiny.pt")
+    r = subprocess.run([str(EXE), "export", "--onnx", "--dynamic", "--checkpoint", str(ckpt), "--height", "64", "--width", "96",
+                        "--out", str(root / "tiny")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    return root / "tiny.onnx"
+
+
+def _pair(seed: int, h: int = 256, w: int = 320) -> tuple[np.ndarray, np.ndarray]:
+    from stereorisk.data import SyntheticStereo
+
+    s = SyntheticStereo(1, seed=seed, height=h, width=w, max_disp=64.0)[0]
+    return (np.ascontiguousarray(s[k].transpose(2, 0, 1)[None], np.float32) for k in ("left", "right"))
+
+
+@needs_openvino
+def test_openvino_fp32_matches_onnxruntime_within_the_gate(onnx_model: Path) -> None:
+    ort_model, ov_model = open_exported(onnx_model, device="cpu"), open_exported(onnx_model, device="openvino")
+    assert ov_model.provider.startswith("OpenVINO") and ov_model.outputs == ort_model.outputs
+    for seed in range(3):
+        left, right = _pair(seed)
+        diff = np.abs(ov_model.run(left, right) - ort_model.run(left, right))
+        assert (diff > 1).mean() == 0 and np.percentile(diff, 99.9) <= 0.05, (diff.max(), np.percentile(diff, 99.9))
+
+
+@needs_openvino
+def test_infer_device_openvino_from_the_cli(onnx_model: Path, tmp_path: Path) -> None:
+    img = fixtures.rgb(np.random.default_rng(0), 250, 300)  # padded 256x320: OpenVINO's minimum is 256 per side
+    fixtures.write_rgb(tmp_path / "l.png", img)
+    fixtures.write_rgb(tmp_path / "r.png", np.roll(img, -3, axis=1))
+    maps, said = {}, {}
+    for dev in ("openvino", "cpu"):
+        r = subprocess.run([str(EXE), "infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", str(onnx_model),
+                            "--device", dev, "--format", "npy", "--out", str(tmp_path / dev)], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        maps[dev], said[dev] = np.load(tmp_path / dev / "l_disp.npy"), r.stdout
+    assert "OpenVINO" in said["openvino"] and "CPUExecutionProvider" in said["cpu"]
+    assert np.abs(maps["openvino"] - maps["cpu"]).max() <= 0.05
+
+
+@pytest.mark.skipif(not SHIPPED_PT.is_file(), reason="no shipped checkpoint")
+def test_bf16_eager_matches_fp32_on_trained_weights() -> None:
+    from stereorisk.predict import Predictor
+    from stereorisk.train import cpu_supports_bf16
+
+    if not cpu_supports_bf16():
+        with pytest.raises(ValueError, match="no native bf16"):
+            Predictor.from_path(SHIPPED_PT, precision="bf16")
+        pytest.skip("this CPU has no native bf16")
+    fp32, bf16 = Predictor.from_path(SHIPPED_PT), Predictor.from_path(SHIPPED_PT, precision="bf16")
+    assert bf16.info["provider"] == "torch cpu bf16"
+    from stereorisk.data import SyntheticStereo
+
+    bad, total, changed = 0, 0, False
+    for s in SyntheticStereo(2, seed=77, height=128, width=256, max_disp=192.0):
+        a, b = fp32(s["left"], s["right"]), bf16(s["left"], s["right"])
+        diff = np.abs(a - b)
+        bad, total, changed = bad + int((diff > 1).sum()), total + diff.size, changed or bool(diff.max() > 0)
+    assert changed, "bf16 gave bit-identical maps: autocast did not run"
+    assert 100 * bad / total <= 1.0, 100 * bad / total  # the gate: bad-1px <= 1 %
+
+
+def test_auto_prefers_gpu_then_openvino_then_cpu(monkeypatch) -> None:
+    import onnxruntime as ort
+
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["TensorrtExecutionProvider", "CUDAExecutionProvider",
+                                                                 "CPUExecutionProvider"])
+    monkeypatch.setattr(runtime, "_nvidia_gpu_possible", lambda: True)
+    monkeypatch.setattr(runtime, "_intel_cpu", lambda: True)
+    monkeypatch.setattr(runtime, "openvino_available", lambda: True)
+    assert device_candidates("auto") == ["tensorrt", "cuda", "openvino", "cpu"]
+    monkeypatch.setattr(runtime, "_nvidia_gpu_possible", lambda: False)  # no driver: GPU providers are skipped
+    assert device_candidates("auto") == ["openvino", "cpu"]
+    monkeypatch.setattr(runtime, "openvino_available", lambda: False)
+    assert device_candidates("auto") == ["cpu"]
+    assert device_candidates("openvino") == ["openvino"]
+
+
+def test_auto_falls_back_past_backends_that_do_not_start(onnx_model: Path, monkeypatch) -> None:
+    monkeypatch.setattr(runtime, "device_candidates", lambda device: ["tensorrt", "cuda", "cpu"])
+    opened = open_exported(onnx_model, device="auto")  # no GPU here: TensorRT and CUDA fail, the CPU runs it
+    assert opened.provider == "CPUExecutionProvider"
+
+
+def test_tensorrt_errors_are_one_line(onnx_model: Path, tmp_path: Path, monkeypatch) -> None:
+    import onnxruntime as ort
+
+    with pytest.raises(DeviceError, match="could not start its TensorRT provider|has no TensorRT"):
+        open_exported(onnx_model, device="tensorrt")
+    monkeypatch.setattr(ort, "get_available_providers", lambda: ["CPUExecutionProvider"])
+    with pytest.raises(DeviceError, match="has no TensorRT execution provider"):
+        runtime.ort_session(onnx_model, "tensorrt")
+    monkeypatch.undo()
+    img = fixtures.rgb(np.random.default_rng(1), 40, 70)
+    fixtures.write_rgb(tmp_path / "l.png", img)
+    ckpt = fixtures.tiny_checkpoint(tmp_path / "tiny.pt")
+    for model, message in ((onnx_model, "TensorRT"), (ckpt, "runs exported .onnx models")):
+        r = subprocess.run([str(EXE), "infer", str(tmp_path / "l.png"), str(tmp_path / "l.png"), "--model", str(model),
+                            "--device", "tensorrt", "--out", str(tmp_path / "o")], capture_output=True, text=True)
+        assert r.returncode == 1 and message in r.stderr and "Traceback" not in r.stderr, r.stderr
+        assert len(r.stderr.strip().splitlines()) == 1
+
+
+def test_precision_bf16_of_an_onnx_model_says_what_runs_it(onnx_model: Path) -> None:
+    with pytest.raises(DeviceError, match="bf16 runs .pt checkpoints"):
+        open_exported(onnx_model, device="cpu", precision="bf16")
+
+
+SHIPPED_ONNX = SHIPPED_PT.with_suffix(".onnx")
+
+
+def _has_bf16() -> bool:
+    import openvino as ov
+
+    return "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+
+
+@needs_openvino
+@pytest.mark.skipif(not SHIPPED_ONNX.is_file(), reason="no shipped model")
+def test_openvino_bf16_keeps_the_sensitive_stages_fp32_and_passes_its_gate() -> None:
+    if not _has_bf16():
+        with pytest.raises(DeviceError, match="no native bf16"):
+            open_exported(SHIPPED_ONNX, device="openvino", precision="bf16")
+        pytest.skip("this CPU has no native bf16")
+    from stereorisk.ov_backend import runtime_precisions
+
+    fp32 = open_exported(SHIPPED_ONNX, device="openvino")
+    bf16 = open_exported(SHIPPED_ONNX, device="openvino", precision="bf16")
+    left, right = _pair(3, 256, 384)
+    a, b = fp32.run(left, right), bf16.run(left, right)
+    diff = np.abs(a - b)
+    assert diff.max() > 0 and 100 * (diff > 1).mean() <= 1.0, (diff.max(), 100 * (diff > 1).mean())  # the gate
+    from stereorisk.ov_backend import StagedBF16
+
+    runner = StagedBF16(SHIPPED_ONNX.read_bytes())
+    compiled = runner.stages(tuple(left.shape))
+    assert [k for *_, k in compiled] == ["f32", "bf16", "f32", "bf16", "f32", "bf16", "f32"]
+    for *_, c, kind in compiled:  # what the compiled stages really run
+        precisions = runtime_precisions(c)
+        if kind == "bf16":
+            assert "bf16" in precisions.get("Convolution", set())
+        else:
+            assert not any("bf16" in v for v in precisions.values()), precisions
+    sensitive = {t for *_, c, kind in compiled if kind == "f32" for t in runtime_precisions(c)}
+    assert {"GridSample", "Softmax"} <= sensitive
+
+
+@needs_openvino
+def test_small_pairs_on_openvino(onnx_model: Path) -> None:
+    """Below 256 px per side (the pyramid pooling's 64-cell window at 1/4 resolution) OpenVINO cannot
+    run the graph: explicit --device openvino says so, auto runs such pairs on onnxruntime's CPU."""
+    left, right = _pair(0, 64, 96)
+    with pytest.raises(ValueError, match="at least 256 px per side"):
+        open_exported(onnx_model, device="openvino").run(left, right)
+    auto = open_exported(onnx_model, device="auto")
+    if auto.provider.startswith("OpenVINO"):
+        np.testing.assert_allclose(auto.run(left, right), open_exported(onnx_model, device="cpu").run(left, right))
+
+
+@needs_openvino
+def test_export_verifies_the_onnx_on_openvino_too(tmp_path: Path) -> None:
+    import torch
+
+    from stereorisk import build_model
+    from stereorisk.export.pipeline import ExportOptions, export_model
+
+    torch.manual_seed(0)
+    result = export_model(build_model("tiny"), ExportOptions(formats=("onnx",), height=256, width=256, out=tmp_path / "m"),
+                          base=tmp_path / "m")
+    checks = result.checks[tmp_path / "m.onnx"]
+    assert {c.fmt for c in checks} == {"onnx", "onnx@openvino"} and all(c.passed for c in checks)
