@@ -201,9 +201,7 @@ def number_in(lo: float, hi: float):
     return check
 
 
-DEVICE_HELP = ("auto (TensorRT or CUDA when usable, then OpenVINO on an Intel CPU where installed, then the CPU; "
-               "prints what it picked), cpu, cuda, tensorrt (fp16 engines, cached) or openvino (.onnx models).")
-PRECISION_HELP = ("fp32, or bf16 for a .pt checkpoint on a CPU with native bf16 (AMX) or CUDA: convolutions in bf16, "
-                  "sampling, softmax and the risk head in fp32.")
+DEVICE_HELP = "auto (the fastest present: TensorRT, CUDA, OpenVINO, CPU; prints its pick), cpu, cuda, tensorrt, openvino."
+PRECISION_HELP = "fp32 or bf16 (layers in bf16; sampling, softmax, risk head in fp32): OpenVINO or a .pt checkpoint."
 ITERS_HELP = ("Risk-head bisection steps of a .pt checkpoint: N, or 'adaptive' for the paper's tolerance-stopped "
               "Algorithm 1 (default: 11, the same fixed steps as an export, so a .pt and its ONNX agree).")
