@@ -32,6 +32,7 @@ def export_(
     risk: bool = typer.Option(False, "--risk", help="Second output 'risk' (B x H x W): the refined stage's minimum L1 risk per pixel (px; a confidence map)."),
     strict: bool = typer.Option(False, "--strict", help="Exit 1 when verification fails (the file is kept either way)."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing output files (never the checkpoint itself)."),
+    check_bf16: bool = typer.Option(False, "--check-bf16", help="Also gate OpenVINO bf16 against fp32 eager on synthetic scenes (bad-1px <= 1 %; for trained weights)."),
 ) -> None:
     """Export a checkpoint with the bisection unrolled into static ops, then verify it against PyTorch.
 
@@ -53,7 +54,7 @@ def export_(
     try:
         options = ExportOptions(formats=formats, out=out, weights=weights, iters=iters, height=height, width=width,
                                 dynamic=dynamic, opset=opset, exporter=exporter, input_dtype=input_dtype, head=head,
-                                solver=solver, fp16=fp16, risk=risk, force=force)
+                                solver=solver, fp16=fp16, risk=risk, force=force, check_bf16=check_bf16)
         result = export_checkpoint(checkpoint, options, progress=lambda msg: err_console.print(msg))
     except ExportError as exc:
         raise UserError(f"export failed: {exc}") from None
@@ -68,7 +69,7 @@ def export_(
     if not result.files:
         return
     gate = (f"fp16 vs fp32 eager, gate: bad-1px <= {GATE_FP16_BAD1} %" if fp16 else
-            f"gate: bad-1px = 0 %, p99.9 <= {GATE_P999} px")
+            f"gate: bad-1px = 0 %, p99.9 <= {GATE_P999} px" + (f"; bf16 rows: bad-1px <= {GATE_FP16_BAD1} %" if check_bf16 else ""))
     table = Table(title=f"verification against PyTorch eager ({gate})")
     for col in ("file", "BxHxW", *(("output",) if risk else ()), "export s", "size MB", "max |diff|", "mean |diff|", "p99.9", "bad-1px %", "ok"):
         table.add_column(col, justify="left" if col == "file" else "right")

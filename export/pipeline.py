@@ -18,11 +18,11 @@ from typing import Callable
 
 from stereorisk.checkpoint import model_from_checkpoint, save_weights
 from stereorisk.model import StereoRisk
-from stereorisk.runtime import openvino_available
+from stereorisk.runtime import openvino_available, openvino_bf16_available
 
 from .exporters import export_onnx, export_pt2, export_torchscript, half_model
 from .metadata import model_metadata
-from .verify import Check, verify
+from .verify import Check, verify, verify_bf16
 
 FORMATS = {"onnx": ".onnx", "ts": ".ts", "pt2": ".pt2"}
 SUFFIXES = {**FORMATS, "pt": ".pt"}  # .pt: the weights-only checkpoint (--weights)
@@ -49,6 +49,7 @@ class ExportOptions:
     risk: bool = False  # second output: the minimum L1 risk per pixel
     verify: bool = True  # check every file against PyTorch eager (the benchmark skips it)
     force: bool = False  # replace existing files (never the checkpoint being exported)
+    check_bf16: bool = False  # also gate OpenVINO bf16 against fp32 eager on synthetic scenes
 
     def __post_init__(self) -> None:
         bad = [f for f in self.formats if f not in FORMATS]
@@ -179,4 +180,10 @@ def export_model(model: StereoRisk, options: ExportOptions, *, base: Path, recip
                 if progress:
                     progress(f"verifying {path} on OpenVINO")
                 result.checks[path] += verify(path, model, ov_sizes, o.input_dtype, device="openvino")
+            if fmt == "onnx" and o.check_bf16:  # the bf16 mode's gate, on scenes (meaningful for trained weights)
+                if not openvino_bf16_available():
+                    raise ValueError("--check-bf16 needs OpenVINO ('stereorisk[openvino]') on a CPU with native bf16")
+                if progress:
+                    progress(f"verifying {path} on OpenVINO bf16")
+                result.checks[path] += verify_bf16(path, model, o.height, o.width)
     return result

@@ -46,7 +46,7 @@ class Check:
     def passed(self) -> bool:
         if self.error:
             return False
-        if self.precision == "fp16":
+        if self.precision in ("fp16", "bf16"):  # the same 1 % gate for both half-precision formats
             return self.bad1 <= GATE_FP16_BAD1
         return self.bad1 <= GATE_BAD1 and self.p999 <= GATE_P999
 
@@ -95,4 +95,34 @@ def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, 
             diff = np.abs(np.asarray(got[name], np.float64) - refs[name].numpy())
             checks.append(Check(fmt, h, w, float(diff.max()), float(diff.mean()), float(np.percentile(diff, 99.9)),
                                 100.0 * float((diff > 1.0).mean()), batch=b, precision=precision, output=name))
+    return checks
+
+
+def verify_bf16(path: str | Path, reference: StereoRisk, height: int, width: int, scenes: int = 2,
+                seed: int = 4242) -> list[Check]:
+    """OpenVINO bf16 (``--device openvino --precision bf16``) against the fp32 eager model on
+    synthetic scenes at ``height`` x ``width``: one :class:`Check` per output, gated at bad-1px <= 1 %.
+
+    Scenes, not the random pairs of :func:`verify`: on noise the network's distributions are flat, so
+    bf16's small changes move many bisection decisions (2 % of pixels on the shipped model) where a
+    textured scene moves 0.35 %; the gate is about what a camera sees.
+    """
+    from stereorisk.data import SyntheticStereo
+
+    opened = open_exported(path, device="openvino", precision="bf16")
+    diffs: dict[str, list[np.ndarray]] = {name: [] for name in opened.outputs}
+    for s in SyntheticStereo(scenes, seed=seed, height=height, width=width, max_disp=float(reference.cfg.max_disp)):
+        left, right = (torch.from_numpy(np.ascontiguousarray(s[k].transpose(2, 0, 1)[None], np.float32)) for k in ("left", "right"))
+        with torch.no_grad():
+            ref = reference(left, right)
+        refs = dict(zip(opened.outputs, ref if isinstance(ref, tuple) else (ref,)))
+        got = opened.run_all(left.numpy(), right.numpy())
+        for name in opened.outputs:
+            diffs[name].append(np.abs(np.asarray(got[name], np.float64) - refs[name].numpy()).ravel())
+    checks = []
+    for name, parts in diffs.items():
+        d = np.concatenate(parts)
+        checks.append(Check(f"{Path(path).suffix.lstrip('.')}@openvino-bf16", height, width, float(d.max()), float(d.mean()),
+                            float(np.percentile(d, 99.9)), 100.0 * float((d > 1.0).mean()), batch=1, precision="bf16",
+                            output=name))
     return checks

@@ -195,6 +195,15 @@ def openvino_available() -> bool:
         return False
 
 
+def openvino_bf16_available() -> bool:
+    """Whether OpenVINO is installed and its CPU runs bf16 natively (AMX / AVX512-BF16)."""
+    if not openvino_available():
+        return False
+    import openvino as ov
+
+    return "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+
+
 def _intel_cpu() -> bool:
     try:
         return "GenuineIntel" in Path("/proc/cpuinfo").read_text()

@@ -4,6 +4,7 @@ TensorRT path's errors (no TensorRT here)."""
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -194,3 +195,16 @@ def test_export_verifies_the_onnx_on_openvino_too(tmp_path: Path) -> None:
                           base=tmp_path / "m")
     checks = result.checks[tmp_path / "m.onnx"]
     assert {c.fmt for c in checks} == {"onnx", "onnx@openvino"} and all(c.passed for c in checks)
+
+
+@needs_openvino
+@pytest.mark.skipif(not SHIPPED_PT.is_file(), reason="no shipped checkpoint")
+def test_export_check_bf16_gates_openvino_bf16_on_trained_weights(tmp_path: Path) -> None:
+    if not _has_bf16():
+        pytest.skip("this CPU has no native bf16")
+    r = subprocess.run([str(EXE), "export", "--onnx", "--check-bf16", "--strict", "--checkpoint", str(SHIPPED_PT),
+                        "--height", "256", "--width", "384", "--out", str(tmp_path / "m")], capture_output=True, text=True,
+                       env={**os.environ, "COLUMNS": "250"})
+    assert r.returncode == 0, r.stdout + r.stderr
+    rows = [line for line in r.stdout.splitlines() if "openvino-bf16" in line]
+    assert rows and all("yes" in line for line in rows), r.stdout
