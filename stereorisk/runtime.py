@@ -407,9 +407,9 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
     import torch
 
     extra = {"stereorisk.json": ""}
-    if device in ("tensorrt", "openvino") or precision != "fp32":
-        raise DeviceError(f"--device {device} / --precision {precision} run .onnx exports; a {path.suffix} file runs "
-                          "with torch on --device cpu or cuda")
+    if device in ("tensorrt", "openvino") or (precision != "fp32" and path.suffix != ".ts"):
+        raise DeviceError(f"--device {device} / --precision {precision} run .onnx exports (bf16: also .ts); a "
+                          f"{path.suffix} file runs with torch on --device cpu or cuda in fp32")
     dev = torch_device(device)
     if path.suffix == ".ts":
         module = torch.jit.load(str(path), map_location=dev, _extra_files=extra)
@@ -426,13 +426,19 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
         torch.set_num_threads(threads)
     names = tuple(meta.get("outputs", "disparity").split(","))
 
-    def run_torch(left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
-        with torch.no_grad():  # a traced module computes every output; only the wanted ones are copied
-            out = module(torch.as_tensor(np.asarray(left)).to(dev, dtype), torch.as_tensor(np.asarray(right)).to(dev, dtype))
-        out = out if isinstance(out, (tuple, list)) else (out,)
-        return {n: t.cpu().numpy() for n, t in zip(names, out) if n in wanted}
+    bf16 = precision == "bf16"
+    if bf16 and dev.type == "cpu" and not bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()):
+        raise DeviceError("--precision bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use --precision fp32")
 
-    return Opened(meta, run_torch, f"torch {dev.type}", names, contract)
+    def run_torch(left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
+        # bf16: autocast over the traced graph; its explicit fp32 casts (sampling, softmax, risk head)
+        # stay, as in eager (bad-1px 0.03 % against fp32 on the shipped weights).
+        with torch.no_grad(), torch.autocast(dev.type, dtype=torch.bfloat16, enabled=bf16):
+            out = module(torch.as_tensor(np.asarray(left)).to(dev, dtype), torch.as_tensor(np.asarray(right)).to(dev, dtype))
+        out = out if isinstance(out, (tuple, list)) else (out,)  # a traced module computes every output
+        return {n: t.float().cpu().numpy() for n, t in zip(names, out) if n in wanted}
+
+    return Opened(meta, run_torch, f"torch {dev.type}" + (" bf16" if bf16 else ""), names, contract)
 
 
 # --- memory ------------------------------------------------------------------------------------

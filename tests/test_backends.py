@@ -208,3 +208,24 @@ def test_export_check_bf16_gates_openvino_bf16_on_trained_weights(tmp_path: Path
     assert r.returncode == 0, r.stdout + r.stderr
     rows = [line for line in r.stdout.splitlines() if "openvino-bf16" in line]
     assert rows and all("yes" in line for line in rows), r.stdout
+
+
+@pytest.mark.skipif(not SHIPPED_PT.is_file(), reason="no shipped checkpoint")
+def test_torchscript_bf16_matches_fp32_on_trained_weights(tmp_path: Path) -> None:
+    from stereorisk.train import cpu_supports_bf16
+
+    r = subprocess.run([str(EXE), "export", "--torchscript", "--checkpoint", str(SHIPPED_PT), "--height", "128", "--width", "256",
+                        "--out", str(tmp_path / "m")], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    if not cpu_supports_bf16():
+        with pytest.raises(DeviceError, match="no native bf16"):
+            open_exported(tmp_path / "m.ts", precision="bf16")
+        pytest.skip("this CPU has no native bf16")
+    fp32, bf16 = open_exported(tmp_path / "m.ts"), open_exported(tmp_path / "m.ts", precision="bf16")
+    assert bf16.provider == "torch cpu bf16"
+    bad = total = 0
+    for seed in range(2):
+        left, right = _pair(seed + 10, 128, 256)
+        diff = np.abs(fp32.run(left, right) - bf16.run(left, right))
+        bad, total = bad + int((diff > 1).sum()), total + diff.size
+    assert 100 * bad / total <= 1.0
