@@ -24,6 +24,7 @@ import numpy as np
 
 NETWORK_MODULES = ("/features/", "/coarse/", "/fine/")  # ONNX node-name prefixes of the layers run in bf16
 PRECISIONS = ("fp32", "bf16")
+MAX_CACHED_SIZES = 4  # compiled stage sets kept (one per input size; each holds the weights once more)
 
 Runner = Callable[[np.ndarray, np.ndarray, "tuple[str, ...]"], "dict[str, np.ndarray]"]
 
@@ -150,6 +151,8 @@ class StagedBF16:
             for sub, names_in, names_out, kind in split_model(model):
                 c = self.core.compile_model(sub, "CPU", _config("bf16" if kind == "bf16" else "fp32", self.threads))
                 compiled.append((c.create_infer_request(), names_in, names_out, c, kind))
+            if len(self.cache) >= MAX_CACHED_SIZES:  # a folder of mixed sizes: keep the most recent few
+                self.cache.pop(next(iter(self.cache)))
             self.cache[shape] = compiled
         return self.cache[shape]
 
