@@ -262,11 +262,6 @@ def ort_session(model: Path | bytes, device: str = "cpu", threads: int | None = 
     providers: list = ["CPUExecutionProvider"]
     if want_cuda:
         providers.insert(0, ("CUDAExecutionProvider", CUDA_OPTIONS))
-    if device == "tensorrt":
-        TENSORRT_CACHE.mkdir(parents=True, exist_ok=True)
-        # fp16 engines: TensorRT keeps layers whose inputs need fp32 (the sampling grid) in fp32 itself.
-        providers.insert(0, ("TensorrtExecutionProvider", {"trt_fp16_enable": fp16, "trt_engine_cache_enable": True,
-                                                          "trt_engine_cache_path": str(TENSORRT_CACHE)}))
         if hasattr(ort, "preload_dlls"):  # finds CUDA/cuDNN installed as pip wheels (stereorisk[cuda])
             # It prints a line per library it cannot find; a missing library shows up as the
             # provider check below, with one message that says what to do.
@@ -275,6 +270,11 @@ def ort_session(model: Path | bytes, device: str = "cpu", threads: int | None = 
                     ort.preload_dlls()
                 except Exception:  # noqa: BLE001
                     pass
+    if device == "tensorrt":
+        TENSORRT_CACHE.mkdir(parents=True, exist_ok=True)
+        # fp16 engines: TensorRT keeps layers whose inputs need fp32 (the sampling grid) in fp32 itself.
+        providers.insert(0, ("TensorrtExecutionProvider", {"trt_fp16_enable": fp16, "trt_engine_cache_enable": True,
+                                                          "trt_engine_cache_path": str(TENSORRT_CACHE)}))
     # onnxruntime logs its own multi-line errors when the CUDA provider cannot load; ours is below.
     ort.set_default_logger_severity(4 if want_cuda else 3)
     try:
