@@ -158,8 +158,7 @@ def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkp
         device: str = "auto", fp16: bool = True, progress: Callable[[str], None] = print) -> Report:
     """Measure every variant; see the module docstring. ``repeats`` maps preset -> repeats."""
     from stereorisk.checkpoint import model_from_checkpoint
-    from stereorisk.runtime import DeviceError, openvino_available, openvino_model, ort_session
-    from stereorisk.train import cpu_supports_bf16
+    from stereorisk.runtime import DeviceError, cpu_supports_bf16, openvino_available, openvino_model, ort_session
 
     from .pipeline import ExportOptions, export_model
 

@@ -30,9 +30,12 @@ Runner = Callable[[np.ndarray, np.ndarray, "tuple[str, ...]"], "dict[str, np.nda
 
 
 def _core():
+    """``(openvino module, the process's shared Core)``: :func:`stereorisk.runtime.openvino_core`."""
     import openvino as ov
 
-    return ov, ov.Core()
+    from .runtime import openvino_core
+
+    return ov, openvino_core()
 
 
 def _config(precision: str, threads: int | None) -> dict[str, Any]:

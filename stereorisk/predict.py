@@ -13,8 +13,8 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .runtime import (EXPORTED_SUFFIXES, MAX_ITERS, MIN_SIZE, PRECISIONS, ContractError, DeviceError, Padding, check_memory, check_pair, open_exported,
-                      torch_device)
+from .runtime import (EXPORTED_SUFFIXES, MAX_ITERS, MIN_SIZE, PRECISIONS, ContractError, DeviceError, Padding, check_memory, check_pair,
+                      cpu_supports_bf16, open_exported, torch_device)
 from .sgbm import NAME as SGBM_NAME, SGBM
 
 MODEL_SUFFIXES = (".pt", *EXPORTED_SUFFIXES)
@@ -119,11 +119,9 @@ class Predictor:
         from .checkpoint import model_from_checkpoint
 
         dev = torch_device(device)
-        if precision == "bf16" and dev.type == "cpu":
-            from .train import cpu_supports_bf16
-
-            if not cpu_supports_bf16():  # emulated bf16 is slower than fp32 and no more accurate
-                raise ValueError("--precision bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use fp32")
+        if precision == "bf16" and dev.type == "cpu" and not cpu_supports_bf16():
+            # emulated bf16 is slower than fp32 and no more accurate
+            raise ValueError("--precision bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use fp32")
         if threads:
             torch.set_num_threads(threads)
         model, ckpt = model_from_checkpoint(path)

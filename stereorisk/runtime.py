@@ -17,6 +17,7 @@ libtorch anyway, import it when opened).
 from __future__ import annotations
 
 import contextlib
+import functools
 import io
 import json
 import math
@@ -183,25 +184,41 @@ def torch_device(device: str):
     return torch.device("cuda" if device != "cpu" and torch.cuda.is_available() else "cpu")
 
 
-def openvino_available() -> bool:
-    """Whether the OpenVINO runtime is installed and sees a CPU (``stereorisk[openvino]``)."""
+def cpu_supports_bf16() -> bool:
+    """Whether this CPU runs bf16 matmuls/convolutions natively in PyTorch (AVX512-BF16 or AMX,
+    through oneDNN); imports torch."""
+    import torch
+
+    try:
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    except (AttributeError, RuntimeError):  # a build without oneDNN
+        return False
+
+
+@functools.lru_cache(maxsize=1)
+def openvino_core():
+    """The process's one OpenVINO ``Core`` when OpenVINO is installed and sees a CPU, else None
+    (creating a Core loads the plugins: once, not per model or per check)."""
     try:
         import openvino as ov
     except ImportError:
-        return False
+        return None
     try:
-        return "CPU" in ov.Core().available_devices
+        core = ov.Core()
+        return core if "CPU" in core.available_devices else None
     except Exception:  # noqa: BLE001 - a broken install counts as absent
-        return False
+        return None
+
+
+def openvino_available() -> bool:
+    """Whether the OpenVINO runtime is installed and sees a CPU (``stereorisk[openvino]``)."""
+    return openvino_core() is not None
 
 
 def openvino_bf16_available() -> bool:
     """Whether OpenVINO is installed and its CPU runs bf16 natively (AMX / AVX512-BF16)."""
-    if not openvino_available():
-        return False
-    import openvino as ov
-
-    return "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
+    core = openvino_core()
+    return core is not None and "BF16" in core.get_property("CPU", "OPTIMIZATION_CAPABILITIES")
 
 
 def _intel_cpu() -> bool:
@@ -295,15 +312,14 @@ def ort_session(model: Path | bytes, device: str = "cpu", threads: int | None = 
 def openvino_model(data: bytes, precision: str = "fp32", threads: int | None = None):
     """An OpenVINO (CPU) runner of ONNX bytes, fp32 or bf16 (:mod:`stereorisk.ov_backend`); returns
     ``(run_outputs, provider, names)``; a :class:`DeviceError` when OpenVINO cannot run it here."""
-    try:
-        import openvino as ov
-    except ImportError:
-        raise DeviceError(f"--device openvino: OpenVINO is not installed: {OPENVINO_EXTRA_HINT}, "
-                          "or use --device cpu") from None
-    core = ov.Core()
-    if "CPU" not in core.available_devices:
+    if openvino_core() is None:
+        try:
+            import openvino  # noqa: F401
+        except ImportError:
+            raise DeviceError(f"--device openvino: OpenVINO is not installed: {OPENVINO_EXTRA_HINT}, "
+                              "or use --device cpu") from None
         raise DeviceError("--device openvino: OpenVINO sees no CPU device; use --device cpu")
-    if precision == "bf16" and "BF16" not in core.get_property("CPU", "OPTIMIZATION_CAPABILITIES"):
+    if precision == "bf16" and not openvino_bf16_available():
         raise DeviceError("--precision bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use --precision fp32")
     from .ov_backend import openvino_model as build
 
@@ -427,7 +443,7 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
     names = tuple(meta.get("outputs", "disparity").split(","))
 
     bf16 = precision == "bf16"
-    if bf16 and dev.type == "cpu" and not bool(torch.ops.mkldnn._is_mkldnn_bf16_supported()):
+    if bf16 and dev.type == "cpu" and not cpu_supports_bf16():
         raise DeviceError("--precision bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use --precision fp32")
 
     def run_torch(left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:

@@ -31,6 +31,7 @@ from .distributed import DistContext, ResumableSampler, parameter_checksum
 from .loss import stereo_loss, training_mask
 from .model import build_model
 from .recipes import RECIPES, Recipe, get_recipe
+from .runtime import cpu_supports_bf16  # re-exported: the one bf16 capability check
 from .validation import validate
 
 __all__ = ["RECIPES", "Recipe", "autocast_dtype", "build_datasets", "cpu_supports_bf16", "get_recipe", "stereo_loss",
@@ -87,14 +88,6 @@ def build_datasets(recipe: Recipe, max_disp: float) -> tuple[Dataset, Dataset]:
 
 
 # --- the loop --------------------------------------------------------------------------------
-
-def cpu_supports_bf16() -> bool:
-    """Whether this CPU runs bf16 matmuls/convolutions natively (AVX512-BF16 or AMX, through oneDNN)."""
-    try:
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    except (AttributeError, RuntimeError):  # a build without oneDNN
-        return False
-
 
 def autocast_dtype(amp: str, device: torch.device) -> torch.dtype | None:
     """The autocast dtype for ``amp`` (auto | off | bf16 | fp16) on ``device``; None means fp32.

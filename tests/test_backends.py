@@ -135,16 +135,10 @@ def test_precision_bf16_of_an_onnx_model_says_what_runs_it(onnx_model: Path) -> 
 SHIPPED_ONNX = SHIPPED_PT.with_suffix(".onnx")
 
 
-def _has_bf16() -> bool:
-    import openvino as ov
-
-    return "BF16" in ov.Core().get_property("CPU", "OPTIMIZATION_CAPABILITIES")
-
-
 @needs_openvino
 @pytest.mark.skipif(not SHIPPED_ONNX.is_file(), reason="no shipped model")
 def test_openvino_bf16_keeps_the_sensitive_stages_fp32_and_passes_its_gate() -> None:
-    if not _has_bf16():
+    if not runtime.openvino_bf16_available():
         with pytest.raises(DeviceError, match="no native bf16"):
             open_exported(SHIPPED_ONNX, device="openvino", precision="bf16")
         pytest.skip("this CPU has no native bf16")
@@ -200,7 +194,7 @@ def test_export_verifies_the_onnx_on_openvino_too(tmp_path: Path) -> None:
 @needs_openvino
 @pytest.mark.skipif(not SHIPPED_PT.is_file(), reason="no shipped checkpoint")
 def test_export_check_bf16_gates_openvino_bf16_on_trained_weights(tmp_path: Path) -> None:
-    if not _has_bf16():
+    if not runtime.openvino_bf16_available():
         pytest.skip("this CPU has no native bf16")
     r = subprocess.run([str(EXE), "export", "--onnx", "--check-bf16", "--strict", "--checkpoint", str(SHIPPED_PT),
                         "--height", "256", "--width", "384", "--out", str(tmp_path / "m")], capture_output=True, text=True,
