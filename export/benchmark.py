@@ -198,9 +198,10 @@ def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkp
                     progress(f"CUDA provider unavailable: {str(exc).splitlines()[0]}")
             runners: dict[str, Callable] = {}
             if openvino_available():  # the OpenVINO backend, as `--device openvino [--precision bf16]` runs it
-                runners["openvino cpu fp32"] = openvino_model(onnx_path.read_bytes(), "fp32")[0]
+                onnx_bytes = onnx_path.read_bytes()
+                runners["openvino cpu fp32"] = openvino_model(onnx_bytes, "fp32")[0]
                 try:
-                    runners["openvino cpu bf16"] = openvino_model(onnx_path.read_bytes(), "bf16")[0]
+                    runners["openvino cpu bf16"] = openvino_model(onnx_bytes, "bf16")[0]
                 except DeviceError as exc:  # a CPU without native bf16
                     progress(f"OpenVINO bf16 skipped: {exc}")
             ts = torch.jit.load(str(ts_path))  # traced once; the trace is size-generic (checked by the exporter tests)

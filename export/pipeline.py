@@ -18,7 +18,7 @@ from typing import Callable
 
 from stereorisk.checkpoint import model_from_checkpoint, save_weights
 from stereorisk.model import StereoRisk
-from stereorisk.runtime import openvino_available, openvino_bf16_available
+from stereorisk.runtime import openvino_available, openvino_bf16_available, openvino_min_side
 
 from .exporters import export_onnx, export_pt2, export_torchscript, half_model
 from .metadata import model_metadata
@@ -174,8 +174,8 @@ def export_model(model: StereoRisk, options: ExportOptions, *, base: Path, recip
             if progress:
                 progress(f"verifying {path}")
             result.checks[path] = verify(path, model, o.sizes() if fmt != "pt2" else o.sizes()[:1], o.input_dtype)
-            # The same gate on OpenVINO (fp32), at the sizes it runs: >= 256 px per side (pyramid pooling).
-            ov_sizes = [size for size in o.sizes() if min(size[1:]) >= 256]
+            # The same gate on OpenVINO (fp32), at the sizes it runs (openvino_min_side: 256 px per side).
+            ov_sizes = [size for size in o.sizes() if min(size[1:]) >= openvino_min_side(model.cfg.to_dict())]
             if fmt == "onnx" and not o.fp16 and ov_sizes and openvino_available():
                 if progress:
                     progress(f"verifying {path} on OpenVINO")

@@ -61,6 +61,12 @@ def read_metadata(path: str | Path) -> dict[str, str]:
     return open_exported(path).meta
 
 
+def _measured(fmt: str, height: int, width: int, diff: np.ndarray, *, batch: int, precision: str, output: str) -> Check:
+    """The :class:`Check` of absolute differences ``diff`` (px) for one output."""
+    return Check(fmt, height, width, float(diff.max()), float(diff.mean()), float(np.percentile(diff, 99.9)),
+                 100.0 * float((diff > 1.0).mean()), batch=batch, precision=precision, output=output)
+
+
 def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, int]], input_dtype: str = "float32",
            seed: int = 0, device: str = "cpu") -> list[Check]:
     """Run the exported model and ``reference`` (eval mode, same iterations) on random pairs.
@@ -71,7 +77,7 @@ def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, 
     error, not an exception.
     """
     path = Path(path)
-    if path.suffix == ".onnx":  # the full checker (with shape inference) on every file export writes
+    if path.suffix == ".onnx" and device == "cpu":  # the file's own check, once (not again per backend)
         import onnx
 
         onnx.checker.check_model(str(path), full_check=True)
@@ -93,8 +99,7 @@ def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, 
             continue
         for name in opened.outputs:
             diff = np.abs(np.asarray(got[name], np.float64) - refs[name].numpy())
-            checks.append(Check(fmt, h, w, float(diff.max()), float(diff.mean()), float(np.percentile(diff, 99.9)),
-                                100.0 * float((diff > 1.0).mean()), batch=b, precision=precision, output=name))
+            checks.append(_measured(fmt, h, w, diff, batch=b, precision=precision, output=name))
     return checks
 
 
@@ -119,10 +124,6 @@ def verify_bf16(path: str | Path, reference: StereoRisk, height: int, width: int
         got = opened.run_all(left.numpy(), right.numpy())
         for name in opened.outputs:
             diffs[name].append(np.abs(np.asarray(got[name], np.float64) - refs[name].numpy()).ravel())
-    checks = []
-    for name, parts in diffs.items():
-        d = np.concatenate(parts)
-        checks.append(Check(f"{Path(path).suffix.lstrip('.')}@openvino-bf16", height, width, float(d.max()), float(d.mean()),
-                            float(np.percentile(d, 99.9)), 100.0 * float((d > 1.0).mean()), batch=1, precision="bf16",
-                            output=name))
-    return checks
+    fmt = f"{Path(path).suffix.lstrip('.')}@openvino-bf16"
+    return [_measured(fmt, height, width, np.concatenate(parts), batch=1, precision="bf16", output=name)
+            for name, parts in diffs.items()]

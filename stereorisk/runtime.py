@@ -309,6 +309,15 @@ def ort_session(model: Path | bytes, device: str = "cpu", threads: int | None = 
     return sess, got
 
 
+def openvino_min_side(config: dict[str, Any]) -> int:
+    """The smallest padded side (px) OpenVINO runs a network of ``config`` at: it refuses a pooling
+    window larger than its input, where onnxruntime and torch (ceil_mode) average one cell, so the
+    pyramid pooling at 1/4 resolution needs 4 x its largest pool (256 px for every preset)."""
+    from .config import ModelConfig
+
+    return 4 * max(config.get("spp_pools") or ModelConfig().spp_pools)
+
+
 def openvino_model(data: bytes, precision: str = "fp32", threads: int | None = None):
     """An OpenVINO (CPU) runner of ONNX bytes, fp32 or bf16 (:mod:`stereorisk.ov_backend`); returns
     ``(run_outputs, provider, names)``; a :class:`DeviceError` when OpenVINO cannot run it here."""
@@ -353,9 +362,7 @@ def _open_onnx(data: bytes, meta: dict[str, str], contract: dict[str, Any], devi
     """An :class:`Opened` ONNX model on one backend (``cpu``, ``cuda``, ``tensorrt`` or ``openvino``)."""
     if device == "openvino":
         run_ov, provider, names = openvino_model(data, precision, threads)
-        # OpenVINO refuses a pooling window larger than its input, where onnxruntime and torch
-        # (ceil_mode) average one cell: the pyramid pooling needs 4 x its largest pool per side.
-        smallest = 4 * max(contract.get("config", {}).get("spp_pools", [64]) or [64])
+        smallest = openvino_min_side(contract.get("config", {}))
         fallback: list = []
 
         def run_outputs(left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:

@@ -170,9 +170,10 @@ def _check_init_matches(cfg, recipe: Recipe) -> None:
     checkpoint of another architecture would train one network and record another."""
     from .config import get_config
 
-    want = get_config(recipe.preset, head=cfg.head, **recipe.model_overrides())
+    want = get_config(recipe.preset, head=cfg.head, **recipe.model_overrides()).to_dict()
+    have = cfg.to_dict()
     runtime = {"head", "iters", "solver", "tol"}  # head settings, not the architecture
-    diff = [k for k, v in want.to_dict().items() if k not in runtime and cfg.to_dict()[k] != v]
+    diff = [k for k, v in want.items() if k not in runtime and have[k] != v]
     if diff:
         raise ValueError(f"--init {recipe.init} holds a network that is not the recipe's preset '{recipe.preset}' "
                          f"(differs in {', '.join(diff[:4])}); pass the --preset the checkpoint was trained with")
