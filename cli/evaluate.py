@@ -46,7 +46,8 @@ def eval_(
     size: str = typer.Option("256x512", "--size", help="Synthetic: image size HEIGHTxWIDTH."),
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
     precision: str = typer.Option("fp32", "--precision", callback=choice("fp32", "bf16"), help=PRECISION_HELP),
-    force: bool = typer.Option(False, "--force", help="Overwrite an existing --json file."),
+    plots: Optional[Path] = typer.Option(None, "--plots", help="Write the risk map's sparsification curves (PNG) into this folder."),
+    force: bool = typer.Option(False, "--force", help="Overwrite an existing --json file (and plot)."),
     threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
 ) -> None:
     """Score a model on a benchmark, computed the way the benchmark computes it.
@@ -58,6 +59,11 @@ def eval_(
       stereorisk eval synthetic --model runs/demo/last.pt --head expectation
 
       stereorisk eval kitti15 datasets/KITTI2015 --predictions other_method/disp_0
+
+    With a risk map (a .pt checkpoint, a model exported with --risk, or NAME_risk.pfm beside
+    --predictions) the risk's sparsification is reported too: AUSE (area between its curve and the
+    oracle's, 0 = perfect ranking of errors) and AURG (area between random order and its curve,
+    > 0 = better than chance), in px, averaged over pairs; --plots DIR draws the curves.
     """
     import json
 
@@ -70,11 +76,20 @@ def eval_(
         raise UserError("pass one of --model (run a model) or --predictions DIR (score saved maps), not both")
     if json_out is not None and json_out.exists() and not force:  # checked before minutes of evaluation
         raise UserError(f"--json {json_out} exists already; pass --force to overwrite or choose another file")
+    plot_path = plots / f"sparsification_{dataset}.png" if plots is not None else None
+    if plot_path is not None:
+        if plots.exists() and not plots.is_dir():
+            raise UserError(f"--plots {plots}: exists and is not a folder; choose a folder path")
+        if plot_path.exists() and not force:
+            raise UserError(f"{plot_path} exists already; pass --force to overwrite or choose another --plots folder")
+        if model is not None and str(model).lower() == "sgbm":
+            raise UserError("--plots draws the risk map's sparsification; --model sgbm has no risk map")
     cut = max_disp if max_disp is not None else 192.0
     try:
         ds = open_dataset(dataset, root, split=split, max_disp=cut, resolution=resolution, limit=limit, seed=seed,
                           size=parse_size(size, "--size", MAX_GENERATED_PIXELS, min_side=16))
-        predictor = load_predictor(model, device, threads, precision=precision, head=head, iters=iters, solver=solver) if predictions is None else None
+        predictor = load_predictor(model, device, threads, precision=precision, head=head, iters=iters, solver=solver,
+                                   risk="auto") if predictions is None else None
         if predictions is not None and not predictions.is_dir():
             raise UserError(f"--predictions {predictions}: not a folder")
         with Progress(console=err_console, transient=True) as bar:
@@ -105,6 +120,32 @@ def eval_(
         extra.append(f"{result['seconds_per_pair']:.3f} s/pair")
     if extra:
         console.print(", ".join(extra))
+    conf = result.get("confidence")
+    if conf is not None:
+        ct = Table(title=f"risk map as confidence ({conf['images']} pairs; EPE after removing the riskiest pixels)")
+        for col in ("", "0 %", "10 %", "20 %", "50 %", "90 %", "AUSE px", "AURG px"):
+            ct.add_column(col, justify="left" if not col else "right")
+        at = [conf["fractions"].index(f) for f in (0.0, 0.1, 0.2, 0.5, 0.9)]
+        for name, label in (("risk", "risk map"), ("oracle", "oracle"), ("random", "random")):
+            curve = conf[name]
+            ct.add_row(label, *(f"{curve[i]:.3f}" for i in at),
+                       *((f"{conf['ause']:.3f}", f"{conf['aurg']:.3f}") if name == "risk" else ("", "")))
+        console.print(ct)
+        scale = predictor.info.get("risk_scale", 1.0) if predictor is not None else None
+        note = "" if scale is None else (f", risk_scale {scale:.3f}" if scale != 1.0 else ", uncalibrated")
+        console.print(f"mean risk {conf['mean_risk_px']:.3f} px, mean |error| {conf['mean_error_px']:.3f} px{note}")
+    elif plot_path is not None:
+        raise UserError("--plots: no risk map came with the predictions (use a .pt checkpoint, a model exported "
+                        "with --risk, or NAME_risk.pfm files beside --predictions)")
+    if plot_path is not None:
+        from stereorisk.confidence import plot_sparsification
+
+        plots.mkdir(parents=True, exist_ok=True)
+        try:
+            plot_sparsification(conf, plot_path, f"{dataset}: sparsification of the risk map")
+        except ValueError as exc:
+            raise UserError(str(exc)) from None
+        console.print(f"wrote {plot_path}")
     if json_out is not None:
         from stereorisk.io import atomic_path
 

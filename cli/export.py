@@ -33,6 +33,7 @@ def export_(
     strict: bool = typer.Option(False, "--strict", help="Exit 1 when verification fails (the file is kept either way)."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing output files (never the checkpoint itself)."),
     check_bf16: bool = typer.Option(False, "--check-bf16", help="Also gate OpenVINO bf16 against fp32 eager on synthetic scenes (bad-1px <= 1 %; for trained weights)."),
+    calibrate_risk: int = typer.Option(0, "--calibrate-risk", min=0, max=4096, help="Fit risk_scale (mean risk = mean |error|) on this many held-out synthetic scenes and store it in the metadata (e.g. 64; for trained weights)."),
 ) -> None:
     """Export a checkpoint with the bisection unrolled into static ops, then verify it against PyTorch.
 
@@ -45,6 +46,8 @@ def export_(
       stereorisk export --onnx --fp16 --dynamic --checkpoint runs/demo/last.pt
 
       stereorisk export --onnx --dynamic --risk --checkpoint runs/demo/last.pt   (adds the risk output)
+
+      stereorisk export --onnx --dynamic --risk --weights --calibrate-risk 64 --checkpoint runs/demo/last.pt
     """
     require_torch_for("export")
     from stereorisk.checkpoint import CheckpointError
@@ -54,7 +57,8 @@ def export_(
     try:
         options = ExportOptions(formats=formats, out=out, weights=weights, iters=iters, height=height, width=width,
                                 dynamic=dynamic, opset=opset, exporter=exporter, input_dtype=input_dtype, head=head,
-                                solver=solver, fp16=fp16, risk=risk, force=force, check_bf16=check_bf16)
+                                solver=solver, fp16=fp16, risk=risk, force=force, check_bf16=check_bf16,
+                                calibrate_risk=calibrate_risk)
         result = export_checkpoint(checkpoint, options, progress=lambda msg: err_console.print(msg))
     except ExportError as exc:
         raise UserError(f"export failed: {exc}") from None
@@ -62,6 +66,11 @@ def export_(
         raise UserError(str(exc).splitlines()[0]) from None
     except OSError as exc:
         raise UserError(f"cannot write the export ({exc.strerror or exc}): choose a writable --out") from None
+    if result.calibration is not None:
+        c = result.calibration
+        console.print(f"risk calibration on {c['scenes']} synthetic scenes (seed {c['seed']}): risk_scale {c['risk_scale']:.3f} "
+                      f"(mean |error| {c['mean_error_px']:.3f} px, mean risk {c['mean_risk_raw_px']:.3f} -> "
+                      f"{c['mean_risk_calibrated_px']:.3f} px; AUSE {c['ause_px']:.3f}, AURG {c['aurg_px']:.3f} px)")
     if result.weights is not None:
         console.print(f"wrote {result.weights} ({result.weights.stat().st_size / 1e6:.2f} MB, weights only)")
     for note in result.notes:
@@ -102,10 +111,13 @@ def benchmark(
     device: str = typer.Option("auto", "--device", help="auto also measures onnxruntime's CUDA provider when present; cpu skips it."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write every number to this JSON file."),
     markdown_out: Optional[Path] = typer.Option(None, "--markdown", help="Write Markdown tables for the docs to this file."),
+    heads_only: bool = typer.Option(False, "--heads-only", help="Only what the disparity head costs (no exports, no runtimes): minutes."),
 ) -> None:
-    """Latency (median over repeats), peak memory and achieved GFLOP/s of PyTorch eager, TorchScript and
-    onnxruntime (CPU; CUDA fp32/fp16 when available) on the same weights and inputs, plus the disparity
-    head alone (expectation vs 11-step bisection vs exact solver) on the coarse stage's shape.
+    """Latency (median over repeats), peak memory and achieved GFLOP/s of PyTorch eager, TorchScript,
+    onnxruntime (CPU; CUDA fp32/fp16 when available) and OpenVINO on the same weights and inputs; then
+    what the L1-risk head costs: the whole eager network with the expectation head, the 11-step
+    bisection and the exact solver, and the heads alone on both stages' shapes (timed round-robin,
+    so compare the ratios).
 
     Example: stereorisk benchmark --presets small --sizes kitti --repeats 5 --markdown bench.md
     """
@@ -135,17 +147,19 @@ def benchmark(
         raise UserError(f"{taken[0]} exists already; remove it or choose another file")
     reps = {p: (max(1, repeats // 3) if p == "paper" else repeats) for p in names}
     report = run(names, sizes.split(","), reps, checkpoint=str(checkpoint) if checkpoint else None, device=device,
-                 progress=lambda msg: err_console.print(msg))
+                 heads_only=heads_only, progress=lambda msg: err_console.print(msg))
     md = markdown(report)
-    machine_line, e2e, heads = md.split("\n\n")
+    machine_line, e2e, *heads = md.split("\n\n")
     table = Table(title="stereorisk benchmark (medians; ratios are to eager on the same preset and size)")
     for col in ("preset", "size", "variant", "ms", "vs eager", "peak RSS MB", "GFLOP/s", "% matmul"):
         table.add_column(col, justify="left" if col in ("preset", "size", "variant") else "right")
     for line in e2e.splitlines()[2:]:
         table.add_row(*[c.strip() for c in line.strip("|").split("|")])
     console.print(machine_line)
-    console.print(table)
-    console.print(heads)
+    if report.rows:
+        console.print(table)
+    for part in heads:
+        console.print(part)
     if json_out is not None:
         with atomic_path(json_out) as tmp:
             tmp.write_text(json.dumps(report.to_dict(), indent=2))

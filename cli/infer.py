@@ -24,24 +24,28 @@ def infer(
     iters: Optional[str] = typer.Option(None, "--iters", callback=iters_value, help=ITERS_HELP),
     threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
     color_max: Optional[float] = typer.Option(None, "--color-max", callback=number_in(1.0, 1024.0), help="Disparity (px) drawn white in color maps (default: each frame's max)."),
+    max_risk: Optional[float] = typer.Option(None, "--max-risk", callback=number_in(0.0, 1024.0), help="Sparse maps: pixels whose risk (expected |error|, px) is above this are invalid (0 in KITTI PNG, NaN in PFM/NPY); prints the density."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing output files."),
 ) -> None:
     """Predict disparity maps for one stereo pair or many (folders or globs matched by file name).
 
     Outputs per pair (names from the left image): NAME_disp.png (KITTI 16-bit, disparity * 256),
     NAME_disp.pfm, NAME_disp.npy (float32 px), NAME_color.png (KITTI devkit colours), NAME_risk.pfm
-    (risk: each pixel's minimum L1 risk in px, the expected absolute error under the network's own
-    distribution; needs a .pt checkpoint or a model exported with --risk).
+    and NAME_risk_color.png (risk: each pixel's minimum L1 risk in px, the expected absolute error
+    under the network's own distribution, scaled by the model's calibration; needs a .pt checkpoint
+    or a model exported with --risk). --max-risk T keeps only pixels with risk <= T px.
 
     Examples:
 
       stereorisk infer samples/synthetic/left/0007_000000.png samples/synthetic/right/0007_000000.png
 
       stereorisk infer seq/left seq/right --model model.onnx --format png16,pfm --out seq/disp
+
+      stereorisk infer left.png right.png --format png16,risk --max-risk 1.0
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from stereorisk.infer import PairError, check_targets, find_pairs, output_paths, run_pairs, write_outputs
+    from stereorisk.infer import PairError, check_targets, find_pairs, output_paths, run_pairs, sparsify, write_outputs
     from stereorisk.io import ImageReadError
 
     formats = parse_formats(format_)
@@ -52,16 +56,24 @@ def infer(
     except PairError as exc:
         raise UserError(str(exc)) from None
     out_dir = make_out_dir(out)
-    predictor = load_predictor(model, device, threads, precision=precision, iters=iters, risk="risk" in formats)
+    needs_risk = "risk" in formats or max_risk is not None
+    predictor = load_predictor(model, device, threads, precision=precision, iters=iters, risk=needs_risk)
     provider = predictor.info.get("provider", "?")
+    densities: list[float] = []
+
+    def sink(pair, out) -> None:
+        disp, risk = out
+        if max_risk is not None:
+            disp, density = sparsify(disp, risk, max_risk)
+            densities.append(density)
+        # exclusive unless --force: a file another run created meanwhile is an error
+        write_outputs(disp, targets[pair], color_max, risk=risk if "risk" in formats else None, exclusive=not force)
+
     columns = (TextColumn("infer"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     try:
         with Progress(*columns, console=err_console, transient=True, disable=len(pairs) < 2) as bar:
             task = bar.add_task("infer", total=len(pairs))
-            stats = run_pairs(predictor.predict, pairs,
-                              # exclusive unless --force: a file another run created meanwhile is an error
-                              lambda pair, out: write_outputs(out[0], targets[pair], color_max, risk=out[1], exclusive=not force),
-                              progress=lambda n: bar.update(task, completed=n))
+            stats = run_pairs(predictor.predict, pairs, sink, progress=lambda n: bar.update(task, completed=n))
     except (ImageReadError, ValueError) as exc:
         raise UserError(str(exc).splitlines()[0]) from None
     except FileExistsError as exc:
@@ -73,5 +85,10 @@ def infer(
         for path in targets[pairs[0]].values():
             console.print(f"wrote {path}")
     else:
-        console.print(f"wrote {len(pairs) * len(formats)} files to {out_dir}")
+        console.print(f"wrote {sum(len(t) for t in targets.values())} files to {out_dir}")
+    if densities:
+        scale = predictor.info.get("risk_scale", 1.0)
+        calibrated = "calibrated" if scale != 1.0 else "uncalibrated"
+        console.print(f"density {sum(densities) / len(densities):.1f} % (pixels with risk <= {max_risk:g} px, {calibrated} risk)"
+                      + (f"; per pair {min(densities):.1f}-{max(densities):.1f} %" if len(densities) > 1 else ""))
     console.print(f"{stats.frames} frame(s), {stats.ms_per_frame:.0f} ms/frame, {provider}")

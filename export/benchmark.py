@@ -43,11 +43,12 @@ class Report:
     matmul_gflops: float
     rows: list[Row] = field(default_factory=list)
     heads: list[dict] = field(default_factory=list)
+    swaps: list[dict] = field(default_factory=list)  # whole network per head (head_swap)
     flops: dict = field(default_factory=dict)  # preset -> GFLOP per pair at each size
 
     def to_dict(self) -> dict:
         return {"machine": self.machine, "matmul_gflops": self.matmul_gflops, "flops": self.flops,
-                "rows": [asdict(r) for r in self.rows], "heads": self.heads}
+                "rows": [asdict(r) for r in self.rows], "heads": self.heads, "swaps": self.swaps}
 
 
 def _rss_mb() -> float:
@@ -136,27 +137,74 @@ def machine() -> dict:
     return info
 
 
-def head_timing(preset: str, size: tuple[int, int], repeats: int) -> dict:
-    """The coarse stage's head alone on its real shape ``[1, N, H/4, W/4]``: expectation, 11-step
-    bisection and the exact solver (ms, medians)."""
+def _interleaved(fns: dict[str, Callable[[], object]], repeats: int, warmup: int = 1) -> dict[str, float]:
+    """Median seconds of each of ``fns``, timed round-robin (one run of each in turn, ``repeats``
+    rounds) so that a slow phase of a shared machine hits all of them alike: their ratios hold up."""
+    for _ in range(warmup):
+        for fn in fns.values():
+            fn()
+    times: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            times[k].append(time.perf_counter() - t0)
+    return {k: statistics.median(v) for k, v in times.items()}
+
+
+HEADS = ("expectation", "bisect11", "exact")
+
+
+def head_timing(preset: str, size: tuple[int, int], repeats: int) -> list[dict]:
+    """The heads alone on both stages' real shapes at ``size``: the coarse stage's shared grid
+    ``[1, N, H/4, W/4]`` and the refined stage's per-pixel grids ``[1, M, H/2, W/2]``; expectation,
+    11-step bisection and the exact solver as the network runs them (ms, medians, interleaved)."""
     model = build_model(preset)
-    n = model.cfg.coarse_hypotheses
-    h, w = size[0] // 4, size[1] // 4
+    c = model.cfg
     g = torch.Generator().manual_seed(0)
-    prob = torch.softmax(torch.randn(1, n, h, w, generator=g) * 3.0, dim=1)
-    disp = model.coarse_hypotheses()
-    out = {"preset": preset, "shape": f"1x{n}x{h}x{w}"}
-    with torch.no_grad():
-        for name, fn in (("expectation", lambda: expectation(prob, disp)),
-                         ("bisect11", lambda: l1_risk(prob, disp, iters=11)),
-                         ("exact", lambda: l1_risk(prob, disp, solver="exact"))):
-            out[name + "_ms"] = 1000 * _time(fn, repeats)[0]
-    return out
+    h4, w4 = size[0] // 4, size[1] // 4
+    rows = []
+    coarse = torch.softmax(torch.randn(1, c.coarse_hypotheses, h4, w4, generator=g) * 3.0, dim=1)
+    half = torch.rand(1, size[0] // 2, size[1] // 2, generator=g) * c.max_disp
+    fine = torch.softmax(torch.randn(1, c.fine_hypotheses, size[0] // 2, size[1] // 2, generator=g) * 3.0, dim=1)
+    for stage, prob, disp in (("coarse", coarse, model.coarse_hypotheses()), ("refined", fine, model.refined_hypotheses(half))):
+        fns = {"expectation": lambda p=prob, d=disp: expectation(p, d),
+               "bisect11": lambda p=prob, d=disp: l1_risk(p, d, iters=11, sigma=c.sigma, uniform=True),
+               "exact": lambda p=prob, d=disp: l1_risk(p, d, solver="exact", sigma=c.sigma)}
+        with torch.no_grad():
+            sec = _interleaved(fns, repeats)
+        rows.append({"preset": preset, "stage": stage, "shape": "x".join(map(str, prob.shape)),
+                     **{f"{k}_ms": 1000 * v for k, v in sec.items()}})
+    return rows
+
+
+def head_swap(model: StereoRisk, left: torch.Tensor, right: torch.Tensor, repeats: int) -> dict[str, float]:
+    """The whole network (eager) with each head on the same weights, interleaved: ms per variant."""
+    cfg = model.cfg
+    variants = {"expectation": {"head": "expectation"}, "bisect11": {"head": "risk", "solver": "bisect", "iters": 11},
+                "exact": {"head": "risk", "solver": "exact"}}
+
+    def runner(change: dict) -> Callable[[], object]:
+        def fn():
+            model.configure_head(**change)
+            return model(left, right)
+        return fn
+
+    try:
+        with torch.no_grad():
+            sec = _interleaved({k: runner(v) for k, v in variants.items()}, repeats)
+    finally:
+        model.configure_head(head=cfg.head, solver=cfg.solver, iters=cfg.iters)
+    return {k: 1000 * v for k, v in sec.items()}
 
 
 def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkpoint: str | None = None,
-        device: str = "auto", fp16: bool = True, progress: Callable[[str], None] = print) -> Report:
-    """Measure every variant; see the module docstring. ``repeats`` maps preset -> repeats."""
+        device: str = "auto", fp16: bool = True, heads_only: bool = False,
+        progress: Callable[[str], None] = print) -> Report:
+    """Measure every variant; see the module docstring. ``repeats`` maps preset -> repeats.
+
+    ``heads_only``: only what the disparity head costs (the heads alone, and the whole eager
+    network with each head), no exports or runtimes: minutes instead of tens of minutes."""
     from stereorisk.checkpoint import model_from_checkpoint
     from stereorisk.runtime import DeviceError, cpu_supports_bf16, openvino_available, openvino_model, ort_session
 
@@ -178,6 +226,16 @@ def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkp
         reps = repeats.get(preset, 3)
         warm = 1 if reps > 1 else 0
         report.flops[preset] = {}
+        h0, w0 = SIZES[sizes[0]]
+        g = torch.Generator().manual_seed(0)
+        pair = [torch.randint(0, 256, (1, 3, h0, w0), generator=g).float() for _ in range(2)]
+        # Same weights and inputs, each head in turn, at the first size: what the L1-risk head costs.
+        swap = head_swap(model, *pair, reps)
+        report.swaps.append({"preset": preset, "size": f"{sizes[0]} {h0}x{w0}", **{f"{k}_ms": v for k, v in swap.items()}})
+        progress(f"{preset} {sizes[0]} network by head: " + ", ".join(f"{k} {v:.0f} ms" for k, v in swap.items()))
+        report.heads.extend(head_timing(preset, (h0, w0), max(reps, 5)))
+        if heads_only:
+            continue
         with tempfile.TemporaryDirectory() as tmp:
             h0, w0 = SIZES[sizes[0]]
             opts = ExportOptions(formats=("onnx", "ts"), out=Path(tmp) / "m", iters=11, height=h0, width=w0,
@@ -230,19 +288,6 @@ def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkp
                     row = Row(preset, f"{size_name} {h}x{w}", name, 1000 * sec, reps, peak, flops / sec / 1e9)
                     report.rows.append(row)
                     progress(f"{preset} {size_name} {name}: {row.median_ms:.0f} ms")
-                if k:
-                    continue
-                # Same weights, other heads, eager, at the first size: what the L1-risk head costs.
-                for variant, change, undo in (("eager, expectation head", {"head": "expectation"}, {"head": "risk"}),
-                                              ("eager, exact solver", {"solver": "exact"}, {"solver": "bisect"})):
-                    model.configure_head(**change)
-                    with torch.no_grad():
-                        sec, peak = _time(lambda: model(left, right), reps, warmup=warm)
-                    model.configure_head(**undo)
-                    report.rows.append(Row(preset, f"{size_name} {h}x{w}", variant, 1000 * sec, reps, peak,
-                                           flops / sec / 1e9))
-                    progress(f"{preset} {size_name} {variant}: {1000 * sec:.0f} ms")
-        report.heads.append(head_timing(preset, SIZES[sizes[0]], max(reps, 3)))
     return report
 
 
@@ -259,9 +304,16 @@ def markdown(report: Report) -> str:
         frac = 100 * r.gflops / report.matmul_gflops if np.isfinite(r.gflops) else float("nan")
         lines.append(f"| {r.preset} | {r.size} | {r.variant} | {r.median_ms:.0f} | {ratio:.2f}x | "
                      f"{r.peak_rss_mb:.0f} | {r.gflops:.1f} | {frac:.0f} % |")
-    lines += ["", "| preset | coarse head shape | expectation ms | bisect-11 ms | exact ms | exact / expectation |",
-              "|---|---|---:|---:|---:|---:|"]
-    for h in report.heads:
-        lines.append(f"| {h['preset']} | {h['shape']} | {h['expectation_ms']:.1f} | {h['bisect11_ms']:.1f} | "
-                     f"{h['exact_ms']:.1f} | {h['exact_ms'] / h['expectation_ms']:.1f}x |")
+    def head_rows(title: str, entries: list[dict], keys: tuple[str, ...], digits: int) -> list[str]:
+        """One table of expectation / bisect-11 / exact times with their ratios to expectation."""
+        out = ["", "| " + " | ".join(title.split(",")) + " | expectation ms | bisect-11 ms | ratio | exact ms | ratio |",
+               "|" + "---|" * len(keys) + "---:|---:|---:|---:|---:|"]
+        for s in entries:
+            e, b, x = s["expectation_ms"], s["bisect11_ms"], s["exact_ms"]
+            out.append("| " + " | ".join(str(s[k]) for k in keys) +
+                       f" | {e:.{digits}f} | {b:.{digits}f} | {b / e:.3f}x | {x:.{digits}f} | {x / e:.3f}x |")
+        return out
+
+    lines += head_rows("preset,network at size (eager; head)", report.swaps, ("preset", "size"), 0)
+    lines += head_rows("preset,stage,head input", report.heads, ("preset", "stage", "shape"), 1)
     return "\n".join(lines).replace("nan", "-")

@@ -19,7 +19,7 @@ import torch
 from stereorisk.io import atomic_path
 from stereorisk.model import StereoRisk
 
-from .metadata import forbidden_nodes, fp16_violations, output_names
+from .metadata import float64_tensors, forbidden_nodes, fp16_violations, output_names
 
 
 class ExportError(RuntimeError):
@@ -85,6 +85,10 @@ def export_onnx(model: StereoRisk, path: Path, *, height: int, width: int, dynam
         bad = forbidden_nodes(proto.graph)
         if bad:
             raise ExportError(f"the ONNX graph contains {', '.join(sorted(set(bad)))} nodes; the bisection must be unrolled")
+        doubles = float64_tensors(proto)
+        if doubles:
+            raise ExportError(f"the ONNX graph computes in float64 ({', '.join(doubles[:3])}); exports must be "
+                              "fp32 so that every runtime runs them")
         if next(model.parameters()).dtype == torch.float16:
             wrong = fp16_violations(proto)
             if wrong:

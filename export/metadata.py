@@ -12,7 +12,7 @@ import stereorisk
 from stereorisk.model import StereoRisk
 from stereorisk.runtime import FORMAT, FORMAT_VERSION, contract_metadata
 
-__all__ = ["FORBIDDEN_OPS", "FORMAT", "FORMAT_VERSION", "FP32_OPS", "forbidden_nodes", "fp16_violations",
+__all__ = ["FORBIDDEN_OPS", "FORMAT", "FORMAT_VERSION", "FP32_OPS", "forbidden_nodes", "float64_tensors", "fp16_violations",
            "model_metadata", "output_names", "precision_of"]
 
 FORBIDDEN_OPS = ("Loop", "If", "Scan")  # the bisection must be unrolled into static ops
@@ -29,7 +29,8 @@ def precision_of(model: StereoRisk) -> str:
 
 
 def model_metadata(model: StereoRisk, *, input_dtype: str, dynamic: bool, size: tuple[int, int] | None = None,
-                   recipe: dict[str, Any] | None = None, step: int | None = None) -> dict[str, str]:
+                   recipe: dict[str, Any] | None = None, step: int | None = None,
+                   risk_scale: float = 1.0) -> dict[str, str]:
     """The contract of an export of ``model`` (ONNX ``metadata_props`` / TorchScript and pt2 extra
     files): head, iterations and precision come from the model, which must run a fixed-step head."""
     cfg = model.cfg
@@ -40,7 +41,7 @@ def model_metadata(model: StereoRisk, *, input_dtype: str, dynamic: bool, size: 
         config=cfg.to_dict(), head=cfg.head, solver=cfg.solver, kernel=cfg.kernel, sigma=cfg.sigma,
         max_disp=cfg.max_disp, iters=cfg.iters or 0, precision=precision_of(model), outputs=tuple(output_names(model)),
         input_dtype=input_dtype, dynamic=dynamic, size=size, package_version=stereorisk.__version__,
-        preset=str(recipe.get("preset", "")), recipe=str(recipe.get("name", "")), step=step)
+        preset=str(recipe.get("preset", "")), recipe=str(recipe.get("name", "")), step=step, risk_scale=risk_scale)
 
 
 # Op types whose inputs must be fp32 even in an fp16 export (why: stereorisk.model.FP32_PARTS; the
@@ -70,4 +71,25 @@ def forbidden_nodes(graph) -> list[str]:
                 found += forbidden_nodes(attr.g)
             for g in attr.graphs:
                 found += forbidden_nodes(g)
+    return found
+
+
+def float64_tensors(proto) -> list[str]:
+    """Names of float64 values in an ONNX model: initializers, constants, casts and inferred tensors.
+
+    An export must have none: TensorRT and several other execution providers have no float64 ops,
+    and GPUs run them at a fraction of fp32 speed (the risk head's sums are fp32-stable by design).
+    """
+    import onnx
+
+    double = onnx.TensorProto.DOUBLE
+    g = onnx.shape_inference.infer_shapes(proto).graph
+    found = [f"initializer {t.name}" for t in g.initializer if t.data_type == double]
+    for n in g.node:
+        for att in n.attribute:
+            if (att.type == onnx.AttributeProto.TENSOR and att.t.data_type == double) or (
+                    n.op_type == "Cast" and att.name == "to" and att.i == double):
+                found.append(f"{n.op_type} {n.name}")
+    found += [f"tensor {v.name}" for v in list(g.value_info) + list(g.input) + list(g.output)
+              if v.type.tensor_type.elem_type == double]
     return found

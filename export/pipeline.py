@@ -50,6 +50,7 @@ class ExportOptions:
     verify: bool = True  # check every file against PyTorch eager (the benchmark skips it)
     force: bool = False  # replace existing files (never the checkpoint being exported)
     check_bf16: bool = False  # also gate OpenVINO bf16 against fp32 eager on synthetic scenes
+    calibrate_risk: int = 0  # fit risk_scale on this many held-out synthetic scenes (0: keep the checkpoint's)
 
     def __post_init__(self) -> None:
         bad = [f for f in self.formats if f not in FORMATS]
@@ -104,6 +105,7 @@ class ExportResult:
     checks: dict[Path, list[Check]] = field(default_factory=dict)
     weights: Path | None = None
     notes: list[str] = field(default_factory=list)
+    calibration: dict | None = None  # the risk-scale fit (export --calibrate-risk)
 
     @property
     def passed(self) -> bool:
@@ -128,21 +130,33 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
             raise ValueError(f"the export would overwrite the checkpoint it reads ({checkpoint}); choose another --out")
         if path.exists() and not options.force:
             raise ValueError(f"{path} exists already; pass --force to overwrite or choose another --out")
+    calibration, scale = None, float(ckpt.get("risk_scale", 1.0))
+    if options.calibrate_risk:
+        from stereorisk.confidence import calibrate
+
+        if progress:
+            progress(f"calibrating the risk map on {options.calibrate_risk} held-out synthetic scenes")
+        calibration = calibrate(configure(model, options), options.calibrate_risk)
+        scale = calibration["risk_scale"]
     weights = None
     if options.weights:
         slim = output_path(checkpoint, options, "pt")
         slim.parent.mkdir(parents=True, exist_ok=True)
-        weights = save_weights(checkpoint, slim)
+        extra = {"risk_scale": scale, "risk_calibration": calibration} if calibration else None
+        weights = save_weights(checkpoint, slim, extra)
     result = export_model(model, options, base=checkpoint, recipe=ckpt.get("recipe"), step=ckpt.get("step"),
-                          progress=progress)
+                          progress=progress, risk_scale=scale)
     result.weights = weights
+    result.calibration = calibration
     return result
 
 
 def export_model(model: StereoRisk, options: ExportOptions, *, base: Path, recipe: dict | None = None,
-                 step: int | None = None, progress: Callable[[str], None] | None = None) -> ExportResult:
+                 step: int | None = None, progress: Callable[[str], None] | None = None,
+                 risk_scale: float = 1.0) -> ExportResult:
     """Write (and verify) every format of ``options`` from a network; files are named from
-    ``options.out``, else from ``base`` (a path whose suffix is replaced)."""
+    ``options.out``, else from ``base`` (a path whose suffix is replaced). ``risk_scale``: the
+    calibration the files' metadata carries for the runtime."""
     o = options
     model = configure(model, o)
     exported = half_model(model) if o.fp16 else model
@@ -157,7 +171,7 @@ def export_model(model: StereoRisk, options: ExportOptions, *, base: Path, recip
             result.notes.append(f"{path.name} is static ({o.height}x{o.width}, batch 1): torch.export specialises "
                                 "this network's sizes; use .onnx or .ts for --dynamic")
         meta = model_metadata(exported, input_dtype=o.input_dtype, dynamic=o.dynamic and not static_pt2,
-                              size=(o.height, o.width), recipe=recipe, step=step)
+                              size=(o.height, o.width), recipe=recipe, step=step, risk_scale=risk_scale)
         if progress:
             progress(f"writing {path}")
         t0 = time.perf_counter()

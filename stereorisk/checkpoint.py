@@ -68,11 +68,12 @@ def model_from_checkpoint(path: str | Path, map_location: str | torch.device = "
 
 
 # What a weights-only checkpoint keeps: enough to rebuild, evaluate and export the model.
-WEIGHTS_KEYS = ("model", "config", "recipe", "step", "metrics")
+WEIGHTS_KEYS = ("model", "config", "recipe", "step", "metrics", "risk_scale", "risk_calibration")
 
 
-def save_weights(src: str | Path, dst: str | Path) -> Path:
+def save_weights(src: str | Path, dst: str | Path, extra: dict[str, Any] | None = None) -> Path:
     """Write ``dst``: the checkpoint ``src`` without optimizer, scheduler and RNG state (about a
-    third of the size; it can be evaluated, exported or used as ``--init``, not resumed)."""
+    third of the size; it can be evaluated, exported or used as ``--init``, not resumed), with
+    ``extra`` entries of :data:`WEIGHTS_KEYS` (the risk calibration) added or replaced."""
     ckpt = load_checkpoint(src)
-    return save_checkpoint(dst, {k: ckpt[k] for k in WEIGHTS_KEYS if k in ckpt})
+    return save_checkpoint(dst, {**{k: ckpt[k] for k in WEIGHTS_KEYS if k in ckpt}, **(extra or {})})

@@ -32,3 +32,19 @@ def disparity_to_color(disp: np.ndarray, max_disp: float | None = None) -> np.nd
     rgb = _ANCHORS[seg] * (1.0 - t) + _ANCHORS[seg + 1] * t
     rgb[~finite] = 0.0
     return np.round(np.clip(rgb, 0.0, 1.0) * 255.0).astype(np.uint8)
+
+
+RISK_COLOR_MAX = 4.0  # px of minimum L1 risk drawn brightest: one scale for every frame, so maps compare
+
+
+def risk_to_color(risk: np.ndarray, max_risk: float = RISK_COLOR_MAX) -> np.ndarray:
+    """uint8 RGB ``[H,W,3]`` for a risk map ``[H,W]`` (px): OpenCV's inferno colormap from 0 px (black)
+    to ``max_risk`` px and above (pale yellow); non-finite values are drawn white."""
+    import cv2
+
+    r = np.asarray(risk, np.float64)
+    finite = np.isfinite(r)
+    level = np.round(np.clip(np.where(finite, r, 0.0) / max_risk, 0.0, 1.0) * 255.0).astype(np.uint8)
+    rgb = cv2.applyColorMap(level, cv2.COLORMAP_INFERNO)[..., ::-1].copy()  # OpenCV colours are BGR
+    rgb[~finite] = 255
+    return rgb

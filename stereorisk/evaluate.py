@@ -62,6 +62,29 @@ def read_prediction(folder: Path, name: str) -> np.ndarray:
                             f"or {name}_disp.png/.pfm/.npy as stereorisk infer writes them)")
 
 
+def read_risk(folder: Path, name: str) -> np.ndarray | None:
+    """The risk map ``stereorisk infer --format risk`` wrote for ``name`` (``NAME_risk.pfm``), if any."""
+    from .io import read_pfm
+
+    p = folder / f"{name}_risk.pfm"
+    return read_pfm(p) if p.is_file() else None
+
+
+def _confidence_entry(name: str, s: dict, pred: np.ndarray, risk: np.ndarray, max_disp: float) -> dict | None:
+    """Sparsification of one pair over the pixels its benchmark scores (all with ground truth)."""
+    from . import confidence
+
+    if risk.shape != pred.shape:
+        raise ValueError(f"risk map for {s['name']} is {risk.shape[1]}x{risk.shape[0]}, disparity {pred.shape[1]}x{pred.shape[0]}")
+    gt = np.asarray(s["disp"], np.float32)
+    mask = np.asarray(s["valid"], bool) & np.isfinite(gt)
+    if name == "sceneflow":
+        mask &= (gt > 0) & (gt < max_disp)
+    if not mask.any():
+        return None
+    return confidence.image_entry(np.abs(pred[mask] - gt[mask]), risk[mask])
+
+
 def _metric_sample(name: str, s: dict, pred: np.ndarray) -> dict:
     if pred.shape != s["disp"].shape:
         raise ValueError(f"prediction for {s['name']} is {pred.shape[1]}x{pred.shape[0]}, "
@@ -78,20 +101,34 @@ def _metric_sample(name: str, s: dict, pred: np.ndarray) -> dict:
 
 def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictions: Path | None = None,
              limit: int | None = None, max_disp: float = 192.0, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
-    """Score ``dataset`` (from :func:`open_dataset`); returns the metric dict plus counts and timing."""
+    """Score ``dataset`` (from :func:`open_dataset`); returns the metric dict plus counts and timing.
+
+    Where a risk map comes with each prediction (a predictor built with ``risk``, or ``NAME_risk.pfm``
+    beside saved maps), ``result["confidence"]`` holds its sparsification curves, AUSE and AURG and
+    the mean risk against the mean error (:mod:`stereorisk.confidence`).
+    """
+    from . import confidence
+
     n = min(len(dataset), limit) if limit else len(dataset)
-    samples, seconds = [], 0.0
+    samples, seconds, conf = [], 0.0, []
+    with_risk = predictor is not None and getattr(predictor, "risk", False)
     for i in range(n):
         s = dataset[i]
         if "disp" not in s:
             raise ValueError(f"{s.get('name', i)} has no ground truth: evaluate a training split")
+        risk = None
         if predictor is not None:
             t = time.perf_counter()
-            pred = predictor(s["left"], s["right"])
+            pred, risk = predictor.predict(s["left"], s["right"]) if with_risk else (predictor(s["left"], s["right"]), None)
             seconds += time.perf_counter() - t
         else:
             pred = read_prediction(predictions, s["name"])
+            risk = read_risk(predictions, s["name"])
         samples.append(_metric_sample(name, s, pred))
+        if risk is not None:
+            entry = _confidence_entry(name, s, pred, risk, max_disp)
+            if entry is not None:
+                conf.append(entry)
         if progress:
             progress(i + 1, n)
     score = {
@@ -100,5 +137,7 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
         "eth3d": metrics.eth3d, "synthetic": metrics.synthetic,
     }[name](samples)
     score["pairs"] = n
+    if conf:
+        score["confidence"] = confidence.summarise(conf)
     score["seconds_per_pair"] = seconds / n if predictor is not None and n else None
     return score

@@ -18,7 +18,7 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
-from .colormap import disparity_to_color
+from .colormap import disparity_to_color, risk_to_color
 from .io import read_image, write_image, write_kitti_disparity, write_npy, write_pfm
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
@@ -26,7 +26,9 @@ FORMATS = ("png16", "pfm", "npy", "color", "risk")
 # Output names derive from the left image's stem; the suffix keeps a disparity PNG from ever
 # replacing an input image when --out is the input folder.
 OUTPUT_NAMES = {"png16": "{stem}_disp.png", "pfm": "{stem}_disp.pfm", "npy": "{stem}_disp.npy",
-                "color": "{stem}_color.png", "risk": "{stem}_risk.pfm"}
+                "color": "{stem}_color.png", "risk": "{stem}_risk.pfm", "risk_color": "{stem}_risk_color.png"}
+# Files a format brings along: the risk map's colour picture comes with the risk PFM.
+COMPANIONS = {"risk": ("risk_color",)}
 
 
 class PairError(ValueError):
@@ -115,7 +117,15 @@ def find_pairs(left: str, right: str) -> list[Pair]:
 
 def output_paths(pair: Pair, out_dir: Path, formats: Iterable[str]) -> dict[str, Path]:
     """``{format: path}`` of the files written for ``pair`` (its key's folders kept under ``out_dir``)."""
-    return {f: out_dir / OUTPUT_NAMES[f].format(stem=pair.stem) for f in formats}
+    names = [g for f in formats for g in (f, *COMPANIONS.get(f, ()))]
+    return {f: out_dir / OUTPUT_NAMES[f].format(stem=pair.stem) for f in names}
+
+
+def sparsify(disp: np.ndarray, risk: np.ndarray, max_risk: float) -> tuple[np.ndarray, float]:
+    """``disp`` ``[H,W]`` with pixels whose risk exceeds ``max_risk`` (px) set to NaN (written as 0 in
+    KITTI PNGs, NaN in PFM/NPY, black in colour maps), and the density (% of pixels kept)."""
+    keep = np.isfinite(risk) & (risk <= max_risk)
+    return np.where(keep, disp, np.float32(np.nan)).astype(np.float32), 100.0 * float(keep.mean())
 
 
 def check_targets(pairs: list[Pair], targets: dict[Pair, dict[str, Path]], force: bool) -> None:
@@ -136,8 +146,9 @@ def write_outputs(disp: np.ndarray, paths: dict[str, Path], color_max: float | N
                   risk: np.ndarray | None = None, exclusive: bool = False) -> None:
     """Write ``disp`` ``[H,W]`` (px) in each requested format (each file atomically; ``exclusive``:
     fail if a file appeared meanwhile, see :func:`~stereorisk.io.atomic_path`); the ``risk``
-    format writes ``risk`` ``[H,W]`` (px, the minimum L1 risk) as float PFM."""
-    if "risk" in paths and risk is None:
+    format writes ``risk`` ``[H,W]`` (px, the minimum L1 risk) as float PFM and, as ``risk_color``,
+    a colour picture of it (:func:`~stereorisk.colormap.risk_to_color`)."""
+    if ("risk" in paths or "risk_color" in paths) and risk is None:
         raise ValueError("the risk format needs a predictor built with risk=True")
     writers: dict[str, Callable[[Path], None]] = {
         "png16": lambda p: write_kitti_disparity(p, disp, exclusive),
@@ -145,6 +156,7 @@ def write_outputs(disp: np.ndarray, paths: dict[str, Path], color_max: float | N
         "npy": lambda p: write_npy(p, disp, exclusive),
         "color": lambda p: write_image(p, disparity_to_color(disp, color_max), exclusive),
         "risk": lambda p: write_pfm(p, risk, exclusive),
+        "risk_color": lambda p: write_image(p, risk_to_color(risk), exclusive),
     }
     for fmt, path in paths.items():
         path.parent.mkdir(parents=True, exist_ok=True)

@@ -192,8 +192,11 @@ def write_image(path: str | os.PathLike, rgb: np.ndarray, exclusive: bool = Fals
 
 
 def encode_kitti_disparity(disp: np.ndarray) -> np.ndarray:
-    """KITTI encoding ``clip(round(d * 256), 1, 65535)`` as uint16 (0 is reserved for 'no value')."""
-    return np.clip(np.round(np.asarray(disp, np.float64) * 256.0), 1, 65535).astype(np.uint16)
+    """KITTI encoding ``clip(round(d * 256), 1, 65535)`` as uint16; 0 ('no value') where ``disp`` is
+    NaN or infinite (a sparse map, e.g. ``infer --max-risk``)."""
+    d = np.asarray(disp, np.float64)
+    finite = np.isfinite(d)
+    return np.where(finite, np.clip(np.round(np.where(finite, d, 0.0) * 256.0), 1, 65535), 0).astype(np.uint16)
 
 
 def write_kitti_disparity(path: str | os.PathLike, disp: np.ndarray, exclusive: bool = False) -> None:

@@ -99,7 +99,9 @@ class StereoRisk(nn.Module):
         c = self.cfg
         if c.head == "expectation":
             return expectation(prob, disp)
-        return l1_risk(prob, disp, sigma=c.sigma, tol=c.tol, iters=c.iters, kernel=c.kernel, solver=c.solver)
+        # Both grids are uniform (coarse: i * max_disp / N; refined: evenly spaced per pixel).
+        return l1_risk(prob, disp, sigma=c.sigma, tol=c.tol, iters=c.iters, kernel=c.kernel, solver=c.solver,
+                       uniform=True)
 
     def refined_hypotheses(self, coarse_half: Tensor) -> Tensor:
         """Per-pixel hypotheses ``[B,M,H/2,W/2]`` spanning the coarse min..max in the window (full-res px)."""

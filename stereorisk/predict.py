@@ -7,6 +7,7 @@ numpy arrays; ``.pt`` checkpoints (and ``.ts`` / ``.pt2`` files) import torch wh
 
 from __future__ import annotations
 
+import math
 import sys
 from pathlib import Path
 from typing import Any, Callable
@@ -78,7 +79,7 @@ class Predictor:
     @classmethod
     def from_path(cls, path: str | Path, *, device: str = "cpu", threads: int | None = None,
                   head: str | None = None, iters: int | str | None = None, solver: str | None = None,
-                  risk: bool = False, precision: str = "fp32") -> "Predictor":
+                  risk: bool | str = False, precision: str = "fp32") -> "Predictor":
         """Load a model file: a ``.pt`` checkpoint from ``stereorisk train``, or an exported
         ``.onnx`` (onnxruntime), ``.ts`` (TorchScript) or ``.pt2`` (torch.export) from ``stereorisk export``;
         the word ``sgbm`` gives OpenCV's StereoSGBM baseline (:class:`~stereorisk.sgbm.SGBM`, same interface).
@@ -88,7 +89,9 @@ class Predictor:
         ``iters`` (checkpoints): fixed bisection steps, default :data:`EXPORT_ITERS` like an export,
         or ``"adaptive"`` for the paper's tolerance-stopped Algorithm 1.
         ``info["provider"]`` says what the model runs on. ``risk``: also return the minimum-risk map
-        (a checkpoint always can; an exported model needs the output from ``export --risk``).
+        (a checkpoint always can; an exported model needs the output from ``export --risk``);
+        ``"auto"``: where the model has one (``predictor.risk`` says). The map is multiplied by the
+        model's calibrated ``risk_scale`` (``info["risk_scale"]``, 1 for uncalibrated models).
         ``precision``: ``fp32``, or ``bf16`` for a checkpoint (autocast: convolutions in bf16 where the
         CPU has native bf16 or on CUDA; sampling, softmax and the risk head stay fp32, ``FP32_PARTS``).
         ``device`` ``openvino`` / ``tensorrt`` run ``.onnx`` exports.
@@ -96,7 +99,7 @@ class Predictor:
         if precision not in PRECISIONS:
             raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
         if str(path).lower() == SGBM_NAME:  # the classical baseline, not a file
-            if head is not None or iters is not None or solver is not None or risk:
+            if head is not None or iters is not None or solver is not None or risk is True:
                 raise ValueError("--model sgbm is OpenCV's StereoSGBM: it has no --head/--iters/--solver and no risk map")
             if precision != "fp32":
                 raise ValueError("--model sgbm runs in OpenCV's own precision; drop --precision")
@@ -114,7 +117,7 @@ class Predictor:
                 raise ValueError(f"--head/--iters/--solver apply to .pt checkpoints; {path.name} has them built in: "
                                  f"pass {where} (or re-export with other settings)")
             net, info = _load_exported(path, device, threads, risk, precision)
-            return cls(net, info=info, risk=risk)
+            return cls(net, info=info, risk=bool(info.pop("has_risk")))
         torch = require_torch(f"the checkpoint {path.name}")
         from .checkpoint import model_from_checkpoint
 
@@ -129,9 +132,10 @@ class Predictor:
         changes.update({k: v for k, v in (("head", head), ("solver", solver)) if v is not None})
         model.configure_head(**changes)
         recipe = ckpt.get("recipe", {})
-        return cls(model, device=dev, risk=risk, precision=precision, info={"model": str(path), "format": "checkpoint",
-                                                         "preset": recipe.get("preset"), "recipe": recipe.get("name"),
-                                                         "step": ckpt.get("step")})
+        return cls(model, device=dev, risk=bool(risk), precision=precision,
+                   info={"model": str(path), "format": "checkpoint", "preset": recipe.get("preset"),
+                         "recipe": recipe.get("name"), "step": ckpt.get("step"),
+                         "risk_scale": checked_risk_scale(ckpt.get("risk_scale", 1.0), path)})
 
     def __call__(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         return self.predict(left, right)[0]
@@ -159,6 +163,8 @@ class Predictor:
                 raise ValueError(f"{self.info.get('model')}: its {name} output is {'x'.join(map(str, t.shape))}, expected "
                                  f"1x{pad.padded[0]}x{pad.padded[1]} for this pair; the file is not a working stereorisk model")
             maps.append(np.ascontiguousarray(pad.crop(t)[0], dtype=np.float32))
+        if len(maps) > 1 and self.info.get("risk_scale", 1.0) != 1.0:
+            maps[1] *= np.float32(self.info["risk_scale"])  # the model's calibration (export --calibrate-risk)
         bad = int(np.count_nonzero(~np.isfinite(maps[0])))
         if bad:  # NaN/inf never becomes a map: a KITTI PNG would encode it as a plausible value
             raise ValueError(f"{self.info.get('model')} produced {bad} non-finite disparities ({100 * bad / maps[0].size:.1f} % "
@@ -196,6 +202,20 @@ def default_model() -> Path:
     return DEFAULT_MODEL
 
 
+def checked_risk_scale(value: Any, path: str | Path) -> float:
+    """A checkpoint's ``risk_scale`` as a float in ``(0, MAX_RISK_SCALE]``; anything else is refused."""
+    from .runtime import MAX_RISK_SCALE
+
+    try:
+        scale = float(value)
+    except (TypeError, ValueError):
+        scale = float("nan")
+    if not (math.isfinite(scale) and 0 < scale <= MAX_RISK_SCALE):
+        raise ValueError(f"{path}: its risk_scale is {value!r}, expected a number in (0, {MAX_RISK_SCALE:g}]; "
+                         "re-export the model with 'stereorisk export --calibrate-risk'")
+    return scale
+
+
 def _load_exported(path: Path, device: str, threads: int | None, risk: bool = False, precision: str = "fp32"):
     """``(net, info)`` for an exported model, after checking its metadata contract."""
     from .modelfile import CorruptModelFile, ModelFileError
@@ -215,10 +235,13 @@ def _load_exported(path: Path, device: str, threads: int | None, risk: bool = Fa
         first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
         raise ValueError(f"{path}: not a readable exported model ({first})") from None
     c = opened.contract
+    if risk == "auto":
+        risk = "risk" in opened.outputs
     if risk and "risk" not in opened.outputs:
         raise ValueError(f"{path} has no risk output; re-export it with 'stereorisk export --risk' or pass the .pt checkpoint")
     info = {"model": str(path), "format": path.suffix.lstrip("."), "provider": opened.provider,
-            **{k: c[k] for k in ("preset", "head", "iters", "solver", "recipe", "step", "size", "config", "max_disp")}}
+            **{k: c[k] for k in ("preset", "head", "iters", "solver", "recipe", "step", "size", "config", "max_disp",
+                                 "risk_scale")}, "has_risk": bool(risk)}
     if risk:
         return (lambda left, right: tuple(opened.run_all(left, right)[k] for k in ("disparity", "risk"))), info
     return opened.run, info

@@ -27,6 +27,7 @@ full-resolution pixels); ``sigma`` is in that same unit.
 from __future__ import annotations
 
 import math
+from typing import Callable
 
 import torch
 from torch import Tensor
@@ -66,17 +67,27 @@ def _g(y: Tensor, prob: Tensor, disp: Tensor, sigma: float, kernel: str) -> Tens
     return (prob * c).sum(dim=1)
 
 
+def _clean(prob: Tensor) -> Tensor:
+    """fp32 copy with non-finite or negative probabilities set to 0 (not renormalised)."""
+    p = prob.float()
+    if torch.onnx.is_in_onnx_export():
+        # The same values without nan_to_num, which ONNX exporters lower through float64 casts
+        # (IsInf on double); twice the passes, so eager keeps nan_to_num.
+        return torch.where((p >= 0) & (p < math.inf), p, torch.zeros((), dtype=p.dtype, device=p.device))
+    return torch.nan_to_num(p, nan=0.0, posinf=0.0, neginf=0.0).clamp_min_(0.0)
+
+
 def _sanitize(prob: Tensor, disp: Tensor) -> tuple[Tensor, Tensor]:
     """fp32 copies; non-finite or negative probabilities count as 0 and each pixel is renormalised.
 
     A pixel with no finite mass at all becomes uniform, so its L1 risk minimiser is the median of
     the hypotheses (for uniform spacing, the middle of the range) — finite, never NaN.
     """
-    p = torch.nan_to_num(prob.float(), nan=0.0, posinf=0.0, neginf=0.0).clamp_min(0.0)
+    p = _clean(prob)
     mass = p.sum(dim=1, keepdim=True)
-    uniform = torch.full_like(p, 1.0 / p.shape[1])
-    p = torch.where(mass > 0, p / mass.clamp_min(torch.finfo(p.dtype).tiny), uniform)
-    return p, disp.float()
+    inv = torch.where(mass > 0, 1.0 / mass.clamp_min(torch.finfo(p.dtype).tiny), torch.zeros_like(mass))
+    fill = torch.where(mass > 0, torch.zeros_like(mass), torch.full_like(mass, 1.0 / p.shape[1]))
+    return torch.addcmul(fill, p, inv), disp.float()  # one pass over the volume: p / mass, or uniform
 
 
 def _as_volume(disp: Tensor, prob: Tensor) -> Tensor:
@@ -90,8 +101,12 @@ def _as_volume(disp: Tensor, prob: Tensor) -> Tensor:
     return disp
 
 
-def _bisect(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | None, kernel: str) -> Tensor:
+def _bisect(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | None, kernel: str,
+            g: Callable[[Tensor], Tensor] | None = None) -> Tensor:
     """Forward of Algorithm 1 on sanitised fp32 inputs; returns ``y`` ``[B,H,W]``.
+
+    ``g`` evaluates ``G`` at ``y`` ``[B,H,W]``; by default directly, a pass over all hypotheses
+    (:func:`_g`), for uniform Laplacian grids from prefix sums (:func:`_fast_g`).
 
     ``iters=K``: exactly K halvings with ``torch.where`` and no data-dependent control flow (the
     form exporters unroll into static graph ops), then one regula-falsi step inside the final
@@ -103,18 +118,20 @@ def _bisect(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | N
     ``iters=None``: Algorithm 1 as published — each pixel stops at the first midpoint with
     ``|G| <= tol`` (its output is that midpoint) — with a hard cap of ``MAX_ADAPTIVE_ITERS``.
     """
+    if g is None:
+        g = lambda y: _g(y, prob, disp, sigma, kernel)  # noqa: E731
     shape = (prob.shape[0],) + tuple(prob.shape[2:])
     lo = disp.amin(dim=1).expand(shape)  # [B,H,W]; sorted hypotheses, so d_1 and d_N
     hi = disp.amax(dim=1).expand(shape)
     if iters is not None:
-        g_lo = _g(lo, prob, disp, sigma, kernel)  # <= 0
-        g_hi = _g(hi, prob, disp, sigma, kernel)  # >= 0
+        g_lo = g(lo)  # <= 0
+        g_hi = g(hi)  # >= 0
         for _ in range(iters):
             mid = 0.5 * (lo + hi)
-            g = _g(mid, prob, disp, sigma, kernel)
-            right = g > 0
-            hi, g_hi = torch.where(right, mid, hi), torch.where(right, g, g_hi)
-            lo, g_lo = torch.where(right, lo, mid), torch.where(right, g_lo, g)
+            g_mid = g(mid)
+            right = g_mid > 0
+            hi, g_hi = torch.where(right, mid, hi), torch.where(right, g_mid, g_hi)
+            lo, g_lo = torch.where(right, lo, mid), torch.where(right, g_lo, g_mid)
         span = g_hi - g_lo
         t = torch.where(span > 0, -g_lo / span.clamp_min(torch.finfo(span.dtype).tiny), torch.full_like(span, 0.5))
         return lo + t.clamp(0.0, 1.0) * (hi - lo)
@@ -122,68 +139,267 @@ def _bisect(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | N
     done = torch.zeros(shape, dtype=torch.bool, device=prob.device)
     for _ in range(MAX_ADAPTIVE_ITERS):
         mid = 0.5 * (lo + hi)
-        g = _g(mid, prob, disp, sigma, kernel)
-        newly = ~done & (g.abs() <= tol)
+        g_mid = g(mid)
+        newly = ~done & (g_mid.abs() <= tol)
         out = torch.where(done, out, mid)
         done = done | newly
         if bool(done.all()):
             break
-        right = g > 0
+        right = g_mid > 0
         hi = torch.where(right, mid, hi)
         lo = torch.where(right, lo, mid)
     return out
 
 
-def _exact(prob: Tensor, disp: Tensor, sigma: float) -> Tensor:
-    """Closed-form minimiser for the Laplacian kernel and uniformly spaced hypotheses; ``[B,H,W]``.
+# --- Laplacian kernel on uniform grids: prefix sums in fp32 ------------------------------------
+#
+# With ``d_k = d_0 + k D``, ``r = exp(-D / sigma) <= 1`` and (for unnormalised p of mass M)
+#   C_k = sum_{i<=k} p_i,   A_k = sum_{i<=k} p_i r^(k-i),   B_k = sum_{i>=k} p_i r^(i-k),
+# G on [d_k, d_(k+1)] is, with u = exp(-(y - d_k) / sigma) in [r, 1],
+#   M G(y) = (2 C_k - M) - A_k u + r B_(k+1) / u,   and at the node:  M G(d_k) = 2 C_k - M - A_k + r B_(k+1).
+# Every term is a probability times a power of r in [0, 1]: nothing overflows and nothing cancels,
+# so the sums hold in fp32 over any range (the older float64 form rescaled cumulative sums by
+# exp(+-k D / sigma), which leaves fp32's range beyond ~88 sigma: 192 px at sigma 1.1 is 175).
 
-    With ``d_k = d_0 + k D``, ``a = D / sigma``, ``r = exp(-a)``, ``C_k = sum_{i<=k} p_i``,
-    ``A_k = sum_{i<=k} p_i r^(k-i)`` and ``B_k = sum_{i>=k} p_i r^(i-k)``, on ``[d_k, d_{k+1}]``
 
-        G(y) = (2 C_k - 1) - A_k u + r B_{k+1} / u,   u = exp(-(y - d_k) / sigma) in [r, 1],
-
-    so ``G(d_k) = 2 C_k - 1 - A_k + r B_{k+1}`` at every node at once, the root's interval is
-    ``k* = #{k : G(d_k) <= 0} - 1`` (G is non-decreasing), and ``u`` is the positive root of
-    ``A u^2 - (2C - 1) u - r B = 0``, written in the form without cancellation for either sign of
-    ``2C - 1``; then ``y = d_k* - sigma ln u``. Every step is a standard tensor op (cumulative sums,
-    a gather), so exported graphs need no loop.
-
-    ``A`` and ``B`` come from cumulative sums of ``p_i exp(+-i a)``, rescaled by ``exp(-+k a)``: all
-    terms positive, so no cancellation, but the factors reach ``exp((d_N - d_1) / sigma)``, which is
-    why this runs in float64 (exact up to a range of ~700 sigma; 192 px at sigma 1.1 is 175).
-    ``disp`` ``[1,N,1,1]`` or ``[B,N,H,W]``, uniformly spaced per pixel, ``N >= 2``.
-    """
-    n = prob.shape[1]
-    p = prob.double()
-    d = disp.double()
-    d0 = d[:, :1]
-    step = d[:, 1:2] - d0  # D, per pixel or shared
+def _grid(disp: Tensor, sigma: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(d0, D, a, r)`` of a uniform grid ``[1,N,1,1]`` or ``[B,N,H,W]``, each ``[.,1,.,.]``; ``a = D / sigma``."""
+    d0 = disp[:, :1]
+    step = (disp[:, 1:2] - d0).clamp_min(0.0)
     a = step / sigma
-    k = torch.arange(n, device=prob.device, dtype=torch.float64).view(1, -1, 1, 1)
-    ka = k * a
-    c = torch.cumsum(p, dim=1)
-    big = torch.cumsum(p * torch.exp(ka), dim=1)  # sum_{i<=k} p_i e^{i a}
-    A = torch.exp(-ka) * big
-    tail = torch.flip(torch.cumsum(torch.flip(p * torch.exp(-ka), [1]), dim=1), [1])  # sum_{i>=k} p_i e^{-i a}
-    B = torch.exp(ka) * tail
-    r = torch.exp(-a)
-    b_next = torch.cat([B[:, 1:], torch.zeros_like(B[:, :1])], dim=1)  # B_{k+1}, 0 past the end
-    g_nodes = 2.0 * c - 1.0 - A + r * b_next
-    kstar = ((g_nodes <= 0).sum(dim=1, keepdim=True) - 1).clamp(0, n - 2)  # [B,1,H,W]
-    ck, ak, bk = (torch.gather(t, 1, kstar) for t in (c, A, b_next))  # [B,1,H,W] at the root's interval
-    rr = r.expand_as(ck)
-    lin = 2.0 * ck - 1.0
-    sq = torch.sqrt(lin * lin + 4.0 * ak * rr * bk)
-    u = torch.where(lin >= 0, (lin + sq) / (2.0 * ak).clamp_min(1e-300), 2.0 * rr * bk / (sq - lin).clamp_min(1e-300))
-    u = torch.minimum(torch.maximum(u, rr), torch.ones_like(u))
-    dk = d0 + kstar.to(torch.float64) * step
-    y = dk - sigma * torch.log(u)
-    return y[:, 0].float()
+    return d0, step, a, torch.exp(-a)
 
 
-def _solve(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | None, kernel: str, solver: str) -> Tensor:
+def _is_shared(disp: Tensor) -> bool:
+    """``[1,N,1,1]``: one grid for all pixels. The spatial sizes are tested first: for a per-pixel
+    grid they settle it without a test on the batch size, which torch.export would otherwise freeze."""
+    return disp.shape[2] == 1 and disp.shape[3] == 1 and disp.shape[0] == 1
+
+
+def _powers(a: Tensor, steps: Tensor, mask: Tensor) -> Tensor:
+    """``exp(-steps * a)`` where ``mask``, else 0 (``steps`` clamped so masked entries cannot overflow)."""
+    return torch.where(mask, torch.exp(-steps.clamp_min(0.0) * a), torch.zeros((), dtype=a.dtype, device=a.device))
+
+
+def _block_size(n: int, target: float) -> int:
+    """A divisor of ``n`` near ``target`` (no padding copy), else ``ceil(target)``; at least 2."""
+    divisors = [b for b in range(2, n + 1) if n % b == 0 and target / 2 <= b <= 2 * target]
+    return min(divisors, key=lambda b: abs(b - target)) if divisors else max(2, math.ceil(target))
+
+
+def _inside(a: Tensor, b: int) -> Tensor:
+    """``[3b, b]``: rows ``k`` of C, A and B summed over one block of ``b`` hypotheses (column ``i``)."""
+    m = torch.arange(b, device=a.device, dtype=a.dtype)
+    diff = m.view(-1, 1) - m.view(1, -1)  # k - i
+    lower, upper = diff >= 0, diff <= 0
+    return torch.cat([lower.to(a.dtype), _powers(a, diff, lower), _powers(a, -diff, upper)])
+
+
+def _left_mul(mat: Tensor, x: Tensor) -> Tensor:
+    """``mat`` ``[K, N]`` times every ``x[i]`` ``[N, HW]`` of ``x`` ``[I, N, HW]``: ``[I, K, HW]``.
+
+    ``bmm`` on an explicitly expanded ``mat``: ``torch.matmul`` broadcasts a 2-D left operand by a
+    reshape that torch.export guards on ``I == 1``, freezing the batch size of a dynamic export.
+    """
+    return torch.bmm(mat.expand(x.shape[0], -1, -1), x)
+
+
+def _blockwise(mat: Tensor, q: Tensor) -> Tensor:
+    """``mat`` ``[K, b]`` applied to every block of ``q`` ``[B, nb, b, HW]``: ``[B, nb, K, HW]``."""
+    bsz, nb, b, hw = q.shape
+    return _left_mul(mat, q.reshape(bsz * nb, b, hw)).view(bsz, nb, mat.shape[0], hw)
+
+
+class _Blocks:
+    """A grid shared by all pixels, split into ``nb`` blocks of ``b`` hypotheses (default ``b ~ sqrt(N)``).
+
+    One matmul with a fixed ``[3, b]`` matrix sums each block; fixed ``[nb, nb]`` matrices (a banded
+    Toeplitz product, no loop) carry the sums across blocks: ``c_end``/``a_end`` are ``C``/``A`` at
+    each block's last node, ``b_start`` is ``B`` at its first, all ``[B, nb, HW]``; ``mass`` ``[B,1,HW]``.
+    """
+
+    def __init__(self, p: Tensor, a: Tensor, b: int | None = None) -> None:
+        bsz, n, h, w = p.shape
+        self.n, self.b = n, b or _block_size(n, math.sqrt(n))
+        self.nb = nb = -(-n // self.b)
+        b = self.b
+        q = p.reshape(bsz, n, h * w)
+        if nb * b != n:  # zero-probability hypotheses past the end change no sum
+            q = torch.cat([q, q.new_zeros(bsz, nb * b - n, h * w)], dim=1)
+        self.q = q.view(bsz, nb, b, h * w)
+        self.a = a
+        dt = p.dtype
+        m = torch.arange(b, device=p.device, dtype=dt)
+        ends = torch.stack([torch.ones_like(m), torch.exp(-(b - 1 - m) * a), torch.exp(-m * a)])  # [3, b]
+        sums = _blockwise(ends, self.q)  # [B, nb, 3, HW]: mass, A at the block's end, B at its start
+        j = torch.arange(nb, device=p.device, dtype=dt)
+        jd = j.view(-1, 1) - j.view(1, -1)  # j - m
+        self.c_end = _left_mul((jd >= 0).to(dt), sums[:, :, 0])
+        self.a_end = _left_mul(_powers(a, b * jd, jd >= 0), sums[:, :, 1])
+        self.b_start = _left_mul(_powers(a, -b * jd, jd <= 0), sums[:, :, 2])
+        self.mass = self.c_end[:, -1:]
+
+    def block_of_root(self, r: Tensor) -> Tensor:
+        """Index ``j*`` ``[B,1,HW]`` of the block whose span ``[d_(s-1), d_e]`` holds the root."""
+        b_after = torch.cat([self.b_start[:, 1:], torch.zeros_like(self.b_start[:, :1])], dim=1)
+        g_end = 2.0 * self.c_end - self.mass - self.a_end + r * b_after  # M G at every block's last node
+        return (g_end <= 0).sum(dim=1, keepdim=True).clamp_max(self.nb - 1)
+
+    def nodes_in(self, j: Tensor, r: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``C_k``, ``A_k``, ``B_(k+1)`` for the ``b + 1`` nodes ``k = s-1 .. e`` of block ``j`` ``[B,1,HW]``.
+
+        Each ``[B, b+1, HW]``; the first row (``k = s - 1``, the previous block's end) is 0 for ``j = 0``.
+        """
+        b = self.b
+        zero = torch.zeros_like(self.c_end[:, :1])
+        c_before = torch.cat([zero, self.c_end[:, :-1]], dim=1).gather(1, j)  # C_(s-1)
+        a_before = torch.cat([zero, self.a_end[:, :-1]], dim=1).gather(1, j)  # A_(s-1)
+        b_after = torch.cat([self.b_start[:, 1:], zero], dim=1).gather(1, j)  # B_(e+1)
+        qj = self.q.gather(1, j.unsqueeze(2).expand(-1, -1, b, -1))[:, 0]  # [B, b, HW]
+        loc = _left_mul(_inside(self.a, b), qj)  # [B, 3b, HW]
+        m = torch.arange(b, device=qj.device, dtype=qj.dtype).view(1, -1, 1)
+        c = c_before + loc[:, :b]
+        a = loc[:, b:2 * b] + torch.exp(-(m + 1.0) * self.a) * a_before
+        bb = loc[:, 2 * b:] + torch.exp(-(b - m) * self.a) * b_after  # B_s .. B_e
+        return (torch.cat([c_before, c], 1), torch.cat([a_before, a], 1), torch.cat([bb, b_after], 1))
+
+
+def _scan_nodes(p: Tensor, r: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(C, A, B, M)`` at every node of per-pixel grids, ``[B,N,H,W]`` each (``M`` ``[B,1,H,W]``).
+
+    The recurrences ``C_k = C_(k-1) + p_k``, ``A_k = p_k + r A_(k-1)``, ``B_k = p_k + r B_(k+1)`` as
+    an elementwise scan: the refined stage has few hypotheses, each with its own spacing ``r``.
+    """
+    qs = p.unbind(1)
+    r0 = r[:, 0]
+    c, aa, bb = [qs[0]], [qs[0]], [qs[-1]]
+    for k in range(1, len(qs)):
+        c.append(c[-1] + qs[k])
+        aa.append(torch.addcmul(qs[k], r0, aa[-1]))
+    for k in range(len(qs) - 2, -1, -1):
+        bb.append(torch.addcmul(qs[k], r0, bb[-1]))
+    return torch.stack(c, 1), torch.stack(aa, 1), torch.stack(bb[::-1], 1), c[-1].unsqueeze(1)
+
+
+def _node_sums(p: Tensor, disp: Tensor, r: Tensor, a: Tensor) -> Callable[[Tensor], tuple[Tensor, Tensor, Tensor]]:
+    """``k -> (C_k, A_k, B_(k+1))`` for node indices ``k`` ``[B,1,H,W]`` (int64, ``<= N-2``), each ``[B,1,H,W]``.
+
+    Shared grids: one batched matmul per block of ``b`` hypotheses gives every node's sums, the
+    block's incoming sums (:class:`_Blocks`) entering as three extra input rows, so no further
+    volume-sized addition is made; the nodes are then gathered where the blocks lay them out.
+    Per-pixel grids: :func:`_scan_nodes` and gathers.
+    """
+    bsz, n, h, w = p.shape
+    if not _is_shared(disp):
+        c, aa, bb, _ = _scan_nodes(p, r)
+        return lambda k: (c.gather(1, k), aa.gather(1, k), bb.gather(1, k + 1))
+    blk = _Blocks(p, a.reshape(()))
+    b, nb = blk.b, blk.nb
+    zero = torch.zeros_like(blk.c_end[:, :1])
+    incoming = torch.stack([torch.cat([zero, blk.c_end[:, :-1]], 1),  # C_(s-1)
+                            torch.cat([zero, blk.a_end[:, :-1]], 1),  # A_(s-1)
+                            torch.cat([blk.b_start[:, 1:], zero], 1)], 2)  # B_(e+1); [B, nb, 3, HW]
+    m = torch.arange(b, device=p.device, dtype=p.dtype)
+    one, none = torch.ones_like(m), torch.zeros_like(m)
+    # C_(s+m) = C_(s-1) + local;  A_(s+m) = local + r^(m+1) A_(s-1);  B_(s+m) = local + r^(b-m) B_(e+1)
+    carry = torch.cat([torch.stack([one, none, none], 1), torch.stack([none, torch.exp(-(m + 1) * blk.a), none], 1),
+                       torch.stack([none, none, torch.exp(-(b - m) * blk.a)], 1)])  # [3b, 3]
+    rows = _blockwise(torch.cat([_inside(blk.a, b), carry], 1), torch.cat([blk.q, incoming], 2))
+    rows = rows.view(bsz, nb * 3 * b, h * w)  # block j: C rows, then A rows, then B rows
+
+    def at(k: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        kf = k.view(bsz, 1, h * w)
+        j = torch.div(kf, b, rounding_mode="floor")
+        base = kf + j * (2 * b)  # j * 3b + m
+        k1 = kf + 1
+        base1 = k1 + torch.div(k1, b, rounding_mode="floor") * (2 * b)
+        return tuple(rows.gather(1, i).view(bsz, 1, h, w) for i in (base, base + b, base1 + 2 * b))
+
+    return at
+
+
+def _interval_root(c: Tensor, a: Tensor, b_next: Tensor, mass: Tensor, r: Tensor) -> Tensor:
+    """``u`` in ``[r, 1]`` solving ``A u^2 - (2C - M) u - r B = 0`` (``G = 0`` on one interval).
+
+    The positive root in the form without cancellation for either sign of ``2C - M``.
+    """
+    rr = r.expand_as(c)
+    lin = 2.0 * c - mass
+    sq = torch.sqrt(lin * lin + 4.0 * a * rr * b_next)
+    tiny = torch.finfo(c.dtype).tiny
+    u = torch.where(lin >= 0, (lin + sq) / (2.0 * a).clamp_min(tiny), 2.0 * rr * b_next / (sq - lin).clamp_min(tiny))
+    return torch.minimum(torch.maximum(u, rr), torch.ones_like(u))
+
+
+def _exact(p: Tensor, disp: Tensor, sigma: float) -> Tensor:
+    """Closed-form minimiser for the Laplacian kernel on a uniform grid (shared or per pixel); ``[B,H,W]``.
+
+    ``p`` ``[B,N,H,W]`` non-negative, not necessarily normalised (a pixel without mass gets the
+    middle of its range, the median of a uniform distribution); ``disp`` ``[1,N,1,1]`` or
+    ``[B,N,H,W]``, uniformly spaced per pixel, ``N >= 2``.
+
+    ``G(d_k)`` is non-decreasing in ``k``, so the root lies in the interval ``[d_k*, d_(k*+1)]`` with
+    ``G(d_k*) <= 0 < G(d_(k*+1))``, where ``G = 0`` is a quadratic in ``u = exp(-(y - d_k*) / sigma)``
+    (:func:`_interval_root`) and ``y = d_k* - sigma ln u``. A shared grid finds ``k*`` in two levels
+    (the block from block sums, then the node inside that block from its ``b`` hypotheses), so the
+    volume is read about once; a per-pixel grid counts the nodes with ``G <= 0``. fp32 throughout,
+    standard ops only (matmul, gather), so every runtime runs the exported graph.
+    """
+    bsz, n, h, w = p.shape
+    d0, step, a, r = _grid(disp, sigma)
+    if _is_shared(disp):
+        blk = _Blocks(p, a.reshape(()))
+        r = r.reshape(1, 1, 1)
+        j = blk.block_of_root(r)
+        c, aa, bn = blk.nodes_in(j, r)  # nodes s-1 .. e
+        mass = blk.mass
+        g = 2.0 * c[:, 1:] - mass - aa[:, 1:] + r * bn[:, 1:]  # M G at s .. e
+        k = j * blk.b - 1 + (g <= 0).sum(dim=1, keepdim=True)  # G(d_k) <= 0 < G(d_(k+1))
+        k = k.clamp(0, n - 2)
+        t = k - (j * blk.b - 1)
+        ck, ak, bk = c.gather(1, t), aa.gather(1, t), bn.gather(1, t)
+        k, ck, ak, bk, mass = (x.view(bsz, 1, h, w) for x in (k, ck, ak, bk, mass))
+        r = r.view(1, 1, 1, 1)
+    else:
+        c, aa, bb, mass = _scan_nodes(p, r)
+        g = 2.0 * c[:, :-1] - mass - aa[:, :-1] + r * bb[:, 1:]  # M G at nodes 0 .. N-2
+        k = ((g <= 0).sum(dim=1, keepdim=True) - 1).clamp(0, n - 2)
+        ck, ak, bk = c.gather(1, k), aa.gather(1, k), bb.gather(1, k + 1)
+    u = _interval_root(ck, ak, bk, mass, r)
+    y = d0 + k.to(p.dtype) * step - sigma * torch.log(u)
+    middle = d0 + 0.5 * (n - 1) * step
+    return torch.where(mass > 0, y, middle)[:, 0]
+
+
+def _fast_g(p: Tensor, disp: Tensor, sigma: float) -> Callable[[Tensor], Tensor]:
+    """``y -> G(y)`` from prefix sums (uniform grid, Laplacian kernel, ``p`` normalised): three
+    gathers and a few elementwise ops on ``[B,H,W]`` per call instead of a pass over all hypotheses.
+
+    Every node's sums are made once (:func:`_node_sums`). Keeping only block-level sums and
+    gathering each call's block instead was measured slower on this CPU.
+    """
+    n = p.shape[1]
+    d0, step, a, r = _grid(disp, sigma)
+    at = _node_sums(p, disp, r, a)
+    safe = torch.where(step > 0, step, torch.ones_like(step))
+
+    def g(y: Tensor) -> Tensor:
+        yv = y.unsqueeze(1)
+        k = torch.floor((yv - d0) / safe).clamp(0, n - 2).to(torch.int64)  # the interval holding y
+        u = torch.exp(-(yv - (d0 + k.to(y.dtype) * step)) / sigma)
+        ck, ak, bk = at(k)
+        return (2.0 * ck - 1.0 - ak * u + r * bk / u)[:, 0]
+
+    return g
+
+
+def _solve(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | None, kernel: str, solver: str,
+           uniform: bool = False) -> Tensor:
+    """The minimiser ``[B,H,W]`` of normalised fp32 ``prob`` on hypotheses ``disp`` (volume form)."""
     if solver == "exact":
         return _exact(prob, disp, sigma)
+    if uniform and kernel == "laplacian" and prob.shape[1] >= 2:
+        return _bisect(prob, disp, sigma, tol, iters, kernel, g=_fast_g(prob, disp, sigma))
     return _bisect(prob, disp, sigma, tol, iters, kernel)
 
 
@@ -198,10 +414,10 @@ class _L1Risk(torch.autograd.Function):
     """Bisection forward, implicit-function-theorem backward (no gradient through the steps)."""
 
     @staticmethod
-    def forward(ctx, prob, disp, sigma, tol, iters, kernel, solver):  # noqa: D401 - autograd signature
+    def forward(ctx, prob, disp, sigma, tol, iters, kernel, solver, uniform):  # noqa: D401 - autograd signature
         p, d = _sanitize(prob.detach(), disp.detach())
         d = _as_volume(d, p)
-        y = _solve(p, d, sigma, tol, iters, kernel, solver)
+        y = _solve(p, d, sigma, tol, iters, kernel, solver, uniform)
         ctx.save_for_backward(y, p, d)
         ctx.cfg = (sigma, kernel, disp.dim(), tuple(disp.shape))
         return y
@@ -219,7 +435,7 @@ class _L1Risk(torch.autograd.Function):
             grad_d = g * dy_dd
             if disp_dim == 1:  # shared hypotheses: sum over batch and pixels
                 grad_d = grad_d.sum(dim=(0, 2, 3)).reshape(disp_shape)
-        return grad_p, grad_d, None, None, None, None, None
+        return grad_p, grad_d, None, None, None, None, None, None
 
 
 def l1_risk(
@@ -231,6 +447,7 @@ def l1_risk(
     iters: int | None = None,
     kernel: str = "laplacian",
     solver: str = "bisect",
+    uniform: bool = False,
 ) -> Tensor:
     """Minimise the continuous L1 risk of each pixel's disparity distribution.
 
@@ -249,7 +466,12 @@ def l1_risk(
         kernel: ``"laplacian"`` (the paper's) or ``"gaussian"`` (the paper's kernel ablation).
         solver: ``"bisect"`` (Algorithm 1, the paper's) or ``"exact"``: the closed-form minimiser
             (Laplacian kernel, hypotheses uniformly spaced per pixel, as both network stages use; no
-            iterations, ``tol``/``iters`` unused). Both share the IFT backward.
+            iterations, ``tol``/``iters`` unused). Both share the IFT backward. Both run in fp32:
+            no float64 op, so exported graphs run on every runtime (TensorRT has no float64).
+        uniform: the caller guarantees uniformly spaced hypotheses (shared or per pixel; the
+            network's grids are). The bisection with the Laplacian kernel then evaluates ``G`` in
+            closed form from prefix sums (the same values, ~10x faster for 192 hypotheses) instead
+            of a pass over all hypotheses per step. ``solver="exact"`` always assumes it.
 
     Returns:
         ``[B,H,W]`` fp32 disparity in the unit of ``disp``, inside ``[d_1, d_N]``. Differentiable with
@@ -269,10 +491,12 @@ def l1_risk(
     with torch.autocast(device_type=prob.device.type, enabled=False):
         needs_grad = torch.is_grad_enabled() and (prob.requires_grad or disp.requires_grad)
         if needs_grad:
-            return _L1Risk.apply(prob, disp, float(sigma), float(tol), iters, kernel, solver)
+            return _L1Risk.apply(prob, disp, float(sigma), float(tol), iters, kernel, solver, bool(uniform))
         # Inference / export: plain tensor ops, so tracers see (and unroll) the bisection itself.
+        if solver == "exact":  # works on unnormalised mass: one pass less
+            return _exact(_clean(prob), _as_volume(disp.float(), prob), float(sigma))
         p, d = _sanitize(prob, disp)
-        return _solve(p, _as_volume(d, p), float(sigma), float(tol), iters, kernel, solver)
+        return _solve(p, _as_volume(d, p), float(sigma), float(tol), iters, kernel, solver, bool(uniform))
 
 
 def _abs_moment(t: Tensor, sigma: float, kernel: str) -> Tensor:

@@ -65,9 +65,10 @@ class ContractError(ValueError):
 def contract_metadata(*, config: dict[str, Any], head: str, solver: str, kernel: str, sigma: float, max_disp: float,
                       iters: int, precision: str, outputs: tuple[str, ...], input_dtype: str, dynamic: bool,
                       size: tuple[int, int] | None, package_version: str, preset: str = "", recipe: str = "",
-                      step: int | None = None) -> dict[str, str]:
+                      step: int | None = None, risk_scale: float = 1.0) -> dict[str, str]:
     """The string key/values an exported file carries (ONNX ``metadata_props``, TorchScript and pt2
-    extra files). ``size``: the padded input size of a static export (ignored when ``dynamic``)."""
+    extra files). ``size``: the padded input size of a static export (ignored when ``dynamic``).
+    ``risk_scale``: the factor the runtime applies to the ``risk`` output (calibration; 1 = raw)."""
     if input_dtype not in ("float32", "uint8"):
         raise ValueError(f"input_dtype must be float32 or uint8, got {input_dtype!r}")
     return {
@@ -94,9 +95,11 @@ def contract_metadata(*, config: dict[str, Any], head: str, solver: str, kernel:
         "width": "" if dynamic or size is None else str(size[1]),
         "recipe": recipe,
         "step": "" if step is None else str(step),
+        "risk_scale": repr(float(risk_scale)),
     }
 
 
+MAX_RISK_SCALE = 1000.0  # a calibration factor beyond this is a broken fit, not a calibration
 MAX_ITERS = 64  # unrolled bisection steps: 11 resolve 192 px to 0.05 px; more only cost time
 MAX_DISP_LIMIT = 1024.0  # px: no stereo benchmark or camera needs more
 MAX_EXPORT_SIDE = 16384  # px, a static export's height/width
@@ -142,6 +145,9 @@ def check_contract(meta: dict[str, str], path: str | Path) -> dict[str, Any]:
         "iters": _parse(meta, "iters", int, lambda v: 0 <= v <= MAX_ITERS, f"an integer 0-{MAX_ITERS}", path),
         "max_disp": _parse(meta, "max_disp", float, finite(0, MAX_DISP_LIMIT), f"a number in (0, {MAX_DISP_LIMIT:g}] px", path),
         "sigma": _parse(meta, "sigma", float, finite(0, 100), "a positive bandwidth (px)", path),
+        # older exports carry none: their risk output is raw (scale 1)
+        "risk_scale": _parse(meta, "risk_scale", float, finite(0, MAX_RISK_SCALE), f"a number in (0, {MAX_RISK_SCALE:g}]",
+                             path, default=1.0),
         "head": _parse(meta, "head", str, lambda v: v in ("risk", "expectation"), "risk or expectation", path),
         "solver": _parse(meta, "solver", str, lambda v: v in ("bisect", "exact"), "bisect or exact", path, default="bisect"),
         "pad_multiple": _parse(meta, "pad_multiple", int, lambda v: v == PAD_MULTIPLE, str(PAD_MULTIPLE), path),

@@ -19,6 +19,7 @@ from stereorisk import build_model
 from stereorisk.checkpoint import save_checkpoint
 from stereorisk.cli.app import UserError, app
 from stereorisk.export import FORBIDDEN_OPS, forbidden_nodes, read_metadata
+from stereorisk.export.metadata import float64_tensors
 from stereorisk.predict import Predictor
 
 ITERS = 11
@@ -111,6 +112,18 @@ def test_static_export_refuses_other_sizes(ckpt: Path, tmp_path: Path) -> None:
         pred(img, img)
 
 
+def test_float64_check_finds_doubles() -> None:
+    x = helper.make_tensor_value_info("x", TensorProto.FLOAT, [1])
+    y = helper.make_tensor_value_info("y", TensorProto.FLOAT, [1])
+    nodes = [helper.make_node("Cast", ["x"], ["x64"], to=TensorProto.DOUBLE, name="up"),
+             helper.make_node("Cast", ["x64"], ["y"], to=TensorProto.FLOAT, name="down")]
+    proto = helper.make_model(helper.make_graph(nodes, "g", [x], [y]))
+    found = float64_tensors(proto)
+    assert "Cast up" in found and "tensor x64" in found and "Cast down" not in found
+    plain = helper.make_model(helper.make_graph([helper.make_node("Relu", ["x"], ["y"])], "g", [x], [y]))
+    assert float64_tensors(plain) == []
+
+
 def test_forbidden_node_check_sees_subgraphs() -> None:
     then = helper.make_graph([helper.make_node("Loop", [], [])], "then", [], [])
     node = helper.make_node("If", ["c"], ["y"], then_branch=then, else_branch=helper.make_graph([], "e", [], []))
@@ -189,7 +202,14 @@ def test_exact_solver_exports_without_loops_and_matches_eager(ckpt: Path, tmp_pa
     proto = onnx.load(str(tmp_path / "m.onnx"))
     ops = [n.op_type for n in proto.graph.node]
     assert not set(ops) & set(FORBIDDEN_OPS)
-    assert ops.count("CumSum") >= 4 and "GatherElements" in ops  # closed form: cumulative sums + a gather
+    assert "MatMul" in ops and "GatherElements" in ops  # closed form: block sums + gathers
+    # no float64 anywhere (TensorRT has none): initializers, casts, and every inferred tensor type
+    inferred = onnx.shape_inference.infer_shapes(proto).graph
+    assert all(t.data_type != TensorProto.DOUBLE for t in inferred.initializer)
+    assert all(v.type.tensor_type.elem_type != TensorProto.DOUBLE
+               for v in list(inferred.value_info) + list(inferred.output))
+    assert not [n for n in inferred.node if n.op_type == "Cast"
+                and any(a.name == "to" and a.i == TensorProto.DOUBLE for a in n.attribute)]
     assert read_metadata(tmp_path / "m.onnx")["solver"] == "exact"
     left = np.random.default_rng(2).integers(0, 256, (64, 128, 3), dtype=np.uint8)
     right = np.roll(left, -5, axis=1)

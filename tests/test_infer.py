@@ -234,5 +234,6 @@ def test_shipped_model_risk_map_predicts_its_own_errors() -> None:
         r = risk[gt > 0]
         low.append(np.median(err[r <= np.quantile(r, 0.25)]))
         high.append(np.median(err[r >= np.quantile(r, 0.75)]))
-    assert (risk >= 1.1 - 1e-4).all()
+    # the Laplacian risk is at least sigma (1.1 px) before the model's calibration scale
+    assert (risk >= 1.1 * pred.info["risk_scale"] - 1e-3).all()
     assert max(low) * 2 < min(high), (low, high)  # measured: 0.32, 0.26 px vs 1.65, 0.88 px

@@ -228,37 +228,87 @@ def test_bad_arguments() -> None:
 
 # --- the closed-form solver ---------------------------------------------------------------------
 
-@pytest.mark.parametrize("kind", ["random", "unimodal", "bimodal", "peaked"])
-def test_exact_solver_matches_brute_force_and_30_step_bisection(kind: str) -> None:
-    rng = np.random.default_rng({"random": 10, "unimodal": 11, "bimodal": 12, "peaked": 13}[kind])
+def _family(kind: str, rng: np.random.Generator, n: int = N, pix: int = 300) -> np.ndarray:
     if kind == "peaked":  # nearly one-hot, at and between grid points, also at the range ends
-        p = _distributions("unimodal", 300, rng) ** 8
+        p = _distributions("unimodal", pix, rng, n=n) ** 8
         p[:3] = 0.0
-        p[0, 0], p[1, -1], p[2, 100] = 1.0, 1.0, 1.0
-        p /= p.sum(1, keepdims=True)
-    else:
-        p = _distributions(kind, 300, rng)
+        p[0, 0], p[1, -1], p[2, n // 2] = 1.0, 1.0, 1.0
+        return p / p.sum(1, keepdims=True)
+    return _distributions(kind, pix, rng, n=n)
+
+
+@pytest.mark.parametrize("sigma", [1.1, 0.5])
+@pytest.mark.parametrize("kind", ["random", "unimodal", "bimodal", "peaked"])
+def test_exact_solver_matches_brute_force_and_30_step_bisection(kind: str, sigma: float) -> None:
+    # 192 hypotheses over 192 px: the factors exp(range / sigma) of the float64 form reach e^384 here
+    rng = np.random.default_rng({"random": 10, "unimodal": 11, "bimodal": 12, "peaked": 13}[kind])
+    p = _family(kind, rng)
     vol = _to_volume(p)
-    y = l1_risk(vol, torch.from_numpy(D).float(), solver="exact")
+    y = l1_risk(vol, torch.from_numpy(D).float(), sigma=sigma, solver="exact")
     assert y.dtype == torch.float32 and y.shape == (1, 1, 300)
-    ref = minimise(p, D, 1.1)
+    ref = minimise(p, D, sigma)
     assert np.abs(y.numpy().ravel() - ref).max() <= 0.01
-    y30 = l1_risk(vol, torch.from_numpy(D).float(), iters=30)
+    y30 = l1_risk(vol, torch.from_numpy(D).float(), sigma=sigma, iters=30)
     assert (y - y30).abs().max() <= 0.01
 
 
-def test_exact_solver_with_per_pixel_uniform_hypotheses() -> None:
-    # the refined stage: each pixel has its own uniform grid (offset and spacing), 16 hypotheses
+@pytest.mark.parametrize("n", [48, 50, 7, 2])
+def test_uniform_grid_solvers_match_brute_force_at_other_sizes(n: int) -> None:
+    # 48 = the small preset; 50 and 7 do not split into equal blocks (padded), 2 is the minimum
+    rng = np.random.default_rng(n)
+    d = np.arange(n) * (192.0 / n)
+    p = np.concatenate([_family("random", rng, n, 100), _family("peaked", rng, n, 100)])
+    ref = minimise(p, d, 1.1)
+    vol, dv = _to_volume(p), torch.from_numpy(d).float()
+    for kw in ({"solver": "exact"}, {"iters": 30, "uniform": True}):
+        y = l1_risk(vol, dv, **kw).numpy().ravel()
+        assert np.abs(y - ref).max() <= 0.01, kw
+    # the prefix-sum bisection takes the same steps as the direct one: same result at 11 steps
+    fast = l1_risk(vol, dv, iters=11, uniform=True)
+    direct = l1_risk(vol, dv, iters=11)
+    assert (fast - direct).abs().max() <= 1e-3
+
+
+@pytest.mark.parametrize("sigma", [1.1, 0.5])
+def test_exact_solver_with_per_pixel_uniform_hypotheses(sigma: float) -> None:
+    # the refined stage: each pixel has its own uniform grid (offset and spacing), 16 hypotheses,
+    # spacings up to 12.8 px (a 192 px range)
     rng = np.random.default_rng(14)
     n, pix = 16, 400
     start = rng.uniform(0, 150, (pix, 1))
-    step = rng.uniform(0.1, 3.0, (pix, 1))
+    step = rng.uniform(0.1, 12.8, (pix, 1))
     d = start + step * np.arange(n)[None]
-    p = _distributions("random", pix, rng, n=n)
+    p = np.concatenate([_distributions("random", pix // 2, rng, n=n), _family("peaked", rng, n, pix // 2)])
     dv = torch.from_numpy(d.T.copy()).float().view(1, n, 1, pix)
-    y = l1_risk(_to_volume(p), dv, solver="exact")
-    ref = minimise(p, d, 1.1)
-    assert np.abs(y.numpy().ravel() - ref).max() <= 0.01
+    ref = minimise(p, d, sigma)
+    for kw in ({"solver": "exact"}, {"iters": 30, "uniform": True}):
+        y = l1_risk(_to_volume(p), dv, sigma=sigma, **kw)
+        assert np.abs(y.numpy().ravel() - ref).max() <= 0.01, kw
+
+
+def test_solvers_run_no_float64_op() -> None:
+    """Every op the uniform-grid solvers dispatch, recorded below PyTorch's dispatcher: none makes or
+    reads a float64 tensor (TensorRT and other runtimes have no float64)."""
+    from torch.utils._python_dispatch import TorchDispatchMode
+    from torch.utils._pytree import tree_leaves
+
+    seen: set[torch.dtype] = set()
+
+    class Dtypes(TorchDispatchMode):
+        def __torch_dispatch__(self, func, types, args=(), kwargs=None):
+            out = func(*args, **(kwargs or {}))
+            seen.update(t.dtype for t in tree_leaves((args, kwargs, out)) if isinstance(t, torch.Tensor))
+            return out
+
+    rng = np.random.default_rng(16)
+    shared = (_to_volume(_family("random", rng, 48, 64)), torch.arange(48.0) * 4.0)
+    per_pixel = (_to_volume(_family("random", rng, 16, 64)),
+                 torch.from_numpy(rng.uniform(0, 100, (1, 1, 1, 64))).float() + torch.arange(16.0).view(1, 16, 1, 1))
+    with Dtypes():
+        for prob, disp in (shared, per_pixel):
+            l1_risk(prob, disp, solver="exact")
+            l1_risk(prob, disp, iters=11, uniform=True)
+    assert torch.float32 in seen and torch.float64 not in seen, seen
 
 
 def test_exact_solver_shares_the_ift_gradient() -> None:
