@@ -152,9 +152,6 @@ def _interleaved(fns: dict[str, Callable[[], object]], repeats: int, warmup: int
     return {k: statistics.median(v) for k, v in times.items()}
 
 
-HEADS = ("expectation", "bisect11", "exact")
-
-
 def head_timing(preset: str, size: tuple[int, int], repeats: int) -> list[dict]:
     """The heads alone on both stages' real shapes at ``size``: the coarse stage's shared grid
     ``[1, N, H/4, W/4]`` and the refined stage's per-pixel grids ``[1, M, H/2, W/2]``; expectation,
@@ -237,7 +234,6 @@ def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkp
         if heads_only:
             continue
         with tempfile.TemporaryDirectory() as tmp:
-            h0, w0 = SIZES[sizes[0]]
             opts = ExportOptions(formats=("onnx", "ts"), out=Path(tmp) / "m", iters=11, height=h0, width=w0,
                                  dynamic=True, verify=False)
             t0 = time.perf_counter()

@@ -134,22 +134,15 @@ def calibrate(model, scenes: int = 64, *, seed: int = CALIBRATION_SEED, size: tu
     """
     import copy
 
-    from .data import SyntheticStereo
+    from .evaluate import evaluate, open_dataset
     from .predict import Predictor
 
     predictor = Predictor(copy.deepcopy(model).eval(), risk=True)
-    data = SyntheticStereo(scenes, seed=seed, height=size[0], width=size[1], max_disp=float(model.cfg.max_disp))
-    entries = []
-    for i in range(scenes):
-        s = data[i]
-        disp, risk = predictor.predict(s["left"], s["right"])
-        mask = np.asarray(s["valid"], bool) & np.isfinite(s["disp"])
-        if mask.any():
-            entries.append(image_entry(np.abs(disp[mask] - s["disp"][mask]), risk[mask]))
-        if progress:
-            progress(i + 1, scenes)
-    summary = summarise(entries)
-    scale = fit_risk_scale(summary["mean_error_px"] * 1.0, summary["mean_risk_px"] * 1.0)
+    data = open_dataset("synthetic", None, limit=scenes, seed=seed, size=size, max_disp=float(model.cfg.max_disp))
+    # the scenes scored exactly as `stereorisk eval synthetic` scores them, so eval re-measures the fit
+    summary = evaluate("synthetic", data, predictor=predictor, max_disp=float(model.cfg.max_disp),
+                       progress=progress)["confidence"]
+    scale = fit_risk_scale(summary["mean_error_px"], summary["mean_risk_px"])
     return {"risk_scale": scale, "scenes": scenes, "seed": seed, "size": list(size),
             "mean_error_px": summary["mean_error_px"], "mean_risk_raw_px": summary["mean_risk_px"],
             "mean_risk_calibrated_px": summary["mean_risk_px"] * scale,

@@ -79,7 +79,7 @@ def _confidence_entry(name: str, s: dict, pred: np.ndarray, risk: np.ndarray, ma
     gt = np.asarray(s["disp"], np.float32)
     mask = np.asarray(s["valid"], bool) & np.isfinite(gt)
     if name == "sceneflow":
-        mask &= (gt > 0) & (gt < max_disp)
+        mask &= metrics.sceneflow_mask(gt, max_disp)
     if not mask.any():
         return None
     return confidence.image_entry(np.abs(pred[mask] - gt[mask]), risk[mask])

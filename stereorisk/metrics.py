@@ -178,6 +178,11 @@ def _finish(key: str, total: float, n: float, n_valid: float, epe_name: str) -> 
     return 100.0 * total / n if n else float("nan")
 
 
+def sceneflow_mask(gt: np.ndarray, max_disp: float = 192.0) -> np.ndarray:
+    """The pixels SceneFlow scores: ``0 < gt < max_disp`` (px), finite."""
+    return np.isfinite(gt) & (gt > 0) & (gt < max_disp)
+
+
 def sceneflow(samples: Iterable[dict], max_disp: float = 192.0) -> dict:
     """SceneFlow: ``EPE`` (px) and ``bad-0.5/1/2/3`` (%) over ``0 < gt < max_disp``; per-image mean.
 
@@ -185,7 +190,7 @@ def sceneflow(samples: Iterable[dict], max_disp: float = 192.0) -> dict:
     """
     def prep(s):
         gt = np.asarray(s["gt"], np.float32)
-        return {"pred": s["pred"], "gt": gt, "mask_all": np.isfinite(gt) & (gt > 0) & (gt < max_disp)}
+        return {"pred": s["pred"], "gt": gt, "mask_all": sceneflow_mask(gt, max_disp)}
 
     return _bad_and_avg((prep(s) for s in samples), (0.5, 1, 2, 3), pooled=False, rms=False, epe_name="EPE",
                         regions=("all",))

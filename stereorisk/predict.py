@@ -7,7 +7,6 @@ numpy arrays; ``.pt`` checkpoints (and ``.ts`` / ``.pt2`` files) import torch wh
 
 from __future__ import annotations
 
-import math
 import sys
 from pathlib import Path
 from typing import Any, Callable
@@ -204,13 +203,11 @@ def default_model() -> Path:
 
 def checked_risk_scale(value: Any, path: str | Path) -> float:
     """A checkpoint's ``risk_scale`` as a float in ``(0, MAX_RISK_SCALE]``; anything else is refused."""
-    from .runtime import MAX_RISK_SCALE
+    from .runtime import MAX_RISK_SCALE, risk_scale_ok
 
-    try:
-        scale = float(value)
-    except (TypeError, ValueError):
-        scale = float("nan")
-    if not (math.isfinite(scale) and 0 < scale <= MAX_RISK_SCALE):
+    # a number as `export --calibrate-risk` stores it; a string or a tensor is not one
+    scale = float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else float("nan")
+    if not risk_scale_ok(scale):
         raise ValueError(f"{path}: its risk_scale is {value!r}, expected a number in (0, {MAX_RISK_SCALE:g}]; "
                          "re-export the model with 'stereorisk export --calibrate-risk'")
     return scale

@@ -216,6 +216,8 @@ class _Blocks:
     One matmul with a fixed ``[3, b]`` matrix sums each block; fixed ``[nb, nb]`` matrices (a banded
     Toeplitz product, no loop) carry the sums across blocks: ``c_end``/``a_end`` are ``C``/``A`` at
     each block's last node, ``b_start`` is ``B`` at its first, all ``[B, nb, HW]``; ``mass`` ``[B,1,HW]``.
+    ``incoming`` ``[B, nb, 3, HW]`` holds what each block receives from the others: ``C_(s-1)``,
+    ``A_(s-1)`` (0 for the first block) and ``B_(e+1)`` (0 for the last).
     """
 
     def __init__(self, p: Tensor, a: Tensor, b: int | None = None) -> None:
@@ -238,30 +240,38 @@ class _Blocks:
         self.a_end = _left_mul(_powers(a, b * jd, jd >= 0), sums[:, :, 1])
         self.b_start = _left_mul(_powers(a, -b * jd, jd <= 0), sums[:, :, 2])
         self.mass = self.c_end[:, -1:]
+        zero = torch.zeros_like(self.mass)
+        self.incoming = torch.stack([torch.cat([zero, self.c_end[:, :-1]], 1), torch.cat([zero, self.a_end[:, :-1]], 1),
+                                     torch.cat([self.b_start[:, 1:], zero], 1)], 2)
+
+    def node_matrix(self) -> Tensor:
+        """``[3b, b + 3]``: a block's hypotheses and its ``incoming`` sums -> ``C``, ``A``, ``B`` at its nodes.
+
+        ``C_(s+m) = C_(s-1) + local``, ``A_(s+m) = local + r^(m+1) A_(s-1)``, ``B_(s+m) = local + r^(b-m) B_(e+1)``.
+        """
+        b, a = self.b, self.a
+        m = torch.arange(b, device=a.device, dtype=a.dtype)
+        one, none = torch.ones_like(m), torch.zeros_like(m)
+        carry = torch.cat([torch.stack([one, none, none], 1), torch.stack([none, torch.exp(-(m + 1) * a), none], 1),
+                           torch.stack([none, none, torch.exp(-(b - m) * a)], 1)])  # [3b, 3]
+        return torch.cat([_inside(a, b), carry], 1)
 
     def block_of_root(self, r: Tensor) -> Tensor:
         """Index ``j*`` ``[B,1,HW]`` of the block whose span ``[d_(s-1), d_e]`` holds the root."""
-        b_after = torch.cat([self.b_start[:, 1:], torch.zeros_like(self.b_start[:, :1])], dim=1)
-        g_end = 2.0 * self.c_end - self.mass - self.a_end + r * b_after  # M G at every block's last node
+        g_end = 2.0 * self.c_end - self.mass - self.a_end + r * self.incoming[:, :, 2]  # M G at every block's last node
         return (g_end <= 0).sum(dim=1, keepdim=True).clamp_max(self.nb - 1)
 
-    def nodes_in(self, j: Tensor, r: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    def nodes_in(self, j: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``C_k``, ``A_k``, ``B_(k+1)`` for the ``b + 1`` nodes ``k = s-1 .. e`` of block ``j`` ``[B,1,HW]``.
 
         Each ``[B, b+1, HW]``; the first row (``k = s - 1``, the previous block's end) is 0 for ``j = 0``.
         """
         b = self.b
-        zero = torch.zeros_like(self.c_end[:, :1])
-        c_before = torch.cat([zero, self.c_end[:, :-1]], dim=1).gather(1, j)  # C_(s-1)
-        a_before = torch.cat([zero, self.a_end[:, :-1]], dim=1).gather(1, j)  # A_(s-1)
-        b_after = torch.cat([self.b_start[:, 1:], zero], dim=1).gather(1, j)  # B_(e+1)
+        inc = self.incoming.gather(1, j.unsqueeze(2).expand(-1, -1, 3, -1))[:, 0]  # [B, 3, HW]
         qj = self.q.gather(1, j.unsqueeze(2).expand(-1, -1, b, -1))[:, 0]  # [B, b, HW]
-        loc = _left_mul(_inside(self.a, b), qj)  # [B, 3b, HW]
-        m = torch.arange(b, device=qj.device, dtype=qj.dtype).view(1, -1, 1)
-        c = c_before + loc[:, :b]
-        a = loc[:, b:2 * b] + torch.exp(-(m + 1.0) * self.a) * a_before
-        bb = loc[:, 2 * b:] + torch.exp(-(b - m) * self.a) * b_after  # B_s .. B_e
-        return (torch.cat([c_before, c], 1), torch.cat([a_before, a], 1), torch.cat([bb, b_after], 1))
+        rows = _left_mul(self.node_matrix(), torch.cat([qj, inc], 1))  # [B, 3b, HW]
+        return (torch.cat([inc[:, :1], rows[:, :b]], 1), torch.cat([inc[:, 1:2], rows[:, b:2 * b]], 1),
+                torch.cat([rows[:, 2 * b:], inc[:, 2:]], 1))
 
 
 def _scan_nodes(p: Tensor, r: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
@@ -295,16 +305,7 @@ def _node_sums(p: Tensor, disp: Tensor, r: Tensor, a: Tensor) -> Callable[[Tenso
         return lambda k: (c.gather(1, k), aa.gather(1, k), bb.gather(1, k + 1))
     blk = _Blocks(p, a.reshape(()))
     b, nb = blk.b, blk.nb
-    zero = torch.zeros_like(blk.c_end[:, :1])
-    incoming = torch.stack([torch.cat([zero, blk.c_end[:, :-1]], 1),  # C_(s-1)
-                            torch.cat([zero, blk.a_end[:, :-1]], 1),  # A_(s-1)
-                            torch.cat([blk.b_start[:, 1:], zero], 1)], 2)  # B_(e+1); [B, nb, 3, HW]
-    m = torch.arange(b, device=p.device, dtype=p.dtype)
-    one, none = torch.ones_like(m), torch.zeros_like(m)
-    # C_(s+m) = C_(s-1) + local;  A_(s+m) = local + r^(m+1) A_(s-1);  B_(s+m) = local + r^(b-m) B_(e+1)
-    carry = torch.cat([torch.stack([one, none, none], 1), torch.stack([none, torch.exp(-(m + 1) * blk.a), none], 1),
-                       torch.stack([none, none, torch.exp(-(b - m) * blk.a)], 1)])  # [3b, 3]
-    rows = _blockwise(torch.cat([_inside(blk.a, b), carry], 1), torch.cat([blk.q, incoming], 2))
+    rows = _blockwise(blk.node_matrix(), torch.cat([blk.q, blk.incoming], 2))
     rows = rows.view(bsz, nb * 3 * b, h * w)  # block j: C rows, then A rows, then B rows
 
     def at(k: Tensor) -> tuple[Tensor, Tensor, Tensor]:
@@ -351,7 +352,7 @@ def _exact(p: Tensor, disp: Tensor, sigma: float) -> Tensor:
         blk = _Blocks(p, a.reshape(()))
         r = r.reshape(1, 1, 1)
         j = blk.block_of_root(r)
-        c, aa, bn = blk.nodes_in(j, r)  # nodes s-1 .. e
+        c, aa, bn = blk.nodes_in(j)  # nodes s-1 .. e
         mass = blk.mass
         g = 2.0 * c[:, 1:] - mass - aa[:, 1:] + r * bn[:, 1:]  # M G at s .. e
         k = j * blk.b - 1 + (g <= 0).sum(dim=1, keepdim=True)  # G(d_k) <= 0 < G(d_(k+1))

@@ -100,6 +100,13 @@ def contract_metadata(*, config: dict[str, Any], head: str, solver: str, kernel:
 
 
 MAX_RISK_SCALE = 1000.0  # a calibration factor beyond this is a broken fit, not a calibration
+
+
+def risk_scale_ok(value: float) -> bool:
+    """A usable ``risk_scale`` (export metadata or checkpoint): finite, in ``(0, MAX_RISK_SCALE]``."""
+    return math.isfinite(value) and 0 < value <= MAX_RISK_SCALE
+
+
 MAX_ITERS = 64  # unrolled bisection steps: 11 resolve 192 px to 0.05 px; more only cost time
 MAX_DISP_LIMIT = 1024.0  # px: no stereo benchmark or camera needs more
 MAX_EXPORT_SIDE = 16384  # px, a static export's height/width
@@ -146,7 +153,7 @@ def check_contract(meta: dict[str, str], path: str | Path) -> dict[str, Any]:
         "max_disp": _parse(meta, "max_disp", float, finite(0, MAX_DISP_LIMIT), f"a number in (0, {MAX_DISP_LIMIT:g}] px", path),
         "sigma": _parse(meta, "sigma", float, finite(0, 100), "a positive bandwidth (px)", path),
         # older exports carry none: their risk output is raw (scale 1)
-        "risk_scale": _parse(meta, "risk_scale", float, finite(0, MAX_RISK_SCALE), f"a number in (0, {MAX_RISK_SCALE:g}]",
+        "risk_scale": _parse(meta, "risk_scale", float, risk_scale_ok, f"a number in (0, {MAX_RISK_SCALE:g}]",
                              path, default=1.0),
         "head": _parse(meta, "head", str, lambda v: v in ("risk", "expectation"), "risk or expectation", path),
         "solver": _parse(meta, "solver", str, lambda v: v in ("bisect", "exact"), "bisect or exact", path, default="bisect"),

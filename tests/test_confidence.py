@@ -77,6 +77,20 @@ def test_contract_refuses_bad_risk_scales(raw: str) -> None:
         check_contract({**meta, "risk_scale": raw}, "m.onnx")
 
 
+@pytest.mark.parametrize("bad", [float("nan"), -2.0, 0.0, 1e9, "3"])
+def test_checkpoint_with_a_bad_risk_scale_is_refused(tmp_path: Path, bad) -> None:
+    import torch
+
+    from stereorisk.checkpoint import save_checkpoint
+    from stereorisk.predict import Predictor
+
+    ckpt = torch.load(tiny_checkpoint(tmp_path / "t.pt"), weights_only=True)
+    path = save_checkpoint(tmp_path / "bad.pt", {**{k: v for k, v in ckpt.items() if k not in ("format", "format_version")},
+                                                 "risk_scale": bad})
+    with pytest.raises(ValueError, match="risk_scale"):
+        Predictor.from_path(path, risk=True)
+
+
 def _synthetic_predictions(tmp: Path, n: int = 3) -> tuple[Path, list]:
     """Saved maps for the synthetic eval set: disparity = GT + noise, risk = the true |error|."""
     from stereorisk.evaluate import open_dataset
