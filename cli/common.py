@@ -12,6 +12,8 @@ from typing import Any, Optional
 import typer
 from rich.console import Console
 
+from stereorisk.config import KERNELS  # no torch: --help stays fast
+
 app = typer.Typer(
     name="stereorisk",
     help=(
@@ -203,5 +205,10 @@ def number_in(lo: float, hi: float):
 
 DEVICE_HELP = "auto (the fastest present: TensorRT, CUDA, OpenVINO, CPU; prints its pick), cpu, cuda, tensorrt, openvino."
 PRECISION_HELP = "fp32 or bf16 (layers in bf16; sampling, softmax, risk head in fp32): OpenVINO or a .pt checkpoint."
+MODEL_HELP = "Model: .onnx/.ts/.pt2/.pt, ARCH:PATH for ACVNet/GwcNet weights, or sgbm for OpenCV StereoSGBM (default: the shipped model)."
+HEAD_HELP = "Test-time head of a checkpoint: risk (L1-risk minimiser) or expectation (soft-argmin); same weights (default: the checkpoint's; ACVNet/GwcNet: expectation)."
+SOLVER_HELP = "L1-risk solver of a checkpoint: bisect (the paper's) or exact (closed form; Laplacian kernel)."
+KERNEL_HELP = "L1-risk interpolation kernel of a checkpoint: laplacian (the paper's) or gaussian."
+SIGMA_HELP = "L1-risk kernel bandwidth of a checkpoint, px (the paper's: 1.1)."
 ITERS_HELP = ("Risk-head bisection steps of a .pt checkpoint: N, or 'adaptive' for the paper's tolerance-stopped "
               "Algorithm 1 (default: 11, the same fixed steps as an export, so a .pt and its ONNX agree).")

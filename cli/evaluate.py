@@ -12,7 +12,7 @@ from rich.table import Table
 from stereorisk.evaluate import EVAL_DATASETS
 from stereorisk.runtime import DEVICES
 
-from .common import DEVICE_HELP, PRECISION_HELP, MAX_GENERATED_PIXELS, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, parse_size
+from .common import HEAD_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, MAX_GENERATED_PIXELS, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, parse_size
 
 
 def json_safe(obj: Any) -> Any:
@@ -32,15 +32,17 @@ def json_safe(obj: Any) -> Any:
 def eval_(
     dataset: str = typer.Argument(..., callback=choice(*EVAL_DATASETS), help="sceneflow | kitti15 | kitti12 | middlebury | eth3d | synthetic"),
     root: Optional[Path] = typer.Argument(None, help="Dataset root (not used by synthetic)."),
-    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model (.pt/.onnx/.ts/.pt2), or sgbm for OpenCV StereoSGBM (default: the shipped model)."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help=MODEL_HELP),
     predictions: Optional[Path] = typer.Option(None, "--predictions", help="Score precomputed maps (NAME.png/.pfm/.npy or infer's NAME_disp.*) instead of a model."),
     split: Optional[str] = typer.Option(None, "--split", help="Dataset split (default: the one with ground truth)."),
     max_disp: Optional[float] = typer.Option(None, "--max-disp", callback=number_in(1.0, 1024.0), help="SceneFlow GT cut-off / synthetic range, px (default: 192)."),
     limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Evaluate only the first N pairs (synthetic: N scenes, default 50)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write every number and the settings to this JSON file."),
-    head: Optional[str] = typer.Option(None, "--head", callback=choice("risk", "expectation"), help="Test-time head: risk or expectation (same weights)."),
     iters: Optional[str] = typer.Option(None, "--iters", callback=iters_value, help=ITERS_HELP),
-    solver: Optional[str] = typer.Option(None, "--solver", callback=choice("bisect", "exact"), help="L1-risk solver for .pt models: bisect or exact (default: the model's)."),
+    head: Optional[str] = typer.Option(None, "--head", callback=choice("risk", "expectation"), help=HEAD_HELP),
+    solver: Optional[str] = typer.Option(None, "--solver", callback=choice("bisect", "exact"), help=SOLVER_HELP),
+    kernel: Optional[str] = typer.Option(None, "--kernel", callback=choice(*KERNELS), help=KERNEL_HELP),
+    sigma: Optional[float] = typer.Option(None, "--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP),
     resolution: str = typer.Option("Q", "--resolution", callback=choice("F", "H", "Q"), help="Middlebury resolution: F, H or Q."),
     seed: int = typer.Option(2026, "--seed", help="Synthetic: scene seed (held out from training seeds)."),
     size: str = typer.Option("256x512", "--size", help="Synthetic: image size HEIGHTxWIDTH."),
@@ -89,7 +91,7 @@ def eval_(
         ds = open_dataset(dataset, root, split=split, max_disp=cut, resolution=resolution, limit=limit, seed=seed,
                           size=parse_size(size, "--size", MAX_GENERATED_PIXELS, min_side=16))
         predictor = load_predictor(model, device, threads, precision=precision, head=head, iters=iters, solver=solver,
-                                   risk="auto") if predictions is None else None
+                                   kernel=kernel, sigma=sigma, risk="auto") if predictions is None else None
         if predictions is not None and not predictions.is_dir():
             raise UserError(f"--predictions {predictions}: not a folder")
         with Progress(console=err_console, transient=True) as bar:
@@ -101,7 +103,8 @@ def eval_(
     settings = {"dataset": dataset, "root": str(root) if root else None, "split": split, "max_disp": cut,
                 "model": str(model) if model else None, "predictions": str(predictions) if predictions else None}
     if predictor is not None:
-        settings.update({k: predictor.info.get(k) for k in ("preset", "head", "iters", "solver", "recipe", "step", "provider")})
+        settings.update({k: predictor.info.get(k) for k in ("arch", "preset", "head", "iters", "solver", "kernel", "sigma",
+                                                            "recipe", "step", "provider")})
     if dataset == "synthetic":
         settings.update({"seed": seed, "size": size})
     table = Table(title=f"{dataset} ({result['pairs']} pairs)")

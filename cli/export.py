@@ -8,12 +8,12 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from .common import UserError, choice, command, console, err_console, require_torch_for, styled
+from .common import KERNEL_HELP, KERNELS, SIGMA_HELP, UserError, choice, command, console, err_console, number_in, require_torch_for, styled
 
 
 @command("export")
 def export_(
-    checkpoint: Path = typer.Option(..., "--checkpoint", "-c", help="A .pt checkpoint written by stereorisk train."),
+    checkpoint: Path = typer.Option(..., "--checkpoint", "-c", help="A .pt checkpoint written by stereorisk train, or an official ACVNet/GwcNet checkpoint (ARCH:PATH, or a path recognised from its keys)."),
     onnx_: bool = typer.Option(False, "--onnx", help="Write an ONNX model (onnxruntime, TensorRT)."),
     torchscript: bool = typer.Option(False, "--torchscript", help="Write a TorchScript model (.ts, libtorch)."),
     pt2: bool = typer.Option(False, "--pt2", help="Write a torch.export program (.pt2)."),
@@ -28,6 +28,8 @@ def export_(
     input_dtype: str = typer.Option("float32", "--input-dtype", callback=choice("float32", "uint8"), help="Input tensor type: float32 or uint8 (both 0-255)."),
     head: Optional[str] = typer.Option(None, "--head", callback=choice("risk", "expectation"), help="Override the checkpoint's head: risk or expectation."),
     solver: str = typer.Option("bisect", "--solver", callback=choice("bisect", "exact"), help="L1-risk solver: bisect (--iters unrolled steps, the paper's) or exact (closed form)."),
+    kernel: Optional[str] = typer.Option(None, "--kernel", callback=choice(*KERNELS), help=KERNEL_HELP),
+    sigma: Optional[float] = typer.Option(None, "--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP),
     fp16: bool = typer.Option(False, "--fp16", help="ONNX in fp16 for the CUDA provider (sampling, softmax and risk head stay fp32); writes NAME-fp16.onnx."),
     risk: bool = typer.Option(False, "--risk", help="Second output 'risk' (B x H x W): the refined stage's minimum L1 risk per pixel (px; a confidence map)."),
     strict: bool = typer.Option(False, "--strict", help="Exit 1 when verification fails (the file is kept either way)."),
@@ -48,6 +50,8 @@ def export_(
       stereorisk export --onnx --dynamic --risk --checkpoint runs/demo/last.pt   (adds the risk output)
 
       stereorisk export --onnx --dynamic --risk --weights --calibrate-risk 64 --checkpoint runs/demo/last.pt
+
+      stereorisk export --onnx --dynamic --head risk --checkpoint acvnet:sceneflow.ckpt --out models/acvnet-risk
     """
     require_torch_for("export")
     from stereorisk.checkpoint import CheckpointError
@@ -57,7 +61,7 @@ def export_(
     try:
         options = ExportOptions(formats=formats, out=out, weights=weights, iters=iters, height=height, width=width,
                                 dynamic=dynamic, opset=opset, exporter=exporter, input_dtype=input_dtype, head=head,
-                                solver=solver, fp16=fp16, risk=risk, force=force, check_bf16=check_bf16,
+                                solver=solver, kernel=kernel, sigma=sigma, fp16=fp16, risk=risk, force=force, check_bf16=check_bf16,
                                 calibrate_risk=calibrate_risk)
         result = export_checkpoint(checkpoint, options, progress=lambda msg: err_console.print(msg))
     except ExportError as exc:
@@ -104,10 +108,10 @@ def export_(
 
 @command()
 def benchmark(
-    presets: str = typer.Option("small,paper", "--presets", help="Comma-separated presets to measure."),
+    presets: str = typer.Option("small,paper", "--presets", help="Comma-separated presets to measure: paper, small, tiny, or a published network (acvnet, gwcnet-g, gwcnet-gc)."),
     sizes: str = typer.Option("kitti,sceneflow", "--sizes", help="kitti (384x1248) and/or sceneflow (544x960)."),
     repeats: int = typer.Option(3, "--repeats", min=1, help="Timed runs per variant (the paper preset uses a third, at least 1)."),
-    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", "-c", help="Weights to measure (default: random weights of each preset)."),
+    checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", "-c", help="Weights to measure: a .pt, or ARCH:PATH for official ACVNet/GwcNet weights (default: random weights of each preset)."),
     device: str = typer.Option("auto", "--device", help="auto also measures onnxruntime's CUDA provider when present; cpu skips it."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write every number to this JSON file."),
     markdown_out: Optional[Path] = typer.Option(None, "--markdown", help="Write Markdown tables for the docs to this file."),
@@ -119,37 +123,48 @@ def benchmark(
     bisection and the exact solver, and the heads alone on both stages' shapes (timed round-robin,
     so compare the ratios).
 
-    Example: stereorisk benchmark --presets small --sizes kitti --repeats 5 --markdown bench.md
+    Examples:
+
+      stereorisk benchmark --presets small --sizes kitti --repeats 5 --markdown bench.md
+
+      stereorisk benchmark --presets acvnet --sizes kitti --heads-only --checkpoint acvnet:sceneflow.ckpt
     """
     import json
 
     require_torch_for("benchmark")
     from stereorisk import PRESETS
+    from stereorisk.config import ARCHS
     from stereorisk.export.benchmark import SIZES, markdown, run
     from stereorisk.io import atomic_path
 
     names = [p.strip() for p in presets.split(",") if p.strip()]
-    bad = [p for p in names if p not in PRESETS] + [z for z in sizes.split(",") if z not in SIZES]
+    known = (*PRESETS, *ARCHS)
+    bad = [p for p in names if p not in known] + [z for z in sizes.split(",") if z not in SIZES]
     if bad or not names:
-        raise typer.BadParameter(f"unknown preset/size {', '.join(bad) or '(none)'}; presets: {', '.join(PRESETS)}, "
+        raise typer.BadParameter(f"unknown preset/size {', '.join(bad) or '(none)'}; presets: {', '.join(known)}, "
                                  f"sizes: {', '.join(SIZES)}")
     if checkpoint is not None and len(names) > 1:
         raise UserError("--checkpoint fixes the weights (and so the preset): pass one preset with it")
     if checkpoint is not None:  # before minutes of exporting: a file that is not a checkpoint is one line
-        from stereorisk.checkpoint import CheckpointError, model_from_checkpoint
+        from stereorisk.checkpoint import CheckpointError
+        from stereorisk.official import load_network
+        from stereorisk.predict import split_model_spec
 
+        arch, path = split_model_spec(checkpoint)
         try:
-            model_from_checkpoint(checkpoint)
+            load_network(path, arch)
         except CheckpointError as exc:
             raise UserError(str(exc).splitlines()[0]) from None
     taken = [p for p in (json_out, markdown_out) if p is not None and p.exists()]
     if taken:  # before minutes of timing
         raise UserError(f"{taken[0]} exists already; remove it or choose another file")
-    reps = {p: (max(1, repeats // 3) if p == "paper" else repeats) for p in names}
+    heavy = ("paper", *ARCHS)  # seconds per pair on a CPU
+    reps = {p: (max(1, repeats // 3) if p in heavy else repeats) for p in names}
     report = run(names, sizes.split(","), reps, checkpoint=str(checkpoint) if checkpoint else None, device=device,
                  heads_only=heads_only, progress=lambda msg: err_console.print(msg))
     md = markdown(report)
-    machine_line, e2e, *heads = md.split("\n\n")
+    machine_line, *parts = md.split("\n\n")
+    e2e, heads = (parts[0], parts[1:]) if report.rows else ("", parts)  # --heads-only has no end-to-end table
     table = Table(title="stereorisk benchmark (medians; ratios are to eager on the same preset and size)")
     for col in ("preset", "size", "variant", "ms", "vs eager", "peak RSS MB", "GFLOP/s", "% matmul"):
         table.add_column(col, justify="left" if col in ("preset", "size", "variant") else "right")

@@ -9,19 +9,23 @@ import typer
 
 from stereorisk.runtime import DEVICES
 
-from .common import DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, make_out_dir, parse_formats
+from .common import HEAD_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, make_out_dir, parse_formats
 
 
 @command()
 def infer(
     left: str = typer.Argument(..., help="Left image, a folder of left images, or a quoted glob such as 'seq/left/*.png'."),
     right: str = typer.Argument(..., help="Right image / folder / glob (paired with the left by file name; globs by relative path)."),
-    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model (.onnx/.ts/.pt2/.pt), or sgbm for OpenCV StereoSGBM (default: the shipped model)."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help=MODEL_HELP),
     out: Path = typer.Option(Path("disparity"), "--out", "-o", help="Output folder."),
     format_: list[str] = typer.Option(["png16", "color"], "--format", "-f", help="png16, pfm, npy, color, risk (comma-separated or repeated)."),
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
     precision: str = typer.Option("fp32", "--precision", callback=choice("fp32", "bf16"), help=PRECISION_HELP),
     iters: Optional[str] = typer.Option(None, "--iters", callback=iters_value, help=ITERS_HELP),
+    head: Optional[str] = typer.Option(None, "--head", callback=choice("risk", "expectation"), help=HEAD_HELP),
+    solver: Optional[str] = typer.Option(None, "--solver", callback=choice("bisect", "exact"), help=SOLVER_HELP),
+    kernel: Optional[str] = typer.Option(None, "--kernel", callback=choice(*KERNELS), help=KERNEL_HELP),
+    sigma: Optional[float] = typer.Option(None, "--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP),
     threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
     color_max: Optional[float] = typer.Option(None, "--color-max", callback=number_in(1.0, 1024.0), help="Disparity (px) drawn white in color maps (default: each frame's max)."),
     max_risk: Optional[float] = typer.Option(None, "--max-risk", callback=number_in(0.0, 1024.0), help="Sparse maps: pixels whose risk (expected |error|, px) is above this are invalid (0 in KITTI PNG, NaN in PFM/NPY); prints the density."),
@@ -42,6 +46,8 @@ def infer(
       stereorisk infer seq/left seq/right --model model.onnx --format png16,pfm --out seq/disp
 
       stereorisk infer left.png right.png --format png16,risk --max-risk 1.0
+
+      stereorisk infer left.png right.png --model acvnet:sceneflow.ckpt --head risk
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
@@ -57,7 +63,8 @@ def infer(
         raise UserError(str(exc)) from None
     out_dir = make_out_dir(out)
     needs_risk = "risk" in formats or max_risk is not None
-    predictor = load_predictor(model, device, threads, precision=precision, iters=iters, risk=needs_risk)
+    predictor = load_predictor(model, device, threads, precision=precision, iters=iters, head=head, solver=solver,
+                               kernel=kernel, sigma=sigma, risk=needs_risk)
     provider = predictor.info.get("provider", "?")
     densities: list[float] = []
 

@@ -10,18 +10,22 @@ from rich.table import Table
 
 from stereorisk.runtime import DEVICES
 
-from .common import DEVICE_HELP, PRECISION_HELP, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor
+from .common import HEAD_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor
 
 
 @command()
 def submit(
     benchmark: str = typer.Argument(..., help="kitti15 or kitti12."),
     root: Path = typer.Argument(..., help="The benchmark root (holding testing/) or its testing/ folder."),
-    model: Optional[Path] = typer.Option(None, "--model", "-m", help="Model (.onnx/.ts/.pt2/.pt), or sgbm for OpenCV StereoSGBM (default: the shipped model)."),
+    model: Optional[Path] = typer.Option(None, "--model", "-m", help=MODEL_HELP),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Zip to write (default: BENCHMARK_submission.zip; with --limit N: BENCHMARK_dryrun_N.zip)."),
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
     precision: str = typer.Option("fp32", "--precision", callback=choice("fp32", "bf16"), help=PRECISION_HELP),
     iters: Optional[str] = typer.Option(None, "--iters", callback=iters_value, help=ITERS_HELP),
+    head: Optional[str] = typer.Option(None, "--head", callback=choice("risk", "expectation"), help=HEAD_HELP),
+    solver: Optional[str] = typer.Option(None, "--solver", callback=choice("bisect", "exact"), help=SOLVER_HELP),
+    kernel: Optional[str] = typer.Option(None, "--kernel", callback=choice(*KERNELS), help=KERNEL_HELP),
+    sigma: Optional[float] = typer.Option(None, "--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP),
     threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
     limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Dry run on the first N pairs (not uploadable)."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing zip."),
@@ -33,6 +37,8 @@ def submit(
       stereorisk submit kitti15 datasets/KITTI2015 --model model.onnx --out kitti15.zip
 
       stereorisk submit kitti12 datasets/KITTI2012/testing --limit 5
+
+      stereorisk submit kitti15 datasets/KITTI2015 --model acvnet:kitti15.ckpt --head risk
     """
     import time
 
@@ -58,7 +64,8 @@ def submit(
         pairs = list_test_pairs(bench, root, limit)
     except SubmissionError as exc:
         raise UserError(str(exc)) from None
-    predictor = load_predictor(model, device, threads, precision=precision, iters=iters)
+    predictor = load_predictor(model, device, threads, precision=precision, iters=iters, head=head, solver=solver,
+                               kernel=kernel, sigma=sigma)
     provider = predictor.info.get("provider", "?")
     t0 = time.perf_counter()
     columns = (TextColumn(f"{bench.name}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
@@ -82,6 +89,8 @@ def submit(
     table.add_row("seconds", f"{seconds:.1f} ({stats.ms_per_frame:.0f} ms/frame in the model)")
     table.add_row("provider", provider)
     table.add_row("model", str(predictor.info.get("model")))
+    if predictor.info.get("head"):  # which network and head made the maps (SGBM has none)
+        table.add_row("network", f"{predictor.info.get('arch') or 'stereorisk'}, {predictor.info['head']} head")
     table.add_row("zip", str(zip_path))
     table.add_row("upload", bench.upload)
     console.print(table)

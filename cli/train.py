@@ -14,12 +14,15 @@ from .common import UserError, choice, command, console, parse_recipe_value, par
 
 @command()
 def models() -> None:
-    """List the model presets with their parameter counts and hypothesis settings.
+    """List the model presets with their parameter counts and hypothesis settings, and the published
+    networks whose official checkpoints load (--model ARCH:PATH).
 
     Example: stereorisk models
     """
     require_torch_for("models")
     from stereorisk import PRESETS, model_from_config
+    from stereorisk.config import ARCHS
+    from stereorisk.official import OFFICIAL_PARAMETERS, build_arch
 
     table = Table(title="Stereo Risk presets")
     for col in ("preset", "parameters", "max disp (px)", "coarse hyp.", "refined hyp.", "hourglasses"):
@@ -30,6 +33,14 @@ def models() -> None:
             name, f"{n:,}", f"{cfg.max_disp:g}", str(cfg.coarse_hypotheses), str(cfg.fine_hypotheses),
             f"{cfg.coarse_hourglasses}+{cfg.fine_hourglasses}",
         )
+    console.print(table)
+    table = Table(title="Published networks (official checkpoints: --model ARCH:PATH; heads: expectation, risk)")
+    for col in ("network", "parameters", "official", "max disp (px)", "hypotheses (full res.)"):
+        table.add_column(col, justify="right" if col != "network" else "left")
+    for arch in ARCHS:
+        net = build_arch(arch)
+        n = sum(p.numel() for p in net.parameters())
+        table.add_row(arch, f"{n:,}", f"{OFFICIAL_PARAMETERS[arch]:,}", f"{net.cfg.max_disp:g}", f"{int(net.cfg.max_disp)} (1 px)")
     console.print(table)
 
 

@@ -152,19 +152,34 @@ def _interleaved(fns: dict[str, Callable[[], object]], repeats: int, warmup: int
     return {k: statistics.median(v) for k, v in times.items()}
 
 
+def _network(preset: str):
+    """Random weights of a Stereo Risk preset or of a published network (ACVNet, GwcNet)."""
+    from stereorisk.config import ARCHS
+    from stereorisk.official import build_arch
+
+    torch.manual_seed(0)
+    return build_arch(preset) if preset in ARCHS else build_model(preset)
+
+
 def head_timing(preset: str, size: tuple[int, int], repeats: int) -> list[dict]:
-    """The heads alone on both stages' real shapes at ``size``: the coarse stage's shared grid
-    ``[1, N, H/4, W/4]`` and the refined stage's per-pixel grids ``[1, M, H/2, W/2]``; expectation,
-    11-step bisection and the exact solver as the network runs them (ms, medians, interleaved)."""
-    model = build_model(preset)
+    """The heads alone on each stage's real shapes at ``size``; expectation, 11-step bisection and the
+    exact solver as the network runs them (ms, medians, interleaved). Stereo Risk: the coarse stage's
+    shared grid ``[1, N, H/4, W/4]`` and the refined stage's per-pixel grids ``[1, M, H/2, W/2]``;
+    ACVNet / GwcNet: their one full-resolution volume ``[1, max_disp, H, W]`` (1-px grid)."""
+    model = _network(preset)
     c = model.cfg
     g = torch.Generator().manual_seed(0)
-    h4, w4 = size[0] // 4, size[1] // 4
     rows = []
-    coarse = torch.softmax(torch.randn(1, c.coarse_hypotheses, h4, w4, generator=g) * 3.0, dim=1)
-    half = torch.rand(1, size[0] // 2, size[1] // 2, generator=g) * c.max_disp
-    fine = torch.softmax(torch.randn(1, c.fine_hypotheses, size[0] // 2, size[1] // 2, generator=g) * 3.0, dim=1)
-    for stage, prob, disp in (("coarse", coarse, model.coarse_hypotheses()), ("refined", fine, model.refined_hypotheses(half))):
+    if hasattr(model, "hypotheses"):  # a published network: one stage at full resolution
+        full = torch.softmax(torch.randn(1, int(c.max_disp), *size, generator=g) * 3.0, dim=1)
+        stages = [("full", full, model.hypotheses())]
+    else:
+        h4, w4 = size[0] // 4, size[1] // 4
+        coarse = torch.softmax(torch.randn(1, c.coarse_hypotheses, h4, w4, generator=g) * 3.0, dim=1)
+        half = torch.rand(1, size[0] // 2, size[1] // 2, generator=g) * c.max_disp
+        fine = torch.softmax(torch.randn(1, c.fine_hypotheses, size[0] // 2, size[1] // 2, generator=g) * 3.0, dim=1)
+        stages = [("coarse", coarse, model.coarse_hypotheses()), ("refined", fine, model.refined_hypotheses(half))]
+    for stage, prob, disp in stages:
         fns = {"expectation": lambda p=prob, d=disp: expectation(p, d),
                "bisect11": lambda p=prob, d=disp: l1_risk(p, d, iters=11, sigma=c.sigma, uniform=True),
                "exact": lambda p=prob, d=disp: l1_risk(p, d, solver="exact", sigma=c.sigma)}
@@ -202,7 +217,8 @@ def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkp
 
     ``heads_only``: only what the disparity head costs (the heads alone, and the whole eager
     network with each head), no exports or runtimes: minutes instead of tens of minutes."""
-    from stereorisk.checkpoint import model_from_checkpoint
+    from stereorisk.official import load_network
+    from stereorisk.predict import split_model_spec
     from stereorisk.runtime import DeviceError, cpu_supports_bf16, openvino_available, openvino_model, ort_session
 
     from .pipeline import ExportOptions, export_model
@@ -214,10 +230,10 @@ def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkp
     cuda = "CUDAExecutionProvider" in ort.get_available_providers() and device != "cpu"
     for preset in presets:
         if checkpoint:
-            model, _ = model_from_checkpoint(checkpoint)
+            arch, path = split_model_spec(checkpoint)
+            model, _ = load_network(path, arch)
         else:
-            torch.manual_seed(0)
-            model = build_model(preset)
+            model = _network(preset)
         model.configure_head(iters=11)
         model.eval()
         reps = repeats.get(preset, 3)
@@ -294,6 +310,8 @@ def markdown(report: Report) -> str:
              f"onnxruntime {m.get('onnxruntime', '-')}; fp32 matmul {report.matmul_gflops:.1f} GFLOP/s.", "",
              "| preset | size | variant | median ms | vs eager | peak RSS MB | GFLOP/s | % of matmul |",
              "|---|---|---|---:|---:|---:|---:|---:|"]
+    if not report.rows:  # --heads-only: no end-to-end table (an empty one would render as a stray header)
+        lines = lines[:1]
     eager = {(r.preset, r.size): r.median_ms for r in report.rows if r.variant == "eager"}
     for r in report.rows:
         ratio = r.median_ms / eager[(r.preset, r.size)] if (r.preset, r.size) in eager else float("nan")

@@ -41,7 +41,8 @@ def model_metadata(model: StereoRisk, *, input_dtype: str, dynamic: bool, size: 
         config=cfg.to_dict(), head=cfg.head, solver=cfg.solver, kernel=cfg.kernel, sigma=cfg.sigma,
         max_disp=cfg.max_disp, iters=cfg.iters or 0, precision=precision_of(model), outputs=tuple(output_names(model)),
         input_dtype=input_dtype, dynamic=dynamic, size=size, package_version=stereorisk.__version__,
-        preset=str(recipe.get("preset", "")), recipe=str(recipe.get("name", "")), step=step, risk_scale=risk_scale)
+        preset=str(recipe.get("preset", "")), recipe=str(recipe.get("name", "")), step=step, risk_scale=risk_scale,
+        arch=getattr(cfg, "arch", "stereorisk"))
 
 
 # Op types whose inputs must be fp32 even in an fp16 export (why: stereorisk.model.FP32_PARTS; the

@@ -16,8 +16,10 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from stereorisk.checkpoint import model_from_checkpoint, save_weights
+from stereorisk.checkpoint import save_checkpoint, save_weights
 from stereorisk.model import StereoRisk
+from stereorisk.official import load_network
+from stereorisk.predict import split_model_spec
 from stereorisk.runtime import openvino_available, openvino_bf16_available, openvino_min_side
 
 from .exporters import export_onnx, export_pt2, export_torchscript, half_model
@@ -45,6 +47,8 @@ class ExportOptions:
     input_dtype: str = "float32"  # or uint8
     head: str | None = None  # override the checkpoint's head
     solver: str = "bisect"  # or exact
+    kernel: str | None = None  # override the checkpoint's risk kernel (laplacian, gaussian)
+    sigma: float | None = None  # override the checkpoint's kernel bandwidth (px)
     fp16: bool = False  # ONNX only: convolutions in fp16 for the CUDA provider
     risk: bool = False  # second output: the minimum L1 risk per pixel
     verify: bool = True  # check every file against PyTorch eager (the benchmark skips it)
@@ -114,16 +118,18 @@ class ExportResult:
 
 def configure(model: StereoRisk, options: ExportOptions) -> StereoRisk:
     """Set the export's head on ``model`` (fixed steps, solver, head, risk output) in eval mode."""
-    model.configure_head(iters=options.iters, solver=options.solver, **({"head": options.head} if options.head else {}))
+    overrides = {k: getattr(options, k) for k in ("head", "kernel", "sigma") if getattr(options, k) is not None}
+    model.configure_head(iters=options.iters, solver=options.solver, **overrides)
     model.return_risk = options.risk
     return model.eval()
 
 
 def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
                       progress: Callable[[str], None] | None = None) -> ExportResult:
-    """Write (and verify) every format of ``options`` from a ``.pt`` checkpoint; see the module docstring."""
-    checkpoint = Path(checkpoint)
-    model, ckpt = model_from_checkpoint(checkpoint)
+    """Write (and verify) every format of ``options`` from a ``.pt`` checkpoint, or an official
+    ACVNet/GwcNet one (``acvnet:PATH``, or a path recognised from its keys); see the module docstring."""
+    arch, checkpoint = split_model_spec(checkpoint)
+    model, ckpt = load_network(checkpoint, arch)
     planned = [output_path(checkpoint, options, f) for f in (*options.formats, *(("pt",) if options.weights else ()))]
     for path in planned:  # before anything is written: a run's last.pt or an earlier export is not ours
         if path.resolve() == checkpoint.resolve():
@@ -143,7 +149,11 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
         slim = output_path(checkpoint, options, "pt")
         slim.parent.mkdir(parents=True, exist_ok=True)
         extra = {"risk_scale": scale, "risk_calibration": calibration} if calibration else None
-        weights = save_weights(checkpoint, slim, extra)
+        if "arch" in ckpt:  # an official file: the same weights as a stereorisk checkpoint naming its network
+            weights = save_checkpoint(slim, {"model": model.state_dict(), "config": model.cfg.to_dict(),
+                                             "recipe": ckpt["recipe"], "step": ckpt.get("step"), **(extra or {})})
+        else:
+            weights = save_weights(checkpoint, slim, extra)
     result = export_model(model, options, base=checkpoint, recipe=ckpt.get("recipe"), step=ckpt.get("step"),
                           progress=progress, risk_scale=scale)
     result.weights = weights

@@ -10,9 +10,9 @@ from typing import Any
 
 import torch
 
-from .config import ModelConfig
+from torch import nn
+
 from .io import atomic_path
-from .model import StereoRisk, model_from_config
 
 FORMAT = "stereorisk-checkpoint"
 FORMAT_VERSION = 1
@@ -20,6 +20,10 @@ FORMAT_VERSION = 1
 
 class CheckpointError(ValueError):
     """A file that is not a readable stereorisk checkpoint."""
+
+
+class ForeignCheckpoint(CheckpointError):
+    """A loadable checkpoint dict without the stereorisk tag (e.g. an official ACVNet/GwcNet file)."""
 
 
 def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
@@ -41,7 +45,7 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
         first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
         raise CheckpointError(f"{path}: not a loadable stereorisk checkpoint ({first[:160]})") from exc
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise CheckpointError(f"{path}: not a stereorisk checkpoint (no '{FORMAT}' tag); pass a .pt written by 'stereorisk train'")
+        raise (ForeignCheckpoint if isinstance(ckpt, dict) else CheckpointError)(f"{path}: not a stereorisk checkpoint (no '{FORMAT}' tag); pass a .pt written by 'stereorisk train'")
     version = ckpt.get("format_version", 0)
     if not isinstance(version, int) or isinstance(version, bool):
         raise CheckpointError(f"{path}: format_version is {version!r}, not an integer; not a stereorisk checkpoint")
@@ -56,11 +60,14 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
     return ckpt
 
 
-def model_from_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[StereoRisk, dict[str, Any]]:
-    """Build the network stored in a checkpoint and load its weights; returns ``(model, checkpoint)``."""
+def model_from_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[nn.Module, dict[str, Any]]:
+    """Build the network stored in a checkpoint (a Stereo Risk network, or a published one whose
+    config names an ``arch``) and load its weights; returns ``(model, checkpoint)``."""
+    from .official import network_from_config  # imports the networks, which import this module's users
+
     ckpt = load_checkpoint(path, map_location)
     try:
-        model = model_from_config(ModelConfig.from_dict(ckpt["config"]))
+        model = network_from_config(ckpt["config"])
         model.load_state_dict(ckpt["model"])
     except (KeyError, TypeError, ValueError, RuntimeError) as exc:
         raise CheckpointError(f"{path}: checkpoint does not hold a valid model ({str(exc).splitlines()[0][:160]})") from exc

@@ -26,8 +26,25 @@ def from_plain_dict(cls: type, data: dict[str, Any], *, strict: bool = True) -> 
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items() if k in names})
 
 
+class _Stored:
+    """Conversions every stored config shares (checkpoints and export metadata hold plain dicts)."""
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-Python dict (lists, numbers, strings) — safe for ``torch.load(weights_only=True)``."""
+        return plain_dict(self)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]):
+        """Inverse of :meth:`to_dict`; unknown keys are an error (a config from a newer version)."""
+        return from_plain_dict(cls, data)
+
+    def replace(self, **overrides: Any):
+        """A copy with some fields changed (validated)."""
+        return dataclasses.replace(self, **overrides)
+
+
 @dataclass(frozen=True)
-class ModelConfig:
+class ModelConfig(_Stored):
     """Everything that defines a Stereo Risk network. Disparities are in full-resolution pixels.
 
     Defaults are the ``paper`` preset (appendix tables of the paper).
@@ -117,18 +134,64 @@ class ModelConfig:
         if self.kernel not in KERNELS:
             raise bad("kernel", " or ".join(KERNELS))
 
-    def to_dict(self) -> dict[str, Any]:
-        """Plain-Python dict (lists, numbers, strings) — safe for ``torch.load(weights_only=True)``."""
-        return plain_dict(self)
 
-    @classmethod
-    def from_dict(cls, data: dict[str, Any]) -> "ModelConfig":
-        """Inverse of :meth:`to_dict`; unknown keys are an error (a config from a newer version)."""
-        return from_plain_dict(cls, data)
 
-    def replace(self, **overrides: Any) -> "ModelConfig":
-        """A copy with some fields changed (validated)."""
-        return dataclasses.replace(self, **overrides)
+# Published cost-volume networks whose official checkpoints load as they are (stereorisk.official).
+ARCHS = ("acvnet", "gwcnet-g", "gwcnet-gc")
+
+
+@dataclass(frozen=True)
+class ArchConfig(_Stored):
+    """A published network (:data:`ARCHS`) with this project's swappable disparity head.
+
+    The architecture is fixed by its official definition; only the head is configurable. ``head``
+    defaults to ``expectation``, the official soft-argmin, so official weights give official
+    results; ``risk`` minimises the continuous L1 risk instead (the paper's test-time swap).
+    ``max_disp`` (full-resolution px): the official 192; the networks' 1/4-resolution volumes have
+    ``max_disp / 4`` planes, which the hourglasses (GwcNet) and ACVNet's 4x4x4 attention windows
+    at 1/16 resolution divide by 4 and 16.
+    """
+
+    arch: str = "gwcnet-g"
+    max_disp: float = 192.0
+    head: str = "expectation"
+    kernel: str = "laplacian"
+    sigma: float = 1.1
+    tol: float = 0.1
+    iters: int | None = None
+    solver: str = "bisect"
+
+    def __post_init__(self) -> None:
+        def bad(name: str, what: str) -> ValueError:
+            return ValueError(f"config field {name} is {getattr(self, name)!r}, expected {what}")
+
+        if self.arch not in ARCHS:
+            raise bad("arch", " or ".join(ARCHS))
+        multiple = 64 if self.arch == "acvnet" else 16
+        if not isinstance(self.max_disp, (int, float)) or isinstance(self.max_disp, bool) or \
+                not math.isfinite(self.max_disp) or self.max_disp != int(self.max_disp) or \
+                not 0 < self.max_disp <= 768 or int(self.max_disp) % multiple:
+            raise bad("max_disp", f"a multiple of {multiple} up to 768 px for {self.arch}")
+        if self.head not in HEADS:
+            raise bad("head", " or ".join(HEADS))
+        if self.kernel not in KERNELS:
+            raise bad("kernel", " or ".join(KERNELS))
+        if self.solver not in ("bisect", "exact"):
+            raise bad("solver", "bisect or exact")
+        for name in ("sigma", "tol"):
+            v = getattr(self, name)
+            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or not 0 < v <= 100:
+                raise bad(name, "a number in (0, 100]")
+        if self.iters is not None and (not isinstance(self.iters, int) or isinstance(self.iters, bool)
+                                       or not 1 <= self.iters <= 64):
+            raise bad("iters", "None (adaptive) or an integer 1-64")
+
+
+
+def config_from_dict(data: dict[str, Any]) -> "ModelConfig | ArchConfig":
+    """A stored config (checkpoint or export metadata): an :class:`ArchConfig` when it names an
+    ``arch``, else a Stereo Risk :class:`ModelConfig`."""
+    return ArchConfig.from_dict(data) if "arch" in data else ModelConfig.from_dict(data)
 
 
 PRESETS: dict[str, ModelConfig] = {

@@ -42,7 +42,29 @@ def window_min_max(disp: Tensor, window: int) -> tuple[Tensor, Tensor]:
     return -pool(-x)[:, 0], pool(x)[:, 0]
 
 
-class StereoRisk(nn.Module):
+class StereoNet(nn.Module):
+    """What every network here shares: the config (``cfg``), ImageNet statistics for 0-255 RGB input
+    (buffers ``mean``/``std``, applied inside ``forward``), the ``return_risk`` output switch and the
+    test-time head swap."""
+
+    return_risk: bool = False  # eval-mode output selection (export --risk), not part of the network
+
+    def __init__(self, cfg: Any) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1) * 255.0, persistent=False)
+        self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1) * 255.0, persistent=False)
+
+    def configure_head(self, **changes: Any) -> None:
+        """Switch ``head``, ``kernel``, ``sigma``, ``tol``, ``iters`` or ``solver`` at test time (same weights)."""
+        allowed = {"head", "kernel", "sigma", "tol", "iters", "solver"}
+        bad = set(changes) - allowed
+        if bad:
+            raise ValueError(f"only {sorted(allowed)} can change after building, not {sorted(bad)}")
+        self.cfg = self.cfg.replace(**changes)
+
+
+class StereoRisk(StereoNet):
     """Two-stage cascade with an L1-risk (or expectation) disparity head.
 
     ``forward(left, right)`` takes raw RGB in 0-255 (any float or uint8 dtype), ``[B,3,H,W]`` with H and
@@ -53,16 +75,11 @@ class StereoRisk(nn.Module):
     risks are in input-resolution pixels.
     """
 
-    return_risk: bool = False  # eval-mode output selection (export --risk), not part of the network
-
     def __init__(self, cfg: ModelConfig) -> None:
-        super().__init__()
-        self.cfg = cfg
+        super().__init__(cfg)
         self.features = FeatureExtractor(cfg)
         self.coarse = CostAggregation(2 * cfg.coarse_features, cfg.coarse_channels, cfg.coarse_hourglasses)
         self.fine = CostAggregation(2 * cfg.fine_features, cfg.fine_channels, cfg.fine_hourglasses)
-        self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1) * 255.0, persistent=False)
-        self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1) * 255.0, persistent=False)
         self._init_weights()
 
     def _init_weights(self) -> None:
@@ -80,14 +97,6 @@ class StereoRisk(nn.Module):
         # (measured on the shipped model's first run). Small logits start from a flat distribution.
         for agg in (self.coarse, self.fine):
             agg.classify[-1].weight.data.mul_(0.01)
-
-    def configure_head(self, **changes: Any) -> None:
-        """Switch ``head``, ``kernel``, ``sigma``, ``tol``, ``iters`` or ``solver`` at test time (same weights)."""
-        allowed = {"head", "kernel", "sigma", "tol", "iters", "solver"}
-        bad = set(changes) - allowed
-        if bad:
-            raise ValueError(f"only {sorted(allowed)} can change after building, not {sorted(bad)}")
-        self.cfg = self.cfg.replace(**changes)
 
     def coarse_hypotheses(self, device: torch.device | None = None) -> Tensor:
         """``[N]`` uniform hypotheses ``i * max_disp / N`` in full-resolution pixels."""

@@ -17,7 +17,9 @@ from .runtime import (EXPORTED_SUFFIXES, MAX_ITERS, MIN_SIZE, PRECISIONS, Contra
                       cpu_supports_bf16, open_exported, torch_device)
 from .sgbm import NAME as SGBM_NAME, SGBM
 
-MODEL_SUFFIXES = (".pt", *EXPORTED_SUFFIXES)
+# Official ACVNet/GwcNet checkpoints are .ckpt (their main.py), .pth or .tar files (stereorisk.official).
+CHECKPOINT_SUFFIXES = (".pt", ".ckpt", ".pth", ".tar")
+MODEL_SUFFIXES = (*CHECKPOINT_SUFFIXES, *EXPORTED_SUFFIXES)
 # The model that ships inside the package (recipe ``default-model``), used when no model is given.
 DEFAULT_MODEL = Path(__file__).resolve().parent / "models" / "default.onnx"
 # Unrolled bisection steps of an export (``stereorisk export --iters``, 11 resolve 192 px to 0.05 px);
@@ -36,6 +38,15 @@ def require_torch(what: str):
         raise ValueError(f"{what} needs PyTorch, which this install lacks: {TRAIN_EXTRA_HINT} "
                          "(an exported .onnx model runs without it)") from None
     return torch
+
+
+def split_model_spec(spec: str | Path) -> tuple[str | None, Path]:
+    """``acvnet:PATH`` -> ``("acvnet", PATH)``: a published network's checkpoint
+    (:data:`~stereorisk.config.ARCHS`); any other spec -> ``(None, Path(spec))``."""
+    from .config import ARCHS
+
+    arch, sep, rest = str(spec).partition(":")
+    return (arch, Path(rest)) if sep and arch in ARCHS else (None, Path(spec))
 
 
 def parse_iters(value: str | int | None) -> int | None | str:
@@ -78,15 +89,20 @@ class Predictor:
     @classmethod
     def from_path(cls, path: str | Path, *, device: str = "cpu", threads: int | None = None,
                   head: str | None = None, iters: int | str | None = None, solver: str | None = None,
+                  kernel: str | None = None, sigma: float | None = None,
                   risk: bool | str = False, precision: str = "fp32") -> "Predictor":
-        """Load a model file: a ``.pt`` checkpoint from ``stereorisk train``, or an exported
-        ``.onnx`` (onnxruntime), ``.ts`` (TorchScript) or ``.pt2`` (torch.export) from ``stereorisk export``;
-        the word ``sgbm`` gives OpenCV's StereoSGBM baseline (:class:`~stereorisk.sgbm.SGBM`, same interface).
+        """Load a model file: a ``.pt`` checkpoint from ``stereorisk train``, an official ACVNet/GwcNet
+        checkpoint (``acvnet:PATH``, ``gwcnet-g:PATH``, ``gwcnet-gc:PATH``, or a bare path recognised
+        from its keys; :mod:`stereorisk.official`), or an exported ``.onnx`` (onnxruntime), ``.ts``
+        (TorchScript) or ``.pt2`` (torch.export) from ``stereorisk export``; the word ``sgbm`` gives
+        OpenCV's StereoSGBM baseline (:class:`~stereorisk.sgbm.SGBM`, same interface).
 
         ``device``: ``auto`` (CUDA when available), ``cpu`` or ``cuda`` (a :class:`DeviceError` when
         CUDA cannot be had); ``threads``: intra-op threads (default: the runtime's choice).
         ``iters`` (checkpoints): fixed bisection steps, default :data:`EXPORT_ITERS` like an export,
         or ``"adaptive"`` for the paper's tolerance-stopped Algorithm 1.
+        ``head``/``solver``/``kernel``/``sigma`` (checkpoints): the test-time disparity head (default:
+        the checkpoint's; official networks: ``expectation``, their own).
         ``info["provider"]`` says what the model runs on. ``risk``: also return the minimum-risk map
         (a checkpoint always can; an exported model needs the output from ``export --risk``);
         ``"auto"``: where the model has one (``predictor.risk`` says). The map is multiplied by the
@@ -98,27 +114,30 @@ class Predictor:
         if precision not in PRECISIONS:
             raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
         if str(path).lower() == SGBM_NAME:  # the classical baseline, not a file
-            if head is not None or iters is not None or solver is not None or risk is True:
-                raise ValueError("--model sgbm is OpenCV's StereoSGBM: it has no --head/--iters/--solver and no risk map")
+            if head is not None or iters is not None or solver is not None or kernel is not None or sigma is not None \
+                    or risk is True:
+                raise ValueError("--model sgbm is OpenCV's StereoSGBM: it has no --head/--iters/--solver/--kernel/--sigma "
+                                 "and no risk map")
             if precision != "fp32":
                 raise ValueError("--model sgbm runs in OpenCV's own precision; drop --precision")
             return SGBM(threads=threads)
-        path = Path(path)
-        if path.suffix not in MODEL_SUFFIXES:
-            raise ValueError(f"{path}: unsupported model file type {path.suffix!r}; pass one of {', '.join(MODEL_SUFFIXES)}")
+        arch, path = split_model_spec(path)
+        if path.suffix not in MODEL_SUFFIXES and arch is None:
+            raise ValueError(f"{path}: unsupported model file type {path.suffix!r}; pass one of {', '.join(MODEL_SUFFIXES)} "
+                             "(or ARCH:PATH for an official ACVNet/GwcNet checkpoint)")
         if not path.is_file():
             raise ValueError(f"{path}: no such model file")
         iters = parse_iters(iters)
-        if path.suffix != ".pt":
-            if head is not None or iters is not None or solver is not None:
+        if path.suffix in EXPORTED_SUFFIXES and arch is None:
+            if head is not None or iters is not None or solver is not None or kernel is not None or sigma is not None:
                 ckpt = path.with_suffix(".pt")  # the shipped model's checkpoint lies beside its ONNX
                 where = f"--model {ckpt}" if ckpt.is_file() else "its .pt checkpoint"
-                raise ValueError(f"--head/--iters/--solver apply to .pt checkpoints; {path.name} has them built in: "
+                raise ValueError(f"--head/--iters/--solver/--kernel/--sigma apply to checkpoints; {path.name} has them built in: "
                                  f"pass {where} (or re-export with other settings)")
             net, info = _load_exported(path, device, threads, risk, precision)
             return cls(net, info=info, risk=bool(info.pop("has_risk")))
         torch = require_torch(f"the checkpoint {path.name}")
-        from .checkpoint import model_from_checkpoint
+        from .official import load_network
 
         dev = torch_device(device)
         if precision == "bf16" and dev.type == "cpu" and not cpu_supports_bf16():
@@ -126,9 +145,10 @@ class Predictor:
             raise ValueError("--precision bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use fp32")
         if threads:
             torch.set_num_threads(threads)
-        model, ckpt = model_from_checkpoint(path)
+        model, ckpt = load_network(path, arch)
         changes: dict[str, Any] = {"iters": None if iters == "adaptive" else (iters or EXPORT_ITERS)}
-        changes.update({k: v for k, v in (("head", head), ("solver", solver)) if v is not None})
+        changes.update({k: v for k, v in (("head", head), ("solver", solver), ("kernel", kernel), ("sigma", sigma))
+                        if v is not None})
         model.configure_head(**changes)
         recipe = ckpt.get("recipe", {})
         return cls(model, device=dev, risk=bool(risk), precision=precision,
@@ -189,7 +209,8 @@ def _torch_runner(model, device, risk: bool, precision: str = "fp32") -> tuple[C
         return arrays if len(arrays) > 1 else arrays[0]
 
     c = model.cfg
-    return run, {"head": c.head, "iters": c.iters, "solver": c.solver, "max_disp": c.max_disp,
+    return run, {"arch": getattr(c, "arch", "stereorisk"), "head": c.head, "iters": c.iters, "solver": c.solver,
+                 "kernel": c.kernel, "sigma": c.sigma, "max_disp": c.max_disp,
                  "config": c.to_dict(), "provider": f"torch {device.type}" + (" bf16" if bf16 else "")}
 
 
@@ -237,8 +258,8 @@ def _load_exported(path: Path, device: str, threads: int | None, risk: bool = Fa
     if risk and "risk" not in opened.outputs:
         raise ValueError(f"{path} has no risk output; re-export it with 'stereorisk export --risk' or pass the .pt checkpoint")
     info = {"model": str(path), "format": path.suffix.lstrip("."), "provider": opened.provider,
-            **{k: c[k] for k in ("preset", "head", "iters", "solver", "recipe", "step", "size", "config", "max_disp",
-                                 "risk_scale")}, "has_risk": bool(risk)}
+            **{k: c[k] for k in ("arch", "preset", "head", "iters", "solver", "kernel", "sigma", "recipe", "step", "size",
+                                 "config", "max_disp", "risk_scale")}, "has_risk": bool(risk)}
     if risk:
         return (lambda left, right: tuple(opened.run_all(left, right)[k] for k in ("disparity", "risk"))), info
     return opened.run, info

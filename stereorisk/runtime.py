@@ -27,7 +27,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .config import PAD_MULTIPLE
+from .config import ARCHS, PAD_MULTIPLE
 
 FORMAT = "stereorisk-model"
 FORMAT_VERSION = 1
@@ -65,9 +65,10 @@ class ContractError(ValueError):
 def contract_metadata(*, config: dict[str, Any], head: str, solver: str, kernel: str, sigma: float, max_disp: float,
                       iters: int, precision: str, outputs: tuple[str, ...], input_dtype: str, dynamic: bool,
                       size: tuple[int, int] | None, package_version: str, preset: str = "", recipe: str = "",
-                      step: int | None = None, risk_scale: float = 1.0) -> dict[str, str]:
+                      step: int | None = None, risk_scale: float = 1.0, arch: str = "stereorisk") -> dict[str, str]:
     """The string key/values an exported file carries (ONNX ``metadata_props``, TorchScript and pt2
     extra files). ``size``: the padded input size of a static export (ignored when ``dynamic``).
+    ``arch``: the network (``stereorisk``, or a published one such as ``acvnet``).
     ``risk_scale``: the factor the runtime applies to the ``risk`` output (calibration; 1 = raw)."""
     if input_dtype not in ("float32", "uint8"):
         raise ValueError(f"input_dtype must be float32 or uint8, got {input_dtype!r}")
@@ -75,6 +76,7 @@ def contract_metadata(*, config: dict[str, Any], head: str, solver: str, kernel:
         "format": FORMAT,
         "format_version": str(FORMAT_VERSION),
         "package_version": package_version,
+        "arch": arch,
         "preset": preset,
         "config": json.dumps(config, sort_keys=True),
         "max_disp": str(max_disp),
@@ -107,6 +109,7 @@ def risk_scale_ok(value: float) -> bool:
     return math.isfinite(value) and 0 < value <= MAX_RISK_SCALE
 
 
+ARCH_NAMES = ("stereorisk", *ARCHS)  # the networks an export may hold
 MAX_ITERS = 64  # unrolled bisection steps: 11 resolve 192 px to 0.05 px; more only cost time
 MAX_DISP_LIMIT = 1024.0  # px: no stereo benchmark or camera needs more
 MAX_EXPORT_SIDE = 16384  # px, a static export's height/width
@@ -155,6 +158,8 @@ def check_contract(meta: dict[str, str], path: str | Path) -> dict[str, Any]:
         # older exports carry none: their risk output is raw (scale 1)
         "risk_scale": _parse(meta, "risk_scale", float, risk_scale_ok, f"a number in (0, {MAX_RISK_SCALE:g}]",
                              path, default=1.0),
+        # older exports carry none: they are Stereo Risk networks
+        "arch": _parse(meta, "arch", str, lambda v: v in ARCH_NAMES, " or ".join(ARCH_NAMES), path, default="stereorisk"),
         "head": _parse(meta, "head", str, lambda v: v in ("risk", "expectation"), "risk or expectation", path),
         "solver": _parse(meta, "solver", str, lambda v: v in ("bisect", "exact"), "bisect or exact", path, default="bisect"),
         "pad_multiple": _parse(meta, "pad_multiple", int, lambda v: v == PAD_MULTIPLE, str(PAD_MULTIPLE), path),
@@ -484,6 +489,9 @@ def _volume_elements(config: dict[str, Any]) -> float:
     refined hypotheses x channels at 1/2 resolution (what dominates the network's activations)."""
     from .config import ModelConfig
 
+    if "arch" in config:  # ACVNet / GwcNet: the full-resolution probability volume and 64-channel 1/4 volumes
+        planes = float(config.get("max_disp", 192))
+        return planes + 64 * (planes / 4) / 16
     d = ModelConfig()
     g = lambda k: float(config.get(k, getattr(d, k)))  # noqa: E731
     return g("coarse_hypotheses") * g("coarse_channels") / 16 + g("fine_hypotheses") * g("fine_channels") / 4

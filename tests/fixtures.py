@@ -166,3 +166,49 @@ def tiny_checkpoint(path: Path) -> Path:
     model = build_model("tiny")
     return save_checkpoint(path, {"model": model.state_dict(), "config": model.cfg.to_dict(), "step": 0,
                                   "recipe": {"name": "test", "preset": "tiny"}})
+
+
+def official_checkpoint(arch: str, path: Path, seed: int = 0, edit=None) -> Path:
+    """A random-weight ACVNet/GwcNet checkpoint saved the way the official ``main.py`` saves one:
+    ``torch.save({"epoch", "model", "optimizer"})``, every key prefixed ``module.`` (DataParallel).
+
+    Keys and shapes come from the architecture's own parameter list; weights are scaled like a
+    trained network's (fan-in variance, BN statistics near 1, last logits of std 2).
+    ``edit``: a function applied to the ``module.``-prefixed state dict before saving (bad files).
+    """
+    import math
+
+    import torch
+
+    from stereorisk.official import build_arch
+
+    g = torch.Generator().manual_seed(seed)
+    state = {}
+    for key, value in build_arch(arch).state_dict().items():
+        if value.is_floating_point():
+            if key.endswith("running_var"):
+                value = 0.5 + torch.rand(value.shape, generator=g)
+            elif key.endswith("running_mean"):
+                value = 0.1 * torch.randn(value.shape, generator=g)
+            elif value.dim() > 1:
+                value = torch.randn(value.shape, generator=g) * math.sqrt(1.0 / value[0].numel())
+            elif key.endswith("bias"):
+                value = 0.05 * torch.randn(value.shape, generator=g)
+            else:  # BN scales below 1: activations neither explode through ~60 layers nor vanish
+                value = 0.7 + 0.6 * torch.rand(value.shape, generator=g)
+        state[key] = value
+    # The last classifier scaled so that its logits have std 2, like a trained network's: random
+    # weights alone give near-uniform or one-hot distributions, which make every head look alike.
+    model, last = build_arch(arch), "classif2" if arch == "acvnet" else "classif3"
+    model.load_state_dict(state)
+    logits = []
+    getattr(model, last).register_forward_hook(lambda module, inputs, out: logits.append(out))
+    with torch.no_grad():
+        model.eval()(*(torch.rand(1, 3, 64, 96, generator=g) * 255 for _ in range(2)))
+    state[f"{last}.2.weight"] = state[f"{last}.2.weight"] * (2.0 / float(logits[0].std()))
+    state = {"module." + k: v for k, v in state.items()}
+    if edit is not None:
+        edit(state)
+    torch.save({"epoch": 15, "model": state, "optimizer": {"state": {}, "param_groups": [{"lr": 0.001, "params": [0, 1]}]}},
+               path)
+    return path
