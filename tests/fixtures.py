@@ -173,7 +173,7 @@ def official_checkpoint(arch: str, path: Path, seed: int = 0, edit=None) -> Path
     ``torch.save({"epoch", "model", "optimizer"})``, every key prefixed ``module.`` (DataParallel).
 
     Keys and shapes come from the architecture's own parameter list; weights are scaled like a
-    trained network's (fan-in variance, BN statistics near 1, last logits of std 2).
+    trained network's (fan-in variance, BN statistics near 1, classifier logits of std 2).
     ``edit``: a function applied to the ``module.``-prefixed state dict before saving (bad files).
     """
     import math
@@ -197,15 +197,19 @@ def official_checkpoint(arch: str, path: Path, seed: int = 0, edit=None) -> Path
             else:  # BN scales below 1: activations neither explode through ~60 layers nor vanish
                 value = 0.7 + 0.6 * torch.rand(value.shape, generator=g)
         state[key] = value
-    # The last classifier scaled so that its logits have std 2, like a trained network's: random
-    # weights alone give near-uniform or one-hot distributions, which make every head look alike.
-    model, last = build_arch(arch), "classif2" if arch == "acvnet" else "classif3"
-    model.load_state_dict(state)
-    logits = []
-    getattr(model, last).register_forward_hook(lambda module, inputs, out: logits.append(out))
-    with torch.no_grad():
-        model.eval()(*(torch.rand(1, 3, 64, 96, generator=g) * 255 for _ in range(2)))
-    state[f"{last}.2.weight"] = state[f"{last}.2.weight"] * (2.0 / float(logits[0].std()))
+    # Classifier outputs scaled to std 2, like a trained network's logits (ACVNet: its attention
+    # weights first, then the last cost): random weights alone give logits of std ~1000, whose
+    # softmax is one-hot and flips under rounding, or near-uniform ones; either makes every head and
+    # every runtime look alike or unlike for no reason a real checkpoint has.
+    inputs = [torch.rand(1, 3, 64, 96, generator=g) * 255 for _ in range(2)]
+    for name in (("classif_att_", "classif2") if arch == "acvnet" else ("classif3",)):
+        model = build_arch(arch)
+        model.load_state_dict(state)
+        logits = []
+        getattr(model, name).register_forward_hook(lambda module, args, out: logits.append(out))
+        with torch.no_grad():
+            model.eval()(*inputs)
+        state[f"{name}.2.weight"] = state[f"{name}.2.weight"] * (2.0 / float(logits[0].std()))
     state = {"module." + k: v for k, v in state.items()}
     if edit is not None:
         edit(state)
