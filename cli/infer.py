@@ -18,7 +18,7 @@ def infer(
     right: str = typer.Argument(..., help="Right image / folder / glob (paired with the left by file name; globs by relative path)."),
     model: Optional[Path] = typer.Option(None, "--model", "-m", help=MODEL_HELP),
     out: Path = typer.Option(Path("disparity"), "--out", "-o", help="Output folder."),
-    format_: list[str] = typer.Option(["png16", "color"], "--format", "-f", help="png16, pfm, npy, color, risk (comma-separated or repeated)."),
+    format_: list[str] = typer.Option(["png16", "color"], "--format", "-f", help="png16, pfm, npy, color, risk, depth, ply (comma-separated or repeated; depth and ply need --calib)."),
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
     precision: str = typer.Option("fp32", "--precision", callback=choice("fp32", "bf16"), help=PRECISION_HELP),
     iters: Optional[str] = typer.Option(None, "--iters", callback=iters_value, help=ITERS_HELP),
@@ -28,13 +28,18 @@ def infer(
     sigma: Optional[float] = typer.Option(None, "--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP),
     threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
     color_max: Optional[float] = typer.Option(None, "--color-max", callback=number_in(1.0, 1024.0), help="Disparity (px) drawn white in color maps (default: each frame's max)."),
+    calib: Optional[Path] = typer.Option(None, "--calib", help="The pair's calibration for --format depth,ply: KITTI calib_cam_to_cam.txt (or calib/NNNNNN.txt), Middlebury calib.txt, OpenCV stereo YAML/XML (Q or P1/P2) or the right camera's ROS CameraInfo YAML."),
+    max_depth: float = typer.Option(100.0, "--max-depth", callback=number_in(0.01, 1e5), help="Farthest point (m) kept in a point cloud (--format ply)."),
     max_risk: Optional[float] = typer.Option(None, "--max-risk", callback=number_in(0.0, 1024.0), help="Sparse maps: pixels whose risk (expected |error|, px) is above this are invalid (0 in KITTI PNG, NaN in PFM/NPY); prints the density."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing output files."),
 ) -> None:
     """Predict disparity maps for one stereo pair or many (folders or globs matched by file name).
 
     Outputs per pair (names from the left image): NAME_disp.png (KITTI 16-bit, disparity * 256),
-    NAME_disp.pfm, NAME_disp.npy (float32 px), NAME_color.png (KITTI devkit colours), NAME_risk.pfm
+    NAME_disp.pfm, NAME_disp.npy (float32 px), NAME_color.png (KITTI devkit colours), with --calib
+    NAME_depth.pfm (metres, NaN where none) and NAME_depth.png (16-bit millimetres, 0 where none)
+    for depth and NAME.ply (binary coloured point cloud in metres, camera frame x right, y down, z
+    forward; depth = f * baseline / (disparity + doffs)) for ply, NAME_risk.pfm
     and NAME_risk_color.png (risk: each pixel's minimum L1 risk in px, the expected absolute error
     under the network's own distribution, scaled by the model's calibration; needs a .pt checkpoint
     or a model exported with --risk). --max-risk T keeps only pixels with risk <= T px.
@@ -48,13 +53,26 @@ def infer(
       stereorisk infer left.png right.png --format png16,risk --max-risk 1.0
 
       stereorisk infer left.png right.png --model acvnet:sceneflow.ckpt --head risk
+
+      stereorisk infer left.png right.png --calib calib_cam_to_cam.txt --format depth,ply --max-depth 80
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from stereorisk.infer import PairError, check_targets, find_pairs, output_paths, run_pairs, sparsify, write_outputs
-    from stereorisk.io import ImageReadError
+    from stereorisk.calibration import CalibrationError, read_calibration
+    from stereorisk.infer import (GEOMETRY_FORMATS, Geometry, PairError, check_targets, find_pairs, output_paths, run_pairs,
+                                  sparsify, write_outputs)
+    from stereorisk.io import ImageReadError, read_image
 
     formats = parse_formats(format_)
+    wants_geometry = [f for f in formats if f in GEOMETRY_FORMATS]
+    if wants_geometry and calib is None:
+        raise UserError(f"--format {','.join(wants_geometry)} needs the pair's calibration: pass --calib FILE")
+    if calib is not None and not wants_geometry:
+        raise UserError("--calib is used by --format depth and ply; add one of them")
+    try:
+        calibration = read_calibration(calib) if calib is not None else None
+    except CalibrationError as exc:
+        raise UserError(str(exc)) from None
     try:
         pairs = find_pairs(left, right)
         targets = {p: output_paths(p, out, formats) for p in pairs}
@@ -73,15 +91,20 @@ def infer(
         if max_risk is not None:
             disp, density = sparsify(disp, risk, max_risk)
             densities.append(density)
+        geometry = None
+        if calibration is not None:
+            calibration.check_size(disp.shape[1], disp.shape[0], str(pair.left))
+            geometry = Geometry(calibration, max_depth, read_image(pair.left) if "ply" in formats else None)
         # exclusive unless --force: a file another run created meanwhile is an error
-        write_outputs(disp, targets[pair], color_max, risk=risk if "risk" in formats else None, exclusive=not force)
+        write_outputs(disp, targets[pair], color_max, risk=risk if "risk" in formats else None, exclusive=not force,
+                      geometry=geometry)
 
     columns = (TextColumn("infer"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     try:
         with Progress(*columns, console=err_console, transient=True, disable=len(pairs) < 2) as bar:
             task = bar.add_task("infer", total=len(pairs))
             stats = run_pairs(predictor.predict, pairs, sink, progress=lambda n: bar.update(task, completed=n))
-    except (ImageReadError, ValueError) as exc:
+    except (ImageReadError, ValueError) as exc:  # CalibrationError (a size mismatch) is a ValueError
         raise UserError(str(exc).splitlines()[0]) from None
     except FileExistsError as exc:
         raise UserError(f"{exc.filename}: {exc.strerror}; another run writes into {out_dir}: give each run its own --out") from None

@@ -1,4 +1,5 @@
-"""``stereorisk submit``: a ready-to-upload KITTI 2015 / 2012 zip."""
+"""``stereorisk submit`` (a ready-to-upload KITTI 2015 / 2012 zip) and ``stereorisk validate``
+(checking a zip made by any tool)."""
 
 from __future__ import annotations
 
@@ -10,7 +11,7 @@ from rich.table import Table
 
 from stereorisk.runtime import DEVICES
 
-from .common import HEAD_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor
+from .common import HEAD_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, styled
 
 
 @command()
@@ -94,3 +95,42 @@ def submit(
     table.add_row("zip", str(zip_path))
     table.add_row("upload", bench.upload)
     console.print(table)
+
+
+@command()
+def validate(
+    benchmark: str = typer.Argument(..., help="kitti15 or kitti12."),
+    zip_path: Path = typer.Argument(..., help="The submission zip (made by stereorisk submit or any other tool)."),
+    data: Optional[Path] = typer.Option(None, "--data", help="The benchmark root (holding testing/), to check each map's size against its test image."),
+) -> None:
+    """Check a KITTI submission zip as the benchmark server reads it and print what it would reject.
+
+    Checks: one map per test frame under the benchmark's names (KITTI 2015: disp_0/NNNNNN_10.png,
+    200; KITTI 2012: NNNNNN_10.png at the zip's root, 195), no other files, 16-bit single-channel PNGs,
+    and with --data each map's size against its test image. Exit code 1 when the server would reject the zip.
+
+    Examples:
+
+      stereorisk validate kitti15 kitti15_submission.zip --data datasets/KITTI2015
+    """
+    from stereorisk.submit import BENCHMARKS, SubmissionError, validate_zip
+
+    if benchmark not in BENCHMARKS:
+        raise typer.BadParameter(f"choose kitti15 or kitti12, got {benchmark!r}", param_hint="BENCHMARK")
+    bench = BENCHMARKS[benchmark]
+    try:
+        findings = validate_zip(bench, zip_path, data)
+    except SubmissionError as exc:
+        raise UserError(str(exc)) from None
+    table = Table(title=f"{zip_path} as a {bench.name} submission")
+    for col in ("check", "result", "detail"):
+        table.add_column(col)
+    for f in findings:
+        result = styled("note", "yellow") if f.warning else (styled("ok", "green") if f.ok else styled("REJECTED", "red"))
+        table.add_row(f.check, result, f.detail)
+    console.print(table)
+    rejected = [f for f in findings if not f.ok]
+    if rejected:
+        err_console.print(styled("the server would reject this zip:", "red"), "; ".join(f.check for f in rejected))
+        raise typer.Exit(1)
+    console.print(f"{zip_path}: the layout is what the {bench.name} server reads; upload at {bench.upload}")

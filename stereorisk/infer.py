@@ -19,16 +19,29 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 
 from .colormap import disparity_to_color, risk_to_color
-from .io import read_image, write_image, write_kitti_disparity, write_npy, write_pfm
+from .io import atomic_path, read_image, write_depth_png, write_image, write_kitti_disparity, write_npy, write_pfm
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
-FORMATS = ("png16", "pfm", "npy", "color", "risk")
+FORMATS = ("png16", "pfm", "npy", "color", "risk", "depth", "ply")
+GEOMETRY_FORMATS = ("depth", "ply")  # need a calibration (infer --calib)
 # Output names derive from the left image's stem; the suffix keeps a disparity PNG from ever
 # replacing an input image when --out is the input folder.
 OUTPUT_NAMES = {"png16": "{stem}_disp.png", "pfm": "{stem}_disp.pfm", "npy": "{stem}_disp.npy",
-                "color": "{stem}_color.png", "risk": "{stem}_risk.pfm", "risk_color": "{stem}_risk_color.png"}
-# Files a format brings along: the risk map's colour picture comes with the risk PFM.
-COMPANIONS = {"risk": ("risk_color",)}
+                "color": "{stem}_color.png", "risk": "{stem}_risk.pfm", "risk_color": "{stem}_risk_color.png",
+                "depth": "{stem}_depth.pfm", "depth_png": "{stem}_depth.png", "ply": "{stem}.ply"}
+# Files a format brings along: the risk map's colour picture comes with the risk PFM, the
+# millimetre PNG with the metre PFM.
+COMPANIONS = {"risk": ("risk_color",), "depth": ("depth_png",)}
+
+
+@dataclass(frozen=True)
+class Geometry:
+    """What the depth and point-cloud formats need: the pair's calibration, the farthest point kept
+    in a point cloud (m) and, for its colours, the left image ``[H,W,3]`` uint8."""
+
+    calib: Any  # stereorisk.calibration.StereoCalibration
+    max_depth: float = 100.0
+    left: np.ndarray | None = None
 
 
 class PairError(ValueError):
@@ -143,13 +156,18 @@ def check_targets(pairs: list[Pair], targets: dict[Pair, dict[str, Path]], force
 
 
 def write_outputs(disp: np.ndarray, paths: dict[str, Path], color_max: float | None = None,
-                  risk: np.ndarray | None = None, exclusive: bool = False) -> None:
+                  risk: np.ndarray | None = None, exclusive: bool = False, geometry: Geometry | None = None) -> None:
     """Write ``disp`` ``[H,W]`` (px) in each requested format (each file atomically; ``exclusive``:
     fail if a file appeared meanwhile, see :func:`~stereorisk.io.atomic_path`); the ``risk``
     format writes ``risk`` ``[H,W]`` (px, the minimum L1 risk) as float PFM and, as ``risk_color``,
-    a colour picture of it (:func:`~stereorisk.colormap.risk_to_color`)."""
+    a colour picture of it (:func:`~stereorisk.colormap.risk_to_color`). With ``geometry``:
+    ``depth`` (PFM, m, NaN where none) and ``depth_png`` (16-bit mm, 0 where none), and ``ply`` (a
+    binary coloured point cloud in metres, invalid and far points dropped)."""
     if ("risk" in paths or "risk_color" in paths) and risk is None:
         raise ValueError("the risk format needs a predictor built with risk=True")
+    if any(f in paths for f in (*GEOMETRY_FORMATS, "depth_png")) and geometry is None:
+        raise ValueError("the depth and ply formats need the pair's calibration (infer --calib FILE)")
+    depth = geometry.calib.depth(disp) if geometry is not None else None
     writers: dict[str, Callable[[Path], None]] = {
         "png16": lambda p: write_kitti_disparity(p, disp, exclusive),
         "pfm": lambda p: write_pfm(p, disp, exclusive),
@@ -157,10 +175,23 @@ def write_outputs(disp: np.ndarray, paths: dict[str, Path], color_max: float | N
         "color": lambda p: write_image(p, disparity_to_color(disp, color_max), exclusive),
         "risk": lambda p: write_pfm(p, risk, exclusive),
         "risk_color": lambda p: write_image(p, risk_to_color(risk), exclusive),
+        "depth": lambda p: write_pfm(p, depth, exclusive),
+        "depth_png": lambda p: write_depth_png(p, depth, exclusive),
+        "ply": lambda p: _write_ply(p, geometry, depth, exclusive),
     }
     for fmt, path in paths.items():
         path.parent.mkdir(parents=True, exist_ok=True)
         writers[fmt](path)
+
+
+def _write_ply(path: Path, geometry: Geometry, depth: np.ndarray, exclusive: bool) -> None:
+    from .calibration import point_cloud, write_ply
+
+    if geometry.left is None or geometry.left.shape[:2] != depth.shape:
+        raise ValueError("the ply format needs the left image of the pair for its colours")
+    points, colors = point_cloud(geometry.calib, depth, geometry.left, geometry.max_depth)
+    with atomic_path(path, exclusive=exclusive) as tmp:
+        write_ply(tmp, points, colors)
 
 
 @dataclass

@@ -70,6 +70,18 @@ def image_size(head: bytes) -> tuple[int, int] | None:
     return None
 
 
+def checked_file(path: str | os.PathLike, max_bytes: int, error: type[Exception], what: str, largest: str) -> Path:
+    """``path`` as a Path once it is an existing file of at most ``max_bytes``; else ``error`` with one
+    line (``what``: the kind of file expected, ``largest``: what no file of this kind exceeds)."""
+    path = Path(path)
+    if not path.is_file():
+        raise error(f"{path}: no such {what}")
+    size = path.stat().st_size
+    if size > max_bytes:
+        raise error(f"{path}: {size / 2**20:.1f} MiB is larger than {largest}")
+    return path
+
+
 def _imread(path: str | os.PathLike, flags: int) -> np.ndarray:
     p = Path(path)
     if not p.is_file():
@@ -207,6 +219,14 @@ def write_kitti_disparity(path: str | os.PathLike, disp: np.ndarray, exclusive: 
 def write_pfm(path: str | os.PathLike, disp: np.ndarray, exclusive: bool = False) -> None:
     """Write float32 ``[H,W]`` as PFM (OpenCV: little-endian, rows bottom to top), atomically."""
     _write(path, np.ascontiguousarray(disp, dtype=np.float32), exclusive)
+
+
+def write_depth_png(path: str | os.PathLike, depth: np.ndarray, exclusive: bool = False) -> None:
+    """Write depth ``[H,W]`` (m) as a 16-bit PNG in millimetres (``round(Z * 1000)``), 0 where there is
+    no depth or it exceeds 65.535 m (the format's range), atomically."""
+    mm = np.round(np.asarray(depth, np.float64) * 1000.0)
+    ok = np.isfinite(mm) & (mm >= 1) & (mm <= 65535)
+    _write(path, np.where(ok, np.where(ok, mm, 0), 0).astype(np.uint16), exclusive)
 
 
 def write_npy(path: str | os.PathLike, disp: np.ndarray, exclusive: bool = False) -> None:

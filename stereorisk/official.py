@@ -22,6 +22,7 @@ from .acvnet import ACVNet
 from .checkpoint import CheckpointError, ForeignCheckpoint, model_from_checkpoint
 from .config import ARCHS, ArchConfig, ModelConfig, config_from_dict
 from .gwcnet import CostVolumeNet, GwcNet
+from .io import checked_file
 from .model import StereoRisk
 
 NETWORKS: dict[str, type[CostVolumeNet]] = {"acvnet": ACVNet, "gwcnet-g": GwcNet, "gwcnet-gc": GwcNet}
@@ -59,11 +60,7 @@ def read_state_dict(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str
     """``(state_dict, info)`` of an official checkpoint: the weights under ``model`` (or
     ``state_dict``, or the file itself when it is one), ``module.`` prefixes removed; ``info`` holds
     the ``epoch`` when the file has one. A :class:`CheckpointError` for anything else."""
-    path = Path(path)
-    if not path.is_file():
-        raise CheckpointError(f"{path}: no such checkpoint file")
-    if path.stat().st_size > MAX_CHECKPOINT_BYTES:
-        raise CheckpointError(f"{path}: {path.stat().st_size / 2**30:.1f} GiB is larger than any ACVNet/GwcNet checkpoint")
+    path = checked_file(path, MAX_CHECKPOINT_BYTES, CheckpointError, "checkpoint file", "any ACVNet/GwcNet checkpoint")
     try:
         data = torch.load(path, map_location="cpu", weights_only=True)
     except (pickle.UnpicklingError, zipfile.BadZipFile, RuntimeError, EOFError, ValueError, AttributeError) as exc:

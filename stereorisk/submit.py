@@ -1,4 +1,5 @@
-"""KITTI benchmark submissions: the test set's pairs in, a ready-to-upload zip out.
+"""KITTI benchmark submissions: the test set's pairs in, a ready-to-upload zip out; and checking a
+zip made by any tool as the benchmark server reads it (:func:`validate_zip`).
 
 Layouts (the benchmarks' stereo devkits):
 
@@ -18,7 +19,7 @@ import cv2
 import numpy as np
 
 from .infer import Pair
-from .io import encode_kitti_disparity
+from .io import checked_file, encode_kitti_disparity, image_size
 
 
 @dataclass(frozen=True)
@@ -85,3 +86,98 @@ class SubmissionZip:
 
     def close(self) -> None:
         self.zip.close()
+
+
+# --- checking a zip made by any tool -----------------------------------------------------------------
+
+MAX_ZIP_BYTES = 2 << 30  # a KITTI stereo submission is ~60-80 MB
+MAX_MEMBER_BYTES = 64 << 20  # one 16-bit PNG of a KITTI frame is < 2 MB; more is not a disparity map
+
+
+@dataclass
+class Finding:
+    """One row of :func:`validate_zip`: ``check`` name, ``ok`` (False: the server would reject the
+    zip), ``detail`` (what was found and the fix); ``warning`` rows do not reject."""
+
+    check: str
+    ok: bool
+    detail: str
+    warning: bool = False
+
+
+def _png_format(data: bytes) -> tuple[int, int] | None:
+    """``(bit depth, colour type)`` from a PNG's IHDR (colour type 0: gray), or None for another format."""
+    if len(data) < 29 or data[:8] != b"\x89PNG\r\n\x1a\n" or data[12:16] != b"IHDR":
+        return None
+    return data[24], data[25]
+
+
+def validate_zip(bench: Benchmark, path: Path, data: Path | None = None) -> list[Finding]:
+    """Check a submission zip the way the benchmark server reads it: member names and count, one
+    16-bit single-channel PNG per test frame, each of its test image's size (``data``: the benchmark
+    root, to read the test images' sizes), no other files. Returns every finding (see :class:`Finding`)."""
+    path = checked_file(path, MAX_ZIP_BYTES, SubmissionError, "zip file", f"any {bench.name} submission")
+    try:
+        archive = zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise SubmissionError(f"{path}: not a readable zip ({exc}); the server rejects it") from None
+    names = [f"{i:06d}_10.png" for i in range(bench.count)]
+    expected = {bench.member.format(name=n): n for n in names}
+    sizes: dict[str, tuple[int, int]] = {}
+    if data is not None:
+        folder = find_test_folder(bench, data)
+        for n in names:
+            p = folder / bench.left / n
+            if p.is_file():
+                with open(p, "rb") as f:
+                    size = image_size(f.read(64 * 1024))
+                if size is not None:
+                    sizes[n] = size
+    findings: list[Finding] = []
+    with archive:
+        infos = [i for i in archive.infolist() if not i.is_dir()]
+        members = [i.filename for i in infos]
+        dupes = sorted({m for m in members if members.count(m) > 1})
+        missing = [m for m in expected if m not in members]
+        extra = [m for m in members if m not in expected]
+        findings.append(Finding("frames", not missing, f"{len(expected) - len(missing)} of {len(expected)} present"
+                                + (f"; missing {len(missing)} (e.g. {', '.join(missing[:3])})" if missing else "")))
+        hint = ""
+        if extra and any(m.endswith(tuple(expected)) for m in extra):
+            hint = f"; the frames must be at {bench.member.format(name='NNNNNN_10.png')} in the zip, not inside another folder"
+        findings.append(Finding("other files", not extra, "none" if not extra else
+                                f"{len(extra)} not in the layout (e.g. {', '.join(extra[:3])}){hint}"))
+        if dupes:
+            findings.append(Finding("duplicates", False, f"{len(dupes)} names twice (e.g. {dupes[0]})"))
+        bad_png, bad_size, empty = [], [], []
+        for info in infos:
+            name = expected.get(info.filename)
+            if name is None:
+                continue
+            if info.file_size > MAX_MEMBER_BYTES:
+                bad_png.append(f"{info.filename} ({info.file_size / 2**20:.0f} MiB)")
+                continue
+            raw = archive.read(info)
+            fmt = _png_format(raw)
+            if fmt != (16, 0):
+                bad_png.append(f"{info.filename} ({'not a PNG' if fmt is None else f'{fmt[0]}-bit, colour type {fmt[1]}'})")
+                continue
+            w, h = image_size(raw[:64])
+            if name in sizes and (w, h) != sizes[name]:
+                bad_size.append(f"{info.filename} ({w}x{h}, the image is {sizes[name][0]}x{sizes[name][1]})")
+            img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)
+            if img is None:
+                bad_png.append(f"{info.filename} (does not decode)")
+            elif not img.any():
+                empty.append(info.filename)
+        findings.append(Finding("16-bit gray PNGs", not bad_png, "all" if not bad_png else
+                                f"{len(bad_png)} not (e.g. {', '.join(bad_png[:2])}); write disparity * 256 as uint16 PNG"))
+        if data is not None:
+            findings.append(Finding("image sizes", not bad_size, f"all match {data}" if not bad_size else
+                                    f"{len(bad_size)} differ (e.g. {', '.join(bad_size[:2])}); predict at the test image's size"))
+        else:
+            findings.append(Finding("image sizes", True, "not checked (pass --data ROOT)", warning=True))
+        if empty:
+            findings.append(Finding("valid pixels", True, f"{len(empty)} maps are all 0 (no disparity; the devkit fills "
+                                    f"them by interpolation), e.g. {empty[0]}", warning=True))
+    return findings
