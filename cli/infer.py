@@ -28,6 +28,8 @@ def infer(
     sigma: Optional[float] = typer.Option(None, "--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP),
     threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
     color_max: Optional[float] = typer.Option(None, "--color-max", callback=number_in(1.0, 1024.0), help="Disparity (px) drawn white in color maps (default: each frame's max)."),
+    swap: bool = typer.Option(False, "--swap", help="The views are swapped (stereorisk doctor says so): LEFT holds the right camera's images; outputs keep LEFT's names."),
+    scale: float = typer.Option(1.0, "--scale", callback=number_in(0.05, 1.0), help="Run the model on the pair downscaled by this factor (for disparities beyond its range; stereorisk doctor suggests one); maps come back at the input size in its pixels."),
     calib: Optional[Path] = typer.Option(None, "--calib", help="The pair's calibration for --format depth,ply: KITTI calib_cam_to_cam.txt (or calib/NNNNNN.txt), Middlebury calib.txt, OpenCV stereo YAML/XML (Q or P1/P2) or the right camera's ROS CameraInfo YAML."),
     max_depth: float = typer.Option(100.0, "--max-depth", callback=number_in(0.01, 1e5), help="Farthest point (m) kept in a point cloud (--format ply)."),
     max_risk: Optional[float] = typer.Option(None, "--max-risk", callback=number_in(0.0, 1024.0), help="Sparse maps: pixels whose risk (expected |error|, px) is above this are invalid (0 in KITTI PNG, NaN in PFM/NPY); prints the density."),
@@ -59,8 +61,8 @@ def infer(
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from stereorisk.calibration import CalibrationError, read_calibration
-    from stereorisk.infer import (GEOMETRY_FORMATS, Geometry, PairError, check_targets, find_pairs, output_paths, run_pairs,
-                                  sparsify, write_outputs)
+    from stereorisk.infer import (GEOMETRY_FORMATS, Geometry, PairError, adapted, check_targets, find_pairs, output_paths,
+                                  run_pairs, sparsify, write_outputs)
     from stereorisk.io import ImageReadError, read_image
 
     formats = parse_formats(format_)
@@ -94,7 +96,7 @@ def infer(
         geometry = None
         if calibration is not None:
             calibration.check_size(disp.shape[1], disp.shape[0], str(pair.left))
-            geometry = Geometry(calibration, max_depth, read_image(pair.left) if "ply" in formats else None)
+            geometry = Geometry(calibration, max_depth, read_image(pair.right if swap else pair.left) if "ply" in formats else None)
         # exclusive unless --force: a file another run created meanwhile is an error
         write_outputs(disp, targets[pair], color_max, risk=risk if "risk" in formats else None, exclusive=not force,
                       geometry=geometry)
@@ -103,7 +105,8 @@ def infer(
     try:
         with Progress(*columns, console=err_console, transient=True, disable=len(pairs) < 2) as bar:
             task = bar.add_task("infer", total=len(pairs))
-            stats = run_pairs(predictor.predict, pairs, sink, progress=lambda n: bar.update(task, completed=n))
+            stats = run_pairs(adapted(predictor.predict, swap=swap, scale=scale), pairs, sink,
+                              progress=lambda n: bar.update(task, completed=n))
     except (ImageReadError, ValueError) as exc:  # CalibrationError (a size mismatch) is a ValueError
         raise UserError(str(exc).splitlines()[0]) from None
     except FileExistsError as exc:

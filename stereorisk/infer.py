@@ -194,6 +194,28 @@ def _write_ply(path: Path, geometry: Geometry, depth: np.ndarray, exclusive: boo
         write_ply(tmp, points, colors)
 
 
+def adapted(predict: Callable[[np.ndarray, np.ndarray], tuple], *, swap: bool = False, scale: float = 1.0):
+    """``predict`` for pairs that need it (``stereorisk doctor`` says which): ``swap`` exchanges the
+    views (the files given as left are the right camera's); ``scale`` < 1 runs the model on the pair
+    downscaled by ``scale`` (area filter) and returns maps at the input size in input-resolution
+    pixels (disparity and risk divided by ``scale``), for disparities beyond the model's range."""
+    import cv2
+
+    def run(left: np.ndarray, right: np.ndarray):
+        if swap:
+            left, right = right, left
+        if scale == 1.0:
+            return predict(left, right)
+        h, w = left.shape[:2]
+        size = (max(16, round(w * scale)), max(16, round(h * scale)))
+        small = [cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in (left, right)]
+        out = predict(*small)
+        return tuple(None if m is None else cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR) / np.float32(scale)
+                     for m in out)
+
+    return run
+
+
 @dataclass
 class RunStats:
     frames: int = 0

@@ -1,0 +1,51 @@
+"""``stereorisk doctor``: check a stereo pair before trusting a result on it."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+from rich.table import Table
+
+from .common import UserError, command, console, number_in, styled
+
+STYLES = {"ok": "green", "warn": "yellow", "fail": "red"}
+
+
+@command()
+def doctor(
+    left: Path = typer.Argument(..., help="Left image."),
+    right: Path = typer.Argument(..., help="Right image."),
+    max_disp: float = typer.Option(192.0, "--max-disp", callback=number_in(1.0, 4096.0), help="The model's largest disparity, px (the shipped model and the paper's: 192)."),
+) -> None:
+    """Check a pair for what makes stereo networks fail: size and channel mismatch, gray / IR input,
+    exposure difference, rectification (median vertical offset of ORB matches), swapped views (most
+    matches with negative disparity) and the pair's disparity range against the model's; one row per
+    check with the fix. Exit code 1 when a check fails.
+
+    Example: stereorisk doctor samples/synthetic/left/0007_000000.png samples/synthetic/right/0007_000000.png
+    """
+    import cv2
+
+    from stereorisk.doctor import diagnose
+    from stereorisk.io import ImageReadError, read_image
+
+    try:
+        images = [read_image(p) for p in (left, right)]
+    except ImageReadError as exc:
+        raise UserError(str(exc)) from None
+    # the channel count as stored (read_image has already refused unsafe files; it converts to RGB)
+    raw = [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in (left, right)]
+    images = [im[..., 0] if r is not None and r.ndim == 2 else im for im, r in zip(images, raw)]
+    checks = diagnose(*images, max_disp=max_disp)
+    table = Table(title=f"{left.name} / {right.name}")
+    for col in ("check", "measured", "verdict", "fix"):
+        table.add_column(col)
+    for c in checks:
+        table.add_row(c.name, c.value, styled(c.status.upper() if c.status == "fail" else c.status, STYLES[c.status]), c.fix)
+    console.print(table)
+    failed = [c.name for c in checks if c.status == "fail"]
+    if failed:
+        console.print(styled(f"fix before trusting a result: {', '.join(failed)}", "red"))
+        raise typer.Exit(1)
+    console.print("the pair looks like a rectified stereo pair within the model's range")

@@ -1,0 +1,77 @@
+"""``stereorisk doctor`` on pairs made to fail each check, and infer's --swap / --scale fixes."""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import pytest
+
+from stereorisk.doctor import diagnose
+
+from . import fixtures
+from .test_bad_inputs import run_cli
+
+
+def plane(shift: int, h: int = 200, w: int = 320, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """A textured fronto-parallel plane at disparity ``shift`` px: right = left moved left by ``shift``."""
+    wide = fixtures.rgb(np.random.default_rng(seed), h, w + shift)
+    return np.ascontiguousarray(wide[:, :w]), np.ascontiguousarray(wide[:, shift:])
+
+
+def status(checks) -> dict[str, str]:
+    return {c.name: c.status for c in checks}
+
+
+def test_a_good_pair_passes_every_check():
+    s = status(diagnose(*plane(12)))
+    assert s == {"size": "ok", "colour": "ok", "exposure": "ok", "matches": "ok", "rectified": "ok", "order": "ok", "range": "ok"}
+
+
+@pytest.mark.parametrize("case", ["rows", "swapped", "range", "size", "gray", "exposure"])
+def test_each_problem_is_found_with_its_fix(case):
+    left, right = plane(12 if case != "range" else 60)
+    max_disp = 192.0
+    if case == "rows":
+        right = np.ascontiguousarray(np.roll(right, 4, axis=0))  # rows 4 px apart: not rectified
+    elif case == "swapped":
+        left, right = right, left
+    elif case == "range":
+        max_disp = 32.0
+    elif case == "size":
+        right = right[:, :-8]
+    elif case == "gray":
+        left, right = (cv2.cvtColor(cv2.cvtColor(im, cv2.COLOR_RGB2GRAY), cv2.COLOR_GRAY2RGB) for im in (left, right))
+    else:
+        right = (right * 0.6).astype(np.uint8)
+    checks = {c.name: c for c in diagnose(left, right, max_disp=max_disp)}
+    name, verdict, words = {"rows": ("rectified", "fail", "rectify first"), "swapped": ("order", "fail", "--swap"),
+                            "range": ("range", "fail", "--scale 0.5"), "size": ("size", "fail", "one size"),
+                            "gray": ("colour", "warn", "gray"), "exposure": ("exposure", "warn", "exposure")}[case]
+    assert checks[name].status == verdict and words in checks[name].fix, checks[name]
+    others = [c for c in checks.values() if c.name != name and c.status != "ok"]
+    assert not others, others
+
+
+def test_measured_values_are_the_pairs():
+    checks = {c.name: c for c in diagnose(*plane(40), max_disp=192.0)}
+    assert "median 40)" in checks["range"].value and "0.00 px" in checks["rectified"].value
+
+
+def test_cli_and_the_fixes_in_infer(tmp_path, monkeypatch, capsys):
+    left, right = plane(24, 128, 256)
+    fixtures.write_rgb(tmp_path / "l.png", left)
+    fixtures.write_rgb(tmp_path / "r.png", right)
+    code, out, _ = run_cli(monkeypatch, capsys, "doctor", str(tmp_path / "r.png"), str(tmp_path / "l.png"))
+    assert code == 1 and "--swap" in out
+    code, out, _ = run_cli(monkeypatch, capsys, "doctor", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--max-disp", "16")
+    assert code == 1 and "--scale 0.5" in out
+    maps = {}
+    for name, args in {"plain": ["l.png", "r.png"], "swap": ["r.png", "l.png", "--swap"],
+                       "scale": ["l.png", "r.png", "--scale", "0.5"]}.items():
+        files = [str(tmp_path / a) if a.endswith(".png") else a for a in args]
+        code, _, err = run_cli(monkeypatch, capsys, "infer", *files, "--model", "sgbm", "--format", "pfm", "--out", str(tmp_path / name))
+        assert code == 0, err
+        maps[name] = cv2.imread(str(next((tmp_path / name).glob("*_disp.pfm"))), cv2.IMREAD_UNCHANGED)
+    assert np.array_equal(maps["plain"], maps["swap"])  # the same pair, the same map
+    inner = (slice(16, -16), slice(64, -16))  # away from the borders SGBM cannot match
+    assert maps["scale"].shape == left.shape[:2] and abs(np.median(maps["scale"][inner]) - 24) < 0.5
