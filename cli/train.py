@@ -46,7 +46,7 @@ def models() -> None:
 
 @command()
 def train(
-    recipe: str = typer.Option("synthetic", "--recipe", "-r", help="Named recipe: sceneflow, kitti15, kitti12, synthetic, default-model."),
+    recipe: str = typer.Option("synthetic", "--recipe", "-r", help="Named recipe: sceneflow, kitti15, kitti12, synthetic, default-model, custom (fine-tune on your ROOT/left, right, disp: --data ROOT --init MODEL.pt)."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Run folder for checkpoints and TensorBoard logs (default: runs/RECIPE)."),
     data: Optional[Path] = typer.Option(None, "--data", help="Dataset root for a benchmark recipe."),
     preset: Optional[str] = typer.Option(None, "--preset", callback=choice("paper", "small", "tiny"), help="Model preset: paper, small, tiny."),

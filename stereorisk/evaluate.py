@@ -11,14 +11,14 @@ import numpy as np
 
 from . import metrics
 
-EVAL_DATASETS = ("sceneflow", "kitti15", "kitti12", "middlebury", "eth3d", "synthetic")
+EVAL_DATASETS = ("sceneflow", "kitti15", "kitti12", "middlebury", "eth3d", "synthetic", "folder")
 
 
 def open_dataset(name: str, root: str | Path | None, *, split: str | None = None, max_disp: float = 192.0,
                  resolution: str = "Q", limit: int | None = None, seed: int = 2026,
                  size: tuple[int, int] = (256, 512)):
     """The evaluation split of a benchmark (training splits where GT exists only there)."""
-    from .data import ETH3D, KITTI2012, KITTI2015, Middlebury, SceneFlow, SyntheticStereo
+    from .data import ETH3D, KITTI2012, KITTI2015, FolderStereo, Middlebury, SceneFlow, SyntheticStereo
 
     if name == "synthetic":
         h, w = size
@@ -35,6 +35,10 @@ def open_dataset(name: str, root: str | Path | None, *, split: str | None = None
         return Middlebury(root, split or "training", resolution=resolution)
     if name == "eth3d":
         return ETH3D(root, split or "training")
+    if name == "folder":
+        if split is not None:
+            raise ValueError("eval folder has no splits: point ROOT at the folder holding left/, right/ and disp/")
+        return FolderStereo(root, max_disp=max_disp)
     raise ValueError(f"unknown dataset {name!r}; choose one of {', '.join(EVAL_DATASETS)}")
 
 
@@ -135,6 +139,7 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
         "sceneflow": lambda xs: metrics.sceneflow(xs, max_disp=max_disp),
         "kitti15": metrics.kitti15, "kitti12": metrics.kitti12, "middlebury": metrics.middlebury,
         "eth3d": metrics.eth3d, "synthetic": metrics.synthetic,
+        "folder": metrics.synthetic,  # a user's data: EPE and bad-1/2/3, pooled over pixels, as for synthetic scenes
     }[name](samples)
     score["pairs"] = n
     if conf:

@@ -20,7 +20,7 @@ class Recipe:
     """Everything that defines a training run. Every field can be overridden from the command line."""
 
     name: str = "custom"
-    dataset: str = "synthetic"  # synthetic | sceneflow | kitti15 | kitti12 | middlebury | eth3d
+    dataset: str = "synthetic"  # synthetic | sceneflow | kitti15 | kitti12 | middlebury | eth3d | folder
     data: str | None = None  # dataset root (not used by synthetic)
     preset: str = "small"
     head: str = "risk"
@@ -138,6 +138,14 @@ RECIPES: dict[str, Recipe] = {
                             expectation_warmup=3000, steps=24_000, batch_size=4, crop=(192, 384), lr=1e-3,
                             final_lr=1e-7, pct_start=0.02, occlusion_size=(24, 80), synthetic_max_disp=192.0,
                             val_every=500, ckpt_every=250, val_samples=32, workers=1, seed=2024, amp="auto"),
+    # Fine-tuning on a user's own data (stereorisk.data.folder: ROOT/left, right, disp; sparse
+    # ground truth such as projected LiDAR works): start from a model with --init (the shipped one
+    # is the small preset: --init stereorisk/models/default.pt; pass --preset paper for a paper
+    # model) at a tenth of the from-scratch learning rate, as the KITTI fine-tunes do; the last
+    # val_samples pairs (in sorted order) are held out for validation.
+    "custom": Recipe(name="custom", dataset="folder", data="datasets/custom", preset="small", head="risk",
+                     steps=4_000, batch_size=2, crop=(256, 512), lr=1e-4, final_lr=1e-8, pct_start=0.05,
+                     occlusion_size=(24, 80), val_every=500, ckpt_every=500, val_samples=8),
 }
 
 

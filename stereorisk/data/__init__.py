@@ -7,6 +7,7 @@ usable); ``noc`` bool ``[H,W]`` where the dataset provides a non-occluded mask; 
 
 from .base import DatasetLayoutError, StereoDataset
 from .eth3d import ETH3D
+from .folder import FolderStereo
 from .kitti import KITTI2012, KITTI2015
 from .middlebury import Middlebury
 from .sceneflow import SceneFlow
@@ -19,11 +20,13 @@ DATASETS = {
     "middlebury": Middlebury,
     "eth3d": ETH3D,
     "synthetic": SyntheticStereo,
+    "folder": FolderStereo,  # a user's own data (ROOT/left, right, disp)
 }
 
 __all__ = [
     "DATASETS",
     "ETH3D",
+    "FolderStereo",
     "KITTI2012",
     "KITTI2015",
     "DatasetLayoutError",
