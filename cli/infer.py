@@ -14,8 +14,8 @@ from .common import HEAD_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOL
 
 @command()
 def infer(
-    left: str = typer.Argument(..., help="Left image, a folder of left images, or a quoted glob such as 'seq/left/*.png'."),
-    right: str = typer.Argument(..., help="Right image / folder / glob (paired with the left by file name; globs by relative path)."),
+    left: str = typer.Argument(..., help="Left image, a folder of left images, a quoted glob such as 'seq/left/*.png', or a video (.mp4, .avi, .mov, .mkv)."),
+    right: Optional[str] = typer.Argument(None, help="Right image / folder / glob (paired with the left by file name; globs by relative path) or video; none with --sbs."),
     model: Optional[Path] = typer.Option(None, "--model", "-m", help=MODEL_HELP),
     out: Path = typer.Option(Path("disparity"), "--out", "-o", help="Output folder."),
     format_: list[str] = typer.Option(["png16", "color"], "--format", "-f", help="png16, pfm, npy, color, risk, depth, ply (comma-separated or repeated; depth and ply need --calib)."),
@@ -27,9 +27,12 @@ def infer(
     kernel: Optional[str] = typer.Option(None, "--kernel", callback=choice(*KERNELS), help=KERNEL_HELP),
     sigma: Optional[float] = typer.Option(None, "--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP),
     threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
-    color_max: Optional[float] = typer.Option(None, "--color-max", callback=number_in(1.0, 1024.0), help="Disparity (px) drawn white in color maps (default: each frame's max)."),
+    color_max: Optional[float] = typer.Option(None, "--color-max", callback=number_in(1.0, 1024.0), help="Disparity (px) drawn white in color maps (default: each frame's max; with --video the model's range, for every frame)."),
     swap: bool = typer.Option(False, "--swap", help="The views are swapped (stereorisk doctor says so): LEFT holds the right camera's images; outputs keep LEFT's names."),
     scale: float = typer.Option(1.0, "--scale", callback=number_in(0.05, 1.0), help="Run the model on the pair downscaled by this factor (for disparities beyond its range; stereorisk doctor suggests one); maps come back at the input size in its pixels."),
+    sbs: bool = typer.Option(False, "--sbs", help="LEFT is one side-by-side video (left view in the left half)."),
+    video: Optional[Path] = typer.Option(None, "--video", help="Also write a colour video (.mp4) of the disparity, one colour scale for every frame (--color-max, default the model's range)."),
+    fps: Optional[float] = typer.Option(None, "--fps", callback=number_in(0.1, 1000.0), help="Frame rate of --video (default: the input video's, 10 for image sequences)."),
     calib: Optional[Path] = typer.Option(None, "--calib", help="The pair's calibration for --format depth,ply: KITTI calib_cam_to_cam.txt (or calib/NNNNNN.txt), Middlebury calib.txt, OpenCV stereo YAML/XML (Q or P1/P2) or the right camera's ROS CameraInfo YAML."),
     max_depth: float = typer.Option(100.0, "--max-depth", callback=number_in(0.01, 1e5), help="Farthest point (m) kept in a point cloud (--format ply)."),
     max_risk: Optional[float] = typer.Option(None, "--max-risk", callback=number_in(0.0, 1024.0), help="Sparse maps: pixels whose risk (expected |error|, px) is above this are invalid (0 in KITTI PNG, NaN in PFM/NPY); prints the density."),
@@ -57,15 +60,24 @@ def infer(
       stereorisk infer left.png right.png --model acvnet:sceneflow.ckpt --head risk
 
       stereorisk infer left.png right.png --calib calib_cam_to_cam.txt --format depth,ply --max-depth 80
+
+      stereorisk infer drive.mp4 --sbs --format png16 --video drive_disp.mp4 --out drive
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
     from stereorisk.calibration import CalibrationError, read_calibration
     from stereorisk.infer import (GEOMETRY_FORMATS, Geometry, PairError, adapted, check_targets, find_pairs, output_paths,
                                   run_pairs, sparsify, write_outputs)
-    from stereorisk.io import ImageReadError, read_image
+    from stereorisk.io import ImageReadError
+
+    from stereorisk.video import ColourVideo, VideoError, is_video, video_pairs
 
     formats = parse_formats(format_)
+    if video is not None:
+        if video.suffix.lower() != ".mp4":
+            raise UserError(f"--video {video}: the colour video is written as .mp4; name it NAME.mp4")
+        if video.exists() and not force:
+            raise UserError(f"{video} exists already; pass --force to overwrite or choose another --video")
     wants_geometry = [f for f in formats if f in GEOMETRY_FORMATS]
     if wants_geometry and calib is None:
         raise UserError(f"--format {','.join(wants_geometry)} needs the pair's calibration: pass --calib FILE")
@@ -75,11 +87,17 @@ def infer(
         calibration = read_calibration(calib) if calib is not None else None
     except CalibrationError as exc:
         raise UserError(str(exc)) from None
+    load, source_fps = None, 10.0
     try:
-        pairs = find_pairs(left, right)
+        if is_video(left):
+            pairs, load, source_fps = video_pairs(Path(left), Path(right) if right is not None else None, sbs)
+        elif sbs or right is None:
+            raise UserError("--sbs reads a side-by-side video file" if sbs else "pass RIGHT: the right image, folder or glob")
+        else:
+            pairs = find_pairs(left, right)
         targets = {p: output_paths(p, out, formats) for p in pairs}
         check_targets(pairs, targets, force)
-    except PairError as exc:
+    except (PairError, VideoError) as exc:
         raise UserError(str(exc)) from None
     out_dir = make_out_dir(out)
     needs_risk = "risk" in formats or max_risk is not None
@@ -88,40 +106,54 @@ def infer(
     provider = predictor.info.get("provider", "?")
     densities: list[float] = []
 
+    fixed_max = color_max if color_max is not None or video is None else float(predictor.info.get("max_disp") or 192.0)
+    movie = ColourVideo(video, fps or source_fps, fixed_max) if video is not None else None
+
     def sink(pair, out) -> None:
-        disp, risk = out
+        disp, risk, left_rgb = out
         if max_risk is not None:
             disp, density = sparsify(disp, risk, max_risk)
             densities.append(density)
         geometry = None
         if calibration is not None:
             calibration.check_size(disp.shape[1], disp.shape[0], str(pair.left))
-            geometry = Geometry(calibration, max_depth, read_image(pair.right if swap else pair.left) if "ply" in formats else None)
+            geometry = Geometry(calibration, max_depth, left_rgb)
         # exclusive unless --force: a file another run created meanwhile is an error
-        write_outputs(disp, targets[pair], color_max, risk=risk if "risk" in formats else None, exclusive=not force,
+        write_outputs(disp, targets[pair], fixed_max, risk=risk if "risk" in formats else None, exclusive=not force,
                       geometry=geometry)
+        if movie is not None:
+            movie.add(disp)
 
     columns = (TextColumn("infer"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     try:
         with Progress(*columns, console=err_console, transient=True, disable=len(pairs) < 2) as bar:
             task = bar.add_task("infer", total=len(pairs))
-            stats = run_pairs(adapted(predictor.predict, swap=swap, scale=scale), pairs, sink,
-                              progress=lambda n: bar.update(task, completed=n))
-    except (ImageReadError, ValueError) as exc:  # CalibrationError (a size mismatch) is a ValueError
+            run = adapted(predictor.predict, swap=swap, scale=scale)
+            # the sink gets the left view too: point-cloud colours without decoding it again (videos: the frame)
+            stats = run_pairs(lambda l, r: (*run(l, r), r if swap else l), pairs, sink,
+                              progress=lambda n: bar.update(task, completed=n), load=load)
+        if movie is not None:
+            movie.close()
+            movie = None
+    except (ImageReadError, ValueError) as exc:  # CalibrationError (a size mismatch), VideoError: ValueErrors
         raise UserError(str(exc).splitlines()[0]) from None
     except FileExistsError as exc:
         raise UserError(f"{exc.filename}: {exc.strerror}; another run writes into {out_dir}: give each run its own --out") from None
     except OSError as exc:
         where = f" ({exc.filename})" if exc.filename else ""
         raise UserError(f"cannot write to {out_dir}{where}: {exc.strerror or exc}; free space or choose another --out") from None
+    finally:
+        if movie is not None:  # an error or interruption: no video that looks complete
+            movie.close(ok=False)
+    if video is not None:
+        console.print(f"wrote {video} ({len(pairs)} frames, colour scale 0-{fixed_max:g} px)")
     if len(pairs) == 1:
         for path in targets[pairs[0]].values():
             console.print(f"wrote {path}")
     else:
         console.print(f"wrote {sum(len(t) for t in targets.values())} files to {out_dir}")
     if densities:
-        scale = predictor.info.get("risk_scale", 1.0)
-        calibrated = "calibrated" if scale != 1.0 else "uncalibrated"
+        calibrated = "calibrated" if predictor.info.get("risk_scale", 1.0) != 1.0 else "uncalibrated"
         console.print(f"density {sum(densities) / len(densities):.1f} % (pixels with risk <= {max_risk:g} px, {calibrated} risk)"
                       + (f"; per pair {min(densities):.1f}-{max(densities):.1f} %" if len(densities) > 1 else ""))
     console.print(f"{stats.frames} frame(s), {stats.ms_per_frame:.0f} ms/frame, {provider}")

@@ -229,8 +229,11 @@ class RunStats:
 
 def run_pairs(predict: Callable[[np.ndarray, np.ndarray], Any], pairs: list[Pair],
               sink: Callable[[Pair, Any], None], progress: Callable[[int], None] | None = None,
-              prefetch: int = 2) -> RunStats:
+              prefetch: int = 2, load: Callable[[Pair], tuple[np.ndarray, np.ndarray]] | None = None) -> RunStats:
     """Predict every pair, calling ``sink(pair, predict(left, right))`` for each, in order.
+
+    ``load(pair)`` reads a pair's images (default: its two files; videos: the next frames, called in
+    order, :func:`stereorisk.video.video_pairs`).
 
     Reading the next pairs and running ``sink`` happen on helper threads while the model computes
     (OpenCV and onnxruntime release the GIL), so a run costs about its pure inference time.
@@ -246,7 +249,7 @@ def run_pairs(predict: Callable[[np.ndarray, np.ndarray], Any], pairs: list[Pair
             for pair in pairs:
                 if stop.is_set():
                     return
-                item = (pair, read_image(pair.left), read_image(pair.right))
+                item = (pair, *(load(pair) if load is not None else (read_image(pair.left), read_image(pair.right))))
                 while not stop.is_set():
                     try:
                         loaded.put(item, timeout=0.1)

@@ -1,0 +1,78 @@
+"""``infer`` on videos (two files or one side-by-side file) and ``--video``: per-frame maps, one
+colour scale for every frame, one-line errors; checked with SGBM on planes of known disparity."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from stereorisk.colormap import disparity_to_color
+
+from . import fixtures
+from .test_bad_inputs import run_cli
+
+SHIFTS = (6, 7, 8)
+
+
+def write_videos(root: Path) -> None:
+    """Three frames of a textured plane at 6, 7 and 8 px: ``l.avi``, ``r.avi`` and ``sbs.avi`` (MJPG)."""
+    rng = np.random.default_rng(0)
+    fourcc = cv2.VideoWriter_fourcc(*"MJPG")
+    writers = {n: cv2.VideoWriter(str(root / n), fourcc, 5, size) for n, size in
+               (("l.avi", (128, 64)), ("r.avi", (128, 64)), ("sbs.avi", (256, 64)))}
+    for shift in SHIFTS:
+        wide = cv2.GaussianBlur(fixtures.rgb(rng, 64, 140), (3, 3), 0)
+        left, right = wide[:, :128], wide[:, shift:128 + shift]
+        writers["l.avi"].write(np.ascontiguousarray(left))
+        writers["r.avi"].write(np.ascontiguousarray(right))
+        writers["sbs.avi"].write(np.concatenate([left, right], axis=1))
+    for w in writers.values():
+        w.release()
+
+
+def maps(folder: Path) -> list[np.ndarray]:
+    return [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in sorted(folder.glob("*_disp.pfm"))]
+
+
+def test_two_videos_and_side_by_side_give_per_frame_maps_and_a_fixed_scale_video(tmp_path, monkeypatch, capsys):
+    write_videos(tmp_path)
+    code, out, err = run_cli(monkeypatch, capsys, "infer", str(tmp_path / "l.avi"), str(tmp_path / "r.avi"), "--model", "sgbm",
+                             "--format", "pfm", "--video", str(tmp_path / "v.mp4"), "--out", str(tmp_path / "two"))
+    assert code == 0, err
+    code, out, err = run_cli(monkeypatch, capsys, "infer", str(tmp_path / "sbs.avi"), "--sbs", "--model", "sgbm",
+                             "--format", "pfm", "--out", str(tmp_path / "one"))
+    assert code == 0, err
+    two, one = maps(tmp_path / "two" / "l"), maps(tmp_path / "one" / "sbs")
+    inner = (slice(8, -8), slice(40, -8))  # where SGBM matches (the left border has no partner)
+    assert [round(float(np.median(m[inner]))) for m in two] == list(SHIFTS)
+    assert all(np.array_equal(a, b) for a, b in zip(one, two))  # the same frames either way
+    cap = cv2.VideoCapture(str(tmp_path / "v.mp4"))
+    frames = []
+    while True:
+        ok, frame = cap.read()
+        if not ok:
+            break
+        frames.append(cv2.cvtColor(frame, cv2.COLOR_BGR2RGB).astype(np.float32))
+    assert len(frames) == 3 and frames[0].shape == (64, 128, 3)
+    for frame, disp in zip(frames, two):  # coloured on 0-192 px in every frame, not on each frame's own max
+        fixed = np.abs(frame - disparity_to_color(disp, 192.0)).mean()
+        own = np.abs(frame - disparity_to_color(disp, None)).mean()
+        assert fixed < 12 and own > 3 * fixed, (fixed, own)
+
+
+def test_video_errors_are_one_line(tmp_path, monkeypatch, capsys):
+    write_videos(tmp_path)
+    cases = [
+        (["infer", str(tmp_path / "l.avi"), "--model", "sgbm"], "pass the right view's video too, or --sbs"),
+        (["infer", str(tmp_path / "l.avi"), str(tmp_path / "sbs.avi"), "--model", "sgbm"], "differ; pass the two views"),
+        (["infer", str(tmp_path / "l.avi"), str(tmp_path / "r.avi"), "--model", "sgbm", "--video", str(tmp_path / "v.avi")],
+         "written as .mp4"),
+    ]
+    (tmp_path / "bad.mp4").write_bytes(b"not a video")
+    cases.append((["infer", str(tmp_path / "bad.mp4"), "--sbs", "--model", "sgbm"], "cannot open it as a video"))
+    for args, words in cases:
+        code, _, err = run_cli(monkeypatch, capsys, *args, "--out", str(tmp_path / "o"))
+        assert code == 1 and words in err and "Traceback" not in err, (args, err)
+    assert not (tmp_path / "v.avi").exists() and not list(tmp_path.glob("*.tmp*"))
