@@ -34,16 +34,22 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
     return path
 
 
+def load_weights_only(path: Path, map_location: str | torch.device = "cpu", what: str = "stereorisk checkpoint") -> Any:
+    """``torch.load(path, weights_only=True)`` (no code in the file runs); a file the safe unpickler
+    cannot read is a one-line :class:`CheckpointError` ("not a loadable WHAT")."""
+    try:
+        return torch.load(path, map_location=map_location, weights_only=True)
+    except (pickle.UnpicklingError, zipfile.BadZipFile, RuntimeError, EOFError, ValueError, AttributeError) as exc:
+        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
+        raise CheckpointError(f"{path}: not a loadable {what} ({first[:160]})") from exc
+
+
 def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> dict[str, Any]:
     """Load a checkpoint dict with ``weights_only=True``; one-line :class:`CheckpointError` otherwise."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such checkpoint file")
-    try:
-        ckpt = torch.load(path, map_location=map_location, weights_only=True)
-    except (pickle.UnpicklingError, zipfile.BadZipFile, RuntimeError, EOFError, ValueError, AttributeError) as exc:
-        first = str(exc).strip().splitlines()[0] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"{path}: not a loadable stereorisk checkpoint ({first[:160]})") from exc
+    ckpt = load_weights_only(path, map_location)
     if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
         raise (ForeignCheckpoint if isinstance(ckpt, dict) else CheckpointError)(f"{path}: not a stereorisk checkpoint (no '{FORMAT}' tag); pass a .pt written by 'stereorisk train'")
     version = ckpt.get("format_version", 0)

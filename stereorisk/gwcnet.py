@@ -20,7 +20,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from .config import PAD_MULTIPLE, ArchConfig
+from .config import ArchConfig
 from .model import StereoNet  # ImageNet statistics inside forward, as the official loaders' Normalize
 from .risk import expectation, l1_risk, risk_value
 
@@ -183,11 +183,7 @@ class CostVolumeNet(StereoNet):
         return torch.arange(int(self.cfg.max_disp), device=device, dtype=torch.float32)
 
     def forward(self, left: Tensor, right: Tensor):
-        if left.dim() != 4 or left.shape[1] != 3 or left.shape != right.shape:
-            raise ValueError(f"expected two RGB images [B,3,H,W] of one shape, got {tuple(left.shape)} and {tuple(right.shape)}")
-        h, w = left.shape[-2:]
-        if h % PAD_MULTIPLE or w % PAD_MULTIPLE:
-            raise ValueError(f"image size {h}x{w} is not a multiple of {PAD_MULTIPLE}; pad it first (stereorisk.runtime.Padding)")
+        self._check_inputs(left, right)
         # the layers run in the parameters' dtype (fp16 after .half(), the --fp16 export); the
         # softmax and the head run in fp32 (stereorisk.model.FP32_PARTS)
         x = [((t.float() - self.mean.float()) / self.std.float()).to(self.mean.dtype) for t in (left, right)]

@@ -63,6 +63,18 @@ class StereoNet(nn.Module):
             raise ValueError(f"only {sorted(allowed)} can change after building, not {sorted(bad)}")
         self.cfg = self.cfg.replace(**changes)
 
+    def _check_inputs(self, left: Tensor, right: Tensor) -> None:
+        if left.dim() != 4 or left.shape[1] != 3:
+            raise ValueError(f"expected RGB images [B,3,H,W], got {tuple(left.shape)}")
+        if left.shape != right.shape:
+            raise ValueError(f"left {tuple(left.shape)} and right {tuple(right.shape)} differ in shape")
+        h, w = left.shape[-2:]
+        if h % PAD_MULTIPLE or w % PAD_MULTIPLE:
+            raise ValueError(
+                f"image size {h}x{w} is not a multiple of {PAD_MULTIPLE}; pad it first "
+                "(stereorisk.runtime.Padding)"
+            )
+
 
 class StereoRisk(StereoNet):
     """Two-stage cascade with an L1-risk (or expectation) disparity head.
@@ -121,18 +133,6 @@ class StereoRisk(StereoNet):
         steps = torch.arange(c.fine_hypotheses, device=coarse_half.device, dtype=coarse_half.dtype)
         steps = (steps / (c.fine_hypotheses - 1)).view(1, -1, 1, 1)
         return (centre - half).unsqueeze(1) + (2.0 * half).unsqueeze(1) * steps
-
-    def _check_inputs(self, left: Tensor, right: Tensor) -> None:
-        if left.dim() != 4 or left.shape[1] != 3:
-            raise ValueError(f"expected RGB images [B,3,H,W], got {tuple(left.shape)}")
-        if left.shape != right.shape:
-            raise ValueError(f"left {tuple(left.shape)} and right {tuple(right.shape)} differ in shape")
-        h, w = left.shape[-2:]
-        if h % PAD_MULTIPLE or w % PAD_MULTIPLE:
-            raise ValueError(
-                f"image size {h}x{w} is not a multiple of {PAD_MULTIPLE}; pad it first "
-                "(stereorisk.runtime.Padding)"
-            )
 
     def forward(self, left: Tensor, right: Tensor) -> Tensor | dict[str, Tensor]:
         self._check_inputs(left, right)

@@ -10,8 +10,6 @@ recognised from its keys (each network has keys the others lack).
 
 from __future__ import annotations
 
-import pickle
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -19,7 +17,7 @@ import torch
 from torch import nn
 
 from .acvnet import ACVNet
-from .checkpoint import CheckpointError, ForeignCheckpoint, model_from_checkpoint
+from .checkpoint import CheckpointError, ForeignCheckpoint, load_weights_only, model_from_checkpoint
 from .config import ARCHS, ArchConfig, ModelConfig, config_from_dict
 from .gwcnet import CostVolumeNet, GwcNet
 from .io import checked_file
@@ -61,11 +59,7 @@ def read_state_dict(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str
     ``state_dict``, or the file itself when it is one), ``module.`` prefixes removed; ``info`` holds
     the ``epoch`` when the file has one. A :class:`CheckpointError` for anything else."""
     path = checked_file(path, MAX_CHECKPOINT_BYTES, CheckpointError, "checkpoint file", "any ACVNet/GwcNet checkpoint")
-    try:
-        data = torch.load(path, map_location="cpu", weights_only=True)
-    except (pickle.UnpicklingError, zipfile.BadZipFile, RuntimeError, EOFError, ValueError, AttributeError) as exc:
-        first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
-        raise CheckpointError(f"{path}: not a loadable checkpoint ({first})") from None
+    data = load_weights_only(path, what="checkpoint")
     if not isinstance(data, dict):
         raise CheckpointError(f"{path}: holds a {type(data).__name__}, not a checkpoint dict")
     weights = next((data[k] for k in ("model", "state_dict") if isinstance(data.get(k), dict)), data)
