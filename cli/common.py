@@ -12,7 +12,7 @@ from typing import Any, Optional
 import typer
 from rich.console import Console
 
-from stereorisk.config import KERNELS  # no torch: --help stays fast
+from stereorisk.config import HEADS, KERNELS  # no torch: --help stays fast
 
 app = typer.Typer(
     name="stereorisk",
@@ -206,9 +206,11 @@ def number_in(lo: float, hi: float):
 DEVICE_HELP = "auto (the fastest present: TensorRT, CUDA, OpenVINO, CPU; prints its pick), cpu, cuda, tensorrt, openvino."
 PRECISION_HELP = "fp32 or bf16 (layers in bf16; sampling, softmax, risk head in fp32): OpenVINO or a .pt checkpoint."
 MODEL_HELP = "Model: .onnx/.ts/.pt2/.pt, ARCH:PATH for ACVNet/GwcNet weights, or sgbm for OpenCV StereoSGBM (default: the shipped model)."
-HEAD_HELP = "Test-time head of a checkpoint: risk (L1-risk minimiser) or expectation (soft-argmin); same weights (default: the checkpoint's; ACVNet/GwcNet: expectation)."
+HEAD_HELP = "Test-time head of a checkpoint: risk (L1-risk minimiser), huber (Huber-risk minimiser, --beta) or expectation (soft-argmin); same weights (default: the checkpoint's; ACVNet/GwcNet: expectation)."
 SOLVER_HELP = "L1-risk solver of a checkpoint: bisect (the paper's) or exact (closed form; Laplacian kernel)."
 KERNEL_HELP = "L1-risk interpolation kernel of a checkpoint: laplacian (the paper's) or gaussian."
 SIGMA_HELP = "L1-risk kernel bandwidth of a checkpoint, px (the paper's: 1.1)."
+TOL_HELP = "Stopping tolerance on |G| of the adaptive bisection (--iters adaptive; the paper's: 0.1)."
+BETA_HELP = "Huber threshold of --head huber, px (the paper's loss ablation: 1, 4, 10)."
 ITERS_HELP = ("Risk-head bisection steps of a .pt checkpoint: N, or 'adaptive' for the paper's tolerance-stopped "
               "Algorithm 1 (default: 11, the same fixed steps as an export, so a .pt and its ONNX agree).")

@@ -12,7 +12,7 @@ from rich.table import Table
 from stereorisk.evaluate import EVAL_DATASETS
 from stereorisk.runtime import DEVICES
 
-from .common import HEAD_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, MAX_GENERATED_PIXELS, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, parse_size
+from .common import HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, MAX_GENERATED_PIXELS, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, parse_size
 
 
 def json_safe(obj: Any) -> Any:
@@ -39,10 +39,13 @@ def eval_(
     limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Evaluate only the first N pairs (synthetic: N scenes, default 50)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write every number and the settings to this JSON file."),
     iters: Optional[str] = typer.Option(None, "--iters", callback=iters_value, help=ITERS_HELP),
-    head: Optional[str] = typer.Option(None, "--head", callback=choice("risk", "expectation"), help=HEAD_HELP),
+    head: Optional[str] = typer.Option(None, "--head", callback=choice(*HEADS), help=HEAD_HELP),
     solver: Optional[str] = typer.Option(None, "--solver", callback=choice("bisect", "exact"), help=SOLVER_HELP),
     kernel: Optional[str] = typer.Option(None, "--kernel", callback=choice(*KERNELS), help=KERNEL_HELP),
     sigma: Optional[float] = typer.Option(None, "--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP),
+    tol: Optional[float] = typer.Option(None, "--tol", callback=number_in(1e-6, 1.0), help=TOL_HELP),
+    beta: Optional[float] = typer.Option(None, "--beta", callback=number_in(0.01, 1024.0), help=BETA_HELP),
+    pass_: str = typer.Option("clean", "--pass", callback=choice("clean", "final", "both"), help="SceneFlow: rendering pass, clean | final (motion blur, defocus, noise; what most comparisons report) | both."),
     resolution: str = typer.Option("Q", "--resolution", callback=choice("F", "H", "Q"), help="Middlebury resolution: F, H or Q."),
     seed: int = typer.Option(2026, "--seed", help="Synthetic: scene seed (held out from training seeds)."),
     size: str = typer.Option("256x512", "--size", help="Synthetic: image size HEIGHTxWIDTH."),
@@ -67,6 +70,7 @@ def eval_(
     oracle's, 0 = perfect ranking of errors) and AURG (area between random order and its curve,
     > 0 = better than chance), in px, averaged over pairs; --plots DIR draws the curves.
     """
+    import contextlib
     import json
 
     from rich.progress import Progress
@@ -89,24 +93,33 @@ def eval_(
     cut = max_disp if max_disp is not None else 192.0
     try:
         ds = open_dataset(dataset, root, split=split, max_disp=cut, resolution=resolution, limit=limit, seed=seed,
-                          size=parse_size(size, "--size", MAX_GENERATED_PIXELS, min_side=16))
+                          size=parse_size(size, "--size", MAX_GENERATED_PIXELS, min_side=16), sceneflow_pass=pass_)
         predictor = load_predictor(model, device, threads, precision=precision, head=head, iters=iters, solver=solver,
-                                   kernel=kernel, sigma=sigma, risk="auto") if predictions is None else None
+                                   kernel=kernel, sigma=sigma, tol=tol, beta=beta, risk="auto") if predictions is None else None
         if predictions is not None and not predictions.is_dir():
             raise UserError(f"--predictions {predictions}: not a folder")
-        with Progress(console=err_console, transient=True) as bar:
+        counting = contextlib.nullcontext(None)
+        if predictor is not None and iters == "adaptive":  # the tolerance ablation's figure (PyTorch models)
+            from stereorisk.risk import count_iterations
+
+            counting = count_iterations()
+        with Progress(console=err_console, transient=True) as bar, counting as counts:
             task = bar.add_task(f"eval {dataset}", total=min(len(ds), limit) if limit else len(ds))
             result = evaluate(dataset, ds, predictor=predictor, predictions=predictions, limit=limit, max_disp=cut,
                               progress=lambda i, n: bar.update(task, completed=i))
+        if counts is not None and counts.pixels:
+            result["iterations"] = {"mean": counts.mean, "max": counts.max, "pixel_solves": counts.pixels}
     except (ValueError, FileNotFoundError, DatasetLayoutError) as exc:
         raise UserError(str(exc).splitlines()[0]) from None
     settings = {"dataset": dataset, "root": str(root) if root else None, "split": split, "max_disp": cut,
                 "model": str(model) if model else None, "predictions": str(predictions) if predictions else None}
     if predictor is not None:
-        settings.update({k: predictor.info.get(k) for k in ("arch", "preset", "head", "iters", "solver", "kernel", "sigma",
+        settings.update({k: predictor.info.get(k) for k in ("arch", "preset", "head", "iters", "solver", "kernel", "sigma", "tol", "beta",
                                                             "recipe", "step", "provider")})
     if dataset == "synthetic":
         settings.update({"seed": seed, "size": size})
+    if dataset == "sceneflow":
+        settings["pass"] = pass_
     table = Table(title=f"{dataset} ({result['pairs']} pairs)")
     regions = list(result["metrics"])
     names = list(result["metrics"][regions[0]])
@@ -121,6 +134,10 @@ def eval_(
         extra.append(f"density {result['density']:.2f} %")
     if result.get("seconds_per_pair"):
         extra.append(f"{result['seconds_per_pair']:.3f} s/pair")
+    if "iterations" in result:
+        it = result["iterations"]
+        extra.append(f"adaptive bisection: {it['mean']:.2f} mean, {it['max']} max steps per pixel "
+                     f"(tol {predictor.info.get('tol')}, {it['pixel_solves']:,} pixel solves, both stages)")
     if extra:
         console.print(", ".join(extra))
     conf = result.get("confidence")

@@ -8,7 +8,7 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from .common import KERNEL_HELP, KERNELS, SIGMA_HELP, UserError, choice, command, console, err_console, number_in, require_torch_for, styled
+from .common import KERNEL_HELP, KERNELS, SIGMA_HELP, HEADS, BETA_HELP, UserError, choice, command, console, err_console, number_in, require_torch_for, styled
 
 
 @command("export")
@@ -26,10 +26,11 @@ def export_(
     opset: int = typer.Option(17, "--opset", min=16, max=23, help="ONNX opset, 16-20 (legacy exporter) or 16-23 (dynamo); GridSample needs >= 16."),
     exporter: str = typer.Option("legacy", "--exporter", callback=choice("legacy", "dynamo"), help="ONNX exporter: legacy (TorchScript-based) or dynamo."),
     input_dtype: str = typer.Option("float32", "--input-dtype", callback=choice("float32", "uint8"), help="Input tensor type: float32 or uint8 (both 0-255)."),
-    head: Optional[str] = typer.Option(None, "--head", callback=choice("risk", "expectation"), help="Override the checkpoint's head: risk or expectation."),
+    head: Optional[str] = typer.Option(None, "--head", callback=choice(*HEADS), help="Override the checkpoint's head: risk, huber (--beta) or expectation."),
     solver: str = typer.Option("bisect", "--solver", callback=choice("bisect", "exact"), help="L1-risk solver: bisect (--iters unrolled steps, the paper's) or exact (closed form)."),
     kernel: Optional[str] = typer.Option(None, "--kernel", callback=choice(*KERNELS), help=KERNEL_HELP),
     sigma: Optional[float] = typer.Option(None, "--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP),
+    beta: Optional[float] = typer.Option(None, "--beta", callback=number_in(0.01, 1024.0), help=BETA_HELP),
     fp16: bool = typer.Option(False, "--fp16", help="ONNX in fp16 for the CUDA provider (sampling, softmax and risk head stay fp32); writes NAME-fp16.onnx."),
     risk: bool = typer.Option(False, "--risk", help="Second output 'risk' (B x H x W): the refined stage's minimum L1 risk per pixel (px; a confidence map)."),
     strict: bool = typer.Option(False, "--strict", help="Exit 1 when verification fails (the file is kept either way)."),
@@ -61,7 +62,7 @@ def export_(
     try:
         options = ExportOptions(formats=formats, out=out, weights=weights, iters=iters, height=height, width=width,
                                 dynamic=dynamic, opset=opset, exporter=exporter, input_dtype=input_dtype, head=head,
-                                solver=solver, kernel=kernel, sigma=sigma, fp16=fp16, risk=risk, force=force, check_bf16=check_bf16,
+                                solver=solver, kernel=kernel, sigma=sigma, beta=beta, fp16=fp16, risk=risk, force=force, check_bf16=check_bf16,
                                 calibrate_risk=calibrate_risk)
         result = export_checkpoint(checkpoint, options, progress=lambda msg: err_console.print(msg))
     except ExportError as exc:

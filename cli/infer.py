@@ -9,7 +9,7 @@ import typer
 
 from stereorisk.runtime import DEVICES
 
-from .common import HEAD_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, make_out_dir, parse_formats
+from .common import HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, make_out_dir, parse_formats
 
 
 @command()
@@ -22,10 +22,12 @@ def infer(
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
     precision: str = typer.Option("fp32", "--precision", callback=choice("fp32", "bf16"), help=PRECISION_HELP),
     iters: Optional[str] = typer.Option(None, "--iters", callback=iters_value, help=ITERS_HELP),
-    head: Optional[str] = typer.Option(None, "--head", callback=choice("risk", "expectation"), help=HEAD_HELP),
+    head: Optional[str] = typer.Option(None, "--head", callback=choice(*HEADS), help=HEAD_HELP),
     solver: Optional[str] = typer.Option(None, "--solver", callback=choice("bisect", "exact"), help=SOLVER_HELP),
     kernel: Optional[str] = typer.Option(None, "--kernel", callback=choice(*KERNELS), help=KERNEL_HELP),
     sigma: Optional[float] = typer.Option(None, "--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP),
+    tol: Optional[float] = typer.Option(None, "--tol", callback=number_in(1e-6, 1.0), help=TOL_HELP),
+    beta: Optional[float] = typer.Option(None, "--beta", callback=number_in(0.01, 1024.0), help=BETA_HELP),
     threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
     color_max: Optional[float] = typer.Option(None, "--color-max", callback=number_in(1.0, 1024.0), help="Disparity (px) drawn white in color maps (default: each frame's max; with --video the model's range, for every frame)."),
     swap: bool = typer.Option(False, "--swap", help="The views are swapped (stereorisk doctor says so): LEFT holds the right camera's images; outputs keep LEFT's names."),
@@ -102,7 +104,7 @@ def infer(
     out_dir = make_out_dir(out)
     needs_risk = "risk" in formats or max_risk is not None
     predictor = load_predictor(model, device, threads, precision=precision, iters=iters, head=head, solver=solver,
-                               kernel=kernel, sigma=sigma, risk=needs_risk)
+                               kernel=kernel, sigma=sigma, tol=tol, beta=beta, risk=needs_risk)
     provider = predictor.info.get("provider", "?")
     densities: list[float] = []
 

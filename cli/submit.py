@@ -11,7 +11,7 @@ from rich.table import Table
 
 from stereorisk.runtime import DEVICES
 
-from .common import HEAD_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, styled
+from .common import HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, styled
 
 
 @command()
@@ -23,10 +23,12 @@ def submit(
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
     precision: str = typer.Option("fp32", "--precision", callback=choice("fp32", "bf16"), help=PRECISION_HELP),
     iters: Optional[str] = typer.Option(None, "--iters", callback=iters_value, help=ITERS_HELP),
-    head: Optional[str] = typer.Option(None, "--head", callback=choice("risk", "expectation"), help=HEAD_HELP),
+    head: Optional[str] = typer.Option(None, "--head", callback=choice(*HEADS), help=HEAD_HELP),
     solver: Optional[str] = typer.Option(None, "--solver", callback=choice("bisect", "exact"), help=SOLVER_HELP),
     kernel: Optional[str] = typer.Option(None, "--kernel", callback=choice(*KERNELS), help=KERNEL_HELP),
     sigma: Optional[float] = typer.Option(None, "--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP),
+    tol: Optional[float] = typer.Option(None, "--tol", callback=number_in(1e-6, 1.0), help=TOL_HELP),
+    beta: Optional[float] = typer.Option(None, "--beta", callback=number_in(0.01, 1024.0), help=BETA_HELP),
     threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
     limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Dry run on the first N pairs (not uploadable)."),
     force: bool = typer.Option(False, "--force", help="Overwrite an existing zip."),
@@ -66,7 +68,7 @@ def submit(
     except SubmissionError as exc:
         raise UserError(str(exc)) from None
     predictor = load_predictor(model, device, threads, precision=precision, iters=iters, head=head, solver=solver,
-                               kernel=kernel, sigma=sigma)
+                               kernel=kernel, sigma=sigma, tol=tol, beta=beta)
     provider = predictor.info.get("provider", "?")
     t0 = time.perf_counter()
     columns = (TextColumn(f"{bench.name}"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())

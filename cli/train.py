@@ -9,7 +9,7 @@ from typing import Any, Optional
 import typer
 from rich.table import Table
 
-from .common import UserError, choice, command, console, parse_recipe_value, parse_size, require_torch_for
+from .common import HEADS, UserError, choice, command, console, parse_recipe_value, parse_size, require_torch_for
 
 
 @command()
@@ -50,9 +50,10 @@ def train(
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Run folder for checkpoints and TensorBoard logs (default: runs/RECIPE)."),
     data: Optional[Path] = typer.Option(None, "--data", help="Dataset root for a benchmark recipe."),
     preset: Optional[str] = typer.Option(None, "--preset", callback=choice("paper", "small", "tiny"), help="Model preset: paper, small, tiny."),
-    head: Optional[str] = typer.Option(None, "--head", callback=choice("risk", "expectation"), help="Disparity head: risk or expectation."),
+    head: Optional[str] = typer.Option(None, "--head", callback=choice(*HEADS), help="Disparity head: risk, huber (--set beta=...) or expectation."),
     steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Total iterations of the schedule."),
-    batch_size: Optional[int] = typer.Option(None, "--batch-size", "-b", min=1, help="Batch size per process."),
+    batch_size: Optional[int] = typer.Option(None, "--batch-size", "-b", min=1, help="Global batch of one optimizer step (all processes and accumulation steps; the learning rates are for the recipe's)."),
+    grad_accum: Optional[int] = typer.Option(None, "--grad-accum", min=1, help="Micro-batches accumulated per optimizer step (per-device batch = batch / (processes x this))."),
     crop: Optional[str] = typer.Option(None, "--crop", help="Training crop HEIGHTxWIDTH (multiples of 32)."),
     lr: Optional[float] = typer.Option(None, "--lr", help="Peak learning rate of the OneCycle schedule."),
     init: Optional[Path] = typer.Option(None, "--init", help="Start from this checkpoint's weights (fine-tuning)."),
@@ -62,6 +63,8 @@ def train(
     stop_after: Optional[int] = typer.Option(None, "--stop-after", min=1, help="Stop with a checkpoint at this step (resume later)."),
     set_: list[str] = typer.Option([], "--set", help="Override any recipe field: --set field=value (repeatable)."),
     force: bool = typer.Option(False, "--force", help="Start a new run in a folder that holds one (replaces its last.pt)."),
+    dry_run: bool = typer.Option(False, "--dry-run", help="Train nothing: measure one step of the recipe (peak memory per device, time) and exit."),
+    devices: int = typer.Option(1, "--devices", min=1, max=4096, help="With --dry-run: the number of processes (GPUs) to plan the per-device batch for."),
 ) -> None:
     """Train Stereo Risk. Multi-GPU / multi-node: launch the same command with torchrun.
 
@@ -74,14 +77,19 @@ def train(
       torchrun --nproc_per_node 4 -m stereorisk.cli.app train --recipe sceneflow --data datasets/SceneFlow
 
       stereorisk train --recipe kitti15 --data datasets/KITTI2015 --init runs/sceneflow/last.pt
+
+      stereorisk train --recipe sceneflow --data datasets/SceneFlow --dry-run --devices 4
     """
     require_torch_for("train")
     from stereorisk.train import RECIPES, Recipe, get_recipe
     from stereorisk.train import train as run_training
 
     if resume is not None:
-        if any(v is not None for v in (data, preset, head, steps, batch_size, crop, lr, init, seed, workers)) or set_:
+        if any(v is not None for v in (data, preset, head, steps, batch_size, grad_accum, crop, lr, init, seed, workers)) \
+                or set_:
             raise UserError("--resume continues a run with its own recipe; drop the other recipe options")
+        if dry_run:
+            raise UserError("--dry-run measures a recipe: pass --recipe (and its options), not --resume")
         out_dir = out or resume.parent
         rec = None
     else:
@@ -89,7 +97,7 @@ def train(
             raise typer.BadParameter(f"choose one of {', '.join(RECIPES)}, got {recipe!r}", param_hint="--recipe")
         overrides: dict[str, Any] = {}
         for name, value in (("data", data), ("preset", preset), ("head", head), ("steps", steps),
-                            ("batch_size", batch_size), ("lr", lr), ("init", init), ("seed", seed),
+                            ("batch_size", batch_size), ("grad_accum", grad_accum), ("lr", lr), ("init", init), ("seed", seed),
                             ("workers", workers)):
             if value is not None:
                 overrides[name] = str(value) if isinstance(value, Path) else value
@@ -107,6 +115,9 @@ def train(
         except ValueError as exc:
             raise UserError(str(exc)) from None
         out_dir = out or Path("runs") / recipe
+    if dry_run:
+        _dry_run(rec, devices)
+        return
     try:
         last = run_training(rec, out_dir, resume=resume, stop_after=stop_after, console=console, force=force)
     except (ValueError, OSError) as exc:
@@ -122,3 +133,31 @@ def train(
         console.print(f"next: stereorisk train --resume {last}   (to continue)")
     else:
         console.print(f"the run is complete; next: stereorisk export --onnx --dynamic --checkpoint {last}")
+
+
+def _dry_run(rec: Any, devices: int) -> None:
+    """Print what one device needs for ``rec`` (stereorisk.dryrun)."""
+    from stereorisk.dryrun import dry_run
+
+    try:
+        r = dry_run(rec, devices)
+    except (ValueError, RuntimeError) as exc:  # RuntimeError: out of memory on the device
+        raise UserError(f"--dry-run: {str(exc).splitlines()[0]}") from None
+    gib = 1024 ** 3
+    table = Table(title=f"recipe {rec.name}: one training step on {r['device']}", show_header=False)
+    table.add_column(justify="left")
+    table.add_column(justify="right")
+    rows = [
+        ("global batch", f"{r['global_batch']} = {r['devices']} device(s) x {r['per_device_batch']} x {r['grad_accum']} accumulation"),
+        ("crop", f"{r['crop'][0]}x{r['crop'][1]} px"),
+        ("model", f"{rec.preset} ({r['parameters']:,} parameters), {rec.head} head"),
+        ("precision", f"{r['amp']} autocast" if r["amp"] != "fp32" else "fp32"),
+        ("activation checkpointing", "on" if r["activation_checkpointing"] else "off"),
+        ("peak memory per device", f"{r['peak_bytes'] / gib:.2f} GiB"
+         + (" (process peak, incl. the runtime)" if r["device"] == "cpu" else "")),
+        ("held before the step", f"{r['before_bytes'] / gib:.2f} GiB"),
+        ("one micro-batch step", f"{r['step_seconds']:.2f} s (the first step; later ones are faster on GPUs)"),
+    ]
+    for k, v in rows:
+        table.add_row(k, v)
+    console.print(table)

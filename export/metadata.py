@@ -34,7 +34,7 @@ def model_metadata(model: StereoRisk, *, input_dtype: str, dynamic: bool, size: 
     """The contract of an export of ``model`` (ONNX ``metadata_props`` / TorchScript and pt2 extra
     files): head, iterations and precision come from the model, which must run a fixed-step head."""
     cfg = model.cfg
-    if cfg.iters is None and cfg.solver == "bisect" and cfg.head == "risk":
+    if cfg.iters is None and cfg.solver == "bisect" and cfg.head != "expectation":
         raise ValueError("an exported model needs a fixed-step head: model.configure_head(iters=K) first")
     recipe = recipe or {}
     return contract_metadata(

@@ -17,6 +17,7 @@ from pathlib import Path
 from typing import Callable
 
 from stereorisk.checkpoint import save_checkpoint, save_weights
+from stereorisk.config import HEADS
 from stereorisk.model import StereoRisk
 from stereorisk.official import load_network
 from stereorisk.predict import split_model_spec
@@ -49,6 +50,7 @@ class ExportOptions:
     solver: str = "bisect"  # or exact
     kernel: str | None = None  # override the checkpoint's risk kernel (laplacian, gaussian)
     sigma: float | None = None  # override the checkpoint's kernel bandwidth (px)
+    beta: float | None = None  # override the checkpoint's Huber threshold (px; head huber)
     fp16: bool = False  # ONNX only: convolutions in fp16 for the CUDA provider
     risk: bool = False  # second output: the minimum L1 risk per pixel
     verify: bool = True  # check every file against PyTorch eager (the benchmark skips it)
@@ -70,8 +72,8 @@ class ExportOptions:
             raise ValueError("--fp16 applies to ONNX only (the CUDA execution provider); drop --torchscript/--pt2 or run twice")
         if self.input_dtype not in ("float32", "uint8"):
             raise ValueError(f"--input-dtype must be float32 or uint8, got {self.input_dtype!r}")
-        if self.head is not None and self.head not in ("risk", "expectation"):
-            raise ValueError(f"--head must be risk or expectation, got {self.head!r}")
+        if self.head is not None and self.head not in HEADS:
+            raise ValueError(f"--head must be one of {', '.join(HEADS)}, got {self.head!r}")
         if self.solver not in ("bisect", "exact"):
             raise ValueError(f"--solver must be bisect or exact, got {self.solver!r}")
         if self.exporter == "legacy" and not 16 <= self.opset <= 20:
@@ -118,7 +120,7 @@ class ExportResult:
 
 def configure(model: StereoRisk, options: ExportOptions) -> StereoRisk:
     """Set the export's head on ``model`` (fixed steps, solver, head, risk output) in eval mode."""
-    overrides = {k: getattr(options, k) for k in ("head", "kernel", "sigma") if getattr(options, k) is not None}
+    overrides = {k: getattr(options, k) for k in ("head", "kernel", "sigma", "beta") if getattr(options, k) is not None}
     model.configure_head(iters=options.iters, solver=options.solver, **overrides)
     model.return_risk = options.risk
     return model.eval()

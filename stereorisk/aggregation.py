@@ -3,9 +3,34 @@
 from __future__ import annotations
 
 import torch
+import torch.utils.checkpoint
 from torch import Tensor, nn
 
 from .layers import BasicConv
+
+
+def _stats_once(module: nn.Module):
+    """``module`` as a function whose second call (the backward pass's recomputation under
+    activation checkpointing) leaves batch-norm running statistics alone: they are updated once per
+    step, as without checkpointing (the recomputation itself is exact: it uses batch statistics)."""
+    calls = [0]
+
+    def run(x: Tensor) -> Tensor:
+        calls[0] += 1
+        if calls[0] == 1:
+            return module(x)
+        norms = [m for m in module.modules() if isinstance(m, nn.modules.batchnorm._BatchNorm)]
+        saved = [(m.momentum, m.num_batches_tracked.clone()) for m in norms]
+        for m in norms:
+            m.momentum = 0.0  # running = (1 - 0) * running + 0 * batch
+        try:
+            return module(x)
+        finally:
+            for m, (mom, tracked) in zip(norms, saved):
+                m.momentum = mom
+                m.num_batches_tracked.copy_(tracked)
+
+    return run
 
 
 class AttentionGate(nn.Module):
@@ -63,6 +88,15 @@ class CostAggregation(nn.Module):
         self.classify = nn.Sequential(
             BasicConv(c, c, is_3d=True), nn.Conv3d(c, 1, 3, padding=1, bias=False)
         )
+        # Training option (recipe field activation_checkpointing): each hourglass's activations are
+        # recomputed in the backward pass instead of stored; the 3-D volumes hold most of a step's memory.
+        self.checkpointing = False
 
     def forward(self, volume: Tensor) -> Tensor:
-        return self.classify(self.hourglasses(self.reduce(volume)))[:, 0]  # [:, 0], not squeeze: no ONNX If
+        x = self.reduce(volume)
+        if self.checkpointing and self.training and torch.is_grad_enabled():
+            for hourglass in self.hourglasses:
+                x = torch.utils.checkpoint.checkpoint(_stats_once(hourglass), x, use_reentrant=False)
+        else:
+            x = self.hourglasses(x)
+        return self.classify(x)[:, 0]  # [:, 0], not squeeze: no ONNX If

@@ -1,10 +1,16 @@
 """Training augmentation of the paper's appendix A (after RAFT-Stereo), on numpy sample dicts.
 
-- Colour: brightness and contrast in [0.6, 1.4], saturation in [0, 1.4], hue in [-0.16, 0.16]
-  (fraction of the colour circle), drawn independently for the left and right image.
-- Occlusion: 0-3 rectangles (p = 0.5, 1/6, 1/6, 1/6) with sides uniform in [50, 100] px, filled with
-  the right image's mean colour, right image only.
-- Random crop (default 320x736) of all per-pixel arrays at the same offset.
+Applied in the paper's (and RAFT-Stereo's) order, on the full frame first and then cropped:
+
+1. Colour: brightness and contrast in [0.6, 1.4], saturation in [0, 1.4], hue in [-0.16, 0.16]
+   (fraction of the colour circle). As in RAFT-Stereo, one jitter is drawn for both views and, with
+   probability ``asymmetric_prob`` (0.2), each view gets its own. The operations run in a fixed order
+   (brightness, contrast, saturation, hue); torchvision's ColorJitter shuffles it per call, the paper
+   does not say, and the order only changes how the ranges compose (our choice: fixed, reproducible).
+2. Occlusion: 0-3 rectangles (p = 0.5, 1/6, 1/6, 1/6) with sides uniform in [50, 100] px, anywhere in
+   the full right image (so they may fall outside the crop), filled with the jittered full right
+   image's mean colour; right image only.
+3. Random crop (default 320x736) of all per-pixel arrays at the same offset.
 
 There is no spatial rescaling, so sparse ground truth (KITTI) is never interpolated: a crop keeps
 every valid pixel's value exactly, and invalid pixels stay invalid.
@@ -63,8 +69,8 @@ class Augment:
 
     def __call__(self, sample: Sample, rng: np.random.Generator) -> Sample:
         s = dict(sample)
-        if self.crop is not None:
-            s = self.random_crop(s, rng)
+        if self.crop is not None:  # fail on a too-small image before spending time on colour
+            self._check_size(s)
         if self.colour:
             draw = lambda: (rng.uniform(*self.brightness), rng.uniform(*self.contrast),  # noqa: E731
                             rng.uniform(*self.saturation), rng.uniform(*self.hue))
@@ -74,14 +80,21 @@ class Augment:
                 s[key] = adjust_colour(s[key], *(draw() if asymmetric else shared))
         if self.occlusion:
             s["right"] = self.occlude(s["right"], rng)
+        if self.crop is not None:
+            s = self.random_crop(s, rng)
         return s
 
-    def random_crop(self, s: Sample, rng: np.random.Generator) -> Sample:
-        """Crop every per-pixel array at one random offset to ``self.crop``."""
+    def _check_size(self, s: Sample) -> None:
         ch, cw = self.crop
         h, w = s["left"].shape[:2]
         if h < ch or w < cw:
             raise ValueError(f"image {h}x{w} is smaller than the crop {ch}x{cw}; choose a smaller --crop")
+
+    def random_crop(self, s: Sample, rng: np.random.Generator) -> Sample:
+        """Crop every per-pixel array at one random offset to ``self.crop``."""
+        self._check_size(s)
+        ch, cw = self.crop
+        h, w = s["left"].shape[:2]
         y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
         return {k: (v[y0 : y0 + ch, x0 : x0 + cw] if k in _PIXEL_KEYS else v) for k, v in s.items()}
 

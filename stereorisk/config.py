@@ -7,7 +7,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-HEADS = ("risk", "expectation")
+HEADS = ("risk", "expectation", "huber")  # huber: the paper's loss ablation (stereorisk.risk.huber_risk)
 KERNELS = ("laplacian", "gaussian")  # the risk layer's interpolation kernels (stereorisk.risk)
 PAD_MULTIPLE = 32  # network inputs must be a multiple of this in H and W (three stride-2 stages and the hourglasses)
 
@@ -83,17 +83,13 @@ class ModelConfig(_Stored):
     tol: float = 0.1
     iters: int | None = None  # None: adaptive bisection; K: exactly K steps (exported models)
     solver: str = "bisect"  # bisect: Algorithm 1 (the paper's); exact: closed-form minimiser (no iterations)
+    beta: float = 1.0  # Huber threshold of head "huber", px (the paper's loss ablation: 1, 4, 10)
 
     def __post_init__(self) -> None:
         self._check_types_and_ranges()
-        if self.head not in HEADS:
-            raise ValueError(f"unknown head {self.head!r}; choose one of {', '.join(HEADS)}")
+        check_head(self)
         if self.coarse_hypotheses % 4 or self.fine_hypotheses % 4:
             raise ValueError("coarse_hypotheses and fine_hypotheses must be multiples of 4 (hourglass depth)")
-        if self.solver not in ("bisect", "exact"):
-            raise ValueError(f"unknown solver {self.solver!r}; choose bisect or exact")
-        if self.iters is not None and self.iters < 1:
-            raise ValueError(f"iters must be >= 1 or None, got {self.iters}")
         if self.max_disp <= 0:
             raise ValueError(f"max_disp must be > 0, got {self.max_disp}")
 
@@ -120,20 +116,33 @@ class ModelConfig(_Stored):
                 raise bad(name, f"a list of integers {lo}-{hi}")
         if len(self.stage_channels) != 4 or len(self.stage_blocks) != 4:
             raise bad("stage_channels", "4 stage widths and 4 stage depths")
-        for name, (lo, hi) in {"max_disp": (0.0, 1024.0), "sigma": (0.0, 100.0), "tol": (0.0, 100.0)}.items():
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or not lo < v <= hi:
-                raise bad(name, f"a number in ({lo:g}, {hi:g}]")
+        v = self.max_disp
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or not 0 < v <= 1024:
+            raise bad("max_disp", "a number in (0, 1024]")
         if not isinstance(self.min_range, (int, float)) or not math.isfinite(self.min_range) or not 0 <= self.min_range <= 1024:
             raise bad("min_range", "a number in [0, 1024]")
-        if self.iters is not None and (not is_int(self.iters) or not 1 <= self.iters <= 64):
-            raise bad("iters", "None (adaptive) or an integer 1-64")
-        for name in ("head", "kernel", "solver"):
-            if not isinstance(getattr(self, name), str):
-                raise bad(name, "a name")
-        if self.kernel not in KERNELS:
-            raise bad("kernel", " or ".join(KERNELS))
 
+
+
+def check_head(cfg: Any) -> None:
+    """The head fields every network config shares: head, kernel, solver, iters, sigma, tol, beta."""
+    def bad(name: str, what: str) -> ValueError:
+        return ValueError(f"config field {name} is {getattr(cfg, name)!r}, expected {what}")
+
+    if cfg.head not in HEADS:
+        raise bad("head", " or ".join(HEADS))
+    if cfg.kernel not in KERNELS:
+        raise bad("kernel", " or ".join(KERNELS))
+    if cfg.solver not in ("bisect", "exact"):
+        raise bad("solver", "bisect or exact")
+    for name, hi in (("sigma", 100.0), ("tol", 100.0), ("beta", 1024.0)):
+        v = getattr(cfg, name)
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or not 0 < v <= hi:
+            raise bad(name, f"a number in (0, {hi:g}]")
+    if cfg.iters is not None and (not isinstance(cfg.iters, int) or isinstance(cfg.iters, bool) or not 1 <= cfg.iters <= 64):
+        raise bad("iters", "None (adaptive) or an integer 1-64")
+    if cfg.head == "huber" and cfg.solver != "bisect":
+        raise ValueError("the Huber head has no closed-form solver: use solver bisect")
 
 
 # Published cost-volume networks whose official checkpoints load as they are (stereorisk.official).
@@ -160,6 +169,7 @@ class ArchConfig(_Stored):
     tol: float = 0.1
     iters: int | None = None
     solver: str = "bisect"
+    beta: float = 1.0
 
     def __post_init__(self) -> None:
         def bad(name: str, what: str) -> ValueError:
@@ -172,19 +182,7 @@ class ArchConfig(_Stored):
                 not math.isfinite(self.max_disp) or self.max_disp != int(self.max_disp) or \
                 not 0 < self.max_disp <= 768 or int(self.max_disp) % multiple:
             raise bad("max_disp", f"a multiple of {multiple} up to 768 px for {self.arch}")
-        if self.head not in HEADS:
-            raise bad("head", " or ".join(HEADS))
-        if self.kernel not in KERNELS:
-            raise bad("kernel", " or ".join(KERNELS))
-        if self.solver not in ("bisect", "exact"):
-            raise bad("solver", "bisect or exact")
-        for name in ("sigma", "tol"):
-            v = getattr(self, name)
-            if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or not 0 < v <= 100:
-                raise bad(name, "a number in (0, 100]")
-        if self.iters is not None and (not isinstance(self.iters, int) or isinstance(self.iters, bool)
-                                       or not 1 <= self.iters <= 64):
-            raise bad("iters", "None (adaptive) or an integer 1-64")
+        check_head(self)
 
 
 

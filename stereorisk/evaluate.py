@@ -16,17 +16,22 @@ EVAL_DATASETS = ("sceneflow", "kitti15", "kitti12", "middlebury", "eth3d", "synt
 
 def open_dataset(name: str, root: str | Path | None, *, split: str | None = None, max_disp: float = 192.0,
                  resolution: str = "Q", limit: int | None = None, seed: int = 2026,
-                 size: tuple[int, int] = (256, 512)):
-    """The evaluation split of a benchmark (training splits where GT exists only there)."""
+                 size: tuple[int, int] = (256, 512), sceneflow_pass: str = "clean"):
+    """The evaluation split of a benchmark (training splits where GT exists only there).
+
+    ``sceneflow_pass``: clean | final | both, SceneFlow's rendering pass (other datasets: must be clean).
+    """
     from .data import ETH3D, KITTI2012, KITTI2015, FolderStereo, Middlebury, SceneFlow, SyntheticStereo
 
+    if name != "sceneflow" and sceneflow_pass != "clean":
+        raise ValueError(f"--pass chooses SceneFlow's rendering pass; {name} has none")
     if name == "synthetic":
         h, w = size
         return SyntheticStereo(limit or 50, seed=seed, height=h, width=w, max_disp=max_disp)
     if root is None:
         raise ValueError(f"eval {name} needs the dataset ROOT folder")
     if name == "sceneflow":
-        return SceneFlow(root, split or "test", max_disp=max_disp)
+        return SceneFlow(root, split or "test", pass_=sceneflow_pass, max_disp=max_disp)
     if name == "kitti15":
         return KITTI2015(root, split or "training")
     if name == "kitti12":

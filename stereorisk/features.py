@@ -48,6 +48,10 @@ class FeatureExtractor(nn.Module):
         s = cfg.stem_channels
         c1, c2, c3, c4 = cfg.stage_channels
         b1, b2, b3, b4 = cfg.stage_blocks
+        # Where the ResNet downsamples: the paper's text says "before the first and third stages", its
+        # table puts Stage-1 at 1/2 and Stage-2 already at 1/4, i.e. before the first and *second*
+        # stages (as PSMNet's layer2 does). The code follows the table: its resolutions are the ones
+        # the volumes and fusions are specified at.
         self.stem = nn.Sequential(BasicConv(3, s), BasicConv(s, s), BasicConv(s, s, stride=2))
         self.stage1 = _stage(s, c1, b1)
         self.stage2 = _stage(c1, c2, b2, stride=2)
@@ -63,6 +67,9 @@ class FeatureExtractor(nn.Module):
         self.lift = (
             nn.Identity() if cfg.coarse_features == c1 else nn.Conv2d(cfg.coarse_features, c1, 1, bias=False)
         )
+        # Fusion-2 is a bare 3x3 convolution (no BN, no ReLU): the table lists only "3x3, 16", and its
+        # output feeds the refined cost volume directly, where a ReLU would zero half of every feature
+        # (GwcNet's and PSMNet's last feature layers are likewise linear). Our reading; the paper is silent.
         self.fusion2 = BasicConv(c1, cfg.fine_features, relu=False, bn=False)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 
 from .config import ArchConfig
 from .model import StereoNet  # ImageNet statistics inside forward, as the official loaders' Normalize
-from .risk import expectation, l1_risk, risk_value
+from .risk import disparity_head, risk_value
 
 
 def conv_bn(cin: int, cout: int, kernel: int, stride: int, pad: int, dilation: int = 1, *, is_3d: bool = False) -> nn.Sequential:
@@ -190,10 +190,7 @@ class CostVolumeNet(StereoNet):
         prob = self.probabilities(self.final_cost(*x))
         disp = self.hypotheses(left.device)
         c = self.cfg
-        if c.head == "expectation":
-            out = expectation(prob, disp)
-        else:  # 1-px uniform grid shared by every pixel
-            out = l1_risk(prob, disp, sigma=c.sigma, tol=c.tol, iters=c.iters, kernel=c.kernel, solver=c.solver, uniform=True)
+        out = disparity_head(prob, disp, c, uniform=True)  # 1-px uniform grid shared by every pixel
         if self.return_risk:
             return out, risk_value(out, prob, disp, sigma=c.sigma, kernel=c.kernel)
         return out

@@ -198,10 +198,11 @@ def sceneflow(samples: Iterable[dict], max_disp: float = 192.0) -> dict:
 
 def middlebury(samples: Iterable[dict]) -> dict:
     """Middlebury 2014: ``avgerr`` (px) and ``bad-0.5/1/2/4`` (%) for ``noc`` and ``all``; per-image mean.
+    Plus ``bad-3``, which the online table does not list but stereo papers often report.
 
     Each sample: ``pred``, ``gt`` (inf = unknown), ``noc`` (bool non-occluded mask).
     """
-    return _bad_and_avg((_noc_all(s) for s in samples), (0.5, 1, 2, 4), pooled=False, rms=False,
+    return _bad_and_avg((_noc_all(s) for s in samples), (0.5, 1, 2, 3, 4), pooled=False, rms=False,
                         epe_name="avgerr", regions=("noc", "all"))
 
 

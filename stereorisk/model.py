@@ -17,10 +17,12 @@ from torch import Tensor, nn
 from .aggregation import CostAggregation
 from .config import PAD_MULTIPLE, ModelConfig, get_config
 from .features import FeatureExtractor
-from .risk import expectation, l1_risk, risk_value
+from .risk import disparity_head, risk_value
 from .volume import concat_volume
 
-_MEAN = (0.485, 0.456, 0.406)  # ImageNet statistics, applied to 0-1 RGB inside forward
+# ImageNet statistics, applied to 0-1 RGB inside forward. The paper does not say how it normalises
+# inputs; PSMNet, GwcNet, ACVNet and IGEV all use these (the networks the paper builds on), so we do.
+_MEAN = (0.485, 0.456, 0.406)
 _STD = (0.229, 0.224, 0.225)
 # What stays fp32 when the network runs in fp16, and why (the --fp16 export relies on this):
 FP32_PARTS = {
@@ -56,8 +58,8 @@ class StereoNet(nn.Module):
         self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1) * 255.0, persistent=False)
 
     def configure_head(self, **changes: Any) -> None:
-        """Switch ``head``, ``kernel``, ``sigma``, ``tol``, ``iters`` or ``solver`` at test time (same weights)."""
-        allowed = {"head", "kernel", "sigma", "tol", "iters", "solver"}
+        """Switch ``head``, ``kernel``, ``sigma``, ``tol``, ``iters``, ``solver`` or ``beta`` at test time (same weights)."""
+        allowed = {"head", "kernel", "sigma", "tol", "iters", "solver", "beta"}
         bad = set(changes) - allowed
         if bad:
             raise ValueError(f"only {sorted(allowed)} can change after building, not {sorted(bad)}")
@@ -110,6 +112,15 @@ class StereoRisk(StereoNet):
         for agg in (self.coarse, self.fine):
             agg.classify[-1].weight.data.mul_(0.01)
 
+    @property
+    def activation_checkpointing(self) -> bool:
+        """Recompute the 3-D hourglasses in the backward pass (training memory for compute)."""
+        return self.coarse.checkpointing
+
+    @activation_checkpointing.setter
+    def activation_checkpointing(self, on: bool) -> None:
+        self.coarse.checkpointing = self.fine.checkpointing = bool(on)
+
     def coarse_hypotheses(self, device: torch.device | None = None) -> Tensor:
         """``[N]`` uniform hypotheses ``i * max_disp / N`` in full-resolution pixels."""
         n = self.cfg.coarse_hypotheses
@@ -117,12 +128,8 @@ class StereoRisk(StereoNet):
 
     def head(self, prob: Tensor, disp: Tensor) -> Tensor:
         """The configured disparity head: ``prob`` ``[B,N,h,w]``, ``disp`` ``[N]`` or ``[B,N,h,w]`` -> ``[B,h,w]``."""
-        c = self.cfg
-        if c.head == "expectation":
-            return expectation(prob, disp)
         # Both grids are uniform (coarse: i * max_disp / N; refined: evenly spaced per pixel).
-        return l1_risk(prob, disp, sigma=c.sigma, tol=c.tol, iters=c.iters, kernel=c.kernel, solver=c.solver,
-                       uniform=True)
+        return disparity_head(prob, disp, self.cfg, uniform=True)
 
     def refined_hypotheses(self, coarse_half: Tensor) -> Tensor:
         """Per-pixel hypotheses ``[B,M,H/2,W/2]`` spanning the coarse min..max in the window (full-res px)."""

@@ -65,6 +65,10 @@ def parse_iters(value: str | int | None) -> int | None | str:
     return n
 
 
+# The test-time head options of a checkpoint (an exported model has them built in).
+HEAD_FLAGS = "--head/--iters/--solver/--kernel/--sigma/--tol/--beta"
+
+
 class Predictor:
     """Wraps a network: ``predictor(left, right)`` with uint8 RGB ``[H,W,3]`` arrays of equal size
     returns float32 disparity ``[H,W]`` in pixels of the input resolution; ``predictor.predict``
@@ -89,8 +93,8 @@ class Predictor:
     @classmethod
     def from_path(cls, path: str | Path, *, device: str = "cpu", threads: int | None = None,
                   head: str | None = None, iters: int | str | None = None, solver: str | None = None,
-                  kernel: str | None = None, sigma: float | None = None,
-                  risk: bool | str = False, precision: str = "fp32") -> "Predictor":
+                  kernel: str | None = None, sigma: float | None = None, tol: float | None = None,
+                  beta: float | None = None, risk: bool | str = False, precision: str = "fp32") -> "Predictor":
         """Load a model file: a ``.pt`` checkpoint from ``stereorisk train``, an official ACVNet/GwcNet
         checkpoint (``acvnet:PATH``, ``gwcnet-g:PATH``, ``gwcnet-gc:PATH``, or a bare path recognised
         from its keys; :mod:`stereorisk.official`), or an exported ``.onnx`` (onnxruntime), ``.ts``
@@ -101,8 +105,9 @@ class Predictor:
         CUDA cannot be had); ``threads``: intra-op threads (default: the runtime's choice).
         ``iters`` (checkpoints): fixed bisection steps, default :data:`EXPORT_ITERS` like an export,
         or ``"adaptive"`` for the paper's tolerance-stopped Algorithm 1.
-        ``head``/``solver``/``kernel``/``sigma`` (checkpoints): the test-time disparity head (default:
-        the checkpoint's; official networks: ``expectation``, their own).
+        ``head``/``solver``/``kernel``/``sigma``/``tol``/``beta`` (checkpoints): the test-time disparity
+        head (risk, huber or expectation) and its settings (default: the checkpoint's; official
+        networks: ``expectation``, their own).
         ``info["provider"]`` says what the model runs on. ``risk``: also return the minimum-risk map
         (a checkpoint always can; an exported model needs the output from ``export --risk``);
         ``"auto"``: where the model has one (``predictor.risk`` says). The map is multiplied by the
@@ -113,11 +118,11 @@ class Predictor:
         """
         if precision not in PRECISIONS:
             raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+        head_opts = {k: v for k, v in (("head", head), ("solver", solver), ("kernel", kernel), ("sigma", sigma),
+                                       ("tol", tol), ("beta", beta)) if v is not None}
         if str(path).lower() == SGBM_NAME:  # the classical baseline, not a file
-            if head is not None or iters is not None or solver is not None or kernel is not None or sigma is not None \
-                    or risk is True:
-                raise ValueError("--model sgbm is OpenCV's StereoSGBM: it has no --head/--iters/--solver/--kernel/--sigma "
-                                 "and no risk map")
+            if head_opts or iters is not None or risk is True:
+                raise ValueError(f"--model sgbm is OpenCV's StereoSGBM: it has no {HEAD_FLAGS} and no risk map")
             if precision != "fp32":
                 raise ValueError("--model sgbm runs in OpenCV's own precision; drop --precision")
             return SGBM(threads=threads)
@@ -129,10 +134,10 @@ class Predictor:
             raise ValueError(f"{path}: no such model file")
         iters = parse_iters(iters)
         if path.suffix in EXPORTED_SUFFIXES and arch is None:
-            if head is not None or iters is not None or solver is not None or kernel is not None or sigma is not None:
+            if head_opts or iters is not None:
                 ckpt = path.with_suffix(".pt")  # the shipped model's checkpoint lies beside its ONNX
                 where = f"--model {ckpt}" if ckpt.is_file() else "its .pt checkpoint"
-                raise ValueError(f"--head/--iters/--solver/--kernel/--sigma apply to checkpoints; {path.name} has them built in: "
+                raise ValueError(f"{HEAD_FLAGS} apply to checkpoints; {path.name} has them built in: "
                                  f"pass {where} (or re-export with other settings)")
             net, info = _load_exported(path, device, threads, risk, precision)
             return cls(net, info=info, risk=bool(info.pop("has_risk")))
@@ -146,10 +151,10 @@ class Predictor:
         if threads:
             torch.set_num_threads(threads)
         model, ckpt = load_network(path, arch)
-        changes: dict[str, Any] = {"iters": None if iters == "adaptive" else (iters or EXPORT_ITERS)}
-        changes.update({k: v for k, v in (("head", head), ("solver", solver), ("kernel", kernel), ("sigma", sigma))
-                        if v is not None})
-        model.configure_head(**changes)
+        try:
+            model.configure_head(iters=None if iters == "adaptive" else (iters or EXPORT_ITERS), **head_opts)
+        except ValueError as exc:  # e.g. --head huber --solver exact
+            raise ValueError(f"{path.name}: {exc}") from None
         recipe = ckpt.get("recipe", {})
         return cls(model, device=dev, risk=bool(risk), precision=precision,
                    info={"model": str(path), "format": "checkpoint", "preset": recipe.get("preset"),
@@ -210,7 +215,8 @@ def _torch_runner(model, device, risk: bool, precision: str = "fp32") -> tuple[C
 
     c = model.cfg
     return run, {"arch": getattr(c, "arch", "stereorisk"), "head": c.head, "iters": c.iters, "solver": c.solver,
-                 "kernel": c.kernel, "sigma": c.sigma, "max_disp": c.max_disp,
+                 "kernel": c.kernel, "sigma": c.sigma, "tol": c.tol, "beta": getattr(c, "beta", None),
+                 "max_disp": c.max_disp,
                  "config": c.to_dict(), "provider": f"torch {device.type}" + (" bf16" if bf16 else "")}
 
 
@@ -259,7 +265,8 @@ def _load_exported(path: Path, device: str, threads: int | None, risk: bool = Fa
         raise ValueError(f"{path} has no risk output; re-export it with 'stereorisk export --risk' or pass the .pt checkpoint")
     info = {"model": str(path), "format": path.suffix.lstrip("."), "provider": opened.provider,
             **{k: c[k] for k in ("arch", "preset", "head", "iters", "solver", "kernel", "sigma", "recipe", "step", "size",
-                                 "config", "max_disp", "risk_scale")}, "has_risk": bool(risk)}
+                                 "config", "max_disp", "risk_scale")},
+            **{k: c.get(k) for k in ("tol", "beta")}, "has_risk": bool(risk)}
     if risk:
         return (lambda left, right: tuple(opened.run_all(left, right)[k] for k in ("disparity", "risk"))), info
     return opened.run, info

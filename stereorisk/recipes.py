@@ -13,6 +13,11 @@ from typing import Any
 
 from .config import from_plain_dict, get_config, plain_dict
 from .data import DATASETS
+from .data.sceneflow import SCENEFLOW_PASSES
+
+# What a recipe can train on: the datasets, and KITTI 2012 + 2015 together (ROOT holding KITTI2012/
+# and KITTI2015/, as datasets/ does in the recipes' defaults).
+TRAIN_DATASETS = (*DATASETS, "kitti-mix")
 
 
 @dataclass(frozen=True)
@@ -20,10 +25,16 @@ class Recipe:
     """Everything that defines a training run. Every field can be overridden from the command line."""
 
     name: str = "custom"
-    dataset: str = "synthetic"  # synthetic | sceneflow | kitti15 | kitti12 | middlebury | eth3d | folder
+    dataset: str = "synthetic"  # synthetic | sceneflow | kitti15 | kitti12 | kitti-mix | middlebury | eth3d | folder
     data: str | None = None  # dataset root (not used by synthetic)
+    sceneflow_pass: str = "clean"  # clean | final | both (SceneFlow's rendering passes)
     preset: str = "small"
-    head: str = "risk"
+    head: str = "risk"  # risk | huber | expectation
+    # The head's settings (None: the preset's, i.e. the paper's Laplacian kernel, sigma 1.1 px);
+    # beta is the Huber threshold (px) of head "huber".
+    kernel: str | None = None
+    sigma: float | None = None
+    beta: float | None = None
     # Optional changes to the preset's hypothesis grid (None: the preset's own).
     max_disp: float | None = None
     coarse_hypotheses: int | None = None
@@ -33,7 +44,14 @@ class Recipe:
     expectation_warmup: int = 0
     init: str | None = None  # checkpoint whose weights start the run (fine-tuning)
     steps: int = 200_000
-    batch_size: int = 8  # per process
+    # The global batch of one optimizer step: processes x per-device batch x grad_accum. Each
+    # process runs batch_size / (processes * grad_accum) samples per forward pass; batch-norm
+    # statistics are those of that per-device batch.
+    batch_size: int = 8
+    grad_accum: int = 1
+    # Recompute the 3-D hourglasses in the backward pass instead of storing their activations
+    # (torch.utils.checkpoint): most of a step's memory for ~30 % more compute.
+    activation_checkpointing: bool = False
     crop: tuple[int, int] = (320, 736)
     lr: float = 2e-4  # OneCycle peak
     final_lr: float = 2e-8
@@ -49,7 +67,7 @@ class Recipe:
     synthetic_max_disp: float = 192.0
     synthetic_length: int = 100_000
     val_every: int = 1000
-    val_samples: int = 16
+    val_samples: int = 16  # held-out pairs (0: train on every pair and validate on none)
     ckpt_every: int = 1000
     log_every: int = 10
     workers: int = 2
@@ -57,15 +75,21 @@ class Recipe:
     amp: str = "auto"  # auto (bf16/fp16 on CUDA, bf16 on CPUs with native bf16) | off | bf16 | fp16
 
     def __post_init__(self) -> None:
-        if self.dataset not in DATASETS:
-            raise ValueError(f"unknown dataset {self.dataset!r}; choose one of {', '.join(DATASETS)}")
+        if self.dataset not in TRAIN_DATASETS:
+            raise ValueError(f"unknown dataset {self.dataset!r}; choose one of {', '.join(TRAIN_DATASETS)}")
+        if self.sceneflow_pass not in SCENEFLOW_PASSES[:3]:
+            raise ValueError(f"sceneflow_pass must be clean, final or both, got {self.sceneflow_pass!r}")
         if self.dataset != "synthetic" and not self.data:
             raise ValueError(f"recipe '{self.name}' trains on {self.dataset}: give its root with --data")
         if self.expectation_warmup < 0:
             raise ValueError(f"expectation_warmup must be >= 0, got {self.expectation_warmup}")
-        for f in ("steps", "batch_size", "val_every", "ckpt_every", "log_every", "val_samples"):
+        for f in ("steps", "batch_size", "grad_accum", "val_every", "ckpt_every", "log_every"):
             if getattr(self, f) < 1:
                 raise ValueError(f"{f} must be >= 1, got {getattr(self, f)}")
+        if self.val_samples < 0:
+            raise ValueError(f"val_samples must be >= 0, got {self.val_samples}")
+        if self.batch_size % self.grad_accum:
+            raise ValueError(f"batch_size {self.batch_size} (global) is not a multiple of grad_accum {self.grad_accum}")
         if self.workers < 0:
             raise ValueError(f"workers must be >= 0, got {self.workers}")
         if self.amp not in ("auto", "off", "bf16", "fp16"):
@@ -85,12 +109,26 @@ class Recipe:
             raise ValueError("need 0 < final_lr < lr")
         if any(c <= 0 for c in self.crop) or not 0 < self.occlusion_size[0] <= self.occlusion_size[1]:
             raise ValueError(f"crop and occlusion_size must be positive sizes, got {self.crop} and {self.occlusion_size}")
-        get_config(self.preset, head=self.head, **self.model_overrides())  # validates preset, head and grid
+        get_config(self.preset, **self.head_settings(), **self.model_overrides())  # validates preset, head and grid
 
     def model_overrides(self) -> dict[str, Any]:
-        """Config fields this recipe changes in its preset."""
+        """Architecture fields this recipe changes in its preset (the hypothesis grid)."""
         return {k: v for k, v in (("max_disp", self.max_disp), ("coarse_hypotheses", self.coarse_hypotheses))
                 if v is not None}
+
+    def head_settings(self) -> dict[str, Any]:
+        """The head this recipe trains (``head`` and the kernel, sigma, beta it sets)."""
+        return {"head": self.head, **{k: v for k, v in (("kernel", self.kernel), ("sigma", self.sigma),
+                                                         ("beta", self.beta)) if v is not None}}
+
+    def per_device_batch(self, world: int) -> int:
+        """Samples per forward pass in each of ``world`` processes (an error when they do not divide)."""
+        per = self.batch_size // (world * self.grad_accum)
+        if per < 1 or per * world * self.grad_accum != self.batch_size:
+            raise ValueError(f"the global batch {self.batch_size} does not split into {world} process(es) x "
+                             f"{self.grad_accum} accumulation step(s); choose --batch-size as a multiple of "
+                             f"{world * self.grad_accum} or change --grad-accum")
+        return per
 
     def to_dict(self) -> dict[str, Any]:
         return plain_dict(self)
@@ -109,15 +147,30 @@ class Recipe:
 
 
 # The paper's recipes (appendix A) and CPU-sized ones. Fine-tunes need --init (a SceneFlow model).
+#
+# What is the paper's: AdamW (weight decay 1e-5), OneCycle 2e-4 -> 2e-8 over 200k SceneFlow steps,
+# 320x736 crops, smooth-L1 weights 0.1 / 1.0, the KITTI fine-tune (lr 5e-5, 2.5k steps), the
+# augmentation. What is ours: the paper states neither the batch size nor the GPU count. The global
+# batch 8 is RAFT-Stereo's and IGEV-Stereo's (whose schedule and augmentation the paper follows), and
+# the learning rates are meant for that global batch (scale them linearly for another). One bf16
+# step of the paper preset at 320x736 takes ~9.7 GB per sample (measured), so 8 per device does not
+# fit a 24 GB GPU: run 4 processes x 2 (torchrun --nproc_per_node 4), or one GPU with
+# --grad-accum 4, and --set activation_checkpointing=true for more per device; `stereorisk train
+# --dry-run` measures what a device needs. bf16 autocast is on by default (amp "auto"; the paper
+# does not say whether it used mixed precision).
+_PAPER = dict(preset="paper", batch_size=8, crop=(320, 736))
+_KITTI = dict(_PAPER, steps=2_500, lr=5e-5, final_lr=5e-9, val_every=500, ckpt_every=500)
 RECIPES: dict[str, Recipe] = {
-    "sceneflow": Recipe(name="sceneflow", dataset="sceneflow", data="datasets/SceneFlow", preset="paper",
-                        steps=200_000, batch_size=8, crop=(320, 736), lr=2e-4, final_lr=2e-8),
-    "kitti15": Recipe(name="kitti15", dataset="kitti15", data="datasets/KITTI2015", preset="paper",
-                      steps=2_500, batch_size=8, crop=(320, 736), lr=5e-5, final_lr=5e-9, val_every=500,
-                      ckpt_every=500),
-    "kitti12": Recipe(name="kitti12", dataset="kitti12", data="datasets/KITTI2012", preset="paper",
-                      steps=2_500, batch_size=8, crop=(320, 736), lr=5e-5, final_lr=5e-9, val_every=500,
-                      ckpt_every=500),
+    "sceneflow": Recipe(name="sceneflow", dataset="sceneflow", data="datasets/SceneFlow", steps=200_000, lr=2e-4,
+                        final_lr=2e-8, **_PAPER),
+    # The paper does not say whether KITTI 2012 and 2015 were fine-tuned separately or together;
+    # the public codebases it builds on (GwcNet, ACVNet, IGEV) fine-tune one model per benchmark on
+    # that benchmark's pairs, which kitti15 / kitti12 do; kitti-mix trains one model on both (194 +
+    # 200 pairs, as RAFT-Stereo and CREStereo do). A submission model should see every pair:
+    # --set val_samples=0 (the default holds the last 16 out for validation).
+    "kitti15": Recipe(name="kitti15", dataset="kitti15", data="datasets/KITTI2015", **_KITTI),
+    "kitti12": Recipe(name="kitti12", dataset="kitti12", data="datasets/KITTI2012", **_KITTI),
+    "kitti-mix": Recipe(name="kitti-mix", dataset="kitti-mix", data="datasets", **_KITTI),
     # A quick CPU demo on the procedural generator.
     "synthetic": Recipe(name="synthetic", dataset="synthetic", preset="small", steps=2_000, batch_size=2,
                         crop=(256, 512), lr=1e-3, final_lr=1e-7, val_every=200, ckpt_every=200, val_samples=8),

@@ -20,21 +20,34 @@ function theorem applied to ``G(y, p) = 0`` gives
 
 with ``w(t) = 2 sigma k(t)`` (``exp(-|t|/sigma)`` for the Laplacian), the clip being the paper's.
 
+The Huber risk of the paper's loss ablation (:func:`huber_risk`) replaces ``|y - x|`` by
+``huber_beta(y - x)`` (``t^2 / (2 beta)`` for ``|t| <= beta``, else ``|t| - beta / 2``; ``beta -> 0``
+is the L1 risk, ``beta -> inf`` the expectation). Its derivative, scaled by ``1 / beta`` so that it
+stays in ``[-1, 1]`` like the L1 one, is again ``G(y) = sum_i p_i c_beta(y - d_i)`` with
+
+    c_beta(t) = E[clamp((t - X) / beta, -1, 1)] = (phi(t + beta) - phi(t - beta)) / (2 beta),
+
+``phi(t) = E|t - X|`` for ``X`` drawn from the kernel (:func:`_abs_moment`), because
+``clamp(s, -b, b) = (|s + b| - |s - b|) / 2``. ``c_beta`` is non-decreasing, so the same bisection
+and the same IFT backward apply, with ``w_beta(t) = sigma (c(t + beta) - c(t - beta)) / (2 beta)``.
+
 Units: ``disp`` and the output are in whatever unit the hypotheses use (the network uses
-full-resolution pixels); ``sigma`` is in that same unit.
+full-resolution pixels); ``sigma`` and ``beta`` are in that same unit.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Callable
+from contextlib import contextmanager
+from typing import Callable, Iterator
 
 import torch
 from torch import Tensor
 
 from .config import KERNELS  # one list, also used to validate configs
 
-__all__ = ["l1_risk", "expectation", "risk_value", "risk_gradient_terms", "KERNELS", "SOLVERS", "MAX_ADAPTIVE_ITERS"]
+__all__ = ["l1_risk", "huber_risk", "expectation", "disparity_head", "risk_value", "risk_gradient_terms", "KERNELS",
+           "SOLVERS", "MAX_ADAPTIVE_ITERS", "count_iterations"]
 
 SOLVERS = ("bisect", "exact")
 
@@ -47,13 +60,64 @@ MAX_ADAPTIVE_ITERS = 40
 _DENOM_CLIP = 0.1
 
 
+class IterationCounts:
+    """Per-pixel step counts of the adaptive bisection (both stages, every call), collected by
+    :func:`count_iterations`: ``mean`` and ``max`` steps per pixel solve, ``pixels`` solves."""
+
+    def __init__(self) -> None:
+        self.pixels, self.total, self.max = 0, 0, 0
+
+    def add(self, counts: Tensor) -> None:
+        self.pixels += counts.numel()
+        self.total += int(counts.sum())
+        self.max = max(self.max, int(counts.max())) if counts.numel() else self.max
+
+    @property
+    def mean(self) -> float:
+        return self.total / self.pixels if self.pixels else float("nan")
+
+
+_COUNTERS: list[IterationCounts] = []
+
+
+@contextmanager
+def count_iterations() -> Iterator[IterationCounts]:
+    """Within the block, every adaptive bisection (``iters=None``) records how many halvings each
+    pixel took to reach ``|G| <= tol`` (``MAX_ADAPTIVE_ITERS`` where it never did): the paper's
+    tolerance ablation reports these counts. Off by default (counting costs a pass per step)."""
+    counts = IterationCounts()
+    _COUNTERS.append(counts)
+    try:
+        yield counts
+    finally:
+        _COUNTERS.remove(counts)
+
+
 def _check_kernel(kernel: str) -> None:
     if kernel not in KERNELS:
         raise ValueError(f"unknown kernel {kernel!r}; choose one of {', '.join(KERNELS)}")
 
 
-def _kernel_terms(t: Tensor, sigma: float, kernel: str) -> tuple[Tensor, Tensor]:
-    """Return ``c(t) = 2 CDF(t) - 1`` and ``w(t) = 2 sigma k(t)`` for offsets ``t = y - d``."""
+def _slope_scale(sigma: float, beta: float) -> float:
+    """How much flatter the Huber ``G`` is than the L1 one: its slope ``sum_j p_j w_j / sigma`` peaks
+    at ``~1 / max(sigma, beta)`` instead of ``1 / sigma``. The paper gives the L1 risk's tolerance
+    (0.1) and IFT-denominator clip (0.1) only; the Huber head scales both by this factor (our
+    choice), so that ``|G| <= tol`` means the same distance in pixels and a large ``beta`` keeps the
+    expectation's gradient ``d_i - y`` instead of a clipped one."""
+    return 1.0 if beta <= 0 else min(1.0, sigma / beta)
+
+
+def _kernel_terms(t: Tensor, sigma: float, kernel: str, beta: float = 0.0) -> tuple[Tensor, Tensor]:
+    """Return ``c(t) = 2 CDF(t) - 1`` and ``w(t) = 2 sigma k(t)`` for offsets ``t = y - d``;
+    with ``beta > 0`` the Huber forms ``c_beta`` and ``w_beta`` (module docstring)."""
+    if beta > 0:
+        c_hi, _ = _kernel_terms(t + beta, sigma, kernel)
+        c_lo, _ = _kernel_terms(t - beta, sigma, kernel)
+        # phi(t + b) - phi(t - b) = (|t + b| - |t - b|) + excess terms, and the first part is
+        # 2 clamp(t, -b, b): exact in fp32, where the direct difference of two ~190 px values is not.
+        up, down = (t + beta).abs(), (t - beta).abs()
+        c = t.clamp(-beta, beta) / beta + (_abs_excess(up, sigma, kernel) - _abs_excess(down, sigma, kernel)) / (2.0 * beta)
+        return c.clamp(-1.0, 1.0), (sigma / (2.0 * beta)) * (c_hi - c_lo)
     if kernel == "laplacian":
         e = torch.exp(-t.abs() / sigma)
         return torch.sign(t) * (1.0 - e), e
@@ -61,9 +125,9 @@ def _kernel_terms(t: Tensor, sigma: float, kernel: str) -> tuple[Tensor, Tensor]
     return torch.erf(z / math.sqrt(2.0)), math.sqrt(2.0 / math.pi) * torch.exp(-0.5 * z * z)
 
 
-def _g(y: Tensor, prob: Tensor, disp: Tensor, sigma: float, kernel: str) -> Tensor:
+def _g(y: Tensor, prob: Tensor, disp: Tensor, sigma: float, kernel: str, beta: float = 0.0) -> Tensor:
     """G(y) for y ``[B,H,W]``: ``[B,H,W]``."""
-    c, _ = _kernel_terms(y.unsqueeze(1) - disp, sigma, kernel)
+    c, _ = _kernel_terms(y.unsqueeze(1) - disp, sigma, kernel, beta)
     return (prob * c).sum(dim=1)
 
 
@@ -102,7 +166,7 @@ def _as_volume(disp: Tensor, prob: Tensor) -> Tensor:
 
 
 def _bisect(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | None, kernel: str,
-            g: Callable[[Tensor], Tensor] | None = None) -> Tensor:
+            g: Callable[[Tensor], Tensor] | None = None, beta: float = 0.0) -> Tensor:
     """Forward of Algorithm 1 on sanitised fp32 inputs; returns ``y`` ``[B,H,W]``.
 
     ``g`` evaluates ``G`` at ``y`` ``[B,H,W]``; by default directly, a pass over all hypotheses
@@ -119,7 +183,7 @@ def _bisect(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | N
     ``|G| <= tol`` (its output is that midpoint) — with a hard cap of ``MAX_ADAPTIVE_ITERS``.
     """
     if g is None:
-        g = lambda y: _g(y, prob, disp, sigma, kernel)  # noqa: E731
+        g = lambda y: _g(y, prob, disp, sigma, kernel, beta)  # noqa: E731
     shape = (prob.shape[0],) + tuple(prob.shape[2:])
     lo = disp.amin(dim=1).expand(shape)  # [B,H,W]; sorted hypotheses, so d_1 and d_N
     hi = disp.amax(dim=1).expand(shape)
@@ -137,17 +201,22 @@ def _bisect(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | N
         return lo + t.clamp(0.0, 1.0) * (hi - lo)
     out = 0.5 * (lo + hi)
     done = torch.zeros(shape, dtype=torch.bool, device=prob.device)
-    for _ in range(MAX_ADAPTIVE_ITERS):
+    steps = torch.full(shape, MAX_ADAPTIVE_ITERS, dtype=torch.int32, device=prob.device) if _COUNTERS else None
+    for i in range(MAX_ADAPTIVE_ITERS):
         mid = 0.5 * (lo + hi)
         g_mid = g(mid)
         newly = ~done & (g_mid.abs() <= tol)
         out = torch.where(done, out, mid)
         done = done | newly
+        if steps is not None:
+            steps = torch.where(newly, torch.full_like(steps, i + 1), steps)
         if bool(done.all()):
             break
         right = g_mid > 0
         hi = torch.where(right, mid, hi)
         lo = torch.where(right, lo, mid)
+    for counter in _COUNTERS:
+        counter.add(steps)
     return out
 
 
@@ -395,8 +464,10 @@ def _fast_g(p: Tensor, disp: Tensor, sigma: float) -> Callable[[Tensor], Tensor]
 
 
 def _solve(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | None, kernel: str, solver: str,
-           uniform: bool = False) -> Tensor:
+           uniform: bool = False, beta: float = 0.0) -> Tensor:
     """The minimiser ``[B,H,W]`` of normalised fp32 ``prob`` on hypotheses ``disp`` (volume form)."""
+    if beta > 0:  # Huber risk: the direct G (the prefix sums hold for the L1 risk only)
+        return _bisect(prob, disp, sigma, tol * _slope_scale(sigma, beta), iters, kernel, beta=beta)
     if solver == "exact":
         return _exact(prob, disp, sigma)
     if uniform and kernel == "laplacian" and prob.shape[1] >= 2:
@@ -404,10 +475,12 @@ def _solve(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | No
     return _bisect(prob, disp, sigma, tol, iters, kernel)
 
 
-def risk_gradient_terms(y: Tensor, prob: Tensor, disp: Tensor, sigma: float, kernel: str) -> tuple[Tensor, Tensor]:
-    """IFT derivatives ``dy/dp`` and ``dy/dd``, both ``[B,N,H,W]``, at the minimiser ``y`` ``[B,H,W]``."""
-    c, w = _kernel_terms(y.unsqueeze(1) - disp, sigma, kernel)
-    denom = (prob * w).sum(dim=1, keepdim=True).clamp_min(_DENOM_CLIP)
+def risk_gradient_terms(y: Tensor, prob: Tensor, disp: Tensor, sigma: float, kernel: str,
+                        beta: float = 0.0) -> tuple[Tensor, Tensor]:
+    """IFT derivatives ``dy/dp`` and ``dy/dd``, both ``[B,N,H,W]``, at the minimiser ``y`` ``[B,H,W]``
+    (``beta > 0``: of the Huber risk)."""
+    c, w = _kernel_terms(y.unsqueeze(1) - disp, sigma, kernel, beta)
+    denom = (prob * w).sum(dim=1, keepdim=True).clamp_min(_DENOM_CLIP * _slope_scale(sigma, beta))
     return -sigma * c / denom, prob * w / denom
 
 
@@ -415,19 +488,19 @@ class _L1Risk(torch.autograd.Function):
     """Bisection forward, implicit-function-theorem backward (no gradient through the steps)."""
 
     @staticmethod
-    def forward(ctx, prob, disp, sigma, tol, iters, kernel, solver, uniform):  # noqa: D401 - autograd signature
+    def forward(ctx, prob, disp, sigma, tol, iters, kernel, solver, uniform, beta):  # noqa: D401 - autograd signature
         p, d = _sanitize(prob.detach(), disp.detach())
         d = _as_volume(d, p)
-        y = _solve(p, d, sigma, tol, iters, kernel, solver, uniform)
+        y = _solve(p, d, sigma, tol, iters, kernel, solver, uniform, beta)
         ctx.save_for_backward(y, p, d)
-        ctx.cfg = (sigma, kernel, disp.dim(), tuple(disp.shape))
+        ctx.cfg = (sigma, kernel, disp.dim(), tuple(disp.shape), beta)
         return y
 
     @staticmethod
     def backward(ctx, grad_y):
         y, p, d = ctx.saved_tensors
-        sigma, kernel, disp_dim, disp_shape = ctx.cfg
-        dy_dp, dy_dd = risk_gradient_terms(y, p, d, sigma, kernel)
+        sigma, kernel, disp_dim, disp_shape, beta = ctx.cfg
+        dy_dp, dy_dd = risk_gradient_terms(y, p, d, sigma, kernel, beta)
         g = grad_y.float().unsqueeze(1)
         grad_p = grad_d = None
         if ctx.needs_input_grad[0]:
@@ -436,7 +509,7 @@ class _L1Risk(torch.autograd.Function):
             grad_d = g * dy_dd
             if disp_dim == 1:  # shared hypotheses: sum over batch and pixels
                 grad_d = grad_d.sum(dim=(0, 2, 3)).reshape(disp_shape)
-        return grad_p, grad_d, None, None, None, None, None, None
+        return grad_p, grad_d, None, None, None, None, None, None, None
 
 
 def l1_risk(
@@ -449,6 +522,7 @@ def l1_risk(
     kernel: str = "laplacian",
     solver: str = "bisect",
     uniform: bool = False,
+    beta: float = 0.0,
 ) -> Tensor:
     """Minimise the continuous L1 risk of each pixel's disparity distribution.
 
@@ -469,6 +543,7 @@ def l1_risk(
             (Laplacian kernel, hypotheses uniformly spaced per pixel, as both network stages use; no
             iterations, ``tol``/``iters`` unused). Both share the IFT backward. Both run in fp32:
             no float64 op, so exported graphs run on every runtime (TensorRT has no float64).
+        beta: 0 for the L1 risk; ``> 0`` minimises the Huber risk instead (:func:`huber_risk`).
         uniform: the caller guarantees uniformly spaced hypotheses (shared or per pixel; the
             network's grids are). The bisection with the Laplacian kernel then evaluates ``G`` in
             closed form from prefix sums (the same values, ~10x faster for 192 hypotheses) instead
@@ -489,24 +564,63 @@ def l1_risk(
         raise ValueError(f"unknown solver {solver!r}; choose one of {', '.join(SOLVERS)}")
     if solver == "exact" and (kernel != "laplacian" or prob.shape[1] < 2):
         raise ValueError("solver='exact' needs the Laplacian kernel and at least 2 hypotheses")
+    if not (isinstance(beta, (int, float)) and math.isfinite(beta) and 0 <= beta <= 1024):
+        raise ValueError(f"beta must be a number in [0, 1024], got {beta!r}")
+    if beta > 0 and solver != "bisect":
+        raise ValueError("the Huber risk has no closed-form solver: use solver='bisect'")
+    beta = float(beta)
     with torch.autocast(device_type=prob.device.type, enabled=False):
         needs_grad = torch.is_grad_enabled() and (prob.requires_grad or disp.requires_grad)
         if needs_grad:
-            return _L1Risk.apply(prob, disp, float(sigma), float(tol), iters, kernel, solver, bool(uniform))
+            return _L1Risk.apply(prob, disp, float(sigma), float(tol), iters, kernel, solver, bool(uniform), beta)
         # Inference / export: plain tensor ops, so tracers see (and unroll) the bisection itself.
         if solver == "exact":  # works on unnormalised mass: one pass less
             return _exact(_clean(prob), _as_volume(disp.float(), prob), float(sigma))
         p, d = _sanitize(prob, disp)
-        return _solve(p, _as_volume(d, p), float(sigma), float(tol), iters, kernel, solver, bool(uniform))
+        return _solve(p, _as_volume(d, p), float(sigma), float(tol), iters, kernel, solver, bool(uniform), beta)
+
+
+def huber_risk(prob: Tensor, disp: Tensor, *, beta: float, sigma: float = 1.1, tol: float = 0.1,
+               iters: int | None = None, kernel: str = "laplacian") -> Tensor:
+    """Minimise the continuous Huber risk ``integral huber_beta(y - x) p(x) dx`` per pixel (the
+    paper's loss ablation: ``beta`` 1, 4, 10 px between the L1 risk, ``beta -> 0``, and the
+    expectation, ``beta -> inf``).
+
+    The bisection of :func:`l1_risk` on the Huber derivative (module docstring) with the same
+    stopping rule (``|G| <= tol``, ``G`` in ``[-1, 1]``; ``tol`` scaled by ``min(1, sigma / beta)``,
+    :func:`_slope_scale`), the same fixed-``iters`` exportable form
+    and the same implicit-function-theorem backward. ``prob`` ``[B,N,H,W]``, ``disp`` ``[N]`` or
+    ``[B,N,H,W]`` sorted; ``beta > 0`` and ``sigma`` in the unit of ``disp``. Returns ``[B,H,W]`` fp32.
+    """
+    if not (isinstance(beta, (int, float)) and beta > 0):
+        raise ValueError(f"the Huber risk needs beta > 0, got {beta!r}")
+    return l1_risk(prob, disp, sigma=sigma, tol=tol, iters=iters, kernel=kernel, beta=beta)
+
+
+def disparity_head(prob: Tensor, disp: Tensor, cfg, *, uniform: bool = True) -> Tensor:
+    """The head a network config names (``cfg.head``: risk | huber | expectation, with its
+    ``kernel``, ``sigma``, ``tol``, ``iters``, ``solver``, ``beta``): ``[B,N,h,w]`` -> ``[B,h,w]``.
+    ``uniform``: the hypotheses are uniformly spaced (both Stereo Risk grids, the published networks' 1 px grid)."""
+    if cfg.head == "expectation":
+        return expectation(prob, disp)
+    beta = float(cfg.beta) if cfg.head == "huber" else 0.0
+    return l1_risk(prob, disp, sigma=cfg.sigma, tol=cfg.tol, iters=cfg.iters, kernel=cfg.kernel,
+                   solver="bisect" if beta > 0 else cfg.solver, uniform=uniform, beta=beta)
+
+
+def _abs_excess(a: Tensor, sigma: float, kernel: str) -> Tensor:
+    """``phi(a) - a`` for ``a >= 0``: what the kernel adds to ``|a|`` (small and decaying, so
+    differences of ``phi`` far from 0 lose nothing to cancellation)."""
+    if kernel == "laplacian":
+        return sigma * torch.exp(-a / sigma)
+    z = a / sigma
+    return sigma * math.sqrt(2.0 / math.pi) * torch.exp(-0.5 * z * z) - a * torch.special.erfc(z / math.sqrt(2.0))
 
 
 def _abs_moment(t: Tensor, sigma: float, kernel: str) -> Tensor:
     """``phi(t) = E|t - X|`` for ``X`` drawn from the kernel centred at 0 (the antiderivative of ``c``)."""
-    if kernel == "laplacian":
-        a = t.abs()
-        return a + sigma * torch.exp(-a / sigma)
-    z = t / sigma
-    return t * torch.erf(z / math.sqrt(2.0)) + sigma * math.sqrt(2.0 / math.pi) * torch.exp(-0.5 * z * z)
+    a = t.abs()
+    return a + _abs_excess(a, sigma, kernel)
 
 
 def risk_value(y: Tensor, prob: Tensor, disp: Tensor, *, sigma: float = 1.1, kernel: str = "laplacian") -> Tensor:

@@ -27,7 +27,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from .config import ARCHS, PAD_MULTIPLE
+from .config import ARCHS, HEADS, PAD_MULTIPLE
 
 FORMAT = "stereorisk-model"
 FORMAT_VERSION = 1
@@ -160,7 +160,7 @@ def check_contract(meta: dict[str, str], path: str | Path) -> dict[str, Any]:
                              path, default=1.0),
         # older exports carry none: they are Stereo Risk networks
         "arch": _parse(meta, "arch", str, lambda v: v in ARCH_NAMES, " or ".join(ARCH_NAMES), path, default="stereorisk"),
-        "head": _parse(meta, "head", str, lambda v: v in ("risk", "expectation"), "risk or expectation", path),
+        "head": _parse(meta, "head", str, lambda v: v in HEADS, " or ".join(HEADS), path),
         "solver": _parse(meta, "solver", str, lambda v: v in ("bisect", "exact"), "bisect or exact", path, default="bisect"),
         "pad_multiple": _parse(meta, "pad_multiple", int, lambda v: v == PAD_MULTIPLE, str(PAD_MULTIPLE), path),
         "dynamic": _parse(meta, "dynamic", str, lambda v: v in ("true", "false"), "true or false", path) == "true",
@@ -170,7 +170,7 @@ def check_contract(meta: dict[str, str], path: str | Path) -> dict[str, Any]:
         "height": _parse(meta, "height", str, side, f"empty or a multiple of {PAD_MULTIPLE} up to {MAX_EXPORT_SIDE}", path, default=""),
         "width": _parse(meta, "width", str, side, f"empty or a multiple of {PAD_MULTIPLE} up to {MAX_EXPORT_SIDE}", path, default=""),
     }
-    if c["solver"] == "bisect" and c["head"] == "risk" and c["iters"] < 1:
+    if c["solver"] == "bisect" and c["head"] != "expectation" and c["iters"] < 1:
         raise ContractError(f"{path}: metadata field 'iters' is 0 for a bisection head; re-export the model")
     if not c["dynamic"] and not (c["height"] and c["width"]):
         raise ContractError(f"{path}: a static export without its height and width; re-export the model")

@@ -12,6 +12,8 @@ validation in :mod:`stereorisk.validation`.
 
 from __future__ import annotations
 
+import contextlib
+import itertools
 import math
 import time
 from pathlib import Path
@@ -20,7 +22,7 @@ from typing import Any
 import numpy as np
 import torch
 import torch.distributed as dist
-from torch.utils.data import DataLoader, Dataset, Subset
+from torch.utils.data import ConcatDataset, DataLoader, Dataset, Subset
 
 from . import __version__
 from .augment import Augment
@@ -70,21 +72,33 @@ def to_tensors(s: Sample) -> dict[str, torch.Tensor]:
     return out
 
 
+def _hold_out(full: Dataset, n: int) -> tuple[Dataset, Dataset]:
+    """The last ``n`` pairs (at most a tenth, at least one unless ``n`` is 0) for validation."""
+    n_val = min(n, max(len(full) // 10, 1))
+    return Subset(full, range(len(full) - n_val)), Subset(full, range(len(full) - n_val, len(full)))
+
+
 def build_datasets(recipe: Recipe, max_disp: float) -> tuple[Dataset, Dataset]:
-    """``(train, val)`` datasets of the recipe; validation pairs are never trained on."""
+    """``(train, val)`` datasets of the recipe; validation pairs are never trained on, and
+    ``val_samples=0`` trains on every pair (``val`` is then empty)."""
     if recipe.dataset == "synthetic":
         h, w = recipe.crop
         opts = dict(height=h, width=w, max_disp=min(recipe.synthetic_max_disp, max_disp))
         train = SyntheticStereo(recipe.synthetic_length, seed=recipe.seed, **opts)
-        val = SyntheticStereo(recipe.val_samples, seed=recipe.seed + 1_000_003, **opts)  # held-out seed
-        return train, val
-    cls = DATASETS[recipe.dataset]
+        val = SyntheticStereo(max(recipe.val_samples, 1), seed=recipe.seed + 1_000_003, **opts)  # held-out seed
+        return train, Subset(val, range(recipe.val_samples))
     if recipe.dataset == "sceneflow":
-        return cls(recipe.data, "train", max_disp=max_disp), Subset(cls(recipe.data, "test", max_disp=max_disp),
-                                                                    range(recipe.val_samples))
-    full = cls(recipe.data)  # benchmarks: hold out the last val_samples training pairs
-    n_val = min(recipe.val_samples, max(len(full) // 10, 1))
-    return Subset(full, range(len(full) - n_val)), Subset(full, range(len(full) - n_val, len(full)))
+        cls = DATASETS["sceneflow"]
+        test = cls(recipe.data, "test", pass_=recipe.sceneflow_pass, max_disp=max_disp)
+        return (cls(recipe.data, "train", pass_=recipe.sceneflow_pass, max_disp=max_disp),
+                Subset(test, range(min(recipe.val_samples, len(test)))))
+    if recipe.dataset == "kitti-mix":  # both benchmarks; each holds out its share of the validation pairs
+        root = Path(recipe.data)
+        parts = [_hold_out(DATASETS[name](root / folder), n) for (name, folder), n in
+                 zip((("kitti12", "KITTI2012"), ("kitti15", "KITTI2015")),
+                     (recipe.val_samples // 2, recipe.val_samples - recipe.val_samples // 2))]
+        return ConcatDataset([t for t, _ in parts]), ConcatDataset([v for _, v in parts])
+    return _hold_out(DATASETS[recipe.dataset](recipe.data), recipe.val_samples)  # the last training pairs
 
 
 # --- the loop --------------------------------------------------------------------------------
@@ -121,29 +135,45 @@ def _schedule(opt: torch.optim.Optimizer, recipe: Recipe) -> torch.optim.lr_sche
     )
 
 
-def _optimisation_step(net, model, batch: dict[str, torch.Tensor], recipe: Recipe, device: torch.device,
+def _optimisation_step(net, model, batches: list[dict[str, torch.Tensor]], recipe: Recipe, device: torch.device,
                        amp_dtype: torch.dtype | None, opt, scaler, sched) -> dict[str, float]:
-    """Forward (under autocast), loss, backward, clipping, optimizer and schedule step.
+    """One optimizer step over ``batches`` (``grad_accum`` micro-batches of the per-device batch):
+    forward (under autocast), loss, backward of each (gradients summed, each loss divided by their
+    number, so the step equals one of the whole batch up to batch-norm statistics), then clipping,
+    optimizer and schedule step. DDP all-reduces the gradients once, after the last micro-batch.
 
-    Returns the loss terms plus ``epe`` (training-batch end-point error, px) and ``grad_norm``.
+    Returns the loss terms (means over the micro-batches) plus ``epe`` (training-batch end-point
+    error, px, pooled over supervised pixels) and ``grad_norm``.
     """
-    left, right = batch["left"].to(device), batch["right"].to(device)
-    gt, valid = batch["disp"].to(device), batch["valid"].to(device)
-    mask = training_mask(gt, valid, model.cfg.max_disp)
-    with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
-        out_maps = net(left, right)
-    loss, terms = stereo_loss(out_maps, gt, mask, recipe)
-    if not math.isfinite(terms["loss"]):  # stop before a NaN update reaches the weights
-        raise TrainingDiverged(f"the loss became non-finite ({terms['loss']}) at learning rate {sched.get_last_lr()[0]:.3g}")
     opt.zero_grad(set_to_none=True)
-    scaler.scale(loss).backward()
+    totals: dict[str, float] = {}
+    err_sum, err_count = 0.0, 0
+    for i, batch in enumerate(batches):
+        left, right = batch["left"].to(device), batch["right"].to(device)
+        gt, valid = batch["disp"].to(device), batch["valid"].to(device)
+        mask = training_mask(gt, valid, model.cfg.max_disp)
+        last = i == len(batches) - 1
+        sync = net.no_sync() if hasattr(net, "no_sync") and not last else contextlib.nullcontext()
+        with sync:
+            with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
+                out_maps = net(left, right)
+            loss, terms = stereo_loss(out_maps, gt, mask, recipe)
+            if not math.isfinite(terms["loss"]):  # stop before a NaN update reaches the weights
+                raise TrainingDiverged(f"the loss became non-finite ({terms['loss']}) at learning rate "
+                                       f"{sched.get_last_lr()[0]:.3g}")
+            scaler.scale(loss / len(batches)).backward()
+        for k, v in terms.items():
+            totals[k] = totals.get(k, 0.0) + v / len(batches)
+        with torch.no_grad():
+            err = (out_maps["refined"].detach() - gt).abs()[mask]
+            err_sum, err_count = err_sum + float(err.sum()), err_count + err.numel()
+    terms = totals
     scaler.unscale_(opt)
     terms["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), recipe.clip))
     scaler.step(opt)
     scaler.update()
     sched.step()
-    with torch.no_grad():
-        terms["epe"] = float((out_maps["refined"].detach() - gt).abs()[mask].mean()) if mask.any() else float("nan")
+    terms["epe"] = err_sum / err_count if err_count else float("nan")
     return terms
 
 
@@ -170,9 +200,9 @@ def _check_init_matches(cfg, recipe: Recipe) -> None:
     checkpoint of another architecture would train one network and record another."""
     from .config import get_config
 
-    want = get_config(recipe.preset, head=cfg.head, **recipe.model_overrides()).to_dict()
+    want = get_config(recipe.preset, **recipe.model_overrides()).to_dict()
     have = cfg.to_dict()
-    runtime = {"head", "iters", "solver", "tol"}  # head settings, not the architecture
+    runtime = {"head", "iters", "solver", "tol", "kernel", "sigma", "beta"}  # head settings, not the architecture
     diff = [k for k, v in want.items() if k not in runtime and have[k] != v]
     if diff:
         raise ValueError(f"--init {recipe.init} holds a network that is not the recipe's preset '{recipe.preset}' "
@@ -220,11 +250,13 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
     torch.manual_seed(recipe.seed)
     if recipe.init and state is None:
         model, _ = model_from_checkpoint(recipe.init)
-        model.configure_head(head=recipe.head)
+        model.configure_head(**recipe.head_settings())
         _check_init_matches(model.cfg, recipe)
     else:
-        model = build_model(recipe.preset, head=recipe.head, **recipe.model_overrides())
+        model = build_model(recipe.preset, **recipe.head_settings(), **recipe.model_overrides())
+    model.activation_checkpointing = recipe.activation_checkpointing
     model = model.to(ctx.device).train()
+    micro = recipe.per_device_batch(ctx.world)
     cfg = model.cfg
     net: torch.nn.Module = model
     if ctx.world > 1:
@@ -253,9 +285,13 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
                       occlusion_size=tuple(recipe.occlusion_size))
     keyed = KeyedSamples(train_set, augment, recipe.seed)
     sampler = ResumableSampler(keyed, ctx, recipe.seed)
-    per_epoch = len(sampler) // recipe.batch_size
+    per_rank = micro * recipe.grad_accum  # samples each process consumes per optimizer step
+    per_epoch = len(sampler) // per_rank
     if per_epoch < 1:
-        raise ValueError(f"{len(train_set)} training samples are fewer than one batch of {recipe.batch_size} per process")
+        raise ValueError(f"{len(train_set)} training samples are fewer than one global batch of {recipe.batch_size}")
+    if ctx.main and state is None:
+        console.print(f"global batch {recipe.batch_size} = {ctx.world} process(es) x {micro} per device x "
+                      f"{recipe.grad_accum} accumulation step(s); peak lr {recipe.lr:g}")
 
     writer = None
     if ctx.main:
@@ -295,12 +331,16 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
             while step < end:
                 epoch, within = divmod(step, per_epoch)
                 sampler.set_epoch(epoch)
-                sampler.start = within * recipe.batch_size
-                loader = DataLoader(keyed, batch_size=recipe.batch_size, sampler=sampler, drop_last=True,
+                sampler.start = within * per_rank
+                loader = DataLoader(keyed, batch_size=micro, sampler=sampler, drop_last=True,
                                     num_workers=recipe.workers, persistent_workers=False)
-                for batch in loader:
+                batches = iter(loader)
+                while True:
+                    group = list(itertools.islice(batches, recipe.grad_accum))
+                    if len(group) < recipe.grad_accum:  # the epoch's remainder: never a partial step
+                        break
                     model.configure_head(head="expectation" if step < recipe.expectation_warmup else recipe.head)
-                    terms = _optimisation_step(net, model, batch, recipe, ctx.device, amp_dtype, opt, scaler, sched)
+                    terms = _optimisation_step(net, model, group, recipe, ctx.device, amp_dtype, opt, scaler, sched)
                     step += 1
                     steps_since += 1
                     now = time.perf_counter()
@@ -308,9 +348,9 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
                     progress.update(task, completed=step, loss=terms["loss"], epe=terms["epe"], ips=ips)
                     if writer is not None and (step % recipe.log_every == 0 or step == end):
                         _log_step(writer, console, step, recipe, terms, sched.get_last_lr()[0],
-                                  ips * recipe.batch_size * ctx.world, ips)
+                                  ips * recipe.batch_size, ips)
                         t_last, steps_since = now, 0
-                    if (step % recipe.val_every == 0 or step == end) and ctx.main:
+                    if (step % recipe.val_every == 0 or step == end) and ctx.main and len(val_set):
                         metrics = {f"val_{k}": v for k, v in validate(model, val_set, ctx.device, cfg.max_disp).items()}
                         metrics["step"] = step
                         writer.add_scalar("val/epe", metrics["val_epe"], step)
@@ -326,6 +366,10 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
             dist.all_gather_object(sums, parameter_checksum(model))
             metrics["rank_checksums"] = sums
         checkpoint(metrics, periodic=step % recipe.ckpt_every == 0)
+        if ctx.world > 1:
+            # Tear down together: a rank that destroys its gloo pairs while rank 0 is still writing
+            # the checkpoint makes the other end abort (SIGABRT) at exit.
+            dist.barrier()
     except TrainingDiverged as exc:
         raise TrainingDiverged(f"{exc}; stopped at step {step}, the last good checkpoint ({out / 'last.pt'}) is kept: "
                                "lower --lr (or --set clip=...) and start again") from None

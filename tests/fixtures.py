@@ -96,11 +96,12 @@ def sceneflow(root: Path, seed: int = 2) -> dict:
     for key, (subset, folder, frame, big) in rel.items():
         left, right = rgb(rng, 32, 48), rgb(rng, 32, 48)
         disp = rng.uniform(0.5, 250, (32, 48)).astype(np.float32)  # some >= 192: invalid
-        for p in ("frames_cleanpass", "frames_finalpass"):
-            write_rgb(root / subset / p / folder / "left" / f"{frame}.png", left)
-            write_rgb(root / subset / p / folder / "right" / f"{frame}.png", right)
+        # finalpass: the same frame rendered differently (here inverted), so a test can tell the passes apart
+        for p, (lt, rt) in (("frames_cleanpass", (left, right)), ("frames_finalpass", (255 - left, 255 - right))):
+            write_rgb(root / subset / p / folder / "left" / f"{frame}.png", lt)
+            write_rgb(root / subset / p / folder / "right" / f"{frame}.png", rt)
         write_pfm(root / subset / "disparity" / folder / "left" / f"{frame}.pfm", disp, big_endian=big)
-        truth[key] = dict(left=left, right=right, disp=disp)
+        truth[key] = dict(left=left, right=right, left_final=255 - left, disp=disp)
     return truth
 
 

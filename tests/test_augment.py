@@ -100,3 +100,34 @@ def test_crop_is_consistent_and_sparse_safe() -> None:
 def test_crop_larger_than_image_is_an_error() -> None:
     with pytest.raises(ValueError, match="smaller than the crop"):
         Augment(crop=(256, 512))(_sample(), np.random.default_rng(0))
+
+
+def test_order_is_colour_then_occlusion_on_the_full_frame_then_crop() -> None:
+    """The paper's (RAFT-Stereo's) order: occluders are placed on the full right image, so they may fall
+    outside the crop, and their fill is the mean of the *jittered full* image, not of the crop."""
+    h, w = 300, 400
+    ys, xs = np.mgrid[0:h, 0:w]
+    s = _sample(h, w)
+    s["disp"] = (ys * 1000 + xs).astype(np.float32)  # coordinates, to locate the crop (exact in fp32)
+    right = np.zeros((h, w, 3), np.uint8)
+    right[:, : w // 2] = 200  # bright half clips under brightness 1.5; dark half is 40
+    right[:, w // 2 :] = 40
+    s["right"] = right
+    # brightness 1.5 only (contrast, saturation 1, hue 0): the jitter is clip(1.5 x) per pixel
+    aug = Augment(crop=(64, 96), brightness=(1.5, 1.5), contrast=(1.0, 1.0), saturation=(1.0, 1.0),
+                  hue=(0.0, 0.0), occlusion_counts=(0, 0, 0, 1))
+    jittered = np.clip(np.round(right.astype(np.float64) * 1.5), 0, 255)
+    fill = np.round(jittered.reshape(-1, 3).mean(0))  # (255 + 60) / 2 = 157.5 -> 158
+    assert fill[0] == 158 and fill[0] != np.round(1.5 * right.mean())  # jitter-then-fill differs from fill-then-jitter
+    clean = hit = 0
+    for seed in range(60):
+        out = aug(s, np.random.default_rng(seed))
+        y0, x0 = divmod(int(out["disp"][0, 0]), 1000)
+        expect = jittered[y0 : y0 + 64, x0 : x0 + 96]
+        changed = (out["right"] != expect).any(-1)
+        assert (out["right"][changed] == fill).all()  # fill: the jittered full image's mean colour
+        clean += not changed.any()
+        hit += changed.any()
+    # three 50-100 px rectangles in a 300x400 frame miss a 64x96 crop often; a crop-first transform
+    # would always put them inside it
+    assert clean >= 5 and hit >= 5

@@ -68,9 +68,25 @@ def test_sceneflow_splits_pfm_endianness_and_max_disp(tmp_path: Path) -> None:
     test = SceneFlow(tmp_path, "test", pass_="finalpass", max_disp=100)
     assert len(test) == 1
     s = test[0]
-    np.testing.assert_array_equal(s["left"], truth["things_test"]["left"])
+    np.testing.assert_array_equal(s["left"], truth["things_test"]["left_final"])
     np.testing.assert_array_equal(s["disp"], truth["things_test"]["disp"])
     np.testing.assert_array_equal(s["valid"], truth["things_test"]["disp"] < 100)
+
+
+def test_sceneflow_passes_clean_final_both(tmp_path: Path) -> None:
+    truth = fixtures.sceneflow(tmp_path)
+    t = truth["things_train"]
+    for name, want in (("clean", [t["left"]]), ("cleanpass", [t["left"]]), ("final", [t["left_final"]]),
+                       ("both", [t["left"], t["left_final"]])):
+        ds = SceneFlow(tmp_path, "train", pass_=name, subsets=("FlyingThings3D",))
+        assert len(ds) == len(want), name
+        for s, w in zip(ds, want):
+            np.testing.assert_array_equal(s["left"], w)
+            np.testing.assert_array_equal(s["disp"], t["disp"])  # one disparity for both passes
+    both = SceneFlow(tmp_path, "train", pass_="both")
+    assert len(both) == 6 and len({s["name"] for s in both}) == 6  # names stay unique across passes
+    with pytest.raises(ValueError, match="pass"):
+        SceneFlow(tmp_path, "train", pass_="dirty")
 
 
 def test_sceneflow_missing_disparity(tmp_path: Path) -> None:

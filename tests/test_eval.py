@@ -5,6 +5,7 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 from typer.testing import CliRunner
 
@@ -32,7 +33,7 @@ EXPECTED = {
     "kitti12": ({"noc", "all"}, ["Out-2", "Out-3", "Out-4", "Out-5", "Avg"], 2),
     # invalid: the share of non-finite predictions (the Middlebury SDK's column), see metrics.py
     "sceneflow": ({"all"}, ["EPE", "bad-0.5", "bad-1", "bad-2", "bad-3", "invalid"], 1),
-    "middlebury": ({"noc", "all"}, ["avgerr", "bad-0.5", "bad-1", "bad-2", "bad-4", "invalid"], 2),
+    "middlebury": ({"noc", "all"}, ["avgerr", "bad-0.5", "bad-1", "bad-2", "bad-3", "bad-4", "invalid"], 2),
     "eth3d": ({"noc", "all"}, ["avgerr", "bad-0.5", "bad-1", "bad-2", "bad-4", "rms", "invalid"], 2),
 }
 
@@ -50,6 +51,31 @@ def test_every_benchmark_end_to_end(name: str, tmp_path: Path, tiny_ckpt: Path) 
     assert names[0] in output  # the table uses the benchmark's column names
 
 
+def test_sceneflow_pass_option_scores_that_pass(tmp_path: Path) -> None:
+    """--pass final reads frames_finalpass; both scores the frame of each pass; other datasets refuse it."""
+    truth = fixtures.sceneflow(tmp_path / "data")
+    preds = tmp_path / "preds"
+    preds.mkdir()
+    gt = truth["things_test"]["disp"]
+    for p in ("cleanpass", "finalpass"):  # a perfect prediction for each pass, named as eval names them
+        np.save(preds / f"FlyingThings3D_frames_{p}_TEST_B_0001_left_0007.npy", gt)
+    pairs = {}
+    for name in ("clean", "final", "both"):
+        out = tmp_path / f"{name}.json"
+        code, output, exc = _eval(["sceneflow", str(tmp_path / "data"), "--pass", name, "--predictions", str(preds),
+                                   "--json", str(out)])
+        assert code == 0, (output, exc)
+        r = json.loads(out.read_text())
+        assert r["settings"]["pass"] == name and r["metrics"]["all"]["EPE"] == pytest.approx(0.0)
+        pairs[name] = r["pairs"]
+    assert pairs == {"clean": 1, "final": 1, "both": 2}
+    (preds / "FlyingThings3D_frames_finalpass_TEST_B_0001_left_0007.npy").unlink()
+    r = CliRunner().invoke(app, ["eval", "sceneflow", str(tmp_path / "data"), "--pass", "final", "--predictions", str(preds)])
+    assert r.exit_code != 0 and "finalpass" in str(r.exception)  # the final pass's own map is needed, not the clean one
+    r = CliRunner().invoke(app, ["eval", "synthetic", "--pass", "final", "--predictions", str(preds)])
+    assert r.exit_code != 0 and "SceneFlow's rendering pass" in str(r.exception)
+
+
 def test_synthetic_both_heads(tmp_path: Path, tiny_ckpt: Path) -> None:
     res = {}
     for head in ("risk", "expectation"):
@@ -60,6 +86,32 @@ def test_synthetic_both_heads(tmp_path: Path, tiny_ckpt: Path) -> None:
         res[head] = json.loads(out.read_text())
         assert res[head]["settings"]["head"] == head
     assert res["risk"]["metrics"]["all"]["EPE"] != res["expectation"]["metrics"]["all"]["EPE"]
+
+
+def test_adaptive_head_reports_iterations_and_the_huber_head_runs(tmp_path: Path, tiny_ckpt: Path) -> None:
+    """--iters adaptive reports mean/max steps per pixel; a tighter --tol needs more; --head huber --beta."""
+    from stereorisk.risk import MAX_ADAPTIVE_ITERS
+
+    its = {}
+    for tol in (0.3, 0.001):
+        out = tmp_path / f"tol{tol}.json"
+        code, output, exc = _eval(["synthetic", "--model", str(tiny_ckpt), "--limit", "1", "--size", "64x96",
+                                   "--iters", "adaptive", "--tol", str(tol), "--json", str(out)])
+        assert code == 0, (output, exc)
+        r = json.loads(out.read_text())
+        assert r["settings"]["tol"] == tol and "steps per pixel" in output
+        its[tol] = r["iterations"]
+        assert 1 <= its[tol]["mean"] <= its[tol]["max"] <= MAX_ADAPTIVE_ITERS
+        assert its[tol]["pixel_solves"] >= (64 // 4) * (96 // 4)  # at least the coarse stage's pixels
+    assert its[0.001]["mean"] > its[0.3]["mean"] + 1
+    code, output, exc = _eval(["synthetic", "--model", str(tiny_ckpt), "--limit", "1", "--size", "64x96"])
+    assert code == 0 and "steps per pixel" not in output  # fixed steps: nothing to count
+    out = tmp_path / "huber.json"
+    code, output, exc = _eval(["synthetic", "--model", str(tiny_ckpt), "--limit", "1", "--size", "64x96",
+                               "--head", "huber", "--beta", "4", "--json", str(out)])
+    assert code == 0, (output, exc)
+    r = json.loads(out.read_text())
+    assert r["settings"]["head"] == "huber" and r["settings"]["beta"] == 4.0
 
 
 def test_predictions_folder_is_scored_like_the_devkit(tmp_path: Path) -> None:

@@ -120,8 +120,8 @@ def test_two_process_gloo_torchrun(tmp_path: Path) -> None:
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     cmd = [sys.executable, "-m", "torch.distributed.run", "--nproc_per_node", "2", "--master_port", "29517",
            "-m", "stereorisk.cli.app", "train", "--recipe", "synthetic", "--preset", "tiny", "--steps", "3",
-           "--crop", "64x128", "--batch-size", "1", "--workers", "0", "--set", "synthetic_max_disp=32",
-           "--set", "val_samples=1", "--out", str(tmp_path / "ddp")]
+           "--crop", "64x128", "--batch-size", "2", "--workers", "0", "--set", "synthetic_max_disp=32",
+           "--set", "val_samples=1", "--out", str(tmp_path / "ddp")]  # global batch 2: one sample per rank
     r = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     ckpt = load_checkpoint(tmp_path / "ddp/last.pt")
@@ -271,3 +271,151 @@ def test_a_new_run_never_replaces_an_existing_runs_state(tmp_path: Path) -> None
     assert last.read_bytes() == before
     train(_recipe(steps=2, val_every=100, ckpt_every=100, seed=5), tmp_path, force=True)
     assert load_checkpoint(last)["recipe"]["seed"] == 5
+
+
+# --- global batch, accumulation, checkpointing, dry run, data selection (issue 21) -----------------
+
+def _equal_count_batch(n: int, seed: int = 0) -> dict[str, torch.Tensor]:
+    """Random images, every pixel supervised (so each sample has the same number of loss terms)."""
+    g = torch.Generator().manual_seed(seed)
+    return {"left": torch.randint(0, 256, (n, 3, 64, 128), dtype=torch.uint8, generator=g),
+            "right": torch.randint(0, 256, (n, 3, 64, 128), dtype=torch.uint8, generator=g),
+            "disp": torch.rand(n, 64, 128, generator=g) * 28 + 1, "valid": torch.ones(n, 64, 128, dtype=torch.bool)}
+
+
+def _grads_after_step(batches: list[dict], recipe: Recipe) -> dict[str, torch.Tensor]:
+    from stereorisk.model import build_model
+    from stereorisk.train import _optimisation_step, _schedule
+
+    torch.manual_seed(0)
+    model = build_model("tiny", max_disp=32.0).train()
+    for m in model.modules():  # running statistics: the step then cannot depend on how the batch is split
+        if isinstance(m, torch.nn.modules.batchnorm._BatchNorm):
+            m.eval()
+    opt = torch.optim.AdamW(model.parameters(), lr=1e-3)
+    scaler = torch.amp.GradScaler("cuda", enabled=False)
+    _optimisation_step(model, model, batches, recipe, torch.device("cpu"), None, opt, scaler, _schedule(opt, recipe))
+    return {n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None}
+
+
+def test_gradient_accumulation_equals_one_step_over_the_whole_batch() -> None:
+    """Two micro-batches of 2 give the gradient of one batch of 4 (the reference: no accumulation)."""
+    batch = _equal_count_batch(4)
+    halves = [{k: v[i : i + 2] for k, v in batch.items()} for i in (0, 2)]
+    recipe = _recipe(batch_size=4, clip=1e6)
+    whole = _grads_after_step([batch], recipe)
+    accumulated = _grads_after_step(halves, _recipe(batch_size=4, grad_accum=2, clip=1e6))
+    assert whole.keys() == accumulated.keys() and len(whole) > 10
+    for name in whole:
+        torch.testing.assert_close(accumulated[name], whole[name], rtol=1e-4, atol=1e-7, msg=name)
+    one = _grads_after_step(halves[:1], recipe)  # and it is not just the first micro-batch's gradient
+    assert any(not torch.allclose(one[n], whole[n], rtol=1e-2) for n in whole)
+
+
+def test_global_batch_splits_into_devices_and_accumulation() -> None:
+    r = get_recipe("sceneflow", data="x", batch_size=8, grad_accum=2)
+    assert r.per_device_batch(1) == 4 and r.per_device_batch(4) == 1
+    with pytest.raises(ValueError, match="does not split"):
+        r.per_device_batch(3)
+    assert get_recipe("sceneflow", data="x").batch_size == 8  # global batch 8, the lr's reference
+    assert get_recipe("sceneflow", data="x").per_device_batch(4) == 2
+
+
+def test_activation_checkpointing_changes_neither_gradients_nor_batch_norm_statistics() -> None:
+    from stereorisk.model import build_model
+
+    batch = _equal_count_batch(2, seed=3)
+    runs = {}
+    for on in (False, True):
+        torch.manual_seed(0)
+        model = build_model("tiny", max_disp=32.0).train()
+        model.activation_checkpointing = on
+        out = model(batch["left"], batch["right"])
+        (out["refined"] - batch["disp"]).abs().mean().add(out["coarse"].mean()).backward()
+        runs[on] = ({n: p.grad.clone() for n, p in model.named_parameters() if p.grad is not None},
+                    {k: v.clone() for k, v in model.state_dict().items()})
+    (g_off, s_off), (g_on, s_on) = runs[False], runs[True]
+    assert g_off.keys() == g_on.keys()
+    for n in g_off:
+        torch.testing.assert_close(g_on[n], g_off[n], rtol=1e-4, atol=1e-6, msg=n)
+    for k in s_off:  # running means / variances updated once, num_batches_tracked counted once
+        torch.testing.assert_close(s_on[k], s_off[k], rtol=1e-5, atol=1e-7, msg=k)
+    assert any(k.endswith("num_batches_tracked") and int(v) == 1 for k, v in s_on.items())
+
+
+def test_val_samples_zero_trains_on_every_pair_and_kitti_mix_uses_both(tmp_path: Path) -> None:
+    from stereorisk.train import build_datasets
+    from tests import fixtures
+
+    fixtures.kitti12(tmp_path / "KITTI2012")
+    fixtures.kitti15(tmp_path / "KITTI2015")
+    train_all, val = build_datasets(get_recipe("kitti15", data=str(tmp_path / "KITTI2015"), val_samples=0), 192.0)
+    assert len(train_all) == 2 and len(val) == 0
+    train_some, val = build_datasets(get_recipe("kitti15", data=str(tmp_path / "KITTI2015")), 192.0)
+    assert len(train_some) == 1 and len(val) == 1  # the default holds pairs out (at most a tenth, at least one)
+    mix, val = build_datasets(get_recipe("kitti-mix", data=str(tmp_path), val_samples=0), 192.0)
+    assert len(mix) == 4 and len(val) == 0
+    assert len({s["left"].tobytes() for s in mix}) == 4  # KITTI 2012's two pairs and 2015's two
+    mix, val = build_datasets(get_recipe("kitti-mix", data=str(tmp_path), val_samples=2), 192.0)
+    assert len(mix) == 2 and len(val) == 2  # one held out of each benchmark
+    # and it trains end to end on the mixed pairs of different sizes (cropped to one size)
+    recipe = get_recipe("kitti-mix", data=str(tmp_path), preset="tiny", steps=2, batch_size=2, crop=(32, 64),
+                        workers=0, val_samples=0, init=None, ckpt_every=1000)
+    last = train(recipe, tmp_path / "run")
+    assert load_checkpoint(last)["step"] == 2
+
+
+def test_sceneflow_pass_reaches_the_training_set(tmp_path: Path) -> None:
+    from stereorisk.train import build_datasets
+    from tests import fixtures
+
+    fixtures.sceneflow(tmp_path)
+    for name, passes in (("clean", {"cleanpass"}), ("final", {"finalpass"}), ("both", {"cleanpass", "finalpass"})):
+        train_set, _ = build_datasets(get_recipe("sceneflow", data=str(tmp_path), sceneflow_pass=name), 192.0)
+        assert {s["name"].split("_frames_")[1].split("_")[0] for s in train_set} == passes
+    with pytest.raises(ValueError, match="sceneflow_pass"):
+        get_recipe("sceneflow", data=str(tmp_path), sceneflow_pass="dirty")
+
+
+def test_dry_run_memory_is_within_20_percent_of_a_real_step(tmp_path: Path) -> None:
+    """--dry-run's peak against the resident peak of a real one-step ``stereorisk train`` process
+    (os.wait4's ru_maxrss), at a size where the step holds most of the memory. fp32: bf16 autocast of
+    the tiny preset at 256x512 crashes or stalls PyTorch 2.13's CPU Conv3d backward (README, Train)."""
+    import re
+    import shutil
+
+    exe = shutil.which("stereorisk")
+    if exe is None:
+        pytest.skip("the stereorisk command is not installed")
+    args = [exe, "train", "--recipe", "synthetic", "--preset", "tiny", "--crop", "256x512", "--batch-size", "2",
+            "--set", "amp=off", "--set", "val_samples=0", "--workers", "0"]
+
+    # The peak is read by a small Python parent: Linux carries a process's ru_maxrss across exec, so a
+    # child spawned straight from this (large) pytest process would report pytest's own peak.
+    wrapper = ("import resource, subprocess, sys; r = subprocess.run(sys.argv[1:]); "
+               "print('CHILD_MAXRSS_KIB', resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss); sys.exit(r.returncode)")
+
+    def run(extra: list[str]) -> tuple[str, float]:
+        r = subprocess.run([sys.executable, "-c", wrapper, *args, *extra], capture_output=True, text=True,
+                           env={**os.environ, "COLUMNS": "200", "OMP_NUM_THREADS": "2"}, cwd=tmp_path, timeout=600)
+        assert r.returncode == 0, (r.stdout + r.stderr)[-2000:]
+        kib = int(re.search(r"CHILD_MAXRSS_KIB (\d+)", r.stdout).group(1))
+        return r.stdout, kib / 2**20  # KiB -> GiB (Linux)
+
+    out, _ = run(["--dry-run"])
+    reported = float(re.search(r"peak memory per device\s*│\s*([\d.]+) GiB", out).group(1))
+    _, measured = run(["--steps", "1", "--out", str(tmp_path / "run")])
+    assert abs(reported - measured) <= 0.2 * measured, (reported, measured)
+
+
+def test_cli_refuses_a_batch_that_does_not_split_and_dry_run_with_resume(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from stereorisk.cli.app import app
+
+    r = CliRunner().invoke(app, ["train", "--recipe", "synthetic", "--batch-size", "3", "--grad-accum", "2",
+                                 "--out", str(tmp_path / "run")])
+    assert r.exit_code != 0 and "grad_accum" in str(r.exception)
+    assert not (tmp_path / "run").exists()  # refused before anything was written
+    r = CliRunner().invoke(app, ["train", "--resume", str(tmp_path / "x.pt"), "--dry-run"])
+    assert r.exit_code != 0 and "--dry-run" in str(r.exception)

@@ -7,6 +7,9 @@ path under ``ROOT/<subset>/disparity/`` as ``.pfm`` (as RAFT-Stereo and most cod
 - Monkaa: ``frames_*/<scene>/{left,right}/NNNN.png``
 - Driving: ``frames_*/<focal>/<direction>/<speed>/{left,right}/NNNN.png``
 
+Passes: ``cleanpass`` (``clean``), ``finalpass`` (``final``: motion blur, defocus and noise; what
+most published comparisons report) or ``both`` (every frame of both, as twice the pairs).
+
 Splits (the common practice): ``train`` = FlyingThings3D TRAIN + Monkaa + Driving; ``test`` =
 FlyingThings3D TEST (4370 pairs in the full release). Pixels with disparity >= ``max_disp`` are
 invalid for training and evaluation.
@@ -18,6 +21,8 @@ from pathlib import Path
 
 from ..io import read_image, read_pfm
 from .base import Sample, StereoDataset, check_choice, finite_mask
+
+SCENEFLOW_PASSES = ("clean", "final", "both", "cleanpass", "finalpass")
 
 _GLOBS = {
     "FlyingThings3D": "{split}/*/*/left/*.png",
@@ -43,15 +48,16 @@ class SceneFlow(StereoDataset):
         transform=None,
     ) -> None:
         check_choice("SceneFlow split", split, ("train", "test"))
-        check_choice("SceneFlow pass", pass_, ("cleanpass", "finalpass"))
-        self.split, self.pass_, self.max_disp = split, pass_, max_disp
+        check_choice("SceneFlow pass", pass_, SCENEFLOW_PASSES)
+        self.split, self.max_disp = split, max_disp
+        self.passes = {"clean": ("cleanpass",), "final": ("finalpass",), "both": ("cleanpass", "finalpass")}.get(pass_, (pass_,))
         self.subsets = subsets or (("FlyingThings3D", "Monkaa", "Driving") if split == "train" else ("FlyingThings3D",))
         super().__init__(root, transform)
 
     def index(self) -> list[dict[str, Path]]:
         files = []
-        for subset in self.subsets:
-            frames = self.root / subset / f"frames_{self.pass_}"
+        for subset, pass_ in ((s, p) for s in self.subsets for p in self.passes):
+            frames = self.root / subset / f"frames_{pass_}"
             if not frames.is_dir():
                 if self.split == "test" or subset == "FlyingThings3D":
                     self.fail(f"missing folder {frames.relative_to(self.root)}")
