@@ -19,6 +19,7 @@ from typing import Callable
 import numpy as np
 import torch
 
+from stereorisk.dryrun import process_memory_kib
 from stereorisk.model import StereoRisk, build_model
 from stereorisk.risk import expectation, l1_risk
 
@@ -52,11 +53,8 @@ class Report:
 
 
 def _rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024.0
-    return float("nan")
+    kib = process_memory_kib("VmRSS")
+    return float("nan") if kib is None else kib / 1024.0
 
 
 class _PeakRSS:

@@ -20,8 +20,8 @@ from .recipes import Recipe
 _STATUS = Path("/proc/self/status")
 
 
-def _rss_kib(field: str) -> int | None:
-    """``VmRSS`` / ``VmHWM`` of this process in KiB (Linux), None elsewhere."""
+def process_memory_kib(field: str = "VmRSS") -> int | None:
+    """``VmRSS`` (resident now) / ``VmHWM`` (resident peak) of this process in KiB (Linux), None elsewhere."""
     try:
         for line in _STATUS.read_text().splitlines():
             if line.startswith(field + ":"):
@@ -50,16 +50,13 @@ def dry_run(recipe: Recipe, devices: int = 1, device: str | None = None) -> dict
     ``parameters``.
     """
     from .model import build_model
-    from .train import _optimisation_step, _schedule, autocast_dtype
+    from .train import _optimisation_step, optimisation
 
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     micro = recipe.per_device_batch(devices)
     model = build_model(recipe.preset, **recipe.head_settings(), **recipe.model_overrides()).to(dev).train()
     model.activation_checkpointing = recipe.activation_checkpointing
-    opt = torch.optim.AdamW(model.parameters(), lr=recipe.lr, weight_decay=recipe.weight_decay)
-    sched = _schedule(opt, recipe)
-    amp_dtype = autocast_dtype(recipe.amp, dev)
-    scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
+    opt, sched, amp_dtype, scaler = optimisation(model, recipe, dev)
     h, w = recipe.crop
     gen = torch.Generator().manual_seed(0)
     batch = {
@@ -73,7 +70,7 @@ def dry_run(recipe: Recipe, devices: int = 1, device: str | None = None) -> dict
         torch.cuda.reset_peak_memory_stats(dev)
         before = torch.cuda.memory_allocated(dev)
     else:
-        before = (_rss_kib("VmRSS") or 0) * 1024
+        before = (process_memory_kib("VmRSS") or 0) * 1024
         _reset_cpu_peak()
     t0 = time.perf_counter()
     _optimisation_step(model, model, [batch], recipe, dev, amp_dtype, opt, scaler, sched)
@@ -81,7 +78,7 @@ def dry_run(recipe: Recipe, devices: int = 1, device: str | None = None) -> dict
         torch.cuda.synchronize(dev)
         peak = torch.cuda.max_memory_allocated(dev)
     else:
-        hwm = _rss_kib("VmHWM")
+        hwm = process_memory_kib("VmHWM")
         if hwm is None:  # not Linux: the lifetime peak (ru_maxrss is KiB on Linux, bytes on macOS)
             import resource
             import sys

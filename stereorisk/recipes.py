@@ -13,7 +13,7 @@ from typing import Any
 
 from .config import from_plain_dict, get_config, plain_dict
 from .data import DATASETS
-from .data.sceneflow import SCENEFLOW_PASSES
+from .data.sceneflow import PASS_FOLDERS
 
 # What a recipe can train on: the datasets, and KITTI 2012 + 2015 together (ROOT holding KITTI2012/
 # and KITTI2015/, as datasets/ does in the recipes' defaults).
@@ -77,8 +77,8 @@ class Recipe:
     def __post_init__(self) -> None:
         if self.dataset not in TRAIN_DATASETS:
             raise ValueError(f"unknown dataset {self.dataset!r}; choose one of {', '.join(TRAIN_DATASETS)}")
-        if self.sceneflow_pass not in SCENEFLOW_PASSES[:3]:
-            raise ValueError(f"sceneflow_pass must be clean, final or both, got {self.sceneflow_pass!r}")
+        if self.sceneflow_pass not in PASS_FOLDERS:
+            raise ValueError(f"sceneflow_pass must be {', '.join(PASS_FOLDERS)}, got {self.sceneflow_pass!r}")
         if self.dataset != "synthetic" and not self.data:
             raise ValueError(f"recipe '{self.name}' trains on {self.dataset}: give its root with --data")
         if self.expectation_warmup < 0:

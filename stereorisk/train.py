@@ -135,6 +135,14 @@ def _schedule(opt: torch.optim.Optimizer, recipe: Recipe) -> torch.optim.lr_sche
     )
 
 
+def optimisation(model: torch.nn.Module, recipe: Recipe, device: torch.device):
+    """``(optimizer, scheduler, autocast dtype or None, grad scaler)`` of a recipe: AdamW, the
+    OneCycle schedule, the recipe's autocast on ``device`` and a scaler that is on only for fp16."""
+    opt = torch.optim.AdamW(model.parameters(), lr=recipe.lr, weight_decay=recipe.weight_decay)
+    amp_dtype = autocast_dtype(recipe.amp, device)
+    return opt, _schedule(opt, recipe), amp_dtype, torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
+
+
 def _optimisation_step(net, model, batches: list[dict[str, torch.Tensor]], recipe: Recipe, device: torch.device,
                        amp_dtype: torch.dtype | None, opt, scaler, sched) -> dict[str, float]:
     """One optimizer step over ``batches`` (``grad_accum`` micro-batches of the per-device batch):
@@ -261,10 +269,7 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
     net: torch.nn.Module = model
     if ctx.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None)
-    opt = torch.optim.AdamW(model.parameters(), lr=recipe.lr, weight_decay=recipe.weight_decay)
-    sched = _schedule(opt, recipe)
-    amp_dtype = autocast_dtype(recipe.amp, ctx.device)
-    scaler = torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
+    opt, sched, amp_dtype, scaler = optimisation(model, recipe, ctx.device)
     step = 0
     if state is not None:
         model.load_state_dict(state["model"])

@@ -22,7 +22,10 @@ from pathlib import Path
 from ..io import read_image, read_pfm
 from .base import Sample, StereoDataset, check_choice, finite_mask
 
-SCENEFLOW_PASSES = ("clean", "final", "both", "cleanpass", "finalpass")
+# The passes a user names (train --set sceneflow_pass, eval --pass) and the frame folders each reads;
+# the folder names themselves are accepted by the dataset too.
+PASS_FOLDERS = {"clean": ("cleanpass",), "final": ("finalpass",), "both": ("cleanpass", "finalpass")}
+SCENEFLOW_PASSES = (*PASS_FOLDERS, "cleanpass", "finalpass")
 
 _GLOBS = {
     "FlyingThings3D": "{split}/*/*/left/*.png",
@@ -50,7 +53,7 @@ class SceneFlow(StereoDataset):
         check_choice("SceneFlow split", split, ("train", "test"))
         check_choice("SceneFlow pass", pass_, SCENEFLOW_PASSES)
         self.split, self.max_disp = split, max_disp
-        self.passes = {"clean": ("cleanpass",), "final": ("finalpass",), "both": ("cleanpass", "finalpass")}.get(pass_, (pass_,))
+        self.passes = PASS_FOLDERS.get(pass_, (pass_,))
         self.subsets = subsets or (("FlyingThings3D", "Monkaa", "Driving") if split == "train" else ("FlyingThings3D",))
         super().__init__(root, transform)
 
