@@ -45,7 +45,7 @@ def eval_(
     sigma: Optional[float] = typer.Option(None, "--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP),
     tol: Optional[float] = typer.Option(None, "--tol", callback=number_in(1e-6, 1.0), help=TOL_HELP),
     beta: Optional[float] = typer.Option(None, "--beta", callback=number_in(0.01, 1024.0), help=BETA_HELP),
-    pass_: str = typer.Option("clean", "--pass", callback=choice("clean", "final", "both"), help="SceneFlow: rendering pass, clean | final (motion blur, defocus, noise; what most comparisons report) | both."),
+    pass_: str = typer.Option("clean", "--pass", help="SceneFlow: rendering pass, clean | final (motion blur, defocus, noise; what most comparisons report) | both."),
     resolution: str = typer.Option("Q", "--resolution", callback=choice("F", "H", "Q"), help="Middlebury resolution: F, H or Q."),
     seed: int = typer.Option(2026, "--seed", help="Synthetic: scene seed (held out from training seeds)."),
     size: str = typer.Option("256x512", "--size", help="Synthetic: image size HEIGHTxWIDTH."),
@@ -76,7 +76,10 @@ def eval_(
     from rich.progress import Progress
 
     from stereorisk.data import DatasetLayoutError
+    from stereorisk.data.sceneflow import PASS_FOLDERS
     from stereorisk.evaluate import evaluate, open_dataset
+
+    choice(*PASS_FOLDERS)(pass_)  # checked here, not at import: the dataset modules load OpenCV
 
     if model is not None and predictions is not None:
         raise UserError("pass one of --model (run a model) or --predictions DIR (score saved maps), not both")
@@ -140,6 +143,13 @@ def eval_(
                      f"(tol {predictor.info.get('tol')}, {it['pixel_solves']:,} pixel solves, both stages)")
     if extra:
         console.print(", ".join(extra))
+    if result.get("bands"):
+        bt = Table(title="by ground-truth disparity (px; All pixels, pooled)")
+        for col in ("band", "share %", "EPE", "bad-1", "bad-2", "bad-3"):
+            bt.add_column(col, justify="left" if col == "band" else "right")
+        for band, m in result["bands"].items():
+            bt.add_row(band, *(f"{m[k]:.3f}" if k != "share" else f"{m[k]:.1f}" for k in ("share", "EPE", "bad-1", "bad-2", "bad-3")))
+        console.print(bt)
     conf = result.get("confidence")
     if conf is not None:
         ct = Table(title=f"risk map as confidence ({conf['images']} pairs; EPE after removing the riskiest pixels)")

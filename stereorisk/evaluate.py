@@ -108,6 +108,18 @@ def _metric_sample(name: str, s: dict, pred: np.ndarray) -> dict:
     return {"pred": pred, "gt": np.where(s["valid"], s["disp"], np.inf), "noc": s["noc"]}
 
 
+def _band_sample(name: str, s: dict, pred: np.ndarray, max_disp: float) -> dict:
+    """The pixels of one pair that the band table scores: those its benchmark scores (All), with the
+    prediction as the benchmark sees it (KITTI: holes filled as the devkit fills them)."""
+    gt = np.asarray(s["disp"], np.float32)
+    mask = np.asarray(s["valid"], bool)
+    if name in ("kitti15", "kitti12"):
+        pred = metrics.kitti_fill_holes(pred)
+    if name == "sceneflow":
+        mask = mask & metrics.sceneflow_mask(gt, max_disp)
+    return {"pred": pred, "gt": gt, "mask": mask}
+
+
 def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictions: Path | None = None,
              limit: int | None = None, max_disp: float = 192.0, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """Score ``dataset`` (from :func:`open_dataset`); returns the metric dict plus counts and timing.
@@ -119,7 +131,7 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
     from . import confidence
 
     n = min(len(dataset), limit) if limit else len(dataset)
-    samples, seconds, conf = [], 0.0, []
+    samples, bands, seconds, conf = [], [], 0.0, []
     with_risk = predictor is not None and getattr(predictor, "risk", False)
     for i in range(n):
         s = dataset[i]
@@ -134,6 +146,7 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
             pred = read_prediction(predictions, s["name"])
             risk = read_risk(predictions, s["name"])
         samples.append(_metric_sample(name, s, pred))
+        bands.append(_band_sample(name, s, pred, max_disp))
         if risk is not None:
             entry = _confidence_entry(name, s, pred, risk, max_disp)
             if entry is not None:
@@ -147,6 +160,7 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
         "folder": metrics.synthetic,  # a user's data: EPE and bad-1/2/3, pooled over pixels, as for synthetic scenes
     }[name](samples)
     score["pairs"] = n
+    score["bands"] = metrics.by_disparity_band(bands)
     if conf:
         score["confidence"] = confidence.summarise(conf)
     score["seconds_per_pair"] = seconds / n if predictor is not None and n else None

@@ -16,6 +16,9 @@ All disparities are ``[H,W]`` float arrays in pixels of the evaluated resolution
   (non-occluded mask) and All (finite GT), per image then averaged; scored at the resolution that
   was evaluated (Q/H/F), with no rescaling of predictions.
 - Synthetic: EPE, bad-1/2/3 (%), Noc and All, pooled over pixels.
+- Every dataset, beside its own metrics: EPE and bad-1/2/3 by ground-truth disparity band (0-32,
+  32-64, 64-128, 128-192 and 192+ px), pooled over the pixels each benchmark scores (All). No
+  benchmark defines this; it shows where in the range a model fails (the range of a grid, near objects).
 
 Non-finite predictions (NaN, inf) are errors everywhere: KITTI fills them as holes (and counts them
 against the density, as the devkit does); the other benchmarks count them as bad at every threshold,
@@ -216,6 +219,42 @@ def synthetic(samples: Iterable[dict]) -> dict:
     """Synthetic: ``EPE`` (px) and ``bad-1/2/3`` (%) for ``noc`` and ``all``, pooled over pixels."""
     return _bad_and_avg((_noc_all(s) for s in samples), (1, 2, 3), pooled=True, rms=False, epe_name="EPE",
                         regions=("noc", "all"))
+
+
+DISPARITY_BANDS = (0.0, 32.0, 64.0, 128.0, 192.0)  # px; the last band is open: 192+
+
+
+def band_names(edges: tuple[float, ...] = DISPARITY_BANDS) -> list[str]:
+    """``["0-32", "32-64", "64-128", "128-192", "192+"]`` for the default edges."""
+    return [f"{lo:g}-{hi:g}" for lo, hi in zip(edges, edges[1:])] + [f"{edges[-1]:g}+"]
+
+
+def by_disparity_band(samples: Iterable[dict], edges: tuple[float, ...] = DISPARITY_BANDS,
+                      thresholds: tuple[float, ...] = (1, 2, 3)) -> dict:
+    """EPE (px) and ``bad-t`` (%) by ground-truth disparity band ``lo <= gt < hi``, pooled over pixels.
+
+    Each sample: ``pred`` and ``gt`` ``[H,W]`` (px) and ``mask`` (bool, the pixels to score; pixels
+    with non-finite or non-positive ground truth are never scored). A non-finite prediction is bad at
+    every threshold and left out of the EPE (as everywhere here). Returns ``{band: {"EPE", "bad-1",
+    ..., "invalid", "pixels", "share"}}`` (share: % of all scored pixels) for the bands that hold pixels.
+    """
+    names = band_names(edges)
+    bounds = list(zip(edges, (*edges[1:], np.inf)))
+    counts = dict.fromkeys(names, 0)
+
+    def split(s):
+        gt = np.asarray(s["gt"], np.float32)
+        scored = np.asarray(s["mask"], bool) & np.isfinite(gt) & (gt > 0)
+        out = {"pred": s["pred"], "gt": np.where(scored, gt, 0)}
+        for name, (lo, hi) in zip(names, bounds):
+            out[f"mask_{name}"] = m = scored & (gt >= lo) & (gt < hi)
+            counts[name] += int(m.sum())
+        return out
+
+    scored = _bad_and_avg((split(s) for s in samples), thresholds, pooled=True, rms=False, epe_name="EPE",
+                          regions=tuple(names))["metrics"]
+    total = sum(counts.values())
+    return {n: {**scored[n], "pixels": counts[n], "share": _pct(counts[n], total)} for n in names if counts[n]}
 
 
 def _noc_all(s: dict) -> dict:

@@ -132,6 +132,37 @@ def test_predictions_folder_is_scored_like_the_devkit(tmp_path: Path) -> None:
     assert r["density"] == pytest.approx(100.0)
 
 
+def test_bands_of_saved_predictions_match_a_pixel_loop(tmp_path: Path) -> None:
+    """eval's band table (JSON and console) against a plain per-pixel loop over the same files."""
+    from stereorisk.data import SyntheticStereo
+
+    ds = SyntheticStereo(2, seed=2026, height=64, width=128, max_disp=192.0)
+    preds = tmp_path / "preds"
+    preds.mkdir()
+    rng = np.random.default_rng(0)
+    sums: dict[str, list[float]] = {}
+    for i in range(2):
+        s = ds[i]
+        pred = (s["disp"] + rng.laplace(0, 2.0, s["disp"].shape)).astype(np.float32)
+        np.save(preds / f"{s['name']}.npy", pred)
+        for gt, p, ok in zip(s["disp"].ravel(), pred.ravel(), s["valid"].ravel()):
+            if not ok or not gt > 0:
+                continue
+            band = next(n for n, lo, hi in (("0-32", 0, 32), ("32-64", 32, 64), ("64-128", 64, 128),
+                                            ("128-192", 128, 192), ("192+", 192, 1e9)) if lo <= gt < hi)
+            sums.setdefault(band, []).append(abs(float(p) - float(gt)))
+    out = tmp_path / "r.json"
+    code, output, exc = _eval(["synthetic", "--limit", "2", "--size", "64x128", "--predictions", str(preds), "--json", str(out)])
+    assert code == 0, (output, exc)
+    bands = json.loads(out.read_text())["bands"]
+    assert set(bands) == set(sums) and len(sums) >= 3  # the scenes span several bands
+    for band, errs in sums.items():
+        assert bands[band]["pixels"] == len(errs)
+        assert bands[band]["EPE"] == pytest.approx(np.mean(errs), rel=1e-5)
+        assert bands[band]["bad-3"] == pytest.approx(100 * np.mean(np.array(errs) > 3), rel=1e-6)
+    assert "by ground-truth disparity" in output and "64-128" in output
+
+
 def test_bad_invocations(tmp_path: Path, tiny_ckpt: Path) -> None:
     code, _, exc = _eval(["kitti15", str(tmp_path / "missing"), "--model", str(tiny_ckpt)])
     assert code == 1 and isinstance(exc, UserError) and "does not exist" in str(exc)

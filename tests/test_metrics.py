@@ -149,3 +149,32 @@ def test_kitti_all_nan_prediction_is_all_outliers_and_zero_density() -> None:
     s = {"pred": np.full_like(gt, np.nan), "gt_occ": gt, "gt_noc": gt, "obj_map": np.zeros_like(gt)}
     r = metrics.kitti15([s])
     assert r["metrics"]["all"]["D1-all"] == pytest.approx(100.0) and r["density"] == 0.0
+
+
+def test_disparity_bands_hand_computed() -> None:
+    """Two images, pixels placed in each band by hand; pooled over both, errors counted by hand."""
+    gt1 = np.array([[10.0, 31.9, 32.0, 100.0], [150.0, 191.9, 192.0, 0.0]], np.float32)
+    pred1 = gt1 + np.array([[0.5, 2.5, 4.0, 1.5], [0.0, 10.0, 3.5, 7.0]], np.float32)
+    gt2 = np.array([[20.0, 40.0, np.inf, 130.0]], np.float32)
+    pred2 = np.array([[np.nan, 41.0, 5.0, 129.0]], np.float32)
+    mask2 = np.array([[True, True, True, False]])  # the 130 px pixel is not scored (e.g. occluded)
+    bands = metrics.by_disparity_band([
+        {"pred": pred1, "gt": gt1, "mask": np.ones_like(gt1, bool)},  # gt 0 is never scored
+        {"pred": pred2, "gt": gt2, "mask": mask2},                     # neither is inf
+    ])
+    assert list(bands) == ["0-32", "32-64", "64-128", "128-192", "192+"]
+    # 0-32: errors 0.5, 2.5 and a NaN (20 px): EPE over finite ones, NaN bad at every threshold
+    b = bands["0-32"]
+    assert b["pixels"] == 3 and b["EPE"] == pytest.approx(1.5) and b["invalid"] == pytest.approx(100 / 3)
+    assert b["bad-1"] == pytest.approx(200 / 3) and b["bad-2"] == pytest.approx(200 / 3) and b["bad-3"] == pytest.approx(100 / 3)
+    # 32-64: errors 4.0 (gt 32 belongs to the upper band) and 1.0
+    b = bands["32-64"]
+    assert b["pixels"] == 2 and b["EPE"] == pytest.approx(2.5) and b["bad-1"] == 50 and b["bad-3"] == 50
+    assert bands["64-128"]["pixels"] == 1 and bands["64-128"]["EPE"] == pytest.approx(1.5)
+    b = bands["128-192"]  # errors 0.0 and 10.0 (191.9 px stays below 192)
+    assert b["pixels"] == 2 and b["EPE"] == pytest.approx(5.0) and b["bad-3"] == 50
+    assert bands["192+"]["pixels"] == 1 and bands["192+"]["EPE"] == pytest.approx(3.5)
+    assert sum(x["share"] for x in bands.values()) == pytest.approx(100.0)
+    assert bands["0-32"]["share"] == pytest.approx(100 * 3 / 9)
+    only_low = metrics.by_disparity_band([{"pred": gt1[:1, :2], "gt": gt1[:1, :2], "mask": np.ones((1, 2), bool)}])
+    assert list(only_low) == ["0-32"] and only_low["0-32"]["EPE"] == 0.0  # empty bands are left out

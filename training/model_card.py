@@ -1,0 +1,166 @@
+"""Write the shipped model's card (``stereorisk/models/default.json``) from measurements, not by hand.
+
+Every number in the card comes from one ``stereorisk eval synthetic`` run per row, on the card's own
+held-out scenes (seed 2026, never used for training, validation, model selection or the risk fit),
+run here exactly as a user would run it; the command of each row is stored beside its numbers, so
+anyone can reproduce a row. Rows: the checkpoint's L1-risk head (the fixed 11 bisection steps an
+export runs) and the paper's adaptive Algorithm 1, the expectation head (same weights), the ONNX
+export, and OpenCV's StereoSGBM (``--model sgbm``), the classical baseline. Each row carries EPE and
+bad-1/2/3 (Noc and All), error by ground-truth disparity band and, where a risk map comes with the
+predictions, its sparsification (AUSE / AURG).
+
+Usage, after ``stereorisk export ... --weights --risk --calibrate-risk 64 --out stereorisk/models/default``::
+
+    python training/model_card.py --checkpoint stereorisk/models/default.pt --onnx stereorisk/models/default.onnx \\
+        --out stereorisk/models/default.json --force --wall-hours 17 --cpu-hours 33
+
+It prints the README's tables (Markdown) to stdout.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime
+import json
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+CARD_SEED, CARD_SCENES, CARD_SIZE = 2026, 50, "256x512"
+TRAINED_ON = "procedural synthetic generator (stereorisk.data.synthetic), CPU, bf16 autocast"
+LIMITS = ("a small demonstration model trained only on procedural synthetic scenes (0-192 px) on a 2-core CPU; "
+          "not the paper's benchmark weights: it has never seen a real photograph or a benchmark image")
+
+
+def rows(checkpoint: Path, onnx: Path | None) -> list[tuple[str, str, list[str]]]:
+    """``(key, label, eval arguments)`` of each row of the card, the shipped head first."""
+    out = [("risk", "L1 risk (.pt, 11 fixed bisection steps, as exported)", ["--model", str(checkpoint)]),
+           ("risk-adaptive", "L1 risk (.pt, the paper's adaptive Algorithm 1, tol 0.1)",
+            ["--model", str(checkpoint), "--iters", "adaptive"]),
+           ("expectation", "expectation (soft-argmin, same weights)", ["--model", str(checkpoint), "--head", "expectation"])]
+    if onnx is not None:
+        out.append(("onnx", "L1 risk, ONNX (11 unrolled steps, onnxruntime CPU)", ["--model", str(onnx), "--device", "cpu"]))
+    out.append(("sgbm", "OpenCV StereoSGBM (classical baseline, holes filled)", ["--model", "sgbm"]))
+    return out
+
+
+def run_eval(args: list[str], scenes: int, size: str, json_path: Path) -> tuple[dict, str]:
+    """One ``stereorisk eval synthetic`` process on the card's scenes; its JSON and its command line."""
+    exe = Path(sys.executable).with_name("stereorisk")
+    cmd = ["eval", "synthetic", "--seed", str(CARD_SEED), "--limit", str(scenes), "--size", size, *args]
+    done = subprocess.run([str(exe), *cmd, "--json", str(json_path)], capture_output=True, text=True)
+    if done.returncode != 0:
+        raise SystemExit(f"stereorisk {' '.join(cmd)} failed: {(done.stderr or done.stdout).strip().splitlines()[-1:]}")
+    return json.loads(json_path.read_text()), "stereorisk " + " ".join(cmd)
+
+
+def risk_section(checkpoint_meta: dict, held_out: dict | None, scenes: int, size: str) -> dict:
+    """The risk map's calibration: the fit stored in the checkpoint (export --calibrate-risk) and the
+    calibrated map on the card's scenes (disjoint from the fit)."""
+    out: dict = {"risk_scale": float(checkpoint_meta.get("risk_scale", 1.0)), "fit": checkpoint_meta.get("risk_calibration")}
+    if held_out is not None:
+        at = {f: held_out["fractions"].index(f) for f in (0.0, 0.1, 0.2, 0.5)}
+        out["held_out"] = {
+            "dataset": "synthetic", "seed": CARD_SEED, "scenes": scenes, "size": size,
+            "mean_error_px": held_out["mean_error_px"], "mean_risk_calibrated_px": held_out["mean_risk_px"],
+            "ause_px": held_out["ause"], "aurg_px": held_out["aurg"],
+            "epe_after_removing_riskiest": {f"{f:.0%}": held_out["risk"][i] for f, i in at.items()},
+            "oracle_epe_after_removing": {f"{f:.0%}": held_out["oracle"][i] for f, i in at.items()},
+        }
+    out["how"] = ("stereorisk export --calibrate-risk 64 (risk_scale = mean |error| / mean raw risk, on scenes of seed "
+                  "7000001); held_out: the risk row of this card")
+    return out
+
+
+def markdown(card: dict) -> str:
+    """The README's two tables: the metrics of every row, and EPE / bad-3 by disparity band."""
+    ev = card["eval"]["rows"]
+    lines = ["| model / head | EPE Noc | EPE All | bad-1 All | bad-2 All | bad-3 Noc | bad-3 All | s / pair |",
+             "|---|---:|---:|---:|---:|---:|---:|---:|"]
+    for r in ev.values():
+        m = r["metrics"]
+        sec = f"{r['seconds_per_pair']:.2f}" if r.get("seconds_per_pair") else ""
+        lines.append(f"| {r['label']} | {m['noc']['EPE']:.2f} | {m['all']['EPE']:.2f} | {m['all']['bad-1']:.1f} % | "
+                     f"{m['all']['bad-2']:.1f} % | {m['noc']['bad-3']:.1f} % | {m['all']['bad-3']:.1f} % | {sec} |")
+    bands = list(next(iter(ev.values()))["bands"])
+    share = next(iter(ev.values()))["bands"]
+    lines += ["", "| EPE px / bad-3 % by ground-truth disparity | " + " | ".join(
+        f"{b} px ({share[b]['share']:.0f} % of pixels)" for b in bands) + " |",
+              "|---|" + "---:|" * len(bands)]
+    for r in ev.values():
+        cells = [f"{r['bands'][b]['EPE']:.2f} / {r['bands'][b]['bad-3']:.1f} %" if b in r["bands"] else "" for b in bands]
+        lines.append(f"| {r['label']} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES, size: str = CARD_SIZE,
+               training: dict | None = None, progress=print) -> dict:
+    """Measure every row and assemble the card (a dict; see the module docstring)."""
+    from stereorisk.checkpoint import load_checkpoint
+
+    meta = load_checkpoint(checkpoint)
+    recipe = meta.get("recipe") or {}
+    evaluated: dict[str, dict] = {}
+    held_out = None
+    with tempfile.TemporaryDirectory() as tmp:
+        for key, label, args in rows(checkpoint, onnx):
+            progress(f"eval {key}: {label}")
+            result, cmd = run_eval(args, scenes, size, Path(tmp) / f"{key}.json")
+            evaluated[key] = {"label": label, "command": cmd, "metrics": result["metrics"], "bands": result["bands"],
+                              "seconds_per_pair": result.get("seconds_per_pair"),
+                              **({"iterations": result["iterations"]} if "iterations" in result else {}),
+                              **({"confidence": {k: result["confidence"][k] for k in ("ause", "aurg", "mean_risk_px", "mean_error_px")}}
+                                 if "confidence" in result else {})}
+            if key == "risk":
+                held_out = result.get("confidence")
+    files = {"checkpoint": checkpoint.name}
+    if onnx is not None:
+        files.update({"onnx": onnx.name, "onnx_outputs": ["disparity", "risk"]})
+    return {
+        "name": "stereorisk default model",
+        "preset": recipe.get("preset"),
+        "recipe": recipe,
+        "step": meta.get("step"),
+        "seed": recipe.get("seed"),
+        "range_px": [0.0, float(recipe.get("max_disp", 192.0))],
+        "trained_on": TRAINED_ON,
+        "training": training or {},
+        "date": datetime.date.today().isoformat(),
+        "files": files,
+        "eval": {"dataset": "synthetic", "seed": CARD_SEED, "scenes": scenes, "size": size,
+                 "max_disp": 192.0, "rows": evaluated},
+        "limits": LIMITS,
+        "risk": risk_section(meta, held_out, scenes, size),
+    }
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--checkpoint", type=Path, required=True, help="the shipped weights-only .pt (export --weights)")
+    ap.add_argument("--onnx", type=Path, help="its ONNX export (--risk), scored as a row of its own")
+    ap.add_argument("--out", type=Path, required=True, help="the card to write (JSON)")
+    ap.add_argument("--scenes", type=int, default=CARD_SCENES)
+    ap.add_argument("--size", default=CARD_SIZE)
+    ap.add_argument("--wall-hours", type=float, help="wall-clock hours of training (from training/README.md)")
+    ap.add_argument("--cpu-hours", type=float, help="CPU core-hours of training")
+    ap.add_argument("--force", action="store_true", help="replace an existing --out")
+    a = ap.parse_args(argv)
+    for p in (a.checkpoint, a.onnx):
+        if p is not None and not p.is_file():
+            raise SystemExit(f"{p}: no such file")
+    if a.out.exists() and not a.force:
+        raise SystemExit(f"{a.out} exists already; pass --force to replace it")
+    training = {k: v for k, v in (("wall_hours", a.wall_hours), ("cpu_hours", a.cpu_hours)) if v is not None}
+    card = build_card(a.checkpoint, a.onnx, scenes=a.scenes, size=a.size, training=training,
+                      progress=lambda m: print(m, file=sys.stderr))
+    from stereorisk.cli.evaluate import json_safe
+    from stereorisk.io import atomic_path
+
+    with atomic_path(a.out, exclusive=not a.force) as tmp:
+        tmp.write_text(json.dumps(json_safe(card), indent=1, allow_nan=False) + "\n")
+    print(markdown(card))
+
+
+if __name__ == "__main__":
+    main()
