@@ -1,4 +1,5 @@
-"""training/model_card.py: the shipped model's card is assembled from real `stereorisk eval` runs."""
+"""The maintainers' scripts in training/: the model card is assembled from real `stereorisk eval` runs;
+the learning curves are read back from TensorBoard logs as the run wrote them."""
 
 from __future__ import annotations
 
@@ -14,8 +15,8 @@ from tests import fixtures
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def _script():
-    spec = importlib.util.spec_from_file_location("model_card", ROOT / "training/model_card.py")
+def _script(name: str = "model_card"):
+    spec = importlib.util.spec_from_file_location(name, ROOT / f"training/{name}.py")
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
     return mod
@@ -57,3 +58,40 @@ def test_card_rows_match_the_library_on_the_same_scenes(tmp_path: Path, capsys) 
     assert all(r["label"] in table for r in rows.values()) and "by ground-truth disparity" in table
     with pytest.raises(SystemExit, match="exists already"):  # never replaces a card unasked
         mc.main(["--checkpoint", str(ckpt), "--out", str(out), "--scenes", "1", "--size", "64x128"])
+
+
+def test_curves_of_a_resumed_run(tmp_path: Path, capsys) -> None:
+    """Two segments; the second repeats steps 30-40 after a stop: its values win, and the training
+    means cover the steps after the previous validation only."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    def segment(stamp: int, steps, epe, vals):
+        w = SummaryWriter(str(tmp_path / f"seg{stamp}"))
+        for s in steps:
+            w.add_scalar("train/epe", epe(s), s)
+            w.add_scalar("train/lr", 1e-3, s)
+        for s, (v, b) in vals.items():
+            w.add_scalar("val/epe", v, s)
+            w.add_scalar("val/bad3", b, s)
+        w.close()
+        f = next((tmp_path / f"seg{stamp}").glob("events.out.tfevents.*"))
+        parts = f.name.split(".")
+        parts[3] = str(stamp)  # the time in the name orders the segments (written in the same second here)
+        f.rename(tmp_path / ".".join(parts))
+
+    segment(1000, range(10, 50, 10), lambda s: 10.0, {20: (9.0, 50.0), 40: (8.0, 40.0)})
+    segment(2000, range(30, 70, 10), lambda s: 2.0 * s / 10, {40: (7.0, 30.0), 60: (5.0, 20.0)})
+    mod = _script("curves")
+    csv_path, png = tmp_path / "c.csv", tmp_path / "c.png"
+    mod.main([str(tmp_path), "--csv", str(csv_path), "--png", str(png)])
+    rows = mod.curve(mod.read_scalars(tmp_path))
+    assert [r["step"] for r in rows] == [20, 40, 60]
+    assert rows[0]["val_epe"] == 9.0 and rows[1]["val_epe"] == 7.0 and rows[1]["val_bad3"] == 30.0
+    assert rows[0]["train_epe"] == pytest.approx(10.0)          # steps 10, 20 of the first segment
+    assert rows[1]["train_epe"] == pytest.approx((6.0 + 8.0) / 2)  # 30, 40 from the second (they replaced the first's)
+    assert rows[2]["train_epe"] == pytest.approx((10.0 + 12.0) / 2)
+    assert "| 60 | 5.00 | 20.00 | 11.00 |" in capsys.readouterr().out
+    assert csv_path.read_text().splitlines()[0] == "step,val_epe,val_bad3,train_epe,lr"
+    import cv2
+
+    assert cv2.imread(str(png)) is not None

@@ -1,0 +1,95 @@
+"""The shipped model's learning curves from its TensorBoard logs: a table, a CSV and a picture.
+
+A resumed run appends a new event file per segment, and a segment that was stopped mid-way is
+repeated from its last checkpoint, so the same step can appear in several files: the file written
+last wins (it is the one the run continued from). Per validation step it reports validation EPE and
+bad-3 (the run's 32 held-out scenes) and the training EPE and learning rate averaged over the
+logged steps since the previous validation.
+
+    python training/curves.py training/default-model/tb --csv docs/default_model_curve.csv --png docs/default_model_curve.png
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+from pathlib import Path
+
+TAGS = ("val/epe", "val/bad3", "train/epe", "train/lr")
+
+
+def read_scalars(logdir: Path) -> dict[str, dict[int, float]]:
+    """``{tag: {step: value}}`` over every event file in ``logdir``, later files overriding earlier ones."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    # events.out.tfevents.<unix seconds>.<host>.<pid>.<n>: the name's time, not the file's (a copy resets mtime)
+    files = sorted(logdir.glob("events.out.tfevents.*"), key=lambda p: (int(p.name.split(".")[3]), p.name))
+    if not files:
+        raise SystemExit(f"{logdir}: no TensorBoard event files")
+    out: dict[str, dict[int, float]] = {t: {} for t in TAGS}
+    for f in files:
+        ea = EventAccumulator(str(f), size_guidance={"scalars": 0})
+        ea.Reload()
+        for tag in set(TAGS) & set(ea.Tags()["scalars"]):
+            out[tag].update({e.step: float(e.value) for e in ea.Scalars(tag)})
+    return out
+
+
+def curve(scalars: dict[str, dict[int, float]]) -> list[dict[str, float]]:
+    """One row per validation step: ``step``, ``val_epe``, ``val_bad3``, ``train_epe``, ``lr`` (the
+    training means over the logged steps after the previous validation, up to this one)."""
+    rows, prev = [], -1
+    for step in sorted(scalars["val/epe"]):
+        window = [s for s in scalars["train/epe"] if prev < s <= step]
+        lr = [scalars["train/lr"][s] for s in window if s in scalars["train/lr"]]
+        rows.append({"step": step, "val_epe": scalars["val/epe"][step], "val_bad3": scalars["val/bad3"].get(step, float("nan")),
+                     "train_epe": sum(scalars["train/epe"][s] for s in window) / len(window) if window else float("nan"),
+                     "lr": sum(lr) / len(lr) if lr else float("nan")})
+        prev = step
+    return rows
+
+
+def plot(rows: list[dict[str, float]], path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import matplotlib.ticker
+
+    fig, ax = plt.subplots(figsize=(7, 3.5))
+    steps = [r["step"] for r in rows]
+    ax.plot(steps, [r["train_epe"] for r in rows], label="train EPE (mean since previous validation)")
+    ax.plot(steps, [r["val_epe"] for r in rows], marker="o", label="validation EPE (32 held-out scenes)")
+    ax.set_xlabel("step")
+    ax.set_ylabel("EPE, px")
+    ax.set_yscale("log")
+    ax.yaxis.set_major_formatter(matplotlib.ticker.ScalarFormatter())  # 5, 10, 20 px rather than 10^1
+    ax.yaxis.set_minor_formatter(matplotlib.ticker.ScalarFormatter())
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("logdir", type=Path)
+    ap.add_argument("--csv", type=Path)
+    ap.add_argument("--png", type=Path)
+    a = ap.parse_args(argv)
+    rows = curve(read_scalars(a.logdir))
+    print("| step | val EPE px | val bad-3 % | train EPE px | lr |\n|---:|---:|---:|---:|---:|")
+    for r in rows:
+        print(f"| {r['step']} | {r['val_epe']:.2f} | {r['val_bad3']:.2f} | {r['train_epe']:.2f} | {r['lr']:.2e} |")
+    if a.csv:
+        with a.csv.open("w", newline="") as f:
+            w = csv.DictWriter(f, fieldnames=list(rows[0]) if rows else ["step"])
+            w.writeheader()
+            w.writerows(rows)
+    if a.png:
+        plot(rows, a.png)
+
+
+if __name__ == "__main__":
+    main()
