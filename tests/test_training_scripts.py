@@ -30,8 +30,12 @@ def test_card_rows_match_the_library_on_the_same_scenes(tmp_path: Path, capsys) 
     mc = _script()
     ckpt = fixtures.tiny_checkpoint(tmp_path / "tiny.pt")
     out = tmp_path / "card.json"
-    mc.main(["--checkpoint", str(ckpt), "--out", str(out), "--scenes", "2", "--size", "64x128", "--cpu-hours", "1.5"])
+    keep = tmp_path / "rows"
+    mc.main(["--checkpoint", str(ckpt), "--out", str(out), "--scenes", "2", "--size", "64x128", "--cpu-hours", "1.5",
+             "--rows", str(keep)])
     card = json.loads(out.read_text())
+    assert card["range_px"] == [0.0, 64.0]  # the tiny preset's grid (64 px); the fixture's recipe does not name it
+    assert sorted(p.name for p in keep.iterdir()) == ["expectation.json", "risk-adaptive.json", "risk.json", "sgbm.json"]
     rows = card["eval"]["rows"]
     assert list(rows) == ["risk", "risk-adaptive", "expectation", "sgbm"]
     assert card["training"] == {"cpu_hours": 1.5} and card["files"] == {"checkpoint": "tiny.pt"}
@@ -56,6 +60,15 @@ def test_card_rows_match_the_library_on_the_same_scenes(tmp_path: Path, capsys) 
     assert rows["risk"]["command"].startswith("stereorisk eval synthetic --seed 2026 --limit 2 --size 64x128 --model ")
     table = capsys.readouterr().out
     assert all(r["label"] in table for r in rows.values()) and "by ground-truth disparity" in table
+    # A rerun reuses the rows measured before (a planted value shows it), and measures a row anew
+    # when its command changes (another scene count).
+    saved = json.loads((keep / "sgbm.json").read_text())
+    saved["metrics"]["all"]["EPE"] = 123.0
+    (keep / "sgbm.json").write_text(json.dumps(saved))
+    mc.main(["--checkpoint", str(ckpt), "--out", str(out), "--scenes", "2", "--size", "64x128", "--rows", str(keep), "--force"])
+    assert json.loads(out.read_text())["eval"]["rows"]["sgbm"]["metrics"]["all"]["EPE"] == 123.0
+    mc.main(["--checkpoint", str(ckpt), "--out", str(out), "--scenes", "1", "--size", "64x128", "--rows", str(keep), "--force"])
+    assert json.loads(out.read_text())["eval"]["rows"]["sgbm"]["metrics"]["all"]["EPE"] != 123.0
     with pytest.raises(SystemExit, match="exists already"):  # never replaces a card unasked
         mc.main(["--checkpoint", str(ckpt), "--out", str(out), "--scenes", "1", "--size", "64x128"])
 

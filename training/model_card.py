@@ -46,13 +46,25 @@ def rows(checkpoint: Path, onnx: Path | None) -> list[tuple[str, str, list[str]]
 
 
 def run_eval(args: list[str], scenes: int, size: str, json_path: Path) -> tuple[dict, str]:
-    """One ``stereorisk eval synthetic`` process on the card's scenes; its JSON and its command line."""
+    """One ``stereorisk eval synthetic`` process on the card's scenes; its JSON and its command line.
+
+    A row measured before (``json_path`` holding the same command) is reused: the rows take minutes
+    each on a CPU, and a card that failed late should not measure them again."""
     exe = Path(sys.executable).with_name("stereorisk")
     cmd = ["eval", "synthetic", "--seed", str(CARD_SEED), "--limit", str(scenes), "--size", size, *args]
-    done = subprocess.run([str(exe), *cmd, "--json", str(json_path)], capture_output=True, text=True)
+    line = "stereorisk " + " ".join(cmd)
+    if json_path.is_file():
+        done = json.loads(json_path.read_text())
+        if done.get("command") == line:
+            return done, line
+    tmp = json_path.with_suffix(".eval.json")
+    done = subprocess.run([str(exe), *cmd, "--json", str(tmp), "--force"], capture_output=True, text=True)
     if done.returncode != 0:
-        raise SystemExit(f"stereorisk {' '.join(cmd)} failed: {(done.stderr or done.stdout).strip().splitlines()[-1:]}")
-    return json.loads(json_path.read_text()), "stereorisk " + " ".join(cmd)
+        raise SystemExit(f"{line} failed: {(done.stderr or done.stdout).strip().splitlines()[-1:]}")
+    result = {**json.loads(tmp.read_text()), "command": line}
+    json_path.write_text(json.dumps(result))
+    tmp.unlink()
+    return result, line
 
 
 def risk_section(checkpoint_meta: dict, held_out: dict | None, scenes: int, size: str) -> dict:
@@ -95,15 +107,20 @@ def markdown(card: dict) -> str:
 
 
 def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES, size: str = CARD_SIZE,
-               training: dict | None = None, progress=print) -> dict:
-    """Measure every row and assemble the card (a dict; see the module docstring)."""
+               training: dict | None = None, rows_dir: Path | None = None, progress=print) -> dict:
+    """Measure every row and assemble the card (a dict; see the module docstring). ``rows_dir``:
+    keep each row's eval JSON there (and reuse those already measured); default: a temporary folder."""
+    import contextlib
+
     from stereorisk.checkpoint import load_checkpoint
 
     meta = load_checkpoint(checkpoint)
     recipe = meta.get("recipe") or {}
     evaluated: dict[str, dict] = {}
     held_out = None
-    with tempfile.TemporaryDirectory() as tmp:
+    keep = contextlib.nullcontext(str(rows_dir)) if rows_dir is not None else tempfile.TemporaryDirectory()
+    with keep as tmp:
+        Path(tmp).mkdir(parents=True, exist_ok=True)
         for key, label, args in rows(checkpoint, onnx):
             progress(f"eval {key}: {label}")
             result, cmd = run_eval(args, scenes, size, Path(tmp) / f"{key}.json")
@@ -123,7 +140,7 @@ def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES
         "recipe": recipe,
         "step": meta.get("step"),
         "seed": recipe.get("seed"),
-        "range_px": [0.0, float(recipe.get("max_disp", 192.0))],
+        "range_px": [0.0, float(meta["config"]["max_disp"])],  # the network's grid (a recipe may leave it to the preset)
         "trained_on": TRAINED_ON,
         "training": training or {},
         "date": datetime.date.today().isoformat(),
@@ -144,6 +161,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--size", default=CARD_SIZE)
     ap.add_argument("--wall-hours", type=float, help="wall-clock hours of training (from training/README.md)")
     ap.add_argument("--cpu-hours", type=float, help="CPU core-hours of training")
+    ap.add_argument("--rows", type=Path, help="keep each row's eval JSON in this folder and reuse rows measured before")
     ap.add_argument("--force", action="store_true", help="replace an existing --out")
     a = ap.parse_args(argv)
     for p in (a.checkpoint, a.onnx):
@@ -152,7 +170,7 @@ def main(argv: list[str] | None = None) -> None:
     if a.out.exists() and not a.force:
         raise SystemExit(f"{a.out} exists already; pass --force to replace it")
     training = {k: v for k, v in (("wall_hours", a.wall_hours), ("cpu_hours", a.cpu_hours)) if v is not None}
-    card = build_card(a.checkpoint, a.onnx, scenes=a.scenes, size=a.size, training=training,
+    card = build_card(a.checkpoint, a.onnx, scenes=a.scenes, size=a.size, training=training, rows_dir=a.rows,
                       progress=lambda m: print(m, file=sys.stderr))
     from stereorisk.cli.evaluate import json_safe
     from stereorisk.io import atomic_path
