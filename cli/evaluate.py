@@ -143,11 +143,11 @@ def eval_(
                      f"(tol {predictor.info.get('tol')}, {it['pixel_solves']:,} pixel solves, both stages)")
     if extra:
         console.print(", ".join(extra))
-    if result.get("bands"):
-        bt = Table(title="by ground-truth disparity (px; All pixels, pooled)")
+    for region, bands in result.get("bands", {}).items():
+        bt = Table(title=f"by ground-truth disparity (px; {region.capitalize() if region != 'noc' else 'Noc'} pixels, pooled)")
         for col in ("band", "share %", "EPE", "bad-1", "bad-2", "bad-3"):
             bt.add_column(col, justify="left" if col == "band" else "right")
-        for band, m in result["bands"].items():
+        for band, m in bands.items():
             bt.add_row(band, *(f"{m[k]:.3f}" if k != "share" else f"{m[k]:.1f}" for k in ("share", "EPE", "bad-1", "bad-2", "bad-3")))
         console.print(bt)
     conf = result.get("confidence")

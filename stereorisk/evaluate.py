@@ -108,16 +108,20 @@ def _metric_sample(name: str, s: dict, pred: np.ndarray) -> dict:
     return {"pred": pred, "gt": np.where(s["valid"], s["disp"], np.inf), "noc": s["noc"]}
 
 
-def _band_sample(name: str, s: dict, pred: np.ndarray, max_disp: float) -> dict:
-    """The pixels of one pair that the band table scores: those its benchmark scores (All), with the
-    prediction as the benchmark sees it (KITTI: holes filled as the devkit fills them)."""
+def _band_samples(name: str, s: dict, pred: np.ndarray, max_disp: float) -> dict[str, dict]:
+    """The pixels of one pair that the band tables score, per region: ``all`` (what its benchmark
+    scores) and ``noc`` (those non-occluded, where the dataset has the mask), with the prediction as
+    the benchmark sees it (KITTI: holes filled as the devkit fills them)."""
     gt = np.asarray(s["disp"], np.float32)
     mask = np.asarray(s["valid"], bool)
     if name in ("kitti15", "kitti12"):
         pred = metrics.kitti_fill_holes(pred)
     if name == "sceneflow":
         mask = mask & metrics.sceneflow_mask(gt, max_disp)
-    return {"pred": pred, "gt": gt, "mask": mask}
+    out = {"all": {"pred": pred, "gt": gt, "mask": mask}}
+    if "noc" in s:
+        out["noc"] = {"pred": pred, "gt": gt, "mask": mask & np.asarray(s["noc"], bool)}
+    return out
 
 
 def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictions: Path | None = None,
@@ -146,7 +150,7 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
             pred = read_prediction(predictions, s["name"])
             risk = read_risk(predictions, s["name"])
         samples.append(_metric_sample(name, s, pred))
-        bands.append(_band_sample(name, s, pred, max_disp))
+        bands.append(_band_samples(name, s, pred, max_disp))
         if risk is not None:
             entry = _confidence_entry(name, s, pred, risk, max_disp)
             if entry is not None:
@@ -160,7 +164,7 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
         "folder": metrics.synthetic,  # a user's data: EPE and bad-1/2/3, pooled over pixels, as for synthetic scenes
     }[name](samples)
     score["pairs"] = n
-    score["bands"] = metrics.by_disparity_band(bands)
+    score["bands"] = {r: metrics.by_disparity_band(b[r] for b in bands) for r in bands[0]} if bands else {}
     if conf:
         score["confidence"] = confidence.summarise(conf)
     score["seconds_per_pair"] = seconds / n if predictor is not None and n else None

@@ -140,27 +140,31 @@ def test_bands_of_saved_predictions_match_a_pixel_loop(tmp_path: Path) -> None:
     preds = tmp_path / "preds"
     preds.mkdir()
     rng = np.random.default_rng(0)
-    sums: dict[str, list[float]] = {}
+    sums: dict[str, dict[str, list[float]]] = {"all": {}, "noc": {}}
     for i in range(2):
         s = ds[i]
         pred = (s["disp"] + rng.laplace(0, 2.0, s["disp"].shape)).astype(np.float32)
         np.save(preds / f"{s['name']}.npy", pred)
-        for gt, p, ok in zip(s["disp"].ravel(), pred.ravel(), s["valid"].ravel()):
+        for gt, p, ok, noc in zip(s["disp"].ravel(), pred.ravel(), s["valid"].ravel(), s["noc"].ravel()):
             if not ok or not gt > 0:
                 continue
             band = next(n for n, lo, hi in (("0-32", 0, 32), ("32-64", 32, 64), ("64-128", 64, 128),
                                             ("128-192", 128, 192), ("192+", 192, 1e9)) if lo <= gt < hi)
-            sums.setdefault(band, []).append(abs(float(p) - float(gt)))
+            for region in ("all", "noc") if noc else ("all",):
+                sums[region].setdefault(band, []).append(abs(float(p) - float(gt)))
     out = tmp_path / "r.json"
     code, output, exc = _eval(["synthetic", "--limit", "2", "--size", "64x128", "--predictions", str(preds), "--json", str(out)])
     assert code == 0, (output, exc)
     bands = json.loads(out.read_text())["bands"]
-    assert set(bands) == set(sums) and len(sums) >= 3  # the scenes span several bands
-    for band, errs in sums.items():
-        assert bands[band]["pixels"] == len(errs)
-        assert bands[band]["EPE"] == pytest.approx(np.mean(errs), rel=1e-5)
-        assert bands[band]["bad-3"] == pytest.approx(100 * np.mean(np.array(errs) > 3), rel=1e-6)
-    assert "by ground-truth disparity" in output and "64-128" in output
+    assert set(bands) == {"all", "noc"}
+    for region in ("all", "noc"):
+        assert set(bands[region]) == set(sums[region]) and len(sums[region]) >= 3  # the scenes span several bands
+        for band, errs in sums[region].items():
+            assert bands[region][band]["pixels"] == len(errs)
+            assert bands[region][band]["EPE"] == pytest.approx(np.mean(errs), rel=1e-5)
+            assert bands[region][band]["bad-3"] == pytest.approx(100 * np.mean(np.array(errs) > 3), rel=1e-6)
+    assert sum(len(e) for e in sums["noc"].values()) < sum(len(e) for e in sums["all"].values())  # occlusions exist
+    assert "by ground-truth disparity (px; All pixels" in output and "Noc pixels" in output and "64-128" in output
 
 
 def test_bad_invocations(tmp_path: Path, tiny_ckpt: Path) -> None:

@@ -46,16 +46,16 @@ def test_card_rows_match_the_library_on_the_same_scenes(tmp_path: Path, capsys) 
     for i in range(2):
         s = ds[i]
         pred = sgbm(s["left"], s["right"])
-        band_samples.append({"pred": pred, "gt": s["disp"], "mask": s["valid"]})
+        band_samples.append({"pred": pred, "gt": s["disp"], "mask": s["valid"] & s["noc"]})
         pix.append({"pred": pred, "gt": np.where(s["valid"], s["disp"], np.inf), "noc": s["noc"]})
     want_bands = metrics.by_disparity_band(band_samples)
     want = metrics.synthetic(pix)["metrics"]
     got = rows["sgbm"]
     assert got["metrics"]["all"]["EPE"] == pytest.approx(want["all"]["EPE"], rel=1e-6)
     assert got["metrics"]["noc"]["bad-3"] == pytest.approx(want["noc"]["bad-3"], rel=1e-6)
-    assert set(got["bands"]) == set(want_bands)
+    assert set(got["bands"]) == {"all", "noc"} and set(got["bands"]["noc"]) == set(want_bands)
     for b, m in want_bands.items():
-        assert got["bands"][b]["EPE"] == pytest.approx(m["EPE"], rel=1e-6) and got["bands"][b]["pixels"] == m["pixels"]
+        assert got["bands"]["noc"][b]["EPE"] == pytest.approx(m["EPE"], rel=1e-6) and got["bands"]["noc"][b]["pixels"] == m["pixels"]
     assert card["risk"]["held_out"]["mean_error_px"] == pytest.approx(rows["risk"]["confidence"]["mean_error_px"])
     assert rows["risk"]["command"].startswith("stereorisk eval synthetic --seed 2026 --limit 2 --size 64x128 --model ")
     table = capsys.readouterr().out

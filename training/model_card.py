@@ -95,14 +95,16 @@ def markdown(card: dict) -> str:
         sec = f"{r['seconds_per_pair']:.2f}" if r.get("seconds_per_pair") else ""
         lines.append(f"| {r['label']} | {m['noc']['EPE']:.2f} | {m['all']['EPE']:.2f} | {m['all']['bad-1']:.1f} % | "
                      f"{m['all']['bad-2']:.1f} % | {m['noc']['bad-3']:.1f} % | {m['all']['bad-3']:.1f} % | {sec} |")
-    bands = list(next(iter(ev.values()))["bands"])
-    share = next(iter(ev.values()))["bands"]
-    lines += ["", "| EPE px / bad-3 % by ground-truth disparity | " + " | ".join(
-        f"{b} px ({share[b]['share']:.0f} % of pixels)" for b in bands) + " |",
-              "|---|" + "---:|" * len(bands)]
-    for r in ev.values():
-        cells = [f"{r['bands'][b]['EPE']:.2f} / {r['bands'][b]['bad-3']:.1f} %" if b in r["bands"] else "" for b in bands]
-        lines.append(f"| {r['label']} | " + " | ".join(cells) + " |")
+    first = next(iter(ev.values()))["bands"]
+    for region, share in first.items():  # noc: what can be matched; all: with occluded / out-of-view pixels
+        bands = list(share)
+        lines += ["", f"| EPE px / bad-3 % by ground-truth disparity, {region.capitalize() if region != 'noc' else 'Noc'} | "
+                  + " | ".join(f"{b} px ({share[b]['share']:.0f} % of pixels)" for b in bands) + " |",
+                  "|---|" + "---:|" * len(bands)]
+        for r in ev.values():
+            got = r["bands"].get(region, {})
+            cells = [f"{got[b]['EPE']:.2f} / {got[b]['bad-3']:.1f} %" if b in got else "" for b in bands]
+            lines.append(f"| {r['label']} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
