@@ -17,8 +17,8 @@ All disparities are ``[H,W]`` float arrays in pixels of the evaluated resolution
   was evaluated (Q/H/F), with no rescaling of predictions.
 - Synthetic: EPE, bad-1/2/3 (%), Noc and All, pooled over pixels.
 - Every dataset, beside its own metrics: EPE and bad-1/2/3 by ground-truth disparity band (0-32,
-  32-64, 64-128, 128-192 and 192+ px), pooled over the pixels each benchmark scores (All). No
-  benchmark defines this; it shows where in the range a model fails (the range of a grid, near objects).
+  32-64, 64-128, 128-192 and 192+ px), pooled over the pixels each benchmark scores (All) and the
+  non-occluded ones (Noc, where the dataset has the mask). No benchmark defines this; it shows where in the range a model fails (the range of a grid, near objects).
 
 Non-finite predictions (NaN, inf) are errors everywhere: KITTI fills them as holes (and counts them
 against the density, as the devkit does); the other benchmarks count them as bad at every threshold,

@@ -54,13 +54,13 @@ def run_eval(args: list[str], scenes: int, size: str, json_path: Path) -> tuple[
     cmd = ["eval", "synthetic", "--seed", str(CARD_SEED), "--limit", str(scenes), "--size", size, *args]
     line = "stereorisk " + " ".join(cmd)
     if json_path.is_file():
-        done = json.loads(json_path.read_text())
-        if done.get("command") == line:
-            return done, line
+        before = json.loads(json_path.read_text())
+        if before.get("command") == line:
+            return before, line
     tmp = json_path.with_suffix(".eval.json")
-    done = subprocess.run([str(exe), *cmd, "--json", str(tmp), "--force"], capture_output=True, text=True)
-    if done.returncode != 0:
-        raise SystemExit(f"{line} failed: {(done.stderr or done.stdout).strip().splitlines()[-1:]}")
+    proc = subprocess.run([str(exe), *cmd, "--json", str(tmp), "--force"], capture_output=True, text=True)
+    if proc.returncode != 0:
+        raise SystemExit(f"{line} failed: {(proc.stderr or proc.stdout).strip().splitlines()[-1:]}")
     result = {**json.loads(tmp.read_text()), "command": line}
     json_path.write_text(json.dumps(result))
     tmp.unlink()
