@@ -99,7 +99,8 @@ def _metric_sample(name: str, s: dict, pred: np.ndarray) -> dict:
         raise ValueError(f"prediction for {s['name']} is {pred.shape[1]}x{pred.shape[0]}, "
                          f"ground truth {s['disp'].shape[1]}x{s['disp'].shape[0]}")
     if name in ("kitti15", "kitti12"):
-        out = {"pred": pred, "gt_occ": np.where(s["valid"], s["disp"], 0), "gt_noc": np.where(s["noc"], s["disp"], 0)}
+        out = {"pred": pred, "filled": metrics.kitti_fill_holes(pred),  # the devkit's view, also the band tables
+               "gt_occ": np.where(s["valid"], s["disp"], 0), "gt_noc": np.where(s["noc"], s["disp"], 0)}
         if name == "kitti15":
             out["obj_map"] = s["obj_map"]
         return out
@@ -110,12 +111,10 @@ def _metric_sample(name: str, s: dict, pred: np.ndarray) -> dict:
 
 def _band_samples(name: str, s: dict, pred: np.ndarray, max_disp: float) -> dict[str, dict]:
     """The pixels of one pair that the band tables score, per region: ``all`` (what its benchmark
-    scores) and ``noc`` (those non-occluded, where the dataset has the mask), with the prediction as
-    the benchmark sees it (KITTI: holes filled as the devkit fills them)."""
+    scores) and ``noc`` (those non-occluded, where the dataset has the mask). ``pred`` is the
+    prediction as the benchmark sees it (KITTI: the metric sample's ``filled`` map)."""
     gt = np.asarray(s["disp"], np.float32)
     mask = np.asarray(s["valid"], bool)
-    if name in ("kitti15", "kitti12"):
-        pred = metrics.kitti_fill_holes(pred)
     if name == "sceneflow":
         mask = mask & metrics.sceneflow_mask(gt, max_disp)
     out = {"all": {"pred": pred, "gt": gt, "mask": mask}}
@@ -150,7 +149,7 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
             pred = read_prediction(predictions, s["name"])
             risk = read_risk(predictions, s["name"])
         samples.append(_metric_sample(name, s, pred))
-        bands.append(_band_samples(name, s, pred, max_disp))
+        bands.append(_band_samples(name, s, samples[-1].get("filled", pred), max_disp))
         if risk is not None:
             entry = _confidence_entry(name, s, pred, risk, max_disp)
             if entry is not None:

@@ -88,7 +88,8 @@ def kitti15(samples: Iterable[dict]) -> dict:
     """KITTI 2015 D1 metrics.
 
     Each sample: ``pred`` (may hold invalid values: <= 0 or non-finite), ``gt_occ``, ``gt_noc``
-    (0 = no GT) and ``obj_map``. Returns ``{"metrics": {"noc": {"D1-bg", "D1-fg", "D1-all"},
+    (0 = no GT) and ``obj_map``; optionally ``filled``, ``kitti_fill_holes(pred)`` where the caller
+    already has it. Returns ``{"metrics": {"noc": {"D1-bg", "D1-fg", "D1-all"},
     "all": {...}}, "density": %, "pixels": {...}}`` with D1 in percent, pooled over images.
     """
     counts = {r: {k: [0, 0] for k in ("bg", "fg", "all")} for r in ("noc", "all")}
@@ -112,7 +113,7 @@ def kitti15(samples: Iterable[dict]) -> dict:
 def kitti12(samples: Iterable[dict], thresholds: tuple[int, ...] = (2, 3, 4, 5)) -> dict:
     """KITTI 2012: ``Out-t`` (%) and ``Avg`` (px) for ``noc`` and ``all``; per image, then averaged.
 
-    Each sample: ``pred``, ``gt_occ``, ``gt_noc`` (0 = no GT).
+    Each sample: ``pred``, ``gt_occ``, ``gt_noc`` (0 = no GT); optionally ``filled`` as for :func:`kitti15`.
     """
     per_image: dict[str, dict[str, list[float]]] = {r: {} for r in ("noc", "all")}
     density = [0, 0]
@@ -272,7 +273,8 @@ def _kitti_prepare(s: dict, density: list[int]) -> np.ndarray:
     has = np.asarray(s["gt_occ"]) > 0
     density[0] += int((valid_pred & has).sum())
     density[1] += int(has.sum())
-    return kitti_fill_holes(pred, valid_pred)
+    # A caller that scores the filled map elsewhere too (eval's band tables) fills it once and passes it.
+    return np.asarray(s["filled"], np.float32) if "filled" in s else kitti_fill_holes(pred, valid_pred)
 
 
 def _pct(num: int, den: int) -> float:

@@ -167,6 +167,32 @@ def test_bands_of_saved_predictions_match_a_pixel_loop(tmp_path: Path) -> None:
     assert "by ground-truth disparity (px; All pixels" in output and "Noc pixels" in output and "64-128" in output
 
 
+def test_kitti_bands_score_the_hole_filled_prediction(tmp_path: Path) -> None:
+    """KITTI bands see the prediction as the devkit scores it: a map valid (50 px) only in its right
+    half is filled to 50 px everywhere, so each pixel's error is |50 - gt| (a loop over the GT files)."""
+    truth = fixtures.kitti15(tmp_path / "data")
+    preds = tmp_path / "preds"
+    preds.mkdir()
+    errs: dict[str, list[float]] = {}
+    for name, t in truth.items():
+        pred = np.full_like(t["occ"], np.nan)  # NaN is written as 0, 'no value' in a KITTI PNG
+        pred[:, pred.shape[1] // 2:] = 50.0  # the left half is a hole
+        write_kitti_disparity(preds / name, pred)
+        for gt in t["occ"][t["occ"] > 0]:
+            band = "0-32" if gt < 32 else "32-64" if gt < 64 else "64-128"
+            errs.setdefault(band, []).append(abs(50.0 - float(gt)))
+    code, output, exc = _eval(["kitti15", str(tmp_path / "data"), "--predictions", str(preds), "--json", str(tmp_path / "r.json")])
+    assert code == 0, (output, exc)
+    r = json.loads((tmp_path / "r.json").read_text())
+    assert r["density"] == pytest.approx(50.0, abs=5.0)  # density counts the holes before the fill
+    bands = r["bands"]["all"]
+    assert set(bands) == set(errs)
+    for band, e in errs.items():
+        assert bands[band]["pixels"] == len(e)
+        assert bands[band]["EPE"] == pytest.approx(np.mean(e), rel=1e-5)
+        assert bands[band]["bad-3"] == pytest.approx(100 * np.mean(np.array(e) > 3), rel=1e-6)
+
+
 def test_bad_invocations(tmp_path: Path, tiny_ckpt: Path) -> None:
     code, _, exc = _eval(["kitti15", str(tmp_path / "missing"), "--model", str(tiny_ckpt)])
     assert code == 1 and isinstance(exc, UserError) and "does not exist" in str(exc)
