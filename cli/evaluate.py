@@ -141,6 +141,10 @@ def eval_(
         it = result["iterations"]
         extra.append(f"adaptive bisection: {it['mean']:.2f} mean, {it['max']} max steps per pixel "
                      f"(tol {predictor.info.get('tol')}, {it['pixel_solves']:,} pixel solves, both stages)")
+    if "own_matches" in result:
+        m = result["own_matches"]
+        extra.append(f"its own matches before hole filling: {m['density']:.1f} % of the scored pixels, "
+                     f"EPE {m['EPE']:.3f} px, bad-3 {m['bad-3']:.3f} % on them")
     if extra:
         console.print(", ".join(extra))
     for region, bands in result.get("bands", {}).items():

@@ -127,6 +127,8 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
              limit: int | None = None, max_disp: float = 192.0, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """Score ``dataset`` (from :func:`open_dataset`); returns the metric dict plus counts and timing.
 
+    A predictor that fills its own holes (SGBM) and exposes ``last_matched`` also gets
+    ``result["own_matches"]``: the density and accuracy of its matches before the fill.
     Where a risk map comes with each prediction (a predictor built with ``risk``, or ``NAME_risk.pfm``
     beside saved maps), ``result["confidence"]`` holds its sparsification curves, AUSE and AURG and
     the mean risk against the mean error (:mod:`stereorisk.confidence`).
@@ -134,7 +136,7 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
     from . import confidence
 
     n = min(len(dataset), limit) if limit else len(dataset)
-    samples, bands, seconds, conf = [], [], 0.0, []
+    samples, bands, seconds, conf, matches = [], [], 0.0, [], []
     with_risk = predictor is not None and getattr(predictor, "risk", False)
     for i in range(n):
         s = dataset[i]
@@ -150,6 +152,9 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
             risk = read_risk(predictions, s["name"])
         samples.append(_metric_sample(name, s, pred))
         bands.append(_band_samples(name, s, samples[-1].get("filled", pred), max_disp))
+        matched = getattr(predictor, "last_matched", None)
+        if matched is not None:  # a sparse method's own matches (SGBM), scored like the All band table
+            matches.append({**bands[-1]["all"], "matched": matched})
         if risk is not None:
             entry = _confidence_entry(name, s, pred, risk, max_disp)
             if entry is not None:
@@ -164,6 +169,8 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
     }[name](samples)
     score["pairs"] = n
     score["bands"] = {r: metrics.by_disparity_band(b[r] for b in bands) for r in bands[0]} if bands else {}
+    if matches:
+        score["own_matches"] = metrics.own_matches(matches)
     if conf:
         score["confidence"] = confidence.summarise(conf)
     score["seconds_per_pair"] = seconds / n if predictor is not None and n else None

@@ -16,6 +16,8 @@ All disparities are ``[H,W]`` float arrays in pixels of the evaluated resolution
   (non-occluded mask) and All (finite GT), per image then averaged; scored at the resolution that
   was evaluated (Q/H/F), with no rescaling of predictions.
 - Synthetic: EPE, bad-1/2/3 (%), Noc and All, pooled over pixels.
+- A sparse method (SGBM) also reports its own matches before hole filling: their density among
+  the scored pixels (All) and EPE / bad-1/2/3 over them (``own_matches``).
 - Every dataset, beside its own metrics: EPE and bad-1/2/3 by ground-truth disparity band (0-32,
   32-64, 64-128, 128-192 and 192+ px), pooled over the pixels each benchmark scores (All) and the
   non-occluded ones (Noc, where the dataset has the mask). No benchmark defines this; it shows where in the range a model fails (the range of a grid, near objects).
@@ -220,6 +222,29 @@ def synthetic(samples: Iterable[dict]) -> dict:
     """Synthetic: ``EPE`` (px) and ``bad-1/2/3`` (%) for ``noc`` and ``all``, pooled over pixels."""
     return _bad_and_avg((_noc_all(s) for s in samples), (1, 2, 3), pooled=True, rms=False, epe_name="EPE",
                         regions=("noc", "all"))
+
+
+def own_matches(samples: Iterable[dict], thresholds: tuple[float, ...] = (1, 2, 3)) -> dict:
+    """A sparse method's own matches, before its holes were filled: ``density`` (% of the scored
+    pixels it matched) and ``EPE`` (px) / ``bad-t`` (%) over those matched pixels, pooled.
+
+    Each sample: ``pred``, ``gt`` ``[H,W]`` (px), ``mask`` (the scored pixels) and ``matched`` (bool:
+    the method produced a value there). Shows what hole filling hides in a dense score (SGBM).
+    """
+    counts = [0, 0]
+
+    def split(s):
+        gt = np.asarray(s["gt"], np.float32)
+        scored = np.asarray(s["mask"], bool) & np.isfinite(gt) & (gt > 0)
+        matched = scored & np.asarray(s["matched"], bool)
+        counts[0] += int(matched.sum())
+        counts[1] += int(scored.sum())
+        return {"pred": s["pred"], "gt": np.where(scored, gt, 0), "mask_matched": matched}
+
+    scored = _bad_and_avg((split(s) for s in samples), thresholds, pooled=True, rms=False, epe_name="EPE",
+                          regions=("matched",))["metrics"]["matched"]
+    keys = ["EPE", *(f"bad-{t:g}" for t in thresholds)]  # NaN where nothing was matched
+    return {"density": _pct(*counts), **{k: scored.get(k, float("nan")) for k in keys}, "pixels": counts[0]}
 
 
 DISPARITY_BANDS = (0.0, 32.0, 64.0, 128.0, 192.0)  # px; the last band is open: 192+

@@ -45,6 +45,9 @@ class SGBM:
     :class:`~stereorisk.predict.Predictor` (SGBM has no risk map)."""
 
     risk = False
+    # The raw matches of the last ``predict`` (bool [H,W], before hole filling): eval reports their
+    # density and accuracy beside the dense score (metrics.own_matches).
+    last_matched: np.ndarray | None = None
 
     def __init__(self, *, max_disp: float = 192.0, threads: int | None = None) -> None:
         if max_disp <= 0:
@@ -74,6 +77,7 @@ class SGBM:
         raw = self.matcher(w).compute(np.ascontiguousarray(left), np.ascontiguousarray(right))  # int16, 1/16 px
         disp = raw.astype(np.float32) / 16.0
         valid = raw > 0  # invalid is (minDisparity - 1) * 16 = -16; 0 would be a 0-px match, not valid in KITTI terms
+        self.last_matched = valid
         if not valid.any():
             return np.zeros((h, w), np.float32), None
         filled = kitti_fill_holes(disp, valid)

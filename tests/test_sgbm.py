@@ -7,6 +7,7 @@ from pathlib import Path
 
 import cv2
 import numpy as np
+import pytest
 from typer.testing import CliRunner
 
 from stereorisk.cli.app import app
@@ -61,12 +62,23 @@ def test_eval_synthetic_scores_sgbm_as_a_hand_computed_metric(tmp_path: Path) ->
     assert got["settings"]["model"] == "sgbm"
     ds = SyntheticStereo(2, seed=2026, height=64, width=128, max_disp=192.0)
     err, n = 0.0, 0
+    own_err, own_bad, own_n, scored = 0.0, 0, 0, 0  # SGBM's raw matches, straight from OpenCV
     for s in ds:
         pred = SGBM()(s["left"], s["right"])
         m = s["noc"] & s["valid"]
         err += float(np.abs(pred - s["disp"])[m].sum())
         n += int(m.sum())
+        raw = SGBM().matcher(128).compute(s["left"], s["right"]).astype(np.float32) / 16.0
+        has = s["valid"] & (s["disp"] > 0)
+        hit = has & (raw > 0)
+        e = np.abs(raw - s["disp"])[hit]
+        own_err, own_bad, own_n, scored = own_err + float(e.sum()), own_bad + int((e > 3).sum()), own_n + int(hit.sum()), scored + int(has.sum())
     assert abs(got["metrics"]["noc"]["EPE"] - err / n) < 1e-4
+    own = got["own_matches"]
+    assert 0 < own_n < scored and own["pixels"] == own_n
+    assert own["density"] == pytest.approx(100 * own_n / scored) and own["EPE"] == pytest.approx(own_err / own_n, rel=1e-5)
+    assert own["bad-3"] == pytest.approx(100 * own_bad / own_n)
+    assert "its own matches before hole filling" in r.output
 
 
 def test_infer_writes_what_sgbm_computes(tmp_path: Path) -> None:

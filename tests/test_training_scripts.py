@@ -42,11 +42,12 @@ def test_card_rows_match_the_library_on_the_same_scenes(tmp_path: Path, capsys) 
     assert "iterations" in rows["risk-adaptive"] and "confidence" in rows["risk"] and "confidence" not in rows["sgbm"]
     # The SGBM row, recomputed here through the library directly (not through the CLI).
     ds = SyntheticStereo(2, seed=mc.CARD_SEED, height=64, width=128, max_disp=192.0)
-    sgbm, band_samples, pix = SGBM(), [], []
+    sgbm, band_samples, pix, own = SGBM(), [], [], []
     for i in range(2):
         s = ds[i]
         pred = sgbm(s["left"], s["right"])
         band_samples.append({"pred": pred, "gt": s["disp"], "mask": s["valid"] & s["noc"]})
+        own.append({"pred": pred, "gt": s["disp"], "mask": s["valid"], "matched": sgbm.last_matched})
         pix.append({"pred": pred, "gt": np.where(s["valid"], s["disp"], np.inf), "noc": s["noc"]})
     want_bands = metrics.by_disparity_band(band_samples)
     want = metrics.synthetic(pix)["metrics"]
@@ -56,10 +57,14 @@ def test_card_rows_match_the_library_on_the_same_scenes(tmp_path: Path, capsys) 
     assert set(got["bands"]) == {"all", "noc"} and set(got["bands"]["noc"]) == set(want_bands)
     for b, m in want_bands.items():
         assert got["bands"]["noc"][b]["EPE"] == pytest.approx(m["EPE"], rel=1e-6) and got["bands"]["noc"][b]["pixels"] == m["pixels"]
+    want_own = metrics.own_matches(own)
+    assert got["own_matches"]["density"] == pytest.approx(want_own["density"]) and "own_matches" not in rows["risk"]
+    assert got["own_matches"]["EPE"] == pytest.approx(want_own["EPE"], rel=1e-6)
     assert card["risk"]["held_out"]["mean_error_px"] == pytest.approx(rows["risk"]["confidence"]["mean_error_px"])
     assert rows["risk"]["command"].startswith("stereorisk eval synthetic --seed 2026 --limit 2 --size 64x128 --model ")
     table = capsys.readouterr().out
     assert all(r["label"] in table for r in rows.values()) and "by ground-truth disparity" in table
+    assert f"cover {want_own['density']:.1f} % of the scored pixels" in table
     # A rerun reuses the rows measured before (a planted value shows it), and measures a row anew
     # when its command changes (another scene count).
     saved = json.loads((keep / "sgbm.json").read_text())

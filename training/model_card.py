@@ -95,6 +95,11 @@ def markdown(card: dict) -> str:
         sec = f"{r['seconds_per_pair']:.2f}" if r.get("seconds_per_pair") else ""
         lines.append(f"| {r['label']} | {m['noc']['EPE']:.2f} | {m['all']['EPE']:.2f} | {m['all']['bad-1']:.1f} % | "
                      f"{m['all']['bad-2']:.1f} % | {m['noc']['bad-3']:.1f} % | {m['all']['bad-3']:.1f} % | {sec} |")
+    for r in ev.values():  # what the hole filling of a sparse method (SGBM) hides in its dense score
+        if "own_matches" in r:
+            m = r["own_matches"]
+            lines += ["", f"{r['label']}: its own matches before hole filling cover {m['density']:.1f} % of the scored "
+                      f"pixels (All), with EPE {m['EPE']:.2f} px and bad-3 {m['bad-3']:.1f} % on them."]
     first = next(iter(ev.values()))["bands"]
     for region, share in first.items():  # noc: what can be matched; all: with occluded / out-of-view pixels
         bands = list(share)
@@ -129,6 +134,7 @@ def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES
             evaluated[key] = {"label": label, "command": cmd, "metrics": result["metrics"], "bands": result["bands"],
                               "seconds_per_pair": result.get("seconds_per_pair"),
                               **({"iterations": result["iterations"]} if "iterations" in result else {}),
+                              **({"own_matches": result["own_matches"]} if "own_matches" in result else {}),
                               **({"confidence": {k: result["confidence"][k] for k in ("ause", "aurg", "mean_risk_px", "mean_error_px")}}
                                  if "confidence" in result else {})}
             if key == "risk":
