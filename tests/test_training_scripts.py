@@ -85,9 +85,9 @@ def test_curves_of_a_resumed_run(tmp_path: Path, capsys) -> None:
 
     def segment(stamp: int, steps, epe, vals):
         w = SummaryWriter(str(tmp_path / f"seg{stamp}"))
-        for s in steps:
-            w.add_scalar("train/epe", epe(s), s)
-            w.add_scalar("train/lr", 1e-3, s)
+        for s in steps:  # 30 s between logged steps (wall time from the segment's stamp)
+            w.add_scalar("train/epe", epe(s), s, walltime=stamp + 3 * s)
+            w.add_scalar("train/lr", 1e-3, s, walltime=stamp + 3 * s)
         for s, (v, b) in vals.items():
             w.add_scalar("val/epe", v, s)
             w.add_scalar("val/bad3", b, s)
@@ -108,7 +108,12 @@ def test_curves_of_a_resumed_run(tmp_path: Path, capsys) -> None:
     assert rows[0]["train_epe"] == pytest.approx(10.0)          # steps 10, 20 of the first segment
     assert rows[1]["train_epe"] == pytest.approx((6.0 + 8.0) / 2)  # 30, 40 from the second (they replaced the first's)
     assert rows[2]["train_epe"] == pytest.approx((10.0 + 12.0) / 2)
-    assert "| 60 | 5.00 | 20.00 | 11.00 |" in capsys.readouterr().out
+    out = capsys.readouterr().out
+    assert "| 60 | 5.00 | 20.00 | 11.00 |" in out
+    # steps 10-20 of the first segment (30 s; its 30-40 were replaced), 30-60 of the second (90 s);
+    # the 1030 s jump from step 20 to the second segment's 30 is a stop, left out
+    assert mod.training_hours(tmp_path) == pytest.approx(120 / 3600)
+    assert "training wall time 0.03 h (at most 0.1 core-hours on 2 cores" in out
     assert csv_path.read_text().splitlines()[0] == "step,val_epe,val_bad3,train_epe,lr"
     import cv2
 
