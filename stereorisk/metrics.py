@@ -224,6 +224,13 @@ def synthetic(samples: Iterable[dict]) -> dict:
                         regions=("noc", "all"))
 
 
+def _scored_pixels(s: dict) -> tuple[np.ndarray, np.ndarray]:
+    """``(gt float32, scored bool)`` of a band / own-match sample: its ``mask`` where the ground truth
+    is finite and > 0 (never scored otherwise)."""
+    gt = np.asarray(s["gt"], np.float32)
+    return gt, np.asarray(s["mask"], bool) & np.isfinite(gt) & (gt > 0)
+
+
 def own_matches(samples: Iterable[dict], thresholds: tuple[float, ...] = (1, 2, 3)) -> dict:
     """A sparse method's own matches, before its holes were filled: ``density`` (% of the scored
     pixels it matched) and ``EPE`` (px) / ``bad-t`` (%) over those matched pixels, pooled.
@@ -234,8 +241,7 @@ def own_matches(samples: Iterable[dict], thresholds: tuple[float, ...] = (1, 2, 
     counts = [0, 0]
 
     def split(s):
-        gt = np.asarray(s["gt"], np.float32)
-        scored = np.asarray(s["mask"], bool) & np.isfinite(gt) & (gt > 0)
+        gt, scored = _scored_pixels(s)
         matched = scored & np.asarray(s["matched"], bool)
         counts[0] += int(matched.sum())
         counts[1] += int(scored.sum())
@@ -269,8 +275,7 @@ def by_disparity_band(samples: Iterable[dict], edges: tuple[float, ...] = DISPAR
     counts = dict.fromkeys(names, 0)
 
     def split(s):
-        gt = np.asarray(s["gt"], np.float32)
-        scored = np.asarray(s["mask"], bool) & np.isfinite(gt) & (gt > 0)
+        gt, scored = _scored_pixels(s)
         out = {"pred": s["pred"], "gt": np.where(scored, gt, 0)}
         for name, (lo, hi) in zip(names, bounds):
             out[f"mask_{name}"] = m = scored & (gt >= lo) & (gt < hi)

@@ -112,7 +112,7 @@ def test_curves_of_a_resumed_run(tmp_path: Path, capsys) -> None:
     assert "| 60 | 5.00 | 20.00 | 11.00 |" in out
     # steps 10-20 of the first segment (30 s; its 30-40 were replaced), 30-60 of the second (90 s);
     # the 1030 s jump from step 20 to the second segment's 30 is a stop, left out
-    assert mod.training_hours(tmp_path) == pytest.approx(120 / 3600)
+    assert mod.training_hours(mod.read_events(tmp_path)) == pytest.approx(120 / 3600)
     assert "training wall time 0.03 h (at most 0.1 core-hours on 2 cores" in out
     assert csv_path.read_text().splitlines()[0] == "step,val_epe,val_bad3,train_epe,lr"
     import cv2

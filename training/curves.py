@@ -21,16 +21,18 @@ TAGS = ("val/epe", "val/bad3", "train/epe", "train/lr")
 MAX_GAP_S = 600.0  # s between two logged steps; a longer gap is a stop (between segments or sessions)
 
 
-def read_scalars(logdir: Path) -> dict[str, dict[int, float]]:
-    """``{tag: {step: value}}`` over every event file in ``logdir``, later files overriding earlier ones."""
-    return {tag: {s: v for s, (_, v) in ev.items()} for tag, ev in read_events(logdir).items()}
+def read_scalars(logdir: Path, events: dict[str, dict[int, tuple[float, float]]] | None = None) -> dict[str, dict[int, float]]:
+    """``{tag: {step: value}}`` over every event file in ``logdir`` (or of ``events`` already read),
+    later files overriding earlier ones."""
+    return {tag: {s: v for s, (_, v) in ev.items()} for tag, ev in (events or read_events(logdir)).items()}
 
 
-def training_hours(logdir: Path, tag: str = "train/lr") -> float:
-    """Wall-clock hours the run spent training, from the event times of ``tag`` (logged every few
-    steps): the sum of the intervals between consecutive logged steps, leaving out gaps longer than
-    ``MAX_GAP_S`` (the run was stopped there; a segment's start-up before its first log is not counted)."""
-    times = [t for _, (t, _) in sorted(read_events(logdir)[tag].items())]
+def training_hours(events: dict[str, dict[int, tuple[float, float]]], tag: str = "train/lr") -> float:
+    """Wall-clock hours the run spent training, from the event times of ``tag`` in ``events`` (from
+    :func:`read_events`; logged every few steps): the sum of the intervals between consecutive logged
+    steps, leaving out gaps longer than ``MAX_GAP_S`` (the run was stopped there; a segment's start-up
+    before its first log is not counted)."""
+    times = [t for _, (t, _) in sorted(events[tag].items())]
     return sum(b - a for a, b in zip(times, times[1:]) if 0 < b - a <= MAX_GAP_S) / 3600.0
 
 
@@ -96,11 +98,12 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--png", type=Path)
     ap.add_argument("--cores", type=int, default=2, help="CPU cores the run used (core-hours = wall hours x cores)")
     a = ap.parse_args(argv)
-    rows = curve(read_scalars(a.logdir))
+    events = read_events(a.logdir)  # read once: the curves and the hours come from the same files
+    rows = curve(read_scalars(a.logdir, events))
     print("| step | val EPE px | val bad-3 % | train EPE px | lr |\n|---:|---:|---:|---:|---:|")
     for r in rows:
         print(f"| {r['step']} | {r['val_epe']:.2f} | {r['val_bad3']:.2f} | {r['train_epe']:.2f} | {r['lr']:.2e} |")
-    hours = training_hours(a.logdir)
+    hours = training_hours(events)
     # Wall time x cores is an upper bound on the CPU time: other work shared the cores at times.
     print(f"\ntraining wall time {hours:.2f} h (at most {hours * a.cores:.1f} core-hours on {a.cores} cores; stops longer "
           f"than {MAX_GAP_S / 60:.0f} min between logged steps left out)")
