@@ -102,7 +102,7 @@ def test_curves_of_a_resumed_run(tmp_path: Path, capsys) -> None:
     mod = _script("curves")
     csv_path, png = tmp_path / "c.csv", tmp_path / "c.png"
     mod.main([str(tmp_path), "--csv", str(csv_path), "--png", str(png)])
-    rows = mod.curve(mod.read_scalars(tmp_path))
+    rows = mod.curve(mod.read_scalars(mod.read_events(tmp_path)))
     assert [r["step"] for r in rows] == [20, 40, 60]
     assert rows[0]["val_epe"] == 9.0 and rows[1]["val_epe"] == 7.0 and rows[1]["val_bad3"] == 30.0
     assert rows[0]["train_epe"] == pytest.approx(10.0)          # steps 10, 20 of the first segment

@@ -21,10 +21,9 @@ TAGS = ("val/epe", "val/bad3", "train/epe", "train/lr")
 MAX_GAP_S = 600.0  # s between two logged steps; a longer gap is a stop (between segments or sessions)
 
 
-def read_scalars(logdir: Path, events: dict[str, dict[int, tuple[float, float]]] | None = None) -> dict[str, dict[int, float]]:
-    """``{tag: {step: value}}`` over every event file in ``logdir`` (or of ``events`` already read),
-    later files overriding earlier ones."""
-    return {tag: {s: v for s, (_, v) in ev.items()} for tag, ev in (events or read_events(logdir)).items()}
+def read_scalars(events: dict[str, dict[int, tuple[float, float]]]) -> dict[str, dict[int, float]]:
+    """``{tag: {step: value}}`` of ``events`` (from :func:`read_events`), the event times dropped."""
+    return {tag: {s: v for s, (_, v) in ev.items()} for tag, ev in events.items()}
 
 
 def training_hours(events: dict[str, dict[int, tuple[float, float]]], tag: str = "train/lr") -> float:
@@ -99,7 +98,7 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--cores", type=int, default=2, help="CPU cores the run used (core-hours = wall hours x cores)")
     a = ap.parse_args(argv)
     events = read_events(a.logdir)  # read once: the curves and the hours come from the same files
-    rows = curve(read_scalars(a.logdir, events))
+    rows = curve(read_scalars(events))
     print("| step | val EPE px | val bad-3 % | train EPE px | lr |\n|---:|---:|---:|---:|---:|")
     for r in rows:
         print(f"| {r['step']} | {r['val_epe']:.2f} | {r['val_bad3']:.2f} | {r['train_epe']:.2f} | {r['lr']:.2e} |")
