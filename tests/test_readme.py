@@ -4,7 +4,6 @@ what CI itself runs, and `python -m pytest` is this suite, so those two are not 
 
 from __future__ import annotations
 
-import json
 import os
 import re
 import shutil
@@ -15,6 +14,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 import pytest
+
+from stereorisk.predict import DEFAULT_MODEL, Predictor
 
 from . import fixtures
 
@@ -56,8 +57,7 @@ def test_every_readme_command_runs(tmp_path: Path) -> None:
     raw = cv2.imread(str(tmp_path / "demo/0007_000000_disp.png"), cv2.IMREAD_UNCHANGED)
     gt = cv2.imread(str(tmp_path / "samples/synthetic/disp/0007_000000.png"), cv2.IMREAD_UNCHANGED)
     assert raw.dtype == np.uint16 and raw.shape == gt.shape
-    card = json.loads((ROOT / "stereorisk/models/default.json").read_text())
-    top = card["range_px"][1] if "range_px" in card else card["recipe"]["max_disp"]  # cards before range_px
+    top = Predictor.from_path(DEFAULT_MODEL).info["max_disp"]  # the demo's model's range, from its contract
     assert 0 < raw.min() and raw.max() / 256.0 <= top + 1 / 256
     colour = cv2.imread(str(tmp_path / "demo/0007_000000_color.png"))
     assert colour.shape == gt.shape + (3,)
