@@ -2,7 +2,9 @@
 Intel CPUs, fp32, or bf16 with the precision-sensitive parts kept in fp32.
 
 **fp32** compiles the whole graph with ``INFERENCE_PRECISION_HINT=f32`` (OpenVINO would otherwise
-run bf16 everywhere on an AMX CPU, which breaks the bisection head: 27 px off on the shipped model).
+run bf16 everywhere on an AMX CPU, which breaks the bisection head: 27 px off on the shipped model),
+at each input's static size (:class:`StaticFP32`: with symbolic sizes its sampling grid rounds
+differently from the other runtimes), compiled once per size and cached like the bf16 stages.
 
 **bf16**: OpenVINO's CPU plugin has no per-node precision control (the ``disable_fp16_compression``
 runtime attribute is ignored for bf16; checked in 2026.5), so the graph is *split* into stages that
@@ -132,32 +134,70 @@ def runtime_precisions(compiled) -> dict[str, set[str]]:
     return out
 
 
-class StagedBF16:
-    """bf16 OpenVINO runner: per input size, the model split into fp32 and bf16 stages (cached)."""
+class _PerSize:
+    """Work compiled per input size ``[B,3,H,W]`` (:meth:`build`), the most recent few sizes kept."""
 
     def __init__(self, data: bytes, threads: int | None = None) -> None:
         self.ov, self.core = _core()
         self.data, self.threads = data, threads
-        self.cache: dict[tuple[int, ...], list] = {}
+        self.cache: dict[tuple[int, ...], Any] = {}
+
+    def static_model(self, shape: tuple[int, ...]):
+        """The model read from the ONNX bytes, reshaped to ``shape`` where its inputs are dynamic."""
+        model = self.core.read_model(self.data)
+        if not all(i.get_partial_shape().is_static for i in model.inputs):
+            model.reshape({"left": list(shape), "right": list(shape)})
+        return model
+
+    def build(self, shape: tuple[int, ...]) -> Any:
+        raise NotImplementedError
+
+    def compiled_for(self, shape: tuple[int, ...]) -> Any:
+        if shape not in self.cache:
+            built = self.build(shape)
+            if len(self.cache) >= MAX_CACHED_SIZES:  # a folder of mixed sizes: keep the most recent few
+                self.cache.pop(next(iter(self.cache)))
+            self.cache[shape] = built
+        return self.cache[shape]
+
+
+class StaticFP32(_PerSize):
+    """fp32 OpenVINO runner: the model compiled at each input's static size (cached).
+
+    Compiled with symbolic H and W, OpenVINO computes the cost volume's sampling grid (normalised
+    coordinates from the runtime width) with a different rounding: on the shipped 0-192 px weights
+    the map then differs from eager by p99.9 0.051 px on the export's noise pair against 0.009 px
+    when compiled at the pair's size (onnxruntime: 0.007 px either way)."""
+
+    def build(self, shape: tuple[int, ...]) -> Any:
+        compiled = self.core.compile_model(self.static_model(shape), "CPU", _config("fp32", self.threads))
+        return compiled.create_infer_request(), compiled
+
+    def __call__(self, left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
+        request, compiled = self.compiled_for(tuple(left.shape))
+        out = request.infer({"left": np.ascontiguousarray(left), "right": np.ascontiguousarray(right)})
+        return {n: np.array(out[compiled.output(n)]) for n in wanted}  # a copy: the request reuses its buffers
+
+
+class StagedBF16(_PerSize):
+    """bf16 OpenVINO runner: per input size, the model split into fp32 and bf16 stages (cached)."""
 
     def stages(self, shape: tuple[int, ...]) -> list:
         """The compiled stages ``(request, input names, output names, compiled, kind)`` for ``shape`` [B,3,H,W]."""
-        if shape not in self.cache:
-            from openvino import passes
+        return self.compiled_for(shape)
 
-            model = self.core.read_model(self.data)
-            model.reshape({"left": list(shape), "right": list(shape)})
-            manager = passes.Manager()
-            manager.register_pass(passes.ConstantFolding())
-            manager.run_passes(model)
-            compiled = []
-            for sub, names_in, names_out, kind in split_model(model):
-                c = self.core.compile_model(sub, "CPU", _config("bf16" if kind == "bf16" else "fp32", self.threads))
-                compiled.append((c.create_infer_request(), names_in, names_out, c, kind))
-            if len(self.cache) >= MAX_CACHED_SIZES:  # a folder of mixed sizes: keep the most recent few
-                self.cache.pop(next(iter(self.cache)))
-            self.cache[shape] = compiled
-        return self.cache[shape]
+    def build(self, shape: tuple[int, ...]) -> list:
+        from openvino import passes
+
+        model = self.static_model(shape)
+        manager = passes.Manager()
+        manager.register_pass(passes.ConstantFolding())
+        manager.run_passes(model)
+        compiled = []
+        for sub, names_in, names_out, kind in split_model(model):
+            c = self.core.compile_model(sub, "CPU", _config("bf16" if kind == "bf16" else "fp32", self.threads))
+            compiled.append((c.create_infer_request(), names_in, names_out, c, kind))
+        return compiled
 
     def __call__(self, left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
         env: dict[str, np.ndarray] = {"left": np.ascontiguousarray(left), "right": np.ascontiguousarray(right)}
@@ -178,11 +218,4 @@ def openvino_model(data: bytes, precision: str = "fp32", threads: int | None = N
     version = ov.__version__.split("-")[0]
     if precision == "bf16":
         return StagedBF16(data, threads), f"OpenVINO {version} CPU bf16 (sampling, softmax, risk head fp32)", names
-    compiled = core.compile_model(model, "CPU", _config("fp32", threads))
-    request = compiled.create_infer_request()
-
-    def run_outputs(left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
-        out = request.infer({"left": np.ascontiguousarray(left), "right": np.ascontiguousarray(right)})
-        return {n: np.array(out[compiled.output(n)]) for n in wanted}  # a copy: the request reuses its buffers
-
-    return run_outputs, f"OpenVINO {version} CPU fp32", names
+    return StaticFP32(data, threads), f"OpenVINO {version} CPU fp32", names

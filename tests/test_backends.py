@@ -50,6 +50,36 @@ def test_openvino_fp32_matches_onnxruntime_within_the_gate(onnx_model: Path) -> 
 
 
 @needs_openvino
+def test_openvino_fp32_samples_the_cost_volume_like_onnxruntime_at_dynamic_sizes(tmp_path: Path) -> None:
+    """The cost volume of a graph exported with symbolic H and W (as ``--dynamic``): OpenVINO
+    compiled with symbolic sizes computes the sampling grid with a different rounding (~1e-4 off
+    onnxruntime, which agrees with eager to ~5e-7); the fp32 runner compiles at the pair's size."""
+    import torch
+
+    from stereorisk.ov_backend import StaticFP32
+    from stereorisk.volume import concat_volume
+
+    class Volume(torch.nn.Module):
+        def forward(self, left, right):
+            return concat_volume(left, right, torch.arange(48, dtype=torch.float32).view(1, -1, 1, 1))
+
+    g = torch.Generator().manual_seed(0)
+    left, right = (torch.randn(1, 8, 96, 312, generator=g) for _ in range(2))
+    path = tmp_path / "volume.onnx"
+    axes = {"left": {2: "h", 3: "w"}, "right": {2: "h", 3: "w"}}
+    torch.onnx.export(Volume(), (left, right), str(path), input_names=["left", "right"], output_names=["volume"],
+                      opset_version=17, dynamo=False, dynamic_axes=axes)
+    import onnxruntime as ort
+
+    feeds = {"left": left.numpy(), "right": right.numpy()}
+    ref = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, feeds)[0]
+    with torch.no_grad():
+        assert np.abs(ref - Volume()(left, right).numpy()).max() <= 1e-6  # the reference agrees with eager
+    got = StaticFP32(path.read_bytes())(feeds["left"], feeds["right"], ("volume",))["volume"]
+    assert np.abs(got - ref).max() <= 1e-6, np.abs(got - ref).max()
+
+
+@needs_openvino
 def test_infer_device_openvino_from_the_cli(onnx_model: Path, tmp_path: Path) -> None:
     img = fixtures.rgb(np.random.default_rng(0), 250, 300)  # padded 256x320: OpenVINO's minimum is 256 per side
     fixtures.write_rgb(tmp_path / "l.png", img)
