@@ -150,9 +150,11 @@ class _PerSize:
         return model
 
     def build(self, shape: tuple[int, ...]) -> Any:
+        """What a subclass compiles for one input size (called once per size while it is cached)."""
         raise NotImplementedError
 
     def compiled_for(self, shape: tuple[int, ...]) -> Any:
+        """:meth:`build`'s result for ``shape``, from the cache where this size ran before."""
         if shape not in self.cache:
             built = self.build(shape)
             if len(self.cache) >= MAX_CACHED_SIZES:  # a folder of mixed sizes: keep the most recent few
@@ -167,7 +169,7 @@ class StaticFP32(_PerSize):
     Compiled with symbolic H and W, OpenVINO computes the cost volume's sampling grid (normalised
     coordinates from the runtime width) with a different rounding: on the shipped 0-192 px weights
     the map then differs from eager by p99.9 0.051 px on the export's noise pair against 0.009 px
-    when compiled at the pair's size (onnxruntime: 0.007 px either way)."""
+    when compiled at the pair's size (onnxruntime, with symbolic sizes: 0.007 px)."""
 
     def build(self, shape: tuple[int, ...]) -> Any:
         compiled = self.core.compile_model(self.static_model(shape), "CPU", _config("fp32", self.threads))
