@@ -35,7 +35,7 @@ def export_(
     risk: bool = typer.Option(False, "--risk", help="Second output 'risk' (B x H x W): the refined stage's minimum L1 risk per pixel (px; a confidence map)."),
     strict: bool = typer.Option(False, "--strict", help="Exit 1 when verification fails (the file is kept either way)."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing output files (never the checkpoint itself)."),
-    check_bf16: bool = typer.Option(False, "--check-bf16", help="Also gate OpenVINO bf16 against fp32 eager on synthetic scenes (bad-1px <= 1 %; for trained weights)."),
+    check_bf16: bool = typer.Option(False, "--check-bf16", help="Also gate OpenVINO bf16 against fp32 eager on 4 synthetic scenes (bad-1px <= 5 %, EPE vs ground truth at most 2 % above fp32; for trained weights)."),
     calibrate_risk: int = typer.Option(0, "--calibrate-risk", min=0, max=4096, help="Fit risk_scale (mean risk = mean |error|) on this many held-out synthetic scenes and store it in the metadata (e.g. 64; for trained weights)."),
 ) -> None:
     """Export a checkpoint with the bisection unrolled into static ops, then verify it against PyTorch.
@@ -56,7 +56,7 @@ def export_(
     """
     require_torch_for("export")
     from stereorisk.checkpoint import CheckpointError
-    from stereorisk.export import GATE_FP16_BAD1, GATE_P999, ExportError, ExportOptions, export_checkpoint
+    from stereorisk.export import GATE_BF16_BAD1, GATE_BF16_EPE, GATE_FP16_BAD1, GATE_P999, ExportError, ExportOptions, export_checkpoint
 
     formats = tuple(f for f, on in (("onnx", onnx_), ("ts", torchscript), ("pt2", pt2)) if on)
     try:
@@ -83,7 +83,7 @@ def export_(
     if not result.files:
         return
     gate = (f"fp16 vs fp32 eager, gate: bad-1px <= {GATE_FP16_BAD1} %" if fp16 else
-            f"gate: bad-1px = 0 %, p99.9 <= {GATE_P999} px" + (f"; bf16 rows: bad-1px <= {GATE_FP16_BAD1} %" if check_bf16 else ""))
+            f"gate: bad-1px = 0 %, p99.9 <= {GATE_P999} px" + (f"; bf16 rows: bad-1px <= {GATE_BF16_BAD1:g} %" if check_bf16 else ""))
     table = Table(title=f"verification against PyTorch eager ({gate})")
     for col in ("file", "BxHxW", *(("output",) if risk else ()), "export s", "size MB", "max |diff|", "mean |diff|", "p99.9", "bad-1px %", "ok"):
         table.add_column(col, justify="left" if col == "file" else "right")
@@ -97,6 +97,11 @@ def export_(
                           f"{c.max_diff:.4f}", f"{c.mean_diff:.5f}", f"{c.p999:.4f}", f"{c.bad1:.3f}",
                           styled("yes", "green") if c.passed else styled("NO", "red"))
     console.print(table)
+    for path in result.files:  # the bf16 rows' second gate: accuracy against the scenes' ground truth
+        for c in result.checks[path]:
+            if c.precision == "bf16" and c.ref_gt_epe > 0:
+                console.print(f"{path.name} (openvino-bf16): EPE vs ground truth {c.gt_epe:.3f} px, fp32 eager {c.ref_gt_epe:.3f} px "
+                              f"({c.epe_change:+.2f} %, gate <= +{GATE_BF16_EPE:g} %)")
     if not result.passed:
         err_console.print(styled("warning:", "yellow"), "verification failed; the files are kept" + (" (--strict: exit 1)" if strict else ""))
         if strict:

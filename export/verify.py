@@ -7,6 +7,7 @@ the absolute difference (<= 0.05 px for fp32), not on the maximum.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -24,6 +25,14 @@ GATE_BAD1 = 0.0  # %
 # An fp16 export (CUDA) is compared with the fp32 eager model: its 3-digit convolutions move some
 # bisection decisions, so it is gated on the share of pixels off by > 1 px only.
 GATE_FP16_BAD1 = 1.0  # %
+# bf16 (2-3 digits) on trained weights, on synthetic scenes. A moved bisection decision is a choice
+# between near-tied hypotheses, not an error: on the 0-192 px model PyTorch's own bf16 autocast (risk
+# layer fp32) moves 0.06-3.1 % of pixels by > 1 px and OpenVINO's staged bf16 2.1-3.3 %, both with EPE
+# against ground truth within 0.5 % of fp32; OpenVINO with the whole graph in bf16 (sampling and softmax
+# too: the broken path) moves 8.5-15.3 % (training/README.md, "The bf16 gate"). So the gate is a moved
+# share between the two, plus accuracy against ground truth.
+GATE_BF16_BAD1 = 5.0  # %
+GATE_BF16_EPE = 2.0  # % more EPE against ground truth than fp32 eager on the same scenes
 
 
 @dataclass
@@ -41,12 +50,25 @@ class Check:
     error: str = ""  # the runtime's error where the exported model could not run at this size
     precision: str = "fp32"
     output: str = "disparity"  # or "risk" (px too, same gate)
+    # bf16 scene checks of the disparity: EPE against ground truth (px) of this runtime and of the
+    # fp32 eager reference on the same pixels; NaN where not measured.
+    gt_epe: float = float("nan")
+    ref_gt_epe: float = float("nan")
+
+    @property
+    def epe_change(self) -> float:
+        """Percent more EPE against ground truth than the fp32 reference (NaN where not measured)."""
+        return 100.0 * (self.gt_epe / self.ref_gt_epe - 1.0) if self.ref_gt_epe > 0 else float("nan")
 
     @property
     def passed(self) -> bool:
         if self.error:
             return False
-        if self.precision in ("fp16", "bf16"):  # the same 1 % gate for both half-precision formats
+        if self.precision == "bf16":
+            measured = math.isfinite(self.ref_gt_epe)  # the disparity of a scene check
+            accurate = math.isfinite(self.gt_epe) and self.epe_change <= GATE_BF16_EPE
+            return self.bad1 <= GATE_BF16_BAD1 and (accurate or not measured)
+        if self.precision == "fp16":
             return self.bad1 <= GATE_FP16_BAD1
         return self.bad1 <= GATE_BAD1 and self.p999 <= GATE_P999
 
@@ -62,9 +84,10 @@ def read_metadata(path: str | Path) -> dict[str, str]:
 
 
 def _measured(fmt: str, height: int, width: int, diff: np.ndarray, *, batch: int, precision: str, output: str) -> Check:
-    """The :class:`Check` of absolute differences ``diff`` (px) for one output."""
+    """The :class:`Check` of absolute differences ``diff`` (px) for one output; a non-finite
+    difference counts as a pixel off by more than 1 px."""
     return Check(fmt, height, width, float(diff.max()), float(diff.mean()), float(np.percentile(diff, 99.9)),
-                 100.0 * float((diff > 1.0).mean()), batch=batch, precision=precision, output=output)
+                 100.0 * float((~(diff <= 1.0)).mean()), batch=batch, precision=precision, output=output)
 
 
 def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, int]], input_dtype: str = "float32",
@@ -103,19 +126,22 @@ def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, 
     return checks
 
 
-def verify_bf16(path: str | Path, reference: StereoRisk, height: int, width: int, scenes: int = 2,
+def verify_bf16(path: str | Path, reference: StereoRisk, height: int, width: int, scenes: int = 4,
                 seed: int = 4242) -> list[Check]:
     """OpenVINO bf16 (``--device openvino --precision bf16``) against the fp32 eager model on
-    synthetic scenes at ``height`` x ``width``: one :class:`Check` per output, gated at bad-1px <= 1 %.
+    ``scenes`` synthetic scenes at ``height`` x ``width``: one :class:`Check` per output, gated at
+    bad-1px <= ``GATE_BF16_BAD1`` % against fp32 and, for the disparity, EPE against the scenes'
+    ground truth at most ``GATE_BF16_EPE`` % above fp32's.
 
     Scenes, not the random pairs of :func:`verify`: on noise the network's distributions are flat, so
-    bf16's small changes move many bisection decisions (2 % of pixels on the shipped model) where a
-    textured scene moves 0.35 %; the gate is about what a camera sees.
+    bf16's small changes move many more bisection decisions than on what a camera sees; and scenes
+    have ground truth, which tells a moved near-tie from a lost pixel.
     """
     from stereorisk.data import SyntheticStereo
 
     opened = open_exported(path, device="openvino", precision="bf16")
     diffs: dict[str, list[np.ndarray]] = {name: [] for name in opened.outputs}
+    errors: dict[str, list[np.ndarray]] = {"bf16": [], "fp32": []}
     for s in SyntheticStereo(scenes, seed=seed, height=height, width=width, max_disp=float(reference.cfg.max_disp)):
         left, right = (torch.from_numpy(np.ascontiguousarray(s[k].transpose(2, 0, 1)[None], np.float32)) for k in ("left", "right"))
         with torch.no_grad():
@@ -124,6 +150,13 @@ def verify_bf16(path: str | Path, reference: StereoRisk, height: int, width: int
         got = opened.run_all(left.numpy(), right.numpy())
         for name in opened.outputs:
             diffs[name].append(np.abs(np.asarray(got[name], np.float64) - refs[name].numpy()).ravel())
+        valid = s["valid"].astype(bool)
+        for key, disp in (("bf16", np.asarray(got["disparity"])), ("fp32", refs["disparity"].numpy())):
+            errors[key].append(np.abs(disp.reshape(s["disp"].shape).astype(np.float64) - s["disp"])[valid])
     fmt = f"{Path(path).suffix.lstrip('.')}@openvino-bf16"
-    return [_measured(fmt, height, width, np.concatenate(parts), batch=1, precision="bf16", output=name)
-            for name, parts in diffs.items()]
+    checks = [_measured(fmt, height, width, np.concatenate(parts), batch=1, precision="bf16", output=name)
+              for name, parts in diffs.items()]
+    for c in checks:
+        if c.output == "disparity":
+            c.gt_epe, c.ref_gt_epe = (float(np.concatenate(errors[k]).mean()) for k in ("bf16", "fp32"))
+    return checks

@@ -5,6 +5,7 @@ TensorRT path's errors (no TensorRT here)."""
 from __future__ import annotations
 
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -37,6 +38,29 @@ def _pair(seed: int, h: int = 256, w: int = 320) -> tuple[np.ndarray, np.ndarray
 
     s = SyntheticStereo(1, seed=seed, height=h, width=w, max_disp=64.0)[0]
     return (np.ascontiguousarray(s[k].transpose(2, 0, 1)[None], np.float32) for k in ("left", "right"))
+
+
+def _assert_bf16_gate(fp32, bf16, h: int, w: int) -> None:
+    """The bf16 gate (``stereorisk.export.verify``) measured here on 2 trained-range scenes:
+    ``fp32`` / ``bf16`` map (left, right) [1,3,H,W] arrays to a disparity map (px). At most
+    GATE_BF16_BAD1 % of pixels more than 1 px from fp32, EPE against ground truth at most
+    GATE_BF16_EPE % above fp32's, and not bit-identical (bf16 really ran)."""
+    from stereorisk.data import SyntheticStereo
+    from stereorisk.export.verify import GATE_BF16_BAD1, GATE_BF16_EPE
+
+    moved, err32, err16 = [], [], []
+    for s in SyntheticStereo(2, seed=77, height=h, width=w, max_disp=192.0):
+        left, right = (np.ascontiguousarray(s[k].transpose(2, 0, 1)[None], np.float32) for k in ("left", "right"))
+        a, b = (np.asarray(f(left, right), np.float64).reshape(h, w) for f in (fp32, bf16))
+        valid = s["valid"].astype(bool)
+        moved.append(np.abs(a - b).ravel())
+        err32.append(np.abs(a - s["disp"])[valid])
+        err16.append(np.abs(b - s["disp"])[valid])
+    moved_all = np.concatenate(moved)
+    assert moved_all.max() > 0, "bf16 gave bit-identical maps: it did not run"
+    share = 100 * float((moved_all > 1).mean())
+    epe32, epe16 = float(np.concatenate(err32).mean()), float(np.concatenate(err16).mean())
+    assert share <= GATE_BF16_BAD1 and epe16 <= epe32 * (1 + GATE_BF16_EPE / 100), (share, epe32, epe16)
 
 
 @needs_openvino
@@ -105,15 +129,7 @@ def test_bf16_eager_matches_fp32_on_trained_weights() -> None:
         pytest.skip("this CPU has no native bf16")
     fp32, bf16 = Predictor.from_path(SHIPPED_PT), Predictor.from_path(SHIPPED_PT, precision="bf16")
     assert bf16.info["provider"] == "torch cpu bf16"
-    from stereorisk.data import SyntheticStereo
-
-    bad, total, changed = 0, 0, False
-    for s in SyntheticStereo(2, seed=77, height=128, width=256, max_disp=192.0):
-        a, b = fp32(s["left"], s["right"]), bf16(s["left"], s["right"])
-        diff = np.abs(a - b)
-        bad, total, changed = bad + int((diff > 1).sum()), total + diff.size, changed or bool(diff.max() > 0)
-    assert changed, "bf16 gave bit-identical maps: autocast did not run"
-    assert 100 * bad / total <= 1.0, 100 * bad / total  # the gate: bad-1px <= 1 %
+    _assert_bf16_gate(*(lambda l, r, p=p: p(l[0].transpose(1, 2, 0), r[0].transpose(1, 2, 0)) for p in (fp32, bf16)), 128, 256)
 
 
 def test_auto_prefers_gpu_then_openvino_then_cpu(monkeypatch) -> None:
@@ -176,10 +192,8 @@ def test_openvino_bf16_keeps_the_sensitive_stages_fp32_and_passes_its_gate() -> 
 
     fp32 = open_exported(SHIPPED_ONNX, device="openvino")
     bf16 = open_exported(SHIPPED_ONNX, device="openvino", precision="bf16")
+    _assert_bf16_gate(fp32.run, bf16.run, 256, 384)
     left, right = _pair(3, 256, 384)
-    a, b = fp32.run(left, right), bf16.run(left, right)
-    diff = np.abs(a - b)
-    assert diff.max() > 0 and 100 * (diff > 1).mean() <= 1.0, (diff.max(), 100 * (diff > 1).mean())  # the gate
     from stereorisk.ov_backend import StagedBF16
 
     runner = StagedBF16(SHIPPED_ONNX.read_bytes())
@@ -230,8 +244,34 @@ def test_export_check_bf16_gates_openvino_bf16_on_trained_weights(tmp_path: Path
                         "--height", "256", "--width", "384", "--out", str(tmp_path / "m")], capture_output=True, text=True,
                        env={**os.environ, "COLUMNS": "250"})
     assert r.returncode == 0, r.stdout + r.stderr
-    rows = [line for line in r.stdout.splitlines() if "openvino-bf16" in line]
+    rows = [line for line in r.stdout.splitlines() if "openvino-bf16" in line and "│" in line]
     assert rows and all("yes" in line for line in rows), r.stdout
+    epe = re.search(r"EPE vs ground truth ([\d.]+) px, fp32 eager ([\d.]+) px \(([+-][\d.]+) %", r.stdout)
+    assert epe, r.stdout
+    bf16, fp32, change = map(float, epe.groups())
+    assert 0 < bf16 < 50 and 0 < fp32 < 50 and abs(change - 100 * (bf16 / fp32 - 1)) < 0.1  # printed figures agree
+
+
+@needs_openvino
+@pytest.mark.skipif(not SHIPPED_ONNX.is_file(), reason="no shipped model")
+def test_bf16_gate_rejects_openvino_with_the_whole_graph_in_bf16(monkeypatch) -> None:
+    """The gate's reason to exist: sampling and softmax in bf16 (every op marked a network layer, so
+    one bf16 stage) must fail it on trained weights, where the staged split passes."""
+    if not runtime.openvino_bf16_available():
+        pytest.skip("this CPU has no native bf16")
+    from stereorisk import ov_backend
+    from stereorisk.checkpoint import model_from_checkpoint
+    from stereorisk.export.pipeline import ExportOptions, configure
+    from stereorisk.export.verify import verify_bf16
+
+    model = configure(model_from_checkpoint(SHIPPED_PT)[0], ExportOptions(risk=True))  # as the shipped file was exported
+    staged = {c.output: c for c in verify_bf16(SHIPPED_ONNX, model, 256, 384)}
+    real_kind = ov_backend._kind
+    monkeypatch.setattr(ov_backend, "_kind", lambda op: "skip" if real_kind(op) == "skip" else "bf16")
+    assert len(ov_backend.StagedBF16(SHIPPED_ONNX.read_bytes()).stages((1, 3, 256, 384))) == 1  # really one bf16 graph
+    whole = {c.output: c for c in verify_bf16(SHIPPED_ONNX, model, 256, 384)}
+    assert staged["disparity"].passed and not whole["disparity"].passed, (staged, whole)
+    assert whole["disparity"].bad1 > 2 * staged["disparity"].bad1  # fails on the moved share, not by a hair
 
 
 @pytest.mark.skipif(not SHIPPED_PT.is_file(), reason="no shipped checkpoint")
@@ -247,9 +287,30 @@ def test_torchscript_bf16_matches_fp32_on_trained_weights(tmp_path: Path) -> Non
         pytest.skip("this CPU has no native bf16")
     fp32, bf16 = open_exported(tmp_path / "m.ts"), open_exported(tmp_path / "m.ts", precision="bf16")
     assert bf16.provider == "torch cpu bf16"
-    bad = total = 0
-    for seed in range(2):
-        left, right = _pair(seed + 10, 128, 256)
-        diff = np.abs(fp32.run(left, right) - bf16.run(left, right))
-        bad, total = bad + int((diff > 1).sum()), total + diff.size
-    assert 100 * bad / total <= 1.0
+    _assert_bf16_gate(fp32.run, bf16.run, 128, 256)
+
+
+def test_bf16_gate_conditions_and_non_finite_values() -> None:
+    """The gate's arithmetic on hand-made differences: the moved share, the EPE condition against
+    ground truth, and a NaN (in the map or its EPE) counted as a failure, never a pass."""
+    from stereorisk.export.verify import GATE_BF16_BAD1, GATE_BF16_EPE, _measured
+
+    def check(moved: float, epe: float, ref: float = 4.0, nan: bool = False):
+        diff = np.zeros(10_000)
+        diff[: int(moved * 100)] = 2.0  # moved % of the pixels by 2 px
+        if nan:
+            diff[-1] = np.nan
+        c = _measured("onnx@openvino-bf16", 1, 1, diff, batch=1, precision="bf16", output="disparity")
+        c.gt_epe, c.ref_gt_epe = epe, ref
+        return c
+
+    assert check(GATE_BF16_BAD1 - 0.5, 4.0).passed
+    assert not check(GATE_BF16_BAD1 + 0.5, 4.0).passed
+    assert check(1.0, 4.0 * (1 + (GATE_BF16_EPE - 0.5) / 100)).passed
+    assert not check(1.0, 4.0 * (1 + (GATE_BF16_EPE + 0.5) / 100)).passed
+    assert check(1.0, 3.0).passed  # more accurate than fp32 is fine
+    assert not check(1.0, float("nan")).passed
+    bad = check(1.0, 4.0, nan=True)
+    assert bad.bad1 == pytest.approx(1.01) and not check(GATE_BF16_BAD1, 4.0, nan=True).passed
+    risk = check(1.0, float("nan"), ref=float("nan"))  # a risk row: no ground-truth condition
+    assert risk.passed

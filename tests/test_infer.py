@@ -227,13 +227,16 @@ def test_shipped_model_risk_map_predicts_its_own_errors() -> None:
     pred = Predictor.from_path(DEFAULT_MODEL, risk=True)
     rgb = lambda p: cv2.cvtColor(cv2.imread(str(p)), cv2.COLOR_BGR2RGB)  # noqa: E731
     low, high = [], []
-    for name in ("0007_000000.png", "0007_000001.png"):
+    for name in ("0007_000000.png", "0007_000001.png", "0007_000002.png"):
         disp, risk = pred.predict(rgb(root / "left" / name), rgb(root / "right" / name))
         gt = cv2.imread(str(root / "disp" / name.replace(".png", ".pfm")), cv2.IMREAD_UNCHANGED)
         err = np.abs(disp - gt)[gt > 0]
         r = risk[gt > 0]
-        low.append(np.median(err[r <= np.quantile(r, 0.25)]))
-        high.append(np.median(err[r >= np.quantile(r, 0.75)]))
-    # the Laplacian risk is at least sigma (1.1 px) before the model's calibration scale
-    assert (risk >= 1.1 * pred.info["risk_scale"] - 1e-3).all()
-    assert max(low) * 2 < min(high), (low, high)  # measured: 0.32, 0.26 px vs 1.65, 0.88 px
+        # mean, not median: a well-matched scene's riskiest quarter is mostly fine pixels plus the
+        # few large errors the risk map exists to flag
+        low.append(float(err[r <= np.quantile(r, 0.25)].mean()))
+        high.append(float(err[r >= np.quantile(r, 0.75)].mean()))
+        # the Laplacian risk is at least sigma (1.1 px) before the model's calibration scale
+        assert (risk >= 1.1 * pred.info["risk_scale"] - 1e-3).all()
+    # within each scene (their difficulty differs); measured: 1.08, 0.16, 0.09 px vs 7.0, 4.0, 3.9 px
+    assert all(h > 3 * lo for lo, h in zip(low, high)), (low, high)
