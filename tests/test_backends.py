@@ -33,11 +33,15 @@ def onnx_model(tmp_path_factory) -> Path:
     return root / "tiny.onnx"
 
 
+def _inputs(s: dict) -> tuple[np.ndarray, np.ndarray]:
+    """A synthetic scene's ``[H,W,3]`` views as the exported models' float32 ``[1,3,H,W]`` inputs."""
+    return tuple(np.ascontiguousarray(s[k].transpose(2, 0, 1)[None], np.float32) for k in ("left", "right"))
+
+
 def _pair(seed: int, h: int = 256, w: int = 320) -> tuple[np.ndarray, np.ndarray]:
     from stereorisk.data import SyntheticStereo
 
-    s = SyntheticStereo(1, seed=seed, height=h, width=w, max_disp=64.0)[0]
-    return (np.ascontiguousarray(s[k].transpose(2, 0, 1)[None], np.float32) for k in ("left", "right"))
+    return _inputs(SyntheticStereo(1, seed=seed, height=h, width=w, max_disp=64.0)[0])
 
 
 def _assert_bf16_gate(fp32, bf16, h: int, w: int) -> None:
@@ -50,7 +54,7 @@ def _assert_bf16_gate(fp32, bf16, h: int, w: int) -> None:
 
     moved, err32, err16 = [], [], []
     for s in SyntheticStereo(2, seed=77, height=h, width=w, max_disp=192.0):
-        left, right = (np.ascontiguousarray(s[k].transpose(2, 0, 1)[None], np.float32) for k in ("left", "right"))
+        left, right = _inputs(s)
         a, b = (np.asarray(f(left, right), np.float64).reshape(h, w) for f in (fp32, bf16))
         valid = s["valid"].astype(bool)
         moved.append(np.abs(a - b).ravel())
