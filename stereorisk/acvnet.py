@@ -45,19 +45,32 @@ class WindowAttention(nn.Module):
         pad = pad.view(h // k, k, w // k, k).transpose(1, 2).reshape(1, (h // k) * (w // k), k * k)
         return (pad.unsqueeze(2) - pad.unsqueeze(3)).ne(0).float() * -1000.0  # [1, hw, k*k, k*k]
 
+    def pad(self, x: Tensor) -> Tensor:
+        """``x`` zero-padded on the bottom/right to multiples of the window in H and W."""
+        k = self.window
+        return F.pad(x, (0, (k - x.shape[-1] % k) % k, 0, (k - x.shape[-2] % k) % k))
+
+    def logits(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """Scaled query-key products ``[B, windows, heads, k^3, k^3]`` of a padded ``[B,C,D,H,W]``
+        volume (:meth:`pad`), before the padding mask, and the values ``[B, windows, heads, k^3,
+        C/heads]``; windows in (D-slab, row, column) order, tokens in (kd, kh, kw)."""
+        b, c, d0, h, w = x.shape
+        k = self.window
+        # [B, nd, nh, nw, kd, kh, kw, C]: one row per window position
+        tokens = x.view(b, c, d0 // k, k, h // k, k, w // k, k).permute(0, 2, 4, 6, 3, 5, 7, 1)
+        windows = (d0 // k) * (h // k) * (w // k)
+        qkv = self.qkv_3d(tokens).reshape(b, windows, k ** 3, 3, self.heads, c // self.heads).permute(3, 0, 1, 4, 2, 5)
+        q, kk, v = qkv[0], qkv[1], qkv[2]  # [B, windows, heads, k^3, C/heads]
+        return (q @ kk.transpose(-2, -1)) * self.scale, v
+
     def forward(self, x: Tensor) -> Tensor:
         b, c, d0, h0, w0 = x.shape
         k = self.window
-        x = F.pad(x, (0, (k - w0 % k) % k, 0, (k - h0 % k) % k))
+        x = self.pad(x)
         h, w = x.shape[-2:]
+        attn, v = self.logits(x)
         nd, nh, nw = d0 // k, h // k, w // k
-        # [B, nd, nh, nw, kd, kh, kw, C]: one row per window position
-        tokens = x.view(b, c, nd, k, nh, k, nw, k).permute(0, 2, 4, 6, 3, 5, 7, 1)
-        qkv = self.qkv_3d(tokens).reshape(b, nd * nh * nw, k ** 3, 3, self.heads, c // self.heads).permute(3, 0, 1, 4, 2, 5)
-        q, kk, v = qkv[0], qkv[1], qkv[2]  # [B, windows, heads, k^3, C/heads]
-        attn = (q @ kk.transpose(-2, -1)) * self.scale
-        # window order is (D-slab, row, column) of windows, tokens (kd, kh, kw): the per-slab mask
-        # repeats over the nd slabs and the k depth positions
+        # the per-slab mask repeats over the nd slabs and the k depth positions
         attn = attn.float() + self._mask(h0, w0, h, w, x.device).repeat(1, nd, k, k).unsqueeze(2)
         # the softmax in fp32 also in an fp16 network (FP32_PARTS)
         out = (attn.softmax(dim=-1).to(v.dtype) @ v).view(b, nd, nh, nw, self.heads, k, k, k, c // self.heads)

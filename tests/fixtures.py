@@ -169,13 +169,51 @@ def tiny_checkpoint(path: Path) -> Path:
                                   "recipe": {"name": "test", "preset": "tiny"}})
 
 
+# Window-attention logits of std 2, as the classifiers' (the same softness); std 4 also passes the
+# ACVNet export gate here (p99.9 0.031 px vs 0.016 at 2 on the AVX2 EPYC), random projections'
+# std 5-9 over unnormalised features did not (issue 33).
+ATTENTION_LOGIT_STD = 2.0
+
+
+def _condition_attention(module, args) -> None:
+    """Forward pre-hook: scale a window attention's query projection (weight and bias rows) so that
+    its logits on this input have std :data:`ATTENTION_LOGIT_STD`."""
+    import torch
+
+    with torch.no_grad():
+        logits, _ = module.logits(module.pad(args[0]))
+        c = module.qkv_3d.weight.shape[1]
+        factor = ATTENTION_LOGIT_STD / float(logits.std())
+        module.qkv_3d.weight[:c] *= factor
+        module.qkv_3d.bias[:c] *= factor
+
+
+def _condition_classifier(module, args, out):
+    """Forward hook: scale a classifier's last (bias-free) conv so that its logits have std 2."""
+    import torch
+
+    factor = 2.0 / float(out.std())
+    with torch.no_grad():
+        module[2].weight *= factor
+    return out * factor
+
+
 def official_checkpoint(arch: str, path: Path, seed: int = 0, edit=None) -> Path:
     """A random-weight ACVNet/GwcNet checkpoint saved the way the official ``main.py`` saves one:
     ``torch.save({"epoch", "model", "optimizer"})``, every key prefixed ``module.`` (DataParallel).
 
-    Keys and shapes come from the architecture's own parameter list; weights are scaled like a
-    trained network's (fan-in variance, BN statistics near 1, classifier logits of std 2).
+    Keys and shapes come from the architecture's own parameter list; the weights are conditioned
+    like a trained network's, because random ones are not: weights of fan-in variance, BN affine
+    parameters near 1, **BN running statistics measured on the activations they normalise** (as
+    training leaves them), and classifier logits of std 2.
     ``edit``: a function applied to the ``module.``-prefixed state dict before saving (bad files).
+
+    Why the running statistics matter: with random ones (mean ~0, var ~1) no layer is normalised,
+    the residual stacks grow the features to std ~90, the correlation volume to ~6e3 and ACVNet's
+    window-attention logits to ~1e6: a one-hot softmax whose near-ties are decided by the last bit
+    of a matmul, so two correct fp32 kernels (PyTorch's, onnxruntime's AVX2 MLAS) disagree by
+    0.08 px at p99.9 and both sit 0.02-0.1 px from a float64 evaluation (issue 33). Measured
+    statistics keep every block's output near unit scale, as in a trained network.
     """
     import math
 
@@ -188,32 +226,57 @@ def official_checkpoint(arch: str, path: Path, seed: int = 0, edit=None) -> Path
     for key, value in build_arch(arch).state_dict().items():
         if value.is_floating_point():
             if key.endswith("running_var"):
-                value = 0.5 + torch.rand(value.shape, generator=g)
+                value = torch.ones(value.shape)
             elif key.endswith("running_mean"):
-                value = 0.1 * torch.randn(value.shape, generator=g)
+                value = torch.zeros(value.shape)
             elif value.dim() > 1:
                 value = torch.randn(value.shape, generator=g) * math.sqrt(1.0 / value[0].numel())
             elif key.endswith("bias"):
                 value = 0.05 * torch.randn(value.shape, generator=g)
-            else:  # BN scales below 1: activations neither explode through ~60 layers nor vanish
+            else:  # BN scales near 1
                 value = 0.7 + 0.6 * torch.rand(value.shape, generator=g)
         state[key] = value
-    # Classifier outputs scaled to std 2, like a trained network's logits (ACVNet: its attention
-    # weights first, then the last cost): random weights alone give logits of std ~1000, whose
-    # softmax is one-hot and flips under rounding, or near-uniform ones; either makes every head and
-    # every runtime look alike or unlike for no reason a real checkpoint has.
-    inputs = [torch.rand(1, 3, 64, 96, generator=g) * 255 for _ in range(2)]
+    model = build_arch(arch)
+    model.load_state_dict(state)
+    # One pass in training mode over uniform-noise pairs (like the pairs the tests feed the network)
+    # sets every conditioned quantity on the activations it acts on, upstream first: each BN's
+    # cumulative average (momentum None) becomes the statistics of what reaches it, ACVNet's window
+    # attentions get query projections giving logits of std ATTENTION_LOGIT_STD, and the classifiers
+    # (ACVNet: the attention weights, then the last cost) logits of std 2, like a trained network's.
+    # In eval mode the same data then meets the same normalised activations.
+    hooks = []
+    for module in model.modules():
+        if isinstance(module, torch.nn.modules.batchnorm._BatchNorm):
+            module.momentum = None
+            module.reset_running_stats()
+        if hasattr(module, "logits"):  # ACVNet's WindowAttention
+            hooks.append(module.register_forward_pre_hook(_condition_attention))
     for name in (("classif_att_", "classif2") if arch == "acvnet" else ("classif3",)):
-        model = build_arch(arch)
-        model.load_state_dict(state)
-        logits = []
-        getattr(model, name).register_forward_hook(lambda module, args, out: logits.append(out))
-        with torch.no_grad():
-            model.eval()(*inputs)
-        state[f"{name}.2.weight"] = state[f"{name}.2.weight"] * (2.0 / float(logits[0].std()))
+        hooks.append(getattr(model, name).register_forward_hook(_condition_classifier))
+    inputs = [torch.rand(2, 3, 96, 160, generator=g) * 255 for _ in range(2)]
+    with torch.no_grad():
+        model.train()(*inputs)
+    for hook in hooks:
+        hook.remove()
+    state = model.state_dict()
     state = {"module." + k: v for k, v in state.items()}
     if edit is not None:
         edit(state)
     torch.save({"epoch": 15, "model": state, "optimizer": {"state": {}, "param_groups": [{"lr": 0.001, "params": [0, 1]}]}},
                path)
     return path
+
+
+def warp_errors(s: dict) -> tuple[np.ndarray, np.ndarray]:
+    """A generated pair's left view against its right view sampled at ``x - d(x)`` (bilinear): the
+    largest channel error at visible pixels (those whose two right-view neighbours see the same
+    surface: no occlusion edge within 2 px, no depth edge within 1 px, inside the right view) and at
+    occluded ones."""
+    h, w = s["disp"].shape
+    ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
+    warped = cv2.remap(s["right"].astype(np.float32), xs - s["disp"], ys, cv2.INTER_LINEAR)
+    err = np.abs(warped - s["left"].astype(np.float32)).max(-1)
+    noc = cv2.erode(s["noc"].astype(np.uint8), np.ones((1, 5), np.uint8)).astype(bool)
+    edge = cv2.dilate((np.abs(cv2.Laplacian(s["disp"], cv2.CV_32F)) > 0.01).astype(np.uint8), np.ones((3, 5), np.uint8))
+    inside = xs - s["disp"] > 1
+    return err[noc & ~edge.astype(bool) & inside], err[~s["noc"] & inside]

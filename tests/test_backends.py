@@ -17,6 +17,7 @@ from stereorisk import runtime
 from stereorisk.runtime import DeviceError, device_candidates, open_exported
 
 from . import fixtures
+from .tolerances import VOLUME_MAX, assert_gate, check
 
 EXE = Path(sys.executable).with_name("stereorisk")
 SHIPPED_PT = Path(__file__).resolve().parents[1] / "stereorisk" / "models" / "default.pt"
@@ -73,8 +74,7 @@ def test_openvino_fp32_matches_onnxruntime_within_the_gate(onnx_model: Path) -> 
     assert ov_model.provider.startswith("OpenVINO") and ov_model.outputs == ort_model.outputs
     for seed in range(3):
         left, right = _pair(seed)
-        diff = np.abs(ov_model.run(left, right) - ort_model.run(left, right))
-        assert (diff > 1).mean() == 0 and np.percentile(diff, 99.9) <= 0.05, (diff.max(), np.percentile(diff, 99.9))
+        assert_gate(ov_model.run(left, right), ort_model.run(left, right), "openvino fp32 vs onnxruntime")
 
 
 @needs_openvino
@@ -102,9 +102,9 @@ def test_openvino_fp32_samples_the_cost_volume_like_onnxruntime_at_dynamic_sizes
     feeds = {"left": left.numpy(), "right": right.numpy()}
     ref = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"]).run(None, feeds)[0]
     with torch.no_grad():
-        assert np.abs(ref - Volume()(left, right).numpy()).max() <= 1e-6  # the reference agrees with eager
+        check(np.abs(ref - Volume()(left, right).numpy()).max(), VOLUME_MAX, "volume: onnxruntime vs eager")
     got = StaticFP32(path.read_bytes())(feeds["left"], feeds["right"], ("volume",))["volume"]
-    assert np.abs(got - ref).max() <= 1e-6, np.abs(got - ref).max()
+    check(np.abs(got - ref).max(), VOLUME_MAX, "volume: openvino static vs onnxruntime")
 
 
 @needs_openvino
@@ -119,7 +119,7 @@ def test_infer_device_openvino_from_the_cli(onnx_model: Path, tmp_path: Path) ->
         assert r.returncode == 0, r.stderr
         maps[dev], said[dev] = np.load(tmp_path / dev / "l_disp.npy"), r.stdout
     assert "OpenVINO" in said["openvino"] and "CPUExecutionProvider" in said["cpu"]
-    assert np.abs(maps["openvino"] - maps["cpu"]).max() <= 0.05
+    assert_gate(maps["openvino"], maps["cpu"], "infer --device openvino vs cpu")
 
 
 @pytest.mark.skipif(not SHIPPED_PT.is_file(), reason="no shipped checkpoint")

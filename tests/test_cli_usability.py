@@ -17,6 +17,7 @@ from typer.testing import CliRunner
 from stereorisk.cli.app import app
 from stereorisk.cli.evaluate import json_safe
 from tests import fixtures
+from tests.tolerances import assert_gate
 
 ROOT = Path(__file__).resolve().parents[1]
 EXE = Path(sys.executable).with_name("stereorisk")
@@ -56,8 +57,7 @@ def test_a_checkpoint_and_its_onnx_export_agree_by_default(tmp_path: Path, tiny:
     left, right = (rng.integers(0, 256, (70, 100, 3), dtype=np.uint8) for _ in range(2))
     pt, onnx_ = Predictor.from_path(tiny), Predictor.from_path(tmp_path / "t.onnx")
     assert pt.info["iters"] == onnx_.info["iters"] == 11
-    diff = np.abs(pt(left, right) - onnx_(left, right))
-    assert np.percentile(diff, 99.9) <= 0.05 and (diff > 1).mean() == 0
+    assert_gate(pt(left, right), onnx_(left, right), "onnx vs checkpoint (default iterations)")
     assert Predictor.from_path(tiny, iters="adaptive").info["iters"] is None  # the paper's Algorithm 1, on request
     assert Predictor.from_path(tiny, iters=5).info["iters"] == 5
 

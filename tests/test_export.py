@@ -22,6 +22,8 @@ from stereorisk.export import FORBIDDEN_OPS, forbidden_nodes, read_metadata
 from stereorisk.export.metadata import float64_tensors
 from stereorisk.predict import Predictor
 
+from .tolerances import assert_gate
+
 ITERS = 11
 
 
@@ -101,7 +103,8 @@ def test_exported_models_predict_like_the_checkpoint(ckpt: Path, tmp_path: Path)
     ref = Predictor.from_path(ckpt, iters=ITERS)(left, right)
     for suffix in ("onnx", "ts"):
         got = Predictor.from_path(tmp_path / f"m.{suffix}")(left, right)
-        assert got.shape == (50, 90) and np.percentile(np.abs(got - ref), 99.9) <= 0.05
+        assert got.shape == (50, 90)
+        assert_gate(got, ref, f"{suffix} vs eager")
 
 
 def test_static_export_refuses_other_sizes(ckpt: Path, tmp_path: Path) -> None:
@@ -215,7 +218,7 @@ def test_exact_solver_exports_without_loops_and_matches_eager(ckpt: Path, tmp_pa
     right = np.roll(left, -5, axis=1)
     exact = Predictor.from_path(tmp_path / "m.onnx")(left, right)
     bisect30 = Predictor.from_path(ckpt, iters=30)(left, right)
-    assert np.percentile(np.abs(exact - bisect30), 99.9) <= 0.05
+    assert_gate(exact, bisect30, "onnx exact solver vs eager bisection (30 steps)")
 
 
 def test_risk_output_exports_verifies_and_reaches_infer(ckpt: Path, tmp_path: Path) -> None:
@@ -241,7 +244,8 @@ def test_risk_output_exports_verifies_and_reaches_infer(ckpt: Path, tmp_path: Pa
             left, right = (rng.integers(0, 256, (64, 128, 3), dtype=np.uint8) for _ in range(2))
             ref_disp, ref_risk = Predictor.from_path(ckpt, iters=ITERS, risk=True).predict(left, right)
         disp, risk = Predictor.from_path(tmp_path / f"m.{suffix}", risk=True).predict(left, right)
-        assert np.percentile(np.abs(risk - ref_risk), 99.9) <= 0.05 and np.percentile(np.abs(disp - ref_disp), 99.9) <= 0.05
+        assert_gate(risk, ref_risk, f"{suffix} risk vs eager")
+        assert_gate(disp, ref_disp, f"{suffix} disparity vs eager")
     # infer --format risk through onnxruntime, decoded by OpenCV, against the checkpoint in PyTorch
     left, right = (rng.integers(0, 256, (50, 90, 3), dtype=np.uint8) for _ in range(2))
     ref_risk = Predictor.from_path(ckpt, iters=ITERS, risk=True).predict(left, right)[1]
@@ -252,7 +256,8 @@ def test_risk_output_exports_verifies_and_reaches_infer(ckpt: Path, tmp_path: Pa
                                  "--out", str(tmp_path / "o")])
     assert r.exit_code == 0, (r.output, r.exception)
     decoded = cv2.imread(str(tmp_path / "o" / "l_risk.pfm"), cv2.IMREAD_UNCHANGED)
-    assert decoded.shape == (50, 90) and np.percentile(np.abs(decoded - ref_risk), 99.9) <= 0.05
+    assert decoded.shape == (50, 90)
+    assert_gate(decoded, ref_risk, "infer --format risk (onnxruntime) vs eager")
     # a model exported without the output: one line saying how to get it, nothing written
     _export(ckpt, tmp_path / "plain", "--onnx", "--dynamic")
     r = CliRunner().invoke(app, ["infer", str(lp), str(rp), "--model", str(tmp_path / "plain.onnx"), "--format", "risk",

@@ -22,6 +22,7 @@ from stereorisk.predict import Predictor
 
 from . import fixtures, reference
 from .test_bad_inputs import run_cli
+from .tolerances import FLOAT64_P999, SOFT_ARGMIN_MAX, assert_gate, check
 
 # Hand-copied from the official definitions (name -> shape): one entry per kind of container.
 OFFICIAL_KEYS = {
@@ -138,7 +139,7 @@ def test_heads_match_float64_references(ckpts, arch):
     p = np.exp(logits - logits.max(0))
     p /= p.sum(0)
     ref = (p * np.arange(192.0)[:, None, None]).sum(0)
-    assert np.abs(expect - ref).max() < 2e-3
+    check(np.abs(expect - ref).max(), SOFT_ARGMIN_MAX, f"{arch} soft-argmin vs float64")
     flat = p.reshape(192, -1).T
     rows = np.random.default_rng(0).choice(flat.shape[0], 300, replace=False)
     ref_risk = reference.minimise(flat[rows], np.arange(192.0), sigma=1.1)
@@ -146,11 +147,17 @@ def test_heads_match_float64_references(ckpts, arch):
     assert np.abs(risk - expect).mean() > 0.05  # the swap changes the output
 
 
-def test_export_passes_the_gate_and_runs_in_the_runtime(ckpts, tmp_path):
+@pytest.fixture(scope="module")
+def acv_export(ckpts, tmp_path_factory):
+    """The ACVNet fixture exported to ONNX (risk output, symbolic sizes) and verified at 96x160."""
     from stereorisk.export import ExportOptions, export_checkpoint
 
-    result = export_checkpoint(f"acvnet:{ckpts['acvnet']}", ExportOptions(
-        formats=("onnx",), out=tmp_path / "acv", height=96, width=160, dynamic=True, risk=True))
+    return export_checkpoint(f"acvnet:{ckpts['acvnet']}", ExportOptions(
+        formats=("onnx",), out=tmp_path_factory.mktemp("acv") / "acv", height=96, width=160, dynamic=True, risk=True))
+
+
+def test_export_passes_the_gate_and_runs_in_the_runtime(ckpts, acv_export):
+    result = acv_export
     assert result.passed, [c for cs in result.checks.values() for c in cs]
     onnx_file = result.files[0]
     exported = Predictor.from_path(onnx_file, risk=True)
@@ -158,7 +165,31 @@ def test_export_passes_the_gate_and_runs_in_the_runtime(ckpts, tmp_path):
     eager = Predictor.from_path(f"acvnet:{ckpts['acvnet']}", risk=True)
     left, right = pair(70, 150)  # another size than the export's: padded to 96x160
     (d1, r1), (d2, r2) = exported.predict(left, right), eager.predict(left, right)
-    assert np.percentile(np.abs(d1 - d2), 99.9) < 0.05 and np.abs(r1 - r2).max() < 0.05
+    # the export gate, at a size it was not checked at
+    assert_gate(d1, d2, "acvnet onnx vs eager (padded 70x150)")
+    assert_gate(r1, r2, "acvnet onnx risk vs eager (padded 70x150)")
+
+
+def test_each_fp32_runtime_is_near_float64(ckpts, acv_export):
+    """The gate compares two fp32 kernels; it means something only where each is close to the
+    exact answer. Both PyTorch eager and onnxruntime within half the gate (0.025 px p99.9) of a
+    float64 evaluation of the same network, on the gate's own inputs (issue 33: the unconditioned
+    fixture had onnxruntime 0.099 px and eager 0.017 px from float64 on an AVX2 EPYC; 0.008 and
+    0.013 px conditioned)."""
+    import copy
+
+    from stereorisk.export.exporters import example_inputs
+    from stereorisk.export.pipeline import ExportOptions, configure
+    from stereorisk.runtime import open_exported
+
+    model = configure(load_network(ckpts["acvnet"], "acvnet")[0], ExportOptions(height=96, width=160, risk=True))
+    left, right = example_inputs(96, 160, seed=1)  # verify()'s first pair
+    with torch.no_grad():
+        d32 = model(left, right)[0].numpy()
+        d64 = copy.deepcopy(model).double()(left.double(), right.double())[0].numpy()
+    ort = np.asarray(open_exported(acv_export.files[0]).run_all(left.numpy(), right.numpy())["disparity"])
+    for name, d in (("eager", d32), ("onnxruntime", ort)):
+        check(np.percentile(np.abs(d.astype(np.float64) - d64), 99.9), FLOAT64_P999, f"acvnet {name} vs float64 (p99.9 px)")
 
 
 def test_cli_infer_eval_submit_export(ckpts, tmp_path, monkeypatch, capsys):
