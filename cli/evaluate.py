@@ -30,7 +30,7 @@ def json_safe(obj: Any) -> Any:
 
 @command("eval")
 def eval_(
-    dataset: str = typer.Argument(..., callback=choice(*EVAL_DATASETS), help="sceneflow | kitti15 | kitti12 | middlebury | eth3d | synthetic | folder (your own ROOT/left, right, disp)"),
+    dataset: str = typer.Argument(..., callback=choice(*EVAL_DATASETS), help="sceneflow | kitti15 | kitti12 | middlebury | eth3d | synthetic | photopairs (pairs made from single photographs; ROOT: a folder of more photographs) | folder (your own ROOT/left, right, disp)"),
     root: Optional[Path] = typer.Argument(None, help="Dataset root (not used by synthetic)."),
     model: Optional[Path] = typer.Option(None, "--model", "-m", help=MODEL_HELP),
     predictions: Optional[Path] = typer.Option(None, "--predictions", help="Score precomputed maps (NAME.png/.pfm/.npy or infer's NAME_disp.*) instead of a model."),
@@ -98,7 +98,10 @@ def eval_(
         ds = open_dataset(dataset, root, split=split, max_disp=cut, resolution=resolution, limit=limit, seed=seed,
                           size=parse_size(size, "--size", MAX_GENERATED_PIXELS, min_side=16), sceneflow_pass=pass_)
         predictor = load_predictor(model, device, threads, precision=precision, head=head, iters=iters, solver=solver,
-                                   kernel=kernel, sigma=sigma, tol=tol, beta=beta, risk="auto") if predictions is None else None
+                                   kernel=kernel, sigma=sigma, tol=tol, beta=beta, risk="auto",
+                                   # --max-disp also fixes SGBM's search range (default: fitted to each pair)
+                                   **({"max_disp": max_disp} if max_disp is not None and str(model).lower() == "sgbm" else {})
+                                   ) if predictions is None else None
         if predictions is not None and not predictions.is_dir():
             raise UserError(f"--predictions {predictions}: not a folder")
         counting = contextlib.nullcontext(None)
@@ -119,7 +122,7 @@ def eval_(
     if predictor is not None:
         settings.update({k: predictor.info.get(k) for k in ("arch", "preset", "head", "iters", "solver", "kernel", "sigma", "tol", "beta",
                                                             "recipe", "step", "provider")})
-    if dataset == "synthetic":
+    if dataset in ("synthetic", "photopairs"):
         settings.update({"seed": seed, "size": size})
     if dataset == "sceneflow":
         settings["pass"] = pass_
@@ -141,12 +144,17 @@ def eval_(
         it = result["iterations"]
         extra.append(f"adaptive bisection: {it['mean']:.2f} mean, {it['max']} max steps per pixel "
                      f"(tol {predictor.info.get('tol')}, {it['pixel_solves']:,} pixel solves, both stages)")
+    if result.get("phantoms", {}).get("scored"):
+        extra.append(f"phantom near points {result['phantoms']['share']:.3f} % (> 1.25x + 5 px beyond the nearest ground truth)")
     if "own_matches" in result:
         m = result["own_matches"]
         extra.append(f"its own matches before hole filling: {m['density']:.1f} % of the scored pixels, "
                      f"EPE {m['EPE']:.3f} px, bad-3 {m['bad-3']:.3f} % on them")
     if extra:
         console.print(", ".join(extra))
+    if predictor is not None and hasattr(predictor, "describe_ranges"):  # SGBM: the ranges it searched
+        console.print(predictor.describe_ranges())
+        result["sgbm_ranges"] = list(predictor.ranges)
     for region, bands in result.get("bands", {}).items():
         bt = Table(title=f"by ground-truth disparity (px; {region.capitalize() if region != 'noc' else 'Noc'} pixels, pooled)")
         for col in ("band", "share %", "EPE", "bad-1", "bad-2", "bad-3"):

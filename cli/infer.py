@@ -38,6 +38,7 @@ def infer(
     calib: Optional[Path] = typer.Option(None, "--calib", help="The pair's calibration for --format depth,ply: KITTI calib_cam_to_cam.txt (or calib/NNNNNN.txt), Middlebury calib.txt, OpenCV stereo YAML/XML (Q or P1/P2) or the right camera's ROS CameraInfo YAML."),
     max_depth: float = typer.Option(100.0, "--max-depth", callback=number_in(0.01, 1e5), help="Farthest point (m) kept in a point cloud (--format ply)."),
     max_risk: Optional[float] = typer.Option(None, "--max-risk", callback=number_in(0.0, 1024.0), help="Sparse maps: pixels whose risk (expected |error|, px) is above this are invalid (0 in KITTI PNG, NaN in PFM/NPY); prints the density."),
+    max_disp: Optional[float] = typer.Option(None, "--max-disp", callback=number_in(1.0, 1024.0), help="--model sgbm only: its search range, px (default: fitted to each pair's feature matches)."),
     force: bool = typer.Option(False, "--force", help="Overwrite existing output files."),
 ) -> None:
     """Predict disparity maps for one stereo pair or many (folders or globs matched by file name).
@@ -104,7 +105,7 @@ def infer(
     out_dir = make_out_dir(out)
     needs_risk = "risk" in formats or max_risk is not None
     predictor = load_predictor(model, device, threads, precision=precision, iters=iters, head=head, solver=solver,
-                               kernel=kernel, sigma=sigma, tol=tol, beta=beta, risk=needs_risk)
+                               kernel=kernel, sigma=sigma, tol=tol, beta=beta, risk=needs_risk, max_disp=max_disp)
     provider = predictor.info.get("provider", "?")
     densities: list[float] = []
 
@@ -159,3 +160,5 @@ def infer(
         console.print(f"density {sum(densities) / len(densities):.1f} % (pixels with risk <= {max_risk:g} px, {calibrated} risk)"
                       + (f"; per pair {min(densities):.1f}-{max(densities):.1f} %" if len(densities) > 1 else ""))
     console.print(f"{stats.frames} frame(s), {stats.ms_per_frame:.0f} ms/frame, {provider}")
+    if hasattr(predictor, "describe_ranges"):  # SGBM: the range it searched
+        console.print(predictor.describe_ranges())

@@ -11,7 +11,7 @@ import numpy as np
 
 from . import metrics
 
-EVAL_DATASETS = ("sceneflow", "kitti15", "kitti12", "middlebury", "eth3d", "synthetic", "folder")
+EVAL_DATASETS = ("sceneflow", "kitti15", "kitti12", "middlebury", "eth3d", "synthetic", "photopairs", "folder")
 
 
 def open_dataset(name: str, root: str | Path | None, *, split: str | None = None, max_disp: float = 192.0,
@@ -28,6 +28,12 @@ def open_dataset(name: str, root: str | Path | None, *, split: str | None = None
     if name == "synthetic":
         h, w = size
         return SyntheticStereo(limit or 50, seed=seed, height=h, width=w, max_disp=max_disp)
+    if name == "photopairs":  # stereo from single photographs (scikit-image's; ROOT: a folder of more)
+        from .data.photopairs import PhotoStereo
+
+        h, w = size
+        return PhotoStereo(limit or 50, seed=seed, height=h, width=w, max_disp=max_disp,
+                           photo_dir=str(root) if root is not None else None)
     if root is None:
         raise ValueError(f"eval {name} needs the dataset ROOT folder")
     if name == "sceneflow":
@@ -164,11 +170,12 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
     score = {
         "sceneflow": lambda xs: metrics.sceneflow(xs, max_disp=max_disp),
         "kitti15": metrics.kitti15, "kitti12": metrics.kitti12, "middlebury": metrics.middlebury,
-        "eth3d": metrics.eth3d, "synthetic": metrics.synthetic,
+        "eth3d": metrics.eth3d, "synthetic": metrics.synthetic, "photopairs": metrics.synthetic,
         "folder": metrics.synthetic,  # a user's data: EPE and bad-1/2/3, pooled over pixels, as for synthetic scenes
     }[name](samples)
     score["pairs"] = n
     score["bands"] = {r: metrics.by_disparity_band(b[r] for b in bands) for r in bands[0]} if bands else {}
+    score["phantoms"] = metrics.phantoms(b["all"] for b in bands)
     if matches:
         score["own_matches"] = metrics.own_matches(matches)
     if conf:

@@ -21,6 +21,9 @@ All disparities are ``[H,W]`` float arrays in pixels of the evaluated resolution
 - Every dataset, beside its own metrics: EPE and bad-1/2/3 by ground-truth disparity band (0-32,
   32-64, 64-128, 128-192 and 192+ px), pooled over the pixels each benchmark scores (All) and the
   non-occluded ones (Noc, where the dataset has the mask). No benchmark defines this; it shows where in the range a model fails (the range of a grid, near objects).
+- Every dataset: the share of phantom near points (``phantoms``), pixels predicted more than 1.25x
+  + 5 px beyond the nearest surface of the scene's ground truth (issue 34; no benchmark defines it):
+  what a robot would brake for that is not there.
 
 Non-finite predictions (NaN, inf) are errors everywhere: KITTI fills them as holes (and counts them
 against the density, as the devkit does); the other benchmarks count them as bad at every threshold,
@@ -286,6 +289,27 @@ def by_disparity_band(samples: Iterable[dict], edges: tuple[float, ...] = DISPAR
                           regions=tuple(names))["metrics"]
     total = sum(counts.values())
     return {n: {**scored[n], "pixels": counts[n], "share": _pct(counts[n], total)} for n in names if counts[n]}
+
+
+PHANTOM_FACTOR, PHANTOM_PX = 1.25, 5.0
+
+
+def phantoms(samples: Iterable[dict]) -> dict:
+    """Phantom near points, pooled over pixels: among each sample's scored pixels (``pred``,
+    ``gt``, ``mask`` as for :func:`by_disparity_band`), those predicted above ``1.25 * gt_max + 5``
+    px, where ``gt_max`` is the largest scored ground-truth disparity of that sample (the scene's
+    nearest surface). Returns ``{"share": %, "pixels": count, "scored": count}``; a non-finite
+    prediction is not a phantom (it is counted as invalid by the benchmark's own metrics)."""
+    hits = total = 0
+    for s in samples:
+        gt, scored = _scored_pixels(s)
+        if not scored.any():
+            continue
+        limit = PHANTOM_FACTOR * float(gt[scored].max()) + PHANTOM_PX
+        pred = np.asarray(s["pred"], np.float64)[scored]
+        hits += int((np.isfinite(pred) & (pred > limit)).sum())
+        total += int(scored.sum())
+    return {"share": _pct(hits, total), "pixels": hits, "scored": total}
 
 
 def _noc_all(s: dict) -> dict:

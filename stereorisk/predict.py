@@ -94,7 +94,8 @@ class Predictor:
     def from_path(cls, path: str | Path, *, device: str = "cpu", threads: int | None = None,
                   head: str | None = None, iters: int | str | None = None, solver: str | None = None,
                   kernel: str | None = None, sigma: float | None = None, tol: float | None = None,
-                  beta: float | None = None, risk: bool | str = False, precision: str = "fp32") -> "Predictor":
+                  beta: float | None = None, risk: bool | str = False, precision: str = "fp32",
+                  max_disp: float | None = None) -> "Predictor":
         """Load a model file: a ``.pt`` checkpoint from ``stereorisk train``, an official ACVNet/GwcNet
         checkpoint (``acvnet:PATH``, ``gwcnet-g:PATH``, ``gwcnet-gc:PATH``, or a bare path recognised
         from its keys; :mod:`stereorisk.official`), or an exported ``.onnx`` (onnxruntime), ``.ts``
@@ -115,6 +116,7 @@ class Predictor:
         ``precision``: ``fp32``, or ``bf16`` for a checkpoint (autocast: convolutions in bf16 where the
         CPU has native bf16 or on CUDA; sampling, softmax and the risk head stay fp32, ``FP32_PARTS``).
         ``device`` ``openvino`` / ``tensorrt`` run ``.onnx`` exports.
+        ``max_disp`` (``sgbm`` only): its search range in px (default: fitted to each pair).
         """
         if precision not in PRECISIONS:
             raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
@@ -125,7 +127,9 @@ class Predictor:
                 raise ValueError(f"--model sgbm is OpenCV's StereoSGBM: it has no {HEAD_FLAGS} and no risk map")
             if precision != "fp32":
                 raise ValueError("--model sgbm runs in OpenCV's own precision; drop --precision")
-            return SGBM(threads=threads)
+            return SGBM(threads=threads, max_disp=max_disp)
+        if max_disp is not None:
+            raise ValueError("--max-disp sets --model sgbm's search range; a network's range is its own (info: max_disp)")
         arch, path = split_model_spec(path)
         if path.suffix not in MODEL_SUFFIXES and arch is None:
             raise ValueError(f"{path}: unsupported model file type {path.suffix!r}; pass one of {', '.join(MODEL_SUFFIXES)} "

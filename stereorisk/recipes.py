@@ -66,6 +66,14 @@ class Recipe:
     # The synthetic generator: disparity range of the scenes and the number of distinct scenes.
     synthetic_max_disp: float = 192.0
     synthetic_length: int = 100_000
+    # Photo pairs (stereorisk.data.photopairs) mixed into the synthetic scenes: their share of the
+    # training set and of the validation set, and a folder of more photographs than scikit-image's
+    # (training/install_photos.sh). Dataset synthetic only.
+    photo_share: float = 0.0
+    photo_dir: str | None = None
+    # The augmentations of the zero-shot recipes (Augment.zero_shot: gamma, per-view noise and
+    # blur, a vertical misalignment, scale and stretch); generators only (dense ground truth).
+    zero_shot_aug: bool = False
     val_every: int = 1000
     val_samples: int = 16  # held-out pairs (0: train on every pair and validate on none)
     ckpt_every: int = 1000
@@ -90,6 +98,10 @@ class Recipe:
             raise ValueError(f"val_samples must be >= 0, got {self.val_samples}")
         if self.batch_size % self.grad_accum:
             raise ValueError(f"batch_size {self.batch_size} (global) is not a multiple of grad_accum {self.grad_accum}")
+        if not 0.0 <= self.photo_share <= 1.0:
+            raise ValueError(f"photo_share must be in [0, 1], got {self.photo_share}")
+        if (self.photo_share or self.zero_shot_aug) and self.dataset != "synthetic":
+            raise ValueError("photo_share and zero_shot_aug apply to the generators (dataset synthetic) only")
         if self.workers < 0:
             raise ValueError(f"workers must be >= 0, got {self.workers}")
         if self.amp not in ("auto", "off", "bf16", "fp16"):
@@ -191,6 +203,18 @@ RECIPES: dict[str, Recipe] = {
                             expectation_warmup=3000, steps=24_000, batch_size=4, crop=(192, 384), lr=1e-3,
                             final_lr=1e-7, pct_start=0.02, occlusion_size=(24, 80), synthetic_max_disp=192.0,
                             val_every=500, ckpt_every=250, val_samples=32, workers=1, seed=2024, amp="auto"),
+    # The second campaign (issue 34): the shipped state fine-tuned on a mix of the synthetic scenes and
+    # photo pairs (60 %: stereorisk.data.photopairs), with the zero-shot augmentations. Why these:
+    # - init from the shipped weights, a fifth of their peak lr with a 5 % warm-up: new data, same
+    #   network and head (the L1 risk throughout);
+    # - photographs: scikit-image's, plus the folder training/install_photos.sh writes (photo_dir);
+    # - validation on held-out scenes of both kinds (val/epe_synthetic, val/epe_photo), never on a
+    #   real pair; the rest as default-model.
+    "photo-finetune": Recipe(name="photo-finetune", dataset="synthetic", preset="small", head="risk",
+                             init="stereorisk/models/default.pt", steps=6_000, batch_size=4, crop=(192, 384),
+                             lr=2e-4, final_lr=2e-8, pct_start=0.05, occlusion_size=(24, 80),
+                             synthetic_max_disp=192.0, photo_share=0.6, zero_shot_aug=True,
+                             val_every=250, ckpt_every=250, val_samples=32, workers=1, seed=3034, amp="auto"),
     # Fine-tuning on a user's own data (stereorisk.data.folder: ROOT/left, right, disp; sparse
     # ground truth such as projected LiDAR works): start from a model with --init (the shipped one
     # is the small preset: --init stereorisk/models/default.pt; pass --preset paper for a paper

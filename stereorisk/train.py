@@ -28,6 +28,8 @@ from . import __version__
 from .augment import Augment
 from .checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
 from .data import DATASETS, SyntheticStereo
+from .data.mixed import MixedScenes
+from .data.photopairs import PhotoStereo
 from .data.base import Sample
 from .distributed import DistContext, ResumableSampler, parameter_checksum
 from .loss import stereo_loss, training_mask
@@ -83,10 +85,21 @@ def build_datasets(recipe: Recipe, max_disp: float) -> tuple[Dataset, Dataset]:
     ``val_samples=0`` trains on every pair (``val`` is then empty)."""
     if recipe.dataset == "synthetic":
         h, w = recipe.crop
-        opts = dict(height=h, width=w, max_disp=min(recipe.synthetic_max_disp, max_disp))
-        train = SyntheticStereo(recipe.synthetic_length, seed=recipe.seed, **opts)
-        val = SyntheticStereo(max(recipe.val_samples, 1), seed=recipe.seed + 1_000_003, **opts)  # held-out seed
-        return train, Subset(val, range(recipe.val_samples))
+        gen_max = min(recipe.synthetic_max_disp, max_disp)
+        # scale/stretch needs frames larger than the crop (RAFT-Stereo scales SceneFlow's 540x960)
+        th, tw = (h + 32, w + 64) if recipe.zero_shot_aug else (h, w)
+        train = SyntheticStereo(recipe.synthetic_length, seed=recipe.seed, height=th, width=tw, max_disp=gen_max)
+        held_out = recipe.seed + 1_000_003
+        n_val = max(recipe.val_samples, 1)
+        val = SyntheticStereo(n_val, seed=held_out, height=h, width=w, max_disp=gen_max)
+        if not recipe.photo_share:
+            return train, Subset(val, range(recipe.val_samples))
+        photo = dict(max_disp=gen_max, photo_dir=recipe.photo_dir)
+        train = MixedScenes(train, PhotoStereo(recipe.synthetic_length, seed=recipe.seed, height=th, width=tw, **photo),
+                            recipe.photo_share, recipe.seed)
+        n_photo = round(recipe.val_samples * recipe.photo_share)  # validation: both kinds, reported apart
+        photos = PhotoStereo(max(n_photo, 1), seed=held_out, height=h, width=w, **photo)
+        return train, ConcatDataset([Subset(val, range(recipe.val_samples - n_photo)), Subset(photos, range(n_photo))])
     if recipe.dataset == "sceneflow":
         cls = DATASETS["sceneflow"]
         test = cls(recipe.data, "test", pass_=recipe.sceneflow_pass, max_disp=max_disp)
@@ -286,8 +299,9 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
         return Path(resume) if resume is not None else out / "last.pt"
 
     train_set, val_set = build_datasets(recipe, cfg.max_disp)
-    augment = Augment(crop=tuple(recipe.crop), colour=recipe.colour_aug, occlusion=recipe.occlusion_aug,
-                      occlusion_size=tuple(recipe.occlusion_size))
+    aug_opts = dict(crop=tuple(recipe.crop), colour=recipe.colour_aug, occlusion=recipe.occlusion_aug,
+                    occlusion_size=tuple(recipe.occlusion_size))
+    augment = Augment.zero_shot(**aug_opts, max_disp=cfg.max_disp) if recipe.zero_shot_aug else Augment(**aug_opts)
     keyed = KeyedSamples(train_set, augment, recipe.seed)
     sampler = ResumableSampler(keyed, ctx, recipe.seed)
     per_rank = micro * recipe.grad_accum  # samples each process consumes per optimizer step
@@ -358,9 +372,11 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
                     if (step % recipe.val_every == 0 or step == end) and ctx.main and len(val_set):
                         metrics = {f"val_{k}": v for k, v in validate(model, val_set, ctx.device, cfg.max_disp).items()}
                         metrics["step"] = step
-                        writer.add_scalar("val/epe", metrics["val_epe"], step)
-                        writer.add_scalar("val/bad3", metrics["val_bad3"], step)
-                        console.log(f"validation at step {step}: EPE {metrics['val_epe']:.3f} px, "
+                        for k, v in metrics.items():  # val/epe, val/bad3, and per scene kind where mixed
+                            if k.startswith("val_"):
+                                writer.add_scalar("val/" + k[4:], v, step)
+                        kinds = "".join(f", {k[8:]} {v:.3f}" for k, v in metrics.items() if k.startswith("val_epe_"))
+                        console.log(f"validation at step {step}: EPE {metrics['val_epe']:.3f} px{kinds}, "
                                     f"bad-3 {metrics['val_bad3']:.2f} %")
                     if step % recipe.ckpt_every == 0 and step != end:
                         checkpoint(metrics, periodic=True)

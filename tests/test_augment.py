@@ -131,3 +131,77 @@ def test_order_is_colour_then_occlusion_on_the_full_frame_then_crop() -> None:
     # three 50-100 px rectangles in a 300x400 frame miss a 64x96 crop often; a crop-first transform
     # would always put them inside it
     assert clean >= 5 and hit >= 5
+
+
+# --- the zero-shot additions (issue 34) ------------------------------------------------------
+
+def test_gamma_is_the_power_law_computed_by_hand() -> None:
+    img = np.arange(256, dtype=np.uint8).reshape(16, 16, 1).repeat(3, axis=2)
+    want = np.round(255.0 * (np.arange(256) / 255.0) ** 1.5).astype(np.uint8).reshape(16, 16, 1).repeat(3, axis=2)
+    np.testing.assert_array_equal(adjust_colour(img, 1.0, 1.0, 1.0, 0.0, gamma=1.5), want)
+
+
+def test_zero_shot_ranges_and_the_paper_recipes_unchanged() -> None:
+    z = Augment.zero_shot()
+    assert z.gamma == (0.8, 1.2) and z.misalign_px == 1.5 and z.misalign_deg == 0.2 and z.spatial
+    assert z.scale_log2 == (-0.2, 0.4) and z.stretch_log2 == 0.2 and z.stretch_prob == 0.8
+    plain = Augment()
+    assert plain.gamma == (1.0, 1.0) and not plain.spatial and plain.noise_prob == plain.blur_prob == plain.misalign_prob == 0
+    # the paper's transform draws exactly what it drew before the additions: the same output
+    s = _sample()
+    old = dict(s)
+    rng = np.random.default_rng(4)
+    shared = (rng.uniform(0.6, 1.4), rng.uniform(0.6, 1.4), rng.uniform(0.0, 1.4), rng.uniform(-0.16, 0.16))
+    rng.random()  # the asymmetry draw
+    out = Augment(crop=None, occlusion=False, asymmetric_prob=0.0)(s, np.random.default_rng(4))
+    np.testing.assert_array_equal(out["left"], adjust_colour(old["left"], *shared))
+
+
+def test_misalignment_moves_the_right_view_vertically_within_its_bounds() -> None:
+    """On a vertical ramp (value 2*y) the right view's change is -2 x its vertical displacement:
+    at most 1.5 px plus the 0.2 deg rotation's reach across the image; the left is untouched."""
+    h, w = 120, 200
+    ramp = np.repeat((2 * np.arange(h)).astype(np.uint8)[:, None, None], w, 1).repeat(3, 2)
+    aug = Augment(crop=None, colour=False, occlusion=False, misalign_prob=1.0)
+    reach = 1.5 + np.hypot(h, w) * np.tan(np.radians(0.2)) + 0.5
+    shifts = []
+    for k in range(40):
+        out = aug({"left": ramp, "right": ramp, "disp": np.zeros((h, w), np.float32), "valid": np.ones((h, w), bool)},
+                  np.random.default_rng(k))
+        np.testing.assert_array_equal(out["left"], ramp)
+        dy = (ramp[10:-10, :, 0].astype(np.float64) - out["right"][10:-10, :, 0]) / 2.0
+        assert np.abs(dy).max() <= reach
+        shifts.append(float(np.median(dy)))
+    assert max(shifts) > 0.7 and min(shifts) < -0.7  # both directions, sub-pixel to ~1.5 px
+
+
+def test_sensor_noise_and_blur_are_drawn_per_view() -> None:
+    img = np.full((64, 64, 3), 128, np.uint8)
+    out = Augment(crop=None, colour=False, occlusion=False, noise_prob=1.0)(
+        {"left": img, "right": img, "disp": np.zeros((64, 64), np.float32), "valid": np.ones((64, 64), bool)},
+        np.random.default_rng(0))
+    stds = [float((out[k].astype(float) - 128).std()) for k in ("left", "right")]
+    assert all(0.3 < v < 4.5 for v in stds) and not np.array_equal(out["left"], out["right"])
+    edge = np.zeros((32, 32, 3), np.uint8)
+    edge[:, 16:] = 255
+    blurred = Augment(crop=None, blur_prob=1.0).sensor(edge, np.random.default_rng(1))
+    assert 0 < blurred[0, 15, 0] < 255 and blurred[0, 0, 0] == 0  # the step is smoothed, flat parts kept
+
+
+def test_rescale_scales_disparity_with_x_and_never_interpolates_ground_truth() -> None:
+    h, w = 100, 160
+    disp = np.where(np.arange(w)[None, :] < 80, 10.0, 30.0).astype(np.float32).repeat(h, 0)
+    s = {"left": np.zeros((h, w, 3), np.uint8), "right": np.zeros((h, w, 3), np.uint8), "disp": disp,
+         "valid": np.ones((h, w), bool), "noc": np.ones((h, w), bool)}
+    aug = Augment(crop=(64, 96), colour=False, occlusion=False, spatial=True, max_disp=36.0)
+    seen = set()
+    for k in range(30):
+        out = aug.rescale(s, np.random.default_rng(k))
+        oh, ow = out["disp"].shape
+        sx = ow / w
+        assert oh >= 64 + 8 - 1 and ow >= 96 + 8 - 1  # the crop still fits
+        assert set(np.unique(out["disp"])) <= {np.float32(10.0) * np.float32(sx), np.float32(30.0) * np.float32(sx)}  # nearest, x sx
+        np.testing.assert_array_equal(out["valid"], out["disp"] < 36.0)  # scaled beyond the range: invalid
+        seen.add(round(sx, 2))
+        assert out["left"].shape[:2] == (oh, ow)
+    assert max(seen) > 1.15 and min(seen) < 0.95  # enlarged and shrunk

@@ -178,3 +178,16 @@ def test_disparity_bands_hand_computed() -> None:
     assert bands["0-32"]["share"] == pytest.approx(100 * 3 / 9)
     only_low = metrics.by_disparity_band([{"pred": gt1[:1, :2], "gt": gt1[:1, :2], "mask": np.ones((1, 2), bool)}])
     assert list(only_low) == ["0-32"] and only_low["0-32"]["EPE"] == 0.0  # empty bands are left out
+
+
+def test_phantom_near_points_hand_computed() -> None:
+    """Scene 1: nearest ground truth 40 px, limit 1.25 * 40 + 5 = 55 px: 56 and 100 are phantoms,
+    55 is not; scene 2 (nearest 8 px, limit 15): one of its 3 pixels; masked pixels never count.
+    Pooled: 3 phantoms of 6 scored pixels."""
+    a = {"pred": np.array([[56.0, 55.0, 100.0, 500.0]]), "gt": np.array([[10.0, 40.0, 20.0, 30.0]]),
+         "mask": np.array([[True, True, True, False]])}
+    b = {"pred": np.array([[15.5, 14.0, np.nan, 3.0]]), "gt": np.array([[8.0, 2.0, 4.0, 0.0]]),
+         "mask": np.array([[True, True, True, True]])}  # gt 0: never scored; NaN: not a phantom
+    got = metrics.phantoms([a, b])
+    assert got["pixels"] == 3 and got["scored"] == 6 and got["share"] == pytest.approx(50.0)
+    assert metrics.phantoms([{"pred": np.ones((2, 2)), "gt": np.zeros((2, 2)), "mask": np.ones((2, 2), bool)}])["scored"] == 0

@@ -14,7 +14,7 @@ from stereorisk.cli.app import app
 from stereorisk.data import SyntheticStereo
 from stereorisk.io import write_image
 from stereorisk.predict import Predictor
-from stereorisk.sgbm import SGBM, num_disparities
+from stereorisk.sgbm import SGBM, fitted_range, num_disparities
 
 
 def _shifted_pair(d: int, h: int = 96, w: int = 200) -> tuple[np.ndarray, np.ndarray]:
@@ -68,7 +68,7 @@ def test_eval_synthetic_scores_sgbm_as_a_hand_computed_metric(tmp_path: Path) ->
         m = s["noc"] & s["valid"]
         err += float(np.abs(pred - s["disp"])[m].sum())
         n += int(m.sum())
-        raw = SGBM().matcher(128).compute(s["left"], s["right"]).astype(np.float32) / 16.0
+        raw = SGBM().matcher(128, fitted_range(s["left"], s["right"])[0]).compute(s["left"], s["right"]).astype(np.float32) / 16.0
         has = s["valid"] & (s["disp"] > 0)
         hit = has & (raw > 0)
         e = np.abs(raw - s["disp"])[hit]
@@ -94,3 +94,27 @@ def test_infer_writes_what_sgbm_computes(tmp_path: Path) -> None:
     bad = CliRunner().invoke(app, ["infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "sgbm",
                                    "--out", str(tmp_path / "out2"), "--format", "risk"])
     assert bad.exit_code == 1 and "sgbm" in str(bad.exception)  # UserError: main() prints it as one line
+
+
+def test_the_range_is_fitted_to_the_pair_and_printed(tmp_path: Path) -> None:
+    """A plane at 24 px: SGBM searches the 99th-percentile match (24 px) x 1.15 + 8 px rounded up to
+    16 (48 px), not 192; --max-disp fixes the range; infer says which it used."""
+    left, right = _shifted_pair(24, 120, 320)
+    fit, n = fitted_range(left, right)
+    assert n >= 20 and fit == pytest.approx(24 * 1.15 + 8, abs=1.0)
+    sgbm = SGBM()
+    assert np.median(np.abs(sgbm(left, right) - 24)) < 0.25 and sgbm.ranges == [48]
+    fixed = SGBM(max_disp=100)
+    fixed(left, right)
+    assert fixed.ranges == [112]
+    flat = np.full((120, 320, 3), 90, np.uint8)  # no feature to match: the model range
+    assert fitted_range(flat, flat) == (192.0, 0)
+    write_image(tmp_path / "l.png", left)
+    write_image(tmp_path / "r.png", right)
+    for extra, words in (([], "searched 0-48 px (fitted"), (["--max-disp", "64"], "searched 0-64 px (--max-disp 64)")):
+        r = CliRunner().invoke(app, ["infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "sgbm",
+                                     "--out", str(tmp_path / f"o{len(extra)}"), "--format", "png16", *extra])
+        assert r.exit_code == 0 and words in r.output, r.output
+    r = CliRunner().invoke(app, ["infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--max-disp", "64",
+                                 "--out", str(tmp_path / "o9")])
+    assert r.exit_code == 1 and "--model sgbm" in str(r.exception)

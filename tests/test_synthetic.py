@@ -9,6 +9,8 @@ import pytest
 import stereorisk.data.synthetic as syn
 from stereorisk.data import SyntheticConfig, SyntheticStereo
 
+from . import fixtures
+
 
 def test_reproducible_by_seed_and_index() -> None:
     a, b = SyntheticStereo(10, seed=7, height=64, width=96), SyntheticStereo(10, seed=7, height=64, width=96)
@@ -48,18 +50,9 @@ def test_right_view_is_the_exact_warp_at_non_occluded_pixels(monkeypatch) -> Non
     cfg = SyntheticConfig(height=96, width=160, max_disp=40.0, noise=0.0, photometric=False)
     errs_noc, errs_occ = [], []
     for i in range(6):
-        s = syn.render_scene(cfg, np.random.default_rng([3, i]))
-        h, w = s["disp"].shape
-        ys, xs = np.mgrid[0:h, 0:w].astype(np.float32)
-        warped = cv2.remap(s["right"].astype(np.float32), xs - s["disp"], ys, cv2.INTER_LINEAR)
-        err = np.abs(warped - s["left"].astype(np.float32)).max(-1)
-        # Keep pixels whose two right-view neighbours both see the same surface (bilinear is then
-        # exact up to uint8 rounding): no occlusion edge within 2 px.
-        noc = cv2.erode(s["noc"].astype(np.uint8), np.ones((1, 5), np.uint8)).astype(bool)
-        edge = cv2.dilate((np.abs(cv2.Laplacian(s["disp"], cv2.CV_32F)) > 0.01).astype(np.uint8), np.ones((3, 5), np.uint8))
-        keep = noc & ~edge.astype(bool) & (xs - s["disp"] > 1)
-        errs_noc.append(err[keep])
-        errs_occ.append(err[~s["noc"] & (xs - s["disp"] > 1)])
+        visible, occluded = fixtures.warp_errors(syn.render_scene(cfg, np.random.default_rng([3, i])))
+        errs_noc.append(visible)
+        errs_occ.append(occluded)
     noc_err, occ_err = np.concatenate(errs_noc), np.concatenate(errs_occ)
     assert noc_err.size > 10_000
     assert np.percentile(noc_err, 99) <= 1.0  # uint8 rounding of each view

@@ -14,6 +14,8 @@ import torch
 from stereorisk.checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint
 from stereorisk.train import Recipe, get_recipe, stereo_loss, train
 
+from .tolerances import GRAD_ATOL, GRAD_RTOL
+
 TINY = dict(preset="tiny", crop=(64, 128), batch_size=2, workers=0, synthetic_max_disp=32.0,
             colour_aug=True, occlusion_aug=False, val_samples=2, log_every=5, lr=2e-3, final_lr=2e-7)
 
@@ -306,8 +308,8 @@ def test_gradient_accumulation_equals_one_step_over_the_whole_batch() -> None:
     whole = _grads_after_step([batch], recipe)
     accumulated = _grads_after_step(halves, _recipe(batch_size=4, grad_accum=2, clip=1e6))
     assert whole.keys() == accumulated.keys() and len(whole) > 10
-    for name in whole:
-        torch.testing.assert_close(accumulated[name], whole[name], rtol=1e-4, atol=1e-7, msg=name)
+    for name in whole:  # the same kernels, batch reductions in another order (tests/tolerances.py: GRAD_RTOL)
+        torch.testing.assert_close(accumulated[name], whole[name], rtol=GRAD_RTOL, atol=1e-7, msg=name)
     one = _grads_after_step(halves[:1], recipe)  # and it is not just the first micro-batch's gradient
     assert any(not torch.allclose(one[n], whole[n], rtol=1e-2) for n in whole)
 
@@ -336,8 +338,8 @@ def test_activation_checkpointing_changes_neither_gradients_nor_batch_norm_stati
                     {k: v.clone() for k, v in model.state_dict().items()})
     (g_off, s_off), (g_on, s_on) = runs[False], runs[True]
     assert g_off.keys() == g_on.keys()
-    for n in g_off:
-        torch.testing.assert_close(g_on[n], g_off[n], rtol=1e-4, atol=1e-6, msg=n)
+    for n in g_off:  # recomputed activations: the same kernels on the same inputs, sums in another order
+        torch.testing.assert_close(g_on[n], g_off[n], rtol=GRAD_RTOL, atol=GRAD_ATOL, msg=n)
     for k in s_off:  # running means / variances updated once, num_batches_tracked counted once
         torch.testing.assert_close(s_on[k], s_off[k], rtol=1e-5, atol=1e-7, msg=k)
     assert any(k.endswith("num_batches_tracked") and int(v) == 1 for k, v in s_on.items())
@@ -419,3 +421,32 @@ def test_cli_refuses_a_batch_that_does_not_split_and_dry_run_with_resume(tmp_pat
     assert not (tmp_path / "run").exists()  # refused before anything was written
     r = CliRunner().invoke(app, ["train", "--resume", str(tmp_path / "x.pt"), "--dry-run"])
     assert r.exit_code != 0 and "--dry-run" in str(r.exception)
+
+
+def test_photo_pairs_and_zero_shot_augmentation_train_and_validate_per_kind(tmp_path: Path) -> None:
+    """photo_share mixes photo pairs into the training set and into validation, whose metrics come
+    per scene kind and pool to the overall figures; zero_shot_aug renders frames larger than the
+    crop for scale/stretch; the photo-finetune recipe starts from the shipped weights."""
+    from stereorisk.data.mixed import MixedScenes
+    from stereorisk.model import build_model
+    from stereorisk.train import build_datasets
+    from stereorisk.validation import validate
+
+    recipe = _recipe(photo_share=0.5, zero_shot_aug=True, val_samples=4)
+    train_set, val = build_datasets(recipe, 32.0)
+    assert isinstance(train_set, MixedScenes) and train_set[0]["left"].shape == (64 + 32, 128 + 64, 3)
+    names = [val[i]["name"] for i in range(len(val))]
+    assert sum(n.startswith("photo_") for n in names) == 2 and sum(n.startswith("synthetic_") for n in names) == 2
+    torch.manual_seed(0)
+    model = build_model("tiny", max_disp=32.0)
+    m = validate(model, val, torch.device("cpu"), 32.0)
+    assert {"epe", "bad3", "epe_photo", "epe_synthetic", "bad3_photo", "bad3_synthetic"} <= set(m)
+    # pooled over pixels: between the two kinds' figures
+    assert min(m["epe_photo"], m["epe_synthetic"]) - 1e-9 <= m["epe"] <= max(m["epe_photo"], m["epe_synthetic"]) + 1e-9
+    last = load_checkpoint(train(_recipe(photo_share=0.5, zero_shot_aug=True, steps=2, val_every=2, val_samples=2),
+                                 tmp_path / "run"))
+    assert last["step"] == 2 and "val_epe_photo" in last["metrics"] and "val_epe_synthetic" in last["metrics"]
+    with pytest.raises(ValueError, match="generators"):
+        get_recipe("kitti15", data="x", photo_share=0.5)
+    r = get_recipe("photo-finetune")
+    assert r.init == "stereorisk/models/default.pt" and r.photo_share >= 0.5 and r.zero_shot_aug and r.preset == "small"

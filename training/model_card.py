@@ -28,6 +28,8 @@ import tempfile
 from pathlib import Path
 
 CARD_SEED, CARD_SCENES, CARD_SIZE = 2026, 50, "256x512"
+# The fair classical baseline (issue 34): stereorisk.sgbm's mode, block and range fitted per pair.
+SGBM_LABEL = "OpenCV StereoSGBM (MODE_HH, block 5, range fitted per pair; holes filled)"
 TRAINED_ON = "procedural synthetic generator (stereorisk.data.synthetic), CPU, bf16 autocast"
 LIMITS = ("a small demonstration model trained only on procedural synthetic scenes (0-192 px) on a 2-core CPU; "
           "not the paper's benchmark weights: it has never seen a real photograph or a benchmark image")
@@ -41,7 +43,7 @@ def rows(checkpoint: Path, onnx: Path | None) -> list[tuple[str, str, list[str]]
            ("expectation", "expectation (soft-argmin, same weights)", ["--model", str(checkpoint), "--head", "expectation"])]
     if onnx is not None:
         out.append(("onnx", "L1 risk, ONNX (11 unrolled steps, onnxruntime CPU)", ["--model", str(onnx), "--device", "cpu"]))
-    out.append(("sgbm", "OpenCV StereoSGBM (classical baseline, holes filled)", ["--model", "sgbm"]))
+    out.append(("sgbm", SGBM_LABEL, ["--model", "sgbm"]))
     return out
 
 
@@ -135,6 +137,8 @@ def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES
                               "seconds_per_pair": result.get("seconds_per_pair"),
                               **({"iterations": result["iterations"]} if "iterations" in result else {}),
                               **({"own_matches": result["own_matches"]} if "own_matches" in result else {}),
+                              **({"phantoms": result["phantoms"]} if "phantoms" in result else {}),
+                              **({"sgbm_ranges": result["sgbm_ranges"]} if "sgbm_ranges" in result else {}),
                               **({"confidence": {k: result["confidence"][k] for k in ("ause", "aurg", "mean_risk_px", "mean_error_px")}}
                                  if "confidence" in result else {})}
             if key == "risk":

@@ -1,19 +1,28 @@
 #!/usr/bin/env bash
-# Train the shipped model (recipe default-model) in --stop-after segments, resumable on any machine.
+# Train a campaign's model (RECIPE: default-model, the shipped one, or photo-finetune, issue 34's
+# second campaign) in --stop-after segments, resumable on any machine.
 #
-# The resumable state (model, optimizer, scheduler, RNG, step) lives in training/default-model/last.pt,
-# which is committed: a fresh clone continues from it. The run itself writes to runs/default-model/
+# The resumable state (model, optimizer, scheduler, RNG, step) lives in training/$RECIPE/last.pt,
+# which is committed: a fresh clone continues from it. The run itself writes to runs/$RECIPE/
 # (not committed: periodic checkpoints); after each segment its last.pt and TensorBoard logs are
 # copied back here. Usage, from the repository root, in the background:
-#   nohup bash training/run.sh > runs/train.log 2>&1 &
+#   RECIPE=photo-finetune nohup bash training/run.sh > runs/train.log 2>&1 &
 # SEGMENT (steps per segment, default 500) and UNTIL (stop at this step, default: the recipe's end).
+# photo-finetune reads its photographs from runs/photos, installed here on a new machine
+# (training/install_photos.sh: the same Debian packages, the same sorted list, on every machine).
 set -euo pipefail
 cd "$(dirname "$0")/.."
-RUN=runs/default-model
-STATE=training/default-model
+RECIPE=${RECIPE:-default-model}
+RUN=runs/$RECIPE
+STATE=training/$RECIPE
 SEGMENT=${SEGMENT:-500}
 UNTIL=${UNTIL:-0}
 mkdir -p "$RUN" "$STATE"
+NEW=(--recipe "$RECIPE")
+if [ "$RECIPE" = photo-finetune ]; then
+    [ -d runs/photos ] || bash training/install_photos.sh runs/photos
+    NEW+=(--set photo_dir=runs/photos)
+fi
 
 step_of() {  # the step stored in a checkpoint, 0 if there is none
     [ -f "$1" ] || { echo 0; return; }
@@ -28,7 +37,7 @@ fi
 
 while true; do
     step=$(step_of "$RUN/last.pt")
-    total=$(python -c "from stereorisk.train import get_recipe; print(get_recipe('default-model').steps)")
+    total=$(python -c "import sys; from stereorisk.train import get_recipe; print(get_recipe(sys.argv[1]).steps)" "$RECIPE")
     end=$total
     [ "$UNTIL" -gt 0 ] && [ "$UNTIL" -lt "$end" ] && end=$UNTIL
     [ "$step" -ge "$end" ] && break
@@ -37,7 +46,7 @@ while true; do
     if [ -f "$RUN/last.pt" ]; then
         stereorisk train --resume "$RUN/last.pt" --stop-after "$next"
     else
-        stereorisk train --recipe default-model --out "$RUN" --stop-after "$next"
+        stereorisk train "${NEW[@]}" --out "$RUN" --stop-after "$next"
     fi
     cp "$RUN/last.pt" "$STATE/last.pt.tmp" && mv "$STATE/last.pt.tmp" "$STATE/last.pt"
     rm -rf "$STATE/tb.tmp" && cp -r "$RUN/tb" "$STATE/tb.tmp" && rm -rf "$STATE/tb" && mv "$STATE/tb.tmp" "$STATE/tb"

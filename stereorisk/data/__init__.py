@@ -1,16 +1,19 @@
-"""Stereo datasets in their real on-disk layouts, and the procedural synthetic dataset.
+"""Stereo datasets in their real on-disk layouts, and the generators: procedural synthetic scenes,
+pairs made from single photographs (photopairs) and their training mix (mixed).
 
 Every dataset returns a dict of numpy arrays: ``left``, ``right`` uint8 RGB ``[H,W,3]``; ``disp``
 float32 ``[H,W]`` in full-resolution pixels; ``valid`` bool ``[H,W]`` (ground truth present and
 usable); ``noc`` bool ``[H,W]`` where the dataset provides a non-occluded mask; ``name`` (str).
 """
 
-from .base import DatasetLayoutError, StereoDataset
+from .base import DatasetLayoutError, GeneratedStereo, StereoDataset
 from .eth3d import ETH3D
 from .folder import FolderStereo
 from .kitti import KITTI2012, KITTI2015
 from .middlebury import Middlebury
 from .sceneflow import SceneFlow
+from .mixed import MixedScenes
+from .photopairs import PhotoPairConfig, PhotoStereo, render_pair
 from .synthetic import SyntheticConfig, SyntheticStereo, render_scene
 
 DATASETS = {
@@ -30,10 +33,15 @@ __all__ = [
     "KITTI2012",
     "KITTI2015",
     "DatasetLayoutError",
+    "GeneratedStereo",
     "Middlebury",
+    "MixedScenes",
+    "PhotoPairConfig",
+    "PhotoStereo",
     "SceneFlow",
     "StereoDataset",
     "SyntheticConfig",
     "SyntheticStereo",
+    "render_pair",
     "render_scene",
 ]

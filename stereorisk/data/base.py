@@ -1,7 +1,9 @@
-"""The shared dataset base: an index of per-sample files, checked complete at construction."""
+"""The shared dataset bases: an index of per-sample files checked complete at construction
+(:class:`StereoDataset`), and a generator's scenes as a function of (seed, index) (:class:`GeneratedStereo`)."""
 
 from __future__ import annotations
 
+from dataclasses import asdict
 from pathlib import Path
 from typing import Any, Callable
 
@@ -88,3 +90,39 @@ def load_pfm_ground_truth(sample: Sample, disp_path: Path, nocc_path: Path) -> S
     sample["valid"] = finite_mask(sample["disp"])
     sample["noc"] = (_imread(nocc_path, cv2.IMREAD_GRAYSCALE) == 255) & sample["valid"]
     return sample
+
+
+class GeneratedStereo:
+    """``length`` generated pairs: item ``i`` is ``render(config, default_rng([seed, i]))``, named
+    ``<prefix>_<seed>_<index>``. Any integer index is accepted (taken modulo ``length``), so
+    samplers may use a running counter. Subclasses set ``config_class``, ``render`` and ``prefix``;
+    ``overrides`` replace fields of ``config`` (default: ``config_class()``)."""
+
+    name = "generated"
+    prefix = "generated"
+    config_class: type = object
+
+    @staticmethod
+    def render(cfg: Any, rng: np.random.Generator) -> Sample:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def __init__(self, length: int = 10_000, *, seed: int = 0, config: Any = None,
+                 transform: Callable[[Sample], Sample] | None = None, **overrides: Any) -> None:
+        if length < 1:
+            raise ValueError(f"length must be >= 1, got {length}")
+        base = config or self.config_class()
+        self.config = self.config_class(**{**asdict(base), **overrides}) if overrides else base
+        self.length, self.seed, self.transform = length, seed, transform
+
+    def __len__(self) -> int:
+        return self.length
+
+    def __iter__(self):
+        # Explicit, since __getitem__ accepts every integer: the default protocol would never stop.
+        return (self[i] for i in range(self.length))
+
+    def __getitem__(self, i: int) -> Sample:
+        i = int(i) % self.length
+        sample = type(self).render(self.config, np.random.default_rng([self.seed, i]))
+        sample["name"] = f"{self.prefix}_{self.seed}_{i:06d}"
+        return self.transform(sample) if self.transform else sample

@@ -41,12 +41,12 @@ from __future__ import annotations
 
 import functools
 import math
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
 import numpy as np
-from .base import Sample
+from .base import GeneratedStereo, Sample
 
 # scikit-image's bundled photographs (public domain / CC0, see skimage/data/README.txt) used as
 # textures. Deliberately absent: motorcycle_left/right (a real stereo pair with ground truth: real
@@ -410,31 +410,10 @@ def render_scene(cfg: SyntheticConfig, rng: np.random.Generator) -> Sample:
     }
 
 
-class SyntheticStereo:
-    """``length`` procedurally generated scenes; item ``i`` is ``render_scene(cfg, default_rng([seed, i]))``.
+class SyntheticStereo(GeneratedStereo):
+    """``length`` procedurally generated scenes; item ``i`` is ``render_scene(cfg, default_rng([seed, i]))``
+    (:class:`~.base.GeneratedStereo`), named ``synthetic_<seed>_<index>``."""
 
-    Any integer index is accepted (taken modulo ``length``), so samplers may use a running counter.
-    """
-
-    name = "synthetic"
-
-    def __init__(self, length: int = 10_000, *, seed: int = 0, config: SyntheticConfig | None = None,
-                 transform=None, **overrides: Any) -> None:
-        if length < 1:
-            raise ValueError(f"length must be >= 1, got {length}")
-        base = config or SyntheticConfig()
-        self.config = SyntheticConfig(**{**asdict(base), **overrides}) if overrides else base
-        self.length, self.seed, self.transform = length, seed, transform
-
-    def __len__(self) -> int:
-        return self.length
-
-    def __iter__(self):
-        # Explicit, since __getitem__ accepts every integer: the default protocol would never stop.
-        return (self[i] for i in range(self.length))
-
-    def __getitem__(self, i: int) -> Sample:
-        i = int(i) % self.length
-        sample = render_scene(self.config, np.random.default_rng([self.seed, i]))
-        sample["name"] = f"synthetic_{self.seed}_{i:06d}"
-        return self.transform(sample) if self.transform else sample
+    name = prefix = "synthetic"
+    config_class = SyntheticConfig
+    render = staticmethod(render_scene)
