@@ -113,7 +113,10 @@ def _crop(rng: np.random.Generator, photo: np.ndarray, h: int, w: int) -> np.nda
     """A uniformly rescaled (never rotated: gravity stays down), sometimes mirrored ``[h,w,3]`` crop."""
     ph, pw = photo.shape[:2]
     fit = max(h / ph, w / pw)  # the smallest scale that covers the canvas
-    scale = fit * math.exp(rng.uniform(0.0, math.log(max(2.5, 1.0 / fit) if fit < 1 else 1.6)))
+    # from just covering the canvas up to the photograph's own resolution, and at least to 2.5x the
+    # covering scale (a crop of 40 % of the photograph); small photographs (upscaled anyway) to 1.6x
+    top = max(2.5, 1.0 / fit) if fit < 1 else 1.6
+    scale = fit * math.exp(rng.uniform(0.0, math.log(top)))
     x0 = rng.uniform(0, max(pw * scale - w, 0.0))
     y0 = rng.uniform(0, max(ph * scale - h, 0.0))
     m = np.array([[scale, 0, -x0], [0, scale, -y0]], np.float64)
@@ -196,6 +199,19 @@ def _planes(rng: np.random.Generator, labels: np.ndarray, layout: np.ndarray, cf
     return planes
 
 
+def _lands_in(labels: np.ndarray, s: int, plane: np.ndarray, x_r: np.ndarray, y: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Where segment ``s``'s plane ``(a, b, c)`` puts right-view points ``(x_r, y)`` (arrays of one
+    band of rows, px): the left-view ``x_l`` solving ``x_r = x_l - d(x_l, y)``, and whether the
+    photograph's pixel there belongs to ``s`` (the segment covers the point)."""
+    a, b, c = plane
+    x_l = (x_r + a + c * y) / (1.0 - b)
+    col = np.rint(x_l).astype(np.int64)
+    inside = (col >= 0) & (col < labels.shape[1])
+    hit = np.zeros_like(inside)
+    hit[inside] = labels[np.broadcast_to(y, x_l.shape).astype(np.int64)[inside], col[inside]] == s
+    return x_l, hit
+
+
 def render_pair(cfg: PhotoPairConfig, rng: np.random.Generator) -> Sample:
     """One photo pair: ``left``/``right`` uint8 RGB ``[H,W,3]``, exact ``disp`` float32 ``[H,W]`` (px),
     ``valid`` (disparity inside ``[min_disp, max_disp)``) and exact ``noc`` bool ``[H,W]``."""
@@ -217,16 +233,12 @@ def render_pair(cfg: PhotoPairConfig, rng: np.random.Generator) -> Sample:
     right = fill.astype(np.float32).copy()
     zr = np.full((h, w), -np.inf)
     rows = [np.nonzero(np.any(labels == s, axis=1))[0] for s in range(len(planes))]
-    for s, (a, b, c) in enumerate(planes):
+    for s, plane in enumerate(planes):
         if not len(rows[s]):
             continue
         y0, y1 = int(rows[s][0]), int(rows[s][-1]) + 1
         yy, xx = ys[y0:y1], xs[y0:y1]
-        x_l = (xx + a + c * yy) / (1.0 - b)
-        col = np.rint(x_l).astype(np.int64)
-        inside = (col >= 0) & (col < wc)
-        hit = np.zeros_like(inside)
-        hit[inside] = labels[np.nonzero(inside)[0] + y0, col[inside]] == s
+        x_l, hit = _lands_in(labels, s, plane, xx, yy)
         d = x_l - xx
         win = hit & (d > zr[y0:y1])
         if not win.any():
@@ -239,15 +251,11 @@ def render_pair(cfg: PhotoPairConfig, rng: np.random.Generator) -> Sample:
     # Non-occluded: the point lands in the right view and no other segment covers it nearer there.
     x_r = xs - disp
     noc = x_r >= 0
-    for s, (a, b, c) in enumerate(planes):
+    for s, plane in enumerate(planes):
         if not len(rows[s]):
             continue
         y0, y1 = int(rows[s][0]), int(rows[s][-1]) + 1
-        x_l = (x_r[y0:y1] + a + c * ys[y0:y1]) / (1.0 - b)
-        col = np.rint(x_l).astype(np.int64)
-        inside = (col >= 0) & (col < wc)
-        covers = np.zeros_like(inside)
-        covers[inside] = labels[np.nonzero(inside)[0] + y0, col[inside]] == s
+        x_l, covers = _lands_in(labels, s, plane, x_r[y0:y1], ys[y0:y1])
         occ = covers & (own[y0:y1] != s) & (x_l - x_r[y0:y1] > disp[y0:y1] + 1e-6)
         noc[y0:y1] &= ~occ
 
