@@ -84,10 +84,19 @@ def train(
     from stereorisk.train import RECIPES, Recipe, get_recipe
     from stereorisk.train import train as run_training
 
+    resume_amp = None
     if resume is not None:
+        # Precision alone may change on resume (a run recorded in fp32 stays fp32 on a bf16 CPU
+        # unless --set amp=bf16 asks otherwise); every other field is the run's own.
+        other_sets = [item for item in set_ if item.partition("=")[0] != "amp"]
         if any(v is not None for v in (data, preset, head, steps, batch_size, grad_accum, crop, lr, init, seed, workers)) \
-                or set_:
-            raise UserError("--resume continues a run with its own recipe; drop the other recipe options")
+                or other_sets:
+            raise UserError("--resume continues a run with its own recipe; drop the other recipe options "
+                            "(only --set amp=... may change)")
+        for item in set_:
+            resume_amp = item.partition("=")[2]
+            if resume_amp not in ("auto", "off", "bf16", "fp16"):
+                raise UserError(f"--set {item!r}: amp must be auto, off, bf16 or fp16")
         if dry_run:
             raise UserError("--dry-run measures a recipe: pass --recipe (and its options), not --resume")
         out_dir = out or resume.parent
@@ -119,7 +128,8 @@ def train(
         _dry_run(rec, devices)
         return
     try:
-        last = run_training(rec, out_dir, resume=resume, stop_after=stop_after, console=console, force=force)
+        last = run_training(rec, out_dir, resume=resume, stop_after=stop_after, console=console, force=force,
+                            amp=resume_amp)
     except (ValueError, OSError) as exc:
         raise UserError(str(exc).splitlines()[0]) from None
     if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 writes and reports

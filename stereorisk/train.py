@@ -13,6 +13,7 @@ validation in :mod:`stereorisk.validation`.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import itertools
 import math
 import time
@@ -230,14 +231,22 @@ def _check_init_matches(cfg, recipe: Recipe) -> None:
                          f"(differs in {', '.join(diff[:4])}); pass the --preset the checkpoint was trained with")
 
 
+# The precision a checkpoint recorded -> the amp setting that reproduces it on any machine.
+PRECISION_AMP = {"fp32": "off", "bf16": "bf16", "fp16": "fp16"}
+
+
 def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | None = None,
-          stop_after: int | None = None, console=None, force: bool = False) -> Path:
+          stop_after: int | None = None, console=None, force: bool = False, amp: str | None = None) -> Path:
     """Run (or continue) a training run; returns the path of ``last.pt``.
 
     ``resume``: a checkpoint of this run; training continues from its step with its recipe (pass
     ``recipe=None``; a recipe given with ``resume`` is ignored).
     ``stop_after``: stop (with a checkpoint) once this global step is reached, e.g. to split a long
     CPU run into sessions; the schedule still spans ``recipe.steps``.
+    ``amp``: on resume, the precision to continue in (auto | off | bf16 | fp16; it becomes the run's
+    ``recipe.amp``). Without it a resumed run keeps the precision it recorded: ``auto`` resolves
+    by CPU kind, and a run begun in fp32 on an AVX2-only CPU and continued in bf16 on one with
+    AVX512-BF16 diverged within 10 steps (issue 34's photo-finetune, training loss 5 -> 65 px).
     ``force``: start a new run in a folder that holds one (its ``last.pt`` is replaced); without it
     that is a ``ValueError``. Non-finite loss or weights stop the run with :class:`TrainingDiverged`
     (the last good ``last.pt`` is kept).
@@ -258,6 +267,10 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
             recipe = Recipe.from_dict(state["recipe"])
         except (TypeError, ValueError) as exc:
             raise ValueError(f"{resume}: its recipe is not valid ({str(exc).splitlines()[0]})") from None
+        if amp is None and recipe.amp == "auto" and state.get("precision") in PRECISION_AMP:
+            amp = PRECISION_AMP[state["precision"]]
+        if amp is not None:
+            recipe = dataclasses.replace(recipe, amp=amp)
     elif recipe is None:
         raise ValueError("train() needs a recipe unless it resumes a checkpoint")
     out = Path(out_dir)
@@ -283,6 +296,7 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
     if ctx.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None)
     opt, sched, amp_dtype, scaler = optimisation(model, recipe, ctx.device)
+    precision = {None: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}[amp_dtype]
     step = 0
     if state is not None:
         model.load_state_dict(state["model"])
@@ -323,7 +337,7 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
             "package_version": __version__, "step": step, "model": model.state_dict(), "config": model.cfg.to_dict(),
             "recipe": recipe.to_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
             "scaler": scaler.state_dict() if scaler.is_enabled() else None,
-            "rng": {"torch": torch.get_rng_state()}, "metrics": metrics,
+            "rng": {"torch": torch.get_rng_state()}, "metrics": metrics, "precision": precision,
             "date": time.strftime("%Y-%m-%d %H:%M:%S"),
         }
 

@@ -64,6 +64,37 @@ def test_resume_is_bit_exact(tmp_path: Path) -> None:
     assert sorted(p.name for p in (tmp_path / "a").glob("ckpt_*.pt")) == [f"ckpt_{s:07d}.pt" for s in (5, 10, 15, 20)]
 
 
+def test_resume_keeps_the_recorded_precision_on_a_cpu_that_would_choose_another(tmp_path: Path, monkeypatch) -> None:
+    import stereorisk.train as training
+
+    monkeypatch.setattr(training, "cpu_supports_bf16", lambda: False)  # begun on an AVX2-only CPU
+    first = train(_recipe(steps=4, val_every=100, ckpt_every=100), tmp_path, stop_after=2)
+    assert load_checkpoint(first)["precision"] == "fp32"
+    monkeypatch.setattr(training, "cpu_supports_bf16", lambda: True)  # continued where auto means bf16
+    seen = []
+    real = training.optimisation
+    monkeypatch.setattr(training, "optimisation", lambda m, r, d: seen.append(real(m, r, d)[2]) or real(m, r, d))
+    resumed = load_checkpoint(train(None, tmp_path, resume=first, stop_after=3))
+    assert seen == [None] and resumed["precision"] == "fp32" and resumed["recipe"]["amp"] == "off"
+    switched = load_checkpoint(train(None, tmp_path, resume=tmp_path / "last.pt", amp="bf16"))
+    assert seen[-1] == torch.bfloat16 and switched["precision"] == "bf16" and switched["step"] == 4
+
+
+def test_cli_resume_takes_only_amp_from_set(tmp_path: Path) -> None:
+    from typer.testing import CliRunner
+
+    from stereorisk.cli.app import app
+
+    ckpt = train(_recipe(steps=2, val_every=100, ckpt_every=100), tmp_path, stop_after=1)
+    r = CliRunner().invoke(app, ["train", "--resume", str(ckpt), "--set", "lr=1"])
+    assert r.exit_code == 1 and "only --set amp=" in str(r.exception)
+    r = CliRunner().invoke(app, ["train", "--resume", str(ckpt), "--set", "amp=fast"])
+    assert r.exit_code == 1 and "amp must be" in str(r.exception)
+    r = CliRunner().invoke(app, ["train", "--resume", str(ckpt), "--set", "amp=off"])
+    assert r.exit_code == 0, r.output
+    assert load_checkpoint(ckpt)["step"] == 2 and load_checkpoint(ckpt)["recipe"]["amp"] == "off"
+
+
 def test_checkpoint_is_weights_only_loadable(tmp_path: Path) -> None:
     last = train(_recipe(steps=2, val_every=2, ckpt_every=2), tmp_path)
     ckpt = torch.load(last, weights_only=True)  # the safe loader, directly

@@ -8,6 +8,9 @@
 # copied back here. Usage, from the repository root, in the background:
 #   RECIPE=photo-finetune nohup bash training/run.sh > runs/train.log 2>&1 &
 # SEGMENT (steps per segment, default 500) and UNTIL (stop at this step, default: the recipe's end).
+# AMP (off | bf16 | auto) sets the precision a resumed run continues in; by default it keeps the
+# one its checkpoint recorded (photo-finetune began in fp32: its state before step 270 records none,
+# so pass AMP=off; in bf16 on an AVX512-BF16 CPU it diverged, see docs/amp.md).
 # photo-finetune reads its photographs from runs/photos, installed here on a new machine
 # (training/install_photos.sh: the same Debian packages, the same sorted list, on every machine).
 set -euo pipefail
@@ -44,7 +47,7 @@ while true; do
     next=$(( (step / SEGMENT + 1) * SEGMENT ))
     [ "$next" -gt "$end" ] && next=$end
     if [ -f "$RUN/last.pt" ]; then
-        stereorisk train --resume "$RUN/last.pt" --stop-after "$next"
+        stereorisk train --resume "$RUN/last.pt" --stop-after "$next" ${AMP:+--set "amp=$AMP"}
     else
         stereorisk train "${NEW[@]}" --out "$RUN" --stop-after "$next"
     fi
