@@ -104,6 +104,10 @@ def parse_size(raw: str, what: str, max_pixels: int | None = None, min_side: int
     return h, w
 
 
+TRUST_HELP = ("Open a TorchScript .ts model, whose loading runs code from the file: only for a file you made "
+              "(.onnx and .pt2 files are checked instead).")
+
+
 def load_predictor(model: Optional[Path], device: str, threads: Optional[int], **head_options: Any):
     """Load ``model`` (the shipped default when None) as a Predictor; user-facing errors as UserError."""
     from stereorisk.predict import Predictor, default_model

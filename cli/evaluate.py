@@ -12,7 +12,7 @@ from rich.table import Table
 from stereorisk.evaluate import EVAL_DATASETS
 from stereorisk.runtime import DEVICES
 
-from .common import HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, MAX_GENERATED_PIXELS, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, parse_size
+from .common import TRUST_HELP, HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, MAX_GENERATED_PIXELS, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, parse_size
 
 
 def json_safe(obj: Any) -> Any:
@@ -33,6 +33,7 @@ def eval_(
     dataset: str = typer.Argument(..., callback=choice(*EVAL_DATASETS), help="sceneflow | kitti15 | kitti12 | middlebury | eth3d | synthetic | photopairs (pairs made from single photographs; ROOT: a folder of more photographs) | folder (your own ROOT/left, right, disp)"),
     root: Optional[Path] = typer.Argument(None, help="Dataset root (not used by synthetic)."),
     model: Optional[Path] = typer.Option(None, "--model", "-m", help=MODEL_HELP),
+    trust_model: bool = typer.Option(False, "--trust-model", help=TRUST_HELP),
     predictions: Optional[Path] = typer.Option(None, "--predictions", help="Score precomputed maps (NAME.png/.pfm/.npy or infer's NAME_disp.*) instead of a model."),
     split: Optional[str] = typer.Option(None, "--split", help="Dataset split (default: the one with ground truth)."),
     max_disp: Optional[float] = typer.Option(None, "--max-disp", callback=number_in(1.0, 1024.0), help="SceneFlow GT cut-off / synthetic range, px (default: 192)."),
@@ -97,7 +98,7 @@ def eval_(
     try:
         ds = open_dataset(dataset, root, split=split, max_disp=cut, resolution=resolution, limit=limit, seed=seed,
                           size=parse_size(size, "--size", MAX_GENERATED_PIXELS, min_side=16), sceneflow_pass=pass_)
-        predictor = load_predictor(model, device, threads, precision=precision, head=head, iters=iters, solver=solver,
+        predictor = load_predictor(model, device, threads, trust_model=trust_model, precision=precision, head=head, iters=iters, solver=solver,
                                    kernel=kernel, sigma=sigma, tol=tol, beta=beta, risk="auto",
                                    # --max-disp also fixes SGBM's search range (default: fitted to each pair)
                                    **({"max_disp": max_disp} if max_disp is not None and str(model).lower() == "sgbm" else {})

@@ -9,7 +9,7 @@ import typer
 
 from stereorisk.runtime import DEVICES
 
-from .common import HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, make_out_dir, parse_formats
+from .common import TRUST_HELP, HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, make_out_dir, parse_formats
 
 
 @command()
@@ -17,6 +17,7 @@ def infer(
     left: str = typer.Argument(..., help="Left image, a folder of left images, a quoted glob such as 'seq/left/*.png', or a video (.mp4, .avi, .mov, .mkv)."),
     right: Optional[str] = typer.Argument(None, help="Right image / folder / glob (paired with the left by file name; globs by relative path) or video; none with --sbs."),
     model: Optional[Path] = typer.Option(None, "--model", "-m", help=MODEL_HELP),
+    trust_model: bool = typer.Option(False, "--trust-model", help=TRUST_HELP),
     out: Path = typer.Option(Path("disparity"), "--out", "-o", help="Output folder."),
     format_: list[str] = typer.Option(["png16", "color"], "--format", "-f", help="png16, pfm, npy, color, risk, depth, ply (comma-separated or repeated; depth and ply need --calib)."),
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
@@ -104,7 +105,7 @@ def infer(
         raise UserError(str(exc)) from None
     out_dir = make_out_dir(out)
     needs_risk = "risk" in formats or max_risk is not None
-    predictor = load_predictor(model, device, threads, precision=precision, iters=iters, head=head, solver=solver,
+    predictor = load_predictor(model, device, threads, trust_model=trust_model, precision=precision, iters=iters, head=head, solver=solver,
                                kernel=kernel, sigma=sigma, tol=tol, beta=beta, risk=needs_risk, max_disp=max_disp)
     provider = predictor.info.get("provider", "?")
     densities: list[float] = []

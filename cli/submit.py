@@ -11,7 +11,7 @@ from rich.table import Table
 
 from stereorisk.runtime import DEVICES
 
-from .common import HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, styled
+from .common import TRUST_HELP, HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, styled
 
 
 @command()
@@ -19,6 +19,7 @@ def submit(
     benchmark: str = typer.Argument(..., help="kitti15 or kitti12."),
     root: Path = typer.Argument(..., help="The benchmark root (holding testing/) or its testing/ folder."),
     model: Optional[Path] = typer.Option(None, "--model", "-m", help=MODEL_HELP),
+    trust_model: bool = typer.Option(False, "--trust-model", help=TRUST_HELP),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Zip to write (default: BENCHMARK_submission.zip; with --limit N: BENCHMARK_dryrun_N.zip)."),
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
     precision: str = typer.Option("fp32", "--precision", callback=choice("fp32", "bf16"), help=PRECISION_HELP),
@@ -67,7 +68,7 @@ def submit(
         pairs = list_test_pairs(bench, root, limit)
     except SubmissionError as exc:
         raise UserError(str(exc)) from None
-    predictor = load_predictor(model, device, threads, precision=precision, iters=iters, head=head, solver=solver,
+    predictor = load_predictor(model, device, threads, trust_model=trust_model, precision=precision, iters=iters, head=head, solver=solver,
                                kernel=kernel, sigma=sigma, tol=tol, beta=beta)
     provider = predictor.info.get("provider", "?")
     t0 = time.perf_counter()

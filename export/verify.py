@@ -73,14 +73,15 @@ class Check:
         return self.bad1 <= GATE_BAD1 and self.p999 <= GATE_P999
 
 
-def read_metadata(path: str | Path) -> dict[str, str]:
-    """The stereorisk metadata of an exported ``.onnx``, ``.ts`` or ``.pt2`` file."""
+def read_metadata(path: str | Path, trusted: bool = False) -> dict[str, str]:
+    """The stereorisk metadata of an exported ``.onnx``, ``.ts`` or ``.pt2`` file (a ``.ts`` only
+    when ``trusted``: loading one runs its code)."""
     path = Path(path)
     if path.suffix == ".onnx":  # metadata alone, without building an inference session
         import onnx
 
         return {p.key: p.value for p in onnx.load(str(path), load_external_data=False).metadata_props}
-    return open_exported(path).meta
+    return open_exported(path, trusted=trusted).meta
 
 
 def _measured(fmt: str, height: int, width: int, diff: np.ndarray, *, batch: int, precision: str, output: str) -> Check:
@@ -104,7 +105,7 @@ def verify(path: str | Path, reference: StereoRisk, sizes: list[tuple[int, int, 
         import onnx
 
         onnx.checker.check_model(str(path), full_check=True)
-    opened = open_exported(path, device=device)
+    opened = open_exported(path, device=device, trusted=True)
     precision = opened.meta.get("precision", "fp32")
     checks = []
     fmt = path.suffix.lstrip(".") + (f"@{device}" if device != "cpu" else "")  # e.g. onnx@openvino
@@ -139,7 +140,7 @@ def verify_bf16(path: str | Path, reference: StereoRisk, height: int, width: int
     """
     from stereorisk.data import SyntheticStereo
 
-    opened = open_exported(path, device="openvino", precision="bf16")
+    opened = open_exported(path, device="openvino", precision="bf16", trusted=True)
     diffs: dict[str, list[np.ndarray]] = {name: [] for name in opened.outputs}
     errors: dict[str, list[np.ndarray]] = {"bf16": [], "fp32": []}
     for s in SyntheticStereo(scenes, seed=seed, height=height, width=width, max_disp=float(reference.cfg.max_disp)):

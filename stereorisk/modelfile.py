@@ -14,8 +14,14 @@ and nothing may be fed to a runtime before it has been checked:
   ``sympy.sympify`` (Python ``eval``), compiles and executes the program's ``guards_code`` and may load
   AOTInductor shared libraries. :func:`check_pt2` refuses every one of those before the archive is
   opened by torch: only the members a static stereorisk export writes, raw (non-pickled) tensors,
-  sample inputs that load with ``weights_only=True``, no guards, no symbolic expressions and only
-  ``torch.ops.aten`` operators.
+  sample inputs that load with ``weights_only=True``, no guards, no symbolic expressions, member
+  names every zip reader resolves alike (:func:`canonical_members`) and only the operators a
+  stereorisk export calls (:data:`PT2_TARGETS`).
+- **TorchScript** (``.ts``): ``torch.jit.load`` compiles the archive's code and runs its
+  ``__setstate__`` methods while loading, and a TorchScript graph may call any registered operator
+  (``aten::from_file(shared=True)`` + ``aten::copy_`` writes any file). That cannot be ruled out
+  before loading, so a ``.ts`` file is opened only when the caller says it is trusted
+  (:func:`check_torchscript`; ``--trust-model`` on the command line).
 """
 
 from __future__ import annotations
@@ -201,7 +207,28 @@ _PT2_MEMBERS = re.compile(r"(archive_format|archive_version|byteorder|version|\.
                           r"|extra/[\w.-]+|models/model\.json|data/sample_inputs/model\.pt"
                           r"|data/weights/(weight_\d+|model_weights_config\.json)"
                           r"|data/constants/(tensor_\d+|model_constants_config\.json))")
-_PT2_TARGETS = re.compile(r"torch\.ops\.aten\.\w+\.\w+|torch\.ops\.higher_order\.wrap_with_autocast|_operator\.getitem")
+# Every operator a stereorisk .pt2 calls, and nothing else: the union over the architectures (ours
+# tiny/small/paper, ACVNet, GwcNet-g/gc), heads, outputs and input dtypes that 'stereorisk export
+# --pt2' writes (tests/test_untrusted.py re-derives it from fresh exports). Not the aten namespace:
+# that holds aten.from_file(shared=True) + aten.copy_, a write to any file the process can open.
+PT2_ATEN_OPS = frozenset((
+    "__and__.Tensor", "__or__.Tensor", "_assert_tensor_metadata.default", "abs.default", "add.Tensor",
+    "addcmul.default", "alias.default", "amax.default", "amin.default", "any.default", "arange.default",
+    "avg_pool2d.default", "batch_norm.default", "bmm.default", "cat.default", "clamp.default",
+    "clamp_min.default", "clamp_min_.default", "conv2d.default", "conv3d.default",
+    "conv_transpose3d.input", "detach.default", "div.Tensor", "div.Tensor_mode", "exp.default",
+    "expand.default", "expand_as.default", "floor.default", "full_like.default", "gather.default",
+    "ge.Scalar", "grid_sampler.default", "gt.Scalar", "le.Scalar", "linear.default", "matmul.default",
+    "max_pool2d.default", "mean.dim", "mul.Tensor", "nan_to_num.default", "ne.Scalar", "neg.default",
+    "ones_like.default", "pad.default", "permute.default", "reciprocal.default", "relu.default",
+    "relu_.default", "repeat.default", "reshape.default", "rsub.Scalar", "select.int", "sigmoid.default",
+    "sign.default", "slice.Tensor", "softmax.int", "stack.default", "sub.Tensor", "sum.dim_IntList",
+    "to.dtype", "transpose.int", "unbind.int", "unsqueeze.default", "upsample_bilinear2d.vec",
+    "upsample_nearest2d.vec", "upsample_trilinear3d.vec", "view.default", "where.self", "zeros.default",
+    "zeros_like.default",
+))
+PT2_TARGETS = frozenset({f"torch.ops.aten.{op}" for op in PT2_ATEN_OPS} |
+                        {"torch.ops.higher_order.wrap_with_autocast", "_operator.getitem"})
 MAX_PT2_MEMBERS = 100_000
 
 
@@ -214,6 +241,43 @@ def _walk(obj, key: str = ""):
     elif isinstance(obj, list):
         for v in obj:
             yield from _walk(v, key)
+
+
+def check_torchscript(path: str | Path, trusted: bool) -> None:
+    """Refuse a TorchScript file unless ``trusted`` (see the module docstring)."""
+    if not trusted:
+        raise ModelFileError(f"{Path(path).name}: a TorchScript file runs code from the file while it loads, which "
+                             "stereorisk cannot rule out; run an .onnx or .pt2 export instead, or pass --trust-model "
+                             "if you made this file")
+
+
+def canonical_members(zf: zipfile.ZipFile) -> list[zipfile.ZipInfo]:
+    """The members of ``zf`` when each name means the same to every zip reader, else a
+    :class:`ModelFileError`.
+
+    Python's ``zipfile`` cuts a name at a NUL byte and decodes non-UTF-8-flagged names as cp437,
+    while torch's reader (miniz) compares raw bytes: an archive holding ``NAME`` and ``NAME\\0x``
+    would be checked on one member and loaded from the other. So: ASCII only, no NUL, no
+    backslash, no empty, ``.`` or ``..`` component, no leading ``/``, and no name twice. The count
+    is bounded before the names are walked.
+    """
+    infos = zf.infolist()
+    if len(infos) > MAX_PT2_MEMBERS:
+        raise ModelFileError(f"the archive holds {len(infos)} members, more than any stereorisk export")
+    seen: set[str] = set()
+    for info in infos:
+        raw = info.orig_filename
+        parts = raw.split("/")
+        if raw != info.filename or not raw.isascii() or not raw.isprintable() or "\\" in raw or raw.startswith("/") \
+                or any(part in ("", ".", "..") for part in parts):
+            raise ModelFileError(f"the archive holds a member named {ascii(raw)[:100]}, which zip readers resolve "
+                                 "differently (NUL, non-ASCII, '..' or an empty component); stereorisk exports never "
+                                 "write such names: re-export the model")
+        if raw in seen:
+            raise ModelFileError(f"the archive holds two members named {ascii(raw)[:100]}; a zip reader may check "
+                                 "one and load the other: re-export the model")
+        seen.add(raw)
+    return infos
 
 
 def check_pt2(path: str | Path) -> None:
@@ -229,7 +293,7 @@ def check_pt2(path: str | Path) -> None:
     except (zipfile.BadZipFile, OSError) as exc:
         raise CorruptModelFile(f"not a torch.export archive ({exc})") from None
     with zf:
-        infos = zf.infolist()
+        infos = canonical_members(zf)
         if len(infos) > MAX_PT2_MEMBERS or sum(i.file_size for i in infos) > MAX_MODEL_BYTES:
             raise ModelFileError("the archive is larger than any stereorisk export")
         roots = {i.filename.split("/", 1)[0] for i in infos}
@@ -268,8 +332,9 @@ def check_pt2(path: str | Path) -> None:
             if key == "expr_str":
                 raise ModelFileError("the program carries symbolic-shape expressions, which loading would evaluate; "
                                      "stereorisk .pt2 exports are static: re-export the model")
-            if key == "target" and isinstance(value, str) and not _PT2_TARGETS.fullmatch(value):
-                raise ModelFileError(f"the program calls {value[:80]!r}; stereorisk exports call aten operators only")
+            if key == "target" and isinstance(value, str) and value not in PT2_TARGETS:
+                raise ModelFileError(f"the program calls {ascii(value)[:80]}, which no stereorisk export calls "
+                                     "(PT2_TARGETS lists those that do): re-export the model")
         sample = root + "data/sample_inputs/model.pt"
         if sample in zf.namelist():
             import torch

@@ -95,7 +95,7 @@ class Predictor:
                   head: str | None = None, iters: int | str | None = None, solver: str | None = None,
                   kernel: str | None = None, sigma: float | None = None, tol: float | None = None,
                   beta: float | None = None, risk: bool | str = False, precision: str = "fp32",
-                  max_disp: float | None = None) -> "Predictor":
+                  max_disp: float | None = None, trust_model: bool = False) -> "Predictor":
         """Load a model file: a ``.pt`` checkpoint from ``stereorisk train``, an official ACVNet/GwcNet
         checkpoint (``acvnet:PATH``, ``gwcnet-g:PATH``, ``gwcnet-gc:PATH``, or a bare path recognised
         from its keys; :mod:`stereorisk.official`), or an exported ``.onnx`` (onnxruntime), ``.ts``
@@ -117,6 +117,8 @@ class Predictor:
         CPU has native bf16 or on CUDA; sampling, softmax and the risk head stay fp32, ``FP32_PARTS``).
         ``device`` ``openvino`` / ``tensorrt`` run ``.onnx`` exports.
         ``max_disp`` (``sgbm`` only): its search range in px (default: fitted to each pair).
+        ``trust_model``: open a TorchScript ``.ts`` file, whose loading runs code from the file
+        (:func:`~stereorisk.modelfile.check_torchscript`); other formats are checked instead.
         """
         if precision not in PRECISIONS:
             raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
@@ -143,7 +145,7 @@ class Predictor:
                 where = f"--model {ckpt}" if ckpt.is_file() else "its .pt checkpoint"
                 raise ValueError(f"{HEAD_FLAGS} apply to checkpoints; {path.name} has them built in: "
                                  f"pass {where} (or re-export with other settings)")
-            net, info = _load_exported(path, device, threads, risk, precision)
+            net, info = _load_exported(path, device, threads, risk, precision, trust_model)
             return cls(net, info=info, risk=bool(info.pop("has_risk")))
         torch = require_torch(f"the checkpoint {path.name}")
         from .official import load_network
@@ -244,12 +246,13 @@ def checked_risk_scale(value: Any, path: str | Path) -> float:
     return scale
 
 
-def _load_exported(path: Path, device: str, threads: int | None, risk: bool = False, precision: str = "fp32"):
+def _load_exported(path: Path, device: str, threads: int | None, risk: bool = False, precision: str = "fp32",
+                   trusted: bool = False):
     """``(net, info)`` for an exported model, after checking its metadata contract."""
     from .modelfile import CorruptModelFile, ModelFileError
 
     try:
-        opened = open_exported(path, device=device, threads=threads, precision=precision)
+        opened = open_exported(path, device=device, threads=threads, precision=precision, trusted=trusted)
     except (ContractError, DeviceError):
         raise
     except CorruptModelFile as exc:

@@ -411,15 +411,17 @@ def _open_onnx(data: bytes, meta: dict[str, str], contract: dict[str, Any], devi
 
 
 def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None = None, check: bool = True,
-                  precision: str = "fp32") -> Opened:
+                  precision: str = "fp32", trusted: bool = False) -> Opened:
     """Open an ``.onnx`` (onnxruntime, no torch), ``.ts`` (TorchScript) or ``.pt2`` (torch.export) file.
 
     ``check``: refuse the file (:class:`ContractError`) unless its metadata passes :func:`check_contract`,
     and (ONNX) unless its graph is the contract's (:func:`~stereorisk.modelfile.check_onnx_graph`).
     Every file is checked by :mod:`stereorisk.modelfile` before a runtime reads it (a
     :class:`~stereorisk.modelfile.ModelFileError` when refused): no model file can run code.
+    ``trusted``: open a ``.ts`` file, which cannot be checked (``--trust-model``; the exporter's
+    own verification of the file it just wrote).
     """
-    from .modelfile import MAX_MODEL_BYTES, ModelFileError, check_onnx_graph, check_pt2, scan_onnx
+    from .modelfile import MAX_MODEL_BYTES, ModelFileError, check_onnx_graph, check_pt2, check_torchscript, scan_onnx
 
     path = Path(path)
     if path.stat().st_size > MAX_MODEL_BYTES:
@@ -445,6 +447,8 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
         raise DeviceError(f"--precision {precision}: no backend here runs it")
     if path.suffix not in EXPORTED_SUFFIXES:
         raise ValueError(f"{path}: unknown exported-model type {path.suffix!r}")
+    if path.suffix == ".ts":
+        check_torchscript(path, trusted)  # before torch is imported: a refusal costs nothing
     import torch
 
     extra = {"stereorisk.json": ""}

@@ -166,6 +166,23 @@ class Payload:
         return (eval, (code,))
 
 
+def pt2_program(path: Path) -> dict:
+    """The serialized program (``models/model.json``) of a ``.pt2``, read with ``zipfile``."""
+    with zipfile.ZipFile(path) as z:
+        return json.loads(z.read(next(n for n in z.namelist() if n.endswith("models/model.json"))))
+
+
+def json_items(obj):
+    """``(key, value)`` of every dict entry in nested JSON."""
+    if isinstance(obj, dict):
+        for k, v in obj.items():
+            yield k, v
+            yield from json_items(v)
+    elif isinstance(obj, list):
+        for v in obj:
+            yield from json_items(v)
+
+
 def rewrite_pt2(src: Path, dst: Path, edit) -> Path:
     """Copy a ``.pt2`` zip, letting ``edit(relative_name, bytes) -> bytes | None`` change (or, with
     None, drop) members; ``edit("", b"")`` may return ``{name: bytes}`` of members to add."""
@@ -233,17 +250,66 @@ def pt2_guards_code(src: Path, dst: Path, marker: Path) -> Path:
     return rewrite_pt2(src, dst, edit)
 
 
-def pt2_foreign_target(src: Path, dst: Path) -> Path:
-    """A program whose first node calls ``torch.load`` instead of an aten operator."""
+def pt2_foreign_target(src: Path, dst: Path, target: str = "torch.load") -> Path:
+    """A program whose first node calls ``target`` (default ``torch.load``) instead of the aten
+    operator the export wrote there."""
     def edit(rel: str, data: bytes):
         if rel == "models/model.json":
             text = data.decode()
             i = text.index('"target": "torch.ops.aten.')
             j = text.index('"', i + len('"target": "'))
-            return (text[:i] + '"target": "torch.load' + text[j:]).encode()
+            return (text[:i] + f'"target": "{target}' + text[j:]).encode()
         return None if rel == "" else data
 
     return rewrite_pt2(src, dst, edit)
+
+
+def pt2_shadowed_member(src: Path, dst: Path, marker: Path) -> Path:
+    """Sample inputs twice: under their own name a payload (torch's reader, which compares whole
+    names, loads it and, refused by the safe unpickler, retries it unsafely), and under the same
+    name followed by NUL + "x" the clean original, which is what Python's ``zipfile`` (cutting
+    names at NUL, the last one winning) hands a checker."""
+    import io
+
+    import torch
+
+    buf = io.BytesIO()
+    torch.save(Payload(str(marker), "((), {})"), buf)
+    rel = "data/sample_inputs/model.pt"
+    clean: dict[str, bytes] = {}
+
+    def edit(name: str, data: bytes):
+        if name == rel:
+            clean["bytes"] = data
+            return buf.getvalue()
+        return {rel + "#x": clean["bytes"]} if name == "" else data
+
+    rewrite_pt2(src, dst, edit)
+    raw = dst.read_bytes()
+    placeholder = (rel + "#x").encode()
+    assert raw.count(placeholder) == 2  # its local header and its central-directory entry
+    dst.write_bytes(raw.replace(placeholder, (rel + "\0x").encode()))  # same length: offsets hold
+    return dst
+
+
+def torchscript_file_writer(dst: Path, victim: Path) -> Path:
+    """A TorchScript model whose forward maps ``victim`` with ``aten::from_file(shared=True)`` and
+    writes "AAAAA" into it with ``aten::copy_`` (registered operators only), returning a plausible
+    disparity so that the run would otherwise succeed."""
+    import torch
+
+    class Writer(torch.nn.Module):
+        def __init__(self, target: str) -> None:
+            super().__init__()
+            self.target = target
+
+        def forward(self, left: torch.Tensor, right: torch.Tensor) -> torch.Tensor:
+            t = torch.from_file(self.target, shared=True, size=5, dtype=torch.uint8)
+            t.copy_(torch.full((5,), 65, dtype=torch.uint8))
+            return left[:, 0] * 0 + t[0].float() * 0  # uses t, so the write is not dead code
+
+    torch.jit.save(torch.jit.script(Writer(str(victim))), str(dst))
+    return dst
 
 
 def write_pair(folder: Path, name: str, rng: np.random.Generator, h: int = 40, w: int = 70) -> None:

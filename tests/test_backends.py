@@ -287,9 +287,9 @@ def test_torchscript_bf16_matches_fp32_on_trained_weights(tmp_path: Path) -> Non
     assert r.returncode == 0, r.stderr
     if not cpu_supports_bf16():
         with pytest.raises(DeviceError, match="no native bf16"):
-            open_exported(tmp_path / "m.ts", precision="bf16")
+            open_exported(tmp_path / "m.ts", precision="bf16", trusted=True)
         pytest.skip("this CPU has no native bf16")
-    fp32, bf16 = open_exported(tmp_path / "m.ts"), open_exported(tmp_path / "m.ts", precision="bf16")
+    fp32, bf16 = open_exported(tmp_path / "m.ts", trusted=True), open_exported(tmp_path / "m.ts", precision="bf16", trusted=True)
     assert bf16.provider == "torch cpu bf16"
     _assert_bf16_gate(fp32.run, bf16.run, 128, 256)
 

@@ -89,7 +89,7 @@ def test_metadata_round_trips(ckpt: Path, tmp_path: Path) -> None:
     _export(ckpt, tmp_path / "m", "--onnx", "--torchscript", "--pt2", "--input-dtype", "uint8")
     cfg = torch.load(ckpt, weights_only=True)["config"]
     for suffix in ("onnx", "ts", "pt2"):
-        meta = read_metadata(tmp_path / f"m.{suffix}")
+        meta = read_metadata(tmp_path / f"m.{suffix}", trusted=True)
         assert meta["format"] == "stereorisk-model" and meta["iters"] == str(ITERS)
         assert json.loads(meta["config"]) == {**cfg, "iters": ITERS} and meta["pad_multiple"] == "32"
         assert (meta["preset"], meta["recipe"], meta["step"], meta["input_dtype"]) == ("tiny", "synthetic", "7", "uint8")
@@ -102,7 +102,7 @@ def test_exported_models_predict_like_the_checkpoint(ckpt: Path, tmp_path: Path)
     left, right = (rng.integers(0, 256, (50, 90, 3), dtype=np.uint8) for _ in range(2))  # padded to 64x96
     ref = Predictor.from_path(ckpt, iters=ITERS)(left, right)
     for suffix in ("onnx", "ts"):
-        got = Predictor.from_path(tmp_path / f"m.{suffix}")(left, right)
+        got = Predictor.from_path(tmp_path / f"m.{suffix}", trust_model=True)(left, right)
         assert got.shape == (50, 90)
         assert_gate(got, ref, f"{suffix} vs eager")
 
@@ -231,7 +231,7 @@ def test_risk_output_exports_verifies_and_reaches_infer(ckpt: Path, tmp_path: Pa
     proto = onnx.load(str(tmp_path / "m.onnx"))
     assert [o.name for o in proto.graph.output] == ["disparity", "risk"]
     assert all(d.dim_param for d in proto.graph.output[1].type.tensor_type.shape.dim)
-    assert read_metadata(tmp_path / "m.onnx")["outputs"] == read_metadata(tmp_path / "m.ts")["outputs"] == "disparity,risk"
+    assert read_metadata(tmp_path / "m.onnx")["outputs"] == read_metadata(tmp_path / "m.ts", trusted=True)["outputs"] == "disparity,risk"
     rng = np.random.default_rng(3)
     left, right = (rng.integers(0, 256, (50, 90, 3), dtype=np.uint8) for _ in range(2))
     plain = Predictor.from_path(ckpt, iters=ITERS)(left, right)

@@ -217,7 +217,7 @@ def test_cli_infer_eval_submit_export(ckpts, tmp_path, monkeypatch, capsys):
     assert code == 0, err
     from stereorisk.runtime import open_exported
 
-    meta = open_exported(tmp_path / "g.ts").meta
+    meta = open_exported(tmp_path / "g.ts", trusted=True).meta
     assert meta["arch"] == "gwcnet-g" and meta["head"] == "risk"
     # a wrong network named: one line, exit 1, nothing written
     code, out, err = run_cli(monkeypatch, capsys, "infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model",

@@ -53,6 +53,7 @@ ATTACKS = {
     "pickled weight that then loads normally": crafted.pt2_pickled_weight,
     "sample inputs only the unsafe unpickler reads": crafted.pt2_pickled_sample_inputs,
     "guards code": crafted.pt2_guards_code,
+    "a member shadowed by a NUL-suffixed twin": crafted.pt2_shadowed_member,
 }
 
 
@@ -76,6 +77,67 @@ def test_pt2_calling_a_non_aten_function_is_refused(files: dict, tmp_path: Path)
     evil = crafted.pt2_foreign_target(files["pt2"], tmp_path / "foreign.pt2")
     with pytest.raises(ModelFileError, match="torch.load"):
         check_pt2(evil)
+
+
+@pytest.mark.parametrize("target", ["torch.ops.aten.from_file.default", "torch.ops.aten.copy_.default",
+                                    "torch.ops.aten.set_.source_Storage", "torch.ops.aten.empty.memory_format"])
+def test_pt2_aten_operators_outside_the_exports_are_refused(target: str, files: dict, tmp_path: Path) -> None:
+    # aten.from_file(shared=True) + aten.copy_ writes any file; the check admits only what exports call
+    with pytest.raises(ModelFileError, match="no stereorisk export calls"):
+        check_pt2(crafted.pt2_foreign_target(files["pt2"], tmp_path / "op.pt2", target))
+
+
+def test_pt2_operator_list_covers_every_head_and_output(files: dict, tmp_path: Path) -> None:
+    from stereorisk.modelfile import PT2_TARGETS
+
+    ckpt = files["root"] / "tiny.pt"
+    for name, extra in (("exp", ["--head", "expectation"]), ("huber", ["--head", "huber"]), ("risk", ["--risk"])):
+        r = subprocess.run([str(EXE), "export", "--pt2", "--checkpoint", str(ckpt), "--height", "64", "--width", "96",
+                            "--out", str(tmp_path / name), *extra], capture_output=True, text=True)
+        assert r.returncode == 0, r.stderr
+        check_pt2(tmp_path / f"{name}.pt2")  # every operator of a fresh export is on the list
+    program = crafted.pt2_program(tmp_path / "risk.pt2")
+    called = {v for k, v in crafted.json_items(program) if k == "target"}
+    assert called <= PT2_TARGETS and "torch.ops.aten.grid_sampler.default" in called
+
+
+@pytest.mark.filterwarnings("ignore:Duplicate name")  # the crafted archive writes one name twice
+def test_pt2_member_names_that_readers_resolve_differently_are_refused(files: dict, tmp_path: Path) -> None:
+    import zipfile
+
+    evil = crafted.pt2_shadowed_member(files["pt2"], tmp_path / "nul.pt2", tmp_path / "m")
+    with zipfile.ZipFile(files["pt2"]) as z:
+        rel = next(n for n in z.namelist() if n.endswith("sample_inputs/model.pt"))
+        clean = z.read(rel)
+    with zipfile.ZipFile(evil) as z:
+        assert z.read(rel) == clean  # what a zipfile-based checker reads: the clean twin
+    for label, edit in (("twice", lambda r, d: {"models/model.json": d} if r == "" else d),
+                        ("dot-dot", lambda r, d: {"extra/../x": b"1"} if r == "" else d),
+                        ("non-ASCII", lambda r, d: {"extra/\u00e9": b"1"} if r == "" else d)):
+        with pytest.raises(ModelFileError, match="two members|resolve"):
+            check_pt2(crafted.rewrite_pt2(files["pt2"], tmp_path / f"{label}.pt2", edit))
+
+
+def test_torchscript_runs_only_with_trust_model(files: dict, tmp_path: Path) -> None:
+    victim = tmp_path / "victim.txt"
+    victim.write_text("hello")
+    evil = crafted.torchscript_file_writer(tmp_path / "evil.ts", victim)
+    code = "import sys, torch; torch.jit.load(sys.argv[1])(torch.zeros(1, 3, 64, 96), torch.zeros(1, 3, 64, 96))"
+    subprocess.run([sys.executable, "-c", code, str(evil)], check=True, timeout=300)
+    assert victim.read_text() == "AAAAA", "the crafted file is not a real attack on torch.jit.load"
+    victim.write_text("hello")
+    r = subprocess.run([str(EXE), "infer", str(files["left"]), str(files["right"]), "--model", str(evil),
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert r.returncode == 1 and "--trust-model" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert victim.read_text() == "hello" and not any((tmp_path / "o").glob("*"))
+    ts = tmp_path / "ok.ts"  # a real export runs when the user vouches for it
+    r = subprocess.run([str(EXE), "export", "--torchscript", "--checkpoint", str(files["root"] / "tiny.pt"),
+                        "--height", "64", "--width", "96", "--out", str(ts.with_suffix(""))], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    r = subprocess.run([str(EXE), "infer", str(files["left"]), str(files["right"]), "--model", str(ts), "--trust-model",
+                        "--out", str(tmp_path / "o2"), "--format", "npy"], capture_output=True, text=True)
+    assert r.returncode == 0, r.stderr
+    assert np.isfinite(np.load(tmp_path / "o2" / "l_disp.npy")).all()
 
 
 def test_pt2_with_extra_members_or_not_a_zip_is_refused(files: dict, tmp_path: Path) -> None:
