@@ -19,7 +19,7 @@ import typer
 import stereorisk
 
 from . import doctor, evaluate, export, infer, submit, synthetic, train  # noqa: F401  (registers the commands)
-from .common import UserError, app, console, err_console, print_error
+from .common import FLAG, UserError, app, console, err_console, escape_controls, print_error
 
 __all__ = ["UserError", "app", "main"]
 
@@ -32,7 +32,7 @@ def _version(value: bool) -> None:
 
 @app.callback()
 def _root(
-    version: bool = typer.Option(False, "--version", callback=_version, is_eager=True, help="Print the version and exit."),
+    version: bool = typer.Option(False, "--version", metavar=FLAG, callback=_version, is_eager=True, help="Print the version and exit."),
 ) -> None:
     """Stereo Risk command line."""
 
@@ -66,6 +66,8 @@ def main() -> None:
         print_error(str(exc))
         sys.exit(1)
     except typer.TyperException as exc:  # usage errors: click's message and usage line, exit 2
+        if isinstance(getattr(exc, "message", None), str):  # it may quote a file name the user passed
+            exc.message = escape_controls(exc.message)
         show = getattr(exc, "show", None)
         if show is not None:
             show()

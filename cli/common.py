@@ -31,22 +31,43 @@ _WIDTH = None if sys.stdout.isatty() or os.environ.get("COLUMNS") else 200
 # markup/emoji off: what is printed holds user text (paths, messages naming files), and rich would
 # read "[red]" or "[/]" in a path as markup (eating it, or failing on it) and ":x:" as an emoji;
 # styled pieces are built as rich Text instead.
-console = Console(width=_WIDTH, markup=False, emoji=False)
-err_console = Console(stderr=True, soft_wrap=True, markup=False, emoji=False)  # one-line errors stay one line
+_BIDI = {chr(c) for c in (*range(0x202A, 0x202F), *range(0x2066, 0x206A))}
+
+
+def escape_controls(text: str) -> str:
+    """``text`` with every control character (C0 including newline, DEL, C1) and bidirectional
+    override written as an escape (``\\x1b``, ``\\n``, ``\\u202e``): a file or zip-member name
+    holding ESC sequences or newlines must not clear the screen, set the title or forge a
+    ``wrote ...`` / ``error:`` line."""
+    if text.isprintable():
+        return text
+    return "".join(c if c.isprintable() and c not in _BIDI else c.encode("unicode_escape").decode("ascii") for c in text)
+
+
+class _Console(Console):
+    """A rich Console that renders every string it is given through :func:`escape_controls`
+    (table cells too: rich renders them with ``render_str``); rich's own styling is unaffected."""
+
+    def render_str(self, text: str, **kwargs):
+        return super().render_str(escape_controls(text), **kwargs)
+
+
+console = _Console(width=_WIDTH, markup=False, emoji=False)
+err_console = _Console(stderr=True, soft_wrap=True, markup=False, emoji=False)  # one-line errors stay one line
 
 
 def styled(text: str, style: str):
     """``text`` in a rich ``style`` (the consoles interpret no markup)."""
     from rich.text import Text
 
-    return Text(text, style=style)
+    return Text(escape_controls(text), style=style)
 
 
 def print_error(message: str) -> None:
     """The one error line: ``error: MESSAGE  (set STEREORISK_DEBUG=1 ...)`` on stderr."""
     from rich.text import Text
 
-    err_console.print(Text.assemble(("error:", "bold red"), f" {message}  (set STEREORISK_DEBUG=1 for a traceback)"))
+    err_console.print(Text.assemble(("error:", "bold red"), f" {escape_controls(message)}  (set STEREORISK_DEBUG=1 for a traceback)"))
 
 
 class UserError(Exception):
@@ -87,7 +108,11 @@ def parse_recipe_value(field_name: str, raw: str, current: Any, annotation: str 
         raise UserError(f"--set {field_name}: expected {article} {kind.__name__}, got {raw!r}") from None
 
 
+# A boolean option's metavar: none. Typer >= 0.2x renders a flag as "--swap <bool>" unless its
+# metavar is set, which reads as if it took a value (it does not: --swap, not --swap true).
+FLAG = ""
 MAX_GENERATED_PIXELS = 4096 * 4096  # synthetic scenes: larger ones take minutes each and GBs of memory
+MAX_SYNTHETIC_COUNT = 100_000  # pairs per 'synthetic' run: 2.5x SceneFlow; names are listed up front
 
 
 def parse_size(raw: str, what: str, max_pixels: int | None = None, min_side: int = 1) -> tuple[int, int]:
@@ -193,6 +218,15 @@ def threads_value(value: Optional[int]) -> Optional[int]:
     cores = os.cpu_count() or 1
     if value is not None and not 1 <= value <= cores:
         raise typer.BadParameter(f"must be 1-{cores} (this machine has {cores} CPU cores), got {value}")
+    return value
+
+
+def workers_value(value: Optional[int]) -> Optional[int]:
+    """``--workers``: 0 up to this machine's CPU count (each worker is a process that generates or
+    decodes pairs; more than the cores only compete with training for them)."""
+    cores = os.cpu_count() or 1
+    if value is not None and value > cores:
+        raise typer.BadParameter(f"must be 0-{cores} (this machine has {cores} CPU cores), got {value}")
     return value
 
 

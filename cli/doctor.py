@@ -25,18 +25,14 @@ def doctor(
 
     Example: stereorisk doctor samples/synthetic/left/0007_000000.png samples/synthetic/right/0007_000000.png
     """
-    import cv2
-
     from stereorisk.doctor import diagnose
     from stereorisk.io import ImageReadError, read_image
 
-    try:
-        images = [read_image(p) for p in (left, right)]
+    try:  # one checked decode per file, which also says how many channels it stores
+        read = [read_image(p, stored_channels=True) for p in (left, right)]
     except ImageReadError as exc:
         raise UserError(str(exc)) from None
-    # the channel count as stored (read_image has already refused unsafe files; it converts to RGB)
-    raw = [cv2.imread(str(p), cv2.IMREAD_UNCHANGED) for p in (left, right)]
-    images = [im[..., 0] if r is not None and r.ndim == 2 else im for im, r in zip(images, raw)]
+    images = [im[..., 0] if channels == 1 else im for im, channels in read]
     checks = diagnose(*images, max_disp=max_disp)
     table = Table(title=f"{left.name} / {right.name}")
     for col in ("check", "measured", "verdict", "fix"):

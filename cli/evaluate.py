@@ -12,7 +12,7 @@ from rich.table import Table
 from stereorisk.evaluate import EVAL_DATASETS
 from stereorisk.runtime import DEVICES
 
-from .common import TRUST_HELP, HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, MAX_GENERATED_PIXELS, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, parse_size
+from .common import FLAG, TRUST_HELP, HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, MAX_GENERATED_PIXELS, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, parse_size
 
 
 def json_safe(obj: Any) -> Any:
@@ -33,7 +33,7 @@ def eval_(
     dataset: str = typer.Argument(..., callback=choice(*EVAL_DATASETS), help="sceneflow | kitti15 | kitti12 | middlebury | eth3d | synthetic | photopairs (pairs made from single photographs; ROOT: a folder of more photographs) | folder (your own ROOT/left, right, disp)"),
     root: Optional[Path] = typer.Argument(None, help="Dataset root (not used by synthetic)."),
     model: Optional[Path] = typer.Option(None, "--model", "-m", help=MODEL_HELP),
-    trust_model: bool = typer.Option(False, "--trust-model", help=TRUST_HELP),
+    trust_model: bool = typer.Option(False, "--trust-model", metavar=FLAG, help=TRUST_HELP),
     predictions: Optional[Path] = typer.Option(None, "--predictions", help="Score precomputed maps (NAME.png/.pfm/.npy or infer's NAME_disp.*) instead of a model."),
     split: Optional[str] = typer.Option(None, "--split", help="Dataset split (default: the one with ground truth)."),
     max_disp: Optional[float] = typer.Option(None, "--max-disp", callback=number_in(1.0, 1024.0), help="SceneFlow GT cut-off / synthetic range, px (default: 192)."),
@@ -53,7 +53,7 @@ def eval_(
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
     precision: str = typer.Option("fp32", "--precision", callback=choice("fp32", "bf16"), help=PRECISION_HELP),
     plots: Optional[Path] = typer.Option(None, "--plots", help="Write the risk map's sparsification curves (PNG) into this folder."),
-    force: bool = typer.Option(False, "--force", help="Overwrite an existing --json file (and plot)."),
+    force: bool = typer.Option(False, "--force", metavar=FLAG, help="Overwrite an existing --json file (and plot)."),
     threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
 ) -> None:
     """Score a model on a benchmark, computed the way the benchmark computes it.
@@ -87,6 +87,12 @@ def eval_(
     if json_out is not None and json_out.exists() and not force:  # checked before minutes of evaluation
         raise UserError(f"--json {json_out} exists already; pass --force to overwrite or choose another file")
     plot_path = plots / f"sparsification_{dataset}.png" if plots is not None else None
+    # never write into what this run reads (ground truth, saved maps, the model), --force or not
+    read_from = [p.resolve() for p in (root, predictions, model) if p is not None and str(p).lower() != "sgbm"]
+    for flag, target in (("--json", json_out), ("--plots", plot_path)):
+        if target is not None and any(target.resolve() == r or r in target.resolve().parents for r in read_from):
+            raise UserError(f"{flag} {target} lies in what this run reads ({', '.join(map(str, read_from))}); "
+                            "write it elsewhere")
     if plot_path is not None:
         if plots.exists() and not plots.is_dir():
             raise UserError(f"--plots {plots}: exists and is not a folder; choose a folder path")
@@ -185,7 +191,7 @@ def eval_(
 
         plots.mkdir(parents=True, exist_ok=True)
         try:
-            plot_sparsification(conf, plot_path, f"{dataset}: sparsification of the risk map")
+            plot_sparsification(conf, plot_path, f"{dataset}: sparsification of the risk map", exclusive=not force)
         except ValueError as exc:
             raise UserError(str(exc)) from None
         console.print(f"wrote {plot_path}")

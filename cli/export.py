@@ -8,21 +8,21 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from .common import KERNEL_HELP, KERNELS, SIGMA_HELP, HEADS, BETA_HELP, UserError, choice, command, console, err_console, number_in, require_torch_for, styled
+from .common import FLAG, KERNEL_HELP, KERNELS, SIGMA_HELP, HEADS, BETA_HELP, UserError, choice, command, console, err_console, number_in, require_torch_for, styled
 
 
 @command("export")
 def export_(
     checkpoint: Path = typer.Option(..., "--checkpoint", "-c", help="A .pt checkpoint written by stereorisk train, or an official ACVNet/GwcNet checkpoint (ARCH:PATH, or a path recognised from its keys)."),
-    onnx_: bool = typer.Option(False, "--onnx", help="Write an ONNX model (onnxruntime, TensorRT)."),
-    torchscript: bool = typer.Option(False, "--torchscript", help="Write a TorchScript model (.ts, libtorch)."),
-    pt2: bool = typer.Option(False, "--pt2", help="Write a torch.export program (.pt2)."),
-    weights: bool = typer.Option(False, "--weights", help="Also write NAME.pt: the checkpoint without optimizer state (for shipping)."),
+    onnx_: bool = typer.Option(False, "--onnx", metavar=FLAG, help="Write an ONNX model (onnxruntime, TensorRT)."),
+    torchscript: bool = typer.Option(False, "--torchscript", metavar=FLAG, help="Write a TorchScript model (.ts, libtorch)."),
+    pt2: bool = typer.Option(False, "--pt2", metavar=FLAG, help="Write a torch.export program (.pt2)."),
+    weights: bool = typer.Option(False, "--weights", metavar=FLAG, help="Also write NAME.pt: the checkpoint without optimizer state (for shipping)."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Output path: NAME (writes NAME.onnx, NAME.ts, ...) or a file such as m.onnx, taken as given (default: next to the checkpoint)."),
     iters: int = typer.Option(11, "--iters", min=1, max=64, help="Unrolled bisection steps (11 resolve 192 px to 0.05 px)."),
     height: int = typer.Option(384, "--height", min=32, max=8192, help="Export (and check) height, a multiple of 32."),
     width: int = typer.Option(1248, "--width", min=32, max=8192, help="Export (and check) width, a multiple of 32."),
-    dynamic: bool = typer.Option(False, "--dynamic", help="Symbolic batch, height and width (multiples of 32)."),
+    dynamic: bool = typer.Option(False, "--dynamic", metavar=FLAG, help="Symbolic batch, height and width (multiples of 32)."),
     opset: int = typer.Option(17, "--opset", min=16, max=23, help="ONNX opset, 16-20 (legacy exporter) or 16-23 (dynamo); GridSample needs >= 16."),
     exporter: str = typer.Option("legacy", "--exporter", callback=choice("legacy", "dynamo"), help="ONNX exporter: legacy (TorchScript-based) or dynamo."),
     input_dtype: str = typer.Option("float32", "--input-dtype", callback=choice("float32", "uint8"), help="Input tensor type: float32 or uint8 (both 0-255)."),
@@ -31,11 +31,11 @@ def export_(
     kernel: Optional[str] = typer.Option(None, "--kernel", callback=choice(*KERNELS), help=KERNEL_HELP),
     sigma: Optional[float] = typer.Option(None, "--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP),
     beta: Optional[float] = typer.Option(None, "--beta", callback=number_in(0.01, 1024.0), help=BETA_HELP),
-    fp16: bool = typer.Option(False, "--fp16", help="ONNX in fp16 for the CUDA provider (sampling, softmax and risk head stay fp32); writes NAME-fp16.onnx."),
-    risk: bool = typer.Option(False, "--risk", help="Second output 'risk' (B x H x W): the refined stage's minimum L1 risk per pixel (px; a confidence map)."),
-    strict: bool = typer.Option(False, "--strict", help="Exit 1 when verification fails (the file is kept either way)."),
-    force: bool = typer.Option(False, "--force", help="Overwrite existing output files (never the checkpoint itself)."),
-    check_bf16: bool = typer.Option(False, "--check-bf16", help="Also gate OpenVINO bf16 against fp32 eager on 4 synthetic scenes (bad-1px <= 5 %, EPE vs ground truth at most 2 % above fp32; for trained weights)."),
+    fp16: bool = typer.Option(False, "--fp16", metavar=FLAG, help="ONNX in fp16 for the CUDA provider (sampling, softmax and risk head stay fp32); writes NAME-fp16.onnx."),
+    risk: bool = typer.Option(False, "--risk", metavar=FLAG, help="Second output 'risk' (B x H x W): the refined stage's minimum L1 risk per pixel (px; a confidence map)."),
+    strict: bool = typer.Option(False, "--strict", metavar=FLAG, help="Exit 1 when verification fails (the file is kept either way)."),
+    force: bool = typer.Option(False, "--force", metavar=FLAG, help="Overwrite existing output files (never the checkpoint itself)."),
+    check_bf16: bool = typer.Option(False, "--check-bf16", metavar=FLAG, help="Also gate OpenVINO bf16 against fp32 eager on 4 synthetic scenes (bad-1px <= 5 %, EPE vs ground truth at most 2 % above fp32; for trained weights)."),
     calibrate_risk: int = typer.Option(0, "--calibrate-risk", min=0, max=4096, help="Fit risk_scale (mean risk = mean |error|) on this many held-out synthetic scenes and store it in the metadata (e.g. 64; for trained weights)."),
 ) -> None:
     """Export a checkpoint with the bisection unrolled into static ops, then verify it against PyTorch.
@@ -121,7 +121,7 @@ def benchmark(
     device: str = typer.Option("auto", "--device", help="auto also measures onnxruntime's CUDA provider when present; cpu skips it."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Write every number to this JSON file."),
     markdown_out: Optional[Path] = typer.Option(None, "--markdown", help="Write Markdown tables for the docs to this file."),
-    heads_only: bool = typer.Option(False, "--heads-only", help="Only what the disparity head costs (no exports, no runtimes): minutes."),
+    heads_only: bool = typer.Option(False, "--heads-only", metavar=FLAG, help="Only what the disparity head costs (no exports, no runtimes): minutes."),
 ) -> None:
     """Latency (median over repeats), peak memory and achieved GFLOP/s of PyTorch eager, TorchScript,
     onnxruntime (CPU; CUDA fp32/fp16 when available) and OpenVINO on the same weights and inputs; then

@@ -9,7 +9,7 @@ import typer
 
 from stereorisk.runtime import DEVICES
 
-from .common import TRUST_HELP, HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, make_out_dir, parse_formats
+from .common import FLAG, TRUST_HELP, HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, make_out_dir, parse_formats
 
 
 @command()
@@ -17,7 +17,7 @@ def infer(
     left: str = typer.Argument(..., help="Left image, a folder of left images, a quoted glob such as 'seq/left/*.png', or a video (.mp4, .avi, .mov, .mkv)."),
     right: Optional[str] = typer.Argument(None, help="Right image / folder / glob (paired with the left by file name; globs by relative path) or video; none with --sbs."),
     model: Optional[Path] = typer.Option(None, "--model", "-m", help=MODEL_HELP),
-    trust_model: bool = typer.Option(False, "--trust-model", help=TRUST_HELP),
+    trust_model: bool = typer.Option(False, "--trust-model", metavar=FLAG, help=TRUST_HELP),
     out: Path = typer.Option(Path("disparity"), "--out", "-o", help="Output folder."),
     format_: list[str] = typer.Option(["png16", "color"], "--format", "-f", help="png16, pfm, npy, color, risk, depth, ply (comma-separated or repeated; depth and ply need --calib)."),
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
@@ -31,16 +31,16 @@ def infer(
     beta: Optional[float] = typer.Option(None, "--beta", callback=number_in(0.01, 1024.0), help=BETA_HELP),
     threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
     color_max: Optional[float] = typer.Option(None, "--color-max", callback=number_in(1.0, 1024.0), help="Disparity (px) drawn white in color maps (default: each frame's max; with --video the model's range, for every frame)."),
-    swap: bool = typer.Option(False, "--swap", help="The views are swapped (stereorisk doctor says so): LEFT holds the right camera's images; outputs keep LEFT's names."),
+    swap: bool = typer.Option(False, "--swap", metavar=FLAG, help="The views are swapped (stereorisk doctor says so): LEFT holds the right camera's images; outputs keep LEFT's names."),
     scale: float = typer.Option(1.0, "--scale", callback=number_in(0.05, 1.0), help="Run the model on the pair downscaled by this factor (for disparities beyond its range; stereorisk doctor suggests one); maps come back at the input size in its pixels."),
-    sbs: bool = typer.Option(False, "--sbs", help="LEFT is one side-by-side video (left view in the left half)."),
+    sbs: bool = typer.Option(False, "--sbs", metavar=FLAG, help="LEFT is one side-by-side video (left view in the left half)."),
     video: Optional[Path] = typer.Option(None, "--video", help="Also write a colour video (.mp4) of the disparity, one colour scale for every frame (--color-max, default the model's range)."),
     fps: Optional[float] = typer.Option(None, "--fps", callback=number_in(0.1, 1000.0), help="Frame rate of --video (default: the input video's, 10 for image sequences)."),
     calib: Optional[Path] = typer.Option(None, "--calib", help="The pair's calibration for --format depth,ply: KITTI calib_cam_to_cam.txt (or calib/NNNNNN.txt), Middlebury calib.txt, OpenCV stereo YAML/XML (Q or P1/P2) or the right camera's ROS CameraInfo YAML."),
     max_depth: float = typer.Option(100.0, "--max-depth", callback=number_in(0.01, 1e5), help="Farthest point (m) kept in a point cloud (--format ply)."),
     max_risk: Optional[float] = typer.Option(None, "--max-risk", callback=number_in(0.0, 1024.0), help="Sparse maps: pixels whose risk (expected |error|, px) is above this are invalid (0 in KITTI PNG, NaN in PFM/NPY); prints the density."),
     max_disp: Optional[float] = typer.Option(None, "--max-disp", callback=number_in(1.0, 1024.0), help="--model sgbm only: its search range, px (default: fitted to each pair's feature matches)."),
-    force: bool = typer.Option(False, "--force", help="Overwrite existing output files."),
+    force: bool = typer.Option(False, "--force", metavar=FLAG, help="Overwrite existing output files."),
 ) -> None:
     """Predict disparity maps for one stereo pair or many (folders or globs matched by file name).
 
@@ -71,7 +71,7 @@ def infer(
 
     from stereorisk.calibration import CalibrationError, read_calibration
     from stereorisk.infer import (GEOMETRY_FORMATS, Geometry, PairError, adapted, check_targets, find_pairs, output_paths,
-                                  run_pairs, sparsify, write_outputs)
+                                  run_pairs, scaled_size, sparsify, write_outputs)
     from stereorisk.io import ImageReadError
 
     from stereorisk.video import ColourVideo, VideoError, is_video, video_pairs
@@ -95,8 +95,11 @@ def infer(
     try:
         if is_video(left):
             pairs, load, source_fps = video_pairs(Path(left), Path(right) if right is not None else None, sbs)
-        elif sbs or right is None:
-            raise UserError("--sbs reads a side-by-side video file" if sbs else "pass RIGHT: the right image, folder or glob")
+        elif sbs:
+            raise UserError("--sbs reads a side-by-side video file")
+        elif right is None:  # a usage error (exit 2), like any missing argument
+            raise typer.BadParameter("missing: pass the right image, folder or glob (or --sbs for a side-by-side video)",
+                                     param_hint="RIGHT")
         else:
             pairs = find_pairs(left, right)
         targets = {p: output_paths(p, out, formats) for p in pairs}
@@ -111,7 +114,11 @@ def infer(
     densities: list[float] = []
 
     fixed_max = color_max if color_max is not None or video is None else float(predictor.info.get("max_disp") or 192.0)
-    movie = ColourVideo(video, fps or source_fps, fixed_max) if video is not None else None
+    if video is not None:
+        inputs = {q.resolve() for p in pairs for q in (Path(p.left), Path(p.right))}
+        if video.resolve() in inputs:
+            raise UserError(f"--video {video} is one of the inputs; name the colour video another file")
+    movie = ColourVideo(video, fps or source_fps, fixed_max, exclusive=not force) if video is not None else None
 
     def sink(pair, out) -> None:
         disp, risk, left_rgb = out
@@ -134,14 +141,18 @@ def infer(
             task = bar.add_task("infer", total=len(pairs))
             run = adapted(predictor.predict, swap=swap, scale=scale)
             # the sink gets the left view too: point-cloud colours without decoding it again (videos: the frame)
+            fits = getattr(predictor, "check_size", None)  # networks; SGBM has no size limit of its own
             stats = run_pairs(lambda l, r: (*run(l, r), r if swap else l), pairs, sink,
-                              progress=lambda n: bar.update(task, completed=n), load=load)
+                              progress=lambda n: bar.update(task, completed=n), load=load,
+                              check=None if fits is None else lambda h, w: fits(*scaled_size(h, w, scale)))
         if movie is not None:
             movie.close()
             movie = None
     except (ImageReadError, ValueError) as exc:  # CalibrationError (a size mismatch), VideoError: ValueErrors
         raise UserError(str(exc).splitlines()[0]) from None
     except FileExistsError as exc:
+        if "symbolic link" in str(exc.strerror):
+            raise UserError(f"{exc.filename}: {exc.strerror}; remove it or choose another --out") from None
         raise UserError(f"{exc.filename}: {exc.strerror}; another run writes into {out_dir}: give each run its own --out") from None
     except OSError as exc:
         where = f" ({exc.filename})" if exc.filename else ""

@@ -11,7 +11,7 @@ from rich.table import Table
 
 from stereorisk.runtime import DEVICES
 
-from .common import TRUST_HELP, HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, styled
+from .common import FLAG, TRUST_HELP, HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, styled
 
 
 @command()
@@ -19,7 +19,7 @@ def submit(
     benchmark: str = typer.Argument(..., help="kitti15 or kitti12."),
     root: Path = typer.Argument(..., help="The benchmark root (holding testing/) or its testing/ folder."),
     model: Optional[Path] = typer.Option(None, "--model", "-m", help=MODEL_HELP),
-    trust_model: bool = typer.Option(False, "--trust-model", help=TRUST_HELP),
+    trust_model: bool = typer.Option(False, "--trust-model", metavar=FLAG, help=TRUST_HELP),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Zip to write (default: BENCHMARK_submission.zip; with --limit N: BENCHMARK_dryrun_N.zip)."),
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
     precision: str = typer.Option("fp32", "--precision", callback=choice("fp32", "bf16"), help=PRECISION_HELP),
@@ -32,7 +32,7 @@ def submit(
     beta: Optional[float] = typer.Option(None, "--beta", callback=number_in(0.01, 1024.0), help=BETA_HELP),
     threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
     limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Dry run on the first N pairs (not uploadable)."),
-    force: bool = typer.Option(False, "--force", help="Overwrite an existing zip."),
+    force: bool = typer.Option(False, "--force", metavar=FLAG, help="Overwrite an existing zip."),
 ) -> None:
     """Write a ready-to-upload KITTI 2015 / 2012 stereo submission zip.
 
@@ -80,7 +80,8 @@ def submit(
             task = bar.add_task("submit", total=len(pairs))
             archive = SubmissionZip(bench, tmp)
             try:
-                stats = run_pairs(predictor, pairs, archive.add, progress=lambda n: bar.update(task, completed=n))
+                stats = run_pairs(predictor, pairs, archive.add, progress=lambda n: bar.update(task, completed=n),
+                                  check=getattr(predictor, "check_size", None))
             finally:
                 archive.close()
     except (ImageReadError, ValueError) as exc:

@@ -6,17 +6,17 @@ from pathlib import Path
 
 import typer
 
-from .common import MAX_GENERATED_PIXELS, UserError, number_in, command, console, make_out_dir, parse_size
+from .common import FLAG, MAX_GENERATED_PIXELS, MAX_SYNTHETIC_COUNT, UserError, number_in, command, console, make_out_dir, parse_size
 
 
 @command()
 def synthetic(
     out: Path = typer.Option(..., "--out", "-o", help="Folder to write the pairs into (created)."),
-    count: int = typer.Option(8, "--count", "-n", min=1, help="Number of pairs."),
+    count: int = typer.Option(8, "--count", "-n", min=1, max=MAX_SYNTHETIC_COUNT, help="Number of pairs (at most 100,000: SceneFlow has 39,000)."),
     seed: int = typer.Option(0, "--seed", help="Scene seed: the same seed and index give the same scene."),
     size: str = typer.Option("256x512", "--size", help="Image size HEIGHTxWIDTH."),
     max_disp: float = typer.Option(192.0, "--max-disp", callback=number_in(1.0, 1024.0), help="Exclusive upper bound of the disparities (px)."),
-    force: bool = typer.Option(False, "--force", help="Overwrite existing files."),
+    force: bool = typer.Option(False, "--force", metavar=FLAG, help="Overwrite existing files."),
 ) -> None:
     """Write procedurally generated stereo pairs with exact ground truth.
 
@@ -36,11 +36,11 @@ def synthetic(
         ds = SyntheticStereo(count, seed=seed, height=h, width=w, max_disp=max_disp)
     except ValueError as exc:
         raise UserError(str(exc)) from None
-    names = [f"{seed:04d}_{i:06d}" for i in range(count)]
+    names = [ds.sample_name(i) for i in range(count)]  # as eval synthetic names them; at most MAX_SYNTHETIC_COUNT
     parts = ("left/{}.png", "right/{}.png", "disp/{}.png", "disp/{}.pfm", "noc/{}.png")
-    existing = [out / p.format(n) for n in names for p in parts if (out / p.format(n)).exists()]
-    if existing and not force:
-        raise UserError(f"{existing[0]} exists; pass --force to overwrite")
+    existing = next((out / p.format(n) for n in names for p in parts if (out / p.format(n)).exists()), None)
+    if existing is not None and not force:
+        raise UserError(f"{existing} exists; pass --force to overwrite")
     for sub in ("left", "right", "disp", "noc"):
         make_out_dir(out / sub)
     for i, name in enumerate(names):

@@ -9,7 +9,7 @@ from typing import Any, Optional
 import typer
 from rich.table import Table
 
-from .common import HEADS, UserError, choice, command, console, parse_recipe_value, parse_size, require_torch_for
+from .common import FLAG, HEADS, UserError, workers_value, choice, command, console, parse_recipe_value, parse_size, require_torch_for
 
 
 @command()
@@ -58,12 +58,12 @@ def train(
     lr: Optional[float] = typer.Option(None, "--lr", help="Peak learning rate of the OneCycle schedule."),
     init: Optional[Path] = typer.Option(None, "--init", help="Start from this checkpoint's weights (fine-tuning)."),
     seed: Optional[int] = typer.Option(None, "--seed", help="Seed of initialisation, data order and augmentation."),
-    workers: Optional[int] = typer.Option(None, "--workers", min=0, help="Data-loading worker processes."),
+    workers: Optional[int] = typer.Option(None, "--workers", min=0, callback=workers_value, help="Data-loading worker processes (at most the CPU count)."),
     resume: Optional[Path] = typer.Option(None, "--resume", help="Continue the run of this checkpoint (its recipe is used)."),
     stop_after: Optional[int] = typer.Option(None, "--stop-after", min=1, help="Stop with a checkpoint at this step (resume later)."),
     set_: list[str] = typer.Option([], "--set", help="Override any recipe field: --set field=value (repeatable)."),
-    force: bool = typer.Option(False, "--force", help="Start a new run in a folder that holds one (replaces its last.pt)."),
-    dry_run: bool = typer.Option(False, "--dry-run", help="Train nothing: measure one step of the recipe (peak memory per device, time) and exit."),
+    force: bool = typer.Option(False, "--force", metavar=FLAG, help="Start a new run in a folder that holds one (replaces its last.pt)."),
+    dry_run: bool = typer.Option(False, "--dry-run", metavar=FLAG, help="Train nothing: measure one step of the recipe (peak memory per device, time) and exit."),
     devices: int = typer.Option(1, "--devices", min=1, max=4096, help="With --dry-run: the number of processes (GPUs) to plan the per-device batch for."),
 ) -> None:
     """Train Stereo Risk. Multi-GPU / multi-node: launch the same command with torchrun.

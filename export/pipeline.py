@@ -138,6 +138,16 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
             raise ValueError(f"the export would overwrite the checkpoint it reads ({checkpoint}); choose another --out")
         if path.exists() and not options.force:
             raise ValueError(f"{path} exists already; pass --force to overwrite or choose another --out")
+    # tracing and verifying run the network at the export size (and batch 2 at half of it, --dynamic):
+    # refuse a size that cannot fit before minutes of tracing end in a MemoryError
+    from stereorisk.runtime import available_memory_bytes, pair_memory_bytes
+
+    free = available_memory_bytes()
+    need = max(pair_memory_bytes(model.cfg.to_dict(), h * batch, w, "torch") for batch, h, w in options.sizes())
+    if free is not None and need > free:
+        raise ValueError(f"exporting at {options.height}x{options.width} runs the network at that size, which needs about "
+                         f"{need / 1e9:.1f} GB ({free / 1e9:.1f} GB is free); export at a smaller --height/--width "
+                         "(with --dynamic the file runs at any size)")
     calibration, scale = None, float(ckpt.get("risk_scale", 1.0))
     if options.calibrate_risk:
         from stereorisk.confidence import calibrate

@@ -5,7 +5,15 @@ runtime path (``stereorisk infer`` / ``eval`` / ``submit`` with an ``.onnx`` mod
 without PyTorch (``pip install stereorisk``; training and export: ``pip install "stereorisk[train]"``).
 """
 
+import os
 from importlib import import_module
+
+# OpenCV reads its decoder limit once, when cv2 loads: set it here, in the package's first import,
+# before any stereorisk module (doctor, data, submit ...) imports cv2. A backstop: every image is
+# also checked from its header first (io.declared_image_size). A user's own setting wins.
+OPENCV_MAX_PIXELS = 100_000_000
+os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(OPENCV_MAX_PIXELS))
+
 from importlib.metadata import PackageNotFoundError, version
 
 from .config import PAD_MULTIPLE, PRESETS, ModelConfig, get_config

@@ -37,6 +37,9 @@ class CalibrationError(ValueError):
     """A calibration file that cannot be read or does not describe a rectified stereo pair."""
 
 
+MAX_PRINCIPAL_PX = 100_000  # bound on cx, cy, doffs when a file gives no image size
+
+
 @dataclass(frozen=True)
 class StereoCalibration:
     """A rectified pair's geometry: ``f``/``fy`` (px), ``cx``/``cy`` (px) of the left camera,
@@ -61,6 +64,18 @@ class StereoCalibration:
         if not 1e-4 <= self.baseline <= 100.0:
             raise CalibrationError(f"{self.source}: baseline {self.baseline:g} m is not a stereo rig's (expected 0.1 mm "
                                    "to 100 m); is the right camera's matrix the left one's, or are the cameras swapped?")
+        # The principal point lies on or near the image, and doffs (cx_right - cx_left) is at most
+        # an image width: beyond that every point is at infinity or behind the camera (an empty
+        # or absurd cloud). Without the image size, 1e5 px bounds both (no sensor is that wide).
+        w, h = self.size if self.size is not None else (MAX_PRINCIPAL_PX, MAX_PRINCIPAL_PX)
+        if self.size is not None and min(self.size) < 1:
+            raise CalibrationError(f"{self.source}: image size {w}x{h} px is not a camera's")
+        if not (-w <= self.cx <= 2 * w and -h <= self.cy <= 2 * h):
+            raise CalibrationError(f"{self.source}: principal point ({self.cx:g}, {self.cy:g}) px lies far off a "
+                                   f"{w}x{h} image; check cx/cy (in px of this resolution)")
+        if not -w / 2 <= self.doffs <= w:
+            raise CalibrationError(f"{self.source}: doffs {self.doffs:g} px (cx_right - cx_left) is outside "
+                                   f"[{-w / 2:g}, {w:g}] for a {w} px wide image: no disparity would give a positive depth")
 
     def check_size(self, width: int, height: int, what: str = "the pair") -> None:
         """A :class:`CalibrationError` when the file names another image size than ``what``'s."""
@@ -131,6 +146,10 @@ def read_middlebury(path: Path) -> StereoCalibration:
     if missing:
         raise CalibrationError(f"{path}: no {missing[0]}= line; not a Middlebury calib.txt")
     k0, k1 = (_numbers(kv[k], f"{path}: {k}", 9).reshape(3, 3) for k in ("cam0", "cam1"))
+    # rectified views share focal lengths and the principal point's row (cx may differ: doffs)
+    if not np.allclose([k1[0, 0], k1[1, 1], k1[1, 2]], [k0[0, 0], k0[1, 1], k0[1, 2]], rtol=1e-3, atol=0.5):
+        raise CalibrationError(f"{path}: cam1 has another focal length or principal row than cam0 (f {k0[0, 0]:g} vs "
+                               f"{k1[0, 0]:g}, cy {k0[1, 2]:g} vs {k1[1, 2]:g}); a rectified pair's cameras share them")
     baseline_mm = float(_numbers(kv["baseline"], f"{path}: baseline", 1)[0])
     doffs = float(_numbers(kv["doffs"], f"{path}: doffs", 1)[0]) if "doffs" in kv else k1[0, 2] - k0[0, 2]
     size = None
@@ -140,16 +159,42 @@ def read_middlebury(path: Path) -> StereoCalibration:
                              doffs=doffs, size=size, source=str(path))
 
 
+MAX_NESTING = 16  # a stereo calibration nests 2-3 levels; OpenCV's parsers recurse per level
+
+
+def _check_opencv_text(path: Path, text: str) -> None:
+    """Refuse what OpenCV's YAML/XML parsers would expand or recurse on before they see it: XML
+    entities and DOCTYPEs (entity bombs), YAML anchors and aliases, nesting deeper than
+    :data:`MAX_NESTING` (indentation, brackets or XML tags)."""
+    if re.search(r"<!(ENTITY|DOCTYPE)", text, flags=re.I):
+        raise CalibrationError(f"{path}: holds XML entity or DOCTYPE declarations, which a calibration file never needs")
+    if re.search(r"(^|[\s:\[,-])[&*][A-Za-z0-9_]", text, flags=re.M):
+        raise CalibrationError(f"{path}: holds YAML anchors or aliases (&name / *name); write the values out")
+    depth = deepest = 0
+    for token in re.finditer(r"[\[{]|[\]}]|<[A-Za-z_][^>]*?(?<!/)>|</[^>]*>", text):
+        t = token.group()
+        depth += 1 if t in "[{" or (t.startswith("<") and not t.startswith("</")) else -1
+        deepest = max(deepest, depth)
+    indents = [len(line) - len(line.lstrip(" ")) for line in text.splitlines() if line.strip()]
+    if deepest > MAX_NESTING or (indents and max(indents) > 2 * MAX_NESTING * 4):
+        raise CalibrationError(f"{path}: nested deeper than {MAX_NESTING} levels; not a calibration file")
+
+
 def _opencv_storage(path: Path):
     import cv2
 
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
-    except cv2.error as exc:
-        raise CalibrationError(f"{path}: OpenCV cannot parse it ({str(exc).strip().splitlines()[-1][:100]})") from None
+    except (cv2.error, SystemError, ValueError) as exc:  # some syntax errors surface as SystemError
+        raise CalibrationError(f"{path}: OpenCV cannot parse it ({_last_line(exc)})") from None
     if not fs.isOpened():
         raise CalibrationError(f"{path}: OpenCV cannot open it as YAML or XML")
     return fs
+
+
+def _last_line(exc: BaseException) -> str:
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return (lines[-1] if lines else type(exc).__name__)[:100]
 
 
 def _matrix(node, rows: int, cols: int, where: str) -> np.ndarray | None:
@@ -176,6 +221,9 @@ def _matrix(node, rows: int, cols: int, where: str) -> np.ndarray | None:
 def read_opencv(path: Path) -> StereoCalibration:
     """OpenCV stereo calibration (YAML / XML): ``Q`` (``cv2.stereoRectify``), or ``P1`` and ``P2``;
     or a ROS CameraInfo YAML of the right camera (``projection_matrix``/``P``)."""
+    import cv2
+
+    _check_opencv_text(path, path.read_text(errors="replace"))
     fs = _opencv_storage(path)
     try:
         node = lambda *names: next((fs.getNode(n) for n in names if not fs.getNode(n).empty()), fs.getNode(names[0]))  # noqa: E731
@@ -186,6 +234,8 @@ def read_opencv(path: Path) -> StereoCalibration:
         q = _matrix(node("Q"), 4, 4, f"{path}: Q")
         p1, p2 = _matrix(node("P1"), 3, 4, f"{path}: P1"), _matrix(node("P2"), 3, 4, f"{path}: P2")
         ros = _matrix(node("projection_matrix", "P"), 3, 4, f"{path}: projection_matrix")
+    except (cv2.error, SystemError, ValueError, TypeError, OverflowError) as exc:  # a node of another type
+        raise CalibrationError(f"{path}: not a stereo calibration OpenCV can read ({_last_line(exc)})") from None
     finally:
         fs.release()
     if q is not None:
@@ -207,7 +257,14 @@ def read_opencv(path: Path) -> StereoCalibration:
 
 
 def read_calibration(path: str | Path) -> StereoCalibration:
-    """Read any supported calibration file (see the module docstring), chosen by its content."""
+    """Read any supported calibration file (see the module docstring), chosen by its content.
+    Arithmetic on the file's numbers raises no numpy warnings: an overflow gives a non-finite
+    value, refused in one line by :class:`StereoCalibration`."""
+    with np.errstate(all="ignore"):
+        return _read_calibration(path)
+
+
+def _read_calibration(path: str | Path) -> StereoCalibration:
     path = checked_file(path, MAX_CALIB_BYTES, CalibrationError, "calibration file", "any calibration file")
     head = path.read_bytes()[:4096]
     if b"\0" in head:

@@ -91,8 +91,9 @@ def fit_risk_scale(err_sum: float, risk_sum: float) -> float:
     return float(err_sum / risk_sum)
 
 
-def plot_sparsification(summary: dict, path: Path, title: str) -> Path:
-    """Write the mean sparsification curves of ``summary`` (:func:`summarise`) as a PNG at ``path``."""
+def plot_sparsification(summary: dict, path: Path, title: str, exclusive: bool = False) -> Path:
+    """Write the mean sparsification curves of ``summary`` (:func:`summarise`) as a PNG at ``path``
+    (``exclusive``: a file created there meanwhile is a ``FileExistsError``, never replaced)."""
     try:
         import matplotlib
 
@@ -114,7 +115,7 @@ def plot_sparsification(summary: dict, path: Path, title: str) -> Path:
     ax.grid(alpha=0.3)
     ax.legend()
     fig.tight_layout()
-    with atomic_path(path) as tmp:
+    with atomic_path(path, exclusive=exclusive) as tmp:
         fig.savefig(tmp, format="png")
     plt.close(fig)
     return path

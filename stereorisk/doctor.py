@@ -14,6 +14,8 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
+from .runtime import MIN_SIZE
+
 RATIO = 0.75  # Lowe's ratio test
 MIN_MATCHES = 20  # fewer and the geometric checks cannot tell
 MAX_DY = 1.0  # px, median |vertical offset| of a rectified pair's matches
@@ -63,6 +65,10 @@ def diagnose(left: np.ndarray, right: np.ndarray, max_disp: float = 192.0) -> li
         checks.append(Check("size", f"{left.shape[1]}x{left.shape[0]} vs {right.shape[1]}x{right.shape[0]}", "fail",
                             "the views must have one size: use the rectified pair from one calibration"))
         return checks
+    if min(left.shape[:2]) < MIN_SIZE:  # below what any predictor runs on (and ORB's pyramid)
+        checks.append(Check("size", f"{left.shape[1]}x{left.shape[0]}", "fail",
+                            f"pass a pair of at least {MIN_SIZE}x{MIN_SIZE} px"))
+        return checks
     checks.append(Check("size", f"{left.shape[1]}x{left.shape[0]}", "ok"))
     channels = [1 if im.ndim == 2 else im.shape[2] for im in (left, right)]
     if channels[0] != channels[1]:
@@ -78,8 +84,10 @@ def diagnose(left: np.ndarray, right: np.ndarray, max_disp: float = 192.0) -> li
                         "lock or match the cameras' exposure and gain" if rel > EXPOSURE else ""))
     m = matches(left, right)
     if len(m) < MIN_MATCHES:
-        checks.append(Check("matches", f"{len(m)} feature matches", "warn",
-                            "too few to check rectification, order and range: a low-texture or very different pair"))
+        # unchecked is not fine: without matches nothing below can be verified
+        checks.append(Check("matches", f"{len(m)} feature matches (at least {MIN_MATCHES} needed)", "fail",
+                            "too few to check rectification, order and range: a low-texture or very different pair; "
+                            "check the rig on a textured scene"))
         return checks
     checks.append(Check("matches", f"{len(m)} feature matches", "ok"))
     dy = float(np.median(np.abs(m[:, 1])))

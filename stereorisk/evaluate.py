@@ -56,7 +56,7 @@ def open_dataset(name: str, root: str | Path | None, *, split: str | None = None
 def read_prediction(folder: Path, name: str) -> np.ndarray:
     """A precomputed map named after the left image: ``NAME.png`` (KITTI 16-bit), ``.pfm`` or ``.npy``,
     or what ``stereorisk infer`` writes for it (``NAME_disp.png`` / ``.pfm`` / ``.npy``)."""
-    from .io import read_kitti_disparity, read_pfm
+    from .io import read_kitti_disparity, read_npy_disparity, read_pfm
 
     for stem, ext in ((s, e) for s in (name, f"{name}_disp") for e in (".png", ".pfm", ".npy")):
         p = folder / f"{stem}{ext}"
@@ -66,13 +66,7 @@ def read_prediction(folder: Path, name: str) -> np.ndarray:
                 return np.where(valid, disp, 0.0).astype(np.float32)
             if ext == ".pfm":
                 return read_pfm(p)
-            try:  # allow_pickle=False: a .npy holding objects is refused, never unpickled
-                arr = np.load(p, allow_pickle=False)
-            except (ValueError, OSError) as exc:
-                raise ValueError(f"{p}: not a readable .npy array ({str(exc).splitlines()[0][:120]})") from None
-            if arr.ndim != 2 or arr.dtype.kind not in "fiu":
-                raise ValueError(f"{p}: a {arr.dtype} array of shape {arr.shape}; expected a 2-D disparity map (px)")
-            return arr.astype(np.float32)
+            return read_npy_disparity(p)
     raise FileNotFoundError(f"no prediction for {name} in {folder} (expected {name}.png, .pfm or .npy, "
                             f"or {name}_disp.png/.pfm/.npy as stereorisk infer writes them)")
 
@@ -167,6 +161,9 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
                 conf.append(entry)
         if progress:
             progress(i + 1, n)
+    if not any(b["all"]["mask"].any() for b in bands):  # an empty table is not a score
+        raise ValueError(f"none of the {n} pair(s) has a ground-truth pixel to score (every disparity is missing, "
+                         f"invalid or at/above the {max_disp:g} px cut-off); check the ground-truth files")
     score = {
         "sceneflow": lambda xs: metrics.sceneflow(xs, max_disp=max_disp),
         "kitti15": metrics.kitti15, "kitti12": metrics.kitti12, "middlebury": metrics.middlebury,

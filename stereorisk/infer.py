@@ -19,7 +19,7 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 
 from .colormap import disparity_to_color, risk_to_color
-from .io import atomic_path, read_image, write_depth_png, write_image, write_kitti_disparity, write_npy, write_pfm
+from .io import atomic_path, declared_image_size, read_image, write_depth_png, write_image, write_kitti_disparity, write_npy, write_pfm
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
 FORMATS = ("png16", "pfm", "npy", "color", "risk", "depth", "ply")
@@ -194,6 +194,23 @@ def _write_ply(path: Path, geometry: Geometry, depth: np.ndarray, exclusive: boo
         write_ply(tmp, points, colors)
 
 
+def scaled_size(height: int, width: int, scale: float) -> tuple[int, int]:
+    """``(height, width)`` px the model runs at for an input of that size under ``--scale``."""
+    return (height, width) if scale == 1.0 else (max(16, round(height * scale)), max(16, round(width * scale)))
+
+
+def read_pair(pair: "Pair", check: Callable[[int, int], None] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """The pair's images (uint8 RGB ``[H,W,3]``), after what their headers declare: the two sizes
+    equal and ``check(height, width)`` passed (e.g. the model's memory check), so that a pair that
+    cannot run is refused before either file is decoded."""
+    (lw, lh), (rw, rh) = declared_image_size(pair.left), declared_image_size(pair.right)
+    if (lw, lh) != (rw, rh):
+        raise ValueError(f"left image {lw}x{lh} and right image {rw}x{rh} differ in size; pass a rectified pair of equal size")
+    if check is not None:
+        check(lh, lw)
+    return read_image(pair.left), read_image(pair.right)
+
+
 def adapted(predict: Callable[[np.ndarray, np.ndarray], tuple], *, swap: bool = False, scale: float = 1.0):
     """``predict`` for pairs that need it (``stereorisk doctor`` says which): ``swap`` exchanges the
     views (the files given as left are the right camera's); ``scale`` < 1 runs the model on the pair
@@ -207,8 +224,8 @@ def adapted(predict: Callable[[np.ndarray, np.ndarray], tuple], *, swap: bool = 
         if scale == 1.0:
             return predict(left, right)
         h, w = left.shape[:2]
-        size = (max(16, round(w * scale)), max(16, round(h * scale)))
-        small = [cv2.resize(im, size, interpolation=cv2.INTER_AREA) for im in (left, right)]
+        sh, sw = scaled_size(h, w, scale)
+        small = [cv2.resize(im, (sw, sh), interpolation=cv2.INTER_AREA) for im in (left, right)]
         out = predict(*small)
         return tuple(None if m is None else cv2.resize(m, (w, h), interpolation=cv2.INTER_LINEAR) / np.float32(scale)
                      for m in out)
@@ -229,11 +246,12 @@ class RunStats:
 
 def run_pairs(predict: Callable[[np.ndarray, np.ndarray], Any], pairs: list[Pair],
               sink: Callable[[Pair, Any], None], progress: Callable[[int], None] | None = None,
-              prefetch: int = 2, load: Callable[[Pair], tuple[np.ndarray, np.ndarray]] | None = None) -> RunStats:
+              prefetch: int = 2, load: Callable[[Pair], tuple[np.ndarray, np.ndarray]] | None = None,
+              check: Callable[[int, int], None] | None = None) -> RunStats:
     """Predict every pair, calling ``sink(pair, predict(left, right))`` for each, in order.
 
-    ``load(pair)`` reads a pair's images (default: its two files; videos: the next frames, called in
-    order, :func:`stereorisk.video.video_pairs`).
+    ``load(pair)`` reads a pair's images (default: its two files, :func:`read_pair` with ``check``;
+    videos: the next frames, called in order, :func:`stereorisk.video.video_pairs`).
 
     Reading the next pairs and running ``sink`` happen on helper threads while the model computes
     (OpenCV and onnxruntime release the GIL), so a run costs about its pure inference time.
@@ -249,7 +267,7 @@ def run_pairs(predict: Callable[[np.ndarray, np.ndarray], Any], pairs: list[Pair
             for pair in pairs:
                 if stop.is_set():
                     return
-                item = (pair, *(load(pair) if load is not None else (read_image(pair.left), read_image(pair.right))))
+                item = (pair, *(load(pair) if load is not None else read_pair(pair, check)))
                 while not stop.is_set():
                     try:
                         loaded.put(item, timeout=0.1)
@@ -291,8 +309,8 @@ def run_pairs(predict: Callable[[np.ndarray, np.ndarray], Any], pairs: list[Pair
 
 
 def iter_existing(paths: Iterable[dict[str, Path]]) -> Iterator[Path]:
-    """The paths among ``paths`` that exist already."""
+    """The paths among ``paths`` that exist already (a dangling symbolic link counts: it is in the way)."""
     for group in paths:
         for p in group.values():
-            if p.exists():
+            if p.exists() or p.is_symlink():
                 yield p

@@ -13,12 +13,10 @@ import tempfile
 from collections.abc import Iterator
 from pathlib import Path
 
-# OpenCV's own decoder limit, read once when cv2 loads: a backstop for formats whose header
-# image_size() does not parse (TIFF, WebP). Set before the import; a user's own setting wins.
-os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(100_000_000))
+import cv2
+import numpy as np
 
-import cv2  # noqa: E402
-import numpy as np  # noqa: E402
+from . import OPENCV_MAX_PIXELS  # the package set it in the environment before any import of cv2
 
 __all__ = [
     "read_image",
@@ -31,36 +29,125 @@ __all__ = [
 ]
 
 
+def one_line(exc: BaseException, limit: int = 200) -> str:
+    """The first non-empty line of an exception's message (its type name if it has none), cut
+    to ``limit`` characters: libraries raise multi-line messages with their own stack dumps."""
+    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
+    return (lines[0] if lines else type(exc).__name__)[:limit]
+
+
 class ImageReadError(ValueError):
     """A file that is missing or cannot be decoded as an image."""
 
 
 # Caps on what a file handed to the tool may make it allocate: 100 MP per image (a 12 MP photo is
 # 12; KITTI 0.5) and 1 GiB per file (a 100 MP 16-bit PPM is 600 MB).
-MAX_IMAGE_PIXELS = 100_000_000
+MAX_IMAGE_PIXELS = OPENCV_MAX_PIXELS
 MAX_FILE_BYTES = 1 << 30
 
 
-def image_size(head: bytes) -> tuple[int, int] | None:
-    """``(width, height)`` declared by the first bytes of a PNG, JPEG, BMP or PNM/PFM file (the
-    header, read before anything is decoded); None for other formats or a header not understood."""
-    if head[:8] == b"\x89PNG\r\n\x1a\n" and len(head) >= 24:
-        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
-    if head[:2] == b"BM" and len(head) >= 26:
-        return abs(int.from_bytes(head[18:22], "little", signed=True)), abs(int.from_bytes(head[22:26], "little", signed=True))
-    if head[:2] == b"\xff\xd8":  # JPEG: walk the markers to the first start-of-frame
-        i = 2
-        while i + 9 <= len(head):
-            if head[i] != 0xFF:
-                return None
-            marker, length = head[i + 1], int.from_bytes(head[i + 2:i + 4], "big")
-            if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-                return int.from_bytes(head[i + 7:i + 9], "big"), int.from_bytes(head[i + 5:i + 7], "big")
-            i += 2 + length
+def _at(src, i: int, n: int) -> bytes:
+    """``n`` bytes at offset ``i`` of ``src`` (bytes, or a binary file read with seeks)."""
+    if isinstance(src, (bytes, bytearray, memoryview)):
+        return bytes(src[i:i + n])
+    src.seek(i)
+    return src.read(n)
+
+
+MAX_JPEG_SEGMENTS = 100_000  # markers walked before the frame header (a real file has ~20)
+
+
+def _jpeg_size(src) -> tuple[int, int] | None:
+    # Walk the segments to the first start-of-frame wherever it lies (APP segments of any size
+    # come first: a header check bounded to the first bytes is passed by one 64 KiB APP1).
+    i = 2
+    for _ in range(MAX_JPEG_SEGMENTS):
+        seg = _at(src, i, 9)
+        if len(seg) < 4 or seg[0] != 0xFF:
+            return None
+        marker = seg[1]
+        if marker == 0xFF:  # fill byte
+            i += 1
+            continue
+        if 0xD0 <= marker <= 0xD7 or marker == 0x01:  # standalone markers: no length
+            i += 2
+            continue
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            return (int.from_bytes(seg[7:9], "big"), int.from_bytes(seg[5:7], "big")) if len(seg) == 9 else None
+        if marker in (0xD9, 0xDA):  # end of image or scan data before any frame header
+            return None
+        i += 2 + int.from_bytes(seg[2:4], "big")
+    return None
+
+
+def _tiff_size(src) -> tuple[int, int] | None:
+    # The first IFD (OpenCV decodes the first page): ImageWidth (256) and ImageLength (257).
+    order = "little" if _at(src, 0, 2) == b"II" else "big"
+    offset = int.from_bytes(_at(src, 4, 4), order)
+    count = int.from_bytes(_at(src, offset, 2), order)
+    if not 0 < count <= 4096:
         return None
-    if head[:1] == b"P" and head[1:2] in b"123456fF":
+    table = _at(src, offset + 2, 12 * count)
+    found: dict[int, int] = {}
+    for k in range(len(table) // 12):
+        tag, kind = int.from_bytes(table[12 * k:12 * k + 2], order), int.from_bytes(table[12 * k + 2:12 * k + 4], order)
+        if tag in (256, 257) and kind in (3, 4):  # SHORT or LONG
+            value = table[12 * k + 8:12 * k + 12]
+            found[tag] = int.from_bytes(value[:2] if kind == 3 else value, order)
+    return (found[256], found[257]) if len(found) == 2 else None
+
+
+def _webp_size(src) -> tuple[int, int] | None:
+    head = _at(src, 0, 30)
+    kind = head[12:16]
+    if kind == b"VP8 " and len(head) >= 30:
+        return int.from_bytes(head[26:28], "little") & 0x3FFF, int.from_bytes(head[28:30], "little") & 0x3FFF
+    if kind == b"VP8L" and len(head) >= 25:
+        bits = int.from_bytes(head[21:25], "little")
+        return (bits & 0x3FFF) + 1, ((bits >> 14) & 0x3FFF) + 1
+    if kind == b"VP8X" and len(head) >= 30:
+        return int.from_bytes(head[24:27], "little") + 1, int.from_bytes(head[27:30], "little") + 1
+    return None
+
+
+def image_format(head: bytes) -> str | None:
+    """The image format that the first bytes name, of those whose size stereorisk reads from the
+    header (png, jpeg, bmp, pnm, tiff, webp); None for any other bytes."""
+    if head[:8] == b"\x89PNG\r\n\x1a\n":
+        return "png"
+    if head[:2] == b"\xff\xd8":
+        return "jpeg"
+    if head[:2] == b"BM":
+        return "bmp"
+    if head[:1] == b"P" and head[1:2] in b"123456fF" and len(head) > 2:
+        return "pnm"
+    if head[:4] in (b"II*\x00", b"MM\x00*"):
+        return "tiff"
+    if head[:4] == b"RIFF" and head[8:12] == b"WEBP":
+        return "webp"
+    return None
+
+
+def image_size(src) -> tuple[int, int] | None:
+    """``(width, height)`` declared by the header of a PNG, JPEG, BMP, PNM/PFM, TIFF or WebP
+    image, read before anything is decoded. ``src``: the file's bytes, or a binary file (then
+    structures beyond the first bytes are read with seeks: a JPEG's frame header after large APP
+    segments, a TIFF's first IFD). None for other formats or a header not understood."""
+    head = _at(src, 0, 64)
+    fmt = image_format(head)
+    if fmt == "png" and len(head) >= 24:
+        return int.from_bytes(head[16:20], "big"), int.from_bytes(head[20:24], "big")
+    if fmt == "bmp" and len(head) >= 26:
+        return abs(int.from_bytes(head[18:22], "little", signed=True)), abs(int.from_bytes(head[22:26], "little", signed=True))
+    if fmt == "jpeg":
+        return _jpeg_size(src)
+    if fmt == "tiff":
+        return _tiff_size(src)
+    if fmt == "webp":
+        return _webp_size(src)
+    if fmt == "pnm":
         tokens = []
-        for line in head.split(b"\n")[:8]:
+        for line in _at(src, 0, 4096).split(b"\n")[:8]:
             tokens += line.split(b"#")[0].split()
             if len(tokens) >= 3:
                 try:
@@ -68,6 +155,34 @@ def image_size(head: bytes) -> tuple[int, int] | None:
                 except ValueError:
                     return None
     return None
+
+
+def declared_image_size(path: str | os.PathLike) -> tuple[int, int]:
+    """``(width, height)`` of an image file from its header alone, after the size caps: the file
+    at most :data:`MAX_FILE_BYTES`, a format whose header is read here, at most
+    :data:`MAX_IMAGE_PIXELS`. An :class:`ImageReadError` (one line) otherwise; nothing is decoded."""
+    p = Path(path)
+    if not p.is_file():
+        raise ImageReadError(f"{p}: no such file" if not p.exists() else f"{p}: not a file")
+    try:
+        size = p.stat().st_size
+        if size > MAX_FILE_BYTES:
+            raise ImageReadError(f"{p}: {size / 2**30:.1f} GiB is too large for an image file (limit "
+                                 f"{MAX_FILE_BYTES / 2**30:.0f} GiB); pass a smaller image")
+        with open(p, "rb") as f:
+            fmt = image_format(f.read(64))
+            declared = image_size(f) if fmt else None
+    except OSError as exc:  # unreadable input: its own message, never mistaken for a write failure
+        raise ImageReadError(f"{p}: cannot read it ({exc.strerror or exc}); check that the file is readable") from None
+    if fmt is None:
+        raise ImageReadError(f"{p}: not a readable image (empty, or not a PNG, JPEG, BMP, PNM/PFM, TIFF or WebP "
+                             "file: the formats whose size is checked before decoding); convert it to PNG")
+    if declared is None or min(declared) < 1:
+        raise ImageReadError(f"{p}: not a readable image (its {fmt.upper()} header gives no image size)")
+    if declared[0] * declared[1] > MAX_IMAGE_PIXELS:
+        raise ImageReadError(f"{p}: a {declared[0]}x{declared[1]} image ({declared[0] * declared[1] / 1e6:.0f} MP) is "
+                             f"larger than the {MAX_IMAGE_PIXELS / 1e6:.0f} MP limit; downscale it first")
+    return declared
 
 
 def checked_file(path: str | os.PathLike, max_bytes: int, error: type[Exception], what: str, largest: str) -> Path:
@@ -84,21 +199,11 @@ def checked_file(path: str | os.PathLike, max_bytes: int, error: type[Exception]
 
 def _imread(path: str | os.PathLike, flags: int) -> np.ndarray:
     p = Path(path)
-    if not p.is_file():
-        raise ImageReadError(f"{p}: no such file" if not p.exists() else f"{p}: not a file")
+    declared_image_size(p)  # caps and the header's size before any byte is decoded
     try:
-        size = p.stat().st_size
-        if size > MAX_FILE_BYTES:
-            raise ImageReadError(f"{p}: {size / 2**30:.1f} GiB is too large for an image file (limit "
-                                 f"{MAX_FILE_BYTES / 2**30:.0f} GiB); pass a smaller image")
-        with open(p, "rb") as f:
-            declared = image_size(f.read(1 << 16))
-        if declared is not None and declared[0] * declared[1] > MAX_IMAGE_PIXELS:
-            raise ImageReadError(f"{p}: a {declared[0]}x{declared[1]} image ({declared[0] * declared[1] / 1e6:.0f} MP) is "
-                                 f"larger than the {MAX_IMAGE_PIXELS / 1e6:.0f} MP limit; downscale it first")
         # imdecode on bytes: cv2.imread cannot open non-ASCII paths on every platform.
         data = np.fromfile(str(p), dtype=np.uint8)
-    except OSError as exc:  # unreadable input: its own message, never mistaken for a write failure
+    except OSError as exc:
         raise ImageReadError(f"{p}: cannot read it ({exc.strerror or exc}); check that the file is readable") from None
     try:
         img = cv2.imdecode(data, flags) if data.size else None
@@ -125,9 +230,42 @@ def to_rgb8(img: np.ndarray) -> np.ndarray:
     return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
 
 
-def read_image(path: str | os.PathLike) -> np.ndarray:
-    """Read any 8/16-bit gray, RGB or RGBA image as uint8 RGB ``[H,W,3]``."""
-    return to_rgb8(_imread(path, cv2.IMREAD_UNCHANGED))
+def read_image(path: str | os.PathLike, *, stored_channels: bool = False):
+    """Read any 8/16-bit gray, RGB or RGBA image as uint8 RGB ``[H,W,3]``; with
+    ``stored_channels``, ``(image, channels as stored)`` from the same single decode."""
+    raw = _imread(path, cv2.IMREAD_UNCHANGED)
+    rgb = to_rgb8(raw)
+    return (rgb, 1 if raw.ndim == 2 else raw.shape[2]) if stored_channels else rgb
+
+
+def read_npy_disparity(path: str | os.PathLike) -> np.ndarray:
+    """A ``.npy`` disparity map (px) as float32 ``[H,W]``, from a 2-D array of numbers (float,
+    int or uint); an :class:`ImageReadError` otherwise. Bounded before reading: the file at most
+    :data:`MAX_FILE_BYTES`, its header's shape at most :data:`MAX_IMAGE_PIXELS` and the data it
+    declares present in the file (a sparse file or a lying header allocates nothing); objects
+    (pickles) are refused, never unpickled."""
+    p = checked_file(path, MAX_FILE_BYTES, ImageReadError, ".npy file", "any disparity map (1 GiB)")
+    try:
+        with open(p, "rb") as f:
+            version = np.lib.format.read_magic(f)
+            if version not in ((1, 0), (2, 0)):
+                raise ValueError(f"unknown .npy version {version}")
+            read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+            shape, _, dtype = read_header(f)
+            data_start = f.tell()
+    except (ValueError, OSError, SyntaxError) as exc:
+        raise ImageReadError(f"{p}: not a readable .npy array ({one_line(exc, 120)})") from None
+    if len(shape) != 2 or dtype.kind not in "fiu" or dtype.hasobject:
+        raise ImageReadError(f"{p}: its array is {dtype} of shape {shape}; expected a 2-D disparity map (px) of numbers")
+    if shape[0] * shape[1] > MAX_IMAGE_PIXELS:
+        raise ImageReadError(f"{p}: a {shape[1]}x{shape[0]} map is larger than the {MAX_IMAGE_PIXELS / 1e6:.0f} MP limit")
+    if shape[0] * shape[1] * dtype.itemsize > p.stat().st_size - data_start:
+        raise ImageReadError(f"{p}: truncated .npy (its header declares {shape[1]}x{shape[0]} {dtype}, more than the file holds)")
+    try:
+        arr = np.load(p, allow_pickle=False)
+    except (ValueError, OSError) as exc:
+        raise ImageReadError(f"{p}: not a readable .npy array ({one_line(exc, 120)})") from None
+    return arr.astype(np.float32)
 
 
 def read_kitti_disparity(path: str | os.PathLike) -> tuple[np.ndarray, np.ndarray]:
@@ -176,7 +314,9 @@ def atomic_path(final: str | os.PathLike, *, exclusive: bool = False) -> Iterato
             try:
                 os.link(tmp, final)
             except FileExistsError:
-                raise FileExistsError(errno.EEXIST, "another process created this file during the run", str(final)) from None
+                why = ("a dangling symbolic link is in the way of the output file" if os.path.islink(final)
+                       and not final.exists() else "another process created this file during the run")
+                raise FileExistsError(errno.EEXIST, why, str(final)) from None
             except OSError as exc:  # a file system without hard links: create-exclusive, then replace
                 if exc.errno not in (errno.EPERM, errno.EOPNOTSUPP, errno.EXDEV, errno.EMLINK):
                     raise

@@ -35,6 +35,25 @@ from pathlib import Path
 
 MAX_MODEL_BYTES = 2 << 30  # protobuf's own 2 GiB limit; a larger "model" is not one we wrote
 FORBIDDEN_OPS = ("Loop", "If", "Scan", "SequenceMap")  # exports unroll the bisection: no control flow
+# Every operator (default domain) in a stereorisk ONNX export, and nothing else: the union over the
+# architectures, heads, outputs, input dtypes, fp16, both exporters and opsets 16-20 that 'stereorisk
+# export --onnx' writes (tests/test_untrusted.py re-derives it from fresh exports).
+ONNX_OPS = frozenset((
+    "Abs", "Add", "And", "AveragePool", "BatchNormalization", "Cast", "Clip", "Concat", "Constant",
+    "ConstantOfShape", "Conv", "ConvTranspose", "Div", "Equal", "Exp", "Expand", "Floor", "Gather",
+    "GatherElements", "Greater", "GreaterOrEqual", "GridSample", "Identity", "Less", "LessOrEqual",
+    "MatMul", "MaxPool", "Mod", "Mul", "Neg", "Not", "Or", "Pad", "Range", "Reciprocal", "ReduceMax",
+    "ReduceMean", "ReduceMin", "ReduceSum", "Relu", "Reshape", "Resize", "Shape", "Sigmoid", "Slice",
+    "Softmax", "Split", "Squeeze", "Sub", "Tile", "Transpose", "Unsqueeze", "Where", "Xor",
+))
+# Ops that make a tensor whose size an operand decides: with a constant operand (an initializer or a
+# Constant node), that size is the file author's choice, bounded here before anything runs (an
+# export's own constants are small; its large shapes come from the pair's size at run time).
+SIZE_OPERANDS = {"ConstantOfShape": 0, "Expand": 1, "Tile": 1, "Resize": 3}
+# 256 M elements (1 GiB of float32): a static export at the largest export size (8192x8192) holds
+# constant shapes up to ~2e8 elements (the 1/4-resolution cost volume)
+MAX_CONSTANT_ELEMENTS = 1 << 28
+MAX_TILE_FACTOR = 1 << 12
 ONNX_DTYPES = {1: "float32", 2: "uint8", 10: "float16", 11: "float64", 6: "int32", 7: "int64"}
 
 
@@ -100,27 +119,82 @@ class OnnxScan:
     inputs: list[tuple[str, str, list]] = field(default_factory=list)
     outputs: list[str] = field(default_factory=list)
     external_data: bool = False
+    training_info: bool = False
+    constants: dict[str, list[int]] = field(default_factory=dict)  # small int tensors by name
+    size_operands: list[tuple[str, str]] = field(default_factory=list)  # (op, operand) of SIZE_OPERANDS
 
 
 def _tensor_is_external(buf: bytes, span) -> bool:
-    # TensorProto.data_location (14) == EXTERNAL (1)
-    return any(n == 14 and w == 0 and v == 1 for n, w, v in _fields(buf, *span))
+    # TensorProto.data_location (14) == EXTERNAL (1), or any external_data (13) entry: onnxruntime
+    # follows the entries' location whatever data_location says
+    return any((n == 14 and w == 0 and v == 1) or (n == 13 and w == 2) for n, w, v in _fields(buf, *span))
+
+
+def _sparse_is_external(buf: bytes, span) -> bool:
+    # SparseTensorProto: values (1) and indices (2) are TensorProtos, each may point at a file
+    return any(n in (1, 2) and w == 2 and _tensor_is_external(buf, v) for n, w, v in _fields(buf, *span))
+
+
+def _attribute_is_external(buf: bytes, span) -> bool:
+    """Whether an AttributeProto's tensors read a file: t (5), tensors (10), sparse_tensor (22),
+    sparse_tensors (23)."""
+    return any(w == 2 and ((n in (5, 10) and _tensor_is_external(buf, v)) or (n in (22, 23) and _sparse_is_external(buf, v)))
+               for n, w, v in _fields(buf, *span))
+
+
+def _int_tensor(buf: bytes, span) -> tuple[str, list[int]] | None:
+    """``(name, values)`` of an int64/int32 TensorProto with at most 64 values (shapes, repeats),
+    else None."""
+    name, dtype, raw, ints = "", 0, b"", []
+    for n, w, v in _fields(buf, *span):
+        if n == 2 and w == 0:
+            dtype = v
+        elif n == 8 and w == 2:
+            name = _text(buf, v)
+        elif n == 9 and w == 2:
+            raw = bytes(buf[v[0]:v[1]])
+        elif n == 7 and w == 2:  # packed int64_data
+            i = v[0]
+            while i < v[1] and len(ints) <= 64:
+                x, i = _varint(buf, i)
+                ints.append(x - (1 << 64) if x >= 1 << 63 else x)
+        elif n == 7 and w == 0:
+            ints.append(v - (1 << 64) if v >= 1 << 63 else v)
+    if dtype not in (6, 7):
+        return None
+    if raw:
+        width = 8 if dtype == 7 else 4
+        if len(raw) > 64 * width:
+            return None
+        ints = [int.from_bytes(raw[k:k + width], "little", signed=True) for k in range(0, len(raw) - width + 1, width)]
+    return (name, ints) if len(ints) <= 64 else None
 
 
 def _scan_node(buf: bytes, span, scan: OnnxScan, depth: int) -> None:
-    op, domain = "", ""
+    op, domain, inputs, outputs, value = "", "", [], [], None
     for n, w, v in _fields(buf, *span):
         if n == 4 and w == 2:
             op = _text(buf, v)
         elif n == 7 and w == 2:
             domain = _text(buf, v)
-        elif n == 5 and w == 2:  # AttributeProto: t (5), g (6), tensors (10), graphs (11)
+        elif n == 1 and w == 2:
+            inputs.append(_text(buf, v))
+        elif n == 2 and w == 2:
+            outputs.append(_text(buf, v))
+        elif n == 5 and w == 2:  # AttributeProto: g (6), graphs (11); tensors: _attribute_is_external
             for an, aw, av in _fields(buf, *v):
                 if an in (6, 11) and aw == 2:
                     _scan_graph(buf, av, scan, depth + 1, top=False)
-                elif an in (5, 10) and aw == 2 and _tensor_is_external(buf, av):
-                    scan.external_data = True
+                elif an == 5 and aw == 2:  # a Constant's value
+                    value = _int_tensor(buf, av)
+            scan.external_data |= _attribute_is_external(buf, v)
     scan.ops.add(f"{domain}::{op}" if domain not in ("", "ai.onnx") else op)
+    if op == "Constant" and value is not None and outputs:
+        scan.constants[outputs[0]] = value[1]
+    if op in SIZE_OPERANDS and domain in ("", "ai.onnx"):
+        k = SIZE_OPERANDS[op]
+        if len(inputs) > k and inputs[k]:
+            scan.size_operands.append((op, inputs[k]))
 
 
 def _value_info(buf: bytes, span) -> tuple[str, str, list]:
@@ -153,7 +227,13 @@ def _scan_graph(buf: bytes, span, scan: OnnxScan, depth: int, top: bool) -> None
             continue
         if n == 1:
             _scan_node(buf, v, scan, depth)
-        elif n == 5 and _tensor_is_external(buf, v):
+        elif n == 5 and _tensor_is_external(buf, v):  # initializer
+            scan.external_data = True
+        elif n == 5:
+            const = _int_tensor(buf, v)
+            if const is not None:
+                scan.constants[const[0]] = const[1]
+        elif n == 15 and _sparse_is_external(buf, v):  # sparse_initializer
             scan.external_data = True
         elif top and n == 11:
             scan.inputs.append(_value_info(buf, v))
@@ -173,10 +253,14 @@ def scan_onnx(data: bytes) -> OnnxScan:
         elif n == 14 and w == 2:  # StringStringEntryProto: key (1), value (2)
             kv = {kn: _text(data, kv_) for kn, kw, kv_ in _fields(data, *v) if kw == 2}
             scan.metadata[kv.get(1, "")] = kv.get(2, "")
-        elif n == 25 and w == 2:  # FunctionProto.node (7)
+        elif n == 25 and w == 2:  # FunctionProto: node (7), attribute_proto (11) defaults
             for fn, fw, fv in _fields(data, *v):
                 if fn == 7 and fw == 2:
                     _scan_node(data, fv, scan, 1)
+                elif fn == 11 and fw == 2:
+                    scan.external_data |= _attribute_is_external(data, fv)
+        elif n == 20 and w == 2:  # TrainingInfoProto: graphs that training runtimes execute
+            scan.training_info = True
     if graphs != 1:
         raise CorruptModelFile("not an ONNX model (no graph)")
     return scan
@@ -189,7 +273,25 @@ def check_onnx_graph(scan: OnnxScan, input_dtype: str, outputs: tuple[str, ...])
         raise ModelFileError(f"the graph holds control-flow operators ({', '.join(bad)}); stereorisk exports "
                              "unroll the bisection into static ops: re-export the model with 'stereorisk export'")
     if scan.external_data:
-        raise ModelFileError("the graph reads tensors from external files; stereorisk exports are self-contained")
+        raise ModelFileError("the graph reads tensors from external files (dense or sparse); stereorisk exports are "
+                             "self-contained")
+    if scan.training_info:
+        raise ModelFileError("the model carries training graphs (training_info), which stereorisk exports never write")
+    foreign = sorted(op for op in scan.ops if op not in ONNX_OPS)
+    if foreign:
+        raise ModelFileError(f"the graph uses {', '.join(ascii(op)[1:-1] for op in foreign[:5])}, which no stereorisk "
+                             "export does (ONNX_OPS lists those that do): re-export the model with 'stereorisk export'")
+    for op, operand in scan.size_operands:
+        values = scan.constants.get(operand)
+        if values is None:
+            continue  # computed at run time from the pair's size: the memory check bounds that
+        count = 1
+        for x in values:
+            count *= max(int(x), 1)
+        limit = MAX_TILE_FACTOR if op == "Tile" else MAX_CONSTANT_ELEMENTS
+        if count > limit or any(x < -1 for x in values):
+            raise ModelFileError(f"a {op} node makes a tensor of {count:.3g} elements from a constant shape, more than "
+                                 "any stereorisk export: the file would exhaust memory before it ran")
     names = [i[0] for i in scan.inputs]
     if names != ["left", "right"]:
         raise ModelFileError(f"graph inputs are {names}, the contract's are ['left', 'right']")
@@ -280,6 +382,19 @@ def canonical_members(zf: zipfile.ZipFile) -> list[zipfile.ZipInfo]:
     return infos
 
 
+def stored_members(zf: zipfile.ZipFile, what: str) -> list[zipfile.ZipInfo]:
+    """:func:`canonical_members` of an archive that torch wrote (``.pt``, ``.pt2``): torch never
+    compresses, so a compressed member is refused before anything inflates it (a 26.9 MB
+    checkpoint inflated to 3.4 GB; torch's reader inflates what it finds), and a stored member's
+    two declared sizes must agree: what is read is then bounded by the file's own size."""
+    infos = canonical_members(zf)
+    for info in infos:
+        if info.compress_type != zipfile.ZIP_STORED or info.file_size != info.compress_size:
+            raise ModelFileError(f"the {what} holds a compressed member ({ascii(info.filename)[:80]}), which torch "
+                                 "never writes: an archive that inflates to more than its size is refused")
+    return infos
+
+
 def check_pt2(path: str | Path) -> None:
     """Refuse a ``.pt2`` archive unless loading it cannot run code (see the module docstring).
 
@@ -293,7 +408,7 @@ def check_pt2(path: str | Path) -> None:
     except (zipfile.BadZipFile, OSError) as exc:
         raise CorruptModelFile(f"not a torch.export archive ({exc})") from None
     with zf:
-        infos = canonical_members(zf)
+        infos = stored_members(zf, "archive")
         if len(infos) > MAX_PT2_MEMBERS or sum(i.file_size for i in infos) > MAX_MODEL_BYTES:
             raise ModelFileError("the archive is larger than any stereorisk export")
         roots = {i.filename.split("/", 1)[0] for i in infos}

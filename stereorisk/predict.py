@@ -132,7 +132,15 @@ class Predictor:
             return SGBM(threads=threads, max_disp=max_disp)
         if max_disp is not None:
             raise ValueError("--max-disp sets --model sgbm's search range; a network's range is its own (info: max_disp)")
+        spec = str(path)
         arch, path = split_model_spec(path)
+        prefix, sep, rest = spec.partition(":")
+        if arch is None and sep and len(prefix) > 1 and Path(rest).is_file() and not path.exists():
+            from .config import ARCHS
+
+            raise ValueError(f"--model {spec}: unknown architecture {prefix!r}; ARCH:PATH takes one of {', '.join(ARCHS)}")
+        if path.is_dir():
+            raise ValueError(f"{path}: is a folder; pass a model file (.onnx, .pt2, .pt, .ts) or ARCH:PATH")
         if path.suffix not in MODEL_SUFFIXES and arch is None:
             raise ValueError(f"{path}: unsupported model file type {path.suffix!r}; pass one of {', '.join(MODEL_SUFFIXES)} "
                              "(or ARCH:PATH for an official ACVNet/GwcNet checkpoint)")
@@ -167,6 +175,22 @@ class Predictor:
                          "recipe": recipe.get("name"), "step": ckpt.get("step"),
                          "risk_scale": checked_risk_scale(ckpt.get("risk_scale", 1.0), path)})
 
+    def check_size(self, height: int, width: int) -> None:
+        """A ``ValueError`` (one line) unless a ``height`` x ``width`` px pair can run: the size a
+        static export was made for, and the memory this process can get. Called before a pair is
+        decoded (from its files' headers) and again by :meth:`predict`."""
+        pad = Padding(height, width)
+        fixed = self.info.get("size")
+        if fixed and pad.padded != tuple(fixed):
+            hp, wp = pad.padded
+            raise ValueError(f"{self.info.get('model')} was exported for {fixed[0]}x{fixed[1]} inputs only, got a "
+                             f"{height}x{width} pair (padded {hp}x{wp}); "
+                             "export with --dynamic or at this size")
+        config, provider = self.info.get("config"), str(self.info.get("provider", ""))
+        if config and "CUDA" not in provider and "cuda" not in provider:
+            runtime = "torch" if provider.startswith("torch") else "openvino" if provider.startswith("OpenVINO") else "onnxruntime"
+            check_memory(height, width, config, runtime, f"{Path(str(self.info.get('model'))).name}")
+
     def __call__(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         return self.predict(left, right)[0]
 
@@ -175,16 +199,7 @@ class Predictor:
         unless this predictor was built with ``risk=True``."""
         check_pair(left, right)
         pad = Padding(*left.shape[:2])
-        fixed = self.info.get("size")
-        if fixed and pad.padded != tuple(fixed):
-            hp, wp = pad.padded
-            raise ValueError(f"{self.info.get('model')} was exported for {fixed[0]}x{fixed[1]} inputs only, got a "
-                             f"{left.shape[0]}x{left.shape[1]} pair (padded {hp}x{wp}); "
-                             "export with --dynamic or at this size")
-        config, provider = self.info.get("config"), str(self.info.get("provider", ""))
-        if config and "CUDA" not in provider and "cuda" not in provider:
-            runtime = "torch" if provider.startswith("torch") else "openvino" if provider.startswith("OpenVINO") else "onnxruntime"
-            check_memory(*left.shape[:2], config, runtime, f"{Path(str(self.info.get('model'))).name}")
+        self.check_size(*left.shape[:2])
         out = self.net(pad.pad(left), pad.pad(right))
         maps = []
         for name, t in zip(("disparity", "risk"), out if isinstance(out, tuple) else (out,)):

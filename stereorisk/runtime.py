@@ -18,9 +18,11 @@ from __future__ import annotations
 
 import contextlib
 import functools
+import hashlib
 import io
 import json
 import math
+import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
@@ -28,6 +30,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .config import ARCHS, HEADS, PAD_MULTIPLE
+from .io import one_line
 
 FORMAT = "stereorisk-model"
 FORMAT_VERSION = 1
@@ -54,6 +57,11 @@ OutputsRunner = Callable[[np.ndarray, np.ndarray, "tuple[str, ...]"], "dict[str,
 
 class DeviceError(RuntimeError):
     """The requested device is not available; the message says why and what to do."""
+
+
+class ModelRunError(ValueError):
+    """A model that passed every check and then failed inside its runtime (a graph whose nodes do
+    not fit together at run time); the message is one line."""
 
 
 class ContractError(ValueError):
@@ -274,6 +282,14 @@ def device_candidates(device: str) -> list[str]:
     return out + ["cpu"]
 
 
+def tensorrt_cache_dir(model: Path | bytes) -> Path:
+    """The TensorRT engine cache of one model: a folder named by the SHA-256 of its bytes.
+    onnxruntime names cached engines by the graph's structure (reported upstream: not by its
+    weights), so two exports of one architecture sharing a folder could share an engine."""
+    data = model if isinstance(model, bytes) else Path(model).read_bytes()
+    return TENSORRT_CACHE / hashlib.sha256(data).hexdigest()[:32]
+
+
 def ort_session(model: Path | bytes, device: str = "cpu", threads: int | None = None, fp16: bool = True):
     """An onnxruntime session for a model file or its bytes on the requested device; returns
     ``(session, provider)``."""
@@ -282,6 +298,9 @@ def ort_session(model: Path | bytes, device: str = "cpu", threads: int | None = 
     check_device(device)
     opts = ort.SessionOptions()
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
+    # A run-time failure is raised (and reported in one line by ModelRunError); onnxruntime's own
+    # logger would print it first, with a C++ source location, on stderr.
+    opts.log_severity_level = 4
     if threads:
         opts.intra_op_num_threads = threads
     available = ort.get_available_providers()
@@ -306,14 +325,19 @@ def ort_session(model: Path | bytes, device: str = "cpu", threads: int | None = 
                 except Exception:  # noqa: BLE001
                     pass
     if device == "tensorrt":
-        TENSORRT_CACHE.mkdir(parents=True, exist_ok=True)
+        cache = tensorrt_cache_dir(model)
+        cache.mkdir(parents=True, exist_ok=True)
         # fp16 engines: TensorRT keeps layers whose inputs need fp32 (the sampling grid) in fp32 itself.
         providers.insert(0, ("TensorrtExecutionProvider", {"trt_fp16_enable": fp16, "trt_engine_cache_enable": True,
-                                                          "trt_engine_cache_path": str(TENSORRT_CACHE)}))
+                                                          "trt_engine_cache_path": str(cache)}))
     # onnxruntime logs its own multi-line errors when the CUDA provider cannot load; ours is below.
     ort.set_default_logger_severity(4 if want_cuda else 3)
     try:
-        sess = ort.InferenceSession(model if isinstance(model, bytes) else str(model), sess_options=opts, providers=providers)
+        # onnxruntime's Python layer prints "EP Error ... Falling back" blocks itself when a GPU
+        # provider fails to start; the provider checks below say it in one line instead.
+        with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            sess = ort.InferenceSession(model if isinstance(model, bytes) else str(model), sess_options=opts,
+                                        providers=providers)
     finally:
         ort.set_default_logger_severity(2)
     got = sess.get_providers()[0]
@@ -405,7 +429,11 @@ def _open_onnx(data: bytes, meta: dict[str, str], contract: dict[str, Any], devi
 
     def run_outputs(left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
         feeds = {"left": np.asarray(left).astype(np_dtype, copy=False), "right": np.asarray(right).astype(np_dtype, copy=False)}
-        return dict(zip(wanted, sess.run(list(wanted), feeds)))
+        try:
+            return dict(zip(wanted, sess.run(list(wanted), feeds)))
+        except Exception as exc:  # noqa: BLE001 - onnxruntime's Fail, RuntimeException, InvalidArgument ...
+            raise ModelRunError(f"the model failed while running ({one_line(exc)}); a stereorisk export runs on any "
+                                "pair of its sizes: re-export the model") from None
 
     return Opened(meta, run_outputs, provider, names, contract)
 
@@ -457,7 +485,10 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
                           f"{path.suffix} file runs with torch on --device cpu or cuda in fp32")
     dev = torch_device(device)
     if path.suffix == ".ts":
-        module = torch.jit.load(str(path), map_location=dev, _extra_files=extra)
+        with warnings.catch_warnings():  # torch 2.1x warns that TorchScript is deprecated, at every load
+            warnings.simplefilter("ignore", FutureWarning)
+            warnings.simplefilter("ignore", DeprecationWarning)
+            module = torch.jit.load(str(path), map_location=dev, _extra_files=extra)
     else:
         check_pt2(path)  # torch.export.load can execute code from the archive: refuse such files first
         module = torch.export.load(str(path), extra_files=extra).module().to(dev)

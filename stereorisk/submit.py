@@ -11,7 +11,9 @@ Layouts (the benchmarks' stereo devkits):
 
 from __future__ import annotations
 
+import collections
 import zipfile
+import zlib
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -19,7 +21,7 @@ import cv2
 import numpy as np
 
 from .infer import Pair
-from .io import checked_file, encode_kitti_disparity, image_size
+from .io import checked_file, encode_kitti_disparity, image_size, one_line
 
 
 @dataclass(frozen=True)
@@ -92,6 +94,16 @@ class SubmissionZip:
 
 MAX_ZIP_BYTES = 2 << 30  # a KITTI stereo submission is ~60-80 MB
 MAX_MEMBER_BYTES = 64 << 20  # one 16-bit PNG of a KITTI frame is < 2 MB; more is not a disparity map
+# What a whole submission may inflate to (200 frames of < 2 MB each), and its largest map: the
+# declared sizes are checked before anything is inflated (a 13 MB zip of 64 MiB members took 69 s).
+MAX_INFLATED_BYTES = 1 << 30
+MAX_MAP_PIXELS = 4096 * 4096  # a KITTI frame is 1242x375
+
+
+def max_entries(bench: "Benchmark") -> int:
+    """The most entries a zip may hold before its names are compared (frames, plus room for stray
+    files that the report names)."""
+    return 4 * bench.count + 1000
 
 
 @dataclass
@@ -135,11 +147,20 @@ def validate_zip(bench: Benchmark, path: Path, data: Path | None = None) -> list
                     sizes[n] = size
     findings: list[Finding] = []
     with archive:
+        if len(archive.infolist()) > max_entries(bench):
+            raise SubmissionError(f"{path}: holds {len(archive.infolist())} entries; a {bench.name} submission holds "
+                                  f"{bench.count} maps: the server rejects it")
         infos = [i for i in archive.infolist() if not i.is_dir()]
         members = [i.filename for i in infos]
-        dupes = sorted({m for m in members if members.count(m) > 1})
-        missing = [m for m in expected if m not in members]
+        counts = collections.Counter(members)
+        present = set(members)
+        dupes = sorted(m for m, c in counts.items() if c > 1)
+        missing = [m for m in expected if m not in present]
         extra = [m for m in members if m not in expected]
+        inflated = sum(i.file_size for i in infos if i.filename in expected)
+        if inflated > MAX_INFLATED_BYTES:
+            raise SubmissionError(f"{path}: its maps inflate to {inflated / 2**30:.1f} GiB (declared), more than any "
+                                  f"{bench.name} submission ({MAX_INFLATED_BYTES / 2**30:.0f} GiB); the server rejects it")
         findings.append(Finding("frames", not missing, f"{len(expected) - len(missing)} of {len(expected)} present"
                                 + (f"; missing {len(missing)} (e.g. {', '.join(missing[:3])})" if missing else "")))
         hint = ""
@@ -157,12 +178,20 @@ def validate_zip(bench: Benchmark, path: Path, data: Path | None = None) -> list
             if info.file_size > MAX_MEMBER_BYTES:
                 bad_png.append(f"{info.filename} ({info.file_size / 2**20:.0f} MiB)")
                 continue
-            raw = archive.read(info)
+            try:
+                raw = archive.read(info)
+            except (zipfile.BadZipFile, zlib.error, RuntimeError, NotImplementedError, EOFError, OSError) as exc:
+                # CRC mismatch, bad deflate stream, encryption, deflate64 ...: the server cannot read it either
+                bad_png.append(f"{info.filename} (unreadable member: {one_line(exc, 80)})")
+                continue
             fmt = _png_format(raw)
             if fmt != (16, 0):
                 bad_png.append(f"{info.filename} ({'not a PNG' if fmt is None else f'{fmt[0]}-bit, colour type {fmt[1]}'})")
                 continue
             w, h = image_size(raw[:64])
+            if w * h > MAX_MAP_PIXELS:  # before decoding: a PNG header may declare any size
+                bad_png.append(f"{info.filename} ({w}x{h}, larger than any {bench.name} frame)")
+                continue
             if name in sizes and (w, h) != sizes[name]:
                 bad_size.append(f"{info.filename} ({w}x{h}, the image is {sizes[name][0]}x{sizes[name][1]})")
             img = cv2.imdecode(np.frombuffer(raw, np.uint8), cv2.IMREAD_UNCHANGED)

@@ -21,6 +21,10 @@ from .io import MAX_IMAGE_PIXELS, atomic_path
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
 MAX_FRAMES = 1_000_000
+# The fewest bytes a frame takes in any container (an index entry alone is 4-16 bytes, and frame
+# data follows): a header that declares more frames than its file could hold is lying (a 17 KB
+# AVI declaring 999,999 frames cost 103 s and 961 MB before its first frame failed).
+MIN_FRAME_BYTES = 8
 
 
 class VideoError(ValueError):
@@ -45,6 +49,10 @@ class _Reader:
         if not (0 < w * h <= MAX_IMAGE_PIXELS) or not 0 < self.count <= MAX_FRAMES:
             raise VideoError(f"{path}: declares {w}x{h} px and {self.count} frames; not a video stereorisk reads "
                              f"(at most {MAX_IMAGE_PIXELS / 1e6:.0f} MP and {MAX_FRAMES:,} frames)")
+        size = path.stat().st_size
+        if self.count * MIN_FRAME_BYTES > size:
+            raise VideoError(f"{path}: declares {self.count:,} frames in {size:,} bytes, more than the file can hold; "
+                             "the header is broken: re-encode the video")
         self.size = (w, h)
         self.index = 0
 
@@ -65,6 +73,8 @@ def video_pairs(left: Path, right: Path | None, sbs: bool = False) -> tuple[list
         raise VideoError("--sbs reads both views from one side-by-side video: pass only that file")
     if not sbs and right is None:
         raise VideoError(f"{left} is a video: pass the right view's video too, or --sbs for one side-by-side file")
+    if right is not None and not is_video(right):  # OpenCV would open an image as a "video" of -2^63 frames
+        raise VideoError(f"{left} is a video and {right} is not ({', '.join(VIDEO_SUFFIXES)}); pass the right view's video")
     readers = [_Reader(left)] + ([_Reader(right)] if right is not None else [])
     if len(readers) == 2:
         (a, b) = readers
@@ -74,7 +84,9 @@ def video_pairs(left: Path, right: Path | None, sbs: bool = False) -> tuple[list
     elif readers[0].size[0] % 2:
         raise VideoError(f"{left}: a side-by-side video needs an even width, got {readers[0].size[0]}")
     n = readers[0].count
-    pairs = [Pair(left, right or left, key=f"{left.stem}/{i:06d}.png") for i in range(n)]
+    # outputs go to OUT/STEM/: a stem such as ".." (the file "...mp4") must not climb out of OUT
+    stem = left.stem if left.stem.strip(". ") else "video"
+    pairs = [Pair(left, right or left, key=f"{stem}/{i:06d}.png") for i in range(n)]
 
     def load(pair: Pair) -> tuple[np.ndarray, np.ndarray]:
         if len(readers) == 2:
@@ -91,17 +103,21 @@ class ColourVideo:
     frame), written under a temporary name and renamed by :meth:`close` (``ok``) so an interrupted
     run leaves no video that looks complete."""
 
-    def __init__(self, path: Path, fps: float, color_max: float) -> None:
+    def __init__(self, path: Path, fps: float, color_max: float, exclusive: bool = True) -> None:
         self.path, self.fps, self.color_max = Path(path), fps, color_max
-        self._atomic = atomic_path(self.path)
+        # exclusive (no --force): a video another run created meanwhile is an error, never replaced
+        self._atomic = atomic_path(self.path, exclusive=exclusive)
         self._tmp = self._atomic.__enter__()
         self._writer: cv2.VideoWriter | None = None
         self.frames = 0
 
     def add(self, disp: np.ndarray) -> None:
+        if self._writer is not None and disp.shape != self._shape:  # OpenCV would drop the frame silently
+            raise VideoError(f"--video {self.path}: pair {self.frames + 1} is {disp.shape[1]}x{disp.shape[0]} and the "
+                             f"video {self._shape[1]}x{self._shape[0]}; a video holds pairs of one size")
         bgr = cv2.cvtColor(disparity_to_color(disp, self.color_max), cv2.COLOR_RGB2BGR)
         if self._writer is None:
-            h, w = disp.shape
+            h, w = self._shape = disp.shape
             self._writer = cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
             if not self._writer.isOpened():
                 raise OSError(f"OpenCV cannot write an mp4v video to {self.path}")

@@ -44,6 +44,27 @@ def jpeg_header_only(path: Path, width: int, height: int) -> Path:
     return path
 
 
+def jpeg_late_frame(path: Path, width: int, height: int, app_bytes: int = 200_000) -> Path:
+    """A JPEG whose frame header (SOF0: ``width`` x ``height``) follows ``app_bytes`` of APP1
+    segments (each at most 65,533 bytes), so that it lies beyond the first 64 KiB."""
+    apps = b""
+    while len(apps) < app_bytes:
+        apps += b"\xff\xe1" + struct.pack(">H", 65535) + b"\x00" * 65533
+    sof0 = b"\xff\xc0" + struct.pack(">HBHHB", 17, 8, height, width, 3) + b"\x01\x11\x00\x02\x11\x01\x03\x11\x01"
+    path.write_bytes(b"\xff\xd8" + apps + sof0 + b"\xff\xd9")
+    return path
+
+
+def tiff_header_only(path: Path, width: int, height: int, ifd_offset: int = 8, big_endian: bool = False) -> Path:
+    """A TIFF whose first IFD (at ``ifd_offset``) declares ``width`` x ``height`` (LONG tags), no strips."""
+    e = ">" if big_endian else "<"
+    head = (b"MM\x00*" if big_endian else b"II*\x00") + struct.pack(e + "I", ifd_offset)
+    entries = [(256, 4, 1, width), (257, 4, 1, height), (258, 3, 1, 8), (262, 3, 1, 1)]
+    ifd = struct.pack(e + "H", len(entries)) + b"".join(struct.pack(e + "HHII", *t) for t in entries) + b"\x00" * 4
+    path.write_bytes(head + b"\x00" * (ifd_offset - 8) + ifd)
+    return path
+
+
 def ppm_header_only(path: Path, width: int, height: int) -> Path:
     path.write_bytes(f"P6\n# crafted\n{width} {height}\n255\n".encode() + b"\x00" * 300)
     return path
@@ -92,7 +113,8 @@ def onnx_graph(dst: Path, kind: str, meta: dict[str, str]) -> Path:
     """A small valid ONNX model carrying the stereorisk contract ``meta`` whose graph is not a
     stereorisk network: ``nan`` (all-NaN disparity), ``half`` (output at half the input size),
     ``if`` (an If node), ``uint8`` (graph input uint8 while the metadata says float32),
-    ``rename`` (output named ``depth``), ``external`` (an initializer stored in an external file)."""
+    ``rename`` (output named ``depth``), ``external`` (an initializer stored in an external file),
+    ``runfail`` (a graph that onnxruntime loads and then fails to run on any pair)."""
     import onnx
     from onnx import TensorProto, helper
 
@@ -109,6 +131,9 @@ def onnx_graph(dst: Path, kind: str, meta: dict[str, str]) -> Path:
         src = "leftf"
     if kind == "nan":
         nodes += [helper.make_node("Sub", [src, src], ["zero"]), helper.make_node("Div", ["zero", "zero"], ["pre"])]
+    elif kind == "runfail":  # loads; fails inside onnxruntime at run time (sizes that cannot reshape)
+        inits.append(helper.make_tensor("shape", TensorProto.INT64, [4], [1, 3, 97, -1]))  # H x W never a multiple of 97 here
+        nodes.append(helper.make_node("Reshape", [src, "shape"], ["pre"]))
     elif kind == "half":
         nodes.append(helper.make_node("MaxPool", [src], ["pre"], kernel_shape=[2, 2], strides=[2, 2]))
     elif kind == "external":
@@ -135,6 +160,68 @@ def onnx_graph(dst: Path, kind: str, meta: dict[str, str]) -> Path:
     else:
         onnx.checker.check_model(model)
         onnx.save(model, str(dst))
+    return dst
+
+
+def onnx_sparse_reader(dst: Path, meta: dict[str, str], secret: str, where: str = "initializer") -> Path:
+    """A valid ONNX model with the contract ``meta`` whose disparity is the sum of 4 float32 read
+    from the file ``secret`` (relative to the model's folder): a sparse tensor whose values are
+    external data, held as a ``sparse_initializer`` or (``where="constant"``) as a Constant's
+    ``sparse_value``."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    values = TensorProto(name="S", data_type=TensorProto.FLOAT, dims=[4])
+    values.data_location = TensorProto.EXTERNAL
+    for key, value in (("location", secret), ("offset", "0"), ("length", "16")):
+        values.external_data.add(key=key, value=value)
+    indices = helper.make_tensor("S_indices", TensorProto.INT64, [4], [0, 1, 2, 3])
+    sparse = helper.make_sparse_tensor(values, indices, [4])
+    dims = ["N", 3, "H", "W"]
+    inputs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, dims) for n in ("left", "right")]
+    nodes = [helper.make_node("ReduceMean", ["left"], ["m"], axes=[1], keepdims=0),
+             helper.make_node("Mul", ["m", "zero"], ["z"]),
+             helper.make_node("ReduceSum", ["S"], ["leak"], keepdims=0),
+             helper.make_node("Add", ["z", "leak"], ["disparity"])]
+    inits = [helper.make_tensor("zero", TensorProto.FLOAT, [], [0.0])]
+    sparse_inits = []
+    if where == "constant":
+        nodes.insert(0, helper.make_node("Constant", [], ["S"], sparse_value=sparse))
+    else:
+        sparse_inits.append(sparse)
+    graph = helper.make_graph(nodes, "sparse", inputs,
+                              [helper.make_tensor_value_info("disparity", TensorProto.FLOAT, ["N", "H", "W"])],
+                              initializer=inits, sparse_initializer=sparse_inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.helper.set_model_props(model, meta)
+    dst.write_bytes(model.SerializeToString())
+    return dst
+
+
+def onnx_size_bomb(dst: Path, meta: dict[str, str], side: int = 30000, op: str = "ConstantOfShape") -> Path:
+    """A few hundred bytes of valid ONNX with the contract ``meta`` whose graph makes a
+    ``side x side`` float tensor from a constant shape (``op``: ConstantOfShape, or Expand of a
+    scalar) and multiplies it with itself: ~3.6 GB and 5e13 FLOP at the default side."""
+    import onnx
+    from onnx import TensorProto, helper
+
+    inputs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, ["N", 3, "H", "W"]) for n in ("left", "right")]
+    inits = [helper.make_tensor("shape", TensorProto.INT64, [2], [side, side]),
+             helper.make_tensor("one", TensorProto.FLOAT, [], [1.0])]
+    make = (helper.make_node("ConstantOfShape", ["shape"], ["big"], value=helper.make_tensor("v", TensorProto.FLOAT, [1], [1.0]))
+            if op == "ConstantOfShape" else helper.make_node("Expand", ["one", "shape"], ["big"]))
+    nodes = [make, helper.make_node("MatMul", ["big", "big"], ["sq"]),
+             helper.make_node("ReduceMean", ["sq"], ["s"], keepdims=0),
+             helper.make_node("ReduceMean", ["left"], ["m"], axes=[1], keepdims=0),
+             helper.make_node("Add", ["m", "s"], ["disparity"])]
+    graph = helper.make_graph(nodes, "bomb", inputs,
+                              [helper.make_tensor_value_info("disparity", TensorProto.FLOAT, ["N", "H", "W"])],
+                              initializer=inits)
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    model.ir_version = 8
+    onnx.helper.set_model_props(model, meta)
+    dst.write_bytes(model.SerializeToString())
     return dst
 
 
@@ -181,6 +268,32 @@ def json_items(obj):
     elif isinstance(obj, list):
         for v in obj:
             yield from json_items(v)
+
+
+def deflated_copy(src: Path, dst: Path) -> Path:
+    """The zip archive ``src`` (a torch checkpoint or .pt2) with every member deflated: torch's
+    reader inflates such members, so a small file can expand to any size when loaded."""
+    with zipfile.ZipFile(src) as zin, zipfile.ZipFile(dst, "w", zipfile.ZIP_DEFLATED) as zout:
+        for info in zin.infolist():
+            zout.writestr(info.filename, zin.read(info))
+    return dst
+
+
+def legacy_storage_bomb(dst: Path, numel: int = 850_000_000) -> Path:
+    """A pre-zip (legacy) torch file of a few hundred bytes whose one storage declares ``numel``
+    float32 (3.4 GB at the default), consistently in the pickle and in the storage header: the
+    loader allocates that much before it finds the data missing."""
+    import torch
+
+    torch.save({"model": {"w": torch.zeros(16)}}, dst, _use_new_zipfile_serialization=False)
+    raw = bytearray(dst.read_bytes())
+    i = len(raw) - 16 * 4 - 8  # the storage's int64 element count precedes its data
+    assert struct.unpack("<q", raw[i:i + 8])[0] == 16
+    raw[i:i + 8] = struct.pack("<q", numel)
+    raw = bytes(raw)
+    assert raw.count(b"K\x10") == 2  # numel and shape, as BININT1 16, in the pickle
+    dst.write_bytes(raw.replace(b"K\x10", b"J" + struct.pack("<i", numel)))
+    return dst
 
 
 def rewrite_pt2(src: Path, dst: Path, edit) -> Path:

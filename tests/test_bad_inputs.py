@@ -134,7 +134,7 @@ def _round_two(root: Path, files: dict) -> None:
     crafted.checkpoint_with(ck, run / "last.pt")
     (root / "exists.zip").write_bytes(b"not ours")
     (root / "synth" / "left").mkdir(parents=True)
-    fixtures.write_rgb(root / "synth" / "left" / "0000_000000.png", fixtures.rgb(rng, 40, 70))
+    fixtures.write_rgb(root / "synth" / "left" / "synthetic_0_000000.png", fixtures.rgb(rng, 40, 70))
     (root / "dirout" / "l_disp.npy").mkdir(parents=True)  # a folder where an output file goes
     unreadable = root / "unreadable.png"
     if os.geteuid() == 0:  # root reads any file: a path whose read fails with EIO instead
@@ -391,3 +391,39 @@ def test_sigint_during_train_writes_a_resumable_checkpoint(tmp_path: Path) -> No
     ckpt = torch.load(run / "last.pt", weights_only=True)
     assert 0 < ckpt["step"] < 400
     assert not [f for f in run.iterdir() if ".tmp" in f.name]
+
+
+def test_names_with_control_characters_print_escaped(tmp_path: Path) -> None:
+    rng = np.random.default_rng(0)
+    evil = "a\x1b]0;pwned\x07\x1b[2J\nerror: forged \u202e"
+    img = fixtures.rgb(rng, 40, 70)
+    for side in ("L", "R"):
+        (tmp_path / side).mkdir()
+        fixtures.write_rgb(tmp_path / side / f"{evil}.png", img)
+    (tmp_path / "R" / f"{evil}.png").write_bytes(b"not a png")  # the right view fails to read: an error naming it
+    for args in (["infer", str(tmp_path / "L"), str(tmp_path / "R"), "--model", "sgbm", "--out", str(tmp_path / "o")],
+                 ["doctor", str(tmp_path / "L" / f"{evil}.png"), str(tmp_path / "R" / f"{evil}.png")],
+                 ["infer", str(tmp_path / f"{evil}.png"), str(tmp_path / "r.png")]):
+        r = subprocess.run([str(EXE), *args], capture_output=True, text=True)
+        both = r.stdout + r.stderr
+        assert r.returncode in (1, 2) and "\x1b" not in both and "\x07" not in both and "\u202e" not in both, both
+        assert not any(line.startswith("error: forged") for line in both.splitlines()), both
+        assert "\\x1b" in both, both  # the name is still shown, escaped
+
+
+def test_a_dangling_symlink_at_an_output_is_named_as_such(tmp_path: Path) -> None:
+    from stereorisk.io import atomic_path
+
+    rng = np.random.default_rng(1)
+    img = fixtures.rgb(rng, 40, 70)
+    fixtures.write_rgb(tmp_path / "l.png", img)
+    fixtures.write_rgb(tmp_path / "r.png", np.roll(img, -2, axis=1))
+    (tmp_path / "o").mkdir()
+    (tmp_path / "o" / "l_disp.png").symlink_to(tmp_path / "nowhere.png")
+    r = subprocess.run([str(EXE), "infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "sgbm",
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert r.returncode == 1 and "exist already" in r.stderr and "another run" not in r.stderr, r.stderr
+    with pytest.raises(FileExistsError, match="dangling symbolic link"):
+        with atomic_path(tmp_path / "o" / "l_disp.png", exclusive=True) as tmp:
+            tmp.write_bytes(b"x")
+    assert not (tmp_path / "nowhere.png").exists() and not list((tmp_path / "o").glob(".*tmp*"))

@@ -135,12 +135,14 @@ def test_infer_depth_and_point_cloud_of_a_plane(tmp_path, monkeypatch, capsys):
     right = np.ascontiguousarray(right[:, shift:])  # x_right = x_left - 8
     fixtures.write_rgb(tmp_path / "l.png", left)
     fixtures.write_rgb(tmp_path / "r.png", right)
-    calib = MIDDLEBURY.replace("width=2880", f"width={w}").replace("height=1988", f"height={h}")
+    # a calibration of this size: principal point on the image, doffs within its width
+    calib = (f"cam0=[4161.221 0 80; 0 4161.221 48; 0 0 1]\ncam1=[4161.221 0 180; 0 4161.221 48; 0 0 1]\n"
+             f"doffs=100\nbaseline=176.252\nwidth={w}\nheight={h}\nndisp=64\n")
     (tmp_path / "calib.txt").write_text(calib)
     code, out, err = run_cli(monkeypatch, capsys, "infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "sgbm",
                              "--calib", str(tmp_path / "calib.txt"), "--format", "depth,ply", "--out", str(tmp_path / "o"))
     assert code == 0, err
-    true_z = 4161.221 * 0.176252 / (shift + 209.059)
+    true_z = 4161.221 * 0.176252 / (shift + 100)
     points, colors = _read_ply(tmp_path / "o" / "l.ply")
     assert len(points) > 0.5 * h * w and np.abs(points[:, 2] / true_z - 1).max() < 0.01
     depth = cv2.imread(str(tmp_path / "o" / "l_depth.pfm"), cv2.IMREAD_UNCHANGED)
@@ -159,3 +161,60 @@ def test_infer_depth_and_point_cloud_of_a_plane(tmp_path, monkeypatch, capsys):
     code, _, err = run_cli(monkeypatch, capsys, "infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "sgbm",
                            "--calib", str(tmp_path / "big.txt"), "--format", "depth", "--out", str(tmp_path / "o3"))
     assert code == 1 and "is for 2880x1988 images" in err and not any((tmp_path / "o3").glob("*depth*"))
+
+
+Q_YAML = """%YAML:1.0
+---
+Q: !!opencv-matrix
+   rows: 4
+   cols: 4
+   dt: d
+   data: [ 1., 0., 0., -320., 0., 1., 0., -240., 0., 0., 0., 500., 0., 0., 2., 0. ]
+"""
+HOSTILE = {
+    "bad syntax": (".yaml", "%YAML:1.0\n---\nQ: [1, 2\n  : : ]]\n"),
+    "a scalar Q": (".yaml", "%YAML:1.0\n---\nQ: 5\n"),
+    "a string Q": (".yaml", "%YAML:1.0\n---\nQ: \"abc\"\n"),
+    "anchors and aliases": (".yaml", "%YAML:1.0\n---\na: &x [1, 2]\nb: *x\n"),
+    "deep nesting": (".yaml", "%YAML:1.0\n---\nQ: " + "[" * 200 + "]" * 200 + "\n"),
+    "an entity bomb": (".xml", '<?xml version="1.0"?>\n<!DOCTYPE l [<!ENTITY a "aaaaaaaa"><!ENTITY b "&a;&a;&a;&a;">]>\n'
+                               "<opencv_storage><Q>&b;</Q></opencv_storage>\n"),
+    "cx 1e300": (".yaml", Q_YAML.replace("-320.", "-1e300")),
+    "cy -1e38": (".yaml", Q_YAML.replace("-240.", "1e38")),
+    "doffs 1e6": (".yaml", Q_YAML.replace("2., 0. ]", "2., 2e6 ]")),
+    "Q[3,2] that overflows 1/x": (".yaml", Q_YAML.replace("2., 0. ]", "1e-320, 0. ]")),
+    "Middlebury doffs -1000": (".txt", MIDDLEBURY.replace("doffs=209.059", "doffs=-2000")),
+    "cam1 unlike cam0": (".txt", MIDDLEBURY.replace("cam1=[4161.221 0 1654.636; 0 4161.221 984.686", "cam1=[3000 0 1654.636; 0 3000 900")),
+}
+
+
+@pytest.mark.parametrize("case", list(HOSTILE))
+def test_hostile_calibration_files_are_one_line_errors(case, tmp_path):
+    import subprocess
+    import sys
+    import warnings
+    from pathlib import Path
+
+    suffix, text = HOSTILE[case]
+    path = tmp_path / f"calib{suffix}"
+    path.write_text(text)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")  # a numpy RuntimeWarning before the error would fail here
+        with pytest.raises(CalibrationError):
+            read_calibration(path)
+    img = fixtures.rgb(np.random.default_rng(0), 48, 64)
+    fixtures.write_rgb(tmp_path / "l.png", img)
+    fixtures.write_rgb(tmp_path / "r.png", img)
+    exe = Path(sys.executable).with_name("stereorisk")
+    r = subprocess.run([str(exe), "infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "sgbm",
+                        "--calib", str(path), "--format", "ply", "--out", str(tmp_path / "o")],
+                       capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "Traceback" not in r.stderr and "Warning" not in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not any((tmp_path / "o").glob("*.ply"))
+
+
+def test_a_sound_q_matrix_still_reads(tmp_path):
+    (tmp_path / "q.yaml").write_text(Q_YAML)
+    c = read_calibration(tmp_path / "q.yaml")  # by hand: f = Q[2,3], baseline = 1/Q[3,2], cx = -Q[0,3]
+    assert (c.f, c.baseline, c.cx, c.cy, c.doffs) == (500.0, 0.5, 320.0, 240.0, 0.0)

@@ -149,3 +149,15 @@ def test_set_parses_optional_recipe_fields_with_their_declared_types(tmp_path: P
     assert cfg["max_disp"] == 32.0 and isinstance(cfg["max_disp"], float) and cfg["coarse_hypotheses"] == 8
     bad = CliRunner().invoke(app, args[:-2] + ["--set", "coarse_hypotheses=many", "--out", str(tmp_path / "r2")])
     assert bad.exit_code == 1 and "expected an int" in str(bad.exception)
+
+
+def test_flags_show_no_value_placeholder_in_help() -> None:
+    from typer.testing import CliRunner
+
+    from stereorisk.cli.app import app
+
+    for cmd in ("infer", "eval", "export", "submit", "train", "synthetic"):
+        r = CliRunner().invoke(app, [cmd, "--help"], env={"COLUMNS": "200"}, terminal_width=200)
+        assert r.exit_code == 0 and "--" in r.output, r.output
+        ours = [line for line in r.output.splitlines() if "--help" not in line]  # typer's own --help keeps its <bool>
+        assert not [line for line in ours if "<bool>" in line or "BOOLEAN" in line], (cmd, r.output)

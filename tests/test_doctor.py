@@ -75,3 +75,14 @@ def test_cli_and_the_fixes_in_infer(tmp_path, monkeypatch, capsys):
     assert np.array_equal(maps["plain"], maps["swap"])  # the same pair, the same map
     inner = (slice(16, -16), slice(64, -16))  # away from the borders SGBM cannot match
     assert maps["scale"].shape == left.shape[:2] and abs(np.median(maps["scale"][inner]) - 24) < 0.5
+
+
+def test_a_tiny_or_textureless_pair_is_not_called_fine(tmp_path, monkeypatch, capsys):
+    from .test_bad_inputs import run_cli
+
+    for name, shape in (("tiny", (1, 1, 3)), ("flat", (96, 128, 3))):
+        img = np.full(shape, 128, np.uint8)
+        cv2.imwrite(str(tmp_path / f"{name}.png"), img)
+        code, out, err = run_cli(monkeypatch, capsys, "doctor", str(tmp_path / f"{name}.png"), str(tmp_path / f"{name}.png"))
+        assert code == 1 and "looks like a rectified" not in out and "Traceback" not in out + err, out + err
+        assert ("at least 16x16" if name == "tiny" else "too few to check") in out, out

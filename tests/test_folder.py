@@ -87,7 +87,7 @@ def test_incomplete_or_bad_trees_are_one_line_errors(tmp_path, synthetic_tree):
     np.save(bad / "disp" / f"{first}.npy", np.array([{"a": 1}], dtype=object), allow_pickle=True)
     for p in sorted((bad / "left").glob("*.png"))[1:]:
         np.save(bad / "disp" / f"{p.stem}.npy", np.zeros((64, 128), np.float32))
-    with pytest.raises(ValueError, match="not a readable .npy"):
+    with pytest.raises(ValueError, match="its array is object"):  # refused from the header, never unpickled
         FolderStereo(bad)[0]
 
 
@@ -112,3 +112,31 @@ def test_eval_folder_by_hand_and_a_custom_fine_tune(synthetic_tree, tmp_path, mo
 
     state = load_checkpoint(tmp_path / "run" / "last.pt")
     assert state["step"] == 2 and state["recipe"]["dataset"] == "folder" and state["recipe"]["name"] == "custom"
+
+
+def test_eval_never_writes_into_what_it_reads(synthetic_tree, monkeypatch, capsys):
+    gt = sorted((synthetic_tree / "disp").glob("*.png"))[0]
+    before = gt.read_bytes()
+    for extra in (["--json", str(gt), "--force"], ["--json", str(synthetic_tree / "new.json")],
+                  ["--plots", str(synthetic_tree / "disp")]):
+        code, _, err = run_cli(monkeypatch, capsys, "eval", "folder", str(synthetic_tree), "--model", "sgbm", *extra)
+        assert code == 1 and "lies in what this run reads" in err, err
+    assert gt.read_bytes() == before and not (synthetic_tree / "new.json").exists()
+
+
+def test_ambiguous_images_and_trees_without_ground_truth_are_refused(synthetic_tree, tmp_path, monkeypatch, capsys):
+    import shutil
+
+    tree = tmp_path / "t"
+    shutil.copytree(synthetic_tree, tree)
+    first = sorted((tree / "left").glob("*.png"))[0]
+    cv2.imwrite(str(first.with_suffix(".jpg")), cv2.imread(str(sorted((tree / "left").glob("*.png"))[1])))
+    code, _, err = run_cli(monkeypatch, capsys, "eval", "folder", str(tree), "--model", "sgbm")
+    assert code == 1 and "have one name" in err and first.name in err, err
+    first.with_suffix(".jpg").unlink()
+    for p in (tree / "disp").glob("*.pfm"):
+        p.unlink()
+    for p in (tree / "disp").glob("*.png"):  # KITTI encoding: 0 = no ground truth
+        cv2.imwrite(str(p), np.zeros(cv2.imread(str(p), cv2.IMREAD_UNCHANGED).shape, np.uint16))
+    code, out, err = run_cli(monkeypatch, capsys, "eval", "folder", str(tree), "--model", "sgbm")
+    assert code == 1 and "has a ground-truth pixel" in err, out + err

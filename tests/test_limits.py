@@ -66,6 +66,52 @@ def test_a_png_that_decodes_to_256_mp_is_refused_from_its_header(models: dict, t
     assert r.returncode == 1 and "16000x16000 image" in r.stderr and "Traceback" not in r.stderr, r.stderr
 
 
+def test_the_memory_check_reads_the_headers_before_decoding(models: dict, tmp_path: Path) -> None:
+    # header-only files: decoding them would fail, so the memory refusal shows the check came first
+    for side in ("l", "r"):
+        crafted.png_header_only(tmp_path / f"{side}.png", 8000, 8000)  # 64 MP: under the pixel cap
+    r = subprocess.run([str(EXE), "infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", str(models["onnx"]),
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True, preexec_fn=_capped(CAP), timeout=300)
+    assert r.returncode == 1 and "a 8000x8000 pair needs about" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    crafted.png_header_only(tmp_path / "r.png", 8000, 7999)
+    r = subprocess.run([str(EXE), "infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", str(models["onnx"]),
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1 and "differ in size" in r.stderr, r.stderr
+
+
+@pytest.mark.parametrize("kind", ["tiff", "tiff-far-ifd", "tiff-big-endian", "jpeg-late-frame"])
+def test_every_format_is_capped_by_its_declared_size(kind: str, tmp_path: Path) -> None:
+    from stereorisk.io import ImageReadError, declared_image_size, image_size
+
+    path = tmp_path / ("x.jpg" if kind.startswith("jpeg") else "x.tif")
+    if kind == "jpeg-late-frame":
+        crafted.jpeg_late_frame(path, 12000, 12000)
+        assert image_size(path.read_bytes()[:1 << 16]) is None  # the frame header is past the first 64 KiB
+    else:
+        crafted.tiff_header_only(path, 12000, 12000, ifd_offset=200_000 if kind == "tiff-far-ifd" else 8,
+                                 big_endian=kind == "tiff-big-endian")
+    with pytest.raises(ImageReadError, match="12000x12000 image .144 MP. is larger"):
+        declared_image_size(path)
+    r = subprocess.run([str(EXE), "doctor", str(path), str(path)], capture_output=True, text=True,
+                       preexec_fn=_capped(CAP), timeout=300)
+    assert r.returncode == 1 and "144 MP" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_real_files_declare_the_size_they_decode_to(tmp_path: Path) -> None:
+    from stereorisk.io import declared_image_size
+
+    img = _smooth(37, 53)
+    for ext, params in ((".png", []), (".jpg", [cv2.IMWRITE_JPEG_QUALITY, 90]), (".bmp", []), (".ppm", []),
+                        (".tif", []), (".webp", [cv2.IMWRITE_WEBP_QUALITY, 80]), (".webp", [cv2.IMWRITE_WEBP_QUALITY, 101])):
+        path = tmp_path / f"x{ext}"
+        assert cv2.imwrite(str(path), img, params)
+        decoded = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)  # OpenCV as the reference
+        assert declared_image_size(path) == (decoded.shape[1], decoded.shape[0]), ext
+    (tmp_path / "x.gif").write_bytes(b"GIF89a" + b"\x00" * 64)
+    with pytest.raises(ValueError, match="not a PNG, JPEG"):
+        declared_image_size(tmp_path / "x.gif")
+
+
 def test_the_address_space_limit_counts_as_available_memory() -> None:
     code = "from stereorisk.runtime import available_memory_bytes as a; print(a())"
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, preexec_fn=_capped(CAP))
@@ -92,3 +138,60 @@ def test_estimate_covers_measured_peak_memory(model: str, models: dict) -> None:
 
     estimate = pair_memory_bytes(PRESETS["tiny"].to_dict(), 256, 512, "onnxruntime" if model == "onnx" else "torch")
     assert measured <= estimate <= 8 * max(measured, 1 << 20), (measured, estimate)
+
+
+def test_npy_maps_are_bounded_by_their_header_before_reading(tmp_path: Path) -> None:
+    import numpy.lib.format as npy_format
+
+    from stereorisk.io import ImageReadError, read_npy_disparity
+
+    good = np.random.default_rng(0).uniform(0, 90, (37, 53))
+    np.save(tmp_path / "good.npy", good)
+    np.testing.assert_array_equal(read_npy_disparity(tmp_path / "good.npy"), good.astype(np.float32))
+    with open(tmp_path / "lie.npy", "wb") as f:  # a header declaring 324 MB, and no data
+        npy_format.write_array_header_1_0(f, {"descr": "<f4", "fortran_order": False, "shape": (9000, 9000)})
+    with open(tmp_path / "sparse.npy", "wb") as f:  # 14 GiB on paper, nothing on disk
+        npy_format.write_array_header_1_0(f, {"descr": "<f4", "fortran_order": False, "shape": (60000, 60000)})
+        f.truncate(14 << 30)
+    np.save(tmp_path / "objects.npy", np.array([[{"a": 1}]], dtype=object), allow_pickle=True)
+    np.save(tmp_path / "cube.npy", np.zeros((2, 3, 4), np.float32))
+    for name, message in (("lie", "more than the file holds"), ("sparse", "larger than any disparity map"),
+                          ("objects", "expected a 2-D disparity map"), ("cube", "expected a 2-D disparity map")):
+        with pytest.raises(ImageReadError, match=message):
+            read_npy_disparity(tmp_path / f"{name}.npy")
+
+
+def test_declared_counts_are_bounded_as_options(tmp_path: Path) -> None:
+    for args, message in ((["synthetic", "--count", "1000000000", "--out", str(tmp_path / "s")], "less than or equal to 100000"),
+                          (["train", "--recipe", "synthetic", "--workers", "999", "--out", str(tmp_path / "t")], "CPU cores")):
+        r = subprocess.run([str(EXE), *args], capture_output=True, text=True, timeout=120)
+        assert r.returncode == 2 and message in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not (tmp_path / "s").exists() and not (tmp_path / "t").exists()
+
+
+def test_an_export_size_that_cannot_fit_is_refused_before_tracing(tmp_path: Path) -> None:
+    from stereorisk.runtime import available_memory_bytes, pair_memory_bytes
+    from stereorisk.checkpoint import load_checkpoint
+
+    ckpt = Path(__file__).resolve().parents[1] / "stereorisk" / "models" / "default.pt"
+    need = pair_memory_bytes(load_checkpoint(ckpt)["config"], 8192, 8192, "torch")
+    assert need > available_memory_bytes()  # the premise: the estimate says it cannot fit here
+    r = subprocess.run([str(EXE), "export", "--onnx", "--checkpoint", str(ckpt), "--height", "8192", "--width", "8192",
+                        "--out", str(tmp_path / "big")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1 and "runs the network at that size" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert not list(tmp_path.iterdir())
+
+
+def test_a_checkpoint_of_meta_tensors_is_one_line(tmp_path: Path) -> None:
+    import torch
+
+    from stereorisk.checkpoint import load_checkpoint
+
+    state = load_checkpoint(fixtures.tiny_checkpoint(tmp_path / "tiny.pt"))
+    state["model"] = {k: torch.empty_like(v, device="meta") for k, v in state["model"].items()}
+    torch.save(state, tmp_path / "meta.pt")
+    img = _smooth(64, 96)
+    cv2.imwrite(str(tmp_path / "l.png"), img)
+    r = subprocess.run([str(EXE), "infer", str(tmp_path / "l.png"), str(tmp_path / "l.png"), "--model", str(tmp_path / "meta.pt"),
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=300)
+    assert r.returncode == 1 and "without data (meta)" in r.stderr and "Traceback" not in r.stderr, r.stderr

@@ -111,3 +111,15 @@ def test_cuda_hint_names_the_extra(monkeypatch) -> None:
     monkeypatch.setattr(ort, "get_available_providers", lambda: ["CPUExecutionProvider"])
     with pytest.raises(DeviceError, match=r"stereorisk\[cuda\]"):
         runtime.ort_session(SHIPPED, "cuda")
+
+
+def test_tensorrt_engines_are_cached_per_model_bytes(tmp_path) -> None:
+    import hashlib
+
+    from stereorisk.runtime import TENSORRT_CACHE, tensorrt_cache_dir
+
+    a, b = b"model one" * 100, b"model one" * 99 + b"model two"  # one structure, other weights: other bytes
+    (tmp_path / "a.onnx").write_bytes(a)
+    assert tensorrt_cache_dir(a) == tensorrt_cache_dir(tmp_path / "a.onnx")
+    assert tensorrt_cache_dir(a) != tensorrt_cache_dir(b)
+    assert tensorrt_cache_dir(b) == TENSORRT_CACHE / hashlib.sha256(b).hexdigest()[:32]

@@ -130,10 +130,12 @@ def test_cli_writes_pairs_that_decode_to_the_generator_output(tmp_path) -> None:
     r = CliRunner().invoke(app, args)
     assert r.exit_code == 0, r.output
     s = SyntheticStereo(2, seed=5, height=64, width=96)[1]
-    np.testing.assert_array_equal(read_image(tmp_path / "left" / "0005_000001.png"), s["left"])
-    np.testing.assert_array_equal(read_image(tmp_path / "right" / "0005_000001.png"), s["right"])
-    np.testing.assert_array_equal(read_pfm(tmp_path / "disp" / "0005_000001.pfm"), s["disp"])
-    d16, _ = read_kitti_disparity(tmp_path / "disp" / "0005_000001.png")
+    name = "synthetic_5_000001"  # the name eval synthetic --seed 5 gives this pair: its maps score
+    assert s["name"] == name
+    np.testing.assert_array_equal(read_image(tmp_path / "left" / f"{name}.png"), s["left"])
+    np.testing.assert_array_equal(read_image(tmp_path / "right" / f"{name}.png"), s["right"])
+    np.testing.assert_array_equal(read_pfm(tmp_path / "disp" / f"{name}.pfm"), s["disp"])
+    d16, _ = read_kitti_disparity(tmp_path / "disp" / f"{name}.png")
     assert np.abs(d16 - s["disp"]).max() <= 0.5 / 256 + 1e-6
     again = CliRunner().invoke(app, args)
     assert again.exit_code != 0 and "--force" in str(again.exception or again.output)

@@ -118,6 +118,26 @@ def test_pt2_member_names_that_readers_resolve_differently_are_refused(files: di
             check_pt2(crafted.rewrite_pt2(files["pt2"], tmp_path / f"{label}.pt2", edit))
 
 
+def test_checkpoints_that_inflate_or_declare_more_than_they_hold_are_refused(files: dict, tmp_path: Path) -> None:
+    import torch
+
+    from stereorisk.checkpoint import CheckpointError, load_weights_only
+
+    deflated = crafted.deflated_copy(files["root"] / "tiny.pt", tmp_path / "deflated.pt")
+    assert deflated.stat().st_size < (files["root"] / "tiny.pt").stat().st_size  # random weights barely compress
+    assert torch.load(deflated, weights_only=True)["step"] == 0  # torch itself inflates what it finds
+    with pytest.raises(CheckpointError, match="compressed member"):
+        load_weights_only(deflated)
+    with pytest.raises(ModelFileError, match="compressed member"):
+        check_pt2(crafted.deflated_copy(files["pt2"], tmp_path / "deflated.pt2"))
+    bomb = crafted.legacy_storage_bomb(tmp_path / "legacy.pt")
+    for spec in (str(bomb), f"gwcnet-g:{bomb}"):  # our checkpoints and the official networks' alike
+        r = subprocess.run(["bash", "-c", f"ulimit -v 3000000; exec {EXE} infer {files['left']} {files['right']} "
+                            f"--model {spec} --out {tmp_path / 'o'}"], capture_output=True, text=True, timeout=300)
+        assert r.returncode == 1 and "declares more data than" in r.stderr, r.stderr
+        assert "Traceback" not in r.stderr and "MemoryError" not in r.stderr, r.stderr
+
+
 def test_torchscript_runs_only_with_trust_model(files: dict, tmp_path: Path) -> None:
     victim = tmp_path / "victim.txt"
     victim.write_text("hello")
@@ -180,6 +200,68 @@ def test_onnx_scan_finds_nested_control_flow_and_external_data(files: dict, tmp_
     for junk in (b"", b"\xff" * 40, files["onnx"].read_bytes()[:3000]):
         with pytest.raises(ModelFileError):
             scan_onnx(junk)
+
+
+@pytest.mark.parametrize("where", ["initializer", "constant"])
+def test_onnx_sparse_tensors_reading_a_file_are_refused(where: str, files: dict, tmp_path: Path, monkeypatch) -> None:
+    import onnxruntime
+
+    secret = np.float32([1, 2, 3, 4.5])
+    (tmp_path / "secret.bin").write_bytes(secret.tobytes())
+    evil = crafted.onnx_sparse_reader(tmp_path / "sparse.onnx", crafted.onnx_metadata(files["onnx"]), "secret.bin", where)
+    monkeypatch.chdir(tmp_path)  # a session built from bytes resolves external data from the working directory
+    sess = onnxruntime.InferenceSession(evil.read_bytes(), providers=["CPUExecutionProvider"])
+    zeros = np.zeros((1, 3, 64, 96), np.float32)
+    assert sess.run(None, {"left": zeros, "right": zeros})[0][0, 0, 0] == secret.sum(), "not a real attack"
+    assert scan_onnx(evil.read_bytes()).external_data
+    r = subprocess.run([str(EXE), "infer", str(files["left"]), str(files["right"]), "--model", str(evil),
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True, cwd=tmp_path)
+    assert r.returncode == 1 and "external files" in r.stderr and len(r.stderr.strip().splitlines()) == 1, r.stderr
+    assert not any((tmp_path / "o").glob("*"))
+
+
+def test_onnx_training_graphs_are_refused_and_run_failures_are_one_line(files: dict, tmp_path: Path) -> None:
+    proto = onnx.load(str(files["onnx"]))
+    proto.training_info.add().initialization.CopyFrom(onnx.helper.make_graph([], "init", [], []))
+    (tmp_path / "train.onnx").write_bytes(proto.SerializeToString())
+    with pytest.raises(ModelFileError, match="training graphs"):
+        from stereorisk.runtime import open_exported
+
+        open_exported(tmp_path / "train.onnx")
+    fails = crafted.onnx_graph(tmp_path / "fails.onnx", "runfail", crafted.onnx_metadata(files["onnx"]))
+    r = subprocess.run([str(EXE), "infer", str(files["left"]), str(files["right"]), "--model", str(fails),
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True)
+    assert r.returncode == 1 and "failed while running" in r.stderr, r.stderr
+    lines = [line for line in r.stderr.strip().splitlines() if not line.startswith("running on")]  # auto's choice
+    assert len(lines) == 1 and "Traceback" not in r.stderr, r.stderr
+    assert not any((tmp_path / "o").glob("*"))
+
+
+@pytest.mark.parametrize("op", ["ConstantOfShape", "Expand"])
+def test_onnx_size_bomb_is_refused_before_running(op: str, files: dict, tmp_path: Path) -> None:
+    meta = crafted.onnx_metadata(files["onnx"])
+    bomb = crafted.onnx_size_bomb(tmp_path / "bomb.onnx", meta, op=op)
+    assert bomb.stat().st_size < 2048
+    r = subprocess.run(["bash", "-c", f"ulimit -v 3000000; exec {EXE} infer {files['left']} {files['right']} "
+                        f"--model {bomb} --out {tmp_path / 'o'}"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "constant shape" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    small = crafted.onnx_size_bomb(tmp_path / "small.onnx", meta, side=8, op=op)  # the same graph, harmless size
+    scan = scan_onnx(small.read_bytes())
+    from stereorisk.modelfile import check_onnx_graph
+
+    check_onnx_graph(scan, "float32", ("disparity",))
+
+
+def test_onnx_operators_outside_the_exports_are_refused(files: dict, tmp_path: Path) -> None:
+    from stereorisk.modelfile import ONNX_OPS, check_onnx_graph
+
+    proto = onnx.load(str(files["onnx"]))
+    assert {n.op_type for n in proto.graph.node} <= ONNX_OPS
+    for op_type, domain in (("Einsum", ""), ("MyOp", "com.example")):
+        edited = onnx.load(str(files["onnx"]))
+        edited.graph.node[0].op_type, edited.graph.node[0].domain = op_type, domain
+        with pytest.raises(ModelFileError, match="no stereorisk export does"):
+            check_onnx_graph(scan_onnx(edited.SerializeToString()), "float32", ("disparity",))
 
 
 def test_onnx_contract_is_checked_before_onnxruntime_builds_a_session(files: dict, tmp_path: Path, monkeypatch) -> None:

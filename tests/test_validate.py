@@ -81,3 +81,70 @@ def test_a_dry_run_of_submit_is_reported_incomplete(tmp_path, monkeypatch, capsy
     assert code == 0, err
     findings = validate_zip(BENCHMARKS["kitti15"], tmp_path / "dry.zip", tmp_path / "k15")
     assert verdict(findings) == {"frames": False, "other files": True, "16-bit gray PNGs": True, "image sizes": True}
+
+
+def _patched_member(path, name: str, edit) -> None:
+    """Edit the bytes of member ``name`` in place (its local header stays): ``edit(data) -> data``
+    of the same length, so the zip's directory still points at it."""
+    with zipfile.ZipFile(path) as z:
+        info = z.getinfo(name)
+    raw = bytearray(path.read_bytes())
+    start = info.header_offset + 30 + len(info.filename.encode()) + len(info.extra)
+    raw[start:start + info.compress_size] = edit(bytes(raw[start:start + info.compress_size]))
+    path.write_bytes(bytes(raw))
+
+
+def _set_encrypted_flag(path, name: str) -> None:
+    """Set bit 0 ("encrypted") of ``name``'s central-directory flags, which readers go by."""
+    raw = bytearray(path.read_bytes())
+    entry = raw.index(b"PK\x01\x02")
+    while True:
+        n = int.from_bytes(raw[entry + 28:entry + 30], "little")
+        if raw[entry + 46:entry + 46 + n] == name.encode():
+            raw[entry + 8] |= 1
+            path.write_bytes(bytes(raw))
+            return
+        entry = raw.index(b"PK\x01\x02", entry + 4)
+
+
+def test_bombs_and_corrupt_members_are_bounded_and_reported(tmp_path, monkeypatch, capsys):
+    import struct
+    import time
+
+    from stereorisk.submit import MAX_INFLATED_BYTES, SubmissionError, max_entries
+
+    b = BENCHMARKS["kitti15"]
+    # entries: counted before any name is compared (a 100k-entry zip was O(n^2))
+    many = tmp_path / "many.zip"
+    with zipfile.ZipFile(many, "w") as z:
+        for i in range(max_entries(b) + 1):
+            z.writestr(f"x/{i}", b"")
+    t0 = time.perf_counter()
+    with pytest.raises(SubmissionError, match="entries"):
+        validate_zip(b, many)
+    assert time.perf_counter() - t0 < 30  # generous: the refusal reads the directory only
+    # declared inflation: 20 maps of 60 MiB of zeros deflate to ~1 MB in all
+    bomb = tmp_path / "bomb.zip"
+    zeros = b"\0" * (60 << 20)
+    with zipfile.ZipFile(bomb, "w", zipfile.ZIP_DEFLATED) as z:
+        for i in range(20):
+            z.writestr(b.member.format(name=f"{i:06d}_10.png"), zeros)
+    assert bomb.stat().st_size < 2 << 20 and 20 * len(zeros) > MAX_INFLATED_BYTES
+    with pytest.raises(SubmissionError, match="inflate to"):
+        validate_zip(b, bomb)
+    # corrupt members: a CRC mismatch, a broken deflate stream, an encrypted flag, a huge PNG header
+    names = [b.member.format(name=f"{i:06d}_10.png") for i in range(4)]
+    huge = b"\x89PNG\r\n\x1a\n" + struct.pack(">I", 13) + b"IHDR" + struct.pack(">IIBBBBB", 60000, 60000, 16, 0, 0, 0, 0)
+    stored = make_zip(tmp_path / "stored.zip", "kitti15", edit=lambda m: m.update({names[3]: huge}))
+    _patched_member(stored, names[0], lambda d: d[:-8] + bytes(x ^ 0xFF for x in d[-8:]))  # CRC fails
+    deflated = tmp_path / "deflated.zip"
+    with zipfile.ZipFile(stored) as zin, zipfile.ZipFile(deflated, "w", zipfile.ZIP_DEFLATED) as zout:
+        for info in zin.infolist():
+            zout.writestr(info.filename, png16(40, 70) if info.filename == names[0] else zin.read(info))
+    _patched_member(deflated, names[1], lambda d: b"\xff" * len(d))  # not a deflate stream
+    _set_encrypted_flag(deflated, names[2])
+    for zpath, broken in ((stored, [names[0], names[3]]), (deflated, [names[1], names[2], names[3]])):
+        row = {f.check: f for f in validate_zip(b, zpath)}["16-bit gray PNGs"]
+        assert not row.ok and f"{len(broken)} not" in row.detail, row.detail
+        code, out, err = run_cli(monkeypatch, capsys, "validate", "kitti15", str(zpath))
+        assert code == 1 and "Traceback" not in out + err

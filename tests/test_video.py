@@ -76,3 +76,40 @@ def test_video_errors_are_one_line(tmp_path, monkeypatch, capsys):
         code, _, err = run_cli(monkeypatch, capsys, *args, "--out", str(tmp_path / "o"))
         assert code == 1 and words in err and "Traceback" not in err, (args, err)
     assert not (tmp_path / "v.avi").exists() and not list(tmp_path.glob("*.tmp*"))
+
+
+def test_a_header_declaring_more_frames_than_the_file_holds_is_refused(tmp_path, monkeypatch, capsys):
+    import struct
+    import time
+
+    writer = cv2.VideoWriter(str(tmp_path / "v.avi"), cv2.VideoWriter_fourcc(*"MJPG"), 10, (64, 48))
+    for i in range(3):
+        writer.write(np.full((48, 64, 3), 40 * i, np.uint8))
+    writer.release()
+    raw = bytearray((tmp_path / "v.avi").read_bytes())
+    main = raw.index(b"avih") + 8  # MainAVIHeader.dwTotalFrames at +16
+    raw[main + 16:main + 20] = struct.pack("<I", 999_999)
+    stream = raw.index(b"strh") + 8  # AVIStreamHeader.dwLength at +32
+    raw[stream + 32:stream + 36] = struct.pack("<I", 999_999)
+    (tmp_path / "lie.avi").write_bytes(bytes(raw))
+    assert cv2.VideoCapture(str(tmp_path / "lie.avi")).get(cv2.CAP_PROP_FRAME_COUNT) == 999_999  # OpenCV believes it
+    t0 = time.perf_counter()
+    code, out, err = run_cli(monkeypatch, capsys, "infer", str(tmp_path / "lie.avi"), "--sbs", "--model", "sgbm",
+                             "--out", str(tmp_path / "o"))
+    assert code == 1 and "more than the file can hold" in err and time.perf_counter() - t0 < 30, err
+    assert not any((tmp_path / "o").rglob("*.png"))
+
+
+def test_the_colour_video_never_replaces_an_input_and_stays_under_out(tmp_path, monkeypatch, capsys):
+    write_videos(tmp_path)
+    left, right = tmp_path / "l.mp4", tmp_path / "r.avi"  # an input named as --video must be
+    left.write_bytes((tmp_path / "l.avi").read_bytes())  # (OpenCV reads the container, not the name)
+    before = left.read_bytes()
+    code, _, err = run_cli(monkeypatch, capsys, "infer", str(left), str(right), "--model", "sgbm", "--out", str(tmp_path / "o"),
+                           "--video", str(left), "--force")
+    assert code == 1 and "is one of the inputs" in err and left.read_bytes() == before
+    dots = tmp_path / "...mp4"  # stem "..": its frames must not be written above --out
+    dots.write_bytes((tmp_path / "l.avi").read_bytes())
+    code, _, err = run_cli(monkeypatch, capsys, "infer", str(dots), str(right), "--model", "sgbm", "--out", str(tmp_path / "o2" / "x"))
+    assert code == 0, err
+    assert not list((tmp_path / "o2").glob("*.png")) and list((tmp_path / "o2" / "x" / "video").glob("*_disp.png"))

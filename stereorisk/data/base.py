@@ -124,5 +124,10 @@ class GeneratedStereo:
     def __getitem__(self, i: int) -> Sample:
         i = int(i) % self.length
         sample = type(self).render(self.config, np.random.default_rng([self.seed, i]))
-        sample["name"] = f"{self.prefix}_{self.seed}_{i:06d}"
+        sample["name"] = self.sample_name(i)
         return self.transform(sample) if self.transform else sample
+
+    def sample_name(self, i: int) -> str:
+        """Pair ``i``'s name, ``<prefix>_<seed>_<index>``: what ``eval`` reports and what
+        ``stereorisk synthetic`` names its files, so maps predicted from those files score."""
+        return f"{self.prefix}_{self.seed}_{int(i) % self.length:06d}"

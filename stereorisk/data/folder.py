@@ -15,20 +15,28 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..io import _imread, read_image, read_kitti_disparity, read_pfm
+from ..io import _imread, read_image, read_kitti_disparity, read_npy_disparity, read_pfm
 from .base import Sample, StereoDataset, finite_mask
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff", ".webp")
 DISP_SUFFIXES = (".pfm", ".png", ".npy")  # preferred in this order (stereorisk synthetic writes .pfm and .png)
 
 
-def _by_key(folder: Path, suffixes: tuple[str, ...]) -> dict[str, Path]:
+class AmbiguousPair(ValueError):
+    """Two files of one name in different formats, where the tree cannot say which is meant."""
+
+
+def _by_key(folder: Path, suffixes: tuple[str, ...], unique: bool = False) -> dict[str, Path]:
     """Files under ``folder`` keyed by relative path without extension; the first suffix of
-    ``suffixes`` wins where one key has several files."""
+    ``suffixes`` wins where one key has several files (ground truth: ``stereorisk synthetic``
+    writes each map as .pfm and .png). ``unique`` (images): several files of one key are an
+    :class:`AmbiguousPair`: ``a.png`` and ``a.jpg`` may be different scenes, as ``infer`` says too."""
     found: dict[str, Path] = {}
     for p in sorted(folder.rglob("*")):
         if p.is_file() and p.suffix.lower() in suffixes:
             key = p.relative_to(folder).with_suffix("").as_posix()
+            if unique and key in found:
+                raise AmbiguousPair(f"{found[key]} and {p} have one name: which is the pair's image? keep one of them")
             if key not in found or suffixes.index(p.suffix.lower()) < suffixes.index(found[key].suffix.lower()):
                 found[key] = p
     return found
@@ -43,13 +51,7 @@ def read_disparity(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if suffix == ".pfm":
         disp = read_pfm(path)
     else:
-        try:
-            disp = np.load(path, allow_pickle=False)
-        except (ValueError, OSError) as exc:
-            raise ValueError(f"{path}: not a readable .npy array ({str(exc).splitlines()[0][:120]})") from None
-        if disp.ndim != 2 or not np.issubdtype(disp.dtype, np.number):
-            raise ValueError(f"{path}: expected a 2-D array of disparities, got {disp.dtype} {disp.shape}")
-        disp = disp.astype(np.float32)
+        disp = read_npy_disparity(path)
     return disp, finite_mask(disp)
 
 
@@ -71,8 +73,11 @@ class FolderStereo(StereoDataset):
         for sub in ("left", "right", "disp"):
             if not (self.root / sub).is_dir():
                 self.fail(f"no {sub}/ folder in {self.root}")
-        lefts = _by_key(self.root / "left", IMAGE_SUFFIXES)
-        rights = _by_key(self.root / "right", IMAGE_SUFFIXES)
+        try:
+            lefts = _by_key(self.root / "left", IMAGE_SUFFIXES, unique=True)
+            rights = _by_key(self.root / "right", IMAGE_SUFFIXES, unique=True)
+        except AmbiguousPair as exc:
+            self.fail(str(exc))
         disps = _by_key(self.root / "disp", DISP_SUFFIXES)
         nocs = _by_key(self.root / "noc", (".png",)) if (self.root / "noc").is_dir() else None
         files = []

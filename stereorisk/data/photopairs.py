@@ -39,6 +39,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..io import declared_image_size
 from .base import GeneratedStereo, Sample
 from .synthetic import PHOTOS, _noise, _photometric, _photos
 
@@ -88,7 +89,8 @@ def photo_files(photo_dir: str) -> tuple[Path, ...]:
 @functools.lru_cache(maxsize=256)
 def _read_photo(path: str) -> np.ndarray:
     """A photograph as uint8 RGB ``[H,W,3]``, its longer side at most :data:`MAX_PHOTO_SIDE` px."""
-    img = cv2.imread(path, cv2.IMREAD_COLOR)
+    declared_image_size(path)  # the size caps of every image read, before decoding
+    img = cv2.imread(path, cv2.IMREAD_COLOR)  # (EXIF-rotated, as the campaign's data were made)
     if img is None:
         raise ValueError(f"{path}: not a readable image")
     s = MAX_PHOTO_SIDE / max(img.shape[:2])
