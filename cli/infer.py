@@ -106,6 +106,18 @@ def infer(
         check_targets(pairs, targets, force)
     except (PairError, VideoError) as exc:
         raise UserError(str(exc)) from None
+    if load is None:  # image files: what their headers say is checked before the model loads (seconds)
+        from stereorisk.io import declared_image_size
+
+        try:
+            for pair in pairs:
+                (lw, lh), (rw, rh) = declared_image_size(pair.left), declared_image_size(pair.right)
+                if (lw, lh) != (rw, rh):
+                    raise UserError(f"{pair.left} is {lw}x{lh} and {pair.right} {rw}x{rh}; pass a rectified pair of one size")
+                if calibration is not None:
+                    calibration.check_size(lw, lh, str(pair.left))
+        except (ImageReadError, CalibrationError) as exc:
+            raise UserError(str(exc)) from None
     out_dir = make_out_dir(out)
     needs_risk = "risk" in formats or max_risk is not None
     predictor = load_predictor(model, device, threads, trust_model=trust_model, precision=precision, iters=iters, head=head, solver=solver,
@@ -160,13 +172,16 @@ def infer(
     finally:
         if movie is not None:  # an error or interruption: no video that looks complete
             movie.close(ok=False)
+    done = pairs[:stats.frames]  # fewer than listed when a video held fewer frames than it declared
+    if len(done) < len(pairs):
+        err_console.print(f"note: {left} declares {len(pairs)} frames and holds {len(done)}; all {len(done)} were written")
     if video is not None:
-        console.print(f"wrote {video} ({len(pairs)} frames, colour scale 0-{fixed_max:g} px)")
-    if len(pairs) == 1:
-        for path in targets[pairs[0]].values():
+        console.print(f"wrote {video} ({len(done)} frames, colour scale 0-{fixed_max:g} px)")
+    if len(done) == 1:
+        for path in targets[done[0]].values():
             console.print(f"wrote {path}")
     else:
-        console.print(f"wrote {sum(len(t) for t in targets.values())} files to {out_dir}")
+        console.print(f"wrote {sum(len(targets[p]) for p in done)} files to {out_dir}")
     if densities:
         calibrated = "calibrated" if predictor.info.get("risk_scale", 1.0) != 1.0 else "uncalibrated"
         console.print(f"density {sum(densities) / len(densities):.1f} % (pixels with risk <= {max_risk:g} px, {calibrated} risk)"

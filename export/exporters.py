@@ -61,16 +61,17 @@ def half_model(model: StereoRisk) -> StereoRisk:
 
 
 def export_onnx(model: StereoRisk, path: Path, *, height: int, width: int, dynamic: bool, opset: int,
-                exporter: str, input_dtype: str, metadata: dict[str, str]) -> Path:
+                exporter: str, input_dtype: str, metadata: dict[str, str], exclusive: bool = False) -> Path:
     """Write ``path`` (.onnx) and check it has no Loop/If/Scan nodes; returns ``path``.
 
     An fp16 ``model`` (:func:`half_model`) is also checked to keep ``FP32_OPS`` in fp32.
+    ``exclusive`` (every exporter): a file created at ``path`` meanwhile is a ``FileExistsError``.
     """
     import onnx
 
     inputs = example_inputs(height, width, input_dtype)
     outputs = output_names(model)
-    with atomic_path(path) as tmp, _quiet():
+    with atomic_path(path, exclusive=exclusive) as tmp, _quiet():
         if exporter == "legacy":
             axes = ({"left": {0: "batch", 2: "height", 3: "width"}, "right": {0: "batch", 2: "height", 3: "width"}}
                     | {name: {0: "batch", 1: "height", 2: "width"} for name in outputs}) if dynamic else None
@@ -105,20 +106,20 @@ def export_onnx(model: StereoRisk, path: Path, *, height: int, width: int, dynam
 
 
 def export_torchscript(model: StereoRisk, path: Path, *, height: int, width: int, input_dtype: str,
-                       metadata: dict[str, str]) -> Path:
+                       metadata: dict[str, str], exclusive: bool = False) -> Path:
     """Trace to TorchScript (``.ts``) with the metadata as the extra file ``stereorisk.json``."""
     inputs = example_inputs(height, width, input_dtype)
-    with atomic_path(path) as tmp, _quiet():
+    with atomic_path(path, exclusive=exclusive) as tmp, _quiet():
         traced = torch.jit.trace(model, inputs, check_trace=False)
         torch.jit.save(traced, str(tmp), _extra_files={"stereorisk.json": json.dumps(metadata)})
     return path
 
 
 def export_pt2(model: StereoRisk, path: Path, *, height: int, width: int, input_dtype: str, dynamic: bool,
-               metadata: dict[str, str]) -> Path:
+               metadata: dict[str, str], exclusive: bool = False) -> Path:
     """Write a ``torch.export`` program (``.pt2``) with the metadata as the extra file ``stereorisk.json``."""
     inputs = example_inputs(height, width, input_dtype)
-    with atomic_path(path) as tmp, _quiet():
+    with atomic_path(path, exclusive=exclusive) as tmp, _quiet():
         program = torch.export.export(model, inputs, dynamic_shapes=dynamic_shapes() if dynamic else None, strict=False)
         torch.export.save(program, str(tmp), extra_files={"stereorisk.json": json.dumps(metadata)})
     return path

@@ -199,11 +199,11 @@ def export_model(model: StereoRisk, options: ExportOptions, *, base: Path, recip
         t0 = time.perf_counter()
         if fmt == "onnx":
             export_onnx(exported, path, height=o.height, width=o.width, dynamic=o.dynamic, opset=o.opset,
-                        exporter=o.exporter, input_dtype=o.input_dtype, metadata=meta)
+                        exporter=o.exporter, input_dtype=o.input_dtype, metadata=meta, exclusive=not o.force)
         elif fmt == "ts":
-            export_torchscript(model, path, height=o.height, width=o.width, input_dtype=o.input_dtype, metadata=meta)
+            export_torchscript(model, path, height=o.height, width=o.width, input_dtype=o.input_dtype, metadata=meta, exclusive=not o.force)
         else:
-            export_pt2(model, path, height=o.height, width=o.width, input_dtype=o.input_dtype, dynamic=False, metadata=meta)
+            export_pt2(model, path, height=o.height, width=o.width, input_dtype=o.input_dtype, dynamic=False, metadata=meta, exclusive=not o.force)
         result.seconds[path] = time.perf_counter() - t0
         result.files.append(path)
         if o.verify:

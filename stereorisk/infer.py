@@ -48,6 +48,11 @@ class PairError(ValueError):
     """Inputs that do not form stereo pairs (missing files, unmatched names, nothing found)."""
 
 
+class NoMorePairs(Exception):
+    """Raised by a ``load`` of :func:`run_pairs` when its source ends before the pairs it listed
+    (a video whose header declared more frames than it holds): the run ends there, cleanly."""
+
+
 @dataclass(frozen=True)
 class Pair:
     """A left and a right image; ``key`` is the pair's relative path (``seqA/0001.png``), which
@@ -267,7 +272,10 @@ def run_pairs(predict: Callable[[np.ndarray, np.ndarray], Any], pairs: list[Pair
             for pair in pairs:
                 if stop.is_set():
                     return
-                item = (pair, *(load(pair) if load is not None else read_pair(pair, check)))
+                try:
+                    item = (pair, *(load(pair) if load is not None else read_pair(pair, check)))
+                except NoMorePairs:
+                    break
                 while not stop.is_set():
                     try:
                         loaded.put(item, timeout=0.1)

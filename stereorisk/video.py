@@ -16,7 +16,7 @@ import cv2
 import numpy as np
 
 from .colormap import disparity_to_color
-from .infer import Pair
+from .infer import NoMorePairs, Pair
 from .io import MAX_IMAGE_PIXELS, atomic_path
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
@@ -55,11 +55,15 @@ class _Reader:
                              "the header is broken: re-encode the video")
         self.size = (w, h)
         self.index = 0
+        self.short = False
 
     def next(self) -> np.ndarray:
         ok, frame = self.cap.read()
         if not ok or frame is None:
-            raise VideoError(f"{self.path}: ended after {self.index} of the {self.count} frames its header declares")
+            if self.index == 0:
+                raise VideoError(f"{self.path}: OpenCV decodes no frame of it; re-encode the video")
+            self.short = True  # fewer frames than declared: the run ends with the last one (infer says so)
+            raise NoMorePairs(f"{self.path}: ended after {self.index} of the {self.count} frames its header declares")
         self.index += 1
         return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB) if frame.ndim == 3 else cv2.cvtColor(frame, cv2.COLOR_GRAY2RGB)
 

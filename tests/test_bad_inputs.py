@@ -427,3 +427,25 @@ def test_a_dangling_symlink_at_an_output_is_named_as_such(tmp_path: Path) -> Non
         with atomic_path(tmp_path / "o" / "l_disp.png", exclusive=True) as tmp:
             tmp.write_bytes(b"x")
     assert not (tmp_path / "nowhere.png").exists() and not list((tmp_path / "o").glob(".*tmp*"))
+
+
+def test_refusals_that_need_no_model_come_before_it_loads(tmp_path: Path, monkeypatch) -> None:
+    import stereorisk.predict as predict
+
+    loaded = []
+    monkeypatch.setattr(predict.Predictor, "from_path", classmethod(lambda cls, *a, **k: loaded.append(a) or 1 / 0))
+    rng = np.random.default_rng(2)
+    fixtures.write_rgb(tmp_path / "l.png", fixtures.rgb(rng, 40, 70))
+    fixtures.write_rgb(tmp_path / "r.png", fixtures.rgb(rng, 40, 72))
+    fixtures.write_rgb(tmp_path / "r2.png", fixtures.rgb(rng, 40, 70))
+    (tmp_path / "calib.txt").write_text("cam0=[500 0 35; 0 500 20; 0 0 1]\ncam1=[500 0 35; 0 500 20; 0 0 1]\n"
+                                       "doffs=0\nbaseline=100\nwidth=640\nheight=480\n")
+    from typer.testing import CliRunner
+
+    from stereorisk.cli.app import app
+
+    for right, extra, message in (("r.png", [], "pass a rectified pair of one size"),
+                                  ("r2.png", ["--calib", str(tmp_path / "calib.txt"), "--format", "depth"], "is for 640x480")):
+        r = CliRunner().invoke(app, ["infer", str(tmp_path / "l.png"), str(tmp_path / right), "--out", str(tmp_path / "o"), *extra])
+        assert r.exit_code == 1 and message in str(r.exception), r.exception
+    assert not loaded

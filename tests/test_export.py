@@ -264,3 +264,16 @@ def test_risk_output_exports_verifies_and_reaches_infer(ckpt: Path, tmp_path: Pa
                                  "--out", str(tmp_path / "o2")])
     assert isinstance(r.exception, UserError) and "no risk output" in str(r.exception) and "--risk" in str(r.exception)
     assert not any((tmp_path / "o2").glob("*"))
+
+
+def test_an_export_never_replaces_a_file_created_during_it(tmp_path: Path) -> None:
+    from stereorisk.export import export_onnx, model_metadata
+
+    model = build_model("tiny").eval()
+    model.configure_head(iters=ITERS)
+    target = tmp_path / "m.onnx"
+    target.write_bytes(b"someone else's file")  # created while the export ran (no --force)
+    with pytest.raises(FileExistsError):
+        export_onnx(model, target, height=64, width=96, dynamic=False, opset=17, exporter="legacy", input_dtype="float32",
+                    metadata=model_metadata(model, input_dtype="float32", dynamic=False, size=(64, 96)), exclusive=True)
+    assert target.read_bytes() == b"someone else's file" and not list(tmp_path.glob(".*tmp*"))

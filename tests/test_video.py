@@ -113,3 +113,21 @@ def test_the_colour_video_never_replaces_an_input_and_stays_under_out(tmp_path, 
     code, _, err = run_cli(monkeypatch, capsys, "infer", str(dots), str(right), "--model", "sgbm", "--out", str(tmp_path / "o2" / "x"))
     assert code == 0, err
     assert not list((tmp_path / "o2").glob("*.png")) and list((tmp_path / "o2" / "x" / "video").glob("*_disp.png"))
+
+
+def test_a_video_holding_fewer_frames_than_declared_ends_cleanly_at_its_last(tmp_path, monkeypatch, capsys):
+    import struct
+
+    write_videos(tmp_path)
+    raw = bytearray((tmp_path / "sbs.avi").read_bytes())
+    for chunk, offset in ((b"avih", 16), (b"strh", 32)):  # total frames, stream length: 3 -> 10
+        at = raw.index(chunk) + 8 + offset
+        raw[at:at + 4] = struct.pack("<I", 10)
+    (tmp_path / "short.avi").write_bytes(bytes(raw))
+    code, out, err = run_cli(monkeypatch, capsys, "infer", str(tmp_path / "short.avi"), "--sbs", "--model", "sgbm",
+                             "--out", str(tmp_path / "o"), "--video", str(tmp_path / "o.mp4"))
+    assert code == 0 and "declares 10 frames and holds 3" in err, out + err
+    assert sorted(p.name for p in (tmp_path / "o" / "short").iterdir()) == [f"{i:06d}_{k}.png" for i in range(3)
+                                                                            for k in ("color", "disp")]
+    frames = cv2.VideoCapture(str(tmp_path / "o.mp4"))
+    assert frames.get(cv2.CAP_PROP_FRAME_COUNT) == 3 and "wrote" in out and "(3 frames" in out
