@@ -44,4 +44,7 @@ def doctor(
     if failed:
         console.print(styled(f"fix before trusting a result: {', '.join(failed)}", "red"))
         raise typer.Exit(1)
+    if any(c.name == "matches" and c.status != "ok" for c in checks):
+        console.print("unverified: too few feature matches to check rectification, view order and range")
+        return
     console.print("the pair looks like a rectified stereo pair within the model's range")

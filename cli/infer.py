@@ -107,17 +107,15 @@ def infer(
     except (PairError, VideoError) as exc:
         raise UserError(str(exc)) from None
     if load is None:  # image files: what their headers say is checked before the model loads (seconds)
-        from stereorisk.io import declared_image_size
+        from stereorisk.infer import declared_pair_size
 
         try:
             for pair in pairs:
-                (lw, lh), (rw, rh) = declared_image_size(pair.left), declared_image_size(pair.right)
-                if (lw, lh) != (rw, rh):
-                    raise UserError(f"{pair.left} is {lw}x{lh} and {pair.right} {rw}x{rh}; pass a rectified pair of one size")
+                h, w = declared_pair_size(pair)
                 if calibration is not None:
-                    calibration.check_size(lw, lh, str(pair.left))
-        except (ImageReadError, CalibrationError) as exc:
-            raise UserError(str(exc)) from None
+                    calibration.check_size(w, h, str(pair.left))
+        except ValueError as exc:  # ImageReadError, CalibrationError, sizes that differ
+            raise UserError(f"{pair.left.name}: {exc}" if "differ in size" in str(exc) else str(exc)) from None
     out_dir = make_out_dir(out)
     needs_risk = "risk" in formats or max_risk is not None
     predictor = load_predictor(model, device, threads, trust_model=trust_model, precision=precision, iters=iters, head=head, solver=solver,

@@ -5,9 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import pickle
-import resource
 import zipfile
-from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -16,6 +14,7 @@ import torch
 from torch import nn
 
 from .io import atomic_path
+from .runtime import address_space_at_most
 
 FORMAT = "stereorisk-checkpoint"
 FORMAT_VERSION = 1
@@ -40,29 +39,6 @@ def save_checkpoint(path: str | Path, payload: dict[str, Any]) -> Path:
 # What loading a legacy (pre-zip) file may allocate beyond its own size: its storages declare their
 # sizes in headers that the loader trusts (each storage is allocated, then read).
 LEGACY_LOAD_HEADROOM = 512 << 20
-
-
-@contextlib.contextmanager
-def _address_space_at_most(extra: int) -> Iterator[None]:
-    """Lower this process's soft address-space limit to its current size + ``extra`` bytes for
-    the block (Linux; a no-op where the size cannot be read). The soft limit is restored after:
-    a process may raise it again up to the hard limit."""
-    try:
-        vm = next(int(line.split()[1]) * 1024 for line in open("/proc/self/status") if line.startswith("VmSize:"))
-        soft, hard = resource.getrlimit(resource.RLIMIT_AS)
-    except (OSError, StopIteration, ValueError):
-        yield
-        return
-    cap = vm + extra
-    if hard != resource.RLIM_INFINITY:
-        cap = min(cap, hard)
-    if soft != resource.RLIM_INFINITY:
-        cap = min(cap, soft)
-    resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
-    try:
-        yield
-    finally:
-        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
 
 
 def _check_tensors(obj: Any, path: Path, depth: int = 0) -> None:
@@ -98,7 +74,7 @@ def load_weights_only(path: Path, map_location: str | torch.device = "cpu", what
         if not legacy:
             with zipfile.ZipFile(path) as zf:
                 stored_members(zf, what)
-        with _address_space_at_most(4 * size + LEGACY_LOAD_HEADROOM) if legacy else contextlib.nullcontext():
+        with address_space_at_most(4 * size + LEGACY_LOAD_HEADROOM) if legacy else contextlib.nullcontext():
             data = torch.load(path, map_location=map_location, weights_only=True)
     except ModelFileError as exc:
         raise CheckpointError(f"{path}: not a loadable {what} ({exc})") from None

@@ -84,8 +84,8 @@ def diagnose(left: np.ndarray, right: np.ndarray, max_disp: float = 192.0) -> li
                         "lock or match the cameras' exposure and gain" if rel > EXPOSURE else ""))
     m = matches(left, right)
     if len(m) < MIN_MATCHES:
-        # unchecked is not fine: without matches nothing below can be verified
-        checks.append(Check("matches", f"{len(m)} feature matches (at least {MIN_MATCHES} needed)", "fail",
+        # unchecked is not fine (the summary says so), but not a failure: a low-texture pair may be sound
+        checks.append(Check("matches", f"{len(m)} feature matches (at least {MIN_MATCHES} needed)", "warn",
                             "too few to check rectification, order and range: a low-texture or very different pair; "
                             "check the rig on a textured scene"))
         return checks

@@ -123,6 +123,62 @@ def _band_samples(name: str, s: dict, pred: np.ndarray, max_disp: float) -> dict
     return out
 
 
+_END = object()
+
+
+def stream_to(consumers: dict[str, Callable[[Any], Any]], items) -> dict[str, Any]:
+    """``{name: fn(iterator of item[name])}`` for every consumer, computed in one pass over
+    ``items`` (dicts keyed like ``consumers``; a missing key skips that consumer for the item).
+
+    Each consumer runs on its own thread fed through a queue of two items, so a pass keeps a few
+    pairs in memory, not all of them: the metric functions take iterables and accumulate counts,
+    and eval of SceneFlow's 4,370 test pairs would otherwise hold ~38 GB of maps. An exception in
+    ``items`` or in a consumer is re-raised here after every thread has stopped."""
+    import queue
+    import threading
+
+    queues = {k: queue.Queue(maxsize=2) for k in consumers}
+    results: dict[str, Any] = {}
+    errors: list[BaseException] = []
+
+    def run(key: str, fn) -> None:
+        q, ended = queues[key], [False]
+
+        def feed():
+            while True:
+                x = q.get()
+                if x is _END:
+                    ended[0] = True
+                    return
+                yield x
+
+        try:
+            results[key] = fn(feed())
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller
+            errors.append(exc)
+        while not ended[0]:  # a consumer that stopped early must not block the producer
+            ended[0] = q.get() is _END
+
+    threads = [threading.Thread(target=run, args=(k, fn), daemon=True) for k, fn in consumers.items()]
+    for t in threads:
+        t.start()
+    try:
+        for item in items:
+            for k, q in queues.items():
+                if k in item:
+                    q.put(item[k])
+            if errors:
+                break
+    finally:
+        for q in queues.values():
+            q.put(_END)
+        for t in threads:
+            t.join()
+    if errors:
+        raise errors[0]
+    return results
+
+
 def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictions: Path | None = None,
              limit: int | None = None, max_disp: float = 192.0, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """Score ``dataset`` (from :func:`open_dataset`); returns the metric dict plus counts and timing.
@@ -132,50 +188,74 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
     Where a risk map comes with each prediction (a predictor built with ``risk``, or ``NAME_risk.pfm``
     beside saved maps), ``result["confidence"]`` holds its sparsification curves, AUSE and AURG and
     the mean risk against the mean error (:mod:`stereorisk.confidence`).
+    Pairs are scored as they are predicted (:func:`stream_to`): memory does not grow with their number.
     """
     from . import confidence
 
     n = min(len(dataset), limit) if limit else len(dataset)
-    samples, bands, seconds, conf, matches = [], [], 0.0, [], []
     with_risk = predictor is not None and getattr(predictor, "risk", False)
-    for i in range(n):
-        s = dataset[i]
-        if "disp" not in s:
-            raise ValueError(f"{s.get('name', i)} has no ground truth: evaluate a training split")
-        risk = None
-        if predictor is not None:
-            t = time.perf_counter()
-            pred, risk = predictor.predict(s["left"], s["right"]) if with_risk else (predictor(s["left"], s["right"]), None)
-            seconds += time.perf_counter() - t
-        else:
-            pred = read_prediction(predictions, s["name"])
-            risk = read_risk(predictions, s["name"])
-        samples.append(_metric_sample(name, s, pred))
-        bands.append(_band_samples(name, s, samples[-1].get("filled", pred), max_disp))
-        matched = getattr(predictor, "last_matched", None)
-        if matched is not None:  # a sparse method's own matches (SGBM), scored like the All band table
-            matches.append({**bands[-1]["all"], "matched": matched})
-        if risk is not None:
-            entry = _confidence_entry(name, s, pred, risk, max_disp)
-            if entry is not None:
-                conf.append(entry)
-        if progress:
-            progress(i + 1, n)
-    if not any(b["all"]["mask"].any() for b in bands):  # an empty table is not a score
-        raise ValueError(f"none of the {n} pair(s) has a ground-truth pixel to score (every disparity is missing, "
-                         f"invalid or at/above the {max_disp:g} px cut-off); check the ground-truth files")
-    score = {
+    tally = {"seconds": 0.0, "scored": False, "matches": 0}
+    conf: list[dict] = []  # per-pair sparsification curves: a few hundred numbers each
+
+    def pairs():
+        for i in range(n):
+            s = dataset[i]
+            if "disp" not in s:
+                raise ValueError(f"{s.get('name', i)} has no ground truth: evaluate a training split")
+            risk = None
+            if predictor is not None:
+                t = time.perf_counter()
+                pred, risk = predictor.predict(s["left"], s["right"]) if with_risk else (predictor(s["left"], s["right"]), None)
+                tally["seconds"] += time.perf_counter() - t
+            else:
+                pred = read_prediction(predictions, s["name"])
+                risk = read_risk(predictions, s["name"])
+            sample = _metric_sample(name, s, pred)
+            band = _band_samples(name, s, sample.get("filled", pred), max_disp)
+            tally["scored"] |= bool(band["all"]["mask"].any())
+            item = {"metrics": sample, "phantoms": band["all"], **{f"band_{r}": b for r, b in band.items()}}
+            matched = getattr(predictor, "last_matched", None)
+            if matched is not None:  # a sparse method's own matches (SGBM), scored like the All band table
+                item["own_matches"] = {**band["all"], "matched": matched}
+                tally["matches"] += 1
+            if risk is not None:
+                entry = _confidence_entry(name, s, pred, risk, max_disp)
+                if entry is not None:
+                    conf.append(entry)
+            if progress:
+                progress(i + 1, n)
+            yield item
+
+    stream = pairs()
+    first = next(stream, None)
+    if first is None:
+        raise ValueError(f"{name}: no pair to evaluate")
+    benchmark = {
         "sceneflow": lambda xs: metrics.sceneflow(xs, max_disp=max_disp),
         "kitti15": metrics.kitti15, "kitti12": metrics.kitti12, "middlebury": metrics.middlebury,
         "eth3d": metrics.eth3d, "synthetic": metrics.synthetic, "photopairs": metrics.synthetic,
         "folder": metrics.synthetic,  # a user's data: EPE and bad-1/2/3, pooled over pixels, as for synthetic scenes
-    }[name](samples)
+    }[name]
+    consumers: dict[str, Callable] = {"metrics": benchmark, "phantoms": metrics.phantoms,
+                                      "own_matches": metrics.own_matches}
+    regions = [k[len("band_"):] for k in first if k.startswith("band_")]
+    consumers.update({f"band_{r}": metrics.by_disparity_band for r in regions})
+    out = stream_to(consumers, _chain(first, stream))
+    if not tally["scored"]:  # an empty table is not a score
+        raise ValueError(f"none of the {n} pair(s) has a ground-truth pixel to score (every disparity is missing, "
+                         f"invalid or at/above the {max_disp:g} px cut-off); check the ground-truth files")
+    score = out["metrics"]
     score["pairs"] = n
-    score["bands"] = {r: metrics.by_disparity_band(b[r] for b in bands) for r in bands[0]} if bands else {}
-    score["phantoms"] = metrics.phantoms(b["all"] for b in bands)
-    if matches:
-        score["own_matches"] = metrics.own_matches(matches)
+    score["bands"] = {r: out[f"band_{r}"] for r in regions}
+    score["phantoms"] = out["phantoms"]
+    if tally["matches"]:
+        score["own_matches"] = out["own_matches"]
     if conf:
         score["confidence"] = confidence.summarise(conf)
-    score["seconds_per_pair"] = seconds / n if predictor is not None and n else None
+    score["seconds_per_pair"] = tally["seconds"] / n if predictor is not None and n else None
     return score
+
+
+def _chain(first, rest):
+    yield first
+    yield from rest

@@ -208,12 +208,19 @@ def read_pair(pair: "Pair", check: Callable[[int, int], None] | None = None) -> 
     """The pair's images (uint8 RGB ``[H,W,3]``), after what their headers declare: the two sizes
     equal and ``check(height, width)`` passed (e.g. the model's memory check), so that a pair that
     cannot run is refused before either file is decoded."""
-    (lw, lh), (rw, rh) = declared_image_size(pair.left), declared_image_size(pair.right)
-    if (lw, lh) != (rw, rh):
-        raise ValueError(f"left image {lw}x{lh} and right image {rw}x{rh} differ in size; pass a rectified pair of equal size")
+    lh, lw = declared_pair_size(pair)
     if check is not None:
         check(lh, lw)
     return read_image(pair.left), read_image(pair.right)
+
+
+def declared_pair_size(pair: "Pair") -> tuple[int, int]:
+    """``(height, width)`` px of a pair from its files' headers (nothing decoded); a ``ValueError``
+    when the two differ (the same words as :func:`~stereorisk.runtime.check_pair`)."""
+    (lw, lh), (rw, rh) = declared_image_size(pair.left), declared_image_size(pair.right)
+    if (lw, lh) != (rw, rh):
+        raise ValueError(f"left image {lw}x{lh} and right image {rw}x{rh} differ in size; pass a rectified pair of equal size")
+    return lh, lw
 
 
 def adapted(predict: Callable[[np.ndarray, np.ndarray], tuple], *, swap: bool = False, scale: float = 1.0):

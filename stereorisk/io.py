@@ -17,6 +17,7 @@ import cv2
 import numpy as np
 
 from . import OPENCV_MAX_PIXELS  # the package set it in the environment before any import of cv2
+from .messages import one_line
 
 __all__ = [
     "read_image",
@@ -27,13 +28,6 @@ __all__ = [
     "write_image",
     "atomic_path",
 ]
-
-
-def one_line(exc: BaseException, limit: int = 200) -> str:
-    """The first non-empty line of an exception's message (its type name if it has none), cut
-    to ``limit`` characters: libraries raise multi-line messages with their own stack dumps."""
-    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
-    return (lines[0] if lines else type(exc).__name__)[:limit]
 
 
 class ImageReadError(ValueError):

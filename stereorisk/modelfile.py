@@ -36,15 +36,16 @@ from pathlib import Path
 MAX_MODEL_BYTES = 2 << 30  # protobuf's own 2 GiB limit; a larger "model" is not one we wrote
 FORBIDDEN_OPS = ("Loop", "If", "Scan", "SequenceMap")  # exports unroll the bisection: no control flow
 # Every operator (default domain) in a stereorisk ONNX export, and nothing else: the union over the
-# architectures, heads, outputs, input dtypes, fp16, both exporters and opsets 16-20 that 'stereorisk
-# export --onnx' writes (tests/test_untrusted.py re-derives it from fresh exports).
+# architectures, heads, solvers (bisect, exact), kernels, outputs, input dtypes, fp16, both exporters
+# and opsets 16-20 that 'stereorisk export --onnx' writes (tests/test_untrusted.py re-derives it from fresh exports).
 ONNX_OPS = frozenset((
     "Abs", "Add", "And", "AveragePool", "BatchNormalization", "Cast", "Clip", "Concat", "Constant",
-    "ConstantOfShape", "Conv", "ConvTranspose", "Div", "Equal", "Exp", "Expand", "Floor", "Gather",
-    "GatherElements", "Greater", "GreaterOrEqual", "GridSample", "Identity", "Less", "LessOrEqual",
-    "MatMul", "MaxPool", "Mod", "Mul", "Neg", "Not", "Or", "Pad", "Range", "Reciprocal", "ReduceMax",
-    "ReduceMean", "ReduceMin", "ReduceSum", "Relu", "Reshape", "Resize", "Shape", "Sigmoid", "Slice",
-    "Softmax", "Split", "Squeeze", "Sub", "Tile", "Transpose", "Unsqueeze", "Where", "Xor",
+    "ConstantOfShape", "Conv", "ConvTranspose", "Div", "Equal", "Erf", "Exp", "Expand", "Floor", "Gather",
+    "GatherElements", "Greater", "GreaterOrEqual", "GridSample", "Identity", "Less", "LessOrEqual", "Log",
+    "MatMul", "Max", "MaxPool", "Min", "Mod", "Mul", "Neg", "Not", "Or", "Pad", "Range", "Reciprocal",
+    "ReduceMax", "ReduceMean", "ReduceMin", "ReduceSum", "Relu", "Reshape", "Resize", "Shape", "Sigmoid",
+    "Slice", "Softmax", "Split", "Sqrt", "Squeeze", "Sub", "Tile", "Transpose", "Unsqueeze", "Where",
+    "Xor",
 ))
 # Ops that make a tensor whose size an operand decides: with a constant operand (an initializer or a
 # Constant node), that size is the file author's choice, bounded here before anything runs (an
@@ -310,24 +311,25 @@ _PT2_MEMBERS = re.compile(r"(archive_format|archive_version|byteorder|version|\.
                           r"|data/weights/(weight_\d+|model_weights_config\.json)"
                           r"|data/constants/(tensor_\d+|model_constants_config\.json))")
 # Every operator a stereorisk .pt2 calls, and nothing else: the union over the architectures (ours
-# tiny/small/paper, ACVNet, GwcNet-g/gc), heads, outputs and input dtypes that 'stereorisk export
-# --pt2' writes (tests/test_untrusted.py re-derives it from fresh exports). Not the aten namespace:
+# tiny/small/paper, ACVNet, GwcNet-g/gc), heads, solvers, kernels, outputs and input dtypes that
+# 'stereorisk export --pt2' writes (tests/test_untrusted.py re-derives it from fresh exports). Not the aten namespace:
 # that holds aten.from_file(shared=True) + aten.copy_, a write to any file the process can open.
 PT2_ATEN_OPS = frozenset((
     "__and__.Tensor", "__or__.Tensor", "_assert_tensor_metadata.default", "abs.default", "add.Tensor",
     "addcmul.default", "alias.default", "amax.default", "amin.default", "any.default", "arange.default",
     "avg_pool2d.default", "batch_norm.default", "bmm.default", "cat.default", "clamp.default",
-    "clamp_min.default", "clamp_min_.default", "conv2d.default", "conv3d.default",
-    "conv_transpose3d.input", "detach.default", "div.Tensor", "div.Tensor_mode", "exp.default",
-    "expand.default", "expand_as.default", "floor.default", "full_like.default", "gather.default",
-    "ge.Scalar", "grid_sampler.default", "gt.Scalar", "le.Scalar", "linear.default", "matmul.default",
-    "max_pool2d.default", "mean.dim", "mul.Tensor", "nan_to_num.default", "ne.Scalar", "neg.default",
-    "ones_like.default", "pad.default", "permute.default", "reciprocal.default", "relu.default",
-    "relu_.default", "repeat.default", "reshape.default", "rsub.Scalar", "select.int", "sigmoid.default",
-    "sign.default", "slice.Tensor", "softmax.int", "stack.default", "sub.Tensor", "sum.dim_IntList",
-    "to.dtype", "transpose.int", "unbind.int", "unsqueeze.default", "upsample_bilinear2d.vec",
-    "upsample_nearest2d.vec", "upsample_trilinear3d.vec", "view.default", "where.self", "zeros.default",
-    "zeros_like.default",
+    "clamp_max.default", "clamp_min.default", "clamp_min_.default", "conv2d.default", "conv3d.default",
+    "conv_transpose3d.input", "detach.default", "div.Tensor", "div.Tensor_mode", "erf.default",
+    "exp.default", "expand.default", "expand_as.default", "floor.default", "full_like.default",
+    "gather.default", "ge.Scalar", "grid_sampler.default", "gt.Scalar", "le.Scalar", "linear.default",
+    "log.default", "matmul.default", "max_pool2d.default", "maximum.default", "mean.dim",
+    "minimum.default", "mul.Tensor", "nan_to_num.default", "ne.Scalar", "neg.default", "ones_like.default",
+    "pad.default", "permute.default", "reciprocal.default", "relu.default", "relu_.default",
+    "repeat.default", "reshape.default", "rsub.Scalar", "select.int", "sigmoid.default", "sign.default",
+    "slice.Tensor", "softmax.int", "special_erfc.default", "sqrt.default", "stack.default", "sub.Tensor",
+    "sum.dim_IntList", "to.dtype", "transpose.int", "unbind.int", "unsqueeze.default",
+    "upsample_bilinear2d.vec", "upsample_nearest2d.vec", "upsample_trilinear3d.vec", "view.default",
+    "where.self", "zeros.default", "zeros_like.default",
 ))
 PT2_TARGETS = frozenset({f"torch.ops.aten.{op}" for op in PT2_ATEN_OPS} |
                         {"torch.ops.higher_order.wrap_with_autocast", "_operator.getitem"})

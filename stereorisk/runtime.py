@@ -25,12 +25,13 @@ import math
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
+from collections.abc import Iterator
 from typing import Any, Callable
 
 import numpy as np
 
 from .config import ARCHS, HEADS, PAD_MULTIPLE
-from .io import one_line
+from .messages import one_line
 
 FORMAT = "stereorisk-model"
 FORMAT_VERSION = 1
@@ -57,6 +58,9 @@ OutputsRunner = Callable[[np.ndarray, np.ndarray, "tuple[str, ...]"], "dict[str,
 
 class DeviceError(RuntimeError):
     """The requested device is not available; the message says why and what to do."""
+
+
+RUN_HEADROOM = 2 << 30  # address space an ONNX run may take beyond its estimate (threads, decoding)
 
 
 class ModelRunError(ValueError):
@@ -427,11 +431,23 @@ def _open_onnx(data: bytes, meta: dict[str, str], contract: dict[str, Any], devi
     sess, provider = ort_session(data, device, threads)
     names = tuple(o.name for o in sess.get_outputs())
 
+    config = contract.get("config") if isinstance(contract.get("config"), dict) else None
+    capped = config is not None and provider == "CPUExecutionProvider"
+
     def run_outputs(left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
         feeds = {"left": np.asarray(left).astype(np_dtype, copy=False), "right": np.asarray(right).astype(np_dtype, copy=False)}
+        # A graph that passed every check may still build tensors from the pair's shape (Shape ->
+        # Expand, MatMul chains): on the CPU its run may take at most twice what a stereorisk
+        # network of its contract needs at this size, plus headroom for the reader/writer threads.
+        batch, _, h, w = feeds["left"].shape
+        limit = 2 * batch * pair_memory_bytes(config, h, w) + RUN_HEADROOM if capped else None
         try:
-            return dict(zip(wanted, sess.run(list(wanted), feeds)))
+            with address_space_at_most(limit) if limit else contextlib.nullcontext():
+                return dict(zip(wanted, sess.run(list(wanted), feeds)))
         except Exception as exc:  # noqa: BLE001 - onnxruntime's Fail, RuntimeException, InvalidArgument ...
+            if limit and ("alloc" in str(exc).lower() or isinstance(exc, MemoryError)):
+                raise ModelRunError(f"the model needed more than {limit / 1e9:.1f} GB for a {w}x{h} pair, more than a "
+                                    "stereorisk network of its contract: not a stereorisk export, refused") from None
             raise ModelRunError(f"the model failed while running ({one_line(exc)}); a stereorisk export runs on any "
                                 "pair of its sizes: re-export the model") from None
 
@@ -545,6 +561,32 @@ def pair_memory_bytes(config: dict[str, Any], height: int, width: int, runtime: 
     e = _volume_elements(config)
     per_px = {"onnxruntime": 400 + 6 * e, "openvino": 2.5 * (400 + 6 * e)}.get(runtime, min(2000 + 60 * e, 16000))
     return int(hp * wp * per_px)
+
+
+@contextlib.contextmanager
+def address_space_at_most(extra: int) -> Iterator[None]:
+    """Lower this process's soft address-space limit to its current size + ``extra`` bytes for
+    the block (Linux; a no-op where the size cannot be read). The soft limit is restored after:
+    a process may raise it again up to the hard limit. What a file declares is then bounded by
+    what it may allocate: a legacy checkpoint's storage headers, an ONNX graph's run."""
+    try:
+        import resource  # POSIX only: elsewhere the block runs without the cap
+
+        vm = next(int(line.split()[1]) * 1024 for line in open("/proc/self/status") if line.startswith("VmSize:"))
+        soft, hard = resource.getrlimit(resource.RLIMIT_AS)
+    except (ImportError, OSError, StopIteration, ValueError):
+        yield
+        return
+    cap = vm + extra
+    if hard != resource.RLIM_INFINITY:
+        cap = min(cap, hard)
+    if soft != resource.RLIM_INFINITY:
+        cap = min(cap, soft)
+    resource.setrlimit(resource.RLIMIT_AS, (cap, hard))
+    try:
+        yield
+    finally:
+        resource.setrlimit(resource.RLIMIT_AS, (soft, hard))
 
 
 def available_memory_bytes() -> int | None:

@@ -21,7 +21,8 @@ import cv2
 import numpy as np
 
 from .infer import Pair
-from .io import checked_file, encode_kitti_disparity, image_size, one_line
+from .io import checked_file, encode_kitti_disparity, image_size
+from .messages import one_line
 
 
 @dataclass(frozen=True)

@@ -199,23 +199,18 @@ def onnx_sparse_reader(dst: Path, meta: dict[str, str], secret: str, where: str 
     return dst
 
 
-def onnx_size_bomb(dst: Path, meta: dict[str, str], side: int = 30000, op: str = "ConstantOfShape") -> Path:
-    """A few hundred bytes of valid ONNX with the contract ``meta`` whose graph makes a
-    ``side x side`` float tensor from a constant shape (``op``: ConstantOfShape, or Expand of a
-    scalar) and multiplies it with itself: ~3.6 GB and 5e13 FLOP at the default side."""
+def _squaring_model(dst: Path, meta: dict[str, str], name: str, make: list, inits: list) -> Path:
+    """A model with the contract ``meta`` whose ``make`` nodes build a tensor ``big`` that the
+    graph multiplies with itself, its mean added to the left image's channel mean (disparity)."""
     import onnx
     from onnx import TensorProto, helper
 
     inputs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, ["N", 3, "H", "W"]) for n in ("left", "right")]
-    inits = [helper.make_tensor("shape", TensorProto.INT64, [2], [side, side]),
-             helper.make_tensor("one", TensorProto.FLOAT, [], [1.0])]
-    make = (helper.make_node("ConstantOfShape", ["shape"], ["big"], value=helper.make_tensor("v", TensorProto.FLOAT, [1], [1.0]))
-            if op == "ConstantOfShape" else helper.make_node("Expand", ["one", "shape"], ["big"]))
-    nodes = [make, helper.make_node("MatMul", ["big", "big"], ["sq"]),
+    nodes = [*make, helper.make_node("MatMul", ["big", "big"], ["sq"]),
              helper.make_node("ReduceMean", ["sq"], ["s"], keepdims=0),
              helper.make_node("ReduceMean", ["left"], ["m"], axes=[1], keepdims=0),
              helper.make_node("Add", ["m", "s"], ["disparity"])]
-    graph = helper.make_graph(nodes, "bomb", inputs,
+    graph = helper.make_graph(nodes, name, inputs,
                               [helper.make_tensor_value_info("disparity", TensorProto.FLOAT, ["N", "H", "W"])],
                               initializer=inits)
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
@@ -223,6 +218,36 @@ def onnx_size_bomb(dst: Path, meta: dict[str, str], side: int = 30000, op: str =
     onnx.helper.set_model_props(model, meta)
     dst.write_bytes(model.SerializeToString())
     return dst
+
+
+def onnx_size_bomb(dst: Path, meta: dict[str, str], side: int = 30000, op: str = "ConstantOfShape") -> Path:
+    """A few hundred bytes of valid ONNX with the contract ``meta`` whose graph makes a
+    ``side x side`` float tensor from a constant shape (``op``: ConstantOfShape, or Expand of a
+    scalar) and multiplies it with itself: ~3.6 GB and 5e13 FLOP at the default side."""
+    from onnx import TensorProto, helper
+
+    inits = [helper.make_tensor("shape", TensorProto.INT64, [2], [side, side]),
+             helper.make_tensor("one", TensorProto.FLOAT, [], [1.0])]
+    make = (helper.make_node("ConstantOfShape", ["shape"], ["big"], value=helper.make_tensor("v", TensorProto.FLOAT, [1], [1.0]))
+            if op == "ConstantOfShape" else helper.make_node("Expand", ["one", "shape"], ["big"]))
+    return _squaring_model(dst, meta, "bomb", [make], inits)
+
+
+def onnx_shape_bomb(dst: Path, meta: dict[str, str], factor: int = 400) -> Path:
+    """Valid ONNX with the contract ``meta`` that passes the static checks (only export operators,
+    no constant size operand) and at run time builds a ``(factor * W) x (factor * W)`` tensor from
+    the input's width and multiplies it with itself: 5.9 GB and ~1e14 FLOP at W = 96."""
+    from onnx import TensorProto, helper
+
+    inits = [helper.make_tensor("three", TensorProto.INT64, [], [3]), helper.make_tensor("k", TensorProto.INT64, [], [factor]),
+             helper.make_tensor("zero_axis", TensorProto.INT64, [1], [0]), helper.make_tensor("one", TensorProto.FLOAT, [], [1.0])]
+    make = [helper.make_node("Shape", ["left"], ["shape"]),
+            helper.make_node("Gather", ["shape", "three"], ["width"], axis=0),
+            helper.make_node("Mul", ["width", "k"], ["side"]),
+            helper.make_node("Unsqueeze", ["side", "zero_axis"], ["side1"]),
+            helper.make_node("Concat", ["side1", "side1"], ["square"], axis=0),
+            helper.make_node("Expand", ["one", "square"], ["big"])]
+    return _squaring_model(dst, meta, "shape_bomb", make, inits)
 
 
 # --- checkpoints ------------------------------------------------------------------------------------

@@ -444,7 +444,7 @@ def test_refusals_that_need_no_model_come_before_it_loads(tmp_path: Path, monkey
 
     from stereorisk.cli.app import app
 
-    for right, extra, message in (("r.png", [], "pass a rectified pair of one size"),
+    for right, extra, message in (("r.png", [], "differ in size"),
                                   ("r2.png", ["--calib", str(tmp_path / "calib.txt"), "--format", "depth"], "is for 640x480")):
         r = CliRunner().invoke(app, ["infer", str(tmp_path / "l.png"), str(tmp_path / right), "--out", str(tmp_path / "o"), *extra])
         assert r.exit_code == 1 and message in str(r.exception), r.exception

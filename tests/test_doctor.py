@@ -84,5 +84,6 @@ def test_a_tiny_or_textureless_pair_is_not_called_fine(tmp_path, monkeypatch, ca
         img = np.full(shape, 128, np.uint8)
         cv2.imwrite(str(tmp_path / f"{name}.png"), img)
         code, out, err = run_cli(monkeypatch, capsys, "doctor", str(tmp_path / f"{name}.png"), str(tmp_path / f"{name}.png"))
-        assert code == 1 and "looks like a rectified" not in out and "Traceback" not in out + err, out + err
-        assert ("at least 16x16" if name == "tiny" else "too few to check") in out, out
+        assert code == (1 if name == "tiny" else 0) and "Traceback" not in out + err, out + err
+        assert "looks like a rectified" not in out  # nothing checked is not "fine"
+        assert ("at least 16x16" if name == "tiny" else "unverified: too few feature matches") in out, out

@@ -243,3 +243,46 @@ def test_all_nan_prediction_files_score_as_wrong(tmp_path: Path) -> None:
     n_nan = int(valid[0].sum() + valid[1][:, ::2].sum())
     assert m["bad-3"] == pytest.approx(100.0 * n_nan / (valid[0].sum() + valid[1].sum()))
     assert m["EPE"] == pytest.approx(0.0, abs=1e-6) and m["invalid"] == pytest.approx(m["bad-3"])
+
+
+def test_eval_scores_pairs_as_they_come_and_matches_scoring_them_all_at_once() -> None:
+    import weakref
+
+    from stereorisk import metrics
+    from stereorisk.evaluate import evaluate
+
+    rng = np.random.default_rng(4)
+    alive, peak = set(), [0]
+
+    class Pairs:  # 40 synthetic-layout pairs with ground truth; every prediction tracked while alive
+        def __len__(self):
+            return 40
+
+        def __getitem__(self, i):
+            gt = rng.uniform(1, 60, (24, 40)).astype(np.float32)
+            valid = rng.random((24, 40)) > 0.2
+            return {"name": f"p{i}", "left": np.zeros((24, 40, 3), np.uint8), "right": np.zeros((24, 40, 3), np.uint8),
+                    "disp": np.where(valid, gt, 0).astype(np.float32), "valid": valid, "noc": valid & (rng.random((24, 40)) > 0.1)}
+
+    kept = []
+
+    def predict(left, right):
+        pred = rng.uniform(0, 64, left.shape[:2]).astype(np.float32)
+        key = id(pred)
+        alive.add(key)
+        weakref.finalize(pred, alive.discard, key)
+        peak[0] = max(peak[0], len(alive))
+        kept.append(pred.copy())
+        return pred
+
+    ds = Pairs()
+    result = evaluate("synthetic", ds, predictor=predict)
+    assert peak[0] <= 10 < len(ds)  # a few pairs in flight, not all 40
+    # the same numbers as scoring every pair in one list (independent: the metric function on all samples)
+    rng = np.random.default_rng(4)
+    samples = []
+    for i in range(40):
+        s = ds[i]
+        rng.uniform(0, 64, (24, 40))  # keep the generator in step with the run above
+        samples.append({"pred": kept[i], "gt": np.where(s["valid"], s["disp"], np.inf), "noc": s["noc"]})
+    assert result["metrics"] == metrics.synthetic(samples)["metrics"]

@@ -243,7 +243,7 @@ def test_risk_output_exports_verifies_and_reaches_infer(ckpt: Path, tmp_path: Pa
         if suffix == "pt2":  # static (64x128): feed it a pair of its own size
             left, right = (rng.integers(0, 256, (64, 128, 3), dtype=np.uint8) for _ in range(2))
             ref_disp, ref_risk = Predictor.from_path(ckpt, iters=ITERS, risk=True).predict(left, right)
-        disp, risk = Predictor.from_path(tmp_path / f"m.{suffix}", risk=True).predict(left, right)
+        disp, risk = Predictor.from_path(tmp_path / f"m.{suffix}", risk=True, trust_model=True).predict(left, right)
         assert_gate(risk, ref_risk, f"{suffix} risk vs eager")
         assert_gate(disp, ref_disp, f"{suffix} disparity vs eager")
     # infer --format risk through onnxruntime, decoded by OpenCV, against the checkpoint in PyTorch

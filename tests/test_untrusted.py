@@ -91,7 +91,8 @@ def test_pt2_operator_list_covers_every_head_and_output(files: dict, tmp_path: P
     from stereorisk.modelfile import PT2_TARGETS
 
     ckpt = files["root"] / "tiny.pt"
-    for name, extra in (("exp", ["--head", "expectation"]), ("huber", ["--head", "huber"]), ("risk", ["--risk"])):
+    for name, extra in (("exp", ["--head", "expectation"]), ("huber", ["--head", "huber"]), ("risk", ["--risk"]),
+                        ("exact", ["--solver", "exact", "--risk"]), ("gaussian", ["--kernel", "gaussian", "--risk"])):
         r = subprocess.run([str(EXE), "export", "--pt2", "--checkpoint", str(ckpt), "--height", "64", "--width", "96",
                             "--out", str(tmp_path / name), *extra], capture_output=True, text=True)
         assert r.returncode == 0, r.stderr
@@ -250,6 +251,21 @@ def test_onnx_size_bomb_is_refused_before_running(op: str, files: dict, tmp_path
     from stereorisk.modelfile import check_onnx_graph
 
     check_onnx_graph(scan, "float32", ("disparity",))
+
+
+def test_onnx_graph_building_huge_tensors_from_the_input_shape_is_stopped_at_run_time(files: dict, tmp_path: Path) -> None:
+    from stereorisk.modelfile import check_onnx_graph
+
+    bomb = crafted.onnx_shape_bomb(tmp_path / "shape_bomb.onnx", crafted.onnx_metadata(files["onnx"]))
+    check_onnx_graph(scan_onnx(bomb.read_bytes()), "float32", ("disparity",))  # passes every static check
+    r = subprocess.run([str(EXE), "infer", str(files["left"]), str(files["right"]), "--model", str(bomb), "--device", "cpu",
+                        "--out", str(tmp_path / "o")], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 1 and "needed more than" in r.stderr and "Traceback" not in r.stderr, r.stderr
+    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    small = crafted.onnx_shape_bomb(tmp_path / "small.onnx", crafted.onnx_metadata(files["onnx"]), factor=1)
+    r = subprocess.run([str(EXE), "infer", str(files["left"]), str(files["right"]), "--model", str(small), "--device", "cpu",
+                        "--out", str(tmp_path / "o2"), "--format", "npy"], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr  # the same graph at a harmless size runs: the cap is not the refusal
 
 
 def test_onnx_operators_outside_the_exports_are_refused(files: dict, tmp_path: Path) -> None:
