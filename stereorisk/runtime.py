@@ -22,6 +22,7 @@ import hashlib
 import io
 import json
 import math
+import os
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -60,7 +61,10 @@ class DeviceError(RuntimeError):
     """The requested device is not available; the message says why and what to do."""
 
 
-RUN_HEADROOM = 2 << 30  # address space an ONNX run may take beyond its estimate (threads, decoding)
+# Address space an ONNX run may take beyond twice its estimate: the reader/writer threads' decoding,
+# and the malloc arenas onnxruntime's worker threads reserve on their first allocations (64 MB of
+# address space each, one per thread: so much per CPU core).
+RUN_HEADROOM = (2 << 30) + (128 << 20) * (os.cpu_count() or 1)
 
 
 class ModelRunError(ValueError):

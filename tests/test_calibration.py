@@ -189,11 +189,8 @@ HOSTILE = {
 
 
 @pytest.mark.parametrize("case", list(HOSTILE))
-def test_hostile_calibration_files_are_one_line_errors(case, tmp_path):
-    import subprocess
-    import sys
+def test_hostile_calibration_files_are_one_line_errors(case, tmp_path, monkeypatch, capsys):
     import warnings
-    from pathlib import Path
 
     suffix, text = HOSTILE[case]
     path = tmp_path / f"calib{suffix}"
@@ -205,12 +202,10 @@ def test_hostile_calibration_files_are_one_line_errors(case, tmp_path):
     img = fixtures.rgb(np.random.default_rng(0), 48, 64)
     fixtures.write_rgb(tmp_path / "l.png", img)
     fixtures.write_rgb(tmp_path / "r.png", img)
-    exe = Path(sys.executable).with_name("stereorisk")
-    r = subprocess.run([str(exe), "infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "sgbm",
-                        "--calib", str(path), "--format", "ply", "--out", str(tmp_path / "o")],
-                       capture_output=True, text=True, timeout=120)
-    assert r.returncode == 1 and "Traceback" not in r.stderr and "Warning" not in r.stderr, r.stderr
-    assert len(r.stderr.strip().splitlines()) == 1, r.stderr
+    code, out, err = run_cli(monkeypatch, capsys, "infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model",
+                             "sgbm", "--calib", str(path), "--format", "ply", "--out", str(tmp_path / "o"))
+    assert code == 1 and "Traceback" not in err and "Warning" not in err, err
+    assert len(err.strip().splitlines()) == 1, err
     assert not any((tmp_path / "o").glob("*.ply"))
 
 

@@ -91,8 +91,9 @@ def test_pt2_operator_list_covers_every_head_and_output(files: dict, tmp_path: P
     from stereorisk.modelfile import PT2_TARGETS
 
     ckpt = files["root"] / "tiny.pt"
-    for name, extra in (("exp", ["--head", "expectation"]), ("huber", ["--head", "huber"]), ("risk", ["--risk"]),
-                        ("exact", ["--solver", "exact", "--risk"]), ("gaussian", ["--kernel", "gaussian", "--risk"])):
+    # the heads, solvers and kernels whose operators differ (the fixture's export is the plain risk head)
+    for name, extra in (("huber", ["--head", "huber"]), ("risk", ["--solver", "exact", "--risk"]),
+                        ("gaussian", ["--kernel", "gaussian", "--risk", "--head", "expectation"])):
         r = subprocess.run([str(EXE), "export", "--pt2", "--checkpoint", str(ckpt), "--height", "64", "--width", "96",
                             "--out", str(tmp_path / name), *extra], capture_output=True, text=True)
         assert r.returncode == 0, r.stderr
