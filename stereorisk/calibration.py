@@ -29,6 +29,7 @@ from pathlib import Path
 import numpy as np
 
 from .io import checked_file
+from .messages import one_line
 
 MAX_CALIB_BYTES = 1 << 20  # calibration files are a few kB
 
@@ -186,15 +187,10 @@ def _opencv_storage(path: Path):
     try:
         fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
     except (cv2.error, SystemError, ValueError) as exc:  # some syntax errors surface as SystemError
-        raise CalibrationError(f"{path}: OpenCV cannot parse it ({_last_line(exc)})") from None
+        raise CalibrationError(f"{path}: OpenCV cannot parse it ({one_line(exc, 100, last=True)})") from None
     if not fs.isOpened():
         raise CalibrationError(f"{path}: OpenCV cannot open it as YAML or XML")
     return fs
-
-
-def _last_line(exc: BaseException) -> str:
-    lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
-    return (lines[-1] if lines else type(exc).__name__)[:100]
 
 
 def _matrix(node, rows: int, cols: int, where: str) -> np.ndarray | None:
@@ -235,7 +231,7 @@ def read_opencv(path: Path) -> StereoCalibration:
         p1, p2 = _matrix(node("P1"), 3, 4, f"{path}: P1"), _matrix(node("P2"), 3, 4, f"{path}: P2")
         ros = _matrix(node("projection_matrix", "P"), 3, 4, f"{path}: projection_matrix")
     except (cv2.error, SystemError, ValueError, TypeError, OverflowError) as exc:  # a node of another type
-        raise CalibrationError(f"{path}: not a stereo calibration OpenCV can read ({_last_line(exc)})") from None
+        raise CalibrationError(f"{path}: not a stereo calibration OpenCV can read ({one_line(exc, 100, last=True)})") from None
     finally:
         fs.release()
     if q is not None:

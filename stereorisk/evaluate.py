@@ -3,6 +3,7 @@ with :mod:`stereorisk.metrics` exactly as the benchmark does."""
 
 from __future__ import annotations
 
+import itertools
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -240,7 +241,7 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
                                       "own_matches": metrics.own_matches}
     regions = [k[len("band_"):] for k in first if k.startswith("band_")]
     consumers.update({f"band_{r}": metrics.by_disparity_band for r in regions})
-    out = stream_to(consumers, _chain(first, stream))
+    out = stream_to(consumers, itertools.chain([first], stream))
     if not tally["scored"]:  # an empty table is not a score
         raise ValueError(f"none of the {n} pair(s) has a ground-truth pixel to score (every disparity is missing, "
                          f"invalid or at/above the {max_disp:g} px cut-off); check the ground-truth files")
@@ -254,8 +255,3 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
         score["confidence"] = confidence.summarise(conf)
     score["seconds_per_pair"] = tally["seconds"] / n if predictor is not None and n else None
     return score
-
-
-def _chain(first, rest):
-    yield first
-    yield from rest

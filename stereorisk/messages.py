@@ -5,8 +5,8 @@ layer may use it (the torch-free runtime without pulling in OpenCV)."""
 from __future__ import annotations
 
 
-def one_line(exc: BaseException, limit: int = 200) -> str:
-    """The first non-empty line of an exception's message (its type name if it has none), cut
-    to ``limit`` characters."""
+def one_line(exc: BaseException, limit: int = 200, last: bool = False) -> str:
+    """The first (``last``: the last; OpenCV puts its reason there) non-empty line of an
+    exception's message (its type name if it has none), cut to ``limit`` characters."""
     lines = [line.strip() for line in str(exc).splitlines() if line.strip()]
-    return (lines[0] if lines else type(exc).__name__)[:limit]
+    return (lines[-1 if last else 0] if lines else type(exc).__name__)[:limit]
