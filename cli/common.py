@@ -111,6 +111,28 @@ def parse_recipe_value(field_name: str, raw: str, current: Any, annotation: str 
 # A boolean option's metavar: none. Typer >= 0.2x renders a flag as "--swap <bool>" unless its
 # metavar is set, which reads as if it took a value (it does not: --swap, not --swap true).
 FLAG = ""
+
+
+def _help_as_flag(cls: type) -> None:
+    """Typer builds each command's --help option itself (with the <bool> metavar): render it as a
+    flag too, wherever the installed typer defines ``get_help_option``."""
+    owner = next((c for c in cls.__mro__ if "get_help_option" in vars(c)), None)
+    if owner is None or getattr(owner.get_help_option, "_stereorisk", False):
+        return
+    original = owner.get_help_option
+
+    def get_help_option(self, ctx):
+        option = original(self, ctx)
+        if option is not None:
+            option.metavar = FLAG
+        return option
+
+    get_help_option._stereorisk = True  # type: ignore[attr-defined]
+    owner.get_help_option = get_help_option
+
+
+for _cls in (typer.core.TyperCommand, typer.core.TyperGroup):
+    _help_as_flag(_cls)
 MAX_GENERATED_PIXELS = 4096 * 4096  # synthetic scenes: larger ones take minutes each and GBs of memory
 MAX_SYNTHETIC_COUNT = 100_000  # pairs per 'synthetic' run: 2.5x SceneFlow; names are listed up front
 

@@ -198,8 +198,14 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
     tally = {"seconds": 0.0, "scored": False, "matches": 0}
     conf: list[dict] = []  # per-pair sparsification curves: a few hundred numbers each
 
+    # A model's memory check from the files' headers, before a pair is decoded (file datasets;
+    # synthetic scenes are rendered at the size their config says).
+    check = getattr(predictor, "check_size", None) if hasattr(dataset, "declared_size") else None
+
     def pairs():
         for i in range(n):
+            if check is not None:
+                check(*dataset.declared_size(i))
             s = dataset[i]
             if "disp" not in s:
                 raise ValueError(f"{s.get('name', i)} has no ground truth: evaluate a training split")

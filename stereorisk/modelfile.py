@@ -55,6 +55,12 @@ SIZE_OPERANDS = {"ConstantOfShape": 0, "Expand": 1, "Tile": 1, "Resize": 3}
 # constant shapes up to ~2e8 elements (the 1/4-resolution cost volume)
 MAX_CONSTANT_ELEMENTS = 1 << 28
 MAX_TILE_FACTOR = 1 << 12
+# Nodes whose inputs are all constants are evaluated while the model loads (OpenVINO and TensorRT
+# fold them; onnxruntime's ConstantFolding is turned off in runtime.ort_session), before any
+# run-time bound applies. Static exports keep dozens of such nodes (elementwise ops on the padding
+# and sampling grids, each linear in its tensors), never one of these, whose cost grows faster than
+# their tensors: a chain of constant MatMuls computes for minutes from a few KB.
+SUPERLINEAR_OPS = frozenset(("MatMul", "Gemm", "Conv", "ConvTranspose"))
 ONNX_DTYPES = {1: "float32", 2: "uint8", 10: "float16", 11: "float64", 6: "int32", 7: "int64"}
 
 
@@ -122,6 +128,8 @@ class OnnxScan:
     external_data: bool = False
     training_info: bool = False
     constants: dict[str, list[int]] = field(default_factory=dict)  # small int tensors by name
+    elements: dict[str, int] = field(default_factory=dict)  # elements of every constant tensor (dense) by name
+    nodes: list[tuple[str, list[str], list[str]]] = field(default_factory=list)  # top graph: (op, inputs, outputs)
     size_operands: list[tuple[str, str]] = field(default_factory=list)  # (op, operand) of SIZE_OPERANDS
 
 
@@ -141,6 +149,30 @@ def _attribute_is_external(buf: bytes, span) -> bool:
     sparse_tensors (23)."""
     return any(w == 2 and ((n in (5, 10) and _tensor_is_external(buf, v)) or (n in (22, 23) and _sparse_is_external(buf, v)))
                for n, w, v in _fields(buf, *span))
+
+
+def _dims_elements(buf: bytes, span, field_no: int) -> int:
+    """The element count of the dims (``field_no``: TensorProto 1, SparseTensorProto 3) of a tensor."""
+    count = 1
+    for n, w, v in _fields(buf, *span):
+        if n == field_no and w == 0:
+            count *= max(v if v < 1 << 63 else 0, 0)
+        elif n == field_no and w == 2:  # packed
+            i = v[0]
+            while i < v[1]:
+                x, i = _varint(buf, i)
+                count *= max(x if x < 1 << 63 else 0, 0)
+    return count
+
+
+def _tensor_name(buf: bytes, span, field_no: int = 8) -> str:
+    return next((_text(buf, v) for n, w, v in _fields(buf, *span) if n == field_no and w == 2), "")
+
+
+def _sparse_elements(buf: bytes, span) -> tuple[str, int]:
+    """``(name, dense elements)`` of a SparseTensorProto (its name is that of its values, 1)."""
+    name = next((_tensor_name(buf, v) for n, w, v in _fields(buf, *span) if n == 1 and w == 2), "")
+    return name, _dims_elements(buf, span, 3)
 
 
 def _int_tensor(buf: bytes, span) -> tuple[str, list[int]] | None:
@@ -172,7 +204,7 @@ def _int_tensor(buf: bytes, span) -> tuple[str, list[int]] | None:
 
 
 def _scan_node(buf: bytes, span, scan: OnnxScan, depth: int) -> None:
-    op, domain, inputs, outputs, value = "", "", [], [], None
+    op, domain, inputs, outputs, value, elements = "", "", [], [], None, 0
     for n, w, v in _fields(buf, *span):
         if n == 4 and w == 2:
             op = _text(buf, v)
@@ -188,10 +220,19 @@ def _scan_node(buf: bytes, span, scan: OnnxScan, depth: int) -> None:
                     _scan_graph(buf, av, scan, depth + 1, top=False)
                 elif an == 5 and aw == 2:  # a Constant's value
                     value = _int_tensor(buf, av)
+                    elements = _dims_elements(buf, av, 1)
+                elif an == 22 and aw == 2:  # a Constant's sparse_value: densified when loaded
+                    elements = _sparse_elements(buf, av)[1]
+                elif an in (7, 8, 9) and aw in (0, 1, 2, 5):  # value_ints / value_floats / value_strings
+                    elements += 1 if aw != 2 else max(1, (av[1] - av[0]) // 4)
             scan.external_data |= _attribute_is_external(buf, v)
     scan.ops.add(f"{domain}::{op}" if domain not in ("", "ai.onnx") else op)
     if op == "Constant" and value is not None and outputs:
         scan.constants[outputs[0]] = value[1]
+    if op == "Constant" and outputs:
+        scan.elements[outputs[0]] = elements
+    if depth == 0:
+        scan.nodes.append((op if domain in ("", "ai.onnx") else f"{domain}::{op}", inputs, outputs))
     if op in SIZE_OPERANDS and domain in ("", "ai.onnx"):
         k = SIZE_OPERANDS[op]
         if len(inputs) > k and inputs[k]:
@@ -234,8 +275,12 @@ def _scan_graph(buf: bytes, span, scan: OnnxScan, depth: int, top: bool) -> None
             const = _int_tensor(buf, v)
             if const is not None:
                 scan.constants[const[0]] = const[1]
+            scan.elements[_tensor_name(buf, v)] = _dims_elements(buf, v, 1)
         elif n == 15 and _sparse_is_external(buf, v):  # sparse_initializer
             scan.external_data = True
+        elif n == 15:
+            name, count = _sparse_elements(buf, v)
+            scan.elements[name] = count
         elif top and n == 11:
             scan.inputs.append(_value_info(buf, v))
         elif top and n == 12:
@@ -293,6 +338,7 @@ def check_onnx_graph(scan: OnnxScan, input_dtype: str, outputs: tuple[str, ...])
         if count > limit or any(x < -1 for x in values):
             raise ModelFileError(f"a {op} node makes a tensor of {count:.3g} elements from a constant shape, more than "
                                  "any stereorisk export: the file would exhaust memory before it ran")
+    check_constant_nodes(scan)
     names = [i[0] for i in scan.inputs]
     if names != ["left", "right"]:
         raise ModelFileError(f"graph inputs are {names}, the contract's are ['left', 'right']")
@@ -301,6 +347,28 @@ def check_onnx_graph(scan: OnnxScan, input_dtype: str, outputs: tuple[str, ...])
             raise ModelFileError(f"graph input {name!r} is {dtype} {dims}; the contract says {input_dtype} [B,3,H,W]")
     if tuple(scan.outputs) != tuple(outputs):
         raise ModelFileError(f"graph outputs are {scan.outputs}, the metadata says {list(outputs)}")
+
+
+def check_constant_nodes(scan: OnnxScan) -> None:
+    """Refuse work a runtime would do while loading the model: a :data:`SUPERLINEAR_OPS` node whose
+    inputs are all constants (initializers, Constant nodes and what they derive), or constant
+    tensors of more than MAX_CONSTANT_ELEMENTS elements in all (sparse ones counted densified,
+    as runtimes load them)."""
+    if sum(scan.elements.values()) > MAX_CONSTANT_ELEMENTS:
+        raise ModelFileError(f"the model's constants come to more than {MAX_CONSTANT_ELEMENTS:.3g} elements "
+                             "(initializers and sparse tensors densified), more than any stereorisk export: "
+                             "the file would exhaust memory while it loads")
+    constant = set(scan.elements)
+    for op, inputs, outputs in scan.nodes:
+        given = [i for i in inputs if i]
+        if op != "Constant" and not (given and all(i in constant for i in given)):
+            continue
+        if op in SUPERLINEAR_OPS:
+            article = "an" if op[:1] in "AEIOU" else "a"
+            raise ModelFileError(f"{article} {op} node computes from constants alone, which a runtime evaluates while "
+                                 "loading the model, beyond any bound; no stereorisk export has one (the exporter "
+                                 "folds them): re-export the model with 'stereorisk export'")
+        constant.update(outputs)
 
 
 # --- torch.export archives -------------------------------------------------------------------------

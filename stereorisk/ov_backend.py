@@ -141,6 +141,26 @@ class _PerSize:
         self.ov, self.core = _core()
         self.data, self.threads = data, threads
         self.cache: dict[tuple[int, ...], Any] = {}
+        self.cancelled = False
+
+    def infer(self, request, inputs) -> None:
+        """Run ``request`` on ``inputs`` (shared, not copied) asynchronously and wait for it, so that
+        :meth:`cancel` from another thread can stop it between two of its nodes."""
+        if self.cancelled:
+            raise RuntimeError("cancelled")
+        self.current = request
+        try:
+            request.start_async(inputs, share_inputs=True)
+            request.wait()
+        finally:
+            self.current = None
+
+    def cancel(self) -> None:
+        """Stop the request in flight (a RuntimeError in the thread that waits on it) and refuse the next."""
+        self.cancelled = True
+        request = getattr(self, "current", None)
+        if request is not None:
+            request.cancel()
 
     def static_model(self, shape: tuple[int, ...]):
         """The model read from the ONNX bytes, reshaped to ``shape`` where its inputs are dynamic."""
@@ -177,8 +197,9 @@ class StaticFP32(_PerSize):
 
     def __call__(self, left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
         request, compiled = self.compiled_for(tuple(left.shape))
-        out = request.infer({"left": np.ascontiguousarray(left), "right": np.ascontiguousarray(right)})
-        return {n: np.array(out[compiled.output(n)]) for n in wanted}  # a copy: the request reuses its buffers
+        self.infer(request, {"left": np.ascontiguousarray(left), "right": np.ascontiguousarray(right)})
+        # a copy: the request reuses its buffers
+        return {n: np.array(request.get_tensor(compiled.output(n)).data) for n in wanted}
 
 
 class StagedBF16(_PerSize):
@@ -206,9 +227,9 @@ class StagedBF16(_PerSize):
         # Stage tensors are passed on without copies (each stage has its own request, whose buffers
         # are reused only by the next call); only the outputs handed back are copied.
         for request, names_in, names_out, compiled, _ in self.stages(tuple(left.shape)):
-            out = request.infer([env[k] for k in names_in], share_inputs=True, share_outputs=True)
+            self.infer(request, [env[k] for k in names_in])
             for i, key in enumerate(names_out):
-                env[key] = out[compiled.output(i)]
+                env[key] = request.get_output_tensor(i).data
         return {k: np.array(env[k]) for k in wanted}
 
 

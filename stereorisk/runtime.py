@@ -23,6 +23,8 @@ import io
 import json
 import math
 import os
+import threading
+import time
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -65,6 +67,12 @@ class DeviceError(RuntimeError):
 # and the malloc arenas onnxruntime's worker threads reserve on their first allocations (64 MB of
 # address space each, one per thread: so much per CPU core).
 RUN_HEADROOM = (2 << 30) + (128 << 20) * (os.cpu_count() or 1)
+# CPU time an ONNX run may take: CPU_FACTOR times the estimate of a stereorisk network of its
+# contract (pair_cpu_seconds) plus CPU_FLOOR_S. A graph of allowed operators can still chain large
+# MatMuls (a 2 KB file kept two cores busy for 44 s); stopped between two nodes once over. The
+# factor covers CPUs several times slower than the one measured; STEREORISK_CPU_FACTOR raises it.
+CPU_FACTOR = 10.0
+CPU_FLOOR_S = 10.0
 
 
 class ModelRunError(ValueError):
@@ -344,8 +352,11 @@ def ort_session(model: Path | bytes, device: str = "cpu", threads: int | None = 
         # onnxruntime's Python layer prints "EP Error ... Falling back" blocks itself when a GPU
         # provider fails to start; the provider checks below say it in one line instead.
         with contextlib.redirect_stdout(io.StringIO()), contextlib.redirect_stderr(io.StringIO()):
+            # No constant folding: it computes inside InferenceSession(), where neither the CPU-time
+            # nor the address-space bound of a run applies (stereorisk exports come folded: measured
+            # no slower, docs/safety.md).
             sess = ort.InferenceSession(model if isinstance(model, bytes) else str(model), sess_options=opts,
-                                        providers=providers)
+                                        providers=providers, disabled_optimizers=["ConstantFolding"])
     finally:
         ort.set_default_logger_severity(2)
     got = sess.get_providers()[0]
@@ -407,6 +418,20 @@ class Opened:
         return self.run_outputs(left, right, self.outputs)
 
 
+def run_error(exc: BaseException, width: int, height: int, seconds: float | None, limit: int | None) -> ModelRunError:
+    """The one-line error of a failed run: over its CPU time (``seconds``, where the bound fired),
+    over its address space (``limit``, where the failure is an allocation), or the runtime's own."""
+    if seconds:
+        return ModelRunError(f"the model ran for more than {seconds:.0f} CPU seconds on a {width}x{height} pair, "
+                             f"{CPU_FACTOR:g}x what a stereorisk network of its contract needs: not a stereorisk "
+                             "export, refused (on a much slower CPU, raise STEREORISK_CPU_FACTOR)")
+    if limit and ("alloc" in str(exc).lower() or isinstance(exc, MemoryError)):
+        return ModelRunError(f"the model needed more than {limit / 1e9:.1f} GB for a {width}x{height} pair, more than a "
+                             "stereorisk network of its contract: not a stereorisk export, refused")
+    return ModelRunError(f"the model failed while running ({one_line(exc)}); a stereorisk export runs on any "
+                         "pair of its sizes: re-export the model")
+
+
 def _open_onnx(data: bytes, meta: dict[str, str], contract: dict[str, Any], device: str, threads: int | None,
                precision: str, np_dtype, auto: bool = False) -> Opened:
     """An :class:`Opened` ONNX model on one backend (``cpu``, ``cuda``, ``tensorrt`` or ``openvino``)."""
@@ -415,10 +440,23 @@ def _open_onnx(data: bytes, meta: dict[str, str], contract: dict[str, Any], devi
         smallest = openvino_min_side(contract.get("config", {}))
         fallback: list = []
 
+        config = contract.get("config") if isinstance(contract.get("config"), dict) else None
+
         def run_outputs(left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
             left, right = np.asarray(left).astype(np_dtype, copy=False), np.asarray(right).astype(np_dtype, copy=False)
             if min(left.shape[-2:]) >= smallest:
-                return run_ov(left, right, wanted)
+                if config is None:
+                    return run_ov(left, right, wanted)
+                # Compiling at the pair's size folds what depends on the size alone, then the run:
+                # both under the bounds of an onnxruntime run (memory at OpenVINO's estimate).
+                batch, _, h, w = left.shape
+                limit = 2 * batch * pair_memory_bytes(config, h, w, "openvino") + RUN_HEADROOM
+                seconds = run_cpu_seconds_at_most(config, h, w, batch)
+                try:
+                    with address_space_at_most(limit), cpu_seconds_at_most(seconds, run_ov.cancel) as over:
+                        return run_ov(left, right, wanted)
+                except Exception as exc:  # noqa: BLE001 - OpenVINO raises RuntimeError for every failure
+                    raise run_error(exc, w, h, seconds if over else None, limit) from None
             if not auto:
                 raise ValueError(f"--device openvino needs at least {smallest} px per side for this model (its pyramid "
                                  f"pooling), got {left.shape[-1]}x{left.shape[-2]} padded; use --device cpu or auto")
@@ -432,6 +470,8 @@ def _open_onnx(data: bytes, meta: dict[str, str], contract: dict[str, Any], devi
     if precision != "fp32":
         raise DeviceError(f"--precision {precision}: onnxruntime runs an export in the precision it was exported in "
                           "(export --fp16 for CUDA); bf16 runs .pt checkpoints on a CPU with native bf16")
+    import onnxruntime as ort
+
     sess, provider = ort_session(data, device, threads)
     names = tuple(o.name for o in sess.get_outputs())
 
@@ -445,15 +485,14 @@ def _open_onnx(data: bytes, meta: dict[str, str], contract: dict[str, Any], devi
         # network of its contract needs at this size, plus headroom for the reader/writer threads.
         batch, _, h, w = feeds["left"].shape
         limit = 2 * batch * pair_memory_bytes(config, h, w) + RUN_HEADROOM if capped else None
+        seconds = run_cpu_seconds_at_most(config, h, w, batch) if capped else None
+        options = ort.RunOptions()
         try:
-            with address_space_at_most(limit) if limit else contextlib.nullcontext():
-                return dict(zip(wanted, sess.run(list(wanted), feeds)))
+            with address_space_at_most(limit) if limit else contextlib.nullcontext(), \
+                    cpu_seconds_at_most(seconds, lambda: setattr(options, "terminate", True)) as over:
+                return dict(zip(wanted, sess.run(list(wanted), feeds, options)))
         except Exception as exc:  # noqa: BLE001 - onnxruntime's Fail, RuntimeException, InvalidArgument ...
-            if limit and ("alloc" in str(exc).lower() or isinstance(exc, MemoryError)):
-                raise ModelRunError(f"the model needed more than {limit / 1e9:.1f} GB for a {w}x{h} pair, more than a "
-                                    "stereorisk network of its contract: not a stereorisk export, refused") from None
-            raise ModelRunError(f"the model failed while running ({one_line(exc)}); a stereorisk export runs on any "
-                                "pair of its sizes: re-export the model") from None
+            raise run_error(exc, w, h, seconds if over else None, limit) from None
 
     return Opened(meta, run_outputs, provider, names, contract)
 
@@ -565,6 +604,56 @@ def pair_memory_bytes(config: dict[str, Any], height: int, width: int, runtime: 
     e = _volume_elements(config)
     per_px = {"onnxruntime": 400 + 6 * e, "openvino": 2.5 * (400 + 6 * e)}.get(runtime, min(2000 + 60 * e, 16000))
     return int(hp * wp * per_px)
+
+
+def pair_cpu_seconds(config: dict[str, Any], height: int, width: int) -> float:
+    """Estimated CPU time (s, all threads) of one pair at ``height`` x ``width`` (input px, padded
+    here) on onnxruntime's CPU provider: ``(2 + 0.6 e)`` us per padded pixel, ``e`` the cost-volume
+    elements per pixel (:func:`_volume_elements`). Measured on an AVX2 AMD EPYC at 256x128-512x256,
+    1 and 2 threads: 0.13-0.57 us per pixel per ``e`` (paper, small, tiny, ACVNet, GwcNet-gc)."""
+    hp, wp = Padding(height, width).padded
+    return hp * wp * (2.0 + 0.6 * _volume_elements(config)) * 1e-6
+
+
+def run_cpu_seconds_at_most(config: dict[str, Any], height: int, width: int, batch: int = 1) -> float:
+    """The CPU seconds an ONNX run of ``batch`` pairs may take before it is stopped (:data:`CPU_FACTOR`,
+    or ``STEREORISK_CPU_FACTOR`` where set, times :func:`pair_cpu_seconds`, plus :data:`CPU_FLOOR_S`)."""
+    try:
+        factor = float(os.environ.get("STEREORISK_CPU_FACTOR", CPU_FACTOR))
+    except ValueError:
+        factor = CPU_FACTOR
+    if not math.isfinite(factor) or factor < 1:
+        factor = CPU_FACTOR
+    return factor * batch * pair_cpu_seconds(config, height, width) + CPU_FLOOR_S
+
+
+@contextlib.contextmanager
+def cpu_seconds_at_most(seconds: float | None, stop: Callable[[], None]) -> Iterator[list[bool]]:
+    """Call ``stop`` once this process has used ``seconds`` of CPU time (all threads) in the block;
+    yields a list that holds True once it fired. ``stop`` sets an onnxruntime ``RunOptions``'
+    terminate flag or cancels an OpenVINO request: both are checked between nodes, so one node
+    runs to its end (its size is what :func:`address_space_at_most` bounds). ``seconds`` None: no bound."""
+    fired: list[bool] = []
+    if seconds is None:
+        yield fired
+        return
+    done = threading.Event()
+    start = time.process_time()
+
+    def watch() -> None:
+        while not done.wait(0.05):
+            if time.process_time() - start > seconds:
+                fired.append(True)
+                stop()
+                return
+
+    watcher = threading.Thread(target=watch, name="stereorisk-cpu-bound", daemon=True)
+    watcher.start()
+    try:
+        yield fired
+    finally:
+        done.set()
+        watcher.join()
 
 
 @contextlib.contextmanager

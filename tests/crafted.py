@@ -199,20 +199,29 @@ def onnx_sparse_reader(dst: Path, meta: dict[str, str], secret: str, where: str 
     return dst
 
 
-def _squaring_model(dst: Path, meta: dict[str, str], name: str, make: list, inits: list) -> Path:
-    """A model with the contract ``meta`` whose ``make`` nodes build a tensor ``big`` that the
-    graph multiplies with itself, its mean added to the left image's channel mean (disparity)."""
+def _squaring_model(dst: Path, meta: dict[str, str], name: str, make: list, inits: list, folded: bool = False,
+                    squarings: int = 1) -> Path:
+    """A model with the contract ``meta`` whose ``make`` nodes build a tensor ``big_``; 0 x the left
+    image's mean is added (``big``), so that what follows computes at run time (``folded``: not
+    added, and a runtime would compute it while loading the model); ``big`` is multiplied with
+    itself (``squarings`` times in a chain) and the product's mean added to the left image's
+    channel mean (disparity)."""
     import onnx
     from onnx import TensorProto, helper
 
     inputs = [helper.make_tensor_value_info(n, TensorProto.FLOAT, ["N", 3, "H", "W"]) for n in ("left", "right")]
-    nodes = [*make, helper.make_node("MatMul", ["big", "big"], ["sq"]),
+    late = ([helper.make_node("Identity", ["big_"], ["big"])] if folded else
+            [helper.make_node("ReduceMean", ["left"], ["mean"], keepdims=0),
+             helper.make_node("Mul", ["mean", "zero"], ["nothing"]), helper.make_node("Add", ["big_", "nothing"], ["big"])])
+    chain = [helper.make_node("MatMul", [f"sq{i}" if i else "big"] * 2, [f"sq{i + 1}" if i + 1 < squarings else "sq"])
+             for i in range(squarings)]
+    nodes = [*make, *late, *chain,
              helper.make_node("ReduceMean", ["sq"], ["s"], keepdims=0),
              helper.make_node("ReduceMean", ["left"], ["m"], axes=[1], keepdims=0),
              helper.make_node("Add", ["m", "s"], ["disparity"])]
     graph = helper.make_graph(nodes, name, inputs,
                               [helper.make_tensor_value_info("disparity", TensorProto.FLOAT, ["N", "H", "W"])],
-                              initializer=inits)
+                              initializer=[*inits, helper.make_tensor("zero", TensorProto.FLOAT, [], [0.0])])
     model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
     model.ir_version = 8
     onnx.helper.set_model_props(model, meta)
@@ -228,8 +237,8 @@ def onnx_size_bomb(dst: Path, meta: dict[str, str], side: int = 30000, op: str =
 
     inits = [helper.make_tensor("shape", TensorProto.INT64, [2], [side, side]),
              helper.make_tensor("one", TensorProto.FLOAT, [], [1.0])]
-    make = (helper.make_node("ConstantOfShape", ["shape"], ["big"], value=helper.make_tensor("v", TensorProto.FLOAT, [1], [1.0]))
-            if op == "ConstantOfShape" else helper.make_node("Expand", ["one", "shape"], ["big"]))
+    make = (helper.make_node("ConstantOfShape", ["shape"], ["big_"], value=helper.make_tensor("v", TensorProto.FLOAT, [1], [1.0]))
+            if op == "ConstantOfShape" else helper.make_node("Expand", ["one", "shape"], ["big_"]))
     return _squaring_model(dst, meta, "bomb", [make], inits)
 
 
@@ -246,8 +255,21 @@ def onnx_shape_bomb(dst: Path, meta: dict[str, str], factor: int = 400) -> Path:
             helper.make_node("Mul", ["width", "k"], ["side"]),
             helper.make_node("Unsqueeze", ["side", "zero_axis"], ["side1"]),
             helper.make_node("Concat", ["side1", "side1"], ["square"], axis=0),
-            helper.make_node("Expand", ["one", "square"], ["big"])]
+            helper.make_node("Expand", ["one", "square"], ["big_"])]
     return _squaring_model(dst, meta, "shape_bomb", make, inits)
+
+
+def onnx_time_bomb(dst: Path, meta: dict[str, str], side: int = 1024, count: int = 2000, folded: bool = False) -> Path:
+    """Valid ONNX with the contract ``meta`` (export operators only, every tensor small) that
+    multiplies a ``side x side`` matrix (J / side: its square is itself) by itself ``count`` times
+    in a chain: ~2 side^3 count FLOP (4e12 at the defaults, minutes on two cores) from 66 KB,
+    at run time (``folded``: while a runtime loads it)."""
+    from onnx import TensorProto, helper
+
+    inits = [helper.make_tensor("shape", TensorProto.INT64, [2], [side, side]),
+             helper.make_tensor("v", TensorProto.FLOAT, [], [1.0 / side])]
+    make = [helper.make_node("Expand", ["v", "shape"], ["big_"])]
+    return _squaring_model(dst, meta, "time_bomb", make, inits, folded, squarings=count)
 
 
 # --- checkpoints ------------------------------------------------------------------------------------

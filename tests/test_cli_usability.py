@@ -156,8 +156,8 @@ def test_flags_show_no_value_placeholder_in_help() -> None:
 
     from stereorisk.cli.app import app
 
-    for cmd in ("infer", "eval", "export", "submit", "train", "synthetic"):
-        r = CliRunner().invoke(app, [cmd, "--help"], env={"COLUMNS": "200"}, terminal_width=200)
+    for cmd in ("infer", "eval", "export", "submit", "train", "synthetic", "doctor", "validate", ""):
+        r = CliRunner().invoke(app, [cmd, "--help"] if cmd else ["--help"], env={"COLUMNS": "200"}, terminal_width=200)
         assert r.exit_code == 0 and "--" in r.output, r.output
-        ours = [line for line in r.output.splitlines() if "--help" not in line]  # typer's own --help keeps its <bool>
-        assert not [line for line in ours if "<bool>" in line or "BOOLEAN" in line], (cmd, r.output)
+        assert "--help" in r.output and not [line for line in r.output.splitlines()
+                                             if "<bool>" in line or "BOOLEAN" in line], (cmd, r.output)

@@ -79,6 +79,22 @@ def test_the_memory_check_reads_the_headers_before_decoding(models: dict, tmp_pa
     assert r.returncode == 1 and "differ in size" in r.stderr, r.stderr
 
 
+def test_eval_checks_a_pairs_memory_from_its_headers_before_decoding(models: dict, tmp_path: Path) -> None:
+    """A folder dataset whose second pair declares 8000x8000 px (header-only PNGs: decoding them
+    would fail) is refused by the model's memory check, under a capped address space."""
+    root = tmp_path / "data"
+    rng = np.random.default_rng(0)
+    crafted.write_pair(root, "a.png", rng, 64, 96)
+    (root / "disp").mkdir()
+    fixtures.write_pfm(root / "disp" / "a.pfm", np.full((64, 96), 3.0, np.float32))
+    for side in ("left", "right"):
+        crafted.png_header_only(root / side / "b.png", 8000, 8000)
+    fixtures.write_pfm(root / "disp" / "b.pfm", np.ones((4, 4), np.float32))
+    r = subprocess.run([str(EXE), "eval", "folder", str(root), "--model", str(models["onnx"])], capture_output=True,
+                       text=True, preexec_fn=_capped(CAP), timeout=300)
+    assert r.returncode == 1 and "a 8000x8000 pair needs about" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
 @pytest.mark.parametrize("kind", ["tiff", "tiff-far-ifd", "tiff-big-endian", "jpeg-late-frame"])
 def test_every_format_is_capped_by_its_declared_size(kind: str, tmp_path: Path) -> None:
     from stereorisk.io import ImageReadError, declared_image_size, image_size

@@ -5,6 +5,7 @@ onnxruntime sees it."""
 
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -267,6 +268,58 @@ def test_onnx_graph_building_huge_tensors_from_the_input_shape_is_stopped_at_run
     r = subprocess.run([str(EXE), "infer", str(files["left"]), str(files["right"]), "--model", str(small), "--device", "cpu",
                         "--out", str(tmp_path / "o2"), "--format", "npy"], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr  # the same graph at a harmless size runs: the cap is not the refusal
+
+
+@pytest.mark.parametrize("device", ["cpu", "openvino"])
+def test_onnx_graph_chaining_matmuls_is_stopped_by_its_cpu_time(device: str, files: dict, tmp_path: Path) -> None:
+    import time
+
+    from stereorisk.runtime import ModelRunError, open_exported, openvino_core, run_cpu_seconds_at_most
+
+    if device == "openvino" and openvino_core() is None:
+        pytest.skip("OpenVINO is not installed")
+    meta = crafted.onnx_metadata(files["onnx"])
+    bomb = crafted.onnx_time_bomb(tmp_path / "time_bomb.onnx", meta)
+    assert bomb.stat().st_size < 100_000
+    opened = open_exported(bomb, device=device)  # passes every static check: each tensor is 4 MB
+    side = 64 if device == "cpu" else 256  # OpenVINO's smallest side for this contract
+    x = np.zeros((1, 3, side, side), np.float32)
+    limit = run_cpu_seconds_at_most(json.loads(meta["config"]), side, side)
+    start = time.process_time()
+    with pytest.raises(ModelRunError, match="CPU seconds") as err:
+        opened.run(x, x)
+    used = time.process_time() - start
+    assert limit <= used < 1.5 * limit + 5, (limit, used)  # stopped between two MatMuls, minutes before its end
+    assert "\n" not in str(err.value)
+    short = open_exported(crafted.onnx_time_bomb(tmp_path / "short.onnx", meta, side=64, count=3), device=device)
+    assert np.isfinite(short.run(x, x)).all()  # the same graph, a short chain: runs; the bound is not the refusal
+    if device == "openvino":  # compiled at the pair's size, the shape bomb's tensor would be folded: memory-capped
+        sb = open_exported(crafted.onnx_shape_bomb(tmp_path / "shape_bomb.onnx", meta), device=device)
+        with pytest.raises(ModelRunError, match="needed more than"):
+            sb.run(x, x)
+
+
+def test_onnx_work_a_runtime_does_while_loading_is_refused(files: dict, tmp_path: Path) -> None:
+    """A chain of constant MatMuls is computed by a runtime's constant folding while it loads the
+    model (OpenVINO, TensorRT; onnxruntime's is off): refused before any session; so are constants
+    too large to hold."""
+    from onnx import TensorProto, helper
+
+    from stereorisk.modelfile import check_onnx_graph
+    from stereorisk.runtime import open_exported
+
+    meta = crafted.onnx_metadata(files["onnx"])
+    folded = crafted.onnx_time_bomb(tmp_path / "folded.onnx", meta, folded=True)
+    with pytest.raises(ModelFileError, match="computes from constants alone"):
+        open_exported(folded)
+    check_onnx_graph(scan_onnx(files["onnx"].read_bytes()), "float32", ("disparity",))  # a static export passes
+    proto = onnx.load(str(files["onnx"]))  # a sparse initializer that densifies to 4e12 floats
+    values = helper.make_tensor("huge", TensorProto.FLOAT, [1], [1.0])
+    indices = helper.make_tensor("huge_idx", TensorProto.INT64, [1, 2], [0, 0])
+    proto.graph.sparse_initializer.append(helper.make_sparse_tensor(values, indices, [2_000_000, 2_000_000]))
+    (tmp_path / "sparse.onnx").write_bytes(proto.SerializeToString())
+    with pytest.raises(ModelFileError, match="constants come to more than"):
+        open_exported(tmp_path / "sparse.onnx")
 
 
 def test_onnx_operators_outside_the_exports_are_refused(files: dict, tmp_path: Path) -> None:

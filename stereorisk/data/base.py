@@ -10,7 +10,7 @@ from typing import Any, Callable
 import cv2
 import numpy as np
 
-from ..io import _imread, read_pfm
+from ..io import _imread, declared_image_size, read_pfm
 
 Sample = dict[str, Any]
 
@@ -60,6 +60,20 @@ class StereoDataset:
 
     def __len__(self) -> int:
         return len(self.files)
+
+    def declared_size(self, i: int) -> tuple[int, int]:
+        """``(height, width)`` px of sample ``i``'s left image from its file's header, nothing decoded
+        (:func:`~stereorisk.io.declared_image_size`: the file and pixel caps apply): what the
+        evaluation checks a model's memory against before it reads the pair. A ``ValueError`` (one
+        line) where the right image declares another size."""
+        files = self.files[i]
+        lw, lh = declared_image_size(files["left"])
+        if "right" in files:
+            rw, rh = declared_image_size(files["right"])
+            if (rw, rh) != (lw, lh):
+                raise ValueError(f"{files['left'].name} is {lw}x{lh} px and {files['right'].name} {rw}x{rh}: "
+                                 "the images of a pair must have one size")
+        return lh, lw
 
     def __getitem__(self, i: int) -> Sample:
         files = self.files[i]
