@@ -1,6 +1,8 @@
-"""Every command in the README's ```bash blocks runs as written, in order, in a scratch folder that
+"""Every command in the ```bash blocks of the README and then of the docs pages it links (DOC_PAGES,
+in that order: later pages use what earlier ones made) runs as written, in a scratch folder that
 holds the repository's samples/ and a KITTI 2015 tree at datasets/KITTI2015. `pip install` steps are
-what CI itself runs, and `python -m pytest` is this suite, so those two are not re-run here."""
+what CI itself runs, and `python -m pytest` is this suite, so those two are not re-run here. The
+library page's torch-free example runs with torch made unimportable."""
 
 from __future__ import annotations
 
@@ -22,9 +24,14 @@ from . import fixtures
 ROOT = Path(__file__).resolve().parents[1]
 
 
-def readme_commands() -> list[str]:
-    text = (ROOT / "README.md").read_text()
+# The pages whose commands run after the README's, in this order.
+DOC_PAGES = ("install", "infer", "training", "evaluation", "export", "model-card", "network", "library")
+MAX_README_LINES = 250  # a landing page: the detail lives in docs/
+
+
+def readme_commands(pages: tuple[str, ...] = ("README.md", *(f"docs/{p}.md" for p in DOC_PAGES))) -> list[str]:
     commands = []
+    text = "\n".join((ROOT / page).read_text() for page in pages)
     for block in re.findall(r"```bash\n(.*?)```", text, flags=re.S):
         for line in block.splitlines():
             line = line.split("  #")[0].strip()
@@ -34,8 +41,26 @@ def readme_commands() -> list[str]:
     return commands
 
 
+def test_readme_is_a_landing_page_whose_links_resolve() -> None:
+    text = (ROOT / "README.md").read_text()
+    assert text.count("\n") <= MAX_README_LINES
+    for page in ("README.md", *(f"docs/{p}.md" for p in (*DOC_PAGES, "layout", "safety"))):
+        body = (ROOT / page).read_text()
+        for target in re.findall(r"\]\(([^)#\s]+)", body):  # every relative link names a file that exists
+            if "://" not in target:
+                assert ((ROOT / page).parent / target).exists(), (page, target)
+
+
+def test_library_example_runs_without_torch(tmp_path: Path) -> None:
+    code = re.findall(r"```python\n(.*?)```", (ROOT / "docs/library.md").read_text(), flags=re.S)[0]
+    shutil.copytree(ROOT / "samples", tmp_path / "samples")
+    r = subprocess.run([sys.executable, "-c", "import sys; sys.modules['torch'] = None\n" + code], cwd=tmp_path,
+                       capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and "of pixels kept" in r.stdout, r.stderr
+
+
 def test_readme_has_the_commands_the_brief_asks_for() -> None:
-    cmds = readme_commands()
+    cmds = readme_commands(("README.md",))
     for verb in ("infer", "submit", "eval", "export", "train"):
         assert any(c.startswith(f"stereorisk {verb}") for c in cmds), verb
     text = (ROOT / "README.md").read_text()

@@ -413,7 +413,7 @@ def test_sceneflow_pass_reaches_the_training_set(tmp_path: Path) -> None:
 def test_dry_run_memory_is_within_20_percent_of_a_real_step(tmp_path: Path) -> None:
     """--dry-run's peak against the resident peak of a real one-step ``stereorisk train`` process
     (os.wait4's ru_maxrss), at a size where the step holds most of the memory. fp32: bf16 autocast of
-    the tiny preset at 256x512 crashes or stalls PyTorch 2.13's CPU Conv3d backward (README, Train)."""
+    the tiny preset at 256x512 crashes or stalls PyTorch 2.13's CPU Conv3d backward (docs/training.md)."""
     import re
     import shutil
 
