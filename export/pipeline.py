@@ -150,11 +150,11 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
                          "(with --dynamic the file runs at any size)")
     calibration, scale = None, float(ckpt.get("risk_scale", 1.0))
     if options.calibrate_risk:
-        from stereorisk.confidence import calibrate
+        from stereorisk.evaluate import calibrate_risk
 
         if progress:
             progress(f"calibrating the risk map on {options.calibrate_risk} held-out synthetic scenes")
-        calibration = calibrate(configure(model, options), options.calibrate_risk)
+        calibration = calibrate_risk(configure(model, options), options.calibrate_risk)
         scale = calibration["risk_scale"]
     weights = None
     if options.weights:

@@ -14,6 +14,7 @@ import torch
 from torch import nn
 
 from .io import atomic_path
+from .networks import network_from_config
 from .runtime import address_space_at_most
 
 FORMAT = "stereorisk-checkpoint"
@@ -116,8 +117,6 @@ def load_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") 
 def model_from_checkpoint(path: str | Path, map_location: str | torch.device = "cpu") -> tuple[nn.Module, dict[str, Any]]:
     """Build the network stored in a checkpoint (a Stereo Risk network, or a published one whose
     config names an ``arch``) and load its weights; returns ``(model, checkpoint)``."""
-    from .official import network_from_config  # imports the networks, which import this module's users
-
     ckpt = load_checkpoint(path, map_location)
     try:
         model = network_from_config(ckpt["config"])

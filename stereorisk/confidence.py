@@ -122,29 +122,3 @@ def plot_sparsification(summary: dict, path: Path, title: str, exclusive: bool =
 
 
 CALIBRATION_SEED = 7_000_001  # synthetic scenes of its own: not training (2024), validation or the model card (2026)
-
-
-def calibrate(model, scenes: int = 64, *, seed: int = CALIBRATION_SEED, size: tuple[int, int] = (256, 512),
-              progress=None) -> dict:
-    """Fit ``risk_scale`` for a network on held-out synthetic scenes; returns the fit and its report.
-
-    ``model``: a :class:`~stereorisk.model.StereoRisk` configured as it will be exported (it is
-    copied, not changed). Scenes cover the model's ``max_disp`` at ``size`` (H, W). The report has
-    the mean risk and mean absolute error before the fit (raw risk) and the mean risk after, plus
-    AUSE / AURG (unchanged by the scale: scaling keeps the ranking).
-    """
-    import copy
-
-    from .evaluate import evaluate, open_dataset
-    from .predict import Predictor
-
-    predictor = Predictor(copy.deepcopy(model).eval(), risk=True)
-    data = open_dataset("synthetic", None, limit=scenes, seed=seed, size=size, max_disp=float(model.cfg.max_disp))
-    # the scenes scored exactly as `stereorisk eval synthetic` scores them, so eval re-measures the fit
-    summary = evaluate("synthetic", data, predictor=predictor, max_disp=float(model.cfg.max_disp),
-                       progress=progress)["confidence"]
-    scale = fit_risk_scale(summary["mean_error_px"], summary["mean_risk_px"])
-    return {"risk_scale": scale, "scenes": scenes, "seed": seed, "size": list(size),
-            "mean_error_px": summary["mean_error_px"], "mean_risk_raw_px": summary["mean_risk_px"],
-            "mean_risk_calibrated_px": summary["mean_risk_px"] * scale,
-            "ause_px": summary["ause"], "aurg_px": summary["aurg"]}

@@ -10,7 +10,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from . import metrics
+from . import confidence, metrics
 
 EVAL_DATASETS = ("sceneflow", "kitti15", "kitti12", "middlebury", "eth3d", "synthetic", "photopairs", "folder")
 
@@ -82,8 +82,6 @@ def read_risk(folder: Path, name: str) -> np.ndarray | None:
 
 def _confidence_entry(name: str, s: dict, pred: np.ndarray, risk: np.ndarray, max_disp: float) -> dict | None:
     """Sparsification of one pair over the pixels its benchmark scores (all with ground truth)."""
-    from . import confidence
-
     if risk.shape != pred.shape:
         raise ValueError(f"risk map for {s['name']} is {risk.shape[1]}x{risk.shape[0]}, disparity {pred.shape[1]}x{pred.shape[0]}")
     gt = np.asarray(s["disp"], np.float32)
@@ -191,8 +189,6 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
     the mean risk against the mean error (:mod:`stereorisk.confidence`).
     Pairs are scored as they are predicted (:func:`stream_to`): memory does not grow with their number.
     """
-    from . import confidence
-
     n = min(len(dataset), limit) if limit else len(dataset)
     with_risk = predictor is not None and getattr(predictor, "risk", False)
     tally = {"seconds": 0.0, "scored": False, "matches": 0}
@@ -261,3 +257,28 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
         score["confidence"] = confidence.summarise(conf)
     score["seconds_per_pair"] = tally["seconds"] / n if predictor is not None and n else None
     return score
+
+
+def calibrate_risk(model, scenes: int = 64, *, seed: int = confidence.CALIBRATION_SEED, size: tuple[int, int] = (256, 512),
+              progress=None) -> dict:
+    """Fit ``risk_scale`` for a network on held-out synthetic scenes; returns the fit and its report.
+
+    ``model``: a :class:`~stereorisk.model.StereoRisk` configured as it will be exported (it is
+    copied, not changed). Scenes cover the model's ``max_disp`` at ``size`` (H, W). The report has
+    the mean risk and mean absolute error before the fit (raw risk) and the mean risk after, plus
+    AUSE / AURG (unchanged by the scale: scaling keeps the ranking).
+    """
+    import copy
+
+    from .predict import Predictor  # imports torch where the model is a checkpoint's
+
+    predictor = Predictor(copy.deepcopy(model).eval(), risk=True)
+    data = open_dataset("synthetic", None, limit=scenes, seed=seed, size=size, max_disp=float(model.cfg.max_disp))
+    # the scenes scored exactly as `stereorisk eval synthetic` scores them, so eval re-measures the fit
+    summary = evaluate("synthetic", data, predictor=predictor, max_disp=float(model.cfg.max_disp),
+                       progress=progress)["confidence"]
+    scale = confidence.fit_risk_scale(summary["mean_error_px"], summary["mean_risk_px"])
+    return {"risk_scale": scale, "scenes": scenes, "seed": seed, "size": list(size),
+            "mean_error_px": summary["mean_error_px"], "mean_risk_raw_px": summary["mean_risk_px"],
+            "mean_risk_calibrated_px": summary["mean_risk_px"] * scale,
+            "ause_px": summary["ause"], "aurg_px": summary["aurg"]}

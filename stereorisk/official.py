@@ -1,5 +1,5 @@
 """Official checkpoints of published networks (ACVNet, GwcNet-g, GwcNet-gc): read them safely,
-tell which network they hold, load them strictly, and build any network a config names.
+tell which network they hold and load them strictly (:mod:`stereorisk.networks` builds them).
 
 An official checkpoint is what the authors' ``main.py`` saves: ``torch.save({"epoch": ...,
 "model": model.state_dict(), "optimizer": ...})`` with every key prefixed ``module.`` by
@@ -16,14 +16,12 @@ from typing import Any
 import torch
 from torch import nn
 
-from .acvnet import ACVNet
 from .checkpoint import CheckpointError, ForeignCheckpoint, load_weights_only, model_from_checkpoint
-from .config import ARCHS, ArchConfig, ModelConfig, config_from_dict
-from .gwcnet import CostVolumeNet, GwcNet
+from .config import ARCHS
+from .gwcnet import CostVolumeNet
 from .io import checked_file
-from .model import StereoRisk
+from .networks import NETWORKS, build_arch, network_from_config  # noqa: F401 - also this module's API
 
-NETWORKS: dict[str, type[CostVolumeNet]] = {"acvnet": ACVNet, "gwcnet-g": GwcNet, "gwcnet-gc": GwcNet}
 # Parameter counts of the official definitions (gangweiX/ACVNet models/acv.py at maxdisp 192,
 # xy-guo/GwcNet models/gwcnet.py); the networks here must have exactly these.
 OFFICIAL_PARAMETERS = {"acvnet": 7_173_488, "gwcnet-g": 6_518_560, "gwcnet-gc": 6_909_728}
@@ -39,19 +37,6 @@ class UnknownCheckpoint(CheckpointError):
 
 
 MAX_CHECKPOINT_BYTES = 2 << 30  # official checkpoints are 30-90 MB (with optimizer state)
-
-
-def build_arch(arch: str, **head: Any) -> CostVolumeNet:
-    """A published network with random weights: ``arch`` one of :data:`~stereorisk.config.ARCHS`,
-    ``head`` fields of :class:`~stereorisk.config.ArchConfig` (``head="risk"``, ``sigma`` ...)."""
-    cfg = ArchConfig(arch=arch, **head)
-    return NETWORKS[cfg.arch](cfg)
-
-
-def network_from_config(cfg: ModelConfig | ArchConfig | dict[str, Any]) -> nn.Module:
-    """The network a stored config describes: a :class:`~stereorisk.model.StereoRisk` or a published one."""
-    cfg = config_from_dict(cfg) if isinstance(cfg, dict) else cfg
-    return NETWORKS[cfg.arch](cfg) if isinstance(cfg, ArchConfig) else StereoRisk(cfg)
 
 
 def read_state_dict(path: str | Path) -> tuple[dict[str, torch.Tensor], dict[str, Any]]:

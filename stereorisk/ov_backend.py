@@ -20,6 +20,7 @@ subgraphs leave dynamic reshapes inside each stage), so one set of stages is com
 
 from __future__ import annotations
 
+import functools
 from typing import Any, Callable
 
 import numpy as np
@@ -31,11 +32,24 @@ MAX_CACHED_SIZES = 4  # compiled stage sets kept (one per input size; each holds
 Runner = Callable[[np.ndarray, np.ndarray, "tuple[str, ...]"], "dict[str, np.ndarray]"]
 
 
-def _core():
-    """``(openvino module, the process's shared Core)``: :func:`stereorisk.runtime.openvino_core`."""
-    import openvino as ov
+@functools.lru_cache(maxsize=1)
+def openvino_core():
+    """The process's one OpenVINO ``Core`` when OpenVINO is installed and sees a CPU, else None
+    (creating a Core loads the plugins: once, not per model or per check)."""
+    try:
+        import openvino as ov
+    except ImportError:
+        return None
+    try:
+        core = ov.Core()
+        return core if "CPU" in core.available_devices else None
+    except Exception:  # noqa: BLE001 - a broken install counts as absent
+        return None
 
-    from .runtime import openvino_core
+
+def _core():
+    """``(openvino module, the process's shared Core)``."""
+    import openvino as ov
 
     return ov, openvino_core()
 

@@ -35,6 +35,7 @@ import numpy as np
 
 from .config import ARCHS, HEADS, PAD_MULTIPLE
 from .messages import one_line
+from .ov_backend import openvino_core  # re-exported: the process's one OpenVINO Core
 
 FORMAT = "stereorisk-model"
 FORMAT_VERSION = 1
@@ -237,21 +238,6 @@ def cpu_supports_bf16() -> bool:
         return False
 
 
-@functools.lru_cache(maxsize=1)
-def openvino_core():
-    """The process's one OpenVINO ``Core`` when OpenVINO is installed and sees a CPU, else None
-    (creating a Core loads the plugins: once, not per model or per check)."""
-    try:
-        import openvino as ov
-    except ImportError:
-        return None
-    try:
-        core = ov.Core()
-        return core if "CPU" in core.available_devices else None
-    except Exception:  # noqa: BLE001 - a broken install counts as absent
-        return None
-
-
 def openvino_available() -> bool:
     """Whether the OpenVINO runtime is installed and sees a CPU (``stereorisk[openvino]``)."""
     return openvino_core() is not None
@@ -391,7 +377,7 @@ def openvino_model(data: bytes, precision: str = "fp32", threads: int | None = N
         raise DeviceError("--device openvino: OpenVINO sees no CPU device; use --device cpu")
     if precision == "bf16" and not openvino_bf16_available():
         raise DeviceError("--precision bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use --precision fp32")
-    from .ov_backend import openvino_model as build
+    from .ov_backend import openvino_model as build  # noqa: PLC0415 - the runner classes, when used
 
     return build(data, precision, threads)
 
