@@ -76,7 +76,7 @@ class UserError(Exception):
 
 def require_torch_for(command: str) -> None:
     """Commands that need PyTorch say which extra brings it when it is missing."""
-    from stereorisk.predict import require_torch
+    from stereorisk.runtime.predict import require_torch
 
     try:
         require_torch(f"stereorisk {command}")
@@ -157,7 +157,7 @@ TRUST_HELP = ("Open a TorchScript .ts model, whose loading runs code from the fi
 
 def load_predictor(model: Optional[Path], device: str, threads: Optional[int], **head_options: Any):
     """Load ``model`` (the shipped default when None) as a Predictor; user-facing errors as UserError."""
-    from stereorisk.predict import Predictor, default_model
+    from stereorisk.runtime.predict import Predictor, default_model
     from stereorisk.runtime import DeviceError
 
     try:
@@ -171,7 +171,7 @@ def load_predictor(model: Optional[Path], device: str, threads: Optional[int], *
 
 
 def parse_formats(raw: list[str]) -> list[str]:
-    from stereorisk.infer import FORMATS
+    from stereorisk.camera.infer import FORMATS
 
     formats = [f.strip() for item in raw for f in item.split(",") if f.strip()]
     bad = [f for f in formats if f not in FORMATS]
@@ -226,7 +226,7 @@ def choice(*values: str, name: str = "value"):
 
 def iters_value(value: Optional[str]):
     """``--iters``: N fixed bisection steps or ``adaptive``; anything else is a usage error."""
-    from stereorisk.predict import parse_iters
+    from stereorisk.runtime.predict import parse_iters
 
     try:
         return parse_iters(value)

@@ -25,7 +25,7 @@ def doctor(
 
     Example: stereorisk doctor samples/synthetic/left/0007_000000.png samples/synthetic/right/0007_000000.png
     """
-    from stereorisk.doctor import diagnose
+    from stereorisk.camera.doctor import diagnose
     from stereorisk.io import ImageReadError, read_image
 
     try:  # one checked decode per file, which also says how many channels it stores

@@ -9,7 +9,7 @@ from typing import Any, Optional
 import typer
 from rich.table import Table
 
-from stereorisk.evaluate import EVAL_DATASETS
+from stereorisk.evaluation.evaluate import EVAL_DATASETS
 from stereorisk.runtime import DEVICES
 
 from .common import FLAG, TRUST_HELP, HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, MAX_GENERATED_PIXELS, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, parse_size
@@ -78,7 +78,7 @@ def eval_(
 
     from stereorisk.data import DatasetLayoutError
     from stereorisk.data.sceneflow import PASS_FOLDERS
-    from stereorisk.evaluate import evaluate, open_dataset
+    from stereorisk.evaluation.evaluate import evaluate, open_dataset
 
     choice(*PASS_FOLDERS)(pass_)  # checked here, not at import: the dataset modules load OpenCV
 
@@ -113,7 +113,7 @@ def eval_(
             raise UserError(f"--predictions {predictions}: not a folder")
         counting = contextlib.nullcontext(None)
         if predictor is not None and iters == "adaptive":  # the tolerance ablation's figure (PyTorch models)
-            from stereorisk.risk import count_iterations
+            from stereorisk.nn.risk import count_iterations
 
             counting = count_iterations()
         with Progress(console=err_console, transient=True) as bar, counting as counts:
@@ -187,7 +187,7 @@ def eval_(
         raise UserError("--plots: no risk map came with the predictions (use a .pt checkpoint, a model exported "
                         "with --risk, or NAME_risk.pfm files beside --predictions)")
     if plot_path is not None:
-        from stereorisk.confidence import plot_sparsification
+        from stereorisk.evaluation.confidence import plot_sparsification
 
         plots.mkdir(parents=True, exist_ok=True)
         try:

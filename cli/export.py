@@ -55,7 +55,7 @@ def export_(
       stereorisk export --onnx --dynamic --head risk --checkpoint acvnet:sceneflow.ckpt --out models/acvnet-risk
     """
     require_torch_for("export")
-    from stereorisk.checkpoint import CheckpointError
+    from stereorisk.nn.checkpoint import CheckpointError
     from stereorisk.export import GATE_BF16_BAD1, GATE_BF16_EPE, GATE_FP16_BAD1, GATE_P999, ExportError, ExportOptions, export_checkpoint
 
     formats = tuple(f for f, on in (("onnx", onnx_), ("ts", torchscript), ("pt2", pt2)) if on)
@@ -152,9 +152,9 @@ def benchmark(
     if checkpoint is not None and len(names) > 1:
         raise UserError("--checkpoint fixes the weights (and so the preset): pass one preset with it")
     if checkpoint is not None:  # before minutes of exporting: a file that is not a checkpoint is one line
-        from stereorisk.checkpoint import CheckpointError
-        from stereorisk.official import load_network
-        from stereorisk.predict import split_model_spec
+        from stereorisk.nn.checkpoint import CheckpointError
+        from stereorisk.nn.official import load_network
+        from stereorisk.runtime.predict import split_model_spec
 
         arch, path = split_model_spec(checkpoint)
         try:

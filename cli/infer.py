@@ -69,12 +69,12 @@ def infer(
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from stereorisk.calibration import CalibrationError, read_calibration
-    from stereorisk.infer import (GEOMETRY_FORMATS, Geometry, PairError, adapted, check_targets, find_pairs, output_paths,
-                                  run_pairs, scaled_size, sparsify, write_outputs)
+    from stereorisk.camera.calibration import CalibrationError, read_calibration
+    from stereorisk.camera.infer import (GEOMETRY_FORMATS, Geometry, PairError, adapted, check_targets, find_pairs, output_paths,
+                                         run_pairs, scaled_size, sparsify, write_outputs)
     from stereorisk.io import ImageReadError
 
-    from stereorisk.video import ColourVideo, VideoError, is_video, video_pairs
+    from stereorisk.camera.video import ColourVideo, VideoError, is_video, video_pairs
 
     formats = parse_formats(format_)
     if video is not None:
@@ -107,7 +107,7 @@ def infer(
     except (PairError, VideoError) as exc:
         raise UserError(str(exc)) from None
     if load is None:  # image files: what their headers say is checked before the model loads (seconds)
-        from stereorisk.infer import declared_pair_size
+        from stereorisk.camera.infer import declared_pair_size
 
         try:
             for pair in pairs:

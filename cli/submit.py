@@ -48,9 +48,9 @@ def submit(
 
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from stereorisk.infer import run_pairs
+    from stereorisk.camera.infer import run_pairs
     from stereorisk.io import ImageReadError, atomic_path
-    from stereorisk.submit import BENCHMARKS, SubmissionError, SubmissionZip, list_test_pairs
+    from stereorisk.evaluation.submit import BENCHMARKS, SubmissionError, SubmissionZip, list_test_pairs
 
     if benchmark not in BENCHMARKS:
         raise typer.BadParameter(f"choose kitti15 or kitti12, got {benchmark!r}", param_hint="BENCHMARK")
@@ -117,7 +117,7 @@ def validate(
 
       stereorisk validate kitti15 kitti15_submission.zip --data datasets/KITTI2015
     """
-    from stereorisk.submit import BENCHMARKS, SubmissionError, validate_zip
+    from stereorisk.evaluation.submit import BENCHMARKS, SubmissionError, validate_zip
 
     if benchmark not in BENCHMARKS:
         raise typer.BadParameter(f"choose kitti15 or kitti12, got {benchmark!r}", param_hint="BENCHMARK")

@@ -22,7 +22,7 @@ def models() -> None:
     require_torch_for("models")
     from stereorisk import PRESETS, model_from_config
     from stereorisk.config import ARCHS
-    from stereorisk.official import OFFICIAL_PARAMETERS, build_arch
+    from stereorisk.nn.official import OFFICIAL_PARAMETERS, build_arch
 
     table = Table(title="Stereo Risk presets")
     for col in ("preset", "parameters", "max disp (px)", "coarse hyp.", "refined hyp.", "hourglasses"):
@@ -81,8 +81,8 @@ def train(
       stereorisk train --recipe sceneflow --data datasets/SceneFlow --dry-run --devices 4
     """
     require_torch_for("train")
-    from stereorisk.train import RECIPES, Recipe, get_recipe
-    from stereorisk.train import train as run_training
+    from stereorisk.train.loop import RECIPES, Recipe, get_recipe
+    from stereorisk.train.loop import train as run_training
 
     resume_amp = None
     if resume is not None:
@@ -134,7 +134,7 @@ def train(
         raise UserError(str(exc).splitlines()[0]) from None
     if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 writes and reports
         return
-    from stereorisk.checkpoint import load_checkpoint
+    from stereorisk.nn.checkpoint import load_checkpoint
 
     state = load_checkpoint(last)
     step, total = int(state["step"]), int(state["recipe"]["steps"])
@@ -146,8 +146,8 @@ def train(
 
 
 def _dry_run(rec: Any, devices: int) -> None:
-    """Print what one device needs for ``rec`` (stereorisk.dryrun)."""
-    from stereorisk.dryrun import dry_run
+    """Print what one device needs for ``rec`` (stereorisk.train.dryrun)."""
+    from stereorisk.train.dryrun import dry_run
 
     try:
         r = dry_run(rec, devices)

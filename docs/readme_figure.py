@@ -13,7 +13,7 @@ import numpy as np
 
 from stereorisk.colormap import disparity_to_color, risk_to_color
 from stereorisk.io import read_image
-from stereorisk.predict import DEFAULT_MODEL, Predictor
+from stereorisk.runtime.predict import DEFAULT_MODEL, Predictor
 
 ROOT = Path(__file__).resolve().parents[1]
 OUT = ROOT / "docs" / "readme_pair.jpg"

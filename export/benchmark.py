@@ -19,9 +19,9 @@ from typing import Callable
 import numpy as np
 import torch
 
-from stereorisk.dryrun import process_memory_kib
-from stereorisk.model import StereoRisk, build_model
-from stereorisk.risk import expectation, l1_risk
+from stereorisk.train.dryrun import process_memory_kib
+from stereorisk.nn.model import StereoRisk, build_model
+from stereorisk.nn.risk import expectation, l1_risk
 
 SIZES = {"kitti": (384, 1248), "sceneflow": (544, 960)}  # padded input sizes
 
@@ -153,7 +153,7 @@ def _interleaved(fns: dict[str, Callable[[], object]], repeats: int, warmup: int
 def _network(preset: str):
     """Random weights of a Stereo Risk preset or of a published network (ACVNet, GwcNet)."""
     from stereorisk.config import ARCHS
-    from stereorisk.official import build_arch
+    from stereorisk.nn.official import build_arch
 
     torch.manual_seed(0)
     return build_arch(preset) if preset in ARCHS else build_model(preset)
@@ -215,8 +215,8 @@ def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkp
 
     ``heads_only``: only what the disparity head costs (the heads alone, and the whole eager
     network with each head), no exports or runtimes: minutes instead of tens of minutes."""
-    from stereorisk.official import load_network
-    from stereorisk.predict import split_model_spec
+    from stereorisk.nn.official import load_network
+    from stereorisk.runtime.predict import split_model_spec
     from stereorisk.runtime import DeviceError, cpu_supports_bf16, openvino_available, openvino_model, ort_session
 
     from .pipeline import ExportOptions, export_model

@@ -17,7 +17,7 @@ from pathlib import Path
 import torch
 
 from stereorisk.io import atomic_path
-from stereorisk.model import StereoRisk
+from stereorisk.nn.model import StereoRisk
 
 from .metadata import float64_tensors, forbidden_nodes, fp16_violations, output_names
 

@@ -9,7 +9,7 @@ from typing import Any
 import torch
 
 import stereorisk
-from stereorisk.model import StereoRisk
+from stereorisk.nn.model import StereoRisk
 from stereorisk.runtime import FORMAT, FORMAT_VERSION, contract_metadata
 
 __all__ = ["FORBIDDEN_OPS", "FORMAT", "FORMAT_VERSION", "FP32_OPS", "forbidden_nodes", "float64_tensors", "fp16_violations",
@@ -45,7 +45,7 @@ def model_metadata(model: StereoRisk, *, input_dtype: str, dynamic: bool, size: 
         arch=getattr(cfg, "arch", "stereorisk"))
 
 
-# Op types whose inputs must be fp32 even in an fp16 export (why: stereorisk.model.FP32_PARTS; the
+# Op types whose inputs must be fp32 even in an fp16 export (why: stereorisk.nn.model.FP32_PARTS; the
 # risk head's Where/Min/Max steps follow from the fp32 Softmax feeding them).
 FP32_OPS = ("GridSample", "Softmax")
 

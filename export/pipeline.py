@@ -5,7 +5,7 @@ the benchmark and the tests.
 writes each requested format (ONNX, TorchScript, torch.export), verifies each against PyTorch eager
 at the export size (and, for ``dynamic``, a second size at batch 2) and returns what it wrote and
 measured. Errors are plain exceptions (:class:`~stereorisk.export.ExportError` for a failed export,
-``ValueError`` for bad options, :class:`~stereorisk.checkpoint.CheckpointError` for a bad file);
+``ValueError`` for bad options, :class:`~stereorisk.nn.checkpoint.CheckpointError` for a bad file);
 the CLI turns them into one-line messages.
 """
 
@@ -16,11 +16,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
-from stereorisk.checkpoint import save_checkpoint, save_weights
+from stereorisk.nn.checkpoint import save_checkpoint, save_weights
 from stereorisk.config import HEADS
-from stereorisk.model import StereoRisk
-from stereorisk.official import load_network
-from stereorisk.predict import split_model_spec
+from stereorisk.nn.model import StereoRisk
+from stereorisk.nn.official import load_network
+from stereorisk.runtime.predict import split_model_spec
 from stereorisk.runtime import openvino_available, openvino_bf16_available, openvino_min_side
 
 from .exporters import export_onnx, export_pt2, export_torchscript, half_model
@@ -150,7 +150,7 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
                          "(with --dynamic the file runs at any size)")
     calibration, scale = None, float(ckpt.get("risk_scale", 1.0))
     if options.calibrate_risk:
-        from stereorisk.evaluate import calibrate_risk
+        from stereorisk.evaluation.evaluate import calibrate_risk
 
         if progress:
             progress(f"calibrating the risk map on {options.calibrate_risk} held-out synthetic scenes")

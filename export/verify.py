@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from stereorisk.model import StereoRisk
+from stereorisk.nn.model import StereoRisk
 
 from stereorisk.runtime import open_exported
 

@@ -1,5 +1,10 @@
 """stereorisk: the Stereo Risk (ICML 2024) stereo network — train, evaluate, export, deploy.
 
+Sub-packages by layer, each importing only those below it (checked by import-linter, the contract
+in pyproject.toml): ``evaluation`` > ``camera`` > ``train`` > ``runtime`` > ``nn`` | ``data`` > the
+basics at this level (``io``, ``colormap``, ``modelfile``, ``limits``, ``matching``, ``holefill``) >
+``config`` | ``messages``. ``stereorisk.export`` and ``stereorisk.cli`` sit above them all.
+
 ``import stereorisk`` imports no torch: the network names below load on first use (PEP 562), so the
 runtime path (``stereorisk infer`` / ``eval`` / ``submit`` with an ``.onnx`` model) runs on an install
 without PyTorch (``pip install stereorisk``; training and export: ``pip install "stereorisk[train]"``).
@@ -16,7 +21,7 @@ os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(OPENCV_MAX_PIXELS))
 
 from importlib.metadata import PackageNotFoundError, version
 
-from .config import PAD_MULTIPLE, PRESETS, ModelConfig, get_config
+from stereorisk.config import PAD_MULTIPLE, PRESETS, ModelConfig, get_config
 
 try:
     __version__ = version("stereorisk")
@@ -24,14 +29,14 @@ except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0+unknown"
 
 _LAZY = {  # name -> module that defines it (each imports torch)
-    "StereoRisk": ".model", "build_model": ".model", "model_from_config": ".model",
-    "expectation": ".risk", "l1_risk": ".risk",
+    "StereoRisk": "stereorisk.nn.model", "build_model": "stereorisk.nn.model", "model_from_config": "stereorisk.nn.model",
+    "expectation": "stereorisk.nn.risk", "l1_risk": "stereorisk.nn.risk",
 }
 
 
 def __getattr__(name: str):
     if name in _LAZY:
-        return getattr(import_module(_LAZY[name], __name__), name)
+        return getattr(import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'stereorisk' has no attribute {name!r}")
 
 

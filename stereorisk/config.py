@@ -7,8 +7,8 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
-HEADS = ("risk", "expectation", "huber")  # huber: the paper's loss ablation (stereorisk.risk.huber_risk)
-KERNELS = ("laplacian", "gaussian")  # the risk layer's interpolation kernels (stereorisk.risk)
+HEADS = ("risk", "expectation", "huber")  # huber: the paper's loss ablation (stereorisk.nn.risk.huber_risk)
+KERNELS = ("laplacian", "gaussian")  # the risk layer's interpolation kernels (stereorisk.nn.risk)
 PAD_MULTIPLE = 32  # network inputs must be a multiple of this in H and W (three stride-2 stages and the hourglasses)
 
 
@@ -145,7 +145,7 @@ def check_head(cfg: Any) -> None:
         raise ValueError("the Huber head has no closed-form solver: use solver bisect")
 
 
-# Published cost-volume networks whose official checkpoints load as they are (stereorisk.official).
+# Published cost-volume networks whose official checkpoints load as they are (stereorisk.nn.official).
 ARCHS = ("acvnet", "gwcnet-g", "gwcnet-gc")
 
 

@@ -16,8 +16,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from . import OPENCV_MAX_PIXELS  # the package set it in the environment before any import of cv2
-from .messages import one_line
+from stereorisk import OPENCV_MAX_PIXELS  # the package set it in the environment before any import of cv2
+from stereorisk.messages import one_line
 
 __all__ = [
     "read_image",

@@ -161,7 +161,7 @@ def tiny_checkpoint(path: Path) -> Path:
     import torch
 
     from stereorisk import build_model
-    from stereorisk.checkpoint import save_checkpoint
+    from stereorisk.nn.checkpoint import save_checkpoint
 
     torch.manual_seed(0)
     model = build_model("tiny")
@@ -219,7 +219,7 @@ def official_checkpoint(arch: str, path: Path, seed: int = 0, edit=None) -> Path
 
     import torch
 
-    from stereorisk.official import build_arch
+    from stereorisk.nn.official import build_arch
 
     g = torch.Generator().manual_seed(seed)
     state = {}

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from stereorisk.augment import Augment, adjust_colour
+from stereorisk.train.augment import Augment, adjust_colour
 
 
 def _sample(h=120, w=200, seed=0):

@@ -84,8 +84,8 @@ def test_openvino_fp32_samples_the_cost_volume_like_onnxruntime_at_dynamic_sizes
     onnxruntime, which agrees with eager to ~5e-7); the fp32 runner compiles at the pair's size."""
     import torch
 
-    from stereorisk.ov_backend import StaticFP32
-    from stereorisk.volume import concat_volume
+    from stereorisk.runtime.ov_backend import StaticFP32
+    from stereorisk.nn.volume import concat_volume
 
     class Volume(torch.nn.Module):
         def forward(self, left, right):
@@ -124,8 +124,8 @@ def test_infer_device_openvino_from_the_cli(onnx_model: Path, tmp_path: Path) ->
 
 @pytest.mark.skipif(not SHIPPED_PT.is_file(), reason="no shipped checkpoint")
 def test_bf16_eager_matches_fp32_on_trained_weights() -> None:
-    from stereorisk.predict import Predictor
-    from stereorisk.train import cpu_supports_bf16
+    from stereorisk.runtime.predict import Predictor
+    from stereorisk.train.loop import cpu_supports_bf16
 
     if not cpu_supports_bf16():
         with pytest.raises(ValueError, match="no native bf16"):
@@ -192,13 +192,13 @@ def test_openvino_bf16_keeps_the_sensitive_stages_fp32_and_passes_its_gate() -> 
         with pytest.raises(DeviceError, match="no native bf16"):
             open_exported(SHIPPED_ONNX, device="openvino", precision="bf16")
         pytest.skip("this CPU has no native bf16")
-    from stereorisk.ov_backend import runtime_precisions
+    from stereorisk.runtime.ov_backend import runtime_precisions
 
     fp32 = open_exported(SHIPPED_ONNX, device="openvino")
     bf16 = open_exported(SHIPPED_ONNX, device="openvino", precision="bf16")
     _assert_bf16_gate(fp32.run, bf16.run, 256, 384)
     left, right = _pair(3, 256, 384)
-    from stereorisk.ov_backend import StagedBF16
+    from stereorisk.runtime.ov_backend import StagedBF16
 
     runner = StagedBF16(SHIPPED_ONNX.read_bytes())
     compiled = runner.stages(tuple(left.shape))
@@ -263,8 +263,8 @@ def test_bf16_gate_rejects_openvino_with_the_whole_graph_in_bf16(monkeypatch) ->
     one bf16 stage) must fail it on trained weights, where the staged split passes."""
     if not runtime.openvino_bf16_available():
         pytest.skip("this CPU has no native bf16")
-    from stereorisk import ov_backend
-    from stereorisk.checkpoint import model_from_checkpoint
+    from stereorisk.runtime import ov_backend
+    from stereorisk.nn.checkpoint import model_from_checkpoint
     from stereorisk.export.pipeline import ExportOptions, configure
     from stereorisk.export.verify import verify_bf16
 
@@ -280,7 +280,7 @@ def test_bf16_gate_rejects_openvino_with_the_whole_graph_in_bf16(monkeypatch) ->
 
 @pytest.mark.skipif(not SHIPPED_PT.is_file(), reason="no shipped checkpoint")
 def test_torchscript_bf16_matches_fp32_on_trained_weights(tmp_path: Path) -> None:
-    from stereorisk.train import cpu_supports_bf16
+    from stereorisk.train.loop import cpu_supports_bf16
 
     r = subprocess.run([str(EXE), "export", "--torchscript", "--checkpoint", str(SHIPPED_PT), "--height", "128", "--width", "256",
                         "--out", str(tmp_path / "m")], capture_output=True, text=True)

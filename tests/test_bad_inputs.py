@@ -114,7 +114,7 @@ def _round_two(root: Path, files: dict) -> None:
     import torch
 
     from stereorisk import build_model
-    from stereorisk.checkpoint import save_checkpoint, save_weights
+    from stereorisk.nn.checkpoint import save_checkpoint, save_weights
 
     torch.manual_seed(0)
     small = build_model("small")
@@ -430,7 +430,7 @@ def test_a_dangling_symlink_at_an_output_is_named_as_such(tmp_path: Path) -> Non
 
 
 def test_refusals_that_need_no_model_come_before_it_loads(tmp_path: Path, monkeypatch) -> None:
-    import stereorisk.predict as predict
+    import stereorisk.runtime.predict as predict
 
     loaded = []
     monkeypatch.setattr(predict.Predictor, "from_path", classmethod(lambda cls, *a, **k: loaded.append(a) or 1 / 0))

@@ -7,7 +7,7 @@ import cv2
 import numpy as np
 import pytest
 
-from stereorisk.calibration import CalibrationError, point_cloud, read_calibration
+from stereorisk.camera.calibration import CalibrationError, point_cloud, read_calibration
 
 from . import fixtures
 from .test_bad_inputs import run_cli

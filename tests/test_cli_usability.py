@@ -48,7 +48,7 @@ def test_export_out_with_suffix_is_taken_as_given_and_piped_tables_keep_their_nu
 
 
 def test_a_checkpoint_and_its_onnx_export_agree_by_default(tmp_path: Path, tiny: Path) -> None:
-    from stereorisk.predict import Predictor
+    from stereorisk.runtime.predict import Predictor
 
     r = cli("export", "--onnx", "--dynamic", "--checkpoint", str(tiny), "--height", "64", "--width", "128",
             "--out", str(tmp_path / "t"))
@@ -138,7 +138,7 @@ def test_resuming_a_finished_run_says_so(tmp_path: Path) -> None:
 
 
 def test_set_parses_optional_recipe_fields_with_their_declared_types(tmp_path: Path) -> None:
-    from stereorisk.checkpoint import load_checkpoint
+    from stereorisk.nn.checkpoint import load_checkpoint
 
     args = ["train", "--recipe", "synthetic", "--preset", "tiny", "--steps", "1", "--crop", "64x128", "--batch-size", "1",
             "--workers", "0", "--set", "val_samples=1", "--set", "synthetic_max_disp=32", "--set", "max_disp=32",

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from stereorisk import confidence
+from stereorisk.evaluation import confidence
 from stereorisk.cli.app import app
 from stereorisk.runtime import ContractError, check_contract
 from tests.fixtures import tiny_checkpoint
@@ -81,8 +81,8 @@ def test_contract_refuses_bad_risk_scales(raw: str) -> None:
 def test_checkpoint_with_a_bad_risk_scale_is_refused(tmp_path: Path, bad) -> None:
     import torch
 
-    from stereorisk.checkpoint import save_checkpoint
-    from stereorisk.predict import Predictor
+    from stereorisk.nn.checkpoint import save_checkpoint
+    from stereorisk.runtime.predict import Predictor
 
     ckpt = torch.load(tiny_checkpoint(tmp_path / "t.pt"), weights_only=True)
     path = save_checkpoint(tmp_path / "bad.pt", {**{k: v for k, v in ckpt.items() if k not in ("format", "format_version")},
@@ -93,7 +93,7 @@ def test_checkpoint_with_a_bad_risk_scale_is_refused(tmp_path: Path, bad) -> Non
 
 def _synthetic_predictions(tmp: Path, n: int = 3) -> tuple[Path, list]:
     """Saved maps for the synthetic eval set: disparity = GT + noise, risk = the true |error|."""
-    from stereorisk.evaluate import open_dataset
+    from stereorisk.evaluation.evaluate import open_dataset
     from stereorisk.io import write_pfm
 
     ds = open_dataset("synthetic", None, limit=n, size=(64, 128), max_disp=32.0)
@@ -148,7 +148,7 @@ def test_eval_with_a_checkpoint_reports_confidence_and_sgbm_has_none(ckpt: Path,
 
 def test_calibrated_export_scales_the_risk_in_every_runtime(ckpt: Path, tmp_path: Path) -> None:
     from stereorisk.export import read_metadata
-    from stereorisk.predict import Predictor
+    from stereorisk.runtime.predict import Predictor
 
     out = tmp_path / "m"
     r = CliRunner().invoke(app, ["export", "--onnx", "--weights", "--risk", "--dynamic", "--calibrate-risk", "3",
@@ -180,7 +180,7 @@ def test_infer_max_risk_writes_sparse_maps(ckpt: Path, tmp_path: Path) -> None:
     for side, img in (("l.png", left), ("r.png", np.roll(left, -4, axis=1))):
         cv2.imwrite(str(tmp_path / side), img)
     out = tmp_path / "out"
-    _, risk_full = __import__("stereorisk.predict", fromlist=["Predictor"]).Predictor.from_path(ckpt, risk=True).predict(
+    _, risk_full = __import__("stereorisk.runtime.predict", fromlist=["Predictor"]).Predictor.from_path(ckpt, risk=True).predict(
         cv2.cvtColor(left, cv2.COLOR_BGR2RGB), cv2.cvtColor(np.roll(left, -4, axis=1), cv2.COLOR_BGR2RGB))
     t = float(np.median(risk_full))
     r = CliRunner().invoke(app, ["infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", str(ckpt),

@@ -6,7 +6,7 @@ import cv2
 import numpy as np
 import pytest
 
-from stereorisk.doctor import diagnose
+from stereorisk.camera.doctor import diagnose
 
 from . import fixtures
 from .test_bad_inputs import run_cli

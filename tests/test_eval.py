@@ -90,7 +90,7 @@ def test_synthetic_both_heads(tmp_path: Path, tiny_ckpt: Path) -> None:
 
 def test_adaptive_head_reports_iterations_and_the_huber_head_runs(tmp_path: Path, tiny_ckpt: Path) -> None:
     """--iters adaptive reports mean/max steps per pixel; a tighter --tol needs more; --head huber --beta."""
-    from stereorisk.risk import MAX_ADAPTIVE_ITERS
+    from stereorisk.nn.risk import MAX_ADAPTIVE_ITERS
 
     its = {}
     for tol in (0.3, 0.001):
@@ -248,8 +248,8 @@ def test_all_nan_prediction_files_score_as_wrong(tmp_path: Path) -> None:
 def test_eval_scores_pairs_as_they_come_and_matches_scoring_them_all_at_once() -> None:
     import weakref
 
-    from stereorisk import metrics
-    from stereorisk.evaluate import evaluate
+    from stereorisk.evaluation import metrics
+    from stereorisk.evaluation.evaluate import evaluate
 
     rng = np.random.default_rng(4)
     alive, peak = set(), [0]

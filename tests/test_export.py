@@ -16,11 +16,11 @@ from onnx import TensorProto, helper
 from typer.testing import CliRunner
 
 from stereorisk import build_model
-from stereorisk.checkpoint import save_checkpoint
+from stereorisk.nn.checkpoint import save_checkpoint
 from stereorisk.cli.app import UserError, app
 from stereorisk.export import FORBIDDEN_OPS, forbidden_nodes, read_metadata
 from stereorisk.export.metadata import float64_tensors
-from stereorisk.predict import Predictor
+from stereorisk.runtime.predict import Predictor
 
 from .tolerances import assert_gate
 
@@ -33,7 +33,7 @@ def ckpt(tmp_path_factory) -> Path:
     over most of the range (hypotheses 20 px apart with sigma 1.1 px): the L1 median is then
     ill-conditioned and float-level differences between runtimes move it by tenths of a pixel, which
     is the model's conditioning, not the export (the expectation head agrees to 0.007 px there)."""
-    from stereorisk.train import get_recipe, train
+    from stereorisk.train.loop import get_recipe, train
 
     recipe = get_recipe("synthetic", preset="tiny", steps=20, crop=(64, 128), batch_size=2, workers=0,
                         synthetic_max_disp=32.0, val_samples=1, val_every=100, ckpt_every=100, lr=2e-3,

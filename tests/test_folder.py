@@ -108,7 +108,7 @@ def test_eval_folder_by_hand_and_a_custom_fine_tune(synthetic_tree, tmp_path, mo
                              "--preset", "tiny", "--steps", "2", "--crop", "64x128", "--batch-size", "1", "--workers", "0",
                              "--set", "val_samples=1", "--set", "val_every=2", "--out", str(tmp_path / "run"))
     assert code == 0, err
-    from stereorisk.checkpoint import load_checkpoint
+    from stereorisk.nn.checkpoint import load_checkpoint
 
     state = load_checkpoint(tmp_path / "run" / "last.pt")
     assert state["step"] == 2 and state["recipe"]["dataset"] == "folder" and state["recipe"]["name"] == "custom"

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from stereorisk import build_model
-from stereorisk.risk import count_iterations, expectation, huber_risk, l1_risk
+from stereorisk.nn.risk import count_iterations, expectation, huber_risk, l1_risk
 from tests.reference import minimise_huber
 from tests.test_risk import _distributions, _to_volume
 

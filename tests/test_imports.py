@@ -1,11 +1,16 @@
 """The package's import graph has no circles, counting imports inside functions too (a local import
 hides a circle from the reader, not from the graph). An independent walk: every ``import`` /
-``from ... import`` node of every module's syntax tree, resolved to the module it names."""
+``from ... import`` node of every module's syntax tree, resolved to the module it names. The layers
+themselves are import-linter's contract in pyproject.toml, run here; the runtime imports no torch."""
 
 from __future__ import annotations
 
 import ast
+import subprocess
+import sys
 from pathlib import Path
+
+import pytest
 
 ROOT = Path(__file__).resolve().parents[1]
 # Installed names of the source folders (pyproject's package-dir mapping).
@@ -84,6 +89,31 @@ def test_no_import_circles_even_through_function_local_imports() -> None:
     known = modules()
     assert "stereorisk.runtime" in known and "stereorisk.cli.app" in known
     graph = {name: imports(name, path, known) for name, path in known.items()}
-    assert graph["stereorisk.checkpoint"] >= {"stereorisk.networks"}  # the walk sees what it should
-    assert "stereorisk.predict" in graph["stereorisk.evaluate"]  # a function-local import counts
+    assert graph["stereorisk.nn.checkpoint"] >= {"stereorisk.nn.networks"}  # the walk sees what it should
+    assert "stereorisk.runtime.predict" in graph["stereorisk.evaluation.evaluate"]  # a function-local import counts
     assert cycles(graph) == []
+
+
+def test_the_layers_contract_holds() -> None:
+    pytest.importorskip("importlinter")
+    exe = Path(sys.executable).with_name("lint-imports")
+    r = subprocess.run([str(exe)], cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert r.returncode == 0 and "1 kept, 0 broken" in r.stdout, r.stdout[-3000:] + r.stderr[-2000:]
+
+
+def test_the_library_imports_neither_the_cli_nor_the_exporters() -> None:
+    known = modules()
+    for name, path in known.items():
+        if name.startswith(("stereorisk.cli", "stereorisk.export")):
+            continue
+        above = {t for t in imports(name, path, known) if t.startswith(("stereorisk.cli", "stereorisk.export"))}
+        assert not above, (name, above)
+
+
+def test_the_runtime_imports_no_torch_at_module_level() -> None:
+    """What a robot installs: every runtime module and the camera side import with torch absent."""
+    names = [n for n in modules() if n.startswith(("stereorisk.runtime", "stereorisk.camera"))]
+    code = "import sys; sys.modules['torch'] = None\nimport importlib\n" + "".join(
+        f"importlib.import_module({n!r})\n" for n in names)
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr[-2000:]

@@ -16,7 +16,7 @@ from typer.testing import CliRunner
 
 from stereorisk.cli.app import UserError, app
 from stereorisk.colormap import disparity_to_color
-from stereorisk.predict import Predictor
+from stereorisk.runtime.predict import Predictor
 
 from . import fixtures
 
@@ -160,7 +160,7 @@ def test_infer_bad_inputs_are_one_line_errors(ckpt: Path, onnx_model: Path, tmp_
     assert not out.exists() or not any(out.iterdir())  # nothing half-written
     code, output, _ = _run("infer", str(lp), str(rp), "--model", str(ckpt), "--format", "jpeg")
     assert code == 2 and "--format" in output
-    monkeypatch.setattr("stereorisk.predict.DEFAULT_MODEL", tmp_path / "none.onnx")
+    monkeypatch.setattr("stereorisk.runtime.predict.DEFAULT_MODEL", tmp_path / "none.onnx")
     code, _, exc = _run("infer", str(lp), str(rp), "--out", str(out))
     assert code == 1 and "no default model is installed" in str(exc)
 
@@ -221,7 +221,7 @@ def test_submit_refuses_incomplete_sets_and_leaves_no_zip_when_interrupted(ckpt:
 def test_shipped_model_risk_map_predicts_its_own_errors() -> None:
     """The shipped ONNX model carries the risk output, and on the sample scenes (ground truth decoded
     by OpenCV) pixels it rates low-risk are far more accurate than those it rates high-risk."""
-    from stereorisk.predict import DEFAULT_MODEL
+    from stereorisk.runtime.predict import DEFAULT_MODEL
 
     root = Path(__file__).resolve().parents[1] / "samples" / "synthetic"
     pred = Predictor.from_path(DEFAULT_MODEL, risk=True)

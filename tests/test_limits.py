@@ -141,7 +141,7 @@ def test_estimate_covers_measured_peak_memory(model: str, models: dict) -> None:
     """The estimate is an upper bound (within 8x) of the peak RSS growth of one 256x512 pair."""
     # VmHWM, not ru_maxrss: the latter is inherited across fork/exec from this (large) pytest process.
     code = ("import sys, numpy as np\n"
-            "from stereorisk.predict import Predictor\n"
+            "from stereorisk.runtime.predict import Predictor\n"
             "hwm = lambda: int(open('/proc/self/status').read().split('VmHWM:')[1].split()[0]) * 1024\n"
             "p = Predictor.from_path(sys.argv[1], threads=1)\n"
             "a = np.zeros((256, 512, 3), np.uint8)\n"
@@ -187,7 +187,7 @@ def test_declared_counts_are_bounded_as_options(tmp_path: Path) -> None:
 
 def test_an_export_size_that_cannot_fit_is_refused_before_tracing(tmp_path: Path) -> None:
     from stereorisk.runtime import available_memory_bytes, pair_memory_bytes
-    from stereorisk.checkpoint import load_checkpoint
+    from stereorisk.nn.checkpoint import load_checkpoint
 
     ckpt = Path(__file__).resolve().parents[1] / "stereorisk" / "models" / "default.pt"
     need = pair_memory_bytes(load_checkpoint(ckpt)["config"], 8192, 8192, "torch")
@@ -201,7 +201,7 @@ def test_an_export_size_that_cannot_fit_is_refused_before_tracing(tmp_path: Path
 def test_a_checkpoint_of_meta_tensors_is_one_line(tmp_path: Path) -> None:
     import torch
 
-    from stereorisk.checkpoint import load_checkpoint
+    from stereorisk.nn.checkpoint import load_checkpoint
 
     state = load_checkpoint(fixtures.tiny_checkpoint(tmp_path / "tiny.pt"))
     state["model"] = {k: torch.empty_like(v, device="meta") for k, v in state["model"].items()}

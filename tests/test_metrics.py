@@ -7,7 +7,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stereorisk import metrics
+from stereorisk.evaluation import metrics
 from stereorisk.io import read_kitti_disparity
 
 SHARED = Path(__file__).resolve().parents[2] / "shared" / "data" / "kitti15-devkit-demo"

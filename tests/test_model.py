@@ -9,8 +9,8 @@ from torch import nn
 
 from stereorisk import PRESETS, build_model, get_config, model_from_config
 from stereorisk.config import ModelConfig
-from stereorisk.model import window_min_max
-from stereorisk.volume import concat_volume
+from stereorisk.nn.model import window_min_max
+from stereorisk.nn.volume import concat_volume
 
 
 def _pair(h: int, w: int, b: int = 1, seed: int = 0) -> tuple[torch.Tensor, torch.Tensor]:

@@ -15,10 +15,10 @@ import numpy as np
 import pytest
 import torch
 
-from stereorisk.checkpoint import CheckpointError
+from stereorisk.nn.checkpoint import CheckpointError
 from stereorisk.config import ARCHS
-from stereorisk.official import OFFICIAL_PARAMETERS, build_arch, load_network, load_official, read_state_dict
-from stereorisk.predict import Predictor
+from stereorisk.nn.official import OFFICIAL_PARAMETERS, build_arch, load_network, load_official, read_state_dict
+from stereorisk.runtime.predict import Predictor
 
 from . import fixtures, reference
 from .test_bad_inputs import run_cli

@@ -9,7 +9,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stereorisk.infer import PairError, find_pairs, output_paths
+from stereorisk.camera.infer import PairError, find_pairs, output_paths
 
 from . import fixtures
 

@@ -138,7 +138,7 @@ def test_eval_photopairs_scores_the_held_out_pairs_like_synthetic(tmp_path) -> N
     from typer.testing import CliRunner
 
     from stereorisk.cli.app import app
-    from stereorisk.sgbm import SGBM
+    from stereorisk.runtime.sgbm import SGBM
 
     out = tmp_path / "r.json"
     r = CliRunner().invoke(app, ["eval", "photopairs", "--model", "sgbm", "--limit", "2", "--size", "64x128",

@@ -17,7 +17,7 @@ import cv2
 import numpy as np
 import pytest
 
-from stereorisk.predict import DEFAULT_MODEL, Predictor
+from stereorisk.runtime.predict import DEFAULT_MODEL, Predictor
 
 from . import fixtures
 

@@ -14,7 +14,7 @@ import numpy as np
 import pytest
 import torch
 
-from stereorisk.checkpoint import CheckpointError, load_checkpoint
+from stereorisk.nn.checkpoint import CheckpointError, load_checkpoint
 
 from . import fixtures
 
@@ -81,8 +81,8 @@ def _rss_kb() -> int:
 
 def test_memory_is_flat_over_500_pairs(tmp_path: Path) -> None:
     from stereorisk import build_model
-    from stereorisk.infer import find_pairs, output_paths, run_pairs, write_outputs
-    from stereorisk.predict import Predictor
+    from stereorisk.camera.infer import find_pairs, output_paths, run_pairs, write_outputs
+    from stereorisk.runtime.predict import Predictor
 
     rng = np.random.default_rng(0)
     for i in range(500):

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 import torch
 
-import stereorisk.risk as risk_mod
+import stereorisk.nn.risk as risk_mod
 from stereorisk import expectation, l1_risk
 from tests.reference import g_of, minimise
 

@@ -13,8 +13,8 @@ from typer.testing import CliRunner
 from stereorisk.cli.app import app
 from stereorisk.data import SyntheticStereo
 from stereorisk.io import write_image
-from stereorisk.predict import Predictor
-from stereorisk.sgbm import SGBM, fitted_range, num_disparities
+from stereorisk.runtime.predict import Predictor
+from stereorisk.runtime.sgbm import SGBM, fitted_range, num_disparities
 
 
 def _shifted_pair(d: int, h: int = 96, w: int = 200) -> tuple[np.ndarray, np.ndarray]:

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 import torch
 
-from stereorisk.checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint
-from stereorisk.train import Recipe, get_recipe, stereo_loss, train
+from stereorisk.nn.checkpoint import CheckpointError, load_checkpoint, model_from_checkpoint
+from stereorisk.train.loop import Recipe, get_recipe, stereo_loss, train
 
 from .tolerances import GRAD_ATOL, GRAD_RTOL
 
@@ -26,7 +26,7 @@ def _recipe(**kw) -> Recipe:
 
 def _fixed_batch_loss(model, n: int = 4) -> float:
     from stereorisk.data import SyntheticStereo
-    from stereorisk.train import to_tensors, training_mask
+    from stereorisk.train.loop import to_tensors, training_mask
 
     ds = SyntheticStereo(n, seed=999, height=64, width=128, max_disp=32.0)
     batch = [to_tensors(ds[i]) for i in range(n)]
@@ -65,7 +65,7 @@ def test_resume_is_bit_exact(tmp_path: Path) -> None:
 
 
 def test_resume_keeps_the_recorded_precision_on_a_cpu_that_would_choose_another(tmp_path: Path, monkeypatch) -> None:
-    import stereorisk.train as training
+    import stereorisk.train.loop as training
 
     monkeypatch.setattr(training, "cpu_supports_bf16", lambda: False)  # begun on an AVX2-only CPU
     first = train(_recipe(steps=4, val_every=100, ckpt_every=100), tmp_path, stop_after=2)
@@ -182,7 +182,7 @@ def test_expectation_warmup_switches_head(tmp_path: Path) -> None:
 
 
 def test_autocast_dtype_rules() -> None:
-    from stereorisk.train import autocast_dtype, cpu_supports_bf16
+    from stereorisk.train.loop import autocast_dtype, cpu_supports_bf16
 
     cpu = torch.device("cpu")
     assert autocast_dtype("off", cpu) is None
@@ -195,7 +195,7 @@ def test_autocast_dtype_rules() -> None:
 def test_bf16_training_runs_convolutions_in_bf16_and_the_head_in_fp32(tmp_path: Path, monkeypatch) -> None:
     """amp=bf16 on CPU really autocasts (issue 14: it used to be a silent no-op), with the risk layer,
     softmax and sampling positions in fp32 as on CUDA."""
-    import stereorisk.train as train_mod
+    import stereorisk.train.loop as train_mod
 
     seen: dict[str, set] = {"conv3d": set(), "prob": set(), "head": set(), "grid": set()}
     real_build = train_mod.build_model
@@ -244,8 +244,8 @@ def test_bf16_and_fp32_training_agree_within_noise(tmp_path: Path) -> None:
 
 
 def test_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_path: Path, monkeypatch) -> None:
-    import stereorisk.train as strain
-    from stereorisk.train import TrainingDiverged
+    import stereorisk.train.loop as strain
+    from stereorisk.train.loop import TrainingDiverged
 
     real, calls = strain.stereo_loss, {"n": 0}
 
@@ -265,7 +265,7 @@ def test_non_finite_loss_stops_training_and_keeps_the_last_good_checkpoint(tmp_p
 
 
 def test_weights_that_become_non_finite_are_never_saved(tmp_path: Path, monkeypatch) -> None:
-    from stereorisk.train import TrainingDiverged
+    from stereorisk.train.loop import TrainingDiverged
 
     real, calls = torch.optim.AdamW.step, {"n": 0}
 
@@ -288,7 +288,7 @@ def test_weights_that_become_non_finite_are_never_saved(tmp_path: Path, monkeypa
 
 def test_init_of_another_architecture_is_refused(tmp_path: Path) -> None:
     from stereorisk import build_model
-    from stereorisk.checkpoint import save_checkpoint
+    from stereorisk.nn.checkpoint import save_checkpoint
 
     small = build_model("small")
     save_checkpoint(tmp_path / "small.pt", {"model": small.state_dict(), "config": small.cfg.to_dict(), "step": 0})
@@ -317,8 +317,8 @@ def _equal_count_batch(n: int, seed: int = 0) -> dict[str, torch.Tensor]:
 
 
 def _grads_after_step(batches: list[dict], recipe: Recipe) -> dict[str, torch.Tensor]:
-    from stereorisk.model import build_model
-    from stereorisk.train import _optimisation_step, _schedule
+    from stereorisk.nn.model import build_model
+    from stereorisk.train.loop import _optimisation_step, _schedule
 
     torch.manual_seed(0)
     model = build_model("tiny", max_disp=32.0).train()
@@ -355,7 +355,7 @@ def test_global_batch_splits_into_devices_and_accumulation() -> None:
 
 
 def test_activation_checkpointing_changes_neither_gradients_nor_batch_norm_statistics() -> None:
-    from stereorisk.model import build_model
+    from stereorisk.nn.model import build_model
 
     batch = _equal_count_batch(2, seed=3)
     runs = {}
@@ -377,7 +377,7 @@ def test_activation_checkpointing_changes_neither_gradients_nor_batch_norm_stati
 
 
 def test_val_samples_zero_trains_on_every_pair_and_kitti_mix_uses_both(tmp_path: Path) -> None:
-    from stereorisk.train import build_datasets
+    from stereorisk.train.loop import build_datasets
     from tests import fixtures
 
     fixtures.kitti12(tmp_path / "KITTI2012")
@@ -399,7 +399,7 @@ def test_val_samples_zero_trains_on_every_pair_and_kitti_mix_uses_both(tmp_path:
 
 
 def test_sceneflow_pass_reaches_the_training_set(tmp_path: Path) -> None:
-    from stereorisk.train import build_datasets
+    from stereorisk.train.loop import build_datasets
     from tests import fixtures
 
     fixtures.sceneflow(tmp_path)
@@ -459,9 +459,9 @@ def test_photo_pairs_and_zero_shot_augmentation_train_and_validate_per_kind(tmp_
     per scene kind and pool to the overall figures; zero_shot_aug renders frames larger than the
     crop for scale/stretch; the photo-finetune recipe starts from the shipped weights."""
     from stereorisk.data.mixed import MixedScenes
-    from stereorisk.model import build_model
-    from stereorisk.train import build_datasets
-    from stereorisk.validation import validate
+    from stereorisk.nn.model import build_model
+    from stereorisk.train.loop import build_datasets
+    from stereorisk.train.validation import validate
 
     recipe = _recipe(photo_share=0.5, zero_shot_aug=True, val_samples=4)
     train_set, val = build_datasets(recipe, 32.0)

@@ -23,9 +23,9 @@ def _script(name: str = "model_card"):
 
 
 def test_card_rows_match_the_library_on_the_same_scenes(tmp_path: Path, capsys) -> None:
-    from stereorisk import metrics
+    from stereorisk.evaluation import metrics
     from stereorisk.data import SyntheticStereo
-    from stereorisk.sgbm import SGBM
+    from stereorisk.runtime.sgbm import SGBM
 
     mc = _script()
     ckpt = fixtures.tiny_checkpoint(tmp_path / "tiny.pt")

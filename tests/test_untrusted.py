@@ -124,7 +124,7 @@ def test_pt2_member_names_that_readers_resolve_differently_are_refused(files: di
 def test_checkpoints_that_inflate_or_declare_more_than_they_hold_are_refused(files: dict, tmp_path: Path) -> None:
     import torch
 
-    from stereorisk.checkpoint import CheckpointError, load_weights_only
+    from stereorisk.nn.checkpoint import CheckpointError, load_weights_only
 
     deflated = crafted.deflated_copy(files["root"] / "tiny.pt", tmp_path / "deflated.pt")
     assert deflated.stat().st_size < (files["root"] / "tiny.pt").stat().st_size  # random weights barely compress

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from stereorisk.submit import BENCHMARKS, validate_zip
+from stereorisk.evaluation.submit import BENCHMARKS, validate_zip
 
 from . import fixtures
 from .test_bad_inputs import run_cli
@@ -111,7 +111,7 @@ def test_bombs_and_corrupt_members_are_bounded_and_reported(tmp_path, monkeypatc
     import struct
     import time
 
-    from stereorisk.submit import MAX_INFLATED_BYTES, SubmissionError, max_entries
+    from stereorisk.evaluation.submit import MAX_INFLATED_BYTES, SubmissionError, max_entries
 
     b = BENCHMARKS["kitti15"]
     # entries: counted before any name is compared (a 100k-entry zip was O(n^2))

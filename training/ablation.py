@@ -76,7 +76,7 @@ def run(cmd: list[str]) -> None:
 def step_of(path: Path) -> int:
     if not path.is_file():
         return -1
-    from stereorisk.checkpoint import load_checkpoint
+    from stereorisk.nn.checkpoint import load_checkpoint
 
     return int(load_checkpoint(path)["step"])
 

@@ -40,7 +40,7 @@ def main() -> None:
     import torch
     from rich.console import Console
 
-    from stereorisk.train import get_recipe, train
+    from stereorisk.train.loop import get_recipe, train
 
     h, w = (int(v) for v in args.crop.split("x"))
     console = Console(quiet=True)

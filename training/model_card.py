@@ -28,7 +28,7 @@ import tempfile
 from pathlib import Path
 
 CARD_SEED, CARD_SCENES, CARD_SIZE = 2026, 50, "256x512"
-# The fair classical baseline (issue 34): stereorisk.sgbm's mode, block and range fitted per pair.
+# The fair classical baseline (issue 34): stereorisk.runtime.sgbm's mode, block and range fitted per pair.
 SGBM_LABEL = "OpenCV StereoSGBM (MODE_HH, block 5, range fitted per pair; holes filled)"
 TRAINED_ON = "procedural synthetic generator (stereorisk.data.synthetic), CPU, bf16 autocast"
 LIMITS = ("a small demonstration model trained only on procedural synthetic scenes (0-192 px) on a 2-core CPU; "
@@ -121,7 +121,7 @@ def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES
     keep each row's eval JSON there (and reuse those already measured); default: a temporary folder."""
     import contextlib
 
-    from stereorisk.checkpoint import load_checkpoint
+    from stereorisk.nn.checkpoint import load_checkpoint
 
     meta = load_checkpoint(checkpoint)
     recipe = meta.get("recipe") or {}

@@ -29,7 +29,7 @@ fi
 
 step_of() {  # the step stored in a checkpoint, 0 if there is none
     [ -f "$1" ] || { echo 0; return; }
-    python -c "import sys; from stereorisk.checkpoint import load_checkpoint; print(load_checkpoint(sys.argv[1])['step'])" "$1"
+    python -c "import sys; from stereorisk.nn.checkpoint import load_checkpoint; print(load_checkpoint(sys.argv[1])['step'])" "$1"
 }
 
 # A fresh machine (or a newer committed state): continue from the committed state.
@@ -40,7 +40,7 @@ fi
 
 while true; do
     step=$(step_of "$RUN/last.pt")
-    total=$(python -c "import sys; from stereorisk.train import get_recipe; print(get_recipe(sys.argv[1]).steps)" "$RECIPE")
+    total=$(python -c "import sys; from stereorisk.train.loop import get_recipe; print(get_recipe(sys.argv[1]).steps)" "$RECIPE")
     end=$total
     [ "$UNTIL" -gt 0 ] && [ "$UNTIL" -lt "$end" ] && end=$UNTIL
     [ "$step" -ge "$end" ] && break

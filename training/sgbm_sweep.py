@@ -1,7 +1,7 @@
 """Choose the fair SGBM baseline's mode and block size on held-out generated scenes (issue 34).
 
 Every combination of OpenCV's MODE_SGBM / MODE_HH / MODE_SGBM_3WAY and block sizes 3, 5, 7, each
-with the range fitted to the pair (stereorisk.sgbm.fitted_range) and with the fixed 192 px range of
+with the range fitted to the pair (stereorisk.runtime.sgbm.fitted_range) and with the fixed 192 px range of
 the earlier baseline, on held-out synthetic scenes and photo pairs (seeds never trained on: the
 training runs use seeds 2024 and 3034 and their validation +1,000,003). Scored as eval scores
 SGBM: dense after hole filling, every valid pixel (All). Real pairs are never used here.
@@ -22,7 +22,7 @@ import numpy as np
 
 from stereorisk.data import SyntheticStereo
 from stereorisk.data.photopairs import PhotoStereo
-from stereorisk.sgbm import MODES, SGBM
+from stereorisk.runtime.sgbm import MODES, SGBM
 
 SEED = 777
 

@@ -10,7 +10,7 @@ from typing import Any, Callable
 import cv2
 import numpy as np
 
-from ..io import _imread, declared_image_size, read_pfm
+from stereorisk.io import _imread, declared_image_size, read_pfm
 
 Sample = dict[str, Any]
 

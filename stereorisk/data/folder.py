@@ -15,8 +15,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..io import _imread, read_image, read_kitti_disparity, read_npy_disparity, read_pfm
-from .base import Sample, StereoDataset, finite_mask
+from stereorisk.io import _imread, read_image, read_kitti_disparity, read_npy_disparity, read_pfm
+from stereorisk.data.base import Sample, StereoDataset, finite_mask
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff", ".webp")
 DISP_SUFFIXES = (".pfm", ".png", ".npy")  # preferred in this order (stereorisk synthetic writes .pfm and .png)

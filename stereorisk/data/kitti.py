@@ -7,8 +7,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..io import _imread, read_image, read_kitti_disparity
-from .base import Sample, StereoDataset, check_choice
+from stereorisk.io import _imread, read_image, read_kitti_disparity
+from stereorisk.data.base import Sample, StereoDataset, check_choice
 
 
 class _KITTI(StereoDataset):

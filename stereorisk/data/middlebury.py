@@ -8,8 +8,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..io import read_image
-from .base import Sample, StereoDataset, check_choice, load_pfm_ground_truth
+from stereorisk.io import read_image
+from stereorisk.data.base import Sample, StereoDataset, check_choice, load_pfm_ground_truth
 
 
 def read_calib(path: Path) -> dict[str, str]:

@@ -9,9 +9,9 @@ from __future__ import annotations
 
 import numpy as np
 
-from .base import Sample
-from .photopairs import PhotoStereo
-from .synthetic import SyntheticStereo
+from stereorisk.data.base import Sample
+from stereorisk.data.photopairs import PhotoStereo
+from stereorisk.data.synthetic import SyntheticStereo
 
 
 class MixedScenes:

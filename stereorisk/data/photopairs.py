@@ -39,9 +39,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from ..io import declared_image_size
-from .base import GeneratedStereo, Sample
-from .synthetic import PHOTOS, _noise, _photometric, _photos
+from stereorisk.io import declared_image_size
+from stereorisk.data.base import GeneratedStereo, Sample
+from stereorisk.data.synthetic import PHOTOS, _noise, _photometric, _photos
 
 PHOTO_SUFFIXES = (".jpg", ".jpeg", ".png", ".webp")
 MAX_PHOTO_SIDE = 1600  # px: larger photographs are decoded reduced (a scene crop is far smaller)

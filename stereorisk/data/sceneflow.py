@@ -19,8 +19,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from ..io import read_image, read_pfm
-from .base import Sample, StereoDataset, check_choice, finite_mask
+from stereorisk.io import read_image, read_pfm
+from stereorisk.data.base import Sample, StereoDataset, check_choice, finite_mask
 
 # The passes a user names (train --set sceneflow_pass, eval --pass) and the frame folders each reads;
 # the folder names themselves are accepted by the dataset too.

@@ -46,7 +46,7 @@ from typing import Any
 
 import cv2
 import numpy as np
-from .base import GeneratedStereo, Sample
+from stereorisk.data.base import GeneratedStereo, Sample
 
 # scikit-image's bundled photographs (public domain / CC0, see skimage/data/README.txt) used as
 # textures. Deliberately absent: motorcycle_left/right (a real stereo pair with ground truth: real

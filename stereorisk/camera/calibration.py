@@ -1,0 +1,296 @@
+"""Stereo calibration files -> depth and point clouds.
+
+A rectified pair needs four numbers to turn disparity into geometry: the focal length ``f`` (px),
+the baseline ``B`` (m), the principal point ``(cx, cy)`` of the left camera (px) and ``doffs``, the
+difference of the two cameras' principal points ``cx_right - cx_left`` (px; 0 when rectified to a
+shared principal point, as KITTI and OpenCV's ``CALIB_ZERO_DISPARITY`` do). Then
+
+    Z = f * B / (d + doffs)                          [m; d in px at the calibration's resolution]
+    X = (u - cx) * Z / f,  Y = (v - cy) * Z / fy     [m; camera frame: x right, y down, z forward]
+
+Readers (each refuses a file that is not what it claims, with a one-line :class:`CalibrationError`):
+
+- KITTI ``calib_cam_to_cam.txt`` (``P_rect_02`` / ``P_rect_03``) and the stereo benchmarks'
+  per-frame ``calib/NNNNNN.txt`` (``P2`` / ``P3``): ``B = (P2[0,3] - P3[0,3]) / f``.
+- Middlebury ``calib.txt``: ``cam0=[f 0 cx; 0 f cy; 0 0 1]``, ``cam1``, ``doffs``, ``baseline`` (mm).
+- OpenCV stereo calibration (``cv2.FileStorage`` YAML / XML) with ``Q`` (from ``cv2.stereoRectify``)
+  or ``P1`` and ``P2``.
+- ROS ``sensor_msgs/CameraInfo`` YAML of the *right* camera (``projection_matrix`` or ``P``, whose
+  ``P[0,3] = -f * B``), as ``camera_calibration`` writes it.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from stereorisk.io import checked_file
+from stereorisk.messages import one_line
+
+MAX_CALIB_BYTES = 1 << 20  # calibration files are a few kB
+
+
+class CalibrationError(ValueError):
+    """A calibration file that cannot be read or does not describe a rectified stereo pair."""
+
+
+MAX_PRINCIPAL_PX = 100_000  # bound on cx, cy, doffs when a file gives no image size
+
+
+@dataclass(frozen=True)
+class StereoCalibration:
+    """A rectified pair's geometry: ``f``/``fy`` (px), ``cx``/``cy`` (px) of the left camera,
+    ``baseline`` (m), ``doffs`` (px, ``cx_right - cx_left``); ``size`` ``(width, height)`` px when the
+    file states the image size it was made for."""
+
+    f: float
+    cx: float
+    cy: float
+    baseline: float
+    doffs: float = 0.0
+    fy: float | None = None
+    size: tuple[int, int] | None = None
+    source: str = ""
+
+    def __post_init__(self) -> None:
+        for name in ("f", "cx", "cy", "baseline", "doffs"):
+            if not math.isfinite(getattr(self, name)):
+                raise CalibrationError(f"{self.source}: {name} is {getattr(self, name)}, not a finite number")
+        if not 1.0 <= self.f <= 1e6 or (self.fy is not None and not 1.0 <= self.fy <= 1e6):
+            raise CalibrationError(f"{self.source}: focal length {self.f:g} px is not a camera's (expected 1 to 1e6 px)")
+        if not 1e-4 <= self.baseline <= 100.0:
+            raise CalibrationError(f"{self.source}: baseline {self.baseline:g} m is not a stereo rig's (expected 0.1 mm "
+                                   "to 100 m); is the right camera's matrix the left one's, or are the cameras swapped?")
+        # The principal point lies on or near the image, and doffs (cx_right - cx_left) is at most
+        # an image width: beyond that every point is at infinity or behind the camera (an empty
+        # or absurd cloud). Without the image size, 1e5 px bounds both (no sensor is that wide).
+        w, h = self.size if self.size is not None else (MAX_PRINCIPAL_PX, MAX_PRINCIPAL_PX)
+        if self.size is not None and min(self.size) < 1:
+            raise CalibrationError(f"{self.source}: image size {w}x{h} px is not a camera's")
+        if not (-w <= self.cx <= 2 * w and -h <= self.cy <= 2 * h):
+            raise CalibrationError(f"{self.source}: principal point ({self.cx:g}, {self.cy:g}) px lies far off a "
+                                   f"{w}x{h} image; check cx/cy (in px of this resolution)")
+        if not -w / 2 <= self.doffs <= w:
+            raise CalibrationError(f"{self.source}: doffs {self.doffs:g} px (cx_right - cx_left) is outside "
+                                   f"[{-w / 2:g}, {w:g}] for a {w} px wide image: no disparity would give a positive depth")
+
+    def check_size(self, width: int, height: int, what: str = "the pair") -> None:
+        """A :class:`CalibrationError` when the file names another image size than ``what``'s."""
+        if self.size is not None and tuple(self.size) != (width, height):
+            raise CalibrationError(f"{self.source} is for {self.size[0]}x{self.size[1]} images and {what} is "
+                                   f"{width}x{height}; pass the calibration of this resolution")
+
+    def depth(self, disp: np.ndarray) -> np.ndarray:
+        """Depth ``[H,W]`` float32 in metres from disparity ``[H,W]`` (px); NaN where there is none
+        (non-finite disparity, or ``d + doffs <= 0``: at or beyond infinity)."""
+        d = disp.astype(np.float64) + self.doffs
+        with np.errstate(divide="ignore", invalid="ignore"):
+            z = np.where(np.isfinite(d) & (d > 0), self.f * self.baseline / d, np.nan)
+        return z.astype(np.float32)
+
+    def points(self, depth: np.ndarray) -> np.ndarray:
+        """``[H,W,3]`` float32 camera-frame points (m) of a depth map ``[H,W]`` (m)."""
+        h, w = depth.shape
+        u = np.arange(w, dtype=np.float64)[None, :]
+        v = np.arange(h, dtype=np.float64)[:, None]
+        z = depth.astype(np.float64)
+        x = (u - self.cx) * z / self.f
+        y = (v - self.cy) * z / (self.fy or self.f)
+        return np.stack(np.broadcast_arrays(x, y, z), axis=-1).astype(np.float32)
+
+
+def _numbers(text: str, where: str, count: int) -> np.ndarray:
+    try:
+        values = np.array([float(t) for t in re.split(r"[\s,;\[\]]+", text.strip()) if t], dtype=np.float64)
+    except ValueError:
+        raise CalibrationError(f"{where}: expected {count} numbers, got {text.strip()[:60]!r}") from None
+    if values.size != count or not np.isfinite(values).all():
+        raise CalibrationError(f"{where}: expected {count} finite numbers, got {values.size}")
+    return values
+
+
+def _key_values(path: Path, sep: str) -> dict[str, str]:
+    out = {}
+    for line in path.read_text(errors="replace").splitlines():
+        if sep in line:
+            key, value = line.split(sep, 1)
+            out[key.strip()] = value.strip()
+    return out
+
+
+def read_kitti(path: Path) -> StereoCalibration:
+    """KITTI ``calib_cam_to_cam.txt`` (``P_rect_02``/``P_rect_03``, ``S_rect_02`` the size) or a
+    stereo benchmark ``calib/NNNNNN.txt`` (``P2``/``P3``); the pair is the colour cameras 2 and 3."""
+    kv = _key_values(path, ":")
+    keys = next(((a, b) for a, b in (("P_rect_02", "P_rect_03"), ("P2", "P3")) if a in kv and b in kv), None)
+    if keys is None:
+        raise CalibrationError(f"{path}: no P_rect_02/P_rect_03 (or P2/P3) lines; not a KITTI calibration file")
+    p2, p3 = (_numbers(kv[k], f"{path}: {k}", 12).reshape(3, 4) for k in keys)
+    size = None
+    if "S_rect_02" in kv:
+        w, h = _numbers(kv["S_rect_02"], f"{path}: S_rect_02", 2)
+        size = (int(round(w)), int(round(h)))
+    f = p2[0, 0]
+    return StereoCalibration(f=f, fy=p2[1, 1], cx=p2[0, 2], cy=p2[1, 2], baseline=(p2[0, 3] - p3[0, 3]) / f,
+                             doffs=p3[0, 2] - p2[0, 2], size=size, source=str(path))
+
+
+def read_middlebury(path: Path) -> StereoCalibration:
+    """Middlebury ``calib.txt``: ``cam0``/``cam1`` intrinsics, ``doffs`` (px), ``baseline`` (mm),
+    ``width``/``height``."""
+    kv = _key_values(path, "=")
+    missing = [k for k in ("cam0", "cam1", "baseline") if k not in kv]
+    if missing:
+        raise CalibrationError(f"{path}: no {missing[0]}= line; not a Middlebury calib.txt")
+    k0, k1 = (_numbers(kv[k], f"{path}: {k}", 9).reshape(3, 3) for k in ("cam0", "cam1"))
+    # rectified views share focal lengths and the principal point's row (cx may differ: doffs)
+    if not np.allclose([k1[0, 0], k1[1, 1], k1[1, 2]], [k0[0, 0], k0[1, 1], k0[1, 2]], rtol=1e-3, atol=0.5):
+        raise CalibrationError(f"{path}: cam1 has another focal length or principal row than cam0 (f {k0[0, 0]:g} vs "
+                               f"{k1[0, 0]:g}, cy {k0[1, 2]:g} vs {k1[1, 2]:g}); a rectified pair's cameras share them")
+    baseline_mm = float(_numbers(kv["baseline"], f"{path}: baseline", 1)[0])
+    doffs = float(_numbers(kv["doffs"], f"{path}: doffs", 1)[0]) if "doffs" in kv else k1[0, 2] - k0[0, 2]
+    size = None
+    if "width" in kv and "height" in kv:
+        size = (int(_numbers(kv["width"], f"{path}: width", 1)[0]), int(_numbers(kv["height"], f"{path}: height", 1)[0]))
+    return StereoCalibration(f=k0[0, 0], fy=k0[1, 1], cx=k0[0, 2], cy=k0[1, 2], baseline=baseline_mm / 1000.0,
+                             doffs=doffs, size=size, source=str(path))
+
+
+MAX_NESTING = 16  # a stereo calibration nests 2-3 levels; OpenCV's parsers recurse per level
+
+
+def _check_opencv_text(path: Path, text: str) -> None:
+    """Refuse what OpenCV's YAML/XML parsers would expand or recurse on before they see it: XML
+    entities and DOCTYPEs (entity bombs), YAML anchors and aliases, nesting deeper than
+    :data:`MAX_NESTING` (indentation, brackets or XML tags)."""
+    if re.search(r"<!(ENTITY|DOCTYPE)", text, flags=re.I):
+        raise CalibrationError(f"{path}: holds XML entity or DOCTYPE declarations, which a calibration file never needs")
+    if re.search(r"(^|[\s:\[,-])[&*][A-Za-z0-9_]", text, flags=re.M):
+        raise CalibrationError(f"{path}: holds YAML anchors or aliases (&name / *name); write the values out")
+    depth = deepest = 0
+    for token in re.finditer(r"[\[{]|[\]}]|<[A-Za-z_][^>]*?(?<!/)>|</[^>]*>", text):
+        t = token.group()
+        depth += 1 if t in "[{" or (t.startswith("<") and not t.startswith("</")) else -1
+        deepest = max(deepest, depth)
+    indents = [len(line) - len(line.lstrip(" ")) for line in text.splitlines() if line.strip()]
+    if deepest > MAX_NESTING or (indents and max(indents) > 2 * MAX_NESTING * 4):
+        raise CalibrationError(f"{path}: nested deeper than {MAX_NESTING} levels; not a calibration file")
+
+
+def _opencv_storage(path: Path):
+    import cv2
+
+    try:
+        fs = cv2.FileStorage(str(path), cv2.FILE_STORAGE_READ)
+    except (cv2.error, SystemError, ValueError) as exc:  # some syntax errors surface as SystemError
+        raise CalibrationError(f"{path}: OpenCV cannot parse it ({one_line(exc, 100, last=True)})") from None
+    if not fs.isOpened():
+        raise CalibrationError(f"{path}: OpenCV cannot open it as YAML or XML")
+    return fs
+
+
+def _matrix(node, rows: int, cols: int, where: str) -> np.ndarray | None:
+    """A ``rows x cols`` matrix from an OpenCV ``!!opencv-matrix`` node, a ``{rows, cols, data}`` map
+    (ROS) or a flat list; None when the node is empty."""
+    if node.empty():
+        return None
+    if node.isMap():
+        data = node.getNode("data")
+        if data.empty():
+            m = node.mat()
+            return None if m is None else np.asarray(m, np.float64).reshape(rows, cols)
+        node = data
+    if node.isSeq():
+        values = np.array([node.at(i).real() for i in range(node.size())], np.float64)
+    else:
+        m = node.mat()
+        values = np.asarray(m, np.float64).ravel() if m is not None else np.array([])
+    if values.size != rows * cols or not np.isfinite(values).all():
+        raise CalibrationError(f"{where}: expected a {rows}x{cols} matrix of finite numbers, got {values.size} values")
+    return values.reshape(rows, cols)
+
+
+def read_opencv(path: Path) -> StereoCalibration:
+    """OpenCV stereo calibration (YAML / XML): ``Q`` (``cv2.stereoRectify``), or ``P1`` and ``P2``;
+    or a ROS CameraInfo YAML of the right camera (``projection_matrix``/``P``)."""
+    import cv2
+
+    _check_opencv_text(path, path.read_text(errors="replace"))
+    fs = _opencv_storage(path)
+    try:
+        node = lambda *names: next((fs.getNode(n) for n in names if not fs.getNode(n).empty()), fs.getNode(names[0]))  # noqa: E731
+        size = None
+        for wk, hk in (("image_width", "image_height"), ("width", "height")):
+            if not fs.getNode(wk).empty() and not fs.getNode(hk).empty():
+                size = (int(fs.getNode(wk).real()), int(fs.getNode(hk).real()))
+        q = _matrix(node("Q"), 4, 4, f"{path}: Q")
+        p1, p2 = _matrix(node("P1"), 3, 4, f"{path}: P1"), _matrix(node("P2"), 3, 4, f"{path}: P2")
+        ros = _matrix(node("projection_matrix", "P"), 3, 4, f"{path}: projection_matrix")
+    except (cv2.error, SystemError, ValueError, TypeError, OverflowError) as exc:  # a node of another type
+        raise CalibrationError(f"{path}: not a stereo calibration OpenCV can read ({one_line(exc, 100, last=True)})") from None
+    finally:
+        fs.release()
+    if q is not None:
+        # Q = [[1,0,0,-cx],[0,1,0,-cy],[0,0,0,f],[0,0,-1/Tx,(cx-cx')/Tx]] with Tx = -B
+        if q[3, 2] == 0:
+            raise CalibrationError(f"{path}: Q[3,2] is 0 (no baseline); not a stereo Q matrix")
+        return StereoCalibration(f=q[2, 3], cx=-q[0, 3], cy=-q[1, 3], baseline=1.0 / q[3, 2], doffs=q[3, 3] / q[3, 2],
+                                 size=size, source=str(path))
+    if p1 is not None and p2 is not None:
+        return StereoCalibration(f=p1[0, 0], fy=p1[1, 1], cx=p1[0, 2], cy=p1[1, 2], baseline=-p2[0, 3] / p2[0, 0],
+                                 doffs=p2[0, 2] - p1[0, 2], size=size, source=str(path))
+    if ros is not None:
+        if ros[0, 3] == 0:
+            raise CalibrationError(f"{path}: its projection matrix has P[0,3] = 0, the left camera's; pass the right "
+                                   "camera's CameraInfo (its P[0,3] = -f * baseline)")
+        return StereoCalibration(f=ros[0, 0], fy=ros[1, 1], cx=ros[0, 2], cy=ros[1, 2], baseline=-ros[0, 3] / ros[0, 0],
+                                 size=size, source=str(path))
+    raise CalibrationError(f"{path}: no Q, P1/P2 or projection_matrix; not an OpenCV stereo or ROS CameraInfo file")
+
+
+def read_calibration(path: str | Path) -> StereoCalibration:
+    """Read any supported calibration file (see the module docstring), chosen by its content.
+    Arithmetic on the file's numbers raises no numpy warnings: an overflow gives a non-finite
+    value, refused in one line by :class:`StereoCalibration`."""
+    with np.errstate(all="ignore"):
+        return _read_calibration(path)
+
+
+def _read_calibration(path: str | Path) -> StereoCalibration:
+    path = checked_file(path, MAX_CALIB_BYTES, CalibrationError, "calibration file", "any calibration file")
+    head = path.read_bytes()[:4096]
+    if b"\0" in head:
+        raise CalibrationError(f"{path}: a binary file, not a calibration text file")
+    text = head.decode("utf-8", "replace")
+    if path.suffix.lower() in (".yaml", ".yml", ".xml") or text.lstrip().startswith(("%YAML", "<?xml")):
+        return read_opencv(path)
+    if re.search(r"^\s*cam0\s*=", text, flags=re.M):
+        return read_middlebury(path)
+    if re.search(r"^\s*(P_rect_02|P2)\s*:", text, flags=re.M):
+        return read_kitti(path)
+    raise CalibrationError(f"{path}: not a KITTI, Middlebury, OpenCV or ROS calibration file")
+
+
+def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> None:
+    """Binary little-endian PLY of ``points`` ``[N,3]`` float32 (m) with ``colors`` ``[N,3]`` uint8 RGB."""
+    n = len(points)
+    header = ("ply\nformat binary_little_endian 1.0\ncomment stereorisk point cloud, metres, camera frame "
+              "(x right, y down, z forward)\n"
+              f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
+              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n").encode("ascii")
+    rec = np.empty(n, dtype=[("p", "<f4", (3,)), ("c", "u1", (3,))])
+    rec["p"], rec["c"] = points, colors
+    with open(path, "wb") as f:
+        f.write(header)
+        f.write(rec.tobytes())
+
+
+def point_cloud(calib: StereoCalibration, depth: np.ndarray, rgb: np.ndarray, max_depth: float) -> tuple[np.ndarray, np.ndarray]:
+    """``(points [N,3] float32 m, colors [N,3] uint8)`` of the pixels with a finite depth of at
+    most ``max_depth`` m (invalid and far points dropped)."""
+    keep = np.isfinite(depth) & (depth > 0) & (depth <= max_depth)
+    return calib.points(depth)[keep], rgb[keep]

@@ -1,0 +1,137 @@
+"""Videos in and out of ``stereorisk infer``: stereo frames from two video files or one side-by-side
+file, and a colour video of the disparity with one colour scale for every frame.
+
+Frames are read in order by :func:`~stereorisk.camera.infer.run_pairs`'s reader thread and the video is
+written by its writer thread, so the model never waits on decoding or encoding (OpenCV releases
+the GIL). Video files are untrusted like images: the frame size and count are checked before
+anything is decoded.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Callable
+
+import cv2
+import numpy as np
+
+from stereorisk.colormap import disparity_to_color
+from stereorisk.camera.infer import NoMorePairs, Pair
+from stereorisk.io import MAX_IMAGE_PIXELS, atomic_path
+
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv", ".webm", ".m4v")
+MAX_FRAMES = 1_000_000
+# The fewest bytes a frame takes in any container (an index entry alone is 4-16 bytes, and frame
+# data follows): a header that declares more frames than its file could hold is lying (a 17 KB
+# AVI declaring 999,999 frames cost 103 s and 961 MB before its first frame failed).
+MIN_FRAME_BYTES = 8
+
+
+class VideoError(ValueError):
+    """A video that cannot be read as stereo frames; the message says why."""
+
+
+def is_video(path: str | Path) -> bool:
+    return Path(path).suffix.lower() in VIDEO_SUFFIXES and Path(path).is_file()
+
+
+class _Reader:
+    """Sequential RGB frames of one video file, after checking its declared size and length."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.cap = cv2.VideoCapture(str(path))
+        if not self.cap.isOpened():
+            raise VideoError(f"{path}: OpenCV cannot open it as a video")
+        w, h = int(self.cap.get(cv2.CAP_PROP_FRAME_WIDTH)), int(self.cap.get(cv2.CAP_PROP_FRAME_HEIGHT))
+        self.count = int(self.cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        self.fps = float(self.cap.get(cv2.CAP_PROP_FPS)) or 10.0
+        if not (0 < w * h <= MAX_IMAGE_PIXELS) or not 0 < self.count <= MAX_FRAMES:
+            raise VideoError(f"{path}: declares {w}x{h} px and {self.count} frames; not a video stereorisk reads "
+                             f"(at most {MAX_IMAGE_PIXELS / 1e6:.0f} MP and {MAX_FRAMES:,} frames)")
+        size = path.stat().st_size
+        if self.count * MIN_FRAME_BYTES > size:
+            raise VideoError(f"{path}: declares {self.count:,} frames in {size:,} bytes, more than the file can hold; "
+                             "the header is broken: re-encode the video")
+        self.size = (w, h)
+        self.index = 0
+        self.short = False
+
+    def next(self) -> np.ndarray:
+        ok, frame = self.cap.read()
+        if not ok or frame is None:
+            if self.index == 0:
+                raise VideoError(f"{self.path}: OpenCV decodes no frame of it; re-encode the video")
+            self.short = True  # fewer frames than declared: the run ends with the last one (infer says so)
+            raise NoMorePairs(f"{self.path}: ended after {self.index} of the {self.count} frames its header declares")
+        self.index += 1
+        return cv2.cvtColor(frame, cv2.COLOR_BGR2RGB) if frame.ndim == 3 else cv2.cvtColor(frame, cv2.COLOR_GRAY2RGB)
+
+
+def video_pairs(left: Path, right: Path | None, sbs: bool = False) -> tuple[list[Pair], Callable[[Pair], tuple], float]:
+    """``(pairs, load, fps)`` for :func:`~stereorisk.camera.infer.run_pairs`: one pair per frame, keyed
+    ``STEM/NNNNNN`` (outputs ``OUT/STEM/NNNNNN_disp.png``), ``load(pair)`` returning the next frame's
+    ``(left, right)`` (call in order). ``sbs``: ``left`` holds both views side by side (left half =
+    left view) and ``right`` is None."""
+    if sbs and right is not None:
+        raise VideoError("--sbs reads both views from one side-by-side video: pass only that file")
+    if not sbs and right is None:
+        raise VideoError(f"{left} is a video: pass the right view's video too, or --sbs for one side-by-side file")
+    if right is not None and not is_video(right):  # OpenCV would open an image as a "video" of -2^63 frames
+        raise VideoError(f"{left} is a video and {right} is not ({', '.join(VIDEO_SUFFIXES)}); pass the right view's video")
+    readers = [_Reader(left)] + ([_Reader(right)] if right is not None else [])
+    if len(readers) == 2:
+        (a, b) = readers
+        if a.size != b.size or a.count != b.count:
+            raise VideoError(f"{left} ({a.size[0]}x{a.size[1]}, {a.count} frames) and {right} ({b.size[0]}x{b.size[1]}, "
+                             f"{b.count} frames) differ; pass the two views of one recording")
+    elif readers[0].size[0] % 2:
+        raise VideoError(f"{left}: a side-by-side video needs an even width, got {readers[0].size[0]}")
+    n = readers[0].count
+    # outputs go to OUT/STEM/: a stem such as ".." (the file "...mp4") must not climb out of OUT
+    stem = left.stem if left.stem.strip(". ") else "video"
+    pairs = [Pair(left, right or left, key=f"{stem}/{i:06d}.png") for i in range(n)]
+
+    def load(pair: Pair) -> tuple[np.ndarray, np.ndarray]:
+        if len(readers) == 2:
+            return readers[0].next(), readers[1].next()
+        frame = readers[0].next()
+        half = frame.shape[1] // 2
+        return np.ascontiguousarray(frame[:, :half]), np.ascontiguousarray(frame[:, half:])
+
+    return pairs, load, readers[0].fps
+
+
+class ColourVideo:
+    """A colour video of disparity maps (KITTI devkit colours, ``color_max`` px drawn white in every
+    frame), written under a temporary name and renamed by :meth:`close` (``ok``) so an interrupted
+    run leaves no video that looks complete."""
+
+    def __init__(self, path: Path, fps: float, color_max: float, exclusive: bool = True) -> None:
+        self.path, self.fps, self.color_max = Path(path), fps, color_max
+        # exclusive (no --force): a video another run created meanwhile is an error, never replaced
+        self._atomic = atomic_path(self.path, exclusive=exclusive)
+        self._tmp = self._atomic.__enter__()
+        self._writer: cv2.VideoWriter | None = None
+        self.frames = 0
+
+    def add(self, disp: np.ndarray) -> None:
+        if self._writer is not None and disp.shape != self._shape:  # OpenCV would drop the frame silently
+            raise VideoError(f"--video {self.path}: pair {self.frames + 1} is {disp.shape[1]}x{disp.shape[0]} and the "
+                             f"video {self._shape[1]}x{self._shape[0]}; a video holds pairs of one size")
+        bgr = cv2.cvtColor(disparity_to_color(disp, self.color_max), cv2.COLOR_RGB2BGR)
+        if self._writer is None:
+            h, w = self._shape = disp.shape
+            self._writer = cv2.VideoWriter(str(self._tmp), cv2.VideoWriter_fourcc(*"mp4v"), self.fps, (w, h))
+            if not self._writer.isOpened():
+                raise OSError(f"OpenCV cannot write an mp4v video to {self.path}")
+        self._writer.write(bgr)
+        self.frames += 1
+
+    def close(self, ok: bool = True) -> None:
+        if self._writer is not None:
+            self._writer.release()
+        if ok and self.frames:
+            self._atomic.__exit__(None, None, None)
+        else:  # nothing or an error: the temporary file goes, no video appears
+            self._atomic.__exit__(RuntimeError, RuntimeError("aborted"), None)

@@ -1,0 +1,124 @@
+"""The risk map as a confidence: sparsification curves, AUSE / AURG, and the risk-scale calibration.
+
+The network's minimum L1 risk (``stereorisk infer --format risk``) is each pixel's expected absolute
+disparity error under its own distribution. Two questions decide whether it is useful:
+
+* **Does it rank errors?** Sparsification (Ilg et al., ECCV 2018; Poggi et al., CVPR 2020): remove
+  the fraction ``f`` of pixels the risk calls worst and measure the EPE of the rest, for
+  ``f = 0, 0.05, ..., 0.95``. The *oracle* removes the truly largest errors first, a *random* order
+  keeps the EPE at its full-image value. AUSE is the area between the risk curve and the oracle's
+  (0 = perfect ranking), AURG the area between the random curve and the risk curve (> 0 = better
+  than chance). Both are computed per image and averaged over images, as Poggi et al. do; areas use
+  the trapezoid rule over ``f`` in ``[0, 0.95]``, so they are in pixels.
+* **Is its scale right?** ``risk_scale`` (:func:`fit_risk_scale`) makes the mean risk equal the mean
+  absolute error on held-out synthetic scenes; scaling never changes the ranking, so AUSE and AURG
+  are the same before and after.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+FRACTIONS = np.round(np.arange(0.0, 1.0, 0.05), 2)  # removed fraction of pixels: 0, 0.05, ..., 0.95
+PLOTS_EXTRA_HINT = "pip install 'stereorisk[plots]'"
+
+
+def _kept_epe(err_sorted_desc: np.ndarray) -> np.ndarray:
+    """EPE of what remains after removing the first ``f * n`` entries, for every ``f`` in FRACTIONS."""
+    n = err_sorted_desc.size
+    tail = np.cumsum(err_sorted_desc[::-1], dtype=np.float64)[::-1]  # tail[i] = sum of entries i..n-1
+    out = []
+    for f in FRACTIONS:
+        i = min(int(round(f * n)), n - 1)
+        out.append(tail[i] / (n - i))
+    return np.asarray(out)
+
+
+def sparsification(err: np.ndarray, risk: np.ndarray) -> dict[str, np.ndarray | float]:
+    """Curves and areas for one image: ``err`` and ``risk`` are 1-D arrays over its evaluated pixels (px).
+
+    Returns ``{"risk", "oracle", "random"}`` curves (EPE of the kept pixels at each of
+    :data:`FRACTIONS`) and ``ause`` / ``aurg`` (px). A non-finite risk counts as the worst (removed
+    first); ties keep the pixel order (a stable sort), so a constant risk map scores like random
+    order of the image's raster.
+    """
+    err = np.asarray(err, np.float64).ravel()
+    risk = np.asarray(risk, np.float64).ravel()
+    if err.shape != risk.shape or err.size == 0:
+        raise ValueError(f"sparsification needs matching non-empty error and risk arrays, got {err.shape} and {risk.shape}")
+    risk = np.where(np.isfinite(risk), risk, np.inf)
+    by_risk = err[np.argsort(-risk, kind="stable")]
+    by_err = np.sort(err)[::-1]
+    curves = {"risk": _kept_epe(by_risk), "oracle": _kept_epe(by_err), "random": np.full(len(FRACTIONS), err.mean())}
+    step = float(FRACTIONS[1] - FRACTIONS[0])
+    area = lambda y: float(step * (y.sum() - 0.5 * (y[0] + y[-1])))  # noqa: E731 - the trapezoid rule
+    return {**curves, "ause": area(curves["risk"] - curves["oracle"]), "aurg": area(curves["random"] - curves["risk"])}
+
+
+def summarise(per_image: list[dict]) -> dict:
+    """Mean curves and mean AUSE / AURG over images (each a :func:`sparsification` result), plus the
+    mean risk and mean absolute error over all pixels (``mean_risk_px``, ``mean_error_px``) when the
+    entries carry ``risk_sum`` / ``err_sum`` / ``pixels``."""
+    if not per_image:
+        raise ValueError("no image with a risk map and ground truth to build sparsification curves from")
+    out = {"fractions": FRACTIONS.tolist(), "images": len(per_image)}
+    for k in ("risk", "oracle", "random"):
+        out[k] = np.mean([p[k] for p in per_image], axis=0).tolist()
+    out["ause"] = float(np.mean([p["ause"] for p in per_image]))
+    out["aurg"] = float(np.mean([p["aurg"] for p in per_image]))
+    pixels = sum(p.get("pixels", 0) for p in per_image)
+    if pixels:
+        out["mean_risk_px"] = sum(p["risk_sum"] for p in per_image) / pixels
+        out["mean_error_px"] = sum(p["err_sum"] for p in per_image) / pixels
+    return out
+
+
+def image_entry(err: np.ndarray, risk: np.ndarray) -> dict:
+    """:func:`sparsification` of one image plus the sums :func:`summarise` needs for the means."""
+    entry = sparsification(err, risk)
+    finite = np.isfinite(risk)
+    entry.update(pixels=int(err.size), err_sum=float(np.sum(err, dtype=np.float64)),
+                 risk_sum=float(np.sum(np.where(finite, risk, 0.0), dtype=np.float64)))
+    return entry
+
+
+def fit_risk_scale(err_sum: float, risk_sum: float) -> float:
+    """The factor that makes the mean risk equal the mean absolute error (sums over the same pixels)."""
+    if not (np.isfinite(err_sum) and np.isfinite(risk_sum)) or risk_sum <= 0 or err_sum < 0:
+        raise ValueError(f"cannot fit a risk scale from error sum {err_sum} and risk sum {risk_sum}")
+    return float(err_sum / risk_sum)
+
+
+def plot_sparsification(summary: dict, path: Path, title: str, exclusive: bool = False) -> Path:
+    """Write the mean sparsification curves of ``summary`` (:func:`summarise`) as a PNG at ``path``
+    (``exclusive``: a file created there meanwhile is a ``FileExistsError``, never replaced)."""
+    try:
+        import matplotlib
+
+        matplotlib.use("Agg")  # files only, never a window
+        import matplotlib.pyplot as plt
+    except ImportError:
+        raise ValueError(f"--plots needs matplotlib: {PLOTS_EXTRA_HINT}") from None
+    from stereorisk.io import atomic_path
+
+    x = 100 * np.asarray(summary["fractions"])
+    fig, ax = plt.subplots(figsize=(6, 4), dpi=120)
+    ax.plot(x, summary["random"], "--", color="0.5", label="random order")
+    ax.plot(x, summary["risk"], "-o", ms=3, color="tab:blue", label=f"risk map (AUSE {summary['ause']:.2f}, AURG {summary['aurg']:.2f} px)")
+    ax.plot(x, summary["oracle"], "-", color="tab:green", label="oracle (true errors)")
+    ax.set_xlabel("pixels removed, riskiest first (%)")
+    ax.set_ylabel("EPE of the remaining pixels (px)")
+    ax.set_title(title)
+    ax.set_ylim(bottom=0)
+    ax.grid(alpha=0.3)
+    ax.legend()
+    fig.tight_layout()
+    with atomic_path(path, exclusive=exclusive) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return path
+
+
+CALIBRATION_SEED = 7_000_001  # synthetic scenes of its own: not training (2024), validation or the model card (2026)

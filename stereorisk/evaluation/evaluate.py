@@ -1,0 +1,284 @@
+"""``stereorisk eval``: run a predictor (or read precomputed maps) over a benchmark and score it
+with :mod:`stereorisk.evaluation.metrics` exactly as the benchmark does."""
+
+from __future__ import annotations
+
+import itertools
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from stereorisk.evaluation import confidence, metrics
+
+EVAL_DATASETS = ("sceneflow", "kitti15", "kitti12", "middlebury", "eth3d", "synthetic", "photopairs", "folder")
+
+
+def open_dataset(name: str, root: str | Path | None, *, split: str | None = None, max_disp: float = 192.0,
+                 resolution: str = "Q", limit: int | None = None, seed: int = 2026,
+                 size: tuple[int, int] = (256, 512), sceneflow_pass: str = "clean"):
+    """The evaluation split of a benchmark (training splits where GT exists only there).
+
+    ``sceneflow_pass``: clean | final | both, SceneFlow's rendering pass (other datasets: must be clean).
+    """
+    from stereorisk.data import ETH3D, KITTI2012, KITTI2015, FolderStereo, Middlebury, SceneFlow, SyntheticStereo
+
+    if name != "sceneflow" and sceneflow_pass != "clean":
+        raise ValueError(f"--pass chooses SceneFlow's rendering pass; {name} has none")
+    if name == "synthetic":
+        h, w = size
+        return SyntheticStereo(limit or 50, seed=seed, height=h, width=w, max_disp=max_disp)
+    if name == "photopairs":  # stereo from single photographs (scikit-image's; ROOT: a folder of more)
+        from stereorisk.data.photopairs import PhotoStereo
+
+        h, w = size
+        return PhotoStereo(limit or 50, seed=seed, height=h, width=w, max_disp=max_disp,
+                           photo_dir=str(root) if root is not None else None)
+    if root is None:
+        raise ValueError(f"eval {name} needs the dataset ROOT folder")
+    if name == "sceneflow":
+        return SceneFlow(root, split or "test", pass_=sceneflow_pass, max_disp=max_disp)
+    if name == "kitti15":
+        return KITTI2015(root, split or "training")
+    if name == "kitti12":
+        return KITTI2012(root, split or "training")
+    if name == "middlebury":
+        return Middlebury(root, split or "training", resolution=resolution)
+    if name == "eth3d":
+        return ETH3D(root, split or "training")
+    if name == "folder":
+        if split is not None:
+            raise ValueError("eval folder has no splits: point ROOT at the folder holding left/, right/ and disp/")
+        return FolderStereo(root, max_disp=max_disp)
+    raise ValueError(f"unknown dataset {name!r}; choose one of {', '.join(EVAL_DATASETS)}")
+
+
+def read_prediction(folder: Path, name: str) -> np.ndarray:
+    """A precomputed map named after the left image: ``NAME.png`` (KITTI 16-bit), ``.pfm`` or ``.npy``,
+    or what ``stereorisk infer`` writes for it (``NAME_disp.png`` / ``.pfm`` / ``.npy``)."""
+    from stereorisk.io import read_kitti_disparity, read_npy_disparity, read_pfm
+
+    for stem, ext in ((s, e) for s in (name, f"{name}_disp") for e in (".png", ".pfm", ".npy")):
+        p = folder / f"{stem}{ext}"
+        if p.is_file():
+            if ext == ".png":
+                disp, valid = read_kitti_disparity(p)
+                return np.where(valid, disp, 0.0).astype(np.float32)
+            if ext == ".pfm":
+                return read_pfm(p)
+            return read_npy_disparity(p)
+    raise FileNotFoundError(f"no prediction for {name} in {folder} (expected {name}.png, .pfm or .npy, "
+                            f"or {name}_disp.png/.pfm/.npy as stereorisk infer writes them)")
+
+
+def read_risk(folder: Path, name: str) -> np.ndarray | None:
+    """The risk map ``stereorisk infer --format risk`` wrote for ``name`` (``NAME_risk.pfm``), if any."""
+    from stereorisk.io import read_pfm
+
+    p = folder / f"{name}_risk.pfm"
+    return read_pfm(p) if p.is_file() else None
+
+
+def _confidence_entry(name: str, s: dict, pred: np.ndarray, risk: np.ndarray, max_disp: float) -> dict | None:
+    """Sparsification of one pair over the pixels its benchmark scores (all with ground truth)."""
+    if risk.shape != pred.shape:
+        raise ValueError(f"risk map for {s['name']} is {risk.shape[1]}x{risk.shape[0]}, disparity {pred.shape[1]}x{pred.shape[0]}")
+    gt = np.asarray(s["disp"], np.float32)
+    mask = np.asarray(s["valid"], bool) & np.isfinite(gt)
+    if name == "sceneflow":
+        mask &= metrics.sceneflow_mask(gt, max_disp)
+    if not mask.any():
+        return None
+    return confidence.image_entry(np.abs(pred[mask] - gt[mask]), risk[mask])
+
+
+def _metric_sample(name: str, s: dict, pred: np.ndarray) -> dict:
+    if pred.shape != s["disp"].shape:
+        raise ValueError(f"prediction for {s['name']} is {pred.shape[1]}x{pred.shape[0]}, "
+                         f"ground truth {s['disp'].shape[1]}x{s['disp'].shape[0]}")
+    if name in ("kitti15", "kitti12"):
+        out = {"pred": pred, "filled": metrics.kitti_fill_holes(pred),  # the devkit's view, also the band tables
+               "gt_occ": np.where(s["valid"], s["disp"], 0), "gt_noc": np.where(s["noc"], s["disp"], 0)}
+        if name == "kitti15":
+            out["obj_map"] = s["obj_map"]
+        return out
+    if name == "sceneflow":
+        return {"pred": pred, "gt": np.where(s["valid"], s["disp"], 0)}
+    return {"pred": pred, "gt": np.where(s["valid"], s["disp"], np.inf), "noc": s["noc"]}
+
+
+def _band_samples(name: str, s: dict, pred: np.ndarray, max_disp: float) -> dict[str, dict]:
+    """The pixels of one pair that the band tables score, per region: ``all`` (what its benchmark
+    scores) and ``noc`` (those non-occluded, where the dataset has the mask). ``pred`` is the
+    prediction as the benchmark sees it (KITTI: the metric sample's ``filled`` map)."""
+    gt = np.asarray(s["disp"], np.float32)
+    mask = np.asarray(s["valid"], bool)
+    if name == "sceneflow":
+        mask = mask & metrics.sceneflow_mask(gt, max_disp)
+    out = {"all": {"pred": pred, "gt": gt, "mask": mask}}
+    if "noc" in s:
+        out["noc"] = {"pred": pred, "gt": gt, "mask": mask & np.asarray(s["noc"], bool)}
+    return out
+
+
+_END = object()
+
+
+def stream_to(consumers: dict[str, Callable[[Any], Any]], items) -> dict[str, Any]:
+    """``{name: fn(iterator of item[name])}`` for every consumer, computed in one pass over
+    ``items`` (dicts keyed like ``consumers``; a missing key skips that consumer for the item).
+
+    Each consumer runs on its own thread fed through a queue of two items, so a pass keeps a few
+    pairs in memory, not all of them: the metric functions take iterables and accumulate counts,
+    and eval of SceneFlow's 4,370 test pairs would otherwise hold ~38 GB of maps. An exception in
+    ``items`` or in a consumer is re-raised here after every thread has stopped."""
+    import queue
+    import threading
+
+    queues = {k: queue.Queue(maxsize=2) for k in consumers}
+    results: dict[str, Any] = {}
+    errors: list[BaseException] = []
+
+    def run(key: str, fn) -> None:
+        q, ended = queues[key], [False]
+
+        def feed():
+            while True:
+                x = q.get()
+                if x is _END:
+                    ended[0] = True
+                    return
+                yield x
+
+        try:
+            results[key] = fn(feed())
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller
+            errors.append(exc)
+        while not ended[0]:  # a consumer that stopped early must not block the producer
+            ended[0] = q.get() is _END
+
+    threads = [threading.Thread(target=run, args=(k, fn), daemon=True) for k, fn in consumers.items()]
+    for t in threads:
+        t.start()
+    try:
+        for item in items:
+            for k, q in queues.items():
+                if k in item:
+                    q.put(item[k])
+            if errors:
+                break
+    finally:
+        for q in queues.values():
+            q.put(_END)
+        for t in threads:
+            t.join()
+    if errors:
+        raise errors[0]
+    return results
+
+
+def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictions: Path | None = None,
+             limit: int | None = None, max_disp: float = 192.0, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+    """Score ``dataset`` (from :func:`open_dataset`); returns the metric dict plus counts and timing.
+
+    A predictor that fills its own holes (SGBM) and exposes ``last_matched`` also gets
+    ``result["own_matches"]``: the density and accuracy of its matches before the fill.
+    Where a risk map comes with each prediction (a predictor built with ``risk``, or ``NAME_risk.pfm``
+    beside saved maps), ``result["confidence"]`` holds its sparsification curves, AUSE and AURG and
+    the mean risk against the mean error (:mod:`stereorisk.evaluation.confidence`).
+    Pairs are scored as they are predicted (:func:`stream_to`): memory does not grow with their number.
+    """
+    n = min(len(dataset), limit) if limit else len(dataset)
+    with_risk = predictor is not None and getattr(predictor, "risk", False)
+    tally = {"seconds": 0.0, "scored": False, "matches": 0}
+    conf: list[dict] = []  # per-pair sparsification curves: a few hundred numbers each
+
+    # A model's memory check from the files' headers, before a pair is decoded (file datasets;
+    # synthetic scenes are rendered at the size their config says).
+    check = getattr(predictor, "check_size", None) if hasattr(dataset, "declared_size") else None
+
+    def pairs():
+        for i in range(n):
+            if check is not None:
+                check(*dataset.declared_size(i))
+            s = dataset[i]
+            if "disp" not in s:
+                raise ValueError(f"{s.get('name', i)} has no ground truth: evaluate a training split")
+            risk = None
+            if predictor is not None:
+                t = time.perf_counter()
+                pred, risk = predictor.predict(s["left"], s["right"]) if with_risk else (predictor(s["left"], s["right"]), None)
+                tally["seconds"] += time.perf_counter() - t
+            else:
+                pred = read_prediction(predictions, s["name"])
+                risk = read_risk(predictions, s["name"])
+            sample = _metric_sample(name, s, pred)
+            band = _band_samples(name, s, sample.get("filled", pred), max_disp)
+            tally["scored"] |= bool(band["all"]["mask"].any())
+            item = {"metrics": sample, "phantoms": band["all"], **{f"band_{r}": b for r, b in band.items()}}
+            matched = getattr(predictor, "last_matched", None)
+            if matched is not None:  # a sparse method's own matches (SGBM), scored like the All band table
+                item["own_matches"] = {**band["all"], "matched": matched}
+                tally["matches"] += 1
+            if risk is not None:
+                entry = _confidence_entry(name, s, pred, risk, max_disp)
+                if entry is not None:
+                    conf.append(entry)
+            if progress:
+                progress(i + 1, n)
+            yield item
+
+    stream = pairs()
+    first = next(stream, None)
+    if first is None:
+        raise ValueError(f"{name}: no pair to evaluate")
+    benchmark = {
+        "sceneflow": lambda xs: metrics.sceneflow(xs, max_disp=max_disp),
+        "kitti15": metrics.kitti15, "kitti12": metrics.kitti12, "middlebury": metrics.middlebury,
+        "eth3d": metrics.eth3d, "synthetic": metrics.synthetic, "photopairs": metrics.synthetic,
+        "folder": metrics.synthetic,  # a user's data: EPE and bad-1/2/3, pooled over pixels, as for synthetic scenes
+    }[name]
+    consumers: dict[str, Callable] = {"metrics": benchmark, "phantoms": metrics.phantoms,
+                                      "own_matches": metrics.own_matches}
+    regions = [k[len("band_"):] for k in first if k.startswith("band_")]
+    consumers.update({f"band_{r}": metrics.by_disparity_band for r in regions})
+    out = stream_to(consumers, itertools.chain([first], stream))
+    if not tally["scored"]:  # an empty table is not a score
+        raise ValueError(f"none of the {n} pair(s) has a ground-truth pixel to score (every disparity is missing, "
+                         f"invalid or at/above the {max_disp:g} px cut-off); check the ground-truth files")
+    score = out["metrics"]
+    score["pairs"] = n
+    score["bands"] = {r: out[f"band_{r}"] for r in regions}
+    score["phantoms"] = out["phantoms"]
+    if tally["matches"]:
+        score["own_matches"] = out["own_matches"]
+    if conf:
+        score["confidence"] = confidence.summarise(conf)
+    score["seconds_per_pair"] = tally["seconds"] / n if predictor is not None and n else None
+    return score
+
+
+def calibrate_risk(model, scenes: int = 64, *, seed: int = confidence.CALIBRATION_SEED, size: tuple[int, int] = (256, 512),
+              progress=None) -> dict:
+    """Fit ``risk_scale`` for a network on held-out synthetic scenes; returns the fit and its report.
+
+    ``model``: a :class:`~stereorisk.nn.model.StereoRisk` configured as it will be exported (it is
+    copied, not changed). Scenes cover the model's ``max_disp`` at ``size`` (H, W). The report has
+    the mean risk and mean absolute error before the fit (raw risk) and the mean risk after, plus
+    AUSE / AURG (unchanged by the scale: scaling keeps the ranking).
+    """
+    import copy
+
+    from stereorisk.runtime.predict import Predictor  # imports torch where the model is a checkpoint's
+
+    predictor = Predictor(copy.deepcopy(model).eval(), risk=True)
+    data = open_dataset("synthetic", None, limit=scenes, seed=seed, size=size, max_disp=float(model.cfg.max_disp))
+    # the scenes scored exactly as `stereorisk eval synthetic` scores them, so eval re-measures the fit
+    summary = evaluate("synthetic", data, predictor=predictor, max_disp=float(model.cfg.max_disp),
+                       progress=progress)["confidence"]
+    scale = confidence.fit_risk_scale(summary["mean_error_px"], summary["mean_risk_px"])
+    return {"risk_scale": scale, "scenes": scenes, "seed": seed, "size": list(size),
+            "mean_error_px": summary["mean_error_px"], "mean_risk_raw_px": summary["mean_risk_px"],
+            "mean_risk_calibrated_px": summary["mean_risk_px"] * scale,
+            "ause_px": summary["ause"], "aurg_px": summary["aurg"]}

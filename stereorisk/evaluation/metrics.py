@@ -1,0 +1,293 @@
+"""Benchmark metrics, computed the way each benchmark computes them. Pure functions over arrays.
+
+All disparities are ``[H,W]`` float arrays in pixels of the evaluated resolution; masks are bool.
+
+- KITTI 2015 (devkit): outlier = ``|d - gt| > 3`` AND ``|d - gt| / |gt| > 0.05``; D1-bg / D1-fg /
+  D1-all (``obj_map`` 0 = background, > 0 = foreground) for Noc (``disp_noc_0``) and All
+  (``disp_occ_0``); errors and pixel counts are **pooled over all images**, then divided. Invalid
+  predictions are filled first as the devkit's ``interpolateBackground`` does; the density of the
+  original prediction is reported as the devkit does: the share of ground-truth (All) pixels that
+  hold a valid estimate.
+- KITTI 2012 (devkit): Out-Noc / Out-All at 2, 3, 4, 5 px (``|d - gt| > t``) and Avg-Noc / Avg-All
+  (mean absolute error); **each image's value first, then the mean over images**; same hole filling.
+- SceneFlow: EPE and > 0.5 / 1 / 2 / 3 px over ``0 < gt < max_disp``; per-image values averaged over
+  images, as the public SceneFlow test loops (PSMNet, GwcNet, ACVNet) do.
+- Middlebury 2014 and ETH3D two-view: bad 0.5 / 1 / 2 / 4 (%), avgerr (and rms for ETH3D), Noc
+  (non-occluded mask) and All (finite GT), per image then averaged; scored at the resolution that
+  was evaluated (Q/H/F), with no rescaling of predictions.
+- Synthetic: EPE, bad-1/2/3 (%), Noc and All, pooled over pixels.
+- A sparse method (SGBM) also reports its own matches before hole filling: their density among
+  the scored pixels (All) and EPE / bad-1/2/3 over them (``own_matches``).
+- Every dataset, beside its own metrics: EPE and bad-1/2/3 by ground-truth disparity band (0-32,
+  32-64, 64-128, 128-192 and 192+ px), pooled over the pixels each benchmark scores (All) and the
+  non-occluded ones (Noc, where the dataset has the mask). No benchmark defines this; it shows where in the range a model fails (the range of a grid, near objects).
+- Every dataset: the share of phantom near points (``phantoms``), pixels predicted more than 1.25x
+  + 5 px beyond the nearest surface of the scene's ground truth (issue 34; no benchmark defines it):
+  what a robot would brake for that is not there.
+
+Non-finite predictions (NaN, inf) are errors everywhere: KITTI fills them as holes (and counts them
+against the density, as the devkit does); the other benchmarks count them as bad at every threshold,
+leave them out of the mean error and report their share as ``invalid`` (%), the Middlebury SDK's rule.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterable
+
+import numpy as np
+
+from stereorisk.holefill import is_valid_prediction, kitti_fill_holes  # noqa: F401 - also metrics' API
+
+KITTI_ABS, KITTI_REL = 3.0, 0.05
+
+
+def kitti_outliers(pred: np.ndarray, gt: np.ndarray) -> np.ndarray:
+    """KITTI 2015 outlier map: ``|d-gt| > 3`` and ``|d-gt| / |gt| > 5 %`` (both strict)."""
+    err = np.abs(pred - gt)
+    return (err > KITTI_ABS) & (err > KITTI_REL * np.abs(gt))
+
+
+def kitti15(samples: Iterable[dict]) -> dict:
+    """KITTI 2015 D1 metrics.
+
+    Each sample: ``pred`` (may hold invalid values: <= 0 or non-finite), ``gt_occ``, ``gt_noc``
+    (0 = no GT) and ``obj_map``; optionally ``filled``, ``kitti_fill_holes(pred)`` where the caller
+    already has it. Returns ``{"metrics": {"noc": {"D1-bg", "D1-fg", "D1-all"},
+    "all": {...}}, "density": %, "pixels": {...}}`` with D1 in percent, pooled over images.
+    """
+    counts = {r: {k: [0, 0] for k in ("bg", "fg", "all")} for r in ("noc", "all")}
+    density = [0, 0]
+    for s in samples:
+        filled = _kitti_prepare(s, density)
+        fg = np.asarray(s["obj_map"]) > 0
+        for region, gt in (("noc", s["gt_noc"]), ("all", s["gt_occ"])):
+            gt = np.asarray(gt, np.float32)
+            has = gt > 0
+            out = kitti_outliers(filled, gt) & has
+            for key, sel in (("bg", has & ~fg), ("fg", has & fg), ("all", has)):
+                counts[region][key][0] += int((out & sel).sum())
+                counts[region][key][1] += int(sel.sum())
+    names = {"bg": "D1-bg", "fg": "D1-fg", "all": "D1-all"}
+    metrics = {r: {names[k]: _pct(*counts[r][k]) for k in names} for r in counts}
+    return {"metrics": metrics, "density": _pct(*density),
+            "pixels": {r: {names[k]: counts[r][k][1] for k in names} for r in counts}}
+
+
+def kitti12(samples: Iterable[dict], thresholds: tuple[int, ...] = (2, 3, 4, 5)) -> dict:
+    """KITTI 2012: ``Out-t`` (%) and ``Avg`` (px) for ``noc`` and ``all``; per image, then averaged.
+
+    Each sample: ``pred``, ``gt_occ``, ``gt_noc`` (0 = no GT); optionally ``filled`` as for :func:`kitti15`.
+    """
+    per_image: dict[str, dict[str, list[float]]] = {r: {} for r in ("noc", "all")}
+    density = [0, 0]
+    for s in samples:
+        filled = _kitti_prepare(s, density)
+        for region, gt in (("noc", s["gt_noc"]), ("all", s["gt_occ"])):
+            gt = np.asarray(gt, np.float32)
+            has = gt > 0
+            if not has.any():
+                continue
+            err = np.abs(filled - gt)[has]
+            for t in thresholds:
+                per_image[region].setdefault(f"Out-{t}", []).append(100.0 * float((err > t).mean()))
+            per_image[region].setdefault("Avg", []).append(float(err.mean()))
+    metrics = {r: {k: float(np.mean(v)) for k, v in m.items()} for r, m in per_image.items()}
+    return {"metrics": metrics, "density": _pct(*density)}
+
+
+def _bad_and_avg(samples: Iterable[dict], thresholds: tuple[float, ...], *, pooled: bool, rms: bool,
+                 epe_name: str, regions: tuple[str, ...]) -> dict:
+    """Shared by SceneFlow, Middlebury, ETH3D and synthetic: ``bad-t`` (%) and mean error per region.
+
+    Each sample: ``pred``, ``gt`` and one bool mask per region name (``mask_<region>``).
+    """
+    sums: dict[str, dict[str, float]] = {r: {} for r in regions}
+    per: dict[str, dict[str, list[float]]] = {r: {} for r in regions}
+    for s in samples:
+        pred, gt = np.asarray(s["pred"], np.float64), np.asarray(s["gt"], np.float64)
+        for r in regions:
+            mask = np.asarray(s[f"mask_{r}"], bool)
+            if not mask.any():
+                continue
+            err = np.abs(pred - gt)[mask]
+            # A non-finite prediction is a wrong one (NaN > t is False, which would score it as
+            # perfect): the Middlebury SDK's rule, bad at every threshold and left out of the mean
+            # error, with its share reported as "invalid".
+            finite = np.isfinite(err)
+            ok = err[finite]
+            vals = {epe_name: ok.sum(), "n": err.size, "n_valid": ok.size, "invalid": float((~finite).sum())}
+            for t in thresholds:
+                vals[f"bad-{t:g}"] = float((~finite).sum() + (ok > t).sum())
+            if rms:
+                vals["rms"] = float((ok**2).sum())
+            for k, v in vals.items():
+                sums[r][k] = sums[r].get(k, 0.0) + float(v)
+                if k not in ("n", "n_valid"):
+                    per[r].setdefault(k, []).append(_finish(k, float(v), err.size, ok.size, epe_name))
+    out: dict[str, dict[str, float]] = {}
+    for r in regions:
+        if pooled:
+            n, n_valid = sums[r].get("n", 0.0), sums[r].get("n_valid", 0.0)
+            out[r] = {k: _finish(k, v, n, n_valid, epe_name) for k, v in sums[r].items() if k not in ("n", "n_valid")}
+        else:
+            out[r] = {k: float(np.nanmean(v)) if not np.isnan(v).all() else float("nan") for k, v in per[r].items()}
+        keys = [epe_name] + [f"bad-{t:g}" for t in thresholds] + (["rms"] if rms else []) + ["invalid"]
+        out[r] = {k: out[r][k] for k in keys if k in out[r]}
+    return {"metrics": out}
+
+
+def _finish(key: str, total: float, n: float, n_valid: float, epe_name: str) -> float:
+    """Mean error and rms over the finite predictions (NaN when there is none), counts as % of all."""
+    if key in (epe_name, "rms"):
+        if n_valid == 0:
+            return float("nan")
+        return total / n_valid if key == epe_name else float(np.sqrt(total / n_valid))
+    return 100.0 * total / n if n else float("nan")
+
+
+def sceneflow_mask(gt: np.ndarray, max_disp: float = 192.0) -> np.ndarray:
+    """The pixels SceneFlow scores: ``0 < gt < max_disp`` (px), finite."""
+    return np.isfinite(gt) & (gt > 0) & (gt < max_disp)
+
+
+def sceneflow(samples: Iterable[dict], max_disp: float = 192.0) -> dict:
+    """SceneFlow: ``EPE`` (px) and ``bad-0.5/1/2/3`` (%) over ``0 < gt < max_disp``; per-image mean.
+
+    Each sample: ``pred``, ``gt``.
+    """
+    def prep(s):
+        gt = np.asarray(s["gt"], np.float32)
+        return {"pred": s["pred"], "gt": gt, "mask_all": sceneflow_mask(gt, max_disp)}
+
+    return _bad_and_avg((prep(s) for s in samples), (0.5, 1, 2, 3), pooled=False, rms=False, epe_name="EPE",
+                        regions=("all",))
+
+
+def middlebury(samples: Iterable[dict]) -> dict:
+    """Middlebury 2014: ``avgerr`` (px) and ``bad-0.5/1/2/4`` (%) for ``noc`` and ``all``; per-image mean.
+    Plus ``bad-3``, which the online table does not list but stereo papers often report.
+
+    Each sample: ``pred``, ``gt`` (inf = unknown), ``noc`` (bool non-occluded mask).
+    """
+    return _bad_and_avg((_noc_all(s) for s in samples), (0.5, 1, 2, 3, 4), pooled=False, rms=False,
+                        epe_name="avgerr", regions=("noc", "all"))
+
+
+def eth3d(samples: Iterable[dict]) -> dict:
+    """ETH3D two-view: ``avgerr``, ``bad-0.5/1/2/4`` (%) and ``rms`` for ``noc`` and ``all``; per-image mean."""
+    return _bad_and_avg((_noc_all(s) for s in samples), (0.5, 1, 2, 4), pooled=False, rms=True,
+                        epe_name="avgerr", regions=("noc", "all"))
+
+
+def synthetic(samples: Iterable[dict]) -> dict:
+    """Synthetic: ``EPE`` (px) and ``bad-1/2/3`` (%) for ``noc`` and ``all``, pooled over pixels."""
+    return _bad_and_avg((_noc_all(s) for s in samples), (1, 2, 3), pooled=True, rms=False, epe_name="EPE",
+                        regions=("noc", "all"))
+
+
+def _scored_pixels(s: dict) -> tuple[np.ndarray, np.ndarray]:
+    """``(gt float32, scored bool)`` of a band / own-match sample: its ``mask`` where the ground truth
+    is finite and > 0 (never scored otherwise)."""
+    gt = np.asarray(s["gt"], np.float32)
+    return gt, np.asarray(s["mask"], bool) & np.isfinite(gt) & (gt > 0)
+
+
+def own_matches(samples: Iterable[dict], thresholds: tuple[float, ...] = (1, 2, 3)) -> dict:
+    """A sparse method's own matches, before its holes were filled: ``density`` (% of the scored
+    pixels it matched) and ``EPE`` (px) / ``bad-t`` (%) over those matched pixels, pooled.
+
+    Each sample: ``pred``, ``gt`` ``[H,W]`` (px), ``mask`` (the scored pixels) and ``matched`` (bool:
+    the method produced a value there). Shows what hole filling hides in a dense score (SGBM).
+    """
+    counts = [0, 0]
+
+    def split(s):
+        gt, scored = _scored_pixels(s)
+        matched = scored & np.asarray(s["matched"], bool)
+        counts[0] += int(matched.sum())
+        counts[1] += int(scored.sum())
+        return {"pred": s["pred"], "gt": np.where(scored, gt, 0), "mask_matched": matched}
+
+    scored = _bad_and_avg((split(s) for s in samples), thresholds, pooled=True, rms=False, epe_name="EPE",
+                          regions=("matched",))["metrics"]["matched"]
+    keys = ["EPE", *(f"bad-{t:g}" for t in thresholds)]  # NaN where nothing was matched
+    return {"density": _pct(*counts), **{k: scored.get(k, float("nan")) for k in keys}, "pixels": counts[0]}
+
+
+DISPARITY_BANDS = (0.0, 32.0, 64.0, 128.0, 192.0)  # px; the last band is open: 192+
+
+
+def band_names(edges: tuple[float, ...] = DISPARITY_BANDS) -> list[str]:
+    """``["0-32", "32-64", "64-128", "128-192", "192+"]`` for the default edges."""
+    return [f"{lo:g}-{hi:g}" for lo, hi in zip(edges, edges[1:])] + [f"{edges[-1]:g}+"]
+
+
+def by_disparity_band(samples: Iterable[dict], edges: tuple[float, ...] = DISPARITY_BANDS,
+                      thresholds: tuple[float, ...] = (1, 2, 3)) -> dict:
+    """EPE (px) and ``bad-t`` (%) by ground-truth disparity band ``lo <= gt < hi``, pooled over pixels.
+
+    Each sample: ``pred`` and ``gt`` ``[H,W]`` (px) and ``mask`` (bool, the pixels to score; pixels
+    with non-finite or non-positive ground truth are never scored). A non-finite prediction is bad at
+    every threshold and left out of the EPE (as everywhere here). Returns ``{band: {"EPE", "bad-1",
+    ..., "invalid", "pixels", "share"}}`` (share: % of all scored pixels) for the bands that hold pixels.
+    """
+    names = band_names(edges)
+    bounds = list(zip(edges, (*edges[1:], np.inf)))
+    counts = dict.fromkeys(names, 0)
+
+    def split(s):
+        gt, scored = _scored_pixels(s)
+        out = {"pred": s["pred"], "gt": np.where(scored, gt, 0)}
+        for name, (lo, hi) in zip(names, bounds):
+            out[f"mask_{name}"] = m = scored & (gt >= lo) & (gt < hi)
+            counts[name] += int(m.sum())
+        return out
+
+    scored = _bad_and_avg((split(s) for s in samples), thresholds, pooled=True, rms=False, epe_name="EPE",
+                          regions=tuple(names))["metrics"]
+    total = sum(counts.values())
+    return {n: {**scored[n], "pixels": counts[n], "share": _pct(counts[n], total)} for n in names if counts[n]}
+
+
+PHANTOM_FACTOR, PHANTOM_PX = 1.25, 5.0
+
+
+def phantoms(samples: Iterable[dict]) -> dict:
+    """Phantom near points, pooled over pixels: among each sample's scored pixels (``pred``,
+    ``gt``, ``mask`` as for :func:`by_disparity_band`), those predicted above ``1.25 * gt_max + 5``
+    px, where ``gt_max`` is the largest scored ground-truth disparity of that sample (the scene's
+    nearest surface). Returns ``{"share": %, "pixels": count, "scored": count}``; a non-finite
+    prediction is not a phantom (it is counted as invalid by the benchmark's own metrics)."""
+    hits = total = 0
+    for s in samples:
+        gt, scored = _scored_pixels(s)
+        if not scored.any():
+            continue
+        limit = PHANTOM_FACTOR * float(gt[scored].max()) + PHANTOM_PX
+        pred = np.asarray(s["pred"], np.float64)[scored]
+        hits += int((np.isfinite(pred) & (pred > limit)).sum())
+        total += int(scored.sum())
+    return {"share": _pct(hits, total), "pixels": hits, "scored": total}
+
+
+def _noc_all(s: dict) -> dict:
+    gt = np.asarray(s["gt"], np.float32)
+    finite = np.isfinite(gt) & (gt > 0)
+    return {"pred": s["pred"], "gt": np.where(finite, gt, 0), "mask_all": finite,
+            "mask_noc": finite & np.asarray(s["noc"], bool)}
+
+
+def _kitti_prepare(s: dict, density: list[int]) -> np.ndarray:
+    """The devkit's first steps for one image: count its density (valid estimates among pixels with
+    All ground truth, accumulated into ``density = [valid, total]``) and fill its holes."""
+    pred = np.asarray(s["pred"], np.float32)
+    valid_pred = is_valid_prediction(pred)
+    has = np.asarray(s["gt_occ"]) > 0
+    density[0] += int((valid_pred & has).sum())
+    density[1] += int(has.sum())
+    # A caller that scores the filled map elsewhere too (eval's band tables) fills it once and passes it.
+    return np.asarray(s["filled"], np.float32) if "filled" in s else kitti_fill_holes(pred, valid_pred)
+
+
+def _pct(num: int, den: int) -> float:
+    return 100.0 * num / den if den else float("nan")

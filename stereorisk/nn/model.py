@@ -1,0 +1,193 @@
+"""The Stereo Risk two-stage cascade network and its builder.
+
+Pipeline (the paper's Fig. 2): shared features -> coarse concatenation volume over uniform
+hypotheses at 1/4 resolution -> hourglass aggregation -> softmax -> risk head -> per-pixel
+hypotheses around the coarse result -> refined volume at 1/2 resolution -> aggregation -> risk
+head -> bilinear upsampling to the input resolution.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from stereorisk.nn.aggregation import CostAggregation
+from stereorisk.config import PAD_MULTIPLE, ModelConfig, get_config
+from stereorisk.nn.features import FeatureExtractor
+from stereorisk.nn.risk import disparity_head, risk_value
+from stereorisk.nn.volume import concat_volume
+
+# ImageNet statistics, applied to 0-1 RGB inside forward. The paper does not say how it normalises
+# inputs; PSMNet, GwcNet, ACVNet and IGEV all use these (the networks the paper builds on), so we do.
+_MEAN = (0.485, 0.456, 0.406)
+_STD = (0.229, 0.224, 0.225)
+# What stays fp32 when the network runs in fp16, and why (the --fp16 export relies on this):
+FP32_PARTS = {
+    "GridSample": "sampling coordinates: fp16 resolves x ~ 1000 px only to 0.5 px",
+    "Softmax": "a softmax over 192 hypotheses underflows and loses mass in fp16",
+    "risk head": "11 halvings of 192 px reach 0.09 px, below fp16's spacing (0.125) at 128-256 px",
+    "hypotheses": "per-pixel hypothesis arithmetic and the refined range from the coarse map",
+}
+
+
+def window_min_max(disp: Tensor, window: int) -> tuple[Tensor, Tensor]:
+    """Min and max of ``disp`` ``[B,H,W]`` over a ``window x window`` neighbourhood (replicate border)."""
+    lo_pad, hi_pad = (window - 1) // 2, window // 2
+    x = F.pad(disp.unsqueeze(1), (lo_pad, hi_pad, lo_pad, hi_pad), mode="replicate")
+
+    def pool(t: Tensor) -> Tensor:  # separable: (1 x k) then (k x 1), same result as k x k
+        return F.max_pool2d(F.max_pool2d(t, (1, window), stride=1), (window, 1), stride=1)
+
+    return -pool(-x)[:, 0], pool(x)[:, 0]
+
+
+class StereoNet(nn.Module):
+    """What every network here shares: the config (``cfg``), ImageNet statistics for 0-255 RGB input
+    (buffers ``mean``/``std``, applied inside ``forward``), the ``return_risk`` output switch and the
+    test-time head swap."""
+
+    return_risk: bool = False  # eval-mode output selection (export --risk), not part of the network
+
+    def __init__(self, cfg: Any) -> None:
+        super().__init__()
+        self.cfg = cfg
+        self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1) * 255.0, persistent=False)
+        self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1) * 255.0, persistent=False)
+
+    def configure_head(self, **changes: Any) -> None:
+        """Switch ``head``, ``kernel``, ``sigma``, ``tol``, ``iters``, ``solver`` or ``beta`` at test time (same weights)."""
+        allowed = {"head", "kernel", "sigma", "tol", "iters", "solver", "beta"}
+        bad = set(changes) - allowed
+        if bad:
+            raise ValueError(f"only {sorted(allowed)} can change after building, not {sorted(bad)}")
+        self.cfg = self.cfg.replace(**changes)
+
+    def _check_inputs(self, left: Tensor, right: Tensor) -> None:
+        if left.dim() != 4 or left.shape[1] != 3:
+            raise ValueError(f"expected RGB images [B,3,H,W], got {tuple(left.shape)}")
+        if left.shape != right.shape:
+            raise ValueError(f"left {tuple(left.shape)} and right {tuple(right.shape)} differ in shape")
+        h, w = left.shape[-2:]
+        if h % PAD_MULTIPLE or w % PAD_MULTIPLE:
+            raise ValueError(
+                f"image size {h}x{w} is not a multiple of {PAD_MULTIPLE}; pad it first "
+                "(stereorisk.runtime.Padding)"
+            )
+
+
+class StereoRisk(StereoNet):
+    """Two-stage cascade with an L1-risk (or expectation) disparity head.
+
+    ``forward(left, right)`` takes raw RGB in 0-255 (any float or uint8 dtype), ``[B,3,H,W]`` with H and
+    W multiples of 32. In training mode it returns ``{"coarse": [B,H,W], "refined": [B,H,W]}``; in
+    eval mode the refined ``[B,H,W]`` map, or with ``return_risk = True`` the tuple ``(disparity,
+    risk)``: ``risk`` ``[B,H,W]`` is the refined stage's L1 risk at its output (its minimum risk for
+    the L1 head; :func:`~stereorisk.nn.risk.risk_value`), upsampled like the disparity. Disparities and
+    risks are in input-resolution pixels.
+    """
+
+    def __init__(self, cfg: ModelConfig) -> None:
+        super().__init__(cfg)
+        self.features = FeatureExtractor(cfg)
+        self.coarse = CostAggregation(2 * cfg.coarse_features, cfg.coarse_channels, cfg.coarse_hourglasses)
+        self.fine = CostAggregation(2 * cfg.fine_features, cfg.fine_channels, cfg.fine_hourglasses)
+        self._init_weights()
+
+    def _init_weights(self) -> None:
+        # He initialisation as in PSMNet/GwcNet: PyTorch's default conv init shrinks activations
+        # through ~50 layers, so an untrained network's cost volumes would be almost constant.
+        for m in self.modules():
+            if isinstance(m, (nn.Conv2d, nn.Conv3d, nn.ConvTranspose2d, nn.ConvTranspose3d)):
+                nn.init.kaiming_normal_(m.weight, mode="fan_out", nonlinearity="relu")
+                if m.bias is not None:
+                    nn.init.zeros_(m.bias)
+        # The classifiers' last convolution starts ~100x smaller (logit std ~0.03 instead of ~2-3):
+        # with He-sized logits the softmax over hypotheses saturated within ~40 steps on one
+        # constant hypothesis (max probability 0.98 everywhere, output independent of the right
+        # image) and the vanishing softmax gradient kept the network there for 1000+ steps
+        # (measured on the shipped model's first run). Small logits start from a flat distribution.
+        for agg in (self.coarse, self.fine):
+            agg.classify[-1].weight.data.mul_(0.01)
+
+    @property
+    def activation_checkpointing(self) -> bool:
+        """Recompute the 3-D hourglasses in the backward pass (training memory for compute)."""
+        return self.coarse.checkpointing
+
+    @activation_checkpointing.setter
+    def activation_checkpointing(self, on: bool) -> None:
+        self.coarse.checkpointing = self.fine.checkpointing = bool(on)
+
+    def coarse_hypotheses(self, device: torch.device | None = None) -> Tensor:
+        """``[N]`` uniform hypotheses ``i * max_disp / N`` in full-resolution pixels."""
+        n = self.cfg.coarse_hypotheses
+        return torch.arange(n, device=device, dtype=torch.float32) * (self.cfg.max_disp / n)
+
+    def head(self, prob: Tensor, disp: Tensor) -> Tensor:
+        """The configured disparity head: ``prob`` ``[B,N,h,w]``, ``disp`` ``[N]`` or ``[B,N,h,w]`` -> ``[B,h,w]``."""
+        # Both grids are uniform (coarse: i * max_disp / N; refined: evenly spaced per pixel).
+        return disparity_head(prob, disp, self.cfg, uniform=True)
+
+    def refined_hypotheses(self, coarse_half: Tensor) -> Tensor:
+        """Per-pixel hypotheses ``[B,M,H/2,W/2]`` spanning the coarse min..max in the window (full-res px)."""
+        c = self.cfg
+        lo, hi = window_min_max(coarse_half, c.window)
+        centre = 0.5 * (lo + hi)
+        half = torch.clamp(0.5 * (hi - lo), min=0.5 * c.min_range)
+        steps = torch.arange(c.fine_hypotheses, device=coarse_half.device, dtype=coarse_half.dtype)
+        steps = (steps / (c.fine_hypotheses - 1)).view(1, -1, 1, 1)
+        return (centre - half).unsqueeze(1) + (2.0 * half).unsqueeze(1) * steps
+
+    def forward(self, left: Tensor, right: Tensor) -> Tensor | dict[str, Tensor]:
+        self._check_inputs(left, right)
+        b = left.shape[0]
+        # The network computes in its parameters' dtype (fp16 after ``.half()``, the --fp16 export);
+        # sampling positions, softmax and the disparity head always run in fp32 (see FP32_PARTS).
+        x = ((torch.cat([left, right], dim=0).float() - self.mean.float()) / self.std.float()).to(self.mean.dtype)
+        f4, f2 = self.features(x)
+        l4, r4 = f4[:b], f4[b:]
+        l2, r2 = f2[:b], f2[b:]
+
+        hyp4 = self.coarse_hypotheses(left.device)
+        cost4 = self.coarse(concat_volume(l4, r4, hyp4.view(1, -1, 1, 1) / 4.0))
+        coarse = self.head(F.softmax(cost4.float(), dim=1), hyp4)  # [B,H/4,W/4], full-res px
+
+        # Hypotheses are built from a detached coarse map, as in cascade stereo networks: the
+        # coarse stage learns from its own loss term, not through the sampling positions.
+        coarse_half = F.interpolate(coarse.detach().unsqueeze(1), scale_factor=2.0, mode="bilinear",
+                                    align_corners=False)[:, 0]
+        hyp2 = self.refined_hypotheses(coarse_half)
+        cost2 = self.fine(concat_volume(l2, r2, hyp2 / 2.0))
+        prob2 = F.softmax(cost2.float(), dim=1)
+        refined_half = self.head(prob2, hyp2)  # [B,H/2,W/2], full-res px
+
+        refined = _upsample(refined_half, 2)
+        if not self.training:
+            if self.return_risk:
+                c = self.cfg
+                return refined, _upsample(risk_value(refined_half, prob2, hyp2, sigma=c.sigma, kernel=c.kernel), 2)
+            return refined
+        return {"coarse": _upsample(coarse, 4), "refined": refined}
+
+
+def _upsample(disp: Tensor, factor: int) -> Tensor:
+    """Bilinear upsampling of a ``[B,h,w]`` map whose values are already in full-resolution pixels."""
+    return F.interpolate(disp.unsqueeze(1), scale_factor=float(factor), mode="bilinear",
+                         align_corners=False)[:, 0]  # [:, 0], not squeeze(1): squeeze exports as ONNX If
+
+
+def build_model(preset: str = "paper", **overrides: Any) -> StereoRisk:
+    """Build a Stereo Risk network from a named preset (``paper``, ``small``, ``tiny``).
+
+    ``overrides`` replace config fields, e.g. ``build_model("small", head="expectation")``.
+    Returns an ``nn.Module`` in training mode with random weights.
+    """
+    return StereoRisk(get_config(preset, **overrides))
+
+
+def model_from_config(cfg: ModelConfig | dict[str, Any]) -> StereoRisk:
+    """Build from a :class:`ModelConfig` or its ``to_dict()`` form (as stored in checkpoints)."""
+    return StereoRisk(cfg if isinstance(cfg, ModelConfig) else ModelConfig.from_dict(cfg))

@@ -1,0 +1,654 @@
+"""The L1-risk disparity head of Stereo Risk (ICML 2024) and the expectation (L2) head.
+
+Given a discrete distribution ``p`` over sorted disparity hypotheses ``d`` for every pixel, the
+paper interpolates it into a continuous density with a kernel ``k`` of bandwidth ``sigma``,
+
+    p(x) = sum_i p_i k(x, d_i),
+
+and predicts the minimiser of the L1 risk ``F(y) = integral |y - x| p(x) dx``. ``F`` is convex, so
+the minimiser is the zero of its derivative
+
+    G(y) = dF/dy = sum_i p_i c(y - d_i),   c(t) = 2 * CDF_k(t) - 1 in [-1, 1],
+
+which for the paper's Laplacian kernel is ``c(t) = sign(t) (1 - exp(-|t| / sigma))``. ``G`` is
+non-decreasing with ``G(d_1) <= 0 <= G(d_N)``, so a bisection on ``[d_1, d_N]`` finds it
+(Algorithm 1). The backward pass does not differentiate through the bisection: the implicit
+function theorem applied to ``G(y, p) = 0`` gives
+
+    dy/dp_i = -sigma * c(y - d_i) / max(sum_j p_j w(y - d_j), 0.1)
+    dy/dd_i =  p_i w(y - d_i)     / max(sum_j p_j w(y - d_j), 0.1)
+
+with ``w(t) = 2 sigma k(t)`` (``exp(-|t|/sigma)`` for the Laplacian), the clip being the paper's.
+
+The Huber risk of the paper's loss ablation (:func:`huber_risk`) replaces ``|y - x|`` by
+``huber_beta(y - x)`` (``t^2 / (2 beta)`` for ``|t| <= beta``, else ``|t| - beta / 2``; ``beta -> 0``
+is the L1 risk, ``beta -> inf`` the expectation). Its derivative, scaled by ``1 / beta`` so that it
+stays in ``[-1, 1]`` like the L1 one, is again ``G(y) = sum_i p_i c_beta(y - d_i)`` with
+
+    c_beta(t) = E[clamp((t - X) / beta, -1, 1)] = (phi(t + beta) - phi(t - beta)) / (2 beta),
+
+``phi(t) = E|t - X|`` for ``X`` drawn from the kernel (:func:`_abs_moment`), because
+``clamp(s, -b, b) = (|s + b| - |s - b|) / 2``. ``c_beta`` is non-decreasing, so the same bisection
+and the same IFT backward apply, with ``w_beta(t) = sigma (c(t + beta) - c(t - beta)) / (2 beta)``.
+
+Units: ``disp`` and the output are in whatever unit the hypotheses use (the network uses
+full-resolution pixels); ``sigma`` and ``beta`` are in that same unit.
+"""
+
+from __future__ import annotations
+
+import math
+from contextlib import contextmanager
+from typing import Callable, Iterator
+
+import torch
+from torch import Tensor
+
+from stereorisk.config import KERNELS  # one list, also used to validate configs
+
+__all__ = ["l1_risk", "huber_risk", "expectation", "disparity_head", "risk_value", "risk_gradient_terms", "KERNELS",
+           "SOLVERS", "MAX_ADAPTIVE_ITERS", "count_iterations"]
+
+SOLVERS = ("bisect", "exact")
+
+# Hard cap for the adaptive bisection. After ~30 halvings of a bracket of a few hundred pixels the
+# bracket is below fp32 resolution, so further steps change nothing; the cap makes the loop end
+# even where |G| <= tol can never be met (fp16-rounded inputs, pathological distributions).
+MAX_ADAPTIVE_ITERS = 40
+
+# The paper clips the IFT denominator to at least 0.1 to avoid huge gradients.
+_DENOM_CLIP = 0.1
+
+
+class IterationCounts:
+    """Per-pixel step counts of the adaptive bisection (both stages, every call), collected by
+    :func:`count_iterations`: ``mean`` and ``max`` steps per pixel solve, ``pixels`` solves."""
+
+    def __init__(self) -> None:
+        self.pixels, self.total, self.max = 0, 0, 0
+
+    def add(self, counts: Tensor) -> None:
+        self.pixels += counts.numel()
+        self.total += int(counts.sum())
+        self.max = max(self.max, int(counts.max())) if counts.numel() else self.max
+
+    @property
+    def mean(self) -> float:
+        return self.total / self.pixels if self.pixels else float("nan")
+
+
+_COUNTERS: list[IterationCounts] = []
+
+
+@contextmanager
+def count_iterations() -> Iterator[IterationCounts]:
+    """Within the block, every adaptive bisection (``iters=None``) records how many halvings each
+    pixel took to reach ``|G| <= tol`` (``MAX_ADAPTIVE_ITERS`` where it never did): the paper's
+    tolerance ablation reports these counts. Off by default (counting costs a pass per step)."""
+    counts = IterationCounts()
+    _COUNTERS.append(counts)
+    try:
+        yield counts
+    finally:
+        _COUNTERS.remove(counts)
+
+
+def _check_kernel(kernel: str) -> None:
+    if kernel not in KERNELS:
+        raise ValueError(f"unknown kernel {kernel!r}; choose one of {', '.join(KERNELS)}")
+
+
+def _slope_scale(sigma: float, beta: float) -> float:
+    """How much flatter the Huber ``G`` is than the L1 one: its slope ``sum_j p_j w_j / sigma`` peaks
+    at ``~1 / max(sigma, beta)`` instead of ``1 / sigma``. The paper gives the L1 risk's tolerance
+    (0.1) and IFT-denominator clip (0.1) only; the Huber head scales both by this factor (our
+    choice), so that ``|G| <= tol`` means the same distance in pixels and a large ``beta`` keeps the
+    expectation's gradient ``d_i - y`` instead of a clipped one."""
+    return 1.0 if beta <= 0 else min(1.0, sigma / beta)
+
+
+def _kernel_terms(t: Tensor, sigma: float, kernel: str, beta: float = 0.0) -> tuple[Tensor, Tensor]:
+    """Return ``c(t) = 2 CDF(t) - 1`` and ``w(t) = 2 sigma k(t)`` for offsets ``t = y - d``;
+    with ``beta > 0`` the Huber forms ``c_beta`` and ``w_beta`` (module docstring)."""
+    if beta > 0:
+        c_hi, _ = _kernel_terms(t + beta, sigma, kernel)
+        c_lo, _ = _kernel_terms(t - beta, sigma, kernel)
+        # phi(t + b) - phi(t - b) = (|t + b| - |t - b|) + excess terms, and the first part is
+        # 2 clamp(t, -b, b): exact in fp32, where the direct difference of two ~190 px values is not.
+        up, down = (t + beta).abs(), (t - beta).abs()
+        c = t.clamp(-beta, beta) / beta + (_abs_excess(up, sigma, kernel) - _abs_excess(down, sigma, kernel)) / (2.0 * beta)
+        return c.clamp(-1.0, 1.0), (sigma / (2.0 * beta)) * (c_hi - c_lo)
+    if kernel == "laplacian":
+        e = torch.exp(-t.abs() / sigma)
+        return torch.sign(t) * (1.0 - e), e
+    z = t / sigma
+    return torch.erf(z / math.sqrt(2.0)), math.sqrt(2.0 / math.pi) * torch.exp(-0.5 * z * z)
+
+
+def _g(y: Tensor, prob: Tensor, disp: Tensor, sigma: float, kernel: str, beta: float = 0.0) -> Tensor:
+    """G(y) for y ``[B,H,W]``: ``[B,H,W]``."""
+    c, _ = _kernel_terms(y.unsqueeze(1) - disp, sigma, kernel, beta)
+    return (prob * c).sum(dim=1)
+
+
+def _clean(prob: Tensor) -> Tensor:
+    """fp32 copy with non-finite or negative probabilities set to 0 (not renormalised)."""
+    p = prob.float()
+    if torch.onnx.is_in_onnx_export():
+        # The same values without nan_to_num, which ONNX exporters lower through float64 casts
+        # (IsInf on double); twice the passes, so eager keeps nan_to_num.
+        return torch.where((p >= 0) & (p < math.inf), p, torch.zeros((), dtype=p.dtype, device=p.device))
+    return torch.nan_to_num(p, nan=0.0, posinf=0.0, neginf=0.0).clamp_min_(0.0)
+
+
+def _sanitize(prob: Tensor, disp: Tensor) -> tuple[Tensor, Tensor]:
+    """fp32 copies; non-finite or negative probabilities count as 0 and each pixel is renormalised.
+
+    A pixel with no finite mass at all becomes uniform, so its L1 risk minimiser is the median of
+    the hypotheses (for uniform spacing, the middle of the range) — finite, never NaN.
+    """
+    p = _clean(prob)
+    mass = p.sum(dim=1, keepdim=True)
+    inv = torch.where(mass > 0, 1.0 / mass.clamp_min(torch.finfo(p.dtype).tiny), torch.zeros_like(mass))
+    fill = torch.where(mass > 0, torch.zeros_like(mass), torch.full_like(mass, 1.0 / p.shape[1]))
+    return torch.addcmul(fill, p, inv), disp.float()  # one pass over the volume: p / mass, or uniform
+
+
+def _as_volume(disp: Tensor, prob: Tensor) -> Tensor:
+    """Hypotheses as a tensor broadcastable against ``prob`` ``[B,N,H,W]``."""
+    if disp.dim() == 1:
+        if disp.shape[0] != prob.shape[1]:
+            raise ValueError(f"disp has {disp.shape[0]} hypotheses but prob has {prob.shape[1]}")
+        return disp.view(1, -1, 1, 1)
+    if disp.dim() != 4 or disp.shape[1] != prob.shape[1]:
+        raise ValueError(f"disp must be [N] or [B,N,H,W] matching prob {tuple(prob.shape)}, got {tuple(disp.shape)}")
+    return disp
+
+
+def _bisect(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | None, kernel: str,
+            g: Callable[[Tensor], Tensor] | None = None, beta: float = 0.0) -> Tensor:
+    """Forward of Algorithm 1 on sanitised fp32 inputs; returns ``y`` ``[B,H,W]``.
+
+    ``g`` evaluates ``G`` at ``y`` ``[B,H,W]``; by default directly, a pass over all hypotheses
+    (:func:`_g`), for uniform Laplacian grids from prefix sums (:func:`_fast_g`).
+
+    ``iters=K``: exactly K halvings with ``torch.where`` and no data-dependent control flow (the
+    form exporters unroll into static graph ops), then one regula-falsi step inside the final
+    bracket: ``y = lo + (hi - lo) * G(lo) / (G(lo) - G(hi))``, with ``G(lo) <= 0 <= G(hi)`` tracked
+    through the halvings. The result stays inside the bracket (so within ``(d_N - d_1) / 2^K`` of the
+    root, and in practice far closer) and, unlike a bracket midpoint, is a continuous function of
+    ``prob``: a halving decision that flips between two runtimes because ``G(mid)`` is ~0 lands on
+    the same answer either way, so exported graphs agree with eager PyTorch to float precision.
+    ``iters=None``: Algorithm 1 as published — each pixel stops at the first midpoint with
+    ``|G| <= tol`` (its output is that midpoint) — with a hard cap of ``MAX_ADAPTIVE_ITERS``.
+    """
+    if g is None:
+        g = lambda y: _g(y, prob, disp, sigma, kernel, beta)  # noqa: E731
+    shape = (prob.shape[0],) + tuple(prob.shape[2:])
+    lo = disp.amin(dim=1).expand(shape)  # [B,H,W]; sorted hypotheses, so d_1 and d_N
+    hi = disp.amax(dim=1).expand(shape)
+    if iters is not None:
+        g_lo = g(lo)  # <= 0
+        g_hi = g(hi)  # >= 0
+        for _ in range(iters):
+            mid = 0.5 * (lo + hi)
+            g_mid = g(mid)
+            right = g_mid > 0
+            hi, g_hi = torch.where(right, mid, hi), torch.where(right, g_mid, g_hi)
+            lo, g_lo = torch.where(right, lo, mid), torch.where(right, g_lo, g_mid)
+        span = g_hi - g_lo
+        t = torch.where(span > 0, -g_lo / span.clamp_min(torch.finfo(span.dtype).tiny), torch.full_like(span, 0.5))
+        return lo + t.clamp(0.0, 1.0) * (hi - lo)
+    out = 0.5 * (lo + hi)
+    done = torch.zeros(shape, dtype=torch.bool, device=prob.device)
+    steps = torch.full(shape, MAX_ADAPTIVE_ITERS, dtype=torch.int32, device=prob.device) if _COUNTERS else None
+    for i in range(MAX_ADAPTIVE_ITERS):
+        mid = 0.5 * (lo + hi)
+        g_mid = g(mid)
+        newly = ~done & (g_mid.abs() <= tol)
+        out = torch.where(done, out, mid)
+        done = done | newly
+        if steps is not None:
+            steps = torch.where(newly, torch.full_like(steps, i + 1), steps)
+        if bool(done.all()):
+            break
+        right = g_mid > 0
+        hi = torch.where(right, mid, hi)
+        lo = torch.where(right, lo, mid)
+    for counter in _COUNTERS:
+        counter.add(steps)
+    return out
+
+
+# --- Laplacian kernel on uniform grids: prefix sums in fp32 ------------------------------------
+#
+# With ``d_k = d_0 + k D``, ``r = exp(-D / sigma) <= 1`` and (for unnormalised p of mass M)
+#   C_k = sum_{i<=k} p_i,   A_k = sum_{i<=k} p_i r^(k-i),   B_k = sum_{i>=k} p_i r^(i-k),
+# G on [d_k, d_(k+1)] is, with u = exp(-(y - d_k) / sigma) in [r, 1],
+#   M G(y) = (2 C_k - M) - A_k u + r B_(k+1) / u,   and at the node:  M G(d_k) = 2 C_k - M - A_k + r B_(k+1).
+# Every term is a probability times a power of r in [0, 1]: nothing overflows and nothing cancels,
+# so the sums hold in fp32 over any range (the older float64 form rescaled cumulative sums by
+# exp(+-k D / sigma), which leaves fp32's range beyond ~88 sigma: 192 px at sigma 1.1 is 175).
+
+
+def _grid(disp: Tensor, sigma: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(d0, D, a, r)`` of a uniform grid ``[1,N,1,1]`` or ``[B,N,H,W]``, each ``[.,1,.,.]``; ``a = D / sigma``."""
+    d0 = disp[:, :1]
+    step = (disp[:, 1:2] - d0).clamp_min(0.0)
+    a = step / sigma
+    return d0, step, a, torch.exp(-a)
+
+
+def _is_shared(disp: Tensor) -> bool:
+    """``[1,N,1,1]``: one grid for all pixels. The spatial sizes are tested first: for a per-pixel
+    grid they settle it without a test on the batch size, which torch.export would otherwise freeze."""
+    return disp.shape[2] == 1 and disp.shape[3] == 1 and disp.shape[0] == 1
+
+
+def _powers(a: Tensor, steps: Tensor, mask: Tensor) -> Tensor:
+    """``exp(-steps * a)`` where ``mask``, else 0 (``steps`` clamped so masked entries cannot overflow)."""
+    return torch.where(mask, torch.exp(-steps.clamp_min(0.0) * a), torch.zeros((), dtype=a.dtype, device=a.device))
+
+
+def _block_size(n: int, target: float) -> int:
+    """A divisor of ``n`` near ``target`` (no padding copy), else ``ceil(target)``; at least 2."""
+    divisors = [b for b in range(2, n + 1) if n % b == 0 and target / 2 <= b <= 2 * target]
+    return min(divisors, key=lambda b: abs(b - target)) if divisors else max(2, math.ceil(target))
+
+
+def _inside(a: Tensor, b: int) -> Tensor:
+    """``[3b, b]``: rows ``k`` of C, A and B summed over one block of ``b`` hypotheses (column ``i``)."""
+    m = torch.arange(b, device=a.device, dtype=a.dtype)
+    diff = m.view(-1, 1) - m.view(1, -1)  # k - i
+    lower, upper = diff >= 0, diff <= 0
+    return torch.cat([lower.to(a.dtype), _powers(a, diff, lower), _powers(a, -diff, upper)])
+
+
+def _left_mul(mat: Tensor, x: Tensor) -> Tensor:
+    """``mat`` ``[K, N]`` times every ``x[i]`` ``[N, HW]`` of ``x`` ``[I, N, HW]``: ``[I, K, HW]``.
+
+    ``bmm`` on an explicitly expanded ``mat``: ``torch.matmul`` broadcasts a 2-D left operand by a
+    reshape that torch.export guards on ``I == 1``, freezing the batch size of a dynamic export.
+    """
+    return torch.bmm(mat.expand(x.shape[0], -1, -1), x)
+
+
+def _blockwise(mat: Tensor, q: Tensor) -> Tensor:
+    """``mat`` ``[K, b]`` applied to every block of ``q`` ``[B, nb, b, HW]``: ``[B, nb, K, HW]``."""
+    bsz, nb, b, hw = q.shape
+    return _left_mul(mat, q.reshape(bsz * nb, b, hw)).view(bsz, nb, mat.shape[0], hw)
+
+
+class _Blocks:
+    """A grid shared by all pixels, split into ``nb`` blocks of ``b`` hypotheses (default ``b ~ sqrt(N)``).
+
+    One matmul with a fixed ``[3, b]`` matrix sums each block; fixed ``[nb, nb]`` matrices (a banded
+    Toeplitz product, no loop) carry the sums across blocks: ``c_end``/``a_end`` are ``C``/``A`` at
+    each block's last node, ``b_start`` is ``B`` at its first, all ``[B, nb, HW]``; ``mass`` ``[B,1,HW]``.
+    ``incoming`` ``[B, nb, 3, HW]`` holds what each block receives from the others: ``C_(s-1)``,
+    ``A_(s-1)`` (0 for the first block) and ``B_(e+1)`` (0 for the last).
+    """
+
+    def __init__(self, p: Tensor, a: Tensor, b: int | None = None) -> None:
+        bsz, n, h, w = p.shape
+        self.n, self.b = n, b or _block_size(n, math.sqrt(n))
+        self.nb = nb = -(-n // self.b)
+        b = self.b
+        q = p.reshape(bsz, n, h * w)
+        if nb * b != n:  # zero-probability hypotheses past the end change no sum
+            q = torch.cat([q, q.new_zeros(bsz, nb * b - n, h * w)], dim=1)
+        self.q = q.view(bsz, nb, b, h * w)
+        self.a = a
+        dt = p.dtype
+        m = torch.arange(b, device=p.device, dtype=dt)
+        ends = torch.stack([torch.ones_like(m), torch.exp(-(b - 1 - m) * a), torch.exp(-m * a)])  # [3, b]
+        sums = _blockwise(ends, self.q)  # [B, nb, 3, HW]: mass, A at the block's end, B at its start
+        j = torch.arange(nb, device=p.device, dtype=dt)
+        jd = j.view(-1, 1) - j.view(1, -1)  # j - m
+        self.c_end = _left_mul((jd >= 0).to(dt), sums[:, :, 0])
+        self.a_end = _left_mul(_powers(a, b * jd, jd >= 0), sums[:, :, 1])
+        self.b_start = _left_mul(_powers(a, -b * jd, jd <= 0), sums[:, :, 2])
+        self.mass = self.c_end[:, -1:]
+        zero = torch.zeros_like(self.mass)
+        self.incoming = torch.stack([torch.cat([zero, self.c_end[:, :-1]], 1), torch.cat([zero, self.a_end[:, :-1]], 1),
+                                     torch.cat([self.b_start[:, 1:], zero], 1)], 2)
+
+    def node_matrix(self) -> Tensor:
+        """``[3b, b + 3]``: a block's hypotheses and its ``incoming`` sums -> ``C``, ``A``, ``B`` at its nodes.
+
+        ``C_(s+m) = C_(s-1) + local``, ``A_(s+m) = local + r^(m+1) A_(s-1)``, ``B_(s+m) = local + r^(b-m) B_(e+1)``.
+        """
+        b, a = self.b, self.a
+        m = torch.arange(b, device=a.device, dtype=a.dtype)
+        one, none = torch.ones_like(m), torch.zeros_like(m)
+        carry = torch.cat([torch.stack([one, none, none], 1), torch.stack([none, torch.exp(-(m + 1) * a), none], 1),
+                           torch.stack([none, none, torch.exp(-(b - m) * a)], 1)])  # [3b, 3]
+        return torch.cat([_inside(a, b), carry], 1)
+
+    def block_of_root(self, r: Tensor) -> Tensor:
+        """Index ``j*`` ``[B,1,HW]`` of the block whose span ``[d_(s-1), d_e]`` holds the root."""
+        g_end = 2.0 * self.c_end - self.mass - self.a_end + r * self.incoming[:, :, 2]  # M G at every block's last node
+        return (g_end <= 0).sum(dim=1, keepdim=True).clamp_max(self.nb - 1)
+
+    def nodes_in(self, j: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        """``C_k``, ``A_k``, ``B_(k+1)`` for the ``b + 1`` nodes ``k = s-1 .. e`` of block ``j`` ``[B,1,HW]``.
+
+        Each ``[B, b+1, HW]``; the first row (``k = s - 1``, the previous block's end) is 0 for ``j = 0``.
+        """
+        b = self.b
+        inc = self.incoming.gather(1, j.unsqueeze(2).expand(-1, -1, 3, -1))[:, 0]  # [B, 3, HW]
+        qj = self.q.gather(1, j.unsqueeze(2).expand(-1, -1, b, -1))[:, 0]  # [B, b, HW]
+        rows = _left_mul(self.node_matrix(), torch.cat([qj, inc], 1))  # [B, 3b, HW]
+        return (torch.cat([inc[:, :1], rows[:, :b]], 1), torch.cat([inc[:, 1:2], rows[:, b:2 * b]], 1),
+                torch.cat([rows[:, 2 * b:], inc[:, 2:]], 1))
+
+
+def _scan_nodes(p: Tensor, r: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """``(C, A, B, M)`` at every node of per-pixel grids, ``[B,N,H,W]`` each (``M`` ``[B,1,H,W]``).
+
+    The recurrences ``C_k = C_(k-1) + p_k``, ``A_k = p_k + r A_(k-1)``, ``B_k = p_k + r B_(k+1)`` as
+    an elementwise scan: the refined stage has few hypotheses, each with its own spacing ``r``.
+    """
+    qs = p.unbind(1)
+    r0 = r[:, 0]
+    c, aa, bb = [qs[0]], [qs[0]], [qs[-1]]
+    for k in range(1, len(qs)):
+        c.append(c[-1] + qs[k])
+        aa.append(torch.addcmul(qs[k], r0, aa[-1]))
+    for k in range(len(qs) - 2, -1, -1):
+        bb.append(torch.addcmul(qs[k], r0, bb[-1]))
+    return torch.stack(c, 1), torch.stack(aa, 1), torch.stack(bb[::-1], 1), c[-1].unsqueeze(1)
+
+
+def _node_sums(p: Tensor, disp: Tensor, r: Tensor, a: Tensor) -> Callable[[Tensor], tuple[Tensor, Tensor, Tensor]]:
+    """``k -> (C_k, A_k, B_(k+1))`` for node indices ``k`` ``[B,1,H,W]`` (int64, ``<= N-2``), each ``[B,1,H,W]``.
+
+    Shared grids: one batched matmul per block of ``b`` hypotheses gives every node's sums, the
+    block's incoming sums (:class:`_Blocks`) entering as three extra input rows, so no further
+    volume-sized addition is made; the nodes are then gathered where the blocks lay them out.
+    Per-pixel grids: :func:`_scan_nodes` and gathers.
+    """
+    bsz, n, h, w = p.shape
+    if not _is_shared(disp):
+        c, aa, bb, _ = _scan_nodes(p, r)
+        return lambda k: (c.gather(1, k), aa.gather(1, k), bb.gather(1, k + 1))
+    blk = _Blocks(p, a.reshape(()))
+    b, nb = blk.b, blk.nb
+    rows = _blockwise(blk.node_matrix(), torch.cat([blk.q, blk.incoming], 2))
+    rows = rows.view(bsz, nb * 3 * b, h * w)  # block j: C rows, then A rows, then B rows
+
+    def at(k: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+        kf = k.view(bsz, 1, h * w)
+        j = torch.div(kf, b, rounding_mode="floor")
+        base = kf + j * (2 * b)  # j * 3b + m
+        k1 = kf + 1
+        base1 = k1 + torch.div(k1, b, rounding_mode="floor") * (2 * b)
+        return tuple(rows.gather(1, i).view(bsz, 1, h, w) for i in (base, base + b, base1 + 2 * b))
+
+    return at
+
+
+def _interval_root(c: Tensor, a: Tensor, b_next: Tensor, mass: Tensor, r: Tensor) -> Tensor:
+    """``u`` in ``[r, 1]`` solving ``A u^2 - (2C - M) u - r B = 0`` (``G = 0`` on one interval).
+
+    The positive root in the form without cancellation for either sign of ``2C - M``.
+    """
+    rr = r.expand_as(c)
+    lin = 2.0 * c - mass
+    sq = torch.sqrt(lin * lin + 4.0 * a * rr * b_next)
+    tiny = torch.finfo(c.dtype).tiny
+    u = torch.where(lin >= 0, (lin + sq) / (2.0 * a).clamp_min(tiny), 2.0 * rr * b_next / (sq - lin).clamp_min(tiny))
+    return torch.minimum(torch.maximum(u, rr), torch.ones_like(u))
+
+
+def _exact(p: Tensor, disp: Tensor, sigma: float) -> Tensor:
+    """Closed-form minimiser for the Laplacian kernel on a uniform grid (shared or per pixel); ``[B,H,W]``.
+
+    ``p`` ``[B,N,H,W]`` non-negative, not necessarily normalised (a pixel without mass gets the
+    middle of its range, the median of a uniform distribution); ``disp`` ``[1,N,1,1]`` or
+    ``[B,N,H,W]``, uniformly spaced per pixel, ``N >= 2``.
+
+    ``G(d_k)`` is non-decreasing in ``k``, so the root lies in the interval ``[d_k*, d_(k*+1)]`` with
+    ``G(d_k*) <= 0 < G(d_(k*+1))``, where ``G = 0`` is a quadratic in ``u = exp(-(y - d_k*) / sigma)``
+    (:func:`_interval_root`) and ``y = d_k* - sigma ln u``. A shared grid finds ``k*`` in two levels
+    (the block from block sums, then the node inside that block from its ``b`` hypotheses), so the
+    volume is read about once; a per-pixel grid counts the nodes with ``G <= 0``. fp32 throughout,
+    standard ops only (matmul, gather), so every runtime runs the exported graph.
+    """
+    bsz, n, h, w = p.shape
+    d0, step, a, r = _grid(disp, sigma)
+    if _is_shared(disp):
+        blk = _Blocks(p, a.reshape(()))
+        r = r.reshape(1, 1, 1)
+        j = blk.block_of_root(r)
+        c, aa, bn = blk.nodes_in(j)  # nodes s-1 .. e
+        mass = blk.mass
+        g = 2.0 * c[:, 1:] - mass - aa[:, 1:] + r * bn[:, 1:]  # M G at s .. e
+        k = j * blk.b - 1 + (g <= 0).sum(dim=1, keepdim=True)  # G(d_k) <= 0 < G(d_(k+1))
+        k = k.clamp(0, n - 2)
+        t = k - (j * blk.b - 1)
+        ck, ak, bk = c.gather(1, t), aa.gather(1, t), bn.gather(1, t)
+        k, ck, ak, bk, mass = (x.view(bsz, 1, h, w) for x in (k, ck, ak, bk, mass))
+        r = r.view(1, 1, 1, 1)
+    else:
+        c, aa, bb, mass = _scan_nodes(p, r)
+        g = 2.0 * c[:, :-1] - mass - aa[:, :-1] + r * bb[:, 1:]  # M G at nodes 0 .. N-2
+        k = ((g <= 0).sum(dim=1, keepdim=True) - 1).clamp(0, n - 2)
+        ck, ak, bk = c.gather(1, k), aa.gather(1, k), bb.gather(1, k + 1)
+    u = _interval_root(ck, ak, bk, mass, r)
+    y = d0 + k.to(p.dtype) * step - sigma * torch.log(u)
+    middle = d0 + 0.5 * (n - 1) * step
+    return torch.where(mass > 0, y, middle)[:, 0]
+
+
+def _fast_g(p: Tensor, disp: Tensor, sigma: float) -> Callable[[Tensor], Tensor]:
+    """``y -> G(y)`` from prefix sums (uniform grid, Laplacian kernel, ``p`` normalised): three
+    gathers and a few elementwise ops on ``[B,H,W]`` per call instead of a pass over all hypotheses.
+
+    Every node's sums are made once (:func:`_node_sums`). Keeping only block-level sums and
+    gathering each call's block instead was measured slower on this CPU.
+    """
+    n = p.shape[1]
+    d0, step, a, r = _grid(disp, sigma)
+    at = _node_sums(p, disp, r, a)
+    safe = torch.where(step > 0, step, torch.ones_like(step))
+
+    def g(y: Tensor) -> Tensor:
+        yv = y.unsqueeze(1)
+        k = torch.floor((yv - d0) / safe).clamp(0, n - 2).to(torch.int64)  # the interval holding y
+        u = torch.exp(-(yv - (d0 + k.to(y.dtype) * step)) / sigma)
+        ck, ak, bk = at(k)
+        return (2.0 * ck - 1.0 - ak * u + r * bk / u)[:, 0]
+
+    return g
+
+
+def _solve(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | None, kernel: str, solver: str,
+           uniform: bool = False, beta: float = 0.0) -> Tensor:
+    """The minimiser ``[B,H,W]`` of normalised fp32 ``prob`` on hypotheses ``disp`` (volume form)."""
+    if beta > 0:  # Huber risk: the direct G (the prefix sums hold for the L1 risk only)
+        return _bisect(prob, disp, sigma, tol * _slope_scale(sigma, beta), iters, kernel, beta=beta)
+    if solver == "exact":
+        return _exact(prob, disp, sigma)
+    if uniform and kernel == "laplacian" and prob.shape[1] >= 2:
+        return _bisect(prob, disp, sigma, tol, iters, kernel, g=_fast_g(prob, disp, sigma))
+    return _bisect(prob, disp, sigma, tol, iters, kernel)
+
+
+def risk_gradient_terms(y: Tensor, prob: Tensor, disp: Tensor, sigma: float, kernel: str,
+                        beta: float = 0.0) -> tuple[Tensor, Tensor]:
+    """IFT derivatives ``dy/dp`` and ``dy/dd``, both ``[B,N,H,W]``, at the minimiser ``y`` ``[B,H,W]``
+    (``beta > 0``: of the Huber risk)."""
+    c, w = _kernel_terms(y.unsqueeze(1) - disp, sigma, kernel, beta)
+    denom = (prob * w).sum(dim=1, keepdim=True).clamp_min(_DENOM_CLIP * _slope_scale(sigma, beta))
+    return -sigma * c / denom, prob * w / denom
+
+
+class _L1Risk(torch.autograd.Function):
+    """Bisection forward, implicit-function-theorem backward (no gradient through the steps)."""
+
+    @staticmethod
+    def forward(ctx, prob, disp, sigma, tol, iters, kernel, solver, uniform, beta):  # noqa: D401 - autograd signature
+        p, d = _sanitize(prob.detach(), disp.detach())
+        d = _as_volume(d, p)
+        y = _solve(p, d, sigma, tol, iters, kernel, solver, uniform, beta)
+        ctx.save_for_backward(y, p, d)
+        ctx.cfg = (sigma, kernel, disp.dim(), tuple(disp.shape), beta)
+        return y
+
+    @staticmethod
+    def backward(ctx, grad_y):
+        y, p, d = ctx.saved_tensors
+        sigma, kernel, disp_dim, disp_shape, beta = ctx.cfg
+        dy_dp, dy_dd = risk_gradient_terms(y, p, d, sigma, kernel, beta)
+        g = grad_y.float().unsqueeze(1)
+        grad_p = grad_d = None
+        if ctx.needs_input_grad[0]:
+            grad_p = g * dy_dp
+        if ctx.needs_input_grad[1]:
+            grad_d = g * dy_dd
+            if disp_dim == 1:  # shared hypotheses: sum over batch and pixels
+                grad_d = grad_d.sum(dim=(0, 2, 3)).reshape(disp_shape)
+        return grad_p, grad_d, None, None, None, None, None, None, None
+
+
+def l1_risk(
+    prob: Tensor,
+    disp: Tensor,
+    *,
+    sigma: float = 1.1,
+    tol: float = 0.1,
+    iters: int | None = None,
+    kernel: str = "laplacian",
+    solver: str = "bisect",
+    uniform: bool = False,
+    beta: float = 0.0,
+) -> Tensor:
+    """Minimise the continuous L1 risk of each pixel's disparity distribution.
+
+    Args:
+        prob: ``[B,N,H,W]`` probabilities over N hypotheses (a softmax over dim 1). Any dtype; the
+            computation runs in fp32 even under autocast. Non-finite or negative entries count as 0
+            and every pixel is renormalised; a pixel with no valid mass is treated as uniform.
+        disp: hypotheses sorted ascending, ``[N]`` (shared by all pixels) or ``[B,N,H,W]`` (per pixel),
+            e.g. in full-resolution pixels.
+        sigma: kernel bandwidth, in the unit of ``disp`` (paper: 1.1).
+        tol: stopping tolerance on ``|G|`` for the adaptive bisection (paper: 0.1).
+        iters: ``None`` for the adaptive bisection of Algorithm 1 (capped at ``MAX_ADAPTIVE_ITERS``
+            steps); an int K for exactly K unrolled steps with no data-dependent control flow, then
+            a regula-falsi step in the final bracket (the exportable form; 11 steps put a 192 px
+            range within 0.05 px of the minimiser).
+        kernel: ``"laplacian"`` (the paper's) or ``"gaussian"`` (the paper's kernel ablation).
+        solver: ``"bisect"`` (Algorithm 1, the paper's) or ``"exact"``: the closed-form minimiser
+            (Laplacian kernel, hypotheses uniformly spaced per pixel, as both network stages use; no
+            iterations, ``tol``/``iters`` unused). Both share the IFT backward. Both run in fp32:
+            no float64 op, so exported graphs run on every runtime (TensorRT has no float64).
+        beta: 0 for the L1 risk; ``> 0`` minimises the Huber risk instead (:func:`huber_risk`).
+        uniform: the caller guarantees uniformly spaced hypotheses (shared or per pixel; the
+            network's grids are). The bisection with the Laplacian kernel then evaluates ``G`` in
+            closed form from prefix sums (the same values, ~10x faster for 192 hypotheses) instead
+            of a pass over all hypotheses per step. ``solver="exact"`` always assumes it.
+
+    Returns:
+        ``[B,H,W]`` fp32 disparity in the unit of ``disp``, inside ``[d_1, d_N]``. Differentiable with
+        respect to ``prob`` (and ``disp``) through the implicit-function-theorem gradient.
+    """
+    _check_kernel(kernel)
+    if prob.dim() != 4:
+        raise ValueError(f"prob must be [B,N,H,W], got shape {tuple(prob.shape)}")
+    if iters is not None and iters < 1:
+        raise ValueError(f"iters must be a positive integer or None, got {iters}")
+    if sigma <= 0:
+        raise ValueError(f"sigma must be > 0, got {sigma}")
+    if solver not in SOLVERS:
+        raise ValueError(f"unknown solver {solver!r}; choose one of {', '.join(SOLVERS)}")
+    if solver == "exact" and (kernel != "laplacian" or prob.shape[1] < 2):
+        raise ValueError("solver='exact' needs the Laplacian kernel and at least 2 hypotheses")
+    if not (isinstance(beta, (int, float)) and math.isfinite(beta) and 0 <= beta <= 1024):
+        raise ValueError(f"beta must be a number in [0, 1024], got {beta!r}")
+    if beta > 0 and solver != "bisect":
+        raise ValueError("the Huber risk has no closed-form solver: use solver='bisect'")
+    beta = float(beta)
+    with torch.autocast(device_type=prob.device.type, enabled=False):
+        needs_grad = torch.is_grad_enabled() and (prob.requires_grad or disp.requires_grad)
+        if needs_grad:
+            return _L1Risk.apply(prob, disp, float(sigma), float(tol), iters, kernel, solver, bool(uniform), beta)
+        # Inference / export: plain tensor ops, so tracers see (and unroll) the bisection itself.
+        if solver == "exact":  # works on unnormalised mass: one pass less
+            return _exact(_clean(prob), _as_volume(disp.float(), prob), float(sigma))
+        p, d = _sanitize(prob, disp)
+        return _solve(p, _as_volume(d, p), float(sigma), float(tol), iters, kernel, solver, bool(uniform), beta)
+
+
+def huber_risk(prob: Tensor, disp: Tensor, *, beta: float, sigma: float = 1.1, tol: float = 0.1,
+               iters: int | None = None, kernel: str = "laplacian") -> Tensor:
+    """Minimise the continuous Huber risk ``integral huber_beta(y - x) p(x) dx`` per pixel (the
+    paper's loss ablation: ``beta`` 1, 4, 10 px between the L1 risk, ``beta -> 0``, and the
+    expectation, ``beta -> inf``).
+
+    The bisection of :func:`l1_risk` on the Huber derivative (module docstring) with the same
+    stopping rule (``|G| <= tol``, ``G`` in ``[-1, 1]``; ``tol`` scaled by ``min(1, sigma / beta)``,
+    :func:`_slope_scale`), the same fixed-``iters`` exportable form
+    and the same implicit-function-theorem backward. ``prob`` ``[B,N,H,W]``, ``disp`` ``[N]`` or
+    ``[B,N,H,W]`` sorted; ``beta > 0`` and ``sigma`` in the unit of ``disp``. Returns ``[B,H,W]`` fp32.
+    """
+    if not (isinstance(beta, (int, float)) and beta > 0):
+        raise ValueError(f"the Huber risk needs beta > 0, got {beta!r}")
+    return l1_risk(prob, disp, sigma=sigma, tol=tol, iters=iters, kernel=kernel, beta=beta)
+
+
+def disparity_head(prob: Tensor, disp: Tensor, cfg, *, uniform: bool = True) -> Tensor:
+    """The head a network config names (``cfg.head``: risk | huber | expectation, with its
+    ``kernel``, ``sigma``, ``tol``, ``iters``, ``solver``, ``beta``): ``[B,N,h,w]`` -> ``[B,h,w]``.
+    ``uniform``: the hypotheses are uniformly spaced (both Stereo Risk grids, the published networks' 1 px grid)."""
+    if cfg.head == "expectation":
+        return expectation(prob, disp)
+    beta = float(cfg.beta) if cfg.head == "huber" else 0.0
+    return l1_risk(prob, disp, sigma=cfg.sigma, tol=cfg.tol, iters=cfg.iters, kernel=cfg.kernel,
+                   solver="bisect" if beta > 0 else cfg.solver, uniform=uniform, beta=beta)
+
+
+def _abs_excess(a: Tensor, sigma: float, kernel: str) -> Tensor:
+    """``phi(a) - a`` for ``a >= 0``: what the kernel adds to ``|a|`` (small and decaying, so
+    differences of ``phi`` far from 0 lose nothing to cancellation)."""
+    if kernel == "laplacian":
+        return sigma * torch.exp(-a / sigma)
+    z = a / sigma
+    return sigma * math.sqrt(2.0 / math.pi) * torch.exp(-0.5 * z * z) - a * torch.special.erfc(z / math.sqrt(2.0))
+
+
+def _abs_moment(t: Tensor, sigma: float, kernel: str) -> Tensor:
+    """``phi(t) = E|t - X|`` for ``X`` drawn from the kernel centred at 0 (the antiderivative of ``c``)."""
+    a = t.abs()
+    return a + _abs_excess(a, sigma, kernel)
+
+
+def risk_value(y: Tensor, prob: Tensor, disp: Tensor, *, sigma: float = 1.1, kernel: str = "laplacian") -> Tensor:
+    """The continuous L1 risk ``F(y) = integral |y - x| p(x) dx`` at ``y`` ``[B,H,W]``; ``[B,H,W]`` fp32.
+
+    At the L1-risk minimiser (:func:`l1_risk`'s output) this is each pixel's minimum risk: the
+    expected absolute disparity error under the network's own distribution, in the unit of
+    ``disp`` (full-resolution pixels in the network). Low where one sharp mode dominates, high for
+    broad or multi-modal distributions, so it serves as a per-pixel confidence. Unlike the
+    minimiser, the minimum value is a continuous function of ``prob`` even where two modes have
+    equal mass. ``prob``/``disp`` as for :func:`l1_risk` (sanitised the same way).
+    """
+    _check_kernel(kernel)
+    with torch.autocast(device_type=prob.device.type, enabled=False):
+        p, d = _sanitize(prob, disp)
+        d = _as_volume(d, p)
+        return (p * _abs_moment(y.float().unsqueeze(1) - d, float(sigma), kernel)).sum(dim=1)
+
+
+def expectation(prob: Tensor, disp: Tensor) -> Tensor:
+    """The expectation head ``sum_i p_i d_i`` (the squared-L2 risk minimiser), ``[B,H,W]`` fp32.
+
+    ``prob`` ``[B,N,H,W]``; ``disp`` ``[N]`` or ``[B,N,H,W]``. Runs in fp32 under autocast. Unlike
+    :func:`l1_risk`, inputs are not sanitised: a NaN probability propagates, as in every public
+    expectation-head implementation, so that training notices it.
+    """
+    if prob.dim() != 4:
+        raise ValueError(f"prob must be [B,N,H,W], got shape {tuple(prob.shape)}")
+    with torch.autocast(device_type=prob.device.type, enabled=False):
+        p = prob.float()
+        return (p * _as_volume(disp.float(), p)).sum(dim=1)

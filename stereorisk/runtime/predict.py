@@ -1,0 +1,294 @@
+"""One prediction interface shared by infer, eval and submit: an RGB pair in, a disparity map out,
+padded to the model's multiple of 32 and cropped back — never resized.
+
+Importing this module imports no torch: exported ``.onnx`` models run through onnxruntime on
+numpy arrays; ``.pt`` checkpoints (and ``.ts`` / ``.pt2`` files) import torch when opened.
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from stereorisk.runtime import (EXPORTED_SUFFIXES, MAX_ITERS, MIN_SIZE, PRECISIONS, ContractError, DeviceError, Padding, check_memory, check_pair,
+                                cpu_supports_bf16, open_exported, torch_device)
+from stereorisk.runtime.sgbm import NAME as SGBM_NAME, SGBM
+
+# Official ACVNet/GwcNet checkpoints are .ckpt (their main.py), .pth or .tar files (stereorisk.nn.official).
+CHECKPOINT_SUFFIXES = (".pt", ".ckpt", ".pth", ".tar")
+MODEL_SUFFIXES = (*CHECKPOINT_SUFFIXES, *EXPORTED_SUFFIXES)
+# The model that ships inside the package (recipe ``default-model``), used when no model is given.
+DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "default.onnx"  # stereorisk/models
+# Unrolled bisection steps of an export (``stereorisk export --iters``, 11 resolve 192 px to 0.05 px);
+# a checkpoint runs the same fixed-step head by default, so a .pt and its export agree.
+EXPORT_ITERS = 11
+TRAIN_EXTRA_HINT = "pip install 'stereorisk[train]'"
+
+__all__ = ["MIN_SIZE", "ContractError", "DeviceError", "Predictor", "default_model", "require_torch"]
+
+
+def require_torch(what: str):
+    """``import torch``, or a ``ValueError`` naming the extra that brings it."""
+    try:
+        import torch
+    except ImportError:
+        raise ValueError(f"{what} needs PyTorch, which this install lacks: {TRAIN_EXTRA_HINT} "
+                         "(an exported .onnx model runs without it)") from None
+    return torch
+
+
+def split_model_spec(spec: str | Path) -> tuple[str | None, Path]:
+    """``acvnet:PATH`` -> ``("acvnet", PATH)``: a published network's checkpoint
+    (:data:`~stereorisk.config.ARCHS`); any other spec -> ``(None, Path(spec))``."""
+    from stereorisk.config import ARCHS
+
+    arch, sep, rest = str(spec).partition(":")
+    return (arch, Path(rest)) if sep and arch in ARCHS else (None, Path(spec))
+
+
+def parse_iters(value: str | int | None) -> int | None | str:
+    """``--iters``: a positive number of fixed bisection steps, ``adaptive`` (the paper's Algorithm 1,
+    tolerance-stopped), or None (the default: the export's fixed steps)."""
+    if value is None or isinstance(value, int):
+        return value
+    if str(value).lower() == "adaptive":
+        return "adaptive"
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if not 1 <= n <= MAX_ITERS:  # 11 steps resolve 192 px to 0.05 px; a huge count only hangs the run
+        raise ValueError(f"--iters must be 1-{MAX_ITERS} bisection steps or 'adaptive', got {value!r}")
+    return n
+
+
+# The test-time head options of a checkpoint (an exported model has them built in).
+HEAD_FLAGS = "--head/--iters/--solver/--kernel/--sigma/--tol/--beta"
+
+
+class Predictor:
+    """Wraps a network: ``predictor(left, right)`` with uint8 RGB ``[H,W,3]`` arrays of equal size
+    returns float32 disparity ``[H,W]`` in pixels of the input resolution; ``predictor.predict``
+    returns ``(disparity, risk)``, ``risk`` ``[H,W]`` (px) only when built with ``risk=True``.
+
+    ``net``: a callable mapping padded float32 numpy arrays ``[1,3,H,W]`` (0-255) to ``[1,H,W]`` (or,
+    with ``risk``, to a ``(disparity, risk)`` pair), or a :class:`~stereorisk.nn.model.StereoRisk`
+    network (run with torch on ``device``). ``info`` describes the model (path, format, preset,
+    head, iterations) for reports.
+    """
+
+    def __init__(self, net, *, device: Any = "cpu", info: dict[str, Any] | None = None, risk: bool = False,
+                 precision: str = "fp32") -> None:
+        self.risk = risk
+        torch = sys.modules.get("torch")  # a torch network implies torch is imported already
+        if torch is not None and isinstance(net, torch.nn.Module):
+            net, net_info = _torch_runner(net, torch.device(device), risk, precision)
+            info = {**net_info, **(info or {})}
+        self.net = net
+        self.info = info or {}
+
+    @classmethod
+    def from_path(cls, path: str | Path, *, device: str = "cpu", threads: int | None = None,
+                  head: str | None = None, iters: int | str | None = None, solver: str | None = None,
+                  kernel: str | None = None, sigma: float | None = None, tol: float | None = None,
+                  beta: float | None = None, risk: bool | str = False, precision: str = "fp32",
+                  max_disp: float | None = None, trust_model: bool = False) -> "Predictor":
+        """Load a model file: a ``.pt`` checkpoint from ``stereorisk train``, an official ACVNet/GwcNet
+        checkpoint (``acvnet:PATH``, ``gwcnet-g:PATH``, ``gwcnet-gc:PATH``, or a bare path recognised
+        from its keys; :mod:`stereorisk.nn.official`), or an exported ``.onnx`` (onnxruntime), ``.ts``
+        (TorchScript) or ``.pt2`` (torch.export) from ``stereorisk export``; the word ``sgbm`` gives
+        OpenCV's StereoSGBM baseline (:class:`~stereorisk.runtime.sgbm.SGBM`, same interface).
+
+        ``device``: ``auto`` (CUDA when available), ``cpu`` or ``cuda`` (a :class:`DeviceError` when
+        CUDA cannot be had); ``threads``: intra-op threads (default: the runtime's choice).
+        ``iters`` (checkpoints): fixed bisection steps, default :data:`EXPORT_ITERS` like an export,
+        or ``"adaptive"`` for the paper's tolerance-stopped Algorithm 1.
+        ``head``/``solver``/``kernel``/``sigma``/``tol``/``beta`` (checkpoints): the test-time disparity
+        head (risk, huber or expectation) and its settings (default: the checkpoint's; official
+        networks: ``expectation``, their own).
+        ``info["provider"]`` says what the model runs on. ``risk``: also return the minimum-risk map
+        (a checkpoint always can; an exported model needs the output from ``export --risk``);
+        ``"auto"``: where the model has one (``predictor.risk`` says). The map is multiplied by the
+        model's calibrated ``risk_scale`` (``info["risk_scale"]``, 1 for uncalibrated models).
+        ``precision``: ``fp32``, or ``bf16`` for a checkpoint (autocast: convolutions in bf16 where the
+        CPU has native bf16 or on CUDA; sampling, softmax and the risk head stay fp32, ``FP32_PARTS``).
+        ``device`` ``openvino`` / ``tensorrt`` run ``.onnx`` exports.
+        ``max_disp`` (``sgbm`` only): its search range in px (default: fitted to each pair).
+        ``trust_model``: open a TorchScript ``.ts`` file, whose loading runs code from the file
+        (:func:`~stereorisk.modelfile.check_torchscript`); other formats are checked instead.
+        """
+        if precision not in PRECISIONS:
+            raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
+        head_opts = {k: v for k, v in (("head", head), ("solver", solver), ("kernel", kernel), ("sigma", sigma),
+                                       ("tol", tol), ("beta", beta)) if v is not None}
+        if str(path).lower() == SGBM_NAME:  # the classical baseline, not a file
+            if head_opts or iters is not None or risk is True:
+                raise ValueError(f"--model sgbm is OpenCV's StereoSGBM: it has no {HEAD_FLAGS} and no risk map")
+            if precision != "fp32":
+                raise ValueError("--model sgbm runs in OpenCV's own precision; drop --precision")
+            return SGBM(threads=threads, max_disp=max_disp)
+        if max_disp is not None:
+            raise ValueError("--max-disp sets --model sgbm's search range; a network's range is its own (info: max_disp)")
+        spec = str(path)
+        arch, path = split_model_spec(path)
+        prefix, sep, rest = spec.partition(":")
+        if arch is None and sep and len(prefix) > 1 and Path(rest).is_file() and not path.exists():
+            from stereorisk.config import ARCHS
+
+            raise ValueError(f"--model {spec}: unknown architecture {prefix!r}; ARCH:PATH takes one of {', '.join(ARCHS)}")
+        if path.is_dir():
+            raise ValueError(f"{path}: is a folder; pass a model file (.onnx, .pt2, .pt, .ts) or ARCH:PATH")
+        if path.suffix not in MODEL_SUFFIXES and arch is None:
+            raise ValueError(f"{path}: unsupported model file type {path.suffix!r}; pass one of {', '.join(MODEL_SUFFIXES)} "
+                             "(or ARCH:PATH for an official ACVNet/GwcNet checkpoint)")
+        if not path.is_file():
+            raise ValueError(f"{path}: no such model file")
+        iters = parse_iters(iters)
+        if path.suffix in EXPORTED_SUFFIXES and arch is None:
+            if head_opts or iters is not None:
+                ckpt = path.with_suffix(".pt")  # the shipped model's checkpoint lies beside its ONNX
+                where = f"--model {ckpt}" if ckpt.is_file() else "its .pt checkpoint"
+                raise ValueError(f"{HEAD_FLAGS} apply to checkpoints; {path.name} has them built in: "
+                                 f"pass {where} (or re-export with other settings)")
+            net, info = _load_exported(path, device, threads, risk, precision, trust_model)
+            return cls(net, info=info, risk=bool(info.pop("has_risk")))
+        torch = require_torch(f"the checkpoint {path.name}")
+        from stereorisk.nn.official import load_network
+
+        dev = torch_device(device)
+        if precision == "bf16" and dev.type == "cpu" and not cpu_supports_bf16():
+            # emulated bf16 is slower than fp32 and no more accurate
+            raise ValueError("--precision bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use fp32")
+        if threads:
+            torch.set_num_threads(threads)
+        model, ckpt = load_network(path, arch)
+        try:
+            model.configure_head(iters=None if iters == "adaptive" else (iters or EXPORT_ITERS), **head_opts)
+        except ValueError as exc:  # e.g. --head huber --solver exact
+            raise ValueError(f"{path.name}: {exc}") from None
+        recipe = ckpt.get("recipe", {})
+        return cls(model, device=dev, risk=bool(risk), precision=precision,
+                   info={"model": str(path), "format": "checkpoint", "preset": recipe.get("preset"),
+                         "recipe": recipe.get("name"), "step": ckpt.get("step"),
+                         "risk_scale": checked_risk_scale(ckpt.get("risk_scale", 1.0), path)})
+
+    def check_size(self, height: int, width: int) -> None:
+        """A ``ValueError`` (one line) unless a ``height`` x ``width`` px pair can run: the size a
+        static export was made for, and the memory this process can get. Called before a pair is
+        decoded (from its files' headers) and again by :meth:`predict`."""
+        pad = Padding(height, width)
+        fixed = self.info.get("size")
+        if fixed and pad.padded != tuple(fixed):
+            hp, wp = pad.padded
+            raise ValueError(f"{self.info.get('model')} was exported for {fixed[0]}x{fixed[1]} inputs only, got a "
+                             f"{height}x{width} pair (padded {hp}x{wp}); "
+                             "export with --dynamic or at this size")
+        config, provider = self.info.get("config"), str(self.info.get("provider", ""))
+        if config and "CUDA" not in provider and "cuda" not in provider:
+            runtime = "torch" if provider.startswith("torch") else "openvino" if provider.startswith("OpenVINO") else "onnxruntime"
+            check_memory(height, width, config, runtime, f"{Path(str(self.info.get('model'))).name}")
+
+    def __call__(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
+        return self.predict(left, right)[0]
+
+    def predict(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """``(disparity, risk)``, both float32 ``[H,W]`` px at the input resolution; ``risk`` is None
+        unless this predictor was built with ``risk=True``."""
+        check_pair(left, right)
+        pad = Padding(*left.shape[:2])
+        self.check_size(*left.shape[:2])
+        out = self.net(pad.pad(left), pad.pad(right))
+        maps = []
+        for name, t in zip(("disparity", "risk"), out if isinstance(out, tuple) else (out,)):
+            t = np.asarray(t)
+            if t.shape != (1, *pad.padded):  # a model of another contract: never write maps of its size
+                raise ValueError(f"{self.info.get('model')}: its {name} output is {'x'.join(map(str, t.shape))}, expected "
+                                 f"1x{pad.padded[0]}x{pad.padded[1]} for this pair; the file is not a working stereorisk model")
+            maps.append(np.ascontiguousarray(pad.crop(t)[0], dtype=np.float32))
+        if len(maps) > 1 and self.info.get("risk_scale", 1.0) != 1.0:
+            maps[1] *= np.float32(self.info["risk_scale"])  # the model's calibration (export --calibrate-risk)
+        bad = int(np.count_nonzero(~np.isfinite(maps[0])))
+        if bad:  # NaN/inf never becomes a map: a KITTI PNG would encode it as a plausible value
+            raise ValueError(f"{self.info.get('model')} produced {bad} non-finite disparities ({100 * bad / maps[0].size:.1f} % "
+                             "of the pair); its weights are broken (NaN) or it is not a stereorisk model; nothing "
+                             "was written for this pair")
+        return maps[0], (maps[1] if self.risk else None)
+
+
+def _torch_runner(model, device, risk: bool, precision: str = "fp32") -> tuple[Callable, dict[str, Any]]:
+    """A numpy-in, numpy-out callable running a StereoRisk network with torch on ``device``
+    (``precision`` bf16: under autocast, with the network's FP32_PARTS in fp32 as in training)."""
+    import torch
+
+    model = model.to(device).eval()
+    model.return_risk = risk
+    bf16 = precision == "bf16"
+
+    def run(left: np.ndarray, right: np.ndarray):
+        with torch.no_grad(), torch.autocast(device.type, dtype=torch.bfloat16, enabled=bf16):
+            out = model(torch.from_numpy(left).to(device), torch.from_numpy(right).to(device))
+        out = out if isinstance(out, tuple) else (out,)
+        arrays = tuple(t.float().cpu().numpy() for t in out)
+        return arrays if len(arrays) > 1 else arrays[0]
+
+    c = model.cfg
+    return run, {"arch": getattr(c, "arch", "stereorisk"), "head": c.head, "iters": c.iters, "solver": c.solver,
+                 "kernel": c.kernel, "sigma": c.sigma, "tol": c.tol, "beta": getattr(c, "beta", None),
+                 "max_disp": c.max_disp,
+                 "config": c.to_dict(), "provider": f"torch {device.type}" + (" bf16" if bf16 else "")}
+
+
+def default_model() -> Path:
+    """The shipped model's path; a ``ValueError`` saying so when this install has none."""
+    if not DEFAULT_MODEL.is_file():
+        raise ValueError(f"no default model is installed with this stereorisk ({DEFAULT_MODEL} is missing); "
+                         "pass --model FILE (a .pt checkpoint or an exported .onnx/.ts/.pt2)")
+    return DEFAULT_MODEL
+
+
+def checked_risk_scale(value: Any, path: str | Path) -> float:
+    """A checkpoint's ``risk_scale`` as a float in ``(0, MAX_RISK_SCALE]``; anything else is refused."""
+    from stereorisk.runtime import MAX_RISK_SCALE, risk_scale_ok
+
+    # a number as `export --calibrate-risk` stores it; a string or a tensor is not one
+    scale = float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else float("nan")
+    if not risk_scale_ok(scale):
+        raise ValueError(f"{path}: its risk_scale is {value!r}, expected a number in (0, {MAX_RISK_SCALE:g}]; "
+                         "re-export the model with 'stereorisk export --calibrate-risk'")
+    return scale
+
+
+def _load_exported(path: Path, device: str, threads: int | None, risk: bool = False, precision: str = "fp32",
+                   trusted: bool = False):
+    """``(net, info)`` for an exported model, after checking its metadata contract."""
+    from stereorisk.modelfile import CorruptModelFile, ModelFileError
+
+    try:
+        opened = open_exported(path, device=device, threads=threads, precision=precision, trusted=trusted)
+    except (ContractError, DeviceError):
+        raise
+    except CorruptModelFile as exc:
+        raise ValueError(f"{path}: not a readable exported model ({exc})") from None
+    except ModelFileError as exc:
+        raise ValueError(f"{path}: refused before loading: {exc}") from None
+    except ImportError as exc:  # a .ts / .pt2 file on an install without torch
+        raise ValueError(f"{path.name} is a {path.suffix} file, which needs PyTorch: {TRAIN_EXTRA_HINT} "
+                         f"(or export the model to .onnx) [{exc.name}]") from None
+    except Exception as exc:  # noqa: BLE001 - any decoding failure means an unusable file
+        first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
+        raise ValueError(f"{path}: not a readable exported model ({first})") from None
+    c = opened.contract
+    if risk == "auto":
+        risk = "risk" in opened.outputs
+    if risk and "risk" not in opened.outputs:
+        raise ValueError(f"{path} has no risk output; re-export it with 'stereorisk export --risk' or pass the .pt checkpoint")
+    info = {"model": str(path), "format": path.suffix.lstrip("."), "provider": opened.provider,
+            **{k: c[k] for k in ("arch", "preset", "head", "iters", "solver", "kernel", "sigma", "recipe", "step", "size",
+                                 "config", "max_disp", "risk_scale")},
+            **{k: c.get(k) for k in ("tol", "beta")}, "has_risk": bool(risk)}
+    if risk:
+        return (lambda left, right: tuple(opened.run_all(left, right)[k] for k in ("disparity", "risk"))), info
+    return opened.run, info
