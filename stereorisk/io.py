@@ -179,6 +179,16 @@ def declared_image_size(path: str | os.PathLike) -> tuple[int, int]:
     return declared
 
 
+
+def declared_pair_size(left: str | os.PathLike, right: str | os.PathLike) -> tuple[int, int]:
+    """``(height, width)`` px of a pair from its two files' headers (nothing decoded,
+    :func:`declared_image_size`); a ``ValueError`` when the two differ (the same words as
+    :func:`~stereorisk.runtime.check_pair`)."""
+    (lw, lh), (rw, rh) = declared_image_size(left), declared_image_size(right)
+    if (lw, lh) != (rw, rh):
+        raise ValueError(f"left image {lw}x{lh} and right image {rw}x{rh} differ in size; pass a rectified pair of equal size")
+    return lh, lw
+
 def checked_file(path: str | os.PathLike, max_bytes: int, error: type[Exception], what: str, largest: str) -> Path:
     """``path`` as a Path once it is an existing file of at most ``max_bytes``; else ``error`` with one
     line (``what``: the kind of file expected, ``largest``: what no file of this kind exceeds)."""

@@ -19,7 +19,7 @@ from typing import Any, Callable, Iterable, Iterator
 import numpy as np
 
 from stereorisk.colormap import disparity_to_color, risk_to_color
-from stereorisk.io import atomic_path, declared_image_size, read_image, write_depth_png, write_image, write_kitti_disparity, write_npy, write_pfm
+from stereorisk.io import atomic_path, declared_pair_size as io_declared_pair_size, read_image, write_depth_png, write_image, write_kitti_disparity, write_npy, write_pfm
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
 FORMATS = ("png16", "pfm", "npy", "color", "risk", "depth", "ply")
@@ -217,10 +217,7 @@ def read_pair(pair: "Pair", check: Callable[[int, int], None] | None = None) -> 
 def declared_pair_size(pair: "Pair") -> tuple[int, int]:
     """``(height, width)`` px of a pair from its files' headers (nothing decoded); a ``ValueError``
     when the two differ (the same words as :func:`~stereorisk.runtime.check_pair`)."""
-    (lw, lh), (rw, rh) = declared_image_size(pair.left), declared_image_size(pair.right)
-    if (lw, lh) != (rw, rh):
-        raise ValueError(f"left image {lw}x{lh} and right image {rw}x{rh} differ in size; pass a rectified pair of equal size")
-    return lh, lw
+    return io_declared_pair_size(pair.left, pair.right)
 
 
 def adapted(predict: Callable[[np.ndarray, np.ndarray], tuple], *, swap: bool = False, scale: float = 1.0):

@@ -10,7 +10,7 @@ from typing import Any, Callable
 import cv2
 import numpy as np
 
-from stereorisk.io import _imread, declared_image_size, read_pfm
+from stereorisk.io import _imread, declared_pair_size, read_pfm
 
 Sample = dict[str, Any]
 
@@ -67,13 +67,7 @@ class StereoDataset:
         evaluation checks a model's memory against before it reads the pair. A ``ValueError`` (one
         line) where the right image declares another size."""
         files = self.files[i]
-        lw, lh = declared_image_size(files["left"])
-        if "right" in files:
-            rw, rh = declared_image_size(files["right"])
-            if (rw, rh) != (lw, lh):
-                raise ValueError(f"{files['left'].name} is {lw}x{lh} px and {files['right'].name} {rw}x{rh}: "
-                                 "the images of a pair must have one size")
-        return lh, lw
+        return declared_pair_size(files["left"], files["right"])
 
     def __getitem__(self, i: int) -> Sample:
         files = self.files[i]

@@ -156,6 +156,7 @@ class _PerSize:
         self.data, self.threads = data, threads
         self.cache: dict[tuple[int, ...], Any] = {}
         self.cancelled = False
+        self.current: Any = None  # the request in flight, for cancel()
 
     def infer(self, request, inputs) -> None:
         """Run ``request`` on ``inputs`` (shared, not copied) asynchronously and wait for it, so that
@@ -172,7 +173,7 @@ class _PerSize:
     def cancel(self) -> None:
         """Stop the request in flight (a RuntimeError in the thread that waits on it) and refuse the next."""
         self.cancelled = True
-        request = getattr(self, "current", None)
+        request = self.current
         if request is not None:
             request.cancel()
 
