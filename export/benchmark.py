@@ -217,13 +217,14 @@ def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkp
     network with each head), no exports or runtimes: minutes instead of tens of minutes."""
     from stereorisk.nn.official import load_network
     from stereorisk.runtime.predict import split_model_spec
-    from stereorisk.runtime import DeviceError, cpu_supports_bf16, openvino_available, openvino_model, ort_session
+    from stereorisk.runtime import (DeviceError, cpu_supports_bf16, import_onnxruntime, openvino_available, openvino_model,
+                                    ort_session)
 
     from .pipeline import ExportOptions, export_model
 
     report = Report(machine=machine(), matmul_gflops=matmul_gflops())
     progress(f"matmul: {report.matmul_gflops:.1f} GFLOP/s")
-    import onnxruntime as ort
+    ort = import_onnxruntime()
 
     cuda = "CUDAExecutionProvider" in ort.get_available_providers() and device != "cpu"
     for preset in presets:

@@ -7,7 +7,7 @@ basics at this level (``io``, ``colormap``, ``modelfile``, ``limits``, ``matchin
 
 ``import stereorisk`` imports no torch: the network names below load on first use (PEP 562), so the
 runtime path (``stereorisk infer`` / ``eval`` / ``submit`` with an ``.onnx`` model) runs on an install
-without PyTorch (``pip install stereorisk``; training and export: ``pip install "stereorisk[train]"``).
+without PyTorch (``pip install ".[cpu]"`` or ``".[gpu]"``; training and export: add ``train``).
 """
 
 import os

@@ -3,6 +3,8 @@ big-endian PFM), with the values they hold, so loaders can be checked against wh
 
 from __future__ import annotations
 
+import subprocess
+import sys
 from pathlib import Path
 
 import cv2
@@ -280,3 +282,27 @@ def warp_errors(s: dict) -> tuple[np.ndarray, np.ndarray]:
     edge = cv2.dilate((np.abs(cv2.Laplacian(s["disp"], cv2.CV_32F)) > 0.01).astype(np.uint8), np.ones((3, 5), np.uint8))
     inside = xs - s["disp"] > 1
     return err[noc & ~edge.astype(bool) & inside], err[~s["noc"] & inside]
+
+
+# The console script's main in a fresh interpreter where any import of one package (or its
+# submodules) fails, as on an install without the extra that brings it.
+_BLOCKED = """
+import importlib.abc, sys
+
+class Blocked(importlib.abc.MetaPathFinder):
+    def find_spec(self, name, path=None, target=None):
+        if name == {name!r} or name.startswith({name!r} + "."):
+            raise ImportError(f"No module named {{name!r}} (blocked by the test)", name=name)
+        return None
+
+sys.meta_path.insert(0, Blocked())
+sys.argv = ["stereorisk"] + sys.argv[1:]
+from stereorisk.cli.app import main
+main()
+"""
+
+
+def run_cli_without(package: str, *args: str, cwd: Path) -> subprocess.CompletedProcess:
+    """``stereorisk ARGS`` run in ``cwd`` with ``import PACKAGE`` failing (stdout, stderr captured)."""
+    return subprocess.run([sys.executable, "-c", _BLOCKED.format(name=package), *args], cwd=cwd, capture_output=True,
+                          text=True, timeout=300)

@@ -14,6 +14,7 @@ import numpy as np
 import pytest
 
 from stereorisk import runtime
+from stereorisk.runtime import devices, exported
 from stereorisk.runtime import DeviceError, device_candidates, open_exported
 
 from . import fixtures
@@ -141,19 +142,19 @@ def test_auto_prefers_gpu_then_openvino_then_cpu(monkeypatch) -> None:
 
     monkeypatch.setattr(ort, "get_available_providers", lambda: ["TensorrtExecutionProvider", "CUDAExecutionProvider",
                                                                  "CPUExecutionProvider"])
-    monkeypatch.setattr(runtime, "_nvidia_gpu_possible", lambda: True)
-    monkeypatch.setattr(runtime, "_intel_cpu", lambda: True)
-    monkeypatch.setattr(runtime, "openvino_available", lambda: True)
+    monkeypatch.setattr(devices, "_nvidia_gpu_possible", lambda: True)
+    monkeypatch.setattr(devices, "_intel_cpu", lambda: True)
+    monkeypatch.setattr(devices, "openvino_available", lambda: True)
     assert device_candidates("auto") == ["tensorrt", "cuda", "openvino", "cpu"]
-    monkeypatch.setattr(runtime, "_nvidia_gpu_possible", lambda: False)  # no driver: GPU providers are skipped
+    monkeypatch.setattr(devices, "_nvidia_gpu_possible", lambda: False)  # no driver: GPU providers are skipped
     assert device_candidates("auto") == ["openvino", "cpu"]
-    monkeypatch.setattr(runtime, "openvino_available", lambda: False)
+    monkeypatch.setattr(devices, "openvino_available", lambda: False)
     assert device_candidates("auto") == ["cpu"]
     assert device_candidates("openvino") == ["openvino"]
 
 
 def test_auto_falls_back_past_backends_that_do_not_start(onnx_model: Path, monkeypatch) -> None:
-    monkeypatch.setattr(runtime, "device_candidates", lambda device: ["tensorrt", "cuda", "cpu"])
+    monkeypatch.setattr(exported, "device_candidates", lambda device: ["tensorrt", "cuda", "cpu"])
     opened = open_exported(onnx_model, device="auto")  # no GPU here: TensorRT and CUDA fail, the CPU runs it
     assert opened.provider == "CPUExecutionProvider"
 

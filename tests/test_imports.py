@@ -98,7 +98,7 @@ def test_the_layers_contract_holds() -> None:
     pytest.importorskip("importlinter")
     exe = Path(sys.executable).with_name("lint-imports")
     r = subprocess.run([str(exe)], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0 and "1 kept, 0 broken" in r.stdout, r.stdout[-3000:] + r.stderr[-2000:]
+    assert r.returncode == 0 and "2 kept, 0 broken" in r.stdout, r.stdout[-3000:] + r.stderr[-2000:]
 
 
 def test_the_library_imports_neither_the_cli_nor_the_exporters() -> None:

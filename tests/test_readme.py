@@ -64,7 +64,7 @@ def test_readme_has_the_commands_the_brief_asks_for() -> None:
     for verb in ("infer", "submit", "eval", "export", "train"):
         assert any(c.startswith(f"stereorisk {verb}") for c in cmds), verb
     text = (ROOT / "README.md").read_text()
-    assert 'pip install . && stereorisk infer samples/' in text and 'pip install -e ".[test]" && python -m pytest' in text
+    assert 'pip install ".[cpu]" && stereorisk infer samples/' in text and 'pip install -e ".[test]" && python -m pytest' in text
 
 
 @pytest.mark.skipif(not (ROOT / "stereorisk/models/default.onnx").is_file(), reason="no shipped model in this tree")

@@ -5,7 +5,6 @@ from __future__ import annotations
 
 import subprocess
 import sys
-import textwrap
 from pathlib import Path
 
 import cv2
@@ -14,29 +13,15 @@ import pytest
 
 from stereorisk.runtime import ContractError, DeviceError, Padding, check_contract, contract_metadata
 
+from . import fixtures
+
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "stereorisk/models/default.onnx"
 
-# Runs the CLI in a fresh interpreter where any import of torch (or a torch submodule) fails, as on
-# an install without the train extra.
-BLOCKED = textwrap.dedent("""
-    import importlib.abc, sys
-
-    class NoTorch(importlib.abc.MetaPathFinder):
-        def find_spec(self, name, path=None, target=None):
-            if name == "torch" or name.startswith("torch."):
-                raise ImportError(f"No module named {name!r} (blocked by the test)", name=name)
-            return None
-
-    sys.meta_path.insert(0, NoTorch())
-    sys.argv = ["stereorisk"] + sys.argv[1:]
-    from stereorisk.cli.app import main
-    main()
-""")
-
 
 def run_without_torch(*args: str, cwd: Path) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-c", BLOCKED, *args], cwd=cwd, capture_output=True, text=True, timeout=300)
+    """The CLI where any import of torch fails, as on an install without the train extra."""
+    return fixtures.run_cli_without("torch", *args, cwd=cwd)
 
 
 @pytest.mark.skipif(not SHIPPED.is_file(), reason="no shipped model in this tree")

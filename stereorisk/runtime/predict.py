@@ -13,8 +13,11 @@ from typing import Any, Callable
 
 import numpy as np
 
-from stereorisk.runtime import (EXPORTED_SUFFIXES, MAX_ITERS, MIN_SIZE, PRECISIONS, ContractError, DeviceError, Padding, check_memory, check_pair,
-                                cpu_supports_bf16, open_exported, torch_device)
+from stereorisk.runtime.bounds import check_memory
+from stereorisk.runtime.contract import EXPORTED_SUFFIXES, MAX_ITERS, MAX_RISK_SCALE, ContractError, risk_scale_ok
+from stereorisk.runtime.devices import PRECISIONS, DeviceError, cpu_supports_bf16, torch_device
+from stereorisk.runtime.exported import open_exported
+from stereorisk.runtime.inputs import MIN_SIZE, Padding, check_pair
 from stereorisk.runtime.sgbm import NAME as SGBM_NAME, SGBM
 
 # Official ACVNet/GwcNet checkpoints are .ckpt (their main.py), .pth or .tar files (stereorisk.nn.official).
@@ -251,7 +254,6 @@ def default_model() -> Path:
 
 def checked_risk_scale(value: Any, path: str | Path) -> float:
     """A checkpoint's ``risk_scale`` as a float in ``(0, MAX_RISK_SCALE]``; anything else is refused."""
-    from stereorisk.runtime import MAX_RISK_SCALE, risk_scale_ok
 
     # a number as `export --calibrate-risk` stores it; a string or a tensor is not one
     scale = float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else float("nan")

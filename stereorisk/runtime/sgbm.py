@@ -31,7 +31,7 @@ import numpy as np
 
 from stereorisk.holefill import kitti_fill_holes
 from stereorisk.matching import MAX_DY, MIN_MATCHES, matches
-from stereorisk.runtime import check_pair
+from stereorisk.runtime.inputs import check_pair
 
 NAME = "sgbm"
 MODES = {"sgbm": cv2.STEREO_SGBM_MODE_SGBM, "hh": cv2.STEREO_SGBM_MODE_HH, "3way": cv2.STEREO_SGBM_MODE_SGBM_3WAY}

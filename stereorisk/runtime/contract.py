@@ -1,0 +1,147 @@
+"""The contract an exported file carries: format name and version, input layout and dtype, output
+names, padding multiple, static size, head settings, the network, the risk calibration.
+
+Written by ``stereorisk.export`` through :func:`contract_metadata`, read and checked before any run
+by :func:`check_contract`: every field is typed, bounded and required, so a crafted file cannot hang,
+over-allocate or mislead a run. Imports only the basics (no torch, no runtime).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+from stereorisk.config import ARCHS, HEADS, PAD_MULTIPLE
+
+
+FORMAT = "stereorisk-model"
+FORMAT_VERSION = 1
+INPUT_LAYOUT = "NCHW RGB 0-255"
+INPUTS = ("left", "right")
+
+EXPORTED_SUFFIXES = (".onnx", ".ts", ".pt2")
+
+
+class ContractError(ValueError):
+    """An exported file whose metadata contract this version does not understand."""
+
+
+def contract_metadata(*, config: dict[str, Any], head: str, solver: str, kernel: str, sigma: float, max_disp: float,
+                      iters: int, precision: str, outputs: tuple[str, ...], input_dtype: str, dynamic: bool,
+                      size: tuple[int, int] | None, package_version: str, preset: str = "", recipe: str = "",
+                      step: int | None = None, risk_scale: float = 1.0, arch: str = "stereorisk") -> dict[str, str]:
+    """The string key/values an exported file carries (ONNX ``metadata_props``, TorchScript and pt2
+    extra files). ``size``: the padded input size of a static export (ignored when ``dynamic``).
+    ``arch``: the network (``stereorisk``, or a published one such as ``acvnet``).
+    ``risk_scale``: the factor the runtime applies to the ``risk`` output (calibration; 1 = raw)."""
+    if input_dtype not in ("float32", "uint8"):
+        raise ValueError(f"input_dtype must be float32 or uint8, got {input_dtype!r}")
+    return {
+        "format": FORMAT,
+        "format_version": str(FORMAT_VERSION),
+        "package_version": package_version,
+        "arch": arch,
+        "preset": preset,
+        "config": json.dumps(config, sort_keys=True),
+        "max_disp": str(max_disp),
+        "pad_multiple": str(PAD_MULTIPLE),
+        "iters": str(iters),
+        "sigma": str(sigma),
+        "head": head,
+        "solver": solver,
+        "kernel": kernel,
+        "input_layout": INPUT_LAYOUT,
+        "input_dtype": input_dtype,
+        "precision": precision,  # fp16: convolutions in fp16, sampling/softmax/risk head in fp32
+        "inputs": ",".join(INPUTS),
+        "outputs": ",".join(outputs),
+        "dynamic": str(dynamic).lower(),
+        # A static export runs at exactly this padded size (empty when dynamic).
+        "height": "" if dynamic or size is None else str(size[0]),
+        "width": "" if dynamic or size is None else str(size[1]),
+        "recipe": recipe,
+        "step": "" if step is None else str(step),
+        "risk_scale": repr(float(risk_scale)),
+    }
+
+
+MAX_RISK_SCALE = 1000.0  # a calibration factor beyond this is a broken fit, not a calibration
+
+
+def risk_scale_ok(value: float) -> bool:
+    """A usable ``risk_scale`` (export metadata or checkpoint): finite, in ``(0, MAX_RISK_SCALE]``."""
+    return math.isfinite(value) and 0 < value <= MAX_RISK_SCALE
+
+
+ARCH_NAMES = ("stereorisk", *ARCHS)  # the networks an export may hold
+MAX_ITERS = 64  # unrolled bisection steps: 11 resolve 192 px to 0.05 px; more only cost time
+MAX_DISP_LIMIT = 1024.0  # px: no stereo benchmark or camera needs more
+MAX_EXPORT_SIDE = 16384  # px, a static export's height/width
+OUTPUT_NAMES = ("disparity", "risk")
+
+
+def _parse(meta: dict[str, str], key: str, kind, ok, what: str, path, default=None):
+    raw = meta.get(key)
+    if raw is None and default is not None:
+        return default
+    try:
+        value = kind(raw)
+    except (TypeError, ValueError):
+        value = None
+    if value is None or not ok(value):
+        raise ContractError(f"{path}: metadata field {key!r} is {raw!r}, expected {what}; re-export the model "
+                            "with 'stereorisk export'")
+    return value
+
+
+def check_contract(meta: dict[str, str], path: str | Path) -> dict[str, Any]:
+    """Refuse a file whose metadata this version cannot feed correctly (:class:`ContractError`);
+    returns the contract's values parsed and range-checked (every field an export writes is typed,
+    bounded and required, so a crafted file cannot hang, over-allocate or mislead a run)."""
+    if not isinstance(meta, dict) or meta.get("format") != FORMAT:
+        raise ContractError(f"{path}: not a stereorisk export (no '{FORMAT}' metadata); export it with 'stereorisk export'")
+    meta = {str(k): v if isinstance(v, str) else None for k, v in meta.items()}
+    raw_version = meta.get("format_version")
+    if raw_version is None or not raw_version.isdigit() or int(raw_version) > FORMAT_VERSION \
+            or meta.get("input_layout") != INPUT_LAYOUT:
+        raise ContractError(f"{path}: model contract version {raw_version} is not one this "
+                            "stereorisk understands; upgrade stereorisk or re-export the model")
+    def finite(lo: float, hi: float):
+        return lambda v: math.isfinite(v) and lo < v <= hi
+
+    side = lambda v: v == "" or (v.isdigit() and 0 < int(v) <= MAX_EXPORT_SIDE and int(v) % PAD_MULTIPLE == 0)  # noqa: E731
+    c: dict[str, Any] = {
+        "input_dtype": _parse(meta, "input_dtype", str, lambda v: v in ("float32", "uint8"), "float32 or uint8", path),
+        "inputs": _parse(meta, "inputs", str, lambda v: v == ",".join(INPUTS), "left,right", path),
+        "outputs": _parse(meta, "outputs", lambda v: tuple(v.split(",")),
+                          lambda v: v[0] == "disparity" and len(set(v)) == len(v) and set(v) <= set(OUTPUT_NAMES),
+                          "disparity[,risk]", path),
+        "iters": _parse(meta, "iters", int, lambda v: 0 <= v <= MAX_ITERS, f"an integer 0-{MAX_ITERS}", path),
+        "max_disp": _parse(meta, "max_disp", float, finite(0, MAX_DISP_LIMIT), f"a number in (0, {MAX_DISP_LIMIT:g}] px", path),
+        "sigma": _parse(meta, "sigma", float, finite(0, 100), "a positive bandwidth (px)", path),
+        # older exports carry none: their risk output is raw (scale 1)
+        "risk_scale": _parse(meta, "risk_scale", float, risk_scale_ok, f"a number in (0, {MAX_RISK_SCALE:g}]",
+                             path, default=1.0),
+        # older exports carry none: they are Stereo Risk networks
+        "arch": _parse(meta, "arch", str, lambda v: v in ARCH_NAMES, " or ".join(ARCH_NAMES), path, default="stereorisk"),
+        "head": _parse(meta, "head", str, lambda v: v in HEADS, " or ".join(HEADS), path),
+        "solver": _parse(meta, "solver", str, lambda v: v in ("bisect", "exact"), "bisect or exact", path, default="bisect"),
+        "pad_multiple": _parse(meta, "pad_multiple", int, lambda v: v == PAD_MULTIPLE, str(PAD_MULTIPLE), path),
+        "dynamic": _parse(meta, "dynamic", str, lambda v: v in ("true", "false"), "true or false", path) == "true",
+        "config": _parse(meta, "config", lambda v: json.loads(v) if len(v) < 100_000 else None,
+                         lambda v: isinstance(v, dict), "a JSON object", path),
+        "step": _parse(meta, "step", lambda v: -1 if v == "" else int(v), lambda v: v >= -1, "an integer or empty", path, default=-1),
+        "height": _parse(meta, "height", str, side, f"empty or a multiple of {PAD_MULTIPLE} up to {MAX_EXPORT_SIDE}", path, default=""),
+        "width": _parse(meta, "width", str, side, f"empty or a multiple of {PAD_MULTIPLE} up to {MAX_EXPORT_SIDE}", path, default=""),
+    }
+    if c["solver"] == "bisect" and c["head"] != "expectation" and c["iters"] < 1:
+        raise ContractError(f"{path}: metadata field 'iters' is 0 for a bisection head; re-export the model")
+    if not c["dynamic"] and not (c["height"] and c["width"]):
+        raise ContractError(f"{path}: a static export without its height and width; re-export the model")
+    c["size"] = (int(c["height"]), int(c["width"])) if not c["dynamic"] else None
+    c["step"] = None if c["step"] < 0 else c["step"]
+    for k in ("preset", "recipe", "precision", "kernel"):
+        c[k] = meta.get(k) or None
+    return c
