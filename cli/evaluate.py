@@ -52,6 +52,7 @@ def eval_(
     size: str = typer.Option("256x512", "--size", help="Synthetic: image size HEIGHTxWIDTH."),
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
     precision: str = typer.Option("fp32", "--precision", callback=choice("fp32", "bf16"), help=PRECISION_HELP),
+    interval: Optional[float] = typer.Option(None, "--interval", callback=number_in(0.01, 0.99), help="Also score the density's central interval of this level (e.g. 0.9): the share of ground truth inside it and its mean width, All / Noc / by disparity band (a .pt checkpoint, or an export --interval of that level)."),
     plots: Optional[Path] = typer.Option(None, "--plots", help="Write the risk map's sparsification curves (PNG) into this folder."),
     force: bool = typer.Option(False, "--force", metavar=FLAG, help="Overwrite an existing --json file (and plot)."),
     threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
@@ -106,6 +107,7 @@ def eval_(
                           size=parse_size(size, "--size", MAX_GENERATED_PIXELS, min_side=16), sceneflow_pass=pass_)
         predictor = load_predictor(model, device, threads, trust_model=trust_model, precision=precision, head=head, iters=iters, solver=solver,
                                    kernel=kernel, sigma=sigma, tol=tol, beta=beta, risk="auto",
+                                   **({"interval": interval} if interval is not None else {}),
                                    # --max-disp also fixes SGBM's search range (default: fitted to each pair)
                                    **({"max_disp": max_disp} if max_disp is not None and str(model).lower() == "sgbm" else {})
                                    ) if predictions is None else None
@@ -169,6 +171,19 @@ def eval_(
         for band, m in bands.items():
             bt.add_row(band, *(f"{m[k]:.3f}" if k != "share" else f"{m[k]:.1f}" for k in ("share", "EPE", "bad-1", "bad-2", "bad-3")))
         console.print(bt)
+    cover = result.get("interval")
+    if cover is not None:
+        it = Table(title=f"{cover['level']:g} interval ({'calibrated' if cover['calibrated'] else 'raw density'}): share of "
+                         "ground truth inside, pooled over pixels")
+        for col in ("pixels", "coverage %", "below %", "above %", "mean width px"):
+            it.add_column(col, justify="left" if col == "pixels" else "right")
+        rows = [(r.capitalize() if r != "noc" else "Noc", cover[r]) for r in ("all", "noc") if r in cover]
+        rows += [(f"All, {band} px", m) for band, m in cover["all"]["bands"].items()]
+        for label, m in rows:
+            it.add_row(label, *(f"{m[k]:.2f}" for k in ("coverage", "below", "above", "mean_width")))
+        console.print(it)
+    elif interval is not None and predictions is not None:
+        raise UserError("--interval scores a model's interval maps; pass --model, not --predictions")
     conf = result.get("confidence")
     if conf is not None:
         ct = Table(title=f"risk map as confidence ({conf['images']} pairs; EPE after removing the riskiest pixels)")

@@ -33,9 +33,11 @@ def export_(
     beta: Optional[float] = typer.Option(None, "--beta", callback=number_in(0.01, 1024.0), help=BETA_HELP),
     fp16: bool = typer.Option(False, "--fp16", metavar=FLAG, help="ONNX in fp16 for the CUDA provider (sampling, softmax and risk head stay fp32); writes NAME-fp16.onnx."),
     risk: bool = typer.Option(False, "--risk", metavar=FLAG, help="Second output 'risk' (B x H x W): the refined stage's minimum L1 risk per pixel (px; a confidence map)."),
+    interval: Optional[float] = typer.Option(None, "--interval", callback=number_in(0.01, 0.99), help="Outputs 'lower' and 'upper' (B x H x W, px): the density's central interval of this level, e.g. 0.9 (its 5 % and 95 % quantiles)."),
     strict: bool = typer.Option(False, "--strict", metavar=FLAG, help="Exit 1 when verification fails (the file is kept either way)."),
     force: bool = typer.Option(False, "--force", metavar=FLAG, help="Overwrite existing output files (never the checkpoint itself)."),
     check_bf16: bool = typer.Option(False, "--check-bf16", metavar=FLAG, help="Also gate OpenVINO bf16 against fp32 eager on 4 synthetic scenes (bad-1px <= 5 %, EPE vs ground truth at most 2 % above fp32; for trained weights)."),
+    calibrate_interval: int = typer.Option(0, "--calibrate-interval", min=0, max=4096, help="With --interval: fit the width of each tail (split conformal) on this many held-out synthetic scenes so that the stated share of ground truth falls inside, and store it in the metadata (e.g. 64; for trained weights)."),
     calibrate_risk: int = typer.Option(0, "--calibrate-risk", min=0, max=4096, help="Fit risk_scale (mean risk = mean |error|) on this many held-out synthetic scenes and store it in the metadata (e.g. 64; for trained weights)."),
 ) -> None:
     """Export a checkpoint with the bisection unrolled into static ops, then verify it against PyTorch.
@@ -53,6 +55,8 @@ def export_(
       stereorisk export --onnx --dynamic --risk --weights --calibrate-risk 64 --checkpoint runs/demo/last.pt
 
       stereorisk export --onnx --dynamic --head risk --checkpoint acvnet:sceneflow.ckpt --out models/acvnet-risk
+
+      stereorisk export --onnx --dynamic --interval 0.9 --calibrate-interval 64 --checkpoint runs/demo/last.pt   (calibrated 90 % intervals)
     """
     require_torch_for("export")
     from stereorisk.nn.checkpoint import CheckpointError
@@ -62,8 +66,8 @@ def export_(
     try:
         options = ExportOptions(formats=formats, out=out, weights=weights, iters=iters, height=height, width=width,
                                 dynamic=dynamic, opset=opset, exporter=exporter, input_dtype=input_dtype, head=head,
-                                solver=solver, kernel=kernel, sigma=sigma, beta=beta, fp16=fp16, risk=risk, force=force, check_bf16=check_bf16,
-                                calibrate_risk=calibrate_risk)
+                                solver=solver, kernel=kernel, sigma=sigma, beta=beta, fp16=fp16, risk=risk, interval=interval, force=force, check_bf16=check_bf16,
+                                calibrate_risk=calibrate_risk, calibrate_interval=calibrate_interval)
         result = export_checkpoint(checkpoint, options, progress=lambda msg: err_console.print(msg))
     except ExportError as exc:
         raise UserError(f"export failed: {exc}") from None
@@ -76,6 +80,16 @@ def export_(
         console.print(f"risk calibration on {c['scenes']} synthetic scenes (seed {c['seed']}): risk_scale {c['risk_scale']:.3f} "
                       f"(mean |error| {c['mean_error_px']:.3f} px, mean risk {c['mean_risk_raw_px']:.3f} -> "
                       f"{c['mean_risk_calibrated_px']:.3f} px; AUSE {c['ause_px']:.3f}, AURG {c['aurg_px']:.3f} px)")
+        raw, err = c["risk_table"]
+        console.print(f"risk table: {len(raw)} knots, raw risk {raw[0]:.2f}-{raw[-1]:.2f} px -> expected |error| "
+                      f"{err[0]:.2f}-{err[-1]:.2f} px (the runtime applies it in place of risk_scale)")
+    if result.interval_calibration is not None:
+        c = result.interval_calibration
+        raw = c["raw"]
+        console.print(f"interval calibration on {c['scenes']} synthetic scenes (seed {c['seed']}): level {c['level']:g}, tail "
+                      f"widths x{c['interval_scale'][0]:.3f} / x{c['interval_scale'][1]:.3f} (raw coverage {raw['coverage']:.1f} %, "
+                      f"{raw['below']:.1f} % below, {raw['above']:.1f} % above; after: {c['calibrated_coverage_on_fit']:.1f} % "
+                      "on these scenes)")
     if result.weights is not None:
         console.print(f"wrote {result.weights} ({result.weights.stat().st_size / 1e6:.2f} MB, weights only)")
     for note in result.notes:
@@ -85,14 +99,15 @@ def export_(
     gate = (f"fp16 vs fp32 eager, gate: bad-1px <= {GATE_FP16_BAD1} %" if fp16 else
             f"gate: bad-1px = 0 %, p99.9 <= {GATE_P999} px" + (f"; bf16 rows: bad-1px <= {GATE_BF16_BAD1:g} %" if check_bf16 else ""))
     table = Table(title=f"verification against PyTorch eager ({gate})")
-    for col in ("file", "BxHxW", *(("output",) if risk else ()), "export s", "size MB", "max |diff|", "mean |diff|", "p99.9", "bad-1px %", "ok"):
+    many = risk or interval is not None  # more than one output: a column names it
+    for col in ("file", "BxHxW", *(("output",) if many else ()), "export s", "size MB", "max |diff|", "mean |diff|", "p99.9", "bad-1px %", "ok"):
         table.add_column(col, justify="left" if col == "file" else "right")
     for path in result.files:
         for c in result.checks[path]:
             if c.error and c.output == "disparity":  # one line per size, not per output
                 err_console.print(styled(f"{path.name} failed at {c.batch}x{c.height}x{c.width}:", "red"), c.error)
             where = f" ({c.fmt.split('@')[1]})" if "@" in c.fmt else ""  # a second backend's check
-            table.add_row(path.name + where, f"{c.batch}x{c.height}x{c.width}", *((c.output,) if risk else ()),
+            table.add_row(path.name + where, f"{c.batch}x{c.height}x{c.width}", *((c.output,) if many else ()),
                           f"{result.seconds[path]:.1f}", f"{path.stat().st_size / 1e6:.2f}",
                           f"{c.max_diff:.4f}", f"{c.mean_diff:.5f}", f"{c.p999:.4f}", f"{c.bad1:.3f}",
                           styled("yes", "green") if c.passed else styled("NO", "red"))

@@ -5,6 +5,7 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Optional
 
+import numpy as np
 import typer
 
 from stereorisk.runtime import DEVICES
@@ -19,7 +20,7 @@ def infer(
     model: Optional[Path] = typer.Option(None, "--model", "-m", help=MODEL_HELP),
     trust_model: bool = typer.Option(False, "--trust-model", metavar=FLAG, help=TRUST_HELP),
     out: Path = typer.Option(Path("disparity"), "--out", "-o", help="Output folder."),
-    format_: list[str] = typer.Option(["png16", "color"], "--format", "-f", help="png16, pfm, npy, color, risk, depth, ply (comma-separated or repeated; depth and ply need --calib)."),
+    format_: list[str] = typer.Option(["png16", "color"], "--format", "-f", help="png16, pfm, npy, color, risk, interval, depth, ply (comma-separated or repeated; depth and ply need --calib)."),
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
     precision: str = typer.Option("fp32", "--precision", callback=choice("fp32", "bf16"), help=PRECISION_HELP),
     iters: Optional[str] = typer.Option(None, "--iters", callback=iters_value, help=ITERS_HELP),
@@ -38,7 +39,10 @@ def infer(
     fps: Optional[float] = typer.Option(None, "--fps", callback=number_in(0.1, 1000.0), help="Frame rate of --video (default: the input video's, 10 for image sequences)."),
     calib: Optional[Path] = typer.Option(None, "--calib", help="The pair's calibration for --format depth,ply: KITTI calib_cam_to_cam.txt (or calib/NNNNNN.txt), Middlebury calib.txt, OpenCV stereo YAML/XML (Q or P1/P2) or the right camera's ROS CameraInfo YAML."),
     max_depth: float = typer.Option(100.0, "--max-depth", callback=number_in(0.01, 1e5), help="Farthest point (m) kept in a point cloud (--format ply)."),
+    max_depth_uncertainty: Optional[float] = typer.Option(None, "--max-depth-uncertainty", callback=number_in(0.001, 100.0), help="With --format ply,interval: drop points whose depth interval is wider than this times their depth (e.g. 0.1; flying pixels at depth edges, phantom points)."),
     max_risk: Optional[float] = typer.Option(None, "--max-risk", callback=number_in(0.0, 1024.0), help="Sparse maps: pixels whose risk (expected |error|, px) is above this are invalid (0 in KITTI PNG, NaN in PFM/NPY); prints the density."),
+    quantile: Optional[float] = typer.Option(None, "--quantile", callback=number_in(0.001, 0.999), help="Write the density's TAU-quantile as the disparity instead of its median (e.g. 0.9: the near side, for obstacle avoidance; an export needs it among its --interval ends)."),
+    interval: Optional[float] = typer.Option(None, "--interval", callback=number_in(0.01, 0.99), help="Central level of --format interval (default 0.9, or the export's own)."),
     max_disp: Optional[float] = typer.Option(None, "--max-disp", callback=number_in(1.0, 1024.0), help="--model sgbm only: its search range, px (default: fitted to each pair's feature matches)."),
     force: bool = typer.Option(False, "--force", metavar=FLAG, help="Overwrite existing output files."),
 ) -> None:
@@ -52,6 +56,10 @@ def infer(
     and NAME_risk_color.png (risk: each pixel's minimum L1 risk in px, the expected absolute error
     under the network's own distribution, scaled by the model's calibration; needs a .pt checkpoint
     or a model exported with --risk). --max-risk T keeps only pixels with risk <= T px.
+    NAME_lower.pfm and NAME_upper.pfm (interval: the ends of the density's central interval,
+    --interval 0.9: its 5 % and 95 % quantiles, px; a .pt checkpoint or an export --interval);
+    with depth too NAME_depth_lower.pfm / NAME_depth_upper.pfm (the depth interval, m), with ply a
+    per-point uncertainty (its width, m).
 
     Examples:
 
@@ -59,9 +67,11 @@ def infer(
 
       stereorisk infer seq/left seq/right --model model.onnx --format png16,pfm --out seq/disp
 
-      stereorisk infer left.png right.png --format png16,risk --max-risk 1.0
+      stereorisk infer left.png right.png --format png16,risk --max-risk 3
 
       stereorisk infer left.png right.png --model acvnet:sceneflow.ckpt --head risk
+
+      stereorisk infer left.png right.png --model model.pt --format pfm,interval --interval 0.9
 
       stereorisk infer left.png right.png --calib calib_cam_to_cam.txt --format depth,ply --max-depth 80
 
@@ -116,12 +126,22 @@ def infer(
                     calibration.check_size(w, h, str(pair.left))
         except ValueError as exc:  # ImageReadError, CalibrationError, sizes that differ
             raise UserError(f"{pair.left.name}: {exc}" if "differ in size" in str(exc) else str(exc)) from None
+    if interval is not None and "interval" not in formats:
+        raise UserError("--interval sets the level of --format interval; add it (e.g. --format png16,interval)")
+    wants_interval = "interval" in formats
+    if max_depth_uncertainty is not None and not (wants_interval and "ply" in formats):
+        raise UserError("--max-depth-uncertainty filters a point cloud by its depth interval: add --format ply,interval")
     out_dir = make_out_dir(out)
     needs_risk = "risk" in formats or max_risk is not None
     predictor = load_predictor(model, device, threads, trust_model=trust_model, precision=precision, iters=iters, head=head, solver=solver,
-                               kernel=kernel, sigma=sigma, tol=tol, beta=beta, risk=needs_risk, max_disp=max_disp)
+                               kernel=kernel, sigma=sigma, tol=tol, beta=beta, risk=needs_risk, max_disp=max_disp,
+                               quantile=quantile, interval=(interval or "auto") if wants_interval else None)
+    if wants_interval and getattr(predictor, "interval", None) is None:
+        raise UserError(f"--format interval: {Path(str(predictor.info.get('model'))).name} has no interval outputs; re-export "
+                        "it with 'stereorisk export --interval 0.9' or pass its .pt checkpoint")
     provider = predictor.info.get("provider", "?")
     densities: list[float] = []
+    floors: list[float] = []  # each pair's lowest risk (px): what --max-risk below it cannot keep
 
     fixed_max = color_max if color_max is not None or video is None else float(predictor.info.get("max_disp") or 192.0)
     if video is not None:
@@ -131,17 +151,20 @@ def infer(
     movie = ColourVideo(video, fps or source_fps, fixed_max, exclusive=not force) if video is not None else None
 
     def sink(pair, out) -> None:
-        disp, risk, left_rgb = out
+        disp, risk, lower, upper, left_rgb = out
         if max_risk is not None:
+            if lower is not None:  # the interval of a dropped pixel is dropped with it
+                lower, upper = (sparsify(m, risk, max_risk)[0] for m in (lower, upper))
             disp, density = sparsify(disp, risk, max_risk)
             densities.append(density)
+            floors.append(float(np.min(risk)) if risk.size else float("nan"))
         geometry = None
         if calibration is not None:
             calibration.check_size(disp.shape[1], disp.shape[0], str(pair.left))
-            geometry = Geometry(calibration, max_depth, left_rgb)
+            geometry = Geometry(calibration, max_depth, left_rgb, max_depth_uncertainty)
         # exclusive unless --force: a file another run created meanwhile is an error
         write_outputs(disp, targets[pair], fixed_max, risk=risk if "risk" in formats else None, exclusive=not force,
-                      geometry=geometry)
+                      geometry=geometry, interval=(lower, upper) if wants_interval else None)
         if movie is not None:
             movie.add(disp)
 
@@ -149,7 +172,13 @@ def infer(
     try:
         with Progress(*columns, console=err_console, transient=True, disable=len(pairs) < 2) as bar:
             task = bar.add_task("infer", total=len(pairs))
-            run = adapted(predictor.predict, swap=swap, scale=scale)
+            def maps(l, r):  # (disparity, risk, lower, upper): None where not asked for
+                if not wants_interval:
+                    return (*predictor.predict(l, r), None, None)
+                m = predictor.predict_maps(l, r)
+                return m["disparity"], m.get("risk"), m["lower"], m["upper"]
+
+            run = adapted(maps, swap=swap, scale=scale)
             # the sink gets the left view too: point-cloud colours without decoding it again (videos: the frame)
             fits = getattr(predictor, "check_size", None)  # networks; SGBM has no size limit of its own
             stats = run_pairs(lambda l, r: (*run(l, r), r if swap else l), pairs, sink,
@@ -181,9 +210,21 @@ def infer(
     else:
         console.print(f"wrote {sum(len(targets[p]) for p in done)} files to {out_dir}")
     if densities:
-        calibrated = "calibrated" if predictor.info.get("risk_scale", 1.0) != 1.0 else "uncalibrated"
-        console.print(f"density {sum(densities) / len(densities):.1f} % (pixels with risk <= {max_risk:g} px, {calibrated} risk)"
+        calibrated = ("calibrated (expected |error|)" if predictor.info.get("risk_table") else
+                      "calibrated by one factor" if predictor.info.get("risk_scale", 1.0) != 1.0 else "uncalibrated")
+        mean_density = sum(densities) / len(densities)
+        console.print(f"density {mean_density:.1f} % (pixels with risk <= {max_risk:g} px, {calibrated} risk)"
                       + (f"; per pair {min(densities):.1f}-{max(densities):.1f} %" if len(densities) > 1 else ""))
+        if mean_density < 5.0:
+            err_console.print(f"warning: --max-risk {max_risk:g} keeps {mean_density:.1f} % of the pixels; this model's risk "
+                              f"is at least {min(floors):.2f} px here: pass a larger --max-risk"
+                              + ("" if predictor.info.get("risk_table") else
+                                 ", or a model calibrated with 'stereorisk export --risk --calibrate-risk 64'"))
+    if quantile is not None:
+        console.print(f"disparity: the density's {quantile:g}-quantile (not its median)")
+    if wants_interval:
+        console.print(f"interval: the density's central {predictor.interval:g} (quantiles {0.5 * (1 - predictor.interval):g}"
+                      f"-{0.5 * (1 + predictor.interval):g}), raw")
     console.print(f"{stats.frames} frame(s), {stats.ms_per_frame:.0f} ms/frame, {provider}")
     if hasattr(predictor, "describe_ranges"):  # SGBM: the range it searched
         console.print(predictor.describe_ranges())

@@ -19,8 +19,9 @@ FORBIDDEN_OPS = ("Loop", "If", "Scan")  # the bisection must be unrolled into st
 
 
 def output_names(model: StereoRisk) -> list[str]:
-    """Names of the exported graph's outputs: ``disparity``, then ``risk`` when ``model.return_risk``."""
-    return ["disparity", "risk"] if model.return_risk else ["disparity"]
+    """Names of the exported graph's outputs: ``disparity``, then ``risk`` when ``model.return_risk``,
+    then ``lower`` and ``upper`` when ``model.interval`` is set."""
+    return model.output_names()
 
 
 def precision_of(model: StereoRisk) -> str:
@@ -30,7 +31,8 @@ def precision_of(model: StereoRisk) -> str:
 
 def model_metadata(model: StereoRisk, *, input_dtype: str, dynamic: bool, size: tuple[int, int] | None = None,
                    recipe: dict[str, Any] | None = None, step: int | None = None,
-                   risk_scale: float = 1.0) -> dict[str, str]:
+                   risk_scale: float = 1.0, interval_scale: tuple[float, float] | None = None,
+                   risk_table: tuple | None = None) -> dict[str, str]:
     """The contract of an export of ``model`` (ONNX ``metadata_props`` / TorchScript and pt2 extra
     files): head, iterations and precision come from the model, which must run a fixed-step head."""
     cfg = model.cfg
@@ -42,7 +44,8 @@ def model_metadata(model: StereoRisk, *, input_dtype: str, dynamic: bool, size: 
         max_disp=cfg.max_disp, iters=cfg.iters or 0, precision=precision_of(model), outputs=tuple(output_names(model)),
         input_dtype=input_dtype, dynamic=dynamic, size=size, package_version=stereorisk.__version__,
         preset=str(recipe.get("preset", "")), recipe=str(recipe.get("name", "")), step=step, risk_scale=risk_scale,
-        arch=getattr(cfg, "arch", "stereorisk"))
+        arch=getattr(cfg, "arch", "stereorisk"), interval=model.interval,
+        interval_scale=interval_scale if model.interval is not None else None, risk_table=risk_table)
 
 
 # Op types whose inputs must be fp32 even in an fp16 export (why: stereorisk.nn.model.FP32_PARTS; the

@@ -53,10 +53,12 @@ class ExportOptions:
     beta: float | None = None  # override the checkpoint's Huber threshold (px; head huber)
     fp16: bool = False  # ONNX only: convolutions in fp16 for the CUDA provider
     risk: bool = False  # second output: the minimum L1 risk per pixel
+    interval: float | None = None  # outputs lower/upper: the density's central interval of this level (e.g. 0.9)
     verify: bool = True  # check every file against PyTorch eager (the benchmark skips it)
     force: bool = False  # replace existing files (never the checkpoint being exported)
     check_bf16: bool = False  # also gate OpenVINO bf16 against fp32 eager on synthetic scenes
     calibrate_risk: int = 0  # fit risk_scale on this many held-out synthetic scenes (0: keep the checkpoint's)
+    calibrate_interval: int = 0  # fit the interval's tail widths on this many held-out synthetic scenes (with interval)
 
     def __post_init__(self) -> None:
         bad = [f for f in self.formats if f not in FORMATS]
@@ -66,6 +68,10 @@ class ExportOptions:
             raise ValueError("choose at least one format: --onnx, --torchscript, --pt2 or --weights")
         if self.height % 32 or self.width % 32:
             raise ValueError(f"--height/--width must be multiples of 32, got {self.height}x{self.width}")
+        if self.interval is not None and not (isinstance(self.interval, (int, float)) and 0.0 < self.interval < 1.0):
+            raise ValueError(f"--interval must be a level in (0, 1), e.g. 0.9, got {self.interval!r}")
+        if self.calibrate_interval and self.interval is None:
+            raise ValueError("--calibrate-interval calibrates the --interval outputs; add --interval 0.9 (or another level)")
         if self.exporter not in ("legacy", "dynamo"):
             raise ValueError(f"--exporter must be legacy or dynamo, got {self.exporter!r}")
         if self.fp16 and tuple(self.formats) != ("onnx",):
@@ -112,6 +118,7 @@ class ExportResult:
     weights: Path | None = None
     notes: list[str] = field(default_factory=list)
     calibration: dict | None = None  # the risk-scale fit (export --calibrate-risk)
+    interval_calibration: dict | None = None  # the interval fit (export --calibrate-interval)
 
     @property
     def passed(self) -> bool:
@@ -119,10 +126,11 @@ class ExportResult:
 
 
 def configure(model: StereoRisk, options: ExportOptions) -> StereoRisk:
-    """Set the export's head on ``model`` (fixed steps, solver, head, risk output) in eval mode."""
+    """Set the export's head on ``model`` (fixed steps, solver, head, risk and interval outputs) in eval mode."""
     overrides = {k: getattr(options, k) for k in ("head", "kernel", "sigma", "beta") if getattr(options, k) is not None}
     model.configure_head(iters=options.iters, solver=options.solver, **overrides)
     model.return_risk = options.risk
+    model.interval = None if options.interval is None else float(options.interval)
     return model.eval()
 
 
@@ -148,37 +156,57 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
         raise ValueError(f"exporting at {options.height}x{options.width} runs the network at that size, which needs about "
                          f"{need / 1e9:.1f} GB ({free / 1e9:.1f} GB is free); export at a smaller --height/--width "
                          "(with --dynamic the file runs at any size)")
-    calibration, scale = None, float(ckpt.get("risk_scale", 1.0))
-    if options.calibrate_risk:
-        from stereorisk.evaluation.evaluate import calibrate_risk
+    calibration, scale, fitted = None, float(ckpt.get("risk_scale", 1.0)), None
+    from stereorisk.runtime.predict import checked_interval_scales, checked_risk_table
 
+    # the interval's tail widths: fitted now, or the checkpoint's own at this level
+    scales = checked_interval_scales(ckpt.get("interval_scales"), checkpoint)
+    if options.calibrate_risk or options.calibrate_interval:
+        from stereorisk.evaluation.evaluate import calibrate
+
+        n = max(options.calibrate_risk, options.calibrate_interval)  # one pass over the scenes serves both
+        what = " and ".join(w for w, on in (("the risk map", options.calibrate_risk),
+                                            (f"the {options.interval:g} interval", options.calibrate_interval)) if on)
         if progress:
-            progress(f"calibrating the risk map on {options.calibrate_risk} held-out synthetic scenes")
-        calibration = calibrate_risk(configure(model, options), options.calibrate_risk)
-        scale = calibration["risk_scale"]
+            progress(f"calibrating {what} on {n} held-out synthetic scenes")
+        fits = calibrate(configure(model, options), n, risk=bool(options.calibrate_risk),
+                         interval=options.interval if options.calibrate_interval else None)
+        calibration, fitted = fits.get("risk"), fits.get("interval")
+        if calibration:
+            scale = calibration["risk_scale"]
+        if fitted:
+            scales[round(options.interval, 6)] = tuple(fitted["interval_scale"])
+    table = tuple(map(tuple, calibration["risk_table"])) if calibration else checked_risk_table(ckpt.get("risk_table"), checkpoint)
+    interval_scale = scales.get(round(options.interval, 6)) if options.interval is not None else None
     weights = None
     if options.weights:
         slim = output_path(checkpoint, options, "pt")
         slim.parent.mkdir(parents=True, exist_ok=True)
-        extra = {"risk_scale": scale, "risk_calibration": calibration} if calibration else None
+        extra = {"risk_scale": scale, "risk_calibration": calibration, "risk_table": [list(r) for r in table]} \
+            if calibration else None
+        if fitted:
+            extra = {**(extra or {}), "interval_scales": {k: list(v) for k, v in scales.items()},
+                     "interval_calibration": fitted}
         if "arch" in ckpt:  # an official file: the same weights as a stereorisk checkpoint naming its network
             weights = save_checkpoint(slim, {"model": model.state_dict(), "config": model.cfg.to_dict(),
                                              "recipe": ckpt["recipe"], "step": ckpt.get("step"), **(extra or {})})
         else:
             weights = save_weights(checkpoint, slim, extra)
     result = export_model(model, options, base=checkpoint, recipe=ckpt.get("recipe"), step=ckpt.get("step"),
-                          progress=progress, risk_scale=scale)
+                          progress=progress, risk_scale=scale, interval_scale=interval_scale, risk_table=table)
     result.weights = weights
     result.calibration = calibration
+    result.interval_calibration = fitted
     return result
 
 
 def export_model(model: StereoRisk, options: ExportOptions, *, base: Path, recipe: dict | None = None,
                  step: int | None = None, progress: Callable[[str], None] | None = None,
-                 risk_scale: float = 1.0) -> ExportResult:
+                 risk_scale: float = 1.0, interval_scale: tuple[float, float] | None = None,
+                 risk_table: tuple | None = None) -> ExportResult:
     """Write (and verify) every format of ``options`` from a network; files are named from
-    ``options.out``, else from ``base`` (a path whose suffix is replaced). ``risk_scale``: the
-    calibration the files' metadata carries for the runtime."""
+    ``options.out``, else from ``base`` (a path whose suffix is replaced). ``risk_scale``, ``risk_table``
+    and ``interval_scale``: the calibrations the files' metadata carries for the runtime."""
     o = options
     model = configure(model, o)
     exported = half_model(model) if o.fp16 else model
@@ -193,7 +221,8 @@ def export_model(model: StereoRisk, options: ExportOptions, *, base: Path, recip
             result.notes.append(f"{path.name} is static ({o.height}x{o.width}, batch 1): torch.export specialises "
                                 "this network's sizes; use .onnx or .ts for --dynamic")
         meta = model_metadata(exported, input_dtype=o.input_dtype, dynamic=o.dynamic and not static_pt2,
-                              size=(o.height, o.width), recipe=recipe, step=step, risk_scale=risk_scale)
+                              size=(o.height, o.width), recipe=recipe, step=step, risk_scale=risk_scale,
+                              interval_scale=interval_scale, risk_table=risk_table if o.risk else None)
         if progress:
             progress(f"writing {path}")
         t0 = time.perf_counter()

@@ -151,7 +151,7 @@ def test_infer_depth_and_point_cloud_of_a_plane(tmp_path, monkeypatch, capsys):
     assert np.abs(mm[np.isfinite(depth)] - np.round(depth[np.isfinite(depth)] * 1000)).max() <= 1
     # colours are the left image's at the kept pixels (the cloud keeps row-major order)
     calib_obj = read_calibration(tmp_path / "calib.txt")
-    _, expect = point_cloud(calib_obj, depth, left, 100.0)
+    _, expect, _ = point_cloud(calib_obj, depth, left, 100.0)
     assert np.array_equal(colors, expect)
     # without --calib, or with a calibration of another size: one line, exit 1
     code, _, err = run_cli(monkeypatch, capsys, "infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "sgbm",

@@ -275,22 +275,38 @@ def _read_calibration(path: str | Path) -> StereoCalibration:
     raise CalibrationError(f"{path}: not a KITTI, Middlebury, OpenCV or ROS calibration file")
 
 
-def write_ply(path: Path, points: np.ndarray, colors: np.ndarray) -> None:
-    """Binary little-endian PLY of ``points`` ``[N,3]`` float32 (m) with ``colors`` ``[N,3]`` uint8 RGB."""
+def write_ply(path: Path, points: np.ndarray, colors: np.ndarray, uncertainty: np.ndarray | None = None) -> None:
+    """Binary little-endian PLY of ``points`` ``[N,3]`` float32 (m) with ``colors`` ``[N,3]`` uint8 RGB
+    and, where given, a float ``uncertainty`` ``[N]`` per point (m: the width of its depth interval)."""
     n = len(points)
+    extra = "property float uncertainty\n" if uncertainty is not None else ""
     header = ("ply\nformat binary_little_endian 1.0\ncomment stereorisk point cloud, metres, camera frame "
               "(x right, y down, z forward)\n"
               f"element vertex {n}\nproperty float x\nproperty float y\nproperty float z\n"
-              "property uchar red\nproperty uchar green\nproperty uchar blue\nend_header\n").encode("ascii")
-    rec = np.empty(n, dtype=[("p", "<f4", (3,)), ("c", "u1", (3,))])
+              f"property uchar red\nproperty uchar green\nproperty uchar blue\n{extra}end_header\n").encode("ascii")
+    fields = [("p", "<f4", (3,)), ("c", "u1", (3,))] + ([("u", "<f4")] if uncertainty is not None else [])
+    rec = np.empty(n, dtype=fields)
     rec["p"], rec["c"] = points, colors
+    if uncertainty is not None:
+        rec["u"] = uncertainty
     with open(path, "wb") as f:
         f.write(header)
         f.write(rec.tobytes())
 
 
-def point_cloud(calib: StereoCalibration, depth: np.ndarray, rgb: np.ndarray, max_depth: float) -> tuple[np.ndarray, np.ndarray]:
-    """``(points [N,3] float32 m, colors [N,3] uint8)`` of the pixels with a finite depth of at
-    most ``max_depth`` m (invalid and far points dropped)."""
+def point_cloud(calib: StereoCalibration, depth: np.ndarray, rgb: np.ndarray, max_depth: float,
+                uncertainty: np.ndarray | None = None,
+                max_uncertainty: float | None = None) -> tuple[np.ndarray, np.ndarray, np.ndarray | None]:
+    """``(points [N,3] float32 m, colors [N,3] uint8, uncertainty [N] m or None)`` of the pixels with
+    a finite depth of at most ``max_depth`` m (invalid and far points dropped). With ``uncertainty``
+    ``[H,W]`` (m, the depth interval's width): points without a finite one (an interval reaching
+    infinity) are dropped too, and with ``max_uncertainty`` those wider than it times their depth
+    (flying pixels at depth edges, phantom points)."""
     keep = np.isfinite(depth) & (depth > 0) & (depth <= max_depth)
-    return calib.points(depth)[keep], rgb[keep]
+    if uncertainty is not None:
+        keep &= np.isfinite(uncertainty)
+        if max_uncertainty is not None:
+            with np.errstate(invalid="ignore"):
+                keep &= uncertainty <= max_uncertainty * depth
+    width = None if uncertainty is None else uncertainty[keep].astype(np.float32)
+    return calib.points(depth)[keep], rgb[keep], width

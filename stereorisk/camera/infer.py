@@ -22,26 +22,31 @@ from stereorisk.colormap import disparity_to_color, risk_to_color
 from stereorisk.io import atomic_path, declared_pair_size as io_declared_pair_size, read_image, write_depth_png, write_image, write_kitti_disparity, write_npy, write_pfm
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
-FORMATS = ("png16", "pfm", "npy", "color", "risk", "depth", "ply")
+FORMATS = ("png16", "pfm", "npy", "color", "risk", "interval", "depth", "ply")
 GEOMETRY_FORMATS = ("depth", "ply")  # need a calibration (infer --calib)
 # Output names derive from the left image's stem; the suffix keeps a disparity PNG from ever
 # replacing an input image when --out is the input folder.
 OUTPUT_NAMES = {"png16": "{stem}_disp.png", "pfm": "{stem}_disp.pfm", "npy": "{stem}_disp.npy",
                 "color": "{stem}_color.png", "risk": "{stem}_risk.pfm", "risk_color": "{stem}_risk_color.png",
-                "depth": "{stem}_depth.pfm", "depth_png": "{stem}_depth.png", "ply": "{stem}.ply"}
+                "interval": "{stem}_lower.pfm", "interval_upper": "{stem}_upper.pfm",
+                "depth": "{stem}_depth.pfm", "depth_png": "{stem}_depth.png", "ply": "{stem}.ply",
+                "depth_lower": "{stem}_depth_lower.pfm", "depth_upper": "{stem}_depth_upper.pfm"}
 # Files a format brings along: the risk map's colour picture comes with the risk PFM, the
-# millimetre PNG with the metre PFM.
-COMPANIONS = {"risk": ("risk_color",), "depth": ("depth_png",)}
+# interval's upper end with its lower end, the millimetre PNG with the metre PFM.
+COMPANIONS = {"risk": ("risk_color",), "interval": ("interval_upper",), "depth": ("depth_png",)}
 
 
 @dataclass(frozen=True)
 class Geometry:
     """What the depth and point-cloud formats need: the pair's calibration, the farthest point kept
-    in a point cloud (m) and, for its colours, the left image ``[H,W,3]`` uint8."""
+    in a point cloud (m), for its colours the left image ``[H,W,3]`` uint8 and, with an interval,
+    the widest relative depth interval a point may have (``infer --max-depth-uncertainty``)."""
 
     calib: Any  # stereorisk.camera.calibration.StereoCalibration
     max_depth: float = 100.0
     left: np.ndarray | None = None
+    # a point cloud with an interval: drop points whose depth interval is wider than this times their depth
+    max_uncertainty: float | None = None
 
 
 class PairError(ValueError):
@@ -135,7 +140,10 @@ def find_pairs(left: str, right: str) -> list[Pair]:
 
 def output_paths(pair: Pair, out_dir: Path, formats: Iterable[str]) -> dict[str, Path]:
     """``{format: path}`` of the files written for ``pair`` (its key's folders kept under ``out_dir``)."""
+    formats = list(formats)
     names = [g for f in formats for g in (f, *COMPANIONS.get(f, ()))]
+    if "depth" in formats and "interval" in formats:  # depth with error bars: the interval in metres
+        names += ["depth_lower", "depth_upper"]
     return {f: out_dir / OUTPUT_NAMES[f].format(stem=pair.stem) for f in names}
 
 
@@ -161,18 +169,29 @@ def check_targets(pairs: list[Pair], targets: dict[Pair, dict[str, Path]], force
 
 
 def write_outputs(disp: np.ndarray, paths: dict[str, Path], color_max: float | None = None,
-                  risk: np.ndarray | None = None, exclusive: bool = False, geometry: Geometry | None = None) -> None:
+                  risk: np.ndarray | None = None, exclusive: bool = False, geometry: Geometry | None = None,
+                  interval: tuple[np.ndarray, np.ndarray] | None = None) -> None:
     """Write ``disp`` ``[H,W]`` (px) in each requested format (each file atomically; ``exclusive``:
     fail if a file appeared meanwhile, see :func:`~stereorisk.io.atomic_path`); the ``risk``
     format writes ``risk`` ``[H,W]`` (px, the minimum L1 risk) as float PFM and, as ``risk_color``,
-    a colour picture of it (:func:`~stereorisk.colormap.risk_to_color`). With ``geometry``:
+    a colour picture of it (:func:`~stereorisk.colormap.risk_to_color`); the ``interval`` format
+    writes ``interval`` = ``(lower, upper)`` ``[H,W]`` (px, the density's central interval) as two
+    float PFMs. With ``geometry``:
     ``depth`` (PFM, m, NaN where none) and ``depth_png`` (16-bit mm, 0 where none), and ``ply`` (a
-    binary coloured point cloud in metres, invalid and far points dropped)."""
+    binary coloured point cloud in metres, invalid and far points dropped); with ``interval`` too,
+    ``depth_lower``/``depth_upper`` (PFM, m: the depth interval; NaN where none, or where the far end
+    reaches infinity) and a per-point ``uncertainty`` (the interval's width, m) in the ``ply``.""" 
     if ("risk" in paths or "risk_color" in paths) and risk is None:
         raise ValueError("the risk format needs a predictor built with risk=True")
+    if ("interval" in paths or "interval_upper" in paths) and interval is None:
+        raise ValueError("the interval format needs a predictor built with an interval")
     if any(f in paths for f in (*GEOMETRY_FORMATS, "depth_png")) and geometry is None:
         raise ValueError("the depth and ply formats need the pair's calibration (infer --calib FILE)")
     depth = geometry.calib.depth(disp) if geometry is not None else None
+    # the depth interval (m): the near end from the disparity's upper end, the far end from its
+    # lower end (NaN where that reaches infinity: no finite far bound)
+    near, far = (geometry.calib.depth(interval[1]), geometry.calib.depth(interval[0])) \
+        if geometry is not None and interval is not None else (None, None)
     writers: dict[str, Callable[[Path], None]] = {
         "png16": lambda p: write_kitti_disparity(p, disp, exclusive),
         "pfm": lambda p: write_pfm(p, disp, exclusive),
@@ -180,23 +199,29 @@ def write_outputs(disp: np.ndarray, paths: dict[str, Path], color_max: float | N
         "color": lambda p: write_image(p, disparity_to_color(disp, color_max), exclusive),
         "risk": lambda p: write_pfm(p, risk, exclusive),
         "risk_color": lambda p: write_image(p, risk_to_color(risk), exclusive),
+        "interval": lambda p: write_pfm(p, interval[0], exclusive),
+        "interval_upper": lambda p: write_pfm(p, interval[1], exclusive),
         "depth": lambda p: write_pfm(p, depth, exclusive),
         "depth_png": lambda p: write_depth_png(p, depth, exclusive),
-        "ply": lambda p: _write_ply(p, geometry, depth, exclusive),
+        "ply": lambda p: _write_ply(p, geometry, depth, exclusive, None if near is None else far - near),
+        "depth_lower": lambda p: write_pfm(p, near, exclusive),
+        "depth_upper": lambda p: write_pfm(p, far, exclusive),
     }
     for fmt, path in paths.items():
         path.parent.mkdir(parents=True, exist_ok=True)
         writers[fmt](path)
 
 
-def _write_ply(path: Path, geometry: Geometry, depth: np.ndarray, exclusive: bool) -> None:
+def _write_ply(path: Path, geometry: Geometry, depth: np.ndarray, exclusive: bool,
+               uncertainty: np.ndarray | None = None) -> None:
     from stereorisk.camera.calibration import point_cloud, write_ply
 
     if geometry.left is None or geometry.left.shape[:2] != depth.shape:
         raise ValueError("the ply format needs the left image of the pair for its colours")
-    points, colors = point_cloud(geometry.calib, depth, geometry.left, geometry.max_depth)
+    points, colors, width = point_cloud(geometry.calib, depth, geometry.left, geometry.max_depth, uncertainty,
+                                        geometry.max_uncertainty)
     with atomic_path(path, exclusive=exclusive) as tmp:
-        write_ply(tmp, points, colors)
+        write_ply(tmp, points, colors, width)
 
 
 def scaled_size(height: int, width: int, scale: float) -> tuple[int, int]:

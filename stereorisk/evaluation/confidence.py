@@ -21,6 +21,8 @@ from pathlib import Path
 
 import numpy as np
 
+from stereorisk.runtime.contract import MAX_RISK_SCALE
+
 FRACTIONS = np.round(np.arange(0.0, 1.0, 0.05), 2)  # removed fraction of pixels: 0, 0.05, ..., 0.95
 PLOTS_EXTRA_HINT = "pip install 'stereorisk[plots]'"
 
@@ -89,6 +91,72 @@ def fit_risk_scale(err_sum: float, risk_sum: float) -> float:
     if not (np.isfinite(err_sum) and np.isfinite(risk_sum)) or risk_sum <= 0 or err_sum < 0:
         raise ValueError(f"cannot fit a risk scale from error sum {err_sum} and risk sum {risk_sum}")
     return float(err_sum / risk_sum)
+
+
+RISK_TABLE_KNOTS = 64  # equal-count bins of the raw risk: 131k pixels each on 64 scenes of 256x512
+
+
+def isotonic(y: np.ndarray, w: np.ndarray) -> np.ndarray:
+    """The non-decreasing sequence closest to ``y`` in weighted least squares (weights ``w`` > 0):
+    pool-adjacent-violators, ``O(n)`` merges."""
+    vals, wts, sizes = [], [], []
+    for yi, wi in zip(np.asarray(y, np.float64), np.asarray(w, np.float64)):
+        vals.append(yi), wts.append(wi), sizes.append(1)
+        while len(vals) > 1 and vals[-2] > vals[-1]:  # a violation: pool the last two blocks
+            v, ww, n = vals.pop(), wts.pop(), sizes.pop()
+            vals[-1] = (vals[-1] * wts[-1] + v * ww) / (wts[-1] + ww)
+            wts[-1] += ww
+            sizes[-1] += n
+    return np.repeat(vals, sizes)
+
+
+def fit_risk_table(risk: np.ndarray, err: np.ndarray, knots: int = RISK_TABLE_KNOTS) -> tuple[list[float], list[float]]:
+    """A monotone map from the raw risk (px) to the expected absolute error (px): the pixels split
+    into ``knots`` equal-count bins of raw risk, each bin's mean error made non-decreasing by
+    :func:`isotonic` (weighted by its pixels); returns ``(raw, error)`` knots, ``raw`` strictly
+    increasing (each bin's mean raw risk), applied with :func:`apply_risk_table`."""
+    ok = np.isfinite(risk) & np.isfinite(err)
+    risk, err = np.asarray(risk, np.float64)[ok], np.asarray(err, np.float64)[ok]
+    if risk.size < knots:
+        raise ValueError(f"{risk.size} scored pixels are too few to fit a {knots}-knot risk table")
+    order = np.argsort(risk, kind="stable")
+    bins = np.array_split(order, knots)
+    x = np.array([risk[b].mean() for b in bins])
+    y = isotonic(np.array([err[b].mean() for b in bins]), np.array([b.size for b in bins], np.float64))
+    keep = np.concatenate([[True], np.diff(x) > 1e-6])  # ties in raw risk: one knot
+    return x[keep].tolist(), y[keep].tolist()
+
+
+def apply_risk_table(risk: np.ndarray, table: tuple) -> np.ndarray:
+    """Raw risk ``[H,W]`` (px) -> expected absolute error (px) through a :func:`fit_risk_table` table:
+    linear between knots, the end values beyond them; float32."""
+    raw, error = table
+    return np.interp(risk, raw, error).astype(np.float32)
+
+
+def tail_residuals(median: np.ndarray, lower: np.ndarray, upper: np.ndarray, gt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each tail's conformity scores over scored pixels (1-D arrays, px / px): how many of the raw
+    half-widths the ground truth lies beyond the median, ``(median - gt) / (median - lower)`` below
+    and ``(gt - median) / (upper - median)`` above (half-widths clamped to at least 1e-3 px)."""
+    down = (median - gt) / np.maximum(median - lower, 1e-3)
+    up = (gt - median) / np.maximum(upper - median, 1e-3)
+    return down.astype(np.float32), up.astype(np.float32)
+
+
+def fit_interval_scale(down: np.ndarray, up: np.ndarray, level: float) -> tuple[float, float]:
+    """Split conformal widths of the two tails for a central ``level``: ``s`` such that at most
+    ``(1 - level) / 2`` of the calibration pixels lie beyond ``median -+ s * half-width`` on each side
+    (the ``ceil((n + 1)(1 - a)) / n`` empirical quantile of each tail's scores, a = (1 - level) / 2;
+    Vovk et al., split conformal prediction), floored at 1e-3 and capped at ``MAX_RISK_SCALE``."""
+    a = 0.5 * (1.0 - level)
+    out = []
+    for scores in (down, up):
+        scores = scores[np.isfinite(scores)]
+        if scores.size == 0:
+            raise ValueError("no scored pixel to calibrate the interval on")
+        k = min(scores.size, int(np.ceil((scores.size + 1) * (1.0 - a)))) - 1
+        out.append(float(np.clip(np.partition(scores, k)[k], 1e-3, MAX_RISK_SCALE)))
+    return out[0], out[1]
 
 
 def plot_sparsification(summary: dict, path: Path, title: str, exclusive: bool = False) -> Path:

@@ -85,12 +85,19 @@ def _confidence_entry(name: str, s: dict, pred: np.ndarray, risk: np.ndarray, ma
     if risk.shape != pred.shape:
         raise ValueError(f"risk map for {s['name']} is {risk.shape[1]}x{risk.shape[0]}, disparity {pred.shape[1]}x{pred.shape[0]}")
     gt = np.asarray(s["disp"], np.float32)
-    mask = np.asarray(s["valid"], bool) & np.isfinite(gt)
-    if name == "sceneflow":
-        mask &= metrics.sceneflow_mask(gt, max_disp)
+    mask = _confidence_mask(name, s, max_disp)
     if not mask.any():
         return None
     return confidence.image_entry(np.abs(pred[mask] - gt[mask]), risk[mask])
+
+
+def _confidence_mask(name: str, s: dict, max_disp: float) -> np.ndarray:
+    """The pixels a risk map is scored on: those with ground truth its benchmark scores."""
+    gt = np.asarray(s["disp"], np.float32)
+    mask = np.asarray(s["valid"], bool) & np.isfinite(gt)
+    if name == "sceneflow":
+        mask &= metrics.sceneflow_mask(gt, max_disp)
+    return mask
 
 
 def _metric_sample(name: str, s: dict, pred: np.ndarray) -> dict:
@@ -179,7 +186,8 @@ def stream_to(consumers: dict[str, Callable[[Any], Any]], items) -> dict[str, An
 
 
 def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictions: Path | None = None,
-             limit: int | None = None, max_disp: float = 192.0, progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
+             limit: int | None = None, max_disp: float = 192.0, progress: Callable[[int, int], None] | None = None,
+             residuals: list | None = None, risk_pairs: list | None = None) -> dict[str, Any]:
     """Score ``dataset`` (from :func:`open_dataset`); returns the metric dict plus counts and timing.
 
     A predictor that fills its own holes (SGBM) and exposes ``last_matched`` also gets
@@ -187,10 +195,16 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
     Where a risk map comes with each prediction (a predictor built with ``risk``, or ``NAME_risk.pfm``
     beside saved maps), ``result["confidence"]`` holds its sparsification curves, AUSE and AURG and
     the mean risk against the mean error (:mod:`stereorisk.evaluation.confidence`).
+    Where the predictor has an interval (built with ``interval``), ``result["interval"]`` holds its
+    level and the share of ground-truth pixels inside it, with its mean width, over all scored
+    pixels, the non-occluded ones and by disparity band (:func:`~stereorisk.evaluation.metrics.interval_coverage`);
+    ``residuals``, a list, then receives each pair's tail scores (:func:`~stereorisk.evaluation.confidence.tail_residuals`).
+    ``risk_pairs``, a list, receives each pair's ``(risk, |error|)`` over its scored pixels (1-D, px).
     Pairs are scored as they are predicted (:func:`stream_to`): memory does not grow with their number.
     """
     n = min(len(dataset), limit) if limit else len(dataset)
     with_risk = predictor is not None and getattr(predictor, "risk", False)
+    with_interval = predictor is not None and getattr(predictor, "interval", None) is not None
     tally = {"seconds": 0.0, "scored": False, "matches": 0}
     conf: list[dict] = []  # per-pair sparsification curves: a few hundred numbers each
 
@@ -205,10 +219,14 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
             s = dataset[i]
             if "disp" not in s:
                 raise ValueError(f"{s.get('name', i)} has no ground truth: evaluate a training split")
-            risk = None
+            risk = maps = None
             if predictor is not None:
                 t = time.perf_counter()
-                pred, risk = predictor.predict(s["left"], s["right"]) if with_risk else (predictor(s["left"], s["right"]), None)
+                if with_interval:
+                    maps = predictor.predict_maps(s["left"], s["right"])
+                    pred, risk = maps["disparity"], maps.get("risk")
+                else:
+                    pred, risk = predictor.predict(s["left"], s["right"]) if with_risk else (predictor(s["left"], s["right"]), None)
                 tally["seconds"] += time.perf_counter() - t
             else:
                 pred = read_prediction(predictions, s["name"])
@@ -217,11 +235,20 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
             band = _band_samples(name, s, sample.get("filled", pred), max_disp)
             tally["scored"] |= bool(band["all"]["mask"].any())
             item = {"metrics": sample, "phantoms": band["all"], **{f"band_{r}": b for r, b in band.items()}}
+            if maps is not None:  # the interval, over the pixels the band tables score
+                item.update({f"interval_{r}": {**b, "lower": maps["lower"], "upper": maps["upper"]} for r, b in band.items()})
+                if residuals is not None:
+                    gt, scored = np.asarray(s["disp"], np.float32), band["all"]["mask"] & np.isfinite(s["disp"]) & (s["disp"] > 0)
+                    residuals.append(confidence.tail_residuals(pred[scored], maps["lower"][scored], maps["upper"][scored],
+                                                               gt[scored]))
             matched = getattr(predictor, "last_matched", None)
             if matched is not None:  # a sparse method's own matches (SGBM), scored like the All band table
                 item["own_matches"] = {**band["all"], "matched": matched}
                 tally["matches"] += 1
             if risk is not None:
+                if risk_pairs is not None:
+                    scored = _confidence_mask(name, s, max_disp)
+                    risk_pairs.append((risk[scored], np.abs(pred[scored] - np.asarray(s["disp"], np.float32)[scored])))
                 entry = _confidence_entry(name, s, pred, risk, max_disp)
                 if entry is not None:
                     conf.append(entry)
@@ -243,6 +270,8 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
                                       "own_matches": metrics.own_matches}
     regions = [k[len("band_"):] for k in first if k.startswith("band_")]
     consumers.update({f"band_{r}": metrics.by_disparity_band for r in regions})
+    if with_interval:
+        consumers.update({f"interval_{r}": metrics.interval_coverage for r in regions})
     out = stream_to(consumers, itertools.chain([first], stream))
     if not tally["scored"]:  # an empty table is not a score
         raise ValueError(f"none of the {n} pair(s) has a ground-truth pixel to score (every disparity is missing, "
@@ -255,30 +284,72 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
         score["own_matches"] = out["own_matches"]
     if conf:
         score["confidence"] = confidence.summarise(conf)
+    if with_interval:
+        score["interval"] = {"level": float(predictor.interval), "calibrated": bool(predictor.info.get("interval_calibrated")),
+                             **{r: out[f"interval_{r}"] for r in regions}}
     score["seconds_per_pair"] = tally["seconds"] / n if predictor is not None and n else None
     return score
 
 
-def calibrate_risk(model, scenes: int = 64, *, seed: int = confidence.CALIBRATION_SEED, size: tuple[int, int] = (256, 512),
-              progress=None) -> dict:
-    """Fit ``risk_scale`` for a network on held-out synthetic scenes; returns the fit and its report.
+def calibrate(model, scenes: int = 64, *, risk: bool = True, interval: float | None = None,
+              seed: int = confidence.CALIBRATION_SEED, size: tuple[int, int] = (256, 512), progress=None) -> dict:
+    """Fit a network's calibrations on held-out synthetic scenes, in one pass over them: with
+    ``risk``, the risk map's (``{"risk": calibrate_risk's dict}``), with ``interval`` (a central
+    level), the interval's (``{"interval": calibrate_interval's dict}``).
 
     ``model``: a :class:`~stereorisk.nn.model.StereoRisk` configured as it will be exported (it is
-    copied, not changed). Scenes cover the model's ``max_disp`` at ``size`` (H, W). The report has
-    the mean risk and mean absolute error before the fit (raw risk) and the mean risk after, plus
-    AUSE / AURG (unchanged by the scale: scaling keeps the ranking).
+    copied, not changed). Scenes cover the model's ``max_disp`` at ``size`` (H, W), seed
+    :data:`~stereorisk.evaluation.confidence.CALIBRATION_SEED` (no training, validation or model-card scene).
     """
     import copy
 
     from stereorisk.runtime.predict import Predictor  # imports torch where the model is a checkpoint's
 
-    predictor = Predictor(copy.deepcopy(model).eval(), risk=True)
+    predictor = Predictor(copy.deepcopy(model).eval(), risk=risk, interval=interval)
     data = open_dataset("synthetic", None, limit=scenes, seed=seed, size=size, max_disp=float(model.cfg.max_disp))
     # the scenes scored exactly as `stereorisk eval synthetic` scores them, so eval re-measures the fit
-    summary = evaluate("synthetic", data, predictor=predictor, max_disp=float(model.cfg.max_disp),
-                       progress=progress)["confidence"]
-    scale = confidence.fit_risk_scale(summary["mean_error_px"], summary["mean_risk_px"])
-    return {"risk_scale": scale, "scenes": scenes, "seed": seed, "size": list(size),
-            "mean_error_px": summary["mean_error_px"], "mean_risk_raw_px": summary["mean_risk_px"],
-            "mean_risk_calibrated_px": summary["mean_risk_px"] * scale,
-            "ause_px": summary["ause"], "aurg_px": summary["aurg"]}
+    pairs: list = []
+    tails: list = []
+    result = evaluate("synthetic", data, predictor=predictor, max_disp=float(model.cfg.max_disp), progress=progress,
+                      risk_pairs=pairs if risk else None, residuals=tails if interval is not None else None)
+    where = {"scenes": scenes, "seed": seed, "size": list(size)}
+    out: dict = {}
+    if risk:
+        summary = result["confidence"]
+        scale = confidence.fit_risk_scale(summary["mean_error_px"], summary["mean_risk_px"])
+        raw, err = (np.concatenate([f[i] for f in pairs]) for i in (0, 1))
+        table = confidence.fit_risk_table(raw, err)
+        out["risk"] = {"risk_scale": scale, "risk_table": [table[0], table[1]], **where,
+                       "mean_error_px": summary["mean_error_px"], "mean_risk_raw_px": summary["mean_risk_px"],
+                       "mean_risk_calibrated_px": summary["mean_risk_px"] * scale,
+                       "ause_px": summary["ause"], "aurg_px": summary["aurg"]}
+    if interval is not None:
+        raw = result["interval"]["all"]
+        down, up = (np.concatenate([r[i] for r in tails]) for i in (0, 1))
+        widths = confidence.fit_interval_scale(down, up, interval)
+        inside = float(np.mean((down <= widths[0]) & (up <= widths[1])))  # the fit's own pixels, after it
+        out["interval"] = {"level": float(interval), "interval_scale": list(widths), **where,
+                           "raw": {k: raw[k] for k in ("coverage", "below", "above", "mean_width", "pixels")},
+                           "calibrated_coverage_on_fit": 100.0 * inside}
+    return out
+
+
+def calibrate_risk(model, scenes: int = 64, *, seed: int = confidence.CALIBRATION_SEED, size: tuple[int, int] = (256, 512),
+                   progress=None) -> dict:
+    """Fit ``risk_scale`` for a network on held-out synthetic scenes (:func:`calibrate`); returns the fit
+    and its report: the mean risk and mean absolute error before the fit (raw risk) and the mean risk
+    after, AUSE / AURG (unchanged by the scale: scaling keeps the ranking), and ``risk_table``: the
+    monotone map from raw risk to the expected absolute error on these pixels
+    (:func:`~stereorisk.evaluation.confidence.fit_risk_table`), which a runtime applies in place of the scale.
+    """
+    return calibrate(model, scenes, seed=seed, size=size, progress=progress)["risk"]
+
+
+def calibrate_interval(model, level: float = 0.9, scenes: int = 64, *, seed: int = confidence.CALIBRATION_SEED,
+                       size: tuple[int, int] = (256, 512), progress=None) -> dict:
+    """Fit the two tail widths of the central ``level`` interval (split conformal,
+    :func:`~stereorisk.evaluation.confidence.fit_interval_scale`) on held-out synthetic scenes
+    (:func:`calibrate`). Returns ``{"level", "interval_scale": [lower, upper], "scenes", "seed",
+    "size", "raw": coverage on these scenes before the fit, "calibrated_coverage_on_fit"}``.
+    """
+    return calibrate(model, scenes, risk=False, interval=level, seed=seed, size=size, progress=progress)["interval"]

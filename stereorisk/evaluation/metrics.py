@@ -249,6 +249,35 @@ def by_disparity_band(samples: Iterable[dict], edges: tuple[float, ...] = DISPAR
     return {n: {**scored[n], "pixels": counts[n], "share": _pct(counts[n], total)} for n in names if counts[n]}
 
 
+def interval_coverage(samples: Iterable[dict], edges: tuple[float, ...] = DISPARITY_BANDS) -> dict:
+    """How often the ground truth lies inside a predicted interval, pooled over pixels.
+
+    Each sample: ``lower``, ``upper``, ``gt`` ``[H,W]`` (px) and ``mask`` (the scored pixels; as for
+    :func:`by_disparity_band`, ground truth that is not finite and > 0 is never scored). A pixel is
+    covered when ``lower <= gt <= upper``; a non-finite end covers nothing. Returns
+    ``{"coverage": %, "mean_width": px, "below": %, "above": %, "pixels": n, "bands": {band: {...}}}``
+    (below/above: the ground truth beyond the lower/upper end, the two tails' misses)."""
+    names = band_names(edges)
+    bounds = list(zip(edges, (*edges[1:], np.inf)))
+    acc = {n: np.zeros(5) for n in ("all", *names)}  # covered, below, above, width sum (finite), pixels
+
+    for s in samples:
+        gt, scored = _scored_pixels(s)
+        lo, hi = np.asarray(s["lower"], np.float64), np.asarray(s["upper"], np.float64)
+        finite = np.isfinite(lo) & np.isfinite(hi)
+        inside, below, above = (lo <= gt) & (gt <= hi) & finite, finite & (gt < lo), finite & (gt > hi)
+        width = np.where(finite, hi - lo, 0.0)
+        for name, m in (("all", scored), *((n, scored & (gt >= a) & (gt < b)) for n, (a, b) in zip(names, bounds))):
+            acc[name] += (inside[m].sum(), below[m].sum(), above[m].sum(), width[m].sum(), m.sum())
+
+    def summary(a: np.ndarray) -> dict:
+        covered, below, above, width, n = a
+        return {"coverage": _pct(covered, n), "below": _pct(below, n), "above": _pct(above, n),
+                "mean_width": float(width / n) if n else float("nan"), "pixels": int(n)}
+
+    return {**summary(acc["all"]), "bands": {n: summary(acc[n]) for n in names if acc[n][4]}}
+
+
 PHANTOM_FACTOR, PHANTOM_PX = 1.25, 5.0
 
 

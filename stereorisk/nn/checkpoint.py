@@ -127,7 +127,8 @@ def model_from_checkpoint(path: str | Path, map_location: str | torch.device = "
 
 
 # What a weights-only checkpoint keeps: enough to rebuild, evaluate and export the model.
-WEIGHTS_KEYS = ("model", "config", "recipe", "step", "metrics", "risk_scale", "risk_calibration")
+WEIGHTS_KEYS = ("model", "config", "recipe", "step", "metrics", "risk_scale", "risk_calibration", "interval_scales",
+                "interval_calibration", "risk_table")
 
 
 def save_weights(src: str | Path, dst: str | Path, extra: dict[str, Any] | None = None) -> Path:

@@ -22,7 +22,7 @@ from torch import Tensor, nn
 
 from stereorisk.config import ArchConfig
 from stereorisk.nn.model import StereoNet  # ImageNet statistics inside forward, as the official loaders' Normalize
-from stereorisk.nn.risk import disparity_head, risk_value
+from stereorisk.nn.risk import disparity_head
 
 
 def conv_bn(cin: int, cout: int, kernel: int, stride: int, pad: int, dilation: int = 1, *, is_3d: bool = False) -> nn.Sequential:
@@ -158,7 +158,7 @@ class CostVolumeNet(StereoNet):
     normalisation, and the final cost -> disparity with a swappable head.
 
     ``forward(left, right)``: 0-255 RGB ``[B,3,H,W]`` (H, W multiples of 32), returns disparity
-    ``[B,H,W]`` (input-resolution px), or ``(disparity, risk)`` with ``return_risk``; subclasses
+    ``[B,H,W]`` (input-resolution px), or the outputs of ``output_names()`` (risk, interval); subclasses
     provide :meth:`final_cost` (the last classifier's ``[B,1,D/4,H/4,W/4]`` logits).
     """
 
@@ -191,9 +191,7 @@ class CostVolumeNet(StereoNet):
         disp = self.hypotheses(left.device)
         c = self.cfg
         out = disparity_head(prob, disp, c, uniform=True)  # 1-px uniform grid shared by every pixel
-        if self.return_risk:
-            return out, risk_value(out, prob, disp, sigma=c.sigma, kernel=c.kernel)
-        return out
+        return self.head_outputs(out, prob, disp)
 
 
 class GwcNet(CostVolumeNet):

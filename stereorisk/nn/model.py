@@ -17,7 +17,7 @@ from torch import Tensor, nn
 from stereorisk.nn.aggregation import CostAggregation
 from stereorisk.config import PAD_MULTIPLE, ModelConfig, get_config
 from stereorisk.nn.features import FeatureExtractor
-from stereorisk.nn.risk import disparity_head, risk_value
+from stereorisk.nn.risk import disparity_head, quantile, risk_value
 from stereorisk.nn.volume import concat_volume
 
 # ImageNet statistics, applied to 0-1 RGB inside forward. The paper does not say how it normalises
@@ -50,6 +50,9 @@ class StereoNet(nn.Module):
     test-time head swap."""
 
     return_risk: bool = False  # eval-mode output selection (export --risk), not part of the network
+    # Eval-mode outputs too: ``interval`` (a central level such as 0.9) adds the density's
+    # ``(1 - interval) / 2`` and ``(1 + interval) / 2`` quantiles (outputs ``lower``, ``upper``).
+    interval: float | None = None
 
     def __init__(self, cfg: Any) -> None:
         super().__init__()
@@ -64,6 +67,27 @@ class StereoNet(nn.Module):
         if bad:
             raise ValueError(f"only {sorted(allowed)} can change after building, not {sorted(bad)}")
         self.cfg = self.cfg.replace(**changes)
+
+    def output_names(self) -> list[str]:
+        """The eval-mode outputs, in order: ``disparity``, ``risk`` (``return_risk``), ``lower`` and
+        ``upper`` (``interval``)."""
+        return ["disparity"] + ["risk"] * bool(self.return_risk) + ["lower", "upper"] * (self.interval is not None)
+
+    def head_outputs(self, y: Tensor, prob: Tensor, disp: Tensor, scale: int = 1) -> Tensor | tuple[Tensor, ...]:
+        """The eval-mode outputs of :meth:`output_names` from the last stage's head: ``y`` ``[B,h,w]``
+        the head's output on ``prob`` ``[B,N,h,w]`` over ``disp`` (``[N]`` or ``[B,N,h,w]``), each map
+        upsampled by ``scale`` to the input resolution (px). The risk is the L1 risk at ``y``; the
+        quantiles are the density's (:func:`~stereorisk.nn.risk.quantile`, the head's ``iters``)."""
+        c = self.cfg
+        level = lambda tau: quantile(prob, disp, tau, sigma=c.sigma, iters=c.iters or None, kernel=c.kernel)  # noqa: E731
+        outs = [y]
+        if self.return_risk:
+            outs.append(risk_value(y, prob, disp, sigma=c.sigma, kernel=c.kernel))
+        if self.interval is not None:
+            outs += [level(0.5 * (1.0 - self.interval)), level(0.5 * (1.0 + self.interval))]
+        if scale > 1:
+            outs = [_upsample(o, scale) for o in outs]
+        return outs[0] if len(outs) == 1 else tuple(outs)
 
     def _check_inputs(self, left: Tensor, right: Tensor) -> None:
         if left.dim() != 4 or left.shape[1] != 3:
@@ -164,13 +188,9 @@ class StereoRisk(StereoNet):
         prob2 = F.softmax(cost2.float(), dim=1)
         refined_half = self.head(prob2, hyp2)  # [B,H/2,W/2], full-res px
 
-        refined = _upsample(refined_half, 2)
         if not self.training:
-            if self.return_risk:
-                c = self.cfg
-                return refined, _upsample(risk_value(refined_half, prob2, hyp2, sigma=c.sigma, kernel=c.kernel), 2)
-            return refined
-        return {"coarse": _upsample(coarse, 4), "refined": refined}
+            return self.head_outputs(refined_half, prob2, hyp2, 2)
+        return {"coarse": _upsample(coarse, 4), "refined": _upsample(refined_half, 2)}
 
 
 def _upsample(disp: Tensor, factor: int) -> Tensor:

@@ -39,6 +39,7 @@ from __future__ import annotations
 
 import math
 from contextlib import contextmanager
+from statistics import NormalDist
 from typing import Callable, Iterator
 
 import torch
@@ -47,7 +48,7 @@ from torch import Tensor
 from stereorisk.config import KERNELS  # one list, also used to validate configs
 
 __all__ = ["l1_risk", "huber_risk", "expectation", "disparity_head", "risk_value", "risk_gradient_terms", "KERNELS",
-           "SOLVERS", "MAX_ADAPTIVE_ITERS", "count_iterations"]
+           "SOLVERS", "MAX_ADAPTIVE_ITERS", "count_iterations", "quantile", "kernel_quantile", "QUANTILE_ITERS"]
 
 SOLVERS = ("bisect", "exact")
 
@@ -98,6 +99,18 @@ def _check_kernel(kernel: str) -> None:
         raise ValueError(f"unknown kernel {kernel!r}; choose one of {', '.join(KERNELS)}")
 
 
+def _check_head_args(prob: Tensor, iters: int | None, sigma: float, kernel: str) -> None:
+    """A ``ValueError`` for arguments no head takes: an unknown kernel, ``prob`` not ``[B,N,H,W]``,
+    ``iters`` < 1, ``sigma`` <= 0."""
+    _check_kernel(kernel)
+    if prob.dim() != 4:
+        raise ValueError(f"prob must be [B,N,H,W], got shape {tuple(prob.shape)}")
+    if iters is not None and iters < 1:
+        raise ValueError(f"iters must be a positive integer or None, got {iters}")
+    if sigma <= 0:
+        raise ValueError(f"sigma must be > 0, got {sigma}")
+
+
 def _slope_scale(sigma: float, beta: float) -> float:
     """How much flatter the Huber ``G`` is than the L1 one: its slope ``sum_j p_j w_j / sigma`` peaks
     at ``~1 / max(sigma, beta)`` instead of ``1 / sigma``. The paper gives the L1 risk's tolerance
@@ -120,7 +133,8 @@ def _kernel_terms(t: Tensor, sigma: float, kernel: str, beta: float = 0.0) -> tu
         return c.clamp(-1.0, 1.0), (sigma / (2.0 * beta)) * (c_hi - c_lo)
     if kernel == "laplacian":
         e = torch.exp(-t.abs() / sigma)
-        return torch.sign(t) * (1.0 - e), e
+        # sign(t) (1 - e) as a select (0 at t = 0 either way): exports then need no Sign operator
+        return torch.where(t >= 0, 1.0 - e, e - 1.0), e
     z = t / sigma
     return torch.erf(z / math.sqrt(2.0)), math.sqrt(2.0 / math.pi) * torch.exp(-0.5 * z * z)
 
@@ -166,7 +180,8 @@ def _as_volume(disp: Tensor, prob: Tensor) -> Tensor:
 
 
 def _bisect(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | None, kernel: str,
-            g: Callable[[Tensor], Tensor] | None = None, beta: float = 0.0) -> Tensor:
+            g: Callable[[Tensor], Tensor] | None = None, beta: float = 0.0, target: float = 0.0,
+            shift: float = 0.0) -> Tensor:
     """Forward of Algorithm 1 on sanitised fp32 inputs; returns ``y`` ``[B,H,W]``.
 
     ``g`` evaluates ``G`` at ``y`` ``[B,H,W]``; by default directly, a pass over all hypotheses
@@ -181,12 +196,15 @@ def _bisect(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | N
     the same answer either way, so exported graphs agree with eager PyTorch to float precision.
     ``iters=None``: Algorithm 1 as published — each pixel stops at the first midpoint with
     ``|G| <= tol`` (its output is that midpoint) — with a hard cap of ``MAX_ADAPTIVE_ITERS``.
+
+    ``target``/``shift``: the root of ``G(y) = target`` on ``[d_1 + shift, d_N + shift]`` instead
+    (a quantile, :func:`quantile`: ``target = 2 tau - 1``, ``shift`` the kernel's own tau-quantile).
     """
     if g is None:
-        g = lambda y: _g(y, prob, disp, sigma, kernel, beta)  # noqa: E731
+        g = lambda y: _g(y, prob, disp, sigma, kernel, beta) - target  # noqa: E731
     shape = (prob.shape[0],) + tuple(prob.shape[2:])
-    lo = disp.amin(dim=1).expand(shape)  # [B,H,W]; sorted hypotheses, so d_1 and d_N
-    hi = disp.amax(dim=1).expand(shape)
+    lo = disp.amin(dim=1).expand(shape) + shift  # [B,H,W]; sorted hypotheses, so d_1 and d_N
+    hi = disp.amax(dim=1).expand(shape) + shift
     if iters is not None:
         g_lo = g(lo)  # <= 0
         g_hi = g(hi)  # >= 0
@@ -476,10 +494,13 @@ def _solve(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | No
 
 
 def risk_gradient_terms(y: Tensor, prob: Tensor, disp: Tensor, sigma: float, kernel: str,
-                        beta: float = 0.0) -> tuple[Tensor, Tensor]:
+                        beta: float = 0.0, tau: float = 0.5) -> tuple[Tensor, Tensor]:
     """IFT derivatives ``dy/dp`` and ``dy/dd``, both ``[B,N,H,W]``, at the minimiser ``y`` ``[B,H,W]``
-    (``beta > 0``: of the Huber risk)."""
+    (``beta > 0``: of the Huber risk; ``tau``: at the ``tau``-quantile, the root of ``G = 2 tau - 1``,
+    where ``c`` becomes ``c + 1 - 2 tau``: the same formula at ``tau = 0.5``)."""
     c, w = _kernel_terms(y.unsqueeze(1) - disp, sigma, kernel, beta)
+    if tau != 0.5:
+        c = c + (1.0 - 2.0 * tau)
     denom = (prob * w).sum(dim=1, keepdim=True).clamp_min(_DENOM_CLIP * _slope_scale(sigma, beta))
     return -sigma * c / denom, prob * w / denom
 
@@ -488,19 +509,20 @@ class _L1Risk(torch.autograd.Function):
     """Bisection forward, implicit-function-theorem backward (no gradient through the steps)."""
 
     @staticmethod
-    def forward(ctx, prob, disp, sigma, tol, iters, kernel, solver, uniform, beta):  # noqa: D401 - autograd signature
+    def forward(ctx, prob, disp, sigma, tol, iters, kernel, solver, uniform, beta, tau=0.5):  # noqa: D401 - autograd signature
         p, d = _sanitize(prob.detach(), disp.detach())
         d = _as_volume(d, p)
-        y = _solve(p, d, sigma, tol, iters, kernel, solver, uniform, beta)
+        y = _solve(p, d, sigma, tol, iters, kernel, solver, uniform, beta) if tau == 0.5 else \
+            _quantile_root(p, d, tau, sigma, iters, kernel)
         ctx.save_for_backward(y, p, d)
-        ctx.cfg = (sigma, kernel, disp.dim(), tuple(disp.shape), beta)
+        ctx.cfg = (sigma, kernel, disp.dim(), tuple(disp.shape), beta, tau)
         return y
 
     @staticmethod
     def backward(ctx, grad_y):
         y, p, d = ctx.saved_tensors
-        sigma, kernel, disp_dim, disp_shape, beta = ctx.cfg
-        dy_dp, dy_dd = risk_gradient_terms(y, p, d, sigma, kernel, beta)
+        sigma, kernel, disp_dim, disp_shape, beta, tau = ctx.cfg
+        dy_dp, dy_dd = risk_gradient_terms(y, p, d, sigma, kernel, beta, tau)
         g = grad_y.float().unsqueeze(1)
         grad_p = grad_d = None
         if ctx.needs_input_grad[0]:
@@ -509,7 +531,7 @@ class _L1Risk(torch.autograd.Function):
             grad_d = g * dy_dd
             if disp_dim == 1:  # shared hypotheses: sum over batch and pixels
                 grad_d = grad_d.sum(dim=(0, 2, 3)).reshape(disp_shape)
-        return grad_p, grad_d, None, None, None, None, None, None, None
+        return grad_p, grad_d, None, None, None, None, None, None, None, None
 
 
 def l1_risk(
@@ -553,13 +575,7 @@ def l1_risk(
         ``[B,H,W]`` fp32 disparity in the unit of ``disp``, inside ``[d_1, d_N]``. Differentiable with
         respect to ``prob`` (and ``disp``) through the implicit-function-theorem gradient.
     """
-    _check_kernel(kernel)
-    if prob.dim() != 4:
-        raise ValueError(f"prob must be [B,N,H,W], got shape {tuple(prob.shape)}")
-    if iters is not None and iters < 1:
-        raise ValueError(f"iters must be a positive integer or None, got {iters}")
-    if sigma <= 0:
-        raise ValueError(f"sigma must be > 0, got {sigma}")
+    _check_head_args(prob, iters, sigma, kernel)
     if solver not in SOLVERS:
         raise ValueError(f"unknown solver {solver!r}; choose one of {', '.join(SOLVERS)}")
     if solver == "exact" and (kernel != "laplacian" or prob.shape[1] < 2):
@@ -595,6 +611,64 @@ def huber_risk(prob: Tensor, disp: Tensor, *, beta: float, sigma: float = 1.1, t
     if not (isinstance(beta, (int, float)) and beta > 0):
         raise ValueError(f"the Huber risk needs beta > 0, got {beta!r}")
     return l1_risk(prob, disp, sigma=sigma, tol=tol, iters=iters, kernel=kernel, beta=beta)
+
+
+# Fixed halvings of a quantile's bracket when the caller gives none: the tails' slope is too small
+# for the adaptive rule's |G| <= tol (0.1 in G at tau = 0.05 is a CDF error of 0.05, the level
+# itself), so quantiles always take the unrolled form; 16 halvings of 192 px leave 0.003 px.
+QUANTILE_ITERS = 16
+
+
+def kernel_quantile(tau: float, sigma: float, kernel: str = "laplacian") -> float:
+    """The ``tau``-quantile of the kernel centred at 0 (px, the unit of ``sigma``): Laplacian
+    ``sigma ln(2 tau)`` below the median, ``-sigma ln(2 (1 - tau))`` above; Gaussian ``sigma z_tau``."""
+    _check_kernel(kernel)
+    if kernel == "laplacian":
+        return sigma * math.log(2.0 * tau) if tau <= 0.5 else -sigma * math.log(2.0 * (1.0 - tau))
+    return sigma * NormalDist().inv_cdf(tau)
+
+
+def _quantile_root(p: Tensor, d: Tensor, tau: float, sigma: float, iters: int | None, kernel: str) -> Tensor:
+    """The root of ``F(y) = tau`` on sanitised fp32 ``p`` and volume-form ``d``; ``[B,H,W]``.
+
+    ``F(y) = (G(y) + 1) / 2`` is the density's CDF. Since ``CDF_k(y - d_N) <= F(y) <= CDF_k(y - d_1)``,
+    the root lies in ``[d_1 + q, d_N + q]``, ``q`` the kernel's own ``tau``-quantile: the bisection's
+    bracket, so the tails beyond the hypotheses are covered exactly. ``G`` is evaluated directly
+    (a pass over the hypotheses per step): the prefix-sum form holds inside ``[d_1, d_N]`` only."""
+    return _bisect(p, d, sigma, 0.0, iters or QUANTILE_ITERS, kernel, target=2.0 * tau - 1.0,
+                   shift=kernel_quantile(tau, sigma, kernel))
+
+
+def quantile(prob: Tensor, disp: Tensor, tau: float, *, sigma: float = 1.1, iters: int | None = None,
+             kernel: str = "laplacian") -> Tensor:
+    """The ``tau``-quantile of each pixel's continuous density ``p(x) = sum_i p_i k(x, d_i)``.
+
+    ``F(y) = integral_{-inf}^y p(x) dx = (G(y) + 1) / 2`` with :func:`l1_risk`'s ``G``, so the
+    quantile is the root of ``G(y) = 2 tau - 1`` (``tau = 0.5``: the L1-risk minimiser, which
+    :func:`l1_risk` returns), found by the same fixed-step bisection and regula-falsi step
+    (exportable: no data-dependent control flow), fp32, with the implicit-function-theorem backward
+    (``dy/dp_i = -(CDF_k(y - d_i) - tau) / p(y)``, ``dy/dd_i = p_i k(y - d_i) / p(y)``, the density
+    clipped as in :func:`l1_risk`).
+
+    Args:
+        prob: ``[B,N,H,W]`` probabilities (sanitised and renormalised as in :func:`l1_risk`).
+        disp: sorted hypotheses ``[N]`` or ``[B,N,H,W]`` (e.g. full-resolution px).
+        tau: the level, in ``(0, 1)``.
+        sigma, kernel: the density's kernel (paper: Laplacian, 1.1 px).
+        iters: halvings of the bracket (default :data:`QUANTILE_ITERS`).
+
+    Returns:
+        ``[B,H,W]`` fp32, in the unit of ``disp``; may lie outside ``[d_1, d_N]`` (the kernel's tails).
+    """
+    if not (isinstance(tau, (int, float)) and 0.0 < tau < 1.0):
+        raise ValueError(f"tau must be a number in (0, 1), got {tau!r}")
+    _check_head_args(prob, iters, sigma, kernel)
+    tau = float(tau)
+    with torch.autocast(device_type=prob.device.type, enabled=False):
+        if torch.is_grad_enabled() and (prob.requires_grad or disp.requires_grad):
+            return _L1Risk.apply(prob, disp, float(sigma), 0.0, iters, kernel, "bisect", False, 0.0, tau)
+        p, d = _sanitize(prob, disp)
+        return _quantile_root(p, _as_volume(d, p), tau, float(sigma), iters, kernel)
 
 
 def disparity_head(prob: Tensor, disp: Tensor, cfg, *, uniform: bool = True) -> Tensor:

@@ -31,11 +31,22 @@ class ContractError(ValueError):
 def contract_metadata(*, config: dict[str, Any], head: str, solver: str, kernel: str, sigma: float, max_disp: float,
                       iters: int, precision: str, outputs: tuple[str, ...], input_dtype: str, dynamic: bool,
                       size: tuple[int, int] | None, package_version: str, preset: str = "", recipe: str = "",
-                      step: int | None = None, risk_scale: float = 1.0, arch: str = "stereorisk") -> dict[str, str]:
+                      step: int | None = None, risk_scale: float = 1.0, arch: str = "stereorisk",
+                      interval: float | None = None,
+                      interval_scale: tuple[float, float] | None = None,
+                      risk_table: tuple[list[float], list[float]] | None = None) -> dict[str, str]:
     """The string key/values an exported file carries (ONNX ``metadata_props``, TorchScript and pt2
     extra files). ``size``: the padded input size of a static export (ignored when ``dynamic``).
     ``arch``: the network (``stereorisk``, or a published one such as ``acvnet``).
-    ``risk_scale``: the factor the runtime applies to the ``risk`` output (calibration; 1 = raw)."""
+    ``risk_scale``: the factor the runtime applies to the ``risk`` output (calibration; 1 = raw).
+    ``interval``: the central level of the ``lower``/``upper`` outputs (their quantiles are
+    ``(1 -+ interval) / 2``); required exactly when ``outputs`` holds them. ``interval_scale``:
+    the widths of its lower and upper tails around the median that the runtime applies
+    (calibration, ``export --calibrate-interval``; None = the raw density's). ``risk_table``: the
+    monotone map ``(raw knots, expected |error| knots)`` the runtime applies to the ``risk`` output in
+    place of ``risk_scale`` (``export --calibrate-risk``)."""
+    if ("lower" in outputs) != (interval is not None) or ("lower" in outputs) != ("upper" in outputs):
+        raise ValueError("the lower/upper outputs and their interval level go together")
     if input_dtype not in ("float32", "uint8"):
         raise ValueError(f"input_dtype must be float32 or uint8, got {input_dtype!r}")
     return {
@@ -64,6 +75,9 @@ def contract_metadata(*, config: dict[str, Any], head: str, solver: str, kernel:
         "recipe": recipe,
         "step": "" if step is None else str(step),
         "risk_scale": repr(float(risk_scale)),
+        "interval": "" if interval is None else repr(float(interval)),
+        "interval_scale": "" if interval_scale is None else ",".join(repr(float(s)) for s in interval_scale),
+        "risk_table": "" if risk_table is None else ";".join(",".join(repr(float(v)) for v in row) for row in risk_table),
     }
 
 
@@ -79,7 +93,32 @@ ARCH_NAMES = ("stereorisk", *ARCHS)  # the networks an export may hold
 MAX_ITERS = 64  # unrolled bisection steps: 11 resolve 192 px to 0.05 px; more only cost time
 MAX_DISP_LIMIT = 1024.0  # px: no stereo benchmark or camera needs more
 MAX_EXPORT_SIDE = 16384  # px, a static export's height/width
-OUTPUT_NAMES = ("disparity", "risk")
+OUTPUT_NAMES = ("disparity", "risk", "lower", "upper")
+
+
+MAX_TABLE_KNOTS = 256
+
+
+def _table(raw: str) -> tuple:
+    """``"x1,x2;y1,y2"`` -> ``((x1, x2), (y1, y2))``; ``""`` -> ``()``."""
+    if raw == "":
+        return ()
+    if len(raw) > 20 * 2 * MAX_TABLE_KNOTS:
+        raise ValueError("too long")
+    return tuple(tuple(float(v) for v in row.split(",")) for row in raw.split(";"))
+
+
+def risk_table_ok(table: Any) -> bool:
+    """A usable risk table: two rows of equal length (2 to :data:`MAX_TABLE_KNOTS`), finite, the raw
+    risks strictly increasing and >= 0, the errors non-decreasing in ``[0, MAX_DISP_LIMIT]``."""
+    try:
+        raw, error = (tuple(float(v) for v in row) for row in table)
+    except (TypeError, ValueError):
+        return False
+    values = raw + error
+    return (2 <= len(raw) == len(error) <= MAX_TABLE_KNOTS and all(math.isfinite(v) for v in values)
+            and raw[0] >= 0 and all(b > a for a, b in zip(raw, raw[1:]))
+            and 0 <= error[0] and error[-1] <= MAX_DISP_LIMIT and all(b >= a for a, b in zip(error, error[1:])))
 
 
 def _parse(meta: dict[str, str], key: str, kind, ok, what: str, path, default=None):
@@ -116,8 +155,11 @@ def check_contract(meta: dict[str, str], path: str | Path) -> dict[str, Any]:
         "input_dtype": _parse(meta, "input_dtype", str, lambda v: v in ("float32", "uint8"), "float32 or uint8", path),
         "inputs": _parse(meta, "inputs", str, lambda v: v == ",".join(INPUTS), "left,right", path),
         "outputs": _parse(meta, "outputs", lambda v: tuple(v.split(",")),
-                          lambda v: v[0] == "disparity" and len(set(v)) == len(v) and set(v) <= set(OUTPUT_NAMES),
-                          "disparity[,risk]", path),
+                          lambda v: v[0] == "disparity" and len(set(v)) == len(v) and set(v) <= set(OUTPUT_NAMES)
+                          and ("lower" in v) == ("upper" in v), "disparity[,risk][,lower,upper]", path),
+        # older exports carry none: no interval outputs
+        "interval": _parse(meta, "interval", lambda v: -1.0 if v == "" else float(v),
+                           lambda v: v == -1.0 or 0.0 < v < 1.0, "empty or a level in (0, 1)", path, default=-1.0),
         "iters": _parse(meta, "iters", int, lambda v: 0 <= v <= MAX_ITERS, f"an integer 0-{MAX_ITERS}", path),
         "max_disp": _parse(meta, "max_disp", float, finite(0, MAX_DISP_LIMIT), f"a number in (0, {MAX_DISP_LIMIT:g}] px", path),
         "sigma": _parse(meta, "sigma", float, finite(0, 100), "a positive bandwidth (px)", path),
@@ -138,6 +180,18 @@ def check_contract(meta: dict[str, str], path: str | Path) -> dict[str, Any]:
     }
     if c["solver"] == "bisect" and c["head"] != "expectation" and c["iters"] < 1:
         raise ContractError(f"{path}: metadata field 'iters' is 0 for a bisection head; re-export the model")
+    c["interval_scale"] = _parse(meta, "interval_scale", lambda v: () if v == "" else tuple(float(s) for s in v.split(",")),
+                                 lambda v: v == () or (len(v) == 2 and all(risk_scale_ok(s) for s in v)),
+                                 f"empty or two numbers in (0, {MAX_RISK_SCALE:g}]", path, default=())
+    c["interval_scale"] = c["interval_scale"] or None
+    # older exports carry none: the risk output times risk_scale
+    c["risk_table"] = _parse(meta, "risk_table", _table, lambda v: v == () or risk_table_ok(v),
+                             f"empty or two rows of at most {MAX_TABLE_KNOTS} knots", path, default=()) or None
+    c["interval"] = None if c["interval"] == -1.0 else c["interval"]
+    if c["interval_scale"] is not None and c["interval"] is None:
+        raise ContractError(f"{path}: metadata field 'interval_scale' without an interval; re-export the model")
+    if (c["interval"] is not None) != ("lower" in c["outputs"]):
+        raise ContractError(f"{path}: metadata field 'interval' does not match the lower/upper outputs; re-export the model")
     if not c["dynamic"] and not (c["height"] and c["width"]):
         raise ContractError(f"{path}: a static export without its height and width; re-export the model")
     c["size"] = (int(c["height"]), int(c["width"])) if not c["dynamic"] else None

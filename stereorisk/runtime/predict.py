@@ -14,7 +14,7 @@ from typing import Any, Callable
 import numpy as np
 
 from stereorisk.runtime.bounds import check_memory
-from stereorisk.runtime.contract import EXPORTED_SUFFIXES, MAX_ITERS, MAX_RISK_SCALE, ContractError, risk_scale_ok
+from stereorisk.runtime.contract import EXPORTED_SUFFIXES, MAX_ITERS, MAX_RISK_SCALE, ContractError, risk_scale_ok, risk_table_ok
 from stereorisk.runtime.devices import PRECISIONS, DeviceError, cpu_supports_bf16, torch_device
 from stereorisk.runtime.exported import open_exported
 from stereorisk.runtime.inputs import MIN_SIZE, Padding, check_pair
@@ -28,6 +28,8 @@ DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "default.onnx" 
 # Unrolled bisection steps of an export (``stereorisk export --iters``, 11 resolve 192 px to 0.05 px);
 # a checkpoint runs the same fixed-step head by default, so a .pt and its export agree.
 EXPORT_ITERS = 11
+# The central level of a checkpoint's interval maps when none is given (``infer --format interval``).
+DEFAULT_INTERVAL = 0.9
 TRAIN_EXTRA_HINT = "pip install 'stereorisk[train]'"
 
 __all__ = ["MIN_SIZE", "ContractError", "DeviceError", "Predictor", "default_model", "require_torch"]
@@ -84,21 +86,42 @@ class Predictor:
     """
 
     def __init__(self, net, *, device: Any = "cpu", info: dict[str, Any] | None = None, risk: bool = False,
-                 precision: str = "fp32") -> None:
-        self.risk = risk
+                 precision: str = "fp32", interval: float | None = None, quantile: float | None = None,
+                 outputs: tuple[str, ...] | None = None) -> None:
+        if quantile is not None and abs(quantile - 0.5) < 1e-9:
+            quantile = None  # the median is the disparity already
+        if quantile is not None:  # a quantile is one end of the central interval of level |2 tau - 1|
+            ends = abs(2.0 * quantile - 1.0)
+            if interval is not None and abs(interval - ends) > 1e-6:
+                raise ValueError(f"--quantile {quantile:g} is an end of the {ends:g} interval, not of --interval "
+                                 f"{interval:g}: pass --interval {ends:g} or drop one of them")
+            interval = ends
+        self.risk, self.quantile = risk, quantile
+        self.interval = interval  # the central level of the lower/upper maps (None: no interval)
         torch = sys.modules.get("torch")  # a torch network implies torch is imported already
         if torch is not None and isinstance(net, torch.nn.Module):
-            net, net_info = _torch_runner(net, torch.device(device), risk, precision)
+            net.return_risk, net.interval = risk, interval
+            outputs = tuple(net.output_names())
+            net, net_info = _torch_runner(net, torch.device(device), precision)
             info = {**net_info, **(info or {})}
+        # the maps ``net`` returns, in order
+        self.outputs = outputs or (("disparity", "risk") if risk else ("disparity",))
         self.net = net
         self.info = info or {}
+        if quantile is not None:
+            self.info["quantile"] = quantile
+        scales = self.info.get("interval_scales") or {}
+        # the calibrated widths of this level's two tails (1, 1: the raw density's)
+        self.interval_scale = tuple(scales.get(round(interval, 6), (1.0, 1.0))) if interval is not None else (1.0, 1.0)
+        self.info["interval_calibrated"] = interval is not None and self.interval_scale != (1.0, 1.0)
 
     @classmethod
     def from_path(cls, path: str | Path, *, device: str = "cpu", threads: int | None = None,
                   head: str | None = None, iters: int | str | None = None, solver: str | None = None,
                   kernel: str | None = None, sigma: float | None = None, tol: float | None = None,
                   beta: float | None = None, risk: bool | str = False, precision: str = "fp32",
-                  max_disp: float | None = None, trust_model: bool = False) -> "Predictor":
+                  max_disp: float | None = None, trust_model: bool = False, interval: float | str | None = None,
+                  quantile: float | None = None) -> "Predictor":
         """Load a model file: a ``.pt`` checkpoint from ``stereorisk train``, an official ACVNet/GwcNet
         checkpoint (``acvnet:PATH``, ``gwcnet-g:PATH``, ``gwcnet-gc:PATH``, or a bare path recognised
         from its keys; :mod:`stereorisk.nn.official`), or an exported ``.onnx`` (onnxruntime), ``.ts``
@@ -122,14 +145,25 @@ class Predictor:
         ``max_disp`` (``sgbm`` only): its search range in px (default: fitted to each pair).
         ``trust_model``: open a TorchScript ``.ts`` file, whose loading runs code from the file
         (:func:`~stereorisk.modelfile.check_torchscript`); other formats are checked instead.
+        ``interval``: also return the ``lower``/``upper`` maps of this central level (e.g. 0.9: the
+        density's 5 % and 95 % quantiles; a checkpoint takes any level, an export the one of its
+        ``export --interval``; ``"auto"``: the export's, where it has one, a checkpoint's
+        :data:`DEFAULT_INTERVAL`). ``quantile``: the density's
+        ``quantile`` in place of its median as the disparity (a checkpoint: any level in (0, 1); an
+        export: one of its interval's two levels).
         """
+        if interval is not None and interval != "auto" and not 0.0 < float(interval) < 1.0:
+            raise ValueError(f"--interval must be a level in (0, 1), e.g. 0.9, got {interval!r}")
+        if quantile is not None and not 0.0 < float(quantile) < 1.0:
+            raise ValueError(f"--quantile must be a level in (0, 1), e.g. 0.9, got {quantile!r}")
         if precision not in PRECISIONS:
             raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
         head_opts = {k: v for k, v in (("head", head), ("solver", solver), ("kernel", kernel), ("sigma", sigma),
                                        ("tol", tol), ("beta", beta)) if v is not None}
         if str(path).lower() == SGBM_NAME:  # the classical baseline, not a file
-            if head_opts or iters is not None or risk is True:
-                raise ValueError(f"--model sgbm is OpenCV's StereoSGBM: it has no {HEAD_FLAGS} and no risk map")
+            if head_opts or iters is not None or risk is True or quantile is not None or interval is not None:
+                raise ValueError(f"--model sgbm is OpenCV's StereoSGBM: it has no {HEAD_FLAGS}, no risk map and no "
+                                 "density (no --quantile, no intervals)")
             if precision != "fp32":
                 raise ValueError("--model sgbm runs in OpenCV's own precision; drop --precision")
             return SGBM(threads=threads, max_disp=max_disp)
@@ -156,8 +190,10 @@ class Predictor:
                 where = f"--model {ckpt}" if ckpt.is_file() else "its .pt checkpoint"
                 raise ValueError(f"{HEAD_FLAGS} apply to checkpoints; {path.name} has them built in: "
                                  f"pass {where} (or re-export with other settings)")
-            net, info = _load_exported(path, device, threads, risk, precision, trust_model)
-            return cls(net, info=info, risk=bool(info.pop("has_risk")))
+            net, info = _load_exported(path, device, threads, risk, precision, trust_model, interval, quantile)
+            names = info.pop("maps")
+            return cls(net, info=info, risk=bool(info.pop("has_risk")), outputs=names, quantile=quantile,
+                       interval=info.get("interval") if "lower" in names else None)
         torch = require_torch(f"the checkpoint {path.name}")
         from stereorisk.nn.official import load_network
 
@@ -174,9 +210,13 @@ class Predictor:
             raise ValueError(f"{path.name}: {exc}") from None
         recipe = ckpt.get("recipe", {})
         return cls(model, device=dev, risk=bool(risk), precision=precision,
+                   interval=None if interval is None else (DEFAULT_INTERVAL if quantile is None else None)
+                   if interval == "auto" else float(interval), quantile=None if quantile is None else float(quantile),
                    info={"model": str(path), "format": "checkpoint", "preset": recipe.get("preset"),
                          "recipe": recipe.get("name"), "step": ckpt.get("step"),
-                         "risk_scale": checked_risk_scale(ckpt.get("risk_scale", 1.0), path)})
+                         "risk_scale": checked_risk_scale(ckpt.get("risk_scale", 1.0), path),
+                         "interval_scales": checked_interval_scales(ckpt.get("interval_scales"), path),
+                         "risk_table": checked_risk_table(ckpt.get("risk_table"), path)})
 
     def check_size(self, height: int, width: int) -> None:
         """A ``ValueError`` (one line) unless a ``height`` x ``width`` px pair can run: the size a
@@ -200,34 +240,58 @@ class Predictor:
     def predict(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """``(disparity, risk)``, both float32 ``[H,W]`` px at the input resolution; ``risk`` is None
         unless this predictor was built with ``risk=True``."""
+        maps = self.predict_maps(left, right)
+        return maps["disparity"], maps.get("risk")
+
+    def predict_maps(self, left: np.ndarray, right: np.ndarray) -> dict[str, np.ndarray]:
+        """Every map of :attr:`outputs`, float32 ``[H,W]`` px at the input resolution: ``disparity``
+        (the density's median, or its ``quantile`` where built with one), ``risk`` (with ``risk``;
+        scaled by the model's calibration) and ``lower``/``upper`` (with ``interval``: the density's
+        ``(1 -+ interval) / 2`` quantiles, each tail's width around the median scaled by the model's
+        interval calibration where it has one at this level). A non-finite value in any map is an error."""
         check_pair(left, right)
         pad = Padding(*left.shape[:2])
         self.check_size(*left.shape[:2])
         out = self.net(pad.pad(left), pad.pad(right))
-        maps = []
-        for name, t in zip(("disparity", "risk"), out if isinstance(out, tuple) else (out,)):
+        out = out if isinstance(out, tuple) else (out,)
+        if len(out) != len(self.outputs):
+            raise ValueError(f"{self.info.get('model')}: returned {len(out)} maps, expected {len(self.outputs)} "
+                             f"({', '.join(self.outputs)}); the file is not a working stereorisk model")
+        maps = {}
+        for name, t in zip(self.outputs, out):
             t = np.asarray(t)
             if t.shape != (1, *pad.padded):  # a model of another contract: never write maps of its size
                 raise ValueError(f"{self.info.get('model')}: its {name} output is {'x'.join(map(str, t.shape))}, expected "
                                  f"1x{pad.padded[0]}x{pad.padded[1]} for this pair; the file is not a working stereorisk model")
-            maps.append(np.ascontiguousarray(pad.crop(t)[0], dtype=np.float32))
-        if len(maps) > 1 and self.info.get("risk_scale", 1.0) != 1.0:
-            maps[1] *= np.float32(self.info["risk_scale"])  # the model's calibration (export --calibrate-risk)
-        bad = int(np.count_nonzero(~np.isfinite(maps[0])))
-        if bad:  # NaN/inf never becomes a map: a KITTI PNG would encode it as a plausible value
-            raise ValueError(f"{self.info.get('model')} produced {bad} non-finite disparities ({100 * bad / maps[0].size:.1f} % "
-                             "of the pair); its weights are broken (NaN) or it is not a stereorisk model; nothing "
-                             "was written for this pair")
-        return maps[0], (maps[1] if self.risk else None)
+            maps[name] = np.ascontiguousarray(pad.crop(t)[0], dtype=np.float32)
+            bad = int(np.count_nonzero(~np.isfinite(maps[name])))
+            if bad:  # NaN/inf never becomes a map: a KITTI PNG would encode it as a plausible value
+                what = "disparities" if name == "disparity" else f"{name} values"
+                raise ValueError(f"{self.info.get('model')} produced {bad} non-finite {what} ({100 * bad / t.size:.1f} % "
+                                 "of the pair); its weights are broken (NaN) or it is not a stereorisk model; nothing "
+                                 "was written for this pair")
+        table = self.info.get("risk_table")
+        if "risk" in maps and table:  # the model's monotone fit raw risk -> expected |error| (export --calibrate-risk)
+            maps["risk"] = np.interp(maps["risk"], table[0], table[1]).astype(np.float32)
+        elif "risk" in maps and self.info.get("risk_scale", 1.0) != 1.0:
+            maps["risk"] *= np.float32(self.info["risk_scale"])  # an older calibration: one factor
+        if "lower" in maps:
+            median = maps["disparity"]
+            lo, hi = (np.float32(s) for s in self.interval_scale)
+            if (lo, hi) != (1.0, 1.0):  # each tail's width around the median, fitted on held-out scenes
+                maps["lower"] = median - lo * (median - maps["lower"])
+                maps["upper"] = median + hi * (maps["upper"] - median)
+            if self.quantile is not None:
+                maps["disparity"] = maps["lower" if self.quantile < 0.5 else "upper"]
+        return maps
 
 
-def _torch_runner(model, device, risk: bool, precision: str = "fp32") -> tuple[Callable, dict[str, Any]]:
+def _torch_runner(model, device, precision: str = "fp32") -> tuple[Callable, dict[str, Any]]:
     """A numpy-in, numpy-out callable running a StereoRisk network with torch on ``device``
     (``precision`` bf16: under autocast, with the network's FP32_PARTS in fp32 as in training)."""
     import torch
 
-    model = model.to(device).eval()
-    model.return_risk = risk
+    model = model.to(device).eval()  # its outputs (return_risk, interval, quantile) are set by the caller
     bf16 = precision == "bf16"
 
     def run(left: np.ndarray, right: np.ndarray):
@@ -252,6 +316,34 @@ def default_model() -> Path:
     return DEFAULT_MODEL
 
 
+def checked_risk_table(value: Any, path: str | Path) -> tuple | None:
+    """A checkpoint's ``risk_table`` (``[raw knots, error knots]``, ``export --weights --calibrate-risk``)
+    as a tuple of two tuples, None where it has none; anything else is refused."""
+    if value is None:
+        return None
+    if not risk_table_ok(value):
+        raise ValueError(f"{path}: its risk_table is not two rows of increasing knots; re-calibrate with "
+                         "'stereorisk export --weights --calibrate-risk'")
+    return tuple(tuple(float(v) for v in row) for row in value)
+
+
+def checked_interval_scales(value: Any, path: str | Path) -> dict[float, tuple[float, float]]:
+    """A checkpoint's ``interval_scales`` (``{level: [lower tail, upper tail]}``, written by ``export
+    --weights --calibrate-interval``) as ``{round(level, 6): (lo, hi)}``; anything else is refused."""
+    if value is None:
+        return {}
+    ok = isinstance(value, dict) and len(value) <= 64 and all(
+        isinstance(k, (int, float, str)) and isinstance(v, (list, tuple)) and len(v) == 2 for k, v in value.items())
+    try:
+        out = {round(float(k), 6): (float(v[0]), float(v[1])) for k, v in value.items()} if ok else None
+    except (TypeError, ValueError):
+        out = None
+    if out is None or not all(0 < k < 1 and risk_scale_ok(a) and risk_scale_ok(b) for k, (a, b) in out.items()):
+        raise ValueError(f"{path}: its interval_scales is not a table of levels in (0, 1) with two positive widths each; "
+                         "re-calibrate with 'stereorisk export --weights --calibrate-interval'")
+    return out
+
+
 def checked_risk_scale(value: Any, path: str | Path) -> float:
     """A checkpoint's ``risk_scale`` as a float in ``(0, MAX_RISK_SCALE]``; anything else is refused."""
 
@@ -264,8 +356,9 @@ def checked_risk_scale(value: Any, path: str | Path) -> float:
 
 
 def _load_exported(path: Path, device: str, threads: int | None, risk: bool = False, precision: str = "fp32",
-                   trusted: bool = False):
-    """``(net, info)`` for an exported model, after checking its metadata contract."""
+                   trusted: bool = False, interval: float | str | None = None, quantile: float | None = None):
+    """``(net, info)`` for an exported model, after checking its metadata contract; ``info["maps"]``
+    names what ``net`` returns (the graph's outputs it fetches, ``quantile``'s renamed ``disparity``)."""
     from stereorisk.modelfile import CorruptModelFile, ModelFileError
 
     try:
@@ -287,10 +380,26 @@ def _load_exported(path: Path, device: str, threads: int | None, risk: bool = Fa
         risk = "risk" in opened.outputs
     if risk and "risk" not in opened.outputs:
         raise ValueError(f"{path} has no risk output; re-export it with 'stereorisk export --risk' or pass the .pt checkpoint")
+    level = c.get("interval")
+    if interval == "auto":
+        interval = level
+    if interval is not None and (level is None or abs(float(interval) - level) > 1e-6):
+        have = f"its interval is {level:g}" if level is not None else "it has no interval outputs"
+        raise ValueError(f"{path}: --interval {float(interval):g} needs an export with that level ({have}); re-export it "
+                         f"with 'stereorisk export --interval {float(interval):g}' or pass the .pt checkpoint")
+    if quantile is not None and abs(float(quantile) - 0.5) > 1e-9:
+        ends = abs(2 * float(quantile) - 1)
+        if level is None or abs(ends - level) > 1e-6:
+            have = f"it has {0.5 * (1 - level):g} and {0.5 * (1 + level):g}" if level is not None else "it has no interval outputs"
+            raise ValueError(f"{path}: --quantile {float(quantile):g} needs an export holding that quantile ({have}); "
+                             f"export with --interval {ends:g} or pass the .pt checkpoint")
+        interval = level
+    fetch = ("disparity", *(("risk",) if risk else ()), *(("lower", "upper") if interval is not None else ()))
     info = {"model": str(path), "format": path.suffix.lstrip("."), "provider": opened.provider,
             **{k: c[k] for k in ("arch", "preset", "head", "iters", "solver", "kernel", "sigma", "recipe", "step", "size",
-                                 "config", "max_disp", "risk_scale")},
-            **{k: c.get(k) for k in ("tol", "beta")}, "has_risk": bool(risk)}
-    if risk:
-        return (lambda left, right: tuple(opened.run_all(left, right)[k] for k in ("disparity", "risk"))), info
-    return opened.run, info
+                                 "config", "max_disp", "risk_scale", "interval", "risk_table")},
+            **{k: c.get(k) for k in ("tol", "beta")}, "has_risk": bool(risk), "maps": fetch,
+            "interval_scales": {round(level, 6): c["interval_scale"]} if level is not None and c.get("interval_scale") else {}}
+    if fetch == ("disparity",):
+        return opened.run, info
+    return (lambda left, right: tuple(opened.run_all(left, right)[k] for k in fetch)), info

@@ -1,0 +1,278 @@
+"""Intervals and quantiles end to end: a checkpoint's lower/upper maps are the quantiles of its own
+refined-stage density (recomputed here in float64 by brute force from the volume the network hands
+its head), the export's lower/upper outputs match eager on onnxruntime and OpenVINO, ``infer``
+writes them as PFMs that OpenCV decodes to the same maps, and bad requests are one line."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from stereorisk.nn import model as model_mod
+from stereorisk.runtime import ContractError, check_contract, openvino_available
+from stereorisk.runtime.predict import Predictor
+
+from . import fixtures
+from .test_bad_inputs import run_cli as bad_inputs_run_cli
+from .test_quantile import quantile64
+
+
+def run_cli(monkeypatch, capsys, *args: str) -> tuple[int, str]:
+    rc, out, err = bad_inputs_run_cli(monkeypatch, capsys, *args)
+    return rc, out + err
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory) -> dict:
+    root = tmp_path_factory.mktemp("interval")
+    ckpt = fixtures.tiny_checkpoint(root / "tiny.pt")
+    rng = np.random.default_rng(7)
+    left = fixtures.rgb(rng, 64, 96)
+    right = np.roll(left, -4, axis=1)
+    fixtures.write_rgb(root / "l.png", left)
+    fixtures.write_rgb(root / "r.png", right)
+    return {"root": root, "ckpt": ckpt, "left": left, "right": right}
+
+
+def test_a_checkpoints_interval_is_the_quantiles_of_its_own_density(world, monkeypatch) -> None:
+    seen = {}
+    real = model_mod.StereoNet.head_outputs
+
+    def capture(self, y, prob, disp, scale=1):  # the volume the network hands its last head
+        seen.update(prob=prob.detach().double(), disp=disp.detach().double())
+        return real(self, y, prob, disp, scale)
+
+    monkeypatch.setattr(model_mod.StereoNet, "head_outputs", capture)
+    pred = Predictor.from_path(world["ckpt"], interval=0.8)
+    maps = pred.predict_maps(world["left"], world["right"])
+    assert pred.outputs == ("disparity", "lower", "upper")
+    prob, disp = seen["prob"], seen["disp"]
+    kernel, sigma = pred.info["kernel"], pred.info["sigma"]
+    assert kernel == "laplacian" and sigma == pytest.approx(1.1)
+    # half-resolution maps, upsampled x2 by the network: compare at the pixels the upsampling keeps
+    # closest (bilinear at x2 with align_corners=False averages 0.75/0.25: compare the brute force
+    # upsampled the same way)
+    h2, w2 = prob.shape[2:]
+    ref = {}
+    for name, tau in (("lower", 0.1), ("upper", 0.9)):
+        q = np.array([[quantile64(prob[0, :, i, j].numpy(), disp[0, :, i, j].numpy(), tau, "laplacian")
+                       for j in range(w2)] for i in range(h2)])
+        up = torch.nn.functional.interpolate(torch.tensor(q)[None, None], scale_factor=2.0, mode="bilinear",
+                                             align_corners=False)[0, 0].numpy()
+        ref[name] = up[:64, :96]
+        assert np.abs(maps[name] - ref[name]).max() < 2e-3, name
+    assert (maps["lower"] <= maps["disparity"] + 1e-4).all() and (maps["disparity"] <= maps["upper"] + 1e-4).all()
+    quant = Predictor.from_path(world["ckpt"], quantile=0.9).predict_maps(world["left"], world["right"])
+    assert np.abs(quant["disparity"] - maps["upper"]).max() < 1e-4
+
+
+@pytest.fixture(scope="module")
+def export(world) -> Path:
+    from stereorisk.export import ExportOptions, export_checkpoint
+
+    result = export_checkpoint(world["ckpt"], ExportOptions(formats=("onnx",), dynamic=True, interval=0.9,
+                                                            out=world["root"] / "tiny-interval"))
+    checks = [c for cs in result.checks.values() for c in cs]
+    assert {c.output for c in checks} == {"disparity", "lower", "upper"} and all(c.passed for c in checks)
+    return world["root"] / "tiny-interval.onnx"
+
+
+@pytest.mark.parametrize("device", ["cpu", "openvino"])
+def test_the_exported_interval_matches_eager_on_each_runtime(world, export, device) -> None:
+    if device == "openvino" and not openvino_available():
+        pytest.skip("OpenVINO not installed")
+    rng = np.random.default_rng(8)
+    left = fixtures.rgb(rng, 256, 288)  # OpenVINO runs this network from 256 px per side
+    right = np.roll(left, -5, axis=1)
+    got = Predictor.from_path(export, device=device, interval="auto")
+    assert got.interval == pytest.approx(0.9) and got.outputs == ("disparity", "lower", "upper")
+    want = Predictor.from_path(world["ckpt"], interval=0.9).predict_maps(left, right)
+    maps = got.predict_maps(left, right)
+    for name in ("disparity", "lower", "upper"):
+        diff = np.abs(maps[name] - want[name])
+        assert np.percentile(diff, 99.9) < 0.05 and (diff > 1.0).mean() < 1e-3, (device, name, diff.max())
+
+
+def test_infer_writes_the_interval_as_pfms(world, export, monkeypatch, capsys) -> None:
+    root = world["root"]
+    rc, text = run_cli(monkeypatch, capsys, "infer", str(root / "l.png"), str(root / "r.png"), "--model", str(export),
+                       "--format", "pfm,interval", "--out", str(root / "o1"))
+    assert rc == 0, text
+    maps = Predictor.from_path(export, interval="auto").predict_maps(world["left"], world["right"])
+    for name, stem in (("disparity", "disp"), ("lower", "lower"), ("upper", "upper")):
+        decoded = cv2.imread(str(root / "o1" / f"l_{stem}.pfm"), cv2.IMREAD_UNCHANGED)
+        assert decoded.shape == (64, 96) and np.abs(decoded - maps[name]).max() < 1e-5, name
+    # --quantile 0.95 on this export: its upper end as the disparity
+    rc, text = run_cli(monkeypatch, capsys, "infer", str(root / "l.png"), str(root / "r.png"), "--model", str(export),
+                       "--format", "pfm", "--quantile", "0.95", "--out", str(root / "o2"))
+    assert rc == 0 and "0.95-quantile" in text, text
+    decoded = cv2.imread(str(root / "o2" / "l_disp.pfm"), cv2.IMREAD_UNCHANGED)
+    assert np.abs(decoded - maps["upper"]).max() < 1e-5
+
+
+def test_interval_requests_a_model_cannot_serve_are_one_line(world, export, monkeypatch, capsys) -> None:
+    root = world["root"]
+    pair = [str(root / "l.png"), str(root / "r.png")]
+    for args, words in (
+        (["--format", "interval"], "has no interval outputs"),  # the shipped model
+        (["--model", str(export), "--format", "interval", "--interval", "0.8"], "needs an export with that level"),
+        (["--model", str(export), "--quantile", "0.8"], "needs an export holding that quantile"),
+        (["--model", "sgbm", "--format", "png16,interval"], "no density"),
+        (["--model", str(world["ckpt"]), "--interval", "0.8"], "add it"),
+    ):
+        out = root / "bad"
+        rc, text = run_cli(monkeypatch, capsys, "infer", *pair, *args, "--out", str(out))
+        lines = [ln for ln in text.splitlines() if ln.startswith("error")]
+        assert rc == 1 and len(lines) == 1 and words in lines[0] and "Traceback" not in text, (args, text)
+        assert not out.exists() or not any(out.iterdir())
+
+
+def test_the_contract_names_the_interval_with_its_outputs(export) -> None:
+    import onnx
+
+    meta = {p.key: p.value for p in onnx.load(str(export), load_external_data=False).metadata_props}
+    assert meta["outputs"] == "disparity,lower,upper" and float(meta["interval"]) == pytest.approx(0.9)
+    assert check_contract(meta, export)["interval"] == pytest.approx(0.9)
+    for change in ({"interval": ""}, {"interval": "nan"}, {"interval": "1.5"}, {"outputs": "disparity,lower"},
+                   {"outputs": "disparity", "interval": "0.9"}, {"interval_scale": "1.0"},
+                   {"interval_scale": "0.5,inf"}, {"interval_scale": "0,1"}, {"risk_table": "1,2;0.5,0.4"},
+                   {"risk_table": "2,1;0.1,0.2"}, {"risk_table": "1;0.1"}, {"risk_table": "1,2;0.1"},
+                   {"risk_table": ",".join(["1"] * 300) + ";" + ",".join(["1"] * 300)}, {"risk_table": "1,nan;0,1"}):
+        with pytest.raises(ContractError):
+            check_contract({**meta, **change}, export)
+    good = check_contract({**meta, "interval_scale": "0.5,1.25", "risk_table": "1,2,3;0.1,0.4,0.4"}, export)
+    assert good["interval_scale"] == (0.5, 1.25) and good["risk_table"] == ((1.0, 2.0, 3.0), (0.1, 0.4, 0.4))
+
+
+def test_coverage_is_counted_as_by_hand() -> None:
+    from stereorisk.evaluation.metrics import interval_coverage
+
+    gt = np.array([[10.0, 20.0, 30.0], [40.0, 0.0, 70.0]], np.float32)  # gt 0: never scored
+    lower = np.array([[9.0, 21.0, 25.0], [np.nan, 0.0, 60.0]], np.float32)
+    upper = np.array([[11.0, 25.0, 29.0], [45.0, 1.0, 80.0]], np.float32)
+    mask = np.array([[True, True, True], [True, True, False]])
+    got = interval_coverage([{"gt": gt, "lower": lower, "upper": upper, "mask": mask}])
+    # scored: 10 (inside), 20 (below 21), 30 (above 29), 40 (NaN end: a miss, neither side) -> 1 of 4
+    assert got["pixels"] == 4 and got["coverage"] == pytest.approx(25.0)
+    assert got["below"] == pytest.approx(25.0) and got["above"] == pytest.approx(25.0)
+    assert got["mean_width"] == pytest.approx((2 + 4 + 4 + 0) / 4)
+    assert got["bands"]["0-32"]["pixels"] == 3 and got["bands"]["32-64"]["coverage"] == 0.0
+
+
+def test_the_conformal_widths_leave_the_stated_share_outside_each_tail() -> None:
+    from stereorisk.evaluation.confidence import fit_interval_scale
+
+    rng = np.random.default_rng(9)
+    down, up = rng.exponential(2.0, 10_001).astype(np.float32), rng.exponential(0.5, 10_001).astype(np.float32)
+    lo, hi = fit_interval_scale(down, up, 0.9)
+    for scores, s in ((down, lo), (up, hi)):
+        beyond = float(np.mean(scores > s))
+        assert beyond <= 0.05 and float(np.mean(scores > s * (1 - 1e-4))) > 0.05 - 2 / scores.size  # the smallest such width
+    assert lo == pytest.approx(2.0 * np.log(20), rel=0.05) and hi == pytest.approx(0.5 * np.log(20), rel=0.05)
+
+
+def test_a_calibrated_interval_covers_its_level_on_held_out_scenes(world, tmp_path) -> None:
+    from stereorisk.evaluation.evaluate import calibrate_interval, evaluate, open_dataset
+    from stereorisk.nn.official import load_network
+
+    model, _ = load_network(world["ckpt"])
+    model.configure_head(iters=11)
+    fit = calibrate_interval(model, 0.9, scenes=12, seed=123, size=(64, 128))
+    assert fit["calibrated_coverage_on_fit"] == pytest.approx(90.0, abs=0.5)
+    pred = Predictor(model, interval=0.9, info={"interval_scales": {0.9: tuple(fit["interval_scale"])}})
+    assert pred.info["interval_calibrated"]
+    held_out = open_dataset("synthetic", None, limit=12, seed=456, size=(64, 128), max_disp=float(model.cfg.max_disp))
+    got = evaluate("synthetic", held_out, predictor=pred, max_disp=float(model.cfg.max_disp))["interval"]
+    raw = evaluate("synthetic", held_out, predictor=Predictor(model, interval=0.9),
+                   max_disp=float(model.cfg.max_disp))["interval"]
+    assert not raw["calibrated"] and got["calibrated"]
+    assert abs(got["all"]["coverage"] - 90.0) < abs(raw["all"]["coverage"] - 90.0)
+    assert 80.0 <= got["all"]["coverage"] <= 97.0, got["all"]
+
+
+def test_isotonic_matches_scipys_pool_adjacent_violators() -> None:
+    from scipy.optimize import isotonic_regression
+
+    from stereorisk.evaluation.confidence import isotonic
+
+    rng = np.random.default_rng(10)
+    for n in (1, 2, 7, 200):
+        y, w = rng.normal(0, 1, n) + np.linspace(0, 2, n), rng.uniform(0.1, 3.0, n)
+        assert np.allclose(isotonic(y, w), isotonic_regression(y, weights=w).x, atol=1e-9)
+
+
+def test_the_risk_table_maps_raw_risk_to_the_expected_error() -> None:
+    from stereorisk.evaluation.confidence import apply_risk_table, fit_risk_table
+
+    rng = np.random.default_rng(11)
+    raw = rng.uniform(1.0, 3.0, 200_000)  # a floor at 1 px, as the kernel's own spread makes it
+    err = rng.exponential(0.2 * (raw - 1.0) ** 2 + 0.05)  # expected |error| 0.05 px at the floor
+    table = fit_risk_table(raw, err)
+    assert np.all(np.diff(table[0]) > 0) and np.all(np.diff(table[1]) >= 0)
+    probe = np.array([1.1, 1.5, 2.0, 2.5, 2.9])
+    assert np.allclose(apply_risk_table(probe, table), 0.2 * (probe - 1.0) ** 2 + 0.05, atol=0.03)
+    # what --max-risk T keeps is what it says: pixels whose mapped risk is <= T have mean error <= T
+    mapped = apply_risk_table(raw, table)
+    for t in (0.1, 0.3, 0.5):
+        kept = mapped <= t
+        assert kept.any() and err[kept].mean() <= t
+
+
+def test_a_predictor_applies_the_risk_table_in_place_of_the_scale() -> None:
+    disp = np.full((1, 32, 32), 5.0, np.float32)
+    risk = np.linspace(0.0, 4.0, 32 * 32, dtype=np.float32).reshape(1, 32, 32)
+    table = ((1.0, 2.0, 3.0), (0.2, 0.5, 2.5))
+    pred = Predictor(lambda l, r: (disp, risk), risk=True, info={"risk_table": table, "risk_scale": 9.0})
+    got = pred.predict(np.zeros((32, 32, 3), np.uint8), np.zeros((32, 32, 3), np.uint8))[1]
+    assert np.allclose(got, np.interp(risk[0], table[0], table[1]))
+    assert got.min() == pytest.approx(0.2) and got.max() == pytest.approx(2.5)
+
+
+def _read_ply_with_uncertainty(path: Path) -> np.ndarray:
+    """An independent reader of the binary PLY: its header names the fields, numpy decodes the records."""
+    data = path.read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode().splitlines()
+    props = [ln.split()[2] for ln in header if ln.startswith("property")]
+    assert props == ["x", "y", "z", "red", "green", "blue", "uncertainty"], props
+    n = int(next(ln.split()[2] for ln in header if ln.startswith("element vertex")))
+    rec = np.frombuffer(data[end:], dtype=[("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("r", "u1"), ("g", "u1"),
+                                           ("b", "u1"), ("u", "<f4")])
+    assert len(rec) == n
+    return rec
+
+
+def test_depth_with_error_bars(world, monkeypatch, capsys) -> None:
+    root = world["root"]
+    f, baseline_mm = 80.0, 120.0
+    (root / "calib.txt").write_text(f"cam0=[{f} 0 47.5; 0 {f} 31.5; 0 0 1]\ncam1=[{f} 0 47.5; 0 {f} 31.5; 0 0 1]\n"
+                                    f"doffs=0\nbaseline={baseline_mm}\nwidth=96\nheight=64\nndisp=64\n")
+    common = ["infer", str(root / "l.png"), str(root / "r.png"), "--model", str(world["ckpt"]), "--calib",
+              str(root / "calib.txt"), "--interval", "0.8"]
+    rc, text = run_cli(monkeypatch, capsys, *common, "--format", "pfm,interval,depth,ply", "--out", str(root / "d1"))
+    assert rc == 0, text
+    read = lambda name: cv2.imread(str(root / "d1" / f"l_{name}.pfm"), cv2.IMREAD_UNCHANGED)  # noqa: E731
+    lower, upper, near, far = read("lower"), read("upper"), read("depth_lower"), read("depth_upper")
+    fb = f * baseline_mm / 1000.0  # depth (m) = f * baseline / disparity
+    with np.errstate(divide="ignore"):
+        assert np.allclose(near, fb / upper, rtol=1e-5, equal_nan=True)
+        assert np.allclose(far, np.where(lower > 0, fb / lower, np.nan), rtol=1e-5, equal_nan=True)
+    rec = _read_ply_with_uncertainty(root / "d1" / "l.ply")
+    finite = np.isfinite(far) & np.isfinite(near) & (fb / read("disp") <= 100.0)
+    assert len(rec) == int(finite.sum())
+    # each point's uncertainty is its pixel's far - near (points come in row-major pixel order)
+    assert np.allclose(np.sort(rec["u"]), np.sort((far - near)[finite]), rtol=1e-4)
+    # --max-depth-uncertainty 0.5: only points whose interval is at most half their depth
+    rc, text = run_cli(monkeypatch, capsys, *common, "--format", "interval,ply", "--max-depth-uncertainty", "0.5",
+                       "--out", str(root / "d2"))
+    assert rc == 0, text
+    kept = _read_ply_with_uncertainty(root / "d2" / "l.ply")
+    assert np.all(kept["u"] <= 0.5 * kept["z"] * (1 + 1e-5))
+    assert len(kept) == int((finite & ((far - near) <= 0.5 * fb / read("disp"))).sum())
+    rc, text = run_cli(monkeypatch, capsys, *common[:-2], "--format", "ply", "--max-depth-uncertainty", "0.5",
+                       "--out", str(root / "d3"))
+    assert rc == 1 and "add --format ply,interval" in text
