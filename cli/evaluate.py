@@ -196,8 +196,12 @@ def eval_(
                        *((f"{conf['ause']:.3f}", f"{conf['aurg']:.3f}") if name == "risk" else ("", "")))
         console.print(ct)
         scale = predictor.info.get("risk_scale", 1.0) if predictor is not None else None
-        note = "" if scale is None else (f", risk_scale {scale:.3f}" if scale != 1.0 else ", uncalibrated")
+        note = "" if scale is None else (", calibrated (risk table)" if predictor.info.get("risk_table") else
+                                         f", risk_scale {scale:.3f}" if scale != 1.0 else ", uncalibrated")
         console.print(f"mean risk {conf['mean_risk_px']:.3f} px, mean |error| {conf['mean_error_px']:.3f} px{note}")
+        if "max_risk" in conf:
+            console.print("what --max-risk T keeps: " + "; ".join(
+                f"T {t}: {m['density']:.1f} % of the pixels, EPE {m['EPE']:.3f} px" for t, m in conf["max_risk"].items()))
     elif plot_path is not None:
         raise UserError("--plots: no risk map came with the predictions (use a .pt checkpoint, a model exported "
                         "with --risk, or NAME_risk.pfm files beside --predictions)")

@@ -11,6 +11,8 @@ the CLI turns them into one-line messages.
 
 from __future__ import annotations
 
+import json
+
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -157,7 +159,7 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
                          f"{need / 1e9:.1f} GB ({free / 1e9:.1f} GB is free); export at a smaller --height/--width "
                          "(with --dynamic the file runs at any size)")
     calibration, scale, fitted = None, float(ckpt.get("risk_scale", 1.0)), None
-    from stereorisk.runtime.predict import checked_interval_scales, checked_risk_table
+    from stereorisk.runtime.contract import checked_interval_scales, checked_risk_table
 
     # the interval's tail widths: fitted now, or the checkpoint's own at this level
     scales = checked_interval_scales(ckpt.get("interval_scales"), checkpoint)
@@ -166,7 +168,7 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
 
         n = max(options.calibrate_risk, options.calibrate_interval)  # one pass over the scenes serves both
         what = " and ".join(w for w, on in (("the risk map", options.calibrate_risk),
-                                            (f"the {options.interval:g} interval", options.calibrate_interval)) if on)
+                                            (f"the {options.interval} interval", options.calibrate_interval)) if on)
         if progress:
             progress(f"calibrating {what} on {n} held-out synthetic scenes")
         fits = calibrate(configure(model, options), n, risk=bool(options.calibrate_risk),
@@ -187,6 +189,10 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
         if fitted:
             extra = {**(extra or {}), "interval_scales": {k: list(v) for k, v in scales.items()},
                      "interval_calibration": fitted}
+        if extra:  # plain Python numbers only: torch.load(weights_only=True) refuses numpy scalars
+            extra = json.loads(json.dumps(extra, default=float))
+            if "interval_scales" in extra:  # JSON made the levels strings
+                extra["interval_scales"] = {float(k): v for k, v in extra["interval_scales"].items()}
         if "arch" in ckpt:  # an official file: the same weights as a stereorisk checkpoint naming its network
             weights = save_checkpoint(slim, {"model": model.state_dict(), "config": model.cfg.to_dict(),
                                              "recipe": ckpt["recipe"], "step": ckpt.get("step"), **(extra or {})})

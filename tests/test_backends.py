@@ -269,7 +269,7 @@ def test_bf16_gate_rejects_openvino_with_the_whole_graph_in_bf16(monkeypatch) ->
     from stereorisk.export.pipeline import ExportOptions, configure
     from stereorisk.export.verify import verify_bf16
 
-    model = configure(model_from_checkpoint(SHIPPED_PT)[0], ExportOptions(risk=True))  # as the shipped file was exported
+    model = configure(model_from_checkpoint(SHIPPED_PT)[0], ExportOptions(risk=True, interval=0.9))  # as the shipped file was exported
     staged = {c.output: c for c in verify_bf16(SHIPPED_ONNX, model, 256, 384)}
     real_kind = ov_backend._kind
     monkeypatch.setattr(ov_backend, "_kind", lambda op: "skip" if real_kind(op) == "skip" else "bf16")

@@ -146,7 +146,7 @@ def test_eval_with_a_checkpoint_reports_confidence_and_sgbm_has_none(ckpt: Path,
     assert bad.exit_code == 1 and "no risk map" in str(bad.exception)
 
 
-def test_calibrated_export_scales_the_risk_in_every_runtime(ckpt: Path, tmp_path: Path) -> None:
+def test_calibrated_export_maps_the_risk_in_every_runtime(ckpt: Path, tmp_path: Path) -> None:
     from stereorisk.export import read_metadata
     from stereorisk.runtime.predict import Predictor
 
@@ -154,22 +154,25 @@ def test_calibrated_export_scales_the_risk_in_every_runtime(ckpt: Path, tmp_path
     r = CliRunner().invoke(app, ["export", "--onnx", "--weights", "--risk", "--dynamic", "--calibrate-risk", "3",
                                  "--checkpoint", str(ckpt), "--out", str(out), "--height", "64", "--width", "128"])
     assert r.exit_code == 0, (r.output, r.exception)
-    scale = float(read_metadata(out.with_suffix(".onnx"))["risk_scale"])
-    assert 0 < scale < 1000 and f"risk_scale {scale:.3f}" in r.output
+    meta = read_metadata(out.with_suffix(".onnx"))
+    scale = float(meta["risk_scale"])
+    assert 0 < scale < 1000 and f"risk_scale {scale:.3f}" in r.output and "risk table:" in r.output
+    table = [[float(v) for v in row.split(",")] for row in meta["risk_table"].split(";")]
     left = np.random.default_rng(2).integers(0, 256, (64, 128, 3), dtype=np.uint8)
     right = np.roll(left, -3, axis=1)
     _, raw = Predictor.from_path(ckpt, risk=True).predict(left, right)
     for model in (out.with_suffix(".onnx"), out.with_suffix(".pt")):
         _, cal = Predictor.from_path(model, risk=True).predict(left, right)
-        np.testing.assert_allclose(cal, raw * scale, rtol=2e-3, atol=2e-3 * scale)
+        np.testing.assert_allclose(cal, np.interp(raw, *table), rtol=2e-3, atol=2e-3)
     # the fit's promise, re-measured by eval on the calibration scenes: mean risk = mean |error|
+    # (isotonic regression keeps each pooled block's mean; interpolating between knots moves it a little)
     js = tmp_path / "cal.json"
     seed = confidence.CALIBRATION_SEED
     r = CliRunner().invoke(app, ["eval", "synthetic", "--model", str(out.with_suffix(".pt")), "--limit", "3",
                                  "--seed", str(seed), "--size", "256x512", "--max-disp", "64", "--json", str(js)])
     assert r.exit_code == 0, (r.output, r.exception)
     conf = json.loads(js.read_text())["confidence"]
-    assert conf["mean_risk_px"] == pytest.approx(conf["mean_error_px"], rel=1e-3)
+    assert conf["mean_risk_px"] == pytest.approx(conf["mean_error_px"], rel=0.05)
 
 
 def test_infer_max_risk_writes_sparse_maps(ckpt: Path, tmp_path: Path) -> None:

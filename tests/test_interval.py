@@ -81,6 +81,15 @@ def export(world) -> Path:
     return world["root"] / "tiny-interval.onnx"
 
 
+@pytest.fixture(scope="module")
+def plain_export(world) -> Path:
+    from stereorisk.export import ExportOptions, export_checkpoint
+
+    export_checkpoint(world["ckpt"], ExportOptions(formats=("onnx",), dynamic=True, verify=False,
+                                                   out=world["root"] / "tiny-plain"))
+    return world["root"] / "tiny-plain.onnx"
+
+
 @pytest.mark.parametrize("device", ["cpu", "openvino"])
 def test_the_exported_interval_matches_eager_on_each_runtime(world, export, device) -> None:
     if device == "openvino" and not openvino_available():
@@ -114,11 +123,11 @@ def test_infer_writes_the_interval_as_pfms(world, export, monkeypatch, capsys) -
     assert np.abs(decoded - maps["upper"]).max() < 1e-5
 
 
-def test_interval_requests_a_model_cannot_serve_are_one_line(world, export, monkeypatch, capsys) -> None:
+def test_interval_requests_a_model_cannot_serve_are_one_line(world, export, plain_export, monkeypatch, capsys) -> None:
     root = world["root"]
     pair = [str(root / "l.png"), str(root / "r.png")]
     for args, words in (
-        (["--format", "interval"], "has no interval outputs"),  # the shipped model
+        (["--model", str(plain_export), "--format", "interval"], "has no interval outputs"),
         (["--model", str(export), "--format", "interval", "--interval", "0.8"], "needs an export with that level"),
         (["--model", str(export), "--quantile", "0.8"], "needs an export holding that quantile"),
         (["--model", "sgbm", "--format", "png16,interval"], "no density"),
@@ -276,3 +285,39 @@ def test_depth_with_error_bars(world, monkeypatch, capsys) -> None:
     rc, text = run_cli(monkeypatch, capsys, *common[:-2], "--format", "ply", "--max-depth-uncertainty", "0.5",
                        "--out", str(root / "d3"))
     assert rc == 1 and "add --format ply,interval" in text
+
+
+def test_what_max_risk_keeps_is_counted_as_by_hand() -> None:
+    from stereorisk.evaluation.confidence import image_entry, summarise
+
+    err = np.array([0.1, 0.5, 2.0, 3.0], np.float32)
+    risk = np.array([0.4, 0.9, 1.5, 5.0], np.float32)
+    kept = summarise([image_entry(err, risk)])["max_risk"]
+    assert kept["0.5"] == {"density": 25.0, "EPE": pytest.approx(0.1)}
+    assert kept["1"]["density"] == 50.0 and kept["1"]["EPE"] == pytest.approx(0.3)
+    assert kept["2"]["density"] == 75.0 and kept["2"]["EPE"] == pytest.approx(2.6 / 3)
+    assert kept["3"] == kept["2"]
+
+
+def test_calibrations_travel_in_the_export_and_the_weights(world, monkeypatch, capsys) -> None:
+    from stereorisk.export import read_metadata
+
+    out = world["root"] / "calibrated"
+    rc, text = run_cli(monkeypatch, capsys, "export", "--onnx", "--dynamic", "--weights", "--risk", "--interval", "0.9",
+                       "--calibrate-interval", "2", "--calibrate-risk", "2", "--checkpoint", str(world["ckpt"]),
+                       "--out", str(out), "--height", "64", "--width", "128")
+    assert rc == 0 and "interval calibration on 2 synthetic scenes" in text and "risk table:" in text, text
+    meta = read_metadata(out.with_suffix(".onnx"))
+    widths = tuple(float(s) for s in meta["interval_scale"].split(","))
+    from_onnx = Predictor.from_path(out.with_suffix(".onnx"), risk=True, interval="auto")
+    from_pt = Predictor.from_path(out.with_suffix(".pt"), risk=True, interval=0.9)  # weights_only loading
+    assert from_onnx.interval_scale == pytest.approx(widths) and from_pt.interval_scale == pytest.approx(widths)
+    assert np.allclose(from_pt.info["risk_table"], from_onnx.info["risk_table"])
+    a, b = (p.predict_maps(world["left"], world["right"]) for p in (from_onnx, from_pt))
+    raw = Predictor.from_path(world["ckpt"], interval=0.9).predict_maps(world["left"], world["right"])
+    for name in ("disparity", "risk", "lower", "upper"):
+        assert np.abs(a[name] - b[name]).max() < 0.05, name
+    # the calibrated ends are the raw ones with each tail's width scaled around the median
+    m = raw["disparity"]
+    assert np.allclose(b["lower"], m - widths[0] * (m - raw["lower"]), atol=1e-3)
+    assert np.allclose(b["upper"], m + widths[1] * (raw["upper"] - m), atol=1e-3)

@@ -62,6 +62,8 @@ def test_card_rows_match_the_library_on_the_same_scenes(tmp_path: Path, capsys) 
     assert got["own_matches"]["EPE"] == pytest.approx(want_own["EPE"], rel=1e-6)
     assert card["risk"]["held_out"]["mean_error_px"] == pytest.approx(rows["risk"]["confidence"]["mean_error_px"])
     assert rows["risk"]["command"].startswith("stereorisk eval synthetic --seed 2026 --limit 2 --size 64x128 --model ")
+    assert rows["risk"]["command"].endswith("--interval 0.9") and card["interval"]["held_out"]["all"]["pixels"] > 0
+    assert set(card["risk"]["held_out"]["max_risk"]) == {"0.5", "1", "2", "3"}
     table = capsys.readouterr().out
     assert all(r["label"] in table for r in rows.values()) and "by ground-truth disparity" in table
     assert f"cover {want_own['density']:.1f} % of the scored pixels" in table

@@ -9,7 +9,8 @@ export, and OpenCV's StereoSGBM (``--model sgbm``), the classical baseline. Each
 bad-1/2/3 (Noc and All), error by ground-truth disparity band and, where a risk map comes with the
 predictions, its sparsification (AUSE / AURG).
 
-Usage, after ``stereorisk export ... --weights --risk --calibrate-risk 64 --out stereorisk/models/default``::
+Usage, after ``stereorisk export --onnx --dynamic --weights --risk --interval 0.9 --calibrate-risk 128
+--calibrate-interval 128 --checkpoint CKPT --out stereorisk/models/default``::
 
     python training/model_card.py --checkpoint stereorisk/models/default.pt --onnx stereorisk/models/default.onnx \\
         --out stereorisk/models/default.json --force --wall-hours 17 --cpu-hours 33
@@ -28,6 +29,7 @@ import tempfile
 from pathlib import Path
 
 CARD_SEED, CARD_SCENES, CARD_SIZE = 2026, 50, "256x512"
+CARD_INTERVAL = 0.9  # the central interval the shipped export carries (outputs lower/upper)
 # The fair classical baseline (issue 34): stereorisk.runtime.sgbm's mode, block and range fitted per pair.
 SGBM_LABEL = "OpenCV StereoSGBM (MODE_HH, block 5, range fitted per pair; holes filled)"
 TRAINED_ON = "procedural synthetic generator (stereorisk.data.synthetic), CPU, bf16 autocast"
@@ -37,7 +39,8 @@ LIMITS = ("a small demonstration model trained only on procedural synthetic scen
 
 def rows(checkpoint: Path, onnx: Path | None) -> list[tuple[str, str, list[str]]]:
     """``(key, label, eval arguments)`` of each row of the card, the shipped head first."""
-    out = [("risk", "L1 risk (.pt, 11 fixed bisection steps, as exported)", ["--model", str(checkpoint)]),
+    out = [("risk", "L1 risk (.pt, 11 fixed bisection steps, as exported)",
+            ["--model", str(checkpoint), "--interval", str(CARD_INTERVAL)]),
            ("risk-adaptive", "L1 risk (.pt, the paper's adaptive Algorithm 1, tol 0.1)",
             ["--model", str(checkpoint), "--iters", "adaptive"]),
            ("expectation", "expectation (soft-argmin, same weights)", ["--model", str(checkpoint), "--head", "expectation"])]
@@ -72,7 +75,11 @@ def run_eval(args: list[str], scenes: int, size: str, json_path: Path) -> tuple[
 def risk_section(checkpoint_meta: dict, held_out: dict | None, scenes: int, size: str) -> dict:
     """The risk map's calibration: the fit stored in the checkpoint (export --calibrate-risk) and the
     calibrated map on the card's scenes (disjoint from the fit)."""
-    out: dict = {"risk_scale": float(checkpoint_meta.get("risk_scale", 1.0)), "fit": checkpoint_meta.get("risk_calibration")}
+    fit = dict(checkpoint_meta.get("risk_calibration") or {})
+    table = fit.pop("risk_table", None) or checkpoint_meta.get("risk_table")
+    out: dict = {"risk_scale": float(checkpoint_meta.get("risk_scale", 1.0)), "fit": fit or None,
+                 **({"risk_table": {"knots": len(table[0]), "raw_px": [table[0][0], table[0][-1]],
+                                    "expected_error_px": [table[1][0], table[1][-1]]}} if table else {})}
     if held_out is not None:
         at = {f: held_out["fractions"].index(f) for f in (0.0, 0.1, 0.2, 0.5)}
         out["held_out"] = {
@@ -81,9 +88,26 @@ def risk_section(checkpoint_meta: dict, held_out: dict | None, scenes: int, size
             "ause_px": held_out["ause"], "aurg_px": held_out["aurg"],
             "epe_after_removing_riskiest": {f"{f:.0%}": held_out["risk"][i] for f, i in at.items()},
             "oracle_epe_after_removing": {f"{f:.0%}": held_out["oracle"][i] for f, i in at.items()},
+            # what --max-risk T keeps of the card's scenes (% of pixels) and its EPE (px)
+            **({"max_risk": held_out["max_risk"]} if "max_risk" in held_out else {}),
         }
-    out["how"] = ("stereorisk export --calibrate-risk 64 (risk_scale = mean |error| / mean raw risk, on scenes of seed "
-                  "7000001); held_out: the risk row of this card")
+    out["how"] = ("stereorisk export --calibrate-risk N on scenes of seed 7000001: risk_scale = mean |error| / mean raw "
+                  "risk, and risk_table, the isotonic map raw risk -> mean |error| that the runtime applies; held_out: "
+                  "the risk row of this card")
+    return out
+
+
+def interval_section(checkpoint_meta: dict, held_out: dict | None, scenes: int, size: str) -> dict:
+    """The interval's calibration: the fit stored in the checkpoint (export --calibrate-interval) and
+    the calibrated interval's coverage on the card's scenes (disjoint from the fit)."""
+    out: dict = {"level": CARD_INTERVAL, "interval_scales": checkpoint_meta.get("interval_scales"),
+                 "fit": checkpoint_meta.get("interval_calibration")}
+    if held_out is not None:
+        out["held_out"] = {"dataset": "synthetic", "seed": CARD_SEED, "scenes": scenes, "size": size,
+                           "calibrated": held_out["calibrated"],
+                           **{r: held_out[r] for r in ("all", "noc") if r in held_out}}
+    out["how"] = ("stereorisk export --interval 0.9 --calibrate-interval N on scenes of seed 7000001 (split conformal "
+                  "width of each tail around the median); held_out: the risk row of this card, eval --interval 0.9")
     return out
 
 
@@ -126,7 +150,7 @@ def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES
     meta = load_checkpoint(checkpoint)
     recipe = meta.get("recipe") or {}
     evaluated: dict[str, dict] = {}
-    held_out = None
+    held_out = covered = None
     keep = contextlib.nullcontext(str(rows_dir)) if rows_dir is not None else tempfile.TemporaryDirectory()
     with keep as tmp:
         Path(tmp).mkdir(parents=True, exist_ok=True)
@@ -142,10 +166,13 @@ def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES
                               **({"confidence": {k: result["confidence"][k] for k in ("ause", "aurg", "mean_risk_px", "mean_error_px")}}
                                  if "confidence" in result else {})}
             if key == "risk":
-                held_out = result.get("confidence")
+                held_out, covered = result.get("confidence"), result.get("interval")
     files = {"checkpoint": checkpoint.name}
     if onnx is not None:
-        files.update({"onnx": onnx.name, "onnx_outputs": ["disparity", "risk"]})
+        import onnx as onnx_lib
+
+        outputs = {p.key: p.value for p in onnx_lib.load(str(onnx), load_external_data=False).metadata_props}["outputs"]
+        files.update({"onnx": onnx.name, "onnx_outputs": outputs.split(",")})
     return {
         "name": "stereorisk default model",
         "preset": recipe.get("preset"),
@@ -161,6 +188,7 @@ def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES
                  "max_disp": 192.0, "rows": evaluated},
         "limits": LIMITS,
         "risk": risk_section(meta, held_out, scenes, size),
+        "interval": interval_section(meta, covered, scenes, size),
     }
 
 

@@ -74,15 +74,27 @@ def summarise(per_image: list[dict]) -> dict:
     if pixels:
         out["mean_risk_px"] = sum(p["risk_sum"] for p in per_image) / pixels
         out["mean_error_px"] = sum(p["err_sum"] for p in per_image) / pixels
+    if pixels and all("kept" in p for p in per_image):  # what --max-risk T keeps, pooled over pixels
+        out["max_risk"] = {}
+        for t in RISK_THRESHOLDS:
+            n, e = (sum(p["kept"][t][i] for p in per_image) for i in (0, 1))
+            out["max_risk"][f"{t:g}"] = {"density": 100.0 * n / pixels, "EPE": e / n if n else float("nan")}
     return out
 
 
+# --max-risk thresholds (px) whose kept density and EPE eval reports
+RISK_THRESHOLDS = (0.5, 1.0, 2.0, 3.0)
+
+
 def image_entry(err: np.ndarray, risk: np.ndarray) -> dict:
-    """:func:`sparsification` of one image plus the sums :func:`summarise` needs for the means."""
+    """:func:`sparsification` of one image plus the sums :func:`summarise` needs for the means and
+    for what ``--max-risk T`` keeps (:data:`RISK_THRESHOLDS`)."""
     entry = sparsification(err, risk)
     finite = np.isfinite(risk)
     entry.update(pixels=int(err.size), err_sum=float(np.sum(err, dtype=np.float64)),
-                 risk_sum=float(np.sum(np.where(finite, risk, 0.0), dtype=np.float64)))
+                 risk_sum=float(np.sum(np.where(finite, risk, 0.0), dtype=np.float64)),
+                 kept={t: (int(np.sum(k := finite & (risk <= t))), float(np.sum(err[k], dtype=np.float64)))
+                       for t in RISK_THRESHOLDS})
     return entry
 
 

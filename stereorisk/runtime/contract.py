@@ -199,3 +199,44 @@ def check_contract(meta: dict[str, str], path: str | Path) -> dict[str, Any]:
     for k in ("preset", "recipe", "precision", "kernel"):
         c[k] = meta.get(k) or None
     return c
+
+
+# --- calibrations a checkpoint carries (export --weights --calibrate-risk / --calibrate-interval) ---
+
+def checked_risk_table(value: Any, path: str | Path) -> tuple | None:
+    """A checkpoint's ``risk_table`` (``[raw knots, error knots]``, ``export --weights --calibrate-risk``)
+    as a tuple of two tuples, None where it has none; anything else is refused."""
+    if value is None:
+        return None
+    if not risk_table_ok(value):
+        raise ValueError(f"{path}: its risk_table is not two rows of increasing knots; re-calibrate with "
+                         "'stereorisk export --weights --calibrate-risk'")
+    return tuple(tuple(float(v) for v in row) for row in value)
+
+
+def checked_interval_scales(value: Any, path: str | Path) -> dict[float, tuple[float, float]]:
+    """A checkpoint's ``interval_scales`` (``{level: [lower tail, upper tail]}``, written by ``export
+    --weights --calibrate-interval``) as ``{round(level, 6): (lo, hi)}``; anything else is refused."""
+    if value is None:
+        return {}
+    ok = isinstance(value, dict) and len(value) <= 64 and all(
+        isinstance(k, (int, float, str)) and isinstance(v, (list, tuple)) and len(v) == 2 for k, v in value.items())
+    try:
+        out = {round(float(k), 6): (float(v[0]), float(v[1])) for k, v in value.items()} if ok else None
+    except (TypeError, ValueError):
+        out = None
+    if out is None or not all(0 < k < 1 and risk_scale_ok(a) and risk_scale_ok(b) for k, (a, b) in out.items()):
+        raise ValueError(f"{path}: its interval_scales is not a table of levels in (0, 1) with two positive widths each; "
+                         "re-calibrate with 'stereorisk export --weights --calibrate-interval'")
+    return out
+
+
+def checked_risk_scale(value: Any, path: str | Path) -> float:
+    """A checkpoint's ``risk_scale`` as a float in ``(0, MAX_RISK_SCALE]``; anything else is refused."""
+
+    # a number as `export --calibrate-risk` stores it; a string or a tensor is not one
+    scale = float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else float("nan")
+    if not risk_scale_ok(scale):
+        raise ValueError(f"{path}: its risk_scale is {value!r}, expected a number in (0, {MAX_RISK_SCALE:g}]; "
+                         "re-export the model with 'stereorisk export --calibrate-risk'")
+    return scale
