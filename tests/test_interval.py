@@ -321,3 +321,13 @@ def test_calibrations_travel_in_the_export_and_the_weights(world, monkeypatch, c
     m = raw["disparity"]
     assert np.allclose(b["lower"], m - widths[0] * (m - raw["lower"]), atol=1e-3)
     assert np.allclose(b["upper"], m + widths[1] * (raw["upper"] - m), atol=1e-3)
+
+
+def test_every_map_comes_from_one_run_of_the_model(world, export, monkeypatch) -> None:
+    import onnxruntime as ort
+
+    runs = []
+    real = ort.InferenceSession.run
+    monkeypatch.setattr(ort.InferenceSession, "run", lambda self, *a, **k: runs.append(a[0]) or real(self, *a, **k))
+    maps = Predictor.from_path(export, interval="auto", risk=False).predict_maps(world["left"], world["right"])
+    assert set(maps) == {"disparity", "lower", "upper"} and len(runs) == 1, runs

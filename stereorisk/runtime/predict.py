@@ -364,4 +364,8 @@ def _load_exported(path: Path, device: str, threads: int | None, risk: bool = Fa
             "interval_scales": {round(level, 6): c["interval_scale"]} if level is not None and c.get("interval_scale") else {}}
     if fetch == ("disparity",):
         return opened.run, info
-    return (lambda left, right: tuple(opened.run_all(left, right)[k] for k in fetch)), info
+    def run(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, ...]:
+        out = opened.run_outputs(left, right, fetch)  # one run for every map (not one per map)
+        return tuple(out[k] for k in fetch)
+
+    return run, info
