@@ -43,7 +43,7 @@ def test_a_checkpoints_interval_is_the_quantiles_of_its_own_density(world, monke
     real = model_mod.StereoNet.head_outputs
 
     def capture(self, y, prob, disp, scale=1):  # the volume the network hands its last head
-        seen.update(prob=prob.detach().double(), disp=disp.detach().double())
+        seen.update(prob=prob.detach().double(), disp=disp.detach().double(), half=real(self, y, prob, disp, 1))
         return real(self, y, prob, disp, scale)
 
     monkeypatch.setattr(model_mod.StereoNet, "head_outputs", capture)
@@ -51,20 +51,19 @@ def test_a_checkpoints_interval_is_the_quantiles_of_its_own_density(world, monke
     maps = pred.predict_maps(world["left"], world["right"])
     assert pred.outputs == ("disparity", "lower", "upper")
     prob, disp = seen["prob"], seen["disp"]
-    kernel, sigma = pred.info["kernel"], pred.info["sigma"]
-    assert kernel == "laplacian" and sigma == pytest.approx(1.1)
-    # half-resolution maps, upsampled x2 by the network: compare at the pixels the upsampling keeps
-    # closest (bilinear at x2 with align_corners=False averages 0.75/0.25: compare the brute force
-    # upsampled the same way)
+    assert pred.info["kernel"] == "laplacian" and pred.info["sigma"] == pytest.approx(1.1)
+    # the network's half-resolution quantile maps against a float64 brute force at 60 random pixels
+    rng = np.random.default_rng(12)
     h2, w2 = prob.shape[2:]
-    ref = {}
-    for name, tau in (("lower", 0.1), ("upper", 0.9)):
-        q = np.array([[quantile64(prob[0, :, i, j].numpy(), disp[0, :, i, j].numpy(), tau, "laplacian")
-                       for j in range(w2)] for i in range(h2)])
-        up = torch.nn.functional.interpolate(torch.tensor(q)[None, None], scale_factor=2.0, mode="bilinear",
+    for name, tau, got in (("lower", 0.1, seen["half"][1]), ("upper", 0.9, seen["half"][2])):
+        for i, j in zip(rng.integers(0, h2, 60), rng.integers(0, w2, 60)):
+            ref = quantile64(prob[0, :, i, j].numpy(), disp[0, :, i, j].numpy(), tau, "laplacian")
+            assert abs(float(got[0, i, j]) - ref) < 2e-3, (name, i, j)
+    # and what the Predictor returns is those maps upsampled like the disparity, cropped to the pair
+    for k, name in ((1, "lower"), (2, "upper")):
+        up = torch.nn.functional.interpolate(seen["half"][k][:, None], scale_factor=2.0, mode="bilinear",
                                              align_corners=False)[0, 0].numpy()
-        ref[name] = up[:64, :96]
-        assert np.abs(maps[name] - ref[name]).max() < 2e-3, name
+        assert np.abs(maps[name] - up[:64, :96]).max() < 1e-4, name
     assert (maps["lower"] <= maps["disparity"] + 1e-4).all() and (maps["disparity"] <= maps["upper"] + 1e-4).all()
     quant = Predictor.from_path(world["ckpt"], quantile=0.9).predict_maps(world["left"], world["right"])
     assert np.abs(quant["disparity"] - maps["upper"]).max() < 1e-4
