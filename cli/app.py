@@ -1,6 +1,6 @@
 """``stereorisk``: the command-line entry point.
 
-One module per command group (``train``, ``synthetic``, ``infer``, ``submit``, ``evaluate``,
+One module per command group (``train``, ``synthetic``, ``infer``, ``submit``, ``evaluate``, ``calibrate``,
 ``export``, ``doctor``); each command is a thin layer over a library call and imports what it needs when it
 runs, so ``stereorisk --help`` starts without torch or onnxruntime. ``main()`` maps the errors a user
 can cause to one line and a non-zero exit code; anything else is a bug and shows its traceback
@@ -18,7 +18,7 @@ import typer
 
 import stereorisk
 
-from . import doctor, evaluate, export, infer, submit, synthetic, train  # noqa: F401  (registers the commands)
+from . import calibrate, doctor, evaluate, export, infer, submit, synthetic, train  # noqa: F401  (registers the commands)
 from .common import FLAG, UserError, app, console, err_console, escape_controls, print_error
 
 __all__ = ["UserError", "app", "main"]

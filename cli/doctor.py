@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional
 
 import typer
 from rich.table import Table
@@ -16,6 +17,7 @@ STYLES = {"ok": "green", "warn": "yellow", "fail": "red"}
 def doctor(
     left: Path = typer.Argument(..., help="Left image."),
     right: Path = typer.Argument(..., help="Right image."),
+    rectify: Optional[Path] = typer.Option(None, "--rectify", help="Check the pair as infer --rectify will see it: undistorted and rectified with this rig file (stereorisk calibrate's YAML)."),
     max_disp: float = typer.Option(192.0, "--max-disp", callback=number_in(1.0, 4096.0), help="The model's largest disparity, px (the shipped model and the paper's: 192)."),
 ) -> None:
     """Check a pair for what makes stereo networks fail: size and channel mismatch, gray / IR input,
@@ -33,6 +35,15 @@ def doctor(
     except ImageReadError as exc:
         raise UserError(str(exc)) from None
     images = [im[..., 0] if channels == 1 else im for im, channels in read]
+    if rectify is not None:
+        from stereorisk.camera.rig import Rectifier, RigError, read_rig
+
+        try:
+            size = (images[0].shape[1], images[0].shape[0])  # a ZED file holds one calibration per resolution
+            images = list(Rectifier(read_rig(rectify, size=size), str(rectify))(*images))
+        except RigError as exc:
+            raise UserError(str(exc)) from None
+        console.print(f"checking the pair rectified with {rectify}")
     checks = diagnose(*images, max_disp=max_disp)
     table = Table(title=f"{left.name} / {right.name}")
     for col in ("check", "measured", "verdict", "fix"):
@@ -45,6 +56,6 @@ def doctor(
         console.print(styled(f"fix before trusting a result: {', '.join(failed)}", "red"))
         raise typer.Exit(1)
     if any(c.name == "matches" and c.status != "ok" for c in checks):
-        console.print("unverified: too few feature matches to check rectification, view order and range")
+        console.print("could not check rectification, view order and range: too few feature matches; nothing says the pair is fine")
         return
     console.print("the pair looks like a rectified stereo pair within the model's range")

@@ -52,8 +52,8 @@ def eval_(
     size: str = typer.Option("256x512", "--size", help="Synthetic: image size HEIGHTxWIDTH."),
     device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
     precision: str = typer.Option("fp32", "--precision", callback=choice("fp32", "bf16"), help=PRECISION_HELP),
-    interval: Optional[float] = typer.Option(None, "--interval", callback=number_in(0.01, 0.99), help="Also score the density's central interval of this level (e.g. 0.9): the share of ground truth inside it and its mean width, All / Noc / by disparity band (a .pt checkpoint, or an export --interval of that level)."),
-    plots: Optional[Path] = typer.Option(None, "--plots", help="Write the risk map's sparsification curves (PNG) into this folder."),
+    interval: Optional[float] = typer.Option(None, "--interval", callback=number_in(0.01, 0.99), help="Also score the density's central interval of this level (e.g. 0.9): the share of ground truth inside it and its mean width, All / Noc / by disparity band (a .pt checkpoint, or an export serving that level); with --plots, a reliability diagram over the levels its calibration tabulates."),
+    plots: Optional[Path] = typer.Option(None, "--plots", help="Write the risk map's sparsification curves and a reliability diagram (the interval's stated level against the share of ground truth inside, the risk against the error it states) as PNGs into this folder."),
     force: bool = typer.Option(False, "--force", metavar=FLAG, help="Overwrite an existing --json file (and plot)."),
     threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
 ) -> None:
@@ -88,17 +88,19 @@ def eval_(
     if json_out is not None and json_out.exists() and not force:  # checked before minutes of evaluation
         raise UserError(f"--json {json_out} exists already; pass --force to overwrite or choose another file")
     plot_path = plots / f"sparsification_{dataset}.png" if plots is not None else None
+    reliability_path = plots / f"reliability_{dataset}.png" if plots is not None else None
     # never write into what this run reads (ground truth, saved maps, the model), --force or not
     read_from = [p.resolve() for p in (root, predictions, model) if p is not None and str(p).lower() != "sgbm"]
-    for flag, target in (("--json", json_out), ("--plots", plot_path)):
+    for flag, target in (("--json", json_out), ("--plots", plot_path), ("--plots", reliability_path)):
         if target is not None and any(target.resolve() == r or r in target.resolve().parents for r in read_from):
             raise UserError(f"{flag} {target} lies in what this run reads ({', '.join(map(str, read_from))}); "
                             "write it elsewhere")
     if plot_path is not None:
         if plots.exists() and not plots.is_dir():
             raise UserError(f"--plots {plots}: exists and is not a folder; choose a folder path")
-        if plot_path.exists() and not force:
-            raise UserError(f"{plot_path} exists already; pass --force to overwrite or choose another --plots folder")
+        for target in (plot_path, reliability_path):
+            if target.exists() and not force:
+                raise UserError(f"{target} exists already; pass --force to overwrite or choose another --plots folder")
         if model is not None and str(model).lower() == "sgbm":
             raise UserError("--plots draws the risk map's sparsification; --model sgbm has no risk map")
     cut = max_disp if max_disp is not None else 192.0
@@ -182,6 +184,9 @@ def eval_(
         for label, m in rows:
             it.add_row(label, *(f"{m[k]:.2f}" for k in ("coverage", "below", "above", "mean_width")))
         console.print(it)
+        if len(cover["levels"]) > 1:
+            console.print("stated level -> ground truth inside (All): " + ", ".join(
+                f"{100 * r['level']:g} % -> {r['coverage']:.1f} %" for r in cover["levels"]))
     elif interval is not None and predictions is not None:
         raise UserError("--interval scores a model's interval maps; pass --model, not --predictions")
     conf = result.get("confidence")
@@ -199,21 +204,28 @@ def eval_(
         note = "" if scale is None else (", calibrated (risk table)" if predictor.info.get("risk_table") else
                                          f", risk_scale {scale:.3f}" if scale != 1.0 else ", uncalibrated")
         console.print(f"mean risk {conf['mean_risk_px']:.3f} px, mean |error| {conf['mean_error_px']:.3f} px{note}")
+        if conf.get("reliability"):
+            console.print("stated risk -> mean |error| (px, bins of the risk): " + ", ".join(
+                f"{r['mean_risk']:.2f} -> {r['mean_error']:.2f} ({r['share']:.0f} %)" for r in conf["reliability"]))
         if "max_risk" in conf:
             console.print("what --max-risk T keeps: " + "; ".join(
                 f"T {t}: {m['density']:.1f} % of the pixels, EPE {m['EPE']:.3f} px" for t, m in conf["max_risk"].items()))
-    elif plot_path is not None:
-        raise UserError("--plots: no risk map came with the predictions (use a .pt checkpoint, a model exported "
-                        "with --risk, or NAME_risk.pfm files beside --predictions)")
+    elif plot_path is not None and cover is None:
+        raise UserError("--plots: no risk map or interval came with the predictions (use a .pt checkpoint, a model "
+                        "exported with --risk or --interval, or NAME_risk.pfm files beside --predictions)")
     if plot_path is not None:
-        from stereorisk.evaluation.confidence import plot_sparsification
+        from stereorisk.evaluation.confidence import plot_reliability, plot_sparsification
 
         plots.mkdir(parents=True, exist_ok=True)
         try:
-            plot_sparsification(conf, plot_path, f"{dataset}: sparsification of the risk map", exclusive=not force)
+            if conf is not None:
+                plot_sparsification(conf, plot_path, f"{dataset}: sparsification of the risk map", exclusive=not force)
+                console.print(f"wrote {plot_path}")
+            plot_reliability(cover["levels"] if cover else None, conf.get("reliability") if conf else None,
+                             reliability_path, f"{dataset}: reliability ({result['pairs']} pairs)", exclusive=not force)
+            console.print(f"wrote {reliability_path}")
         except ValueError as exc:
             raise UserError(str(exc)) from None
-        console.print(f"wrote {plot_path}")
     if json_out is not None:
         from stereorisk.io import atomic_path
 

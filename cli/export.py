@@ -90,6 +90,8 @@ def export_(
                       f"widths x{c['interval_scale'][0]:.3f} / x{c['interval_scale'][1]:.3f} (raw coverage {raw['coverage']:.1f} %, "
                       f"{raw['below']:.1f} % below, {raw['above']:.1f} % above; after: {c['calibrated_coverage_on_fit']:.1f} % "
                       "on these scenes)")
+        console.print("it also serves the levels " + ", ".join(f"{v:g}" for v, _, _ in c["levels"])
+                      + " (the same outputs with each level's fitted widths: infer/eval --interval LEVEL)")
     if result.weights is not None:
         console.print(f"wrote {result.weights} ({result.weights.stat().st_size / 1e6:.2f} MB, weights only)")
     for note in result.notes:

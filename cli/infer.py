@@ -31,19 +31,21 @@ def infer(
     tol: Optional[float] = typer.Option(None, "--tol", callback=number_in(1e-6, 1.0), help=TOL_HELP),
     beta: Optional[float] = typer.Option(None, "--beta", callback=number_in(0.01, 1024.0), help=BETA_HELP),
     threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
-    color_max: Optional[float] = typer.Option(None, "--color-max", callback=number_in(1.0, 1024.0), help="Disparity (px) drawn white in color maps (default: each frame's max; with --video the model's range, for every frame)."),
+    color_max: Optional[float] = typer.Option(None, "--color-max", callback=number_in(1.0, 1024.0), help="Disparity (px) drawn white in color maps (default: each frame's 99th percentile, so that a few outliers cannot set the scale; with --video the model's range, for every frame)."),
     swap: bool = typer.Option(False, "--swap", metavar=FLAG, help="The views are swapped (stereorisk doctor says so): LEFT holds the right camera's images; outputs keep LEFT's names."),
     scale: float = typer.Option(1.0, "--scale", callback=number_in(0.05, 1.0), help="Run the model on the pair downscaled by this factor (for disparities beyond its range; stereorisk doctor suggests one); maps come back at the input size in its pixels."),
     sbs: bool = typer.Option(False, "--sbs", metavar=FLAG, help="LEFT is one side-by-side video (left view in the left half)."),
     video: Optional[Path] = typer.Option(None, "--video", help="Also write a colour video (.mp4) of the disparity, one colour scale for every frame (--color-max, default the model's range)."),
     fps: Optional[float] = typer.Option(None, "--fps", callback=number_in(0.1, 1000.0), help="Frame rate of --video (default: the input video's, 10 for image sequences)."),
-    calib: Optional[Path] = typer.Option(None, "--calib", help="The pair's calibration for --format depth,ply: KITTI calib_cam_to_cam.txt (or calib/NNNNNN.txt), Middlebury calib.txt, OpenCV stereo YAML/XML (Q or P1/P2) or the right camera's ROS CameraInfo YAML."),
+    calib: Optional[Path] = typer.Option(None, "--calib", help="The pair's calibration for --format depth,ply: KITTI calib_cam_to_cam.txt (or calib/NNNNNN.txt), Middlebury calib.txt, OpenCV stereo YAML/XML (Q or P1/P2; stereorisk calibrate writes one), or the ROS CameraInfo YAMLs of both cameras as left.yaml,right.yaml (or the right camera's alone: doffs 0 assumed)."),
+    rectify: Optional[Path] = typer.Option(None, "--rectify", help="Undistort and rectify each raw pair with this rig file (stereorisk calibrate's YAML, Kalibr's camchain.yaml or a ZED SN*.conf) before the model runs; the maps are in the rectified left view's frame, and depth / point clouds use the same file."),
     max_depth: float = typer.Option(100.0, "--max-depth", callback=number_in(0.01, 1e5), help="Farthest point (m) kept in a point cloud (--format ply)."),
     max_depth_uncertainty: Optional[float] = typer.Option(None, "--max-depth-uncertainty", callback=number_in(0.001, 100.0), help="With --format ply,interval: drop points whose depth interval is wider than this times their depth (e.g. 0.1; flying pixels at depth edges, phantom points)."),
     max_risk: Optional[float] = typer.Option(None, "--max-risk", callback=number_in(0.0, 1024.0), help="Sparse maps: pixels whose risk (expected |error|, px) is above this are invalid (0 in KITTI PNG, NaN in PFM/NPY); prints the density."),
-    quantile: Optional[float] = typer.Option(None, "--quantile", callback=number_in(0.001, 0.999), help="Write the density's TAU-quantile as the disparity instead of its median (e.g. 0.9: the near side, for obstacle avoidance; an export needs it among its --interval ends)."),
-    interval: Optional[float] = typer.Option(None, "--interval", callback=number_in(0.01, 0.99), help="Central level of --format interval (default 0.9, or the export's own)."),
+    quantile: Optional[float] = typer.Option(None, "--quantile", callback=number_in(0.001, 0.999), help="Write the density's TAU-quantile as the disparity instead of its median (e.g. 0.9: the near side, for obstacle avoidance; an export needs it among the ends of the intervals it serves)."),
+    interval: Optional[float] = typer.Option(None, "--interval", callback=number_in(0.01, 0.99), help="Central level of --format interval (default 0.9, or the export's own; a calibrated export also serves the levels of its calibration table: 0.5, 0.6, 0.7, 0.8, 0.95, 0.99)."),
     max_disp: Optional[float] = typer.Option(None, "--max-disp", callback=number_in(1.0, 1024.0), help="--model sgbm only: its search range, px (default: fitted to each pair's feature matches)."),
+    no_check: bool = typer.Option(False, "--no-check", metavar=FLAG, help="Skip the checks run on the first pair (swapped views, rows not rectified, disparities beyond the model's range, gray input, identical views), which warn with the fix."),
     force: bool = typer.Option(False, "--force", metavar=FLAG, help="Overwrite existing output files."),
 ) -> None:
     """Predict disparity maps for one stereo pair or many (folders or globs matched by file name).
@@ -74,6 +76,7 @@ def infer(
       stereorisk infer left.png right.png --model model.pt --format pfm,interval --interval 0.9
 
       stereorisk infer left.png right.png --calib calib_cam_to_cam.txt --format depth,ply --max-depth 80
+      stereorisk infer raw/left raw/right --rectify rig.yaml --format png16,depth,ply   (raw views of a rig from stereorisk calibrate)
 
       stereorisk infer drive.mp4 --sbs --format png16 --video drive_disp.mp4 --out drive
     """
@@ -93,14 +96,6 @@ def infer(
         if video.exists() and not force:
             raise UserError(f"{video} exists already; pass --force to overwrite or choose another --video")
     wants_geometry = [f for f in formats if f in GEOMETRY_FORMATS]
-    if wants_geometry and calib is None:
-        raise UserError(f"--format {','.join(wants_geometry)} needs the pair's calibration: pass --calib FILE")
-    if calib is not None and not wants_geometry:
-        raise UserError("--calib is used by --format depth and ply; add one of them")
-    try:
-        calibration = read_calibration(calib) if calib is not None else None
-    except CalibrationError as exc:
-        raise UserError(str(exc)) from None
     load, source_fps = None, 10.0
     try:
         if is_video(left):
@@ -116,6 +111,37 @@ def infer(
         check_targets(pairs, targets, force)
     except (PairError, VideoError) as exc:
         raise UserError(str(exc)) from None
+    rectifier = None
+    if rectify is not None:
+        from stereorisk.camera.rig import Rectifier, RigError, read_rig
+
+        if swap:
+            raise UserError("--rectify knows which camera is which from the rig: pass the left camera's views first, "
+                            "without --swap")
+        if calib is not None and calib.resolve() != rectify.resolve():
+            raise UserError(f"--rectify {rectify} gives the rectified views' calibration too; drop --calib {calib}")
+        try:  # at the first pair's size (a ZED file holds one calibration per resolution)
+            rectifier = Rectifier(read_rig(rectify, size=_first_size(pairs[0], load is not None, sbs)), str(rectify))
+        except (RigError, CalibrationError, ValueError) as exc:  # CalibrationError: a baseline no rig has
+            raise UserError(str(exc).splitlines()[0]) from None
+    if wants_geometry and calib is None and rectifier is None:
+        raise UserError(f"--format {','.join(wants_geometry)} needs the pair's calibration: pass --calib FILE")
+    if calib is not None and not wants_geometry:
+        raise UserError("--calib is used by --format depth and ply; add one of them")
+    try:
+        if rectifier is not None:  # depth from the rectified views' P1/P2
+            calibration = rectifier.rig.rectified(str(rectify)) if wants_geometry else None
+            calib = rectify if wants_geometry else None
+        else:
+            calibration = read_calibration(calib) if calib is not None else None
+    except CalibrationError as exc:
+        raise UserError(str(exc)) from None
+    if calibration is not None:  # what was read, so a wrong file shows before the run, not in the depth
+        console.print(f"calibration {calib}: f {calibration.f:.1f} px, baseline {calibration.baseline:.4f} m, "
+                      f"doffs {calibration.doffs:.2f} px, principal point ({calibration.cx:.1f}, {calibration.cy:.1f})"
+                      + (f", for {calibration.size[0]}x{calibration.size[1]} images" if calibration.size else ""))
+        if calibration.assumed:
+            err_console.print(f"note: {calibration.assumed}")
     if load is None:  # image files: what their headers say is checked before the model loads (seconds)
         from stereorisk.camera.infer import declared_pair_size
 
@@ -124,7 +150,9 @@ def infer(
                 h, w = declared_pair_size(pair)
                 if calibration is not None:
                     calibration.check_size(w, h, str(pair.left))
-        except ValueError as exc:  # ImageReadError, CalibrationError, sizes that differ
+                if rectifier is not None:
+                    rectifier.check_size(w, h, str(pair.left))
+        except ValueError as exc:  # ImageReadError, CalibrationError, RigError, sizes that differ
             raise UserError(f"{pair.left.name}: {exc}" if "differ in size" in str(exc) else str(exc)) from None
     if interval is not None and "interval" not in formats:
         raise UserError("--interval sets the level of --format interval; add it (e.g. --format png16,interval)")
@@ -132,6 +160,9 @@ def infer(
     if max_depth_uncertainty is not None and not (wants_interval and "ply" in formats):
         raise UserError("--max-depth-uncertainty filters a point cloud by its depth interval: add --format ply,interval")
     out_dir = make_out_dir(out)
+    frame_note = out_dir / "RECTIFIED.txt"  # says which frame the maps are in (--rectify)
+    if rectifier is not None and frame_note.exists() and not force:
+        raise UserError(f"{frame_note} exists already (an earlier --rectify run); pass --force or choose another --out")
     needs_risk = "risk" in formats or max_risk is not None
     predictor = load_predictor(model, device, threads, trust_model=trust_model, precision=precision, iters=iters, head=head, solver=solver,
                                kernel=kernel, sigma=sigma, tol=tol, beta=beta, risk=needs_risk, max_disp=max_disp,
@@ -140,6 +171,8 @@ def infer(
         raise UserError(f"--format interval: {Path(str(predictor.info.get('model'))).name} has no interval outputs; re-export "
                         "it with 'stereorisk export --interval 0.9' or pass its .pt checkpoint")
     provider = predictor.info.get("provider", "?")
+    if not no_check and load is None:  # image files: the first pair, as the model will see it (videos: not peeked)
+        _warn_first_pair(pairs[0], predictor, rectifier, swap, scale)
     densities: list[float] = []
     floors: list[float] = []  # each pair's lowest risk (px): what --max-risk below it cannot keep
 
@@ -181,7 +214,12 @@ def infer(
             run = adapted(maps, swap=swap, scale=scale)
             # the sink gets the left view too: point-cloud colours without decoding it again (videos: the frame)
             fits = getattr(predictor, "check_size", None)  # networks; SGBM has no size limit of its own
-            stats = run_pairs(lambda l, r: (*run(l, r), r if swap else l), pairs, sink,
+            def pipeline(l, r):  # raw views rectified first where a rig is given
+                if rectifier is not None:
+                    l, r = rectifier(l, r)
+                return (*run(l, r), r if swap else l)
+
+            stats = run_pairs(pipeline, pairs, sink,
                               progress=lambda n: bar.update(task, completed=n), load=load,
                               check=None if fits is None else lambda h, w: fits(*scaled_size(h, w, scale)))
         if movie is not None:
@@ -204,6 +242,21 @@ def infer(
         err_console.print(f"note: {left} declares {len(pairs)} frames and holds {len(done)}; all {len(done)} were written")
     if video is not None:
         console.print(f"wrote {video} ({len(done)} frames, colour scale 0-{fixed_max:g} px)")
+    if "color" in formats:
+        console.print("colour maps: 0-" + (f"{fixed_max:g} px (--color-max)" if color_max is not None else
+                                           f"{fixed_max:g} px (the model's range)" if fixed_max is not None else
+                                           "each frame's 99th-percentile disparity (--color-max fixes one scale)"))
+    if rectifier is not None:
+        from stereorisk.io import atomic_path
+
+        rig = rectifier.rig
+        with atomic_path(frame_note, exclusive=not force) as tmp:
+            tmp.write_text(f"The maps in this folder are in the rectified left view's frame of {rectify.resolve()}:\n"
+                           "raw left pixels were undistorted with K1/D1, rotated by R1 and projected with P1\n"
+                           f"(P1 = {np.array2string(rig.P1.ravel(), precision=4, separator=', ')}); a pixel here is not the "
+                           "same pixel of the raw image.\n")
+        console.print(f"the maps are in the rectified left view's frame ({rectify}: R1, P1), not the raw image's; "
+                      f"wrote {frame_note}")
     if len(done) == 1:
         for path in targets[done[0]].values():
             console.print(f"wrote {path}")
@@ -228,3 +281,39 @@ def infer(
     console.print(f"{stats.frames} frame(s), {stats.ms_per_frame:.0f} ms/frame, {provider}")
     if hasattr(predictor, "describe_ranges"):  # SGBM: the range it searched
         console.print(predictor.describe_ranges())
+
+
+def _warn_first_pair(pair, predictor, rectifier, swap: bool, scale: float) -> None:
+    """doctor's fast checks on a run's first pair, one warning line per problem with its fix (--swap,
+    --rectify, --scale); the run goes on."""
+    from stereorisk.camera.doctor import first_pair_warnings
+    from stereorisk.camera.infer import read_pair
+
+    try:
+        left, right = read_pair(pair)
+    except ValueError:
+        return  # the run itself says what is wrong with the files
+    if rectifier is not None:
+        left, right = rectifier(left, right)
+    if swap:
+        left, right = right, left
+    # the model's range at the input's resolution (SGBM fits its own to each pair unless --max-disp fixes it)
+    if hasattr(predictor, "describe_ranges"):
+        top = getattr(predictor, "max_disp", None)
+        limit = float("inf") if top is None else float(top) / scale
+    else:
+        limit = float(predictor.info.get("max_disp") or 192.0) / scale
+    for line in first_pair_warnings(left, right, max_disp=limit):
+        err_console.print(f"warning: {pair.key or pair.left.name}: {line} (--no-check skips these checks)")
+
+
+def _first_size(pair, is_video: bool, sbs: bool) -> tuple[int, int]:
+    """``(width, height)`` px of a run's first pair, from its headers (a video's: one view's)."""
+    from stereorisk.camera.infer import declared_pair_size
+    from stereorisk.camera.video import frame_size
+
+    if is_video:
+        w, h = frame_size(pair.left)
+        return (w // 2, h) if sbs else (w, h)
+    h, w = declared_pair_size(pair)
+    return w, h

@@ -32,7 +32,7 @@ def precision_of(model: StereoRisk) -> str:
 def model_metadata(model: StereoRisk, *, input_dtype: str, dynamic: bool, size: tuple[int, int] | None = None,
                    recipe: dict[str, Any] | None = None, step: int | None = None,
                    risk_scale: float = 1.0, interval_scale: tuple[float, float] | None = None,
-                   risk_table: tuple | None = None) -> dict[str, str]:
+                   risk_table: tuple | None = None, interval_levels: tuple | None = None) -> dict[str, str]:
     """The contract of an export of ``model`` (ONNX ``metadata_props`` / TorchScript and pt2 extra
     files): head, iterations and precision come from the model, which must run a fixed-step head."""
     cfg = model.cfg
@@ -45,7 +45,8 @@ def model_metadata(model: StereoRisk, *, input_dtype: str, dynamic: bool, size: 
         input_dtype=input_dtype, dynamic=dynamic, size=size, package_version=stereorisk.__version__,
         preset=str(recipe.get("preset", "")), recipe=str(recipe.get("name", "")), step=step, risk_scale=risk_scale,
         arch=getattr(cfg, "arch", "stereorisk"), interval=model.interval,
-        interval_scale=interval_scale if model.interval is not None else None, risk_table=risk_table)
+        interval_scale=interval_scale if model.interval is not None else None, risk_table=risk_table,
+        interval_levels=interval_levels if model.interval is not None and interval_scale is not None else None)
 
 
 # Op types whose inputs must be fp32 even in an fp16 export (why: stereorisk.nn.model.FP32_PARTS; the

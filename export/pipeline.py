@@ -159,7 +159,7 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
                          f"{need / 1e9:.1f} GB ({free / 1e9:.1f} GB is free); export at a smaller --height/--width "
                          "(with --dynamic the file runs at any size)")
     calibration, scale, fitted = None, float(ckpt.get("risk_scale", 1.0)), None
-    from stereorisk.runtime.contract import checked_interval_scales, checked_risk_table
+    from stereorisk.runtime.contract import checked_interval_scales, checked_risk_table, checkpoint_interval_levels
 
     # the interval's tail widths: fitted now, or the checkpoint's own at this level
     scales = checked_interval_scales(ckpt.get("interval_scales"), checkpoint)
@@ -180,6 +180,7 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
             scales[round(options.interval, 6)] = tuple(fitted["interval_scale"])
     table = tuple(map(tuple, calibration["risk_table"])) if calibration else checked_risk_table(ckpt.get("risk_table"), checkpoint)
     interval_scale = scales.get(round(options.interval, 6)) if options.interval is not None else None
+    levels = tuple(map(tuple, fitted["levels"])) if fitted else checkpoint_interval_levels(ckpt, options.interval, checkpoint)
     weights = None
     if options.weights:
         slim = output_path(checkpoint, options, "pt")
@@ -199,7 +200,8 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
         else:
             weights = save_weights(checkpoint, slim, extra)
     result = export_model(model, options, base=checkpoint, recipe=ckpt.get("recipe"), step=ckpt.get("step"),
-                          progress=progress, risk_scale=scale, interval_scale=interval_scale, risk_table=table)
+                          progress=progress, risk_scale=scale, interval_scale=interval_scale, risk_table=table,
+                          interval_levels=levels)
     result.weights = weights
     result.calibration = calibration
     result.interval_calibration = fitted
@@ -209,10 +211,10 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
 def export_model(model: StereoRisk, options: ExportOptions, *, base: Path, recipe: dict | None = None,
                  step: int | None = None, progress: Callable[[str], None] | None = None,
                  risk_scale: float = 1.0, interval_scale: tuple[float, float] | None = None,
-                 risk_table: tuple | None = None) -> ExportResult:
+                 risk_table: tuple | None = None, interval_levels: tuple | None = None) -> ExportResult:
     """Write (and verify) every format of ``options`` from a network; files are named from
-    ``options.out``, else from ``base`` (a path whose suffix is replaced). ``risk_scale``, ``risk_table``
-    and ``interval_scale``: the calibrations the files' metadata carries for the runtime."""
+    ``options.out``, else from ``base`` (a path whose suffix is replaced). ``risk_scale``, ``risk_table``,
+    ``interval_scale`` and ``interval_levels``: the calibrations the files' metadata carries for the runtime."""
     o = options
     model = configure(model, o)
     exported = half_model(model) if o.fp16 else model
@@ -228,7 +230,8 @@ def export_model(model: StereoRisk, options: ExportOptions, *, base: Path, recip
                                 "this network's sizes; use .onnx or .ts for --dynamic")
         meta = model_metadata(exported, input_dtype=o.input_dtype, dynamic=o.dynamic and not static_pt2,
                               size=(o.height, o.width), recipe=recipe, step=step, risk_scale=risk_scale,
-                              interval_scale=interval_scale, risk_table=risk_table if o.risk else None)
+                              interval_scale=interval_scale, risk_table=risk_table if o.risk else None,
+                              interval_levels=interval_levels)
         if progress:
             progress(f"writing {path}")
         t0 = time.perf_counter()

@@ -34,6 +34,18 @@ def disparity_to_color(disp: np.ndarray, max_disp: float | None = None) -> np.nd
     return np.round(np.clip(rgb, 0.0, 1.0) * 255.0).astype(np.uint8)
 
 
+COLOR_PERCENTILE = 99.0  # a frame's colour scale: its 99th percentile, so that < 1 % outliers cannot set it
+
+
+def robust_max(disp: np.ndarray, percentile: float = COLOR_PERCENTILE) -> float:
+    """The colour scale of a disparity map ``[H,W]`` (px): the ``percentile`` of its finite values
+    (1 px at least; 1 where none is finite). The devkit's own maximum lets one phantom pixel (178 px
+    on a scene that ends at 60) squeeze the whole scene into the darkest colours."""
+    d = np.asarray(disp, np.float64)
+    finite = d[np.isfinite(d)]
+    return max(float(np.percentile(finite, percentile)), 1.0) if finite.size else 1.0
+
+
 RISK_COLOR_MAX = 4.0  # px of minimum L1 risk drawn brightest: one scale for every frame, so maps compare
 
 

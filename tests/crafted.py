@@ -475,6 +475,4 @@ def torchscript_file_writer(dst: Path, victim: Path) -> Path:
 def write_pair(folder: Path, name: str, rng: np.random.Generator, h: int = 40, w: int = 70) -> None:
     from . import fixtures
 
-    img = fixtures.rgb(rng, h, w)
-    fixtures.write_rgb(folder / "left" / name, img)
-    fixtures.write_rgb(folder / "right" / name, np.roll(img, -3, axis=1))
+    fixtures.shifted_pair(folder / "left" / name, folder / "right" / name, rng, h, w, 3)

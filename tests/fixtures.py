@@ -20,6 +20,15 @@ def write_rgb(path: Path, img: np.ndarray) -> None:
     assert cv2.imwrite(str(path), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
 
 
+def shifted_pair(left: Path, right: Path, rng: np.random.Generator, h: int, w: int, shift: int) -> np.ndarray:
+    """Write a random ``h x w`` left image and its right view, the same image moved ``shift`` px to the
+    left (wrapping: a constant disparity ``shift`` away from the right edge); returns the left ``[H,W,3]``."""
+    img = rgb(rng, h, w)
+    write_rgb(left, img)
+    write_rgb(right, np.roll(img, -shift, axis=1))
+    return img
+
+
 def write_u16(path: Path, disp: np.ndarray) -> np.ndarray:
     """KITTI encoding; returns the raw uint16 written."""
     raw = np.round(disp * 256).astype(np.uint16)

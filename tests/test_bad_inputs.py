@@ -41,10 +41,8 @@ def world(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("bad")
     ckpt = fixtures.tiny_checkpoint(root / "tiny.pt")
     rng = np.random.default_rng(0)
-    left = fixtures.rgb(rng, 40, 70)
     files = {"ckpt": ckpt, "left": root / "l.png", "right": root / "r.png"}
-    fixtures.write_rgb(files["left"], left)
-    fixtures.write_rgb(files["right"], np.roll(left, -3, axis=1))
+    left = fixtures.shifted_pair(files["left"], files["right"], rng, 40, 70, 3)
     fixtures.write_rgb(root / "wide.png", fixtures.rgb(rng, 40, 72))
     fixtures.write_rgb(root / "tiny.png", fixtures.rgb(rng, 10, 10))
     (root / "empty.png").write_bytes(b"")
@@ -343,6 +341,8 @@ def _sigint_default() -> None:
     # A test runner started in the background (nohup, CI shells) passes SIGINT on as ignored, and
     # Python then installs no KeyboardInterrupt handler: restore the default in the child.
     signal.signal(signal.SIGINT, signal.SIG_DFL)
+    # A child inherits its parent thread's signal mask too: a SIGINT blocked there would stay pending.
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 def _wait_for(pred, timeout: float = 120.0) -> None:
@@ -380,13 +380,15 @@ def test_sigint_during_train_writes_a_resumable_checkpoint(tmp_path: Path) -> No
     for t in readers:
         t.start()
     # Interrupt once steps are being taken (a fixed delay fails on a loaded machine: no step yet).
+    t0 = time.time()
     _wait_for(lambda: any("step 2/400" in ln for ln in lines) or p.poll() is not None, timeout=300)
+    seen = f"SIGINT sent after {time.time() - t0:.1f} s, {len(lines)} lines read, running: {p.poll() is None}"
     p.send_signal(signal.SIGINT)
     p.wait(timeout=120)
     for t in readers:
         t.join(timeout=10)
     out, err = "".join(lines), "".join(errs)
-    assert p.returncode == 130 and "Traceback" not in err, err
+    assert p.returncode == 130 and "Traceback" not in err, (seen, err, lines[-3:])
     assert "resume with" in out
     ckpt = torch.load(run / "last.pt", weights_only=True)
     assert 0 < ckpt["step"] < 400
@@ -415,9 +417,7 @@ def test_a_dangling_symlink_at_an_output_is_named_as_such(tmp_path: Path) -> Non
     from stereorisk.io import atomic_path
 
     rng = np.random.default_rng(1)
-    img = fixtures.rgb(rng, 40, 70)
-    fixtures.write_rgb(tmp_path / "l.png", img)
-    fixtures.write_rgb(tmp_path / "r.png", np.roll(img, -2, axis=1))
+    fixtures.shifted_pair(tmp_path / "l.png", tmp_path / "r.png", rng, 40, 70, 2)
     (tmp_path / "o").mkdir()
     (tmp_path / "o" / "l_disp.png").symlink_to(tmp_path / "nowhere.png")
     r = subprocess.run([str(EXE), "infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "sgbm",

@@ -98,6 +98,30 @@ def test_ros_camera_info(tmp_path):
         read_calibration(tmp_path / "left.yaml")
 
 
+def test_both_cameras_camera_info_give_doffs(tmp_path, monkeypatch, capsys):
+    from .test_bad_inputs import run_cli
+
+    # a left camera whose principal point is not the right one's (Middlebury-like): doffs = 321 - 300 px
+    left = ROS_RIGHT.replace("-61.2", "0.0").replace("321.0", "300.0").replace("camera_name: right", "camera_name: left")
+    (tmp_path / "left.yaml").write_text(left)
+    (tmp_path / "right.yaml").write_text(ROS_RIGHT)
+    c = read_calibration(f"{tmp_path / 'left.yaml'},{tmp_path / 'right.yaml'}")
+    assert (c.f, c.cx, c.doffs, c.size) == (510.0, 300.0, 21.0, (640, 480)) and c.baseline == pytest.approx(0.12)
+    assert c.depth(np.array([[30.0]], np.float32))[0, 0] == pytest.approx(510.0 * 0.12 / (30 + 21))  # Z = f B / (d + doffs)
+    with pytest.raises(CalibrationError, match="not the left camera's"):
+        read_calibration(f"{tmp_path / 'right.yaml'},{tmp_path / 'left.yaml'}")
+    assert "doffs 0 assumed" in read_calibration(tmp_path / "right.yaml").assumed  # alone, it cannot know: said
+    img = np.random.default_rng(0).integers(0, 256, (480, 640, 3), dtype=np.uint8)
+    cv2.imwrite(str(tmp_path / "l.png"), img)
+    cv2.imwrite(str(tmp_path / "r.png"), np.roll(img, -8, axis=1))
+    for calib, words in ((f"{tmp_path / 'left.yaml'},{tmp_path / 'right.yaml'}", "doffs 21.00 px"),
+                         (str(tmp_path / "right.yaml"), "doffs 0 assumed")):
+        rc, out, err = run_cli(monkeypatch, capsys, "infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "sgbm",
+                               "--calib", calib, "--format", "depth", "--no-check", "--out", str(tmp_path / "o" / words[-8:]))
+        text = " ".join((out + err).split())  # rich wraps long lines at the captured width
+        assert rc == 0 and words in text and "f 510.0 px, baseline 0.1200 m" in text, text
+
+
 def test_bad_calibration_files(tmp_path):
     cases = {"none.txt": ("hello\n", "not a KITTI, Middlebury, OpenCV or ROS"),
              "short.txt": ("P_rect_02: 1 2 3\nP_rect_03: 1 2 3\n", "expected 12 finite numbers, got 3"),

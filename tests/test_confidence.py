@@ -122,6 +122,12 @@ def test_eval_scores_saved_risk_maps_against_the_oracle(tmp_path: Path) -> None:
     assert conf["mean_risk_px"] == pytest.approx(conf["mean_error_px"], rel=1e-6)
     png = cv2.imread(str(tmp_path / "plots" / "sparsification_synthetic.png"))
     assert png is not None and png.shape[0] > 200 and png.shape[1] > 300
+    # a risk equal to the error is calibrated in every bin of the reliability diagram
+    assert len(conf["reliability"]) >= 3 and sum(b["share"] for b in conf["reliability"]) == pytest.approx(100.0)
+    for b in conf["reliability"]:
+        assert b["mean_risk"] == pytest.approx(b["mean_error"], rel=1e-6) and b["lo"] <= b["mean_risk"] <= (b["hi"] or np.inf)
+    png = cv2.imread(str(tmp_path / "plots" / "reliability_synthetic.png"))
+    assert png is not None and png.shape[0] > 200 and png.shape[1] > 300
     assert "AUSE" in r.output and "AURG" in r.output
     again = CliRunner().invoke(app, ["eval", "synthetic", "--predictions", str(folder), "--limit", "3", "--size",
                                      "64x128", "--plots", str(tmp_path / "plots")])

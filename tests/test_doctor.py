@@ -81,9 +81,33 @@ def test_a_tiny_or_textureless_pair_is_not_called_fine(tmp_path, monkeypatch, ca
     from .test_bad_inputs import run_cli
 
     for name, shape in (("tiny", (1, 1, 3)), ("flat", (96, 128, 3))):
-        img = np.full(shape, 128, np.uint8)
-        cv2.imwrite(str(tmp_path / f"{name}.png"), img)
-        code, out, err = run_cli(monkeypatch, capsys, "doctor", str(tmp_path / f"{name}.png"), str(tmp_path / f"{name}.png"))
+        cv2.imwrite(str(tmp_path / f"{name}.png"), np.full(shape, 128, np.uint8))
+        cv2.imwrite(str(tmp_path / f"{name}_r.png"), np.full(shape, 130, np.uint8))  # two views, both without texture
+        code, out, err = run_cli(monkeypatch, capsys, "doctor", str(tmp_path / f"{name}.png"), str(tmp_path / f"{name}_r.png"))
         assert code == (1 if name == "tiny" else 0) and "Traceback" not in out + err, out + err
         assert "looks like a rectified" not in out  # nothing checked is not "fine"
-        assert ("at least 16x16" if name == "tiny" else "unverified: too few feature matches") in out, out
+        assert ("at least 16x16" if name == "tiny" else "could not check") in out, out
+
+
+def test_infer_warns_on_its_first_pair_with_the_fix(tmp_path, monkeypatch, capsys):
+    left, right = plane(24, 128, 256)
+    pairs = {"good": (left, right), "swapped": (right, left), "rows": (left, np.roll(right, 4, axis=0)),
+             "same": (left, left), "far": plane(60, 128, 256)}
+    for name, (a, b) in pairs.items():
+        fixtures.write_rgb(tmp_path / name / "l.png", a)
+        fixtures.write_rgb(tmp_path / name / "r.png", b)
+    for k, (name, extra, words) in enumerate((("good", [], None), ("swapped", [], "--swap"), ("swapped", ["--swap"], None),
+                                              ("rows", [], "--rectify"), ("same", [], "identical views"),
+                                              ("swapped", ["--no-check"], None), ("far", ["--max-disp", "32"], "--scale 0.5"),
+                                              ("far", ["--max-disp", "32", "--scale", "0.5"], None))):
+        files = [str(tmp_path / name / f) for f in ("l.png", "r.png")]
+        code, text, err = run_cli(monkeypatch, capsys, "infer", *files, "--model", "sgbm", "--format", "pfm", *extra,
+                                  "--out", str(tmp_path / "out" / str(k)))
+        warnings = [ln for ln in err.splitlines() if ln.startswith("warning")]
+        assert code == 0, (name, text + err)  # the run goes on: a warning, not a refusal
+        if words is None:
+            assert not warnings, (name, extra, warnings)
+        else:
+            assert len(warnings) == 1 and words in warnings[0] and "--no-check" in warnings[0], (name, extra, warnings)
+    code, text, _ = run_cli(monkeypatch, capsys, "doctor", str(tmp_path / "same/l.png"), str(tmp_path / "same/r.png"))
+    assert code == 1 and "identical views" in text

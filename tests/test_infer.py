@@ -41,10 +41,8 @@ def _run(*args: str) -> tuple[int, str, object]:
 
 def _pair(tmp_path: Path, name: str = "frame.png", h: int = 40, w: int = 70, seed: int = 0) -> tuple[Path, Path]:
     rng = np.random.default_rng(seed)
-    left = fixtures.rgb(rng, h, w)
     lp, rp = tmp_path / "L" / name, tmp_path / "R" / name
-    fixtures.write_rgb(lp, left)
-    fixtures.write_rgb(rp, np.roll(left, -4, axis=1))
+    fixtures.shifted_pair(lp, rp, rng, h, w, 4)
     return lp, rp
 
 
@@ -78,7 +76,7 @@ def test_infer_writes_every_format_decodable_by_other_libraries(which: str, requ
     np.testing.assert_allclose(cv2.imread(str(out / "frame_disp.pfm"), cv2.IMREAD_UNCHANGED), ref, atol=1e-5)
     np.testing.assert_array_equal(np.load(out / "frame_disp.npy"), ref)
     colour = np.asarray(Image.open(out / "frame_color.png").convert("RGB"))
-    np.testing.assert_array_equal(colour, disparity_to_color(ref))
+    np.testing.assert_array_equal(colour, disparity_to_color(ref, float(np.percentile(ref, 99))))  # the frame's 99th percentile
     assert "1 frame(s)" in output and "ms/frame" in output
 
 
@@ -242,3 +240,17 @@ def test_shipped_model_risk_map_predicts_its_own_errors() -> None:
         assert table[0][0] >= 1.1 - 1e-3 and (risk >= table[1][0] - 1e-6).all()
     # within each scene (their difficulty differs); measured: 1.08, 0.16, 0.09 px vs 7.0, 4.0, 3.9 px
     assert all(h > 3 * lo for lo, h in zip(low, high)), (low, high)
+
+
+def test_the_colour_scale_is_not_set_by_one_outlier(tmp_path: Path) -> None:
+    from stereorisk.camera.infer import write_outputs
+    from stereorisk.colormap import robust_max
+
+    disp = np.tile(np.linspace(0, 60, 100, dtype=np.float32), (50, 1))
+    disp[10, 10] = 178.0  # one phantom near point
+    assert robust_max(disp) == pytest.approx(float(np.percentile(disp, 99)))
+    write_outputs(disp, {"color": tmp_path / "c.png"})
+    colour = np.asarray(Image.open(tmp_path / "c.png").convert("RGB"))
+    # the scene's near end (60 px) is drawn near white, as without the outlier; the devkit's own max would draw it dark
+    np.testing.assert_array_equal(colour[0], disparity_to_color(disp[:1], float(np.percentile(disp, 99)))[0])
+    assert colour[0, -1].sum() > 600 and disparity_to_color(disp)[0, -1].sum() < 400

@@ -58,7 +58,7 @@ def onnxruntime_builds(extras: tuple[str, ...], platform: str) -> set[str]:
 @pytest.mark.parametrize("platform", PLATFORMS)
 def test_every_install_brings_at_most_one_onnxruntime_build(platform: str) -> None:
     # no runtime build: the base install and the extras that add to a chosen one
-    for extras in ((), ("train",), ("openvino",), ("plots",), ("train", "openvino", "plots")):
+    for extras in ((), ("train",), ("openvino",), ("plots",), ("camera",), ("train", "openvino", "plots", "camera")):
         assert onnxruntime_builds(extras, platform) == set(), extras
     cpu_only = {"onnxruntime"}
     gpu = {"onnxruntime-gpu"} if platform in GPU_WHEEL_PLATFORMS else cpu_only

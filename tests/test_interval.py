@@ -5,6 +5,7 @@ writes them as PFMs that OpenCV decodes to the same maps, and bad requests are o
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 
 import cv2
@@ -31,10 +32,8 @@ def world(tmp_path_factory) -> dict:
     root = tmp_path_factory.mktemp("interval")
     ckpt = fixtures.tiny_checkpoint(root / "tiny.pt")
     rng = np.random.default_rng(7)
-    left = fixtures.rgb(rng, 64, 96)
+    left = fixtures.shifted_pair(root / "l.png", root / "r.png", rng, 64, 96, 4)
     right = np.roll(left, -4, axis=1)
-    fixtures.write_rgb(root / "l.png", left)
-    fixtures.write_rgb(root / "r.png", right)
     return {"root": root, "ckpt": ckpt, "left": left, "right": right}
 
 
@@ -149,11 +148,17 @@ def test_the_contract_names_the_interval_with_its_outputs(export) -> None:
                    {"outputs": "disparity", "interval": "0.9"}, {"interval_scale": "1.0"},
                    {"interval_scale": "0.5,inf"}, {"interval_scale": "0,1"}, {"risk_table": "1,2;0.5,0.4"},
                    {"risk_table": "2,1;0.1,0.2"}, {"risk_table": "1;0.1"}, {"risk_table": "1,2;0.1"},
-                   {"risk_table": ",".join(["1"] * 300) + ";" + ",".join(["1"] * 300)}, {"risk_table": "1,nan;0,1"}):
+                   {"risk_table": ",".join(["1"] * 300) + ";" + ",".join(["1"] * 300)}, {"risk_table": "1,nan;0,1"},
+                   {"interval_levels": "0.5,0.4,0.5"},  # no row for the export's own level (0.9)
+                   {"interval_levels": "0.5,0.6,0.5;0.9,0.5,0.7"},  # a wider level with a narrower lower tail
+                   {"interval_levels": "0.9,1,1;0.5,0.5,0.5"}, {"interval_levels": "0.9,1,1;1.2,2,2"},
+                   {"interval_levels": "0.9,1,inf"}, {"interval_levels": "0.9,1"}):
         with pytest.raises(ContractError):
             check_contract({**meta, **change}, export)
-    good = check_contract({**meta, "interval_scale": "0.5,1.25", "risk_table": "1,2,3;0.1,0.4,0.4"}, export)
+    good = check_contract({**meta, "interval_scale": "0.5,1.25", "risk_table": "1,2,3;0.1,0.4,0.4",
+                           "interval_levels": "0.5,0.2,0.5;0.9,0.5,1.25"}, export)
     assert good["interval_scale"] == (0.5, 1.25) and good["risk_table"] == ((1.0, 2.0, 3.0), (0.1, 0.4, 0.4))
+    assert good["interval_levels"] == ((0.5, 0.2, 0.5), (0.9, 0.5, 1.25)) and check_contract(meta, export)["interval_levels"] is None
 
 
 def test_coverage_is_counted_as_by_hand() -> None:
@@ -169,6 +174,37 @@ def test_coverage_is_counted_as_by_hand() -> None:
     assert got["below"] == pytest.approx(25.0) and got["above"] == pytest.approx(25.0)
     assert got["mean_width"] == pytest.approx((2 + 4 + 4 + 0) / 4)
     assert got["bands"]["0-32"]["pixels"] == 3 and got["bands"]["32-64"]["coverage"] == 0.0
+
+
+def test_the_reliability_points_are_counted_as_by_hand() -> None:
+    from stereorisk.evaluation.confidence import fit_interval_levels, level_ratios
+    from stereorisk.evaluation.metrics import level_coverage, risk_reliability
+
+    gt = np.array([[10.0, 20.0, 30.0, 40.0], [50.0, 0.0, 60.0, 70.0]], np.float32)  # gt 0: never scored
+    median = np.array([[10.5, 21.0, 27.0, 40.0], [52.0, 3.0, 60.0, 60.0]], np.float32)
+    lower, upper = median - 1, median + 2  # half-widths 1 below, 2 above
+    mask = np.array([[True, True, True, True], [True, True, True, False]])
+    # factors 1 and 2 on each half-width: [m - 1, m + 2] then [m - 2, m + 4]
+    got = level_coverage([{"median": median, "lower": lower, "upper": upper, "gt": gt, "mask": mask}],
+                         [(0.5, 1.0, 1.0), (0.9, 2.0, 2.0)])
+    # scored: 10 in [9.5, 12.5] / 20 in [20, 23] / 30 not in [26, 29], in [25, 31] / 40 in / 50 below [51, 54], in [50, 56] / 60 in
+    assert [r["level"] for r in got] == [0.5, 0.9] and got[0]["pixels"] == 6
+    assert got[0]["coverage"] == pytest.approx(100 * 4 / 6) and got[1]["coverage"] == pytest.approx(100.0)
+    assert level_ratios([(0.5, 1.0, 3.0), (0.9, 2.0, 6.0)], (2.0, 6.0)) == [(0.5, 0.5, 0.5), (0.9, 1.0, 1.0)]
+    risk = np.array([[0.1, 0.3, 0.6, 5.0], [np.nan, 1.0, 0.2, 9.0]], np.float32)
+    bins = risk_reliability([{"pred": median, "risk": risk, "gt": gt, "mask": mask}], edges=(0.0, 0.25, 1.0))
+    # the NaN risk (gt 50) is not binned; [0, 0.25): errors 0.5 (risk 0.1), 0 (risk 0.2); [0.25, 1): 1 (0.3), 3 (0.6); [1, inf): 0 (5)
+    assert [(b["lo"], b["pixels"]) for b in bins] == [(0.0, 2), (0.25, 2), (1.0, 1)]
+    assert bins[0]["mean_risk"] == pytest.approx(0.15) and bins[0]["mean_error"] == pytest.approx(0.25)
+    assert bins[1]["mean_error"] == pytest.approx(2.0) and bins[2]["mean_risk"] == pytest.approx(5.0)
+    assert sum(b["share"] for b in bins) == pytest.approx(100.0)
+    # the table a calibration writes: each level's widths leave (1 - level) / 2 beyond each tail, widening with the level
+    rng = np.random.default_rng(3)
+    down, up = rng.exponential(1.0, 20_001), rng.exponential(2.0, 20_001)
+    table = fit_interval_levels(down, up, 0.9, levels=(0.5, 0.8, 0.95))
+    assert [r[0] for r in table] == [0.5, 0.8, 0.9, 0.95]
+    for level, lo, hi in table:
+        assert lo == pytest.approx(-np.log((1 - level) / 2), rel=0.05) and hi == pytest.approx(-2 * np.log((1 - level) / 2), rel=0.05)
 
 
 def test_the_conformal_widths_leave_the_stated_share_outside_each_tail() -> None:
@@ -308,10 +344,13 @@ def test_calibrations_travel_in_the_export_and_the_weights(world, monkeypatch, c
     assert rc == 0 and "interval calibration on 2 synthetic scenes" in text and "risk table:" in text, text
     meta = read_metadata(out.with_suffix(".onnx"))
     widths = tuple(float(s) for s in meta["interval_scale"].split(","))
+    levels = [tuple(float(v) for v in row.split(",")) for row in meta["interval_levels"].split(";")]
+    assert [r[0] for r in levels] == [0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99] and levels[4][1:] == pytest.approx(widths)
     from_onnx = Predictor.from_path(out.with_suffix(".onnx"), risk=True, interval="auto")
     from_pt = Predictor.from_path(out.with_suffix(".pt"), risk=True, interval=0.9)  # weights_only loading
     assert from_onnx.interval_scale == pytest.approx(widths) and from_pt.interval_scale == pytest.approx(widths)
     assert np.allclose(from_pt.info["risk_table"], from_onnx.info["risk_table"])
+    assert np.allclose(from_pt.info["interval_levels"], levels) and np.allclose(from_onnx.info["interval_levels"], levels)
     a, b = (p.predict_maps(world["left"], world["right"]) for p in (from_onnx, from_pt))
     raw = Predictor.from_path(world["ckpt"], interval=0.9).predict_maps(world["left"], world["right"])
     for name in ("disparity", "risk", "lower", "upper"):
@@ -320,6 +359,29 @@ def test_calibrations_travel_in_the_export_and_the_weights(world, monkeypatch, c
     m = raw["disparity"]
     assert np.allclose(b["lower"], m - widths[0] * (m - raw["lower"]), atol=1e-3)
     assert np.allclose(b["upper"], m + widths[1] * (raw["upper"] - m), atol=1e-3)
+    # another level of the table: the same raw maps with that level's widths, and its quantiles
+    _, lo9, hi9 = levels[4]
+    _, lo8, hi8 = levels[3]
+    at8 = Predictor.from_path(out.with_suffix(".onnx"), interval=0.8).predict_maps(world["left"], world["right"])
+    d = a["disparity"]
+    assert at8["lower"] == pytest.approx(d - lo8 / lo9 * (d - a["lower"]), abs=1e-3)
+    assert at8["upper"] == pytest.approx(d + hi8 / hi9 * (a["upper"] - d), abs=1e-3)
+    q = Predictor.from_path(out.with_suffix(".onnx"), quantile=0.1).predict_maps(world["left"], world["right"])
+    assert q["disparity"] == pytest.approx(at8["lower"], abs=1e-5)
+    with pytest.raises(ValueError, match="it serves 0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99"):
+        Predictor.from_path(out.with_suffix(".onnx"), interval=0.85)
+    # eval's reliability diagram: the table's levels scored on other scenes, the export's own among them
+    js, plots = world["root"] / "reliability.json", world["root"] / "reliability_plots"
+    rc, text = run_cli(monkeypatch, capsys, "eval", "synthetic", "--model", str(out.with_suffix(".onnx")), "--interval", "0.9",
+                       "--limit", "2", "--size", "64x128", "--json", str(js), "--plots", str(plots))
+    assert rc == 0 and "stated level -> ground truth inside" in text, text
+    cover = json.loads(js.read_text())["interval"]
+    assert [r["level"] for r in cover["levels"]] == [r[0] for r in levels]
+    assert cover["levels"][4]["coverage"] == pytest.approx(cover["all"]["coverage"], abs=0.05)  # 0.9: the export's own
+    shares = [r["coverage"] for r in cover["levels"]]
+    assert shares == sorted(shares) and shares[0] < shares[-1]
+    png = cv2.imread(str(plots / "reliability_synthetic.png"))
+    assert png is not None and png.shape[1] > 2 * png.shape[0]  # two panels side by side: levels, risk
 
 
 def test_every_map_comes_from_one_run_of_the_model(world, export, monkeypatch) -> None:

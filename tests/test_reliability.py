@@ -86,9 +86,7 @@ def test_memory_is_flat_over_500_pairs(tmp_path: Path) -> None:
 
     rng = np.random.default_rng(0)
     for i in range(500):
-        img = fixtures.rgb(rng, 32, 48)
-        fixtures.write_rgb(tmp_path / "L" / f"{i:04d}.png", img)
-        fixtures.write_rgb(tmp_path / "R" / f"{i:04d}.png", np.roll(img, -2, axis=1))
+        fixtures.shifted_pair(tmp_path / "L" / f"{i:04d}.png", tmp_path / "R" / f"{i:04d}.png", rng, 32, 48, 2)
     torch.manual_seed(0)
     predictor = Predictor(build_model("tiny").eval())
     pairs = find_pairs(str(tmp_path / "L"), str(tmp_path / "R"))

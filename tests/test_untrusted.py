@@ -30,9 +30,7 @@ def files(tmp_path_factory) -> dict[str, Path]:
                             "--out", str(root / "tiny")], capture_output=True, text=True)
         assert r.returncode == 0, r.stderr
     rng = np.random.default_rng(0)
-    img = fixtures.rgb(rng, 64, 96)
-    fixtures.write_rgb(root / "l.png", img)
-    fixtures.write_rgb(root / "r.png", np.roll(img, -3, axis=1))
+    fixtures.shifted_pair(root / "l.png", root / "r.png", rng, 64, 96, 3)
     return {"root": root, "pt2": root / "tiny.pt2", "onnx": root / "tiny.onnx", "left": root / "l.png", "right": root / "r.png"}
 
 

@@ -90,6 +90,8 @@ def risk_section(checkpoint_meta: dict, held_out: dict | None, scenes: int, size
             "oracle_epe_after_removing": {f"{f:.0%}": held_out["oracle"][i] for f, i in at.items()},
             # what --max-risk T keeps of the card's scenes (% of pixels) and its EPE (px)
             **({"max_risk": held_out["max_risk"]} if "max_risk" in held_out else {}),
+            # the reliability diagram's points: mean stated risk -> mean |error| by bins of the risk
+            **({"reliability": held_out["reliability"]} if "reliability" in held_out else {}),
         }
     out["how"] = ("stereorisk export --calibrate-risk N on scenes of seed 7000001: risk_scale = mean |error| / mean raw "
                   "risk, and risk_table, the isotonic map raw risk -> mean |error| that the runtime applies; held_out: "
@@ -105,7 +107,9 @@ def interval_section(checkpoint_meta: dict, held_out: dict | None, scenes: int, 
     if held_out is not None:
         out["held_out"] = {"dataset": "synthetic", "seed": CARD_SEED, "scenes": scenes, "size": size,
                            "calibrated": held_out["calibrated"],
-                           **{r: held_out[r] for r in ("all", "noc") if r in held_out}}
+                           **{r: held_out[r] for r in ("all", "noc") if r in held_out},
+                           # the reliability diagram's points: each level of the calibration's table
+                           "levels": held_out.get("levels")}
     out["how"] = ("stereorisk export --interval 0.9 --calibrate-interval N on scenes of seed 7000001 (split conformal "
                   "width of each tail around the median); held_out: the risk row of this card, eval --interval 0.9")
     return out

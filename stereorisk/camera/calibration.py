@@ -15,8 +15,10 @@ Readers (each refuses a file that is not what it claims, with a one-line :class:
 - Middlebury ``calib.txt``: ``cam0=[f 0 cx; 0 f cy; 0 0 1]``, ``cam1``, ``doffs``, ``baseline`` (mm).
 - OpenCV stereo calibration (``cv2.FileStorage`` YAML / XML) with ``Q`` (from ``cv2.stereoRectify``)
   or ``P1`` and ``P2``.
-- ROS ``sensor_msgs/CameraInfo`` YAML of the *right* camera (``projection_matrix`` or ``P``, whose
-  ``P[0,3] = -f * B``), as ``camera_calibration`` writes it.
+- ROS ``sensor_msgs/CameraInfo`` YAML of both cameras, ``left.yaml,right.yaml`` (``projection_matrix``
+  or ``P``: the right one's ``P[0,3] = -f * B``, doffs from the two ``P[0,2]``), as
+  ``camera_calibration`` writes them; or of the right camera alone, which cannot give the left
+  camera's principal point: doffs = 0 is then assumed, and said (``assumed``).
 """
 
 from __future__ import annotations
@@ -55,6 +57,7 @@ class StereoCalibration:
     fy: float | None = None
     size: tuple[int, int] | None = None
     source: str = ""
+    assumed: str = ""  # what the file does not say and the reader assumed (printed by infer)
 
     def __post_init__(self) -> None:
         for name in ("f", "cx", "cy", "baseline", "doffs"):
@@ -163,7 +166,7 @@ def read_middlebury(path: Path) -> StereoCalibration:
 MAX_NESTING = 16  # a stereo calibration nests 2-3 levels; OpenCV's parsers recurse per level
 
 
-def _check_opencv_text(path: Path, text: str) -> None:
+def check_opencv_text(path: Path, text: str) -> None:
     """Refuse what OpenCV's YAML/XML parsers would expand or recurse on before they see it: XML
     entities and DOCTYPEs (entity bombs), YAML anchors and aliases, nesting deeper than
     :data:`MAX_NESTING` (indentation, brackets or XML tags)."""
@@ -181,7 +184,7 @@ def _check_opencv_text(path: Path, text: str) -> None:
         raise CalibrationError(f"{path}: nested deeper than {MAX_NESTING} levels; not a calibration file")
 
 
-def _opencv_storage(path: Path):
+def opencv_storage(path: Path):
     import cv2
 
     try:
@@ -193,7 +196,7 @@ def _opencv_storage(path: Path):
     return fs
 
 
-def _matrix(node, rows: int, cols: int, where: str) -> np.ndarray | None:
+def opencv_matrix(node, rows: int, cols: int, where: str) -> np.ndarray | None:
     """A ``rows x cols`` matrix from an OpenCV ``!!opencv-matrix`` node, a ``{rows, cols, data}`` map
     (ROS) or a flat list; None when the node is empty."""
     if node.empty():
@@ -219,17 +222,17 @@ def read_opencv(path: Path) -> StereoCalibration:
     or a ROS CameraInfo YAML of the right camera (``projection_matrix``/``P``)."""
     import cv2
 
-    _check_opencv_text(path, path.read_text(errors="replace"))
-    fs = _opencv_storage(path)
+    check_opencv_text(path, path.read_text(errors="replace"))
+    fs = opencv_storage(path)
     try:
         node = lambda *names: next((fs.getNode(n) for n in names if not fs.getNode(n).empty()), fs.getNode(names[0]))  # noqa: E731
         size = None
         for wk, hk in (("image_width", "image_height"), ("width", "height")):
             if not fs.getNode(wk).empty() and not fs.getNode(hk).empty():
                 size = (int(fs.getNode(wk).real()), int(fs.getNode(hk).real()))
-        q = _matrix(node("Q"), 4, 4, f"{path}: Q")
-        p1, p2 = _matrix(node("P1"), 3, 4, f"{path}: P1"), _matrix(node("P2"), 3, 4, f"{path}: P2")
-        ros = _matrix(node("projection_matrix", "P"), 3, 4, f"{path}: projection_matrix")
+        q = opencv_matrix(node("Q"), 4, 4, f"{path}: Q")
+        p1, p2 = opencv_matrix(node("P1"), 3, 4, f"{path}: P1"), opencv_matrix(node("P2"), 3, 4, f"{path}: P2")
+        ros = opencv_matrix(node("projection_matrix", "P"), 3, 4, f"{path}: projection_matrix")
     except (cv2.error, SystemError, ValueError, TypeError, OverflowError) as exc:  # a node of another type
         raise CalibrationError(f"{path}: not a stereo calibration OpenCV can read ({one_line(exc, 100, last=True)})") from None
     finally:
@@ -248,8 +251,47 @@ def read_opencv(path: Path) -> StereoCalibration:
             raise CalibrationError(f"{path}: its projection matrix has P[0,3] = 0, the left camera's; pass the right "
                                    "camera's CameraInfo (its P[0,3] = -f * baseline)")
         return StereoCalibration(f=ros[0, 0], fy=ros[1, 1], cx=ros[0, 2], cy=ros[1, 2], baseline=-ros[0, 3] / ros[0, 0],
-                                 size=size, source=str(path))
+                                 size=size, source=str(path),
+                                 assumed="doffs 0 assumed: a right camera's CameraInfo alone does not give the left "
+                                         "camera's cx; where the two differ pass --calib left.yaml,right.yaml")
     raise CalibrationError(f"{path}: no Q, P1/P2 or projection_matrix; not an OpenCV stereo or ROS CameraInfo file")
+
+
+def _ros_projection(path: Path) -> tuple[np.ndarray, tuple[int, int] | None]:
+    """A ROS CameraInfo YAML's projection matrix (3x4) and image size."""
+    import cv2
+
+    check_opencv_text(path, path.read_text(errors="replace"))
+    fs = opencv_storage(path)
+    try:
+        size = None
+        if not fs.getNode("image_width").empty() and not fs.getNode("image_height").empty():
+            size = (int(fs.getNode("image_width").real()), int(fs.getNode("image_height").real()))
+        node = fs.getNode("projection_matrix") if not fs.getNode("projection_matrix").empty() else fs.getNode("P")
+        proj = opencv_matrix(node, 3, 4, f"{path}: projection_matrix")
+    except (cv2.error, SystemError, ValueError, TypeError, OverflowError) as exc:
+        raise CalibrationError(f"{path}: not a CameraInfo OpenCV can read ({one_line(exc, 100, last=True)})") from None
+    finally:
+        fs.release()
+    if proj is None:
+        raise CalibrationError(f"{path}: no projection_matrix (or P); not a ROS CameraInfo file")
+    return proj, size
+
+
+def read_ros_pair(left: Path, right: Path) -> StereoCalibration:
+    """The two cameras' ROS CameraInfo files of a rectified pair: f, cx, cy from the left projection
+    matrix (``P[0,3] = 0``), the baseline from the right one's ``P[0,3] = -f B``, doffs from the
+    two ``P[0,2]`` (``cx_right - cx_left``)."""
+    (pl, size_l), (pr, size_r) = _ros_projection(left), _ros_projection(right)
+    if pl[0, 3] != 0:
+        raise CalibrationError(f"{left}: P[0,3] = {pl[0, 3]:g}, not the left camera's (0); pass left.yaml,right.yaml in that order")
+    if size_l != size_r:
+        raise CalibrationError(f"{left} and {right} name different image sizes; pass the two files of one calibration")
+    if not math.isclose(pl[0, 0], pr[0, 0], rel_tol=1e-6):
+        raise CalibrationError(f"{left} and {right} have different rectified focal lengths ({pl[0, 0]:g}, {pr[0, 0]:g} px); "
+                               "pass the two files of one stereo calibration")
+    return StereoCalibration(f=pl[0, 0], fy=pl[1, 1], cx=pl[0, 2], cy=pl[1, 2], baseline=-pr[0, 3] / pr[0, 0],
+                             doffs=pr[0, 2] - pl[0, 2], size=size_l, source=f"{left},{right}")
 
 
 def read_calibration(path: str | Path) -> StereoCalibration:
@@ -261,11 +303,24 @@ def read_calibration(path: str | Path) -> StereoCalibration:
 
 
 def _read_calibration(path: str | Path) -> StereoCalibration:
+    parts = str(path).split(",")
+    if len(parts) == 2 and not Path(path).exists():  # left.yaml,right.yaml: both cameras' CameraInfo
+        left, right = (checked_file(p, MAX_CALIB_BYTES, CalibrationError, "calibration file", "any calibration file")
+                       for p in parts)
+        return read_ros_pair(left, right)
     path = checked_file(path, MAX_CALIB_BYTES, CalibrationError, "calibration file", "any calibration file")
     head = path.read_bytes()[:4096]
     if b"\0" in head:
         raise CalibrationError(f"{path}: a binary file, not a calibration text file")
     text = head.decode("utf-8", "replace")
+    whole = path.read_text(errors="replace")  # at most MAX_CALIB_BYTES (checked_file)
+    if "[STEREO]" in whole and "[LEFT_CAM_" in whole:  # ZED SN*.conf: the raw cameras too
+        raise CalibrationError(f"{path} is a ZED factory calibration of the raw cameras: pass it as --rectify {path.name} for "
+                               "raw frames; for the ZED SDK's rectified images pass their rectified calibration (e.g. the "
+                               "ROS wrapper's CameraInfo files as --calib left.yaml,right.yaml)")
+    if "T_cn_cnm1" in whole and "cam0:" in whole:  # Kalibr: the raw cameras, not a rectified pair
+        raise CalibrationError(f"{path} is a Kalibr camchain: it describes the raw cameras; pass it as --rectify {path.name} "
+                               "(depth then comes from the rectified views)")
     if path.suffix.lower() in (".yaml", ".yml", ".xml") or text.lstrip().startswith(("%YAML", "<?xml")):
         return read_opencv(path)
     if re.search(r"^\s*cam0\s*=", text, flags=re.M):

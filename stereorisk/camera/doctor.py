@@ -51,6 +51,9 @@ def diagnose(left: np.ndarray, right: np.ndarray, max_disp: float = 192.0) -> li
                             f"pass a pair of at least {MIN_SIZE}x{MIN_SIZE} px"))
         return checks
     checks.append(Check("size", f"{left.shape[1]}x{left.shape[0]}", "ok"))
+    if np.array_equal(left, right):  # one file given twice, or a camera driver that copies one view
+        checks.append(Check("views", "identical views", "fail", "LEFT and RIGHT are the same image: pass the right camera's view"))
+        return checks
     channels = [1 if im.ndim == 2 else im.shape[2] for im in (left, right)]
     if channels[0] != channels[1]:
         checks.append(Check("channels", f"{channels[0]} vs {channels[1]}", "warn",
@@ -66,14 +69,14 @@ def diagnose(left: np.ndarray, right: np.ndarray, max_disp: float = 192.0) -> li
     m = matches(left, right)
     if len(m) < MIN_MATCHES:
         # unchecked is not fine (the summary says so), but not a failure: a low-texture pair may be sound
-        checks.append(Check("matches", f"{len(m)} feature matches (at least {MIN_MATCHES} needed)", "warn",
+        checks.append(Check("matches", f"could not check: {len(m)} feature matches (at least {MIN_MATCHES} needed)", "warn",
                             "too few to check rectification, order and range: a low-texture or very different pair; "
                             "check the rig on a textured scene"))
         return checks
     checks.append(Check("matches", f"{len(m)} feature matches", "ok"))
     dy = float(np.median(np.abs(m[:, 1])))
     checks.append(Check("rectified", f"median vertical offset {dy:.2f} px", "fail" if dy > MAX_DY else "ok",
-                        "rectify first (cv2.stereoRectify + cv2.remap with the rig's calibration); rows must match"
+                        "rectify first: calibrate the rig (stereorisk calibrate), then --rectify rig.yaml; rows must match"
                         if dy > MAX_DY else ""))
     rows = np.abs(m[:, 1]) <= max(MAX_DY, 2 * dy)  # the matches consistent with the rows
     dx = m[rows, 0] if rows.sum() >= MIN_MATCHES else m[:, 0]
@@ -90,3 +93,16 @@ def diagnose(left: np.ndarray, right: np.ndarray, max_disp: float = 192.0) -> li
     else:
         checks.append(Check("range", value, "ok"))
     return checks
+
+
+# The checks infer runs on a run's first pair (``infer --no-check`` skips them): what turns a run's
+# every map wrong, with the flag that fixes it.
+FIRST_PAIR_CHECKS = ("views", "colour", "rectified", "order", "range")
+
+
+def first_pair_warnings(left: np.ndarray, right: np.ndarray, max_disp: float = 192.0) -> list[str]:
+    """One line per check of :data:`FIRST_PAIR_CHECKS` that a pair (as the model will see it) fails or
+    warns on, with its fix: ``"order: 100 % of matches with negative disparity; the views are swapped:
+    pass --swap ..."``. Under a second on a megapixel pair (ORB matches)."""
+    return [f"{c.name}: {c.value}; {c.fix}" for c in diagnose(left, right, max_disp=max_disp)
+            if c.name in FIRST_PAIR_CHECKS and c.status != "ok"]

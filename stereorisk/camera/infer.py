@@ -18,7 +18,7 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
-from stereorisk.colormap import disparity_to_color, risk_to_color
+from stereorisk.colormap import disparity_to_color, risk_to_color, robust_max
 from stereorisk.io import atomic_path, declared_pair_size as io_declared_pair_size, read_image, write_depth_png, write_image, write_kitti_disparity, write_npy, write_pfm
 
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".pgm", ".bmp", ".tif", ".tiff", ".webp")
@@ -196,7 +196,8 @@ def write_outputs(disp: np.ndarray, paths: dict[str, Path], color_max: float | N
         "png16": lambda p: write_kitti_disparity(p, disp, exclusive),
         "pfm": lambda p: write_pfm(p, disp, exclusive),
         "npy": lambda p: write_npy(p, disp, exclusive),
-        "color": lambda p: write_image(p, disparity_to_color(disp, color_max), exclusive),
+        "color": lambda p: write_image(p, disparity_to_color(disp, color_max if color_max is not None else robust_max(disp)),
+                                       exclusive),
         "risk": lambda p: write_pfm(p, risk, exclusive),
         "risk_color": lambda p: write_image(p, risk_to_color(risk), exclusive),
         "interval": lambda p: write_pfm(p, interval[0], exclusive),

@@ -35,6 +35,13 @@ def is_video(path: str | Path) -> bool:
     return Path(path).suffix.lower() in VIDEO_SUFFIXES and Path(path).is_file()
 
 
+def frame_size(path: Path) -> tuple[int, int]:
+    """``(width, height)`` px a video declares (checked as :func:`video_pairs` checks it)."""
+    reader = _Reader(Path(path))
+    reader.cap.release()
+    return reader.size
+
+
 class _Reader:
     """Sequential RGB frames of one video file, after checking its declared size and length."""
 

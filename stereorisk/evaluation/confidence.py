@@ -171,9 +171,68 @@ def fit_interval_scale(down: np.ndarray, up: np.ndarray, level: float) -> tuple[
     return out[0], out[1]
 
 
-def plot_sparsification(summary: dict, path: Path, title: str, exclusive: bool = False) -> Path:
-    """Write the mean sparsification curves of ``summary`` (:func:`summarise`) as a PNG at ``path``
-    (``exclusive``: a file created there meanwhile is a ``FileExistsError``, never replaced)."""
+RELIABILITY_LEVELS = (0.5, 0.6, 0.7, 0.8, 0.9, 0.95, 0.99)  # the levels a calibration tabulates
+
+
+def fit_interval_levels(down: np.ndarray, up: np.ndarray, level: float,
+                        levels: tuple[float, ...] = RELIABILITY_LEVELS) -> list[tuple[float, float, float]]:
+    """``(level, lower width, upper width)`` for each of ``levels`` and the model's own ``level``:
+    the calibrated central interval at each, as widths of the same raw half-widths (those of the
+    ``level`` quantile maps the tail scores ``down``/``up`` were computed from, :func:`tail_residuals`).
+    Fitted like :func:`fit_interval_scale`; sorted by level, widths non-decreasing with it."""
+    grid = sorted({round(float(v), 6) for v in (*levels, level)})
+    return [(v, *fit_interval_scale(down, up, v)) for v in grid]
+
+
+def level_ratios(levels, scale: tuple[float, float]) -> list[tuple[float, float, float]]:
+    """A level table (:func:`fit_interval_levels`) relative to the widths ``scale`` a run already
+    applied to its ``lower``/``upper`` maps: ``(level, lower factor, upper factor)`` on those maps."""
+    return [(float(v), float(lo) / scale[0], float(hi) / scale[1]) for v, lo, hi in levels]
+
+
+def plot_reliability(levels: list[dict] | None, risk_bins: list[dict] | None, path: Path, title: str,
+                     exclusive: bool = False) -> Path:
+    """A reliability diagram as a PNG at ``path``: the interval's stated level against the share of
+    ground truth inside it (``levels``: ``{"level", "coverage" %}`` rows, from
+    :func:`~stereorisk.evaluation.metrics.level_coverage`), and the risk map's stated expected error
+    against the mean error of the pixels given it (``risk_bins``, from
+    :func:`~stereorisk.evaluation.metrics.risk_reliability`); on the diagonal = calibrated."""
+    plt = _pyplot()
+    from stereorisk.io import atomic_path
+
+    panels = [p for p in (("levels", levels), ("risk", risk_bins)) if p[1]]
+    if not panels:
+        raise ValueError("--plots: no interval and no finite risk to draw a reliability diagram from")
+    fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4.2), dpi=120, squeeze=False)
+    for ax, (kind, rows) in zip(axes[0], panels):
+        if kind == "levels":
+            x = [100 * r["level"] for r in rows]
+            ax.plot([0, 100], [0, 100], "--", color="0.5", label="calibrated")
+            ax.plot(x, [r["coverage"] for r in rows], "-o", color="tab:blue", label="observed")
+            ax.set_xlim(min(x) - 10, 100)
+            ax.set_ylim(min(min(x) - 10, min(r["coverage"] for r in rows) - 5), 100)
+            ax.set_xlabel("stated level of the central interval (%)")
+            ax.set_ylabel("ground truth inside it (%)")
+        else:
+            pred, err = [r["mean_risk"] for r in rows], [r["mean_error"] for r in rows]
+            top = max(max(pred), max(err)) * 1.1
+            ax.plot([0, top], [0, top], "--", color="0.5", label="calibrated")
+            ax.plot(pred, err, "-o", color="tab:orange", label="observed (bins of the risk)")
+            ax.set_xlabel("stated risk = expected |error| (px)")
+            ax.set_ylabel("mean |error| of those pixels (px)")
+            ax.set_xlim(0, top)
+            ax.set_ylim(0, top)
+        ax.grid(alpha=0.3)
+        ax.legend(loc="upper left")
+    fig.suptitle(title)
+    fig.tight_layout()
+    with atomic_path(path, exclusive=exclusive) as tmp:
+        fig.savefig(tmp, format="png")
+    plt.close(fig)
+    return path
+
+
+def _pyplot():
     try:
         import matplotlib
 
@@ -181,6 +240,13 @@ def plot_sparsification(summary: dict, path: Path, title: str, exclusive: bool =
         import matplotlib.pyplot as plt
     except ImportError:
         raise ValueError(f"--plots needs matplotlib: {PLOTS_EXTRA_HINT}") from None
+    return plt
+
+
+def plot_sparsification(summary: dict, path: Path, title: str, exclusive: bool = False) -> Path:
+    """Write the mean sparsification curves of ``summary`` (:func:`summarise`) as a PNG at ``path``
+    (``exclusive``: a file created there meanwhile is a ``FileExistsError``, never replaced)."""
+    plt = _pyplot()
     from stereorisk.io import atomic_path
 
     x = 100 * np.asarray(summary["fractions"])

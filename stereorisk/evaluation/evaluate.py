@@ -80,24 +80,14 @@ def read_risk(folder: Path, name: str) -> np.ndarray | None:
     return read_pfm(p) if p.is_file() else None
 
 
-def _confidence_entry(name: str, s: dict, pred: np.ndarray, risk: np.ndarray, max_disp: float) -> dict | None:
-    """Sparsification of one pair over the pixels its benchmark scores (all with ground truth)."""
+def _confidence_entry(s: dict, pred: np.ndarray, risk: np.ndarray, gt: np.ndarray, scored: np.ndarray) -> dict | None:
+    """Sparsification of one pair over its ``scored`` pixels (those the band tables score, all with
+    ground truth ``gt``; ``[H,W]``, px)."""
     if risk.shape != pred.shape:
         raise ValueError(f"risk map for {s['name']} is {risk.shape[1]}x{risk.shape[0]}, disparity {pred.shape[1]}x{pred.shape[0]}")
-    gt = np.asarray(s["disp"], np.float32)
-    mask = _confidence_mask(name, s, max_disp)
-    if not mask.any():
+    if not scored.any():
         return None
-    return confidence.image_entry(np.abs(pred[mask] - gt[mask]), risk[mask])
-
-
-def _confidence_mask(name: str, s: dict, max_disp: float) -> np.ndarray:
-    """The pixels a risk map is scored on: those with ground truth its benchmark scores."""
-    gt = np.asarray(s["disp"], np.float32)
-    mask = np.asarray(s["valid"], bool) & np.isfinite(gt)
-    if name == "sceneflow":
-        mask &= metrics.sceneflow_mask(gt, max_disp)
-    return mask
+    return confidence.image_entry(np.abs(pred[scored] - gt[scored]), risk[scored])
 
 
 def _metric_sample(name: str, s: dict, pred: np.ndarray) -> dict:
@@ -198,6 +188,10 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
     Where the predictor has an interval (built with ``interval``), ``result["interval"]`` holds its
     level and the share of ground-truth pixels inside it, with its mean width, over all scored
     pixels, the non-occluded ones and by disparity band (:func:`~stereorisk.evaluation.metrics.interval_coverage`);
+    ``result["interval"]["levels"]`` holds the reliability diagram's points: the coverage at each
+    level of the model's calibration table (:func:`~stereorisk.evaluation.metrics.level_coverage`),
+    and ``result["confidence"]["reliability"]`` the risk map's, by bins of stated risk
+    (:func:`~stereorisk.evaluation.metrics.risk_reliability`).
     ``residuals``, a list, then receives each pair's tail scores (:func:`~stereorisk.evaluation.confidence.tail_residuals`).
     ``risk_pairs``, a list, receives each pair's ``(risk, |error|)`` over its scored pixels (1-D, px).
     Pairs are scored as they are predicted (:func:`stream_to`): memory does not grow with their number.
@@ -235,10 +229,11 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
             band = _band_samples(name, s, sample.get("filled", pred), max_disp)
             tally["scored"] |= bool(band["all"]["mask"].any())
             item = {"metrics": sample, "phantoms": band["all"], **{f"band_{r}": b for r, b in band.items()}}
+            gt, scored = metrics.scored_pixels(band["all"])  # the calibrations and the risk score these
             if maps is not None:  # the interval, over the pixels the band tables score
                 item.update({f"interval_{r}": {**b, "lower": maps["lower"], "upper": maps["upper"]} for r, b in band.items()})
+                item["levels"] = {**band["all"], "median": pred, "lower": maps["lower"], "upper": maps["upper"]}
                 if residuals is not None:
-                    gt, scored = np.asarray(s["disp"], np.float32), band["all"]["mask"] & np.isfinite(s["disp"]) & (s["disp"] > 0)
                     residuals.append(confidence.tail_residuals(pred[scored], maps["lower"][scored], maps["upper"][scored],
                                                                gt[scored]))
             matched = getattr(predictor, "last_matched", None)
@@ -246,10 +241,10 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
                 item["own_matches"] = {**band["all"], "matched": matched}
                 tally["matches"] += 1
             if risk is not None:
+                entry = _confidence_entry(s, pred, risk, gt, scored)
+                item["risk_bins"] = {"pred": pred, "gt": gt, "mask": scored, "risk": risk}
                 if risk_pairs is not None:
-                    scored = _confidence_mask(name, s, max_disp)
-                    risk_pairs.append((risk[scored], np.abs(pred[scored] - np.asarray(s["disp"], np.float32)[scored])))
-                entry = _confidence_entry(name, s, pred, risk, max_disp)
+                    risk_pairs.append((risk[scored], np.abs(pred[scored] - gt[scored])))
                 if entry is not None:
                     conf.append(entry)
             if progress:
@@ -272,6 +267,12 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
     consumers.update({f"band_{r}": metrics.by_disparity_band for r in regions})
     if with_interval:
         consumers.update({f"interval_{r}": metrics.interval_coverage for r in regions})
+        # the reliability diagram's levels: the model's table (export --calibrate-interval), else its one level
+        table = predictor.info.get("interval_levels") or ((predictor.interval, *predictor.interval_scale),)
+        ratios = confidence.level_ratios(table, predictor.interval_scale)
+        consumers["levels"] = lambda items: metrics.level_coverage(items, ratios)
+    if "risk_bins" in first:
+        consumers["risk_bins"] = metrics.risk_reliability
     out = stream_to(consumers, itertools.chain([first], stream))
     if not tally["scored"]:  # an empty table is not a score
         raise ValueError(f"none of the {n} pair(s) has a ground-truth pixel to score (every disparity is missing, "
@@ -284,9 +285,11 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
         score["own_matches"] = out["own_matches"]
     if conf:
         score["confidence"] = confidence.summarise(conf)
+        if "risk_bins" in out:
+            score["confidence"]["reliability"] = out["risk_bins"]
     if with_interval:
         score["interval"] = {"level": float(predictor.interval), "calibrated": bool(predictor.info.get("interval_calibrated")),
-                             **{r: out[f"interval_{r}"] for r in regions}}
+                             **{r: out[f"interval_{r}"] for r in regions}, "levels": out["levels"]}
     score["seconds_per_pair"] = tally["seconds"] / n if predictor is not None and n else None
     return score
 
@@ -328,7 +331,9 @@ def calibrate(model, scenes: int = 64, *, risk: bool = True, interval: float | N
         down, up = (np.concatenate([r[i] for r in tails]) for i in (0, 1))
         widths = confidence.fit_interval_scale(down, up, interval)
         inside = float(np.mean((down <= widths[0]) & (up <= widths[1])))  # the fit's own pixels, after it
+        levels = confidence.fit_interval_levels(down, up, interval)
         out["interval"] = {"level": float(interval), "interval_scale": list(widths), **where,
+                           "levels": [list(row) for row in levels],
                            "raw": {k: raw[k] for k in ("coverage", "below", "above", "mean_width", "pixels")},
                            "calibrated_coverage_on_fit": 100.0 * inside}
     return out

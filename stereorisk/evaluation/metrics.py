@@ -185,7 +185,7 @@ def synthetic(samples: Iterable[dict]) -> dict:
                         regions=("noc", "all"))
 
 
-def _scored_pixels(s: dict) -> tuple[np.ndarray, np.ndarray]:
+def scored_pixels(s: dict) -> tuple[np.ndarray, np.ndarray]:
     """``(gt float32, scored bool)`` of a band / own-match sample: its ``mask`` where the ground truth
     is finite and > 0 (never scored otherwise)."""
     gt = np.asarray(s["gt"], np.float32)
@@ -202,7 +202,7 @@ def own_matches(samples: Iterable[dict], thresholds: tuple[float, ...] = (1, 2, 
     counts = [0, 0]
 
     def split(s):
-        gt, scored = _scored_pixels(s)
+        gt, scored = scored_pixels(s)
         matched = scored & np.asarray(s["matched"], bool)
         counts[0] += int(matched.sum())
         counts[1] += int(scored.sum())
@@ -236,7 +236,7 @@ def by_disparity_band(samples: Iterable[dict], edges: tuple[float, ...] = DISPAR
     counts = dict.fromkeys(names, 0)
 
     def split(s):
-        gt, scored = _scored_pixels(s)
+        gt, scored = scored_pixels(s)
         out = {"pred": s["pred"], "gt": np.where(scored, gt, 0)}
         for name, (lo, hi) in zip(names, bounds):
             out[f"mask_{name}"] = m = scored & (gt >= lo) & (gt < hi)
@@ -262,7 +262,7 @@ def interval_coverage(samples: Iterable[dict], edges: tuple[float, ...] = DISPAR
     acc = {n: np.zeros(5) for n in ("all", *names)}  # covered, below, above, width sum (finite), pixels
 
     for s in samples:
-        gt, scored = _scored_pixels(s)
+        gt, scored = scored_pixels(s)
         lo, hi = np.asarray(s["lower"], np.float64), np.asarray(s["upper"], np.float64)
         finite = np.isfinite(lo) & np.isfinite(hi)
         inside, below, above = (lo <= gt) & (gt <= hi) & finite, finite & (gt < lo), finite & (gt > hi)
@@ -278,6 +278,53 @@ def interval_coverage(samples: Iterable[dict], edges: tuple[float, ...] = DISPAR
     return {**summary(acc["all"]), "bands": {n: summary(acc[n]) for n in names if acc[n][4]}}
 
 
+def level_coverage(samples: Iterable[dict], ratios: list[tuple[float, float, float]]) -> list[dict]:
+    """The share of ground truth inside the central interval at each of several levels, pooled over
+    pixels (a reliability diagram's points).
+
+    Each sample: ``median``, ``lower``, ``upper``, ``gt`` ``[H,W]`` (px) and ``mask`` (the scored
+    pixels, as for :func:`interval_coverage`). ``ratios``: ``(level, lower factor, upper factor)``
+    rows; the interval at a level is ``[median - f_lo * (median - lower), median + f_hi * (upper -
+    median)]`` (:func:`~stereorisk.evaluation.confidence.level_ratios`). Returns ``[{"level",
+    "coverage": %, "pixels"}]`` in the order of ``ratios``."""
+    covered = np.zeros(len(ratios))
+    total = 0
+    for s in samples:
+        gt, scored = scored_pixels(s)
+        m = np.asarray(s["median"], np.float64)[scored]
+        down, up = m - np.asarray(s["lower"], np.float64)[scored], np.asarray(s["upper"], np.float64)[scored] - m
+        g = gt[scored].astype(np.float64)
+        for k, (_, f_lo, f_hi) in enumerate(ratios):
+            covered[k] += np.count_nonzero((m - f_lo * down <= g) & (g <= m + f_hi * up))  # NaN ends cover nothing
+        total += int(scored.sum())
+    return [{"level": float(r[0]), "coverage": _pct(c, total), "pixels": total} for r, c in zip(ratios, covered)]
+
+
+RELIABILITY_EDGES = (0.0, 0.25, 0.5, 1.0, 2.0, 4.0, 8.0, 16.0, 32.0)  # px of stated risk: finer where errors are small
+
+
+def risk_reliability(samples: Iterable[dict], edges: tuple[float, ...] = RELIABILITY_EDGES) -> list[dict]:
+    """A risk map's reliability, pooled over pixels: the scored pixels binned by their stated risk
+    (``[a, b)`` for consecutive ``edges``, the last bin open), and in each bin the mean stated risk
+    against the mean absolute error. Each sample: ``pred``, ``risk``, ``gt`` ``[H,W]`` (px) and
+    ``mask``. Returns ``[{"lo", "hi", "mean_risk", "mean_error" (px), "share" (%), "pixels"}]`` for
+    the non-empty bins; non-finite risks are not binned."""
+    bounds = list(zip(edges, (*edges[1:], np.inf)))
+    acc = np.zeros((len(bounds), 3))  # risk sum, error sum, pixels
+    for s in samples:
+        gt, scored = scored_pixels(s)
+        risk = np.asarray(s["risk"], np.float64)[scored]
+        err = np.abs(np.asarray(s["pred"], np.float64)[scored] - gt[scored])
+        ok = np.isfinite(risk) & np.isfinite(err)
+        risk, err = risk[ok], err[ok]
+        for k, (a, b) in enumerate(bounds):
+            m = (risk >= a) & (risk < b)
+            acc[k] += (risk[m].sum(), err[m].sum(), m.sum())
+    total = acc[:, 2].sum()
+    return [{"lo": a, "hi": b, "mean_risk": float(r / n), "mean_error": float(e / n), "share": _pct(n, total), "pixels": int(n)}
+            for (a, b), (r, e, n) in zip(bounds, acc) if n]
+
+
 PHANTOM_FACTOR, PHANTOM_PX = 1.25, 5.0
 
 
@@ -289,7 +336,7 @@ def phantoms(samples: Iterable[dict]) -> dict:
     prediction is not a phantom (it is counted as invalid by the benchmark's own metrics)."""
     hits = total = 0
     for s in samples:
-        gt, scored = _scored_pixels(s)
+        gt, scored = scored_pixels(s)
         if not scored.any():
             continue
         limit = PHANTOM_FACTOR * float(gt[scored].max()) + PHANTOM_PX

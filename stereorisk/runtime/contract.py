@@ -34,7 +34,8 @@ def contract_metadata(*, config: dict[str, Any], head: str, solver: str, kernel:
                       step: int | None = None, risk_scale: float = 1.0, arch: str = "stereorisk",
                       interval: float | None = None,
                       interval_scale: tuple[float, float] | None = None,
-                      risk_table: tuple[list[float], list[float]] | None = None) -> dict[str, str]:
+                      risk_table: tuple[list[float], list[float]] | None = None,
+                      interval_levels: tuple[tuple[float, float, float], ...] | None = None) -> dict[str, str]:
     """The string key/values an exported file carries (ONNX ``metadata_props``, TorchScript and pt2
     extra files). ``size``: the padded input size of a static export (ignored when ``dynamic``).
     ``arch``: the network (``stereorisk``, or a published one such as ``acvnet``).
@@ -44,7 +45,9 @@ def contract_metadata(*, config: dict[str, Any], head: str, solver: str, kernel:
     the widths of its lower and upper tails around the median that the runtime applies
     (calibration, ``export --calibrate-interval``; None = the raw density's). ``risk_table``: the
     monotone map ``(raw knots, expected |error| knots)`` the runtime applies to the ``risk`` output in
-    place of ``risk_scale`` (``export --calibrate-risk``)."""
+    place of ``risk_scale`` (``export --calibrate-risk``). ``interval_levels``: ``(level, lower width,
+    upper width)`` rows, the calibrated central interval at each of several levels as widths of the
+    same raw ``lower``/``upper`` half-widths (:func:`interval_levels_ok`; eval's reliability diagram)."""
     if ("lower" in outputs) != (interval is not None) or ("lower" in outputs) != ("upper" in outputs):
         raise ValueError("the lower/upper outputs and their interval level go together")
     if input_dtype not in ("float32", "uint8"):
@@ -78,6 +81,8 @@ def contract_metadata(*, config: dict[str, Any], head: str, solver: str, kernel:
         "interval": "" if interval is None else repr(float(interval)),
         "interval_scale": "" if interval_scale is None else ",".join(repr(float(s)) for s in interval_scale),
         "risk_table": "" if risk_table is None else ";".join(",".join(repr(float(v)) for v in row) for row in risk_table),
+        "interval_levels": "" if not interval_levels else ";".join(",".join(repr(float(v)) for v in row)
+                                                                   for row in interval_levels),
     }
 
 
@@ -119,6 +124,22 @@ def risk_table_ok(table: Any) -> bool:
     return (2 <= len(raw) == len(error) <= MAX_TABLE_KNOTS and all(math.isfinite(v) for v in values)
             and raw[0] >= 0 and all(b > a for a, b in zip(raw, raw[1:]))
             and 0 <= error[0] and error[-1] <= MAX_DISP_LIMIT and all(b >= a for a, b in zip(error, error[1:])))
+
+
+MAX_LEVELS = 32
+
+
+def interval_levels_ok(rows: Any) -> bool:
+    """A usable level table: 1 to :data:`MAX_LEVELS` rows ``(level, lower width, upper width)``, the
+    levels strictly increasing in ``(0, 1)``, the widths in ``(0, MAX_RISK_SCALE]`` and non-decreasing
+    with the level (a wider stated share never gets a narrower interval)."""
+    try:
+        rows = [tuple(float(v) for v in row) for row in rows]
+    except (TypeError, ValueError):
+        return False
+    return (1 <= len(rows) <= MAX_LEVELS and all(len(r) == 3 and 0 < r[0] < 1 and risk_scale_ok(r[1]) and risk_scale_ok(r[2])
+                                                 for r in rows)
+            and all(b[0] > a[0] and b[1] >= a[1] and b[2] >= a[2] for a, b in zip(rows, rows[1:])))
 
 
 def _parse(meta: dict[str, str], key: str, kind, ok, what: str, path, default=None):
@@ -188,6 +209,13 @@ def check_contract(meta: dict[str, str], path: str | Path) -> dict[str, Any]:
     c["risk_table"] = _parse(meta, "risk_table", _table, lambda v: v == () or risk_table_ok(v),
                              f"empty or two rows of at most {MAX_TABLE_KNOTS} knots", path, default=()) or None
     c["interval"] = None if c["interval"] == -1.0 else c["interval"]
+    # older exports carry none: eval's reliability diagram then shows the one level
+    c["interval_levels"] = _parse(meta, "interval_levels", _table,
+                                  lambda v: v == () or interval_levels_ok(v),
+                                  f"empty or at most {MAX_LEVELS} rows of a level and two widths", path, default=()) or None
+    if c["interval_levels"] is not None and (c["interval"] is None or all(abs(r[0] - c["interval"]) > 1e-6
+                                                                           for r in c["interval_levels"])):
+        raise ContractError(f"{path}: metadata field 'interval_levels' without a row for its interval; re-export the model")
     if c["interval_scale"] is not None and c["interval"] is None:
         raise ContractError(f"{path}: metadata field 'interval_scale' without an interval; re-export the model")
     if (c["interval"] is not None) != ("lower" in c["outputs"]):
@@ -203,15 +231,20 @@ def check_contract(meta: dict[str, str], path: str | Path) -> dict[str, Any]:
 
 # --- calibrations a checkpoint carries (export --weights --calibrate-risk / --calibrate-interval) ---
 
+def _checked_rows(value: Any, ok, what: str, flag: str, path: str | Path) -> tuple | None:
+    """A checkpoint's table of numbers as a tuple of float tuples, None where it has none; a table
+    that ``ok`` refuses is a one-line ``ValueError`` saying how to re-calibrate."""
+    if value is None:
+        return None
+    if not ok(value):
+        raise ValueError(f"{path}: its {what}; re-calibrate with 'stereorisk export --weights {flag}'")
+    return tuple(tuple(float(v) for v in row) for row in value)
+
+
 def checked_risk_table(value: Any, path: str | Path) -> tuple | None:
     """A checkpoint's ``risk_table`` (``[raw knots, error knots]``, ``export --weights --calibrate-risk``)
     as a tuple of two tuples, None where it has none; anything else is refused."""
-    if value is None:
-        return None
-    if not risk_table_ok(value):
-        raise ValueError(f"{path}: its risk_table is not two rows of increasing knots; re-calibrate with "
-                         "'stereorisk export --weights --calibrate-risk'")
-    return tuple(tuple(float(v) for v in row) for row in value)
+    return _checked_rows(value, risk_table_ok, "risk_table is not two rows of increasing knots", "--calibrate-risk", path)
 
 
 def checked_interval_scales(value: Any, path: str | Path) -> dict[float, tuple[float, float]]:
@@ -229,6 +262,22 @@ def checked_interval_scales(value: Any, path: str | Path) -> dict[float, tuple[f
         raise ValueError(f"{path}: its interval_scales is not a table of levels in (0, 1) with two positive widths each; "
                          "re-calibrate with 'stereorisk export --weights --calibrate-interval'")
     return out
+
+
+def checked_interval_levels(value: Any, path: str | Path) -> tuple[tuple[float, float, float], ...] | None:
+    """A checkpoint's level table (``interval_calibration["levels"]``, :func:`interval_levels_ok`) as
+    tuples, None where it has none; anything else is refused."""
+    return _checked_rows(value, interval_levels_ok, "interval levels are not rows of increasing levels with two widths each",
+                         "--calibrate-interval", path)
+
+
+def checkpoint_interval_levels(ckpt: dict, level: float | None, path: str | Path) -> tuple | None:
+    """The level table of a checkpoint's interval calibration (``interval_calibration``, written by
+    ``export --weights --calibrate-interval``) where it was fitted at ``level``, else None."""
+    fit = ckpt.get("interval_calibration")
+    if level is None or not isinstance(fit, dict) or not isinstance(fit.get("level"), float) or abs(fit["level"] - level) > 1e-6:
+        return None
+    return checked_interval_levels(fit.get("levels"), path)
 
 
 def checked_risk_scale(value: Any, path: str | Path) -> float:

@@ -14,8 +14,8 @@ from typing import Any, Callable
 import numpy as np
 
 from stereorisk.runtime.bounds import check_memory
-from stereorisk.runtime.contract import (EXPORTED_SUFFIXES, MAX_ITERS, ContractError, checked_interval_scales,
-                                         checked_risk_scale, checked_risk_table)
+from stereorisk.runtime.contract import (EXPORTED_SUFFIXES, MAX_ITERS, ContractError, checkpoint_interval_levels,
+                                         checked_interval_scales, checked_risk_scale, checked_risk_table)
 from stereorisk.runtime.devices import PRECISIONS, DeviceError, cpu_supports_bf16, torch_device
 from stereorisk.runtime.exported import open_exported
 from stereorisk.runtime.inputs import MIN_SIZE, Padding, check_pair
@@ -148,7 +148,8 @@ class Predictor:
         (:func:`~stereorisk.modelfile.check_torchscript`); other formats are checked instead.
         ``interval``: also return the ``lower``/``upper`` maps of this central level (e.g. 0.9: the
         density's 5 % and 95 % quantiles; a checkpoint takes any level, an export the one of its
-        ``export --interval``; ``"auto"``: the export's, where it has one, a checkpoint's
+        ``export --interval`` and, where it was calibrated (``--calibrate-interval``), the levels of its
+        calibration's table (``info["interval_levels"]``); ``"auto"``: the export's, where it has one, a checkpoint's
         :data:`DEFAULT_INTERVAL`). ``quantile``: the density's
         ``quantile`` in place of its median as the disparity (a checkpoint: any level in (0, 1); an
         export: one of its interval's two levels).
@@ -193,8 +194,9 @@ class Predictor:
                                  f"pass {where} (or re-export with other settings)")
             net, info = _load_exported(path, device, threads, risk, precision, trust_model, interval, quantile)
             names = info.pop("maps")
+            served = info.pop("served_interval")
             return cls(net, info=info, risk=bool(info.pop("has_risk")), outputs=names, quantile=quantile,
-                       interval=info.get("interval") if "lower" in names else None)
+                       interval=served if "lower" in names else None)
         torch = require_torch(f"the checkpoint {path.name}")
         from stereorisk.nn.official import load_network
 
@@ -210,14 +212,15 @@ class Predictor:
         except ValueError as exc:  # e.g. --head huber --solver exact
             raise ValueError(f"{path.name}: {exc}") from None
         recipe = ckpt.get("recipe", {})
+        level = None if interval is None else (DEFAULT_INTERVAL if quantile is None else None) if interval == "auto" else float(interval)
         return cls(model, device=dev, risk=bool(risk), precision=precision,
-                   interval=None if interval is None else (DEFAULT_INTERVAL if quantile is None else None)
-                   if interval == "auto" else float(interval), quantile=None if quantile is None else float(quantile),
+                   interval=level, quantile=None if quantile is None else float(quantile),
                    info={"model": str(path), "format": "checkpoint", "preset": recipe.get("preset"),
                          "recipe": recipe.get("name"), "step": ckpt.get("step"),
                          "risk_scale": checked_risk_scale(ckpt.get("risk_scale", 1.0), path),
                          "interval_scales": checked_interval_scales(ckpt.get("interval_scales"), path),
-                         "risk_table": checked_risk_table(ckpt.get("risk_table"), path)})
+                         "risk_table": checked_risk_table(ckpt.get("risk_table"), path),
+                         "interval_levels": checkpoint_interval_levels(ckpt, level, path)})
 
     def check_size(self, height: int, width: int) -> None:
         """A ``ValueError`` (one line) unless a ``height`` x ``width`` px pair can run: the size a
@@ -343,25 +346,33 @@ def _load_exported(path: Path, device: str, threads: int | None, risk: bool = Fa
     if risk and "risk" not in opened.outputs:
         raise ValueError(f"{path} has no risk output; re-export it with 'stereorisk export --risk' or pass the .pt checkpoint")
     level = c.get("interval")
+    # the calibrated widths it serves, by level: its own, and those of its calibration's level table
+    # (the other levels' intervals are the same raw lower/upper maps, widened or narrowed)
+    scales = {round(r[0], 6): (r[1], r[2]) for r in (c.get("interval_levels") or ())}
+    if level is not None and c.get("interval_scale"):
+        scales[round(level, 6)] = c["interval_scale"]
+    served = sorted({*scales, *(() if level is None else (round(level, 6),))})
     if interval == "auto":
         interval = level
-    if interval is not None and (level is None or abs(float(interval) - level) > 1e-6):
-        have = f"its interval is {level:g}" if level is not None else "it has no interval outputs"
+    if interval is not None and round(float(interval), 6) not in served:
+        have = f"it serves {', '.join(f'{v:g}' for v in served)}" if served else "it has no interval outputs"
         raise ValueError(f"{path}: --interval {float(interval):g} needs an export with that level ({have}); re-export it "
                          f"with 'stereorisk export --interval {float(interval):g}' or pass the .pt checkpoint")
     if quantile is not None and abs(float(quantile) - 0.5) > 1e-9:
-        ends = abs(2 * float(quantile) - 1)
-        if level is None or abs(ends - level) > 1e-6:
-            have = f"it has {0.5 * (1 - level):g} and {0.5 * (1 + level):g}" if level is not None else "it has no interval outputs"
+        ends = round(abs(2 * float(quantile) - 1), 6)
+        if ends not in served:
+            have = (f"it has {', '.join(f'{0.5 * (1 - v):g} and {0.5 * (1 + v):g}' for v in served)}" if served
+                    else "it has no interval outputs")
             raise ValueError(f"{path}: --quantile {float(quantile):g} needs an export holding that quantile ({have}); "
                              f"export with --interval {ends:g} or pass the .pt checkpoint")
-        interval = level
+        interval = ends
     fetch = ("disparity", *(("risk",) if risk else ()), *(("lower", "upper") if interval is not None else ()))
     info = {"model": str(path), "format": path.suffix.lstrip("."), "provider": opened.provider,
             **{k: c[k] for k in ("arch", "preset", "head", "iters", "solver", "kernel", "sigma", "recipe", "step", "size",
                                  "config", "max_disp", "risk_scale", "interval", "risk_table")},
             **{k: c.get(k) for k in ("tol", "beta")}, "has_risk": bool(risk), "maps": fetch,
-            "interval_scales": {round(level, 6): c["interval_scale"]} if level is not None and c.get("interval_scale") else {}}
+            "interval_scales": scales, "interval_levels": c.get("interval_levels") if interval is not None else None,
+            "served_interval": None if interval is None else float(interval)}
     if fetch == ("disparity",):
         return opened.run, info
     def run(left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, ...]:

@@ -1,0 +1,454 @@
+"""Calibrating a stereo rig from views of a chessboard or a ChArUco board (OpenCV).
+
+The recipe is OpenCV's own (``samples/cpp/stereo_calib.cpp``) with what its users learn the hard
+way made explicit:
+
+1. Detect the board in both views of every pair: chessboard inner corners
+   (``cv2.findChessboardCorners``, refined to sub-pixel accuracy with ``cv2.cornerSubPix``), or
+   ChArUco corners with their ids (``cv2.aruco.CharucoDetector``; left and right keep the ids both
+   saw). A pair where either view misses the board is skipped and named.
+2. Calibrate each camera alone (``cv2.calibrateCamera``: K and the 5 distortion coefficients), then
+   the pair with those intrinsics as the start (``cv2.stereoCalibrate``: R, T from the left to the
+   right camera's frame, ``X_right = R X_left + T``).
+3. Views whose reprojection error is an outlier (above :data:`OUTLIER_FACTOR` times the median
+   view's and :data:`OUTLIER_FLOOR_PX`: a mis-detected board, motion blur) are dropped, named, and
+   the calibration is run again without them.
+4. Rectify (``cv2.stereoRectify`` with ``CALIB_ZERO_DISPARITY``, ``alpha=0``: only valid pixels in the
+   rectified views, the same principal point in both so doffs = 0) and write an OpenCV YAML with the
+   image size, K1 D1 K2 D2 R T and R1 R2 P1 P2 Q, the file ``--calib`` reads.
+
+:func:`read_rig` reads such a file back and :class:`Rectifier` undistorts and rectifies raw pairs
+with it (``infer --rectify``, ``doctor --rectify``): ``cv2.initUndistortRectifyMap`` once, then
+``cv2.remap`` per pair.
+
+Lengths are in the unit of the square size (metres by convention: the baseline then is too).
+May import: numpy, OpenCV, ``stereorisk.io`` (the camera layer's basics).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+MIN_VIEWS = 5  # fewer pairs leave the distortion badly constrained (OpenCV's docs suggest 10-20)
+OUTLIER_FACTOR, OUTLIER_FLOOR_PX = 3.0, 0.5  # a view beyond 3x the median view's RMS (and 0.5 px) is dropped
+MAX_SQUARE = 1.0  # m: a larger "square" is almost surely millimetres given as metres
+MIN_CORNERS = 6  # per view: fewer ChArUco corners seen by both views do not fix a pose
+CHARUCO_DICTIONARIES = ("DICT_4X4_50", "DICT_4X4_100", "DICT_5X5_50", "DICT_5X5_100", "DICT_6X6_250", "DICT_ARUCO_ORIGINAL")
+
+
+class RigError(ValueError):
+    """A board, square size or set of views a rig cannot be calibrated from (one line, says what to do)."""
+
+
+@dataclass(frozen=True)
+class Board:
+    """A calibration board. Chessboard: ``cols`` x ``rows`` *inner corners* (OpenCV's pattern size;
+    a 10 x 7 squares board is 9 x 6). ChArUco: ``cols`` x ``rows`` *squares*, ``marker`` the
+    markers' side, ``dictionary`` their ArUco dictionary. ``square``: a square's side (m)."""
+
+    cols: int
+    rows: int
+    square: float
+    kind: str = "chessboard"
+    marker: float | None = None
+    dictionary: str = "DICT_5X5_100"
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.square) and 0 < self.square <= MAX_SQUARE):
+            raise RigError(f"--square {self.square:g}: a square's side must be positive and at most {MAX_SQUARE:g} m "
+                           "(give it in metres, e.g. 0.025 for 25 mm)")
+        least = 3 if self.kind == "charuco" else 2
+        if min(self.cols, self.rows) < least or max(self.cols, self.rows) > 100:
+            what = "squares" if self.kind == "charuco" else "inner corners"
+            raise RigError(f"--board {self.cols}x{self.rows}: expected {least} to 100 {what} a side")
+        if self.kind == "charuco":
+            if self.marker is None or not 0 < self.marker < self.square:
+                raise RigError("a ChArUco board needs --marker, the markers' side, smaller than --square")
+            if self.dictionary not in CHARUCO_DICTIONARIES:
+                raise RigError(f"--dictionary {self.dictionary}: expected one of {', '.join(CHARUCO_DICTIONARIES)}")
+        elif self.kind != "chessboard":
+            raise RigError(f"board kind {self.kind!r}: expected chessboard or charuco")
+
+    def object_points(self) -> np.ndarray:
+        """``[N,3]`` float32 board corners (m, board frame, z = 0): chessboard row-major as OpenCV
+        orders its detections; ChArUco by corner id."""
+        if self.kind == "charuco":
+            return np.asarray(self._charuco().getChessboardCorners(), np.float32).reshape(-1, 3)
+        grid = np.mgrid[0:self.cols, 0:self.rows].T.reshape(-1, 2)
+        return np.column_stack([grid * self.square, np.zeros(len(grid))]).astype(np.float32)
+
+    def _charuco(self):
+        import cv2
+
+        d = cv2.aruco.getPredefinedDictionary(getattr(cv2.aruco, self.dictionary))
+        return cv2.aruco.CharucoBoard((self.cols, self.rows), self.square, self.marker, d)
+
+
+def parse_board(text: str, square: float, kind: str = "chessboard", marker: float | None = None,
+                dictionary: str = "DICT_5X5_100") -> Board:
+    """``"9x6"`` -> :class:`Board` (a one-line :class:`RigError` for anything else)."""
+    parts = text.lower().split("x")
+    if len(parts) != 2 or not all(p.isdigit() for p in parts):
+        raise RigError(f"--board {text!r}: expected COLSxROWS, e.g. 9x6 (inner corners of a chessboard)")
+    return Board(int(parts[0]), int(parts[1]), float(square), kind, marker, dictionary)
+
+
+def detect(gray: np.ndarray, board: Board) -> tuple[np.ndarray, np.ndarray] | None:
+    """The board's corners in one view, ``(corners [N,2] float32 px, ids [N] int)``, or None where it
+    is not found. Chessboard: all inner corners, sub-pixel refined; ChArUco: the corners seen."""
+    import cv2
+
+    if board.kind == "charuco":
+        corners, ids, _, _ = cv2.aruco.CharucoDetector(board._charuco()).detectBoard(gray)
+        if ids is None or len(ids) < MIN_CORNERS:
+            return None
+        return corners.reshape(-1, 2).astype(np.float32), ids.ravel().astype(int)
+    flags = cv2.CALIB_CB_ADAPTIVE_THRESH | cv2.CALIB_CB_NORMALIZE_IMAGE
+    found, corners = cv2.findChessboardCorners(gray, (board.cols, board.rows), flags)
+    if not found:
+        return None
+    # The refinement window: half a square at the board's smallest spacing, 2-11 px (OpenCV's
+    # sample uses 11; a small board in a small image needs less, or it snaps to the next corner).
+    c = corners.reshape(board.rows, board.cols, 2)
+    spacing = min(np.linalg.norm(np.diff(c, axis=0), axis=-1).min(), np.linalg.norm(np.diff(c, axis=1), axis=-1).min())
+    win = int(np.clip(spacing / 2 - 1, 2, 11))
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 50, 1e-3)
+    corners = cv2.cornerSubPix(gray, corners, (win, win), (-1, -1), criteria)
+    return corners.reshape(-1, 2).astype(np.float32), np.arange(board.rows * board.cols)
+
+
+@dataclass
+class RigCalibration:
+    """A calibrated and rectified stereo rig. ``size`` ``(width, height)`` px; ``K1``/``K2`` 3x3 (px),
+    ``D1``/``D2`` 5 distortion coefficients (k1 k2 p1 p2 k3), ``R`` 3x3 and ``T`` 3 (m) from the left
+    camera's frame to the right's; ``R1``/``R2`` the rectifying rotations, ``P1``/``P2`` 3x4 the
+    rectified projections, ``Q`` 4x4 (disparity -> 3-D); ``rms`` the stereo reprojection error (px),
+    ``view_errors`` each kept view's (px, left / right), ``dropped`` the views left out and why."""
+
+    size: tuple[int, int]
+    K1: np.ndarray
+    D1: np.ndarray
+    K2: np.ndarray
+    D2: np.ndarray
+    R: np.ndarray
+    T: np.ndarray
+    R1: np.ndarray
+    R2: np.ndarray
+    P1: np.ndarray
+    P2: np.ndarray
+    Q: np.ndarray
+    rms: float
+    views: list[str] = field(default_factory=list)
+    view_errors: list[tuple[float, float]] = field(default_factory=list)
+    dropped: list[str] = field(default_factory=list)
+
+    @property
+    def baseline(self) -> float:
+        """The distance between the two optical centres (m, the square's unit)."""
+        return float(np.linalg.norm(self.T))
+
+    @property
+    def focal(self) -> float:
+        """The rectified focal length (px)."""
+        return float(self.P1[0, 0])
+
+    def rectified(self, source: str = ""):
+        """The rectified views' geometry for depth and point clouds
+        (:class:`~stereorisk.camera.calibration.StereoCalibration`: f, cx, cy from P1, the baseline
+        from P2's ``-f B``, doffs from the two principal points, the rig's image size)."""
+        from stereorisk.camera.calibration import StereoCalibration
+
+        return StereoCalibration(f=float(self.P1[0, 0]), fy=float(self.P1[1, 1]), cx=float(self.P1[0, 2]), cy=float(self.P1[1, 2]),
+                                 baseline=float(-self.P2[0, 3] / self.P2[0, 0]), doffs=float(self.P2[0, 2] - self.P1[0, 2]),
+                                 size=tuple(self.size), source=source or (self.views[0] if self.views else "the rig"))
+
+    def rectified_offsets(self, left: list[np.ndarray], right: list[np.ndarray]) -> np.ndarray:
+        """``|y_left - y_right|`` (px, rectified) of matching corners ``[N,2]`` per view: ~0 on a good rig."""
+        import cv2
+
+        out = []
+        for a, b in zip(left, right):
+            ya = cv2.undistortPoints(a.reshape(-1, 1, 2), self.K1, self.D1, R=self.R1, P=self.P1)[:, 0, 1]
+            yb = cv2.undistortPoints(b.reshape(-1, 1, 2), self.K2, self.D2, R=self.R2, P=self.P2)[:, 0, 1]
+            out.append(np.abs(ya - yb))
+        return np.concatenate(out) if out else np.zeros(0)
+
+
+def _matched(board: Board, a, b) -> tuple[np.ndarray, np.ndarray, np.ndarray] | None:
+    """Object points and the two views' corners of the ids both views saw."""
+    (ca, ia), (cb, ib) = a, b
+    common = np.intersect1d(ia, ib)
+    if len(common) < MIN_CORNERS:
+        return None
+    def pick(corners: np.ndarray, ids: np.ndarray) -> np.ndarray:
+        where = {int(k): n for n, k in enumerate(ids)}
+        return corners[[where[int(k)] for k in common]]
+
+    return board.object_points()[common], pick(ca, ia), pick(cb, ib)
+
+
+def calibrate_rig(views: list[tuple[str, np.ndarray, np.ndarray]], board: Board, progress=None) -> RigCalibration:
+    """Calibrate and rectify a rig from ``views``: ``(name, left, right)`` with ``left``/``right``
+    ``[H,W]`` uint8 gray (or ``[H,W,3]`` RGB) images of ``board``, all of one size. A one-line
+    :class:`RigError` when fewer than :data:`MIN_VIEWS` pairs show the board in both views."""
+    import cv2
+
+    if not views:
+        raise RigError("no stereo pair to calibrate from")
+    size = (views[0][1].shape[1], views[0][1].shape[0])
+    found, skipped = [], []
+    for i, (name, left, right) in enumerate(views):
+        if (left.shape[1], left.shape[0]) != size or left.shape[:2] != right.shape[:2]:
+            raise RigError(f"{name}: {left.shape[1]}x{left.shape[0]} and {right.shape[1]}x{right.shape[0]} px, the first "
+                           f"pair {size[0]}x{size[1]}; every view must come from the rig at one resolution")
+        gray = [v if v.ndim == 2 else cv2.cvtColor(v, cv2.COLOR_RGB2GRAY) for v in (left, right)]
+        a, b = (detect(g, board) for g in gray)
+        got = _matched(board, a, b) if a is not None and b is not None else None
+        if got is None:
+            skipped.append(name)
+        else:
+            found.append((name, *got))
+        if progress:
+            progress(i + 1, len(views))
+    if len(found) < MIN_VIEWS:
+        raise RigError(f"the {board.kind} {board.cols}x{board.rows} was found in both views of {len(found)} of "
+                       f"{len(views)} pair(s); {MIN_VIEWS} are needed (check --board: a chessboard counts its inner "
+                       "corners, a 10x7-square board is 9x6; show the whole board to both cameras)")
+    rig = _solve(found, size)
+    limit = max(OUTLIER_FACTOR * float(np.median([max(e) for e in rig.view_errors])), OUTLIER_FLOOR_PX)
+    bad = [i for i, e in enumerate(rig.view_errors) if max(e) > limit]
+    if bad and len(found) - len(bad) >= MIN_VIEWS:
+        dropped = [f"{found[i][0]} ({max(rig.view_errors[i]):.2f} px > {limit:.2f})" for i in bad]
+        rig = _solve([v for i, v in enumerate(found) if i not in bad], size)
+        rig.dropped = dropped
+    rig.dropped = [f"{n} (board not found in both views)" for n in skipped] + rig.dropped
+    return rig
+
+
+def _solve(found: list, size: tuple[int, int]) -> RigCalibration:
+    import cv2
+
+    names = [f[0] for f in found]
+    obj = [f[1].reshape(-1, 1, 3) for f in found]
+    left = [f[2].reshape(-1, 1, 2) for f in found]
+    right = [f[3].reshape(-1, 1, 2) for f in found]
+    criteria = (cv2.TERM_CRITERIA_EPS + cv2.TERM_CRITERIA_MAX_ITER, 100, 1e-6)
+    _, k1, d1, _, _ = cv2.calibrateCamera(obj, left, size, None, None, criteria=criteria)
+    _, k2, d2, _, _ = cv2.calibrateCamera(obj, right, size, None, None, criteria=criteria)
+    # from each camera's own intrinsics, refined together with R, T (OpenCV's stereo_calib sample)
+    rms, k1, d1, k2, d2, r, t, _, _, _, _, per_view = cv2.stereoCalibrateExtended(
+        obj, left, right, k1, d1, k2, d2, size, np.eye(3), np.zeros((3, 1)), flags=cv2.CALIB_USE_INTRINSIC_GUESS,
+        criteria=criteria)
+    r1, r2, p1, p2, q, _, _ = cv2.stereoRectify(k1, d1, k2, d2, size, r, t, flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+    values = [np.asarray(v, np.float64) for v in (k1, d1.ravel()[:5], k2, d2.ravel()[:5], r, t.ravel(), r1, r2, p1, p2, q)]
+    if not all(np.isfinite(v).all() for v in values) or not math.isfinite(rms):
+        raise RigError("the calibration did not converge (non-finite values); use more views, with the board tilted "
+                       "and at several distances")
+    return RigCalibration(size, *values, rms=float(rms), views=names,
+                          view_errors=[(float(a), float(b)) for a, b in np.asarray(per_view).reshape(-1, 2)])
+
+
+def rig_yaml(rig: RigCalibration) -> str:
+    """The rig as OpenCV YAML text (``cv2.FileStorage``): ``image_width``, ``image_height``, K1 D1 K2
+    D2 R T, R1 R2 P1 P2 Q and ``rms``, which :func:`~stereorisk.camera.calibration.read_opencv`
+    reads back (``--calib``)."""
+    import cv2
+
+    fs = cv2.FileStorage("rig.yaml", cv2.FILE_STORAGE_WRITE | cv2.FILE_STORAGE_MEMORY)
+    fs.write("image_width", int(rig.size[0]))
+    fs.write("image_height", int(rig.size[1]))
+    for name in ("K1", "D1", "K2", "D2", "R", "T", "R1", "R2", "P1", "P2", "Q"):
+        value = getattr(rig, name)
+        fs.write(name, value.reshape(1, -1) if value.ndim == 1 else value)
+    fs.write("rms", float(rig.rms))
+    fs.write("baseline", rig.baseline)
+    return fs.releaseAndGetString()
+
+
+def write_rig(path: Path, rig: RigCalibration, exclusive: bool = True) -> Path:
+    """Write :func:`rig_yaml` at ``path`` atomically (``exclusive``: never over an existing file)."""
+    from stereorisk.io import atomic_path
+
+    with atomic_path(path, exclusive=exclusive) as tmp:
+        tmp.write_text(rig_yaml(rig))
+    return path
+
+
+RIG_FIELDS = ("K1", "D1", "K2", "D2", "R1", "R2", "P1", "P2", "Q")
+
+
+def read_rig(path: str | Path, size: tuple[int, int] | None = None) -> RigCalibration:
+    """A rig file as :func:`write_rig` writes it (or any OpenCV YAML/XML holding ``image_width``,
+    ``image_height`` and K1 D1 K2 D2 R1 R2 P1 P2 Q, e.g. from ``cv2.stereoRectify``), Kalibr's
+    ``camchain.yaml`` (:func:`read_kalibr`) or a ZED camera's ``SN*.conf`` (:func:`read_zed`, at
+    ``size`` ``(width, height)`` px: it holds one calibration per resolution); a one-line
+    :class:`RigError` naming what is missing or wrong."""
+    import cv2
+
+    from stereorisk.camera.calibration import MAX_CALIB_BYTES, CalibrationError, check_opencv_text, opencv_matrix, opencv_storage
+    from stereorisk.io import checked_file
+
+    try:
+        path = checked_file(path, MAX_CALIB_BYTES, CalibrationError, "rig file", "the YAML 'stereorisk calibrate' wrote")
+        text = path.read_text(errors="replace")
+        check_opencv_text(path, text)  # no anchors / aliases, no deep nesting: for PyYAML too
+        if is_kalibr(text):
+            return read_kalibr(path, text)
+        if is_zed(text):
+            return read_zed(path, text, size)
+        fs = opencv_storage(path)
+    except CalibrationError as exc:
+        raise RigError(str(exc)) from None
+    shapes = {"K1": (3, 3), "K2": (3, 3), "D1": (1, 5), "D2": (1, 5), "R1": (3, 3), "R2": (3, 3), "P1": (3, 4), "P2": (3, 4),
+              "Q": (4, 4)}
+    try:
+        size = tuple(int(fs.getNode(k).real()) for k in ("image_width", "image_height"))
+        got = {}
+        for name in RIG_FIELDS:
+            node = fs.getNode(name)
+            if name.startswith("D") and not node.empty():  # 4, 5, 8, 12 or 14 coefficients are all OpenCV's
+                m = node.mat()
+                values = np.asarray(m if m is not None else [], np.float64).ravel()
+                got[name] = values if values.size in (4, 5, 8, 12, 14) and np.isfinite(values).all() else None
+                if got[name] is None:
+                    raise RigError(f"{path}: {name} is not 4, 5, 8, 12 or 14 finite distortion coefficients")
+            else:
+                got[name] = opencv_matrix(node, *shapes[name], f"{path}: {name}")
+    except CalibrationError as exc:
+        raise RigError(str(exc)) from None
+    except (cv2.error, SystemError, ValueError, TypeError, OverflowError) as exc:
+        raise RigError(f"{path}: not a rig file OpenCV can read ({exc})") from None
+    finally:
+        fs.release()
+    missing = [n for n in RIG_FIELDS if got.get(n) is None]
+    if missing or not all(0 < v <= 65536 for v in size):
+        what = f"no {', '.join(missing)}" if missing else f"image size {size[0]}x{size[1]}"
+        raise RigError(f"{path}: {what}; not a rectified rig (write one with 'stereorisk calibrate')")
+    eye = np.eye(3)
+    return RigCalibration(size, got["K1"], got["D1"], got["K2"], got["D2"], eye, np.zeros(3), got["R1"], got["R2"],
+                          got["P1"], got["P2"], got["Q"], rms=float("nan"), views=[str(path)])
+
+
+class Rectifier:
+    """Undistort and rectify raw pairs of a rig (``[H,W]`` or ``[H,W,3]`` uint8, the rig's image size):
+    the maps are computed once (``cv2.initUndistortRectifyMap``), each pair is ``cv2.remap``-ed
+    (bilinear; pixels that fall outside the raw view are black). The rectified views have the rig's
+    size, the principal point and focal length of ``P1``/``P2``."""
+
+    def __init__(self, rig: RigCalibration, source: str = "") -> None:
+        import cv2
+
+        self.rig, self.source = rig, source or (rig.views[0] if rig.views else "the rig")
+        self.maps = [cv2.initUndistortRectifyMap(k, d, r, p, rig.size, cv2.CV_32FC1)
+                     for k, d, r, p in ((rig.K1, rig.D1, rig.R1, rig.P1), (rig.K2, rig.D2, rig.R2, rig.P2))]
+
+    def check_size(self, width: int, height: int, what: str = "the pair") -> None:
+        """A :class:`RigError` when ``what`` is not of the rig's image size."""
+        if (width, height) != tuple(self.rig.size):
+            raise RigError(f"{self.source} is for {self.rig.size[0]}x{self.rig.size[1]} images and {what} is "
+                           f"{width}x{height}; rectify the views the rig was calibrated at")
+
+    def __call__(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        import cv2
+
+        self.check_size(left.shape[1], left.shape[0], "the left view")
+        self.check_size(right.shape[1], right.shape[0], "the right view")
+        return tuple(cv2.remap(im, mx, my, cv2.INTER_LINEAR, borderMode=cv2.BORDER_CONSTANT)
+                     for im, (mx, my) in zip((left, right), self.maps))
+
+
+def is_kalibr(text: str) -> bool:
+    """Kalibr's camchain.yaml: ``cam0:`` / ``cam1:`` with ``T_cn_cnm1``, the transform between them."""
+    return "T_cn_cnm1" in text and "cam0:" in text
+
+
+def read_kalibr(path: Path, text: str) -> RigCalibration:
+    """A Kalibr ``camchain.yaml`` of a stereo pair (``cam0`` = left, ``cam1`` = right; ``pinhole``
+    cameras with ``radtan`` or no distortion): ``intrinsics [fu, fv, pu, pv]``, ``distortion_coeffs
+    [k1, k2, r1, r2]`` (OpenCV's k1 k2 p1 p2), ``resolution [w, h]`` and ``cam1.T_cn_cnm1``, the 4x4
+    transform from cam0's frame to cam1's (OpenCV's R, T). Rectified as :func:`calibrate_rig` rectifies."""
+    import cv2
+
+    try:
+        import yaml
+    except ImportError:
+        raise RigError(f"{path}: reading a Kalibr camchain needs PyYAML: pip install 'stereorisk[camera]'") from None
+    try:
+        data = yaml.safe_load(text)  # plain data only (no object construction); aliases were refused before
+        cams = [data[k] for k in ("cam0", "cam1")]
+        model = [(c.get("camera_model"), c.get("distortion_model", "none")) for c in cams]
+        if any(m != "pinhole" or d not in ("radtan", "none") for m, d in model):
+            raise RigError(f"{path}: camera/distortion models {model}; only pinhole cameras with radtan (or no) distortion "
+                           "are supported (OpenCV's fisheye model is not)")
+        ks = [np.array([[c["intrinsics"][0], 0, c["intrinsics"][2]], [0, c["intrinsics"][1], c["intrinsics"][3]], [0, 0, 1]],
+                       np.float64) for c in cams]
+        ds = [np.array([*(c.get("distortion_coeffs") or [0, 0, 0, 0])[:4], 0.0], np.float64) for c in cams]
+        sizes = [tuple(int(v) for v in c["resolution"]) for c in cams]
+        t = np.array(cams[1]["T_cn_cnm1"], np.float64)
+    except RigError:
+        raise
+    except (yaml.YAMLError, KeyError, IndexError, TypeError, ValueError, AttributeError) as exc:
+        raise RigError(f"{path}: not a Kalibr camchain of two pinhole cameras ({type(exc).__name__}: {str(exc)[:80]})") from None
+    if sizes[0] != sizes[1] or len(sizes[0]) != 2 or not all(0 < v <= 65536 for v in sizes[0]):
+        raise RigError(f"{path}: resolutions {sizes}; a stereo pair's two cameras have one image size")
+    rigid = t.shape == (4, 4) and np.isfinite(t).all()
+    r, tvec = (t[:3, :3], t[:3, 3]) if rigid else (np.eye(3), np.zeros(3))
+    if not rigid or np.abs(r.T @ r - np.eye(3)).max() > 1e-3 or not 1e-4 <= np.linalg.norm(tvec) <= 100:
+        raise RigError(f"{path}: cam1.T_cn_cnm1 is not a 4x4 rigid transform with a 0.1 mm-100 m baseline")
+    if not all(np.isfinite(k).all() and k[0, 0] > 0 and k[1, 1] > 0 for k in ks) or not all(np.isfinite(d).all() for d in ds):
+        raise RigError(f"{path}: intrinsics or distortion coefficients that are not finite, positive focal lengths")
+    r1, r2, p1, p2, q, _, _ = cv2.stereoRectify(ks[0], ds[0], ks[1], ds[1], sizes[0], r, tvec.reshape(3, 1),
+                                                flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+    return RigCalibration(sizes[0], ks[0], ds[0], ks[1], ds[1], r, tvec, r1, r2, p1, p2, q, rms=float("nan"), views=[str(path)])
+
+
+# A ZED camera's resolutions (one view, px) and their names in its SN*.conf sections.
+ZED_RESOLUTIONS = {(2208, 1242): "2K", (1920, 1080): "FHD", (1920, 1200): "FHD1200", (1280, 720): "HD",
+                   (960, 600): "SVGA", (672, 376): "VGA"}
+
+
+def is_zed(text: str) -> bool:
+    """A ZED ``SN*.conf``: INI sections ``[LEFT_CAM_HD]`` ... and ``[STEREO]``."""
+    return "[STEREO]" in text and "[LEFT_CAM_" in text
+
+
+def read_zed(path: Path, text: str, size: tuple[int, int] | None) -> RigCalibration:
+    """A ZED camera's factory calibration (``SN*.conf``, the file its SDK downloads) at ``size``:
+    ``[LEFT_CAM_RES]`` / ``[RIGHT_CAM_RES]`` (fx fy cx cy k1 k2 p1 p2 k3) and ``[STEREO]``
+    (``Baseline``, ``TY_RES``, ``TZ_RES`` in mm: the right camera's position in the left one's frame;
+    ``RX_RES``, ``CV_RES``, ``RZ_RES``: the rotation as a Rodrigues vector, rad), rectified as
+    :func:`calibrate_rig` rectifies (Stereolabs' own OpenCV sample does the same)."""
+    import configparser
+
+    import cv2
+
+    if size is None or tuple(size) not in ZED_RESOLUTIONS:
+        known = ", ".join(f"{w}x{h}" for w, h in ZED_RESOLUTIONS)
+        got = f"{size[0]}x{size[1]}" if size else "no size"
+        raise RigError(f"{path}: a ZED calibration holds the resolutions {known} (one view); the pair is {got}")
+    res = ZED_RESOLUTIONS[tuple(size)]
+    ini = configparser.ConfigParser()
+    try:
+        ini.read_string(text)
+        cams = [ini[f"{side}_CAM_{res}"] for side in ("LEFT", "RIGHT")]
+        ks = [np.array([[float(c["fx"]), 0, float(c["cx"])], [0, float(c["fy"]), float(c["cy"])], [0, 0, 1]]) for c in cams]
+        ds = [np.array([float(c.get(k, "0")) for k in ("k1", "k2", "p1", "p2", "k3")]) for c in cams]
+        st = ini["STEREO"]
+        centre = np.array([float(st["baseline"]), float(st.get(f"ty_{res}", "0")), float(st.get(f"tz_{res}", "0"))]) / 1000.0
+        rvec = np.array([float(st.get(f"{k}_{res}", "0")) for k in ("rx", "cv", "rz")])
+    except (configparser.Error, KeyError, ValueError) as exc:
+        raise RigError(f"{path}: not a ZED calibration with a {res} section ({type(exc).__name__}: {str(exc)[:80]})") from None
+    values = [*ks, *ds, centre, rvec]
+    if not all(np.isfinite(v).all() for v in values) or not all(k[0, 0] > 0 and k[1, 1] > 0 for k in ks) \
+            or not 1e-4 <= np.linalg.norm(centre) <= 100 or np.linalg.norm(rvec) > 0.5:
+        raise RigError(f"{path}: its {res} calibration has non-finite or impossible values (focal lengths, a 0.1 mm-100 m "
+                       "baseline, a rotation under 0.5 rad)")
+    r = cv2.Rodrigues(rvec)[0]
+    t = -r @ centre  # the right camera at `centre` in the left frame: X_right = R X_left + T
+    r1, r2, p1, p2, q, _, _ = cv2.stereoRectify(ks[0], ds[0], ks[1], ds[1], tuple(size), r, t.reshape(3, 1),
+                                                flags=cv2.CALIB_ZERO_DISPARITY, alpha=0)
+    return RigCalibration(tuple(size), ks[0], ds[0], ks[1], ds[1], r, t, r1, r2, p1, p2, q, rms=float("nan"), views=[str(path)])
