@@ -132,7 +132,7 @@ def export_(
 @command()
 def benchmark(
     presets: str = typer.Option("small,paper", "--presets", help="Comma-separated presets to measure: paper, small, tiny, or a published network (acvnet, gwcnet-g, gwcnet-gc)."),
-    sizes: str = typer.Option("kitti,sceneflow", "--sizes", help="kitti (384x1248) and/or sceneflow (544x960)."),
+    sizes: str = typer.Option("kitti,sceneflow", "--sizes", help="kitti (384x1248), sceneflow (544x960) and/or small (256x640)."),
     repeats: int = typer.Option(3, "--repeats", min=1, help="Timed runs per variant (the paper preset uses a third, at least 1)."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", "-c", help="Weights to measure: a .pt, or ARCH:PATH for official ACVNet/GwcNet weights (default: random weights of each preset)."),
     device: str = typer.Option("auto", "--device", help="auto also measures onnxruntime's CUDA provider when present; cpu skips it."),

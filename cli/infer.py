@@ -287,12 +287,13 @@ def _warn_first_pair(pair, predictor, rectifier, swap: bool, scale: float) -> No
     """doctor's fast checks on a run's first pair, one warning line per problem with its fix (--swap,
     --rectify, --scale); the run goes on."""
     from stereorisk.camera.doctor import first_pair_warnings
-    from stereorisk.camera.infer import read_pair
+    from stereorisk.camera.infer import read_pair, scaled_size
 
+    fits = getattr(predictor, "check_size", None)  # never decode a pair the model cannot take
     try:
-        left, right = read_pair(pair)
+        left, right = read_pair(pair, None if fits is None else lambda h, w: fits(*scaled_size(h, w, scale)))
     except ValueError:
-        return  # the run itself says what is wrong with the files
+        return  # the run itself says what is wrong with the pair, in one line
     if rectifier is not None:
         left, right = rectifier(left, right)
     if swap:

@@ -23,7 +23,8 @@ from stereorisk.train.dryrun import process_memory_kib
 from stereorisk.nn.model import StereoRisk, build_model
 from stereorisk.nn.risk import expectation, l1_risk
 
-SIZES = {"kitti": (384, 1248), "sceneflow": (544, 960)}  # padded input sizes
+# padded input sizes; small: a 256x640 crop (quick runs; smaller sizes hit fixed pooling windows)
+SIZES = {"kitti": (384, 1248), "sceneflow": (544, 960), "small": (256, 640)}
 
 
 @dataclass

@@ -24,31 +24,31 @@ def test_flops_scale_with_pixels_and_match_a_hand_count_of_one_conv() -> None:
 
 def test_benchmark_command_writes_json_and_markdown(tmp_path: Path) -> None:
     js, md = tmp_path / "b.json", tmp_path / "b.md"
-    r = CliRunner().invoke(app, ["benchmark", "--presets", "tiny", "--sizes", "kitti", "--repeats", "1",
+    r = CliRunner().invoke(app, ["benchmark", "--presets", "tiny", "--sizes", "small", "--repeats", "1",
                                  "--device", "cpu", "--json", str(js), "--markdown", str(md)])
     assert r.exit_code == 0, (r.output, r.exception)
     data = json.loads(js.read_text())
     variants = {row["variant"] for row in data["rows"]}
     assert {"eager", "torchscript", "onnxruntime cpu"} <= variants
-    assert all(row["median_ms"] > 0 and row["size"] == "kitti 384x1248" for row in data["rows"])
+    assert all(row["median_ms"] > 0 and row["size"] == "small 256x640" for row in data["rows"])
     # the heads alone on both stages' real shapes (tiny: 16 coarse hypotheses at 1/4, 4 refined at 1/2)
     shapes = {h["stage"]: h["shape"] for h in data["heads"]}
-    assert shapes == {"coarse": "1x16x96x312", "refined": "1x4x192x624"}
+    assert shapes == {"coarse": "1x16x64x160", "refined": "1x4x128x320"}
     assert all(min(h["expectation_ms"], h["bisect11_ms"], h["exact_ms"]) > 0 for h in data["heads"])
     (swap,) = data["swaps"]
-    assert swap["size"] == "kitti 384x1248" and min(swap[f"{k}_ms"] for k in ("expectation", "bisect11", "exact")) > 0
-    assert data["matmul_gflops"] > 0 and data["flops"]["tiny"]["kitti"] > 0
+    assert swap["size"] == "small 256x640" and min(swap[f"{k}_ms"] for k in ("expectation", "bisect11", "exact")) > 0
+    assert data["matmul_gflops"] > 0 and data["flops"]["tiny"]["small"] > 0
     text = md.read_text()
-    assert "| tiny | kitti 384x1248 | onnxruntime cpu |" in text
+    assert "| tiny | small 256x640 | onnxruntime cpu |" in text
     ratio = swap["bisect11_ms"] / swap["expectation_ms"]
-    assert f"| tiny | kitti 384x1248 | {swap['expectation_ms']:.0f} | {swap['bisect11_ms']:.0f} | {ratio:.3f}x |" in text
+    assert f"| tiny | small 256x640 | {swap['expectation_ms']:.0f} | {swap['bisect11_ms']:.0f} | {ratio:.3f}x |" in text
     bad = CliRunner().invoke(app, ["benchmark", "--presets", "huge"])
     assert bad.exit_code == 2
 
 
 def test_heads_only_skips_exports_and_runtimes(tmp_path: Path) -> None:
     js = tmp_path / "h.json"
-    r = CliRunner().invoke(app, ["benchmark", "--presets", "tiny", "--sizes", "kitti", "--repeats", "1",
+    r = CliRunner().invoke(app, ["benchmark", "--presets", "tiny", "--sizes", "small", "--repeats", "1",
                                  "--heads-only", "--json", str(js)])
     assert r.exit_code == 0, (r.output, r.exception)
     data = json.loads(js.read_text())

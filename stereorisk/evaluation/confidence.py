@@ -215,13 +215,17 @@ def plot_reliability(levels: list[dict] | None, risk_bins: list[dict] | None, pa
             ax.set_ylabel("ground truth inside it (%)")
         else:
             pred, err = [r["mean_risk"] for r in rows], [r["mean_error"] for r in rows]
-            top = max(max(pred), max(err)) * 1.1
-            ax.plot([0, top], [0, top], "--", color="0.5", label="calibrated")
+            # log-log: risks span 0.1-50 px, and the small ones are the ones --max-risk keeps
+            lo = max(min(min(pred), min(err)) * 0.7, 1e-3)
+            top = max(max(pred), max(err)) * 1.4
+            ax.plot([lo, top], [lo, top], "--", color="0.5", label="calibrated")
             ax.plot(pred, err, "-o", color="tab:orange", label="observed (bins of the risk)")
+            ax.set_xscale("log")
+            ax.set_yscale("log")
             ax.set_xlabel("stated risk = expected |error| (px)")
             ax.set_ylabel("mean |error| of those pixels (px)")
-            ax.set_xlim(0, top)
-            ax.set_ylim(0, top)
+            ax.set_xlim(lo, top)
+            ax.set_ylim(lo, top)
         ax.grid(alpha=0.3)
         ax.legend(loc="upper left")
     fig.suptitle(title)
