@@ -9,7 +9,7 @@ import typer
 from rich.progress import Progress
 from rich.table import Table
 
-from .common import UserError, command, console, err_console, number_in
+from .common import UserError, command, console, err_console
 
 MAX_VIEWS = 300  # pairs held in memory (gray): 300 x 2 x 2 MP = 1.2 GB at most; more add nothing
 
