@@ -294,6 +294,16 @@ def read_ros_pair(left: Path, right: Path) -> StereoCalibration:
                              doffs=pr[0, 2] - pl[0, 2], size=size_l, source=f"{left},{right}")
 
 
+def is_kalibr(text: str) -> bool:
+    """Kalibr's camchain.yaml: ``cam0:`` / ``cam1:`` with ``T_cn_cnm1``, the transform between them."""
+    return "T_cn_cnm1" in text and "cam0:" in text
+
+
+def is_zed(text: str) -> bool:
+    """A ZED ``SN*.conf``: INI sections ``[LEFT_CAM_HD]`` ... and ``[STEREO]``."""
+    return "[STEREO]" in text and "[LEFT_CAM_" in text
+
+
 def read_calibration(path: str | Path) -> StereoCalibration:
     """Read any supported calibration file (see the module docstring), chosen by its content.
     Arithmetic on the file's numbers raises no numpy warnings: an overflow gives a non-finite
@@ -314,11 +324,11 @@ def _read_calibration(path: str | Path) -> StereoCalibration:
         raise CalibrationError(f"{path}: a binary file, not a calibration text file")
     text = head.decode("utf-8", "replace")
     whole = path.read_text(errors="replace")  # at most MAX_CALIB_BYTES (checked_file)
-    if "[STEREO]" in whole and "[LEFT_CAM_" in whole:  # ZED SN*.conf: the raw cameras too
+    if is_zed(whole):  # ZED SN*.conf: the raw cameras too
         raise CalibrationError(f"{path} is a ZED factory calibration of the raw cameras: pass it as --rectify {path.name} for "
                                "raw frames; for the ZED SDK's rectified images pass their rectified calibration (e.g. the "
                                "ROS wrapper's CameraInfo files as --calib left.yaml,right.yaml)")
-    if "T_cn_cnm1" in whole and "cam0:" in whole:  # Kalibr: the raw cameras, not a rectified pair
+    if is_kalibr(whole):  # Kalibr: the raw cameras, not a rectified pair
         raise CalibrationError(f"{path} is a Kalibr camchain: it describes the raw cameras; pass it as --rectify {path.name} "
                                "(depth then comes from the rectified views)")
     if path.suffix.lower() in (".yaml", ".yml", ".xml") or text.lstrip().startswith(("%YAML", "<?xml")):

@@ -289,7 +289,8 @@ def read_rig(path: str | Path, size: tuple[int, int] | None = None) -> RigCalibr
     :class:`RigError` naming what is missing or wrong."""
     import cv2
 
-    from stereorisk.camera.calibration import MAX_CALIB_BYTES, CalibrationError, check_opencv_text, opencv_matrix, opencv_storage
+    from stereorisk.camera.calibration import (MAX_CALIB_BYTES, CalibrationError, check_opencv_text, is_kalibr, is_zed,
+                                               opencv_matrix, opencv_storage)
     from stereorisk.io import checked_file
 
     try:
@@ -361,11 +362,6 @@ class Rectifier:
                      for im, (mx, my) in zip((left, right), self.maps))
 
 
-def is_kalibr(text: str) -> bool:
-    """Kalibr's camchain.yaml: ``cam0:`` / ``cam1:`` with ``T_cn_cnm1``, the transform between them."""
-    return "T_cn_cnm1" in text and "cam0:" in text
-
-
 def read_kalibr(path: Path, text: str) -> RigCalibration:
     """A Kalibr ``camchain.yaml`` of a stereo pair (``cam0`` = left, ``cam1`` = right; ``pinhole``
     cameras with ``radtan`` or no distortion): ``intrinsics [fu, fv, pu, pv]``, ``distortion_coeffs
@@ -409,11 +405,6 @@ def read_kalibr(path: Path, text: str) -> RigCalibration:
 # A ZED camera's resolutions (one view, px) and their names in its SN*.conf sections.
 ZED_RESOLUTIONS = {(2208, 1242): "2K", (1920, 1080): "FHD", (1920, 1200): "FHD1200", (1280, 720): "HD",
                    (960, 600): "SVGA", (672, 376): "VGA"}
-
-
-def is_zed(text: str) -> bool:
-    """A ZED ``SN*.conf``: INI sections ``[LEFT_CAM_HD]`` ... and ``[STEREO]``."""
-    return "[STEREO]" in text and "[LEFT_CAM_" in text
 
 
 def read_zed(path: Path, text: str, size: tuple[int, int] | None) -> RigCalibration:
