@@ -117,13 +117,10 @@ def model_flops(model: StereoRisk, height: int, width: int) -> float:
 def machine() -> dict:
     info = {"cpu": platform.processor() or platform.machine(), "threads": torch.get_num_threads(),
             "torch": torch.__version__, "python": platform.python_version()}
-    try:
-        with open("/proc/cpuinfo") as f:
-            names = [ln.split(":", 1)[1].strip() for ln in f if ln.startswith("model name")]
-        if names:
-            info["cpu"] = f"{names[0]} x{len(names)}"
-    except OSError:
-        pass
+    cpu, count = cpuinfo()
+    if cpu.get("model name"):
+        info["cpu"] = f"{cpu['model name']} x{count}"
+    info["cpu_id"] = cpu_id(cpu)
     try:
         import onnxruntime as ort
 
@@ -142,13 +139,33 @@ def machine() -> dict:
 PATH_FLAGS = ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16", "amx_int8")
 
 
-def cpu_flags() -> list[str]:
-    """Which of :data:`PATH_FLAGS` this CPU reports (``/proc/cpuinfo``; empty where unreadable)."""
+def cpuinfo() -> tuple[dict[str, str], int]:
+    """``(the first processor's fields, the number of processors)`` of ``/proc/cpuinfo`` (``({}, 0)``
+    where it is unreadable: not Linux)."""
     try:
         with open("/proc/cpuinfo") as f:
-            flags = next((set(ln.split(":", 1)[1].split()) for ln in f if ln.startswith("flags")), set())
+            text = f.read()
     except OSError:
-        return []
+        return {}, 0
+    blocks = [b for b in text.split("\n\n") if b.strip()]
+    first = dict((k.strip(), v.strip()) for k, _, v in (ln.partition(":") for ln in blocks[0].splitlines()) if k.strip()) if blocks else {}
+    return first, len(blocks)
+
+
+def cpu_id(cpu: dict[str, str] | None = None) -> str:
+    """Vendor, family, model and stepping (``AuthenticAMD family 23 model 49 stepping 0``): virtual
+    machines often name the CPU only "AMD EPYC", while two of them can be different generations whose
+    INT8 and fp32 kernels stand in different ratios (docs/int8.md). Empty where unknown."""
+    cpu = cpuinfo()[0] if cpu is None else cpu
+    keys = ("vendor_id", "cpu family", "model", "stepping")
+    if not all(k in cpu for k in keys):
+        return ""
+    return f"{cpu['vendor_id']} family {cpu['cpu family']} model {cpu['model']} stepping {cpu['stepping']}"
+
+
+def cpu_flags() -> list[str]:
+    """Which of :data:`PATH_FLAGS` this CPU reports (``/proc/cpuinfo``; empty where unreadable)."""
+    flags = set(cpuinfo()[0].get("flags", "").split())
     return [f for f in PATH_FLAGS if f in flags]
 
 
@@ -333,7 +350,8 @@ def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkp
 def markdown(report: Report) -> str:
     """The report as Markdown tables (machine, end-to-end rows with ratios to eager, heads)."""
     m = report.machine
-    lines = [f"Machine: {m.get('cpu')}, {m.get('threads')} torch threads, torch {m.get('torch')}, "
+    ident = f" ({m['cpu_id']})" if m.get("cpu_id") else ""
+    lines = [f"Machine: {m.get('cpu')}{ident}, {m.get('threads')} torch threads, torch {m.get('torch')}, "
              f"onnxruntime {m.get('onnxruntime', '-')}; fp32 matmul {report.matmul_gflops:.1f} GFLOP/s; "
              f"CPU flags: {' '.join(m.get('cpu_flags') or []) or '-'}.", "",
              "| preset | size | variant | median ms | vs eager | peak RSS MB | GFLOP/s | % of matmul |",

@@ -15,7 +15,8 @@ against fp32 / its time against fp32, docs/int8.md):
   rest, min/max ranges: 6.8-8.6 % of pixels moved);
 - the feature extractor (``features``, 2-D, 0.21 s of fp32's 1.55 s): quantized too, the
   disparity moved 4.5 % and the interval's upper bound 5.8 % (over the gate) for 0.62x the fp32
-  time; kept fp32, 3.4 % and 4.6 % for 0.68x.
+  time; kept fp32, 3.4 % and 4.6 % for 0.68x (on the first AVX2 EPYC measured; on a Zen 2 EPYC,
+  whose AVX2 int8 kernel is only ~1.3x its fp32 one, 0.86x, and every convolution INT8 0.82x).
 
 One QDQ file serves both CPU runtimes (onnxruntime's quantization tool writes it; OpenVINO's ONNX
 frontend turns each QDQ pair into a FakeQuantize, which its CPU plugin runs as int8 kernels;

@@ -4,6 +4,7 @@ FLOP counting scales with the image area, and the head timings cover the three s
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 from typer.testing import CliRunner
@@ -35,6 +36,13 @@ def test_benchmark_command_writes_json_and_markdown(tmp_path: Path) -> None:
         listed = next((set(ln.split(":", 1)[1].split()) for ln in f if ln.startswith("flags")), set())
     assert set(flags) == {f for f in ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "avx512_bf16", "amx_bf16", "amx_int8")
                           if f in listed}
+    # two machines both named "AMD EPYC" can be different generations: the report tells them apart
+    first = re.split(r"\n\s*\n", open("/proc/cpuinfo").read())[0]
+    fields = {k: re.search(rf"^{k}\s*:\s*(.+)$", first, re.M) for k in ("vendor_id", "cpu family", "model", "stepping")}
+    if all(fields.values()):
+        vendor, family, model_, stepping = (m.group(1).strip() for m in fields.values())
+        assert data["machine"]["cpu_id"] == f"{vendor} family {family} model {model_} stepping {stepping}"
+        assert data["machine"]["cpu_id"] in md.read_text()
     assert all(row["median_ms"] > 0 and row["size"] == "small 256x640" for row in data["rows"])
     # the heads alone on both stages' real shapes (tiny: 16 coarse hypotheses at 1/4, 4 refined at 1/2)
     shapes = {h["stage"]: h["shape"] for h in data["heads"]}

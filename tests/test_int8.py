@@ -111,3 +111,34 @@ def test_a_model_that_fails_its_gate_is_not_written(exported, tmp_path, monkeypa
     assert rc == 1 and "failed its gate and was not written" in out, out
     assert (tmp_path / "g.onnx").is_file() and not (tmp_path / "g.int8.onnx").exists()
     assert not [p for p in tmp_path.iterdir() if "int8" in p.name]  # no temporary left either
+
+
+def test_openvino_runs_the_quantized_convolutions_as_int8_kernels(exported) -> None:
+    """OpenVINO's own per-node counters (docs/ov_profile.py): every convolution behind a QDQ pair runs
+    an int8 kernel, every one kept fp32 (features, classify) an f32 kernel; the fp32 export has no int8."""
+    pytest.importorskip("openvino")
+    import importlib.util
+    from pathlib import Path
+
+    from stereorisk.export import ExportOptions, export_checkpoint
+
+    # OpenVINO needs 256 px per side for the pyramid pooling (the runtime refuses less), so a 256x256
+    # export of the same tiny weights; its gate is not what this test is about
+    root = exported["root"] / "ov256"
+    export_checkpoint(exported["ckpt"], ExportOptions(formats=("onnx",), out=root / "m", height=256, width=256, int8=True,
+                                                      int8_scenes=1, force=True))
+
+    spec = importlib.util.spec_from_file_location("ov_profile", Path(__file__).resolve().parents[1] / "docs" / "ov_profile.py")
+    ov_profile = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ov_profile)
+    from stereorisk.export.quantize import FP32_CONVS
+
+    def conv_kernels(path) -> dict[str, str]:  # ONNX Conv node -> OpenVINO's kernel (fused nodes keep the conv's name)
+        rows = ov_profile.profile(str(path), 256, 256, threads=1)
+        assert {ov_profile.module_of(r[0]) for r in rows} >= {"features", "coarse/reduce", "fine/classify", "other"}
+        return {r[0].split("/WithoutBiases")[0]: r[2] for r in rows if r[1] == "Convolution" and r[0].startswith(("/coarse/", "/fine/"))}
+
+    q, f = conv_kernels(root / "m.int8.onnx"), conv_kernels(root / "m.onnx")
+    assert q and set(q) == set(f)
+    assert all(("I8" in k) != bool(FP32_CONVS.search(n)) for n, k in q.items()), q
+    assert not any("I8" in k for k in f.values())
