@@ -76,6 +76,11 @@ class ModelConfig(_Stored):
     # Not in the paper: the refined range is widened to at least this many pixels around its centre,
     # so a window of constant coarse disparity does not collapse all hypotheses onto one value.
     min_range: float = 2.0
+    # Not in the paper: before the window's min..max, the coarse map's near spots smaller than
+    # range_opening x range_opening (1/2-res px) are removed (a grey opening, and a closing for the
+    # far end), so one outlier cannot stretch its neighbours' ranges to it (the phantom near points
+    # of issue 34, training/README.md). 1: off, the trained networks' behaviour; odd sizes only.
+    range_opening: int = 1
     # Disparity head and its parameters (paper: Laplacian kernel, sigma 1.1 px, tolerance 0.1).
     head: str = "risk"
     kernel: str = "laplacian"
@@ -105,7 +110,7 @@ class ModelConfig(_Stored):
         bounds = {"stem_channels": (1, 1024), "spp_channels": (1, 1024), "fusion_channels": (1, 4096),
                   "coarse_features": (1, 1024), "fine_features": (1, 1024), "coarse_hypotheses": (4, 1024),
                   "coarse_channels": (1, 1024), "coarse_hourglasses": (0, 16), "fine_hypotheses": (4, 256),
-                  "fine_channels": (1, 1024), "fine_hourglasses": (0, 16), "window": (1, 256)}
+                  "fine_channels": (1, 1024), "fine_hourglasses": (0, 16), "window": (1, 256), "range_opening": (1, 15)}
         for name, (lo, hi) in bounds.items():
             v = getattr(self, name)
             if not is_int(v) or not lo <= v <= hi:
@@ -114,6 +119,8 @@ class ModelConfig(_Stored):
             v = getattr(self, name)
             if not isinstance(v, tuple) or not 1 <= len(v) <= 8 or not all(is_int(x) and lo <= x <= hi for x in v):
                 raise bad(name, f"a list of integers {lo}-{hi}")
+        if self.range_opening % 2 == 0:  # an even square has no centre: the opening would shift the map
+            raise bad("range_opening", "an odd integer 1-15")
         if len(self.stage_channels) != 4 or len(self.stage_blocks) != 4:
             raise bad("stage_channels", "4 stage widths and 4 stage depths")
         v = self.max_disp

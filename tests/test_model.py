@@ -214,3 +214,36 @@ def test_refined_hypotheses_span_the_window() -> None:
     assert torch.all(hyp[:, 1:] >= hyp[:, :-1])  # sorted
     assert hyp[0, 0, 8, 8] == 0.0 and hyp[0, -1, 8, 8] == 10.0  # min..max of the 12x12 window
     assert hyp[0, -1, 0, 0] - hyp[0, 0, 0, 0] == pytest.approx(model.cfg.min_range)  # widened
+
+
+def test_window_range_is_the_window_of_the_opened_and_closed_map() -> None:
+    """Against scipy's grey opening / closing (replicated borders) and a brute-force window."""
+    from scipy import ndimage
+
+    from stereorisk.nn.model import window_range
+
+    rng = np.random.default_rng(3)
+    d = rng.uniform(0, 50, (1, 19, 25)).astype(np.float32)
+    torch.testing.assert_close(window_range(torch.from_numpy(d), 12), window_min_max(torch.from_numpy(d), 12))  # 1: off
+    for k in (3, 5):
+        lo, hi = window_range(torch.from_numpy(d), 12, k)
+        opened, closed = (np.pad(f(d[0], size=k, mode="nearest"), ((5, 6), (5, 6)), mode="edge")
+                          for f in (ndimage.grey_opening, ndimage.grey_closing))
+        for y in range(19):
+            for x in range(25):
+                assert hi[0, y, x] == opened[y : y + 12, x : x + 12].max()
+                assert lo[0, y, x] == closed[y : y + 12, x : x + 12].min()
+
+
+def test_range_opening_drops_a_lone_near_spot_and_keeps_a_near_object() -> None:
+    model = build_model("tiny", range_opening=3)
+    coarse = torch.zeros(1, 24, 24)
+    coarse[0, 5, 5] = 100.0  # one outlier pixel: gone, the range around it stays at min_range
+    coarse[0, 14:18, 14:18] = 60.0  # a 4x4 near surface: kept
+    hyp = model.refined_hypotheses(coarse)
+    assert hyp[0, -1, 5, 5] == pytest.approx(model.cfg.min_range / 2) and hyp[0, 0, 5, 5] == pytest.approx(-model.cfg.min_range / 2)
+    assert hyp[0, -1, 16, 16] == 60.0 and hyp[0, 0, 16, 16] == 0.0
+    assert build_model("tiny").refined_hypotheses(coarse)[0, -1, 5, 5] == 100.0  # without: stretched to the outlier
+    for bad in (2, 0, 17):
+        with pytest.raises(ValueError, match="range_opening"):
+            build_model("tiny", range_opening=bad)

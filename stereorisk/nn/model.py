@@ -44,6 +44,18 @@ def window_min_max(disp: Tensor, window: int) -> tuple[Tensor, Tensor]:
     return -pool(-x)[:, 0], pool(x)[:, 0]
 
 
+def window_range(disp: Tensor, window: int, opening: int = 1) -> tuple[Tensor, Tensor]:
+    """The refined stage's range ``(lo, hi)`` ``[B,H,W]``: :func:`window_min_max` of ``disp``, or with
+    ``opening`` (odd) > 1, ``hi`` from its grey opening (near spots smaller than ``opening`` x
+    ``opening`` removed) and ``lo`` from its grey closing (far ones removed), each a min then a max
+    (or max then min) over ``opening`` x ``opening`` with replicated borders."""
+    if opening <= 1:
+        return window_min_max(disp, window)
+    eroded, dilated = window_min_max(disp, opening)
+    opened, closed = window_min_max(eroded, opening)[1], window_min_max(dilated, opening)[0]
+    return window_min_max(closed, window)[0], window_min_max(opened, window)[1]
+
+
 class StereoNet(nn.Module):
     """What every network here shares: the config (``cfg``), ImageNet statistics for 0-255 RGB input
     (buffers ``mean``/``std``, applied inside ``forward``), the ``return_risk`` output switch and the
@@ -156,9 +168,10 @@ class StereoRisk(StereoNet):
         return disparity_head(prob, disp, self.cfg, uniform=True)
 
     def refined_hypotheses(self, coarse_half: Tensor) -> Tensor:
-        """Per-pixel hypotheses ``[B,M,H/2,W/2]`` spanning the coarse min..max in the window (full-res px)."""
+        """Per-pixel hypotheses ``[B,M,H/2,W/2]`` spanning the coarse min..max in the window (full-res
+        px), of the opened / closed coarse map where ``range_opening`` > 1 (:func:`window_range`)."""
         c = self.cfg
-        lo, hi = window_min_max(coarse_half, c.window)
+        lo, hi = window_range(coarse_half, c.window, getattr(c, "range_opening", 1))
         centre = 0.5 * (lo + hi)
         half = torch.clamp(0.5 * (hi - lo), min=0.5 * c.min_range)
         steps = torch.arange(c.fine_hypotheses, device=coarse_half.device, dtype=coarse_half.dtype)

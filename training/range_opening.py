@@ -1,0 +1,56 @@
+"""Choose ``range_opening`` for a checkpoint on held-out scenes (issue 34, point 4: phantom near points).
+
+For each opening size (1 = off, the trained behaviour), the checkpoint's eager fp32 forward on
+``N`` held-out synthetic scenes and ``N`` photo pairs (seed 2026 at 256x512, `stereorisk eval`'s
+defaults, never trained on; no real pair): EPE and bad-3 over every pixel with ground truth, and the
+phantom share (predicted above 1.25 x the scene's nearest ground truth + 5 px, `metrics.phantoms`).
+Usage, from the repository root (one thread: it runs beside a training segment)::
+
+    python training/range_opening.py stereorisk/models/default.pt 30 1,3,5
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+
+import numpy as np
+import torch
+
+from stereorisk.evaluation.evaluate import open_dataset
+from stereorisk.nn.checkpoint import model_from_checkpoint
+
+
+def measure(model, samples: list[dict]) -> dict:
+    """EPE / bad-3 / phantom share (% of pixels with ground truth) of ``model`` on ``samples``."""
+    err = bad3 = phantoms = pixels = 0.0
+    for s in samples:
+        left, right = (torch.from_numpy(s[k]).permute(2, 0, 1)[None].float() for k in ("left", "right"))
+        with torch.no_grad():
+            out = model(left, right)
+        disp = (out[0] if isinstance(out, tuple) else out)[0].numpy()
+        gt = s["disp"]
+        valid = np.isfinite(gt) & (gt > 0)
+        e = np.abs(disp - gt)[valid]
+        err, bad3, pixels = err + e.sum(), bad3 + (e > 3).sum(), pixels + valid.sum()
+        phantoms += (valid & (disp > 1.25 * gt[valid].max() + 5)).sum()
+    return {"EPE": err / pixels, "bad-3": 100 * bad3 / pixels, "phantom_pct": 100 * phantoms / pixels, "phantom_px": int(phantoms)}
+
+
+def main() -> None:
+    torch.set_num_threads(1)
+    path, n = sys.argv[1], int(sys.argv[2]) if len(sys.argv) > 2 else 30
+    sizes = [int(k) for k in (sys.argv[3] if len(sys.argv) > 3 else "1,3,5").split(",")]
+    model, _ = model_from_checkpoint(path)
+    model.eval()
+    sets = {name: [open_dataset(name, None, limit=n, seed=2026, size=(256, 512))[i] for i in range(n)]
+            for name in ("synthetic", "photopairs")}
+    base = model.cfg
+    for k in sizes:
+        model.cfg = base.replace(range_opening=k)
+        for name, samples in sets.items():
+            print(json.dumps({"range_opening": k, "set": name, **{m: round(v, 4) for m, v in measure(model, samples).items()}}), flush=True)
+
+
+if __name__ == "__main__":
+    main()
