@@ -31,6 +31,7 @@ def export_(
     kernel: Optional[str] = typer.Option(None, "--kernel", callback=choice(*KERNELS), help=KERNEL_HELP),
     sigma: Optional[float] = typer.Option(None, "--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP),
     beta: Optional[float] = typer.Option(None, "--beta", callback=number_in(0.01, 1024.0), help=BETA_HELP),
+    range_opening: Optional[int] = typer.Option(None, "--range-opening", min=1, max=15, help="Refined range from the coarse map's grey opening and closing with this odd square (1/2-res px; 1: off, as trained): coarse outliers smaller than it no longer stretch their neighbours' ranges (fewer phantom near points; docs/network.md). Stored in the export's config and in --weights."),
     fp16: bool = typer.Option(False, "--fp16", metavar=FLAG, help="ONNX in fp16 for the CUDA provider (sampling, softmax and risk head stay fp32); writes NAME-fp16.onnx."),
     risk: bool = typer.Option(False, "--risk", metavar=FLAG, help="Second output 'risk' (B x H x W): the refined stage's minimum L1 risk per pixel (px; a confidence map)."),
     interval: Optional[float] = typer.Option(None, "--interval", callback=number_in(0.01, 0.99), help="Outputs 'lower' and 'upper' (B x H x W, px): the density's central interval of this level, e.g. 0.9 (its 5 % and 95 % quantiles)."),
@@ -69,7 +70,7 @@ def export_(
     try:
         options = ExportOptions(formats=formats, out=out, weights=weights, iters=iters, height=height, width=width,
                                 dynamic=dynamic, opset=opset, exporter=exporter, input_dtype=input_dtype, head=head,
-                                solver=solver, kernel=kernel, sigma=sigma, beta=beta, fp16=fp16, risk=risk, interval=interval, force=force, check_bf16=check_bf16,
+                                solver=solver, kernel=kernel, sigma=sigma, beta=beta, range_opening=range_opening, fp16=fp16, risk=risk, interval=interval, force=force, check_bf16=check_bf16,
                                 int8=int8, int8_scenes=int8_scenes, calibrate_risk=calibrate_risk, calibrate_interval=calibrate_interval)
         result = export_checkpoint(checkpoint, options, progress=lambda msg: err_console.print(msg))
     except ExportError as exc:

@@ -53,6 +53,7 @@ class ExportOptions:
     kernel: str | None = None  # override the checkpoint's risk kernel (laplacian, gaussian)
     sigma: float | None = None  # override the checkpoint's kernel bandwidth (px)
     beta: float | None = None  # override the checkpoint's Huber threshold (px; head huber)
+    range_opening: int | None = None  # override the checkpoint's range_opening (odd; 1 = off; stereorisk networks)
     fp16: bool = False  # ONNX only: convolutions in fp16 for the CUDA provider
     risk: bool = False  # second output: the minimum L1 risk per pixel
     interval: float | None = None  # outputs lower/upper: the density's central interval of this level (e.g. 0.9)
@@ -94,6 +95,8 @@ class ExportOptions:
             raise ValueError(f"--opset {self.opset}: the legacy exporter writes opsets 16-20; pass --exporter dynamo for 21-23")
         if not 16 <= self.opset <= 23:
             raise ValueError(f"--opset must be 16-23, got {self.opset}")
+        if self.range_opening is not None and (self.range_opening % 2 == 0 or not 1 <= self.range_opening <= 15):
+            raise ValueError(f"--range-opening must be odd, 1-15 (1: off), got {self.range_opening}")
         if not 1 <= self.iters <= 64:
             raise ValueError(f"--iters must be 1-64, got {self.iters}")
 
@@ -143,6 +146,10 @@ def configure(model: StereoRisk, options: ExportOptions) -> StereoRisk:
     """Set the export's head on ``model`` (fixed steps, solver, head, risk and interval outputs) in eval mode."""
     overrides = {k: getattr(options, k) for k in ("head", "kernel", "sigma", "beta") if getattr(options, k) is not None}
     model.configure_head(iters=options.iters, solver=options.solver, **overrides)
+    if options.range_opening is not None:
+        if not hasattr(model.cfg, "range_opening"):
+            raise ValueError(f"--range-opening applies to stereorisk networks, not {type(model).__name__}")
+        model.cfg = model.cfg.replace(range_opening=options.range_opening)  # validated: odd, 1-15
     model.return_risk = options.risk
     model.interval = None if options.interval is None else float(options.interval)
     return model.eval()
@@ -203,6 +210,8 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
         if fitted:
             extra = {**(extra or {}), "interval_scales": {k: list(v) for k, v in scales.items()},
                      "interval_calibration": fitted}
+        if options.range_opening is not None and isinstance(ckpt.get("config"), dict):  # only that field: not the export's head
+            extra = {**(extra or {}), "config": {**ckpt["config"], "range_opening": options.range_opening}}
         if extra:  # plain Python numbers only: torch.load(weights_only=True) refuses numpy scalars
             extra = json.loads(json.dumps(extra, default=float))
             if "interval_scales" in extra:  # JSON made the levels strings

@@ -281,17 +281,19 @@ def test_an_export_never_replaces_a_file_created_during_it(tmp_path: Path) -> No
 
 
 def test_range_opening_exports_as_pooling_and_matches_eager(ckpt: Path, tmp_path: Path) -> None:
-    """A checkpoint whose config opens the coarse map before the refined range (``range_opening``)
-    exports with the opening as max pools, passes --strict's gate and predicts as its checkpoint."""
-    state = torch.load(ckpt, weights_only=True)
-    state["config"]["range_opening"] = 3
-    opened = save_checkpoint(tmp_path / "opened.pt", {k: v for k, v in state.items() if k not in ("format", "format_version")})
-    _export(opened, tmp_path / "o", "--onnx")
+    """``export --range-opening 3``: the opening of the coarse map becomes max pools, the export passes
+    --strict's gate, its config and its --weights file record the setting, and it predicts as that
+    checkpoint; a checkpoint whose config already holds it exports the same graph."""
+    _export(ckpt, tmp_path / "o", "--onnx", "--weights", "--range-opening", "3")
     _export(ckpt, tmp_path / "p", "--onnx")
     pools = [sum(n.op_type == "MaxPool" for n in onnx.load(str(tmp_path / f"{m}.onnx")).graph.node) for m in ("o", "p")]
     assert pools[0] == pools[1] + 8  # 4 separable min/max pools (2 each) more: erode + dilate, dilate + erode
     assert json.loads(read_metadata(tmp_path / "o.onnx")["config"])["range_opening"] == 3
+    assert torch.load(tmp_path / "o.pt", weights_only=True)["config"]["range_opening"] == 3
     left = np.random.default_rng(5).integers(0, 256, (64, 128, 3), dtype=np.uint8)
     right = np.roll(left, -4, axis=1)
-    assert_gate(Predictor.from_path(tmp_path / "o.onnx")(left, right), Predictor.from_path(opened, iters=ITERS)(left, right),
+    assert_gate(Predictor.from_path(tmp_path / "o.onnx")(left, right), Predictor.from_path(tmp_path / "o.pt", iters=ITERS)(left, right),
                 "onnx with range_opening 3 vs its checkpoint")
+    r = CliRunner().invoke(app, ["export", "--onnx", "--checkpoint", str(ckpt), "--out", str(tmp_path / "e"), "--range-opening", "4"])
+    assert isinstance(r.exception, UserError) and "--range-opening must be odd" in str(r.exception)
+    assert not (tmp_path / "e.onnx").exists()
