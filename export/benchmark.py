@@ -130,7 +130,7 @@ def machine() -> dict:
         pass
     if torch.cuda.is_available():
         info["gpu"] = torch.cuda.get_device_name(0)
-    info["cpu_flags"] = cpu_flags()
+    info["cpu_flags"] = cpu_flags(cpu)
     return info
 
 
@@ -163,9 +163,11 @@ def cpu_id(cpu: dict[str, str] | None = None) -> str:
     return f"{cpu['vendor_id']} family {cpu['cpu family']} model {cpu['model']} stepping {cpu['stepping']}"
 
 
-def cpu_flags() -> list[str]:
-    """Which of :data:`PATH_FLAGS` this CPU reports (``/proc/cpuinfo``; empty where unreadable)."""
-    flags = set(cpuinfo()[0].get("flags", "").split())
+def cpu_flags(cpu: dict[str, str] | None = None) -> list[str]:
+    """Which of :data:`PATH_FLAGS` this CPU reports (``/proc/cpuinfo``, or :func:`cpuinfo`'s ``cpu``
+    already read; empty where unreadable)."""
+    cpu = cpuinfo()[0] if cpu is None else cpu
+    flags = set(cpu.get("flags", "").split())
     return [f for f in PATH_FLAGS if f in flags]
 
 

@@ -17,24 +17,24 @@ import sys
 import numpy as np
 import torch
 
+from stereorisk.evaluation import metrics
 from stereorisk.evaluation.evaluate import open_dataset
 from stereorisk.nn.checkpoint import model_from_checkpoint
 
 
 def measure(model, samples: list[dict]) -> dict:
-    """EPE / bad-3 / phantom share (% of pixels with ground truth) of ``model`` on ``samples``."""
-    err = bad3 = phantoms = pixels = 0.0
+    """EPE / bad-3 over every pixel with ground truth (:func:`metrics.synthetic`, "all") and the
+    phantom share (:func:`metrics.phantoms`, % of those pixels) of ``model`` on ``samples``."""
+    scored = []
     for s in samples:
         left, right = (torch.from_numpy(s[k]).permute(2, 0, 1)[None].float() for k in ("left", "right"))
         with torch.no_grad():
             out = model(left, right)
-        disp = (out[0] if isinstance(out, tuple) else out)[0].numpy()
-        gt = s["disp"]
-        valid = np.isfinite(gt) & (gt > 0)
-        e = np.abs(disp - gt)[valid]
-        err, bad3, pixels = err + e.sum(), bad3 + (e > 3).sum(), pixels + valid.sum()
-        phantoms += (valid & (disp > 1.25 * gt[valid].max() + 5)).sum()
-    return {"EPE": err / pixels, "bad-3": 100 * bad3 / pixels, "phantom_pct": 100 * phantoms / pixels, "phantom_px": int(phantoms)}
+        pred = (out[0] if isinstance(out, tuple) else out)[0].numpy()
+        scored.append({"pred": pred, "gt": s["disp"], "noc": np.ones(pred.shape, bool), "mask": np.ones(pred.shape, bool)})
+    every = metrics.synthetic(scored)["metrics"]["all"]
+    ph = metrics.phantoms(scored)
+    return {"EPE": every["EPE"], "bad-3": every["bad-3"], "phantom_pct": ph["share"], "phantom_px": ph["pixels"]}
 
 
 def main() -> None:
