@@ -457,7 +457,7 @@ def test_cli_refuses_a_batch_that_does_not_split_and_dry_run_with_resume(tmp_pat
 def test_photo_pairs_and_zero_shot_augmentation_train_and_validate_per_kind(tmp_path: Path) -> None:
     """photo_share mixes photo pairs into the training set and into validation, whose metrics come
     per scene kind and pool to the overall figures; zero_shot_aug renders frames larger than the
-    crop for scale/stretch; the photo-finetune recipe starts from the shipped weights."""
+    crop for scale/stretch; the photo-finetune recipe starts from the first shipped model's weights."""
     from stereorisk.data.mixed import MixedScenes
     from stereorisk.nn.model import build_model
     from stereorisk.train.loop import build_datasets
@@ -480,4 +480,6 @@ def test_photo_pairs_and_zero_shot_augmentation_train_and_validate_per_kind(tmp_
     with pytest.raises(ValueError, match="generators"):
         get_recipe("kitti15", data="x", photo_share=0.5)
     r = get_recipe("photo-finetune")
-    assert r.init == "stereorisk/models/default.pt" and r.photo_share >= 0.5 and r.zero_shot_aug and r.preset == "small"
+    assert r.init == "training/default-model/last.pt" and r.photo_share >= 0.5 and r.zero_shot_aug and r.preset == "small"
+    first = Path(__file__).resolve().parents[1] / r.init  # the first campaign's final state, committed
+    assert load_checkpoint(first)["recipe"]["preset"] == "small" and load_checkpoint(first)["step"] == 24_000

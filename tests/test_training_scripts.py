@@ -35,7 +35,8 @@ def test_card_rows_match_the_library_on_the_same_scenes(tmp_path: Path, capsys) 
              "--rows", str(keep)])
     card = json.loads(out.read_text())
     assert card["range_px"] == [0.0, 64.0]  # the tiny preset's grid (64 px); the fixture's recipe does not name it
-    assert sorted(p.name for p in keep.iterdir()) == ["expectation.json", "risk-adaptive.json", "risk.json", "sgbm.json"]
+    assert sorted(p.name for p in keep.iterdir()) == ["expectation.json", "photopairs-risk.json", "photopairs-sgbm.json",
+                                                      "risk-adaptive.json", "risk.json", "sgbm.json"]
     rows = card["eval"]["rows"]
     assert list(rows) == ["risk", "risk-adaptive", "expectation", "sgbm"]
     assert card["training"] == {"cpu_hours": 1.5} and card["files"] == {"checkpoint": "tiny.pt"}
@@ -57,6 +58,19 @@ def test_card_rows_match_the_library_on_the_same_scenes(tmp_path: Path, capsys) 
     assert set(got["bands"]) == {"all", "noc"} and set(got["bands"]["noc"]) == set(want_bands)
     for b, m in want_bands.items():
         assert got["bands"]["noc"][b]["EPE"] == pytest.approx(m["EPE"], rel=1e-6) and got["bands"]["noc"][b]["pixels"] == m["pixels"]
+    # The photo pairs' SGBM row, recomputed the same way on the library's photo pairs.
+    from stereorisk.data.photopairs import PhotoStereo
+
+    photo = PhotoStereo(2, seed=mc.CARD_SEED, height=64, width=128, max_disp=192.0)
+    pix_photo = []
+    for i in range(2):
+        s = photo[i]
+        pix_photo.append({"pred": sgbm(s["left"], s["right"]), "gt": np.where(s["valid"], s["disp"], np.inf), "noc": s["noc"]})
+    got_photo = card["eval_photopairs"]["rows"]
+    assert list(got_photo) == ["risk", "sgbm"] and card["eval_photopairs"]["dataset"] == "photopairs"
+    assert got_photo["sgbm"]["metrics"]["all"]["EPE"] == pytest.approx(metrics.synthetic(pix_photo)["metrics"]["all"]["EPE"], rel=1e-6)
+    assert got_photo["risk"]["command"].startswith("stereorisk eval photopairs --seed 2026 --limit 2 --size 64x128 --model ")
+    assert card["trained_on"] == mc.TRAINED_ON and "real" not in card  # the fixture's recipe has no photo pairs
     want_own = metrics.own_matches(own)
     assert got["own_matches"]["density"] == pytest.approx(want_own["density"]) and "own_matches" not in rows["risk"]
     assert got["own_matches"]["EPE"] == pytest.approx(want_own["EPE"], rel=1e-6)
@@ -66,7 +80,7 @@ def test_card_rows_match_the_library_on_the_same_scenes(tmp_path: Path, capsys) 
     assert set(card["risk"]["held_out"]["max_risk"]) == {"0.5", "1", "2", "3"}
     table = capsys.readouterr().out
     assert all(r["label"] in table for r in rows.values()) and "by ground-truth disparity" in table
-    assert f"cover {want_own['density']:.1f} % of the scored pixels" in table
+    assert f"cover {want_own['density']:.1f} % of the scored pixels" in table and "Photo pairs (2 held-out pairs" in table
     # A rerun reuses the rows measured before (a planted value shows it), and measures a row anew
     # when its command changes (another scene count).
     saved = json.loads((keep / "sgbm.json").read_text())
@@ -78,6 +92,29 @@ def test_card_rows_match_the_library_on_the_same_scenes(tmp_path: Path, capsys) 
     assert json.loads(out.read_text())["eval"]["rows"]["sgbm"]["metrics"]["all"]["EPE"] != 123.0
     with pytest.raises(SystemExit, match="exists already"):  # never replaces a card unasked
         mc.main(["--checkpoint", str(ckpt), "--out", str(out), "--scenes", "1", "--size", "64x128"])
+
+
+def test_card_real_row_and_photo_training(tmp_path: Path) -> None:
+    """The real-data row comes from real_row.py's JSON (two ``eval folder`` reports) as they are, a file
+    of another kind is refused, and a photo-pair recipe's card says what it was trained on."""
+    mc = _script()
+    report = lambda epe, share, **kw: {"metrics": {"all": {"EPE": epe, "bad-1": 20.0, "bad-2": 12.5, "bad-3": 9.0, "pixels": 10}},
+                                       "phantoms": {"share": share, "pixels": 3}, **kw}
+    path = tmp_path / "row.json"
+    path.write_text(json.dumps({"model": report(2.25, 0.125), "sgbm": report(1.75, 0.0, sgbm_ranges=[80])}))
+    real = mc.real_section(path)
+    assert real["model"] == {"EPE": 2.25, "bad-1": 20.0, "bad-2": 12.5, "bad-3": 9.0, "phantom_pct": 0.125}
+    assert real["sgbm"]["sgbm_ranges"] == [80]
+    card = {"eval": {"rows": {}}, "real": real}
+    md = mc.markdown({**card, "eval": {"rows": {"r": {"label": "x", "metrics": {r: {"EPE": 1.0, "bad-1": 1.0, "bad-2": 1.0, "bad-3": 1.0}
+                                                                                 for r in ("noc", "all")}, "bands": {}}}}})
+    assert "| this model | 2.25 | 20.0 % | 12.5 % | 9.0 % | 0.12 % |" in md and "0-80 px" in md
+    path.write_text(json.dumps({"model": report(1.0, 0.0)}))
+    with pytest.raises(SystemExit, match="real_row.py --json"):
+        mc.real_section(path)
+    assert mc.trained_on({"photo_share": 0.6})[0].startswith("procedural synthetic") and "60%" in mc.trained_on({"photo_share": 0.6})[0]
+    assert "never seen a real stereo pair" in mc.trained_on({"photo_share": 0.6})[1]
+    assert mc.trained_on({"photo_share": 0.0}) == (mc.TRAINED_ON, mc.LIMITS)
 
 
 def test_curves_of_a_resumed_run(tmp_path: Path, capsys) -> None:
@@ -120,3 +157,43 @@ def test_curves_of_a_resumed_run(tmp_path: Path, capsys) -> None:
     import cv2
 
     assert cv2.imread(str(png)) is not None
+
+
+def test_average_weights_is_the_mean_of_the_states(tmp_path: Path) -> None:
+    """The averaged checkpoint's tensors against a mean computed here in float64 from the files; a
+    network of another shape is refused."""
+    import torch
+
+    from stereorisk import build_model
+    from stereorisk.nn.checkpoint import CheckpointError, average_weights, load_checkpoint, model_from_checkpoint, save_checkpoint
+
+    paths = []
+    for k in range(3):
+        torch.manual_seed(k)
+        m = build_model("tiny")
+        for buf in m.buffers():  # distinct batch-norm statistics per state
+            if buf.is_floating_point():
+                buf.uniform_(0.5, 1.5)
+        cfg = m.cfg.to_dict()
+        if k == 0:  # a state saved before the config had this field (its default) is the same network
+            del cfg["range_opening"]
+        paths.append(save_checkpoint(tmp_path / f"s{k}.pt", {"model": m.state_dict(), "config": cfg,
+                                                             "step": 100 * (k + 1), "recipe": {"name": "t", "preset": "tiny"},
+                                                             "optimizer": {"state": {}}}))
+    out = average_weights(paths, tmp_path / "avg.pt")
+    got = load_checkpoint(out)
+    states = [torch.load(p, weights_only=True)["model"] for p in paths]
+    for key, value in got["model"].items():
+        if value.is_floating_point():
+            want = (states[0][key].double() + states[1][key].double() + states[2][key].double()) / 3
+            assert torch.allclose(value.double(), want, atol=1e-7), key
+        else:
+            assert torch.equal(value, states[2][key])
+    assert got["step"] == 300 and [s["step"] for s in got["averaged_from"]] == [100, 200, 300]
+    assert "optimizer" not in got and model_from_checkpoint(out)[0] is not None
+    other = build_model("small")
+    bad = save_checkpoint(tmp_path / "other.pt", {"model": other.state_dict(), "config": other.cfg.to_dict(), "step": 1})
+    with pytest.raises(CheckpointError, match="another network"):
+        average_weights([paths[0], bad], tmp_path / "x.pt")
+    with pytest.raises(CheckpointError, match="at least two"):
+        average_weights(paths[:1], tmp_path / "y.pt")

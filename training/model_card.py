@@ -7,7 +7,10 @@ anyone can reproduce a row. Rows: the checkpoint's L1-risk head (the fixed 11 bi
 export runs) and the paper's adaptive Algorithm 1, the expectation head (same weights), the ONNX
 export, and OpenCV's StereoSGBM (``--model sgbm``), the classical baseline. Each row carries EPE and
 bad-1/2/3 (Noc and All), error by ground-truth disparity band and, where a risk map comes with the
-predictions, its sparsification (AUSE / AURG).
+predictions, its sparsification (AUSE / AURG). The L1-risk head and SGBM are scored again on as many
+held-out photo pairs (``stereorisk eval photopairs``, the same seed and size), and ``--real-row``
+adds the one independent real-data row of ``training/real_row.py`` (Motorcycle; never used to choose
+anything).
 
 Usage, after ``stereorisk export --onnx --dynamic --weights --risk --interval 0.9 --calibrate-risk 128
 --calibrate-interval 128 --checkpoint CKPT --out stereorisk/models/default``::
@@ -35,6 +38,20 @@ SGBM_LABEL = "OpenCV StereoSGBM (MODE_HH, block 5, range fitted per pair; holes 
 TRAINED_ON = "procedural synthetic generator (stereorisk.data.synthetic), CPU, bf16 autocast"
 LIMITS = ("a small demonstration model trained only on procedural synthetic scenes (0-192 px) on a 2-core CPU; "
           "not the paper's benchmark weights: it has never seen a real photograph or a benchmark image")
+# A fine-tune on photo pairs (recipe photo-finetune, issue 34) says so: its data and what it has never seen.
+TRAINED_ON_PHOTOS = ("procedural synthetic generator (stereorisk.data.synthetic, bf16), then fine-tuned on a mix of "
+                     "those scenes and photo pairs made from real single photographs (stereorisk.data.photopairs, "
+                     "{share:.0%}), CPU")
+LIMITS_PHOTOS = ("a small demonstration model trained on a 2-core CPU on procedural scenes and pairs made from single "
+                 "photographs (0-192 px); not the paper's benchmark weights: it has never seen a real stereo pair or a "
+                 "benchmark image")
+PHOTO_ROWS = ("risk", "sgbm")  # scored on the photo pairs too: the shipped head and the classical baseline
+
+
+def trained_on(recipe: dict) -> tuple[str, str]:
+    """``(trained_on, limits)`` of the card for the recipe stored in the checkpoint."""
+    share = float(recipe.get("photo_share") or 0.0)
+    return (TRAINED_ON_PHOTOS.format(share=share), LIMITS_PHOTOS) if share > 0 else (TRAINED_ON, LIMITS)
 
 
 def rows(checkpoint: Path, onnx: Path | None) -> list[tuple[str, str, list[str]]]:
@@ -50,13 +67,14 @@ def rows(checkpoint: Path, onnx: Path | None) -> list[tuple[str, str, list[str]]
     return out
 
 
-def run_eval(args: list[str], scenes: int, size: str, json_path: Path) -> tuple[dict, str]:
-    """One ``stereorisk eval synthetic`` process on the card's scenes; its JSON and its command line.
+def run_eval(args: list[str], scenes: int, size: str, json_path: Path, dataset: str = "synthetic") -> tuple[dict, str]:
+    """One ``stereorisk eval DATASET`` process (synthetic or photopairs) on the card's scenes; its
+    JSON and its command line.
 
     A row measured before (``json_path`` holding the same command) is reused: the rows take minutes
     each on a CPU, and a card that failed late should not measure them again."""
     exe = Path(sys.executable).with_name("stereorisk")
-    cmd = ["eval", "synthetic", "--seed", str(CARD_SEED), "--limit", str(scenes), "--size", size, *args]
+    cmd = ["eval", dataset, "--seed", str(CARD_SEED), "--limit", str(scenes), "--size", size, *args]
     line = "stereorisk " + " ".join(cmd)
     if json_path.is_file():
         before = json.loads(json_path.read_text())
@@ -115,16 +133,23 @@ def interval_section(checkpoint_meta: dict, held_out: dict | None, scenes: int, 
     return out
 
 
-def markdown(card: dict) -> str:
-    """The README's two tables: the metrics of every row, and EPE / bad-3 by disparity band."""
-    ev = card["eval"]["rows"]
+def metrics_table(rows: dict) -> list[str]:
+    """One Markdown line per card row: EPE Noc/All, bad-1/2/3 and seconds per pair."""
     lines = ["| model / head | EPE Noc | EPE All | bad-1 All | bad-2 All | bad-3 Noc | bad-3 All | s / pair |",
              "|---|---:|---:|---:|---:|---:|---:|---:|"]
-    for r in ev.values():
+    for r in rows.values():
         m = r["metrics"]
         sec = f"{r['seconds_per_pair']:.2f}" if r.get("seconds_per_pair") else ""
         lines.append(f"| {r['label']} | {m['noc']['EPE']:.2f} | {m['all']['EPE']:.2f} | {m['all']['bad-1']:.1f} % | "
                      f"{m['all']['bad-2']:.1f} % | {m['noc']['bad-3']:.1f} % | {m['all']['bad-3']:.1f} % | {sec} |")
+    return lines
+
+
+def markdown(card: dict) -> str:
+    """The README's tables: the metrics of every row, EPE / bad-3 by disparity band, and where the
+    card has them, the photo pairs' rows and the real-data row."""
+    ev = card["eval"]["rows"]
+    lines = metrics_table(ev)
     for r in ev.values():  # what the hole filling of a sparse method (SGBM) hides in its dense score
         if "own_matches" in r:
             m = r["own_matches"]
@@ -140,13 +165,50 @@ def markdown(card: dict) -> str:
             got = r["bands"].get(region, {})
             cells = [f"{got[b]['EPE']:.2f} / {got[b]['bad-3']:.1f} %" if b in got else "" for b in bands]
             lines.append(f"| {r['label']} | " + " | ".join(cells) + " |")
+    if "eval_photopairs" in card:
+        lines += ["", f"Photo pairs ({card['eval_photopairs']['scenes']} held-out pairs made from single photographs, "
+                  f"seed {card['eval_photopairs']['seed']}, {card['eval_photopairs']['size']}):", "",
+                  *metrics_table(card["eval_photopairs"]["rows"])]
+    if "real" in card:
+        real = card["real"]
+        lines += ["", f"| {real['pair']} | EPE px | bad-1 | bad-2 | bad-3 | phantom share |", "|---|---:|---:|---:|---:|---:|"]
+        for name, r in ((n, real[n]) for n in ("model", "sgbm")):
+            label = "this model" if name == "model" else f"sgbm (range fitted to the pair: 0-{', '.join(map(str, r.get('sgbm_ranges', [])))} px)"
+            lines.append(f"| {label} | {r['EPE']:.2f} | {r['bad-1']:.1f} % | {r['bad-2']:.1f} % | {r['bad-3']:.1f} % | "
+                         f"{r['phantom_pct']:.2f} % |")
     return "\n".join(lines)
 
 
+def record(label: str, cmd: str, result: dict) -> dict:
+    """A card row: the label, the command and what the card keeps of its ``stereorisk eval`` JSON."""
+    return {"label": label, "command": cmd, "metrics": result["metrics"], "bands": result["bands"],
+            "seconds_per_pair": result.get("seconds_per_pair"),
+            **{k: result[k] for k in ("iterations", "own_matches", "phantoms", "sgbm_ranges") if k in result},
+            **({"confidence": {k: result["confidence"][k] for k in ("ause", "aurg", "mean_risk_px", "mean_error_px")}}
+               if "confidence" in result else {})}
+
+
+def real_section(path: Path) -> dict:
+    """The card's independent real-data row from ``training/real_row.py --json`` (model and SGBM on
+    Motorcycle): EPE, bad-1/2/3 over every pixel with ground truth and the phantom share of each."""
+    rows = json.loads(path.read_text())
+    if set(rows) != {"model", "sgbm"}:
+        raise SystemExit(f"{path}: not a training/real_row.py --json file (want its 'model' and 'sgbm' rows)")
+    keep = ("EPE", "bad-1", "bad-2", "bad-3")
+    return {"pair": "scikit-image stereo_motorcycle (Middlebury 2014 Motorcycle, 741x500)",
+            "how": "python training/real_row.py --model stereorisk/models/default.pt --json ROW; computed once, on the "
+                   "model that ships, never used to train, validate or choose anything",
+            **{name: {**{m: r["metrics"]["all"][m] for m in keep}, "phantom_pct": r["phantoms"]["share"],
+                      **({"sgbm_ranges": r["sgbm_ranges"]} if "sgbm_ranges" in r else {})}
+               for name, r in rows.items()}}
+
+
 def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES, size: str = CARD_SIZE,
-               training: dict | None = None, rows_dir: Path | None = None, progress=print) -> dict:
+               training: dict | None = None, rows_dir: Path | None = None, real: Path | None = None,
+               progress=print) -> dict:
     """Measure every row and assemble the card (a dict; see the module docstring). ``rows_dir``:
-    keep each row's eval JSON there (and reuse those already measured); default: a temporary folder."""
+    keep each row's eval JSON there (and reuse those already measured); default: a temporary folder.
+    ``real``: a ``training/real_row.py --json`` file, the card's real-data row."""
     import contextlib
 
     from stereorisk.nn.checkpoint import load_checkpoint
@@ -154,6 +216,7 @@ def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES
     meta = load_checkpoint(checkpoint)
     recipe = meta.get("recipe") or {}
     evaluated: dict[str, dict] = {}
+    photo_rows: dict[str, dict] = {}
     held_out = covered = None
     keep = contextlib.nullcontext(str(rows_dir)) if rows_dir is not None else tempfile.TemporaryDirectory()
     with keep as tmp:
@@ -161,16 +224,14 @@ def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES
         for key, label, args in rows(checkpoint, onnx):
             progress(f"eval {key}: {label}")
             result, cmd = run_eval(args, scenes, size, Path(tmp) / f"{key}.json")
-            evaluated[key] = {"label": label, "command": cmd, "metrics": result["metrics"], "bands": result["bands"],
-                              "seconds_per_pair": result.get("seconds_per_pair"),
-                              **({"iterations": result["iterations"]} if "iterations" in result else {}),
-                              **({"own_matches": result["own_matches"]} if "own_matches" in result else {}),
-                              **({"phantoms": result["phantoms"]} if "phantoms" in result else {}),
-                              **({"sgbm_ranges": result["sgbm_ranges"]} if "sgbm_ranges" in result else {}),
-                              **({"confidence": {k: result["confidence"][k] for k in ("ause", "aurg", "mean_risk_px", "mean_error_px")}}
-                                 if "confidence" in result else {})}
+            evaluated[key] = record(label, cmd, result)
             if key == "risk":
                 held_out, covered = result.get("confidence"), result.get("interval")
+        for key, label, args in rows(checkpoint, None):
+            if key in PHOTO_ROWS:
+                progress(f"eval photopairs {key}: {label}")
+                result, cmd = run_eval(args, scenes, size, Path(tmp) / f"photopairs-{key}.json", "photopairs")
+                photo_rows[key] = record(label, cmd, result)
     files = {"checkpoint": checkpoint.name}
     if onnx is not None:
         import onnx as onnx_lib
@@ -184,13 +245,16 @@ def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES
         "step": meta.get("step"),
         "seed": recipe.get("seed"),
         "range_px": [0.0, float(meta["config"]["max_disp"])],  # the network's grid (a recipe may leave it to the preset)
-        "trained_on": TRAINED_ON,
+        "trained_on": trained_on(recipe)[0],
         "training": training or {},
         "date": datetime.date.today().isoformat(),
         "files": files,
         "eval": {"dataset": "synthetic", "seed": CARD_SEED, "scenes": scenes, "size": size,
                  "max_disp": 192.0, "rows": evaluated},
-        "limits": LIMITS,
+        **({"eval_photopairs": {"dataset": "photopairs", "seed": CARD_SEED, "scenes": scenes, "size": size,
+                                "max_disp": 192.0, "rows": photo_rows}} if photo_rows else {}),
+        **({"real": real_section(real)} if real is not None else {}),
+        "limits": trained_on(recipe)[1],
         "risk": risk_section(meta, held_out, scenes, size),
         "interval": interval_section(meta, covered, scenes, size),
     }
@@ -206,15 +270,16 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--wall-hours", type=float, help="wall-clock hours of training (from training/README.md)")
     ap.add_argument("--cpu-hours", type=float, help="CPU core-hours of training")
     ap.add_argument("--rows", type=Path, help="keep each row's eval JSON in this folder and reuse rows measured before")
+    ap.add_argument("--real-row", type=Path, help="training/real_row.py --json output: the card's real-data row")
     ap.add_argument("--force", action="store_true", help="replace an existing --out")
     a = ap.parse_args(argv)
-    for p in (a.checkpoint, a.onnx):
+    for p in (a.checkpoint, a.onnx, a.real_row):
         if p is not None and not p.is_file():
             raise SystemExit(f"{p}: no such file")
     if a.out.exists() and not a.force:
         raise SystemExit(f"{a.out} exists already; pass --force to replace it")
     training = {k: v for k, v in (("wall_hours", a.wall_hours), ("cpu_hours", a.cpu_hours)) if v is not None}
-    card = build_card(a.checkpoint, a.onnx, scenes=a.scenes, size=a.size, training=training, rows_dir=a.rows,
+    card = build_card(a.checkpoint, a.onnx, scenes=a.scenes, size=a.size, training=training, rows_dir=a.rows, real=a.real_row,
                       progress=lambda m: print(m, file=sys.stderr))
     from stereorisk.cli.evaluate import json_safe
     from stereorisk.io import atomic_path

@@ -4,14 +4,19 @@ For each opening size (1 = off, the trained behaviour), the checkpoint's eager f
 ``N`` held-out synthetic scenes and ``N`` photo pairs (seed 2026 at 256x512, `stereorisk eval`'s
 defaults, never trained on; no real pair): EPE and bad-3 over every pixel with ground truth, and the
 phantom share (predicted above 1.25 x the scene's nearest ground truth + 5 px, `metrics.phantoms`).
-Usage, from the repository root (one thread: it runs beside a training segment)::
+Usage, from the repository root (``THREADS``, default 1: it runs beside a training segment)::
 
-    python training/range_opening.py stereorisk/models/default.pt 30 1,3,5
+    python training/range_opening.py stereorisk/models/default.pt 30 1,3,5 [SEED]
+
+SEED (default 2026, the card's scenes, as the first measurement ran): the campaign's final choice
+runs on the selection seed of ``training/select_checkpoint.py`` (2027), so that the card's scenes
+stay out of every choice.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import sys
 
 import numpy as np
@@ -38,12 +43,13 @@ def measure(model, samples: list[dict]) -> dict:
 
 
 def main() -> None:
-    torch.set_num_threads(1)
+    torch.set_num_threads(int(os.environ.get("THREADS", "1")))  # one beside a training segment
     path, n = sys.argv[1], int(sys.argv[2]) if len(sys.argv) > 2 else 30
     sizes = [int(k) for k in (sys.argv[3] if len(sys.argv) > 3 else "1,3,5").split(",")]
+    seed = int(sys.argv[4]) if len(sys.argv) > 4 else 2026
     model, _ = model_from_checkpoint(path)
     model.eval()
-    sets = {name: [open_dataset(name, None, limit=n, seed=2026, size=(256, 512))[i] for i in range(n)]
+    sets = {name: [open_dataset(name, None, limit=n, seed=seed, size=(256, 512))[i] for i in range(n)]
             for name in ("synthetic", "photopairs")}
     base = model.cfg
     for k in sizes:

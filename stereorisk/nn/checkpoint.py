@@ -13,6 +13,7 @@ import torch
 
 from torch import nn
 
+from stereorisk.config import config_from_dict
 from stereorisk.io import atomic_path
 from stereorisk.nn.networks import network_from_config
 from stereorisk.limits import address_space_at_most
@@ -128,7 +129,7 @@ def model_from_checkpoint(path: str | Path, map_location: str | torch.device = "
 
 # What a weights-only checkpoint keeps: enough to rebuild, evaluate and export the model.
 WEIGHTS_KEYS = ("model", "config", "recipe", "step", "metrics", "risk_scale", "risk_calibration", "interval_scales",
-                "interval_calibration", "risk_table")
+                "interval_calibration", "risk_table", "averaged_from")
 
 
 def save_weights(src: str | Path, dst: str | Path, extra: dict[str, Any] | None = None) -> Path:
@@ -137,3 +138,39 @@ def save_weights(src: str | Path, dst: str | Path, extra: dict[str, Any] | None 
     ``extra`` entries of :data:`WEIGHTS_KEYS` (the risk calibration) added or replaced."""
     ckpt = load_checkpoint(src)
     return save_checkpoint(dst, {**{k: ckpt[k] for k in WEIGHTS_KEYS if k in ckpt}, **(extra or {})})
+
+
+def average_weights(srcs: list[str | Path], dst: str | Path) -> Path:
+    """Write ``dst``: a weights-only checkpoint whose floating-point tensors are the uniform mean of
+    those of the checkpoints ``srcs`` (one run's states along a flat stretch of its curve: stochastic
+    weight averaging, Izmailov et al. 2018, which lands nearer the middle of the flat basin than any
+    one state). Batch-norm running statistics are averaged too (SWA proper recomputes them; the mean
+    of nearby states' statistics is close) and integer buffers are the last state's. Config, recipe,
+    step and metrics are the last state's; ``averaged_from`` records each source's file name and step.
+    All sources must hold the same network (same config and tensor shapes)."""
+    if len(srcs) < 2:
+        raise CheckpointError("averaging needs at least two checkpoints")
+    ckpts = [load_checkpoint(p) for p in srcs]
+    last = ckpts[-1]
+
+    def network(ck: dict):  # the config with defaults filled: a state saved before a field existed is the same net
+        try:
+            return config_from_dict(ck["config"])
+        except (KeyError, TypeError, ValueError) as exc:
+            raise CheckpointError(f"a checkpoint without a valid config ({exc})") from exc
+
+    for path, ck in zip(srcs, ckpts):
+        if network(ck) != network(last) or set(ck.get("model") or {}) != set(last["model"]):
+            raise CheckpointError(f"{path}: holds another network than {srcs[-1]}; average states of one run only")
+    mean: dict[str, torch.Tensor] = {}
+    for key, value in last["model"].items():
+        if any(ck["model"][key].shape != value.shape for ck in ckpts):
+            raise CheckpointError(f"{key}: tensor shapes differ between the checkpoints; average states of one run only")
+        if value.is_floating_point():  # accumulate in float64: the mean of float32 states, rounded once
+            mean[key] = (sum(ck["model"][key].double() for ck in ckpts) / len(ckpts)).to(value.dtype)
+        else:
+            mean[key] = value
+    if not all(bool(torch.isfinite(t).all()) for t in mean.values() if t.is_floating_point()):
+        raise CheckpointError("the averaged weights are not finite; one of the checkpoints holds non-finite values")
+    sources = [{"file": Path(p).name, "step": ck.get("step")} for p, ck in zip(srcs, ckpts)]
+    return save_weights(srcs[-1], dst, {"model": mean, "averaged_from": sources})

@@ -203,15 +203,17 @@ RECIPES: dict[str, Recipe] = {
                             expectation_warmup=3000, steps=24_000, batch_size=4, crop=(192, 384), lr=1e-3,
                             final_lr=1e-7, pct_start=0.02, occlusion_size=(24, 80), synthetic_max_disp=192.0,
                             val_every=500, ckpt_every=250, val_samples=32, workers=1, seed=2024, amp="auto"),
-    # The second campaign (issue 34): the shipped state fine-tuned on a mix of the synthetic scenes and
+    # The second campaign (issue 34): the first shipped model fine-tuned on a mix of the synthetic scenes and
     # photo pairs (60 %: stereorisk.data.photopairs), with the zero-shot augmentations. Why these:
-    # - init from the shipped weights, a fifth of their peak lr with a 5 % warm-up: new data, same
+    # - init from the first shipped model (the default-model run's final state, committed in the
+    #   repository as training/default-model/last.pt; stereorisk/models/default.pt is this recipe's
+    #   own result since 2026-12-22), a fifth of its peak lr with a 5 % warm-up: new data, same
     #   network and head (the L1 risk throughout);
     # - photographs: scikit-image's, plus the folder training/install_photos.sh writes (photo_dir);
     # - validation on held-out scenes of both kinds (val/epe_synthetic, val/epe_photo), never on a
     #   real pair; the rest as default-model.
     "photo-finetune": Recipe(name="photo-finetune", dataset="synthetic", preset="small", head="risk",
-                             init="stereorisk/models/default.pt", steps=6_000, batch_size=4, crop=(192, 384),
+                             init="training/default-model/last.pt", steps=6_000, batch_size=4, crop=(192, 384),
                              lr=2e-4, final_lr=2e-8, pct_start=0.05, occlusion_size=(24, 80),
                              synthetic_max_disp=192.0, photo_share=0.6, zero_shot_aug=True,
                              val_every=250, ckpt_every=250, val_samples=32, workers=1, seed=3034, amp="auto"),

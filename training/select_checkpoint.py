@@ -1,0 +1,48 @@
+"""Compare checkpoints on the held-out selection sets (issue 34, point 6: selection on synthetic scenes
+and photo pairs only, never on a real pair).
+
+For each checkpoint, its eager fp32 forward (the ``range_opening`` it was trained with) on ``N``
+held-out synthetic scenes and ``N`` photo pairs (seed 2027 at 256x512, never trained on, and not the
+model card's seed 2026, so that the card's scenes stay out of the choice): EPE and bad-3 over every pixel with ground truth and the phantom share, as
+``training/range_opening.py`` measures them, plus the two sets' mean EPE (each set weighs half).
+Usage, from the repository root::
+
+    python training/select_checkpoint.py 50 stereorisk/models/default.pt runs/photo-finetune/ckpt_*.pt
+
+``THREADS`` (environment, default 1) sets torch's threads: one beside a training segment.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import sys
+
+import torch
+
+from stereorisk.evaluation.evaluate import open_dataset
+from stereorisk.nn.checkpoint import model_from_checkpoint
+
+sys.path.insert(0, __file__.rsplit("/", 1)[0])
+from range_opening import measure  # noqa: E402  (the same scoring as the range_opening choice)
+
+SELECT_SEED = 2027
+
+
+def main() -> None:
+    torch.set_num_threads(int(os.environ.get("THREADS", "1")))
+    n, paths = int(sys.argv[1]), sys.argv[2:]
+    sets = {name: [open_dataset(name, None, limit=n, seed=SELECT_SEED, size=(256, 512))[i] for i in range(n)]
+            for name in ("synthetic", "photopairs")}
+    for path in paths:
+        model, _ = model_from_checkpoint(path)
+        model.eval()
+        row = {"checkpoint": path}
+        for name, samples in sets.items():
+            row[name] = {m: round(v, 4) for m, v in measure(model, samples).items()}
+        row["mean_EPE"] = round((row["synthetic"]["EPE"] + row["photopairs"]["EPE"]) / 2, 4)
+        print(json.dumps(row), flush=True)
+
+
+if __name__ == "__main__":
+    main()
