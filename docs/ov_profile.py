@@ -4,7 +4,11 @@ per kernel, from OpenVINO's own per-node counters (``PERF_COUNT``), one run afte
 Usage, from the repository root (compare an fp32 export and its INT8 version on the same machine,
 nothing else running)::
 
-    python docs/ov_profile.py stereorisk/models/default.onnx stereorisk/models/default.int8.onnx --size 384x1248
+    stereorisk export --onnx --dynamic --int8 --force --checkpoint stereorisk/models/default.pt --out /tmp/m
+    python docs/ov_profile.py /tmp/m.onnx /tmp/m.int8.onnx --size 384x1248
+
+(``--force`` keeps the INT8 file where it fails its accuracy gate: the shipped model's does, and a
+profile measures time, not accuracy.)
 
 Prints, per file, the total of the counters, the modules (``features``, ``coarse/reduce``,
 ``coarse/hourglasses``, ..., ``other``: sampling, softmax, risk head, reorders), the kernels
