@@ -215,6 +215,7 @@ def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES
 
     meta = load_checkpoint(checkpoint)
     recipe = meta.get("recipe") or {}
+    data, limits = trained_on(recipe)
     evaluated: dict[str, dict] = {}
     photo_rows: dict[str, dict] = {}
     held_out = covered = None
@@ -245,7 +246,7 @@ def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES
         "step": meta.get("step"),
         "seed": recipe.get("seed"),
         "range_px": [0.0, float(meta["config"]["max_disp"])],  # the network's grid (a recipe may leave it to the preset)
-        "trained_on": trained_on(recipe)[0],
+        "trained_on": data,
         "training": training or {},
         "date": datetime.date.today().isoformat(),
         "files": files,
@@ -254,7 +255,7 @@ def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES
         **({"eval_photopairs": {"dataset": "photopairs", "seed": CARD_SEED, "scenes": scenes, "size": size,
                                 "max_disp": 192.0, "rows": photo_rows}} if photo_rows else {}),
         **({"real": real_section(real)} if real is not None else {}),
-        "limits": trained_on(recipe)[1],
+        "limits": limits,
         "risk": risk_section(meta, held_out, scenes, size),
         "interval": interval_section(meta, covered, scenes, size),
     }

@@ -42,6 +42,13 @@ def measure(model, samples: list[dict]) -> dict:
     return {"EPE": every["EPE"], "bad-3": every["bad-3"], "phantom_pct": ph["share"], "phantom_px": ph["pixels"]}
 
 
+def held_out_sets(n: int, seed: int) -> dict[str, list[dict]]:
+    """``n`` held-out synthetic scenes and ``n`` photo pairs of ``seed`` at 256x512 (`stereorisk
+    eval`'s scenes), by set name."""
+    return {name: [open_dataset(name, None, limit=n, seed=seed, size=(256, 512))[i] for i in range(n)]
+            for name in ("synthetic", "photopairs")}
+
+
 def main() -> None:
     torch.set_num_threads(int(os.environ.get("THREADS", "1")))  # one beside a training segment
     path, n = sys.argv[1], int(sys.argv[2]) if len(sys.argv) > 2 else 30
@@ -49,8 +56,7 @@ def main() -> None:
     seed = int(sys.argv[4]) if len(sys.argv) > 4 else 2026
     model, _ = model_from_checkpoint(path)
     model.eval()
-    sets = {name: [open_dataset(name, None, limit=n, seed=seed, size=(256, 512))[i] for i in range(n)]
-            for name in ("synthetic", "photopairs")}
+    sets = held_out_sets(n, seed)
     base = model.cfg
     for k in sizes:
         model.cfg = base.replace(range_opening=k)

@@ -20,11 +20,10 @@ import sys
 
 import torch
 
-from stereorisk.evaluation.evaluate import open_dataset
 from stereorisk.nn.checkpoint import model_from_checkpoint
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from range_opening import measure  # noqa: E402  (the same scoring as the range_opening choice)
+from range_opening import held_out_sets, measure  # noqa: E402  (the same sets and scoring as the range_opening choice)
 
 SELECT_SEED = 2027
 
@@ -32,8 +31,7 @@ SELECT_SEED = 2027
 def main() -> None:
     torch.set_num_threads(int(os.environ.get("THREADS", "1")))
     n, paths = int(sys.argv[1]), sys.argv[2:]
-    sets = {name: [open_dataset(name, None, limit=n, seed=SELECT_SEED, size=(256, 512))[i] for i in range(n)]
-            for name in ("synthetic", "photopairs")}
+    sets = held_out_sets(n, SELECT_SEED)
     for path in paths:
         model, _ = model_from_checkpoint(path)
         model.eval()

@@ -136,8 +136,12 @@ def save_weights(src: str | Path, dst: str | Path, extra: dict[str, Any] | None 
     """Write ``dst``: the checkpoint ``src`` without optimizer, scheduler and RNG state (about a
     third of the size; it can be evaluated, exported or used as ``--init``, not resumed), with
     ``extra`` entries of :data:`WEIGHTS_KEYS` (the risk calibration) added or replaced."""
-    ckpt = load_checkpoint(src)
-    return save_checkpoint(dst, {**{k: ckpt[k] for k in WEIGHTS_KEYS if k in ckpt}, **(extra or {})})
+    return save_checkpoint(dst, _weights_payload(load_checkpoint(src), extra))
+
+
+def _weights_payload(ckpt: dict[str, Any], extra: dict[str, Any] | None) -> dict[str, Any]:
+    """What :func:`save_weights` writes of a loaded checkpoint: its :data:`WEIGHTS_KEYS`, ``extra`` over them."""
+    return {**{k: ckpt[k] for k in WEIGHTS_KEYS if k in ckpt}, **(extra or {})}
 
 
 def average_weights(srcs: list[str | Path], dst: str | Path) -> Path:
@@ -159,8 +163,9 @@ def average_weights(srcs: list[str | Path], dst: str | Path) -> Path:
         except (KeyError, TypeError, ValueError) as exc:
             raise CheckpointError(f"a checkpoint without a valid config ({exc})") from exc
 
+    want = network(last)
     for path, ck in zip(srcs, ckpts):
-        if network(ck) != network(last) or set(ck.get("model") or {}) != set(last["model"]):
+        if network(ck) != want or set(ck.get("model") or {}) != set(last["model"]):
             raise CheckpointError(f"{path}: holds another network than {srcs[-1]}; average states of one run only")
     mean: dict[str, torch.Tensor] = {}
     for key, value in last["model"].items():
@@ -173,4 +178,4 @@ def average_weights(srcs: list[str | Path], dst: str | Path) -> Path:
     if not all(bool(torch.isfinite(t).all()) for t in mean.values() if t.is_floating_point()):
         raise CheckpointError("the averaged weights are not finite; one of the checkpoints holds non-finite values")
     sources = [{"file": Path(p).name, "step": ck.get("step")} for p, ck in zip(srcs, ckpts)]
-    return save_weights(srcs[-1], dst, {"model": mean, "averaged_from": sources})
+    return save_checkpoint(dst, _weights_payload(last, {"model": mean, "averaged_from": sources}))
