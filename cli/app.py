@@ -19,7 +19,7 @@ import typer
 import stereorisk
 
 from . import calibrate, doctor, evaluate, export, infer, submit, synthetic, train  # noqa: F401  (registers the commands)
-from .common import FLAG, UserError, app, console, err_console, escape_controls, print_error
+from .common import FLAG, UserError, app, console, err_console, escape_controls, print_error, remove_created_dirs
 
 __all__ = ["UserError", "app", "main"]
 
@@ -45,6 +45,19 @@ def _bare_ray_flag(argv: list[str]) -> None:
             argv[i] = "--ray=local"
 
 
+def _run_app():
+    """The typer app; a command that fails (an exception or a non-zero code) removes the empty output
+    folders it created (:func:`~stereorisk.cli.common.remove_created_dirs`)."""
+    try:
+        code = app(standalone_mode=False)
+    except BaseException:
+        remove_created_dirs()
+        raise
+    if code not in (0, None):
+        remove_created_dirs()
+    return code
+
+
 def main() -> None:
     """Console-script entry point.
 
@@ -68,7 +81,7 @@ def main() -> None:
         signal.signal(signal.SIGTERM, on_sigterm)
     _bare_ray_flag(sys.argv)
     try:
-        code = app(standalone_mode=False)  # typer returns 130 itself after a KeyboardInterrupt
+        code = _run_app()  # typer returns 130 itself after a KeyboardInterrupt
     except UserError as exc:
         if debug:
             raise

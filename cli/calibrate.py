@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 from pathlib import Path
 from typing import Optional
 
@@ -40,10 +42,18 @@ def calibrate(
         spec = parse_board(board, square, "charuco" if charuco else "chessboard", marker, dictionary)
     except RigError as exc:
         raise UserError(str(exc)) from None
+    # the output checked before the work (a dangling link is not `exists()`, and the write would meet it last)
+    if out.is_symlink() and not out.exists():
+        raise UserError(f"--out {out}: a dangling symbolic link is in the way; remove it or choose another --out")
     if out.exists() and not force:
         raise UserError(f"{out} exists already; pass --force to overwrite or choose another --out")
+    if out.exists() and not out.is_file():
+        raise UserError(f"--out {out}: exists and is not a file; choose a file path")
     if out.suffix.lower() not in (".yaml", ".yml"):
         raise UserError(f"--out {out}: write the rig as .yaml (OpenCV YAML, which --calib reads)")
+    parent = next((p for p in out.parents if p.exists()), Path("."))
+    if not parent.is_dir() or not os.access(parent, os.W_OK):
+        raise UserError(f"--out {out}: {parent} is not a writable folder; choose another --out")
     views = _read_views(left, right, every)
     with Progress(console=err_console, transient=True) as bar:
         task = bar.add_task("finding the board", total=len(views))

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import inspect
 import math
 import os
@@ -12,7 +13,7 @@ from typing import Any, Optional
 import typer
 from rich.console import Console
 
-from stereorisk.config import HEADS, KERNELS  # no torch: --help stays fast
+from stereorisk.config import HEADS, KERNELS  # noqa: F401 - re-exported to the commands; no torch: --help stays fast
 
 app = typer.Typer(
     name="stereorisk",
@@ -181,11 +182,27 @@ def parse_formats(raw: list[str]) -> list[str]:
     return list(dict.fromkeys(formats))
 
 
+# Folders make_out_dir created in this process, deepest first: a command that fails before writing
+# into them removes them again (remove_created_dirs), so a failed run leaves no empty --out behind.
+_CREATED_DIRS: list[Path] = []
+
+
+def remove_created_dirs() -> None:
+    """Remove the folders :func:`make_out_dir` created that are still empty (never one that existed
+    before the run, nor one a file was written into)."""
+    for p in _CREATED_DIRS:
+        with contextlib.suppress(OSError):  # not empty, or gone: leave it
+            p.rmdir()
+    _CREATED_DIRS.clear()
+
+
 def make_out_dir(path: Path) -> Path:
     if path.exists() and not path.is_dir():
         raise UserError(f"--out {path}: exists and is not a folder; choose a folder path")
+    missing = [p for p in (path, *path.parents) if not p.exists()]  # deepest first
     try:
         path.mkdir(parents=True, exist_ok=True)
+        _CREATED_DIRS.extend(missing)
     except OSError as exc:
         raise UserError(f"--out {path}: cannot create the folder ({exc.strerror}); choose a writable location") from None
     if not os.access(path, os.W_OK):

@@ -10,7 +10,7 @@ from rich.table import Table
 
 from .common import UserError, command, console, number_in, styled
 
-STYLES = {"ok": "green", "warn": "yellow", "fail": "red"}
+STYLES = {"ok": "green", "warn": "yellow", "fail": "red", "unchecked": "yellow"}
 
 
 @command()
@@ -55,7 +55,8 @@ def doctor(
     if failed:
         console.print(styled(f"fix before trusting a result: {', '.join(failed)}", "red"))
         raise typer.Exit(1)
-    if any(c.name == "matches" and c.status != "ok" for c in checks):
-        console.print("could not check rectification, view order and range: too few feature matches; nothing says the pair is fine")
-        return
+    unchecked = [c.name for c in checks if c.status == "unchecked"]
+    if unchecked:  # too little evidence is not a pass: a script must not read it as one
+        console.print(f"could not check {', '.join(unchecked)}: too few feature matches; nothing says the pair is fine")
+        raise typer.Exit(1)
     console.print("the pair looks like a rectified stereo pair within the model's range")

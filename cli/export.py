@@ -41,7 +41,7 @@ def export_(
     int8: bool = typer.Option(False, "--int8", metavar=FLAG, help="Also write NAME.int8.onnx: the network's convolutions in INT8 (QDQ; calibrated on synthetic scenes; features and classify convolutions, sampling, softmax and risk head fp32), for onnxruntime and OpenVINO CPUs; gated like bf16 on 4 synthetic scenes (bad-1px <= 5 %, EPE at most 2 % above fp32) and not written if it fails (unless --force)."),
     int8_scenes: int = typer.Option(16, "--int8-scenes", min=1, max=1024, help="Calibration scenes of --int8 (256x512 synthetic; 16 by default)."),
     calibrate_interval: int = typer.Option(0, "--calibrate-interval", min=0, max=4096, help="With --interval: fit the width of each tail (split conformal) on this many held-out synthetic scenes so that the stated share of ground truth falls inside, and store it in the metadata (e.g. 64; for trained weights)."),
-    calibrate_risk: int = typer.Option(0, "--calibrate-risk", min=0, max=4096, help="Fit risk_scale (mean risk = mean |error|) on this many held-out synthetic scenes and store it in the metadata (e.g. 64; for trained weights)."),
+    calibrate_risk: int = typer.Option(0, "--calibrate-risk", min=0, max=4096, help="Fit the risk's calibration (a strictly increasing table raw risk -> mean |error|, and risk_scale) on this many held-out synthetic scenes and as many photo pairs, and store it in the metadata (e.g. 64; for trained weights)."),
 ) -> None:
     """Export a checkpoint with the bisection unrolled into static ops, then verify it against PyTorch.
 
@@ -81,7 +81,8 @@ def export_(
         raise UserError(f"cannot write the export ({exc.strerror or exc}): choose a writable --out") from None
     if result.calibration is not None:
         c = result.calibration
-        console.print(f"risk calibration on {c['scenes']} synthetic scenes (seed {c['seed']}): risk_scale {c['risk_scale']:.3f} "
+        photos = f" and {c['photo_pairs']} photo pairs" if c.get("photo_pairs") else ""
+        console.print(f"risk calibration on {c['scenes']} synthetic scenes{photos} (seed {c['seed']}): risk_scale {c['risk_scale']:.3f} "
                       f"(mean |error| {c['mean_error_px']:.3f} px, mean risk {c['mean_risk_raw_px']:.3f} -> "
                       f"{c['mean_risk_calibrated_px']:.3f} px; AUSE {c['ause_px']:.3f}, AURG {c['aurg_px']:.3f} px)")
         raw, err = c["risk_table"]

@@ -184,7 +184,7 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
     # the interval's tail widths: fitted now, or the checkpoint's own at this level
     scales = checked_interval_scales(ckpt.get("interval_scales"), checkpoint)
     if options.calibrate_risk or options.calibrate_interval:
-        from stereorisk.evaluation.evaluate import calibrate
+        from stereorisk.evaluation.calibrate import calibrate
 
         n = max(options.calibrate_risk, options.calibrate_interval)  # one pass over the scenes serves both
         what = " and ".join(w for w, on in (("the risk map", options.calibrate_risk),

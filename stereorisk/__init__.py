@@ -19,16 +19,17 @@ from importlib import import_module
 OPENCV_MAX_PIXELS = 100_000_000
 os.environ.setdefault("OPENCV_IO_MAX_IMAGE_PIXELS", str(OPENCV_MAX_PIXELS))
 
-from importlib.metadata import PackageNotFoundError, version
+from importlib.metadata import PackageNotFoundError, version  # noqa: E402 - after the OpenCV limit above
 
-from stereorisk.config import PAD_MULTIPLE, PRESETS, ModelConfig, get_config
+from stereorisk.config import PAD_MULTIPLE, PRESETS, ModelConfig, get_config  # noqa: E402
 
 try:
     __version__ = version("stereorisk")
 except PackageNotFoundError:  # running from a source tree that is not installed
     __version__ = "0.0.0+unknown"
 
-_LAZY = {  # name -> module that defines it (each imports torch)
+_LAZY = {  # name -> module that defines it (each imports torch, but Predictor: loaded lazily to keep start-up short)
+    "Predictor": "stereorisk.runtime.predict",
     "StereoRisk": "stereorisk.nn.model", "build_model": "stereorisk.nn.model", "model_from_config": "stereorisk.nn.model",
     "expectation": "stereorisk.nn.risk", "l1_risk": "stereorisk.nn.risk",
 }
@@ -44,6 +45,7 @@ __all__ = [
     "PAD_MULTIPLE",
     "PRESETS",
     "ModelConfig",
+    "Predictor",
     "StereoRisk",
     "__version__",
     "build_model",

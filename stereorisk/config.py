@@ -9,6 +9,9 @@ from typing import Any
 
 HEADS = ("risk", "expectation", "huber")  # huber: the paper's loss ablation (stereorisk.nn.risk.huber_risk)
 KERNELS = ("laplacian", "gaussian")  # the risk layer's interpolation kernels (stereorisk.nn.risk)
+# The matching features (stereorisk.nn.features): the paper's trainable ResNet, frozen ImageNet
+# EfficientNet-Lite0 stages through a trainable adaptor, or both summed (issue 51's ablation).
+FEATURES = ("resnet", "lite0", "lite0+resnet")
 PAD_MULTIPLE = 32  # network inputs must be a multiple of this in H and W (three stride-2 stages and the hourglasses)
 
 
@@ -53,6 +56,10 @@ class ModelConfig(_Stored):
     # Largest disparity the coarse hypotheses cover: hypotheses are i * max_disp / coarse_hypotheses,
     # i = 0..N-1 (192 -> 0, 1, ..., 191 px, GwcNet/PSMNet's grid).
     max_disp: float = 192.0
+    # Which features feed the cost volumes (FEATURES); a checkpoint saved before the field existed
+    # is "resnet". adaptor_channels: the hidden width of the frozen backbone's adaptor.
+    features: str = "resnet"
+    adaptor_channels: int = 32
     # Feature extractor: stem width, ResNet stage widths and depths (stage 2 halves the resolution
     # to 1/4, stage 4 is dilated), SPP pool sizes at 1/4 resolution and branch width.
     stem_channels: int = 32
@@ -110,7 +117,8 @@ class ModelConfig(_Stored):
         bounds = {"stem_channels": (1, 1024), "spp_channels": (1, 1024), "fusion_channels": (1, 4096),
                   "coarse_features": (1, 1024), "fine_features": (1, 1024), "coarse_hypotheses": (4, 1024),
                   "coarse_channels": (1, 1024), "coarse_hourglasses": (0, 16), "fine_hypotheses": (4, 256),
-                  "fine_channels": (1, 1024), "fine_hourglasses": (0, 16), "window": (1, 256), "range_opening": (1, 15)}
+                  "fine_channels": (1, 1024), "fine_hourglasses": (0, 16), "window": (1, 256), "range_opening": (1, 15),
+                  "adaptor_channels": (1, 1024)}
         for name, (lo, hi) in bounds.items():
             v = getattr(self, name)
             if not is_int(v) or not lo <= v <= hi:
@@ -119,6 +127,8 @@ class ModelConfig(_Stored):
             v = getattr(self, name)
             if not isinstance(v, tuple) or not 1 <= len(v) <= 8 or not all(is_int(x) and lo <= x <= hi for x in v):
                 raise bad(name, f"a list of integers {lo}-{hi}")
+        if self.features not in FEATURES:
+            raise bad("features", " or ".join(FEATURES))
         if self.range_opening % 2 == 0:  # an even square has no centre: the opening would shift the map
             raise bad("range_opening", "an odd integer 1-15")
         if len(self.stage_channels) != 4 or len(self.stage_blocks) != 4:

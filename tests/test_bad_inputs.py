@@ -449,3 +449,18 @@ def test_refusals_that_need_no_model_come_before_it_loads(tmp_path: Path, monkey
         r = CliRunner().invoke(app, ["infer", str(tmp_path / "l.png"), str(tmp_path / right), "--out", str(tmp_path / "o"), *extra])
         assert r.exit_code == 1 and message in str(r.exception), r.exception
     assert not loaded
+
+
+def test_a_run_that_fails_before_writing_leaves_no_folder(world, tmp_path, monkeypatch, capsys) -> None:
+    """Issue 53, class 12: ``infer L R --model missing.onnx --out e5`` left an empty ``e5/``; the
+    folders a failed run created are removed again, never one that existed before."""
+    for out in (tmp_path / "e5", tmp_path / "a" / "b" / "c"):
+        rc, _, err = run_cli(monkeypatch, capsys, "infer", str(world["left"]), str(world["right"]), "--model",
+                             str(tmp_path / "missing.onnx"), "--out", str(out))
+        assert rc == 1 and "Traceback" not in err, err
+        assert not out.exists() and not (tmp_path / "a").exists(), sorted(tmp_path.rglob("*"))
+    kept = tmp_path / "mine"
+    kept.mkdir()
+    rc, _, _ = run_cli(monkeypatch, capsys, "infer", str(world["left"]), str(world["right"]), "--model",
+                       str(tmp_path / "missing.onnx"), "--out", str(kept / "x"))
+    assert rc == 1 and kept.is_dir() and not (kept / "x").exists()

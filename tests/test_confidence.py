@@ -134,11 +134,6 @@ def test_eval_scores_saved_risk_maps_against_the_oracle(tmp_path: Path) -> None:
     assert again.exit_code == 1 and "exists already" in str(again.exception)  # never overwritten without --force
 
 
-@pytest.fixture(scope="module")
-def ckpt(tmp_path_factory) -> Path:
-    return tiny_checkpoint(tmp_path_factory.mktemp("ck") / "tiny.pt")
-
-
 def test_eval_with_a_checkpoint_reports_confidence_and_sgbm_has_none(ckpt: Path, tmp_path: Path) -> None:
     js = tmp_path / "e.json"
     r = CliRunner().invoke(app, ["eval", "synthetic", "--model", str(ckpt), "--limit", "2", "--size", "64x128",
@@ -170,15 +165,21 @@ def test_calibrated_export_maps_the_risk_in_every_runtime(ckpt: Path, tmp_path: 
     for model in (out.with_suffix(".onnx"), out.with_suffix(".pt")):
         _, cal = Predictor.from_path(model, risk=True).predict(left, right)
         np.testing.assert_allclose(cal, np.interp(raw, *table), rtol=2e-3, atol=2e-3)
-    # the fit's promise, re-measured by eval on the calibration scenes: mean risk = mean |error|
-    # (isotonic regression keeps each pooled block's mean; interpolating between knots moves it a little)
-    js = tmp_path / "cal.json"
+    # the fit's promise, re-measured by eval on the calibration scenes (synthetic scenes and as many
+    # photo pairs): pooled over both, mean risk = mean |error| (isotonic regression keeps each pooled
+    # block's mean; interpolating between block centres moves it a little)
     seed = confidence.CALIBRATION_SEED
-    r = CliRunner().invoke(app, ["eval", "synthetic", "--model", str(out.with_suffix(".pt")), "--limit", "3",
-                                 "--seed", str(seed), "--size", "256x512", "--max-disp", "64", "--json", str(js)])
-    assert r.exit_code == 0, (r.output, r.exception)
-    conf = json.loads(js.read_text())["confidence"]
-    assert conf["mean_risk_px"] == pytest.approx(conf["mean_error_px"], rel=0.05)
+    sums = {"risk": 0.0, "error": 0.0, "pixels": 0}
+    for name in ("synthetic", "photopairs"):
+        js = tmp_path / f"cal-{name}.json"
+        r = CliRunner().invoke(app, ["eval", name, "--model", str(out.with_suffix(".pt")), "--limit", "3",
+                                     "--seed", str(seed), "--size", "256x512", "--max-disp", "64", "--json", str(js)])
+        assert r.exit_code == 0, (r.output, r.exception)
+        conf = json.loads(js.read_text())["confidence"]
+        sums["risk"] += conf["mean_risk_px"] * conf["pixels"]
+        sums["error"] += conf["mean_error_px"] * conf["pixels"]
+        sums["pixels"] += conf["pixels"]
+    assert sums["risk"] / sums["pixels"] == pytest.approx(sums["error"] / sums["pixels"], rel=0.05)
 
 
 def test_infer_max_risk_writes_sparse_maps(ckpt: Path, tmp_path: Path) -> None:

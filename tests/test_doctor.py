@@ -84,7 +84,7 @@ def test_a_tiny_or_textureless_pair_is_not_called_fine(tmp_path, monkeypatch, ca
         cv2.imwrite(str(tmp_path / f"{name}.png"), np.full(shape, 128, np.uint8))
         cv2.imwrite(str(tmp_path / f"{name}_r.png"), np.full(shape, 130, np.uint8))  # two views, both without texture
         code, out, err = run_cli(monkeypatch, capsys, "doctor", str(tmp_path / f"{name}.png"), str(tmp_path / f"{name}_r.png"))
-        assert code == (1 if name == "tiny" else 0) and "Traceback" not in out + err, out + err
+        assert code == 1 and "Traceback" not in out + err, out + err  # unchecked exits 1, as a failure does
         assert "looks like a rectified" not in out  # nothing checked is not "fine"
         assert ("at least 16x16" if name == "tiny" else "could not check") in out, out
 
@@ -111,3 +111,23 @@ def test_infer_warns_on_its_first_pair_with_the_fix(tmp_path, monkeypatch, capsy
             assert len(warnings) == 1 and words in warnings[0] and "--no-check" in warnings[0], (name, extra, warnings)
     code, text, _ = run_cli(monkeypatch, capsys, "doctor", str(tmp_path / "same/l.png"), str(tmp_path / "same/r.png"))
     assert code == 1 and "identical views" in text
+
+
+def test_a_swapped_pair_with_too_few_matches_to_tell_exits_1(tmp_path, monkeypatch, capsys):
+    """Issue 53, class 11: a few textured spots on a flat scene, the views swapped. Too few matches
+    to check the order is "could not check" and exit 1 (it was exit 0, the swap unseen)."""
+    from stereorisk.matching import MIN_MATCHES, matches
+
+    from .test_bad_inputs import run_cli
+
+    rng = np.random.default_rng(3)
+    left = np.full((128, 256, 3), 128, np.uint8)
+    for y, x in ((30, 40), (90, 200)):  # two small spots: a handful of ORB features
+        left[y:y + 10, x:x + 10] = rng.integers(0, 256, (10, 10, 3), dtype=np.uint8)
+    right = np.roll(left, 6, axis=1)  # the right camera's view, given as LEFT: negative disparities
+    assert len(matches(right, left)) < MIN_MATCHES
+    fixtures.write_rgb(tmp_path / "l.png", right)
+    fixtures.write_rgb(tmp_path / "r.png", left)
+    code, out, err = run_cli(monkeypatch, capsys, "doctor", str(tmp_path / "l.png"), str(tmp_path / "r.png"))
+    flat = " ".join(out.split())
+    assert code == 1 and "could not check" in flat and "looks like a rectified" not in flat, out + err

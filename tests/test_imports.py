@@ -117,3 +117,14 @@ def test_the_runtime_imports_no_torch_at_module_level() -> None:
         f"importlib.import_module({n!r})\n" for n in names)
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr[-2000:]
+
+
+def test_predictor_is_importable_from_the_package_without_torch() -> None:
+    """``from stereorisk import Predictor`` (issue 52, point 7): lazily, with torch unimportable, and
+    ``Predictor.from_path()`` opens the shipped model."""
+    code = ("import sys; sys.modules['torch'] = None\nimport stereorisk\nassert 'stereorisk.runtime.predict' not in sys.modules\n"
+            "from stereorisk import Predictor\nassert 'Predictor' in stereorisk.__all__\n"
+            "p = Predictor.from_path()\nprint(p.info['model'])\n")
+    r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert r.stdout.strip().endswith("default.onnx")

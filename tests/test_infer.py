@@ -22,11 +22,6 @@ from . import fixtures
 
 
 @pytest.fixture(scope="module")
-def ckpt(tmp_path_factory) -> Path:
-    return fixtures.tiny_checkpoint(tmp_path_factory.mktemp("model") / "tiny.pt")
-
-
-@pytest.fixture(scope="module")
 def onnx_model(ckpt: Path) -> Path:
     r = CliRunner().invoke(app, ["export", "--onnx", "--dynamic", "--checkpoint", str(ckpt), "--height", "64",
                                  "--width", "96", "--out", str(ckpt.with_name("tiny"))])

@@ -12,12 +12,12 @@ from pathlib import Path
 import pytest
 
 tomllib = pytest.importorskip("tomllib")  # Python >= 3.11
-from packaging.markers import default_environment
-from packaging.requirements import Requirement
+from packaging.markers import default_environment  # noqa: E402 - after the tomllib skip
+from packaging.requirements import Requirement  # noqa: E402
 
-from stereorisk.runtime import devices
+from stereorisk.runtime import devices  # noqa: E402
 
-from . import fixtures
+from . import fixtures  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 SAMPLE = ROOT / "samples" / "synthetic"

@@ -11,10 +11,10 @@ import pytest
 
 pytest.importorskip("onnxruntime.quantization")
 
-from stereorisk.export.verify import GATE_INT8_BAD1, GATE_INT8_EPE, Check  # noqa: E402
+from stereorisk.export.verify import GATE_INT8_BAD1, GATE_INT8_EPE, Check
 
-from . import fixtures  # noqa: E402
-from .test_bad_inputs import run_cli  # noqa: E402
+from . import fixtures
+from .test_bad_inputs import run_cli
 
 
 def _check(bad1: float, gt_epe: float = float("nan"), ref: float = float("nan"), output: str = "disparity") -> Check:

@@ -220,7 +220,8 @@ def test_the_conformal_widths_leave_the_stated_share_outside_each_tail() -> None
 
 
 def test_a_calibrated_interval_covers_its_level_on_held_out_scenes(world, tmp_path) -> None:
-    from stereorisk.evaluation.evaluate import calibrate_interval, evaluate, open_dataset
+    from stereorisk.evaluation.calibrate import calibrate_interval
+    from stereorisk.evaluation.evaluate import evaluate, open_dataset
     from stereorisk.nn.official import load_network
 
     model, _ = load_network(world["ckpt"])
@@ -392,3 +393,65 @@ def test_every_map_comes_from_one_run_of_the_model(world, export, monkeypatch) -
     monkeypatch.setattr(ort.InferenceSession, "run", lambda self, *a, **k: runs.append(a[0]) or real(self, *a, **k))
     maps = Predictor.from_path(export, interval="auto", risk=False).predict_maps(world["left"], world["right"])
     assert set(maps) == {"disparity", "lower", "upper"} and len(runs) == 1, runs
+
+
+def _wiggly_errors(n: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """Raw risks whose expected |error| rises overall but falls over a middle stretch (2-2.6 px):
+    the isotonic fit pools that stretch into one block, as it pooled 21 of the second shipped
+    model's 64 bins."""
+    rng = np.random.default_rng(seed)
+    raw = rng.gamma(2.0, 1.2, n) + 0.5
+    mean = 0.3 * raw + np.where((raw > 2.0) & (raw < 2.6), 1.5 - 1.2 * (raw - 2.0), 0.0)
+    return raw, rng.exponential(mean)
+
+
+def test_the_risk_table_is_strictly_increasing_so_the_calibrated_risk_keeps_the_ranking() -> None:
+    from stereorisk.evaluation.confidence import apply_risk_table, fit_risk_table, isotonic
+    from stereorisk.runtime.contract import risk_table_ok
+
+    raw, err = _wiggly_errors(300_000, 12)
+    table = fit_risk_table(raw, err)
+    assert risk_table_ok(table)
+    assert np.all(np.diff(table[0]) > 0) and np.all(np.diff(table[1]) > 0)
+    # the step function it replaces: the same bins' isotonic fit has a long run of one value
+    order = np.argsort(raw)
+    step = isotonic(np.array([err[b].mean() for b in np.array_split(order, 64)]), np.ones(64))
+    assert np.max(np.unique(step, return_counts=True)[1]) >= 5
+    mapped = apply_risk_table(raw, table)
+    # the ranking is the raw risk's: the map rises wherever the raw risk does (float64; the float32
+    # maps round neighbours 1e-5 px apart together, which the 2 % rule below bounds)
+    distinct = np.unique(raw)
+    assert np.all(np.diff(np.interp(distinct, *table)) > 0)
+    # no single calibrated value holds more than 2 % of the pixels, the end blocks included
+    assert np.max(np.unique(mapped, return_counts=True)[1]) / mapped.size < 0.02
+    # the ends continue the end slopes: beyond the largest raw risk seen, still rising
+    above = apply_risk_table(np.array([raw.max(), raw.max() * 1.5]), table)
+    assert above[1] > above[0]
+
+
+def test_the_calibrated_risk_is_the_mean_error_per_decile_on_fresh_pixels() -> None:
+    """Fit on one draw, measure on another (held out): in every decile of risk the mean calibrated
+    risk is within 15 % of the mean |error| (the issue's rule), and what --max-risk T keeps has an
+    error that grows with T."""
+    from stereorisk.evaluation.confidence import apply_risk_table, fit_risk_table
+
+    def draw(seed: int) -> tuple[np.ndarray, np.ndarray]:  # a curved, heavy-tailed truth, rising in the raw risk
+        rng = np.random.default_rng(seed)
+        raw = rng.gamma(2.0, 1.2, 300_000) + 0.5
+        return raw, rng.exponential(0.05 * raw ** 2 + 0.1)
+
+    table = fit_risk_table(*draw(13))
+    raw, err = draw(14)
+    mapped = apply_risk_table(raw, table)
+    for part in np.array_split(np.argsort(mapped, kind="stable"), 10):
+        assert mapped[part].mean() == pytest.approx(err[part].mean(), rel=0.15)
+    kept = [err[mapped <= t].mean() for t in (0.5, 1.0, 2.0, 3.0)]
+    assert all(a < b for a, b in zip(kept, kept[1:])), kept
+
+
+def test_the_calibration_moved_and_its_old_path_warns() -> None:
+    from stereorisk.evaluation import calibrate as moved
+
+    with pytest.warns(DeprecationWarning, match="moved to stereorisk.evaluation.calibrate"):
+        from stereorisk.evaluation.evaluate import calibrate_interval
+    assert calibrate_interval is moved.calibrate_interval

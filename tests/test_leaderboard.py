@@ -239,3 +239,20 @@ def test_a_sparse_middlebury_map_may_hold_inf(tmp_path, monkeypatch, capsys) -> 
     with zipfile.ZipFile(tmp_path / "z.zip") as z:
         sparse = lb.parse_pfm(z.read("trainingQ/Adirondack/disp0Mine_s.pfm"))
     assert np.isinf(sparse[:, 12:]).all() and np.array_equal(sparse[:, :12], m["Adirondack"]["gt_res"][:, :12])
+
+
+@pytest.mark.parametrize("bench, tree, gt", [("middlebury", "MiddEval3", "trainingQ/Adirondack/disp0GT.pfm"),
+                                             ("eth3d", "ETH3D", "two_view_training_gt/delivery_area_1l/disp0GT.pfm")])
+def test_an_unreadable_training_ground_truth_is_one_line(trees, tmp_path, monkeypatch, capsys, bench, tree, gt) -> None:
+    """Issue 53, class 9: a truncated ``disp0GT.pfm`` under --data (a traceback before; ETH3D after an
+    OpenCV ``[ERROR]`` log line) is one line naming the file, read by our own PFM decoder."""
+    import shutil
+
+    data = tmp_path / tree
+    shutil.copytree(trees["root"] / tree, data)
+    target = data / gt
+    assert target.is_file()
+    target.write_bytes(target.read_bytes()[:40])
+    rc, text = _validate(monkeypatch, capsys, bench, trees["root"] / f"{bench}.zip", data)
+    assert rc != 0 and "Traceback" not in text and "[ERROR]" not in text, text
+    assert "disp0GT.pfm: the training ground truth cannot be read" in text, text

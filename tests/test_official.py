@@ -9,7 +9,6 @@ evaluation of the final soft-argmin from the network's last cost volume.
 from __future__ import annotations
 
 import pickle
-import sys
 
 import numpy as np
 import pytest

@@ -21,11 +21,6 @@ from . import fixtures
 EXE = Path(sys.executable).with_name("stereorisk")
 
 
-@pytest.fixture(scope="module")
-def ckpt(tmp_path_factory) -> Path:
-    return fixtures.tiny_checkpoint(tmp_path_factory.mktemp("outputs") / "tiny.pt")
-
-
 def _pair(folder: Path, name: str = "l.png") -> tuple[Path, Path]:
     img = fixtures.rgb(np.random.default_rng(0), 40, 70)
     fixtures.write_rgb(folder / name, img)

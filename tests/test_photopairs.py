@@ -9,12 +9,12 @@ import pytest
 
 pytest.importorskip("skimage")
 
-import stereorisk.data.photopairs as pp  # noqa: E402
-from stereorisk.data.mixed import MixedScenes  # noqa: E402
-from stereorisk.data.photopairs import PhotoPairConfig, PhotoStereo  # noqa: E402
-from stereorisk.data.synthetic import PHOTOS, SyntheticStereo  # noqa: E402
+import stereorisk.data.photopairs as pp
+from stereorisk.data.mixed import MixedScenes
+from stereorisk.data.photopairs import PhotoPairConfig, PhotoStereo
+from stereorisk.data.synthetic import PHOTOS, SyntheticStereo
 
-from . import fixtures  # noqa: E402
+from . import fixtures
 
 
 def test_reproducible_by_seed_and_index_with_exact_ranges() -> None:

@@ -98,7 +98,7 @@ def test_card_real_row_and_photo_training(tmp_path: Path) -> None:
     """The real-data row comes from real_row.py's JSON (two ``eval folder`` reports) as they are, a file
     of another kind is refused, and a photo-pair recipe's card says what it was trained on."""
     mc = _script()
-    report = lambda epe, share, **kw: {"metrics": {"all": {"EPE": epe, "bad-1": 20.0, "bad-2": 12.5, "bad-3": 9.0, "pixels": 10}},
+    report = lambda epe, share, **kw: {"metrics": {"all": {"EPE": epe, "bad-1": 20.0, "bad-2": 12.5, "bad-3": 9.0, "pixels": 10}},  # noqa: E731
                                        "phantoms": {"share": share, "pixels": 3}, **kw}
     path = tmp_path / "row.json"
     path.write_text(json.dumps({"model": report(2.25, 0.125), "sgbm": report(1.75, 0.0, sgbm_ranges=[80])}))

@@ -148,3 +148,30 @@ def test_bombs_and_corrupt_members_are_bounded_and_reported(tmp_path, monkeypatc
         assert not row.ok and f"{len(broken)} not" in row.detail, row.detail
         code, out, err = run_cli(monkeypatch, capsys, "validate", "kitti15", str(zpath))
         assert code == 1 and "Traceback" not in out + err
+
+
+def test_the_entry_count_is_read_from_the_end_record_before_the_directory(tmp_path, monkeypatch, capsys):
+    """Issue 53, class 9: ``zip_entry_count`` reads the end-of-central-directory record (and ZIP64's)
+    as zipfile counts, and a zip declaring 600,000 entries is refused by that count alone: its
+    central directory (here: none at all) is never parsed."""
+    import struct
+
+    from stereorisk.evaluation.submit import zip_entry_count
+
+    for n in (3, 70_000):  # 70,000 > 65,535: zipfile writes the ZIP64 records
+        path = tmp_path / f"z{n}.zip"
+        with zipfile.ZipFile(path, "w") as z:
+            for i in range(n):
+                z.writestr(f"{i}", b"")
+        with zipfile.ZipFile(path) as z:
+            assert zip_entry_count(path) == len(z.infolist()) == n
+    # a ZIP64 end record declaring 600,000 entries, a locator, a classic end record saying 0xFFFF
+    zip64_end = b"PK\x06\x06" + struct.pack("<QHHIIQQQQ", 44, 45, 45, 0, 0, 600_000, 600_000, 0, 0)
+    locator = b"PK\x06\x07" + struct.pack("<IQI", 0, 0, 1)
+    end = b"PK\x05\x06" + struct.pack("<HHHHIIH", 0, 0, 0xFFFF, 0xFFFF, 0xFFFFFFFF, 0xFFFFFFFF, 0)
+    crafted = tmp_path / "many.zip"
+    crafted.write_bytes(zip64_end + locator + end)
+    assert zip_entry_count(crafted) == 600_000
+    rc, text, err = run_cli(monkeypatch, capsys, "validate", "kitti15", str(crafted))
+    flat = " ".join((text + err).split())
+    assert rc != 0 and "600,000 entries" in flat and "Traceback" not in flat, flat

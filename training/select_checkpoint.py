@@ -23,9 +23,21 @@ import torch
 from stereorisk.nn.checkpoint import model_from_checkpoint
 
 sys.path.insert(0, __file__.rsplit("/", 1)[0])
-from range_opening import held_out_sets, measure  # noqa: E402  (the same sets and scoring as the range_opening choice)
+from range_opening import held_out_sets, measure  # (the same sets and scoring as the range_opening choice)
 
 SELECT_SEED = 2027
+
+
+def score(path: str, sets: dict[str, list[dict]]) -> dict:
+    """One checkpoint on :func:`held_out_sets`: each set's EPE, bad-3 and phantoms, the step, and the
+    two sets' mean EPE (each set weighs half)."""
+    model, ckpt = model_from_checkpoint(path)
+    model.eval()
+    row = {"checkpoint": path, "step": ckpt.get("step")}
+    for name, samples in sets.items():
+        row[name] = {m: round(v, 4) for m, v in measure(model, samples).items()}
+    row["mean_EPE"] = round((row["synthetic"]["EPE"] + row["photopairs"]["EPE"]) / 2, 4)
+    return row
 
 
 def main() -> None:
@@ -33,13 +45,7 @@ def main() -> None:
     n, paths = int(sys.argv[1]), sys.argv[2:]
     sets = held_out_sets(n, SELECT_SEED)
     for path in paths:
-        model, _ = model_from_checkpoint(path)
-        model.eval()
-        row = {"checkpoint": path}
-        for name, samples in sets.items():
-            row[name] = {m: round(v, 4) for m, v in measure(model, samples).items()}
-        row["mean_EPE"] = round((row["synthetic"]["EPE"] + row["photopairs"]["EPE"]) / 2, 4)
-        print(json.dumps(row), flush=True)
+        print(json.dumps(score(path, sets)), flush=True)
 
 
 if __name__ == "__main__":

@@ -163,6 +163,34 @@ def read_middlebury(path: Path) -> StereoCalibration:
 
 
 MAX_NESTING = 16  # a stereo calibration nests 2-3 levels; OpenCV's parsers recurse per level
+MAX_YAML_NODES = 20_000  # scalars, lists and maps: a camchain of two cameras holds ~100
+
+
+def check_yaml_events(path: Path, text: str) -> None:
+    """Refuse, before PyYAML builds anything, a document with any anchor or alias (whatever its
+    name: PyYAML's anchors may start with ``-`` and most other characters, so a text filter misses
+    some, and 1 KB of nested aliases expands to 10^9 values), more than :data:`MAX_YAML_NODES`
+    nodes or nesting deeper than :data:`MAX_NESTING`: from the parser's event stream, which
+    expands nothing."""
+    import yaml
+
+    nodes = depth = 0
+    try:
+        for event in yaml.parse(text, Loader=yaml.SafeLoader):
+            if isinstance(event, yaml.AliasEvent) or getattr(event, "anchor", None) is not None:
+                raise CalibrationError(f"{path}: holds YAML anchors or aliases (&name / *name); write the values out")
+            if isinstance(event, (yaml.ScalarEvent, yaml.SequenceStartEvent, yaml.MappingStartEvent)):
+                nodes += 1
+                if nodes > MAX_YAML_NODES:
+                    raise CalibrationError(f"{path}: more than {MAX_YAML_NODES:,} YAML values; not a calibration file")
+            if isinstance(event, (yaml.SequenceStartEvent, yaml.MappingStartEvent)):
+                depth += 1
+                if depth > MAX_NESTING:
+                    raise CalibrationError(f"{path}: nested deeper than {MAX_NESTING} levels; not a calibration file")
+            elif isinstance(event, (yaml.SequenceEndEvent, yaml.MappingEndEvent)):
+                depth -= 1
+    except yaml.YAMLError as exc:
+        raise CalibrationError(f"{path}: not valid YAML ({one_line(exc, 100)})") from None
 
 
 def check_opencv_text(path: Path, text: str) -> None:
@@ -171,7 +199,7 @@ def check_opencv_text(path: Path, text: str) -> None:
     :data:`MAX_NESTING` (indentation, brackets or XML tags)."""
     if re.search(r"<!(ENTITY|DOCTYPE)", text, flags=re.I):
         raise CalibrationError(f"{path}: holds XML entity or DOCTYPE declarations, which a calibration file never needs")
-    if re.search(r"(^|[\s:\[,-])[&*][A-Za-z0-9_]", text, flags=re.M):
+    if re.search(r"(^|[\s:\[{,-])[&*][^\s,\]}]", text, flags=re.M):  # any anchor name, not only word characters
         raise CalibrationError(f"{path}: holds YAML anchors or aliases (&name / *name); write the values out")
     depth = deepest = 0
     for token in re.finditer(r"[\[{]|[\]}]|<[A-Za-z_][^>]*?(?<!/)>|</[^>]*>", text):

@@ -66,7 +66,7 @@ def require_ray():
     """The ``ray`` module with Ray Data, or a :class:`ClusterError` saying how to install it."""
     try:
         import ray
-        import ray.data  # noqa: F401 - Ray Data is a part of ray[data]
+        import ray.data  # Ray Data is a part of ray[data]
     except ImportError:
         raise ClusterError("--ray needs Ray Data, which the base install leaves out: pip install 'stereorisk[ray]'") from None
     return ray
@@ -74,10 +74,46 @@ def require_ray():
 
 # --- where the files are: a local folder or an object-store prefix -----------------------------
 
+STORE_TIMEOUT_S = 20.0  # s: an object store that has not answered its first request by then is unreachable
+# What to check when a store does not answer, by URI scheme.
+STORE_HINTS = {"gs": "the network and Google credentials (GOOGLE_APPLICATION_CREDENTIALS, or "
+                     "'gcloud auth application-default login')",
+               "s3": "the network, the endpoint and AWS credentials (AWS_ACCESS_KEY_ID / AWS_SECRET_ACCESS_KEY or "
+                     "~/.aws, AWS_REGION)",
+               "hdfs": "the namenode address and that the cluster is reachable"}
+
+
+def _answer_within(seconds: float, fn: Callable[[], Any], root: str) -> Any:
+    """``fn()`` on a helper thread, or a one-line :class:`ClusterError` naming the URI's scheme and
+    what to check when it has not answered within ``seconds`` (pyarrow's GCS client retries an
+    unreachable store for minutes; the thread is a daemon and ends with the process)."""
+    scheme = str(root).split("://", 1)[0].lower()
+    box: dict[str, Any] = {}
+
+    def call() -> None:
+        try:
+            box["value"] = fn()
+        except BaseException as exc:  # noqa: BLE001 - handed to the caller
+            box["error"] = exc
+
+    thread = threading.Thread(target=call, name=f"{scheme}-probe", daemon=True)
+    thread.start()
+    thread.join(seconds)
+    if thread.is_alive():
+        raise ClusterError(f"{scheme}:// store {root} did not answer within {seconds:g} s; check "
+                           f"{STORE_HINTS.get(scheme, 'the network and the store endpoint')}")
+    if "error" in box:
+        exc = box["error"]
+        raise ClusterError(f"{scheme}:// store {root}: {str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__}; "
+                           f"check {STORE_HINTS.get(scheme, 'the URI, the network and the credentials')}") from None
+    return box.get("value")
+
+
 class Store:
     """A folder of outputs: a local (or shared) path, or a URI opened with :mod:`pyarrow.fs`.
 
-    ``rel`` paths are POSIX paths below the root (``seqA/0001_disp.png``)."""
+    ``rel`` paths are POSIX paths below the root (``seqA/0001_disp.png``). A URI's store must answer
+    a first request (its root's info) within :data:`STORE_TIMEOUT_S`, or it is a one-line error."""
 
     def __init__(self, root: str) -> None:
         self.root = str(root)
@@ -91,6 +127,7 @@ class Store:
                 raise ClusterError(f"{root}: pyarrow cannot open it ({str(exc).splitlines()[0]}); "
                                    "check the URI and that its file system's package is installed") from None
             self.base = self.base.rstrip("/")
+            _answer_within(STORE_TIMEOUT_S, lambda: self.fs.get_file_info(self.base), self.root)
         else:
             self.local = Path(root)
 
@@ -124,7 +161,7 @@ class Store:
         if not self.exists(rel):
             return None
         if self.local is not None:
-            data = (self.local / rel).read_bytes()[:limit + 1]
+            data = _read_regular(self.local / rel, limit + 1)
         else:
             with self.fs.open_input_stream(self.path(rel)) as f:
                 data = f.read(limit + 1)
@@ -512,9 +549,9 @@ class Manifest:
         text = store.read_text(MANIFEST)
         if text is None:
             return None
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError:
+        try:  # a manifest nests 3 levels: a deeper text is not ours (and would exhaust json's recursion)
+            data = json.loads(text) if _nesting(text) <= MAX_MANIFEST_NESTING else None
+        except (json.JSONDecodeError, RecursionError):
             data = None
         if not isinstance(data, dict) or data.get("kind") != MANIFEST_KIND or not isinstance(data.get("done"), list) \
                 or not isinstance(data.get("job"), dict):
@@ -609,6 +646,44 @@ def _leftovers(listing: set[str], targets: dict[str, dict[str, str]]) -> list[st
     return found
 
 
+MAX_MANIFEST_NESTING = 16
+ECHO_CHARS = 120  # a value from a file, echoed in a message, is cut to this
+
+
+def _nesting(text: str) -> int:
+    """The deepest bracket nesting of a JSON text (brackets inside strings count too: an upper bound)."""
+    depth = deepest = 0
+    for ch in text:
+        if ch in "[{":
+            depth += 1
+            deepest = max(deepest, depth)
+        elif ch in "]}":
+            depth -= 1
+    return deepest
+
+
+def _read_regular(path: Path, limit: int) -> bytes:
+    """At most ``limit`` bytes of ``path``, a regular file only: a link to a device (``/dev/zero``) or a
+    FIFO (which would block) is a :class:`ClusterError`; the file is opened non-blocking and checked
+    after opening, so it cannot be swapped between the check and the read."""
+    import stat
+
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except OSError as exc:
+        raise ClusterError(f"{path}: cannot be read ({exc.strerror})") from None
+    with os.fdopen(fd, "rb") as f:
+        if not stat.S_ISREG(os.fstat(fd).st_mode):
+            raise ClusterError(f"{path}: not a regular file (a device, a FIFO or a folder); not a manifest stereorisk wrote")
+        return f.read(limit)
+
+
+def _echo(value) -> str:
+    """``repr(value)`` cut to :data:`ECHO_CHARS`: a file's value in a one-line message."""
+    text = repr(value)
+    return text if len(text) <= ECHO_CHARS else text[:ECHO_CHARS] + f"... ({len(text):,} characters)"
+
+
 def _mismatch(old: dict, new: dict) -> str | None:
     for k in new:
         if old.get(k) != new[k]:
@@ -637,7 +712,7 @@ def run_on_ray(rows: list[dict], job: ClusterJob, *, address: str = "local", act
     all_targets = {k: t for r in rows for k, t in _row_targets(r).items()}
     if previous is not None and not resume and not job.force:
         raise ClusterError(f"{store.path(MANIFEST)}: an earlier --ray run's manifest ({len(previous['done'])} of "
-                           f"{previous['job'].get('pairs', '?')} pairs done); pass --resume to continue it, --force to start over, "
+                           f"{_echo(previous['job'].get('pairs', '?'))} pairs done); pass --resume to continue it, --force to start over, "
                            "or choose another --out")
     if resume:
         if previous is None:
@@ -645,7 +720,7 @@ def run_on_ray(rows: list[dict], job: ClusterJob, *, address: str = "local", act
         differs = _mismatch(previous.get("job", {}), identity)
         if differs:
             raise ClusterError(f"--resume: the run in {job.out} was another job (its {differs} differs: "
-                               f"{previous['job'].get(differs)!r} then, {identity[differs]!r} now); choose another --out")
+                               f"{_echo(previous['job'].get(differs))} then, {_echo(identity[differs])} now); choose another --out")
     elif not job.force:
         existing = [r for t in all_targets.values() for r in t.values() if r in listing]
         if existing:

@@ -14,7 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from stereorisk.matching import MAX_DY, MIN_MATCHES, gray as _gray, matches, row_offset_across  # noqa: F401 - also doctor's API
+from stereorisk.matching import MAX_DY, MIN_MATCHES, gray as _gray, matches, row_offset_across  # also doctor's API
 from stereorisk.runtime import MIN_SIZE
 
 EXPOSURE = 0.15  # relative difference of the views' mean brightness that starts to hurt matching
@@ -22,7 +22,8 @@ EXPOSURE = 0.15  # relative difference of the views' mean brightness that starts
 
 @dataclass
 class Check:
-    """One row of the report: ``status`` ``ok``, ``warn`` (works, worse) or ``fail`` (fix it first)."""
+    """One row of the report: ``status`` ``ok``, ``warn`` (works, worse), ``fail`` (fix it first) or
+    ``unchecked`` (too little evidence to tell: not a pass, so ``doctor`` exits 1 as for a failure)."""
 
     name: str
     value: str
@@ -68,8 +69,8 @@ def diagnose(left: np.ndarray, right: np.ndarray, max_disp: float = 192.0) -> li
                         "lock or match the cameras' exposure and gain" if rel > EXPOSURE else ""))
     m = matches(left, right)
     if len(m) < MIN_MATCHES:
-        # unchecked is not fine (the summary says so), but not a failure: a low-texture pair may be sound
-        checks.append(Check("matches", f"could not check: {len(m)} feature matches (at least {MIN_MATCHES} needed)", "warn",
+        # unchecked is not fine: nothing says the pair is sound (a swapped low-texture pair would pass)
+        checks.append(Check("matches", f"could not check: {len(m)} feature matches (at least {MIN_MATCHES} needed)", "unchecked",
                             "too few to check rectification, order and range: a low-texture or very different pair; "
                             "check the rig on a textured scene"))
         return checks
@@ -81,7 +82,11 @@ def diagnose(left: np.ndarray, right: np.ndarray, max_disp: float = 192.0) -> li
                         ("rectify first: calibrate the rig (stereorisk calibrate), then --rectify rig.yaml; rows must match"
                          + ("" if dy > MAX_DY else " across the whole frame (a turned camera or distortion left in)")) if bad else ""))
     rows = np.abs(m[:, 1]) <= max(MAX_DY, 2 * dy)  # the matches consistent with the rows
-    dx = m[rows, 0] if rows.sum() >= MIN_MATCHES else m[:, 0]
+    if rows.sum() < MIN_MATCHES:  # too few on the rows to tell the views' order or the range
+        checks += [Check(name, f"could not check: {int(rows.sum())} matches on the rows (at least {MIN_MATCHES} needed)",
+                         "unchecked", "rectify first, then check again") for name in ("order", "range")]
+        return checks
+    dx = m[rows, 0]
     negative = float((dx < -0.5).mean())
     swapped = negative > 0.5
     checks.append(Check("order", f"{100 * negative:.0f} % of matches with negative disparity", "fail" if swapped else "ok",

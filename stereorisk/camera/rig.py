@@ -218,6 +218,11 @@ def calibrate_rig(views: list[tuple[str, np.ndarray, np.ndarray]], board: Board,
         raise RigError(f"the {board.kind} {board.cols}x{board.rows} was found in both views of {len(found)} of "
                        f"{len(views)} pair(s); {MIN_VIEWS} are needed (check --board: a chessboard counts its inner "
                        "corners, a 10x7-square board is 9x6; show the whole board to both cameras)")
+    poses = distinct_poses([f[2] for f in found])
+    if poses < MIN_VIEWS:  # repeated views give a degenerate solve (a focal length of 1e10 px)
+        raise RigError(f"the board was found in {len(found)} pair(s) but in only {poses} distinct pose(s) ({MIN_VIEWS} "
+                       "are needed): move and tilt the board between views (nearer and farther, turned left/right "
+                       "and up/down)")
     rig = _solve(found, size)
     limit = max(OUTLIER_FACTOR * float(np.median([max(e) for e in rig.view_errors])), OUTLIER_FLOOR_PX)
     bad = [i for i, e in enumerate(rig.view_errors) if max(e) > limit]
@@ -226,6 +231,11 @@ def calibrate_rig(views: list[tuple[str, np.ndarray, np.ndarray]], board: Board,
         rig = _solve([v for i, v in enumerate(found) if i not in bad], size)
         rig.dropped = dropped
     rig.dropped = [f"{n} (board not found in both views)" for n in skipped] + rig.dropped
+    try:
+        check_rig(rig, "the calibration")
+    except RigError as exc:
+        raise RigError(f"{exc}: the views do not determine the rig; use more views with the board tilted and at "
+                       "several distances") from None
     return rig
 
 
@@ -250,6 +260,55 @@ def _solve(found: list, size: tuple[int, int]) -> RigCalibration:
                        "and at several distances")
     return RigCalibration(size, *values, rms=float(rms), views=names,
                           view_errors=[(float(a), float(b)) for a, b in np.asarray(per_view).reshape(-1, 2)])
+
+
+MAX_ROTATION_ERROR = 1e-3  # |R^T R - I|: a rotation matrix written to 6+ digits
+
+
+def check_rig(rig: RigCalibration, source: str) -> None:
+    """Hold a rig to the checks ``--calib`` applies (a one-line :class:`RigError` for the first that
+    fails): every value finite; each camera's focal lengths 1-1e6 px and its principal point near the
+    image; ``R``, ``R1``, ``R2`` rotations; a rectification that is not singular (``P1``/``P2`` with a
+    focal length) whose geometry passes :class:`~stereorisk.camera.calibration.StereoCalibration`'s
+    checks (focal, baseline 0.1 mm-100 m, principal point, doffs)."""
+    from stereorisk.camera.calibration import CalibrationError
+
+    w, h = rig.size
+    for name in ("K1", "D1", "K2", "D2", "R", "T", "R1", "R2", "P1", "P2", "Q"):
+        if not np.isfinite(np.asarray(getattr(rig, name), np.float64)).all():
+            raise RigError(f"{source}: {name} holds values that are not finite; not a calibrated rig")
+    for name in ("K1", "K2"):
+        k = getattr(rig, name)
+        if not (1.0 <= k[0, 0] <= 1e6 and 1.0 <= k[1, 1] <= 1e6):
+            raise RigError(f"{source}: {name}'s focal lengths {k[0, 0]:g}, {k[1, 1]:g} px are not a camera's "
+                           "(expected 1 to 1e6 px)")
+        if not (-w <= k[0, 2] <= 2 * w and -h <= k[1, 2] <= 2 * h):
+            raise RigError(f"{source}: {name}'s principal point ({k[0, 2]:g}, {k[1, 2]:g}) px lies far off a {w}x{h} image")
+    for name in ("R", "R1", "R2"):
+        r = np.asarray(getattr(rig, name), np.float64)
+        if np.abs(r.T @ r - np.eye(3)).max() > MAX_ROTATION_ERROR or np.linalg.det(r) <= 0:
+            raise RigError(f"{source}: {name} is not a rotation matrix (orthonormal, determinant +1)")
+    if not (1.0 <= rig.P1[0, 0] <= 1e6 and 1.0 <= rig.P2[0, 0] <= 1e6):
+        raise RigError(f"{source}: P1 / P2 have focal lengths {rig.P1[0, 0]:g} / {rig.P2[0, 0]:g} px: a singular "
+                       "rectification; not a rectified rig")
+    try:
+        rig.rectified(source)
+    except CalibrationError as exc:
+        raise RigError(str(exc)) from None
+
+
+MIN_POSE_CHANGE_PX = 2.0  # board corners that moved less than this (mean, px) between two views: one pose
+
+
+def distinct_poses(corners: list[np.ndarray]) -> int:
+    """How many of the views' board corners (``[N,2]`` px each, one camera) show a pose of their own:
+    a view whose corners lie within :data:`MIN_POSE_CHANGE_PX` (mean) of an earlier view's repeats it."""
+    kept: list[np.ndarray] = []
+    for c in corners:
+        c = np.asarray(c, np.float64).reshape(-1, 2)
+        if all(k.shape != c.shape or np.linalg.norm(k - c, axis=1).mean() > MIN_POSE_CHANGE_PX for k in kept):
+            kept.append(c)
+    return len(kept)
 
 
 def rig_yaml(rig: RigCalibration) -> str:
@@ -281,6 +340,16 @@ def write_rig(path: Path, rig: RigCalibration, exclusive: bool = True) -> Path:
 RIG_FIELDS = ("K1", "D1", "K2", "D2", "R1", "R2", "P1", "P2", "Q")
 
 
+def check_rig_size(path: Path, size: tuple[int, int]) -> None:
+    """A :class:`RigError` for a declared image size above the pixel cap every image is held to
+    (:data:`~stereorisk.io.MAX_IMAGE_PIXELS`): the rectifier's maps would be 16 bytes a pixel."""
+    from stereorisk.io import MAX_IMAGE_PIXELS
+
+    if len(size) == 2 and size[0] * size[1] > MAX_IMAGE_PIXELS:
+        raise RigError(f"{path}: declares {size[0]}x{size[1]} images, larger than the {MAX_IMAGE_PIXELS / 1e6:.0f} MP "
+                       "limit every image is held to; not a rig of a real camera")
+
+
 def read_rig(path: str | Path, size: tuple[int, int] | None = None) -> RigCalibration:
     """A rig file as :func:`write_rig` writes it (or any OpenCV YAML/XML holding ``image_width``,
     ``image_height`` and K1 D1 K2 D2 R1 R2 P1 P2 Q, e.g. from ``cv2.stereoRectify``), Kalibr's
@@ -296,20 +365,26 @@ def read_rig(path: str | Path, size: tuple[int, int] | None = None) -> RigCalibr
         text = path.read_text(errors="replace")
         check_opencv_text(path, text)  # no anchors / aliases, no deep nesting: for PyYAML too
         if is_kalibr(text):
-            return read_kalibr(path, text)
+            return _checked(read_kalibr(path, text), path)
         if is_zed(text):
-            return read_zed(path, text, size)
+            return _checked(read_zed(path, text, size), path)
         size, got = read_opencv_nodes(path, "rig file", shapes, distortions=("D1", "D2"), text=text)
     except CalibrationError as exc:
         raise RigError(str(exc)) from None
     size = size or (0, 0)
     missing = [n for n in RIG_FIELDS if got.get(n) is None]
+    check_rig_size(path, size)
     if missing or not all(0 < v <= 65536 for v in size):
         what = f"no {', '.join(missing)}" if missing else f"image size {size[0]}x{size[1]}"
         raise RigError(f"{path}: {what}; not a rectified rig (write one with 'stereorisk calibrate')")
     eye = np.eye(3)
-    return RigCalibration(size, got["K1"], got["D1"], got["K2"], got["D2"], eye, np.zeros(3), got["R1"], got["R2"],
-                          got["P1"], got["P2"], got["Q"], rms=float("nan"), views=[str(path)])
+    return _checked(RigCalibration(size, got["K1"], got["D1"], got["K2"], got["D2"], eye, np.zeros(3), got["R1"], got["R2"],
+                                   got["P1"], got["P2"], got["Q"], rms=float("nan"), views=[str(path)]), path)
+
+
+def _checked(rig: RigCalibration, path: Path) -> RigCalibration:
+    check_rig(rig, str(path))
+    return rig
 
 
 class Rectifier:
@@ -319,11 +394,20 @@ class Rectifier:
     size, the principal point and focal length of ``P1``/``P2``."""
 
     def __init__(self, rig: RigCalibration, source: str = "") -> None:
-        import cv2
-
         self.rig, self.source = rig, source or (rig.views[0] if rig.views else "the rig")
-        self.maps = [cv2.initUndistortRectifyMap(k, d, r, p, rig.size, cv2.CV_32FC1)
-                     for k, d, r, p in ((rig.K1, rig.D1, rig.R1, rig.P1), (rig.K2, rig.D2, rig.R2, rig.P2))]
+        self._maps: list | None = None
+
+    @property
+    def maps(self) -> list:
+        """The two views' remap tables (8 bytes a pixel each), built on first use: only once a pair of
+        the rig's size has come (a rig file's declared size is never allocated before it is compared)."""
+        if self._maps is None:
+            import cv2
+
+            rig = self.rig
+            self._maps = [cv2.initUndistortRectifyMap(k, d, r, p, rig.size, cv2.CV_32FC1)
+                          for k, d, r, p in ((rig.K1, rig.D1, rig.R1, rig.P1), (rig.K2, rig.D2, rig.R2, rig.P2))]
+        return self._maps
 
     def check_size(self, width: int, height: int, what: str = "the pair") -> None:
         """A :class:`RigError` when ``what`` is not of the rig's image size."""
@@ -358,8 +442,14 @@ def read_kalibr(path: Path, text: str) -> RigCalibration:
         import yaml
     except ImportError:
         raise RigError(f"{path}: reading a Kalibr camchain needs PyYAML: pip install 'stereorisk[camera]'") from None
+    from stereorisk.camera.calibration import CalibrationError, check_yaml_events
+
     try:
-        data = yaml.safe_load(text)  # plain data only (no object construction); aliases were refused before
+        check_yaml_events(path, text)  # no anchor or alias of any name, a bounded node count
+    except CalibrationError as exc:
+        raise RigError(str(exc)) from None
+    try:
+        data = yaml.safe_load(text)  # plain data only (no object construction), no aliases (checked above)
         cams = [data[k] for k in ("cam0", "cam1")]
         model = [(c.get("camera_model"), c.get("distortion_model", "none")) for c in cams]
         if any(m != "pinhole" or d not in ("radtan", "none") for m, d in model):
@@ -372,10 +462,14 @@ def read_kalibr(path: Path, text: str) -> RigCalibration:
         t = np.array(cams[1]["T_cn_cnm1"], np.float64)
     except RigError:
         raise
+    except OverflowError:  # .inf as an image size, a 400-digit focal length
+        raise RigError(f"{path}: a number too large for its field (an infinite size, a focal length beyond any float); "
+                       "not a Kalibr camchain of a real camera") from None
     except (yaml.YAMLError, KeyError, IndexError, TypeError, ValueError, AttributeError) as exc:
         raise RigError(f"{path}: not a Kalibr camchain of two pinhole cameras ({type(exc).__name__}: {str(exc)[:80]})") from None
     if sizes[0] != sizes[1] or len(sizes[0]) != 2 or not all(0 < v <= 65536 for v in sizes[0]):
         raise RigError(f"{path}: resolutions {sizes}; a stereo pair's two cameras have one image size")
+    check_rig_size(path, sizes[0])
     rigid = t.shape == (4, 4) and np.isfinite(t).all()
     r, tvec = (t[:3, :3], t[:3, 3]) if rigid else (np.eye(3), np.zeros(3))
     if not rigid or np.abs(r.T @ r - np.eye(3)).max() > 1e-3 or not 1e-4 <= np.linalg.norm(tvec) <= 100:
@@ -407,7 +501,7 @@ def read_zed(path: Path, text: str, size: tuple[int, int] | None) -> RigCalibrat
         got = f"{size[0]}x{size[1]}" if size else "no size"
         raise RigError(f"{path}: a ZED calibration holds the resolutions {known} (one view); the pair is {got}")
     res = ZED_RESOLUTIONS[tuple(size)]
-    ini = configparser.ConfigParser()
+    ini = configparser.ConfigParser(interpolation=None)  # %(name)s is text: nested references would expand without bound
     try:
         ini.read_string(text)
         cams = [ini[f"{side}_CAM_{res}"] for side in ("LEFT", "RIGHT")]
@@ -416,6 +510,8 @@ def read_zed(path: Path, text: str, size: tuple[int, int] | None) -> RigCalibrat
         st = ini["STEREO"]
         centre = np.array([float(st["baseline"]), float(st.get(f"ty_{res}", "0")), float(st.get(f"tz_{res}", "0"))]) / 1000.0
         rvec = np.array([float(st.get(f"{k}_{res}", "0")) for k in ("rx", "cv", "rz")])
+    except OverflowError:
+        raise RigError(f"{path}: a number too large for its field; not a ZED calibration of a real camera") from None
     except (configparser.Error, KeyError, ValueError) as exc:
         raise RigError(f"{path}: not a ZED calibration with a {res} section ({type(exc).__name__}: {str(exc)[:80]})") from None
     values = [*ks, *ds, centre, rvec]

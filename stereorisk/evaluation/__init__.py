@@ -1,6 +1,7 @@
 """Scoring: the benchmarks' metrics computed as their devkits do (``metrics``), evaluation of a
 model or saved maps on a dataset (``evaluate``), the risk map as a confidence: sparsification and
-calibration (``confidence``), and benchmark submissions and their validation (``submit``).
+the calibration fits (``confidence``), fitting a network's calibrations on held-out scenes
+(``calibrate``), and benchmark submissions and their validation (``submit``).
 
 May import every layer below it: ``stereorisk.camera`` (reading pairs), ``train``, ``runtime``,
 ``nn``, ``data`` and the basics. Never export or cli.

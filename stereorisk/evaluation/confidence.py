@@ -72,6 +72,7 @@ def summarise(per_image: list[dict]) -> dict:
     out["aurg"] = float(np.mean([p["aurg"] for p in per_image]))
     pixels = sum(p.get("pixels", 0) for p in per_image)
     if pixels:
+        out["pixels"] = pixels  # so that means of several sets can be pooled
         out["mean_risk_px"] = sum(p["risk_sum"] for p in per_image) / pixels
         out["mean_error_px"] = sum(p["err_sum"] for p in per_image) / pixels
     if pixels and all("kept" in p for p in per_image):  # what --max-risk T keeps, pooled over pixels
@@ -123,10 +124,22 @@ def isotonic(y: np.ndarray, w: np.ndarray) -> np.ndarray:
 
 
 def fit_risk_table(risk: np.ndarray, err: np.ndarray, knots: int = RISK_TABLE_KNOTS) -> tuple[list[float], list[float]]:
-    """A monotone map from the raw risk (px) to the expected absolute error (px): the pixels split
-    into ``knots`` equal-count bins of raw risk, each bin's mean error made non-decreasing by
-    :func:`isotonic` (weighted by its pixels); returns ``(raw, error)`` knots, ``raw`` strictly
-    increasing (each bin's mean raw risk), applied with :func:`apply_risk_table`."""
+    """A strictly increasing map from the raw risk (px) to the expected absolute error (px), so that
+    the calibrated risk ranks pixels exactly as the raw risk does; returns ``(raw, error)`` knots,
+    both strictly increasing, applied with :func:`apply_risk_table` (linear between knots).
+
+    The pixels split into ``knots`` equal-count bins of raw risk; each bin's mean error is made
+    non-decreasing by :func:`isotonic` (weighted by its pixels). Isotonic regression is a step
+    function: a run of bins it pools gets one value, and read as knots it would give every pixel
+    of that run the same calibrated risk (21 of 64 knots at one value on the second shipped model,
+    65 % of a sample pair's pixels at exactly 4.11 px). So each pooled block becomes one knot, at
+    its pixels' mean raw risk and its mean error, and the map interpolates linearly between block
+    centres (a monotone piecewise-linear fit: strictly increasing, the block means kept). Beyond the
+    first and last centres it continues with the end segments' slopes, to raw risk 0 (floored at
+    half the first value) and to twice the largest raw risk seen (capped at ``MAX_DISP_LIMIT``),
+    so the pixels of the end blocks are not all one value either."""
+    from stereorisk.runtime.contract import MAX_DISP_LIMIT
+
     ok = np.isfinite(risk) & np.isfinite(err)
     risk, err = np.asarray(risk, np.float64)[ok], np.asarray(err, np.float64)[ok]
     if risk.size < knots:
@@ -134,9 +147,23 @@ def fit_risk_table(risk: np.ndarray, err: np.ndarray, knots: int = RISK_TABLE_KN
     order = np.argsort(risk, kind="stable")
     bins = np.array_split(order, knots)
     x = np.array([risk[b].mean() for b in bins])
-    y = isotonic(np.array([err[b].mean() for b in bins]), np.array([b.size for b in bins], np.float64))
-    keep = np.concatenate([[True], np.diff(x) > 1e-6])  # ties in raw risk: one knot
-    return x[keep].tolist(), y[keep].tolist()
+    w = np.array([b.size for b in bins], np.float64)
+    y = isotonic(np.array([err[b].mean() for b in bins]), w)
+    # pooled blocks (equal values after the fit) -> one knot each, at the weighted mean raw risk
+    starts = np.flatnonzero(np.concatenate([[True], np.diff(y) > 1e-12]))
+    bx = np.add.reduceat(x * w, starts) / np.add.reduceat(w, starts)
+    by = y[starts]
+    keep = np.concatenate([[True], np.diff(bx) > 1e-6])  # ties in raw risk: one knot
+    bx, by = bx[keep], by[keep]
+    if bx.size < 2:  # the error does not grow with the raw risk anywhere: one value is all the fit can say
+        return [float(risk.min()), float(max(risk.max(), risk.min() + 1e-3))], [float(by[0])] * 2
+    lo_slope, hi_slope = (by[1] - by[0]) / (bx[1] - bx[0]), (by[-1] - by[-2]) / (bx[-1] - bx[-2])
+    if bx[0] > 1e-6:
+        bx, by = np.concatenate([[0.0], bx]), np.concatenate([[max(by[0] - lo_slope * bx[0], 0.5 * by[0])], by])
+    top = min(2.0 * float(risk.max()), MAX_DISP_LIMIT)
+    if top > bx[-1] + 1e-6:
+        bx, by = np.append(bx, top), np.append(by, min(by[-1] + hi_slope * (top - bx[-1]), MAX_DISP_LIMIT))
+    return bx.tolist(), by.tolist()
 
 
 def apply_risk_table(risk: np.ndarray, table: tuple) -> np.ndarray:

@@ -295,72 +295,6 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
     return score
 
 
-def calibrate(model, scenes: int = 64, *, risk: bool = True, interval: float | None = None,
-              seed: int = confidence.CALIBRATION_SEED, size: tuple[int, int] = (256, 512), progress=None) -> dict:
-    """Fit a network's calibrations on held-out synthetic scenes, in one pass over them: with
-    ``risk``, the risk map's (``{"risk": calibrate_risk's dict}``), with ``interval`` (a central
-    level), the interval's (``{"interval": calibrate_interval's dict}``).
-
-    ``model``: a :class:`~stereorisk.nn.model.StereoRisk` configured as it will be exported (it is
-    copied, not changed). Scenes cover the model's ``max_disp`` at ``size`` (H, W), seed
-    :data:`~stereorisk.evaluation.confidence.CALIBRATION_SEED` (no training, validation or model-card scene).
-    """
-    import copy
-
-    from stereorisk.runtime.predict import Predictor  # imports torch where the model is a checkpoint's
-
-    predictor = Predictor(copy.deepcopy(model).eval(), risk=risk, interval=interval)
-    data = open_dataset("synthetic", None, limit=scenes, seed=seed, size=size, max_disp=float(model.cfg.max_disp))
-    # the scenes scored exactly as `stereorisk eval synthetic` scores them, so eval re-measures the fit
-    pairs: list = []
-    tails: list = []
-    result = evaluate("synthetic", data, predictor=predictor, max_disp=float(model.cfg.max_disp), progress=progress,
-                      risk_pairs=pairs if risk else None, residuals=tails if interval is not None else None)
-    where = {"scenes": scenes, "seed": seed, "size": list(size)}
-    out: dict = {}
-    if risk:
-        summary = result["confidence"]
-        scale = confidence.fit_risk_scale(summary["mean_error_px"], summary["mean_risk_px"])
-        raw, err = (np.concatenate([f[i] for f in pairs]) for i in (0, 1))
-        table = confidence.fit_risk_table(raw, err)
-        out["risk"] = {"risk_scale": scale, "risk_table": [table[0], table[1]], **where,
-                       "mean_error_px": summary["mean_error_px"], "mean_risk_raw_px": summary["mean_risk_px"],
-                       "mean_risk_calibrated_px": summary["mean_risk_px"] * scale,
-                       "ause_px": summary["ause"], "aurg_px": summary["aurg"]}
-    if interval is not None:
-        raw = result["interval"]["all"]
-        down, up = (np.concatenate([r[i] for r in tails]) for i in (0, 1))
-        widths = confidence.fit_interval_scale(down, up, interval)
-        inside = float(np.mean((down <= widths[0]) & (up <= widths[1])))  # the fit's own pixels, after it
-        levels = confidence.fit_interval_levels(down, up, interval)
-        out["interval"] = {"level": float(interval), "interval_scale": list(widths), **where,
-                           "levels": [list(row) for row in levels],
-                           "raw": {k: raw[k] for k in ("coverage", "below", "above", "mean_width", "pixels")},
-                           "calibrated_coverage_on_fit": 100.0 * inside}
-    return out
-
-
-def calibrate_risk(model, scenes: int = 64, *, seed: int = confidence.CALIBRATION_SEED, size: tuple[int, int] = (256, 512),
-                   progress=None) -> dict:
-    """Fit ``risk_scale`` for a network on held-out synthetic scenes (:func:`calibrate`); returns the fit
-    and its report: the mean risk and mean absolute error before the fit (raw risk) and the mean risk
-    after, AUSE / AURG (unchanged by the scale: scaling keeps the ranking), and ``risk_table``: the
-    monotone map from raw risk to the expected absolute error on these pixels
-    (:func:`~stereorisk.evaluation.confidence.fit_risk_table`), which a runtime applies in place of the scale.
-    """
-    return calibrate(model, scenes, seed=seed, size=size, progress=progress)["risk"]
-
-
-def calibrate_interval(model, level: float = 0.9, scenes: int = 64, *, seed: int = confidence.CALIBRATION_SEED,
-                       size: tuple[int, int] = (256, 512), progress=None) -> dict:
-    """Fit the two tail widths of the central ``level`` interval (split conformal,
-    :func:`~stereorisk.evaluation.confidence.fit_interval_scale`) on held-out synthetic scenes
-    (:func:`calibrate`). Returns ``{"level", "interval_scale": [lower, upper], "scenes", "seed",
-    "size", "raw": coverage on these scenes before the fit, "calibrated_coverage_on_fit"}``.
-    """
-    return calibrate(model, scenes, risk=False, interval=level, seed=seed, size=size, progress=progress)["interval"]
-
-
 def middlebury_official(root: str | Path, resolution: str = "Q", *, predictor: Callable | None = None,
                         predictions: Path | None = None, limit: int | None = None,
                         progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
@@ -424,3 +358,19 @@ def middlebury_official(root: str | Path, resolution: str = "Q", *, predictor: C
     return {"metrics": metrics.weighted_mean(per_scene, weights), "per_scene": per_scene, "weights": weights,
             "pairs": len(per_scene), "resolution": resolution,
             "seconds_per_pair": seconds / len(per_scene) if predictor is not None else None}
+
+
+# Moved to stereorisk.evaluation.calibrate (issue 52); the old path works one more release.
+_MOVED = {"calibrate", "calibrate_risk", "calibrate_interval"}
+
+
+def __getattr__(name: str):
+    if name in _MOVED:
+        import warnings
+
+        from stereorisk.evaluation import calibrate as _calibrate
+
+        warnings.warn(f"stereorisk.evaluation.evaluate.{name} moved to stereorisk.evaluation.calibrate.{name}",
+                      DeprecationWarning, stacklevel=2)
+        return getattr(_calibrate, name)
+    raise AttributeError(f"module {__name__!r} has no attribute {name!r}")

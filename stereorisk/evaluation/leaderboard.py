@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from stereorisk.evaluation.submit import Finding, SubmissionError
+from stereorisk.evaluation.submit import Finding, SubmissionError, open_zip
 from stereorisk.io import checked_file, image_size
 from stereorisk.messages import one_line
 
@@ -246,14 +246,9 @@ def validate_zip(benchmark: str, path: Path, data: Path | None = None) -> list[F
     nothing else in the zip. Returns every :class:`~stereorisk.evaluation.submit.Finding`."""
     what = "Middlebury v3" if benchmark == "middlebury" else "ETH3D two-view"
     path = checked_file(path, MAX_ZIP_BYTES, SubmissionError, "zip file", f"any {what} submission")
-    try:
-        archive = zipfile.ZipFile(path)
-    except (zipfile.BadZipFile, OSError) as exc:
-        raise SubmissionError(f"{path}: not a readable zip ({exc}); the server rejects it") from None
+    archive = open_zip(path, MAX_LEADERBOARD_ENTRIES, what)
     findings: list[Finding] = []
     with archive:
-        if len(archive.infolist()) > 10_000:
-            raise SubmissionError(f"{path}: holds {len(archive.infolist())} entries; a {what} submission holds ~100")
         infos = [i for i in archive.infolist() if not i.is_dir()]
         names = [i.filename for i in infos]
         resolution = alg = None
@@ -358,13 +353,24 @@ def validate_zip(benchmark: str, path: Path, data: Path | None = None) -> list[F
     return findings
 
 
-def _training_gt(root: Path, benchmark: str, resolution: str | None, scene: Scene) -> np.ndarray | None:
-    """The training ground truth of ``scene`` at the submission's resolution, where the tree has it."""
-    from stereorisk.io import read_pfm
+MAX_LEADERBOARD_ENTRIES = 10_000  # a Middlebury or ETH3D submission holds ~100
 
+
+def _training_gt(root: Path, benchmark: str, resolution: str | None, scene: Scene) -> np.ndarray | None:
+    """The training ground truth of ``scene`` at the submission's resolution, where the tree has it;
+    read with :func:`parse_pfm` (our own decoder: no OpenCV log lines) at most :data:`MAX_MEMBER_BYTES`,
+    and an unreadable or truncated file is a one-line :class:`SubmissionError` naming it."""
     p = (root / f"training{resolution}" / scene.name / "disp0GT.pfm" if benchmark == "middlebury"
          else root / "two_view_training_gt" / scene.name / "disp0GT.pfm")
     if not p.is_file():
         return None
-    gt = read_pfm(p)
+    try:
+        with open(p, "rb") as f:
+            raw = f.read(MAX_MEMBER_BYTES + 1)
+        if len(raw) > MAX_MEMBER_BYTES:
+            raise ValueError(f"larger than {MAX_MEMBER_BYTES >> 20} MiB")
+        gt = parse_pfm(raw)
+    except (OSError, ValueError) as exc:
+        raise SubmissionError(f"{p}: the training ground truth cannot be read ({exc}); fix or remove it, or validate "
+                              "without --data") from None
     return np.where(np.isfinite(gt), gt, np.nan)

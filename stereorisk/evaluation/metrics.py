@@ -40,7 +40,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
-from stereorisk.holefill import is_valid_prediction, kitti_fill_holes  # noqa: F401 - also metrics' API
+from stereorisk.holefill import is_valid_prediction, kitti_fill_holes  # also metrics' API
 
 KITTI_ABS, KITTI_REL = 3.0, 0.05
 

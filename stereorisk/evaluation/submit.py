@@ -101,6 +101,45 @@ MAX_INFLATED_BYTES = 1 << 30
 MAX_MAP_PIXELS = 4096 * 4096  # a KITTI frame is 1242x375
 
 
+def zip_entry_count(path: Path) -> int:
+    """The entry count a zip declares in its end-of-central-directory record (or the ZIP64 one),
+    read from its last 64 KiB without parsing the central directory: ``zipfile`` builds every entry
+    first (600,000 members: 382 MB and 7 s before a count could refuse them). A
+    :class:`SubmissionError` where there is no such record."""
+    import struct
+
+    size = path.stat().st_size
+    with open(path, "rb") as f:
+        f.seek(max(0, size - (1 << 16) - 22))
+        tail = f.read()
+    at = tail.rfind(b"PK\x05\x06")
+    if at < 0 or len(tail) - at < 22:
+        raise SubmissionError(f"{path}: not a readable zip (no end-of-central-directory record); the server rejects it")
+    count = struct.unpack_from("<H", tail, at + 10)[0]
+    loc = at - 20  # a ZIP64 end-of-central-directory locator stands just before the record
+    if count == 0xFFFF and loc >= 0 and tail[loc:loc + 4] == b"PK\x06\x07":
+        offset = struct.unpack_from("<Q", tail, loc + 8)[0]
+        with open(path, "rb") as f:
+            f.seek(offset)
+            record = f.read(56)
+        if len(record) < 56 or record[:4] != b"PK\x06\x06":
+            raise SubmissionError(f"{path}: a ZIP64 zip whose end record is broken; the server rejects it")
+        count = struct.unpack_from("<Q", record, 32)[0]
+    return count
+
+
+def open_zip(path: Path, limit: int, what: str) -> "zipfile.ZipFile":
+    """``zipfile.ZipFile(path)`` once its declared entry count (:func:`zip_entry_count`) is at most
+    ``limit``; one-line :class:`SubmissionError` otherwise, or when it is not a readable zip."""
+    count = zip_entry_count(path)
+    if count > limit:
+        raise SubmissionError(f"{path}: holds {count:,} entries; a {what} submission holds far fewer: the server rejects it")
+    try:
+        return zipfile.ZipFile(path)
+    except (zipfile.BadZipFile, OSError) as exc:
+        raise SubmissionError(f"{path}: not a readable zip ({exc}); the server rejects it") from None
+
+
 def max_entries(bench: "Benchmark") -> int:
     """The most entries a zip may hold before its names are compared (frames, plus room for stray
     files that the report names)."""
@@ -130,10 +169,7 @@ def validate_zip(bench: Benchmark, path: Path, data: Path | None = None) -> list
     16-bit single-channel PNG per test frame, each of its test image's size (``data``: the benchmark
     root, to read the test images' sizes), no other files. Returns every finding (see :class:`Finding`)."""
     path = checked_file(path, MAX_ZIP_BYTES, SubmissionError, "zip file", f"any {bench.name} submission")
-    try:
-        archive = zipfile.ZipFile(path)
-    except (zipfile.BadZipFile, OSError) as exc:
-        raise SubmissionError(f"{path}: not a readable zip ({exc}); the server rejects it") from None
+    archive = open_zip(path, max_entries(bench), bench.name)
     names = [f"{i:06d}_10.png" for i in range(bench.count)]
     expected = {bench.member.format(name=n): n for n in names}
     sizes: dict[str, tuple[int, int]] = {}

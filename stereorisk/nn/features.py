@@ -1,4 +1,5 @@
-"""Shared feature extractor (appendix table "Network structure for feature extraction")."""
+"""Shared feature extractor (appendix table "Network structure for feature extraction"), and where
+``features`` asks for it, the frozen ImageNet backbone with its adaptor (:mod:`stereorisk.nn.backbone`)."""
 
 from __future__ import annotations
 
@@ -7,6 +8,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from stereorisk.config import ModelConfig
+from stereorisk.nn.backbone import Adaptor, FrozenLite0
 from stereorisk.nn.layers import BasicBlock, BasicConv
 
 
@@ -38,13 +40,26 @@ class SpatialPyramidPooling(nn.Module):
 
 
 class FeatureExtractor(nn.Module):
-    """ResNet + SPP; returns ``(f4, f2)``: ``[B, coarse_features, H/4, W/4]`` and ``[B, fine_features, H/2, W/2]``.
+    """Returns ``(f4, f2)``: ``[B, coarse_features, H/4, W/4]`` and ``[B, fine_features, H/2, W/2]``.
 
-    Input: normalised images ``[B,3,H,W]``.
+    Input: ImageNet-normalised images ``[B,3,H,W]``. By ``cfg.features``: ``resnet``, the paper's
+    trainable ResNet + SPP; ``lite0``, frozen EfficientNet-Lite0 stages through a trainable adaptor
+    (GraftNet's recipe); ``lite0+resnet``, the sum of both, the adaptor's outputs starting at zero
+    so that a ``resnet`` network's weights start it as that network.
     """
 
     def __init__(self, cfg: ModelConfig) -> None:
         super().__init__()
+        self.has_backbone = "lite0" in cfg.features  # frozen Lite0 stages + adaptor
+        self.has_resnet = "resnet" in cfg.features  # the paper's trainable ResNet + SPP
+        if self.has_backbone:
+            self.backbone = FrozenLite0()
+            self.adaptor = Adaptor(cfg.coarse_features, cfg.fine_features, cfg.adaptor_channels,
+                                   zero_out=self.has_resnet)
+        if self.has_resnet:
+            self._build_resnet(cfg)
+
+    def _build_resnet(self, cfg: ModelConfig) -> None:
         s = cfg.stem_channels
         c1, c2, c3, c4 = cfg.stage_channels
         b1, b2, b3, b4 = cfg.stage_blocks
@@ -73,6 +88,15 @@ class FeatureExtractor(nn.Module):
         self.fusion2 = BasicConv(c1, cfg.fine_features, relu=False, bn=False)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        if not self.has_resnet:
+            return self.adaptor(*self.backbone(x))
+        f4, f2 = self._resnet(x)
+        if self.has_backbone:
+            a4, a2 = self.adaptor(*self.backbone(x))
+            f4, f2 = f4 + a4, f2 + a2
+        return f4, f2
+
+    def _resnet(self, x: Tensor) -> tuple[Tensor, Tensor]:
         s1 = self.stage1(self.stem(x))
         s2 = self.stage2(s1)
         s4 = self.stage4(self.stage3(s2))

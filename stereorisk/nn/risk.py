@@ -509,7 +509,7 @@ class _L1Risk(torch.autograd.Function):
     """Bisection forward, implicit-function-theorem backward (no gradient through the steps)."""
 
     @staticmethod
-    def forward(ctx, prob, disp, sigma, tol, iters, kernel, solver, uniform, beta, tau=0.5):  # noqa: D401 - autograd signature
+    def forward(ctx, prob, disp, sigma, tol, iters, kernel, solver, uniform, beta, tau=0.5):  # autograd signature
         p, d = _sanitize(prob.detach(), disp.detach())
         d = _as_volume(d, p)
         y = _solve(p, d, sigma, tol, iters, kernel, solver, uniform, beta) if tau == 0.5 else \

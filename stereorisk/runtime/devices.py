@@ -243,6 +243,6 @@ def openvino_model(data: bytes, precision: str = "fp32", threads: int | None = N
         raise DeviceError("--device openvino: OpenVINO sees no CPU device; use --device cpu")
     if precision == "bf16" and not openvino_bf16_available():
         raise DeviceError("--precision bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use --precision fp32")
-    from stereorisk.runtime.ov_backend import openvino_model as build  # noqa: PLC0415 - the runner classes, when used
+    from stereorisk.runtime.ov_backend import openvino_model as build  # lazily: the runner classes, when used
 
     return build(data, precision, threads)

@@ -117,13 +117,13 @@ class Predictor:
         self.info["interval_calibrated"] = interval is not None and self.interval_scale != (1.0, 1.0)
 
     @classmethod
-    def from_path(cls, path: str | Path, *, device: str = "cpu", threads: int | None = None,
+    def from_path(cls, path: str | Path | None = None, *, device: str = "cpu", threads: int | None = None,
                   head: str | None = None, iters: int | str | None = None, solver: str | None = None,
                   kernel: str | None = None, sigma: float | None = None, tol: float | None = None,
                   beta: float | None = None, risk: bool | str = False, precision: str = "fp32",
                   max_disp: float | None = None, trust_model: bool = False, interval: float | str | None = None,
                   quantile: float | None = None) -> "Predictor":
-        """Load a model file: a ``.pt`` checkpoint from ``stereorisk train``, an official ACVNet/GwcNet
+        """Load a model file (``path``; default: the shipped model, :data:`DEFAULT_MODEL`): a ``.pt`` checkpoint from ``stereorisk train``, an official ACVNet/GwcNet
         checkpoint (``acvnet:PATH``, ``gwcnet-g:PATH``, ``gwcnet-gc:PATH``, or a bare path recognised
         from its keys; :mod:`stereorisk.nn.official`), or an exported ``.onnx`` (onnxruntime), ``.ts``
         (TorchScript) or ``.pt2`` (torch.export) from ``stereorisk export``; the word ``sgbm`` gives
@@ -162,6 +162,7 @@ class Predictor:
             raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
         head_opts = {k: v for k, v in (("head", head), ("solver", solver), ("kernel", kernel), ("sigma", sigma),
                                        ("tol", tol), ("beta", beta)) if v is not None}
+        path = DEFAULT_MODEL if path is None else path
         if str(path).lower() == SGBM_NAME:  # the classical baseline, not a file
             if head_opts or iters is not None or risk is True or quantile is not None or interval is not None:
                 raise ValueError(f"--model sgbm is OpenCV's StereoSGBM: it has no {HEAD_FLAGS}, no risk map and no "

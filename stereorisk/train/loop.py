@@ -34,7 +34,7 @@ from stereorisk.data.photopairs import PhotoStereo
 from stereorisk.data.base import Sample
 from stereorisk.train.distributed import DistContext, ResumableSampler, parameter_checksum
 from stereorisk.train.loss import stereo_loss, training_mask
-from stereorisk.nn.model import build_model
+from stereorisk.nn.model import build_model, with_features
 from stereorisk.train.recipes import RECIPES, Recipe, get_recipe
 from stereorisk.runtime import cpu_supports_bf16  # re-exported: the one bf16 capability check
 from stereorisk.train.validation import validate
@@ -152,7 +152,10 @@ def _schedule(opt: torch.optim.Optimizer, recipe: Recipe) -> torch.optim.lr_sche
 def optimisation(model: torch.nn.Module, recipe: Recipe, device: torch.device):
     """``(optimizer, scheduler, autocast dtype or None, grad scaler)`` of a recipe: AdamW, the
     OneCycle schedule, the recipe's autocast on ``device`` and a scaler that is on only for fp16."""
-    opt = torch.optim.AdamW(model.parameters(), lr=recipe.lr, weight_decay=recipe.weight_decay)
+    # Trainable parameters only: a frozen backbone's (requires_grad False) never steps. For a network
+    # without one this is every parameter, in the same order, so older optimizer states resume.
+    trainable = [p for p in model.parameters() if p.requires_grad]
+    opt = torch.optim.AdamW(trainable, lr=recipe.lr, weight_decay=recipe.weight_decay)
     amp_dtype = autocast_dtype(recipe.amp, device)
     return opt, _schedule(opt, recipe), amp_dtype, torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
 
@@ -285,9 +288,13 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
     if recipe.init and state is None:
         model, _ = model_from_checkpoint(recipe.init)
         model.configure_head(**recipe.head_settings())
+        if recipe.features and recipe.features != model.cfg.features:
+            model = with_features(model, recipe.features)
         _check_init_matches(model.cfg, recipe)
     else:
         model = build_model(recipe.preset, **recipe.head_settings(), **recipe.model_overrides())
+        if state is None:
+            model.load_pretrained_backbone()  # a new run: ImageNet weights (a resumed one has its own)
     model.activation_checkpointing = recipe.activation_checkpointing
     model = model.to(ctx.device).train()
     micro = recipe.per_device_batch(ctx.world)

@@ -38,6 +38,9 @@ class Recipe:
     # Optional changes to the preset's hypothesis grid (None: the preset's own).
     max_disp: float | None = None
     coarse_hypotheses: int | None = None
+    # The matching features (None: the preset's, "resnet"; stereorisk.config.FEATURES). With an
+    # ``init`` of other features, the network is grafted (stereorisk.nn.model.with_features).
+    features: str | None = None
     # Train the first N steps with the expectation head, then switch to ``head`` (the expectation
     # head's gradient reaches every hypothesis, the L1 risk's only those near the median, so it
     # converges faster from scratch; the calibration run in the project notes).
@@ -125,8 +128,8 @@ class Recipe:
 
     def model_overrides(self) -> dict[str, Any]:
         """Architecture fields this recipe changes in its preset (the hypothesis grid)."""
-        return {k: v for k, v in (("max_disp", self.max_disp), ("coarse_hypotheses", self.coarse_hypotheses))
-                if v is not None}
+        return {k: v for k, v in (("max_disp", self.max_disp), ("coarse_hypotheses", self.coarse_hypotheses),
+                                  ("features", self.features)) if v is not None}
 
     def head_settings(self) -> dict[str, Any]:
         """The head this recipe trains (``head`` and the kernel, sigma, beta it sets)."""
@@ -217,6 +220,23 @@ RECIPES: dict[str, Recipe] = {
                              lr=2e-4, final_lr=2e-8, pct_start=0.05, occlusion_size=(24, 80),
                              synthetic_max_disp=192.0, photo_share=0.6, zero_shot_aug=True,
                              val_every=250, ckpt_every=250, val_samples=32, workers=1, seed=3034, amp="auto"),
+    # The third campaign (issue 51): the second campaign's model (its final state, committed as
+    # training/photo-finetune/last.pt) with frozen ImageNet features grafted in (features lite0 or
+    # lite0+resnet: stereorisk.nn.model.with_features; GraftNet's recipe), trained on the same mix
+    # with the same augmentations. Why these:
+    # - init from the shipped weights wherever they fit; with lite0+resnet the network starts as the
+    #   shipped model (the adaptor's outputs start at zero);
+    # - the photo-finetune's peak lr and warm-up over 6,000 steps (~17 h alone on a 2-core AVX2
+    #   CPU), stopped early, like the second campaign, once the held-out curve is flat;
+    # - `features` is set per run (--set features=...): the ablation (training/features_ablation.py)
+    #   runs each variant for the same short schedule, and the campaign takes the winner;
+    # - a new seed: other training scenes and other held-out validation scenes than both campaigns'.
+    "backbone-finetune": Recipe(name="backbone-finetune", dataset="synthetic", preset="small", head="risk",
+                                init="training/photo-finetune/last.pt", features="lite0+resnet", steps=6_000,
+                                batch_size=4, crop=(192, 384), lr=2e-4, final_lr=2e-8, pct_start=0.05,
+                                occlusion_size=(24, 80), synthetic_max_disp=192.0, photo_share=0.6,
+                                zero_shot_aug=True, val_every=250, ckpt_every=250, val_samples=32, workers=1,
+                                seed=5051, amp="auto"),
     # Fine-tuning on a user's own data (stereorisk.data.folder: ROOT/left, right, disp; sparse
     # ground truth such as projected LiDAR works): start from a model with --init (the shipped one
     # is the small preset: --init stereorisk/models/default.pt; pass --preset paper for a paper

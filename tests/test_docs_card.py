@@ -1,0 +1,62 @@
+"""Every figure the docs quote about the shipped model is the card's (issue 51, point 6): the regions
+``docs/card_figures.py`` owns hold exactly what it makes from ``stereorisk/models/default.json``, a
+changed figure in the card makes them stale, and the ``--help`` texts that name the shipped model's
+range agree with the card."""
+
+from __future__ import annotations
+
+import copy
+import importlib.util
+import json
+import re
+from pathlib import Path
+
+from typer.testing import CliRunner
+
+from stereorisk.cli.app import app
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _figures():
+    spec = importlib.util.spec_from_file_location("card_figures", ROOT / "docs" / "card_figures.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _card() -> dict:
+    return json.loads((ROOT / "stereorisk" / "models" / "default.json").read_text())
+
+
+def test_every_card_region_of_the_docs_matches_the_card() -> None:
+    figures = _figures()
+    card = _card()
+    for rel, makers in figures.REGIONS.items():
+        text = (ROOT / rel).read_text()
+        _, changed = figures.render(text, makers, card, rel)
+        assert not changed, f"{rel}: {changed} differ from the card; run python docs/card_figures.py"
+
+
+def test_a_figure_that_differs_from_the_card_is_found() -> None:
+    figures = _figures()
+    card = _card()
+    text = (ROOT / "README.md").read_text()
+    epe = card["eval"]["rows"]["risk"]["metrics"]["all"]["EPE"]
+    assert f"{epe:.2f}" in text  # the README quotes the card's synthetic EPE
+    other = copy.deepcopy(card)
+    other["eval"]["rows"]["risk"]["metrics"]["all"]["EPE"] = epe + 0.5
+    _, changed = figures.render(text, figures.REGIONS["README.md"], other, "README.md")
+    assert changed == ["readme-accuracy"]
+    # and a region edited by hand is stale against the card it was made from
+    edited = re.sub(r"(<!-- card:readme-accuracy -->.*?)\d\.\d\d", r"\g<1>9.99", text, count=1, flags=re.S)
+    assert figures.render(edited, figures.REGIONS["README.md"], card, "README.md")[1] == ["readme-accuracy"]
+
+
+def test_help_texts_quote_the_shipped_models_range() -> None:
+    top = _card()["range_px"][1]
+    r = CliRunner().invoke(app, ["doctor", "--help"])
+    assert r.exit_code == 0
+    flat = " ".join(re.sub(r"[│╭╮╰╯─]", " ", r.output).split())  # rich wraps help inside a panel
+    quoted = re.search(r"the shipped model and the paper's: (\d+)", flat)
+    assert quoted and float(quoted.group(1)) == top, r.output
