@@ -380,7 +380,7 @@ _PT2_MEMBERS = re.compile(r"(archive_format|archive_version|byteorder|version|\.
                           r"|data/weights/(weight_\d+|model_weights_config\.json)"
                           r"|data/constants/(tensor_\d+|model_constants_config\.json))")
 # Every operator a stereorisk .pt2 calls, and nothing else: the union over the architectures (ours
-# tiny/small/paper, ACVNet, GwcNet-g/gc), heads, solvers, kernels, outputs and input dtypes that
+# tiny/small/paper with either features, ACVNet, GwcNet-g/gc), heads, solvers, kernels, outputs and input dtypes that
 # 'stereorisk export --pt2' writes (tests/test_untrusted.py re-derives it from fresh exports). Not the aten namespace:
 # that holds aten.from_file(shared=True) + aten.copy_, a write to any file the process can open.
 PT2_ATEN_OPS = frozenset((
@@ -393,7 +393,7 @@ PT2_ATEN_OPS = frozenset((
     "gather.default", "ge.Scalar", "grid_sampler.default", "gt.Scalar", "le.Scalar", "linear.default",
     "log.default", "matmul.default", "max_pool2d.default", "maximum.default", "mean.dim",
     "minimum.default", "mul.Tensor", "nan_to_num.default", "ne.Scalar", "neg.default", "ones_like.default",
-    "pad.default", "permute.default", "reciprocal.default", "relu.default", "relu_.default",
+    "pad.default", "permute.default", "reciprocal.default", "relu.default", "relu6.default", "relu_.default",
     "repeat.default", "reshape.default", "rsub.Scalar", "select.int", "sigmoid.default", "sign.default",
     "slice.Tensor", "softmax.int", "special_erfc.default", "sqrt.default", "stack.default", "sub.Tensor",
     "sum.dim_IntList", "to.dtype", "transpose.int", "unbind.int", "unsqueeze.default",

@@ -5,6 +5,7 @@ starts as the one it came from, and it exports through the gate."""
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import cv2
@@ -148,11 +149,15 @@ def lite0_ckpt(tmp_path_factory) -> Path:
 
 
 def test_a_lite0_network_exports_with_its_backbone_and_passes_the_gate(lite0_ckpt: Path, tmp_path: Path) -> None:
-    r = CliRunner().invoke(app, ["export", "--onnx", "--dynamic", "--strict", "--risk", "--checkpoint", str(lite0_ckpt),
+    """ONNX (onnxruntime and OpenVINO fp32; bf16 where the CPU has it) and torch.export, through --strict."""
+    r = CliRunner().invoke(app, ["export", "--onnx", "--pt2", "--dynamic", "--strict", "--risk", "--checkpoint", str(lite0_ckpt),
                                  "--out", str(tmp_path / "m"), "--height", "256", "--width", "256", "--iters", "11",
                                  *(["--check-bf16"] if cpu_supports_bf16() else [])])
     assert r.exit_code == 0, (r.output, r.exception)
-    # --strict fails the command when a check fails; the table's rows show OpenVINO ran the gate too
-    assert r.output.count("(openvino)") == 2 and r.output.count(" yes ") == 6, r.output
+    # --strict fails the command when a check fails; the table's rows show OpenVINO ran the gate too,
+    # and the .pt2 (whose loader allows only the operators stereorisk exports call: ReLU6 is one now)
+    verdicts = re.findall(r"│\s*(yes|NO)\s*│\s*$", r.output, flags=re.M)
+    assert verdicts and set(verdicts) == {"yes"}, r.output
+    assert r.output.count("(openvino)") == 2 and "m.pt2" in r.output, r.output
     graph = onnx.load(str(tmp_path / "m.onnx")).graph
     assert sum(n.op_type == "Conv" and any(a.name == "group" and a.i > 1 for a in n.attribute) for n in graph.node) == 5

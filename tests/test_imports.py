@@ -90,7 +90,7 @@ def test_no_import_circles_even_through_function_local_imports() -> None:
     assert "stereorisk.runtime" in known and "stereorisk.cli.app" in known
     graph = {name: imports(name, path, known) for name, path in known.items()}
     assert graph["stereorisk.nn.checkpoint"] >= {"stereorisk.nn.networks"}  # the walk sees what it should
-    assert "stereorisk.runtime.predict" in graph["stereorisk.evaluation.evaluate"]  # a function-local import counts
+    assert "stereorisk.runtime.predict" in graph["stereorisk.evaluation.calibrate"]  # a function-local import counts
     assert cycles(graph) == []
 
 

@@ -229,10 +229,10 @@ def test_shipped_model_risk_map_predicts_its_own_errors() -> None:
         # few large errors the risk map exists to flag
         low.append(float(err[r <= np.quantile(r, 0.25)].mean()))
         high.append(float(err[r >= np.quantile(r, 0.75)].mean()))
-        # the raw Laplacian risk is at least sigma (1.1 px); the calibration table maps that floor to
-        # its first knot's expected error, below which no calibrated risk goes
+        # the raw Laplacian risk is at least sigma (1.1 px); the strictly increasing calibration table
+        # maps that floor to the lowest calibrated risk there is (its knots may start below it)
         table = pred.info["risk_table"]
-        assert table[0][0] >= 1.1 - 1e-3 and (risk >= table[1][0] - 1e-6).all()
+        assert table[0][0] >= 0 and (risk >= np.interp(1.1 - 1e-3, *table) - 1e-6).all()
     # within each scene (their difficulty differs); measured: 1.08, 0.16, 0.09 px vs 7.0, 4.0, 3.9 px
     assert all(h > 3 * lo for lo, h in zip(low, high)), (low, high)
 

@@ -366,10 +366,12 @@ _MOVED = {"calibrate", "calibrate_risk", "calibrate_interval"}
 
 def __getattr__(name: str):
     if name in _MOVED:
+        import importlib
         import warnings
 
-        from stereorisk.evaluation import calibrate as _calibrate
-
+        # Looked up by name when the old attribute is read, after both modules have loaded: no import
+        # edge (calibrate imports this module), and it goes with the deprecated path next release.
+        _calibrate = importlib.import_module("stereorisk.evaluation.calibrate")
         warnings.warn(f"stereorisk.evaluation.evaluate.{name} moved to stereorisk.evaluation.calibrate.{name}",
                       DeprecationWarning, stacklevel=2)
         return getattr(_calibrate, name)

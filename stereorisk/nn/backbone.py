@@ -24,7 +24,8 @@ class FrozenLite0(nn.Module):
     """``[B,3,H,W]`` ImageNet-normalised RGB (H, W multiples of 8) -> ``(b2, b4, b8)``:
     ``[B,16,H/2,W/2]``, ``[B,24,H/4,W/4]``, ``[B,40,H/8,W/8]``.
 
-    Its parameters never train (``requires_grad`` False, and its forward runs without autograd);
+    Its parameters never train (``requires_grad`` False: with an input that needs no gradient either,
+    autograd records nothing here);
     ``train()`` leaves it in eval mode so batch norms keep ImageNet's statistics."""
 
     def __init__(self) -> None:
@@ -50,13 +51,14 @@ class FrozenLite0(nn.Module):
         self.load_state_dict({k: state[k] for k in mine}, strict=True)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        with torch.no_grad():
-            y = F.relu6(self._bn0(self._conv_stem(x)))
-            out = []
-            for i, block in enumerate(self._blocks):
-                y = block(y)
-                if i in self.ends:
-                    out.append(y)
+        # No autograd graph is built here without a no_grad block: neither the frozen parameters nor
+        # the input image require gradients (and torch.export would record a grad-mode switch).
+        y = F.relu6(self._bn0(self._conv_stem(x)))
+        out = []
+        for i, block in enumerate(self._blocks):
+            y = block(y)
+            if i in self.ends:
+                out.append(y)
         return out[0], out[1], out[2]
 
 
