@@ -66,6 +66,8 @@ def run(features: str, steps: int) -> Path:
 
 def main() -> None:
     steps, n = int(sys.argv[1]), int(sys.argv[2])
+    if not Path("runs/photos").is_dir():  # the recipe's photographs, as training/run.sh installs them on a new machine
+        subprocess.run(["bash", "training/install_photos.sh", "runs/photos"], check=True)
     finals = {f: run(f, steps) for f in VARIANTS}
     torch.set_num_threads(int(os.environ.get("THREADS", "2")))
     sets = held_out_sets(n, ABLATION_SEED)
