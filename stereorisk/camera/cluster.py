@@ -44,6 +44,7 @@ from typing import Any, Callable, Iterable
 from stereorisk.camera.infer import IMAGE_SUFFIXES, NoMorePairs, Pair, PairError, output_paths, read_pair
 from stereorisk.camera.processing import InferSettings, PairProcessor
 from stereorisk.io import MAX_FILE_BYTES, atomic_path
+from stereorisk.messages import one_line
 
 MANIFEST = "infer-manifest.json"
 MANIFEST_KIND = "stereorisk infer --ray manifest"
@@ -103,8 +104,7 @@ def _answer_within(seconds: float, fn: Callable[[], Any], root: str) -> Any:
         raise ClusterError(f"{scheme}:// store {root} did not answer within {seconds:g} s; check "
                            f"{STORE_HINTS.get(scheme, 'the network and the store endpoint')}")
     if "error" in box:
-        exc = box["error"]
-        raise ClusterError(f"{scheme}:// store {root}: {str(exc).splitlines()[0][:160] if str(exc) else type(exc).__name__}; "
+        raise ClusterError(f"{scheme}:// store {root}: {one_line(box['error'], 160)}; "
                            f"check {STORE_HINTS.get(scheme, 'the URI, the network and the credentials')}") from None
     return box.get("value")
 

@@ -119,13 +119,10 @@ def lite0_weights_file() -> Path:
 def lite0_state_dict(path: str | Path | None = None) -> dict[str, Tensor]:
     """The ImageNet state dict (efficientnet_pytorch keys), read with ``weights_only=True`` and the
     checkpoint loader's size checks; ``path`` defaults to :func:`lite0_weights_file`."""
-    from stereorisk.nn.weightfile import CheckpointError, load_weights_only
+    from stereorisk.nn.weightfile import load_weights_only  # its CheckpointError is a one-line ValueError
 
     path = Path(path) if path is not None else lite0_weights_file()
-    try:
-        state = load_weights_only(path, what="EfficientNet-Lite0 state dict")
-    except CheckpointError as exc:
-        raise ValueError(str(exc)) from None
+    state = load_weights_only(path, what="EfficientNet-Lite0 state dict")
     if not isinstance(state, dict) or not all(isinstance(v, torch.Tensor) for v in state.values()):
         raise ValueError(f"{path}: not a state dict of tensors")
     return state

@@ -244,9 +244,9 @@ def with_features(model: StereoRisk, features: str, adaptor_channels: int | None
     source, target = model.state_dict(), new.state_dict()
     dropped_resnet = "resnet" not in features
     unusable = [k for k, v in source.items() if k not in target or target[k].shape != v.shape]
-    if any(not (dropped_resnet and k.startswith("features.")) for k in unusable):
-        bad = next(k for k in unusable if not (dropped_resnet and k.startswith("features.")))
-        raise ValueError(f"tensor {bad} of the source network has no place in a features={features} network")
+    bad = [k for k in unusable if not (dropped_resnet and k.startswith("features."))]
+    if bad:
+        raise ValueError(f"tensor {bad[0]} of the source network has no place in a features={features} network")
     kept = {k: v for k, v in source.items() if k not in unusable and not k.startswith(("features.backbone.", "features.adaptor."))}
     new.load_state_dict({**target, **kept}, strict=True)
     return new
