@@ -3,8 +3,9 @@
 One module per command group (``train``, ``synthetic``, ``infer``, ``submit``, ``evaluate``, ``calibrate``,
 ``export``, ``doctor``); each command is a thin layer over a library call and imports what it needs when it
 runs, so ``stereorisk --help`` starts without torch or onnxruntime. ``main()`` maps the errors a user
-can cause to one line and a non-zero exit code; anything else is a bug and shows its traceback
-(always, or for user errors too with ``STEREORISK_DEBUG=1``).
+can cause (every :class:`~stereorisk.errors.StereoRiskError`, and the file system's) to one line and exit
+code 1; anything else is a bug in stereorisk: one line saying so and how to report it, exit code 70
+(``STEREORISK_DEBUG=1`` shows the traceback of either).
 """
 
 from __future__ import annotations
@@ -19,6 +20,8 @@ import typer
 import stereorisk
 
 from . import calibrate, doctor, evaluate, export, infer, submit, synthetic, train  # noqa: F401  (registers the commands)
+from stereorisk.errors import StereoRiskError, one_line
+
 from .common import FLAG, UserError, app, console, err_console, escape_controls, print_error, remove_created_dirs
 
 __all__ = ["UserError", "app", "main"]
@@ -63,7 +66,8 @@ def main() -> None:
 
     Exit codes: 0 success; 1 a problem with the input, the files or the device, printed as one line
     (``STEREORISK_DEBUG=1`` shows the traceback); 2 a command line that does not parse (unknown
-    option or choice, wrong type, out-of-range number; click prints the usage); 130 interrupted
+    option or choice, wrong type, out-of-range number; click prints the usage); 70 a bug in
+    stereorisk (an exception the library did not raise on purpose: one line says how to report it); 130 interrupted
     (Ctrl-C) or 143 terminated (SIGTERM), after cleaning up: no half-written file is left, training writes a
     resumable checkpoint.
     """
@@ -82,10 +86,10 @@ def main() -> None:
     _bare_ray_flag(sys.argv)
     try:
         code = _run_app()  # typer returns 130 itself after a KeyboardInterrupt
-    except UserError as exc:
+    except StereoRiskError as exc:  # the library's own errors (UserError is one): their message says what to do
         if debug:
             raise
-        print_error(str(exc))
+        print_error(one_line(exc, limit=2000))
         sys.exit(1)
     except typer.TyperException as exc:  # usage errors: click's message and usage line, exit 2
         if isinstance(getattr(exc, "message", None), str):  # it may quote a file name the user passed
@@ -104,6 +108,17 @@ def main() -> None:
         where = f" ({exc.filename})" if getattr(exc, "filename", None) else ""
         print_error(f"{exc.strerror or exc}{where}; check free space and permissions")
         sys.exit(1)
+    except MemoryError:
+        if debug:
+            raise
+        print_error("out of memory; pass smaller images (--scale), fewer pairs at once or a machine with more memory")
+        sys.exit(1)
+    except Exception as exc:  # not raised on purpose: a bug, said as one
+        if debug:
+            raise
+        print_error(f"internal error, a bug in stereorisk {stereorisk.__version__}: {type(exc).__name__}: {one_line(exc)}; "
+                    "rerun with STEREORISK_DEBUG=1 and report the command and its traceback as an issue of the stereorisk project", debug_hint=False)
+        sys.exit(70)
     if code == 130:
         err_console.print(f"{'terminated' if terminated else 'interrupted'}; nothing half-written was left behind")
         code = 143 if terminated else 130

@@ -8,12 +8,14 @@ import math
 import os
 import sys
 from pathlib import Path
-from typing import Any, Optional
+from typing import Annotated, Any, Optional
 
 import typer
 from rich.console import Console
 
-from stereorisk.config import HEADS, KERNELS  # noqa: F401 - re-exported to the commands; no torch: --help stays fast
+from stereorisk.errors import StereoRiskError
+from stereorisk.runtime import DEVICES
+from stereorisk.config import HEADS, KERNELS  # no torch: --help stays fast
 
 app = typer.Typer(
     name="stereorisk",
@@ -64,25 +66,24 @@ def styled(text: str, style: str):
     return Text(escape_controls(text), style=style)
 
 
-def print_error(message: str) -> None:
+def print_error(message: str, debug_hint: bool = True) -> None:
     """The one error line: ``error: MESSAGE  (set STEREORISK_DEBUG=1 ...)`` on stderr."""
     from rich.text import Text
 
-    err_console.print(Text.assemble(("error:", "bold red"), f" {escape_controls(message)}  (set STEREORISK_DEBUG=1 for a traceback)"))
+    hint = "  (set STEREORISK_DEBUG=1 for a traceback)" if debug_hint else ""
+    err_console.print(Text.assemble(("error:", "bold red"), f" {escape_controls(message)}{hint}"))
 
 
-class UserError(Exception):
-    """A problem with the user's input: printed as one line, exit code 1."""
+class UserError(StereoRiskError):
+    """A problem with the command line that typer cannot see (combinations, files in the way): printed
+    as one line, exit code 1, as every :class:`~stereorisk.errors.StereoRiskError` is."""
 
 
 def require_torch_for(command: str) -> None:
     """Commands that need PyTorch say which extra brings it when it is missing."""
     from stereorisk.runtime.predict import require_torch
 
-    try:
-        require_torch(f"stereorisk {command}")
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
+    require_torch(f"stereorisk {command}")  # a StereoRiskError naming the extra
 
 
 def parse_recipe_value(field_name: str, raw: str, current: Any, annotation: str = "") -> Any:
@@ -156,17 +157,13 @@ TRUST_HELP = ("Open a TorchScript .ts model, whose loading runs code from the fi
               "(.onnx and .pt2 files are checked instead).")
 
 
-def load_predictor(model: Optional[Path], device: str, threads: Optional[int], **head_options: Any):
-    """Load ``model`` (the shipped default when None) as a Predictor; user-facing errors as UserError."""
+def load_predictor(model: Optional[Path], options):
+    """Open ``model`` (the shipped default when None) with ``options`` (a PredictorOptions) as a
+    StereoModel (a StereoRiskError, printed as one line, when it cannot be opened)."""
     from stereorisk.runtime.predict import Predictor, default_model
-    from stereorisk.runtime import DeviceError
 
-    try:
-        predictor = Predictor.from_path(model if model is not None else default_model(head_options.get("precision", "fp32")), device=device,
-                                        threads=threads, **head_options)
-    except (ValueError, DeviceError) as exc:
-        raise UserError(str(exc).splitlines()[0]) from None
-    if device == "auto":  # say what auto picked
+    predictor = Predictor.from_path(model if model is not None else default_model(options.precision), options)
+    if options.device == "auto":  # say what auto picked
         err_console.print(f"running on {predictor.info.get('provider', '?')}")
     return predictor
 
@@ -190,7 +187,7 @@ _CREATED_DIRS: list[Path] = []
 def remove_created_dirs() -> None:
     """Remove the folders :func:`make_out_dir` created that are still empty (never one that existed
     before the run, nor one a file was written into)."""
-    for p in _CREATED_DIRS:
+    for p in sorted(_CREATED_DIRS, key=lambda d: len(d.parts), reverse=True):  # children before their parent
         with contextlib.suppress(OSError):  # not empty, or gone: leave it
             p.rmdir()
     _CREATED_DIRS.clear()
@@ -247,7 +244,7 @@ def iters_value(value: Optional[str]):
 
     try:
         return parse_iters(value)
-    except ValueError as exc:
+    except StereoRiskError as exc:
         raise typer.BadParameter(str(exc).replace("--iters must be", "must be")) from None
 
 
@@ -291,3 +288,40 @@ TOL_HELP = "Stopping tolerance on |G| of the adaptive bisection (--iters adaptiv
 BETA_HELP = "Huber threshold of --head huber, px (the paper's loss ablation: 1, 4, 10)."
 ITERS_HELP = ("Risk-head bisection steps of a .pt checkpoint: N, or 'adaptive' for the paper's tolerance-stopped "
               "Algorithm 1 (default: 11, the same fixed steps as an export, so a .pt and its ONNX agree).")
+THREADS_HELP = "Intra-op CPU threads, at most the CPU count (default: the runtime's)."
+
+# The options every command that runs a model shares (infer, eval, submit), declared once: a
+# parameter annotated with one of these takes the flag, its check and its help; its default is
+# the parameter's own. They become a PredictorOptions with predictor_options().
+ModelOption = Annotated[Optional[Path], typer.Option("--model", "-m", help=MODEL_HELP)]
+TrustOption = Annotated[bool, typer.Option("--trust-model", metavar=FLAG, help=TRUST_HELP)]
+DeviceOption = Annotated[str, typer.Option("--device", callback=choice(*DEVICES), help=DEVICE_HELP)]
+PrecisionOption = Annotated[str, typer.Option("--precision", callback=choice("fp32", "bf16", "int8"), help=PRECISION_HELP)]
+ThreadsOption = Annotated[Optional[int], typer.Option("--threads", callback=threads_value, help=THREADS_HELP)]
+ItersOption = Annotated[Optional[str], typer.Option("--iters", callback=iters_value, help=ITERS_HELP)]
+HeadOption = Annotated[Optional[str], typer.Option("--head", callback=choice(*HEADS), help=HEAD_HELP)]
+SolverOption = Annotated[Optional[str], typer.Option("--solver", callback=choice("bisect", "exact"), help=SOLVER_HELP)]
+KernelOption = Annotated[Optional[str], typer.Option("--kernel", callback=choice(*KERNELS), help=KERNEL_HELP)]
+SigmaOption = Annotated[Optional[float], typer.Option("--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP)]
+TolOption = Annotated[Optional[float], typer.Option("--tol", callback=number_in(1e-6, 1.0), help=TOL_HELP)]
+BetaOption = Annotated[Optional[float], typer.Option("--beta", callback=number_in(0.01, 1024.0), help=BETA_HELP)]
+
+
+def predictor_options(params: dict[str, Any], **override: Any):
+    """The :class:`~stereorisk.runtime.options.PredictorOptions` among a command's parameters
+    (``locals()`` at its start), then ``override``."""
+    from stereorisk.runtime.options import PredictorOptions
+
+    return PredictorOptions.pick(params, **override)
+
+
+def renamed(old: str, new: str, what: str):
+    """The callback of a hidden option under its old name: refused in one line naming the new one
+    (one option name, one meaning across commands)."""
+
+    def refuse(value):
+        if value is not None:
+            raise typer.BadParameter(f"{old} is now {new} ({what}); pass {new} {value}", param_hint=old)
+        return value
+
+    return refuse

@@ -10,9 +10,11 @@ import typer
 from rich.table import Table
 
 from stereorisk.evaluation.evaluate import EVAL_DATASETS
-from stereorisk.runtime import DEVICES
 
-from .common import FLAG, TRUST_HELP, HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, MAX_GENERATED_PIXELS, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, parse_size
+from stereorisk.errors import StereoRiskError, one_line
+
+from .common import FLAG, MAX_GENERATED_PIXELS, number_in, UserError, choice, command, console, err_console, load_predictor, parse_size
+from .common import BetaOption, DeviceOption, HeadOption, ItersOption, KernelOption, ModelOption, PrecisionOption, SigmaOption, SolverOption, ThreadsOption, TolOption, TrustOption, predictor_options, renamed
 
 
 def json_safe(obj: Any) -> Any:
@@ -30,13 +32,12 @@ def json_safe(obj: Any) -> Any:
 
 def _official(dataset: str, root: Optional[Path], resolution: str, model: Optional[Path], predictions: Optional[Path],
               limit: Optional[int], json_out: Optional[Path], force: bool, plots: Optional[Path], rectify: Optional[Path],
-              load: dict) -> None:
+              options) -> None:
     """``eval middlebury --official``: the v3 server's table (stereorisk.evaluation.evaluate.middlebury_official)."""
     import json
 
     from rich.progress import Progress
 
-    from stereorisk.data import DatasetLayoutError
     from stereorisk.evaluation.evaluate import middlebury_official
     from stereorisk.io import atomic_path
 
@@ -50,14 +51,13 @@ def _official(dataset: str, root: Optional[Path], resolution: str, model: Option
     if model is not None and predictions is not None:
         raise UserError("pass one of --model (run a model) or --predictions DIR (score saved maps), not both")
     try:
-        device, threads = load.pop("device"), load.pop("threads")
-        predictor = load_predictor(model, device, threads, **load) if predictions is None else None
+        predictor = load_predictor(model, options) if predictions is None else None
         with Progress(console=err_console, transient=True) as bar:
             task = bar.add_task("eval middlebury --official", total=None)
             result = middlebury_official(root, resolution, predictor=predictor, predictions=predictions, limit=limit,
                                          progress=lambda i, n: bar.update(task, completed=i, total=n))
-    except (ValueError, FileNotFoundError, DatasetLayoutError) as exc:  # SubmissionError is a ValueError
-        raise UserError(str(exc).splitlines()[0]) from None
+    except StereoRiskError as exc:  # said before the table, in one line
+        raise UserError(one_line(exc, limit=2000)) from None
     names = list(result["metrics"]["all"])
     table = Table(title=f"Middlebury v3, as the server scores it: {result['pairs']} training scenes at {resolution}, "
                         "scored at full resolution, weighted")
@@ -98,30 +98,33 @@ def _rectifier(rig_file: Path, dataset: str, ds, predictions: Optional[Path]):
 def eval_(
     dataset: str = typer.Argument(..., callback=choice(*EVAL_DATASETS), help="sceneflow | kitti15 | kitti12 | middlebury | eth3d | synthetic | photopairs (pairs made from single photographs; ROOT: a folder of more photographs) | folder (your own ROOT/left, right, disp)"),
     root: Optional[Path] = typer.Argument(None, help="Dataset root (not used by synthetic)."),
-    model: Optional[Path] = typer.Option(None, "--model", "-m", help=MODEL_HELP),
-    trust_model: bool = typer.Option(False, "--trust-model", metavar=FLAG, help=TRUST_HELP),
+    model: ModelOption = None,
+    trust_model: TrustOption = False,
     predictions: Optional[Path] = typer.Option(None, "--predictions", help="Score precomputed maps (NAME.png/.pfm/.npy or infer's NAME_disp.*) instead of a model."),
     split: Optional[str] = typer.Option(None, "--split", help="Dataset split (default: the one with ground truth)."),
-    max_disp: Optional[float] = typer.Option(None, "--max-disp", callback=number_in(1.0, 1024.0), help="SceneFlow GT cut-off / synthetic range, px (default: 192)."),
+    gt_max: Optional[float] = typer.Option(None, "--gt-max", callback=number_in(1.0, 1024.0), help="The largest ground-truth disparity scored, px (default: 192): SceneFlow's cut-off (larger ones are not scored), the synthetic scenes' range."),
+    sgbm_range: Optional[float] = typer.Option(None, "--sgbm-range", callback=number_in(1.0, 1024.0), help="--model sgbm only: its search range, px (default: fitted to each pair's feature matches)."),
+    old_max_disp: Optional[str] = typer.Option(None, "--max-disp", hidden=True, callback=renamed("--max-disp", "--gt-max", "the largest ground-truth disparity scored; SGBM's range: --sgbm-range")),
     limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Evaluate only the first N pairs (synthetic: N scenes, default 50)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write every number and the settings to this JSON file."),
-    iters: Optional[str] = typer.Option(None, "--iters", callback=iters_value, help=ITERS_HELP),
-    head: Optional[str] = typer.Option(None, "--head", callback=choice(*HEADS), help=HEAD_HELP),
-    solver: Optional[str] = typer.Option(None, "--solver", callback=choice("bisect", "exact"), help=SOLVER_HELP),
-    kernel: Optional[str] = typer.Option(None, "--kernel", callback=choice(*KERNELS), help=KERNEL_HELP),
-    sigma: Optional[float] = typer.Option(None, "--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP),
-    tol: Optional[float] = typer.Option(None, "--tol", callback=number_in(1e-6, 1.0), help=TOL_HELP),
-    beta: Optional[float] = typer.Option(None, "--beta", callback=number_in(0.01, 1024.0), help=BETA_HELP),
+    iters: ItersOption = None,
+    head: HeadOption = None,
+    solver: SolverOption = None,
+    kernel: KernelOption = None,
+    sigma: SigmaOption = None,
+    tol: TolOption = None,
+    beta: BetaOption = None,
     pass_: str = typer.Option("clean", "--pass", help="SceneFlow: rendering pass, clean | final (motion blur, defocus, noise; what most comparisons report) | both."),
     resolution: str = typer.Option("Q", "--resolution", callback=choice("F", "H", "Q"), help="Middlebury resolution: F, H or Q."),
     seed: int = typer.Option(2026, "--seed", help="Synthetic: scene seed (held out from training seeds)."),
     size: str = typer.Option("256x512", "--size", help="Synthetic: image size HEIGHTxWIDTH."),
-    device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
-    precision: str = typer.Option("fp32", "--precision", callback=choice("fp32", "bf16", "int8"), help=PRECISION_HELP),
+    textures: str = typer.Option("photos", "--textures", callback=choice("photos", "procedural"), help="Synthetic: photos (scikit-image's photographs as textures, as the model card's scenes; needs scikit-image) or procedural (no scikit-image: other scenes, other scores)."),
+    device: DeviceOption = "auto",
+    precision: PrecisionOption = "fp32",
     interval: Optional[float] = typer.Option(None, "--interval", callback=number_in(0.01, 0.99), help="Also score the density's central interval of this level (e.g. 0.9): the share of ground truth inside it and its mean width, All / Noc / by disparity band (a .pt checkpoint, or an export serving that level); with --plots, a reliability diagram over the levels its calibration tabulates."),
     plots: Optional[Path] = typer.Option(None, "--plots", help="Write the risk map's sparsification curves and a reliability diagram (the interval's stated level against the share of ground truth inside, the risk against the error it states) as PNGs into this folder."),
     force: bool = typer.Option(False, "--force", metavar=FLAG, help="Overwrite an existing --json file (and plot)."),
-    threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
+    threads: ThreadsOption = None,
     official: bool = typer.Option(False, "--official", metavar=FLAG, help="middlebury: score as the v3 server does: the maps at --resolution upsampled to full resolution by the SDK's rules and scored against ROOT/trainingF's ground truth (bad-0.5/1/2/4 with invalid pixels bad, invalid %, avgerr, rms, A50-A99, noc and all), the table's weighted average."),
     rectify: Optional[Path] = typer.Option(None, "--rectify", help="eval folder: ROOT/left and right are raw views of this rig (stereorisk calibrate's YAML, Kalibr's camchain.yaml, a ZED SN*.conf): each pair is undistorted and rectified before the model runs; ROOT/disp must be in the rectified left view's frame."),
 ) -> None:
@@ -145,7 +148,6 @@ def eval_(
 
     from rich.progress import Progress
 
-    from stereorisk.data import DatasetLayoutError
     from stereorisk.data.sceneflow import PASS_FOLDERS
     from stereorisk.evaluation.evaluate import evaluate, open_dataset
 
@@ -173,20 +175,16 @@ def eval_(
             raise UserError("--plots draws the risk map's sparsification; --model sgbm has no risk map")
     if official:
         return _official(dataset, root, resolution, model, predictions, limit, json_out, force, plots, rectify,
-                         dict(device=device, threads=threads, trust_model=trust_model, precision=precision, head=head, iters=iters,
-                              solver=solver, kernel=kernel, sigma=sigma, tol=tol, beta=beta))
-    cut = max_disp if max_disp is not None else 192.0
+                         predictor_options(locals(), interval=None, max_disp=sgbm_range))
+    cut = gt_max if gt_max is not None else 192.0
     try:
         ds = open_dataset(dataset, root, split=split, max_disp=cut, resolution=resolution, limit=limit, seed=seed,
-                          size=parse_size(size, "--size", MAX_GENERATED_PIXELS, min_side=16), sceneflow_pass=pass_)
+                          size=parse_size(size, "--size", MAX_GENERATED_PIXELS, min_side=16), sceneflow_pass=pass_,
+                          photos=textures == "photos")
         if rectify is not None:
             ds.transform = _rectifier(rectify, dataset, ds, predictions)
-        predictor = load_predictor(model, device, threads, trust_model=trust_model, precision=precision, head=head, iters=iters, solver=solver,
-                                   kernel=kernel, sigma=sigma, tol=tol, beta=beta, risk="auto",
-                                   **({"interval": interval} if interval is not None else {}),
-                                   # --max-disp also fixes SGBM's search range (default: fitted to each pair)
-                                   **({"max_disp": max_disp} if max_disp is not None and str(model).lower() == "sgbm" else {})
-                                   ) if predictions is None else None
+        options = predictor_options(locals(), risk="auto", max_disp=sgbm_range)
+        predictor = load_predictor(model, options) if predictions is None else None
         if predictions is not None and not predictions.is_dir():
             raise UserError(f"--predictions {predictions}: not a folder")
         counting = contextlib.nullcontext(None)
@@ -200,8 +198,8 @@ def eval_(
                               progress=lambda i, n: bar.update(task, completed=i))
         if counts is not None and counts.pixels:
             result["iterations"] = {"mean": counts.mean, "max": counts.max, "pixel_solves": counts.pixels}
-    except (ValueError, FileNotFoundError, DatasetLayoutError) as exc:
-        raise UserError(str(exc).splitlines()[0]) from None
+    except StereoRiskError as exc:
+        raise UserError(one_line(exc, limit=2000)) from None
     settings = {"dataset": dataset, "root": str(root) if root else None, "split": split, "max_disp": cut,
                 "rectify": str(rectify) if rectify else None,
                 "model": str(model) if model else None, "predictions": str(predictions) if predictions else None}
@@ -209,7 +207,7 @@ def eval_(
         settings.update({k: predictor.info.get(k) for k in ("arch", "preset", "head", "iters", "solver", "kernel", "sigma", "tol", "beta",
                                                             "recipe", "step", "provider")})
     if dataset in ("synthetic", "photopairs"):
-        settings.update({"seed": seed, "size": size})
+        settings.update({"seed": seed, "size": size, **({"textures": textures} if dataset == "synthetic" else {})})
     if dataset == "sceneflow":
         settings["pass"] = pass_
     table = Table(title=f"{dataset} ({result['pairs']} pairs)")
@@ -238,8 +236,8 @@ def eval_(
                      f"EPE {m['EPE']:.3f} px, bad-3 {m['bad-3']:.3f} % on them")
     if extra:
         console.print(", ".join(extra))
-    if predictor is not None and hasattr(predictor, "describe_ranges"):  # SGBM: the ranges it searched
-        console.print(predictor.describe_ranges())
+    if predictor is not None and predictor.describe():  # SGBM: the ranges it searched
+        console.print(predictor.describe())
         result["sgbm_ranges"] = list(predictor.ranges)
     for region, bands in result.get("bands", {}).items():
         bt = Table(title=f"by ground-truth disparity (px; {region.capitalize() if region != 'noc' else 'Noc'} pixels, pooled)")
@@ -299,7 +297,7 @@ def eval_(
             plot_reliability(cover["levels"] if cover else None, conf.get("reliability") if conf else None,
                              reliability_path, f"{dataset}: reliability ({result['pairs']} pairs)", exclusive=not force)
             console.print(f"wrote {reliability_path}")
-        except ValueError as exc:
+        except StereoRiskError as exc:
             raise UserError(str(exc)) from None
     if json_out is not None:
         from stereorisk.io import atomic_path

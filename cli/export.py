@@ -8,7 +8,8 @@ from typing import Optional
 import typer
 from rich.table import Table
 
-from .common import FLAG, KERNEL_HELP, KERNELS, SIGMA_HELP, HEADS, BETA_HELP, UserError, choice, command, console, err_console, number_in, require_torch_for, styled
+from .common import FLAG, HEADS, UserError, choice, command, console, err_console, number_in, require_torch_for, styled
+from .common import BetaOption, KernelOption, SigmaOption
 
 
 @command("export")
@@ -28,9 +29,9 @@ def export_(
     input_dtype: str = typer.Option("float32", "--input-dtype", callback=choice("float32", "uint8"), help="Input tensor type: float32 or uint8 (both 0-255)."),
     head: Optional[str] = typer.Option(None, "--head", callback=choice(*HEADS), help="Override the checkpoint's head: risk, huber (--beta) or expectation."),
     solver: str = typer.Option("bisect", "--solver", callback=choice("bisect", "exact"), help="L1-risk solver: bisect (--iters unrolled steps, the paper's) or exact (closed form)."),
-    kernel: Optional[str] = typer.Option(None, "--kernel", callback=choice(*KERNELS), help=KERNEL_HELP),
-    sigma: Optional[float] = typer.Option(None, "--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP),
-    beta: Optional[float] = typer.Option(None, "--beta", callback=number_in(0.01, 1024.0), help=BETA_HELP),
+    kernel: KernelOption = None,
+    sigma: SigmaOption = None,
+    beta: BetaOption = None,
     range_opening: Optional[int] = typer.Option(None, "--range-opening", min=1, max=15, help="Refined range from the coarse map's grey opening and closing with this odd square (1/2-res px; 1: off, as trained): coarse outliers smaller than it no longer stretch their neighbours' ranges (fewer phantom near points; docs/network.md). Stored in the export's config and in --weights."),
     fp16: bool = typer.Option(False, "--fp16", metavar=FLAG, help="ONNX in fp16 for the CUDA provider (sampling, softmax and risk head stay fp32); writes NAME-fp16.onnx."),
     risk: bool = typer.Option(False, "--risk", metavar=FLAG, help="Second output 'risk' (B x H x W): the refined stage's minimum L1 risk per pixel (px; a confidence map)."),
@@ -62,7 +63,6 @@ def export_(
       stereorisk export --onnx --dynamic --interval 0.9 --calibrate-interval 64 --checkpoint runs/demo/last.pt   (calibrated 90 % intervals)
     """
     require_torch_for("export")
-    from stereorisk.nn.checkpoint import CheckpointError
     from stereorisk.export import (GATE_BF16_BAD1, GATE_BF16_EPE, GATE_FP16_BAD1, GATE_INT8_BAD1, GATE_INT8_EPE, GATE_P999, ExportError,
                                    ExportOptions, export_checkpoint)
 
@@ -75,8 +75,6 @@ def export_(
         result = export_checkpoint(checkpoint, options, progress=lambda msg: err_console.print(msg))
     except ExportError as exc:
         raise UserError(f"export failed: {exc}") from None
-    except (CheckpointError, ValueError) as exc:
-        raise UserError(str(exc).splitlines()[0]) from None
     except OSError as exc:
         raise UserError(f"cannot write the export ({exc.strerror or exc}): choose a writable --out") from None
     if result.calibration is not None:
@@ -202,15 +200,11 @@ def benchmark(
     if checkpoint is not None and len(names) > 1:
         raise UserError("--checkpoint fixes the weights (and so the preset): pass one preset with it")
     if checkpoint is not None:  # before minutes of exporting: a file that is not a checkpoint is one line
-        from stereorisk.nn.checkpoint import CheckpointError
         from stereorisk.nn.official import load_network
         from stereorisk.runtime.predict import split_model_spec
 
         arch, path = split_model_spec(checkpoint)
-        try:
-            load_network(path, arch)
-        except CheckpointError as exc:
-            raise UserError(str(exc).splitlines()[0]) from None
+        load_network(path, arch)  # a CheckpointError before minutes of timing
     taken = [p for p in (json_out, markdown_out) if p is not None and p.exists()]
     if taken:  # before minutes of timing
         raise UserError(f"{taken[0]} exists already; remove it or choose another file")

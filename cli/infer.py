@@ -8,29 +8,31 @@ from typing import Optional
 import numpy as np
 import typer
 
-from stereorisk.runtime import DEVICES
 
-from .common import FLAG, TRUST_HELP, HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, make_out_dir, parse_formats
+from stereorisk.errors import StereoRiskError
+
+from .common import FLAG, number_in, UserError, command, console, err_console, load_predictor, make_out_dir, parse_formats
+from .common import BetaOption, DeviceOption, HeadOption, ItersOption, KernelOption, ModelOption, PrecisionOption, SigmaOption, SolverOption, ThreadsOption, TolOption, TrustOption, predictor_options, renamed
 
 
 @command()
 def infer(
     left: str = typer.Argument(..., help="Left image, a folder of left images, a quoted glob such as 'seq/left/*.png', or a video (.mp4, .avi, .mov, .mkv)."),
     right: Optional[str] = typer.Argument(None, help="Right image / folder / glob (paired with the left by file name; globs by relative path) or video; none with --sbs."),
-    model: Optional[Path] = typer.Option(None, "--model", "-m", help=MODEL_HELP),
-    trust_model: bool = typer.Option(False, "--trust-model", metavar=FLAG, help=TRUST_HELP),
+    model: ModelOption = None,
+    trust_model: TrustOption = False,
     out: str = typer.Option("disparity", "--out", "-o", help="Output folder (with --ray also a URI: s3://, gs://, file://)."),
     format_: list[str] = typer.Option(["png16", "color"], "--format", "-f", help="png16, pfm, npy, color, risk, interval, depth, ply (comma-separated or repeated; depth and ply need --calib)."),
-    device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
-    precision: str = typer.Option("fp32", "--precision", callback=choice("fp32", "bf16", "int8"), help=PRECISION_HELP),
-    iters: Optional[str] = typer.Option(None, "--iters", callback=iters_value, help=ITERS_HELP),
-    head: Optional[str] = typer.Option(None, "--head", callback=choice(*HEADS), help=HEAD_HELP),
-    solver: Optional[str] = typer.Option(None, "--solver", callback=choice("bisect", "exact"), help=SOLVER_HELP),
-    kernel: Optional[str] = typer.Option(None, "--kernel", callback=choice(*KERNELS), help=KERNEL_HELP),
-    sigma: Optional[float] = typer.Option(None, "--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP),
-    tol: Optional[float] = typer.Option(None, "--tol", callback=number_in(1e-6, 1.0), help=TOL_HELP),
-    beta: Optional[float] = typer.Option(None, "--beta", callback=number_in(0.01, 1024.0), help=BETA_HELP),
-    threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
+    device: DeviceOption = "auto",
+    precision: PrecisionOption = "fp32",
+    iters: ItersOption = None,
+    head: HeadOption = None,
+    solver: SolverOption = None,
+    kernel: KernelOption = None,
+    sigma: SigmaOption = None,
+    tol: TolOption = None,
+    beta: BetaOption = None,
+    threads: ThreadsOption = None,
     color_max: Optional[float] = typer.Option(None, "--color-max", callback=number_in(1.0, 1024.0), help="Disparity (px) drawn white in color maps (default: each frame's 99th percentile, so that a few outliers cannot set the scale; with --video the model's range, for every frame)."),
     swap: bool = typer.Option(False, "--swap", metavar=FLAG, help="The views are swapped (stereorisk doctor says so): LEFT holds the right camera's images; outputs keep LEFT's names."),
     scale: float = typer.Option(1.0, "--scale", callback=number_in(0.05, 1.0), help="Run the model on the pair downscaled by this factor (for disparities beyond its range; stereorisk doctor suggests one); maps come back at the input size in its pixels."),
@@ -44,7 +46,8 @@ def infer(
     max_risk: Optional[float] = typer.Option(None, "--max-risk", callback=number_in(0.0, 1024.0), help="Sparse maps: pixels whose risk (expected |error|, px) is above this are invalid (0 in KITTI PNG, NaN in PFM/NPY); prints the density."),
     quantile: Optional[float] = typer.Option(None, "--quantile", callback=number_in(0.001, 0.999), help="Write the density's TAU-quantile as the disparity instead of its median (e.g. 0.9: the near side, for obstacle avoidance; an export needs it among the ends of the intervals it serves)."),
     interval: Optional[float] = typer.Option(None, "--interval", callback=number_in(0.01, 0.99), help="Central level of --format interval (default 0.9, or the export's own; a calibrated export also serves the levels of its calibration table: 0.5, 0.6, 0.7, 0.8, 0.95, 0.99)."),
-    max_disp: Optional[float] = typer.Option(None, "--max-disp", callback=number_in(1.0, 1024.0), help="--model sgbm only: its search range, px (default: fitted to each pair's feature matches)."),
+    sgbm_range: Optional[float] = typer.Option(None, "--sgbm-range", callback=number_in(1.0, 1024.0), help="--model sgbm only: its search range, px (default: fitted to each pair's feature matches)."),
+    old_max_disp: Optional[str] = typer.Option(None, "--max-disp", hidden=True, callback=renamed("--max-disp", "--sgbm-range", "SGBM's search range")),
     no_check: bool = typer.Option(False, "--no-check", metavar=FLAG, help="Skip the checks run on the first pair (swapped views, rows not rectified, disparities beyond the model's range, gray input, identical views), which warn with the fix."),
     force: bool = typer.Option(False, "--force", metavar=FLAG, help="Overwrite existing output files."),
     ray: Optional[str] = typer.Option(None, "--ray", metavar="[ADDRESS]", help="Run on Ray Data (the ray extra of the install): an actor pool of models over the pairs, the same files as a local run. ADDRESS: local (a Ray instance on this machine; the default of a bare --ray), auto (the cluster this machine belongs to) or ray://HOST:10001. LEFT, RIGHT and --out may then be URIs (s3://, gs://, file://)."),
@@ -88,12 +91,11 @@ def infer(
     """
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from stereorisk.camera.calibration import CalibrationError, read_calibration
-    from stereorisk.camera.infer import GEOMETRY_FORMATS, Pair, PairError, check_targets, find_pairs, output_paths, run_pairs
+    from stereorisk.camera.calibration import read_calibration
+    from stereorisk.camera.infer import GEOMETRY_FORMATS, Pair, check_targets, find_pairs, output_paths, run_pairs
     from stereorisk.camera.processing import InferSettings, PairProcessor
-    from stereorisk.io import ImageReadError
 
-    from stereorisk.camera.video import ColourVideo, VideoError, is_video, video_pairs
+    from stereorisk.camera.video import ColourVideo, is_video, video_pairs
 
     formats = parse_formats(format_)
     from stereorisk.camera.cluster import is_uri
@@ -134,33 +136,28 @@ def infer(
         targets = {p: output_paths(p, out_dir or Path("."), formats) for p in pairs}
         if not uris:  # --ray: the run checks existing outputs itself (its manifest knows what --resume may keep)
             check_targets(pairs, targets, force or ray is not None)
-    except (PairError, VideoError) as exc:
+    except StereoRiskError as exc:  # PairError, VideoError
         raise UserError(str(exc)) from None
     rectifier = None
     if rectify is not None:
-        from stereorisk.camera.rig import Rectifier, RigError, read_rig
+        from stereorisk.camera.rig import Rectifier, read_rig
 
         if swap:
             raise UserError("--rectify knows which camera is which from the rig: pass the left camera's views first, "
                             "without --swap")
         if calib is not None and calib.resolve() != rectify.resolve():
             raise UserError(f"--rectify {rectify} gives the rectified views' calibration too; drop --calib {calib}")
-        try:  # at the first pair's size (a ZED file holds one calibration per resolution)
-            rectifier = Rectifier(read_rig(rectify, size=_first_size(pairs[0], load is not None, sbs)), str(rectify))
-        except (RigError, CalibrationError, ValueError) as exc:  # CalibrationError: a baseline no rig has
-            raise UserError(str(exc).splitlines()[0]) from None
+        # at the first pair's size (a ZED file holds one calibration per resolution)
+        rectifier = Rectifier(read_rig(rectify, size=_first_size(pairs[0], load is not None, sbs)), str(rectify))
     if wants_geometry and calib is None and rectifier is None:
         raise UserError(f"--format {','.join(wants_geometry)} needs the pair's calibration: pass --calib FILE")
     if calib is not None and not wants_geometry:
         raise UserError("--calib is used by --format depth and ply; add one of them")
-    try:
-        if rectifier is not None:  # depth from the rectified views' P1/P2
-            calibration = rectifier.rig.rectified(str(rectify)) if wants_geometry else None
-            calib = rectify if wants_geometry else None
-        else:
-            calibration = read_calibration(calib) if calib is not None else None
-    except CalibrationError as exc:
-        raise UserError(str(exc)) from None
+    if rectifier is not None:  # depth from the rectified views' P1/P2
+        calibration = rectifier.rig.rectified(str(rectify)) if wants_geometry else None
+        calib = rectify if wants_geometry else None
+    else:
+        calibration = read_calibration(calib) if calib is not None else None
     if calibration is not None:  # what was read, so a wrong file shows before the run, not in the depth
         console.print(f"calibration {calib}: f {calibration.f:.1f} px, baseline {calibration.baseline:.4f} m, "
                       f"doffs {calibration.doffs:.2f} px, principal point ({calibration.cx:.1f}, {calibration.cy:.1f})"
@@ -175,7 +172,7 @@ def infer(
                     calibration.check_size(w, h, str(pair.left))
                 if rectifier is not None:
                     rectifier.check_size(w, h, str(pair.left))
-        except ValueError as exc:  # ImageReadError, CalibrationError, RigError, sizes that differ
+        except StereoRiskError as exc:  # ImageReadError, CalibrationError, RigError, sizes that differ
             raise UserError(f"{pair.left.name}: {exc}" if "differ in size" in str(exc) else str(exc)) from None
     if interval is not None and "interval" not in formats:
         raise UserError("--interval sets the level of --format interval; add it (e.g. --format png16,interval)")
@@ -188,12 +185,10 @@ def infer(
     if rectifier is not None and frame_note.exists() and not force:
         raise UserError(f"{frame_note} exists already (an earlier --rectify run); pass --force or choose another --out")
     needs_risk = "risk" in formats or max_risk is not None
-    options = dict(trust_model=trust_model, precision=precision, iters=iters, head=head, solver=solver, kernel=kernel, sigma=sigma,
-                   tol=tol, beta=beta, risk=needs_risk, max_disp=max_disp, quantile=quantile,
-                   interval=(interval or "auto") if wants_interval else None)
+    options = predictor_options(locals(), max_disp=sgbm_range, risk=needs_risk, interval=(interval or "auto") if wants_interval else None)
     # --ray: this process only checks the model and the first pair; the actors run it where the GPUs are
-    predictor = load_predictor(model, "cpu" if ray is not None and device in ("cuda", "tensorrt") else device, threads, **options)
-    if wants_interval and getattr(predictor, "interval", None) is None:
+    predictor = load_predictor(model, options.with_(device="cpu") if ray is not None and device in ("cuda", "tensorrt") else options)
+    if wants_interval and predictor.interval is None:
         raise UserError(f"--format interval: {Path(str(predictor.info.get('model'))).name} has no interval outputs; re-export "
                         "it with 'stereorisk export --interval 0.9' or pass its .pt checkpoint")
     provider = predictor.info.get("provider", "?")
@@ -218,7 +213,7 @@ def infer(
         else:
             rows = image_rows(remote_pairs if remote_pairs is not None else pairs, formats)
         del predictor, processor  # the actors hold their own
-        job = ClusterJob(str(model) if model is not None else None, {"device": device, "threads": threads, **options},
+        job = ClusterJob(str(model) if model is not None else None, options.as_dict(),
                          settings, out, force, calibration, rectifier)
         _run_on_ray(rows, job, ray, ray_actors, ray_cpus_per_actor, resume)
         if rectifier is not None and out_dir is not None:
@@ -244,8 +239,6 @@ def infer(
         if movie is not None:
             movie.close()
             movie = None
-    except (ImageReadError, ValueError) as exc:  # CalibrationError (a size mismatch), VideoError: ValueErrors
-        raise UserError(str(exc).splitlines()[0]) from None
     except FileExistsError as exc:
         if "symbolic link" in str(exc.strerror):
             raise UserError(f"{exc.filename}: {exc.strerror}; remove it or choose another --out") from None
@@ -289,8 +282,8 @@ def infer(
         console.print(f"interval: the density's central {predictor.interval:g} (quantiles {0.5 * (1 - predictor.interval):g}"
                       f"-{0.5 * (1 + predictor.interval):g}), raw")
     console.print(f"{stats.frames} frame(s), {stats.ms_per_frame:.0f} ms/frame, {provider}")
-    if hasattr(predictor, "describe_ranges"):  # SGBM: the range it searched
-        console.print(predictor.describe_ranges())
+    if predictor.describe():  # SGBM: the range it searched
+        console.print(predictor.describe())
 
 
 def _write_frame_note(frame_note: Path, rectify: Path, rig, force: bool) -> None:
@@ -367,27 +360,23 @@ def _warn_first_pair(pair, predictor, rectifier, swap: bool, scale: float, sbs: 
     from stereorisk.camera.infer import read_pair, scaled_size
     from stereorisk.camera.video import first_frame
 
-    fits = getattr(predictor, "check_size", None)  # never decode a pair the model cannot take
+    fits = predictor.check_size  # never decode a pair the model cannot take
     try:
         if sbs is None:
-            left, right = read_pair(pair, None if fits is None else lambda h, w: fits(*scaled_size(h, w, scale)))
+            left, right = read_pair(pair, lambda h, w: fits(*scaled_size(h, w, scale)))
         else:
-            if fits is not None:
-                w, h = _first_size(pair, True, sbs)
-                fits(*scaled_size(h, w, scale))
+            w, h = _first_size(pair, True, sbs)
+            fits(*scaled_size(h, w, scale))
             left, right = first_frame(pair.left, None if sbs else pair.right, sbs)
-    except ValueError:
+    except StereoRiskError:
         return  # the run itself says what is wrong with the pair, in one line
     if rectifier is not None:
         left, right = rectifier(left, right)
     if swap:
         left, right = right, left
-    # the model's range at the input's resolution (SGBM fits its own to each pair unless --max-disp fixes it)
-    if hasattr(predictor, "describe_ranges"):
-        top = getattr(predictor, "max_disp", None)
-        limit = float("inf") if top is None else float(top) / scale
-    else:
-        limit = float(predictor.info.get("max_disp") or 192.0) / scale
+    # the model's range at the input's resolution (SGBM fits its own to each pair unless --sgbm-range fixes it)
+    fitted = predictor.info.get("fitted_range", False)
+    limit = float("inf") if fitted else float(predictor.info.get("max_disp") or 192.0) / scale
     for line in first_pair_warnings(left, right, max_disp=limit):
         err_console.print(f"warning: {pair.key or pair.left.name}: {line} (--no-check skips these checks)")
 

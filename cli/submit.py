@@ -11,28 +11,28 @@ import numpy as np
 import typer
 from rich.table import Table
 
-from stereorisk.runtime import DEVICES
 
-from .common import FLAG, TRUST_HELP, HEAD_HELP, HEADS, TOL_HELP, BETA_HELP, MODEL_HELP, KERNEL_HELP, KERNELS, SIGMA_HELP, SOLVER_HELP, DEVICE_HELP, PRECISION_HELP, number_in, threads_value, ITERS_HELP, UserError, choice, command, iters_value, console, err_console, load_predictor, styled
+from .common import FLAG, number_in, UserError, choice, command, console, err_console, load_predictor, styled
+from .common import BetaOption, DeviceOption, HeadOption, ItersOption, KernelOption, ModelOption, PrecisionOption, SigmaOption, SolverOption, ThreadsOption, TolOption, TrustOption, predictor_options
 
 
 @command()
 def submit(
     benchmark: str = typer.Argument(..., help="kitti15, kitti12, middlebury (MiddEval3, v3) or eth3d (two-view, low-res)."),
     root: Path = typer.Argument(..., help="The benchmark root: KITTI's (holding testing/) or its testing/ folder; MiddEval3's (training<R>/, test<R>/); ETH3D's (two_view_training/, two_view_test/)."),
-    model: Optional[Path] = typer.Option(None, "--model", "-m", help=MODEL_HELP),
-    trust_model: bool = typer.Option(False, "--trust-model", metavar=FLAG, help=TRUST_HELP),
+    model: ModelOption = None,
+    trust_model: TrustOption = False,
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Zip to write (default: BENCHMARK_submission.zip; with --limit N: BENCHMARK_dryrun_N.zip)."),
-    device: str = typer.Option("auto", "--device", callback=choice(*DEVICES), help=DEVICE_HELP),
-    precision: str = typer.Option("fp32", "--precision", callback=choice("fp32", "bf16", "int8"), help=PRECISION_HELP),
-    iters: Optional[str] = typer.Option(None, "--iters", callback=iters_value, help=ITERS_HELP),
-    head: Optional[str] = typer.Option(None, "--head", callback=choice(*HEADS), help=HEAD_HELP),
-    solver: Optional[str] = typer.Option(None, "--solver", callback=choice("bisect", "exact"), help=SOLVER_HELP),
-    kernel: Optional[str] = typer.Option(None, "--kernel", callback=choice(*KERNELS), help=KERNEL_HELP),
-    sigma: Optional[float] = typer.Option(None, "--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP),
-    tol: Optional[float] = typer.Option(None, "--tol", callback=number_in(1e-6, 1.0), help=TOL_HELP),
-    beta: Optional[float] = typer.Option(None, "--beta", callback=number_in(0.01, 1024.0), help=BETA_HELP),
-    threads: Optional[int] = typer.Option(None, "--threads", callback=threads_value, help="Intra-op CPU threads, at most the CPU count (default: the runtime's)."),
+    device: DeviceOption = "auto",
+    precision: PrecisionOption = "fp32",
+    iters: ItersOption = None,
+    head: HeadOption = None,
+    solver: SolverOption = None,
+    kernel: KernelOption = None,
+    sigma: SigmaOption = None,
+    tol: TolOption = None,
+    beta: BetaOption = None,
+    threads: ThreadsOption = None,
     limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Dry run on the first N pairs (not uploadable)."),
     force: bool = typer.Option(False, "--force", metavar=FLAG, help="Overwrite an existing zip."),
     resolution: str = typer.Option("Q", "--resolution", callback=choice("F", "H", "Q"), help="middlebury: the resolution to run and upload (F, H or Q)."),
@@ -60,9 +60,7 @@ def submit(
     from stereorisk.evaluation.submit import BENCHMARKS, SubmissionError, SubmissionZip, list_test_pairs
 
     if benchmark in ("middlebury", "eth3d"):
-        return _submit_leaderboard(benchmark, root, out, limit, force, resolution, alg, max_risk,
-                                   dict(model=model, device=device, threads=threads, trust_model=trust_model, precision=precision,
-                                        iters=iters, head=head, solver=solver, kernel=kernel, sigma=sigma, tol=tol, beta=beta))
+        return _submit_leaderboard(benchmark, root, out, limit, force, resolution, alg, max_risk, model, predictor_options(locals()))
     if benchmark not in BENCHMARKS:
         raise typer.BadParameter(f"choose kitti15, kitti12, middlebury or eth3d, got {benchmark!r}", param_hint="BENCHMARK")
     if max_risk is not None:
@@ -75,12 +73,11 @@ def submit(
         pairs = list_test_pairs(bench, root, limit)
     except SubmissionError as exc:
         raise UserError(str(exc)) from None
-    predictor = load_predictor(model, device, threads, trust_model=trust_model, precision=precision, iters=iters, head=head, solver=solver,
-                               kernel=kernel, sigma=sigma, tol=tol, beta=beta)
+    predictor = load_predictor(model, predictor_options(locals()))
     provider = predictor.info.get("provider", "?")
     t0 = time.perf_counter()
     with _writing(zip_path, force, bench.name, len(pairs), lambda tmp: SubmissionZip(bench, tmp)) as (archive, advance):
-        stats = run_pairs(predictor, pairs, archive.add, progress=advance, check=getattr(predictor, "check_size", None))
+        stats = run_pairs(predictor, pairs, archive.add, progress=advance, check=predictor.check_size)
     seconds = time.perf_counter() - t0
     table = Table(title=f"{bench.name} submission", show_header=False)
     table.add_row("pairs", f"{len(pairs)}" + (f" (dry run: --limit {limit}, not uploadable)" if limit and limit < bench.count else ""))
@@ -101,7 +98,7 @@ def _writing(zip_path: Path, force: bool, label: str, total: int, make):
     progress callback; a bad pair or a full disk is one line."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from stereorisk.io import ImageReadError, atomic_path
+    from stereorisk.io import atomic_path
 
     columns = (TextColumn(label), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     try:
@@ -112,8 +109,6 @@ def _writing(zip_path: Path, force: bool, label: str, total: int, make):
                 yield archive, lambda n: bar.update(task, completed=n)
             finally:
                 archive.close()
-    except (ImageReadError, ValueError) as exc:
-        raise UserError(str(exc).splitlines()[0]) from None
     except OSError as exc:
         raise UserError(f"cannot write {zip_path}: {exc.strerror or exc}; free space or choose another --out") from None
 
@@ -131,7 +126,7 @@ def _zip_target(out: Optional[Path], default: str, force: bool) -> Path:
 
 
 def _submit_leaderboard(benchmark: str, root: Path, out: Optional[Path], limit: Optional[int], force: bool, resolution: str,
-                        alg: str, max_risk: Optional[float], load: dict) -> None:
+                        alg: str, max_risk: Optional[float], model: Optional[Path], options) -> None:
     """``submit middlebury`` / ``submit eth3d``: every training and test scene, one timing per scene."""
     import time
 
@@ -152,12 +147,10 @@ def _submit_leaderboard(benchmark: str, root: Path, out: Optional[Path], limit: 
         scenes = scenes[: limit or None]
     except lb.SubmissionError as exc:
         raise UserError(str(exc)) from None
-    model = load.pop("model")
-    device, threads = load.pop("device"), load.pop("threads")
-    predictor = load_predictor(model, device, threads, risk=max_risk is not None, **load)
-    if max_risk is not None and not getattr(predictor, "risk", False):
+    predictor = load_predictor(model, options.with_(risk=max_risk is not None))
+    if max_risk is not None and not predictor.risk:
         raise UserError(f"--max-risk: {predictor.info.get('model')} has no risk map; use a .pt checkpoint or a model exported with --risk")
-    check = getattr(predictor, "check_size", None)
+    check = predictor.check_size
     total = 0.0
     with _writing(zip_path, force, what, len(scenes), lambda tmp: lb.LeaderboardZip(benchmark, tmp, resolution, alg)) as (archive, advance):
         for i, scene in enumerate(scenes):

@@ -3,10 +3,11 @@
 from __future__ import annotations
 
 from pathlib import Path
+from typing import Optional
 
 import typer
 
-from .common import FLAG, MAX_GENERATED_PIXELS, MAX_SYNTHETIC_COUNT, UserError, number_in, command, console, make_out_dir, parse_size
+from .common import FLAG, MAX_GENERATED_PIXELS, MAX_SYNTHETIC_COUNT, UserError, number_in, command, console, make_out_dir, parse_size, renamed, choice
 
 
 @command()
@@ -15,7 +16,9 @@ def synthetic(
     count: int = typer.Option(8, "--count", "-n", min=1, max=MAX_SYNTHETIC_COUNT, help="Number of pairs (at most 100,000: SceneFlow has 39,000)."),
     seed: int = typer.Option(0, "--seed", help="Scene seed: the same seed and index give the same scene."),
     size: str = typer.Option("256x512", "--size", help="Image size HEIGHTxWIDTH."),
-    max_disp: float = typer.Option(192.0, "--max-disp", callback=number_in(1.0, 1024.0), help="Exclusive upper bound of the disparities (px)."),
+    scene_max_disp: float = typer.Option(192.0, "--scene-max-disp", callback=number_in(1.0, 1024.0), help="Exclusive upper bound of the scenes' disparities (px)."),
+    old_max_disp: Optional[str] = typer.Option(None, "--max-disp", hidden=True, callback=renamed("--max-disp", "--scene-max-disp", "the scenes' disparity bound")),
+    textures: str = typer.Option("photos", "--textures", callback=choice("photos", "procedural"), help="photos (scikit-image's photographs as textures; needs scikit-image) or procedural (no scikit-image)."),
     force: bool = typer.Option(False, "--force", metavar=FLAG, help="Overwrite existing files."),
 ) -> None:
     """Write procedurally generated stereo pairs with exact ground truth.
@@ -32,10 +35,7 @@ def synthetic(
     from stereorisk.io import write_image, write_kitti_disparity, write_pfm
 
     h, w = parse_size(size, "--size", MAX_GENERATED_PIXELS, min_side=16)
-    try:
-        ds = SyntheticStereo(count, seed=seed, height=h, width=w, max_disp=max_disp)
-    except ValueError as exc:
-        raise UserError(str(exc)) from None
+    ds = SyntheticStereo(count, seed=seed, height=h, width=w, max_disp=scene_max_disp, photos=textures == "photos")
     names = [ds.sample_name(i) for i in range(count)]  # as eval synthetic names them; at most MAX_SYNTHETIC_COUNT
     parts = ("left/{}.png", "right/{}.png", "disp/{}.png", "disp/{}.pfm", "noc/{}.png")
     existing = next((out / p.format(n) for n in names for p in parts if (out / p.format(n)).exists()), None)

@@ -9,6 +9,8 @@ from typing import Any, Optional
 import typer
 from rich.table import Table
 
+from stereorisk.errors import StereoRiskError, one_line
+
 from .common import FLAG, HEADS, UserError, workers_value, choice, command, console, parse_recipe_value, parse_size, require_torch_for
 
 
@@ -119,10 +121,7 @@ def train(
                 raise UserError(f"--set {item!r}: expected field=value with a recipe field ({', '.join(Recipe.__dataclass_fields__)})")
             overrides[key] = parse_recipe_value(key, raw, getattr(defaults, key),
                                                 str(Recipe.__dataclass_fields__[key].type))
-        try:
-            rec = get_recipe(recipe, **overrides)
-        except ValueError as exc:
-            raise UserError(str(exc)) from None
+        rec = get_recipe(recipe, **overrides)
         out_dir = out or Path("runs") / recipe
     if dry_run:
         _dry_run(rec, devices)
@@ -130,8 +129,8 @@ def train(
     try:
         last = run_training(rec, out_dir, resume=resume, stop_after=stop_after, console=console, force=force,
                             amp=resume_amp)
-    except (ValueError, OSError) as exc:
-        raise UserError(str(exc).splitlines()[0]) from None
+    except OSError as exc:
+        raise UserError(f"cannot write the run ({exc.strerror or exc}); free space or choose another --out") from None
     if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 writes and reports
         return
     from stereorisk.nn.checkpoint import load_checkpoint
@@ -151,8 +150,8 @@ def _dry_run(rec: Any, devices: int) -> None:
 
     try:
         r = dry_run(rec, devices)
-    except (ValueError, RuntimeError) as exc:  # RuntimeError: out of memory on the device
-        raise UserError(f"--dry-run: {str(exc).splitlines()[0]}") from None
+    except (StereoRiskError, RuntimeError) as exc:  # RuntimeError: torch's out of memory on the device
+        raise UserError(f"--dry-run: {one_line(exc, limit=2000)}") from None
     gib = 1024 ** 3
     table = Table(title=f"recipe {rec.name}: one training step on {r['device']}", show_header=False)
     table.add_column(justify="left")

@@ -16,13 +16,14 @@ from pathlib import Path
 
 import torch
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.io import atomic_path
 from stereorisk.nn.model import StereoRisk
 
 from .metadata import float64_tensors, forbidden_nodes, fp16_violations, output_names
 
 
-class ExportError(RuntimeError):
+class ExportError(StereoRiskError, RuntimeError):
     """An export that failed or produced a graph that breaks the contract."""
 
 

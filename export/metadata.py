@@ -9,6 +9,7 @@ from typing import Any
 import torch
 
 import stereorisk
+from stereorisk.errors import StereoRiskError
 from stereorisk.nn.model import StereoRisk
 from stereorisk.runtime import FORMAT, FORMAT_VERSION, contract_metadata
 
@@ -37,7 +38,7 @@ def model_metadata(model: StereoRisk, *, input_dtype: str, dynamic: bool, size: 
     files): head, iterations and precision come from the model, which must run a fixed-step head."""
     cfg = model.cfg
     if cfg.iters is None and cfg.solver == "bisect" and cfg.head != "expectation":
-        raise ValueError("an exported model needs a fixed-step head: model.configure_head(iters=K) first")
+        raise StereoRiskError("an exported model needs a fixed-step head: model.configure_head(iters=K) first")
     recipe = recipe or {}
     return contract_metadata(
         config=cfg.to_dict(), head=cfg.head, solver=cfg.solver, kernel=cfg.kernel, sigma=cfg.sigma,

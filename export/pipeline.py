@@ -5,7 +5,7 @@ the benchmark and the tests.
 writes each requested format (ONNX, TorchScript, torch.export), verifies each against PyTorch eager
 at the export size (and, for ``dynamic``, a second size at batch 2) and returns what it wrote and
 measured. Errors are plain exceptions (:class:`~stereorisk.export.ExportError` for a failed export,
-``ValueError`` for bad options, :class:`~stereorisk.nn.checkpoint.CheckpointError` for a bad file);
+``StereoRiskError`` for bad options, :class:`~stereorisk.nn.checkpoint.CheckpointError` for a bad file);
 the CLI turns them into one-line messages.
 """
 
@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.nn.checkpoint import save_checkpoint, save_weights
 from stereorisk.config import HEADS
 from stereorisk.nn.model import StereoRisk
@@ -68,37 +69,37 @@ class ExportOptions:
     def __post_init__(self) -> None:
         bad = [f for f in self.formats if f not in FORMATS]
         if bad:
-            raise ValueError(f"unknown format(s) {', '.join(bad)}; choose from {', '.join(FORMATS)}")
+            raise StereoRiskError(f"unknown format(s) {', '.join(bad)}; choose from {', '.join(FORMATS)}")
         if not self.formats and not self.weights:
-            raise ValueError("choose at least one format: --onnx, --torchscript, --pt2 or --weights")
+            raise StereoRiskError("choose at least one format: --onnx, --torchscript, --pt2 or --weights")
         if self.height % 32 or self.width % 32:
-            raise ValueError(f"--height/--width must be multiples of 32, got {self.height}x{self.width}")
+            raise StereoRiskError(f"--height/--width must be multiples of 32, got {self.height}x{self.width}")
         if self.interval is not None and not (isinstance(self.interval, (int, float)) and 0.0 < self.interval < 1.0):
-            raise ValueError(f"--interval must be a level in (0, 1), e.g. 0.9, got {self.interval!r}")
+            raise StereoRiskError(f"--interval must be a level in (0, 1), e.g. 0.9, got {self.interval!r}")
         if self.calibrate_interval and self.interval is None:
-            raise ValueError("--calibrate-interval calibrates the --interval outputs; add --interval 0.9 (or another level)")
+            raise StereoRiskError("--calibrate-interval calibrates the --interval outputs; add --interval 0.9 (or another level)")
         if self.exporter not in ("legacy", "dynamo"):
-            raise ValueError(f"--exporter must be legacy or dynamo, got {self.exporter!r}")
+            raise StereoRiskError(f"--exporter must be legacy or dynamo, got {self.exporter!r}")
         if self.int8 and ("onnx" not in self.formats or self.fp16):
-            raise ValueError("--int8 quantizes the fp32 ONNX export: add --onnx (and drop --fp16)")
+            raise StereoRiskError("--int8 quantizes the fp32 ONNX export: add --onnx (and drop --fp16)")
         if not 1 <= self.int8_scenes <= 1024:
-            raise ValueError(f"--int8-scenes must be 1-1024, got {self.int8_scenes}")
+            raise StereoRiskError(f"--int8-scenes must be 1-1024, got {self.int8_scenes}")
         if self.fp16 and tuple(self.formats) != ("onnx",):
-            raise ValueError("--fp16 applies to ONNX only (the CUDA execution provider); drop --torchscript/--pt2 or run twice")
+            raise StereoRiskError("--fp16 applies to ONNX only (the CUDA execution provider); drop --torchscript/--pt2 or run twice")
         if self.input_dtype not in ("float32", "uint8"):
-            raise ValueError(f"--input-dtype must be float32 or uint8, got {self.input_dtype!r}")
+            raise StereoRiskError(f"--input-dtype must be float32 or uint8, got {self.input_dtype!r}")
         if self.head is not None and self.head not in HEADS:
-            raise ValueError(f"--head must be one of {', '.join(HEADS)}, got {self.head!r}")
+            raise StereoRiskError(f"--head must be one of {', '.join(HEADS)}, got {self.head!r}")
         if self.solver not in ("bisect", "exact"):
-            raise ValueError(f"--solver must be bisect or exact, got {self.solver!r}")
+            raise StereoRiskError(f"--solver must be bisect or exact, got {self.solver!r}")
         if self.exporter == "legacy" and not 16 <= self.opset <= 20:
-            raise ValueError(f"--opset {self.opset}: the legacy exporter writes opsets 16-20; pass --exporter dynamo for 21-23")
+            raise StereoRiskError(f"--opset {self.opset}: the legacy exporter writes opsets 16-20; pass --exporter dynamo for 21-23")
         if not 16 <= self.opset <= 23:
-            raise ValueError(f"--opset must be 16-23, got {self.opset}")
+            raise StereoRiskError(f"--opset must be 16-23, got {self.opset}")
         if self.range_opening is not None and (self.range_opening % 2 == 0 or not 1 <= self.range_opening <= 15):
-            raise ValueError(f"--range-opening must be odd, 1-15 (1: off), got {self.range_opening}")
+            raise StereoRiskError(f"--range-opening must be odd, 1-15 (1: off), got {self.range_opening}")
         if not 1 <= self.iters <= 64:
-            raise ValueError(f"--iters must be 1-64, got {self.iters}")
+            raise StereoRiskError(f"--iters must be 1-64, got {self.iters}")
 
     def sizes(self) -> list[tuple[int, int, int]]:
         """``(batch, height, width)`` to verify: the export size, and for ``dynamic`` a second size at
@@ -148,7 +149,7 @@ def configure(model: StereoRisk, options: ExportOptions) -> StereoRisk:
     model.configure_head(iters=options.iters, solver=options.solver, **overrides)
     if options.range_opening is not None:
         if not hasattr(model.cfg, "range_opening"):
-            raise ValueError(f"--range-opening applies to stereorisk networks, not {type(model).__name__}")
+            raise StereoRiskError(f"--range-opening applies to stereorisk networks, not {type(model).__name__}")
         model.cfg = model.cfg.replace(range_opening=options.range_opening)  # validated: odd, 1-15
     model.return_risk = options.risk
     model.interval = None if options.interval is None else float(options.interval)
@@ -165,9 +166,9 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
                                                                *(("int8",) if options.int8 else ()))]
     for path in planned:  # before anything is written: a run's last.pt or an earlier export is not ours
         if path.resolve() == checkpoint.resolve():
-            raise ValueError(f"the export would overwrite the checkpoint it reads ({checkpoint}); choose another --out")
+            raise StereoRiskError(f"the export would overwrite the checkpoint it reads ({checkpoint}); choose another --out")
         if path.exists() and not options.force:
-            raise ValueError(f"{path} exists already; pass --force to overwrite or choose another --out")
+            raise StereoRiskError(f"{path} exists already; pass --force to overwrite or choose another --out")
     # tracing and verifying run the network at the export size (and batch 2 at half of it, --dynamic):
     # refuse a size that cannot fit before minutes of tracing end in a MemoryError
     from stereorisk.runtime import available_memory_bytes, pair_memory_bytes
@@ -175,9 +176,9 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
     free = available_memory_bytes()
     need = max(pair_memory_bytes(model.cfg.to_dict(), h * batch, w, "torch") for batch, h, w in options.sizes())
     if free is not None and need > free:
-        raise ValueError(f"exporting at {options.height}x{options.width} runs the network at that size, which needs about "
-                         f"{need / 1e9:.1f} GB ({free / 1e9:.1f} GB is free); export at a smaller --height/--width "
-                         "(with --dynamic the file runs at any size)")
+        raise StereoRiskError(f"exporting at {options.height}x{options.width} runs the network at that size, which needs about "
+                              f"{need / 1e9:.1f} GB ({free / 1e9:.1f} GB is free); export at a smaller --height/--width "
+                              "(with --dynamic the file runs at any size)")
     calibration, scale, fitted = None, float(ckpt.get("risk_scale", 1.0)), None
     from stereorisk.runtime.contract import checked_interval_scales, checked_risk_table, checkpoint_interval_levels
 
@@ -278,7 +279,7 @@ def export_model(model: StereoRisk, options: ExportOptions, *, base: Path, recip
                 result.checks[path] += verify(path, model, ov_sizes, o.input_dtype, device="openvino")
             if fmt == "onnx" and o.check_bf16:  # the bf16 mode's gate, on scenes (meaningful for trained weights)
                 if not openvino_bf16_available():
-                    raise ValueError("--check-bf16 needs OpenVINO ('stereorisk[openvino]') on a CPU with native bf16")
+                    raise StereoRiskError("--check-bf16 needs OpenVINO ('stereorisk[openvino]') on a CPU with native bf16")
                 if progress:
                     progress(f"verifying {path} on OpenVINO bf16")
                 result.checks[path] += verify_bf16(path, model, o.height, o.width)

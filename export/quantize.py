@@ -32,6 +32,7 @@ from pathlib import Path
 from typing import Callable
 
 import numpy as np
+from stereorisk.errors import StereoRiskError
 
 NETWORK_MODULES = ("/features/", "/coarse/", "/fine/")  # the network's layers (ov_backend.NETWORK_MODULES)
 FP32_CONVS = re.compile(r"/features/|/classify/")  # convolutions kept fp32 (see the module docstring)
@@ -64,10 +65,10 @@ def quantize_int8(src: str | Path, dst: str | Path, *, scenes: int = CALIBRATION
     model = onnx.load(str(src))
     meta = {p.key: p.value for p in model.metadata_props}
     if meta.get("precision") not in (None, "", "fp32"):
-        raise ValueError(f"{src}: an {meta['precision']} export; quantize the fp32 ONNX export")
+        raise StereoRiskError(f"{src}: an {meta['precision']} export; quantize the fp32 ONNX export")
     quantized, kept = quantized_convs(model)
     if not quantized:
-        raise ValueError(f"{src}: no convolution of the network's layers to quantize (not a stereorisk network export?)")
+        raise StereoRiskError(f"{src}: no convolution of the network's layers to quantize (not a stereorisk network export?)")
     max_disp = float(meta.get("max_disp") or 192.0)
     h, w = size
     if meta.get("dynamic") == "false" and (meta.get("height"), meta.get("width")) != (str(h), str(w)):

@@ -3,7 +3,7 @@
 Sub-packages by layer, each importing only those below it (checked by import-linter, the contract
 in pyproject.toml): ``evaluation`` > ``camera`` > ``train`` > ``runtime`` > ``nn`` | ``data`` > the
 basics at this level (``io``, ``colormap``, ``modelfile``, ``limits``, ``matching``, ``holefill``) >
-``config`` | ``messages``. ``stereorisk.export`` and ``stereorisk.cli`` sit above them all.
+``config`` | ``errors``. ``stereorisk.export`` and ``stereorisk.cli`` sit above them all.
 
 ``import stereorisk`` imports no torch: the network names below load on first use (PEP 562), so the
 runtime path (``stereorisk infer`` / ``eval`` / ``submit`` with an ``.onnx`` model) runs on an install

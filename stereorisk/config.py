@@ -6,6 +6,7 @@ import dataclasses
 import math
 from dataclasses import dataclass
 from typing import Any
+from stereorisk.errors import StereoRiskError
 
 HEADS = ("risk", "expectation", "huber")  # huber: the paper's loss ablation (stereorisk.nn.risk.huber_risk)
 KERNELS = ("laplacian", "gaussian")  # the risk layer's interpolation kernels (stereorisk.nn.risk)
@@ -25,7 +26,7 @@ def from_plain_dict(cls: type, data: dict[str, Any], *, strict: bool = True) -> 
     names = {f.name for f in dataclasses.fields(cls)}
     unknown = sorted(set(data) - names)
     if unknown and strict:
-        raise ValueError(f"unknown {cls.__name__} keys: {', '.join(unknown)}")
+        raise StereoRiskError(f"unknown {cls.__name__} keys: {', '.join(unknown)}")
     return cls(**{k: tuple(v) if isinstance(v, list) else v for k, v in data.items() if k in names})
 
 
@@ -101,15 +102,15 @@ class ModelConfig(_Stored):
         self._check_types_and_ranges()
         check_head(self)
         if self.coarse_hypotheses % 4 or self.fine_hypotheses % 4:
-            raise ValueError("coarse_hypotheses and fine_hypotheses must be multiples of 4 (hourglass depth)")
+            raise StereoRiskError("coarse_hypotheses and fine_hypotheses must be multiples of 4 (hourglass depth)")
         if self.max_disp <= 0:
-            raise ValueError(f"max_disp must be > 0, got {self.max_disp}")
+            raise StereoRiskError(f"max_disp must be > 0, got {self.max_disp}")
 
     def _check_types_and_ranges(self) -> None:
         """Every field typed and bounded: a config read from an untrusted checkpoint must not hang
         (``iters`` 1e9), over-allocate (40,000 hypotheses) or compute nonsense (NaN ``max_disp``)."""
-        def bad(name: str, what: str) -> ValueError:
-            return ValueError(f"config field {name} is {getattr(self, name)!r}, expected {what}")
+        def bad(name: str, what: str) -> StereoRiskError:
+            return StereoRiskError(f"config field {name} is {getattr(self, name)!r}, expected {what}")
 
         def is_int(v: Any) -> bool:
             return isinstance(v, int) and not isinstance(v, bool)
@@ -143,8 +144,8 @@ class ModelConfig(_Stored):
 
 def check_head(cfg: Any) -> None:
     """The head fields every network config shares: head, kernel, solver, iters, sigma, tol, beta."""
-    def bad(name: str, what: str) -> ValueError:
-        return ValueError(f"config field {name} is {getattr(cfg, name)!r}, expected {what}")
+    def bad(name: str, what: str) -> StereoRiskError:
+        return StereoRiskError(f"config field {name} is {getattr(cfg, name)!r}, expected {what}")
 
     if cfg.head not in HEADS:
         raise bad("head", " or ".join(HEADS))
@@ -159,7 +160,7 @@ def check_head(cfg: Any) -> None:
     if cfg.iters is not None and (not isinstance(cfg.iters, int) or isinstance(cfg.iters, bool) or not 1 <= cfg.iters <= 64):
         raise bad("iters", "None (adaptive) or an integer 1-64")
     if cfg.head == "huber" and cfg.solver != "bisect":
-        raise ValueError("the Huber head has no closed-form solver: use solver bisect")
+        raise StereoRiskError("the Huber head has no closed-form solver: use solver bisect")
 
 
 # Published cost-volume networks whose official checkpoints load as they are (stereorisk.nn.official).
@@ -189,8 +190,8 @@ class ArchConfig(_Stored):
     beta: float = 1.0
 
     def __post_init__(self) -> None:
-        def bad(name: str, what: str) -> ValueError:
-            return ValueError(f"config field {name} is {getattr(self, name)!r}, expected {what}")
+        def bad(name: str, what: str) -> StereoRiskError:
+            return StereoRiskError(f"config field {name} is {getattr(self, name)!r}, expected {what}")
 
         if self.arch not in ARCHS:
             raise bad("arch", " or ".join(ARCHS))
@@ -252,5 +253,5 @@ PRESETS: dict[str, ModelConfig] = {
 def get_config(preset: str = "paper", **overrides: Any) -> ModelConfig:
     """The named preset's config with ``overrides`` applied (validated)."""
     if preset not in PRESETS:
-        raise ValueError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
+        raise StereoRiskError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
     return PRESETS[preset].replace(**overrides) if overrides else PRESETS[preset]

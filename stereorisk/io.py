@@ -16,8 +16,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from stereorisk.errors import StereoRiskError
 from stereorisk import OPENCV_MAX_PIXELS  # the package set it in the environment before any import of cv2
-from stereorisk.messages import one_line
+from stereorisk.errors import one_line
 
 __all__ = [
     "read_image",
@@ -30,7 +31,7 @@ __all__ = [
 ]
 
 
-class ImageReadError(ValueError):
+class ImageReadError(StereoRiskError):
     """A file that is missing or cannot be decoded as an image."""
 
 
@@ -182,11 +183,11 @@ def declared_image_size(path: str | os.PathLike) -> tuple[int, int]:
 
 def declared_pair_size(left: str | os.PathLike, right: str | os.PathLike) -> tuple[int, int]:
     """``(height, width)`` px of a pair from its two files' headers (nothing decoded,
-    :func:`declared_image_size`); a ``ValueError`` when the two differ (the same words as
+    :func:`declared_image_size`); a ``StereoRiskError`` when the two differ (the same words as
     :func:`~stereorisk.runtime.check_pair`)."""
     (lw, lh), (rw, rh) = declared_image_size(left), declared_image_size(right)
     if (lw, lh) != (rw, rh):
-        raise ValueError(f"left image {lw}x{lh} and right image {rw}x{rh} differ in size; pass a rectified pair of equal size")
+        raise StereoRiskError(f"left image {lw}x{lh} and right image {rw}x{rh} differ in size; pass a rectified pair of equal size")
     return lh, lw
 
 def checked_file(path: str | os.PathLike, max_bytes: int, error: type[Exception], what: str, largest: str) -> Path:
@@ -253,7 +254,7 @@ def read_npy_disparity(path: str | os.PathLike) -> np.ndarray:
         with open(p, "rb") as f:
             version = np.lib.format.read_magic(f)
             if version not in ((1, 0), (2, 0)):
-                raise ValueError(f"unknown .npy version {version}")
+                raise StereoRiskError(f"unknown .npy version {version}")
             read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
             shape, _, dtype = read_header(f)
             data_start = f.tell()

@@ -32,6 +32,7 @@ import re
 import zipfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from stereorisk.errors import StereoRiskError
 
 MAX_MODEL_BYTES = 2 << 30  # protobuf's own 2 GiB limit; a larger "model" is not one we wrote
 FORBIDDEN_OPS = ("Loop", "If", "Scan", "SequenceMap")  # exports unroll the bisection: no control flow
@@ -65,7 +66,7 @@ SUPERLINEAR_OPS = frozenset(("MatMul", "Gemm", "Conv", "ConvTranspose"))
 ONNX_DTYPES = {1: "float32", 2: "uint8", 10: "float16", 11: "float64", 6: "int32", 7: "int64"}
 
 
-class ModelFileError(ValueError):
+class ModelFileError(StereoRiskError):
     """A model file that is refused before it is run; the message says why."""
 
 

@@ -90,6 +90,23 @@ def test_usage_errors_exit_2_everywhere(args: list[str], tmp_path: Path) -> None
     assert "Traceback" not in r.stderr
 
 
+@pytest.mark.parametrize(("args", "new"), [
+    (["infer", "a.png", "b.png", "--model", "sgbm", "--max-disp", "64"], "--sgbm-range"),
+    (["eval", "synthetic", "--max-disp", "64"], "--gt-max"),
+    (["synthetic", "--out", "s", "--max-disp", "64"], "--scene-max-disp"),
+])
+def test_max_disp_has_one_meaning_and_its_old_uses_name_the_new_flag(args: list[str], new: str, tmp_path: Path) -> None:
+    """Issue 54, point 3: --max-disp is the model's range (doctor); SGBM's search range, the ground
+    truth scored and the generator's bound have names of their own, and the old spelling says which."""
+    r = cli(*args, cwd=tmp_path)
+    lines = [ln for ln in r.stderr.splitlines() if "--max-disp" in ln]
+    assert r.returncode == 2 and lines and f"is now {new}" in " ".join(r.stderr.split()), r.stderr
+    assert not any(tmp_path.iterdir())  # refused before anything ran
+    for command in ("infer", "eval", "synthetic", "doctor"):
+        shown = cli(command, "--help", columns="200").stdout
+        assert ("--max-disp" in shown) == (command == "doctor"), command
+
+
 def test_eval_scores_what_infer_wrote(tmp_path: Path, tiny: Path) -> None:
     fixtures.kitti15(tmp_path / "k")
     r = cli("infer", str(tmp_path / "k/training/image_2"), str(tmp_path / "k/training/image_3"), "--model", str(tiny),

@@ -113,7 +113,7 @@ def test_eval_scores_saved_risk_maps_against_the_oracle(tmp_path: Path) -> None:
     folder, _ = _synthetic_predictions(tmp_path)
     js = tmp_path / "e.json"
     r = CliRunner().invoke(app, ["eval", "synthetic", "--predictions", str(folder), "--limit", "3", "--size", "64x128",
-                                 "--max-disp", "32", "--json", str(js), "--plots", str(tmp_path / "plots")])
+                                 "--gt-max", "32", "--json", str(js), "--plots", str(tmp_path / "plots")])
     assert r.exit_code == 0, (r.output, r.exception)
     conf = json.loads(js.read_text())["confidence"]
     # a risk map equal to the true error ranks exactly like the oracle
@@ -137,7 +137,7 @@ def test_eval_scores_saved_risk_maps_against_the_oracle(tmp_path: Path) -> None:
 def test_eval_with_a_checkpoint_reports_confidence_and_sgbm_has_none(ckpt: Path, tmp_path: Path) -> None:
     js = tmp_path / "e.json"
     r = CliRunner().invoke(app, ["eval", "synthetic", "--model", str(ckpt), "--limit", "2", "--size", "64x128",
-                                 "--max-disp", "32", "--json", str(js)])
+                                 "--gt-max", "32", "--json", str(js)])
     assert r.exit_code == 0, (r.output, r.exception)
     conf = json.loads(js.read_text())["confidence"]
     assert conf["images"] == 2 and conf["ause"] >= 0 and len(conf["risk"]) == len(confidence.FRACTIONS)
@@ -173,7 +173,7 @@ def test_calibrated_export_maps_the_risk_in_every_runtime(ckpt: Path, tmp_path: 
     for name in ("synthetic", "photopairs"):
         js = tmp_path / f"cal-{name}.json"
         r = CliRunner().invoke(app, ["eval", name, "--model", str(out.with_suffix(".pt")), "--limit", "3",
-                                     "--seed", str(seed), "--size", "256x512", "--max-disp", "64", "--json", str(js)])
+                                     "--seed", str(seed), "--size", "256x512", "--gt-max", "64", "--json", str(js)])
         assert r.exit_code == 0, (r.output, r.exception)
         conf = json.loads(js.read_text())["confidence"]
         sums["risk"] += conf["mean_risk_px"] * conf["pixels"]

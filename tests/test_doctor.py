@@ -98,8 +98,8 @@ def test_infer_warns_on_its_first_pair_with_the_fix(tmp_path, monkeypatch, capsy
         fixtures.write_rgb(tmp_path / name / "r.png", b)
     for k, (name, extra, words) in enumerate((("good", [], None), ("swapped", [], "--swap"), ("swapped", ["--swap"], None),
                                               ("rows", [], "--rectify"), ("same", [], "identical views"),
-                                              ("swapped", ["--no-check"], None), ("far", ["--max-disp", "32"], "--scale 0.5"),
-                                              ("far", ["--max-disp", "32", "--scale", "0.5"], None))):
+                                              ("swapped", ["--no-check"], None), ("far", ["--sgbm-range", "32"], "--scale 0.5"),
+                                              ("far", ["--sgbm-range", "32", "--scale", "0.5"], None))):
         files = [str(tmp_path / name / f) for f in ("l.png", "r.png")]
         code, text, err = run_cli(monkeypatch, capsys, "infer", *files, "--model", "sgbm", "--format", "pfm", *extra,
                                   "--out", str(tmp_path / "out" / str(k)))

@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from stereorisk.cli.app import UserError, app
+from stereorisk.cli.app import app
+from stereorisk.errors import StereoRiskError
 from stereorisk.io import write_kitti_disparity
 from tests import fixtures
 
@@ -196,16 +197,16 @@ def test_kitti_bands_score_the_hole_filled_prediction(tmp_path: Path) -> None:
 
 def test_bad_invocations(tmp_path: Path, tiny_ckpt: Path) -> None:
     code, _, exc = _eval(["kitti15", str(tmp_path / "missing"), "--model", str(tiny_ckpt)])
-    assert code == 1 and isinstance(exc, UserError) and "does not exist" in str(exc)
+    assert code == 1 and isinstance(exc, StereoRiskError) and "does not exist" in str(exc)
     code, _, exc = _eval(["kitti15", str(tmp_path), "--model", str(tiny_ckpt), "--predictions", str(tmp_path)])
-    assert isinstance(exc, UserError) and "not both" in str(exc)
+    assert isinstance(exc, StereoRiskError) and "not both" in str(exc)
     code, output, _ = _eval(["middle-earth", str(tmp_path), "--model", str(tiny_ckpt)])
     assert code == 2 and "choose one of" in output  # a usage error, like any choice that does not parse
     fixtures.kitti12(tmp_path / "k12")
     preds = tmp_path / "empty"
     preds.mkdir()
     code, _, exc = _eval(["kitti12", str(tmp_path / "k12"), "--predictions", str(preds)])
-    assert isinstance(exc, UserError) and "no prediction for 000000_10" in str(exc)
+    assert isinstance(exc, StereoRiskError) and "no prediction for 000000_10" in str(exc)
 
 
 def test_console_script_error_is_one_line_exit_1(tmp_path: Path) -> None:

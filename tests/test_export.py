@@ -17,7 +17,8 @@ from typer.testing import CliRunner
 
 from stereorisk import build_model
 from stereorisk.nn.checkpoint import save_checkpoint
-from stereorisk.cli.app import UserError, app
+from stereorisk.cli.app import app
+from stereorisk.errors import StereoRiskError
 from stereorisk.export import FORBIDDEN_OPS, forbidden_nodes, read_metadata
 from stereorisk.export.metadata import float64_tensors
 from stereorisk.runtime.predict import Predictor
@@ -139,11 +140,11 @@ def test_bad_inputs_are_one_line_errors(ckpt: Path, tmp_path: Path) -> None:
     bad = tmp_path / "bad.pt"
     bad.write_bytes(b"\x00" * 100)
     r = CliRunner().invoke(app, ["export", "--onnx", "--checkpoint", str(bad), "--out", str(tmp_path / "x")])
-    assert isinstance(r.exception, UserError) and "not a loadable stereorisk checkpoint" in str(r.exception)
+    assert isinstance(r.exception, StereoRiskError) and "not a loadable stereorisk checkpoint" in str(r.exception)
     r = CliRunner().invoke(app, ["export", "--checkpoint", str(ckpt)])
-    assert isinstance(r.exception, UserError) and "at least one format" in str(r.exception)
+    assert isinstance(r.exception, StereoRiskError) and "at least one format" in str(r.exception)
     r = CliRunner().invoke(app, ["export", "--onnx", "--checkpoint", str(ckpt), "--height", "100"])
-    assert isinstance(r.exception, UserError) and "multiples of 32" in str(r.exception)
+    assert isinstance(r.exception, StereoRiskError) and "multiples of 32" in str(r.exception)
     torch.save({"weights": 1}, tmp_path / "other.pt")
     exe = Path(sys.executable).with_name("stereorisk")
     p = subprocess.run([str(exe), "export", "--onnx", "--checkpoint", str(tmp_path / "other.pt")], capture_output=True, text=True)
@@ -184,7 +185,7 @@ def test_fp16_export_runs_on_cpu_with_sampling_and_softmax_in_fp32(ckpt: Path, t
 
 def test_fp16_only_for_onnx(ckpt: Path, tmp_path: Path) -> None:
     r = CliRunner().invoke(app, ["export", "--checkpoint", str(ckpt), "--torchscript", "--fp16", "--out", str(tmp_path / "m")])
-    assert r.exit_code != 0 and isinstance(r.exception, UserError) and "ONNX only" in str(r.exception)
+    assert r.exit_code != 0 and isinstance(r.exception, StereoRiskError) and "ONNX only" in str(r.exception)
 
 
 def test_weights_only_checkpoint_predicts_like_the_full_one(ckpt: Path, tmp_path: Path) -> None:
@@ -263,7 +264,7 @@ def test_risk_output_exports_verifies_and_reaches_infer(ckpt: Path, tmp_path: Pa
     _export(ckpt, tmp_path / "plain", "--onnx", "--dynamic")
     r = CliRunner().invoke(app, ["infer", str(lp), str(rp), "--model", str(tmp_path / "plain.onnx"), "--format", "risk",
                                  "--out", str(tmp_path / "o2")])
-    assert isinstance(r.exception, UserError) and "no risk output" in str(r.exception) and "--risk" in str(r.exception)
+    assert isinstance(r.exception, StereoRiskError) and "no risk output" in str(r.exception) and "--risk" in str(r.exception)
     assert not any((tmp_path / "o2").glob("*"))
 
 
@@ -295,5 +296,5 @@ def test_range_opening_exports_as_pooling_and_matches_eager(ckpt: Path, tmp_path
     assert_gate(Predictor.from_path(tmp_path / "o.onnx")(left, right), Predictor.from_path(tmp_path / "o.pt", iters=ITERS)(left, right),
                 "onnx with range_opening 3 vs its checkpoint")
     r = CliRunner().invoke(app, ["export", "--onnx", "--checkpoint", str(ckpt), "--out", str(tmp_path / "e"), "--range-opening", "4"])
-    assert isinstance(r.exception, UserError) and "--range-opening must be odd" in str(r.exception)
+    assert isinstance(r.exception, StereoRiskError) and "--range-opening must be odd" in str(r.exception)
     assert not (tmp_path / "e.onnx").exists()

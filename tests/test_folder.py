@@ -21,7 +21,7 @@ def synthetic_tree(tmp_path_factory):
     from stereorisk.cli.app import app
     from typer.testing import CliRunner
 
-    r = CliRunner().invoke(app, ["synthetic", "--out", str(root), "--count", "3", "--size", "64x128", "--max-disp", "32"])
+    r = CliRunner().invoke(app, ["synthetic", "--out", str(root), "--count", "3", "--size", "64x128", "--scene-max-disp", "32"])
     assert r.exit_code == 0, r.output
     return root
 

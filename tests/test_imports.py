@@ -94,11 +94,43 @@ def test_no_import_circles_even_through_function_local_imports() -> None:
     assert cycles(graph) == []
 
 
-def test_the_layers_contract_holds() -> None:
-    pytest.importorskip("importlinter")
+def lint_imports(stage: Path, root: Path = ROOT) -> subprocess.CompletedProcess:
+    """``lint-imports`` with pyproject's contracts over the tree as it installs: ``stereorisk/`` with
+    ``cli/`` and ``export/`` copied in as ``stereorisk/cli`` and ``stereorisk/export`` (import-linter
+    finds a package by its folder and cannot follow package-dir's mapping)."""
+    import shutil
+
+    skip = shutil.ignore_patterns("__pycache__", "*.onnx", "*.pt", "*.json", "*.txt")
+    shutil.copytree(root / "stereorisk", stage / "stereorisk", ignore=skip)
+    for name in ("cli", "export"):
+        shutil.copytree(root / name, stage / "stereorisk" / name, ignore=skip)
+    shutil.copy(root / "pyproject.toml", stage / "pyproject.toml")
     exe = Path(sys.executable).with_name("lint-imports")
-    r = subprocess.run([str(exe)], cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert r.returncode == 0 and "2 kept, 0 broken" in r.stdout, r.stdout[-3000:] + r.stderr[-2000:]
+    env = {**__import__("os").environ, "PYTHONPATH": str(stage)}
+    return subprocess.run([str(exe), "--no-cache"], cwd=stage, capture_output=True, text=True, timeout=300, env=env)
+
+
+def test_the_layers_contracts_hold_for_library_cli_and_exporters(tmp_path: Path) -> None:
+    pytest.importorskip("importlinter")
+    r = lint_imports(tmp_path)
+    assert r.returncode == 0 and "4 kept, 0 broken" in r.stdout, r.stdout[-3000:] + r.stderr[-2000:]
+    for contract in ("stereorisk layers", "runtime modules", "cli commands", "export modules"):
+        assert f"{contract} KEPT" in r.stdout
+
+
+def test_the_staged_lint_sees_a_broken_contract(tmp_path: Path) -> None:
+    """The staging is what is checked: a command importing another command breaks the cli contract."""
+    pytest.importorskip("importlinter")
+    import shutil
+
+    work = tmp_path / "root"
+    for name in ("stereorisk", "cli", "export"):
+        shutil.copytree(ROOT / name, work / name, ignore=shutil.ignore_patterns("__pycache__", "*.onnx", "*.pt"))
+    shutil.copy(ROOT / "pyproject.toml", work / "pyproject.toml")
+    (work / "cli" / "doctor.py").write_text((work / "cli" / "doctor.py").read_text() + "\nfrom . import infer  # noqa\n")
+    r = lint_imports(tmp_path / "stage", root=work)
+    assert r.returncode != 0 and "cli commands BROKEN" in r.stdout, r.stdout[-2000:]
+    assert "stereorisk layers KEPT" in r.stdout
 
 
 def test_the_library_imports_neither_the_cli_nor_the_exporters() -> None:
@@ -128,3 +160,12 @@ def test_predictor_is_importable_from_the_package_without_torch() -> None:
     r = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert r.returncode == 0, r.stderr
     assert r.stdout.strip().endswith("default.onnx")
+
+
+if __name__ == "__main__":  # `python tests/test_imports.py`: the contracts, as the test runs them
+    import tempfile
+
+    with tempfile.TemporaryDirectory() as tmp:
+        result = lint_imports(Path(tmp))
+    print(result.stdout[result.stdout.find("Contracts"):] if "Contracts" in result.stdout else result.stdout + result.stderr)
+    sys.exit(result.returncode)

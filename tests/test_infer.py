@@ -14,7 +14,8 @@ import torch
 from PIL import Image
 from typer.testing import CliRunner
 
-from stereorisk.cli.app import UserError, app
+from stereorisk.cli.app import app
+from stereorisk.errors import StereoRiskError
 from stereorisk.colormap import disparity_to_color
 from stereorisk.runtime.predict import Predictor
 
@@ -89,7 +90,7 @@ def test_folders_and_globs_pair_by_name_and_never_overwrite(ckpt: Path, tmp_path
     before = (out / "a_disp.npy").read_bytes()
     code, _, exc = _run("infer", str(tmp_path / "L"), str(tmp_path / "R"), "--model", str(ckpt), "--out", str(out),
                         "--format", "npy")
-    assert code == 1 and isinstance(exc, UserError) and "--force" in str(exc)
+    assert code == 1 and isinstance(exc, StereoRiskError) and "--force" in str(exc)
     assert (out / "a_disp.npy").read_bytes() == before
     code, output, exc = _run("infer", str(tmp_path / "L" / "*.png"), str(tmp_path / "R" / "*.png"), "--model", str(ckpt),
                              "--out", str(out), "--format", "npy", "--force")
@@ -148,7 +149,7 @@ def test_infer_bad_inputs_are_one_line_errors(ckpt: Path, onnx_model: Path, tmp_
     for args, msg in cases:
         extra = () if "--model" in args else ("--model", str(ckpt))
         code, output, exc = _run("infer", *args, *extra, "--out", str(out), "--force")
-        assert code == 1 and isinstance(exc, UserError), (args, output, exc)
+        assert code == 1 and isinstance(exc, StereoRiskError), (args, output, exc)
         assert msg in str(exc) and "\n" not in str(exc), (args, str(exc))
     assert not out.exists() or not any(out.iterdir())  # nothing half-written
     code, output, _ = _run("infer", str(lp), str(rp), "--model", str(ckpt), "--format", "jpeg")

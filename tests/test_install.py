@@ -104,3 +104,20 @@ def test_an_install_without_onnxruntime_says_which_extra_to_add(tmp_path: Path) 
     r = run_without_onnxruntime(tmp_path, "infer", *PAIR, "--model", "sgbm", "--out", str(tmp_path / "sgbm"))
     assert r.returncode == 0, r.stderr[-2000:]
     assert (tmp_path / "sgbm" / "0007_000000_disp.png").is_file()
+
+
+def test_ci_runs_the_readmes_test_command_after_a_cpu_torch() -> None:
+    """Issue 54, point 2: the README's test block installs PyTorch's CPU build first and then runs
+    the test command; .ci/run does the same two steps (its torch from the CI mirror), verbatim."""
+    readme = (ROOT / "README.md").read_text()
+    block = next(b for b in re.findall(r"```bash\n(.*?)```", readme, flags=re.S) if "python -m pytest" in b)
+    lines = [ln.strip() for ln in block.strip().splitlines()]
+    assert lines[0] == "pip install torch --index-url https://download.pytorch.org/whl/cpu"
+    assert lines[1] == 'pip install -e ".[test]" && python -m pytest' and len(lines) == 2
+    ci = [ln.strip() for ln in (ROOT / ".ci/run").read_text().splitlines() if ln.strip() and not ln.startswith("#")]
+    assert ci[-1] == lines[1]  # the README's test command, verbatim, last
+    torch_step = next(i for i, ln in enumerate(ci) if "install" in ln and "torch" in ln)
+    assert torch_step < len(ci) - 1 and "[test]" not in ci[torch_step]  # PyTorch before the test extra
+    # and this install (the one the suite runs in) holds no NVIDIA library: a CPU build of PyTorch
+    nvidia = sorted(d.metadata["Name"] for d in metadata.distributions() if d.metadata["Name"].lower().startswith("nvidia"))
+    assert not nvidia, nvidia

@@ -125,7 +125,7 @@ def test_the_library_call_matches_a_local_run(local_ray, tmp_path, monkeypatch, 
     from stereorisk.camera.cluster import infer_on_ray
 
     left, right = _pairs(tmp_path, 3, seed=1)
-    code, _, err = run_cli(monkeypatch, capsys, "infer", str(left), str(right), "--model", "sgbm", "--max-disp", "16",
+    code, _, err = run_cli(monkeypatch, capsys, "infer", str(left), str(right), "--model", "sgbm", "--sgbm-range", "16",
                            "--format", "pfm", "--out", str(tmp_path / "local"))
     assert code == 0, err
     summary = infer_on_ray(str(left), str(right), str(tmp_path / "ray"), model="sgbm", formats=("pfm",), max_disp=16.0,
@@ -150,7 +150,7 @@ def test_raw_views_of_a_rig_rectified_by_the_actors_as_by_a_local_run(local_ray,
     for side, img in (("left", raw_l), ("right", raw_r)):
         (tmp_path / side).mkdir()
         assert cv2.imwrite(str(tmp_path / side / "0000.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-    args = ["infer", str(tmp_path / "left"), str(tmp_path / "right"), "--model", "sgbm", "--max-disp", "32",
+    args = ["infer", str(tmp_path / "left"), str(tmp_path / "right"), "--model", "sgbm", "--sgbm-range", "32",
             "--format", "pfm,depth", "--rectify", str(tmp_path / "rig.yaml")]
     code, _, err = run_cli(monkeypatch, capsys, *args, "--out", str(tmp_path / "local"))
     assert code == 0, err

@@ -87,3 +87,48 @@ def test_every_readme_command_runs(tmp_path: Path) -> None:
     colour = cv2.imread(str(tmp_path / "demo/0007_000000_color.png"))
     assert colour.shape == gt.shape + (3,)
     assert (tmp_path / "kitti15_dryrun.zip").is_file()
+
+
+TORCH_COMMANDS = ("stereorisk train", "stereorisk export")  # what the README gives `.[cpu,train]` for
+
+
+def cpu_only_venv() -> Path:
+    """A virtual environment with ``pip install -e ".[cpu]"`` only (the README's install for the
+    runtime commands: no torch, no scikit-image), built once per pyproject.toml and kept in the
+    temporary folder (editable, so the source it runs is this tree's)."""
+    import hashlib
+    import tempfile
+
+    key = hashlib.sha256((ROOT / "pyproject.toml").read_bytes() + str(ROOT).encode()).hexdigest()[:16]
+    venv = Path(tempfile.gettempdir()) / f"stereorisk-cpu-venv-{key}"
+    python = venv / "bin" / "python"
+    if not (venv / "ready").is_file():
+        shutil.rmtree(venv, ignore_errors=True)
+        subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=300)
+        r = subprocess.run([str(python), "-m", "pip", "install", "-q", "-e", f"{ROOT}[cpu]"], capture_output=True, text=True,
+                           timeout=900)
+        assert r.returncode == 0, r.stderr[-3000:]
+        (venv / "ready").write_text("ok\n")
+    return venv
+
+
+@pytest.mark.skipif(not (ROOT / "stereorisk/models/default.onnx").is_file(), reason="no shipped model in this tree")
+def test_readme_runtime_commands_run_in_the_cpu_install(tmp_path: Path) -> None:
+    """Issue 54, point 1: every README command but training and export (for which it gives
+    `.[cpu,train]`) runs after the README's own `pip install ".[cpu]"`: no PyTorch, no scikit-image."""
+    text = (ROOT / "README.md").read_text()
+    assert 'pip install ".[cpu]" && stereorisk infer' in text and '".[cpu,train]"' in text
+    venv = cpu_only_venv()
+    probe = subprocess.run([str(venv / "bin/python"), "-c", "import importlib.util as u; print(u.find_spec('torch'), u.find_spec('skimage'))"],
+                           capture_output=True, text=True, timeout=120)
+    assert probe.stdout.split() == ["None", "None"], probe.stdout + probe.stderr  # the install the README gives
+    shutil.copytree(ROOT / "samples", tmp_path / "samples")
+    env = {**os.environ, "PATH": str(venv / "bin") + os.pathsep + os.environ.get("PATH", "")}
+    env.pop("VIRTUAL_ENV", None)
+    commands = [c for c in readme_commands(("README.md",)) if not c.startswith(TORCH_COMMANDS)]
+    assert len(commands) >= 5 and any(c.startswith("stereorisk eval synthetic") for c in commands)
+    for cmd in commands:
+        r = subprocess.run(cmd, shell=True, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
+        assert r.returncode == 0, f"README command failed in the .[cpu] install: {cmd}\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
+        assert "Traceback" not in r.stderr, cmd
+    assert (tmp_path / "demo/0007_000000_disp.png").is_file()

@@ -144,7 +144,7 @@ def test_infer_rectify_turns_raw_views_into_the_rectified_pair(tmp_path, monkeyp
     inner = np.s_[40:-40, 50:-50]
     for got, want in zip(back, (left_rect, right_rect)):
         assert np.abs(got[inner].astype(float) - want[inner]).mean() < 2.5  # 1.3 measured; 7.6 one row off
-    args = [str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "sgbm", "--max-disp", "32", "--format", "pfm,depth"]
+    args = [str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "sgbm", "--sgbm-range", "32", "--format", "pfm,depth"]
     rc, text, err = run_cli(monkeypatch, capsys, "infer", *args, "--rectify", str(tmp_path / "rig.yaml"), "--out", str(tmp_path / "o"))
     assert rc == 0 and "rectified left view's frame" in text and "calibration" in text, text + err
     disp = cv2.imread(str(tmp_path / "o" / "l_disp.pfm"), cv2.IMREAD_UNCHANGED)[inner]
@@ -187,7 +187,7 @@ def test_eval_folder_rectify_scores_raw_views_against_rectified_ground_truth(tmp
         gt[40:-40, 50:-50] = d0  # where both raw views see the plane
         (root / "disp").mkdir(exist_ok=True)
         assert cv2.imwrite(str(root / "disp" / f"{k:04d}.pfm"), gt)
-    base = ["eval", "folder", str(root), "--model", "sgbm", "--max-disp", "32"]
+    base = ["eval", "folder", str(root), "--model", "sgbm", "--sgbm-range", "32"]
     rc, text, err = run_cli(monkeypatch, capsys, *base, "--rectify", str(tmp_path / "rig.yaml"), "--json", str(tmp_path / "r.json"))
     assert rc == 0 and "rectifying each pair with" in text, text + err
     got = json.loads((tmp_path / "r.json").read_text())

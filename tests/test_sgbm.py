@@ -98,7 +98,7 @@ def test_infer_writes_what_sgbm_computes(tmp_path: Path) -> None:
 
 def test_the_range_is_fitted_to_the_pair_and_printed(tmp_path: Path) -> None:
     """A plane at 24 px: SGBM searches the 99th-percentile match (24 px) x 1.15 + 8 px rounded up to
-    16 (48 px), not 192; --max-disp fixes the range; infer says which it used."""
+    16 (48 px), not 192; --sgbm-range fixes the range; infer says which it used."""
     left, right = _shifted_pair(24, 120, 320)
     fit, n = fitted_range(left, right)
     assert n >= 20 and fit == pytest.approx(24 * 1.15 + 8, abs=1.0)
@@ -111,10 +111,10 @@ def test_the_range_is_fitted_to_the_pair_and_printed(tmp_path: Path) -> None:
     assert fitted_range(flat, flat) == (192.0, 0)
     write_image(tmp_path / "l.png", left)
     write_image(tmp_path / "r.png", right)
-    for extra, words in (([], "searched 0-48 px (fitted"), (["--max-disp", "64"], "searched 0-64 px (--max-disp 64)")):
+    for extra, words in (([], "searched 0-48 px (fitted"), (["--sgbm-range", "64"], "searched 0-64 px (--sgbm-range 64)")):
         r = CliRunner().invoke(app, ["infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "sgbm",
                                      "--out", str(tmp_path / f"o{len(extra)}"), "--format", "png16", *extra])
         assert r.exit_code == 0 and words in r.output, r.output
-    r = CliRunner().invoke(app, ["infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--max-disp", "64",
+    r = CliRunner().invoke(app, ["infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--sgbm-range", "64",
                                  "--out", str(tmp_path / "o9")])
     assert r.exit_code == 1 and "--model sgbm" in str(r.exception)

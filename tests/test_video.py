@@ -148,7 +148,7 @@ def test_a_videos_first_frame_is_checked_and_every_frame_still_runs(tmp_path, mo
     runs = {}
     for k, (a, b, extra) in enumerate((("l", "r", []), ("r", "l", []), ("r", "l", ["--no-check"]))):
         code, out, err = run_cli(monkeypatch, capsys, "infer", str(tmp_path / f"{a}.avi"), str(tmp_path / f"{b}.avi"), "--model",
-                                 "sgbm", "--max-disp", "32", "--format", "pfm", *extra, "--out", str(tmp_path / str(k)))
+                                 "sgbm", "--sgbm-range", "32", "--format", "pfm", *extra, "--out", str(tmp_path / str(k)))
         warnings = [ln for ln in err.splitlines() if ln.startswith("warning")]
         assert code == 0, err
         runs[k] = (warnings, maps(tmp_path / str(k) / a))

@@ -111,7 +111,7 @@ def main() -> None:
         if js.is_file() or step_of(ckpt) < args.steps:
             continue
         run([*exe, "eval", "synthetic", "--model", str(ckpt), "--limit", str(args.scenes), "--size", f"{h}x{w}",
-             "--max-disp", f"{args.max_disp:g}", "--seed", "2026", *opts, "--json", str(js)])
+             "--gt-max", f"{args.max_disp:g}", "--seed", "2026", *opts, "--json", str(js)])
     write_tables(args.out)
 
 

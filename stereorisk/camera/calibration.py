@@ -30,13 +30,14 @@ from pathlib import Path
 
 import numpy as np
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.io import checked_file
-from stereorisk.messages import one_line
+from stereorisk.errors import one_line
 
 MAX_CALIB_BYTES = 1 << 20  # calibration files are a few kB
 
 
-class CalibrationError(ValueError):
+class CalibrationError(StereoRiskError):
     """A calibration file that cannot be read or does not describe a rectified stereo pair."""
 
 

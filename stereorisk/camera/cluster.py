@@ -41,10 +41,11 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path, PurePosixPath
 from typing import Any, Callable, Iterable
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.camera.infer import IMAGE_SUFFIXES, NoMorePairs, Pair, PairError, output_paths, read_pair
 from stereorisk.camera.processing import InferSettings, PairProcessor
 from stereorisk.io import MAX_FILE_BYTES, atomic_path
-from stereorisk.messages import one_line
+from stereorisk.errors import one_line
 
 MANIFEST = "infer-manifest.json"
 MANIFEST_KIND = "stereorisk infer --ray manifest"
@@ -54,7 +55,7 @@ FLUSH_S = 2.0  # how often the manifest is rewritten while results arrive
 _URI = re.compile(r"^[A-Za-z][A-Za-z0-9+.-]*://")
 
 
-class ClusterError(ValueError):
+class ClusterError(StereoRiskError):
     """A Ray run that cannot start or go on (no Ray, a manifest of another job, unreachable storage)."""
 
 

@@ -18,6 +18,7 @@ from typing import Any, Callable, Iterable, Iterator
 
 import numpy as np
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.colormap import disparity_to_color, risk_to_color, robust_max
 from stereorisk.io import atomic_path, declared_pair_size as io_declared_pair_size, read_image, write_depth_png, write_image, write_kitti_disparity, write_npy, write_pfm
 
@@ -49,11 +50,11 @@ class Geometry:
     max_uncertainty: float | None = None
 
 
-class PairError(ValueError):
+class PairError(StereoRiskError):
     """Inputs that do not form stereo pairs (missing files, unmatched names, nothing found)."""
 
 
-class NoMorePairs(Exception):
+class NoMorePairs(StereoRiskError):
     """Raised by a ``load`` of :func:`run_pairs` when its source ends before the pairs it listed
     (a video whose header declared more frames than it holds): the run ends there, cleanly."""
 
@@ -182,11 +183,11 @@ def write_outputs(disp: np.ndarray, paths: dict[str, Path], color_max: float | N
     ``depth_lower``/``depth_upper`` (PFM, m: the depth interval; NaN where none, or where the far end
     reaches infinity) and a per-point ``uncertainty`` (the interval's width, m) in the ``ply``.""" 
     if ("risk" in paths or "risk_color" in paths) and risk is None:
-        raise ValueError("the risk format needs a predictor built with risk=True")
+        raise StereoRiskError("the risk format needs a predictor built with risk=True")
     if ("interval" in paths or "interval_upper" in paths) and interval is None:
-        raise ValueError("the interval format needs a predictor built with an interval")
+        raise StereoRiskError("the interval format needs a predictor built with an interval")
     if any(f in paths for f in (*GEOMETRY_FORMATS, "depth_png")) and geometry is None:
-        raise ValueError("the depth and ply formats need the pair's calibration (infer --calib FILE)")
+        raise StereoRiskError("the depth and ply formats need the pair's calibration (infer --calib FILE)")
     depth = geometry.calib.depth(disp) if geometry is not None else None
     # the depth interval (m): the near end from the disparity's upper end, the far end from its
     # lower end (NaN where that reaches infinity: no finite far bound)
@@ -218,7 +219,7 @@ def _write_ply(path: Path, geometry: Geometry, depth: np.ndarray, exclusive: boo
     from stereorisk.camera.calibration import point_cloud, write_ply
 
     if geometry.left is None or geometry.left.shape[:2] != depth.shape:
-        raise ValueError("the ply format needs the left image of the pair for its colours")
+        raise StereoRiskError("the ply format needs the left image of the pair for its colours")
     points, colors, width = point_cloud(geometry.calib, depth, geometry.left, geometry.max_depth, uncertainty,
                                         geometry.max_uncertainty)
     with atomic_path(path, exclusive=exclusive) as tmp:
@@ -241,7 +242,7 @@ def read_pair(pair: "Pair", check: Callable[[int, int], None] | None = None) -> 
 
 
 def declared_pair_size(pair: "Pair") -> tuple[int, int]:
-    """``(height, width)`` px of a pair from its files' headers (nothing decoded); a ``ValueError``
+    """``(height, width)`` px of a pair from its files' headers (nothing decoded); a ``StereoRiskError``
     when the two differ (the same words as :func:`~stereorisk.runtime.check_pair`)."""
     return io_declared_pair_size(pair.left, pair.right)
 

@@ -13,6 +13,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from stereorisk.runtime.protocol import as_stereo_model
 from stereorisk.camera.infer import Geometry, adapted, scaled_size, sparsify, write_outputs
 
 
@@ -59,16 +60,15 @@ class PairProcessor:
     """
 
     def __init__(self, predictor: Any, settings: InferSettings, calibration: Any = None, rectifier: Any = None) -> None:
-        self.predictor, self.settings = predictor, settings
+        self.predictor, self.settings = as_stereo_model(predictor), settings
         self.calibration, self.rectifier = calibration, rectifier
         self._run = adapted(self._maps, swap=settings.swap, scale=settings.scale)
 
     def size_check(self) -> Callable[[int, int], None] | None:
-        """``check(height, width)`` of an input pair (px) against the model's limits at ``--scale``, or
-        None where the predictor has none (SGBM): refuses a pair before it is decoded."""
-        fits = getattr(self.predictor, "check_size", None)
-        scale = self.settings.scale
-        return None if fits is None else lambda h, w: fits(*scaled_size(h, w, scale))
+        """``check(height, width)`` of an input pair (px) against the model's limits at ``--scale``:
+        refuses a pair before it is decoded."""
+        fits, scale = self.predictor.check_size, self.settings.scale
+        return lambda h, w: fits(*scaled_size(h, w, scale))
 
     def _maps(self, left: np.ndarray, right: np.ndarray) -> tuple:
         """(disparity, risk, lower, upper) ``[H,W]`` px; None where not asked for."""

@@ -30,8 +30,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Iterable
 
 import numpy as np
+from stereorisk.errors import StereoRiskError
 
 MIN_VIEWS = 5  # fewer pairs leave the distortion badly constrained (OpenCV's docs suggest 10-20)
 OUTLIER_FACTOR, OUTLIER_FLOOR_PX = 3.0, 0.5  # a view beyond 3x the median view's RMS (and 0.5 px) is dropped
@@ -40,7 +42,7 @@ MIN_CORNERS = 6  # per view: fewer ChArUco corners seen by both views do not fix
 CHARUCO_DICTIONARIES = ("DICT_4X4_50", "DICT_4X4_100", "DICT_5X5_50", "DICT_5X5_100", "DICT_6X6_250", "DICT_ARUCO_ORIGINAL")
 
 
-class RigError(ValueError):
+class RigError(StereoRiskError):
     """A board, square size or set of views a rig cannot be calibrated from (one line, says what to do)."""
 
 
@@ -191,17 +193,21 @@ def _matched(board: Board, a, b) -> tuple[np.ndarray, np.ndarray, np.ndarray] | 
     return board.object_points()[common], pick(ca, ia), pick(cb, ib)
 
 
-def calibrate_rig(views: list[tuple[str, np.ndarray, np.ndarray]], board: Board, progress=None) -> RigCalibration:
+def calibrate_rig(views: Iterable[tuple[str, np.ndarray, np.ndarray]], board: Board, progress=None) -> RigCalibration:
     """Calibrate and rectify a rig from ``views``: ``(name, left, right)`` with ``left``/``right``
-    ``[H,W]`` uint8 gray (or ``[H,W,3]`` RGB) images of ``board``, all of one size. A one-line
-    :class:`RigError` when fewer than :data:`MIN_VIEWS` pairs show the board in both views."""
+    ``[H,W]`` uint8 gray (or ``[H,W,3]`` RGB) images of ``board``, all of one size, with a ``len()``: a list, or
+    :class:`~stereorisk.camera.views.CalibrationViews`, whose pairs are decoded one at a time (only
+    their corners are kept). A one-line :class:`RigError` when fewer than :data:`MIN_VIEWS` pairs
+    show the board in both views."""
     import cv2
 
-    if not views:
+    total = len(views)
+    if not total:
         raise RigError("no stereo pair to calibrate from")
-    size = (views[0][1].shape[1], views[0][1].shape[0])
+    size = None
     found, skipped = [], []
     for i, (name, left, right) in enumerate(views):
+        size = size or (left.shape[1], left.shape[0])
         if (left.shape[1], left.shape[0]) != size or left.shape[:2] != right.shape[:2]:
             raise RigError(f"{name}: {left.shape[1]}x{left.shape[0]} and {right.shape[1]}x{right.shape[0]} px, the first "
                            f"pair {size[0]}x{size[1]}; every view must come from the rig at one resolution")
@@ -213,10 +219,10 @@ def calibrate_rig(views: list[tuple[str, np.ndarray, np.ndarray]], board: Board,
         else:
             found.append((name, *got))
         if progress:
-            progress(i + 1, len(views))
+            progress(i + 1, total)
     if len(found) < MIN_VIEWS:
         raise RigError(f"the {board.kind} {board.cols}x{board.rows} was found in both views of {len(found)} of "
-                       f"{len(views)} pair(s); {MIN_VIEWS} are needed (check --board: a chessboard counts its inner "
+                       f"{total} pair(s); {MIN_VIEWS} are needed (check --board: a chessboard counts its inner "
                        "corners, a 10x7-square board is 9x6; show the whole board to both cameras)")
     poses = distinct_poses([f[2] for f in found])
     if poses < MIN_VIEWS:  # repeated views give a degenerate solve (a focal length of 1e10 px)

@@ -15,6 +15,7 @@ from typing import Callable
 import cv2
 import numpy as np
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.colormap import disparity_to_color
 from stereorisk.camera.infer import NoMorePairs, Pair
 from stereorisk.io import MAX_IMAGE_PIXELS, atomic_path
@@ -27,7 +28,7 @@ MAX_FRAMES = 1_000_000
 MIN_FRAME_BYTES = 8
 
 
-class VideoError(ValueError):
+class VideoError(StereoRiskError):
     """A video that cannot be read as stereo frames; the message says why."""
 
 

@@ -10,12 +10,13 @@ from typing import Any, Callable
 import cv2
 import numpy as np
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.io import _imread, declared_pair_size, read_pfm
 
 Sample = dict[str, Any]
 
 
-class DatasetLayoutError(ValueError):
+class DatasetLayoutError(StereoRiskError):
     """A dataset folder that is missing or incomplete; the message names the first missing file."""
 
 
@@ -64,7 +65,7 @@ class StereoDataset:
     def declared_size(self, i: int) -> tuple[int, int]:
         """``(height, width)`` px of sample ``i``'s left image from its file's header, nothing decoded
         (:func:`~stereorisk.io.declared_image_size`: the file and pixel caps apply): what the
-        evaluation checks a model's memory against before it reads the pair. A ``ValueError`` (one
+        evaluation checks a model's memory against before it reads the pair. A ``StereoRiskError`` (one
         line) where the right image declares another size."""
         files = self.files[i]
         return declared_pair_size(files["left"], files["right"])
@@ -77,9 +78,9 @@ class StereoDataset:
 
 
 def check_choice(what: str, value: str, allowed: tuple[str, ...]) -> str:
-    """``value`` if it is one of ``allowed``, else a one-line ``ValueError`` naming the choices."""
+    """``value`` if it is one of ``allowed``, else a one-line ``StereoRiskError`` naming the choices."""
     if value not in allowed:
-        raise ValueError(f"{what} must be {' or '.join(repr(a) for a in allowed)}, got {value!r}")
+        raise StereoRiskError(f"{what} must be {' or '.join(repr(a) for a in allowed)}, got {value!r}")
     return value
 
 
@@ -117,7 +118,7 @@ class GeneratedStereo:
     def __init__(self, length: int = 10_000, *, seed: int = 0, config: Any = None,
                  transform: Callable[[Sample], Sample] | None = None, **overrides: Any) -> None:
         if length < 1:
-            raise ValueError(f"length must be >= 1, got {length}")
+            raise StereoRiskError(f"length must be >= 1, got {length}")
         base = config or self.config_class()
         self.config = self.config_class(**{**asdict(base), **overrides}) if overrides else base
         self.length, self.seed, self.transform = length, seed, transform

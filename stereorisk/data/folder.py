@@ -15,6 +15,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.io import _imread, read_image, read_kitti_disparity, read_npy_disparity, read_pfm
 from stereorisk.data.base import Sample, StereoDataset, finite_mask
 
@@ -22,7 +23,7 @@ IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff", ".we
 DISP_SUFFIXES = (".pfm", ".png", ".npy")  # preferred in this order (stereorisk synthetic writes .pfm and .png)
 
 
-class AmbiguousPair(ValueError):
+class AmbiguousPair(StereoRiskError):
     """Two files of one name in different formats, where the tree cannot say which is meant."""
 
 
@@ -93,18 +94,18 @@ class FolderStereo(StereoDataset):
         s: Sample = {"left": read_image(files["left"]), "right": read_image(files["right"]),
                      "name": files["left"].relative_to(self.root / "left").with_suffix("").as_posix()}
         if s["left"].shape != s["right"].shape:
-            raise ValueError(f"{files['left']} and {files['right']} differ in size; the pair must be rectified and of one size")
+            raise StereoRiskError(f"{files['left']} and {files['right']} differ in size; the pair must be rectified and of one size")
         disp, valid = read_disparity(files["disp"])
         if disp.shape != s["left"].shape[:2]:
-            raise ValueError(f"{files['disp']} is {disp.shape[1]}x{disp.shape[0]}, its image "
-                             f"{s['left'].shape[1]}x{s['left'].shape[0]}")
+            raise StereoRiskError(f"{files['disp']} is {disp.shape[1]}x{disp.shape[0]}, its image "
+                                  f"{s['left'].shape[1]}x{s['left'].shape[0]}")
         if self.max_disp is not None:
             valid &= disp < self.max_disp
         s["disp"], s["valid"] = np.where(valid, disp, 0.0).astype(np.float32), valid
         if "noc" in files:
             noc = _imread(files["noc"], cv2.IMREAD_GRAYSCALE)
             if noc.shape != disp.shape:
-                raise ValueError(f"{files['noc']} is {noc.shape[1]}x{noc.shape[0]}, its image {disp.shape[1]}x{disp.shape[0]}")
+                raise StereoRiskError(f"{files['noc']} is {noc.shape[1]}x{noc.shape[0]}, its image {disp.shape[1]}x{disp.shape[0]}")
             s["noc"] = (noc > 0) & valid
         else:
             s["noc"] = valid.copy()  # no occlusion mask: every pixel with ground truth counts as visible

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.data.base import Sample
 from stereorisk.data.photopairs import PhotoStereo
 from stereorisk.data.synthetic import SyntheticStereo
@@ -21,9 +22,9 @@ class MixedScenes:
 
     def __init__(self, synthetic: SyntheticStereo, photos: PhotoStereo, photo_share: float, seed: int) -> None:
         if not 0.0 <= photo_share <= 1.0:
-            raise ValueError(f"photo_share must be in [0, 1], got {photo_share}")
+            raise StereoRiskError(f"photo_share must be in [0, 1], got {photo_share}")
         if len(synthetic) != len(photos):
-            raise ValueError("the two generators must have one length")
+            raise StereoRiskError("the two generators must have one length")
         self.synthetic, self.photos, self.photo_share, self.seed = synthetic, photos, photo_share, seed
 
     def __len__(self) -> int:

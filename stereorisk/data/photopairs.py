@@ -39,6 +39,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.io import declared_image_size
 from stereorisk.data.base import GeneratedStereo, Sample
 from stereorisk.data.synthetic import PHOTOS, _noise, _photometric, _photos
@@ -64,15 +65,15 @@ class PhotoPairConfig:
 
     def __post_init__(self) -> None:
         if self.height < 8 or self.width < 8:
-            raise ValueError(f"photo pairs must be at least 8x8, got {self.height}x{self.width}")
+            raise StereoRiskError(f"photo pairs must be at least 8x8, got {self.height}x{self.width}")
         if not 0 <= self.min_disp < self.max_disp:
-            raise ValueError(f"need 0 <= min_disp < max_disp, got {self.min_disp}, {self.max_disp}")
+            raise StereoRiskError(f"need 0 <= min_disp < max_disp, got {self.min_disp}, {self.max_disp}")
         if not 0 < self.segment_scale[0] <= self.segment_scale[1]:
-            raise ValueError(f"segment_scale must be 0 < lo <= hi, got {self.segment_scale}")
+            raise StereoRiskError(f"segment_scale must be 0 < lo <= hi, got {self.segment_scale}")
         if not 0.0 <= self.object_prob <= 1.0:
-            raise ValueError(f"object_prob must be in [0, 1], got {self.object_prob}")
+            raise StereoRiskError(f"object_prob must be in [0, 1], got {self.object_prob}")
         if self.photo_dir is not None and not Path(self.photo_dir).is_dir():
-            raise ValueError(f"photo_dir {self.photo_dir}: no such folder (training/install_photos.sh writes one)")
+            raise StereoRiskError(f"photo_dir {self.photo_dir}: no such folder (training/install_photos.sh writes one)")
 
 
 @functools.lru_cache(maxsize=4)
@@ -80,9 +81,9 @@ def photo_files(photo_dir: str) -> tuple[Path, ...]:
     """The photographs under ``photo_dir`` (sorted, so a scene's photograph is reproducible)."""
     files = sorted(p for p in Path(photo_dir).rglob("*") if p.suffix.lower() in PHOTO_SUFFIXES and p.is_file())
     if not files:
-        raise ValueError(f"photo_dir {photo_dir}: no .jpg/.png/.webp photograph in it")
+        raise StereoRiskError(f"photo_dir {photo_dir}: no .jpg/.png/.webp photograph in it")
     if len(files) > MAX_PHOTO_FILES:
-        raise ValueError(f"photo_dir {photo_dir}: {len(files)} files, more than {MAX_PHOTO_FILES}")
+        raise StereoRiskError(f"photo_dir {photo_dir}: {len(files)} files, more than {MAX_PHOTO_FILES}")
     return tuple(files)
 
 
@@ -92,7 +93,7 @@ def _read_photo(path: str) -> np.ndarray:
     declared_image_size(path)  # the size caps of every image read, before decoding
     img = cv2.imread(path, cv2.IMREAD_COLOR)  # (EXIF-rotated, as the campaign's data were made)
     if img is None:
-        raise ValueError(f"{path}: not a readable image")
+        raise StereoRiskError(f"{path}: not a readable image")
     s = MAX_PHOTO_SIDE / max(img.shape[:2])
     if s < 1:
         img = cv2.resize(img, None, fx=s, fy=s, interpolation=cv2.INTER_AREA)

@@ -46,6 +46,7 @@ from typing import Any
 
 import cv2
 import numpy as np
+from stereorisk.errors import StereoRiskError
 from stereorisk.data.base import GeneratedStereo, Sample
 
 # scikit-image's bundled photographs (public domain / CC0, see skimage/data/README.txt) used as
@@ -75,14 +76,14 @@ class SyntheticConfig:
 
     def __post_init__(self) -> None:
         if self.height < 8 or self.width < 8:
-            raise ValueError(f"synthetic images must be at least 8x8, got {self.height}x{self.width}")
+            raise StereoRiskError(f"synthetic images must be at least 8x8, got {self.height}x{self.width}")
         if not 0 <= self.min_disp < self.max_disp:
-            raise ValueError(f"need 0 <= min_disp < max_disp, got {self.min_disp}, {self.max_disp}")
+            raise StereoRiskError(f"need 0 <= min_disp < max_disp, got {self.min_disp}, {self.max_disp}")
         if not 0 <= self.min_layers <= self.max_layers or self.max_thin < 0:
-            raise ValueError("need 0 <= min_layers <= max_layers and max_thin >= 0")
+            raise StereoRiskError("need 0 <= min_layers <= max_layers and max_thin >= 0")
         for f in ("ground_prob", "wall_prob", "near_prob"):
             if not 0.0 <= getattr(self, f) <= 1.0:
-                raise ValueError(f"{f} must be in [0, 1], got {getattr(self, f)}")
+                raise StereoRiskError(f"{f} must be in [0, 1], got {getattr(self, f)}")
 
 
 # --- textures -------------------------------------------------------------------------------
@@ -93,8 +94,8 @@ def _photos() -> tuple[np.ndarray, ...]:
     try:
         import skimage.data
     except ImportError:
-        raise ValueError("the synthetic scenes' photograph textures need scikit-image: "
-                         "pip install 'stereorisk[train]' (or SyntheticConfig(photos=False))") from None
+        raise StereoRiskError("the synthetic scenes' photograph textures need scikit-image (no PyTorch): pip install "
+                              "scikit-image, or pass --textures procedural (SyntheticConfig(photos=False))") from None
     out = []
     for name in PHOTOS:
         img = np.asarray(getattr(skimage.data, name)())  # files inside the wheel: nothing is downloaded

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.runtime.contract import MAX_RISK_SCALE
 
 FRACTIONS = np.round(np.arange(0.0, 1.0, 0.05), 2)  # removed fraction of pixels: 0, 0.05, ..., 0.95
@@ -49,7 +50,7 @@ def sparsification(err: np.ndarray, risk: np.ndarray) -> dict[str, np.ndarray | 
     err = np.asarray(err, np.float64).ravel()
     risk = np.asarray(risk, np.float64).ravel()
     if err.shape != risk.shape or err.size == 0:
-        raise ValueError(f"sparsification needs matching non-empty error and risk arrays, got {err.shape} and {risk.shape}")
+        raise StereoRiskError(f"sparsification needs matching non-empty error and risk arrays, got {err.shape} and {risk.shape}")
     risk = np.where(np.isfinite(risk), risk, np.inf)
     by_risk = err[np.argsort(-risk, kind="stable")]
     by_err = np.sort(err)[::-1]
@@ -64,7 +65,7 @@ def summarise(per_image: list[dict]) -> dict:
     mean risk and mean absolute error over all pixels (``mean_risk_px``, ``mean_error_px``) when the
     entries carry ``risk_sum`` / ``err_sum`` / ``pixels``."""
     if not per_image:
-        raise ValueError("no image with a risk map and ground truth to build sparsification curves from")
+        raise StereoRiskError("no image with a risk map and ground truth to build sparsification curves from")
     out = {"fractions": FRACTIONS.tolist(), "images": len(per_image)}
     for k in ("risk", "oracle", "random"):
         out[k] = np.mean([p[k] for p in per_image], axis=0).tolist()
@@ -102,7 +103,7 @@ def image_entry(err: np.ndarray, risk: np.ndarray) -> dict:
 def fit_risk_scale(err_sum: float, risk_sum: float) -> float:
     """The factor that makes the mean risk equal the mean absolute error (sums over the same pixels)."""
     if not (np.isfinite(err_sum) and np.isfinite(risk_sum)) or risk_sum <= 0 or err_sum < 0:
-        raise ValueError(f"cannot fit a risk scale from error sum {err_sum} and risk sum {risk_sum}")
+        raise StereoRiskError(f"cannot fit a risk scale from error sum {err_sum} and risk sum {risk_sum}")
     return float(err_sum / risk_sum)
 
 
@@ -143,7 +144,7 @@ def fit_risk_table(risk: np.ndarray, err: np.ndarray, knots: int = RISK_TABLE_KN
     ok = np.isfinite(risk) & np.isfinite(err)
     risk, err = np.asarray(risk, np.float64)[ok], np.asarray(err, np.float64)[ok]
     if risk.size < knots:
-        raise ValueError(f"{risk.size} scored pixels are too few to fit a {knots}-knot risk table")
+        raise StereoRiskError(f"{risk.size} scored pixels are too few to fit a {knots}-knot risk table")
     order = np.argsort(risk, kind="stable")
     bins = np.array_split(order, knots)
     x = np.array([risk[b].mean() for b in bins])
@@ -192,7 +193,7 @@ def fit_interval_scale(down: np.ndarray, up: np.ndarray, level: float) -> tuple[
     for scores in (down, up):
         scores = scores[np.isfinite(scores)]
         if scores.size == 0:
-            raise ValueError("no scored pixel to calibrate the interval on")
+            raise StereoRiskError("no scored pixel to calibrate the interval on")
         k = min(scores.size, int(np.ceil((scores.size + 1) * (1.0 - a)))) - 1
         out.append(float(np.clip(np.partition(scores, k)[k], 1e-3, MAX_RISK_SCALE)))
     return out[0], out[1]
@@ -229,7 +230,7 @@ def plot_reliability(levels: list[dict] | None, risk_bins: list[dict] | None, pa
 
     panels = [p for p in (("levels", levels), ("risk", risk_bins)) if p[1]]
     if not panels:
-        raise ValueError("--plots: no interval and no finite risk to draw a reliability diagram from")
+        raise StereoRiskError("--plots: no interval and no finite risk to draw a reliability diagram from")
     fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4.2), dpi=120, squeeze=False)
     for ax, (kind, rows) in zip(axes[0], panels):
         if kind == "levels":
@@ -270,7 +271,7 @@ def _pyplot():
         matplotlib.use("Agg")  # files only, never a window
         import matplotlib.pyplot as plt
     except ImportError:
-        raise ValueError(f"--plots needs matplotlib: {PLOTS_EXTRA_HINT}") from None
+        raise StereoRiskError(f"--plots needs matplotlib: {PLOTS_EXTRA_HINT}") from None
     return plt
 
 

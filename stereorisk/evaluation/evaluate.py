@@ -11,14 +11,16 @@ from typing import Any, Callable
 
 import numpy as np
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.evaluation import confidence, metrics
+from stereorisk.runtime.protocol import StereoModel, as_stereo_model
 
 EVAL_DATASETS = ("sceneflow", "kitti15", "kitti12", "middlebury", "eth3d", "synthetic", "photopairs", "folder")
 
 
 def open_dataset(name: str, root: str | Path | None, *, split: str | None = None, max_disp: float = 192.0,
                  resolution: str = "Q", limit: int | None = None, seed: int = 2026,
-                 size: tuple[int, int] = (256, 512), sceneflow_pass: str = "clean"):
+                 size: tuple[int, int] = (256, 512), sceneflow_pass: str = "clean", photos: bool = True):
     """The evaluation split of a benchmark (training splits where GT exists only there).
 
     ``sceneflow_pass``: clean | final | both, SceneFlow's rendering pass (other datasets: must be clean).
@@ -26,10 +28,10 @@ def open_dataset(name: str, root: str | Path | None, *, split: str | None = None
     from stereorisk.data import ETH3D, KITTI2012, KITTI2015, FolderStereo, Middlebury, SceneFlow, SyntheticStereo
 
     if name != "sceneflow" and sceneflow_pass != "clean":
-        raise ValueError(f"--pass chooses SceneFlow's rendering pass; {name} has none")
+        raise StereoRiskError(f"--pass chooses SceneFlow's rendering pass; {name} has none")
     if name == "synthetic":
         h, w = size
-        return SyntheticStereo(limit or 50, seed=seed, height=h, width=w, max_disp=max_disp)
+        return SyntheticStereo(limit or 50, seed=seed, height=h, width=w, max_disp=max_disp, photos=photos)
     if name == "photopairs":  # stereo from single photographs (scikit-image's; ROOT: a folder of more)
         from stereorisk.data.photopairs import PhotoStereo
 
@@ -37,7 +39,7 @@ def open_dataset(name: str, root: str | Path | None, *, split: str | None = None
         return PhotoStereo(limit or 50, seed=seed, height=h, width=w, max_disp=max_disp,
                            photo_dir=str(root) if root is not None else None)
     if root is None:
-        raise ValueError(f"eval {name} needs the dataset ROOT folder")
+        raise StereoRiskError(f"eval {name} needs the dataset ROOT folder")
     if name == "sceneflow":
         return SceneFlow(root, split or "test", pass_=sceneflow_pass, max_disp=max_disp)
     if name == "kitti15":
@@ -50,9 +52,9 @@ def open_dataset(name: str, root: str | Path | None, *, split: str | None = None
         return ETH3D(root, split or "training")
     if name == "folder":
         if split is not None:
-            raise ValueError("eval folder has no splits: point ROOT at the folder holding left/, right/ and disp/")
+            raise StereoRiskError("eval folder has no splits: point ROOT at the folder holding left/, right/ and disp/")
         return FolderStereo(root, max_disp=max_disp)
-    raise ValueError(f"unknown dataset {name!r}; choose one of {', '.join(EVAL_DATASETS)}")
+    raise StereoRiskError(f"unknown dataset {name!r}; choose one of {', '.join(EVAL_DATASETS)}")
 
 
 def read_prediction(folder: Path, name: str) -> np.ndarray:
@@ -69,8 +71,8 @@ def read_prediction(folder: Path, name: str) -> np.ndarray:
             if ext == ".pfm":
                 return read_pfm(p)
             return read_npy_disparity(p)
-    raise FileNotFoundError(f"no prediction for {name} in {folder} (expected {name}.png, .pfm or .npy, "
-                            f"or {name}_disp.png/.pfm/.npy as stereorisk infer writes them)")
+    raise StereoRiskError(f"no prediction for {name} in {folder} (expected {name}.png, .pfm or .npy, "
+                          f"or {name}_disp.png/.pfm/.npy as stereorisk infer writes them)")
 
 
 def read_risk(folder: Path, name: str) -> np.ndarray | None:
@@ -85,7 +87,7 @@ def _confidence_entry(s: dict, pred: np.ndarray, risk: np.ndarray, gt: np.ndarra
     """Sparsification of one pair over its ``scored`` pixels (those the band tables score, all with
     ground truth ``gt``; ``[H,W]``, px)."""
     if risk.shape != pred.shape:
-        raise ValueError(f"risk map for {s['name']} is {risk.shape[1]}x{risk.shape[0]}, disparity {pred.shape[1]}x{pred.shape[0]}")
+        raise StereoRiskError(f"risk map for {s['name']} is {risk.shape[1]}x{risk.shape[0]}, disparity {pred.shape[1]}x{pred.shape[0]}")
     if not scored.any():
         return None
     return confidence.image_entry(np.abs(pred[scored] - gt[scored]), risk[scored])
@@ -93,8 +95,8 @@ def _confidence_entry(s: dict, pred: np.ndarray, risk: np.ndarray, gt: np.ndarra
 
 def _metric_sample(name: str, s: dict, pred: np.ndarray) -> dict:
     if pred.shape != s["disp"].shape:
-        raise ValueError(f"prediction for {s['name']} is {pred.shape[1]}x{pred.shape[0]}, "
-                         f"ground truth {s['disp'].shape[1]}x{s['disp'].shape[0]}")
+        raise StereoRiskError(f"prediction for {s['name']} is {pred.shape[1]}x{pred.shape[0]}, "
+                              f"ground truth {s['disp'].shape[1]}x{s['disp'].shape[0]}")
     if name in ("kitti15", "kitti12"):
         out = {"pred": pred, "filled": metrics.kitti_fill_holes(pred),  # the devkit's view, also the band tables
                "gt_occ": np.where(s["valid"], s["disp"], 0), "gt_noc": np.where(s["noc"], s["disp"], 0)}
@@ -176,7 +178,7 @@ def stream_to(consumers: dict[str, Callable[[Any], Any]], items) -> dict[str, An
     return results
 
 
-def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictions: Path | None = None,
+def evaluate(name: str, dataset, *, predictor: StereoModel | Callable | None = None, predictions: Path | None = None,
              limit: int | None = None, max_disp: float = 192.0, progress: Callable[[int, int], None] | None = None,
              residuals: list | None = None, risk_pairs: list | None = None) -> dict[str, Any]:
     """Score ``dataset`` (from :func:`open_dataset`); returns the metric dict plus counts and timing.
@@ -197,15 +199,16 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
     ``risk_pairs``, a list, receives each pair's ``(risk, |error|)`` over its scored pixels (1-D, px).
     Pairs are scored as they are predicted (:func:`stream_to`): memory does not grow with their number.
     """
+    predictor = as_stereo_model(predictor) if predictor is not None else None
     n = min(len(dataset), limit) if limit else len(dataset)
-    with_risk = predictor is not None and getattr(predictor, "risk", False)
-    with_interval = predictor is not None and getattr(predictor, "interval", None) is not None
+    with_risk = predictor is not None and predictor.risk
+    with_interval = predictor is not None and predictor.interval is not None
     tally = {"seconds": 0.0, "scored": False, "matches": 0}
     conf: list[dict] = []  # per-pair sparsification curves: a few hundred numbers each
 
     # A model's memory check from the files' headers, before a pair is decoded (file datasets;
     # synthetic scenes are rendered at the size their config says).
-    check = getattr(predictor, "check_size", None) if hasattr(dataset, "declared_size") else None
+    check = predictor.check_size if predictor is not None and hasattr(dataset, "declared_size") else None
 
     def pairs():
         for i in range(n):
@@ -213,7 +216,7 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
                 check(*dataset.declared_size(i))
             s = dataset[i]
             if "disp" not in s:
-                raise ValueError(f"{s.get('name', i)} has no ground truth: evaluate a training split")
+                raise StereoRiskError(f"{s.get('name', i)} has no ground truth: evaluate a training split")
             risk = maps = None
             if predictor is not None:
                 t = time.perf_counter()
@@ -237,7 +240,7 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
                 if residuals is not None:
                     residuals.append(confidence.tail_residuals(pred[scored], maps["lower"][scored], maps["upper"][scored],
                                                                gt[scored]))
-            matched = getattr(predictor, "last_matched", None)
+            matched = predictor.last_matched if predictor is not None else None
             if matched is not None:  # a sparse method's own matches (SGBM), scored like the All band table
                 item["own_matches"] = {**band["all"], "matched": matched}
                 tally["matches"] += 1
@@ -255,7 +258,7 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
     stream = pairs()
     first = next(stream, None)
     if first is None:
-        raise ValueError(f"{name}: no pair to evaluate")
+        raise StereoRiskError(f"{name}: no pair to evaluate")
     benchmark = {
         "sceneflow": lambda xs: metrics.sceneflow(xs, max_disp=max_disp),
         "kitti15": metrics.kitti15, "kitti12": metrics.kitti12, "middlebury": metrics.middlebury,
@@ -276,8 +279,8 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
         consumers["risk_bins"] = metrics.risk_reliability
     out = stream_to(consumers, itertools.chain([first], stream))
     if not tally["scored"]:  # an empty table is not a score
-        raise ValueError(f"none of the {n} pair(s) has a ground-truth pixel to score (every disparity is missing, "
-                         f"invalid or at/above the {max_disp:g} px cut-off); check the ground-truth files")
+        raise StereoRiskError(f"none of the {n} pair(s) has a ground-truth pixel to score (every disparity is missing, "
+                              f"invalid or at/above the {max_disp:g} px cut-off); check the ground-truth files")
     score = out["metrics"]
     score["pairs"] = n
     score["bands"] = {r: out[f"band_{r}"] for r in regions}
@@ -295,7 +298,7 @@ def evaluate(name: str, dataset, *, predictor: Callable | None = None, predictio
     return score
 
 
-def middlebury_official(root: str | Path, resolution: str = "Q", *, predictor: Callable | None = None,
+def middlebury_official(root: str | Path, resolution: str = "Q", *, predictor: StereoModel | Callable | None = None,
                         predictions: Path | None = None, limit: int | None = None,
                         progress: Callable[[int, int], None] | None = None) -> dict[str, Any]:
     """MiddEval3's training scenes scored as the v3 server scores them: the maps at ``resolution``
@@ -313,13 +316,14 @@ def middlebury_official(root: str | Path, resolution: str = "Q", *, predictor: C
     root = Path(root)
     scenes = middlebury_scenes(root, resolution, splits=("training",))[: limit or None]
     if not scenes:
-        raise ValueError(f"{root / ('training' + resolution)}: no scenes")
+        raise StereoRiskError(f"{root / ('training' + resolution)}: no scenes")
     missing = [f"trainingF/{s.name}/{f}" for s in scenes for f in ("disp0GT.pfm", "mask0nocc.png")
                if not (root / "trainingF" / s.name / f).is_file()]
     if missing:
-        raise ValueError(f"--official scores at full resolution, as the server does: {root} has no {missing[0]} "
-                         f"({len(missing)} files missing); add MiddEval3-GT0-F.zip's trainingF/ to the tree")
-    check = getattr(predictor, "check_size", None)
+        raise StereoRiskError(f"--official scores at full resolution, as the server does: {root} has no {missing[0]} "
+                              f"({len(missing)} files missing); add MiddEval3-GT0-F.zip's trainingF/ to the tree")
+    predictor = as_stereo_model(predictor) if predictor is not None else None
+    check = predictor.check_size if predictor is not None else None
     per_scene, seconds = {}, 0.0
     for i, s in enumerate(scenes):
         calib = s.left.parent / "calib.txt"
@@ -328,7 +332,7 @@ def middlebury_official(root: str | Path, resolution: str = "Q", *, predictor: C
         except (KeyError, ValueError):
             ndisp = float("nan")
         if not (math.isfinite(ndisp) and 0 < ndisp <= 4096):
-            raise ValueError(f"{calib}: no ndisp=N (the disparity levels the SDK clips to); restore the scene's calib.txt")
+            raise StereoRiskError(f"{calib}: no ndisp=N (the disparity levels the SDK clips to); restore the scene's calib.txt")
         if predictor is not None:
             if check is not None:
                 check(*declared_pair_size(s.left, s.right))
@@ -342,14 +346,14 @@ def middlebury_official(root: str | Path, resolution: str = "Q", *, predictor: C
         try:
             nocc = _imread(root / "trainingF" / s.name / "mask0nocc.png", cv2.IMREAD_GRAYSCALE)
         except ImageReadError as exc:
-            raise ValueError(str(exc)) from None
+            raise StereoRiskError(str(exc)) from None
         if nocc.shape != gt.shape:
-            raise ValueError(f"trainingF/{s.name}: mask0nocc.png is {nocc.shape[1]}x{nocc.shape[0]}, disp0GT.pfm "
-                             f"{gt.shape[1]}x{gt.shape[0]}")
+            raise StereoRiskError(f"trainingF/{s.name}: mask0nocc.png is {nocc.shape[1]}x{nocc.shape[0]}, disp0GT.pfm "
+                                  f"{gt.shape[1]}x{gt.shape[0]}")
         try:
             per_scene[s.name] = metrics.middlebury_sdk(pred, gt, nocc, ndisp)
         except ValueError as exc:
-            raise ValueError(f"{s.name}: {exc}") from None
+            raise StereoRiskError(f"{s.name}: {exc}") from None
         if progress:
             progress(i + 1, len(scenes))
     weights = {s: MIDDLEBURY_WEIGHTS.get(s, 0.0) for s in per_scene}

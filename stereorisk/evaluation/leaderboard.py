@@ -28,9 +28,10 @@ from pathlib import Path
 
 import numpy as np
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.evaluation.submit import Finding, SubmissionError, open_zip
 from stereorisk.io import checked_file, image_size
-from stereorisk.messages import one_line
+from stereorisk.errors import one_line
 
 MIDDLEBURY_TRAINING = ("Adirondack", "ArtL", "Jadeplant", "Motorcycle", "MotorcycleE", "Piano", "PianoL", "Pipes",
                        "Playroom", "Playtable", "PlaytableP", "Recycle", "Shelves", "Teddy", "Vintage")
@@ -129,27 +130,27 @@ def encode_pfm(disp: np.ndarray) -> bytes:
 
 
 def parse_pfm(raw: bytes) -> np.ndarray:
-    """Decode a PFM as the servers read one (``[H,W]`` float32, top row first), or a ValueError that
+    """Decode a PFM as the servers read one (``[H,W]`` float32, top row first), or a StereoRiskError that
     says what is wrong: not ``Pf`` (grayscale), a malformed header, or fewer bytes than it declares.
     Written from the format's definition (netpbm), not with OpenCV: it checks what a reader may forgive."""
     fields, pos = [], 0
     for _ in range(3):  # "Pf", "W H", scale: each ends at a newline (comments are not part of PFM)
         end = raw.find(b"\n", pos, pos + 64)
         if end < 0:
-            raise ValueError("not a PFM header (Pf / width height / scale lines)")
+            raise StereoRiskError("not a PFM header (Pf / width height / scale lines)")
         fields.append(raw[pos:end].decode("ascii", "replace").strip())
         pos = end + 1
     if fields[0] != "Pf":
-        raise ValueError("a colour PFM (PF)" if fields[0] == "PF" else "not a PFM file")
+        raise StereoRiskError("a colour PFM (PF)" if fields[0] == "PF" else "not a PFM file")
     try:
         w, h = (int(v) for v in fields[1].split())
         scale = float(fields[2])
     except ValueError:
-        raise ValueError(f"a malformed PFM header ({fields[1]!r}, {fields[2]!r})") from None
+        raise StereoRiskError(f"a malformed PFM header ({fields[1]!r}, {fields[2]!r})") from None
     if not (0 < w and 0 < h and w * h <= MAX_MAP_PIXELS) or scale == 0 or not math.isfinite(scale):
-        raise ValueError(f"a PFM header declaring {w}x{h} px, scale {scale:g}")
+        raise StereoRiskError(f"a PFM header declaring {w}x{h} px, scale {scale:g}")
     if len(raw) - pos < 4 * w * h:
-        raise ValueError(f"a PFM with {len(raw) - pos} data bytes, fewer than its {w}x{h} px need")
+        raise StereoRiskError(f"a PFM with {len(raw) - pos} data bytes, fewer than its {w}x{h} px need")
     data = np.frombuffer(raw, "<f4" if scale < 0 else ">f4", count=w * h, offset=pos).reshape(h, w)
     return np.ascontiguousarray(data[::-1], np.float32)
 
@@ -159,13 +160,13 @@ def parse_time(text: str, benchmark: str) -> float:
     words = text.split()
     if benchmark == "eth3d":
         if len(words) != 2 or words[0] != "runtime":
-            raise ValueError("not 'runtime <seconds>'")
+            raise StereoRiskError("not 'runtime <seconds>'")
         words = words[1:]
     if len(words) != 1:
-        raise ValueError("not one number")
+        raise StereoRiskError("not one number")
     t = float(words[0])
     if not (math.isfinite(t) and t > 0):
-        raise ValueError(f"{t:g} s is not a positive time")
+        raise StereoRiskError(f"{t:g} s is not a positive time")
     return t
 
 
@@ -188,8 +189,8 @@ class LeaderboardZip:
         """``disp`` the dense map ``[H,W]`` (px at the scene's resolution; must be finite), ``sparse``
         with +inf where it has no disparity, ``seconds`` the model's time on the scene."""
         if not np.isfinite(disp).all():
-            raise ValueError(f"{scene.split}/{scene.name}: the model returned non-finite disparities; a dense result "
-                             "must be finite (the server rejects it)")
+            raise StereoRiskError(f"{scene.split}/{scene.name}: the model returned non-finite disparities; a dense result "
+                                  "must be finite (the server rejects it)")
         names = self.members(scene)
         if self.benchmark == "eth3d" and sparse is not None:
             disp = sparse  # ETH3D has one map per scene: its invalid pixels lower the coverage
@@ -329,7 +330,7 @@ def validate_zip(benchmark: str, path: Path, data: Path | None = None) -> list[F
                 info = archive.getinfo(m["time"])
                 try:
                     if info.file_size > MAX_TIME_BYTES:
-                        raise ValueError(f"{info.file_size} bytes")
+                        raise StereoRiskError(f"{info.file_size} bytes")
                     parse_time(archive.read(info).decode("ascii"), benchmark)
                 except (ValueError, UnicodeDecodeError, zipfile.BadZipFile, zlib.error, OSError) as exc:
                     bad_time.append(f"{m['time']} ({one_line(exc, 60)})")
@@ -368,7 +369,7 @@ def _training_gt(root: Path, benchmark: str, resolution: str | None, scene: Scen
         with open(p, "rb") as f:
             raw = f.read(MAX_MEMBER_BYTES + 1)
         if len(raw) > MAX_MEMBER_BYTES:
-            raise ValueError(f"larger than {MAX_MEMBER_BYTES >> 20} MiB")
+            raise StereoRiskError(f"larger than {MAX_MEMBER_BYTES >> 20} MiB")
         gt = parse_pfm(raw)
     except (OSError, ValueError) as exc:
         raise SubmissionError(f"{p}: the training ground truth cannot be read ({exc}); fix or remove it, or validate "

@@ -40,6 +40,7 @@ from collections.abc import Iterable
 
 import numpy as np
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.holefill import is_valid_prediction, kitti_fill_holes  # also metrics' API
 
 KITTI_ABS, KITTI_REL = 3.0, 0.05
@@ -240,7 +241,7 @@ def middlebury_sdk(pred: np.ndarray, gt: np.ndarray, nocc: np.ndarray, ndisp: fl
     with the SDK's rules (``MiddEval3/code/evaldisp.cpp``):
 
     - ``pred`` at F, H or Q (``[h,w]`` px of that resolution), ``gt`` and ``nocc`` at F: the full
-      size must be exactly 1, 2 or 4 times the prediction's (else a ValueError, as the SDK refuses);
+      size must be exactly 1, 2 or 4 times the prediction's (else a StereoRiskError, as the SDK refuses);
       the prediction is upsampled by pixel replication and its values multiplied by that scale
       (``scale * disp(x / scale, y / scale)``);
     - a valid (non-inf) value is clipped to ``[0, scale * ndisp]`` (``ndisp`` of the prediction's
@@ -256,8 +257,8 @@ def middlebury_sdk(pred: np.ndarray, gt: np.ndarray, nocc: np.ndarray, ndisp: fl
     (h, w), (H, W) = pred.shape, gt.shape
     scale = W // w if w else 0
     if scale not in (1, 2, 4) or scale * w != W or scale * h != H:
-        raise ValueError(f"a {w}x{h} map cannot be scored against {W}x{H} ground truth: the full size must be "
-                         "exactly 1, 2 or 4 times the map's (MiddEval3's F, H, Q)")
+        raise StereoRiskError(f"a {w}x{h} map cannot be scored against {W}x{H} ground truth: the full size must be "
+                              "exactly 1, 2 or 4 times the map's (MiddEval3's F, H, Q)")
     d = np.float32(scale) * np.repeat(np.repeat(pred, scale, axis=0), scale, axis=1)
     valid = np.isfinite(d) | np.isneginf(d)  # -inf is a value (clipped to 0), +inf and NaN are not
     d = np.where(valid, np.clip(np.where(valid, d, 0), 0, np.float32(scale * ndisp)), np.inf).astype(np.float32)

@@ -20,9 +20,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.camera.infer import Pair
 from stereorisk.io import checked_file, encode_kitti_disparity, image_size
-from stereorisk.messages import one_line
+from stereorisk.errors import one_line
 
 
 @dataclass(frozen=True)
@@ -43,7 +44,7 @@ BENCHMARKS = {
 }
 
 
-class SubmissionError(ValueError):
+class SubmissionError(StereoRiskError):
     """A KITTI test folder that is missing, or incomplete for a submission."""
 
 

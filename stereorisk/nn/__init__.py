@@ -3,6 +3,6 @@
 published cost-volume networks (``gwcnet``, ``acvnet``), the config -> network table
 (``networks``), stereorisk checkpoints (``checkpoint``) and published ones (``official``).
 
-May import: the basics (``stereorisk.config``, ``io``, ``messages``, ``modelfile``, ``limits``) and
+May import: the basics (``stereorisk.config``, ``io``, ``errors``, ``modelfile``, ``limits``) and
 torch. Never the data, training, runtime, evaluation or camera layers.
 """

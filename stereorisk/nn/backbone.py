@@ -13,6 +13,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.nn.efficientnet import BN_EPS, SameConv2d, lite0_blocks, lite0_state_dict
 from stereorisk.nn.layers import BasicConv
 
@@ -47,7 +48,7 @@ class FrozenLite0(nn.Module):
         mine = self.state_dict()
         missing = sorted(set(mine) - set(state))
         if missing:
-            raise ValueError(f"the EfficientNet-Lite0 weights lack {len(missing)} tensors ({missing[0]} ...)")
+            raise StereoRiskError(f"the EfficientNet-Lite0 weights lack {len(missing)} tensors ({missing[0]} ...)")
         self.load_state_dict({k: state[k] for k in mine}, strict=True)
 
     def forward(self, x: Tensor) -> tuple[Tensor, Tensor, Tensor]:

@@ -14,6 +14,7 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.nn.aggregation import CostAggregation
 from stereorisk.config import PAD_MULTIPLE, ModelConfig, get_config
 from stereorisk.nn.features import FeatureExtractor
@@ -77,7 +78,7 @@ class StereoNet(nn.Module):
         allowed = {"head", "kernel", "sigma", "tol", "iters", "solver", "beta"}
         bad = set(changes) - allowed
         if bad:
-            raise ValueError(f"only {sorted(allowed)} can change after building, not {sorted(bad)}")
+            raise StereoRiskError(f"only {sorted(allowed)} can change after building, not {sorted(bad)}")
         self.cfg = self.cfg.replace(**changes)
 
     def output_names(self) -> list[str]:
@@ -103,12 +104,12 @@ class StereoNet(nn.Module):
 
     def _check_inputs(self, left: Tensor, right: Tensor) -> None:
         if left.dim() != 4 or left.shape[1] != 3:
-            raise ValueError(f"expected RGB images [B,3,H,W], got {tuple(left.shape)}")
+            raise StereoRiskError(f"expected RGB images [B,3,H,W], got {tuple(left.shape)}")
         if left.shape != right.shape:
-            raise ValueError(f"left {tuple(left.shape)} and right {tuple(right.shape)} differ in shape")
+            raise StereoRiskError(f"left {tuple(left.shape)} and right {tuple(right.shape)} differ in shape")
         h, w = left.shape[-2:]
         if h % PAD_MULTIPLE or w % PAD_MULTIPLE:
-            raise ValueError(
+            raise StereoRiskError(
                 f"image size {h}x{w} is not a multiple of {PAD_MULTIPLE}; pad it first "
                 "(stereorisk.runtime.Padding)"
             )
@@ -237,7 +238,7 @@ def with_features(model: StereoRisk, features: str, adaptor_channels: int | None
     initialised from ``model`` wherever a tensor has the same name and shape (the aggregations and
     heads; the ResNet features too unless ``features`` drops them), the frozen backbone from its
     ImageNet weights, the adaptor fresh (``lite0+resnet``: zero outputs, so it starts as ``model``).
-    A ``ValueError`` names any tensor of ``model`` that has no place in the new network."""
+    A ``StereoRiskError`` names any tensor of ``model`` that has no place in the new network."""
     changes = {"features": features, **({"adaptor_channels": adaptor_channels} if adaptor_channels else {})}
     new = StereoRisk(model.cfg.replace(**changes))
     new.load_pretrained_backbone()
@@ -246,7 +247,7 @@ def with_features(model: StereoRisk, features: str, adaptor_channels: int | None
     unusable = [k for k, v in source.items() if k not in target or target[k].shape != v.shape]
     bad = [k for k in unusable if not (dropped_resnet and k.startswith("features."))]
     if bad:
-        raise ValueError(f"tensor {bad[0]} of the source network has no place in a features={features} network")
+        raise StereoRiskError(f"tensor {bad[0]} of the source network has no place in a features={features} network")
     kept = {k: v for k, v in source.items() if k not in unusable and not k.startswith(("features.backbone.", "features.adaptor."))}
     new.load_state_dict({**target, **kept}, strict=True)
     return new

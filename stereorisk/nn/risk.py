@@ -45,6 +45,7 @@ from typing import Callable, Iterator
 import torch
 from torch import Tensor
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.config import KERNELS  # one list, also used to validate configs
 
 __all__ = ["l1_risk", "huber_risk", "expectation", "disparity_head", "risk_value", "risk_gradient_terms", "KERNELS",
@@ -96,19 +97,19 @@ def count_iterations() -> Iterator[IterationCounts]:
 
 def _check_kernel(kernel: str) -> None:
     if kernel not in KERNELS:
-        raise ValueError(f"unknown kernel {kernel!r}; choose one of {', '.join(KERNELS)}")
+        raise StereoRiskError(f"unknown kernel {kernel!r}; choose one of {', '.join(KERNELS)}")
 
 
 def _check_head_args(prob: Tensor, iters: int | None, sigma: float, kernel: str) -> None:
-    """A ``ValueError`` for arguments no head takes: an unknown kernel, ``prob`` not ``[B,N,H,W]``,
+    """A ``StereoRiskError`` for arguments no head takes: an unknown kernel, ``prob`` not ``[B,N,H,W]``,
     ``iters`` < 1, ``sigma`` <= 0."""
     _check_kernel(kernel)
     if prob.dim() != 4:
-        raise ValueError(f"prob must be [B,N,H,W], got shape {tuple(prob.shape)}")
+        raise StereoRiskError(f"prob must be [B,N,H,W], got shape {tuple(prob.shape)}")
     if iters is not None and iters < 1:
-        raise ValueError(f"iters must be a positive integer or None, got {iters}")
+        raise StereoRiskError(f"iters must be a positive integer or None, got {iters}")
     if sigma <= 0:
-        raise ValueError(f"sigma must be > 0, got {sigma}")
+        raise StereoRiskError(f"sigma must be > 0, got {sigma}")
 
 
 def _slope_scale(sigma: float, beta: float) -> float:
@@ -172,10 +173,10 @@ def _as_volume(disp: Tensor, prob: Tensor) -> Tensor:
     """Hypotheses as a tensor broadcastable against ``prob`` ``[B,N,H,W]``."""
     if disp.dim() == 1:
         if disp.shape[0] != prob.shape[1]:
-            raise ValueError(f"disp has {disp.shape[0]} hypotheses but prob has {prob.shape[1]}")
+            raise StereoRiskError(f"disp has {disp.shape[0]} hypotheses but prob has {prob.shape[1]}")
         return disp.view(1, -1, 1, 1)
     if disp.dim() != 4 or disp.shape[1] != prob.shape[1]:
-        raise ValueError(f"disp must be [N] or [B,N,H,W] matching prob {tuple(prob.shape)}, got {tuple(disp.shape)}")
+        raise StereoRiskError(f"disp must be [N] or [B,N,H,W] matching prob {tuple(prob.shape)}, got {tuple(disp.shape)}")
     return disp
 
 
@@ -577,13 +578,13 @@ def l1_risk(
     """
     _check_head_args(prob, iters, sigma, kernel)
     if solver not in SOLVERS:
-        raise ValueError(f"unknown solver {solver!r}; choose one of {', '.join(SOLVERS)}")
+        raise StereoRiskError(f"unknown solver {solver!r}; choose one of {', '.join(SOLVERS)}")
     if solver == "exact" and (kernel != "laplacian" or prob.shape[1] < 2):
-        raise ValueError("solver='exact' needs the Laplacian kernel and at least 2 hypotheses")
+        raise StereoRiskError("solver='exact' needs the Laplacian kernel and at least 2 hypotheses")
     if not (isinstance(beta, (int, float)) and math.isfinite(beta) and 0 <= beta <= 1024):
-        raise ValueError(f"beta must be a number in [0, 1024], got {beta!r}")
+        raise StereoRiskError(f"beta must be a number in [0, 1024], got {beta!r}")
     if beta > 0 and solver != "bisect":
-        raise ValueError("the Huber risk has no closed-form solver: use solver='bisect'")
+        raise StereoRiskError("the Huber risk has no closed-form solver: use solver='bisect'")
     beta = float(beta)
     with torch.autocast(device_type=prob.device.type, enabled=False):
         needs_grad = torch.is_grad_enabled() and (prob.requires_grad or disp.requires_grad)
@@ -609,7 +610,7 @@ def huber_risk(prob: Tensor, disp: Tensor, *, beta: float, sigma: float = 1.1, t
     ``[B,N,H,W]`` sorted; ``beta > 0`` and ``sigma`` in the unit of ``disp``. Returns ``[B,H,W]`` fp32.
     """
     if not (isinstance(beta, (int, float)) and beta > 0):
-        raise ValueError(f"the Huber risk needs beta > 0, got {beta!r}")
+        raise StereoRiskError(f"the Huber risk needs beta > 0, got {beta!r}")
     return l1_risk(prob, disp, sigma=sigma, tol=tol, iters=iters, kernel=kernel, beta=beta)
 
 
@@ -661,7 +662,7 @@ def quantile(prob: Tensor, disp: Tensor, tau: float, *, sigma: float = 1.1, iter
         ``[B,H,W]`` fp32, in the unit of ``disp``; may lie outside ``[d_1, d_N]`` (the kernel's tails).
     """
     if not (isinstance(tau, (int, float)) and 0.0 < tau < 1.0):
-        raise ValueError(f"tau must be a number in (0, 1), got {tau!r}")
+        raise StereoRiskError(f"tau must be a number in (0, 1), got {tau!r}")
     _check_head_args(prob, iters, sigma, kernel)
     tau = float(tau)
     with torch.autocast(device_type=prob.device.type, enabled=False):
@@ -722,7 +723,7 @@ def expectation(prob: Tensor, disp: Tensor) -> Tensor:
     expectation-head implementation, so that training notices it.
     """
     if prob.dim() != 4:
-        raise ValueError(f"prob must be [B,N,H,W], got shape {tuple(prob.shape)}")
+        raise StereoRiskError(f"prob must be [B,N,H,W], got shape {tuple(prob.shape)}")
     with torch.autocast(device_type=prob.device.type, enabled=False):
         p = prob.float()
         return (p * _as_volume(disp.float(), p)).sum(dim=1)

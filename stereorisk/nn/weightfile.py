@@ -12,10 +12,11 @@ from typing import Any
 
 import torch
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.limits import address_space_at_most
 
 
-class CheckpointError(ValueError):
+class CheckpointError(StereoRiskError):
     """A file that is not a readable stereorisk checkpoint."""
 
 

@@ -17,7 +17,7 @@ files, which need libtorch anyway, import it when opened; so do ``.pt`` checkpoi
   :mod:`~stereorisk.runtime.predict`: the :class:`~stereorisk.runtime.predict.Predictor` that infer,
   eval and submit share (exports, ``.pt`` checkpoints, SGBM).
 
-May import: the basics (``stereorisk.config``, ``messages``, ``limits``, ``modelfile``, ``io``,
+May import: the basics (``stereorisk.config``, ``errors``, ``limits``, ``modelfile``, ``io``,
 ``matching``, ``holefill``) at module level; ``nn`` only inside the Predictor's ``.pt`` path, with
 torch. Never ``train``, ``camera``, ``evaluation``, export or cli. Inside the package, each module
 imports only those listed before it here (ov_backend, contract and inputs import none of them;

@@ -16,7 +16,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import Any, Callable
 
-from stereorisk.messages import one_line
+from stereorisk.errors import StereoRiskError
+from stereorisk.errors import one_line
 from stereorisk.runtime.inputs import MIN_SIZE, Padding
 
 
@@ -32,7 +33,7 @@ CPU_FACTOR = 10.0
 CPU_FLOOR_S = 10.0
 
 
-class ModelRunError(ValueError):
+class ModelRunError(StereoRiskError):
     """A model that passed every check and then failed inside its runtime (a graph whose nodes do
     not fit together at run time); the message is one line."""
 
@@ -160,13 +161,13 @@ def available_memory_bytes() -> int | None:
 
 
 def check_memory(height: int, width: int, config: dict[str, Any], runtime: str, what: str = "this model") -> None:
-    """A ``ValueError`` (one line: what is needed, what is free, what fits) when a pair of this size
+    """A ``StereoRiskError`` (one line: what is needed, what is free, what fits) when a pair of this size
     would not fit in the memory this process can get."""
     need, free = pair_memory_bytes(config, height, width, runtime), available_memory_bytes()
     if free is None or need <= free:
         return
     scale = math.sqrt(free / need) * 0.9
     fit_w, fit_h = max(MIN_SIZE, int(width * scale) // 32 * 32), max(MIN_SIZE, int(height * scale) // 32 * 32)
-    raise ValueError(f"a {width}x{height} pair needs about {need / 1e9:.1f} GB with {what} ({runtime}), and "
-                     f"{free / 1e9:.1f} GB is free: downscale the pair (about {fit_w}x{fit_h} fits) or use a "
-                     "smaller model preset")
+    raise StereoRiskError(f"a {width}x{height} pair needs about {need / 1e9:.1f} GB with {what} ({runtime}), and "
+                          f"{free / 1e9:.1f} GB is free: downscale the pair (about {fit_w}x{fit_h} fits) or use a "
+                          "smaller model preset")

@@ -13,6 +13,7 @@ import math
 from pathlib import Path
 from typing import Any
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.config import ARCHS, HEADS, PAD_MULTIPLE
 
 
@@ -24,7 +25,7 @@ INPUTS = ("left", "right")
 EXPORTED_SUFFIXES = (".onnx", ".ts", ".pt2")
 
 
-class ContractError(ValueError):
+class ContractError(StereoRiskError):
     """An exported file whose metadata contract this version does not understand."""
 
 
@@ -49,9 +50,9 @@ def contract_metadata(*, config: dict[str, Any], head: str, solver: str, kernel:
     upper width)`` rows, the calibrated central interval at each of several levels as widths of the
     same raw ``lower``/``upper`` half-widths (:func:`interval_levels_ok`; eval's reliability diagram)."""
     if ("lower" in outputs) != (interval is not None) or ("lower" in outputs) != ("upper" in outputs):
-        raise ValueError("the lower/upper outputs and their interval level go together")
+        raise StereoRiskError("the lower/upper outputs and their interval level go together")
     if input_dtype not in ("float32", "uint8"):
-        raise ValueError(f"input_dtype must be float32 or uint8, got {input_dtype!r}")
+        raise StereoRiskError(f"input_dtype must be float32 or uint8, got {input_dtype!r}")
     return {
         "format": FORMAT,
         "format_version": str(FORMAT_VERSION),
@@ -109,7 +110,7 @@ def _table(raw: str) -> tuple:
     if raw == "":
         return ()
     if len(raw) > 20 * 2 * MAX_TABLE_KNOTS:
-        raise ValueError("too long")
+        raise StereoRiskError("too long")
     return tuple(tuple(float(v) for v in row.split(",")) for row in raw.split(";"))
 
 
@@ -233,11 +234,11 @@ def check_contract(meta: dict[str, str], path: str | Path) -> dict[str, Any]:
 
 def _checked_rows(value: Any, ok, what: str, flag: str, path: str | Path) -> tuple | None:
     """A checkpoint's table of numbers as a tuple of float tuples, None where it has none; a table
-    that ``ok`` refuses is a one-line ``ValueError`` saying how to re-calibrate."""
+    that ``ok`` refuses is a one-line ``StereoRiskError`` saying how to re-calibrate."""
     if value is None:
         return None
     if not ok(value):
-        raise ValueError(f"{path}: its {what}; re-calibrate with 'stereorisk export --weights {flag}'")
+        raise StereoRiskError(f"{path}: its {what}; re-calibrate with 'stereorisk export --weights {flag}'")
     return tuple(tuple(float(v) for v in row) for row in value)
 
 
@@ -259,8 +260,8 @@ def checked_interval_scales(value: Any, path: str | Path) -> dict[float, tuple[f
     except (TypeError, ValueError):
         out = None
     if out is None or not all(0 < k < 1 and risk_scale_ok(a) and risk_scale_ok(b) for k, (a, b) in out.items()):
-        raise ValueError(f"{path}: its interval_scales is not a table of levels in (0, 1) with two positive widths each; "
-                         "re-calibrate with 'stereorisk export --weights --calibrate-interval'")
+        raise StereoRiskError(f"{path}: its interval_scales is not a table of levels in (0, 1) with two positive widths each; "
+                              "re-calibrate with 'stereorisk export --weights --calibrate-interval'")
     return out
 
 
@@ -286,6 +287,6 @@ def checked_risk_scale(value: Any, path: str | Path) -> float:
     # a number as `export --calibrate-risk` stores it; a string or a tensor is not one
     scale = float(value) if isinstance(value, (int, float)) and not isinstance(value, bool) else float("nan")
     if not risk_scale_ok(scale):
-        raise ValueError(f"{path}: its risk_scale is {value!r}, expected a number in (0, {MAX_RISK_SCALE:g}]; "
-                         "re-export the model with 'stereorisk export --calibrate-risk'")
+        raise StereoRiskError(f"{path}: its risk_scale is {value!r}, expected a number in (0, {MAX_RISK_SCALE:g}]; "
+                              "re-export the model with 'stereorisk export --calibrate-risk'")
     return scale

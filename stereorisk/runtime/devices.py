@@ -16,6 +16,7 @@ import io
 from pathlib import Path
 from typing import Any
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.runtime.ov_backend import openvino_core
 
 
@@ -40,7 +41,7 @@ TENSORRT_CACHE = Path.home() / ".cache" / "stereorisk" / "tensorrt"
 CUDA_OPTIONS = {"cudnn_conv_algo_search": "HEURISTIC", "arena_extend_strategy": "kSameAsRequested"}
 
 
-class DeviceError(RuntimeError):
+class DeviceError(StereoRiskError, RuntimeError):
     """The requested device is not available; the message says why and what to do."""
 
 

@@ -15,6 +15,7 @@ from typing import Any, Callable
 
 import numpy as np
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.limits import address_space_at_most
 from stereorisk.runtime.bounds import RUN_HEADROOM, cpu_seconds_at_most, pair_memory_bytes, run_cpu_seconds_at_most, run_error
 from stereorisk.runtime.contract import EXPORTED_SUFFIXES, check_contract
@@ -79,8 +80,8 @@ def _open_onnx(data: bytes, meta: dict[str, str], contract: dict[str, Any], devi
                 except Exception as exc:  # noqa: BLE001 - OpenVINO raises RuntimeError for every failure
                     raise run_error(exc, w, h, seconds if over else None, limit) from None
             if not auto:
-                raise ValueError(f"--device openvino needs at least {smallest} px per side for this model (its pyramid "
-                                 f"pooling), got {left.shape[-1]}x{left.shape[-2]} padded; use --device cpu or auto")
+                raise StereoRiskError(f"--device openvino needs at least {smallest} px per side for this model (its pyramid "
+                                      f"pooling), got {left.shape[-1]}x{left.shape[-2]} padded; use --device cpu or auto")
             if not fallback:  # auto: such a pair runs on onnxruntime's CPU provider instead
                 fallback.append(ort_session(data, "cpu", threads)[0])
             return dict(zip(wanted, fallback[0].run(list(wanted), {"left": left, "right": right})))
@@ -155,7 +156,7 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
                     raise
         raise DeviceError(f"--precision {precision}: no backend here runs it")
     if path.suffix not in EXPORTED_SUFFIXES:
-        raise ValueError(f"{path}: unknown exported-model type {path.suffix!r}")
+        raise StereoRiskError(f"{path}: unknown exported-model type {path.suffix!r}")
     if path.suffix == ".ts":
         check_torchscript(path, trusted)  # before torch is imported: a refusal costs nothing
     import torch

@@ -9,6 +9,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.config import PAD_MULTIPLE
 
 
@@ -16,15 +17,15 @@ MIN_SIZE = 16  # px per side: smaller images carry too few pixels to match (they
 
 
 def check_pair(left: np.ndarray, right: np.ndarray, min_width: int = MIN_SIZE) -> None:
-    """A ``ValueError`` unless ``left``/``right`` ``[H,W,3]`` have one size of at least
+    """A ``StereoRiskError`` unless ``left``/``right`` ``[H,W,3]`` have one size of at least
     ``MIN_SIZE`` x ``min_width`` px (shared by every predictor, networks and SGBM alike)."""
     if left.shape != right.shape:
-        raise ValueError(f"left image {left.shape[1]}x{left.shape[0]} and right image "
-                         f"{right.shape[1]}x{right.shape[0]} differ in size; pass a rectified pair of equal size")
+        raise StereoRiskError(f"left image {left.shape[1]}x{left.shape[0]} and right image "
+                              f"{right.shape[1]}x{right.shape[0]} differ in size; pass a rectified pair of equal size")
     h, w = left.shape[:2]
     if h < MIN_SIZE or w < max(MIN_SIZE, min_width):
-        raise ValueError(f"image {w}x{h} is smaller than the minimum {max(MIN_SIZE, min_width)}x{MIN_SIZE}; "
-                         "pass a larger rectified pair")
+        raise StereoRiskError(f"image {w}x{h} is smaller than the minimum {max(MIN_SIZE, min_width)}x{MIN_SIZE}; "
+                              "pass a larger rectified pair")
 
 
 @dataclass(frozen=True)

@@ -13,10 +13,12 @@ from typing import Any, Callable
 
 import numpy as np
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.runtime.bounds import check_memory
 from stereorisk.runtime.contract import (EXPORTED_SUFFIXES, MAX_ITERS, ContractError, checkpoint_interval_levels,
                                          checked_interval_scales, checked_risk_scale, checked_risk_table)
-from stereorisk.runtime.devices import PRECISIONS, DeviceError, cpu_supports_bf16, torch_device
+from stereorisk.runtime.devices import DeviceError, cpu_supports_bf16, torch_device
+from stereorisk.runtime.options import PredictorOptions
 from stereorisk.runtime.exported import open_exported
 from stereorisk.runtime.inputs import MIN_SIZE, Padding, check_pair
 from stereorisk.runtime.sgbm import NAME as SGBM_NAME, SGBM
@@ -37,12 +39,12 @@ __all__ = ["MIN_SIZE", "ContractError", "DeviceError", "Predictor", "default_mod
 
 
 def require_torch(what: str):
-    """``import torch``, or a ``ValueError`` naming the extra that brings it."""
+    """``import torch``, or a ``StereoRiskError`` naming the extra that brings it."""
     try:
         import torch
     except ImportError:
-        raise ValueError(f"{what} needs PyTorch, which this install lacks: {TRAIN_EXTRA_HINT} "
-                         "(an exported .onnx model runs without it)") from None
+        raise StereoRiskError(f"{what} needs PyTorch, which this install lacks: {TRAIN_EXTRA_HINT} "
+                              "(an exported .onnx model runs without it)") from None
     return torch
 
 
@@ -67,12 +69,41 @@ def parse_iters(value: str | int | None) -> int | None | str:
     except ValueError:
         n = 0
     if not 1 <= n <= MAX_ITERS:  # 11 steps resolve 192 px to 0.05 px; a huge count only hangs the run
-        raise ValueError(f"--iters must be 1-{MAX_ITERS} bisection steps or 'adaptive', got {value!r}")
+        raise StereoRiskError(f"--iters must be 1-{MAX_ITERS} bisection steps or 'adaptive', got {value!r}")
     return n
 
 
 # The test-time head options of a checkpoint (an exported model has them built in).
 HEAD_FLAGS = "--head/--iters/--solver/--kernel/--sigma/--tol/--beta"
+
+
+def _open_sgbm(opts: PredictorOptions) -> SGBM:
+    """``--model sgbm``: OpenCV's StereoSGBM, which has none of a network's head or density options."""
+    if opts.head_options() or opts.iters is not None or opts.risk is True or opts.quantile is not None or opts.interval is not None:
+        raise StereoRiskError(f"--model sgbm is OpenCV's StereoSGBM: it has no {HEAD_FLAGS}, no risk map and no "
+                              "density (no --quantile, no intervals)")
+    if opts.precision != "fp32":
+        raise StereoRiskError("--model sgbm runs in OpenCV's own precision; drop --precision")
+    return SGBM(threads=opts.threads, max_disp=opts.max_disp)
+
+
+def _checked_model_path(spec: str | Path) -> tuple[str | None, Path]:
+    """``(arch, path)`` of a model argument (``ARCH:PATH`` or a path) that names an existing model
+    file of a known kind; otherwise a one-line StereoRiskError."""
+    arch, path = split_model_spec(spec)
+    prefix, sep, rest = str(spec).partition(":")
+    if arch is None and sep and len(prefix) > 1 and Path(rest).is_file() and not path.exists():
+        from stereorisk.config import ARCHS
+
+        raise StereoRiskError(f"--model {spec}: unknown architecture {prefix!r}; ARCH:PATH takes one of {', '.join(ARCHS)}")
+    if path.is_dir():
+        raise StereoRiskError(f"{path}: is a folder; pass a model file (.onnx, .pt2, .pt, .ts) or ARCH:PATH")
+    if path.suffix not in MODEL_SUFFIXES and arch is None:
+        raise StereoRiskError(f"{path}: unsupported model file type {path.suffix!r}; pass one of {', '.join(MODEL_SUFFIXES)} "
+                              "(or ARCH:PATH for an official ACVNet/GwcNet checkpoint)")
+    if not path.is_file():
+        raise StereoRiskError(f"{path}: no such model file")
+    return arch, path
 
 
 class Predictor:
@@ -86,6 +117,8 @@ class Predictor:
     head, iterations) for reports.
     """
 
+    last_matched = None  # a dense network: every pixel is predicted (the StereoModel protocol)
+
     def __init__(self, net, *, device: Any = "cpu", info: dict[str, Any] | None = None, risk: bool = False,
                  precision: str = "fp32", interval: float | None = None, quantile: float | None = None,
                  outputs: tuple[str, ...] | None = None) -> None:
@@ -94,8 +127,8 @@ class Predictor:
         if quantile is not None:  # a quantile is one end of the central interval of level |2 tau - 1|
             ends = abs(2.0 * quantile - 1.0)
             if interval is not None and abs(interval - ends) > 1e-6:
-                raise ValueError(f"--quantile {quantile:g} is an end of the {ends:g} interval, not of --interval "
-                                 f"{interval:g}: pass --interval {ends:g} or drop one of them")
+                raise StereoRiskError(f"--quantile {quantile:g} is an end of the {ends:g} interval, not of --interval "
+                                      f"{interval:g}: pass --interval {ends:g} or drop one of them")
             interval = ends
         self.risk, self.quantile = risk, quantile
         self.interval = interval  # the central level of the lower/upper maps (None: no interval)
@@ -117,18 +150,16 @@ class Predictor:
         self.info["interval_calibrated"] = interval is not None and self.interval_scale != (1.0, 1.0)
 
     @classmethod
-    def from_path(cls, path: str | Path | None = None, *, device: str = "cpu", threads: int | None = None,
-                  head: str | None = None, iters: int | str | None = None, solver: str | None = None,
-                  kernel: str | None = None, sigma: float | None = None, tol: float | None = None,
-                  beta: float | None = None, risk: bool | str = False, precision: str = "fp32",
-                  max_disp: float | None = None, trust_model: bool = False, interval: float | str | None = None,
-                  quantile: float | None = None) -> "Predictor":
+    def from_path(cls, path: str | Path | None = None, options: PredictorOptions | None = None,
+                  **changes: Any) -> "Predictor | SGBM":
         """Load a model file (``path``; default: the shipped model, :data:`DEFAULT_MODEL`): a ``.pt`` checkpoint from ``stereorisk train``, an official ACVNet/GwcNet
         checkpoint (``acvnet:PATH``, ``gwcnet-g:PATH``, ``gwcnet-gc:PATH``, or a bare path recognised
         from its keys; :mod:`stereorisk.nn.official`), or an exported ``.onnx`` (onnxruntime), ``.ts``
         (TorchScript) or ``.pt2`` (torch.export) from ``stereorisk export``; the word ``sgbm`` gives
         OpenCV's StereoSGBM baseline (:class:`~stereorisk.runtime.sgbm.SGBM`, same interface).
 
+        ``options`` (:class:`~stereorisk.runtime.options.PredictorOptions`, default: its defaults) with
+        ``changes`` to it by name (the keyword arguments of earlier releases):
         ``device``: ``auto`` (CUDA when available), ``cpu`` or ``cuda`` (a :class:`DeviceError` when
         CUDA cannot be had); ``threads``: intra-op threads (default: the runtime's choice).
         ``iters`` (checkpoints): fixed bisection steps, default :data:`EXPORT_ITERS` like an export,
@@ -154,70 +185,57 @@ class Predictor:
         ``quantile`` in place of its median as the disparity (a checkpoint: any level in (0, 1); an
         export: one of its interval's two levels).
         """
-        if interval is not None and interval != "auto" and not 0.0 < float(interval) < 1.0:
-            raise ValueError(f"--interval must be a level in (0, 1), e.g. 0.9, got {interval!r}")
-        if quantile is not None and not 0.0 < float(quantile) < 1.0:
-            raise ValueError(f"--quantile must be a level in (0, 1), e.g. 0.9, got {quantile!r}")
-        if precision not in PRECISIONS:
-            raise ValueError(f"--precision must be one of {', '.join(PRECISIONS)}, got {precision!r}")
-        head_opts = {k: v for k, v in (("head", head), ("solver", solver), ("kernel", kernel), ("sigma", sigma),
-                                       ("tol", tol), ("beta", beta)) if v is not None}
+        opts = (options or PredictorOptions()).with_(**changes) if changes else (options or PredictorOptions())
         path = DEFAULT_MODEL if path is None else path
         if str(path).lower() == SGBM_NAME:  # the classical baseline, not a file
-            if head_opts or iters is not None or risk is True or quantile is not None or interval is not None:
-                raise ValueError(f"--model sgbm is OpenCV's StereoSGBM: it has no {HEAD_FLAGS}, no risk map and no "
-                                 "density (no --quantile, no intervals)")
-            if precision != "fp32":
-                raise ValueError("--model sgbm runs in OpenCV's own precision; drop --precision")
-            return SGBM(threads=threads, max_disp=max_disp)
-        if max_disp is not None:
-            raise ValueError("--max-disp sets --model sgbm's search range; a network's range is its own (info: max_disp)")
-        spec = str(path)
-        arch, path = split_model_spec(path)
-        prefix, sep, rest = spec.partition(":")
-        if arch is None and sep and len(prefix) > 1 and Path(rest).is_file() and not path.exists():
-            from stereorisk.config import ARCHS
-
-            raise ValueError(f"--model {spec}: unknown architecture {prefix!r}; ARCH:PATH takes one of {', '.join(ARCHS)}")
-        if path.is_dir():
-            raise ValueError(f"{path}: is a folder; pass a model file (.onnx, .pt2, .pt, .ts) or ARCH:PATH")
-        if path.suffix not in MODEL_SUFFIXES and arch is None:
-            raise ValueError(f"{path}: unsupported model file type {path.suffix!r}; pass one of {', '.join(MODEL_SUFFIXES)} "
-                             "(or ARCH:PATH for an official ACVNet/GwcNet checkpoint)")
-        if not path.is_file():
-            raise ValueError(f"{path}: no such model file")
-        iters = parse_iters(iters)
+            return _open_sgbm(opts)
+        if opts.max_disp is not None:
+            raise StereoRiskError("--sgbm-range sets --model sgbm's search range; a network's range is its own (info: max_disp)")
+        arch, path = _checked_model_path(path)
+        iters = parse_iters(opts.iters)
         if path.suffix in EXPORTED_SUFFIXES and arch is None:
-            if head_opts or iters is not None:
-                ckpt = path.with_suffix(".pt")  # the shipped model's checkpoint lies beside its ONNX
-                where = f"--model {ckpt}" if ckpt.is_file() else "its .pt checkpoint"
-                raise ValueError(f"{HEAD_FLAGS} apply to checkpoints; {path.name} has them built in: "
-                                 f"pass {where} (or re-export with other settings)")
-            net, info = _load_exported(path, device, threads, risk, precision, trust_model, interval, quantile)
-            names = info.pop("maps")
-            served = info.pop("served_interval")
-            return cls(net, info=info, risk=bool(info.pop("has_risk")), outputs=names, quantile=quantile,
-                       interval=served if "lower" in names else None)
+            return cls._open_export(path, opts, iters)
+        return cls._open_checkpoint(path, arch, opts, iters)
+
+    @classmethod
+    def _open_export(cls, path: Path, opts: PredictorOptions, iters: int | str | None) -> "Predictor":
+        """An ``.onnx`` / ``.pt2`` / ``.ts`` export: its head is built in, so no head options."""
+        if opts.head_options() or iters is not None:
+            ckpt = path.with_suffix(".pt")  # the shipped model's checkpoint lies beside its ONNX
+            where = f"--model {ckpt}" if ckpt.is_file() else "its .pt checkpoint"
+            raise StereoRiskError(f"{HEAD_FLAGS} apply to checkpoints; {path.name} has them built in: "
+                                  f"pass {where} (or re-export with other settings)")
+        net, info = _load_exported(path, opts.device, opts.threads, opts.risk, opts.precision, opts.trust_model,
+                                   opts.interval, opts.quantile)
+        names = info.pop("maps")
+        served = info.pop("served_interval")
+        return cls(net, info=info, risk=bool(info.pop("has_risk")), outputs=names, quantile=opts.quantile,
+                   interval=served if "lower" in names else None)
+
+    @classmethod
+    def _open_checkpoint(cls, path: Path, arch: str | None, opts: PredictorOptions, iters: int | str | None) -> "Predictor":
+        """A ``.pt`` from ``stereorisk train`` or an official ACVNet / GwcNet checkpoint, in PyTorch."""
         torch = require_torch(f"the checkpoint {path.name}")
         from stereorisk.nn.official import load_network
 
-        if precision == "int8":
-            raise ValueError(f"--precision int8 runs an INT8 ONNX export; quantize {path.name} with "
-                             f"'stereorisk export --onnx --int8 --checkpoint {path}'")
-        dev = torch_device(device)
-        if precision == "bf16" and dev.type == "cpu" and not cpu_supports_bf16():
+        if opts.precision == "int8":
+            raise StereoRiskError(f"--precision int8 runs an INT8 ONNX export; quantize {path.name} with "
+                                  f"'stereorisk export --onnx --int8 --checkpoint {path}'")
+        dev = torch_device(opts.device)
+        if opts.precision == "bf16" and dev.type == "cpu" and not cpu_supports_bf16():
             # emulated bf16 is slower than fp32 and no more accurate
-            raise ValueError("--precision bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use fp32")
-        if threads:
-            torch.set_num_threads(threads)
+            raise StereoRiskError("--precision bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use fp32")
+        if opts.threads:
+            torch.set_num_threads(opts.threads)
         model, ckpt = load_network(path, arch)
         try:
-            model.configure_head(iters=None if iters == "adaptive" else (iters or EXPORT_ITERS), **head_opts)
+            model.configure_head(iters=None if iters == "adaptive" else (iters or EXPORT_ITERS), **opts.head_options())
         except ValueError as exc:  # e.g. --head huber --solver exact
-            raise ValueError(f"{path.name}: {exc}") from None
+            raise StereoRiskError(f"{path.name}: {exc}") from None
         recipe = ckpt.get("recipe", {})
+        interval, quantile = opts.interval, opts.quantile
         level = None if interval is None else (DEFAULT_INTERVAL if quantile is None else None) if interval == "auto" else float(interval)
-        return cls(model, device=dev, risk=bool(risk), precision=precision,
+        return cls(model, device=dev, risk=bool(opts.risk), precision=opts.precision,
                    interval=level, quantile=None if quantile is None else float(quantile),
                    info={"model": str(path), "format": "checkpoint", "preset": recipe.get("preset"),
                          "recipe": recipe.get("name"), "step": ckpt.get("step"),
@@ -227,16 +245,16 @@ class Predictor:
                          "interval_levels": checkpoint_interval_levels(ckpt, level, path)})
 
     def check_size(self, height: int, width: int) -> None:
-        """A ``ValueError`` (one line) unless a ``height`` x ``width`` px pair can run: the size a
+        """A ``StereoRiskError`` (one line) unless a ``height`` x ``width`` px pair can run: the size a
         static export was made for, and the memory this process can get. Called before a pair is
         decoded (from its files' headers) and again by :meth:`predict`."""
         pad = Padding(height, width)
         fixed = self.info.get("size")
         if fixed and pad.padded != tuple(fixed):
             hp, wp = pad.padded
-            raise ValueError(f"{self.info.get('model')} was exported for {fixed[0]}x{fixed[1]} inputs only, got a "
-                             f"{height}x{width} pair (padded {hp}x{wp}); "
-                             "export with --dynamic or at this size")
+            raise StereoRiskError(f"{self.info.get('model')} was exported for {fixed[0]}x{fixed[1]} inputs only, got a "
+                                  f"{height}x{width} pair (padded {hp}x{wp}); "
+                                  "export with --dynamic or at this size")
         config, provider = self.info.get("config"), str(self.info.get("provider", ""))
         if config and "CUDA" not in provider and "cuda" not in provider:
             runtime = "torch" if provider.startswith("torch") else "openvino" if provider.startswith("OpenVINO") else "onnxruntime"
@@ -244,6 +262,10 @@ class Predictor:
 
     def __call__(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         return self.predict(left, right)[0]
+
+    def describe(self) -> str:
+        """Nothing to add about a run (the StereoModel protocol; SGBM reports its search ranges)."""
+        return ""
 
     def predict(self, left: np.ndarray, right: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
         """``(disparity, risk)``, both float32 ``[H,W]`` px at the input resolution; ``risk`` is None
@@ -263,21 +285,21 @@ class Predictor:
         out = self.net(pad.pad(left), pad.pad(right))
         out = out if isinstance(out, tuple) else (out,)
         if len(out) != len(self.outputs):
-            raise ValueError(f"{self.info.get('model')}: returned {len(out)} maps, expected {len(self.outputs)} "
-                             f"({', '.join(self.outputs)}); the file is not a working stereorisk model")
+            raise StereoRiskError(f"{self.info.get('model')}: returned {len(out)} maps, expected {len(self.outputs)} "
+                                  f"({', '.join(self.outputs)}); the file is not a working stereorisk model")
         maps = {}
         for name, t in zip(self.outputs, out):
             t = np.asarray(t)
             if t.shape != (1, *pad.padded):  # a model of another contract: never write maps of its size
-                raise ValueError(f"{self.info.get('model')}: its {name} output is {'x'.join(map(str, t.shape))}, expected "
-                                 f"1x{pad.padded[0]}x{pad.padded[1]} for this pair; the file is not a working stereorisk model")
+                raise StereoRiskError(f"{self.info.get('model')}: its {name} output is {'x'.join(map(str, t.shape))}, expected "
+                                      f"1x{pad.padded[0]}x{pad.padded[1]} for this pair; the file is not a working stereorisk model")
             maps[name] = np.ascontiguousarray(pad.crop(t)[0], dtype=np.float32)
             bad = int(np.count_nonzero(~np.isfinite(maps[name])))
             if bad:  # NaN/inf never becomes a map: a KITTI PNG would encode it as a plausible value
                 what = "disparities" if name == "disparity" else f"{name} values"
-                raise ValueError(f"{self.info.get('model')} produced {bad} non-finite {what} ({100 * bad / t.size:.1f} % "
-                                 "of the pair); its weights are broken (NaN) or it is not a stereorisk model; nothing "
-                                 "was written for this pair")
+                raise StereoRiskError(f"{self.info.get('model')} produced {bad} non-finite {what} ({100 * bad / t.size:.1f} % "
+                                      "of the pair); its weights are broken (NaN) or it is not a stereorisk model; nothing "
+                                      "was written for this pair")
         table = self.info.get("risk_table")
         if "risk" in maps and table:  # the model's monotone fit raw risk -> expected |error| (export --calibrate-risk)
             maps["risk"] = np.interp(maps["risk"], table[0], table[1]).astype(np.float32)
@@ -318,16 +340,16 @@ def _torch_runner(model, device, precision: str = "fp32") -> tuple[Callable, dic
 
 def default_model(precision: str = "fp32") -> Path:
     """The shipped model's path (``precision`` int8: its INT8 export, ``default.int8.onnx``); a
-    ``ValueError`` saying so when this install has none."""
+    ``StereoRiskError`` saying so when this install has none."""
     if precision == "int8":
         int8 = DEFAULT_MODEL.with_suffix(".int8.onnx")
         if not int8.is_file():
-            raise ValueError(f"no INT8 default model is installed with this stereorisk ({int8} is missing); pass "
-                             "--model FILE.int8.onnx (stereorisk export --onnx --int8)")
+            raise StereoRiskError(f"no INT8 default model is installed with this stereorisk ({int8} is missing); pass "
+                                  "--model FILE.int8.onnx (stereorisk export --onnx --int8)")
         return int8
     if not DEFAULT_MODEL.is_file():
-        raise ValueError(f"no default model is installed with this stereorisk ({DEFAULT_MODEL} is missing); "
-                         "pass --model FILE (a .pt checkpoint or an exported .onnx/.ts/.pt2)")
+        raise StereoRiskError(f"no default model is installed with this stereorisk ({DEFAULT_MODEL} is missing); "
+                              "pass --model FILE (a .pt checkpoint or an exported .onnx/.ts/.pt2)")
     return DEFAULT_MODEL
 
 
@@ -342,20 +364,20 @@ def _load_exported(path: Path, device: str, threads: int | None, risk: bool = Fa
     except (ContractError, DeviceError):
         raise
     except CorruptModelFile as exc:
-        raise ValueError(f"{path}: not a readable exported model ({exc})") from None
+        raise StereoRiskError(f"{path}: not a readable exported model ({exc})") from None
     except ModelFileError as exc:
-        raise ValueError(f"{path}: refused before loading: {exc}") from None
+        raise StereoRiskError(f"{path}: refused before loading: {exc}") from None
     except ImportError as exc:  # a .ts / .pt2 file on an install without torch
-        raise ValueError(f"{path.name} is a {path.suffix} file, which needs PyTorch: {TRAIN_EXTRA_HINT} "
-                         f"(or export the model to .onnx) [{exc.name}]") from None
+        raise StereoRiskError(f"{path.name} is a {path.suffix} file, which needs PyTorch: {TRAIN_EXTRA_HINT} "
+                              f"(or export the model to .onnx) [{exc.name}]") from None
     except Exception as exc:  # noqa: BLE001 - any decoding failure means an unusable file
         first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
-        raise ValueError(f"{path}: not a readable exported model ({first})") from None
+        raise StereoRiskError(f"{path}: not a readable exported model ({first})") from None
     c = opened.contract
     if risk == "auto":
         risk = "risk" in opened.outputs
     if risk and "risk" not in opened.outputs:
-        raise ValueError(f"{path} has no risk output; re-export it with 'stereorisk export --risk' or pass the .pt checkpoint")
+        raise StereoRiskError(f"{path} has no risk output; re-export it with 'stereorisk export --risk' or pass the .pt checkpoint")
     level = c.get("interval")
     # the calibrated widths it serves, by level: its own, and those of its calibration's level table
     # (the other levels' intervals are the same raw lower/upper maps, widened or narrowed)
@@ -367,15 +389,15 @@ def _load_exported(path: Path, device: str, threads: int | None, risk: bool = Fa
         interval = level
     if interval is not None and round(float(interval), 6) not in served:
         have = f"it serves {', '.join(f'{v:g}' for v in served)}" if served else "it has no interval outputs"
-        raise ValueError(f"{path}: --interval {float(interval):g} needs an export with that level ({have}); re-export it "
-                         f"with 'stereorisk export --interval {float(interval):g}' or pass the .pt checkpoint")
+        raise StereoRiskError(f"{path}: --interval {float(interval):g} needs an export with that level ({have}); re-export it "
+                              f"with 'stereorisk export --interval {float(interval):g}' or pass the .pt checkpoint")
     if quantile is not None and abs(float(quantile) - 0.5) > 1e-9:
         ends = round(abs(2 * float(quantile) - 1), 6)
         if ends not in served:
             have = (f"it has {', '.join(f'{0.5 * (1 - v):g} and {0.5 * (1 + v):g}' for v in served)}" if served
                     else "it has no interval outputs")
-            raise ValueError(f"{path}: --quantile {float(quantile):g} needs an export holding that quantile ({have}); "
-                             f"export with --interval {ends:g} or pass the .pt checkpoint")
+            raise StereoRiskError(f"{path}: --quantile {float(quantile):g} needs an export holding that quantile ({have}); "
+                                  f"export with --interval {ends:g} or pass the .pt checkpoint")
         interval = ends
     fetch = ("disparity", *(("risk",) if risk else ()), *(("lower", "upper") if interval is not None else ()))
     info = {"model": str(path), "format": path.suffix.lstrip("."), "provider": opened.provider,

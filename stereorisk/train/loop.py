@@ -25,6 +25,7 @@ import torch
 import torch.distributed as dist
 from torch.utils.data import ConcatDataset, DataLoader, Dataset, Subset
 
+from stereorisk.errors import StereoRiskError
 from stereorisk import __version__
 from stereorisk.train.augment import Augment
 from stereorisk.nn.checkpoint import load_checkpoint, model_from_checkpoint, save_checkpoint
@@ -133,7 +134,7 @@ def autocast_dtype(amp: str, device: torch.device) -> torch.dtype | None:
         return torch.bfloat16 if amp == "bf16" else torch.float16
     if amp == "fp16":
         # CPU fp16 autocast has no fast kernels and fp16 gradients would need a scaler: refuse.
-        raise ValueError("amp=fp16 needs a CUDA device; on a CPU use --set amp=bf16 or --set amp=off")
+        raise StereoRiskError("amp=fp16 needs a CUDA device; on a CPU use --set amp=bf16 or --set amp=off")
     if amp == "auto":
         return torch.bfloat16 if cpu_supports_bf16() else None
     return torch.bfloat16  # bf16 asked for explicitly: honoured even where it is emulated
@@ -202,7 +203,7 @@ def _optimisation_step(net, model, batches: list[dict[str, torch.Tensor]], recip
     return terms
 
 
-class TrainingDiverged(ValueError):
+class TrainingDiverged(StereoRiskError):
     """Training produced a non-finite loss or non-finite weights; nothing non-finite was saved."""
 
 
@@ -230,8 +231,8 @@ def _check_init_matches(cfg, recipe: Recipe) -> None:
     runtime = {"head", "iters", "solver", "tol", "kernel", "sigma", "beta"}  # head settings, not the architecture
     diff = [k for k, v in want.items() if k not in runtime and have[k] != v]
     if diff:
-        raise ValueError(f"--init {recipe.init} holds a network that is not the recipe's preset '{recipe.preset}' "
-                         f"(differs in {', '.join(diff[:4])}); pass the --preset the checkpoint was trained with")
+        raise StereoRiskError(f"--init {recipe.init} holds a network that is not the recipe's preset '{recipe.preset}' "
+                              f"(differs in {', '.join(diff[:4])}); pass the --preset the checkpoint was trained with")
 
 
 # The precision a checkpoint recorded -> the amp setting that reproduces it on any machine.
@@ -251,7 +252,7 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
     by CPU kind, and a run begun in fp32 on an AVX2-only CPU and continued in bf16 on one with
     AVX512-BF16 diverged within 10 steps (issue 34's photo-finetune, training loss 5 -> 65 px).
     ``force``: start a new run in a folder that holds one (its ``last.pt`` is replaced); without it
-    that is a ``ValueError``. Non-finite loss or weights stop the run with :class:`TrainingDiverged`
+    that is a ``StereoRiskError``. Non-finite loss or weights stop the run with :class:`TrainingDiverged`
     (the last good ``last.pt`` is kept).
     """
     from rich.console import Console
@@ -264,23 +265,23 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
         state = load_checkpoint(resume)
         missing = [k for k in ("optimizer", "scheduler", "rng", "recipe", "step") if k not in state]
         if missing:
-            raise ValueError(f"{resume} holds weights only (no {', '.join(missing)}): it cannot be resumed; start a "
-                             f"new run from its weights with --init {resume}")
+            raise StereoRiskError(f"{resume} holds weights only (no {', '.join(missing)}): it cannot be resumed; start a "
+                                  f"new run from its weights with --init {resume}")
         try:
             recipe = Recipe.from_dict(state["recipe"])
         except (TypeError, ValueError) as exc:
-            raise ValueError(f"{resume}: its recipe is not valid ({str(exc).splitlines()[0]})") from None
+            raise StereoRiskError(f"{resume}: its recipe is not valid ({str(exc).splitlines()[0]})") from None
         if amp is None and recipe.amp == "auto" and state.get("precision") in PRECISION_AMP:
             amp = PRECISION_AMP[state["precision"]]
         if amp is not None:
             recipe = dataclasses.replace(recipe, amp=amp)
     elif recipe is None:
-        raise ValueError("train() needs a recipe unless it resumes a checkpoint")
+        raise StereoRiskError("train() needs a recipe unless it resumes a checkpoint")
     out = Path(out_dir)
     previous = out / "last.pt"
     if resume is None and previous.exists() and not force:
-        raise ValueError(f"{out} already holds a run ({previous}); continue it with 'stereorisk train --resume "
-                         f"{previous}', start over there with --force, or choose another --out")
+        raise StereoRiskError(f"{out} already holds a run ({previous}); continue it with 'stereorisk train --resume "
+                              f"{previous}', start over there with --force, or choose another --out")
     if ctx.main:
         out.mkdir(parents=True, exist_ok=True)
 
@@ -328,7 +329,7 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
     per_rank = micro * recipe.grad_accum  # samples each process consumes per optimizer step
     per_epoch = len(sampler) // per_rank
     if per_epoch < 1:
-        raise ValueError(f"{len(train_set)} training samples are fewer than one global batch of {recipe.batch_size}")
+        raise StereoRiskError(f"{len(train_set)} training samples are fewer than one global batch of {recipe.batch_size}")
     if ctx.main and state is None:
         console.print(f"global batch {recipe.batch_size} = {ctx.world} process(es) x {micro} per device x "
                       f"{recipe.grad_accum} accumulation step(s); peak lr {recipe.lr:g}")

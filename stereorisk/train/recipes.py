@@ -11,6 +11,7 @@ import math
 from dataclasses import dataclass
 from typing import Any
 
+from stereorisk.errors import StereoRiskError
 from stereorisk.config import from_plain_dict, get_config, plain_dict
 from stereorisk.data import DATASETS
 from stereorisk.data.sceneflow import PASS_FOLDERS
@@ -87,43 +88,43 @@ class Recipe:
 
     def __post_init__(self) -> None:
         if self.dataset not in TRAIN_DATASETS:
-            raise ValueError(f"unknown dataset {self.dataset!r}; choose one of {', '.join(TRAIN_DATASETS)}")
+            raise StereoRiskError(f"unknown dataset {self.dataset!r}; choose one of {', '.join(TRAIN_DATASETS)}")
         if self.sceneflow_pass not in PASS_FOLDERS:
-            raise ValueError(f"sceneflow_pass must be {', '.join(PASS_FOLDERS)}, got {self.sceneflow_pass!r}")
+            raise StereoRiskError(f"sceneflow_pass must be {', '.join(PASS_FOLDERS)}, got {self.sceneflow_pass!r}")
         if self.dataset != "synthetic" and not self.data:
-            raise ValueError(f"recipe '{self.name}' trains on {self.dataset}: give its root with --data")
+            raise StereoRiskError(f"recipe '{self.name}' trains on {self.dataset}: give its root with --data")
         if self.expectation_warmup < 0:
-            raise ValueError(f"expectation_warmup must be >= 0, got {self.expectation_warmup}")
+            raise StereoRiskError(f"expectation_warmup must be >= 0, got {self.expectation_warmup}")
         for f in ("steps", "batch_size", "grad_accum", "val_every", "ckpt_every", "log_every"):
             if getattr(self, f) < 1:
-                raise ValueError(f"{f} must be >= 1, got {getattr(self, f)}")
+                raise StereoRiskError(f"{f} must be >= 1, got {getattr(self, f)}")
         if self.val_samples < 0:
-            raise ValueError(f"val_samples must be >= 0, got {self.val_samples}")
+            raise StereoRiskError(f"val_samples must be >= 0, got {self.val_samples}")
         if self.batch_size % self.grad_accum:
-            raise ValueError(f"batch_size {self.batch_size} (global) is not a multiple of grad_accum {self.grad_accum}")
+            raise StereoRiskError(f"batch_size {self.batch_size} (global) is not a multiple of grad_accum {self.grad_accum}")
         if not 0.0 <= self.photo_share <= 1.0:
-            raise ValueError(f"photo_share must be in [0, 1], got {self.photo_share}")
+            raise StereoRiskError(f"photo_share must be in [0, 1], got {self.photo_share}")
         if (self.photo_share or self.zero_shot_aug) and self.dataset != "synthetic":
-            raise ValueError("photo_share and zero_shot_aug apply to the generators (dataset synthetic) only")
+            raise StereoRiskError("photo_share and zero_shot_aug apply to the generators (dataset synthetic) only")
         if self.workers < 0:
-            raise ValueError(f"workers must be >= 0, got {self.workers}")
+            raise StereoRiskError(f"workers must be >= 0, got {self.workers}")
         if self.amp not in ("auto", "off", "bf16", "fp16"):
-            raise ValueError(f"amp must be auto, off, bf16 or fp16, got {self.amp!r}")
+            raise StereoRiskError(f"amp must be auto, off, bf16 or fp16, got {self.amp!r}")
         if any(c % 32 for c in self.crop):
-            raise ValueError(f"crop {self.crop[0]}x{self.crop[1]} must be a multiple of 32 in both sides")
+            raise StereoRiskError(f"crop {self.crop[0]}x{self.crop[1]} must be a multiple of 32 in both sides")
         for f, lo, hi in (("lr", 0.0, 10.0), ("final_lr", 0.0, 10.0), ("clip", 0.0, 1e6), ("pct_start", 0.0, 1.0),
                           ("synthetic_max_disp", 0.0, 1024.0)):
             v = getattr(self, f)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or not lo < v <= hi:
-                raise ValueError(f"{f} must be a number in ({lo:g}, {hi:g}], got {v!r}")
+                raise StereoRiskError(f"{f} must be a number in ({lo:g}, {hi:g}], got {v!r}")
         for f in ("weight_decay", "coarse_weight", "refined_weight"):
             v = getattr(self, f)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
-                raise ValueError(f"{f} must be a finite number >= 0, got {v!r}")
+                raise StereoRiskError(f"{f} must be a finite number >= 0, got {v!r}")
         if not 0 < self.final_lr < self.lr:
-            raise ValueError("need 0 < final_lr < lr")
+            raise StereoRiskError("need 0 < final_lr < lr")
         if any(c <= 0 for c in self.crop) or not 0 < self.occlusion_size[0] <= self.occlusion_size[1]:
-            raise ValueError(f"crop and occlusion_size must be positive sizes, got {self.crop} and {self.occlusion_size}")
+            raise StereoRiskError(f"crop and occlusion_size must be positive sizes, got {self.crop} and {self.occlusion_size}")
         get_config(self.preset, **self.head_settings(), **self.model_overrides())  # validates preset, head and grid
 
     def model_overrides(self) -> dict[str, Any]:
@@ -140,9 +141,9 @@ class Recipe:
         """Samples per forward pass in each of ``world`` processes (an error when they do not divide)."""
         per = self.batch_size // (world * self.grad_accum)
         if per < 1 or per * world * self.grad_accum != self.batch_size:
-            raise ValueError(f"the global batch {self.batch_size} does not split into {world} process(es) x "
-                             f"{self.grad_accum} accumulation step(s); choose --batch-size as a multiple of "
-                             f"{world * self.grad_accum} or change --grad-accum")
+            raise StereoRiskError(f"the global batch {self.batch_size} does not split into {world} process(es) x "
+                                  f"{self.grad_accum} accumulation step(s); choose --batch-size as a multiple of "
+                                  f"{world * self.grad_accum} or change --grad-accum")
         return per
 
     def to_dict(self) -> dict[str, Any]:
@@ -157,7 +158,7 @@ class Recipe:
         names = {f.name for f in dataclasses.fields(self)}
         bad = sorted(set(changes) - names)
         if bad:
-            raise ValueError(f"unknown recipe field(s): {', '.join(bad)}; known: {', '.join(sorted(names))}")
+            raise StereoRiskError(f"unknown recipe field(s): {', '.join(bad)}; known: {', '.join(sorted(names))}")
         return dataclasses.replace(self, **changes)
 
 
@@ -251,7 +252,7 @@ RECIPES: dict[str, Recipe] = {
 def get_recipe(name: str, **overrides: Any) -> Recipe:
     """A named recipe with ``overrides`` applied."""
     if name not in RECIPES:
-        raise ValueError(f"unknown recipe {name!r}; choose one of {', '.join(RECIPES)}")
+        raise StereoRiskError(f"unknown recipe {name!r}; choose one of {', '.join(RECIPES)}")
     base = RECIPES[name]
     if "data" not in overrides and base.dataset != "synthetic":
         overrides["data"] = base.data

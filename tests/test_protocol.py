@@ -1,0 +1,75 @@
+"""One interface for every predictor (issue 52, point 3): the networks, SGBM and a plain function
+are StereoModels, so eval / infer / submit ask them, never probe them; SGBM's size check is its
+real memory need (measured here, in a process of its own)."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+
+from stereorisk.errors import StereoRiskError
+from stereorisk.runtime import sgbm as sgbm_module
+from stereorisk.runtime.protocol import FunctionModel, StereoModel, as_stereo_model
+from stereorisk.runtime.sgbm import SGBM
+
+
+def test_networks_sgbm_and_functions_are_stereo_models() -> None:
+    from stereorisk.runtime.predict import Predictor
+
+    net = Predictor.from_path(risk=True)  # the shipped export
+    assert isinstance(net, StereoModel) and net.risk and net.last_matched is None and net.describe() == ""
+    classic = SGBM()
+    assert isinstance(classic, StereoModel) and not classic.risk and classic.interval is None
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 255, (64, 128, 3), dtype=np.uint8)
+    right = np.roll(left, -4, axis=1)
+    classic.predict(left, right)
+    assert classic.last_matched is not None and classic.last_matched.shape == (64, 128)
+    assert "searched" in classic.describe()
+
+    wrapped = as_stereo_model(lambda a, b: np.full(a.shape[:2], 3.0))
+    assert isinstance(wrapped, FunctionModel) and isinstance(wrapped, StereoModel)
+    disp, risk = wrapped.predict(left, right)
+    assert risk is None and disp.dtype == np.float32 and float(disp.mean()) == 3.0
+    assert as_stereo_model(classic) is classic
+    with pytest.raises(StereoRiskError, match="StereoModel or a function"):
+        as_stereo_model(42)
+
+
+def test_sgbm_refuses_a_pair_its_cost_volume_cannot_fit(monkeypatch) -> None:
+    classic = SGBM()
+    classic.check_size(384, 1248)  # a KITTI pair: a few hundred MB
+    monkeypatch.setattr(sgbm_module, "available_memory_bytes", lambda: 1 << 30)
+    with pytest.raises(StereoRiskError, match=r"needs about \d+\.\d GB .* GB is free: downscale"):
+        classic.check_size(8000, 10000)  # 80 MP: ~70 GB of int16 costs in the hh mode
+    with pytest.raises(StereoRiskError, match="smaller than the minimum"):
+        classic.check_size(64, 40)
+
+
+def test_sgbm_memory_estimate_covers_what_opencv_allocates() -> None:
+    """The estimate against the peak resident memory of one hh match (another process, nothing else
+    allocating): at least what OpenCV took, at most 2.5x of it (measured here: OpenCV takes 4.05 bytes
+    per row x matched column x disparity at 512-2048 px; the estimate counts every column, +16 disparities)."""
+    code = """
+import resource, numpy as np
+from stereorisk.runtime.sgbm import SGBM, num_disparities, sgbm_memory_bytes
+h, w = 1024, 1024
+rng = np.random.default_rng(0)
+left = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
+right = np.roll(left, -20, axis=1)
+matcher = SGBM(max_disp=192, mode="hh").matcher(w, 192)
+with open("/proc/self/statm") as f:  # resident now (the peak so far may be an import's transient)
+    base = int(f.read().split()[1]) * resource.getpagesize()
+matcher.compute(left, right)
+peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
+print(peak - base, sgbm_memory_bytes("hh", h, w, num_disparities(w, 192)))
+"""
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120) for _ in range(2)]
+    assert all(r.returncode == 0 for r in runs), runs[0].stderr
+    # the smaller of two fresh processes: a busy machine once showed a few hundred MB more in one of them
+    measured, estimate = min(tuple(int(v) for v in r.stdout.split()) for r in runs)
+    assert measured > 400e6  # the volume really was allocated (1024 x 1024 x 192 x 2 x 2 bytes ~ 800 MB)
+    assert measured <= estimate <= 2.5 * measured, (measured, estimate)
