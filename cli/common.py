@@ -290,29 +290,48 @@ ITERS_HELP = ("Risk-head bisection steps of a .pt checkpoint: N, or 'adaptive' f
               "Algorithm 1 (default: 11, the same fixed steps as an export, so a .pt and its ONNX agree).")
 THREADS_HELP = "Intra-op CPU threads, at most the CPU count (default: the runtime's)."
 
-# The options every command that runs a model shares (infer, eval, submit), declared once: a
-# parameter annotated with one of these takes the flag, its check and its help; its default is
-# the parameter's own. They become a PredictorOptions with predictor_options().
+# The options every command that runs a model shares (infer, eval, submit), declared once: the
+# command says so with @model_options and receives them as one PredictorOptions (``options``).
 ModelOption = Annotated[Optional[Path], typer.Option("--model", "-m", help=MODEL_HELP)]
-TrustOption = Annotated[bool, typer.Option("--trust-model", metavar=FLAG, help=TRUST_HELP)]
-DeviceOption = Annotated[str, typer.Option("--device", callback=choice(*DEVICES), help=DEVICE_HELP)]
-PrecisionOption = Annotated[str, typer.Option("--precision", callback=choice("fp32", "bf16", "int8"), help=PRECISION_HELP)]
-ThreadsOption = Annotated[Optional[int], typer.Option("--threads", callback=threads_value, help=THREADS_HELP)]
-ItersOption = Annotated[Optional[str], typer.Option("--iters", callback=iters_value, help=ITERS_HELP)]
-HeadOption = Annotated[Optional[str], typer.Option("--head", callback=choice(*HEADS), help=HEAD_HELP)]
-SolverOption = Annotated[Optional[str], typer.Option("--solver", callback=choice("bisect", "exact"), help=SOLVER_HELP)]
-KernelOption = Annotated[Optional[str], typer.Option("--kernel", callback=choice(*KERNELS), help=KERNEL_HELP)]
-SigmaOption = Annotated[Optional[float], typer.Option("--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP)]
-TolOption = Annotated[Optional[float], typer.Option("--tol", callback=number_in(1e-6, 1.0), help=TOL_HELP)]
-BetaOption = Annotated[Optional[float], typer.Option("--beta", callback=number_in(0.01, 1024.0), help=BETA_HELP)]
+SHARED_OPTIONS = (  # (parameter, annotation, default), in --help order
+    ("trust_model", Annotated[bool, typer.Option("--trust-model", metavar=FLAG, help=TRUST_HELP)], False),
+    ("device", Annotated[str, typer.Option("--device", callback=choice(*DEVICES), help=DEVICE_HELP)], "auto"),
+    ("precision", Annotated[str, typer.Option("--precision", callback=choice("fp32", "bf16", "int8"), help=PRECISION_HELP)], "fp32"),
+    ("threads", Annotated[Optional[int], typer.Option("--threads", callback=threads_value, help=THREADS_HELP)], None),
+    ("iters", Annotated[Optional[str], typer.Option("--iters", callback=iters_value, help=ITERS_HELP)], None),
+    ("head", Annotated[Optional[str], typer.Option("--head", callback=choice(*HEADS), help=HEAD_HELP)], None),
+    ("solver", Annotated[Optional[str], typer.Option("--solver", callback=choice("bisect", "exact"), help=SOLVER_HELP)], None),
+    ("kernel", Annotated[Optional[str], typer.Option("--kernel", callback=choice(*KERNELS), help=KERNEL_HELP)], None),
+    ("sigma", Annotated[Optional[float], typer.Option("--sigma", callback=number_in(0.01, 100.0), help=SIGMA_HELP)], None),
+    ("tol", Annotated[Optional[float], typer.Option("--tol", callback=number_in(1e-6, 1.0), help=TOL_HELP)], None),
+    ("beta", Annotated[Optional[float], typer.Option("--beta", callback=number_in(0.01, 1024.0), help=BETA_HELP)], None),
+)
+# export sets the head it builds in with the same three
+KernelOption, SigmaOption, BetaOption = (a for n, a, _ in SHARED_OPTIONS if n in ("kernel", "sigma", "beta"))
 
 
-def predictor_options(params: dict[str, Any], **override: Any):
-    """The :class:`~stereorisk.runtime.options.PredictorOptions` among a command's parameters
-    (``locals()`` at its start), then ``override``."""
-    from stereorisk.runtime.options import PredictorOptions
+def model_options(fn):
+    """A command that runs a model: its ``options`` parameter becomes the shared options above (each a
+    flag of the command, after its own), handed to it as one
+    :class:`~stereorisk.runtime.options.PredictorOptions`."""
+    import functools
 
-    return PredictorOptions.pick(params, **override)
+    own = [p for name, p in inspect.signature(fn).parameters.items() if name != "options"]
+    shared = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, annotation=ann, default=default)
+              for name, ann, default in SHARED_OPTIONS]
+    names = [p.name for p in shared]
+
+    @functools.wraps(fn)
+    def run(**kwargs):
+        from stereorisk.runtime.options import PredictorOptions
+
+        options = PredictorOptions(**{n: kwargs.pop(n) for n in names})
+        return fn(**kwargs, options=options)
+
+    run.__signature__ = inspect.Signature([p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own] + shared)
+    run.__annotations__ = {**{k: v for k, v in fn.__annotations__.items() if k != "options"},
+                           **{p.name: p.annotation for p in shared}}
+    return run
 
 
 def renamed(old: str, new: str, what: str):

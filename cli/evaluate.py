@@ -14,7 +14,7 @@ from stereorisk.evaluation.evaluate import EVAL_DATASETS
 from stereorisk.errors import StereoRiskError, one_line
 
 from .common import FLAG, MAX_GENERATED_PIXELS, number_in, UserError, choice, command, console, err_console, load_predictor, parse_size
-from .common import BetaOption, DeviceOption, HeadOption, ItersOption, KernelOption, ModelOption, PrecisionOption, SigmaOption, SolverOption, ThreadsOption, TolOption, TrustOption, predictor_options, renamed
+from .common import ModelOption, model_options, renamed
 
 
 def json_safe(obj: Any) -> Any:
@@ -95,11 +95,11 @@ def _rectifier(rig_file: Path, dataset: str, ds, predictions: Optional[Path]):
 
 
 @command("eval")
+@model_options
 def eval_(
     dataset: str = typer.Argument(..., callback=choice(*EVAL_DATASETS), help="sceneflow | kitti15 | kitti12 | middlebury | eth3d | synthetic | photopairs (pairs made from single photographs; ROOT: a folder of more photographs) | folder (your own ROOT/left, right, disp)"),
     root: Optional[Path] = typer.Argument(None, help="Dataset root (not used by synthetic)."),
     model: ModelOption = None,
-    trust_model: TrustOption = False,
     predictions: Optional[Path] = typer.Option(None, "--predictions", help="Score precomputed maps (NAME.png/.pfm/.npy or infer's NAME_disp.*) instead of a model."),
     split: Optional[str] = typer.Option(None, "--split", help="Dataset split (default: the one with ground truth)."),
     gt_max: Optional[float] = typer.Option(None, "--gt-max", callback=number_in(1.0, 1024.0), help="The largest ground-truth disparity scored, px (default: 192): SceneFlow's cut-off (larger ones are not scored), the synthetic scenes' range."),
@@ -107,26 +107,17 @@ def eval_(
     old_max_disp: Optional[str] = typer.Option(None, "--max-disp", hidden=True, callback=renamed("--max-disp", "--gt-max", "the largest ground-truth disparity scored; SGBM's range: --sgbm-range")),
     limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Evaluate only the first N pairs (synthetic: N scenes, default 50)."),
     json_out: Optional[Path] = typer.Option(None, "--json", help="Also write every number and the settings to this JSON file."),
-    iters: ItersOption = None,
-    head: HeadOption = None,
-    solver: SolverOption = None,
-    kernel: KernelOption = None,
-    sigma: SigmaOption = None,
-    tol: TolOption = None,
-    beta: BetaOption = None,
     pass_: str = typer.Option("clean", "--pass", help="SceneFlow: rendering pass, clean | final (motion blur, defocus, noise; what most comparisons report) | both."),
     resolution: str = typer.Option("Q", "--resolution", callback=choice("F", "H", "Q"), help="Middlebury resolution: F, H or Q."),
     seed: int = typer.Option(2026, "--seed", help="Synthetic: scene seed (held out from training seeds)."),
     size: str = typer.Option("256x512", "--size", help="Synthetic: image size HEIGHTxWIDTH."),
     textures: str = typer.Option("photos", "--textures", callback=choice("photos", "procedural"), help="Synthetic: photos (scikit-image's photographs as textures, as the model card's scenes; needs scikit-image) or procedural (no scikit-image: other scenes, other scores)."),
-    device: DeviceOption = "auto",
-    precision: PrecisionOption = "fp32",
     interval: Optional[float] = typer.Option(None, "--interval", callback=number_in(0.01, 0.99), help="Also score the density's central interval of this level (e.g. 0.9): the share of ground truth inside it and its mean width, All / Noc / by disparity band (a .pt checkpoint, or an export serving that level); with --plots, a reliability diagram over the levels its calibration tabulates."),
     plots: Optional[Path] = typer.Option(None, "--plots", help="Write the risk map's sparsification curves and a reliability diagram (the interval's stated level against the share of ground truth inside, the risk against the error it states) as PNGs into this folder."),
     force: bool = typer.Option(False, "--force", metavar=FLAG, help="Overwrite an existing --json file (and plot)."),
-    threads: ThreadsOption = None,
     official: bool = typer.Option(False, "--official", metavar=FLAG, help="middlebury: score as the v3 server does: the maps at --resolution upsampled to full resolution by the SDK's rules and scored against ROOT/trainingF's ground truth (bad-0.5/1/2/4 with invalid pixels bad, invalid %, avgerr, rms, A50-A99, noc and all), the table's weighted average."),
     rectify: Optional[Path] = typer.Option(None, "--rectify", help="eval folder: ROOT/left and right are raw views of this rig (stereorisk calibrate's YAML, Kalibr's camchain.yaml, a ZED SN*.conf): each pair is undistorted and rectified before the model runs; ROOT/disp must be in the rectified left view's frame."),
+    options: Any = None,  # the shared model options (model_options)
 ) -> None:
     """Score a model on a benchmark, computed the way the benchmark computes it.
 
@@ -175,7 +166,7 @@ def eval_(
             raise UserError("--plots draws the risk map's sparsification; --model sgbm has no risk map")
     if official:
         return _official(dataset, root, resolution, model, predictions, limit, json_out, force, plots, rectify,
-                         predictor_options(locals(), interval=None, max_disp=sgbm_range))
+                         options.with_(max_disp=sgbm_range))
     cut = gt_max if gt_max is not None else 192.0
     try:
         ds = open_dataset(dataset, root, split=split, max_disp=cut, resolution=resolution, limit=limit, seed=seed,
@@ -183,12 +174,12 @@ def eval_(
                           photos=textures == "photos")
         if rectify is not None:
             ds.transform = _rectifier(rectify, dataset, ds, predictions)
-        options = predictor_options(locals(), risk="auto", max_disp=sgbm_range)
+        options = options.with_(risk="auto", max_disp=sgbm_range, interval=interval)
         predictor = load_predictor(model, options) if predictions is None else None
         if predictions is not None and not predictions.is_dir():
             raise UserError(f"--predictions {predictions}: not a folder")
         counting = contextlib.nullcontext(None)
-        if predictor is not None and iters == "adaptive":  # the tolerance ablation's figure (PyTorch models)
+        if predictor is not None and options.iters == "adaptive":  # the tolerance ablation's figure (PyTorch models)
             from stereorisk.nn.risk import count_iterations
 
             counting = count_iterations()

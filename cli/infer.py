@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
 import typer
@@ -12,27 +12,17 @@ import typer
 from stereorisk.errors import StereoRiskError
 
 from .common import FLAG, number_in, UserError, command, console, err_console, load_predictor, make_out_dir, parse_formats
-from .common import BetaOption, DeviceOption, HeadOption, ItersOption, KernelOption, ModelOption, PrecisionOption, SigmaOption, SolverOption, ThreadsOption, TolOption, TrustOption, predictor_options, renamed
+from .common import ModelOption, model_options, renamed
 
 
 @command()
+@model_options
 def infer(
     left: str = typer.Argument(..., help="Left image, a folder of left images, a quoted glob such as 'seq/left/*.png', or a video (.mp4, .avi, .mov, .mkv)."),
     right: Optional[str] = typer.Argument(None, help="Right image / folder / glob (paired with the left by file name; globs by relative path) or video; none with --sbs."),
     model: ModelOption = None,
-    trust_model: TrustOption = False,
     out: str = typer.Option("disparity", "--out", "-o", help="Output folder (with --ray also a URI: s3://, gs://, file://)."),
     format_: list[str] = typer.Option(["png16", "color"], "--format", "-f", help="png16, pfm, npy, color, risk, interval, depth, ply (comma-separated or repeated; depth and ply need --calib)."),
-    device: DeviceOption = "auto",
-    precision: PrecisionOption = "fp32",
-    iters: ItersOption = None,
-    head: HeadOption = None,
-    solver: SolverOption = None,
-    kernel: KernelOption = None,
-    sigma: SigmaOption = None,
-    tol: TolOption = None,
-    beta: BetaOption = None,
-    threads: ThreadsOption = None,
     color_max: Optional[float] = typer.Option(None, "--color-max", callback=number_in(1.0, 1024.0), help="Disparity (px) drawn white in color maps (default: each frame's 99th percentile, so that a few outliers cannot set the scale; with --video the model's range, for every frame)."),
     swap: bool = typer.Option(False, "--swap", metavar=FLAG, help="The views are swapped (stereorisk doctor says so): LEFT holds the right camera's images; outputs keep LEFT's names."),
     scale: float = typer.Option(1.0, "--scale", callback=number_in(0.05, 1.0), help="Run the model on the pair downscaled by this factor (for disparities beyond its range; stereorisk doctor suggests one); maps come back at the input size in its pixels."),
@@ -54,6 +44,7 @@ def infer(
     ray_actors: Optional[int] = typer.Option(None, "--ray-actors", min=1, max=4096, help="--ray: actors in the pool (default: one per GPU, else the cluster's CPUs / --ray-cpus-per-actor)."),
     ray_cpus_per_actor: float = typer.Option(1.0, "--ray-cpus-per-actor", min=0.1, max=1024, help="--ray on CPUs: CPUs each actor holds (its runtime's threads)."),
     resume: bool = typer.Option(False, "--resume", metavar=FLAG, help="--ray: continue the run whose manifest (infer-manifest.json) is in --out, skipping pairs whose outputs are complete."),
+    options: Any = None,  # the shared model options (model_options)
 ) -> None:
     """Predict disparity maps for one stereo pair or many (folders or globs matched by file name).
 
@@ -185,9 +176,10 @@ def infer(
     if rectifier is not None and frame_note.exists() and not force:
         raise UserError(f"{frame_note} exists already (an earlier --rectify run); pass --force or choose another --out")
     needs_risk = "risk" in formats or max_risk is not None
-    options = predictor_options(locals(), max_disp=sgbm_range, risk=needs_risk, interval=(interval or "auto") if wants_interval else None)
+    options = options.with_(max_disp=sgbm_range, quantile=quantile, risk=needs_risk,
+                            interval=(interval or "auto") if wants_interval else None)
     # --ray: this process only checks the model and the first pair; the actors run it where the GPUs are
-    predictor = load_predictor(model, options.with_(device="cpu") if ray is not None and device in ("cuda", "tensorrt") else options)
+    predictor = load_predictor(model, options.with_(device="cpu") if ray is not None and options.device in ("cuda", "tensorrt") else options)
     if wants_interval and predictor.interval is None:
         raise UserError(f"--format interval: {Path(str(predictor.info.get('model'))).name} has no interval outputs; re-export "
                         "it with 'stereorisk export --interval 0.9' or pass its .pt checkpoint")

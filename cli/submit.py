@@ -5,7 +5,7 @@ from __future__ import annotations
 
 import contextlib
 from pathlib import Path
-from typing import Optional
+from typing import Any, Optional
 
 import numpy as np
 import typer
@@ -13,31 +13,22 @@ from rich.table import Table
 
 
 from .common import FLAG, number_in, UserError, choice, command, console, err_console, load_predictor, styled
-from .common import BetaOption, DeviceOption, HeadOption, ItersOption, KernelOption, ModelOption, PrecisionOption, SigmaOption, SolverOption, ThreadsOption, TolOption, TrustOption, predictor_options
+from .common import ModelOption, model_options
 
 
 @command()
+@model_options
 def submit(
     benchmark: str = typer.Argument(..., help="kitti15, kitti12, middlebury (MiddEval3, v3) or eth3d (two-view, low-res)."),
     root: Path = typer.Argument(..., help="The benchmark root: KITTI's (holding testing/) or its testing/ folder; MiddEval3's (training<R>/, test<R>/); ETH3D's (two_view_training/, two_view_test/)."),
     model: ModelOption = None,
-    trust_model: TrustOption = False,
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Zip to write (default: BENCHMARK_submission.zip; with --limit N: BENCHMARK_dryrun_N.zip)."),
-    device: DeviceOption = "auto",
-    precision: PrecisionOption = "fp32",
-    iters: ItersOption = None,
-    head: HeadOption = None,
-    solver: SolverOption = None,
-    kernel: KernelOption = None,
-    sigma: SigmaOption = None,
-    tol: TolOption = None,
-    beta: BetaOption = None,
-    threads: ThreadsOption = None,
     limit: Optional[int] = typer.Option(None, "--limit", min=1, help="Dry run on the first N pairs (not uploadable)."),
     force: bool = typer.Option(False, "--force", metavar=FLAG, help="Overwrite an existing zip."),
     resolution: str = typer.Option("Q", "--resolution", callback=choice("F", "H", "Q"), help="middlebury: the resolution to run and upload (F, H or Q)."),
     alg: str = typer.Option("StereoRisk", "--alg", help="middlebury: the algorithm's name in the file names (disp0ALG.pfm, timeALG.txt): letters and digits, at most 20."),
     max_risk: Optional[float] = typer.Option(None, "--max-risk", callback=number_in(0.0, 1e6), help="middlebury: also the sparse maps (disp0ALG_s.pfm), +inf where the risk map exceeds this (px); eth3d: +inf there in its one map (lower coverage)."),
+    options: Any = None,  # the shared model options (model_options)
 ) -> None:
     """Write a ready-to-upload KITTI 2015 / 2012, Middlebury v3 or ETH3D two-view submission zip.
 
@@ -60,7 +51,7 @@ def submit(
     from stereorisk.evaluation.submit import BENCHMARKS, SubmissionError, SubmissionZip, list_test_pairs
 
     if benchmark in ("middlebury", "eth3d"):
-        return _submit_leaderboard(benchmark, root, out, limit, force, resolution, alg, max_risk, model, predictor_options(locals()))
+        return _submit_leaderboard(benchmark, root, out, limit, force, resolution, alg, max_risk, model, options)
     if benchmark not in BENCHMARKS:
         raise typer.BadParameter(f"choose kitti15, kitti12, middlebury or eth3d, got {benchmark!r}", param_hint="BENCHMARK")
     if max_risk is not None:
@@ -73,7 +64,7 @@ def submit(
         pairs = list_test_pairs(bench, root, limit)
     except SubmissionError as exc:
         raise UserError(str(exc)) from None
-    predictor = load_predictor(model, predictor_options(locals()))
+    predictor = load_predictor(model, options)
     provider = predictor.info.get("provider", "?")
     t0 = time.perf_counter()
     with _writing(zip_path, force, bench.name, len(pairs), lambda tmp: SubmissionZip(bench, tmp)) as (archive, advance):

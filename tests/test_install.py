@@ -121,3 +121,21 @@ def test_ci_runs_the_readmes_test_command_after_a_cpu_torch() -> None:
     # and this install (the one the suite runs in) holds no NVIDIA library: a CPU build of PyTorch
     nvidia = sorted(d.metadata["Name"] for d in metadata.distributions() if d.metadata["Name"].lower().startswith("nvidia"))
     assert not nvidia, nvidia
+
+
+def test_a_folder_named_like_the_package_shadows_it_and_the_documented_ways_round(tmp_path: Path) -> None:
+    """Issue 54, point 7 (docs/install.md): a script next to a folder named ``stereorisk`` (a clone)
+    imports that folder as a namespace package; ``python -P`` and another folder name avoid it."""
+    import sys
+
+    (tmp_path / "stereorisk" / "stereorisk").mkdir(parents=True)  # a clone: its package one level down
+    script = tmp_path / "myscript.py"
+    script.write_text("from stereorisk import get_config\nprint(get_config('tiny').max_disp)\n")
+    shadowed = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert shadowed.returncode != 0 and "unknown location" in shadowed.stderr
+    assert "A folder named `stereorisk` next to your script" in (ROOT / "docs/install.md").read_text()
+    safe = subprocess.run([sys.executable, "-P", str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert safe.returncode == 0, safe.stderr
+    (tmp_path / "stereorisk").rename(tmp_path / "stereorisk-src")
+    renamed = subprocess.run([sys.executable, str(script)], cwd=tmp_path, capture_output=True, text=True, timeout=120)
+    assert renamed.returncode == 0 and renamed.stdout.strip() == safe.stdout.strip(), renamed.stderr
