@@ -163,8 +163,8 @@ def load_predictor(model: Optional[Path], options):
     from stereorisk.runtime.predict import Predictor, default_model
 
     predictor = Predictor.from_path(model if model is not None else default_model(options.precision), options)
-    if options.device == "auto":  # say what auto picked
-        err_console.print(f"running on {predictor.info.get('provider', '?')}")
+    if options.device == "auto":  # say what auto picked (on stdout, with the rest of the run's report)
+        console.print(f"running on {predictor.info.get('provider', '?')}")
     return predictor
 
 

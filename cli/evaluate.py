@@ -97,7 +97,7 @@ def _rectifier(rig_file: Path, dataset: str, ds, predictions: Optional[Path]):
 @command("eval")
 @model_options
 def eval_(
-    dataset: str = typer.Argument(..., callback=choice(*EVAL_DATASETS), help="sceneflow | kitti15 | kitti12 | middlebury | eth3d | synthetic | photopairs (pairs made from single photographs; ROOT: a folder of more photographs) | folder (your own ROOT/left, right, disp)"),
+    dataset: str = typer.Argument(..., callback=choice(*EVAL_DATASETS), help="sceneflow | kitti15 | kitti12 | middlebury | eth3d | synthetic | photopairs (pairs made from single photographs; ROOT: a folder of more photographs) | folder (your own data: ROOT/left/NAME.png, ROOT/right/NAME.png, ROOT/disp/NAME.pfm|png|npy (float px, KITTI 16-bit or float .npy; 0, inf or NaN: no ground truth), optional ROOT/noc/NAME.png (255: visible in both views); NAME may hold sub-folders; docs/evaluation.md)"),
     root: Optional[Path] = typer.Argument(None, help="Dataset root (not used by synthetic)."),
     model: ModelOption = None,
     predictions: Optional[Path] = typer.Option(None, "--predictions", help="Score precomputed maps (NAME.png/.pfm/.npy or infer's NAME_disp.*) instead of a model."),

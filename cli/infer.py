@@ -24,7 +24,7 @@ def infer(
     out: str = typer.Option("disparity", "--out", "-o", help="Output folder (with --ray also a URI: s3://, gs://, file://)."),
     format_: list[str] = typer.Option(["png16", "color"], "--format", "-f", help="png16, pfm, npy, color, risk, interval, depth, ply (comma-separated or repeated; depth and ply need --calib)."),
     color_max: Optional[float] = typer.Option(None, "--color-max", callback=number_in(1.0, 1024.0), help="Disparity (px) drawn white in color maps (default: each frame's 99th percentile, so that a few outliers cannot set the scale; with --video the model's range, for every frame)."),
-    swap: bool = typer.Option(False, "--swap", metavar=FLAG, help="The views are swapped (stereorisk doctor says so): LEFT holds the right camera's images; outputs keep LEFT's names."),
+    swap: bool = typer.Option(False, "--swap", metavar=FLAG, help="The views are swapped (stereorisk doctor says so): LEFT holds the right camera's images. The maps are the true left view's and named after it (two files: RIGHT's name; folders and globs pair by name, so the names are the same)."),
     scale: float = typer.Option(1.0, "--scale", callback=number_in(0.05, 1.0), help="Run the model on the pair downscaled by this factor (for disparities beyond its range; stereorisk doctor suggests one); maps come back at the input size in its pixels."),
     sbs: bool = typer.Option(False, "--sbs", metavar=FLAG, help="LEFT is one side-by-side video (left view in the left half)."),
     video: Optional[Path] = typer.Option(None, "--video", help="Also write a colour video (.mp4) of the disparity, one colour scale for every frame (--color-max, default the model's range)."),
@@ -124,6 +124,8 @@ def infer(
                                      param_hint="RIGHT")
         else:
             pairs = find_pairs(left, right)
+            if swap:  # RIGHT holds the true left view: a pair of two files is named after it
+                pairs = [Pair(p.left, p.right, p.right.name) if p.key == p.left.name else p for p in pairs]
         targets = {p: output_paths(p, out_dir or Path("."), formats) for p in pairs}
         if not uris:  # --ray: the run checks existing outputs itself (its manifest knows what --resume may keep)
             check_targets(pairs, targets, force or ray is not None)

@@ -178,3 +178,15 @@ def test_flags_show_no_value_placeholder_in_help() -> None:
         assert r.exit_code == 0 and "--" in r.output, r.output
         assert "--help" in r.output and not [line for line in r.output.splitlines()
                                              if "<bool>" in line or "BOOLEAN" in line], (cmd, r.output)
+
+
+def test_the_folder_layout_is_documented_where_the_command_is() -> None:
+    """Issue 54, point 5: eval's --help and docs/evaluation.md give the folder layout (files, ground
+    truth formats, noc/), as stereorisk.data.folder reads it."""
+    shown = " ".join(cli("eval", "--help", columns="200").stdout.split())
+    for words in ("ROOT/left/NAME.png", "ROOT/right/NAME.png", "ROOT/disp/NAME.pfm|png|npy", "ROOT/noc/NAME.png"):
+        assert words in shown, words
+    page = (ROOT / "docs/evaluation.md").read_text()
+    assert "## Your own data: `eval folder`" in page and "ROOT/noc/NAME.png" in page
+    for sub in ("left", "right", "disp", "noc"):  # the folders the loader reads are the ones documented
+        assert f'"{sub}"' in (ROOT / "stereorisk/data/folder.py").read_text() and f"ROOT/{sub}/" in page

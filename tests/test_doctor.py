@@ -73,6 +73,7 @@ def test_cli_and_the_fixes_in_infer(tmp_path, monkeypatch, capsys):
         assert code == 0, err
         maps[name] = cv2.imread(str(next((tmp_path / name).glob("*_disp.pfm"))), cv2.IMREAD_UNCHANGED)
     assert np.array_equal(maps["plain"], maps["swap"])  # the same pair, the same map
+    assert (tmp_path / "swap" / "l_disp.pfm").is_file()  # named after the true left view (issue 54, point 5)
     inner = (slice(16, -16), slice(64, -16))  # away from the borders SGBM cannot match
     assert maps["scale"].shape == left.shape[:2] and abs(np.median(maps["scale"][inner]) - 24) < 0.5
 

@@ -132,3 +132,21 @@ def test_readme_runtime_commands_run_in_the_cpu_install(tmp_path: Path) -> None:
         assert r.returncode == 0, f"README command failed in the .[cpu] install: {cmd}\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
         assert "Traceback" not in r.stderr, cmd
     assert (tmp_path / "demo/0007_000000_disp.png").is_file()
+
+
+def test_the_demo_prints_what_the_readme_shows(tmp_path: Path) -> None:
+    """Issue 54, point 6: the README's demo output block is what the demo prints, on stdout, line
+    for line (the timing aside); what it writes is what .gitignore keeps out of a clone."""
+    text = (ROOT / "README.md").read_text()
+    shown = re.search(r"It prints what it ran on and wrote:\n\n```text\n(.*?)```", text, flags=re.S).group(1).splitlines()
+    demo = next(c for c in readme_commands(("README.md",)) if c.startswith("stereorisk infer") and "--out demo" in c)
+    shutil.copytree(ROOT / "samples", tmp_path / "samples")
+    exe_dir = str(Path(sys.executable).parent)
+    r = subprocess.run(demo, shell=True, cwd=tmp_path, capture_output=True, text=True, timeout=300,
+                       env={**os.environ, "PATH": exe_dir + os.pathsep + os.environ.get("PATH", "")})
+    assert r.returncode == 0 and not r.stderr.strip(), r.stderr
+    timing = re.compile(r"\d+ ms/frame")
+    assert [timing.sub("N ms/frame", ln) for ln in r.stdout.splitlines()] == [timing.sub("N ms/frame", ln) for ln in shown]
+    ignored = (ROOT / ".gitignore").read_text().split()
+    for written in ("/demo/", "/models/", "/kitti15_dryrun.zip"):  # the README's outputs (models/: docs/export.md)
+        assert written in ignored

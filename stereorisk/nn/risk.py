@@ -47,6 +47,7 @@ from torch import Tensor
 
 from stereorisk.errors import StereoRiskError
 from stereorisk.config import KERNELS  # one list, also used to validate configs
+from stereorisk.nn.laplace import exact_minimiser, fast_g
 
 __all__ = ["l1_risk", "huber_risk", "expectation", "disparity_head", "risk_value", "risk_gradient_terms", "KERNELS",
            "SOLVERS", "MAX_ADAPTIVE_ITERS", "count_iterations", "quantile", "kernel_quantile", "QUANTILE_ITERS"]
@@ -186,7 +187,7 @@ def _bisect(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | N
     """Forward of Algorithm 1 on sanitised fp32 inputs; returns ``y`` ``[B,H,W]``.
 
     ``g`` evaluates ``G`` at ``y`` ``[B,H,W]``; by default directly, a pass over all hypotheses
-    (:func:`_g`), for uniform Laplacian grids from prefix sums (:func:`_fast_g`).
+    (:func:`_g`), for uniform Laplacian grids from prefix sums (:func:`fast_g`).
 
     ``iters=K``: exactly K halvings with ``torch.where`` and no data-dependent control flow (the
     form exporters unroll into static graph ops), then one regula-falsi step inside the final
@@ -239,258 +240,15 @@ def _bisect(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | N
     return out
 
 
-# --- Laplacian kernel on uniform grids: prefix sums in fp32 ------------------------------------
-#
-# With ``d_k = d_0 + k D``, ``r = exp(-D / sigma) <= 1`` and (for unnormalised p of mass M)
-#   C_k = sum_{i<=k} p_i,   A_k = sum_{i<=k} p_i r^(k-i),   B_k = sum_{i>=k} p_i r^(i-k),
-# G on [d_k, d_(k+1)] is, with u = exp(-(y - d_k) / sigma) in [r, 1],
-#   M G(y) = (2 C_k - M) - A_k u + r B_(k+1) / u,   and at the node:  M G(d_k) = 2 C_k - M - A_k + r B_(k+1).
-# Every term is a probability times a power of r in [0, 1]: nothing overflows and nothing cancels,
-# so the sums hold in fp32 over any range (the older float64 form rescaled cumulative sums by
-# exp(+-k D / sigma), which leaves fp32's range beyond ~88 sigma: 192 px at sigma 1.1 is 175).
-
-
-def _grid(disp: Tensor, sigma: float) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """``(d0, D, a, r)`` of a uniform grid ``[1,N,1,1]`` or ``[B,N,H,W]``, each ``[.,1,.,.]``; ``a = D / sigma``."""
-    d0 = disp[:, :1]
-    step = (disp[:, 1:2] - d0).clamp_min(0.0)
-    a = step / sigma
-    return d0, step, a, torch.exp(-a)
-
-
-def _is_shared(disp: Tensor) -> bool:
-    """``[1,N,1,1]``: one grid for all pixels. The spatial sizes are tested first: for a per-pixel
-    grid they settle it without a test on the batch size, which torch.export would otherwise freeze."""
-    return disp.shape[2] == 1 and disp.shape[3] == 1 and disp.shape[0] == 1
-
-
-def _powers(a: Tensor, steps: Tensor, mask: Tensor) -> Tensor:
-    """``exp(-steps * a)`` where ``mask``, else 0 (``steps`` clamped so masked entries cannot overflow)."""
-    return torch.where(mask, torch.exp(-steps.clamp_min(0.0) * a), torch.zeros((), dtype=a.dtype, device=a.device))
-
-
-def _block_size(n: int, target: float) -> int:
-    """A divisor of ``n`` near ``target`` (no padding copy), else ``ceil(target)``; at least 2."""
-    divisors = [b for b in range(2, n + 1) if n % b == 0 and target / 2 <= b <= 2 * target]
-    return min(divisors, key=lambda b: abs(b - target)) if divisors else max(2, math.ceil(target))
-
-
-def _inside(a: Tensor, b: int) -> Tensor:
-    """``[3b, b]``: rows ``k`` of C, A and B summed over one block of ``b`` hypotheses (column ``i``)."""
-    m = torch.arange(b, device=a.device, dtype=a.dtype)
-    diff = m.view(-1, 1) - m.view(1, -1)  # k - i
-    lower, upper = diff >= 0, diff <= 0
-    return torch.cat([lower.to(a.dtype), _powers(a, diff, lower), _powers(a, -diff, upper)])
-
-
-def _left_mul(mat: Tensor, x: Tensor) -> Tensor:
-    """``mat`` ``[K, N]`` times every ``x[i]`` ``[N, HW]`` of ``x`` ``[I, N, HW]``: ``[I, K, HW]``.
-
-    ``bmm`` on an explicitly expanded ``mat``: ``torch.matmul`` broadcasts a 2-D left operand by a
-    reshape that torch.export guards on ``I == 1``, freezing the batch size of a dynamic export.
-    """
-    return torch.bmm(mat.expand(x.shape[0], -1, -1), x)
-
-
-def _blockwise(mat: Tensor, q: Tensor) -> Tensor:
-    """``mat`` ``[K, b]`` applied to every block of ``q`` ``[B, nb, b, HW]``: ``[B, nb, K, HW]``."""
-    bsz, nb, b, hw = q.shape
-    return _left_mul(mat, q.reshape(bsz * nb, b, hw)).view(bsz, nb, mat.shape[0], hw)
-
-
-class _Blocks:
-    """A grid shared by all pixels, split into ``nb`` blocks of ``b`` hypotheses (default ``b ~ sqrt(N)``).
-
-    One matmul with a fixed ``[3, b]`` matrix sums each block; fixed ``[nb, nb]`` matrices (a banded
-    Toeplitz product, no loop) carry the sums across blocks: ``c_end``/``a_end`` are ``C``/``A`` at
-    each block's last node, ``b_start`` is ``B`` at its first, all ``[B, nb, HW]``; ``mass`` ``[B,1,HW]``.
-    ``incoming`` ``[B, nb, 3, HW]`` holds what each block receives from the others: ``C_(s-1)``,
-    ``A_(s-1)`` (0 for the first block) and ``B_(e+1)`` (0 for the last).
-    """
-
-    def __init__(self, p: Tensor, a: Tensor, b: int | None = None) -> None:
-        bsz, n, h, w = p.shape
-        self.n, self.b = n, b or _block_size(n, math.sqrt(n))
-        self.nb = nb = -(-n // self.b)
-        b = self.b
-        q = p.reshape(bsz, n, h * w)
-        if nb * b != n:  # zero-probability hypotheses past the end change no sum
-            q = torch.cat([q, q.new_zeros(bsz, nb * b - n, h * w)], dim=1)
-        self.q = q.view(bsz, nb, b, h * w)
-        self.a = a
-        dt = p.dtype
-        m = torch.arange(b, device=p.device, dtype=dt)
-        ends = torch.stack([torch.ones_like(m), torch.exp(-(b - 1 - m) * a), torch.exp(-m * a)])  # [3, b]
-        sums = _blockwise(ends, self.q)  # [B, nb, 3, HW]: mass, A at the block's end, B at its start
-        j = torch.arange(nb, device=p.device, dtype=dt)
-        jd = j.view(-1, 1) - j.view(1, -1)  # j - m
-        self.c_end = _left_mul((jd >= 0).to(dt), sums[:, :, 0])
-        self.a_end = _left_mul(_powers(a, b * jd, jd >= 0), sums[:, :, 1])
-        self.b_start = _left_mul(_powers(a, -b * jd, jd <= 0), sums[:, :, 2])
-        self.mass = self.c_end[:, -1:]
-        zero = torch.zeros_like(self.mass)
-        self.incoming = torch.stack([torch.cat([zero, self.c_end[:, :-1]], 1), torch.cat([zero, self.a_end[:, :-1]], 1),
-                                     torch.cat([self.b_start[:, 1:], zero], 1)], 2)
-
-    def node_matrix(self) -> Tensor:
-        """``[3b, b + 3]``: a block's hypotheses and its ``incoming`` sums -> ``C``, ``A``, ``B`` at its nodes.
-
-        ``C_(s+m) = C_(s-1) + local``, ``A_(s+m) = local + r^(m+1) A_(s-1)``, ``B_(s+m) = local + r^(b-m) B_(e+1)``.
-        """
-        b, a = self.b, self.a
-        m = torch.arange(b, device=a.device, dtype=a.dtype)
-        one, none = torch.ones_like(m), torch.zeros_like(m)
-        carry = torch.cat([torch.stack([one, none, none], 1), torch.stack([none, torch.exp(-(m + 1) * a), none], 1),
-                           torch.stack([none, none, torch.exp(-(b - m) * a)], 1)])  # [3b, 3]
-        return torch.cat([_inside(a, b), carry], 1)
-
-    def block_of_root(self, r: Tensor) -> Tensor:
-        """Index ``j*`` ``[B,1,HW]`` of the block whose span ``[d_(s-1), d_e]`` holds the root."""
-        g_end = 2.0 * self.c_end - self.mass - self.a_end + r * self.incoming[:, :, 2]  # M G at every block's last node
-        return (g_end <= 0).sum(dim=1, keepdim=True).clamp_max(self.nb - 1)
-
-    def nodes_in(self, j: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        """``C_k``, ``A_k``, ``B_(k+1)`` for the ``b + 1`` nodes ``k = s-1 .. e`` of block ``j`` ``[B,1,HW]``.
-
-        Each ``[B, b+1, HW]``; the first row (``k = s - 1``, the previous block's end) is 0 for ``j = 0``.
-        """
-        b = self.b
-        inc = self.incoming.gather(1, j.unsqueeze(2).expand(-1, -1, 3, -1))[:, 0]  # [B, 3, HW]
-        qj = self.q.gather(1, j.unsqueeze(2).expand(-1, -1, b, -1))[:, 0]  # [B, b, HW]
-        rows = _left_mul(self.node_matrix(), torch.cat([qj, inc], 1))  # [B, 3b, HW]
-        return (torch.cat([inc[:, :1], rows[:, :b]], 1), torch.cat([inc[:, 1:2], rows[:, b:2 * b]], 1),
-                torch.cat([rows[:, 2 * b:], inc[:, 2:]], 1))
-
-
-def _scan_nodes(p: Tensor, r: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """``(C, A, B, M)`` at every node of per-pixel grids, ``[B,N,H,W]`` each (``M`` ``[B,1,H,W]``).
-
-    The recurrences ``C_k = C_(k-1) + p_k``, ``A_k = p_k + r A_(k-1)``, ``B_k = p_k + r B_(k+1)`` as
-    an elementwise scan: the refined stage has few hypotheses, each with its own spacing ``r``.
-    """
-    qs = p.unbind(1)
-    r0 = r[:, 0]
-    c, aa, bb = [qs[0]], [qs[0]], [qs[-1]]
-    for k in range(1, len(qs)):
-        c.append(c[-1] + qs[k])
-        aa.append(torch.addcmul(qs[k], r0, aa[-1]))
-    for k in range(len(qs) - 2, -1, -1):
-        bb.append(torch.addcmul(qs[k], r0, bb[-1]))
-    return torch.stack(c, 1), torch.stack(aa, 1), torch.stack(bb[::-1], 1), c[-1].unsqueeze(1)
-
-
-def _node_sums(p: Tensor, disp: Tensor, r: Tensor, a: Tensor) -> Callable[[Tensor], tuple[Tensor, Tensor, Tensor]]:
-    """``k -> (C_k, A_k, B_(k+1))`` for node indices ``k`` ``[B,1,H,W]`` (int64, ``<= N-2``), each ``[B,1,H,W]``.
-
-    Shared grids: one batched matmul per block of ``b`` hypotheses gives every node's sums, the
-    block's incoming sums (:class:`_Blocks`) entering as three extra input rows, so no further
-    volume-sized addition is made; the nodes are then gathered where the blocks lay them out.
-    Per-pixel grids: :func:`_scan_nodes` and gathers.
-    """
-    bsz, n, h, w = p.shape
-    if not _is_shared(disp):
-        c, aa, bb, _ = _scan_nodes(p, r)
-        return lambda k: (c.gather(1, k), aa.gather(1, k), bb.gather(1, k + 1))
-    blk = _Blocks(p, a.reshape(()))
-    b, nb = blk.b, blk.nb
-    rows = _blockwise(blk.node_matrix(), torch.cat([blk.q, blk.incoming], 2))
-    rows = rows.view(bsz, nb * 3 * b, h * w)  # block j: C rows, then A rows, then B rows
-
-    def at(k: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-        kf = k.view(bsz, 1, h * w)
-        j = torch.div(kf, b, rounding_mode="floor")
-        base = kf + j * (2 * b)  # j * 3b + m
-        k1 = kf + 1
-        base1 = k1 + torch.div(k1, b, rounding_mode="floor") * (2 * b)
-        return tuple(rows.gather(1, i).view(bsz, 1, h, w) for i in (base, base + b, base1 + 2 * b))
-
-    return at
-
-
-def _interval_root(c: Tensor, a: Tensor, b_next: Tensor, mass: Tensor, r: Tensor) -> Tensor:
-    """``u`` in ``[r, 1]`` solving ``A u^2 - (2C - M) u - r B = 0`` (``G = 0`` on one interval).
-
-    The positive root in the form without cancellation for either sign of ``2C - M``.
-    """
-    rr = r.expand_as(c)
-    lin = 2.0 * c - mass
-    sq = torch.sqrt(lin * lin + 4.0 * a * rr * b_next)
-    tiny = torch.finfo(c.dtype).tiny
-    u = torch.where(lin >= 0, (lin + sq) / (2.0 * a).clamp_min(tiny), 2.0 * rr * b_next / (sq - lin).clamp_min(tiny))
-    return torch.minimum(torch.maximum(u, rr), torch.ones_like(u))
-
-
-def _exact(p: Tensor, disp: Tensor, sigma: float) -> Tensor:
-    """Closed-form minimiser for the Laplacian kernel on a uniform grid (shared or per pixel); ``[B,H,W]``.
-
-    ``p`` ``[B,N,H,W]`` non-negative, not necessarily normalised (a pixel without mass gets the
-    middle of its range, the median of a uniform distribution); ``disp`` ``[1,N,1,1]`` or
-    ``[B,N,H,W]``, uniformly spaced per pixel, ``N >= 2``.
-
-    ``G(d_k)`` is non-decreasing in ``k``, so the root lies in the interval ``[d_k*, d_(k*+1)]`` with
-    ``G(d_k*) <= 0 < G(d_(k*+1))``, where ``G = 0`` is a quadratic in ``u = exp(-(y - d_k*) / sigma)``
-    (:func:`_interval_root`) and ``y = d_k* - sigma ln u``. A shared grid finds ``k*`` in two levels
-    (the block from block sums, then the node inside that block from its ``b`` hypotheses), so the
-    volume is read about once; a per-pixel grid counts the nodes with ``G <= 0``. fp32 throughout,
-    standard ops only (matmul, gather), so every runtime runs the exported graph.
-    """
-    bsz, n, h, w = p.shape
-    d0, step, a, r = _grid(disp, sigma)
-    if _is_shared(disp):
-        blk = _Blocks(p, a.reshape(()))
-        r = r.reshape(1, 1, 1)
-        j = blk.block_of_root(r)
-        c, aa, bn = blk.nodes_in(j)  # nodes s-1 .. e
-        mass = blk.mass
-        g = 2.0 * c[:, 1:] - mass - aa[:, 1:] + r * bn[:, 1:]  # M G at s .. e
-        k = j * blk.b - 1 + (g <= 0).sum(dim=1, keepdim=True)  # G(d_k) <= 0 < G(d_(k+1))
-        k = k.clamp(0, n - 2)
-        t = k - (j * blk.b - 1)
-        ck, ak, bk = c.gather(1, t), aa.gather(1, t), bn.gather(1, t)
-        k, ck, ak, bk, mass = (x.view(bsz, 1, h, w) for x in (k, ck, ak, bk, mass))
-        r = r.view(1, 1, 1, 1)
-    else:
-        c, aa, bb, mass = _scan_nodes(p, r)
-        g = 2.0 * c[:, :-1] - mass - aa[:, :-1] + r * bb[:, 1:]  # M G at nodes 0 .. N-2
-        k = ((g <= 0).sum(dim=1, keepdim=True) - 1).clamp(0, n - 2)
-        ck, ak, bk = c.gather(1, k), aa.gather(1, k), bb.gather(1, k + 1)
-    u = _interval_root(ck, ak, bk, mass, r)
-    y = d0 + k.to(p.dtype) * step - sigma * torch.log(u)
-    middle = d0 + 0.5 * (n - 1) * step
-    return torch.where(mass > 0, y, middle)[:, 0]
-
-
-def _fast_g(p: Tensor, disp: Tensor, sigma: float) -> Callable[[Tensor], Tensor]:
-    """``y -> G(y)`` from prefix sums (uniform grid, Laplacian kernel, ``p`` normalised): three
-    gathers and a few elementwise ops on ``[B,H,W]`` per call instead of a pass over all hypotheses.
-
-    Every node's sums are made once (:func:`_node_sums`). Keeping only block-level sums and
-    gathering each call's block instead was measured slower on this CPU.
-    """
-    n = p.shape[1]
-    d0, step, a, r = _grid(disp, sigma)
-    at = _node_sums(p, disp, r, a)
-    safe = torch.where(step > 0, step, torch.ones_like(step))
-
-    def g(y: Tensor) -> Tensor:
-        yv = y.unsqueeze(1)
-        k = torch.floor((yv - d0) / safe).clamp(0, n - 2).to(torch.int64)  # the interval holding y
-        u = torch.exp(-(yv - (d0 + k.to(y.dtype) * step)) / sigma)
-        ck, ak, bk = at(k)
-        return (2.0 * ck - 1.0 - ak * u + r * bk / u)[:, 0]
-
-    return g
-
-
 def _solve(prob: Tensor, disp: Tensor, sigma: float, tol: float, iters: int | None, kernel: str, solver: str,
            uniform: bool = False, beta: float = 0.0) -> Tensor:
     """The minimiser ``[B,H,W]`` of normalised fp32 ``prob`` on hypotheses ``disp`` (volume form)."""
     if beta > 0:  # Huber risk: the direct G (the prefix sums hold for the L1 risk only)
         return _bisect(prob, disp, sigma, tol * _slope_scale(sigma, beta), iters, kernel, beta=beta)
     if solver == "exact":
-        return _exact(prob, disp, sigma)
+        return exact_minimiser(prob, disp, sigma)
     if uniform and kernel == "laplacian" and prob.shape[1] >= 2:
-        return _bisect(prob, disp, sigma, tol, iters, kernel, g=_fast_g(prob, disp, sigma))
+        return _bisect(prob, disp, sigma, tol, iters, kernel, g=fast_g(prob, disp, sigma))
     return _bisect(prob, disp, sigma, tol, iters, kernel)
 
 
@@ -592,7 +350,7 @@ def l1_risk(
             return _L1Risk.apply(prob, disp, float(sigma), float(tol), iters, kernel, solver, bool(uniform), beta)
         # Inference / export: plain tensor ops, so tracers see (and unroll) the bisection itself.
         if solver == "exact":  # works on unnormalised mass: one pass less
-            return _exact(_clean(prob), _as_volume(disp.float(), prob), float(sigma))
+            return exact_minimiser(_clean(prob), _as_volume(disp.float(), prob), float(sigma))
         p, d = _sanitize(prob, disp)
         return _solve(p, _as_volume(d, p), float(sigma), float(tol), iters, kernel, solver, bool(uniform), beta)
 
