@@ -89,7 +89,7 @@ def infer(
     from stereorisk.camera.video import ColourVideo, is_video, video_pairs
 
     formats = parse_formats(format_)
-    from stereorisk.camera.cluster import is_uri
+    from stereorisk.camera.ray import is_uri
 
     uris = [x for x in (left, right, out) if x is not None and is_uri(x)]
     if ray is None:
@@ -109,7 +109,7 @@ def infer(
     load, source_fps, remote_pairs = None, 10.0, None
     try:
         if ray is not None and (is_uri(left) or (right is not None and is_uri(right))):
-            from stereorisk.camera.cluster import uri_pairs
+            from stereorisk.camera.ray import uri_pairs
 
             if right is None or not (is_uri(left) and is_uri(right)):
                 raise UserError("with a URI, pass both views as URIs (two files or two folders)")
@@ -200,7 +200,7 @@ def infer(
                              max_depth=max_depth, max_depth_uncertainty=max_depth_uncertainty)
     processor = PairProcessor(predictor, settings, calibration, rectifier)
     if ray is not None:
-        from stereorisk.camera.cluster import ClusterJob, image_rows, video_rows
+        from stereorisk.camera.ray import ClusterJob, image_rows, video_rows
 
         if load is not None:
             rows = video_rows(pairs, Path(left), Path(right) if right is not None else None, sbs, formats)
@@ -295,7 +295,7 @@ def _write_frame_note(frame_note: Path, rectify: Path, rig, force: bool) -> None
 
 def _check_ray(address: str, video: Optional[Path], resume: bool, force: bool) -> None:
     """Options a --ray run cannot take, refused before anything is read; Ray itself must be installed."""
-    from stereorisk.camera.cluster import ClusterError, require_ray
+    from stereorisk.camera.ray import ClusterError, require_ray
 
     if address not in ("local", "auto") and not address.startswith("ray://") and ":" not in address:
         hint = " (it looks like an input: put --ray after the inputs, or write --ray local)" if Path(address).exists() else ""
@@ -315,7 +315,7 @@ def _run_on_ray(rows: list[dict], job, address: str, actors: Optional[int], cpus
     failed pairs, frames per second overall and per actor); exit 1 when a pair failed."""
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
 
-    from stereorisk.camera.cluster import MANIFEST, ClusterError, Store, run_on_ray
+    from stereorisk.camera.ray import MANIFEST, ClusterError, Store, run_on_ray
 
     columns = (TextColumn("infer --ray"), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
     try:

@@ -113,8 +113,8 @@ def lint_imports(stage: Path, root: Path = ROOT) -> subprocess.CompletedProcess:
 def test_the_layers_contracts_hold_for_library_cli_and_exporters(tmp_path: Path) -> None:
     pytest.importorskip("importlinter")
     r = lint_imports(tmp_path)
-    assert r.returncode == 0 and "4 kept, 0 broken" in r.stdout, r.stdout[-3000:] + r.stderr[-2000:]
-    for contract in ("stereorisk layers", "runtime modules", "cli commands", "export modules"):
+    assert r.returncode == 0 and "5 kept, 0 broken" in r.stdout, r.stdout[-3000:] + r.stderr[-2000:]
+    for contract in ("stereorisk layers", "runtime modules", "ray modules", "cli commands", "export modules"):
         assert f"{contract} KEPT" in r.stdout
 
 

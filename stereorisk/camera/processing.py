@@ -1,7 +1,7 @@
 """What ``stereorisk infer`` does to one stereo pair, in one place: rectify (a rig), swap and scale
 (what ``doctor`` suggested), predict the maps it asked for, keep only confident pixels
 (``--max-risk``), then write each format. A local run (:func:`~stereorisk.camera.infer.run_pairs`)
-and a Ray actor (:mod:`stereorisk.camera.cluster`) run the same :class:`PairProcessor`, so their
+and a Ray actor (:mod:`stereorisk.camera.ray`) run the same :class:`PairProcessor`, so their
 files are the same bytes for the same model and runtime.
 """
 

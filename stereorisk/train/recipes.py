@@ -230,10 +230,12 @@ RECIPES: dict[str, Recipe] = {
     # - the photo-finetune's peak lr and warm-up over 6,000 steps (~17 h alone on a 2-core AVX2
     #   CPU), stopped early, like the second campaign, once the held-out curve is flat;
     # - `features` is set per run (--set features=...): the ablation (training/features_ablation.py)
-    #   runs each variant for the same short schedule, and the campaign takes the winner;
+    #   runs each variant for the same short schedule, and the campaign takes the winner: `resnet`
+    #   (2026-12-23: mean held-out EPE 4.143 px against lite0+resnet's 4.139, within the rule's 1 %,
+    #   and 0.91x its FLOPs at 384x1248; training/README.md);
     # - a new seed: other training scenes and other held-out validation scenes than both campaigns'.
     "backbone-finetune": Recipe(name="backbone-finetune", dataset="synthetic", preset="small", head="risk",
-                                init="training/photo-finetune/last.pt", features="lite0+resnet", steps=6_000,
+                                init="training/photo-finetune/last.pt", features="resnet", steps=6_000,
                                 batch_size=4, crop=(192, 384), lr=2e-4, final_lr=2e-8, pct_start=0.05,
                                 occlusion_size=(24, 80), synthetic_max_disp=192.0, photo_share=0.6,
                                 zero_shot_aug=True, val_every=250, ckpt_every=250, val_samples=32, workers=1,
