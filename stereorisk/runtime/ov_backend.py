@@ -27,6 +27,8 @@ from typing import Any, Callable
 
 import numpy as np
 
+from stereorisk.runtime.ov_cache import cache_folder, compile_cached
+
 NETWORK_MODULES = ("/features/", "/coarse/", "/fine/")  # ONNX node-name prefixes of the layers run in bf16
 PRECISIONS = ("fp32", "bf16", "int8")
 MAX_CACHED_SIZES = 4  # compiled stage sets kept (one per input size; each holds the weights once more)
@@ -153,9 +155,10 @@ def runtime_precisions(compiled) -> dict[str, set[str]]:
 class _PerSize:
     """Work compiled per input size ``[B,3,H,W]`` (:meth:`build`), the most recent few sizes kept."""
 
-    def __init__(self, data: bytes, threads: int | None = None) -> None:
+    def __init__(self, data: bytes, threads: int | None = None, precision: str = "fp32") -> None:
         self.ov, self.core = _core()
-        self.data, self.threads = data, threads
+        self.data, self.threads, self.precision = data, threads, precision
+        self.from_cache = False  # whether the last build was read from the compiled-model cache
         self.cache: dict[tuple[int, ...], Any] = {}
         self.cancelled = False
         self.current: Any = None  # the request in flight, for cancel()
@@ -190,6 +193,13 @@ class _PerSize:
         """What a subclass compiles for one input size (called once per size while it is cached)."""
         raise NotImplementedError
 
+    def compile(self, model, shape: tuple[int, ...], precision: str) -> Any:
+        """``model`` compiled for the CPU in ``precision``, through the on-disk cache of this model
+        and input size (:mod:`stereorisk.runtime.ov_cache`)."""
+        folder = cache_folder(self.data, "CPU", self.precision, shape)
+        compiled, self.from_cache = compile_cached(self.core, model, "CPU", _config(precision, self.threads), folder)
+        return compiled
+
     def compiled_for(self, shape: tuple[int, ...]) -> Any:
         """:meth:`build`'s result for ``shape``, from the cache where this size ran before."""
         if shape not in self.cache:
@@ -209,7 +219,7 @@ class StaticFP32(_PerSize):
     when compiled at the pair's size (onnxruntime, with symbolic sizes: 0.007 px)."""
 
     def build(self, shape: tuple[int, ...]) -> Any:
-        compiled = self.core.compile_model(self.static_model(shape), "CPU", _config("fp32", self.threads))
+        compiled = self.compile(self.static_model(shape), shape, "fp32")
         return compiled.create_infer_request(), compiled
 
     def __call__(self, left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
@@ -235,7 +245,7 @@ class StagedBF16(_PerSize):
         manager.run_passes(model)
         compiled = []
         for sub, names_in, names_out, kind in split_model(model):
-            c = self.core.compile_model(sub, "CPU", _config("bf16" if kind == "bf16" else "fp32", self.threads))
+            c = self.compile(sub, shape, "bf16" if kind == "bf16" else "fp32")
             compiled.append((c.create_infer_request(), names_in, names_out, c, kind))
         return compiled
 
@@ -257,7 +267,7 @@ def openvino_model(data: bytes, precision: str = "fp32", threads: int | None = N
     names = tuple(o.get_any_name() for o in model.outputs)
     version = ov.__version__.split("-")[0]
     if precision == "bf16":
-        return StagedBF16(data, threads), f"OpenVINO {version} CPU bf16 (sampling, softmax, risk head fp32)", names
+        return StagedBF16(data, threads, "bf16"), f"OpenVINO {version} CPU bf16 (sampling, softmax, risk head fp32)", names
     if precision == "int8":  # a QDQ export: FakeQuantize ops run as int8 kernels, the rest in f32 as the hint says
-        return StaticFP32(data, threads), f"OpenVINO {version} CPU int8 (sampling, softmax, risk head fp32)", names
-    return StaticFP32(data, threads), f"OpenVINO {version} CPU fp32", names
+        return StaticFP32(data, threads, "int8"), f"OpenVINO {version} CPU int8 (sampling, softmax, risk head fp32)", names
+    return StaticFP32(data, threads, "fp32"), f"OpenVINO {version} CPU fp32", names
