@@ -13,9 +13,9 @@ import pytest
 
 pytest.importorskip("openvino")
 
-from stereorisk.runtime import ov_cache  # noqa: E402
-from stereorisk.runtime.ov_backend import openvino_core, openvino_model  # noqa: E402
-from stereorisk.runtime.predict import DEFAULT_MODEL  # noqa: E402
+from stereorisk.runtime import ov_cache
+from stereorisk.runtime.ov_backend import openvino_core, openvino_model
+from stereorisk.runtime.predict import DEFAULT_MODEL
 
 pytestmark = pytest.mark.skipif(openvino_core() is None, reason="OpenVINO sees no CPU here")
 SHAPE = (1, 3, 256, 256)
