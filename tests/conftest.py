@@ -19,9 +19,11 @@ def ckpt(tmp_path_factory) -> Path:
 
 
 @pytest.fixture(autouse=True, scope="session")
-def _openvino_cache_of_this_run(tmp_path_factory):
-    """OpenVINO's compiled models go to a folder of this test run, not the user's cache (the
-    commands the tests start inherit the variable)."""
+def _no_openvino_cache():
+    """OpenVINO's compiled-model cache off for the suite (the commands the tests start inherit the
+    variable): nothing goes to the user's cache, and a suite compiles each model about once, so the
+    cache's writes are only a cost (measured: test_interval + test_int8 82 s without, 103 s with).
+    tests/test_ov_cache.py turns it on in a folder of its own."""
     if "STEREORISK_OPENVINO_CACHE" not in os.environ:
-        os.environ["STEREORISK_OPENVINO_CACHE"] = str(tmp_path_factory.mktemp("openvino-cache"))
+        os.environ["STEREORISK_OPENVINO_CACHE"] = "off"
     yield

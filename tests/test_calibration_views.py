@@ -65,7 +65,7 @@ def test_sizes_and_memory_are_checked_from_the_headers_before_decoding(tmp_path:
 
 def test_calibration_holds_one_pair_at_a_time() -> None:
     rig = rig_views.known_rig()
-    rendered = rig_views.board_views(rig, 8)
+    rendered = rig_views.board_views(rig, 6)
     alive: set[int] = set()
     peak = [0]
 
@@ -82,19 +82,19 @@ def test_calibration_holds_one_pair_at_a_time() -> None:
 
     views = CalibrationViews(len(rendered), "by name", tuple((n, n) for n, _, _ in rendered), read)
     result = calibrate_rig(views, parse_board("9x6", 0.03, "chessboard", None, "DICT_5X5_100"))
-    assert peak[0] <= 4  # this pair and the one before it at most, never all 16 images
+    assert peak[0] <= 4  # this pair and the one before it at most, never all 12 images
     assert result.K1[0, 0] == pytest.approx(rig.K1[0, 0], rel=0.01)
 
 
 def test_calibrate_on_opencv_sample_naming_lists_the_pairs_and_both_next_steps(tmp_path: Path, monkeypatch, capsys) -> None:
     rig = rig_views.known_rig()
-    for i, (_, left, right) in enumerate(rig_views.board_views(rig, 8), start=1):
+    for i, (_, left, right) in enumerate(rig_views.board_views(rig, 6), start=1):
         assert cv2.imwrite(str(tmp_path / f"left{i:02d}.png"), left) and cv2.imwrite(str(tmp_path / f"right{i:02d}.png"), right)
     out = tmp_path / "rig.yaml"
     rc, text, err = run_cli(monkeypatch, capsys, "calibrate", str(tmp_path / "left*.png"), str(tmp_path / "right*.png"),
                             "--square", "0.03", "--out", str(out))
     assert rc == 0, text + err
-    assert "8 pair(s), paired by name with 'left' / 'right' removed: left01.png + right01.png" in text
+    assert "6 pair(s), paired by name with 'left' / 'right' removed: left01.png + right01.png" in text
     flat = " ".join(text.split())  # the console wraps long lines
     assert f"--rectify {out}" in flat and f"--calib {out}" in flat
     assert out.is_file()

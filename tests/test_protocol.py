@@ -51,8 +51,9 @@ def test_sgbm_refuses_a_pair_its_cost_volume_cannot_fit(monkeypatch) -> None:
 
 def test_sgbm_memory_estimate_covers_what_opencv_allocates() -> None:
     """The estimate against the peak resident memory of one hh match (another process, nothing else
-    allocating): at least what OpenCV took, at most 2.5x of it (measured here: OpenCV takes 4.05 bytes
-    per row x matched column x disparity at 512-2048 px; the estimate counts every column, +16 disparities)."""
+    allocating), three times: at least what OpenCV took in each, at most 2.5x the least of them
+    (OpenCV's peak varies from run to run on one machine: 4.0-6.3 bytes per row x matched column x
+    disparity seen at 512-2048 px; the estimate is 6 bytes per row x column x (disparities + 16))."""
     code = """
 import resource, numpy as np
 from stereorisk.runtime.sgbm import SGBM, num_disparities, sgbm_memory_bytes
@@ -67,9 +68,11 @@ matcher.compute(left, right)
 peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
 print(peak - base, sgbm_memory_bytes("hh", h, w, num_disparities(w, 192)))
 """
-    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120) for _ in range(2)]
+    runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120) for _ in range(3)]
     assert all(r.returncode == 0 for r in runs), runs[0].stderr
-    # the smaller of two fresh processes: a busy machine once showed a few hundred MB more in one of them
-    measured, estimate = min(tuple(int(v) for v in r.stdout.split()) for r in runs)
-    assert measured > 400e6  # the volume really was allocated (1024 x 1024 x 192 x 2 x 2 bytes ~ 800 MB)
-    assert measured <= estimate <= 2.5 * measured, (measured, estimate)
+    pairs = [tuple(int(v) for v in r.stdout.split()) for r in runs]
+    measured, estimate = [m for m, _ in pairs], pairs[0][1]
+    assert min(measured) > 400e6  # the volume really was allocated (1024 x 1024 x 192 x 2 x 2 bytes ~ 800 MB)
+    # every run within the estimate (OpenCV's peak varies by run: 0.66-1.04 GB seen here), and the
+    # estimate not wasteful: at most 2.5x the least it took
+    assert max(measured) <= estimate <= 2.5 * min(measured), (measured, estimate)

@@ -73,9 +73,25 @@ def test_every_readme_command_runs(tmp_path: Path) -> None:
     fixtures.kitti15(tmp_path / "datasets/KITTI2015", sizes=((64, 100), (70, 96)))
     exe_dir = str(Path(sys.executable).parent)
     env = {**os.environ, "PATH": exe_dir + os.pathsep + os.environ.get("PATH", "")}
-    for cmd in readme_commands():
-        r = subprocess.run(cmd, shell=True, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
-        assert r.returncode == 0, f"README command failed: {cmd}\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
+    # Issue 54, point 1: the README's commands run in the install the README gives for each: all but
+    # training and export after its `pip install ".[cpu]"` (no PyTorch, no scikit-image)
+    text = (ROOT / "README.md").read_text()
+    assert 'pip install ".[cpu]" && stereorisk infer' in text and '".[cpu,train]"' in text
+    venv = cpu_only_venv()
+    probe = subprocess.run([str(venv / "bin/python"), "-c", "import importlib.util as u; print(u.find_spec('torch'), u.find_spec('skimage'))"],
+                           capture_output=True, text=True, timeout=120)
+    assert probe.stdout.split() == ["None", "None"], probe.stdout + probe.stderr
+    cpu_env = {k: v for k, v in env.items() if k != "VIRTUAL_ENV"}
+    cpu_env["PATH"] = str(venv / "bin") + os.pathsep + os.environ.get("PATH", "")
+    in_readme = len(readme_commands(("README.md",)))
+    commands = readme_commands()
+    assert any(c.startswith("stereorisk eval synthetic") for c in commands[:in_readme])
+    for i, cmd in enumerate(commands):
+        cpu_only = i < in_readme and not cmd.startswith(TORCH_COMMANDS)
+        r = subprocess.run(cmd, shell=True, cwd=tmp_path, env=cpu_env if cpu_only else env, capture_output=True, text=True,
+                           timeout=600)
+        where = "the .[cpu] install" if cpu_only else "the test install"
+        assert r.returncode == 0, f"README command failed in {where}: {cmd}\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
         assert "Traceback" not in r.stderr, cmd
     # the demo wrote a 16-bit disparity map of the sample's size, within the shipped model's range,
     # and its colour image (how close it is to the ground truth is the model's quality: model card)
@@ -110,28 +126,6 @@ def cpu_only_venv() -> Path:
         assert r.returncode == 0, r.stderr[-3000:]
         (venv / "ready").write_text("ok\n")
     return venv
-
-
-@pytest.mark.skipif(not (ROOT / "stereorisk/models/default.onnx").is_file(), reason="no shipped model in this tree")
-def test_readme_runtime_commands_run_in_the_cpu_install(tmp_path: Path) -> None:
-    """Issue 54, point 1: every README command but training and export (for which it gives
-    `.[cpu,train]`) runs after the README's own `pip install ".[cpu]"`: no PyTorch, no scikit-image."""
-    text = (ROOT / "README.md").read_text()
-    assert 'pip install ".[cpu]" && stereorisk infer' in text and '".[cpu,train]"' in text
-    venv = cpu_only_venv()
-    probe = subprocess.run([str(venv / "bin/python"), "-c", "import importlib.util as u; print(u.find_spec('torch'), u.find_spec('skimage'))"],
-                           capture_output=True, text=True, timeout=120)
-    assert probe.stdout.split() == ["None", "None"], probe.stdout + probe.stderr  # the install the README gives
-    shutil.copytree(ROOT / "samples", tmp_path / "samples")
-    env = {**os.environ, "PATH": str(venv / "bin") + os.pathsep + os.environ.get("PATH", "")}
-    env.pop("VIRTUAL_ENV", None)
-    commands = [c for c in readme_commands(("README.md",)) if not c.startswith(TORCH_COMMANDS)]
-    assert len(commands) >= 5 and any(c.startswith("stereorisk eval synthetic") for c in commands)
-    for cmd in commands:
-        r = subprocess.run(cmd, shell=True, cwd=tmp_path, env=env, capture_output=True, text=True, timeout=600)
-        assert r.returncode == 0, f"README command failed in the .[cpu] install: {cmd}\n{r.stdout[-2000:]}\n{r.stderr[-2000:]}"
-        assert "Traceback" not in r.stderr, cmd
-    assert (tmp_path / "demo/0007_000000_disp.png").is_file()
 
 
 def test_the_demo_prints_what_the_readme_shows(tmp_path: Path) -> None:
