@@ -52,27 +52,31 @@ def test_sgbm_refuses_a_pair_its_cost_volume_cannot_fit(monkeypatch) -> None:
 def test_sgbm_memory_estimate_covers_what_opencv_allocates() -> None:
     """The estimate against the peak resident memory of one hh match (another process, nothing else
     allocating), three times: at least what OpenCV took in each, at most 2.5x the least of them
-    (OpenCV's peak varies from run to run on one machine: 4.0-6.3 bytes per row x matched column x
-    disparity seen at 512-2048 px; the estimate is 6 bytes per row x column x (disparities + 16))."""
+    (OpenCV 5.1 takes 4.0-4.1 bytes per row x matched column x disparity at 512-2048 px; the estimate
+    is 6 bytes per row x column x (disparities + 16))."""
+    # VmHWM (this process image's own peak), not getrusage's ru_maxrss: Linux carries the parent's
+    # peak across fork and exec into it (under a long pytest run, several GB before any work)
     code = """
-import resource, numpy as np
+import numpy as np
 from stereorisk.runtime.sgbm import SGBM, num_disparities, sgbm_memory_bytes
+
+def status(key):
+    with open("/proc/self/status") as f:
+        return next(int(line.split()[1]) * 1024 for line in f if line.startswith(key))
+
 h, w = 1024, 1024
 rng = np.random.default_rng(0)
 left = rng.integers(0, 255, (h, w, 3), dtype=np.uint8)
 right = np.roll(left, -20, axis=1)
 matcher = SGBM(max_disp=192, mode="hh").matcher(w, 192)
-with open("/proc/self/statm") as f:  # resident now (the peak so far may be an import's transient)
-    base = int(f.read().split()[1]) * resource.getpagesize()
+base = status("VmRSS:")
 matcher.compute(left, right)
-peak = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss * 1024
-print(peak - base, sgbm_memory_bytes("hh", h, w, num_disparities(w, 192)))
+print(status("VmHWM:") - base, sgbm_memory_bytes("hh", h, w, num_disparities(w, 192)))
 """
     runs = [subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120) for _ in range(3)]
     assert all(r.returncode == 0 for r in runs), runs[0].stderr
     pairs = [tuple(int(v) for v in r.stdout.split()) for r in runs]
     measured, estimate = [m for m, _ in pairs], pairs[0][1]
     assert min(measured) > 400e6  # the volume really was allocated (1024 x 1024 x 192 x 2 x 2 bytes ~ 800 MB)
-    # every run within the estimate (OpenCV's peak varies by run: 0.66-1.04 GB seen here), and the
-    # estimate not wasteful: at most 2.5x the least it took
+    # every run within the estimate, and the estimate not wasteful: at most 2.5x the least it took
     assert max(measured) <= estimate <= 2.5 * min(measured), (measured, estimate)

@@ -67,8 +67,8 @@ def sgbm_memory_bytes(mode: str, height: int, width: int, num_disp: int) -> int:
     """OpenCV's StereoSGBM buffers (bytes) for one pair: ``hh`` (full-image dynamic programming) keeps
     int16 costs and sums for every pixel and disparity, the one-pass modes a few rows of them (the
     images themselves and the int16 result are added either way). Measured peak resident memory of
-    an hh match: 4.0-6.3 bytes per row x matched column x disparity (512-2048 px, OpenCV 4.x-5.x),
-    hence 6 bytes per pixel x (disparities + 16) here."""
+    an hh match (OpenCV 5.1): 4.0-4.1 bytes per row x matched column x disparity at 512-2048 px; 6
+    bytes per pixel x (disparities + 16) here leaves room for other builds and allocators."""
     images = height * width * (3 * 2 + 2 * 2)
     rows = height if mode == "hh" else 8 * 3  # hh: the whole image; sgbm / 3way: a band of rows per pass
     return images + 6 * rows * width * (num_disp + 16)
