@@ -11,9 +11,8 @@ from stereorisk.runtime.options import PredictorOptions
 from stereorisk.runtime.predict import Predictor
 
 
-def test_pick_takes_the_options_among_a_commands_parameters() -> None:
-    params = {"device": "cpu", "threads": 1, "head": "huber", "beta": 4.0, "formats": ["png16"], "out": "x", "scale": 0.5}
-    opts = PredictorOptions.pick(params, risk=True)
+def test_head_options_copies_and_fields() -> None:
+    opts = PredictorOptions(device="cpu", threads=1, head="huber", beta=4.0, risk=True)
     assert (opts.device, opts.threads, opts.risk) == ("cpu", 1, True)
     assert opts.head_options() == {"head": "huber", "beta": 4.0}  # only what was given
     assert opts.with_(threads=2).threads == 2 and opts.threads == 1  # frozen: a copy

@@ -34,7 +34,7 @@ def test_a_second_run_loads_the_compiled_model_and_computes_the_same(tmp_path: P
     data = Path(DEFAULT_MODEL).read_bytes()
     first, cached = _run(data)
     assert not cached
-    folder = ov_cache.cache_folder(data, "CPU", "fp32", SHAPE)
+    folder = ov_cache.cache_folder(ov_cache.model_digest(data), "CPU", "fp32", SHAPE)
     blobs = sorted(p.name for p in folder.iterdir() if p.suffix == ".blob")
     assert blobs and json.loads((folder / ov_cache.DIGESTS).read_text()).keys() == set(blobs)
     assert folder.stat().st_mode & 0o777 == 0o700
@@ -58,7 +58,7 @@ def test_a_second_run_loads_the_compiled_model_and_computes_the_same(tmp_path: P
 
 def test_the_cache_can_be_turned_off(tmp_path: Path, monkeypatch) -> None:
     monkeypatch.setenv("STEREORISK_OPENVINO_CACHE", "off")
-    assert ov_cache.cache_root() is None and ov_cache.cache_folder(b"x", "CPU", "fp32", SHAPE) is None
+    assert ov_cache.cache_root() is None and ov_cache.cache_folder(ov_cache.model_digest(b"x"), "CPU", "fp32", SHAPE) is None
     monkeypatch.setenv("STEREORISK_OPENVINO_CACHE", "")
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path))
     assert ov_cache.cache_root() == tmp_path / "stereorisk" / "openvino"

@@ -4,7 +4,7 @@ of keyword arguments assembled in each command."""
 
 from __future__ import annotations
 
-from dataclasses import asdict, dataclass, fields, replace
+from dataclasses import asdict, dataclass, replace
 from typing import Any
 
 from stereorisk.errors import StereoRiskError
@@ -42,13 +42,6 @@ class PredictorOptions:
             raise StereoRiskError(f"--quantile must be a level in (0, 1), e.g. 0.9, got {self.quantile!r}")
         if self.precision not in PRECISIONS:
             raise StereoRiskError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
-
-    @classmethod
-    def pick(cls, values: dict[str, Any], **override: Any) -> "PredictorOptions":
-        """The options among ``values`` (e.g. a command's parameters; other keys are ignored), then
-        ``override``."""
-        names = {f.name for f in fields(cls)}
-        return cls(**{**{k: v for k, v in values.items() if k in names}, **override})
 
     def with_(self, **changes: Any) -> "PredictorOptions":
         """A copy with ``changes`` (checked again)."""

@@ -27,7 +27,7 @@ from typing import Any, Callable
 
 import numpy as np
 
-from stereorisk.runtime.ov_cache import cache_folder, compile_cached
+from stereorisk.runtime.ov_cache import cache_folder, compile_cached, model_digest
 
 NETWORK_MODULES = ("/features/", "/coarse/", "/fine/")  # ONNX node-name prefixes of the layers run in bf16
 PRECISIONS = ("fp32", "bf16", "int8")
@@ -158,6 +158,7 @@ class _PerSize:
     def __init__(self, data: bytes, threads: int | None = None, precision: str = "fp32") -> None:
         self.ov, self.core = _core()
         self.data, self.threads, self.precision = data, threads, precision
+        self.digest = model_digest(data)  # once: a bf16 runner compiles several stages per size
         self.from_cache = False  # whether the last build was read from the compiled-model cache
         self.cache: dict[tuple[int, ...], Any] = {}
         self.cancelled = False
@@ -196,7 +197,7 @@ class _PerSize:
     def compile(self, model, shape: tuple[int, ...], precision: str) -> Any:
         """``model`` compiled for the CPU in ``precision``, through the on-disk cache of this model
         and input size (:mod:`stereorisk.runtime.ov_cache`)."""
-        folder = cache_folder(self.data, "CPU", self.precision, shape)
+        folder = cache_folder(self.digest, "CPU", self.precision, shape)
         compiled, self.from_cache = compile_cached(self.core, model, "CPU", _config(precision, self.threads), folder)
         return compiled
 

@@ -39,13 +39,18 @@ def cache_root() -> Path | None:
     return Path(base) / "stereorisk" / "openvino"
 
 
-def cache_folder(data: bytes, device: str, precision: str, shape: tuple[int, ...]) -> Path | None:
-    """The folder of one model (ONNX bytes), device, precision and input shape ``[B,3,H,W]``."""
+def model_digest(data: bytes) -> str:
+    """The name of one model's folder: the SHA-256 of its ONNX bytes (computed once per runner)."""
+    return hashlib.sha256(data).hexdigest()[:32]
+
+
+def cache_folder(digest: str, device: str, precision: str, shape: tuple[int, ...]) -> Path | None:
+    """The folder of one model (:func:`model_digest`), device, precision and input shape ``[B,3,H,W]``."""
     root = cache_root()
     if root is None:
         return None
     size = "x".join(str(int(v)) for v in shape)
-    return root / hashlib.sha256(data).hexdigest()[:32] / f"{device.lower()}-{precision}-{size}"
+    return root / digest / f"{device.lower()}-{precision}-{size}"
 
 
 def _private(folder: Path, root: Path) -> bool:

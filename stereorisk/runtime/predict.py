@@ -185,7 +185,7 @@ class Predictor:
         ``quantile`` in place of its median as the disparity (a checkpoint: any level in (0, 1); an
         export: one of its interval's two levels).
         """
-        opts = (options or PredictorOptions()).with_(**changes) if changes else (options or PredictorOptions())
+        opts = (options or PredictorOptions()).with_(**changes)
         path = DEFAULT_MODEL if path is None else path
         if str(path).lower() == SGBM_NAME:  # the classical baseline, not a file
             return _open_sgbm(opts)
