@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import contextlib
 import inspect
 import math
 import os
@@ -169,7 +168,7 @@ def load_predictor(model: Optional[Path], options):
 
 
 def parse_formats(raw: list[str]) -> list[str]:
-    from stereorisk.camera.infer import FORMATS
+    from stereorisk.infer.outputs import FORMATS
 
     formats = [f.strip() for item in raw for f in item.split(",") if f.strip()]
     bad = [f for f in formats if f not in FORMATS]
@@ -179,32 +178,18 @@ def parse_formats(raw: list[str]) -> list[str]:
     return list(dict.fromkeys(formats))
 
 
-# Folders make_out_dir created in this process, deepest first: a command that fails before writing
-# into them removes them again (remove_created_dirs), so a failed run leaves no empty --out behind.
-_CREATED_DIRS: list[Path] = []
+def make_out_dir(path: Path) -> Path:
+    """:func:`stereorisk.io.make_out_dir` (imported on use: ``stereorisk --help`` loads no OpenCV)."""
+    from stereorisk.io import make_out_dir as make
+
+    return make(path)
 
 
 def remove_created_dirs() -> None:
-    """Remove the folders :func:`make_out_dir` created that are still empty (never one that existed
-    before the run, nor one a file was written into)."""
-    for p in sorted(_CREATED_DIRS, key=lambda d: len(d.parts), reverse=True):  # children before their parent
-        with contextlib.suppress(OSError):  # not empty, or gone: leave it
-            p.rmdir()
-    _CREATED_DIRS.clear()
-
-
-def make_out_dir(path: Path) -> Path:
-    if path.exists() and not path.is_dir():
-        raise UserError(f"--out {path}: exists and is not a folder; choose a folder path")
-    missing = [p for p in (path, *path.parents) if not p.exists()]  # deepest first
-    try:
-        path.mkdir(parents=True, exist_ok=True)
-        _CREATED_DIRS.extend(missing)
-    except OSError as exc:
-        raise UserError(f"--out {path}: cannot create the folder ({exc.strerror}); choose a writable location") from None
-    if not os.access(path, os.W_OK):
-        raise UserError(f"--out {path}: the folder is not writable; choose another --out")
-    return path
+    """:func:`stereorisk.io.remove_created_dirs`, where a command imported it (none made a folder otherwise)."""
+    io = sys.modules.get("stereorisk.io")
+    if io is not None:
+        io.remove_created_dirs()
 
 
 def _help_text(doc: str) -> str:
@@ -310,28 +295,74 @@ SHARED_OPTIONS = (  # (parameter, annotation, default), in --help order
 KernelOption, SigmaOption, BetaOption = (a for n, a, _ in SHARED_OPTIONS if n in ("kernel", "sigma", "beta"))
 
 
-def model_options(fn):
-    """A command that runs a model: its ``options`` parameter becomes the shared options above (each a
-    flag of the command, after its own), handed to it as one
-    :class:`~stereorisk.runtime.options.PredictorOptions`."""
+def gather(table, build, into: str):
+    """A decorator: the parameters of ``table`` (``(name, annotation, default)``, in --help order)
+    become flags of the command, after its own, and reach it as one typed value ``into`` =
+    ``build(**their values)`` (a request or options object instead of dozens of keywords)."""
     import functools
 
-    own = [p for name, p in inspect.signature(fn).parameters.items() if name != "options"]
-    shared = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, annotation=ann, default=default)
-              for name, ann, default in SHARED_OPTIONS]
-    names = [p.name for p in shared]
+    def decorate(fn):
+        own = [p for name, p in inspect.signature(fn).parameters.items() if name != into]
+        added = [inspect.Parameter(name, inspect.Parameter.KEYWORD_ONLY, annotation=ann, default=default)
+                 for name, ann, default in table]
+        names = [p.name for p in added]
 
-    @functools.wraps(fn)
-    def run(**kwargs):
-        from stereorisk.runtime.options import PredictorOptions
+        @functools.wraps(fn)
+        def run(**kwargs):
+            value = build(**{n: kwargs.pop(n) for n in names})
+            return fn(**kwargs, **{into: value})
 
-        options = PredictorOptions(**{n: kwargs.pop(n) for n in names})
-        return fn(**kwargs, options=options)
+        run.__signature__ = inspect.Signature([p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own] + added)
+        run.__annotations__ = {**{k: v for k, v in fn.__annotations__.items() if k != into},
+                               **{p.name: p.annotation for p in added}}
+        return run
 
-    run.__signature__ = inspect.Signature([p.replace(kind=inspect.Parameter.KEYWORD_ONLY) for p in own] + shared)
-    run.__annotations__ = {**{k: v for k, v in fn.__annotations__.items() if k != "options"},
-                           **{p.name: p.annotation for p in shared}}
-    return run
+    return decorate
+
+
+def _predictor_options(**values):
+    from stereorisk.runtime.options import PredictorOptions
+
+    return PredictorOptions(**values)
+
+
+# A command that runs a model: its ``options`` parameter becomes the shared options above, handed
+# to it as one :class:`~stereorisk.runtime.options.PredictorOptions`.
+model_options = gather(SHARED_OPTIONS, _predictor_options, "options")
+
+
+class ConsoleReporter:
+    """A run's interim lines on the terminal (:class:`~stereorisk.infer.run.Reporter`): ``info`` on
+    stdout with the report, warnings on stderr, and a progress bar on stderr once a run has two
+    pairs or more (or a total still unknown); use it as a context manager (the bar ends with it)."""
+
+    def __init__(self, label: str) -> None:
+        self.label, self._bar, self._task = label, None, None
+
+    def info(self, line: str) -> None:
+        console.print(line)
+
+    def warn(self, line: str) -> None:
+        err_console.print(f"warning: {line}")
+
+    def progress(self, done: int, total: Optional[int]) -> None:
+        if self._bar is None:
+            if total is not None and total < 2:
+                return
+            from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeRemainingColumn
+
+            columns = (TextColumn(self.label), BarColumn(), MofNCompleteColumn(), TimeRemainingColumn())
+            self._bar = Progress(*columns, console=err_console, transient=True)
+            self._bar.start()
+            self._task = self._bar.add_task(self.label, total=total)
+        self._bar.update(self._task, completed=done, total=total)
+
+    def __enter__(self) -> "ConsoleReporter":
+        return self
+
+    def __exit__(self, *exc) -> None:
+        if self._bar is not None:
+            self._bar.stop()
 
 
 def renamed(old: str, new: str, what: str):

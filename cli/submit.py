@@ -47,7 +47,7 @@ def submit(
     import time
 
 
-    from stereorisk.camera.infer import run_pairs
+    from stereorisk.infer.loop import run_pairs
     from stereorisk.evaluation.submit import BENCHMARKS, SubmissionError, SubmissionZip, list_test_pairs
 
     if benchmark in ("middlebury", "eth3d"):

@@ -28,6 +28,8 @@ __all__ = [
     "write_pfm",
     "write_image",
     "atomic_path",
+    "make_out_dir",
+    "remove_created_dirs",
 ]
 
 
@@ -378,3 +380,37 @@ def write_npy(path: str | os.PathLike, disp: np.ndarray, exclusive: bool = False
     """Write float32 ``[H,W]`` as ``.npy``, atomically."""
     with atomic_path(path, exclusive=exclusive) as tmp, open(tmp, "wb") as f:
         np.save(f, np.asarray(disp, np.float32))
+
+
+class OutDirError(StereoRiskError):
+    """An output folder that cannot be made or written to; says what to choose instead."""
+
+
+# Folders make_out_dir created in this process, deepest first: a command that fails before writing
+# into them removes them again (remove_created_dirs), so a failed run leaves no empty --out behind.
+_CREATED_DIRS: list[Path] = []
+
+
+def remove_created_dirs() -> None:
+    """Remove the folders :func:`make_out_dir` created that are still empty (never one that existed
+    before the run, nor one a file was written into)."""
+    for p in sorted(_CREATED_DIRS, key=lambda d: len(d.parts), reverse=True):  # children before their parent
+        with contextlib.suppress(OSError):  # not empty, or gone: leave it
+            p.rmdir()
+    _CREATED_DIRS.clear()
+
+
+def make_out_dir(path: Path) -> Path:
+    """``path`` as an existing, writable folder, created with its missing parents where needed (those
+    are removed again by :func:`remove_created_dirs` if the run fails before writing into them)."""
+    if path.exists() and not path.is_dir():
+        raise OutDirError(f"--out {path}: exists and is not a folder; choose a folder path")
+    missing = [p for p in (path, *path.parents) if not p.exists()]  # deepest first
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        _CREATED_DIRS.extend(missing)
+    except OSError as exc:
+        raise OutDirError(f"--out {path}: cannot create the folder ({exc.strerror}); choose a writable location") from None
+    if not os.access(path, os.W_OK):
+        raise OutDirError(f"--out {path}: the folder is not writable; choose another --out")
+    return path

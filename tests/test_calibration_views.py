@@ -11,7 +11,7 @@ import cv2
 import numpy as np
 import pytest
 
-from stereorisk.camera.infer import PairError
+from stereorisk.pairs import PairError
 from stereorisk.camera.rig import RigError, calibrate_rig, parse_board
 from stereorisk.camera.views import CalibrationViews, calibration_views, check_view_memory, pair_views
 

@@ -113,8 +113,8 @@ def lint_imports(stage: Path, root: Path = ROOT) -> subprocess.CompletedProcess:
 def test_the_layers_contracts_hold_for_library_cli_and_exporters(tmp_path: Path) -> None:
     pytest.importorskip("importlinter")
     r = lint_imports(tmp_path)
-    assert r.returncode == 0 and "5 kept, 0 broken" in r.stdout, r.stdout[-3000:] + r.stderr[-2000:]
-    for contract in ("stereorisk layers", "runtime modules", "ray modules", "cli commands", "export modules"):
+    assert r.returncode == 0 and "6 kept, 0 broken" in r.stdout, r.stdout[-3000:] + r.stderr[-2000:]
+    for contract in ("stereorisk layers", "runtime modules", "infer modules", "ray modules", "cli commands", "export modules"):
         assert f"{contract} KEPT" in r.stdout
 
 
@@ -169,3 +169,36 @@ if __name__ == "__main__":  # `python tests/test_imports.py`: the contracts, as 
         result = lint_imports(Path(tmp))
     print(result.stdout[result.stdout.find("Contracts"):] if "Contracts" in result.stdout else result.stdout + result.stderr)
     sys.exit(result.returncode)
+
+
+CAMERA_MODULES = {"__init__", "calibration", "rig", "views", "doctor"}  # cameras: calibrations, rigs, their views, checks
+
+
+def test_camera_holds_no_inference_module() -> None:
+    """Inference moved up to stereorisk.infer; what stayed in camera/ under an old name only forwards
+    (a module __getattr__, nothing defined or imported at the top but the forwarder)."""
+    for path in sorted((ROOT / "stereorisk" / "camera").rglob("*.py")):
+        if path.stem in CAMERA_MODULES:
+            continue
+        tree = ast.parse(path.read_text())
+        body = [n for n in tree.body if not (isinstance(n, ast.Expr) and isinstance(n.value, ast.Constant))]
+        imports = [n for n in body if isinstance(n, (ast.Import, ast.ImportFrom))]
+        assert [getattr(n, "module", None) for n in imports] == ["stereorisk.moved"], path
+        assert len(body) == 2 and isinstance(body[1], ast.Assign) and body[1].targets[0].id == "__getattr__", path
+
+
+@pytest.mark.parametrize("old, name, new", [
+    ("stereorisk.camera.infer", "find_pairs", "stereorisk.pairs"),
+    ("stereorisk.camera.infer", "run_pairs", "stereorisk.infer.loop"),
+    ("stereorisk.camera.processing", "PairProcessor", "stereorisk.infer.processing"),
+    ("stereorisk.camera.video", "ColourVideo", "stereorisk.infer.outputs"),
+    ("stereorisk.camera.cluster", "ClusterJob", "stereorisk.infer.ray"),
+])
+def test_moved_names_keep_their_old_path_for_a_release(old: str, name: str, new: str) -> None:
+    import importlib
+
+    with pytest.warns(DeprecationWarning, match=f"{old}.{name} moved to {new}"):
+        got = getattr(importlib.import_module(old), name)
+    assert got is getattr(importlib.import_module(new), name)
+    with pytest.raises(AttributeError):
+        getattr(importlib.import_module(old), "no_such_name")

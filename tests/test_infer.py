@@ -239,7 +239,7 @@ def test_shipped_model_risk_map_predicts_its_own_errors() -> None:
 
 
 def test_the_colour_scale_is_not_set_by_one_outlier(tmp_path: Path) -> None:
-    from stereorisk.camera.infer import write_outputs
+    from stereorisk.infer.outputs import write_outputs
     from stereorisk.colormap import robust_max
 
     disp = np.tile(np.linspace(0, 60, 100, dtype=np.float32), (50, 1))

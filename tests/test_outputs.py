@@ -43,7 +43,7 @@ def test_exclusive_write_never_replaces_a_file_created_meanwhile(tmp_path: Path)
 
 def test_a_second_run_into_the_same_folder_is_detected(ckpt: Path, tmp_path: Path, monkeypatch, capsys) -> None:
     """Both runs pass the 'exists' check; the one that writes second fails and replaces nothing."""
-    import stereorisk.camera.infer as sinfer
+    import stereorisk.infer.request as sinfer
     from stereorisk.cli import app as cli
 
     left, right = _pair(tmp_path / "in")

@@ -9,7 +9,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stereorisk.camera.infer import PairError, find_pairs, output_paths
+from stereorisk.infer.outputs import output_paths
+from stereorisk.pairs import PairError, find_pairs
 
 from . import fixtures
 

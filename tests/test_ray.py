@@ -69,7 +69,7 @@ def test_ray_writes_the_files_a_local_run_writes_and_reports_a_corrupt_pair(loca
 
     # a video, split into ranges of 2 frames decoded by different actors, against a sequential local run
     write_videos(tmp_path)
-    monkeypatch.setattr("stereorisk.camera.ray.job.VIDEO_CHUNK", 2)
+    monkeypatch.setattr("stereorisk.infer.ray.job.VIDEO_CHUNK", 2)
     video = str(tmp_path / "sbs.avi")
     code, _, err = run_cli(monkeypatch, capsys, "infer", video, "--sbs", "--threads", "1", "--format", "png16,pfm",
                            "--out", str(tmp_path / "vlocal"))
@@ -122,7 +122,7 @@ def test_a_killed_run_resumes_and_writes_every_output_once(local_ray, tmp_path, 
 
 
 def test_the_library_call_matches_a_local_run(local_ray, tmp_path, monkeypatch, capsys):
-    from stereorisk.camera.ray import infer_on_ray
+    from stereorisk.infer.ray import infer_on_ray
 
     left, right = _pairs(tmp_path, 3, seed=1)
     code, _, err = run_cli(monkeypatch, capsys, "infer", str(left), str(right), "--model", "sgbm", "--sgbm-range", "16",
@@ -162,7 +162,7 @@ def test_raw_views_of_a_rig_rectified_by_the_actors_as_by_a_local_run(local_ray,
 
 
 def test_the_pool_is_one_actor_per_gpu_or_the_cpus_divided():
-    from stereorisk.camera.ray import ClusterError, plan_pool
+    from stereorisk.infer.ray import ClusterError, plan_pool
 
     gpu = plan_pool({"CPU": 32.0, "GPU": 4.0}, "auto", None, 1.0)
     assert (gpu.workers, gpu.remote, gpu.device, gpu.threads) == (4, {"num_gpus": 1, "num_cpus": 1.0}, "cuda", None)

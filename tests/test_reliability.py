@@ -81,7 +81,9 @@ def _rss_kb() -> int:
 
 def test_memory_is_flat_over_500_pairs(tmp_path: Path) -> None:
     from stereorisk import build_model
-    from stereorisk.camera.infer import find_pairs, output_paths, run_pairs, write_outputs
+    from stereorisk.infer.loop import run_pairs
+    from stereorisk.infer.outputs import output_paths, write_outputs
+    from stereorisk.pairs import find_pairs
     from stereorisk.runtime.predict import Predictor
 
     rng = np.random.default_rng(0)

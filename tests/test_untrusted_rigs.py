@@ -249,7 +249,7 @@ def test_an_object_store_that_never_answers_is_one_line_within_its_deadline(tmp_
     Here the deadline is 2 s; either the store fails fast or it is cut off at the deadline."""
     pytest.importorskip("ray")
     pytest.importorskip("pyarrow")
-    from stereorisk.camera.ray import store as cluster
+    from stereorisk.infer.ray import store as cluster
 
     monkeypatch.setattr(cluster, "STORE_TIMEOUT_S", 2.0)
     t0 = time.perf_counter()

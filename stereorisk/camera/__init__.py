@@ -1,7 +1,8 @@
-"""The camera side: running a model on a user's pairs, folders, globs and videos (``infer``,
-``video``), calibration files, depth and point clouds (``calibration``), calibrating a rig from
-board views (``rig``) and the checks on a user's pair (``doctor``).
+"""The camera side: calibration files, depth and point clouds (``calibration``), rig files and
+rectification (``rig``), the board views a calibration is made from (``views``) and the checks on
+a user's pair (``doctor``). Running a model on pairs is :mod:`stereorisk.infer`, one layer up
+(``infer``, ``processing``, ``video`` and ``cluster`` here are deprecated paths to it).
 
-May import: ``stereorisk.runtime`` and the basics (and ``nn``/``data`` through the runtime's
-Predictor only). Never evaluation, train, export or cli.
+May import: ``stereorisk.runtime``, ``stereorisk.pairs`` and the basics. Never infer, evaluation,
+train, export or cli.
 """

@@ -14,7 +14,7 @@ from typing import Callable, Iterator
 
 import numpy as np
 
-from stereorisk.camera.infer import _MAGIC, PairError, Pair, _is_image, declared_pair_size, find_pairs, read_pair
+from stereorisk.pairs import GLOB_MAGIC, PairError, Pair, declared_pair_size, find_pairs, is_image, read_pair
 from stereorisk.camera.rig import RigError
 
 MAX_VIEWS = 300  # pairs per calibration: the corner search takes seconds each, and 20-50 varied views are plenty
@@ -52,7 +52,7 @@ def calibration_views(left: str, right: str, every: int = 15, free_bytes: int | 
     which). Before anything is decoded: at most :data:`MAX_VIEWS` pairs, one size for all (from the
     headers), and one pair's working memory within ``free_bytes`` (default: what this process can
     get). A one-line :class:`PairError` / :class:`RigError` otherwise."""
-    from stereorisk.camera.video import is_video
+    from stereorisk.pairs.video import is_video
 
     if is_video(left):
         return _video_views(Path(left), Path(right), every)
@@ -112,10 +112,10 @@ def _side_files(side: str) -> list[Path]:
     """One side's images, sorted: a folder's, a glob's matches, or the one file."""
     p = Path(side)
     if p.is_dir():
-        return sorted(q for q in p.iterdir() if _is_image(q))
-    if not p.exists() and _MAGIC.search(side):
-        return sorted(q for q in map(Path, glob.glob(side)) if _is_image(q))
-    return [p] if _is_image(p) else []
+        return sorted(q for q in p.iterdir() if is_image(q))
+    if not p.exists() and GLOB_MAGIC.search(side):
+        return sorted(q for q in map(Path, glob.glob(side)) if is_image(q))
+    return [p] if is_image(p) else []
 
 
 def _without_token(files: list[Path], token: str) -> dict[str, Path] | None:
@@ -136,7 +136,7 @@ def _without_token(files: list[Path], token: str) -> dict[str, Path] | None:
 def _video_views(left: Path, right: Path, every: int) -> CalibrationViews:
     """Every ``every``-th frame pair of two videos, decoded in order (frames between are read and
     dropped: a seek lands on key frames only in some codecs)."""
-    from stereorisk.camera.video import video_pairs
+    from stereorisk.pairs.video import video_pairs
 
     pairs, load, _ = video_pairs(left, right)
     kept = range(0, len(pairs), every)

@@ -3,6 +3,6 @@ model or saved maps on a dataset (``evaluate``), the risk map as a confidence: s
 the calibration fits (``confidence``), fitting a network's calibrations on held-out scenes
 (``calibrate``), and benchmark submissions and their validation (``submit``).
 
-May import every layer below it: ``stereorisk.camera`` (reading pairs), ``train``, ``runtime``,
+May import every layer below it: ``stereorisk.infer`` (the run loop of submissions), ``camera``, ``pairs``, ``train``, ``runtime``,
 ``nn``, ``data`` and the basics. Never export or cli.
 """

@@ -21,7 +21,7 @@ import cv2
 import numpy as np
 
 from stereorisk.errors import StereoRiskError
-from stereorisk.camera.infer import Pair
+from stereorisk.pairs import Pair
 from stereorisk.io import checked_file, encode_kitti_disparity, image_size
 from stereorisk.errors import one_line
 

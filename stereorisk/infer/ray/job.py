@@ -9,9 +9,11 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any, Iterable
 
-from stereorisk.camera.infer import Pair, output_paths
-from stereorisk.camera.processing import InferSettings
-from stereorisk.camera.ray.common import is_uri
+from stereorisk.infer.outputs import output_paths
+from stereorisk.pairs import Pair
+from stereorisk.infer.processing import InferSettings
+from stereorisk.infer.ray.common import is_uri
+from stereorisk.runtime.options import PredictorOptions
 
 
 VIDEO_CHUNK = 32  # frames per dataset row of a video: each actor decodes its range itself
@@ -20,12 +22,12 @@ VIDEO_CHUNK = 32  # frames per dataset row of a video: each actor decodes its ra
 class ClusterJob:
     """Everything an actor needs (pickled to each): the model (``model``: a spec as ``infer --model``
     takes it, None for the shipped one; ``model_bytes``: the file's bytes, shipped through Ray's
-    object store so that nodes need no shared copy), the predictor's options, the per-pair
+    object store so that nodes need no shared copy), how to open it, the per-pair
     settings, the calibration / rectifier objects (already read and checked by the driver), the
     output root (a path or a URI) and ``force``."""
 
     model: str | None
-    predictor_options: dict[str, Any]
+    options: PredictorOptions
     settings: InferSettings
     out: str
     force: bool = False
@@ -36,7 +38,7 @@ class ClusterJob:
     def identity(self, rows: list[dict]) -> dict[str, Any]:
         """What a resumed run must share with the run that wrote the manifest."""
         keys = hashlib.sha256("\n".join(k for r in rows for k in _row_keys(r)).encode()).hexdigest()
-        opts = {k: v for k, v in sorted(self.predictor_options.items()) if k != "threads"}
+        opts = {k: v for k, v in sorted(self.options.as_dict().items()) if k != "threads"}
         return {"model": self.model or "(shipped)", "model_sha256": self._model_digest(),
                 "formats": list(self.settings.formats), "settings": _jsonable(asdict(self.settings)),
                 "options": _jsonable(opts), "calibration": self.calibration is not None,
@@ -47,7 +49,7 @@ class ClusterJob:
 
         if self.model is not None and self.model.lower() == "sgbm":
             return "sgbm"
-        path = split_model_spec(self.model)[1] if self.model else default_model(self.predictor_options.get("precision", "fp32"))
+        path = split_model_spec(self.model)[1] if self.model else default_model(self.options.precision)
         h = hashlib.sha256()
         with open(path, "rb") as f:
             for chunk in iter(lambda: f.read(1 << 20), b""):
@@ -73,7 +75,7 @@ def image_rows(pairs: Iterable[Pair | tuple[str, str, str]], formats: Iterable[s
 
 def video_rows(pairs: list[Pair], left: Path, right: Path | None, sbs: bool, formats: Iterable[str],
                chunk: int | None = None) -> list[dict]:
-    """Dataset rows of a video's frames (:func:`~stereorisk.camera.video.video_pairs`' ``pairs``), in
+    """Dataset rows of a video's frames (:func:`~stereorisk.pairs.video_pairs`' ``pairs``), in
     ranges of ``chunk`` frames (default :data:`VIDEO_CHUNK`); each row lists its frames' output files."""
     formats = list(formats)
     chunk = chunk or VIDEO_CHUNK

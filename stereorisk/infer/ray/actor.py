@@ -11,11 +11,11 @@ from pathlib import Path
 from typing import Any, Callable
 
 from stereorisk.errors import one_line
-from stereorisk.camera.infer import NoMorePairs, Pair, read_pair
-from stereorisk.camera.processing import PairProcessor
-from stereorisk.camera.ray.common import is_uri
-from stereorisk.camera.ray.store import Store, fetch
-from stereorisk.camera.ray.job import ClusterJob, _row_targets
+from stereorisk.pairs import NoMorePairs, Pair, read_pair
+from stereorisk.infer.processing import PairProcessor
+from stereorisk.infer.ray.common import is_uri
+from stereorisk.infer.ray.store import Store, fetch
+from stereorisk.infer.ray.job import ClusterJob, _row_targets
 
 
 class PairActor:
@@ -40,8 +40,8 @@ class PairActor:
             local.write_bytes(ray.get(job.model_bytes))
             spec = f"{arch}:{local}" if arch else local
         else:
-            spec = job.model if job.model is not None else default_model(job.predictor_options.get("precision", "fp32"))
-        predictor = Predictor.from_path(spec, **job.predictor_options)
+            spec = job.model if job.model is not None else default_model(job.options.precision)
+        predictor = Predictor.from_path(spec, job.options)
         self.processor = PairProcessor(predictor, job.settings, job.calibration, job.rectifier)
         self.store = Store(job.out)
 
@@ -66,7 +66,7 @@ class PairActor:
         return dict(paths) if self.job.force else {f: r for f, r in paths.items() if not self.store.exists(r)}
 
     def _video(self, row: dict) -> list[tuple[str, str, str, float]]:
-        from stereorisk.camera.video import VideoError, open_range
+        from stereorisk.pairs.video import VideoError, open_range
 
         targets = _row_targets(row)
         try:
@@ -85,11 +85,11 @@ class PairActor:
     def _map(self, items: list[tuple[str, dict[str, str], Any]], load: Callable) -> list[tuple[str, str, str, float]]:
         """``(key, status, reason, seconds, span)`` for each ``(key, missing files, row)`` (``seconds``
         in the model; ``span``: wall-clock ``(start, end)`` of its compute and write, epoch seconds), through
-        :func:`~stereorisk.camera.infer.run_pairs` (the next pair read and the last one written on
+        :func:`~stereorisk.infer.loop.run_pairs` (the next pair read and the last one written on
         helper threads while the model computes, as in a local run); a pair's failure is its
         result, never the batch's. ``load(item)`` gives the pair's views; a video's ``NoMorePairs``
         ends the list (its remaining frames are ``absent``)."""
-        from stereorisk.camera.infer import run_pairs
+        from stereorisk.infer.loop import run_pairs
 
         done: dict[str, tuple] = {}
 

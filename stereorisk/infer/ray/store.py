@@ -8,10 +8,10 @@ import threading
 from pathlib import Path, PurePosixPath
 from typing import Any, Callable
 
-from stereorisk.camera.infer import IMAGE_SUFFIXES, PairError
+from stereorisk.pairs import IMAGE_SUFFIXES, PairError
 from stereorisk.io import MAX_FILE_BYTES, atomic_path
 from stereorisk.errors import one_line
-from stereorisk.camera.ray.common import ClusterError, _read_regular, is_uri
+from stereorisk.infer.ray.common import ClusterError, _read_regular, is_uri
 
 
 STORE_TIMEOUT_S = 20.0  # s: an object store that has not answered its first request by then is unreachable
@@ -159,7 +159,7 @@ def fetch(uri: str, into: Path, limit: int = MAX_FILE_BYTES) -> Path:
 
 def uri_pairs(left: str, right: str) -> list[tuple[str, str, str]]:
     """``(key, left_uri, right_uri)`` for two image URIs or two folder URIs (matched by file name,
-    as :func:`~stereorisk.camera.infer.find_pairs` matches local folders)."""
+    as :func:`~stereorisk.pairs.find_pairs` matches local folders)."""
     from pyarrow import fs as pafs
 
     sides = []

@@ -8,8 +8,8 @@ import threading
 from dataclasses import dataclass, field
 from pathlib import PurePosixPath
 
-from stereorisk.camera.ray.common import ClusterError, FLUSH_S, MANIFEST, MANIFEST_KIND
-from stereorisk.camera.ray.store import Store
+from stereorisk.infer.ray.common import ClusterError, FLUSH_S, MANIFEST, MANIFEST_KIND
+from stereorisk.infer.ray.store import Store
 
 
 @dataclass

@@ -2,7 +2,7 @@
 dataset, an actor pool of predictors maps them (one actor per GPU where the cluster has GPUs, else
 ``cpus_per_actor`` CPUs each; the model file read once per actor, with the same checks as a local
 run), and each actor writes the same files with the same names as a local run, through the same
-:class:`~stereorisk.camera.processing.PairProcessor`.
+:class:`~stereorisk.infer.processing.PairProcessor`.
 
 Why Ray Data and not a job splitter of our own: it is the engine the field uses for offline batch
 inference (streaming reads, backpressure, actor restarts and task retries when a node is lost), it
@@ -25,16 +25,16 @@ Ray is an optional extra (``pip install 'stereorisk[ray]'``); it is imported onl
 One module per idea, each importing only those before it: ``common`` (the error, the URI test,
 the Ray import), ``store`` (local folders and object stores), ``job`` (the job and its rows),
 ``manifest`` (the resume manifest and the run's summary), ``actor`` (the Ray actor) and ``driver``
-(planning and running the pool). May import what :mod:`stereorisk.camera` may.
+(planning and running the pool). May import what :mod:`stereorisk.infer` may.
 """
 
 from __future__ import annotations
 
-from stereorisk.camera.ray.common import IMAGE_BATCH, MANIFEST, MANIFEST_KIND, ClusterError, is_uri, require_ray
-from stereorisk.camera.ray.driver import Pool, infer_on_ray, pair_rows, plan_pool, run_on_ray
-from stereorisk.camera.ray.job import VIDEO_CHUNK, ClusterJob, image_rows, video_rows
-from stereorisk.camera.ray.manifest import ClusterSummary, Manifest
-from stereorisk.camera.ray.store import STORE_TIMEOUT_S, Store, fetch, uri_pairs
+from stereorisk.infer.ray.common import IMAGE_BATCH, MANIFEST, MANIFEST_KIND, ClusterError, is_uri, require_ray
+from stereorisk.infer.ray.driver import Pool, infer_on_ray, pair_rows, plan_pool, run_on_ray
+from stereorisk.infer.ray.job import VIDEO_CHUNK, ClusterJob, image_rows, video_rows
+from stereorisk.infer.ray.manifest import ClusterSummary, Manifest
+from stereorisk.infer.ray.store import STORE_TIMEOUT_S, Store, fetch, uri_pairs
 
 __all__ = ["IMAGE_BATCH", "MANIFEST", "MANIFEST_KIND", "STORE_TIMEOUT_S", "VIDEO_CHUNK", "ClusterError", "ClusterJob",
            "ClusterSummary", "Manifest", "Pool", "Store", "fetch", "image_rows", "infer_on_ray", "is_uri", "pair_rows",

@@ -9,20 +9,21 @@ from dataclasses import dataclass
 from typing import Any, Callable, Iterable
 
 from stereorisk.errors import one_line
-from stereorisk.camera.infer import PairError
-from stereorisk.camera.processing import InferSettings
-from stereorisk.camera.ray.common import ClusterError, IMAGE_BATCH, MANIFEST, is_uri, require_ray
-from stereorisk.camera.ray.store import Store, uri_pairs
-from stereorisk.camera.ray.job import ClusterJob, _absolute, _row_keys, _row_targets, image_rows
-from stereorisk.camera.ray.manifest import ClusterSummary, Manifest, _echo, _leftovers, _mismatch
-from stereorisk.camera.ray.actor import PairActor
+from stereorisk.pairs import PairError
+from stereorisk.infer.processing import InferSettings
+from stereorisk.infer.ray.common import ClusterError, IMAGE_BATCH, MANIFEST, is_uri, require_ray
+from stereorisk.infer.ray.store import Store, uri_pairs
+from stereorisk.infer.ray.job import ClusterJob, _absolute, _row_keys, _row_targets, image_rows
+from stereorisk.infer.ray.manifest import ClusterSummary, Manifest, _echo, _leftovers, _mismatch
+from stereorisk.infer.ray.actor import PairActor
+from stereorisk.runtime.options import PredictorOptions
 
 
 def pair_rows(left: str, right: str, formats: Iterable[str]) -> list[dict]:
     """Dataset rows of the image pairs ``infer`` finds for ``left`` / ``right``: local files,
-    folders or globs (:func:`~stereorisk.camera.infer.find_pairs`) or two file / folder URIs
-    (:func:`uri_pairs`). Raises :class:`~stereorisk.camera.infer.PairError`."""
-    from stereorisk.camera.infer import find_pairs
+    folders or globs (:func:`~stereorisk.pairs.find_pairs`) or two file / folder URIs
+    (:func:`uri_pairs`). Raises :class:`~stereorisk.pairs.PairError`."""
+    from stereorisk.pairs import find_pairs
 
     if is_uri(left) != is_uri(right):
         raise PairError(f"{left if is_uri(left) else right} is a URI and the other side is not; pass two URIs or two paths")
@@ -35,7 +36,7 @@ def infer_on_ray(left: str, right: str, out: str, *, model: str | None = None, f
     """The library call of ``stereorisk infer LEFT RIGHT --ray``: every image pair of ``left`` /
     ``right`` (see :func:`pair_rows`) through an actor pool, the maps written to ``out`` (a folder
     or URI) with a local run's names. ``model``: as ``infer --model`` (None: the shipped one);
-    ``settings``: :class:`~stereorisk.camera.processing.InferSettings` fields besides ``formats``;
+    ``settings``: :class:`~stereorisk.infer.processing.InferSettings` fields besides ``formats``;
     ``predictor_options``: :meth:`~stereorisk.runtime.predict.Predictor.from_path`'s (``device``,
     ``precision``, ``risk``, ...). See :func:`run_on_ray` for the rest."""
     formats = tuple(formats)
@@ -43,7 +44,8 @@ def infer_on_ray(left: str, right: str, out: str, *, model: str | None = None, f
     if "interval" in formats:
         predictor_options.setdefault("interval", "auto")
     rows = pair_rows(str(left), str(right), formats)
-    job = ClusterJob(model, {"device": "auto", **predictor_options}, InferSettings(formats, **(settings or {})), str(out), force)
+    options = PredictorOptions(**{"device": "auto", **predictor_options})
+    job = ClusterJob(model, options, InferSettings(formats, **(settings or {})), str(out), force)
     return run_on_ray(rows, job, address=address, actors=actors, cpus_per_actor=cpus_per_actor, resume=resume)
 
 
@@ -184,11 +186,11 @@ def _run(ray, rows: list[dict], job: ClusterJob, manifest: Manifest, summary: Cl
     ctx = DataContext.get_current()
     ctx.enable_progress_bars = False  # ours is fed from the results instead
     ctx.print_on_execution_start = False
-    pool = plan_pool(ray.cluster_resources(), job.predictor_options.get("device", "auto"), actors, cpus_per_actor)
+    pool = plan_pool(ray.cluster_resources(), job.options.device, actors, cpus_per_actor)
     workers, remote = pool.workers, pool.remote
-    job.predictor_options = {**job.predictor_options, "device": pool.device}
-    if job.predictor_options.get("threads") is None and pool.threads is not None:
-        job.predictor_options["threads"] = pool.threads  # each actor's runtime uses its own CPUs, not the node's
+    # each actor's runtime uses its own CPUs, not the node's
+    job.options = job.options.with_(device=pool.device, threads=job.options.threads if job.options.threads is not None
+                                    else pool.threads)
     summary.workers = workers
     summary.resources = pool.describe
     if job.model is not None and job.model.lower() != "sgbm":

@@ -1,0 +1,223 @@
+"""``stereorisk infer`` as one library call: :func:`run_infer` checks the request
+(:func:`~stereorisk.infer.request.plan_infer`), opens the model, warns about the first pair, runs
+every pair locally (:func:`~stereorisk.infer.loop.run_pairs`) or on Ray Data
+(:mod:`stereorisk.infer.ray`) and returns what it did (:class:`~stereorisk.infer.report.InferReport`,
+whose ``lines()`` the command prints).
+
+While it runs it talks through a :class:`Reporter` (lines worth seeing before the run ends: what
+was read, what ``auto`` chose, warnings, progress); nothing here prints.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Protocol
+
+import numpy as np
+
+from stereorisk.camera.doctor import first_pair_warnings
+from stereorisk.errors import StereoRiskError
+from stereorisk.infer.loop import run_pairs
+from stereorisk.infer.outputs import ColourVideo
+from stereorisk.infer.processing import InferSettings, PairProcessor, scaled_size
+from stereorisk.infer.report import InferReport
+from stereorisk.infer.request import InferPlan, InferRequest, first_size, plan_infer
+from stereorisk.io import atomic_path, make_out_dir
+from stereorisk.pairs import first_frame, read_pair
+from stereorisk.runtime.protocol import StereoModel
+
+DEFAULT_RANGE = 192.0  # px: the colour scale and range check of a model that declares none
+
+
+class InferOutputError(StereoRiskError):
+    """The outputs could not be written (a file in the way, a full disk); says what to do."""
+
+
+class Reporter(Protocol):
+    """Where a run's interim lines go: ``info`` (what was read or chosen), ``warn`` (a problem the
+    run goes on with), ``progress(done, total)`` (pairs; ``total`` None while a Ray run counts)."""
+
+    def info(self, line: str) -> None: ...
+
+    def warn(self, line: str) -> None: ...
+
+    def progress(self, done: int, total: int | None) -> None: ...
+
+
+class Quiet:
+    """A :class:`Reporter` that drops everything (library use)."""
+
+    def info(self, line: str) -> None:
+        pass
+
+    def warn(self, line: str) -> None:
+        pass
+
+    def progress(self, done: int, total: int | None) -> None:
+        pass
+
+
+def run_infer(req: InferRequest, reporter: Reporter | None = None) -> InferReport:
+    """Run ``req`` (see :class:`~stereorisk.infer.request.InferRequest`) to its end and report.
+
+    Everything that can be refused is refused before the model loads; outputs are written
+    exclusively (atomic files; without ``force`` a file that appeared meanwhile is an error), and a
+    colour video is renamed into place only when complete. Raises ``StereoRiskError`` subclasses.
+    """
+    reporter = reporter or Quiet()
+    plan = plan_infer(req)
+    if plan.calibration is not None:  # what was read, so that a wrong file shows before the run
+        c = plan.calibration
+        reporter.info(f"calibration {plan.calib_file}: f {c.f:.1f} px, baseline {c.baseline:.4f} m, doffs {c.doffs:.2f} "
+                      f"px, principal point ({c.cx:.1f}, {c.cy:.1f})"
+                      + (f", for {c.size[0]}x{c.size[1]} images" if c.size else ""))
+    if plan.out_dir is not None:
+        plan.out_dir = make_out_dir(plan.out_dir)
+    predictor = open_model(req, reporter)
+    report = InferReport(req, len(plan.pairs), out=str(plan.out_dir) if plan.out_dir is not None else req.out,
+                         provider=str(predictor.info.get("provider", "?")), described=predictor.describe(),
+                         interval=predictor.interval if req.wants_interval else None,
+                         calibrated=_risk_calibration(predictor.info))
+    if req.check and plan.remote is None:
+        for line in _first_pair_warnings(plan, predictor):
+            reporter.warn(line)
+    model_range = float(predictor.info.get("max_disp") or DEFAULT_RANGE)
+    report.color_max = req.color_max if req.color_max is not None or req.video is None else model_range
+    settings = InferSettings(req.formats, swap=req.swap, scale=req.scale, max_risk=req.max_risk,
+                             color_max=report.color_max, max_depth=req.max_depth,
+                             max_depth_uncertainty=req.max_depth_uncertainty)
+    processor = PairProcessor(predictor, settings, plan.calibration, plan.rectifier)
+    if req.ray is not None:
+        del predictor, processor  # the actors hold their own
+        _run_ray(plan, settings, report, reporter)
+    else:
+        _run_local(plan, processor, report, reporter)
+    if plan.rectifier is not None and plan.out_dir is not None and report.failure is None:
+        report.frame_note = plan.frame_note
+        _write_frame_note(plan, exclusive=not (req.force or req.resume))
+    return report
+
+
+def open_model(req: InferRequest, reporter: Reporter) -> StereoModel:
+    """The request's model with the options its formats need; a Ray run's driver opens it on the
+    CPU (it only checks the model and the first pair: the actors run it where the GPUs are)."""
+    from stereorisk.runtime.predict import Predictor, default_model
+
+    options = req.model_options()
+    if req.ray is not None and options.device in ("cuda", "tensorrt"):
+        options = options.with_(device="cpu")
+    predictor = Predictor.from_path(req.model if req.model is not None else default_model(options.precision), options)
+    if options.device == "auto":
+        reporter.info(f"running on {predictor.info.get('provider', '?')}")
+    if req.wants_interval and predictor.interval is None:
+        raise StereoRiskError(f"--format interval: {Path(str(predictor.info.get('model'))).name} has no interval outputs; "
+                              "re-export it with 'stereorisk export --interval 0.9' or pass its .pt checkpoint")
+    return predictor
+
+
+def _risk_calibration(info: dict) -> str:
+    if info.get("risk_table"):
+        return "calibrated (expected |error|)"
+    return "calibrated by one factor" if info.get("risk_scale", 1.0) != 1.0 else "uncalibrated"
+
+
+def _run_local(plan: InferPlan, processor: PairProcessor, report: InferReport, reporter: Reporter) -> None:
+    """Every pair through ``processor`` in this process, with a colour video when asked."""
+    req = plan.request
+    movie = ColourVideo(req.video, req.fps or plan.source_fps, report.color_max, exclusive=not req.force) \
+        if req.video is not None else None
+
+    def sink(pair, maps) -> None:
+        written = processor.write(str(pair.left), maps, plan.targets[pair], exclusive=not req.force)
+        if written.density is not None:
+            report.densities.append(written.density)
+            report.floors.append(written.floor)
+        if movie is not None:
+            movie.add(written.disparity)
+
+    total = len(plan.pairs)
+    try:
+        report.stats = run_pairs(processor.compute, plan.pairs, sink, progress=lambda n: reporter.progress(n, total),
+                                 load=plan.load, check=processor.size_check())
+        if movie is not None:
+            movie.close()
+            movie = None
+    except FileExistsError as exc:
+        if "symbolic link" in str(exc.strerror):
+            raise InferOutputError(f"{exc.filename}: {exc.strerror}; remove it or choose another --out") from None
+        raise InferOutputError(f"{exc.filename}: {exc.strerror}; another run writes into {plan.out_dir}: give each run "
+                               "its own --out") from None
+    except OSError as exc:
+        where = f" ({exc.filename})" if exc.filename else ""
+        raise InferOutputError(f"cannot write to {plan.out_dir}{where}: {exc.strerror or exc}; free space or choose "
+                               "another --out") from None
+    finally:
+        if movie is not None:  # an error or interruption: no video that looks complete
+            movie.close(ok=False)
+    done = plan.pairs[:report.stats.frames]
+    report.files = sum(len(plan.targets[p]) for p in done)
+    if len(done) == 1:
+        report.written = list(plan.targets[done[0]].values())
+
+
+def _run_ray(plan: InferPlan, settings: InferSettings, report: InferReport, reporter: Reporter) -> None:
+    """The pairs through a Ray Data actor pool (the same files as a local run)."""
+    from stereorisk.infer.ray import ClusterJob, image_rows, run_on_ray, video_rows
+
+    req = plan.request
+    if plan.load is not None:
+        rows = video_rows(plan.pairs, Path(req.left), Path(req.right) if req.right is not None else None, req.sbs,
+                          req.formats)
+    else:
+        rows = image_rows(plan.remote if plan.remote is not None else plan.pairs, req.formats)
+    job = ClusterJob(str(req.model) if req.model is not None else None, req.model_options(), settings, req.out,
+                     req.force, plan.calibration, plan.rectifier)
+    try:
+        summary = run_on_ray(rows, job, address=req.ray, actors=req.ray_actors, cpus_per_actor=req.ray_cpus_per_actor,
+                             resume=req.resume, progress=reporter.progress)
+    except OSError as exc:
+        raise InferOutputError(f"cannot write to {job.out}: {exc.strerror or exc}; free space or choose another "
+                               "--out") from None
+    report.ray = summary
+    if summary.failed:
+        more = len(summary.failed) - 10
+        report.failure = (f"{len(summary.failed)} pair(s) failed" + (f" ({more} more in the manifest)" if more > 0 else "")
+                          + "; fix them and pass --resume to write only those")
+
+
+def _first_pair_warnings(plan: InferPlan, predictor: StereoModel) -> list[str]:
+    """doctor's fast checks on the first pair (a video's first frame) as the model will see it
+    (rectified, swapped): one line per problem with its fix (--swap, --rectify, --scale)."""
+    req, pair = plan.request, plan.pairs[0]
+    fits = predictor.check_size  # never decode a pair the model cannot take
+    try:
+        if plan.load is None:
+            left, right = read_pair(pair, lambda h, w: fits(*scaled_size(h, w, req.scale)))
+        else:
+            w, h = first_size(plan)
+            fits(*scaled_size(h, w, req.scale))
+            left, right = first_frame(pair.left, None if req.sbs else pair.right, req.sbs)
+    except StereoRiskError:
+        return []  # the run itself says what is wrong with the pair, in one line
+    if plan.rectifier is not None:
+        left, right = plan.rectifier(left, right)
+    if req.swap:
+        left, right = right, left
+    # the model's range at the input's resolution (SGBM fits its own to each pair unless --sgbm-range fixes it)
+    fitted = predictor.info.get("fitted_range", False)
+    limit = float("inf") if fitted else float(predictor.info.get("max_disp") or DEFAULT_RANGE) / req.scale
+    return [f"{pair.key or pair.left.name}: {line} (--no-check skips these checks)"
+            for line in first_pair_warnings(left, right, max_disp=limit)]
+
+
+def _write_frame_note(plan: InferPlan, exclusive: bool) -> None:
+    """RECTIFIED.txt beside the maps: they are in the rectified left view's frame (``--rectify``)."""
+    rectify, rig = plan.request.rectify, plan.rectifier.rig
+    with atomic_path(plan.frame_note, exclusive=exclusive) as tmp:
+        tmp.write_text(f"The maps in this folder are in the rectified left view's frame of {rectify.resolve()}:\n"
+                       "raw left pixels were undistorted with K1/D1, rotated by R1 and projected with P1\n"
+                       f"(P1 = {np.array2string(rig.P1.ravel(), precision=4, separator=', ')}); a pixel here is not the "
+                       "same pixel of the raw image.\n")
+
+
+__all__ = ["InferOutputError", "InferReport", "Quiet", "Reporter", "open_model", "run_infer"]
