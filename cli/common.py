@@ -332,7 +332,7 @@ model_options = gather(SHARED_OPTIONS, _predictor_options, "options")
 
 
 class ConsoleReporter:
-    """A run's interim lines on the terminal (:class:`~stereorisk.infer.run.Reporter`): ``info`` on
+    """A run's interim lines on the terminal (:class:`~stereorisk.reporting.Reporter`): ``info`` on
     stdout with the report, warnings on stderr, and a progress bar on stderr once a run has two
     pairs or more (or a total still unknown); use it as a context manager (the bar ends with it)."""
 

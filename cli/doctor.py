@@ -36,7 +36,8 @@ def doctor(
         raise UserError(str(exc)) from None
     images = [im[..., 0] if channels == 1 else im for im, channels in read]
     if rectify is not None:
-        from stereorisk.camera.rig import Rectifier, RigError, read_rig
+        from stereorisk.camera.rig import Rectifier, RigError
+        from stereorisk.camera.rigfiles import read_rig
 
         try:
             size = (images[0].shape[1], images[0].shape[0])  # a ZED file holds one calibration per resolution

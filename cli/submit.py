@@ -48,7 +48,7 @@ def submit(
 
 
     from stereorisk.infer.loop import run_pairs
-    from stereorisk.evaluation.submit import BENCHMARKS, SubmissionError, SubmissionZip, list_test_pairs
+    from stereorisk.evaluation.kitti import BENCHMARKS, SubmissionError, SubmissionZip, list_test_pairs
 
     if benchmark in ("middlebury", "eth3d"):
         return _submit_leaderboard(benchmark, root, out, limit, force, resolution, alg, max_risk, model, options)
@@ -122,7 +122,7 @@ def _submit_leaderboard(benchmark: str, root: Path, out: Optional[Path], limit: 
     import time
 
 
-    from stereorisk.evaluation import leaderboard as lb
+    from stereorisk.evaluation import middlebury_eth3d as lb
     from stereorisk.io import declared_pair_size, read_image
 
     if benchmark == "middlebury" and not lb.ALG_NAME.fullmatch(alg):
@@ -192,8 +192,8 @@ def validate(
 
       stereorisk validate kitti15 kitti15_submission.zip --data datasets/KITTI2015
     """
-    from stereorisk.evaluation import leaderboard
-    from stereorisk.evaluation.submit import BENCHMARKS, SubmissionError, validate_zip
+    from stereorisk.evaluation import middlebury_eth3d as leaderboard
+    from stereorisk.evaluation.kitti import BENCHMARKS, SubmissionError, validate_zip
 
     if benchmark in ("middlebury", "eth3d"):
         name = "Middlebury v3" if benchmark == "middlebury" else "ETH3D two-view"

@@ -83,45 +83,15 @@ def train(
       stereorisk train --recipe sceneflow --data datasets/SceneFlow --dry-run --devices 4
     """
     require_torch_for("train")
-    from stereorisk.train.loop import RECIPES, Recipe, get_recipe
     from stereorisk.train.loop import train as run_training
 
-    resume_amp = None
+    given = {"data": data, "preset": preset, "head": head, "steps": steps, "batch_size": batch_size,
+             "grad_accum": grad_accum, "lr": lr, "init": init, "seed": seed, "workers": workers}
     if resume is not None:
-        # Precision alone may change on resume (a run recorded in fp32 stays fp32 on a bf16 CPU
-        # unless --set amp=bf16 asks otherwise); every other field is the run's own.
-        other_sets = [item for item in set_ if item.partition("=")[0] != "amp"]
-        if any(v is not None for v in (data, preset, head, steps, batch_size, grad_accum, crop, lr, init, seed, workers)) \
-                or other_sets:
-            raise UserError("--resume continues a run with its own recipe; drop the other recipe options "
-                            "(only --set amp=... may change)")
-        for item in set_:
-            resume_amp = item.partition("=")[2]
-            if resume_amp not in ("auto", "off", "bf16", "fp16"):
-                raise UserError(f"--set {item!r}: amp must be auto, off, bf16 or fp16")
-        if dry_run:
-            raise UserError("--dry-run measures a recipe: pass --recipe (and its options), not --resume")
-        out_dir = out or resume.parent
-        rec = None
+        resume_amp = _resume_amp(set_, [v for v in (*given.values(), crop) if v is not None], dry_run)
+        rec, out_dir = None, out or resume.parent
     else:
-        if recipe not in RECIPES:
-            raise typer.BadParameter(f"choose one of {', '.join(RECIPES)}, got {recipe!r}", param_hint="--recipe")
-        overrides: dict[str, Any] = {}
-        for name, value in (("data", data), ("preset", preset), ("head", head), ("steps", steps),
-                            ("batch_size", batch_size), ("grad_accum", grad_accum), ("lr", lr), ("init", init), ("seed", seed),
-                            ("workers", workers)):
-            if value is not None:
-                overrides[name] = str(value) if isinstance(value, Path) else value
-        if crop is not None:
-            overrides["crop"] = parse_size(crop, "--crop")
-        defaults = RECIPES[recipe]
-        for item in set_:
-            key, sep, raw = item.partition("=")
-            if not sep or not hasattr(defaults, key):
-                raise UserError(f"--set {item!r}: expected field=value with a recipe field ({', '.join(Recipe.__dataclass_fields__)})")
-            overrides[key] = parse_recipe_value(key, raw, getattr(defaults, key),
-                                                str(Recipe.__dataclass_fields__[key].type))
-        rec = get_recipe(recipe, **overrides)
+        resume_amp, rec = None, _recipe(recipe, given, crop, set_)
         out_dir = out or Path("runs") / recipe
     if dry_run:
         _dry_run(rec, devices)
@@ -131,8 +101,46 @@ def train(
                             amp=resume_amp)
     except OSError as exc:
         raise UserError(f"cannot write the run ({exc.strerror or exc}); free space or choose another --out") from None
-    if int(os.environ.get("RANK", "0")) != 0:  # under torchrun only rank 0 writes and reports
-        return
+    if int(os.environ.get("RANK", "0")) == 0:  # under torchrun only rank 0 writes and reports
+        _report(last)
+
+
+def _resume_amp(set_: list[str], given: list[Any], dry_run: bool) -> Optional[str]:
+    """--resume: the precision a resumed run continues in (--set amp=...), the only field that may
+    change (a run recorded in fp32 stays fp32 on a bf16 CPU unless asked); every other is the run's own."""
+    if given or any(item.partition("=")[0] != "amp" for item in set_):
+        raise UserError("--resume continues a run with its own recipe; drop the other recipe options "
+                        "(only --set amp=... may change)")
+    amp = None
+    for item in set_:
+        amp = item.partition("=")[2]
+        if amp not in ("auto", "off", "bf16", "fp16"):
+            raise UserError(f"--set {item!r}: amp must be auto, off, bf16 or fp16")
+    if dry_run:
+        raise UserError("--dry-run measures a recipe: pass --recipe (and its options), not --resume")
+    return amp
+
+
+def _recipe(recipe: str, given: dict[str, Any], crop: Optional[str], set_: list[str]):
+    """The named recipe with the flags' and --set's overrides (each checked and parsed)."""
+    from stereorisk.train.loop import RECIPES, Recipe, get_recipe
+
+    if recipe not in RECIPES:
+        raise typer.BadParameter(f"choose one of {', '.join(RECIPES)}, got {recipe!r}", param_hint="--recipe")
+    overrides: dict[str, Any] = {name: str(v) if isinstance(v, Path) else v for name, v in given.items() if v is not None}
+    if crop is not None:
+        overrides["crop"] = parse_size(crop, "--crop")
+    defaults = RECIPES[recipe]
+    for item in set_:
+        key, sep, raw = item.partition("=")
+        if not sep or not hasattr(defaults, key):
+            raise UserError(f"--set {item!r}: expected field=value with a recipe field ({', '.join(Recipe.__dataclass_fields__)})")
+        overrides[key] = parse_recipe_value(key, raw, getattr(defaults, key), str(Recipe.__dataclass_fields__[key].type))
+    return get_recipe(recipe, **overrides)
+
+
+def _report(last: Path) -> None:
+    """Where the run's checkpoint is and what to run next."""
     from stereorisk.nn.checkpoint import load_checkpoint
 
     state = load_checkpoint(last)

@@ -14,7 +14,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Callable
+from typing import Any, Callable
 
 import numpy as np
 import torch
@@ -255,10 +255,7 @@ def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkp
     network with each head), no exports or runtimes: minutes instead of tens of minutes."""
     from stereorisk.nn.official import load_network
     from stereorisk.runtime.predict import split_model_spec
-    from stereorisk.runtime import (DeviceError, cpu_supports_bf16, import_onnxruntime, openvino_available, openvino_model,
-                                    ort_session)
-
-    from .pipeline import ExportOptions, export_model
+    from stereorisk.runtime import import_onnxruntime
 
     report = Report(machine=machine(), matmul_gflops=matmul_gflops())
     progress(f"matmul: {report.matmul_gflops:.1f} GFLOP/s")
@@ -287,66 +284,82 @@ def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkp
         if heads_only:
             continue
         with tempfile.TemporaryDirectory() as tmp:
-            opts = ExportOptions(formats=("onnx", "ts"), out=Path(tmp) / "m", iters=11, height=h0, width=w0,
-                                 dynamic=True, verify=False)
-            t0 = time.perf_counter()
-            files = export_model(model, opts, base=Path(tmp) / "m").files
-            onnx_path, ts_path = files
-            progress(f"{preset}: ONNX + TorchScript export {time.perf_counter() - t0:.0f} s")
-            sessions = {"onnxruntime cpu": ort_session(onnx_path, "cpu")[0]}
-            int8_path = None
-            if int8:
-                from .quantize import quantize_int8
-
-                int8_path = Path(tmp) / "m.int8.onnx"
-                quantize_int8(onnx_path, int8_path, scenes=2)
-                sessions["onnxruntime cpu int8"] = ort_session(int8_path, "cpu")[0]
-            if cuda:
-                try:
-                    sessions["onnxruntime cuda fp32"] = ort_session(onnx_path, "cuda")[0]
-                    if fp16:
-                        f16 = export_model(model, dataclasses.replace(opts, formats=("onnx",), fp16=True),
-                                           base=Path(tmp) / "m").files[0]
-                        sessions["onnxruntime cuda fp16"] = ort_session(f16, "cuda")[0]
-                except Exception as exc:  # noqa: BLE001 - report and measure the rest
-                    progress(f"CUDA provider unavailable: {str(exc).splitlines()[0]}")
-            runners: dict[str, Callable] = {}
-            if openvino_available():  # the OpenVINO backend, as `--device openvino [--precision bf16]` runs it
-                onnx_bytes = onnx_path.read_bytes()
-                runners["openvino cpu fp32"] = openvino_model(onnx_bytes, "fp32")[0]
-                try:
-                    runners["openvino cpu bf16"] = openvino_model(onnx_bytes, "bf16")[0]
-                except DeviceError as exc:  # a CPU without native bf16
-                    progress(f"OpenVINO bf16 skipped: {exc}")
-                if int8_path is not None:
-                    runners["openvino cpu int8"] = openvino_model(int8_path.read_bytes(), "int8")[0]
-            ts = torch.jit.load(str(ts_path))  # traced once; the trace is size-generic (checked by the exporter tests)
+            sessions, runners, ts = _runtimes(model, preset, Path(tmp), h0, w0, int8=int8, cuda=cuda, fp16=fp16, progress=progress)
             for k, size_name in enumerate(sizes):
-                h, w = SIZES[size_name]
-                g = torch.Generator().manual_seed(k)
-                left = torch.randint(0, 256, (1, 3, h, w), generator=g).float()
-                right = torch.randint(0, 256, (1, 3, h, w), generator=g).float()
-                flops = model_flops(model, h, w)
-                report.flops[preset][size_name] = flops / 1e9
-                feeds = {"left": left.numpy(), "right": right.numpy()}
-                variants: list[tuple[str, Callable[[], object]]] = [
-                    ("eager", lambda: model(left, right)), ("torchscript", lambda: ts(left, right))]
-                variants += [(name, lambda s=sess: s.run(["disparity"], feeds)) for name, sess in sessions.items()]
-                variants += [(name, lambda r=run_ov: r(feeds["left"], feeds["right"], ("disparity",)))
-                             for name, run_ov in runners.items()]
-                if cpu_supports_bf16():  # `--precision bf16`: autocast, FP32_PARTS kept in fp32
-                    def eager_bf16():
-                        with torch.autocast("cpu", dtype=torch.bfloat16):
-                            return model(left, right)
-
-                    variants.append(("eager bf16", eager_bf16))
-                for name, fn in variants:
-                    with torch.no_grad():
-                        sec, peak = _time(fn, reps, warmup=warm)
-                    row = Row(preset, f"{size_name} {h}x{w}", name, 1000 * sec, reps, peak, flops / sec / 1e9)
-                    report.rows.append(row)
-                    progress(f"{preset} {size_name} {name}: {row.median_ms:.0f} ms")
+                _time_size(report, preset, size_name, k, model, ts, sessions, runners, reps, warm, progress)
     return report
+
+
+def _runtimes(model: torch.nn.Module, label: str, tmp: Path, h0: int, w0: int, *, int8: bool, cuda: bool, fp16: bool,
+              progress: Callable[[str], None]) -> tuple[dict, dict, Any]:
+    """The network exported into ``tmp`` and opened on every runtime measured: onnxruntime sessions
+    (CPU fp32, INT8; CUDA fp32 / fp16 where present), OpenVINO runners (fp32, bf16 where the CPU has
+    it, INT8) and the TorchScript module."""
+    from stereorisk.runtime import DeviceError, openvino_available, openvino_model, ort_session
+
+    from .pipeline import ExportOptions, export_model
+
+    opts = ExportOptions(formats=("onnx", "ts"), out=tmp / "m", iters=11, height=h0, width=w0, dynamic=True, verify=False)
+    t0 = time.perf_counter()
+    onnx_path, ts_path = export_model(model, opts, base=tmp / "m").files
+    progress(f"{label}: ONNX + TorchScript export {time.perf_counter() - t0:.0f} s")
+    sessions = {"onnxruntime cpu": ort_session(onnx_path, "cpu")[0]}
+    int8_path = None
+    if int8:
+        from .quantize import quantize_int8
+
+        int8_path = tmp / "m.int8.onnx"
+        quantize_int8(onnx_path, int8_path, scenes=2)
+        sessions["onnxruntime cpu int8"] = ort_session(int8_path, "cpu")[0]
+    if cuda:
+        try:
+            sessions["onnxruntime cuda fp32"] = ort_session(onnx_path, "cuda")[0]
+            if fp16:
+                f16 = export_model(model, dataclasses.replace(opts, formats=("onnx",), fp16=True), base=tmp / "m").files[0]
+                sessions["onnxruntime cuda fp16"] = ort_session(f16, "cuda")[0]
+        except Exception as exc:  # noqa: BLE001 - report and measure the rest
+            progress(f"CUDA provider unavailable: {str(exc).splitlines()[0]}")
+    runners: dict[str, Callable] = {}
+    if openvino_available():  # the OpenVINO backend, as `--device openvino [--precision bf16]` runs it
+        onnx_bytes = onnx_path.read_bytes()
+        runners["openvino cpu fp32"] = openvino_model(onnx_bytes, "fp32")[0]
+        try:
+            runners["openvino cpu bf16"] = openvino_model(onnx_bytes, "bf16")[0]
+        except DeviceError as exc:  # a CPU without native bf16
+            progress(f"OpenVINO bf16 skipped: {exc}")
+        if int8_path is not None:
+            runners["openvino cpu int8"] = openvino_model(int8_path.read_bytes(), "int8")[0]
+    return sessions, runners, torch.jit.load(str(ts_path))  # traced once; the trace is size-generic
+
+
+def _time_size(report: Report, preset: str, size_name: str, k: int, model: torch.nn.Module, ts: Any, sessions: dict,
+               runners: dict, reps: int, warm: int, progress: Callable[[str], None]) -> None:
+    """Every variant at one size on the same random pair (seed ``k``): rows appended to ``report``."""
+    from stereorisk.runtime import cpu_supports_bf16
+
+    h, w = SIZES[size_name]
+    g = torch.Generator().manual_seed(k)
+    left = torch.randint(0, 256, (1, 3, h, w), generator=g).float()
+    right = torch.randint(0, 256, (1, 3, h, w), generator=g).float()
+    flops = model_flops(model, h, w)
+    report.flops[preset][size_name] = flops / 1e9
+    feeds = {"left": left.numpy(), "right": right.numpy()}
+    variants: list[tuple[str, Callable[[], object]]] = [
+        ("eager", lambda: model(left, right)), ("torchscript", lambda: ts(left, right))]
+    variants += [(name, lambda s=sess: s.run(["disparity"], feeds)) for name, sess in sessions.items()]
+    variants += [(name, lambda r=run_ov: r(feeds["left"], feeds["right"], ("disparity",))) for name, run_ov in runners.items()]
+    if cpu_supports_bf16():  # `--precision bf16`: autocast, FP32_PARTS kept in fp32
+        def eager_bf16():
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                return model(left, right)
+
+        variants.append(("eager bf16", eager_bf16))
+    for name, fn in variants:
+        with torch.no_grad():
+            sec, peak = _time(fn, reps, warmup=warm)
+        row = Row(preset, f"{size_name} {h}x{w}", name, 1000 * sec, reps, peak, flops / sec / 1e9)
+        report.rows.append(row)
+        progress(f"{preset} {size_name} {name}: {row.median_ms:.0f} ms")
 
 
 def markdown(report: Report) -> str:

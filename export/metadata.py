@@ -1,5 +1,5 @@
 """What an exported model carries: its contract metadata (written through
-:func:`stereorisk.runtime.contract_metadata`, the one place that also reads and checks it), derived
+:class:`stereorisk.runtime.contract.ModelContract`, the one place that also reads and checks it), derived
 from the network itself, and the graph checks every export must pass."""
 
 from __future__ import annotations
@@ -11,10 +11,11 @@ import torch
 import stereorisk
 from stereorisk.errors import StereoRiskError
 from stereorisk.nn.model import StereoRisk
-from stereorisk.runtime import FORMAT, FORMAT_VERSION, contract_metadata
+from stereorisk.runtime import FORMAT, FORMAT_VERSION
+from stereorisk.runtime.contract import Calibration, ModelContract
 
 __all__ = ["FORBIDDEN_OPS", "FORMAT", "FORMAT_VERSION", "FP32_OPS", "forbidden_nodes", "float64_tensors", "fp16_violations",
-           "model_metadata", "output_names", "precision_of"]
+           "model_contract", "model_metadata", "output_names", "precision_of"]
 
 FORBIDDEN_OPS = ("Loop", "If", "Scan")  # the bisection must be unrolled into static ops
 
@@ -30,24 +31,33 @@ def precision_of(model: StereoRisk) -> str:
     return "fp16" if next(model.parameters()).dtype == torch.float16 else "fp32"
 
 
-def model_metadata(model: StereoRisk, *, input_dtype: str, dynamic: bool, size: tuple[int, int] | None = None,
+def model_contract(model: StereoRisk, *, input_dtype: str, dynamic: bool, size: tuple[int, int] | None = None,
                    recipe: dict[str, Any] | None = None, step: int | None = None,
-                   risk_scale: float = 1.0, interval_scale: tuple[float, float] | None = None,
-                   risk_table: tuple | None = None, interval_levels: tuple | None = None) -> dict[str, str]:
-    """The contract of an export of ``model`` (ONNX ``metadata_props`` / TorchScript and pt2 extra
-    files): head, iterations and precision come from the model, which must run a fixed-step head."""
+                   calibration: Calibration | None = None) -> ModelContract:
+    """The contract of an export of ``model``: head, iterations, outputs and precision come from the
+    model, which must run a fixed-step head; of ``calibration``, the risk table goes with a risk
+    output and the interval's widths and levels with interval outputs."""
     cfg = model.cfg
     if cfg.iters is None and cfg.solver == "bisect" and cfg.head != "expectation":
         raise StereoRiskError("an exported model needs a fixed-step head: model.configure_head(iters=K) first")
-    recipe = recipe or {}
-    return contract_metadata(
+    recipe, cal = recipe or {}, calibration or Calibration()
+    outputs = tuple(output_names(model))
+    interval_scale = cal.interval_scale if model.interval is not None else None
+    cal = Calibration(risk_scale=cal.risk_scale, risk_table=cal.risk_table if "risk" in outputs else None,
+                      interval=model.interval, interval_scale=interval_scale,
+                      interval_levels=cal.interval_levels if interval_scale is not None else None)
+    return ModelContract(
         config=cfg.to_dict(), head=cfg.head, solver=cfg.solver, kernel=cfg.kernel, sigma=cfg.sigma,
-        max_disp=cfg.max_disp, iters=cfg.iters or 0, precision=precision_of(model), outputs=tuple(output_names(model)),
+        max_disp=cfg.max_disp, iters=cfg.iters or 0, precision=precision_of(model), outputs=outputs,
         input_dtype=input_dtype, dynamic=dynamic, size=size, package_version=stereorisk.__version__,
-        preset=str(recipe.get("preset", "")), recipe=str(recipe.get("name", "")), step=step, risk_scale=risk_scale,
-        arch=getattr(cfg, "arch", "stereorisk"), interval=model.interval,
-        interval_scale=interval_scale if model.interval is not None else None, risk_table=risk_table,
-        interval_levels=interval_levels if model.interval is not None and interval_scale is not None else None)
+        preset=str(recipe.get("preset", "")), recipe=str(recipe.get("name", "")), step=step,
+        arch=getattr(cfg, "arch", "stereorisk"), calibration=cal)
+
+
+def model_metadata(model: StereoRisk, **kwargs: Any) -> dict[str, str]:
+    """:func:`model_contract` as the string key/values an export carries (ONNX ``metadata_props`` /
+    TorchScript and pt2 extra files)."""
+    return model_contract(model, **kwargs).to_metadata()
 
 
 # Op types whose inputs must be fp32 even in an fp16 export (why: stereorisk.nn.model.FP32_PARTS; the

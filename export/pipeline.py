@@ -27,6 +27,8 @@ from stereorisk.runtime.predict import split_model_spec
 from stereorisk.runtime import openvino_available, openvino_bf16_available, openvino_min_side
 
 from .exporters import export_onnx, export_pt2, export_torchscript, half_model
+from stereorisk.runtime.contract import Calibration
+
 from .metadata import model_metadata
 from .verify import GATE_INT8_BAD1, GATE_INT8_EPE, Check, verify, verify_bf16, verify_scenes
 
@@ -179,35 +181,13 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
         raise StereoRiskError(f"exporting at {options.height}x{options.width} runs the network at that size, which needs about "
                               f"{need / 1e9:.1f} GB ({free / 1e9:.1f} GB is free); export at a smaller --height/--width "
                               "(with --dynamic the file runs at any size)")
-    calibration, scale, fitted = None, float(ckpt.get("risk_scale", 1.0)), None
-    from stereorisk.runtime.contract import checked_interval_scales, checked_risk_table, checkpoint_interval_levels
-
-    # the interval's tail widths: fitted now, or the checkpoint's own at this level
-    scales = checked_interval_scales(ckpt.get("interval_scales"), checkpoint)
-    if options.calibrate_risk or options.calibrate_interval:
-        from stereorisk.evaluation.calibrate import calibrate
-
-        n = max(options.calibrate_risk, options.calibrate_interval)  # one pass over the scenes serves both
-        what = " and ".join(w for w, on in (("the risk map", options.calibrate_risk),
-                                            (f"the {options.interval} interval", options.calibrate_interval)) if on)
-        if progress:
-            progress(f"calibrating {what} on {n} held-out synthetic scenes")
-        fits = calibrate(configure(model, options), n, risk=bool(options.calibrate_risk),
-                         interval=options.interval if options.calibrate_interval else None)
-        calibration, fitted = fits.get("risk"), fits.get("interval")
-        if calibration:
-            scale = calibration["risk_scale"]
-        if fitted:
-            scales[round(options.interval, 6)] = tuple(fitted["interval_scale"])
-    table = tuple(map(tuple, calibration["risk_table"])) if calibration else checked_risk_table(ckpt.get("risk_table"), checkpoint)
-    interval_scale = scales.get(round(options.interval, 6)) if options.interval is not None else None
-    levels = tuple(map(tuple, fitted["levels"])) if fitted else checkpoint_interval_levels(ckpt, options.interval, checkpoint)
+    cal, scales, calibration, fitted = _calibration(model, ckpt, checkpoint, options, progress)
     weights = None
     if options.weights:
         slim = output_path(checkpoint, options, "pt")
         slim.parent.mkdir(parents=True, exist_ok=True)
-        extra = {"risk_scale": scale, "risk_calibration": calibration, "risk_table": [list(r) for r in table]} \
-            if calibration else None
+        extra = {"risk_scale": cal.risk_scale, "risk_calibration": calibration,
+                 "risk_table": [list(r) for r in cal.risk_table]} if calibration else None
         if fitted:
             extra = {**(extra or {}), "interval_scales": {k: list(v) for k, v in scales.items()},
                      "interval_calibration": fitted}
@@ -223,21 +203,52 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
         else:
             weights = save_weights(checkpoint, slim, extra)
     result = export_model(model, options, base=checkpoint, recipe=ckpt.get("recipe"), step=ckpt.get("step"),
-                          progress=progress, risk_scale=scale, interval_scale=interval_scale, risk_table=table,
-                          interval_levels=levels)
+                          progress=progress, calibration=cal)
     result.weights = weights
     result.calibration = calibration
     result.interval_calibration = fitted
     return result
 
 
+def _calibration(model: StereoRisk, ckpt: dict, checkpoint: Path, options: ExportOptions,
+                 progress: Callable[[str], None] | None) -> tuple[Calibration, dict, dict | None, dict | None]:
+    """The calibration the export carries: fitted now (``--calibrate-risk`` / ``--calibrate-interval``)
+    or the checkpoint's own. Returns it, the interval widths by level (``{level: (lo, hi)}``, what
+    ``--weights`` stores) and the two fits' reports (None where not fitted)."""
+    from stereorisk.runtime.contract import checked_interval_scales, checked_risk_table, checkpoint_interval_levels
+
+    risk_fit, interval_fit, scale = None, None, float(ckpt.get("risk_scale", 1.0))
+    scales = checked_interval_scales(ckpt.get("interval_scales"), checkpoint)  # the checkpoint's own, by level
+    if options.calibrate_risk or options.calibrate_interval:
+        from stereorisk.evaluation.calibrate import calibrate
+
+        n = max(options.calibrate_risk, options.calibrate_interval)  # one pass over the scenes serves both
+        what = " and ".join(w for w, on in (("the risk map", options.calibrate_risk),
+                                            (f"the {options.interval} interval", options.calibrate_interval)) if on)
+        if progress:
+            progress(f"calibrating {what} on {n} held-out synthetic scenes")
+        fits = calibrate(configure(model, options), n, risk=bool(options.calibrate_risk),
+                         interval=options.interval if options.calibrate_interval else None)
+        risk_fit, interval_fit = fits.get("risk"), fits.get("interval")
+        if risk_fit:
+            scale = risk_fit["risk_scale"]
+        if interval_fit:
+            scales[round(options.interval, 6)] = tuple(interval_fit["interval_scale"])
+    table = tuple(map(tuple, risk_fit["risk_table"])) if risk_fit else checked_risk_table(ckpt.get("risk_table"), checkpoint)
+    levels = (tuple(map(tuple, interval_fit["levels"])) if interval_fit
+              else checkpoint_interval_levels(ckpt, options.interval, checkpoint))
+    cal = Calibration(risk_scale=scale, risk_table=table, interval=options.interval,
+                      interval_scale=scales.get(round(options.interval, 6)) if options.interval is not None else None,
+                      interval_levels=levels)
+    return cal, scales, risk_fit, interval_fit
+
+
 def export_model(model: StereoRisk, options: ExportOptions, *, base: Path, recipe: dict | None = None,
                  step: int | None = None, progress: Callable[[str], None] | None = None,
-                 risk_scale: float = 1.0, interval_scale: tuple[float, float] | None = None,
-                 risk_table: tuple | None = None, interval_levels: tuple | None = None) -> ExportResult:
+                 calibration: Calibration | None = None) -> ExportResult:
     """Write (and verify) every format of ``options`` from a network; files are named from
-    ``options.out``, else from ``base`` (a path whose suffix is replaced). ``risk_scale``, ``risk_table``,
-    ``interval_scale`` and ``interval_levels``: the calibrations the files' metadata carries for the runtime."""
+    ``options.out``, else from ``base`` (a path whose suffix is replaced). ``calibration``: what the
+    files' metadata carries for the runtime (None: raw outputs)."""
     o = options
     model = configure(model, o)
     exported = half_model(model) if o.fp16 else model
@@ -252,9 +263,7 @@ def export_model(model: StereoRisk, options: ExportOptions, *, base: Path, recip
             result.notes.append(f"{path.name} is static ({o.height}x{o.width}, batch 1): torch.export specialises "
                                 "this network's sizes; use .onnx or .ts for --dynamic")
         meta = model_metadata(exported, input_dtype=o.input_dtype, dynamic=o.dynamic and not static_pt2,
-                              size=(o.height, o.width), recipe=recipe, step=step, risk_scale=risk_scale,
-                              interval_scale=interval_scale, risk_table=risk_table if o.risk else None,
-                              interval_levels=interval_levels)
+                              size=(o.height, o.width), recipe=recipe, step=step, calibration=calibration)
         if progress:
             progress(f"writing {path}")
         t0 = time.perf_counter()

@@ -288,3 +288,11 @@ def test_eval_scores_pairs_as_they_come_and_matches_scoring_them_all_at_once() -
         rng.uniform(0, 64, (24, 40))  # keep the generator in step with the run above
         samples.append({"pred": kept[i], "gt": np.where(s["valid"], s["disp"], np.inf), "noc": s["noc"]})
     assert result["metrics"] == metrics.synthetic(samples)["metrics"]
+
+
+def test_eval_names_the_sceneflow_passes_its_loader_reads() -> None:
+    """The request's pass names (checked before OpenCV or PyTorch load) are the loader's."""
+    from stereorisk.data.sceneflow import PASS_FOLDERS
+    from stereorisk.evaluation.run import PASSES
+
+    assert PASSES == tuple(PASS_FOLDERS)

@@ -171,7 +171,7 @@ if __name__ == "__main__":  # `python tests/test_imports.py`: the contracts, as 
     sys.exit(result.returncode)
 
 
-CAMERA_MODULES = {"__init__", "calibration", "rig", "views", "doctor"}  # cameras: calibrations, rigs, their views, checks
+CAMERA_MODULES = {"__init__", "calibration", "rig", "rigfiles", "views", "doctor"}  # cameras: calibrations, rigs, their views, checks
 
 
 def test_camera_holds_no_inference_module() -> None:
@@ -193,6 +193,9 @@ def test_camera_holds_no_inference_module() -> None:
     ("stereorisk.camera.processing", "PairProcessor", "stereorisk.infer.processing"),
     ("stereorisk.camera.video", "ColourVideo", "stereorisk.infer.outputs"),
     ("stereorisk.camera.cluster", "ClusterJob", "stereorisk.infer.ray"),
+    ("stereorisk.camera.rig", "read_rig", "stereorisk.camera.rigfiles"),
+    ("stereorisk.evaluation.submit", "validate_zip", "stereorisk.evaluation.kitti"),
+    ("stereorisk.evaluation.leaderboard", "validate_zip", "stereorisk.evaluation.middlebury_eth3d"),
 ])
 def test_moved_names_keep_their_old_path_for_a_release(old: str, name: str, new: str) -> None:
     import importlib

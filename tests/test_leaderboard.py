@@ -11,7 +11,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from stereorisk.evaluation import leaderboard as lb
+from stereorisk.evaluation import middlebury_eth3d as lb
 from stereorisk.evaluation import metrics
 
 from . import fixtures

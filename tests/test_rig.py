@@ -129,7 +129,8 @@ def test_two_videos_calibrate_from_every_nth_frame(views, tmp_path, monkeypatch,
 
 
 def test_infer_rectify_turns_raw_views_into_the_rectified_pair(tmp_path, monkeypatch, capsys) -> None:
-    from stereorisk.camera.rig import Rectifier, read_rig, write_rig
+    from stereorisk.camera.rig import Rectifier, write_rig
+    from stereorisk.camera.rigfiles import read_rig
 
     rig = rig_views.known_rig()
     rect = rig_views.rectified_rig(rig)
@@ -254,7 +255,8 @@ cam1:
 
 def test_a_kalibr_camchain_is_a_rig_for_rectify(tmp_path, monkeypatch, capsys) -> None:
     from stereorisk.camera.calibration import CalibrationError
-    from stereorisk.camera.rig import RigError, read_rig
+    from stereorisk.camera.rig import RigError
+    from stereorisk.camera.rigfiles import read_rig
 
     (tmp_path / "camchain.yaml").write_text(KALIBR)
     rig = read_rig(tmp_path / "camchain.yaml")
@@ -321,7 +323,8 @@ RZ_HD=-0.000768
 
 def test_a_zed_conf_is_a_rig_at_the_pairs_resolution(tmp_path) -> None:
     from stereorisk.camera.calibration import CalibrationError
-    from stereorisk.camera.rig import RigError, read_rig
+    from stereorisk.camera.rig import RigError
+    from stereorisk.camera.rigfiles import read_rig
 
     (tmp_path / "SN1.conf").write_text(ZED)
     rig = read_rig(tmp_path / "SN1.conf", size=(1280, 720))

@@ -122,7 +122,8 @@ def test_a_rig_declaring_a_huge_size_is_refused_before_anything_is_allocated(tmp
     not the pair's size is compared with the pair before any map is built (under a 3 GB limit)."""
     import dataclasses
 
-    from stereorisk.camera.rig import read_rig, write_rig
+    from stereorisk.camera.rig import write_rig
+    from stereorisk.camera.rigfiles import read_rig
 
     (tmp_path / "camchain.yaml").write_text(KALIBR)
     rig = read_rig(tmp_path / "camchain.yaml")
@@ -145,7 +146,8 @@ def test_rig_contents_are_held_to_the_calib_checks(tmp_path: Path, change: str, 
     views, or an OpenCV traceback, before)."""
     import dataclasses
 
-    from stereorisk.camera.rig import read_rig, write_rig
+    from stereorisk.camera.rig import write_rig
+    from stereorisk.camera.rigfiles import read_rig
 
     (tmp_path / "camchain.yaml").write_text(KALIBR)
     rig = read_rig(tmp_path / "camchain.yaml")

@@ -8,7 +8,7 @@ import cv2
 import numpy as np
 import pytest
 
-from stereorisk.evaluation.submit import BENCHMARKS, validate_zip
+from stereorisk.evaluation.kitti import BENCHMARKS, validate_zip
 
 from . import fixtures
 from .test_bad_inputs import run_cli
@@ -111,7 +111,7 @@ def test_bombs_and_corrupt_members_are_bounded_and_reported(tmp_path, monkeypatc
     import struct
     import time
 
-    from stereorisk.evaluation.submit import MAX_INFLATED_BYTES, SubmissionError, max_entries
+    from stereorisk.evaluation.kitti import MAX_INFLATED_BYTES, SubmissionError, max_entries
 
     b = BENCHMARKS["kitti15"]
     # entries: counted before any name is compared (a 100k-entry zip was O(n^2))
@@ -156,7 +156,7 @@ def test_the_entry_count_is_read_from_the_end_record_before_the_directory(tmp_pa
     central directory (here: none at all) is never parsed."""
     import struct
 
-    from stereorisk.evaluation.submit import zip_entry_count
+    from stereorisk.evaluation.kitti import zip_entry_count
 
     for n in (3, 70_000):  # 70,000 > 65,535: zipfile writes the ZIP64 records
         path = tmp_path / f"z{n}.zip"

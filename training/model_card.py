@@ -335,7 +335,7 @@ def main(argv: list[str] | None = None) -> None:
     training = {k: v for k, v in (("wall_hours", a.wall_hours), ("cpu_hours", a.cpu_hours)) if v is not None}
     card = build_card(a.checkpoint, a.onnx, scenes=a.scenes, size=a.size, training=training, rows_dir=a.rows, real=a.real_row,
                       progress=lambda m: print(m, file=sys.stderr))
-    from stereorisk.cli.evaluate import json_safe
+    from stereorisk.evaluation.run import json_safe
     from stereorisk.io import atomic_path
 
     with atomic_path(a.out, exclusive=not a.force) as tmp:

@@ -201,11 +201,8 @@ def evaluate(name: str, dataset, *, predictor: StereoModel | Callable | None = N
     """
     predictor = as_stereo_model(predictor) if predictor is not None else None
     n = min(len(dataset), limit) if limit else len(dataset)
-    with_risk = predictor is not None and predictor.risk
-    with_interval = predictor is not None and predictor.interval is not None
     tally = {"seconds": 0.0, "scored": False, "matches": 0}
     conf: list[dict] = []  # per-pair sparsification curves: a few hundred numbers each
-
     # A model's memory check from the files' headers, before a pair is decoded (file datasets;
     # synthetic scenes are rendered at the size their config says).
     check = predictor.check_size if predictor is not None and hasattr(dataset, "declared_size") else None
@@ -217,40 +214,8 @@ def evaluate(name: str, dataset, *, predictor: StereoModel | Callable | None = N
             s = dataset[i]
             if "disp" not in s:
                 raise StereoRiskError(f"{s.get('name', i)} has no ground truth: evaluate a training split")
-            risk = maps = None
-            if predictor is not None:
-                t = time.perf_counter()
-                if with_interval:
-                    maps = predictor.predict_maps(s["left"], s["right"])
-                    pred, risk = maps["disparity"], maps.get("risk")
-                else:
-                    pred, risk = predictor.predict(s["left"], s["right"]) if with_risk else (predictor(s["left"], s["right"]), None)
-                tally["seconds"] += time.perf_counter() - t
-            else:
-                pred = read_prediction(predictions, s["name"])
-                risk = read_risk(predictions, s["name"])
-            sample = _metric_sample(name, s, pred)
-            band = _band_samples(name, s, sample.get("filled", pred), max_disp)
-            tally["scored"] |= bool(band["all"]["mask"].any())
-            item = {"metrics": sample, "phantoms": band["all"], **{f"band_{r}": b for r, b in band.items()}}
-            gt, scored = metrics.scored_pixels(band["all"])  # the calibrations and the risk score these
-            if maps is not None:  # the interval, over the pixels the band tables score
-                item.update({f"interval_{r}": {**b, "lower": maps["lower"], "upper": maps["upper"]} for r, b in band.items()})
-                item["levels"] = {**band["all"], "median": pred, "lower": maps["lower"], "upper": maps["upper"]}
-                if residuals is not None:
-                    residuals.append(confidence.tail_residuals(pred[scored], maps["lower"][scored], maps["upper"][scored],
-                                                               gt[scored]))
-            matched = predictor.last_matched if predictor is not None else None
-            if matched is not None:  # a sparse method's own matches (SGBM), scored like the All band table
-                item["own_matches"] = {**band["all"], "matched": matched}
-                tally["matches"] += 1
-            if risk is not None:
-                entry = _confidence_entry(s, pred, risk, gt, scored)
-                item["risk_bins"] = {"pred": pred, "gt": gt, "mask": scored, "risk": risk}
-                if risk_pairs is not None:
-                    risk_pairs.append((risk[scored], np.abs(pred[scored] - gt[scored])))
-                if entry is not None:
-                    conf.append(entry)
+            pred, risk, maps = _predicted(s, predictor, predictions, tally)
+            item = _scored_pair(name, s, pred, risk, maps, max_disp, predictor, tally, conf, residuals, risk_pairs)
             if progress:
                 progress(i + 1, n)
             yield item
@@ -259,6 +224,75 @@ def evaluate(name: str, dataset, *, predictor: StereoModel | Callable | None = N
     first = next(stream, None)
     if first is None:
         raise StereoRiskError(f"{name}: no pair to evaluate")
+    out = stream_to(_consumers(name, first, predictor, max_disp), itertools.chain([first], stream))
+    if not tally["scored"]:  # an empty table is not a score
+        raise StereoRiskError(f"none of the {n} pair(s) has a ground-truth pixel to score (every disparity is missing, "
+                              f"invalid or at/above the {max_disp:g} px cut-off); check the ground-truth files")
+    score = out["metrics"]
+    regions = [k[len("band_"):] for k in first if k.startswith("band_")]
+    score.update(pairs=n, bands={r: out[f"band_{r}"] for r in regions}, phantoms=out["phantoms"])
+    if tally["matches"]:
+        score["own_matches"] = out["own_matches"]
+    if conf:
+        score["confidence"] = confidence.summarise(conf)
+        if "risk_bins" in out:
+            score["confidence"]["reliability"] = out["risk_bins"]
+    if predictor is not None and predictor.interval is not None:
+        score["interval"] = {"level": float(predictor.interval), "calibrated": bool(predictor.info.get("interval_calibrated")),
+                             **{r: out[f"interval_{r}"] for r in regions}, "levels": out["levels"]}
+    score["seconds_per_pair"] = tally["seconds"] / n if predictor is not None and n else None
+    return score
+
+
+def _predicted(s: dict, predictor: StereoModel | None, predictions: Path | None, tally: dict) -> tuple:
+    """``(disparity, risk or None, interval maps or None)`` of one sample: the model's (timed into
+    ``tally``) or the saved maps'."""
+    if predictor is None:
+        return read_prediction(predictions, s["name"]), read_risk(predictions, s["name"]), None
+    t = time.perf_counter()
+    maps = None
+    if predictor.interval is not None:
+        maps = predictor.predict_maps(s["left"], s["right"])
+        pred, risk = maps["disparity"], maps.get("risk")
+    elif predictor.risk:
+        pred, risk = predictor.predict(s["left"], s["right"])
+    else:
+        pred, risk = predictor(s["left"], s["right"]), None
+    tally["seconds"] += time.perf_counter() - t
+    return pred, risk, maps
+
+
+def _scored_pair(name: str, s: dict, pred, risk, maps, max_disp: float, predictor, tally: dict, conf: list,
+                 residuals: list | None, risk_pairs: list | None) -> dict:
+    """One pair's samples for every consumer of :func:`_consumers` (metrics, bands, interval,
+    own matches, the risk's bins), and its sparsification entry appended to ``conf``."""
+    sample = _metric_sample(name, s, pred)
+    band = _band_samples(name, s, sample.get("filled", pred), max_disp)
+    tally["scored"] |= bool(band["all"]["mask"].any())
+    item = {"metrics": sample, "phantoms": band["all"], **{f"band_{r}": b for r, b in band.items()}}
+    gt, scored = metrics.scored_pixels(band["all"])  # the calibrations and the risk score these
+    if maps is not None:  # the interval, over the pixels the band tables score
+        item.update({f"interval_{r}": {**b, "lower": maps["lower"], "upper": maps["upper"]} for r, b in band.items()})
+        item["levels"] = {**band["all"], "median": pred, "lower": maps["lower"], "upper": maps["upper"]}
+        if residuals is not None:
+            residuals.append(confidence.tail_residuals(pred[scored], maps["lower"][scored], maps["upper"][scored],
+                                                       gt[scored]))
+    matched = predictor.last_matched if predictor is not None else None
+    if matched is not None:  # a sparse method's own matches (SGBM), scored like the All band table
+        item["own_matches"] = {**band["all"], "matched": matched}
+        tally["matches"] += 1
+    if risk is not None:
+        entry = _confidence_entry(s, pred, risk, gt, scored)
+        item["risk_bins"] = {"pred": pred, "gt": gt, "mask": scored, "risk": risk}
+        if risk_pairs is not None:
+            risk_pairs.append((risk[scored], np.abs(pred[scored] - gt[scored])))
+        if entry is not None:
+            conf.append(entry)
+    return item
+
+
+def _consumers(name: str, first: dict, predictor: StereoModel | None, max_disp: float) -> dict[str, Callable]:
+    """``{sample key: the function that scores the stream of those samples}`` for a benchmark."""
     benchmark = {
         "sceneflow": lambda xs: metrics.sceneflow(xs, max_disp=max_disp),
         "kitti15": metrics.kitti15, "kitti12": metrics.kitti12, "middlebury": metrics.middlebury,
@@ -269,7 +303,7 @@ def evaluate(name: str, dataset, *, predictor: StereoModel | Callable | None = N
                                       "own_matches": metrics.own_matches}
     regions = [k[len("band_"):] for k in first if k.startswith("band_")]
     consumers.update({f"band_{r}": metrics.by_disparity_band for r in regions})
-    if with_interval:
+    if predictor is not None and predictor.interval is not None:
         consumers.update({f"interval_{r}": metrics.interval_coverage for r in regions})
         # the reliability diagram's levels: the model's table (export --calibrate-interval), else its one level
         table = predictor.info.get("interval_levels") or ((predictor.interval, *predictor.interval_scale),)
@@ -277,25 +311,7 @@ def evaluate(name: str, dataset, *, predictor: StereoModel | Callable | None = N
         consumers["levels"] = lambda items: metrics.level_coverage(items, ratios)
     if "risk_bins" in first:
         consumers["risk_bins"] = metrics.risk_reliability
-    out = stream_to(consumers, itertools.chain([first], stream))
-    if not tally["scored"]:  # an empty table is not a score
-        raise StereoRiskError(f"none of the {n} pair(s) has a ground-truth pixel to score (every disparity is missing, "
-                              f"invalid or at/above the {max_disp:g} px cut-off); check the ground-truth files")
-    score = out["metrics"]
-    score["pairs"] = n
-    score["bands"] = {r: out[f"band_{r}"] for r in regions}
-    score["phantoms"] = out["phantoms"]
-    if tally["matches"]:
-        score["own_matches"] = out["own_matches"]
-    if conf:
-        score["confidence"] = confidence.summarise(conf)
-        if "risk_bins" in out:
-            score["confidence"]["reliability"] = out["risk_bins"]
-    if with_interval:
-        score["interval"] = {"level": float(predictor.interval), "calibrated": bool(predictor.info.get("interval_calibrated")),
-                             **{r: out[f"interval_{r}"] for r in regions}, "levels": out["levels"]}
-    score["seconds_per_pair"] = tally["seconds"] / n if predictor is not None and n else None
-    return score
+    return consumers
 
 
 def middlebury_official(root: str | Path, resolution: str = "Q", *, predictor: StereoModel | Callable | None = None,
@@ -306,10 +322,10 @@ def middlebury_official(root: str | Path, resolution: str = "Q", *, predictor: S
     ...), each upsampled to full resolution and scored against ``ROOT/trainingF/<scene>/disp0GT.pfm``
     and ``mask0nocc.png`` by the SDK's rules (:func:`~stereorisk.evaluation.metrics.middlebury_sdk`,
     ``ndisp`` from the scene's ``calib.txt`` at ``resolution``), then the table's weighted average
-    (:data:`~stereorisk.evaluation.leaderboard.MIDDLEBURY_WEIGHTS`). Returns ``metrics`` (``noc`` /
+    (:data:`~stereorisk.evaluation.middlebury_eth3d.MIDDLEBURY_WEIGHTS`). Returns ``metrics`` (``noc`` /
     ``all``), ``per_scene``, ``weights``, ``pairs``, ``resolution`` and ``seconds_per_pair``."""
     from stereorisk.data.middlebury import read_calib
-    from stereorisk.evaluation.leaderboard import MIDDLEBURY_WEIGHTS, middlebury_scenes
+    from stereorisk.evaluation.middlebury_eth3d import MIDDLEBURY_WEIGHTS, middlebury_scenes
     from stereorisk.io import ImageReadError, _imread, declared_pair_size, read_image, read_pfm
     import cv2
 

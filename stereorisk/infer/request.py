@@ -15,7 +15,8 @@ from typing import Callable
 import numpy as np
 
 from stereorisk.camera.calibration import StereoCalibration, read_calibration
-from stereorisk.camera.rig import Rectifier, read_rig
+from stereorisk.camera.rig import Rectifier
+from stereorisk.camera.rigfiles import read_rig
 from stereorisk.errors import StereoRiskError
 from stereorisk.infer.outputs import FORMATS, GEOMETRY_FORMATS, check_targets, output_paths
 from stereorisk.infer.ray.common import is_uri, require_ray

@@ -4,15 +4,13 @@ every pair locally (:func:`~stereorisk.infer.loop.run_pairs`) or on Ray Data
 (:mod:`stereorisk.infer.ray`) and returns what it did (:class:`~stereorisk.infer.report.InferReport`,
 whose ``lines()`` the command prints).
 
-While it runs it talks through a :class:`Reporter` (lines worth seeing before the run ends: what
+While it runs it talks through a :class:`~stereorisk.reporting.Reporter` (lines worth seeing before the run ends: what
 was read, what ``auto`` chose, warnings, progress); nothing here prints.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
-from typing import Protocol
-
 import numpy as np
 
 from stereorisk.camera.doctor import first_pair_warnings
@@ -24,6 +22,7 @@ from stereorisk.infer.report import InferReport
 from stereorisk.infer.request import InferPlan, InferRequest, first_size, plan_infer
 from stereorisk.io import atomic_path, make_out_dir
 from stereorisk.pairs import first_frame, read_pair
+from stereorisk.reporting import Quiet, Reporter
 from stereorisk.runtime.protocol import StereoModel
 
 DEFAULT_RANGE = 192.0  # px: the colour scale and range check of a model that declares none
@@ -31,30 +30,6 @@ DEFAULT_RANGE = 192.0  # px: the colour scale and range check of a model that de
 
 class InferOutputError(StereoRiskError):
     """The outputs could not be written (a file in the way, a full disk); says what to do."""
-
-
-class Reporter(Protocol):
-    """Where a run's interim lines go: ``info`` (what was read or chosen), ``warn`` (a problem the
-    run goes on with), ``progress(done, total)`` (pairs; ``total`` None while a Ray run counts)."""
-
-    def info(self, line: str) -> None: ...
-
-    def warn(self, line: str) -> None: ...
-
-    def progress(self, done: int, total: int | None) -> None: ...
-
-
-class Quiet:
-    """A :class:`Reporter` that drops everything (library use)."""
-
-    def info(self, line: str) -> None:
-        pass
-
-    def warn(self, line: str) -> None:
-        pass
-
-    def progress(self, done: int, total: int | None) -> None:
-        pass
 
 
 def run_infer(req: InferRequest, reporter: Reporter | None = None) -> InferReport:
@@ -75,7 +50,7 @@ def run_infer(req: InferRequest, reporter: Reporter | None = None) -> InferRepor
         plan.out_dir = make_out_dir(plan.out_dir)
     predictor = open_model(req, reporter)
     report = InferReport(req, len(plan.pairs), out=str(plan.out_dir) if plan.out_dir is not None else req.out,
-                         provider=str(predictor.info.get("provider", "?")), described=predictor.describe(),
+                         provider=str(predictor.info.get("provider", "?")),
                          interval=predictor.interval if req.wants_interval else None,
                          calibrated=_risk_calibration(predictor.info))
     if req.check and plan.remote is None:
@@ -92,6 +67,7 @@ def run_infer(req: InferRequest, reporter: Reporter | None = None) -> InferRepor
         _run_ray(plan, settings, report, reporter)
     else:
         _run_local(plan, processor, report, reporter)
+        report.described = predictor.describe()  # SGBM: the ranges it searched
     if plan.rectifier is not None and plan.out_dir is not None and report.failure is None:
         report.frame_note = plan.frame_note
         _write_frame_note(plan, exclusive=not (req.force or req.resume))
@@ -220,4 +196,4 @@ def _write_frame_note(plan: InferPlan, exclusive: bool) -> None:
                        "same pixel of the raw image.\n")
 
 
-__all__ = ["InferOutputError", "InferReport", "Quiet", "Reporter", "open_model", "run_infer"]
+__all__ = ["InferOutputError", "InferReport", "open_model", "run_infer"]

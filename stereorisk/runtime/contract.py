@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import json
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -29,6 +30,115 @@ class ContractError(StereoRiskError):
     """An exported file whose metadata contract this version does not understand."""
 
 
+@dataclass(frozen=True)
+class Calibration:
+    """How the runtime turns a model's raw outputs into calibrated ones (all optional: a model
+    exported without ``--calibrate-risk`` / ``--interval`` carries the defaults).
+
+    ``risk_scale``: the factor applied to the ``risk`` output (1 = raw); ``risk_table``: ``(raw
+    knots, expected |error| knots)`` px, applied in place of ``risk_scale``; ``interval``: the
+    central level of the ``lower``/``upper`` outputs (their quantiles are ``(1 -+ interval) / 2``);
+    ``interval_scale``: the widths of its lower and upper tails around the median (None: the raw
+    density's); ``interval_levels``: ``(level, lower width, upper width)`` rows, the calibrated
+    interval at each of several levels as widths of the same raw half-widths."""
+
+    risk_scale: float = 1.0
+    risk_table: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+    interval: float | None = None
+    interval_scale: tuple[float, float] | None = None
+    interval_levels: tuple[tuple[float, float, float], ...] | None = None
+
+
+@dataclass(frozen=True)
+class ModelContract:
+    """What an exported file declares about itself, typed: the network (``arch``, ``config``,
+    ``preset``, the training ``recipe`` and ``step``), its head (``head``, ``solver``, ``kernel``,
+    ``sigma`` px, ``iters`` unrolled steps), ``max_disp`` px, the graph's ``input_dtype``,
+    ``outputs`` and ``precision``, ``dynamic`` or a static padded ``size`` ``(height, width)`` px,
+    and its :class:`Calibration`.
+
+    :meth:`to_metadata` writes it as the string key/values a file carries (ONNX
+    ``metadata_props``, TorchScript and pt2 extra files); :meth:`from_metadata` reads and checks
+    them (every field typed, bounded and required, so a crafted file cannot hang, over-allocate or
+    mislead a run)."""
+
+    config: dict[str, Any]
+    head: str
+    solver: str
+    kernel: str | None
+    sigma: float
+    max_disp: float
+    iters: int
+    precision: str | None
+    outputs: tuple[str, ...]
+    input_dtype: str
+    dynamic: bool
+    size: tuple[int, int] | None = None
+    package_version: str = ""
+    preset: str | None = None
+    recipe: str | None = None
+    step: int | None = None
+    arch: str = "stereorisk"
+    calibration: Calibration = field(default_factory=Calibration)
+
+    def __post_init__(self) -> None:
+        outputs, interval = self.outputs, self.calibration.interval
+        if ("lower" in outputs) != (interval is not None) or ("lower" in outputs) != ("upper" in outputs):
+            raise StereoRiskError("the lower/upper outputs and their interval level go together")
+        if self.input_dtype not in ("float32", "uint8"):
+            raise StereoRiskError(f"input_dtype must be float32 or uint8, got {self.input_dtype!r}")
+
+    def to_metadata(self) -> dict[str, str]:
+        """The string key/values an exported file carries (``size`` only for a static export)."""
+        cal = self.calibration
+        return {
+            "format": FORMAT,
+            "format_version": str(FORMAT_VERSION),
+            "package_version": self.package_version,
+            "arch": self.arch,
+            "preset": self.preset or "",
+            "config": json.dumps(self.config, sort_keys=True),
+            "max_disp": str(self.max_disp),
+            "pad_multiple": str(PAD_MULTIPLE),
+            "iters": str(self.iters),
+            "sigma": str(self.sigma),
+            "head": self.head,
+            "solver": self.solver,
+            "kernel": self.kernel or "",
+            "input_layout": INPUT_LAYOUT,
+            "input_dtype": self.input_dtype,
+            "precision": self.precision or "",  # fp16: convolutions in fp16, sampling/softmax/risk head in fp32
+            "inputs": ",".join(INPUTS),
+            "outputs": ",".join(self.outputs),
+            "dynamic": str(self.dynamic).lower(),
+            # A static export runs at exactly this padded size (empty when dynamic).
+            "height": "" if self.dynamic or self.size is None else str(self.size[0]),
+            "width": "" if self.dynamic or self.size is None else str(self.size[1]),
+            "recipe": self.recipe or "",
+            "step": "" if self.step is None else str(self.step),
+            "risk_scale": repr(float(cal.risk_scale)),
+            "interval": "" if cal.interval is None else repr(float(cal.interval)),
+            "interval_scale": "" if cal.interval_scale is None else ",".join(repr(float(s)) for s in cal.interval_scale),
+            "risk_table": "" if cal.risk_table is None else ";".join(",".join(repr(float(v)) for v in row)
+                                                                     for row in cal.risk_table),
+            "interval_levels": "" if not cal.interval_levels else ";".join(",".join(repr(float(v)) for v in row)
+                                                                           for row in cal.interval_levels),
+        }
+
+    @classmethod
+    def from_metadata(cls, meta: dict[str, str], path: str | Path) -> "ModelContract":
+        """Read and check a file's metadata (:class:`ContractError` naming the field when this
+        version cannot feed the file correctly)."""
+        c = check_contract(meta, path)
+        calibration = Calibration(c["risk_scale"], c["risk_table"], c["interval"], c["interval_scale"],
+                                  c["interval_levels"])
+        return cls(config=c["config"], head=c["head"], solver=c["solver"], kernel=c["kernel"], sigma=c["sigma"],
+                   max_disp=c["max_disp"], iters=c["iters"], precision=c["precision"], outputs=c["outputs"],
+                   input_dtype=c["input_dtype"], dynamic=c["dynamic"], size=c["size"],
+                   package_version=str(meta.get("package_version") or ""), preset=c["preset"], recipe=c["recipe"],
+                   step=c["step"], arch=c["arch"], calibration=calibration)
+
+
 def contract_metadata(*, config: dict[str, Any], head: str, solver: str, kernel: str, sigma: float, max_disp: float,
                       iters: int, precision: str, outputs: tuple[str, ...], input_dtype: str, dynamic: bool,
                       size: tuple[int, int] | None, package_version: str, preset: str = "", recipe: str = "",
@@ -37,54 +147,13 @@ def contract_metadata(*, config: dict[str, Any], head: str, solver: str, kernel:
                       interval_scale: tuple[float, float] | None = None,
                       risk_table: tuple[list[float], list[float]] | None = None,
                       interval_levels: tuple[tuple[float, float, float], ...] | None = None) -> dict[str, str]:
-    """The string key/values an exported file carries (ONNX ``metadata_props``, TorchScript and pt2
-    extra files). ``size``: the padded input size of a static export (ignored when ``dynamic``).
-    ``arch``: the network (``stereorisk``, or a published one such as ``acvnet``).
-    ``risk_scale``: the factor the runtime applies to the ``risk`` output (calibration; 1 = raw).
-    ``interval``: the central level of the ``lower``/``upper`` outputs (their quantiles are
-    ``(1 -+ interval) / 2``); required exactly when ``outputs`` holds them. ``interval_scale``:
-    the widths of its lower and upper tails around the median that the runtime applies
-    (calibration, ``export --calibrate-interval``; None = the raw density's). ``risk_table``: the
-    monotone map ``(raw knots, expected |error| knots)`` the runtime applies to the ``risk`` output in
-    place of ``risk_scale`` (``export --calibrate-risk``). ``interval_levels``: ``(level, lower width,
-    upper width)`` rows, the calibrated central interval at each of several levels as widths of the
-    same raw ``lower``/``upper`` half-widths (:func:`interval_levels_ok`; eval's reliability diagram)."""
-    if ("lower" in outputs) != (interval is not None) or ("lower" in outputs) != ("upper" in outputs):
-        raise StereoRiskError("the lower/upper outputs and their interval level go together")
-    if input_dtype not in ("float32", "uint8"):
-        raise StereoRiskError(f"input_dtype must be float32 or uint8, got {input_dtype!r}")
-    return {
-        "format": FORMAT,
-        "format_version": str(FORMAT_VERSION),
-        "package_version": package_version,
-        "arch": arch,
-        "preset": preset,
-        "config": json.dumps(config, sort_keys=True),
-        "max_disp": str(max_disp),
-        "pad_multiple": str(PAD_MULTIPLE),
-        "iters": str(iters),
-        "sigma": str(sigma),
-        "head": head,
-        "solver": solver,
-        "kernel": kernel,
-        "input_layout": INPUT_LAYOUT,
-        "input_dtype": input_dtype,
-        "precision": precision,  # fp16: convolutions in fp16, sampling/softmax/risk head in fp32
-        "inputs": ",".join(INPUTS),
-        "outputs": ",".join(outputs),
-        "dynamic": str(dynamic).lower(),
-        # A static export runs at exactly this padded size (empty when dynamic).
-        "height": "" if dynamic or size is None else str(size[0]),
-        "width": "" if dynamic or size is None else str(size[1]),
-        "recipe": recipe,
-        "step": "" if step is None else str(step),
-        "risk_scale": repr(float(risk_scale)),
-        "interval": "" if interval is None else repr(float(interval)),
-        "interval_scale": "" if interval_scale is None else ",".join(repr(float(s)) for s in interval_scale),
-        "risk_table": "" if risk_table is None else ";".join(",".join(repr(float(v)) for v in row) for row in risk_table),
-        "interval_levels": "" if not interval_levels else ";".join(",".join(repr(float(v)) for v in row)
-                                                                   for row in interval_levels),
-    }
+    """:meth:`ModelContract.to_metadata` of the contract these keywords describe (see
+    :class:`ModelContract` and :class:`Calibration` for each)."""
+    calibration = Calibration(risk_scale, risk_table, interval, interval_scale, interval_levels)
+    return ModelContract(config=config, head=head, solver=solver, kernel=kernel, sigma=sigma, max_disp=max_disp,
+                         iters=iters, precision=precision, outputs=tuple(outputs), input_dtype=input_dtype,
+                         dynamic=dynamic, size=size, package_version=package_version, preset=preset, recipe=recipe,
+                         step=step, arch=arch, calibration=calibration).to_metadata()
 
 
 MAX_RISK_SCALE = 1000.0  # a calibration factor beyond this is a broken fit, not a calibration
@@ -159,7 +228,8 @@ def _parse(meta: dict[str, str], key: str, kind, ok, what: str, path, default=No
 
 def check_contract(meta: dict[str, str], path: str | Path) -> dict[str, Any]:
     """Refuse a file whose metadata this version cannot feed correctly (:class:`ContractError`);
-    returns the contract's values parsed and range-checked (every field an export writes is typed,
+    returns the contract's values parsed and range-checked, by name (the flat view that
+    :meth:`ModelContract.from_metadata` builds on) (every field an export writes is typed,
     bounded and required, so a crafted file cannot hang, over-allocate or mislead a run)."""
     if not isinstance(meta, dict) or meta.get("format") != FORMAT:
         raise ContractError(f"{path}: not a stereorisk export (no '{FORMAT}' metadata); export it with 'stereorisk export'")

@@ -1,6 +1,6 @@
 """Opening an exported file (``.onnx`` through onnxruntime or OpenVINO with numpy arrays end to end;
 ``.ts`` and ``.pt2``, which need libtorch anyway, import torch when opened) into an :class:`Opened`
-model, after :mod:`stereorisk.modelfile` and :func:`~stereorisk.runtime.contract.check_contract` have
+model, after :mod:`stereorisk.modelfile` and :meth:`~stereorisk.runtime.contract.ModelContract.from_metadata` have
 checked it, each ONNX run held to the bounds of :mod:`stereorisk.runtime.bounds`.
 """
 
@@ -9,16 +9,16 @@ from __future__ import annotations
 import contextlib
 import json
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable
+from typing import Callable
 
 import numpy as np
 
 from stereorisk.errors import StereoRiskError
 from stereorisk.limits import address_space_at_most
 from stereorisk.runtime.bounds import RUN_HEADROOM, cpu_seconds_at_most, pair_memory_bytes, run_cpu_seconds_at_most, run_error
-from stereorisk.runtime.contract import EXPORTED_SUFFIXES, check_contract
+from stereorisk.runtime.contract import EXPORTED_SUFFIXES, ModelContract
 from stereorisk.runtime.devices import (DeviceError, cpu_supports_bf16, device_candidates, import_onnxruntime, openvino_min_side,
                                         openvino_model, ort_session, torch_device)
 
@@ -37,7 +37,7 @@ class Opened:
     run_outputs: OutputsRunner
     provider: str  # e.g. "CPUExecutionProvider", "CUDAExecutionProvider", "torch cpu", "torch cuda"
     outputs: tuple[str, ...] = ("disparity",)
-    contract: dict[str, Any] = field(default_factory=dict)  # check_contract's parsed values
+    contract: ModelContract | None = None  # what the file declares, checked (None: opened unchecked)
 
     def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         # Only the disparity is fetched: onnxruntime then skips the risk output's copy.
@@ -47,11 +47,11 @@ class Opened:
         return self.run_outputs(left, right, self.outputs)
 
 
-def _open_onnx(data: bytes, meta: dict[str, str], contract: dict[str, Any], device: str, threads: int | None,
+def _open_onnx(data: bytes, meta: dict[str, str], contract: ModelContract | None, device: str, threads: int | None,
                precision: str, np_dtype, auto: bool = False) -> Opened:
     """An :class:`Opened` ONNX model on one backend (``cpu``, ``cuda``, ``tensorrt`` or ``openvino``).
     An INT8 export runs as what it is, whatever ``precision`` says (``int8`` asks for one)."""
-    int8 = contract.get("precision") == "int8"
+    int8 = contract is not None and contract.precision == "int8"
     if precision == "int8" and not int8:
         raise DeviceError("--precision int8 runs an INT8 export: write one with 'stereorisk export --onnx --int8' "
                           "(the shipped model has one: omit --model)")
@@ -59,10 +59,10 @@ def _open_onnx(data: bytes, meta: dict[str, str], contract: dict[str, Any], devi
         precision = "int8"
     if device == "openvino":
         run_ov, provider, names = openvino_model(data, precision, threads)
-        smallest = openvino_min_side(contract.get("config", {}))
+        smallest = openvino_min_side(contract.config if contract is not None else {})
         fallback: list = []
 
-        config = contract.get("config") if isinstance(contract.get("config"), dict) else None
+        config = contract.config if contract is not None else None
 
         def run_outputs(left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
             left, right = np.asarray(left).astype(np_dtype, copy=False), np.asarray(right).astype(np_dtype, copy=False)
@@ -98,7 +98,7 @@ def _open_onnx(data: bytes, meta: dict[str, str], contract: dict[str, Any], devi
     ort = import_onnxruntime()
     names = tuple(o.name for o in sess.get_outputs())
 
-    config = contract.get("config") if isinstance(contract.get("config"), dict) else None
+    config = contract.config if contract is not None else None
     capped = config is not None and provider == "CPUExecutionProvider"
 
     def run_outputs(left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
@@ -124,7 +124,7 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
                   precision: str = "fp32", trusted: bool = False) -> Opened:
     """Open an ``.onnx`` (onnxruntime, no torch), ``.ts`` (TorchScript) or ``.pt2`` (torch.export) file.
 
-    ``check``: refuse the file (:class:`ContractError`) unless its metadata passes :func:`check_contract`,
+    ``check``: refuse the file (:class:`ContractError`) unless its metadata passes :meth:`ModelContract.from_metadata`,
     and (ONNX) unless its graph is the contract's (:func:`~stereorisk.modelfile.check_onnx_graph`).
     Every file is checked by :mod:`stereorisk.modelfile` before a runtime reads it (a
     :class:`~stereorisk.modelfile.ModelFileError` when refused): no model file can run code.
@@ -141,9 +141,9 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
         data = path.read_bytes()
         scan = scan_onnx(data)
         meta = scan.metadata
-        contract = check_contract(meta, path) if check else {}
-        if check:
-            check_onnx_graph(scan, contract["input_dtype"], contract["outputs"])
+        contract = ModelContract.from_metadata(meta, path) if check else None
+        if contract is not None:
+            check_onnx_graph(scan, contract.input_dtype, contract.outputs)
         np_dtype = np.uint8 if meta.get("input_dtype") == "uint8" else np.float32
         candidates = device_candidates(device)
         if precision == "bf16" and device == "auto":  # bf16 exports run on OpenVINO only
@@ -178,7 +178,7 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
         meta = json.loads(extra["stereorisk.json"] or "{}")
     except ValueError:
         meta = {}
-    contract = check_contract(meta, path) if check else {}
+    contract = ModelContract.from_metadata(meta, path) if check else None
     dtype = torch.uint8 if meta.get("input_dtype") == "uint8" else torch.float32
     if threads:
         torch.set_num_threads(threads)

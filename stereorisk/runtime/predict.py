@@ -374,16 +374,17 @@ def _load_exported(path: Path, device: str, threads: int | None, risk: bool = Fa
         first = str(exc).strip().splitlines()[0][:160] if str(exc).strip() else type(exc).__name__
         raise StereoRiskError(f"{path}: not a readable exported model ({first})") from None
     c = opened.contract
+    cal = c.calibration
     if risk == "auto":
         risk = "risk" in opened.outputs
     if risk and "risk" not in opened.outputs:
         raise StereoRiskError(f"{path} has no risk output; re-export it with 'stereorisk export --risk' or pass the .pt checkpoint")
-    level = c.get("interval")
+    level = cal.interval
     # the calibrated widths it serves, by level: its own, and those of its calibration's level table
     # (the other levels' intervals are the same raw lower/upper maps, widened or narrowed)
-    scales = {round(r[0], 6): (r[1], r[2]) for r in (c.get("interval_levels") or ())}
-    if level is not None and c.get("interval_scale"):
-        scales[round(level, 6)] = c["interval_scale"]
+    scales = {round(r[0], 6): (r[1], r[2]) for r in (cal.interval_levels or ())}
+    if level is not None and cal.interval_scale:
+        scales[round(level, 6)] = cal.interval_scale
     served = sorted({*scales, *(() if level is None else (round(level, 6),))})
     if interval == "auto":
         interval = level
@@ -401,10 +402,11 @@ def _load_exported(path: Path, device: str, threads: int | None, risk: bool = Fa
         interval = ends
     fetch = ("disparity", *(("risk",) if risk else ()), *(("lower", "upper") if interval is not None else ()))
     info = {"model": str(path), "format": path.suffix.lstrip("."), "provider": opened.provider,
-            **{k: c[k] for k in ("arch", "preset", "head", "iters", "solver", "kernel", "sigma", "recipe", "step", "size",
-                                 "config", "max_disp", "risk_scale", "interval", "risk_table")},
-            **{k: c.get(k) for k in ("tol", "beta")}, "has_risk": bool(risk), "maps": fetch,
-            "interval_scales": scales, "interval_levels": c.get("interval_levels") if interval is not None else None,
+            **{k: getattr(c, k) for k in ("arch", "preset", "head", "iters", "solver", "kernel", "sigma", "recipe", "step",
+                                          "size", "config", "max_disp")},
+            "risk_scale": cal.risk_scale, "interval": cal.interval, "risk_table": cal.risk_table,
+            "tol": None, "beta": None, "has_risk": bool(risk), "maps": fetch,
+            "interval_scales": scales, "interval_levels": cal.interval_levels if interval is not None else None,
             "served_interval": None if interval is None else float(interval)}
     if fetch == ("disparity",):
         return opened.run, info

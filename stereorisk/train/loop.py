@@ -256,158 +256,70 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
     (the last good ``last.pt`` is kept).
     """
     from rich.console import Console
-    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
 
     console = console or Console()
     ctx = DistContext.from_env()
     state = None
     if resume is not None:
-        state = load_checkpoint(resume)
-        missing = [k for k in ("optimizer", "scheduler", "rng", "recipe", "step") if k not in state]
-        if missing:
-            raise StereoRiskError(f"{resume} holds weights only (no {', '.join(missing)}): it cannot be resumed; start a "
-                                  f"new run from its weights with --init {resume}")
-        try:
-            recipe = Recipe.from_dict(state["recipe"])
-        except (TypeError, ValueError) as exc:
-            raise StereoRiskError(f"{resume}: its recipe is not valid ({str(exc).splitlines()[0]})") from None
-        if amp is None and recipe.amp == "auto" and state.get("precision") in PRECISION_AMP:
-            amp = PRECISION_AMP[state["precision"]]
-        if amp is not None:
-            recipe = dataclasses.replace(recipe, amp=amp)
+        state, recipe = _resumed(resume, amp)
     elif recipe is None:
         raise StereoRiskError("train() needs a recipe unless it resumes a checkpoint")
-    out = Path(out_dir)
-    previous = out / "last.pt"
-    if resume is None and previous.exists() and not force:
-        raise StereoRiskError(f"{out} already holds a run ({previous}); continue it with 'stereorisk train --resume "
-                              f"{previous}', start over there with --force, or choose another --out")
-    if ctx.main:
-        out.mkdir(parents=True, exist_ok=True)
-
+    out = _run_folder(Path(out_dir), new_run=resume is None, force=force, main=ctx.main)
     torch.manual_seed(recipe.seed)
-    if recipe.init and state is None:
-        model, _ = model_from_checkpoint(recipe.init)
-        model.configure_head(**recipe.head_settings())
-        if recipe.features and recipe.features != model.cfg.features:
-            model = with_features(model, recipe.features)
-        _check_init_matches(model.cfg, recipe)
-    else:
-        model = build_model(recipe.preset, **recipe.head_settings(), **recipe.model_overrides())
-        if state is None:
-            model.load_pretrained_backbone()  # a new run: ImageNet weights (a resumed one has its own)
-    model.activation_checkpointing = recipe.activation_checkpointing
-    model = model.to(ctx.device).train()
-    micro = recipe.per_device_batch(ctx.world)
-    cfg = model.cfg
+    model = _network(recipe, new_run=state is None).to(ctx.device).train()
+    micro, cfg = recipe.per_device_batch(ctx.world), model.cfg
     net: torch.nn.Module = model
     if ctx.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None)
     opt, sched, amp_dtype, scaler = optimisation(model, recipe, ctx.device)
     precision = {None: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}[amp_dtype]
-    step = 0
-    if state is not None:
-        model.load_state_dict(state["model"])
-        opt.load_state_dict(state["optimizer"])
-        sched.load_state_dict(state["scheduler"])
-        if state.get("scaler"):
-            scaler.load_state_dict(state["scaler"])
-        torch.set_rng_state(state["rng"]["torch"])
-        step = int(state["step"])
+    step = _restore(state, model, opt, sched, scaler) if state is not None else 0
     end = min(recipe.steps, stop_after) if stop_after else recipe.steps
     if step >= end:  # a finished run, or --stop-after at or below the checkpoint's step
         why = "the run is complete" if step >= recipe.steps else f"--stop-after {stop_after} is not past it"
         console.print(f"nothing to train: the checkpoint is at step {step} of {recipe.steps} ({why})")
         return Path(resume) if resume is not None else out / "last.pt"
 
-    train_set, val_set = build_datasets(recipe, cfg.max_disp)
-    aug_opts = dict(crop=tuple(recipe.crop), colour=recipe.colour_aug, occlusion=recipe.occlusion_aug,
-                    occlusion_size=tuple(recipe.occlusion_size))
-    augment = Augment.zero_shot(**aug_opts, max_disp=cfg.max_disp) if recipe.zero_shot_aug else Augment(**aug_opts)
-    keyed = KeyedSamples(train_set, augment, recipe.seed)
-    sampler = ResumableSampler(keyed, ctx, recipe.seed)
+    keyed, sampler, val_set = _data(recipe, cfg.max_disp, ctx)
     per_rank = micro * recipe.grad_accum  # samples each process consumes per optimizer step
     per_epoch = len(sampler) // per_rank
     if per_epoch < 1:
-        raise StereoRiskError(f"{len(train_set)} training samples are fewer than one global batch of {recipe.batch_size}")
+        raise StereoRiskError(f"{len(keyed)} training samples are fewer than one global batch of {recipe.batch_size}")
     if ctx.main and state is None:
         console.print(f"global batch {recipe.batch_size} = {ctx.world} process(es) x {micro} per device x "
                       f"{recipe.grad_accum} accumulation step(s); peak lr {recipe.lr:g}")
 
-    writer = None
-    if ctx.main:
-        from torch.utils.tensorboard import SummaryWriter
-
-        writer = SummaryWriter(str(out / "tb"))
-
-    def payload(metrics: dict[str, float]) -> dict[str, Any]:
-        return {
-            "package_version": __version__, "step": step, "model": model.state_dict(), "config": model.cfg.to_dict(),
-            "recipe": recipe.to_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
-            "scaler": scaler.state_dict() if scaler.is_enabled() else None,
-            "rng": {"torch": torch.get_rng_state()}, "metrics": metrics, "precision": precision,
-            "date": time.strftime("%Y-%m-%d %H:%M:%S"),
-        }
+    writer = _tensorboard(out) if ctx.main else None
 
     def checkpoint(metrics: dict[str, float], periodic: bool) -> None:
-        if not ctx.main:
-            return
-        if not _weights_finite(model):  # never save (or resume from) NaN weights
-            raise TrainingDiverged(f"the weights became non-finite by step {step}")
-        if periodic:
-            save_checkpoint(out / f"ckpt_{step:07d}.pt", payload(metrics))
-        save_checkpoint(out / "last.pt", payload(metrics))
+        if ctx.main:
+            _save(out, step, periodic, model, recipe, opt, sched, scaler, metrics, precision)
 
-    progress = Progress(
-        TextColumn("[bold]train[/] step {task.completed}/{task.total}"), BarColumn(),
-        TextColumn("loss {task.fields[loss]:.3f}  EPE {task.fields[epe]:.2f}  {task.fields[ips]:.2f} it/s"),
-        TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(),
-        console=console, disable=not ctx.main,
-    )
+    progress = _progress_bar(console, ctx.main)
     metrics: dict[str, float] = dict(state.get("metrics", {})) if state else {}
     t_last, steps_since = time.perf_counter(), 0
     try:
         with progress:
             task = progress.add_task("train", total=end, completed=step, loss=float("nan"), epe=float("nan"), ips=0.0)
-            while step < end:
-                epoch, within = divmod(step, per_epoch)
-                sampler.set_epoch(epoch)
-                sampler.start = within * per_rank
-                loader = DataLoader(keyed, batch_size=micro, sampler=sampler, drop_last=True,
-                                    num_workers=recipe.workers, persistent_workers=False)
-                batches = iter(loader)
-                while True:
-                    group = list(itertools.islice(batches, recipe.grad_accum))
-                    if len(group) < recipe.grad_accum:  # the epoch's remainder: never a partial step
-                        break
-                    model.configure_head(head="expectation" if step < recipe.expectation_warmup else recipe.head)
-                    terms = _optimisation_step(net, model, group, recipe, ctx.device, amp_dtype, opt, scaler, sched)
-                    step += 1
-                    steps_since += 1
-                    now = time.perf_counter()
-                    ips = steps_since / max(now - t_last, 1e-9)
-                    progress.update(task, completed=step, loss=terms["loss"], epe=terms["epe"], ips=ips)
-                    if writer is not None and (step % recipe.log_every == 0 or step == end):
-                        _log_step(writer, console, step, recipe, terms, sched.get_last_lr()[0],
-                                  ips * recipe.batch_size, ips)
-                        t_last, steps_since = now, 0
-                    if (step % recipe.val_every == 0 or step == end) and ctx.main and len(val_set):
-                        metrics = {f"val_{k}": v for k, v in validate(model, val_set, ctx.device, cfg.max_disp).items()}
-                        metrics["step"] = step
-                        for k, v in metrics.items():  # val/epe, val/bad3, and per scene kind where mixed
-                            if k.startswith("val_"):
-                                writer.add_scalar("val/" + k[4:], v, step)
-                        kinds = "".join(f", {k[8:]} {v:.3f}" for k, v in metrics.items() if k.startswith("val_epe_"))
-                        console.log(f"validation at step {step}: EPE {metrics['val_epe']:.3f} px{kinds}, "
-                                    f"bad-3 {metrics['val_bad3']:.2f} %")
-                    if step % recipe.ckpt_every == 0 and step != end:
-                        checkpoint(metrics, periodic=True)
-                    if step >= end:
-                        break
+            for group in _step_batches(keyed, sampler, recipe, micro, per_rank, per_epoch, step):
+                model.configure_head(head="expectation" if step < recipe.expectation_warmup else recipe.head)
+                terms = _optimisation_step(net, model, group, recipe, ctx.device, amp_dtype, opt, scaler, sched)
+                step += 1
+                steps_since += 1
+                now = time.perf_counter()
+                ips = steps_since / max(now - t_last, 1e-9)
+                progress.update(task, completed=step, loss=terms["loss"], epe=terms["epe"], ips=ips)
+                if writer is not None and (step % recipe.log_every == 0 or step == end):
+                    _log_step(writer, console, step, recipe, terms, sched.get_last_lr()[0], ips * recipe.batch_size, ips)
+                    t_last, steps_since = now, 0
+                if (step % recipe.val_every == 0 or step == end) and ctx.main and len(val_set):
+                    metrics = _validation(model, val_set, ctx.device, cfg.max_disp, step, writer, console)
+                if step % recipe.ckpt_every == 0 and step != end:
+                    checkpoint(metrics, periodic=True)
+                if step >= end:
+                    break
         if ctx.world > 1:  # prove the ranks agree: every rank's checksum lands in the final checkpoint
-            sums: list[str | None] = [None] * ctx.world
-            dist.all_gather_object(sums, parameter_checksum(model))
-            metrics["rank_checksums"] = sums
+            metrics["rank_checksums"] = _rank_checksums(model, ctx.world)
         checkpoint(metrics, periodic=step % recipe.ckpt_every == 0)
         if ctx.world > 1:
             # Tear down together: a rank that destroys its gloo pairs while rank 0 is still writing
@@ -427,3 +339,143 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
         if ctx.world > 1 and dist.is_initialized():
             dist.destroy_process_group()
     return out / "last.pt"
+
+
+def _step_batches(keyed, sampler, recipe: Recipe, micro: int, per_rank: int, per_epoch: int, step: int):
+    """The micro-batch groups of the optimizer steps from ``step`` on, one group per step, epoch
+    after epoch in the resumable sampler's order (an epoch's remainder makes no partial step)."""
+    while True:
+        epoch, within = divmod(step, per_epoch)
+        sampler.set_epoch(epoch)
+        sampler.start = within * per_rank
+        batches = iter(DataLoader(keyed, batch_size=micro, sampler=sampler, drop_last=True,
+                                  num_workers=recipe.workers, persistent_workers=False))
+        while True:
+            group = list(itertools.islice(batches, recipe.grad_accum))
+            if len(group) < recipe.grad_accum:
+                break
+            yield group
+            step += 1
+
+
+def _save(out: Path, step: int, periodic: bool, model, recipe: Recipe, opt, sched, scaler, metrics: dict[str, float],
+          precision: str) -> None:
+    """``last.pt`` (and with ``periodic`` ``ckpt_STEP.pt``): everything a resumed run needs; never
+    non-finite weights (:class:`TrainingDiverged`)."""
+    if not _weights_finite(model):  # never save (or resume from) NaN weights
+        raise TrainingDiverged(f"the weights became non-finite by step {step}")
+    payload = {
+        "package_version": __version__, "step": step, "model": model.state_dict(), "config": model.cfg.to_dict(),
+        "recipe": recipe.to_dict(), "optimizer": opt.state_dict(), "scheduler": sched.state_dict(),
+        "scaler": scaler.state_dict() if scaler.is_enabled() else None,
+        "rng": {"torch": torch.get_rng_state()}, "metrics": metrics, "precision": precision,
+        "date": time.strftime("%Y-%m-%d %H:%M:%S"),
+    }
+    if periodic:
+        save_checkpoint(out / f"ckpt_{step:07d}.pt", payload)
+    save_checkpoint(out / "last.pt", payload)
+
+
+def _progress_bar(console, main: bool):
+    """The training bar: step, loss, EPE and iterations per second (rank 0 only)."""
+    from rich.progress import BarColumn, Progress, TextColumn, TimeElapsedColumn, TimeRemainingColumn
+
+    return Progress(TextColumn("[bold]train[/] step {task.completed}/{task.total}"), BarColumn(),
+                    TextColumn("loss {task.fields[loss]:.3f}  EPE {task.fields[epe]:.2f}  {task.fields[ips]:.2f} it/s"),
+                    TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=console, disable=not main)
+
+
+def _resumed(resume: str | Path, amp: str | None) -> tuple[dict[str, Any], Recipe]:
+    """A checkpoint to continue and its recipe, with the precision it continues in (``amp``, else
+    the one it recorded: see :func:`train`)."""
+    state = load_checkpoint(resume)
+    missing = [k for k in ("optimizer", "scheduler", "rng", "recipe", "step") if k not in state]
+    if missing:
+        raise StereoRiskError(f"{resume} holds weights only (no {', '.join(missing)}): it cannot be resumed; start a "
+                              f"new run from its weights with --init {resume}")
+    try:
+        recipe = Recipe.from_dict(state["recipe"])
+    except (TypeError, ValueError) as exc:
+        raise StereoRiskError(f"{resume}: its recipe is not valid ({str(exc).splitlines()[0]})") from None
+    if amp is None and recipe.amp == "auto" and state.get("precision") in PRECISION_AMP:
+        amp = PRECISION_AMP[state["precision"]]
+    return state, dataclasses.replace(recipe, amp=amp) if amp is not None else recipe
+
+
+def _network(recipe: Recipe, new_run: bool):
+    """The run's network: ``recipe.init``'s weights (with other features grafted where the recipe
+    names them), else a new one with the ImageNet backbone's weights (a resumed run loads its own)."""
+    if recipe.init and new_run:
+        model, _ = model_from_checkpoint(recipe.init)
+        model.configure_head(**recipe.head_settings())
+        if recipe.features and recipe.features != model.cfg.features:
+            model = with_features(model, recipe.features)
+        _check_init_matches(model.cfg, recipe)
+    else:
+        model = build_model(recipe.preset, **recipe.head_settings(), **recipe.model_overrides())
+        if new_run:
+            model.load_pretrained_backbone()
+    model.activation_checkpointing = recipe.activation_checkpointing
+    return model
+
+
+def _restore(state: dict[str, Any], model, opt, sched, scaler) -> int:
+    """Load a resumed run's weights, optimizer, schedule, loss scaler and RNG; returns its step."""
+    model.load_state_dict(state["model"])
+    opt.load_state_dict(state["optimizer"])
+    sched.load_state_dict(state["scheduler"])
+    if state.get("scaler"):
+        scaler.load_state_dict(state["scaler"])
+    torch.set_rng_state(state["rng"]["torch"])
+    return int(state["step"])
+
+
+def _run_folder(out: Path, new_run: bool, force: bool, main: bool) -> Path:
+    """The run's folder (made by rank 0); a new run never replaces another's ``last.pt`` without ``force``."""
+    previous = out / "last.pt"
+    if new_run and previous.exists() and not force:
+        raise StereoRiskError(f"{out} already holds a run ({previous}); continue it with 'stereorisk train --resume "
+                              f"{previous}', start over there with --force, or choose another --out")
+    if main:
+        out.mkdir(parents=True, exist_ok=True)
+    return out
+
+
+def _tensorboard(out: Path):
+    """The run's TensorBoard writer (``OUT/tb``)."""
+    from torch.utils.tensorboard import SummaryWriter
+
+    return SummaryWriter(str(out / "tb"))
+
+
+def _data(recipe: Recipe, max_disp: float, ctx: DistContext):
+    """``(keyed training samples, their resumable sampler, the validation set)`` of a recipe."""
+    train_set, val_set = build_datasets(recipe, max_disp)
+    keyed = KeyedSamples(train_set, _augment(recipe, max_disp), recipe.seed)
+    return keyed, ResumableSampler(keyed, ctx, recipe.seed), val_set
+
+
+def _augment(recipe: Recipe, max_disp: float) -> Augment:
+    """The recipe's augmentation (zero-shot: the photometric and geometric set, else crop, colour, occlusion)."""
+    opts = dict(crop=tuple(recipe.crop), colour=recipe.colour_aug, occlusion=recipe.occlusion_aug,
+                occlusion_size=tuple(recipe.occlusion_size))
+    return Augment.zero_shot(**opts, max_disp=max_disp) if recipe.zero_shot_aug else Augment(**opts)
+
+
+def _validation(model, val_set, device, max_disp: float, step: int, writer, console) -> dict[str, float]:
+    """Validate, log to TensorBoard (val/epe, val/bad3, per scene kind where mixed) and the console."""
+    metrics: dict[str, float] = {f"val_{k}": v for k, v in validate(model, val_set, device, max_disp).items()}
+    metrics["step"] = step
+    for k, v in metrics.items():
+        if k.startswith("val_"):
+            writer.add_scalar("val/" + k[4:], v, step)
+    kinds = "".join(f", {k[8:]} {v:.3f}" for k, v in metrics.items() if k.startswith("val_epe_"))
+    console.log(f"validation at step {step}: EPE {metrics['val_epe']:.3f} px{kinds}, bad-3 {metrics['val_bad3']:.2f} %")
+    return metrics
+
+
+def _rank_checksums(model, world: int) -> list[str | None]:
+    """Every rank's parameter checksum (they must agree)."""
+    sums: list[str | None] = [None] * world
+    dist.all_gather_object(sums, parameter_checksum(model))
+    return sums
