@@ -20,7 +20,7 @@ from .common import number_in, parse_formats, renamed
 REQUIRED = inspect.Parameter.empty
 
 PARAMETERS = (  # (parameter, annotation, default), in --help order; each is the InferRequest field of its name
-    ("left", Annotated[str, typer.Argument(help="Left image, a folder of left images, a quoted glob such as 'seq/left/*.png', or a video (.mp4, .avi, .mov, .mkv).")], REQUIRED),
+    ("left", Annotated[str, typer.Argument(help="Left image, a folder of left images, a quoted glob such as 'seq/left/*.png', a video (.mp4, .avi, .mov, .mkv), or a ROS 2 bag folder (with --left-topic and --right-topic).")], REQUIRED),
     ("right", Annotated[Optional[str], typer.Argument(help="Right image / folder / glob (paired with the left by file name; globs by relative path) or video; none with --sbs.")], None),
     ("model", ModelOption, None),
     ("out", Annotated[str, typer.Option("--out", "-o", help="Output folder (with --ray also a URI: s3://, gs://, file://).")], "disparity"),
@@ -42,6 +42,11 @@ PARAMETERS = (  # (parameter, annotation, default), in --help order; each is the
     ("old_max_disp", Annotated[Optional[str], typer.Option("--max-disp", hidden=True, callback=renamed("--max-disp", "--sgbm-range", "SGBM's search range"))], None),
     ("no_check", Annotated[bool, typer.Option("--no-check", metavar=FLAG, help="Skip the checks run on the first pair (swapped views, rows not rectified, disparities beyond the model's range, gray input, identical views), which warn with the fix.")], False),
     ("force", Annotated[bool, typer.Option("--force", metavar=FLAG, help="Overwrite existing output files.")], False),
+    ("left_topic", Annotated[Optional[str], typer.Option("--left-topic", help="A ROS 2 bag's left image topic (sensor_msgs/Image or CompressedImage), e.g. /left/image_rect.")], None),
+    ("right_topic", Annotated[Optional[str], typer.Option("--right-topic", help="A bag's right image topic; frames are paired with the left ones by header stamp.")], None),
+    ("left_info", Annotated[Optional[str], typer.Option("--left-info", help="A bag's left CameraInfo topic, for depth and ply (default: .../camera_info beside the image topic, where the bag has it).")], None),
+    ("right_info", Annotated[Optional[str], typer.Option("--right-info", help="A bag's right CameraInfo topic (default: beside the right image topic).")], None),
+    ("stamp_tolerance", Annotated[float, typer.Option("--stamp-tolerance", callback=number_in(0.0, 1.0), help="A bag: the largest stamp difference (s) between a left and a right frame of one pair; frames farther apart are dropped and counted.")], 0.005),
     ("ray", Annotated[Optional[str], typer.Option("--ray", metavar="[ADDRESS]", help="Run on Ray Data (the ray extra of the install): an actor pool of models over the pairs, the same files as a local run. ADDRESS: local (a Ray instance on this machine; the default of a bare --ray), auto (the cluster this machine belongs to) or ray://HOST:10001. LEFT, RIGHT and --out may then be URIs (s3://, gs://, file://).")], None),
     ("ray_actors", Annotated[Optional[int], typer.Option("--ray-actors", min=1, max=4096, help="--ray: actors in the pool (default: one per GPU, else the cluster's CPUs / --ray-cpus-per-actor).")], None),
     ("ray_cpus_per_actor", Annotated[float, typer.Option("--ray-cpus-per-actor", min=0.1, max=1024, help="--ray on CPUs: CPUs each actor holds (its runtime's threads).")], 1.0),
@@ -96,9 +101,10 @@ def infer(request: Any = None, options: Any = None) -> None:
     """
     from stereorisk.infer.run import run_infer
     from stereorisk.pairs import is_video
+    from stereorisk.pairs.rosbag import is_bag
 
     request = replace(request, options=options)
-    if request.right is None and not request.sbs and not is_video(request.left):  # a usage error, like any missing argument
+    if request.right is None and not (request.sbs or is_video(request.left) or is_bag(request.left)):  # a usage error
         raise typer.BadParameter("missing: pass the right image, folder or glob (or --sbs for a side-by-side video)",
                                  param_hint="RIGHT")
     with ConsoleReporter("infer --ray" if request.ray is not None else "infer") as reporter:

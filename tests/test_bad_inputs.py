@@ -413,6 +413,21 @@ def test_names_with_control_characters_print_escaped(tmp_path: Path) -> None:
         assert "\\x1b" in both, both  # the name is still shown, escaped
 
 
+def test_a_written_name_with_newlines_cannot_forge_output_lines(tmp_path: Path) -> None:
+    """Issue 53, class 10: a successful run prints the files it wrote; a name holding newlines
+    ('a', 'error: nothing', 'wrote FAKE') prints as one escaped line, never as lines of its own."""
+    rng = np.random.default_rng(2)
+    name = "a\nerror: nothing\nwrote FAKE"
+    fixtures.shifted_pair(tmp_path / f"{name}_l.png", tmp_path / f"{name}_r.png", rng, 48, 64, 2)
+    r = subprocess.run([str(EXE), "infer", f"{name}_l.png", f"{name}_r.png", "--model", "sgbm", "--out", "o", "--format",
+                        "png16"], capture_output=True, text=True, cwd=tmp_path)  # relative: short lines
+    lines = (r.stdout + r.stderr).splitlines()
+    assert r.returncode == 0, lines
+    assert not any(line.startswith(("error: nothing", "wrote FAKE")) for line in lines), lines
+    assert any(line.startswith("wrote ") and "\\nerror: nothing\\nwrote FAKE_l_disp.png" in line for line in lines), lines
+    assert (tmp_path / "o" / f"{name}_l_disp.png").exists()  # the file itself keeps its name
+
+
 def test_a_dangling_symlink_at_an_output_is_named_as_such(tmp_path: Path) -> None:
     from stereorisk.io import atomic_path
 

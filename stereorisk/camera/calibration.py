@@ -324,6 +324,13 @@ def read_ros_pair(left: Path, right: Path) -> StereoCalibration:
     matrix (``P[0,3] = 0``), the baseline from the right one's ``P[0,3] = -f B``, doffs from the
     two ``P[0,2]`` (``cx_right - cx_left``)."""
     (pl, size_l), (pr, size_r) = _ros_projection(left), _ros_projection(right)
+    return ros_pair_calibration(pl, size_l, pr, size_r, str(left), str(right))
+
+
+def ros_pair_calibration(pl: np.ndarray, size_l, pr: np.ndarray, size_r, left: str, right: str) -> StereoCalibration:
+    """A rectified pair's calibration from its two ROS ``CameraInfo`` projection matrices (3x4 px)
+    and image sizes ``(width, height)``, as files (:func:`read_ros_pair`) or a bag's topics name them
+    (``left``, ``right``); the same checks either way."""
     if pl[0, 3] != 0:
         raise CalibrationError(f"{left}: P[0,3] = {pl[0, 3]:g}, not the left camera's (0); pass left.yaml,right.yaml in that order")
     if size_l != size_r:

@@ -14,13 +14,14 @@ from typing import Callable
 
 import numpy as np
 
-from stereorisk.camera.calibration import StereoCalibration, read_calibration
+from stereorisk.camera.calibration import StereoCalibration, read_calibration, ros_pair_calibration
 from stereorisk.camera.rig import Rectifier
 from stereorisk.camera.rigfiles import read_rig
 from stereorisk.errors import StereoRiskError
 from stereorisk.infer.outputs import FORMATS, GEOMETRY_FORMATS, check_targets, output_paths
 from stereorisk.infer.ray.common import is_uri, require_ray
 from stereorisk.pairs import Pair, PairError, declared_pair_size, find_pairs, frame_size, is_video, video_pairs
+from stereorisk.pairs.rosbag import DEFAULT_TOLERANCE_S, BagPairs, bag_pairs, is_bag
 from stereorisk.runtime.options import PredictorOptions
 
 FRAME_NOTE = "RECTIFIED.txt"  # beside --rectify's maps: which frame they are in
@@ -66,6 +67,11 @@ class InferRequest:
     ray_actors: int | None = None
     ray_cpus_per_actor: float = 1.0
     resume: bool = False
+    left_topic: str | None = None
+    right_topic: str | None = None
+    left_info: str | None = None
+    right_info: str | None = None
+    stamp_tolerance: float = DEFAULT_TOLERANCE_S
 
     @property
     def wants_interval(self) -> bool:
@@ -95,8 +101,9 @@ class InferPlan:
     source_fps: float = 10.0
     remote: list[tuple[str, str, str]] | None = None
     calibration: StereoCalibration | None = None
-    calib_file: Path | None = None
+    calib_file: Path | str | None = None
     rectifier: Rectifier | None = None
+    bag: BagPairs | None = None
 
     @property
     def frame_note(self) -> Path:
@@ -107,12 +114,13 @@ def plan_infer(req: InferRequest) -> InferPlan:
     """Check ``req`` and find its pairs, reading only headers and calibration files (seconds, no
     model, nothing written). Raises a ``StereoRiskError`` subclass on the first problem."""
     _check_options(req)
-    pairs, load, fps, remote = _find(req)
+    bag = _bag(req) if is_bag(req.left) else None
+    pairs, load, fps, remote = (bag.pairs, bag.load, bag.fps, None) if bag is not None else _find(req)
     out_dir = Path(req.out) if not is_uri(req.out) else None
     targets = {p: output_paths(p, out_dir or Path("."), req.formats) for p in pairs}
     if not any(is_uri(x) for x in (req.left, req.right, req.out) if x is not None):
         check_targets(pairs, targets, req.force or req.ray is not None)  # --ray: its manifest decides
-    plan = InferPlan(req, pairs, targets, out_dir, load, fps, remote)
+    plan = InferPlan(req, pairs, targets, out_dir, load, fps, remote, bag=bag)
     _geometry(plan)
     if load is None and remote is None:  # image files: their headers, before the model loads
         _check_declared_sizes(plan)
@@ -128,6 +136,18 @@ def plan_infer(req: InferRequest) -> InferPlan:
 
 def _check_options(req: InferRequest) -> None:
     """The combinations of flags refused whatever the inputs hold."""
+    topics = [f for f, v in (("--left-topic", req.left_topic), ("--right-topic", req.right_topic),
+                             ("--left-info", req.left_info), ("--right-info", req.right_info)) if v is not None]
+    if is_bag(req.left):
+        if req.left_topic is None or req.right_topic is None:
+            raise InferUsageError(f"{req.left} is a ROS 2 bag: name its image topics with --left-topic and --right-topic")
+        if req.right is not None or req.sbs:
+            raise InferUsageError("a bag holds both views: pass it alone as LEFT, with --left-topic and --right-topic")
+        if req.ray is not None:
+            raise InferUsageError("--ray reads image files and videos; run a bag without --ray")
+    elif topics:
+        raise InferUsageError(f"{', '.join(topics)} name a ROS 2 bag's topics; LEFT {req.left} is not a bag (a folder with "
+                              "metadata.yaml)")
     bad = [f for f in req.formats if f not in FORMATS]
     if bad or not req.formats:
         raise InferUsageError(f"--format: choose from {', '.join(FORMATS)}, got {', '.join(bad) or 'nothing'}")
@@ -154,7 +174,7 @@ def _check_options(req: InferRequest) -> None:
             raise InferUsageError(f"--rectify {req.rectify} gives the rectified views' calibration too; drop --calib "
                                   f"{req.calib}")
     geometry = [f for f in req.formats if f in GEOMETRY_FORMATS]
-    if geometry and req.calib is None and req.rectify is None:
+    if geometry and req.calib is None and req.rectify is None and not is_bag(req.left):
         raise InferUsageError(f"--format {','.join(geometry)} needs the pair's calibration: pass --calib FILE")
     if req.calib is not None and not geometry:
         raise InferUsageError("--calib is used by --format depth and ply; add one of them")
@@ -200,6 +220,12 @@ def _find(req: InferRequest) -> tuple[list[Pair], Callable | None, float, list |
     return pairs, None, 10.0, None
 
 
+def _bag(req: InferRequest) -> BagPairs:
+    """A bag's pairs by stamp (:func:`~stereorisk.pairs.rosbag.bag_pairs`)."""
+    return bag_pairs(req.left, req.left_topic, req.right_topic, tolerance_s=req.stamp_tolerance,
+                     left_info=req.left_info, right_info=req.right_info)
+
+
 def _geometry(plan: InferPlan) -> None:
     """The rectifier (at the first pair's size: a ZED file holds one calibration per resolution)
     and the calibration that depth and point clouds use (a rig's rectified P1/P2 with --rectify)."""
@@ -211,6 +237,15 @@ def _geometry(plan: InferPlan) -> None:
             plan.calibration, plan.calib_file = plan.rectifier.rig.rectified(str(req.rectify)), req.rectify
     elif req.calib is not None:
         plan.calibration, plan.calib_file = read_calibration(req.calib), req.calib
+    elif wants_geometry and plan.bag is not None:  # the bag's own CameraInfo topics
+        left, right = plan.bag.left_info, plan.bag.right_info
+        if left is None or right is None:
+            raise InferUsageError(f"--format {','.join(f for f in req.formats if f in GEOMETRY_FORMATS)}: {req.left} has "
+                                  "no CameraInfo beside its image topics; name them with --left-info and --right-info "
+                                  "or pass --calib FILE")
+        with np.errstate(all="ignore"):  # a zero focal length: refused as non-finite, in one line
+            plan.calibration = ros_pair_calibration(left.P, left.size, right.P, right.size, left.topic, right.topic)
+        plan.calib_file = f"{left.topic},{right.topic}"
 
 
 def _check_declared_sizes(plan: InferPlan) -> None:
@@ -231,6 +266,8 @@ def _check_declared_sizes(plan: InferPlan) -> None:
 def first_size(plan: InferPlan) -> tuple[int, int]:
     """``(width, height)`` px of the plan's first pair, from its headers (a video's: one view's)."""
     pair = plan.pairs[0]
+    if plan.bag is not None:
+        return plan.bag.size
     if plan.load is not None:
         w, h = frame_size(pair.left)
         return (w // 2, h) if plan.request.sbs else (w, h)

@@ -46,6 +46,9 @@ def run_infer(req: InferRequest, reporter: Reporter | None = None) -> InferRepor
         reporter.info(f"calibration {plan.calib_file}: f {c.f:.1f} px, baseline {c.baseline:.4f} m, doffs {c.doffs:.2f} "
                       f"px, principal point ({c.cx:.1f}, {c.cy:.1f})"
                       + (f", for {c.size[0]}x{c.size[1]} images" if c.size else ""))
+    if plan.bag is not None:
+        reporter.info(f"{req.left}: {plan.bag.describe()} ({req.left_topic}, {req.right_topic}; stamps within "
+                      f"{req.stamp_tolerance * 1000:g} ms)")
     if plan.out_dir is not None:
         plan.out_dir = make_out_dir(plan.out_dir)
     predictor = open_model(req, reporter)
@@ -172,7 +175,8 @@ def _first_pair_warnings(plan: InferPlan, predictor: StereoModel) -> list[str]:
         else:
             w, h = first_size(plan)
             fits(*scaled_size(h, w, req.scale))
-            left, right = first_frame(pair.left, None if req.sbs else pair.right, req.sbs)
+            left, right = (plan.bag.first() if plan.bag is not None
+                           else first_frame(pair.left, None if req.sbs else pair.right, req.sbs))
     except StereoRiskError:
         return []  # the run itself says what is wrong with the pair, in one line
     if plan.rectifier is not None:

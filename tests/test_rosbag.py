@@ -1,0 +1,186 @@
+"""ROS 2 bags in (issue 55, point 1): bags written here with ``rosbags`` (both storages, mono and
+colour, a compressed topic, a dropped frame, a pair out of tolerance) give the maps ``infer`` makes
+from the same frames as PNG files, byte for byte; depth comes from the bag's CameraInfo; hostile
+bags are one line, nothing written."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+
+rosbags = pytest.importorskip("rosbags")
+
+from rosbags.rosbag2 import StoragePlugin, Writer  # noqa: E402
+from rosbags.typesys import Stores, get_typestore  # noqa: E402
+
+from stereorisk.io import read_pfm  # noqa: E402
+
+EXE = Path(sys.executable).with_name("stereorisk")
+TS = get_typestore(Stores.ROS2_HUMBLE)
+Image, CompressedImage, CameraInfo = (TS.types[f"sensor_msgs/msg/{n}"] for n in ("Image", "CompressedImage", "CameraInfo"))
+Header, Time = TS.types["std_msgs/msg/Header"], TS.types["builtin_interfaces/msg/Time"]
+RoI = TS.types["sensor_msgs/msg/RegionOfInterest"]
+T0 = 1_700_000_000 * 10**9
+H, W, F, B = 48, 96, 60.0, 0.12  # px, px, px, m
+
+
+def _frames(n: int, seed: int = 0) -> list[tuple[np.ndarray, np.ndarray]]:
+    """``n`` textured RGB pairs, the right view shifted by 3 px (a fronto-parallel scene)."""
+    rng = np.random.default_rng(seed)
+    out = []
+    for _ in range(n):
+        base = cv2.resize((rng.random((H // 4, (W + 8) // 4, 3)) * 255).astype(np.uint8), (W + 8, H),
+                          interpolation=cv2.INTER_CUBIC)
+        out.append((np.ascontiguousarray(base[:, 8:]), np.ascontiguousarray(base[:, 5:W + 5])))
+    return out
+
+
+def _header(t: int, frame: str = "cam_left"):
+    return Header(Time(t // 10**9, t % 10**9), frame)
+
+
+def _image(img: np.ndarray, t: int, encoding: str):
+    if encoding == "mono8":
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY)
+    elif encoding == "bgr8":
+        img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+    channels = 1 if img.ndim == 2 else 3
+    return Image(_header(t), H, W, encoding, 0, W * channels, img.reshape(-1).copy())
+
+
+def _compressed(img: np.ndarray, t: int):
+    ok, png = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    return CompressedImage(_header(t), "png", np.frombuffer(png.tobytes(), np.uint8).copy())
+
+
+def _info(t: int, tx: float):
+    p = np.array([F, 0, W / 2, tx, 0, F, H / 2, 0, 0, 0, 1, 0], np.float64)
+    return CameraInfo(_header(t), H, W, "plumb_bob", np.zeros(5), np.eye(3).ravel() * F, np.eye(3).ravel(), p, 0, 0,
+                      RoI(0, 0, 0, 0, False))
+
+
+def write_bag(path: Path, frames, *, storage=StoragePlugin.SQLITE3, left="rgb8", right="rgb8",
+              right_offsets_ns=None, skip_right=(), info: bool = True, messages=None) -> Path:
+    """A rosbag2 with /left/image_rect and /right/image_rect (``left``/``right``: an encoding, or
+    ``compressed``), CameraInfo beside them, one pair per 100 ms; ``right_offsets_ns`` shifts the
+    right stamps, ``skip_right`` drops right frames; ``messages`` replaces the left image messages."""
+    with Writer(path, version=9, storage_plugin=storage) as w:
+        conns = {}
+        for side, enc in (("left", left), ("right", right)):
+            kind = CompressedImage if enc == "compressed" else Image
+            conns[side] = w.add_connection(f"/{side}/image_rect", kind.__msgtype__, typestore=TS)
+            if info:
+                conns[side + "_info"] = w.add_connection(f"/{side}/camera_info", CameraInfo.__msgtype__, typestore=TS)
+        for i, (lf, rf) in enumerate(frames):
+            t = T0 + i * 100_000_000
+            for side, img, enc in (("left", lf, left), ("right", rf, right)):
+                if side == "right" and i in skip_right:
+                    continue
+                st = t + (right_offsets_ns or {}).get(i, 0) if side == "right" else t
+                msg = (messages[i] if messages is not None and side == "left" else
+                       _compressed(img, st) if enc == "compressed" else _image(img, st, enc))
+                w.write(conns[side], st, TS.serialize_cdr(msg, msg.__msgtype__))
+                if info:
+                    m = _info(st, 0.0 if side == "left" else -F * B)
+                    w.write(conns[side + "_info"], st, TS.serialize_cdr(m, CameraInfo.__msgtype__))
+    return path
+
+
+def _run(*args, cwd: Path) -> subprocess.CompletedProcess:
+    return subprocess.run([str(EXE), *map(str, args)], capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def _as_pngs(frames, folder: Path, mono: bool = False) -> None:
+    """``frames`` (``(index, (left, right))``) as PNG folders L/ and R/, named by the left stamps."""
+    for side in ("L", "R"):
+        (folder / side).mkdir(parents=True)
+    for i, (lf, rf) in frames:
+        for side, img in (("L", lf), ("R", rf)):
+            img = cv2.cvtColor(img, cv2.COLOR_RGB2GRAY) if mono else cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
+            cv2.imwrite(str(folder / side / f"{T0 + i * 100_000_000:019d}.png"), img)
+
+
+@pytest.mark.parametrize("storage, left, right", [(StoragePlugin.SQLITE3, "rgb8", "compressed"),
+                                                  (StoragePlugin.MCAP, "mono8", "mono8"),
+                                                  (StoragePlugin.MCAP, "bgr8", "rgb8")])
+def test_a_bag_gives_the_maps_of_the_same_frames_as_files(tmp_path: Path, storage, left, right) -> None:
+    frames = _frames(5)
+    # right frame 2 missing (a dropped frame), right frame 3 stamped 40 ms late (out of the 5 ms tolerance)
+    write_bag(tmp_path / "bag", frames, storage=storage, left=left, right=right, skip_right=(2,),
+              right_offsets_ns={3: 40_000_000, 1: 2_000_000})
+    r = _run("infer", "bag", "--left-topic", "/left/image_rect", "--right-topic", "/right/image_rect", "--model", "sgbm",
+             "--sgbm-range", "16", "--format", "pfm", "--out", "from_bag", cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    said = " ".join(r.stdout.split())  # rich wraps long lines at the terminal's width
+    assert "3 pairs made; dropped 2 left frames without a right frame within the tolerance, 1 right frames without a " \
+           "left frame" in said, r.stdout
+    kept = [(i, f) for i, f in enumerate(frames) if i in (0, 1, 4)]  # named by their left stamps, as the bag's outputs
+    _as_pngs(kept, tmp_path / "png", mono=left == "mono8")
+    r2 = _run("infer", "png/L", "png/R", "--model", "sgbm", "--sgbm-range", "16", "--format", "pfm", "--out", "from_png",
+              cwd=tmp_path)
+    assert r2.returncode == 0, r2.stderr
+    made = sorted(p.name for p in (tmp_path / "from_bag").iterdir())
+    assert made == sorted(p.name for p in (tmp_path / "from_png").iterdir()) and len(made) == 3
+    for name in made:  # bit-identical maps
+        assert (tmp_path / "from_bag" / name).read_bytes() == (tmp_path / "from_png" / name).read_bytes(), name
+
+
+def test_depth_comes_from_the_bags_camera_info(tmp_path: Path) -> None:
+    write_bag(tmp_path / "bag", _frames(2), storage=StoragePlugin.MCAP)
+    r = _run("infer", "bag", "--left-topic", "/left/image_rect", "--right-topic", "/right/image_rect", "--model", "sgbm",
+             "--sgbm-range", "16", "--format", "pfm,depth", "--out", "o", cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert f"f {F:.1f} px, baseline {B:.4f} m" in " ".join(r.stdout.split()), r.stdout
+    stem = f"{T0:019d}"
+    disp, depth = read_pfm(tmp_path / "o" / f"{stem}_disp.pfm"), read_pfm(tmp_path / "o" / f"{stem}_depth.pfm")
+    valid = disp > 0
+    assert valid.mean() > 0.5
+    np.testing.assert_allclose(depth[valid], F * B / disp[valid], rtol=1e-5)
+
+
+def _hostile(kind: str):
+    img = np.zeros((H, W, 3), np.uint8)
+    if kind == "step":  # step * height beyond the data
+        return Image(_header(T0), H, W, "rgb8", 0, W * 3 * 4, img.reshape(-1).copy())
+    if kind == "huge":
+        return Image(_header(T0), 100_000, 100_000, "rgb8", 0, 300_000, img.reshape(-1).copy())
+    return Image(_header(T0), H, W, "yuv422_weird", 0, W * 3, img.reshape(-1).copy())
+
+
+@pytest.mark.parametrize("kind, words", [("step", "step"), ("huge", "100000x100000"), ("encoding", "encoding"),
+                                         ("truncated", "bag"), ("topic", "no topic /nope")])
+def test_a_hostile_bag_is_one_line_and_nothing_is_written(tmp_path: Path, kind: str, words: str) -> None:
+    frames = _frames(1)
+    messages = [_hostile(kind)] if kind in ("step", "huge", "encoding") else None
+    write_bag(tmp_path / "bag", frames, storage=StoragePlugin.MCAP, messages=messages, info=False)
+    if kind == "truncated":
+        data = next((tmp_path / "bag").glob("*.mcap"))
+        data.write_bytes(data.read_bytes()[: data.stat().st_size // 3])
+    topic = "/nope" if kind == "topic" else "/left/image_rect"
+    r = _run("infer", "bag", "--left-topic", topic, "--right-topic", "/right/image_rect", "--model", "sgbm",
+             "--out", "o", cwd=tmp_path)
+    err = r.stderr.strip().splitlines()
+    assert r.returncode == 1 and len(err) == 1 and words in err[0] and "Traceback" not in r.stderr, r.stdout + r.stderr
+    assert not (tmp_path / "o").exists()
+
+
+def test_topics_without_a_bag_and_a_bag_without_topics_are_refused(tmp_path: Path) -> None:
+    write_bag(tmp_path / "bag", _frames(1))
+    r = _run("infer", "bag", "--model", "sgbm", cwd=tmp_path)
+    assert r.returncode == 1 and "--left-topic and --right-topic" in r.stderr, r.stderr
+    (tmp_path / "l.png").write_bytes(b"")
+    r = _run("infer", "l.png", "l.png", "--left-topic", "/a", "--model", "sgbm", cwd=tmp_path)
+    assert r.returncode == 1 and "not a bag" in r.stderr, r.stderr
+
+
+def test_doctor_checks_a_bags_first_pair(tmp_path: Path) -> None:
+    write_bag(tmp_path / "bag", _frames(2))
+    r = _run("doctor", "bag", "--left-topic", "/left/image_rect", "--right-topic", "/right/image_rect", cwd=tmp_path)
+    said = " ".join(r.stdout.split())
+    assert "2 pairs made; no frame dropped; checking the first pair" in said and "Traceback" not in r.stderr, r.stdout + r.stderr
+    assert "size" in said and r.returncode in (0, 1)  # the checks ran (a 48x96 random scene may be unmatchable)
