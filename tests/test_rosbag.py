@@ -184,3 +184,90 @@ def test_doctor_checks_a_bags_first_pair(tmp_path: Path) -> None:
     said = " ".join(r.stdout.split())
     assert "2 pairs made; no frame dropped; checking the first pair" in said and "Traceback" not in r.stderr, r.stdout + r.stderr
     assert "size" in said and r.returncode in (0, 1)  # the checks ran (a 48x96 random scene may be unmatchable)
+
+
+def test_bag_out_holds_each_pairs_results_stamped_as_its_frames(tmp_path: Path) -> None:
+    """--bag-out read back with rosbags: the topics' types, stamps, frame ids and encodings; the
+    disparity equals the PFM the run wrote, depth is f B / d from the bag's CameraInfo; the input
+    bag is untouched."""
+    from rosbags.rosbag2 import Reader
+
+    write_bag(tmp_path / "bag", _frames(3), storage=StoragePlugin.SQLITE3)
+    before = {p.name: p.read_bytes() for p in (tmp_path / "bag").iterdir()}
+    r = _run("infer", "bag", "--left-topic", "/left/image_rect", "--right-topic", "/right/image_rect", "--model", "sgbm",
+             "--sgbm-range", "16", "--format", "pfm,ply", "--out", "o", "--bag-out", "results", cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    assert "wrote results (ROS 2 bag" in " ".join(r.stdout.split()), r.stdout
+    assert {p.name: p.read_bytes() for p in (tmp_path / "bag").iterdir()} == before
+    stamps = [T0 + i * 100_000_000 for i in range(3)]
+    seen: dict[str, list] = {}
+    with Reader(tmp_path / "results") as reader:
+        types = {c.topic: c.msgtype for c in reader.connections}
+        for conn, t, raw in reader.messages():
+            seen.setdefault(conn.topic, []).append((t, TS.deserialize_cdr(raw, conn.msgtype)))
+    assert types == {"/stereorisk/disparity": "stereo_msgs/msg/DisparityImage", "/stereorisk/depth": "sensor_msgs/msg/Image",
+                     "/stereorisk/points": "sensor_msgs/msg/PointCloud2"}
+    for topic, msgs in seen.items():
+        assert [t for t, _ in msgs] == stamps, topic
+        for t, m in msgs:
+            assert m.header.frame_id == "cam_left" and m.header.stamp.sec * 10**9 + m.header.stamp.nanosec == t
+    for (t, d), (_, z) in zip(seen["/stereorisk/disparity"], seen["/stereorisk/depth"]):
+        assert d.image.encoding == z.encoding == "32FC1" and (d.f, d.t) == (pytest.approx(F), pytest.approx(B))
+        disp = np.frombuffer(d.image.data.tobytes(), "<f4").reshape(H, W)
+        np.testing.assert_array_equal(disp, read_pfm(tmp_path / "o" / f"{t:019d}_disp.pfm"))
+        depth = np.frombuffer(z.data.tobytes(), "<f4").reshape(H, W)
+        ok = disp > 0
+        np.testing.assert_allclose(depth[ok], F * B / disp[ok], rtol=1e-5)
+    cloud = seen["/stereorisk/points"][0][1]
+    assert [f.name for f in cloud.fields] == ["x", "y", "z", "rgb"] and cloud.point_step == 16
+    xyz = np.frombuffer(cloud.data.tobytes(), "<f4").reshape(-1, 4)[:, :3]
+    assert len(xyz) > 0 and np.isfinite(xyz).all() and (xyz[:, 2] > 0).all()
+
+
+def test_bag_out_never_replaces_the_input_or_an_existing_bag(tmp_path: Path) -> None:
+    write_bag(tmp_path / "bag", _frames(1))
+    (tmp_path / "taken").mkdir()
+    for target, words in (("bag", "input bag"), ("bag/x", "input bag"), ("taken", "exists already")):
+        r = _run("infer", "bag", "--left-topic", "/left/image_rect", "--right-topic", "/right/image_rect", "--model",
+                 "sgbm", "--out", "o", "--bag-out", target, cwd=tmp_path)
+        assert r.returncode == 1 and words in r.stderr and not (tmp_path / "o").exists(), r.stderr
+    assert not list((tmp_path / "taken").iterdir())
+
+
+def test_bag_out_carries_the_risk_and_the_depth_interval_of_the_shipped_model(tmp_path: Path) -> None:
+    write_bag(tmp_path / "bag", _frames(1), storage=StoragePlugin.MCAP)
+    r = _run("infer", "bag", "--left-topic", "/left/image_rect", "--right-topic", "/right/image_rect", "--format",
+             "risk,interval,depth", "--out", "o", "--bag-out", "results", cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    from rosbags.rosbag2 import Reader
+
+    got = {}
+    with Reader(tmp_path / "results") as reader:
+        for conn, _, raw in reader.messages():
+            got[conn.topic] = TS.deserialize_cdr(raw, conn.msgtype)
+    assert set(got) == {f"/stereorisk/{k}" for k in ("disparity", "depth", "risk", "depth_lower", "depth_upper")}
+    stem = f"{T0:019d}"
+
+    def image(topic: str) -> np.ndarray:
+        return np.frombuffer(got[topic].data.tobytes(), "<f4").reshape(H, W)
+
+    np.testing.assert_array_equal(image("/stereorisk/risk"), read_pfm(tmp_path / "o" / f"{stem}_risk.pfm"))
+    for end in ("lower", "upper"):  # the depth interval's ends: the files the run wrote beside the maps
+        np.testing.assert_array_equal(image(f"/stereorisk/depth_{end}"), read_pfm(tmp_path / "o" / f"{stem}_depth_{end}.pfm"))
+    near, far = image("/stereorisk/depth_lower"), image("/stereorisk/depth_upper")
+    both = np.isfinite(near) & np.isfinite(far)
+    assert both.mean() > 0.5 and (near[both] <= far[both] + 1e-6).all()
+
+
+def test_a_run_that_fails_midway_leaves_no_bag(tmp_path: Path) -> None:
+    """A compressed frame whose PNG header is fine and whose body is not passes the first pass and
+    fails when decoded, after a pair was written: neither the bag nor its partial folder remains."""
+    frames = _frames(3)
+    ok, png = cv2.imencode(".png", frames[1][0])
+    broken = CompressedImage(_header(T0 + 100_000_000), "png", np.frombuffer(png.tobytes()[:60] + bytes(200), np.uint8).copy())
+    good = [_compressed(f[0], T0 + i * 100_000_000) for i, f in enumerate(frames)]
+    write_bag(tmp_path / "bag", frames, left="compressed", messages=[good[0], broken, good[2]])
+    r = _run("infer", "bag", "--left-topic", "/left/image_rect", "--right-topic", "/right/image_rect", "--model", "sgbm",
+             "--out", "o", "--bag-out", "results", cwd=tmp_path)
+    assert r.returncode == 1 and "does not decode" in r.stderr and "Traceback" not in r.stderr, r.stdout + r.stderr
+    assert not (tmp_path / "results").exists() and not [p for p in tmp_path.iterdir() if "partial" in p.name]

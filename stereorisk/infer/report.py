@@ -37,6 +37,7 @@ class InferReport:
     interval: float | None = None
     described: str = ""
     frame_note: Path | None = None
+    bag_out: tuple[Path, int] | None = None  # --bag-out: the bag written and its message count
     ray: ClusterSummary | None = None
     failure: str | None = None
 
@@ -62,6 +63,8 @@ def _local_lines(r: InferReport) -> list[tuple[bool, str]]:
         out.append((False, f"the maps are in the rectified left view's frame ({req.rectify}: R1, P1), not the raw "
                            f"image's; wrote {r.frame_note}"))
     out += [(False, f"wrote {p}") for p in r.written] if r.written else [(False, f"wrote {r.files} files to {r.out}")]
+    if r.bag_out is not None:
+        out.append((False, f"wrote {r.bag_out[0]} (ROS 2 bag, MCAP: {r.bag_out[1]} messages on /stereorisk/*)"))
     out += _density_lines(r)
     if req.quantile is not None:
         out.append((False, f"disparity: the density's {req.quantile:g}-quantile (not its median)"))

@@ -72,6 +72,7 @@ class InferRequest:
     left_info: str | None = None
     right_info: str | None = None
     stamp_tolerance: float = DEFAULT_TOLERANCE_S
+    bag_out: Path | None = None
 
     @property
     def wants_interval(self) -> bool:
@@ -145,6 +146,10 @@ def _check_options(req: InferRequest) -> None:
             raise InferUsageError("a bag holds both views: pass it alone as LEFT, with --left-topic and --right-topic")
         if req.ray is not None:
             raise InferUsageError("--ray reads image files and videos; run a bag without --ray")
+        if req.bag_out is not None:
+            _check_bag_out(req)
+    elif req.bag_out is not None:
+        raise InferUsageError(f"--bag-out writes the results of a ROS 2 bag, stamped as its frames; {req.left} is not a bag")
     elif topics:
         raise InferUsageError(f"{', '.join(topics)} name a ROS 2 bag's topics; LEFT {req.left} is not a bag (a folder with "
                               "metadata.yaml)")
@@ -183,6 +188,15 @@ def _check_options(req: InferRequest) -> None:
     if req.max_depth_uncertainty is not None and not (req.wants_interval and "ply" in req.formats):
         raise InferUsageError("--max-depth-uncertainty filters a point cloud by its depth interval: add --format "
                               "ply,interval")
+
+
+def _check_bag_out(req: InferRequest) -> None:
+    """--bag-out: a new path (or --force), never the input bag or a path inside it."""
+    out, src = req.bag_out.resolve(), Path(req.left).resolve()
+    if out == src or src in out.parents or out in src.parents:
+        raise InferUsageError(f"--bag-out {req.bag_out} is (or holds, or lies in) the input bag; write it elsewhere")
+    if (req.bag_out.exists() or req.bag_out.is_symlink()) and not req.force:
+        raise InferUsageError(f"--bag-out {req.bag_out} exists already; pass --force to replace it or choose another path")
 
 
 def _check_ray(req: InferRequest) -> None:
@@ -230,7 +244,7 @@ def _geometry(plan: InferPlan) -> None:
     """The rectifier (at the first pair's size: a ZED file holds one calibration per resolution)
     and the calibration that depth and point clouds use (a rig's rectified P1/P2 with --rectify)."""
     req = plan.request
-    wants_geometry = any(f in GEOMETRY_FORMATS for f in req.formats)
+    wants_geometry = any(f in GEOMETRY_FORMATS for f in req.formats) or req.bag_out is not None
     if req.rectify is not None:
         plan.rectifier = Rectifier(read_rig(req.rectify, size=first_size(plan)), str(req.rectify))
         if wants_geometry:
@@ -240,9 +254,9 @@ def _geometry(plan: InferPlan) -> None:
     elif wants_geometry and plan.bag is not None:  # the bag's own CameraInfo topics
         left, right = plan.bag.left_info, plan.bag.right_info
         if left is None or right is None:
-            raise InferUsageError(f"--format {','.join(f for f in req.formats if f in GEOMETRY_FORMATS)}: {req.left} has "
-                                  "no CameraInfo beside its image topics; name them with --left-info and --right-info "
-                                  "or pass --calib FILE")
+            wants = ",".join(f for f in req.formats if f in GEOMETRY_FORMATS)
+            raise InferUsageError(f"{'--format ' + wants if wants else '--bag-out'}: {req.left} has no CameraInfo beside "
+                                  "its image topics; name them with --left-info and --right-info or pass --calib FILE")
         with np.errstate(all="ignore"):  # a zero focal length: refused as non-finite, in one line
             plan.calibration = ros_pair_calibration(left.P, left.size, right.P, right.size, left.topic, right.topic)
         plan.calib_file = f"{left.topic},{right.topic}"

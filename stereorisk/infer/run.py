@@ -105,6 +105,7 @@ def _run_local(plan: InferPlan, processor: PairProcessor, report: InferReport, r
     req = plan.request
     movie = ColourVideo(req.video, req.fps or plan.source_fps, report.color_max, exclusive=not req.force) \
         if req.video is not None else None
+    bag = _bag_out(plan, processor) if req.bag_out is not None else None
 
     def sink(pair, maps) -> None:
         written = processor.write(str(pair.left), maps, plan.targets[pair], exclusive=not req.force)
@@ -113,6 +114,8 @@ def _run_local(plan: InferPlan, processor: PairProcessor, report: InferReport, r
             report.floors.append(written.floor)
         if movie is not None:
             movie.add(written.disparity)
+        if bag is not None:
+            bag.add(plan.bag.stamps[pair.key][0], written.disparity, maps[1], maps[2], maps[3], maps[4])
 
     total = len(plan.pairs)
     try:
@@ -121,6 +124,9 @@ def _run_local(plan: InferPlan, processor: PairProcessor, report: InferReport, r
         if movie is not None:
             movie.close()
             movie = None
+        if bag is not None:
+            bag.close()
+            report.bag_out, bag = (bag.path, bag.messages), None
     except FileExistsError as exc:
         if "symbolic link" in str(exc.strerror):
             raise InferOutputError(f"{exc.filename}: {exc.strerror}; remove it or choose another --out") from None
@@ -133,10 +139,24 @@ def _run_local(plan: InferPlan, processor: PairProcessor, report: InferReport, r
     finally:
         if movie is not None:  # an error or interruption: no video that looks complete
             movie.close(ok=False)
+        if bag is not None:  # nor a bag
+            bag.close(ok=False)
     done = plan.pairs[:report.stats.frames]
     report.files = sum(len(plan.targets[p]) for p in done)
     if len(done) == 1:
         report.written = list(plan.targets[done[0]].values())
+
+
+def _bag_out(plan: InferPlan, processor: PairProcessor):
+    """--bag-out's writer: the topics the request's formats ask for, the model's range."""
+    from stereorisk.infer.bagout import BagOut
+
+    req = plan.request
+    maps = {*(("risk",) if req.wants_risk else ()), *(("interval",) if req.wants_interval else ()),
+            *(("points",) if "ply" in req.formats else ())}
+    max_disp = float(processor.predictor.info.get("max_disp") or DEFAULT_RANGE)
+    return BagOut(req.bag_out, plan.calibration, plan.bag.frame_id, maps=maps, max_disp=max_disp, max_depth=req.max_depth,
+                  max_uncertainty=req.max_depth_uncertainty, force=req.force)
 
 
 def _run_ray(plan: InferPlan, settings: InferSettings, report: InferReport, reporter: Reporter) -> None:

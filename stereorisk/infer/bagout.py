@@ -1,0 +1,141 @@
+"""``infer BAG --bag-out OUT``: a run's results as a ROS 2 bag (rosbag2, MCAP storage) that Foxglove,
+``ros2 bag play`` and rosbags open, each message with its left frame's stamp and frame id:
+
+- ``/stereorisk/disparity``: ``stereo_msgs/DisparityImage`` (32FC1 px, ``f`` px and ``T`` m from the
+  calibration, the valid window, the disparity range searched);
+- ``/stereorisk/depth``: ``sensor_msgs/Image`` 32FC1 in metres, NaN where there is none (REP 118);
+- ``/stereorisk/risk``: 32FC1 px, the expected |error| (with ``--format risk`` or ``--max-risk``);
+- ``/stereorisk/depth_lower`` and ``/stereorisk/depth_upper``: the depth interval's ends, m (``--format interval``);
+- ``/stereorisk/points``: ``sensor_msgs/PointCloud2`` with x, y, z (m), rgb and, with an interval,
+  an ``uncertainty`` field (the depth interval's width, m) (``--format ply``).
+
+The bag is written under a temporary name beside ``OUT`` and renamed into place when the run ends:
+an interrupted or failed run leaves no bag that looks complete, and the input bag is never touched.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+from stereorisk.camera.calibration import StereoCalibration, point_cloud
+from stereorisk.errors import StereoRiskError
+from stereorisk.pairs.rosbag import require_rosbags
+
+TOPICS = {"disparity": ("/stereorisk/disparity", "stereo_msgs/msg/DisparityImage"),
+          "depth": ("/stereorisk/depth", "sensor_msgs/msg/Image"),
+          "risk": ("/stereorisk/risk", "sensor_msgs/msg/Image"),
+          "depth_lower": ("/stereorisk/depth_lower", "sensor_msgs/msg/Image"),
+          "depth_upper": ("/stereorisk/depth_upper", "sensor_msgs/msg/Image"),
+          "points": ("/stereorisk/points", "sensor_msgs/msg/PointCloud2")}
+
+
+class BagOutError(StereoRiskError):
+    """A bag that cannot be written where it was asked for; says what to do."""
+
+
+class BagOut:
+    """The results bag of one run: :meth:`add` one pair's maps, :meth:`close` (``ok``: rename into
+    place; else remove the partial bag). ``maps``: which optional topics it holds (``risk``,
+    ``interval``, ``points``); ``max_disp`` (px): the range a DisparityImage declares."""
+
+    def __init__(self, path: Path, calibration: StereoCalibration, frame_id: str, *, maps: set[str], max_disp: float,
+                 max_depth: float = 100.0, max_uncertainty: float | None = None, force: bool = False) -> None:
+        from rosbags.rosbag2 import StoragePlugin, Writer
+
+        self.ts = require_rosbags()
+        self.path, self.calib, self.frame_id, self.maps = Path(path), calibration, frame_id, maps
+        self.max_disp, self.max_depth, self.max_uncertainty, self.force = max_disp, max_depth, max_uncertainty, force
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._dir = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.partial-", dir=self.path.parent))
+        self._writer = Writer(self._dir / "bag", version=9, storage_plugin=StoragePlugin.MCAP)
+        self._writer.open()
+        wanted = ["disparity", "depth", *(("risk",) if "risk" in maps else ()),
+                  *(("depth_lower", "depth_upper") if "interval" in maps else ()), *(("points",) if "points" in maps else ())]
+        self._conns = {k: self._writer.add_connection(TOPICS[k][0], TOPICS[k][1], typestore=self.ts) for k in wanted}
+        self.messages = 0
+
+    def _header(self, stamp_ns: int):
+        t = self.ts.types
+        return t["std_msgs/msg/Header"](t["builtin_interfaces/msg/Time"](stamp_ns // 10**9, stamp_ns % 10**9), self.frame_id)
+
+    def _image(self, stamp_ns: int, values: np.ndarray):
+        """A 32FC1 ``sensor_msgs/Image`` of ``values`` ``[H,W]`` (little-endian, NaN where none)."""
+        h, w = values.shape
+        data = np.ascontiguousarray(values, dtype="<f4").view(np.uint8).reshape(-1)
+        return self.ts.types["sensor_msgs/msg/Image"](self._header(stamp_ns), h, w, "32FC1", 0, w * 4, data)
+
+    def _write(self, key: str, stamp_ns: int, msg) -> None:
+        self._writer.write(self._conns[key], stamp_ns, self.ts.serialize_cdr(msg, TOPICS[key][1]))
+        self.messages += 1
+
+    def add(self, stamp_ns: int, disparity: np.ndarray, risk: np.ndarray | None, lower: np.ndarray | None,
+            upper: np.ndarray | None, left_rgb: np.ndarray) -> None:
+        """One pair's maps ``[H,W]`` (px; ``disparity`` NaN where ``--max-risk`` dropped a pixel, which
+        the other maps then drop too) and its left view ``[H,W,3]`` uint8 (the points' colours)."""
+        dropped = ~np.isfinite(disparity)
+        t = self.ts.types
+        h, w = disparity.shape
+        window = t["sensor_msgs/msg/RegionOfInterest"](0, 0, h, w, False)
+        image = self._image(stamp_ns, np.where(dropped, np.float32(np.nan), disparity))
+        self._write("disparity", stamp_ns, t["stereo_msgs/msg/DisparityImage"](
+            self._header(stamp_ns), image, float(self.calib.f), float(self.calib.baseline), window, 0.0,
+            float(self.max_disp), 1.0 / 16))
+        with np.errstate(all="ignore"):
+            depth = self.calib.depth(disparity)
+        self._write("depth", stamp_ns, self._image(stamp_ns, depth))
+        if "risk" in self._conns and risk is not None:
+            self._write("risk", stamp_ns, self._image(stamp_ns, np.where(dropped, np.float32(np.nan), risk)))
+        near = far = None
+        if "depth_lower" in self._conns and lower is not None:
+            with np.errstate(all="ignore"):  # the near end from the disparity's upper end
+                near = np.where(dropped, np.nan, self.calib.depth(upper)).astype(np.float32)
+                far = np.where(dropped, np.nan, self.calib.depth(lower)).astype(np.float32)
+            self._write("depth_lower", stamp_ns, self._image(stamp_ns, near))
+            self._write("depth_upper", stamp_ns, self._image(stamp_ns, far))
+        if "points" in self._conns:
+            self._write("points", stamp_ns, self._cloud(stamp_ns, depth, left_rgb, None if near is None else far - near))
+
+    def _cloud(self, stamp_ns: int, depth: np.ndarray, rgb: np.ndarray, uncertainty: np.ndarray | None):
+        """A ``PointCloud2`` (unordered, little-endian float32 x y z, ``rgb`` packed as ROS does:
+        a float32 holding 0x00RRGGBB, and an ``uncertainty`` in m where there is an interval)."""
+        t = self.ts.types
+        points, colours, width = point_cloud(self.calib, depth, rgb, self.max_depth, uncertainty, self.max_uncertainty)
+        names = ["x", "y", "z", "rgb", *(("uncertainty",) if width is not None else ())]
+        record = np.zeros(len(points), dtype=[(n, "<f4") for n in names])
+        for i, n in enumerate("xyz"):
+            record[n] = points[:, i]
+        packed = (colours[:, 0].astype(np.uint32) << 16) | (colours[:, 1].astype(np.uint32) << 8) | colours[:, 2]
+        record["rgb"] = packed.view(np.float32)
+        if width is not None:
+            record["uncertainty"] = width
+        field = t["sensor_msgs/msg/PointField"]
+        fields = [field(n, 4 * i, 7, 1) for i, n in enumerate(names)]  # 7: FLOAT32
+        step = 4 * len(names)
+        return t["sensor_msgs/msg/PointCloud2"](self._header(stamp_ns), 1, len(points), fields, False, step,
+                                                step * len(points), record.view(np.uint8).reshape(-1), True)
+
+    def close(self, ok: bool = True) -> None:
+        """End the bag: renamed into place when ``ok`` (replacing an earlier bag only with ``force``),
+        else removed."""
+        try:
+            self._writer.close()
+        finally:
+            if not ok:
+                shutil.rmtree(self._dir, ignore_errors=True)
+        if not ok:
+            return
+        if self.path.exists():
+            if not self.force:
+                shutil.rmtree(self._dir, ignore_errors=True)
+                raise BagOutError(f"{self.path} appeared while the run wrote its bag; pass --force or choose another --bag-out")
+            shutil.rmtree(self.path)
+        os.replace(self._dir / "bag", self.path)
+        shutil.rmtree(self._dir, ignore_errors=True)
+
+
+__all__ = ["TOPICS", "BagOut", "BagOutError"]
