@@ -271,3 +271,31 @@ def test_a_run_that_fails_midway_leaves_no_bag(tmp_path: Path) -> None:
              "--out", "o", "--bag-out", "results", cwd=tmp_path)
     assert r.returncode == 1 and "does not decode" in r.stderr and "Traceback" not in r.stderr, r.stdout + r.stderr
     assert not (tmp_path / "results").exists() and not [p for p in tmp_path.iterdir() if "partial" in p.name]
+
+
+def test_rerun_recording_holds_the_entities_shapes_and_stamps(tmp_path: Path) -> None:
+    """--rerun read back with Rerun's own reader: the camera, the left view, the disparity and depth
+    at the frames' size, the points, each on the bag's stamps; disparity values as the PFMs hold."""
+    chunk = pytest.importorskip("rerun.chunk")
+    write_bag(tmp_path / "bag", _frames(3), storage=StoragePlugin.MCAP)
+    r = _run("infer", "bag", "--left-topic", "/left/image_rect", "--right-topic", "/right/image_rect", "--model", "sgbm",
+             "--sgbm-range", "16", "--format", "pfm", "--out", "o", "--rerun", "run.rrd", cwd=tmp_path)
+    assert r.returncode == 0 and "wrote run.rrd (Rerun recording, 3 frames" in " ".join(r.stdout.split()), r.stdout + r.stderr
+    rows: dict[str, list] = {}
+    for c in chunk.RrdReader(tmp_path / "run.rrd").stream().to_chunks():
+        rows.setdefault(c.entity_path, []).append(c.to_record_batch())
+    assert {"/world/camera", "/world/camera/image", "/world/camera/disparity", "/world/camera/depth",
+            "/world/points"} <= set(rows)
+    pinhole = rows["/world/camera"][0]
+    assert pinhole.column("Pinhole:resolution").to_pylist() == [[[float(W), float(H)]]]
+    assert pinhole.column("Pinhole:image_from_camera").to_pylist()[0][0][0] == pytest.approx(F)
+    stamps = [T0 + i * 100_000_000 for i in range(3)]
+    for entity in ("/world/camera/image", "/world/camera/disparity", "/world/camera/depth", "/world/points"):
+        got = [t.value for b in rows[entity] for t in b.column("stamp").to_pylist()]
+        assert got == stamps, entity
+    disp = [b for b in rows["/world/camera/disparity"]]
+    fmt = disp[0].column("DepthImage:format").to_pylist()[0][0]
+    assert (fmt["width"], fmt["height"]) == (W, H)
+    first = np.frombuffer(bytes(disp[0].column("DepthImage:buffer").to_pylist()[0][0]), "<f4").reshape(H, W)
+    want = np.nan_to_num(read_pfm(tmp_path / "o" / f"{T0:019d}_disp.pfm"), nan=0.0)
+    np.testing.assert_array_equal(first, want)

@@ -73,6 +73,7 @@ class InferRequest:
     right_info: str | None = None
     stamp_tolerance: float = DEFAULT_TOLERANCE_S
     bag_out: Path | None = None
+    rerun: Path | None = None
 
     @property
     def wants_interval(self) -> bool:
@@ -125,10 +126,10 @@ def plan_infer(req: InferRequest) -> InferPlan:
     _geometry(plan)
     if load is None and remote is None:  # image files: their headers, before the model loads
         _check_declared_sizes(plan)
-    if req.video is not None:
-        inputs = {q.resolve() for p in pairs for q in (Path(p.left), Path(p.right))}
-        if req.video.resolve() in inputs:
-            raise InferUsageError(f"--video {req.video} is one of the inputs; name the colour video another file")
+    inputs = {q.resolve() for p in pairs for q in (Path(p.left), Path(p.right))}
+    for flag, target in (("--video", req.video), ("--rerun", req.rerun)):
+        if target is not None and target.resolve() in inputs:
+            raise InferUsageError(f"{flag} {target} is one of the inputs; name it another file")
     if plan.rectifier is not None and plan.frame_note.exists() and not req.force:
         raise InferUsageError(f"{plan.frame_note} exists already (an earlier --rectify run); pass --force or choose "
                               "another --out")
@@ -166,6 +167,13 @@ def _check_options(req: InferRequest) -> None:
                                   "Ray instance: --ray local)")
     else:
         _check_ray(req)
+    if req.rerun is not None:
+        if req.rerun.suffix.lower() != ".rrd":
+            raise InferUsageError(f"--rerun {req.rerun}: a Rerun recording is written as .rrd; name it NAME.rrd")
+        if (req.rerun.exists() or req.rerun.is_symlink()) and not req.force:
+            raise InferUsageError(f"{req.rerun} exists already; pass --force to overwrite or choose another --rerun")
+        if req.ray is not None:
+            raise InferUsageError("--rerun records the pairs in order, which a Ray run does not keep; run it without --ray")
     if req.video is not None:
         if req.video.suffix.lower() != ".mp4":
             raise InferUsageError(f"--video {req.video}: the colour video is written as .mp4; name it NAME.mp4")
@@ -181,8 +189,8 @@ def _check_options(req: InferRequest) -> None:
     geometry = [f for f in req.formats if f in GEOMETRY_FORMATS]
     if geometry and req.calib is None and req.rectify is None and not is_bag(req.left):
         raise InferUsageError(f"--format {','.join(geometry)} needs the pair's calibration: pass --calib FILE")
-    if req.calib is not None and not geometry:
-        raise InferUsageError("--calib is used by --format depth and ply; add one of them")
+    if req.calib is not None and not geometry and req.rerun is None and req.bag_out is None:
+        raise InferUsageError("--calib is used by --format depth and ply (and --rerun, --bag-out); add one of them")
     if req.interval is not None and not req.wants_interval:
         raise InferUsageError("--interval sets the level of --format interval; add it (e.g. --format png16,interval)")
     if req.max_depth_uncertainty is not None and not (req.wants_interval and "ply" in req.formats):
@@ -245,6 +253,8 @@ def _geometry(plan: InferPlan) -> None:
     and the calibration that depth and point clouds use (a rig's rectified P1/P2 with --rectify)."""
     req = plan.request
     wants_geometry = any(f in GEOMETRY_FORMATS for f in req.formats) or req.bag_out is not None
+    if req.rerun is not None and plan.bag is not None and plan.bag.left_info and plan.bag.right_info:
+        wants_geometry = True  # the recording's camera and depth, where the bag says them
     if req.rectify is not None:
         plan.rectifier = Rectifier(read_rig(req.rectify, size=first_size(plan)), str(req.rectify))
         if wants_geometry:

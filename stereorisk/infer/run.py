@@ -106,6 +106,8 @@ def _run_local(plan: InferPlan, processor: PairProcessor, report: InferReport, r
     movie = ColourVideo(req.video, req.fps or plan.source_fps, report.color_max, exclusive=not req.force) \
         if req.video is not None else None
     bag = _bag_out(plan, processor) if req.bag_out is not None else None
+    viewer = _viewer(plan, processor) if req.rerun is not None else None
+    index = iter(range(len(plan.pairs)))
 
     def sink(pair, maps) -> None:
         written = processor.write(str(pair.left), maps, plan.targets[pair], exclusive=not req.force)
@@ -114,8 +116,12 @@ def _run_local(plan: InferPlan, processor: PairProcessor, report: InferReport, r
             report.floors.append(written.floor)
         if movie is not None:
             movie.add(written.disparity)
+        stamp = plan.bag.stamps[pair.key][0] if plan.bag is not None else None
         if bag is not None:
-            bag.add(plan.bag.stamps[pair.key][0], written.disparity, maps[1], maps[2], maps[3], maps[4])
+            bag.add(stamp, written.disparity, maps[1], maps[2], maps[3], maps[4])
+        if viewer is not None:
+            viewer.add(next(index), stamp, maps[4], written.disparity, maps[1] if req.wants_risk else None,
+                       *((maps[2], maps[3]) if req.wants_interval else (None, None)))
 
     total = len(plan.pairs)
     try:
@@ -127,6 +133,9 @@ def _run_local(plan: InferPlan, processor: PairProcessor, report: InferReport, r
         if bag is not None:
             bag.close()
             report.bag_out, bag = (bag.path, bag.messages), None
+        if viewer is not None:
+            viewer.close()
+            report.rerun, viewer = (viewer.path, viewer.frames), None
     except FileExistsError as exc:
         if "symbolic link" in str(exc.strerror):
             raise InferOutputError(f"{exc.filename}: {exc.strerror}; remove it or choose another --out") from None
@@ -141,6 +150,8 @@ def _run_local(plan: InferPlan, processor: PairProcessor, report: InferReport, r
             movie.close(ok=False)
         if bag is not None:  # nor a bag
             bag.close(ok=False)
+        if viewer is not None:  # nor a recording
+            viewer.close(ok=False)
     done = plan.pairs[:report.stats.frames]
     report.files = sum(len(plan.targets[p]) for p in done)
     if len(done) == 1:
@@ -157,6 +168,15 @@ def _bag_out(plan: InferPlan, processor: PairProcessor):
     max_disp = float(processor.predictor.info.get("max_disp") or DEFAULT_RANGE)
     return BagOut(req.bag_out, plan.calibration, plan.bag.frame_id, maps=maps, max_disp=max_disp, max_depth=req.max_depth,
                   max_uncertainty=req.max_depth_uncertainty, force=req.force)
+
+
+def _viewer(plan: InferPlan, processor: PairProcessor):
+    """--rerun's recording (the calibration's camera where there is one)."""
+    from stereorisk.infer.viewer import RerunLog
+
+    req = plan.request
+    max_disp = float(processor.predictor.info.get("max_disp") or DEFAULT_RANGE)
+    return RerunLog(req.rerun, plan.calibration, max_disp=max_disp, max_depth=req.max_depth, exclusive=not req.force)
 
 
 def _run_ray(plan: InferPlan, settings: InferSettings, report: InferReport, reporter: Reporter) -> None:

@@ -1,0 +1,112 @@
+"""``infer --rerun FILE.rrd``: a run as a Rerun recording (the ``rerun`` extra), on a timeline of
+frames (``frame``: the pair's index) and, for a bag, of its stamps (``stamp``):
+
+- ``world/camera``: the pinhole camera of the calibration (f, principal point, image size; x right,
+  y down, z forward), where the run has one;
+- ``world/camera/image``: the left view; ``world/camera/disparity`` (px, coloured 0 to the model's
+  range: the colour scale), ``world/camera/risk`` (px, the expected |error|, with ``--format risk``
+  or ``--max-risk``), ``world/camera/depth`` (m, with a calibration);
+- ``world/points``: the point cloud coloured by the image, and ``world/points_uncertainty`` coloured
+  by the depth interval's width (with ``--format interval``).
+
+Written under a temporary name and renamed into place when the run ends: an interrupted run leaves
+no recording that looks complete.
+"""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from stereorisk.camera.calibration import StereoCalibration, point_cloud
+from stereorisk.colormap import risk_to_color
+from stereorisk.errors import StereoRiskError
+
+
+class RerunError(StereoRiskError):
+    """A Rerun recording that cannot be made; says what to install or choose."""
+
+
+def require_rerun():
+    """The ``rerun`` module, or a one-line :class:`RerunError` naming the extra that brings it."""
+    try:
+        import rerun
+    except ImportError:
+        raise RerunError("--rerun needs the Rerun SDK: pip install 'stereorisk[rerun]'") from None
+    return rerun
+
+
+class RerunLog:
+    """One run's recording: :meth:`add` a pair's maps, :meth:`close` (``ok``: rename into place)."""
+
+    def __init__(self, path: Path, calibration: StereoCalibration | None, *, max_disp: float, max_depth: float = 100.0,
+                 size: tuple[int, int] | None = None, exclusive: bool = True) -> None:
+        rr = self.rr = require_rerun()
+        self.path, self.calib, self.max_disp, self.max_depth, self.exclusive = Path(path), calibration, max_disp, max_depth, exclusive
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._tmp = self.path.with_name(f".{self.path.name}.partial-{os.getpid()}")
+        self.rec = rr.RecordingStream("stereorisk")
+        self.rec.save(str(self._tmp))
+        self._camera_logged = False
+        self.frames = 0
+        self._size = size
+
+    def _camera(self, width: int, height: int) -> None:
+        if self.calib is None or self._camera_logged:
+            return
+        rr, c = self.rr, self.calib
+        self.rec.log("world/camera", rr.Pinhole(focal_length=[c.f, c.fy or c.f], principal_point=[c.cx, c.cy],
+                                                resolution=[width, height], camera_xyz=rr.ViewCoordinates.RDF),
+                     static=True)
+        self._camera_logged = True
+
+    def add(self, index: int, stamp_ns: int | None, left_rgb: np.ndarray, disparity: np.ndarray,
+            risk: np.ndarray | None = None, lower: np.ndarray | None = None, upper: np.ndarray | None = None) -> None:
+        """One pair: the left view ``[H,W,3]`` uint8 and its maps ``[H,W]`` (px)."""
+        rr, rec = self.rr, self.rec
+        rec.set_time("frame", sequence=index)
+        if stamp_ns is not None:
+            rec.set_time("stamp", timestamp=np.datetime64(int(stamp_ns), "ns"))
+        h, w = disparity.shape
+        self._camera(w, h)
+        rec.log("world/camera/image", rr.Image(left_rgb))
+        rec.log("world/camera/disparity", rr.DepthImage(np.nan_to_num(disparity, nan=0.0), meter=1.0, colormap="turbo",
+                                                         depth_range=[0.0, self.max_disp]))
+        if risk is not None:
+            rec.log("world/camera/risk", rr.Image(risk_to_color(risk)))
+        if self.calib is not None:
+            with np.errstate(all="ignore"):
+                depth = self.calib.depth(disparity)
+            rec.log("world/camera/depth", rr.DepthImage(np.nan_to_num(depth, nan=0.0), meter=1.0))
+            width = None
+            if lower is not None:
+                with np.errstate(all="ignore"):
+                    width = (self.calib.depth(lower) - self.calib.depth(upper)).astype(np.float32)
+            points, colours, spread = point_cloud(self.calib, depth, left_rgb, self.max_depth, width)
+            rec.log("world/points", rr.Points3D(points, colors=colours))
+            if spread is not None:
+                rel = np.clip(spread / np.maximum(points[:, 2], 1e-6), 0.0, 1.0)
+                rec.log("world/points_uncertainty", rr.Points3D(points, colors=(np.stack([rel, 1 - rel, 0 * rel], 1) * 255)
+                                                                .astype(np.uint8)))
+        self.frames += 1
+
+    def close(self, ok: bool = True) -> None:
+        """Flush and end the recording: renamed into place when ``ok``, else removed."""
+        try:
+            self.rec.flush()
+            self.rec.disconnect()
+        finally:
+            if not ok or not self.frames:
+                self._tmp.unlink(missing_ok=True)
+        if not ok or not self.frames:
+            return
+        if self.exclusive and self.path.exists():
+            self._tmp.unlink(missing_ok=True)
+            raise RerunError(f"{self.path} appeared while the run wrote its recording; pass --force or choose another "
+                             "--rerun")
+        os.replace(self._tmp, self.path)
+
+
+__all__ = ["RerunError", "RerunLog", "require_rerun"]
