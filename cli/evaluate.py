@@ -43,6 +43,7 @@ PARAMETERS = (  # (parameter, annotation, default), in --help order; each is the
     ("plots", Annotated[Optional[Path], typer.Option("--plots", help="Write the risk map's sparsification curves and a reliability diagram (the interval's stated level against the share of ground truth inside, the risk against the error it states) as PNGs into this folder.")], None),
     ("force", Annotated[bool, typer.Option("--force", metavar=FLAG, help="Overwrite an existing --json file (and plot).")], False),
     ("official", Annotated[bool, typer.Option("--official", metavar=FLAG, help="middlebury: score as the v3 server does: the maps at --resolution upsampled to full resolution by the SDK's rules and scored against ROOT/trainingF's ground truth (bad-0.5/1/2/4 with invalid pixels bad, invalid %, avgerr, rms, A50-A99, noc and all), the table's weighted average.")], False),
+    ("rerun", Annotated[Optional[Path], typer.Option("--rerun", help="Also write a Rerun recording (.rrd, the rerun extra) of the scored pairs: the left view, the prediction, the ground truth and the error map, one pair per step of its timeline.")], None),
     ("rectify", Annotated[Optional[Path], typer.Option("--rectify", help="eval folder: ROOT/left and right are raw views of this rig (stereorisk calibrate's YAML, Kalibr's camchain.yaml, a ZED SN*.conf): each pair is undistorted and rectified before the model runs; ROOT/disp must be in the rectified left view's frame.")], None),
 )
 

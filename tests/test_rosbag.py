@@ -299,3 +299,30 @@ def test_rerun_recording_holds_the_entities_shapes_and_stamps(tmp_path: Path) ->
     first = np.frombuffer(bytes(disp[0].column("DepthImage:buffer").to_pylist()[0][0]), "<f4").reshape(H, W)
     want = np.nan_to_num(read_pfm(tmp_path / "o" / f"{T0:019d}_disp.pfm"), nan=0.0)
     np.testing.assert_array_equal(first, want)
+
+
+def test_eval_rerun_records_prediction_ground_truth_and_error_per_pair(tmp_path: Path) -> None:
+    """The recording's prediction and ground truth are the maps eval scored: their pooled EPE is the
+    one its table reports."""
+    import json
+
+    chunk = pytest.importorskip("rerun.chunk")
+    r = _run("eval", "synthetic", "--limit", "2", "--size", "64x128", "--textures", "procedural", "--model", "sgbm",
+             "--rerun", "e.rrd", "--json", "e.json", cwd=tmp_path)
+    assert r.returncode == 0 and "wrote e.rrd" in r.stdout, r.stdout + r.stderr
+    rows: dict[str, list] = {}
+    for c in chunk.RrdReader(tmp_path / "e.rrd").stream().to_chunks():
+        rows.setdefault(c.entity_path, []).append(c.to_record_batch())
+    for entity in ("/eval/image", "/eval/prediction", "/eval/ground_truth", "/eval/error", "/eval/name"):
+        assert [p for b in rows[entity] for p in b.column("pair").to_pylist()] == [0, 1], entity
+    fmt = rows["/eval/ground_truth"][0].column("DepthImage:format").to_pylist()[0][0]
+    assert (fmt["width"], fmt["height"]) == (128, 64)
+
+    def maps(entity: str) -> np.ndarray:
+        return np.concatenate([np.frombuffer(bytes(buf[0]), "<f4") for b in rows[entity]
+                               for buf in b.column("DepthImage:buffer").to_pylist()])
+
+    truth, pred = maps("/eval/ground_truth"), maps("/eval/prediction")
+    scored = (truth > 0) & (truth < 192)
+    epe = json.loads((tmp_path / "e.json").read_text())["metrics"]["all"]["EPE"]
+    assert np.abs(pred[scored] - truth[scored]).mean() == pytest.approx(epe, rel=1e-3)

@@ -180,7 +180,8 @@ def stream_to(consumers: dict[str, Callable[[Any], Any]], items) -> dict[str, An
 
 def evaluate(name: str, dataset, *, predictor: StereoModel | Callable | None = None, predictions: Path | None = None,
              limit: int | None = None, max_disp: float = 192.0, progress: Callable[[int, int], None] | None = None,
-             residuals: list | None = None, risk_pairs: list | None = None) -> dict[str, Any]:
+             residuals: list | None = None, risk_pairs: list | None = None,
+             visit: Callable[[int, dict, np.ndarray], None] | None = None) -> dict[str, Any]:
     """Score ``dataset`` (from :func:`open_dataset`); returns the metric dict plus counts and timing.
 
     A predictor that fills its own holes (SGBM) and exposes ``last_matched`` also gets
@@ -198,6 +199,7 @@ def evaluate(name: str, dataset, *, predictor: StereoModel | Callable | None = N
     ``residuals``, a list, then receives each pair's tail scores (:func:`~stereorisk.evaluation.confidence.tail_residuals`).
     ``risk_pairs``, a list, receives each pair's ``(risk, |error|)`` over its scored pixels (1-D, px).
     Pairs are scored as they are predicted (:func:`stream_to`): memory does not grow with their number.
+    ``visit(index, sample, prediction)`` sees each pair as it is scored (``eval --rerun``).
     """
     predictor = as_stereo_model(predictor) if predictor is not None else None
     n = min(len(dataset), limit) if limit else len(dataset)
@@ -215,6 +217,8 @@ def evaluate(name: str, dataset, *, predictor: StereoModel | Callable | None = N
             if "disp" not in s:
                 raise StereoRiskError(f"{s.get('name', i)} has no ground truth: evaluate a training split")
             pred, risk, maps = _predicted(s, predictor, predictions, tally)
+            if visit is not None:
+                visit(i, s, pred)
             item = _scored_pair(name, s, pred, risk, maps, max_disp, predictor, tally, conf, residuals, risk_pairs)
             if progress:
                 progress(i + 1, n)

@@ -59,6 +59,7 @@ class EvalRequest:
     force: bool = False
     official: bool = False
     rectify: Path | None = None
+    rerun: Path | None = None
 
     @property
     def cut(self) -> float:
@@ -113,6 +114,11 @@ def check_eval(req: EvalRequest) -> None:
                 raise EvalUsageError(f"{target} exists already; pass --force to overwrite or choose another --plots folder")
         if req.is_sgbm():
             raise EvalUsageError("--plots draws the risk map's sparsification; --model sgbm has no risk map")
+    if req.rerun is not None:
+        if req.rerun.suffix.lower() != ".rrd" or req.official:
+            raise EvalUsageError(f"--rerun {req.rerun}: a Rerun recording of the scored pairs, NAME.rrd (not with --official)")
+        if (req.rerun.exists() or req.rerun.is_symlink()) and not req.force:
+            raise EvalUsageError(f"{req.rerun} exists already; pass --force to overwrite or choose another --rerun")
     if req.predictions is not None and not req.predictions.is_dir():
         raise EvalUsageError(f"--predictions {req.predictions}: not a folder")
     if req.official:
@@ -186,12 +192,22 @@ def _benchmark(req: EvalRequest, reporter: Reporter) -> EvalReport:
         from stereorisk.nn.risk import count_iterations
 
         counting = count_iterations()
-    with counting as counts:
-        result = evaluate(req.dataset, ds, predictor=predictor, predictions=req.predictions, limit=req.limit,
-                          max_disp=req.cut, progress=reporter.progress)
+    viewer = _viewer(req)
+    try:
+        with counting as counts:
+            result = evaluate(req.dataset, ds, predictor=predictor, predictions=req.predictions, limit=req.limit,
+                              max_disp=req.cut, progress=reporter.progress, visit=viewer and (
+                                  lambda i, s, pred: viewer.add_scored(i, s.get("name", str(i)), s["left"], pred, s["disp"])))
+    except BaseException:
+        if viewer is not None:
+            viewer.close(ok=False)
+        raise
     if counts is not None and counts.pixels:
         result["iterations"] = {"mean": counts.mean, "max": counts.max, "pixel_solves": counts.pixels}
     report = EvalReport(req, result, _settings(req))
+    if viewer is not None:
+        viewer.close()
+        report.written.append(req.rerun)
     if predictor is not None:
         report.info = dict(predictor.info)
         report.settings.update({k: predictor.info.get(k) for k in SETTINGS_FROM_MODEL})
@@ -202,6 +218,15 @@ def _benchmark(req: EvalRequest, reporter: Reporter) -> EvalReport:
         raise EvalUsageError("--plots: no risk map or interval came with the predictions (use a .pt checkpoint, a model "
                              "exported with --risk or --interval, or NAME_risk.pfm files beside --predictions)")
     return report
+
+
+def _viewer(req: EvalRequest):
+    """``--rerun``'s recording of the scored pairs, or None."""
+    if req.rerun is None:
+        return None
+    from stereorisk.infer.viewer import RerunLog
+
+    return RerunLog(req.rerun, None, max_disp=req.cut, exclusive=not req.force)
 
 
 def _settings(req: EvalRequest) -> dict[str, Any]:

@@ -92,6 +92,24 @@ class RerunLog:
                                                                 .astype(np.uint8)))
         self.frames += 1
 
+    def add_scored(self, index: int, name: str, left_rgb: np.ndarray, prediction: np.ndarray, truth: np.ndarray) -> None:
+        """One evaluated pair (``eval --rerun``): the left view, the prediction and the ground truth
+        (px, on one colour scale, 0 where there is none) and the error map |prediction - truth| (px,
+        coloured as the risk is), on the ``pair`` timeline; the scene's name as a text log."""
+        rr, rec = self.rr, self.rec
+        rec.set_time("pair", sequence=index)
+        valid = np.isfinite(truth) & (truth > 0)
+        scale = [0.0, self.max_disp]
+        rec.log("eval/name", rr.TextLog(str(name)[:200]))
+        rec.log("eval/image", rr.Image(left_rgb))
+        rec.log("eval/prediction", rr.DepthImage(np.nan_to_num(prediction, nan=0.0), meter=1.0, colormap="turbo",
+                                                 depth_range=scale))
+        rec.log("eval/ground_truth", rr.DepthImage(np.where(valid, truth, 0.0).astype(np.float32), meter=1.0,
+                                                   colormap="turbo", depth_range=scale))
+        error = np.where(valid, np.abs(prediction - truth), np.nan).astype(np.float32)
+        rec.log("eval/error", rr.Image(risk_to_color(error)))
+        self.frames += 1
+
     def close(self, ok: bool = True) -> None:
         """Flush and end the recording: renamed into place when ``ok``, else removed."""
         try:
