@@ -40,12 +40,16 @@ def _root(
     """Stereo Risk command line."""
 
 
+BARE_FLAGS = {"--ray": "local", "--rerun": "viewer"}  # an option given without its value means this one
+
+
 def _bare_ray_flag(argv: list[str]) -> None:
-    """``infer ... --ray`` with no address (last, or before another option) means ``--ray local``:
-    click has no options whose value may be left out."""
+    """``infer ... --ray`` with no address (last, or before another option) means ``--ray local``,
+    ``--rerun`` alone ``--rerun viewer`` (the viewer on localhost): click has no options whose
+    value may be left out."""
     for i, arg in enumerate(argv):
-        if arg == "--ray" and (i + 1 == len(argv) or argv[i + 1].startswith("-")):
-            argv[i] = "--ray=local"
+        if arg in BARE_FLAGS and (i + 1 == len(argv) or argv[i + 1].startswith("-")):
+            argv[i] = f"{arg}={BARE_FLAGS[arg]}"
 
 
 def _run_app():

@@ -326,3 +326,49 @@ def test_eval_rerun_records_prediction_ground_truth_and_error_per_pair(tmp_path:
     scored = (truth > 0) & (truth < 192)
     epe = json.loads((tmp_path / "e.json").read_text())["metrics"]["all"]["EPE"]
     assert np.abs(pred[scored] - truth[scored]).mean() == pytest.approx(epe, rel=1e-3)
+
+
+def _free_port() -> int:
+    import socket
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_rerun_streams_to_a_running_viewer_and_refuses_when_none_answers(tmp_path: Path) -> None:
+    """--rerun rerun+http://...: a headless Rerun receiver (``rerun --test-receive``) gets the run's
+    messages; with no viewer at the address the run is one line, exit 1, nothing written."""
+    import socket
+    import time
+
+    pytest.importorskip("rerun")
+    write_bag(tmp_path / "bag", _frames(2), storage=StoragePlugin.MCAP)
+    args = ["infer", "bag", "--left-topic", "/left/image_rect", "--right-topic", "/right/image_rect", "--model", "sgbm",
+            "--sgbm-range", "16", "--format", "pfm"]
+    nobody = _free_port()
+    r = _run(*args, "--out", "o1", "--rerun", f"rerun+http://127.0.0.1:{nobody}/proxy", cwd=tmp_path)
+    assert r.returncode == 1 and "no Rerun viewer answers" in r.stderr and not (tmp_path / "o1").exists(), r.stderr
+    port = _free_port()
+    log = open(tmp_path / "receiver.log", "w")
+    receiver = subprocess.Popen([sys.executable, "-m", "rerun", "--test-receive", "--port", str(port)], stdout=log,
+                                stderr=subprocess.STDOUT)
+    try:
+        for _ in range(100):  # until it listens
+            try:
+                socket.create_connection(("127.0.0.1", port), timeout=0.2).close()
+                break
+            except OSError:
+                time.sleep(0.1)
+        r = _run(*args, "--out", "o2", "--rerun", f"rerun+http://127.0.0.1:{port}/proxy", cwd=tmp_path)
+        assert r.returncode == 0 and f"streamed 2 frames to the Rerun viewer at rerun+http://127.0.0.1:{port}" in \
+            " ".join(r.stdout.split()), r.stdout + r.stderr
+        for _ in range(50):
+            if "Received first message" in (tmp_path / "receiver.log").read_text():
+                break
+            time.sleep(0.1)
+        assert "Received first message" in (tmp_path / "receiver.log").read_text()
+    finally:
+        receiver.kill()
+        receiver.wait()
+        log.close()

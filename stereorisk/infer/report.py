@@ -38,7 +38,7 @@ class InferReport:
     described: str = ""
     frame_note: Path | None = None
     bag_out: tuple[Path, int] | None = None  # --bag-out: the bag written and its message count
-    rerun: tuple[Path, int] | None = None  # --rerun: the recording written and its frames
+    rerun: tuple[Path | str, int] | None = None  # --rerun: the recording written (or the viewer's URL) and its frames
     ray: ClusterSummary | None = None
     failure: str | None = None
 
@@ -66,8 +66,10 @@ def _local_lines(r: InferReport) -> list[tuple[bool, str]]:
     out += [(False, f"wrote {p}") for p in r.written] if r.written else [(False, f"wrote {r.files} files to {r.out}")]
     if r.bag_out is not None:
         out.append((False, f"wrote {r.bag_out[0]} (ROS 2 bag, MCAP: {r.bag_out[1]} messages on /stereorisk/*)"))
-    if r.rerun is not None:
+    if r.rerun is not None and isinstance(r.rerun[0], Path):
         out.append((False, f"wrote {r.rerun[0]} (Rerun recording, {r.rerun[1]} frames; open it with: rerun {r.rerun[0]})"))
+    elif r.rerun is not None:
+        out.append((False, f"streamed {r.rerun[1]} frames to the Rerun viewer at {r.rerun[0]}"))
     out += _density_lines(r)
     if req.quantile is not None:
         out.append((False, f"disparity: the density's {req.quantile:g}-quantile (not its median)"))

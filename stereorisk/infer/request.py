@@ -73,7 +73,7 @@ class InferRequest:
     right_info: str | None = None
     stamp_tolerance: float = DEFAULT_TOLERANCE_S
     bag_out: Path | None = None
-    rerun: Path | None = None
+    rerun: str | None = None  # FILE.rrd, "viewer" (localhost) or a rerun+http:// URL
 
     @property
     def wants_interval(self) -> bool:
@@ -127,7 +127,8 @@ def plan_infer(req: InferRequest) -> InferPlan:
     if load is None and remote is None:  # image files: their headers, before the model loads
         _check_declared_sizes(plan)
     inputs = {q.resolve() for p in pairs for q in (Path(p.left), Path(p.right))}
-    for flag, target in (("--video", req.video), ("--rerun", req.rerun)):
+    rerun_file = Path(req.rerun) if req.rerun is not None and req.rerun.lower().endswith(".rrd") else None
+    for flag, target in (("--video", req.video), ("--rerun", rerun_file)):
         if target is not None and target.resolve() in inputs:
             raise InferUsageError(f"{flag} {target} is one of the inputs; name it another file")
     if plan.rectifier is not None and plan.frame_note.exists() and not req.force:
@@ -168,10 +169,7 @@ def _check_options(req: InferRequest) -> None:
     else:
         _check_ray(req)
     if req.rerun is not None:
-        if req.rerun.suffix.lower() != ".rrd":
-            raise InferUsageError(f"--rerun {req.rerun}: a Rerun recording is written as .rrd; name it NAME.rrd")
-        if (req.rerun.exists() or req.rerun.is_symlink()) and not req.force:
-            raise InferUsageError(f"{req.rerun} exists already; pass --force to overwrite or choose another --rerun")
+        _check_rerun_file(req.rerun, req.force)
         if req.ray is not None:
             raise InferUsageError("--rerun records the pairs in order, which a Ray run does not keep; run it without --ray")
     if req.video is not None:
@@ -196,6 +194,17 @@ def _check_options(req: InferRequest) -> None:
     if req.max_depth_uncertainty is not None and not (req.wants_interval and "ply" in req.formats):
         raise InferUsageError("--max-depth-uncertainty filters a point cloud by its depth interval: add --format "
                               "ply,interval")
+
+
+def _check_rerun_file(target: str, force: bool) -> None:
+    """--rerun: NAME.rrd (new, or --force), ``viewer`` or a rerun+http:// URL."""
+    if target == "viewer" or target.startswith("rerun+http://"):
+        return
+    if not target.lower().endswith(".rrd"):
+        raise InferUsageError(f"--rerun {target}: a Rerun recording is written as NAME.rrd (or stream to a viewer: "
+                              "--rerun alone, or --rerun rerun+http://HOST:PORT/proxy)")
+    if (Path(target).exists() or Path(target).is_symlink()) and not force:
+        raise InferUsageError(f"{target} exists already; pass --force to overwrite or choose another --rerun")
 
 
 def _check_bag_out(req: InferRequest) -> None:

@@ -135,7 +135,7 @@ def _run_local(plan: InferPlan, processor: PairProcessor, report: InferReport, r
             report.bag_out, bag = (bag.path, bag.messages), None
         if viewer is not None:
             viewer.close()
-            report.rerun, viewer = (viewer.path, viewer.frames), None
+            report.rerun, viewer = (viewer.path or viewer.url, viewer.frames), None
     except FileExistsError as exc:
         if "symbolic link" in str(exc.strerror):
             raise InferOutputError(f"{exc.filename}: {exc.strerror}; remove it or choose another --out") from None

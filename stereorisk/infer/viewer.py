@@ -10,7 +10,9 @@ frames (``frame``: the pair's index) and, for a bag, of its stamps (``stamp``):
   by the depth interval's width (with ``--format interval``).
 
 Written under a temporary name and renamed into place when the run ends: an interrupted run leaves
-no recording that looks complete.
+no recording that looks complete. ``--rerun`` alone (or ``--rerun rerun+http://HOST:PORT/proxy``)
+streams to a running viewer instead, when one answers on that address (``rerun`` starts one on
+localhost, port 9876).
 """
 
 from __future__ import annotations
@@ -23,6 +25,30 @@ import numpy as np
 from stereorisk.camera.calibration import StereoCalibration, point_cloud
 from stereorisk.colormap import risk_to_color
 from stereorisk.errors import StereoRiskError
+
+
+VIEWER = "viewer"  # --rerun without a value: the viewer on localhost
+DEFAULT_URL = "rerun+http://127.0.0.1:9876/proxy"
+CONNECT_TIMEOUT_S = 2.0
+
+
+def viewer_url(target: str) -> str | None:
+    """The gRPC URL ``--rerun`` streams to (None for a file target)."""
+    return DEFAULT_URL if target == VIEWER else target if target.startswith("rerun+http://") else None
+
+
+def check_viewer(url: str) -> None:
+    """A one-line :class:`RerunError` unless something listens at ``url``'s host and port."""
+    import socket
+    from urllib.parse import urlparse
+
+    where = urlparse(url.replace("rerun+http://", "http://", 1))
+    try:
+        with socket.create_connection((where.hostname or "127.0.0.1", where.port or 9876), timeout=CONNECT_TIMEOUT_S):
+            pass
+    except OSError:
+        raise RerunError(f"--rerun: no Rerun viewer answers at {where.hostname}:{where.port or 9876}; start one with "
+                         "'rerun' (pip install 'stereorisk[rerun]') or pass --rerun FILE.rrd") from None
 
 
 class RerunError(StereoRiskError):
@@ -41,17 +67,23 @@ def require_rerun():
 class RerunLog:
     """One run's recording: :meth:`add` a pair's maps, :meth:`close` (``ok``: rename into place)."""
 
-    def __init__(self, path: Path, calibration: StereoCalibration | None, *, max_disp: float, max_depth: float = 100.0,
-                 size: tuple[int, int] | None = None, exclusive: bool = True) -> None:
+    def __init__(self, target: str | Path, calibration: StereoCalibration | None, *, max_disp: float,
+                 max_depth: float = 100.0, exclusive: bool = True) -> None:
         rr = self.rr = require_rerun()
-        self.path, self.calib, self.max_disp, self.max_depth, self.exclusive = Path(path), calibration, max_disp, max_depth, exclusive
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._tmp = self.path.with_name(f".{self.path.name}.partial-{os.getpid()}")
+        self.calib, self.max_disp, self.max_depth, self.exclusive = calibration, max_disp, max_depth, exclusive
+        self.url = viewer_url(str(target))
         self.rec = rr.RecordingStream("stereorisk")
-        self.rec.save(str(self._tmp))
+        if self.url is not None:  # stream to a running viewer
+            check_viewer(self.url)
+            self.path = self._tmp = None
+            self.rec.connect_grpc(self.url)
+        else:
+            self.path = Path(target)
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._tmp = self.path.with_name(f".{self.path.name}.partial-{os.getpid()}")
+            self.rec.save(str(self._tmp))
         self._camera_logged = False
         self.frames = 0
-        self._size = size
 
     def _camera(self, width: int, height: int) -> None:
         if self.calib is None or self._camera_logged:
@@ -116,9 +148,9 @@ class RerunLog:
             self.rec.flush()
             self.rec.disconnect()
         finally:
-            if not ok or not self.frames:
+            if self._tmp is not None and (not ok or not self.frames):
                 self._tmp.unlink(missing_ok=True)
-        if not ok or not self.frames:
+        if self._tmp is None or not ok or not self.frames:
             return
         if self.exclusive and self.path.exists():
             self._tmp.unlink(missing_ok=True)
@@ -127,4 +159,4 @@ class RerunLog:
         os.replace(self._tmp, self.path)
 
 
-__all__ = ["RerunError", "RerunLog", "require_rerun"]
+__all__ = ["DEFAULT_URL", "VIEWER", "RerunError", "RerunLog", "check_viewer", "require_rerun", "viewer_url"]
