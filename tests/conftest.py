@@ -26,4 +26,7 @@ def _no_openvino_cache():
     tests/test_ov_cache.py turns it on in a folder of its own."""
     if "STEREORISK_OPENVINO_CACHE" not in os.environ:
         os.environ["STEREORISK_OPENVINO_CACHE"] = "off"
+    # --device auto's measurement (runtime.autopick) would time every model a test opens on two
+    # runtimes; the suite keeps the vendor rule and tests/test_autopick.py measures
+    os.environ.setdefault("STEREORISK_AUTO_MEASURE", "off")
     yield

@@ -155,11 +155,11 @@ def run_eval(req: EvalRequest, reporter: Reporter | None = None) -> EvalReport:
 def _open_model(req: EvalRequest, options: PredictorOptions, reporter: Reporter) -> StereoModel | None:
     if req.predictions is not None:
         return None
-    from stereorisk.runtime.predict import Predictor, default_model
+    from stereorisk.runtime.predict import Predictor, default_model, running_on
 
     predictor = Predictor.from_path(req.model if req.model is not None else default_model(options.precision), options)
     if options.device == "auto":
-        reporter.info(f"running on {predictor.info.get('provider', '?')}")
+        reporter.info(running_on(predictor.info))
     return predictor
 
 

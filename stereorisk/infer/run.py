@@ -80,14 +80,14 @@ def run_infer(req: InferRequest, reporter: Reporter | None = None) -> InferRepor
 def open_model(req: InferRequest, reporter: Reporter) -> StereoModel:
     """The request's model with the options its formats need; a Ray run's driver opens it on the
     CPU (it only checks the model and the first pair: the actors run it where the GPUs are)."""
-    from stereorisk.runtime.predict import Predictor, default_model
+    from stereorisk.runtime.predict import Predictor, default_model, running_on
 
     options = req.model_options()
     if req.ray is not None and options.device in ("cuda", "tensorrt"):
         options = options.with_(device="cpu")
     predictor = Predictor.from_path(req.model if req.model is not None else default_model(options.precision), options)
     if options.device == "auto":
-        reporter.info(f"running on {predictor.info.get('provider', '?')}")
+        reporter.info(running_on(predictor.info))
     if req.wants_interval and predictor.interval is None:
         raise StereoRiskError(f"--format interval: {Path(str(predictor.info.get('model'))).name} has no interval outputs; "
                               "re-export it with 'stereorisk export --interval 0.9' or pass its .pt checkpoint")

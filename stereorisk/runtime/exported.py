@@ -19,8 +19,10 @@ from stereorisk.errors import StereoRiskError
 from stereorisk.limits import address_space_at_most
 from stereorisk.runtime.bounds import RUN_HEADROOM, cpu_seconds_at_most, pair_memory_bytes, run_cpu_seconds_at_most, run_error
 from stereorisk.runtime.contract import EXPORTED_SUFFIXES, ModelContract
-from stereorisk.runtime.devices import (DeviceError, cpu_supports_bf16, device_candidates, import_onnxruntime, openvino_min_side,
-                                        openvino_model, ort_session, torch_device)
+from stereorisk.runtime.autopick import choose, measuring
+from stereorisk.runtime.devices import (DeviceError, cpu_supports_bf16, device_candidates, import_onnxruntime, openvino_available,
+                                        openvino_min_side, openvino_model, ort_session, torch_device)
+from stereorisk.runtime.ov_cache import model_digest
 
 
 # (left, right, output names) -> {name: array}; inputs are float32 [B,3,H,W] 0-255 numpy arrays.
@@ -38,6 +40,7 @@ class Opened:
     provider: str  # e.g. "CPUExecutionProvider", "CUDAExecutionProvider", "torch cpu", "torch cuda"
     outputs: tuple[str, ...] = ("disparity",)
     contract: ModelContract | None = None  # what the file declares, checked (None: opened unchecked)
+    auto_reason: str = ""  # --device auto on a CPU: what it chose and why (runtime.autopick)
 
     def run(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         # Only the disparity is fetched: onnxruntime then skips the risk output's copy.
@@ -120,6 +123,28 @@ def _open_onnx(data: bytes, meta: dict[str, str], contract: ModelContract | None
     return Opened(meta, run_outputs, provider, names, contract)
 
 
+def _measured(data: bytes, meta: dict[str, str], contract: ModelContract | None, threads: int | None, precision: str,
+              np_dtype) -> Opened:
+    """``--device auto`` on a CPU: the faster of OpenVINO and onnxruntime for this model here
+    (:func:`~stereorisk.runtime.autopick.choose`: cached, else measured), with the reason."""
+    opened: dict[str, Opened] = {}
+
+    def opener(dev: str):
+        def run():
+            opened[dev] = _open_onnx(data, meta, contract, dev, threads, precision, np_dtype, auto=True)
+            return opened[dev].run
+        return run
+
+    try:
+        pick = choose(model_digest(data), precision, threads, contract.size if contract is not None else None,
+                      opener("openvino"), opener("cpu"), np_dtype)
+    except DeviceError:  # OpenVINO cannot run this model here: the CPU provider, as before
+        return _open_onnx(data, meta, contract, "cpu", threads, precision, np_dtype, auto=True)
+    chosen = opened.get(pick.device) or _open_onnx(data, meta, contract, pick.device, threads, precision, np_dtype, auto=True)
+    chosen.auto_reason = pick.reason
+    return chosen
+
+
 def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None = None, check: bool = True,
                   precision: str = "fp32", trusted: bool = False) -> Opened:
     """Open an ``.onnx`` (onnxruntime, no torch), ``.ts`` (TorchScript) or ``.pt2`` (torch.export) file.
@@ -148,6 +173,8 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
         candidates = device_candidates(device)
         if precision == "bf16" and device == "auto":  # bf16 exports run on OpenVINO only
             candidates = [d for d in candidates if d != "cpu"]
+        elif device == "auto" and not {"cuda", "tensorrt"} & set(candidates) and measuring() and openvino_available():
+            return _measured(data, meta, contract, threads, precision, np_dtype)
         for i, dev in enumerate(candidates):
             try:
                 return _open_onnx(data, meta, contract, dev, threads, precision, np_dtype, auto=device == "auto")

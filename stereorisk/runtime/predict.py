@@ -402,6 +402,7 @@ def _load_exported(path: Path, device: str, threads: int | None, risk: bool = Fa
         interval = ends
     fetch = ("disparity", *(("risk",) if risk else ()), *(("lower", "upper") if interval is not None else ()))
     info = {"model": str(path), "format": path.suffix.lstrip("."), "provider": opened.provider,
+            "auto_reason": opened.auto_reason,
             **{k: getattr(c, k) for k in ("arch", "preset", "head", "iters", "solver", "kernel", "sigma", "recipe", "step",
                                           "size", "config", "max_disp")},
             "risk_scale": cal.risk_scale, "interval": cal.interval, "risk_table": cal.risk_table,
@@ -415,3 +416,10 @@ def _load_exported(path: Path, device: str, threads: int | None, risk: bool = Fa
         return tuple(out[k] for k in fetch)
 
     return run, info
+
+
+def running_on(info: dict) -> str:
+    """The line that says which runtime ``--device auto`` chose (and, on a CPU, why)."""
+    reason = info.get("auto_reason")
+    return f"running on {info.get('provider', '?')}" + (f": {reason}" if reason else "")
+
