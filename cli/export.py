@@ -208,7 +208,7 @@ def _groups(convs: list[str]) -> dict[str, int]:
 @command()
 def benchmark(
     presets: str = typer.Option("small,paper", "--presets", help="Comma-separated presets to measure: paper, small, tiny, or a published network (acvnet, gwcnet-g, gwcnet-gc)."),
-    sizes: str = typer.Option("kitti,sceneflow", "--sizes", help="kitti (384x1248), sceneflow (544x960) and/or small (256x640)."),
+    sizes: str = typer.Option("kitti,sceneflow", "--sizes", help="kitti (384x1248), sceneflow (544x960), small (256x640) and/or vga (480x640, a robot camera's frame)."),
     repeats: int = typer.Option(3, "--repeats", min=1, help="Timed runs per variant (the paper preset uses a third, at least 1)."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", "-c", help="Weights to measure: a .pt, or ARCH:PATH for official ACVNet/GwcNet weights (default: random weights of each preset)."),
     device: str = typer.Option("auto", "--device", help="auto also measures onnxruntime's CUDA provider when present; cpu skips it."),
@@ -263,7 +263,7 @@ def benchmark(
     machine_line, *parts = md.split("\n\n")
     e2e, heads = (parts[0], parts[1:]) if report.rows else ("", parts)  # --heads-only has no end-to-end table
     table = Table(title="stereorisk benchmark (medians; ratios are to eager on the same preset and size)")
-    for col in ("preset", "size", "variant", "ms", "vs eager", "peak RSS MB", "GFLOP/s", "% matmul"):
+    for col in ("preset", "size", "variant", "ms", "frames/s", "vs eager", "peak RSS MB", "GFLOP/s", "% matmul"):
         table.add_column(col, justify="left" if col in ("preset", "size", "variant") else "right")
     for line in e2e.splitlines()[2:]:
         table.add_row(*[c.strip() for c in line.strip("|").split("|")])

@@ -24,7 +24,8 @@ from stereorisk.nn.model import StereoRisk, build_model
 from stereorisk.nn.risk import expectation, l1_risk
 
 # padded input sizes; small: a 256x640 crop (quick runs; smaller sizes hit fixed pooling windows)
-SIZES = {"kitti": (384, 1248), "sceneflow": (544, 960), "small": (256, 640)}
+# vga: a robot camera's frame (issue 56's frames-per-second column)
+SIZES = {"kitti": (384, 1248), "sceneflow": (544, 960), "small": (256, 640), "vga": (480, 640)}
 
 
 @dataclass
@@ -369,16 +370,16 @@ def markdown(report: Report) -> str:
     lines = [f"Machine: {m.get('cpu')}{ident}, {m.get('threads')} torch threads, torch {m.get('torch')}, "
              f"onnxruntime {m.get('onnxruntime', '-')}; fp32 matmul {report.matmul_gflops:.1f} GFLOP/s; "
              f"CPU flags: {' '.join(m.get('cpu_flags') or []) or '-'}.", "",
-             "| preset | size | variant | median ms | vs eager | peak RSS MB | GFLOP/s | % of matmul |",
-             "|---|---|---|---:|---:|---:|---:|---:|"]
+             "| preset | size | variant | median ms | frames/s | vs eager | peak RSS MB | GFLOP/s | % of matmul |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|"]
     if not report.rows:  # --heads-only: no end-to-end table (an empty one would render as a stray header)
         lines = lines[:1]
     eager = {(r.preset, r.size): r.median_ms for r in report.rows if r.variant == "eager"}
     for r in report.rows:
         ratio = r.median_ms / eager[(r.preset, r.size)] if (r.preset, r.size) in eager else float("nan")
         frac = 100 * r.gflops / report.matmul_gflops if np.isfinite(r.gflops) else float("nan")
-        lines.append(f"| {r.preset} | {r.size} | {r.variant} | {r.median_ms:.0f} | {ratio:.2f}x | "
-                     f"{r.peak_rss_mb:.0f} | {r.gflops:.1f} | {frac:.0f} % |")
+        lines.append(f"| {r.preset} | {r.size} | {r.variant} | {r.median_ms:.0f} | {1000.0 / r.median_ms:.2f} | "
+                     f"{ratio:.2f}x | {r.peak_rss_mb:.0f} | {r.gflops:.1f} | {frac:.0f} % |")
     def head_rows(title: str, entries: list[dict], keys: tuple[str, ...], digits: int) -> list[str]:
         """One table of expectation / bisect-11 / exact times with their ratios to expectation."""
         out = ["", "| " + " | ".join(title.split(",")) + " | expectation ms | bisect-11 ms | ratio | exact ms | ratio |",
