@@ -165,6 +165,9 @@ def check_head(cfg: Any) -> None:
 
 # Published cost-volume networks whose official checkpoints load as they are (stereorisk.nn.official).
 ARCHS = ("acvnet", "gwcnet-g", "gwcnet-gc")
+# Every ArchConfig network: the published ones and this project's CPU-cost design (issue 56's
+# `fast`, stereorisk.nn.fast), which has no official checkpoint.
+NETWORK_ARCHS = (*ARCHS, "fast")
 
 
 @dataclass(frozen=True)
@@ -193,8 +196,8 @@ class ArchConfig(_Stored):
         def bad(name: str, what: str) -> StereoRiskError:
             return StereoRiskError(f"config field {name} is {getattr(self, name)!r}, expected {what}")
 
-        if self.arch not in ARCHS:
-            raise bad("arch", " or ".join(ARCHS))
+        if self.arch not in NETWORK_ARCHS:
+            raise bad("arch", " or ".join(NETWORK_ARCHS))
         multiple = 64 if self.arch == "acvnet" else 16
         if not isinstance(self.max_disp, (int, float)) or isinstance(self.max_disp, bool) or \
                 not math.isfinite(self.max_disp) or self.max_disp != int(self.max_disp) or \

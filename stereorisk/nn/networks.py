@@ -12,10 +12,12 @@ from torch import nn
 
 from stereorisk.nn.acvnet import ACVNet
 from stereorisk.config import ArchConfig, ModelConfig, config_from_dict
+from stereorisk.nn.fast import FastStereo
 from stereorisk.nn.gwcnet import CostVolumeNet, GwcNet
 from stereorisk.nn.model import StereoRisk
 
-NETWORKS: dict[str, type[CostVolumeNet]] = {"acvnet": ACVNet, "gwcnet-g": GwcNet, "gwcnet-gc": GwcNet}
+NETWORKS: dict[str, type[CostVolumeNet] | type[FastStereo]] = {"acvnet": ACVNet, "gwcnet-g": GwcNet, "gwcnet-gc": GwcNet,
+                                                               "fast": FastStereo}
 
 
 def build_arch(arch: str, **head: Any) -> CostVolumeNet:

@@ -15,7 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from stereorisk.errors import StereoRiskError
-from stereorisk.config import ARCHS, HEADS, PAD_MULTIPLE
+from stereorisk.config import HEADS, NETWORK_ARCHS, PAD_MULTIPLE
 
 
 FORMAT = "stereorisk-model"
@@ -164,7 +164,7 @@ def risk_scale_ok(value: float) -> bool:
     return math.isfinite(value) and 0 < value <= MAX_RISK_SCALE
 
 
-ARCH_NAMES = ("stereorisk", *ARCHS)  # the networks an export may hold
+ARCH_NAMES = ("stereorisk", *NETWORK_ARCHS)  # the networks an export may hold
 MAX_ITERS = 64  # unrolled bisection steps: 11 resolve 192 px to 0.05 px; more only cost time
 MAX_DISP_LIMIT = 1024.0  # px: no stereo benchmark or camera needs more
 MAX_EXPORT_SIDE = 16384  # px, a static export's height/width

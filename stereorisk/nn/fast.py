@@ -1,0 +1,130 @@
+"""The ``fast`` network (issue 56): a stereo network designed for CPU cost, with the L1-risk head.
+
+Where the cascade spends its FLOPs (3-D hourglasses over a 4-D volume), this one follows the
+efficient 2-D designs (LightStereo, MobileStereoNet-2D): the cost volume at 1/4 resolution is a
+correlation with the disparity hypotheses as channels, ``[B, D/4, H/4, W/4]``, aggregated by a small
+2-D U-Net of inverted-residual blocks (MobileNetV2's: 1x1 expand, 3x3 depthwise, 1x1 project) that
+sees the left image's features as context; its ``D/4`` logits per pixel are interpolated to the
+1-px hypotheses ``0 .. max_disp - 1`` and the disparity is the L1-risk minimiser of their softmax
+(the paper's head, :func:`~stereorisk.nn.risk.disparity_head`), at 1/4 resolution, upsampled.
+The risk and the interval come from the same density (:meth:`StereoNet.head_outputs`).
+
+Stages (their names prefix the exported ONNX nodes: ``export.flops`` counts each):
+``features`` (shared by both views), ``volume`` (correlation, no weights), ``context``,
+``aggregation``, ``head``. Inputs 0-255 RGB ``[B,3,H,W]``, H and W multiples of 32.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import Tensor, nn
+
+from stereorisk.config import ArchConfig
+from stereorisk.nn.gwcnet import gwc_volume
+from stereorisk.nn.model import StereoNet
+from stereorisk.nn.risk import disparity_head
+
+
+def _conv_bn(cin: int, cout: int, kernel: int = 3, stride: int = 1, groups: int = 1, act: bool = True) -> nn.Sequential:
+    layers = [nn.Conv2d(cin, cout, kernel, stride, kernel // 2, groups=groups, bias=False), nn.BatchNorm2d(cout)]
+    return nn.Sequential(*layers, nn.ReLU6(inplace=True)) if act else nn.Sequential(*layers)
+
+
+class InvertedResidual(nn.Module):
+    """MobileNetV2's block: 1x1 expand (x``expand``), 3x3 depthwise (``stride``), 1x1 project; a skip
+    where the shape is kept."""
+
+    def __init__(self, cin: int, cout: int, stride: int = 1, expand: int = 4) -> None:
+        super().__init__()
+        mid = cin * expand
+        self.block = nn.Sequential(_conv_bn(cin, mid, 1), _conv_bn(mid, mid, 3, stride, groups=mid),
+                                   _conv_bn(mid, cout, 1, act=False))
+        self.skip = stride == 1 and cin == cout
+
+    def forward(self, x: Tensor) -> Tensor:
+        y = self.block(x)
+        return x + y if self.skip else y
+
+
+class Features(nn.Module):
+    """Matching features at 1/4 resolution, ``[B, channels, H/4, W/4]`` (from ImageNet-normalised RGB)."""
+
+    def __init__(self, channels: int = 32) -> None:
+        super().__init__()
+        self.net = nn.Sequential(_conv_bn(3, 16, 3, 2), InvertedResidual(16, 24, 2, expand=2),
+                                 InvertedResidual(24, 24, expand=3), InvertedResidual(24, channels, expand=3),
+                                 nn.Conv2d(channels, channels, 1))
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)
+
+
+class Aggregation(nn.Module):
+    """A 2-D U-Net of inverted-residual blocks at 1/4, 1/8 and 1/16 of the input: ``[B, cin, h, w]``
+    -> ``[B, planes, h, w]`` logits, one per 4-px disparity hypothesis."""
+
+    def __init__(self, cin: int, planes: int, widths: tuple[int, int, int] = (48, 64, 96)) -> None:
+        super().__init__()
+        a, b, c = widths
+        self.stem = _conv_bn(cin, a, 1)
+        self.enc1 = nn.Sequential(InvertedResidual(a, a, expand=2), InvertedResidual(a, a, expand=2))
+        self.enc2 = nn.Sequential(InvertedResidual(a, b, 2, expand=3), InvertedResidual(b, b, expand=3))
+        self.enc3 = nn.Sequential(InvertedResidual(b, c, 2, expand=3), InvertedResidual(c, c, expand=3))
+        self.dec2 = InvertedResidual(c + b, b, expand=2)
+        self.dec1 = InvertedResidual(b + a, a, expand=2)
+        self.out = nn.Conv2d(a, planes, 3, padding=1)
+
+    def forward(self, x: Tensor) -> Tensor:
+        e1 = self.enc1(self.stem(x))
+        e2 = self.enc2(e1)
+        e3 = self.enc3(e2)
+        d2 = self.dec2(torch.cat((F.interpolate(e3, size=e2.shape[-2:], mode="bilinear", align_corners=False), e2), 1))
+        d1 = self.dec1(torch.cat((F.interpolate(d2, size=e1.shape[-2:], mode="bilinear", align_corners=False), e1), 1))
+        return self.out(d1)
+
+
+class FastStereo(StereoNet):
+    """``ArchConfig(arch="fast")``: see the module docstring. ``forward(left, right)``: in training
+    mode ``{"refined": [B,H,W]}`` (px), in eval mode the disparity ``[B,H,W]`` or the outputs of
+    :meth:`output_names` (risk, interval)."""
+
+    cfg: ArchConfig
+    context_channels = 16
+
+    def __init__(self, cfg: ArchConfig, feature_channels: int = 32) -> None:
+        super().__init__(cfg)
+        self.planes = int(cfg.max_disp) // 4
+        self.features = Features(feature_channels)
+        self.context = _conv_bn(feature_channels, self.context_channels, 1)
+        self.aggregation = Aggregation(self.planes + self.context_channels, self.planes)
+
+    def probabilities(self, logits: Tensor) -> Tensor:
+        """``[B, D/4, h, w]`` logits -> ``[B, max_disp, h, w]`` softmax over the 1-px hypotheses
+        (linear in the disparity axis), in fp32 (as every head here)."""
+        up = F.interpolate(logits.float().unsqueeze(1), scale_factor=(4.0, 1.0, 1.0), mode="trilinear",
+                           align_corners=False)
+        return F.softmax(up[:, 0], dim=1)
+
+    def forward(self, left: Tensor, right: Tensor):
+        self._check_inputs(left, right)
+        b = left.shape[0]
+        x = ((torch.cat((left, right), 0).float() - self.mean.float()) / self.std.float()).to(self.mean.dtype)
+        f = self.features(x)
+        volume = gwc_volume(f[:b], f[b:], self.planes, 1)[:, 0]  # [B, D/4, h, w]: the hypotheses as channels
+        logits = self.aggregation(torch.cat((volume, self.context(f[:b])), 1))
+        prob = self.probabilities(logits)
+        disp = torch.arange(int(self.cfg.max_disp), device=left.device, dtype=torch.float32)
+        y = disparity_head(prob, disp, self.cfg, uniform=True)  # full-resolution px, at 1/4 of the size
+        if self.training:
+            return {"refined": F.interpolate(y.unsqueeze(1), scale_factor=4.0, mode="bilinear", align_corners=False)[:, 0]}
+        return self.head_outputs(y, prob, disp, scale=4)
+
+
+def build_fast(**head) -> FastStereo:
+    """The ``fast`` network with random weights and the L1-risk head (``head`` fields of
+    :class:`~stereorisk.config.ArchConfig` change it: ``head="expectation"``, ``sigma`` ...)."""
+    return FastStereo(ArchConfig(arch="fast", **{"head": "risk", **head}))
+
+
+__all__ = ["Aggregation", "FastStereo", "Features", "InvertedResidual", "build_fast"]

@@ -1,0 +1,78 @@
+"""The ``fast`` network (issue 56, point 1): its outputs, its FLOP budget counted on the exported
+ONNX graph (by a counter checked on a hand-made graph, and against torch's own counter), and an
+export with risk and interval that passes the export gate and runs in the runtime."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+from onnx import TensorProto, helper
+
+from stereorisk.export.flops import onnx_flops
+from stereorisk.nn.fast import build_fast
+
+BUDGET_GFLOP = 25.0  # at 384x1248, the issue's budget
+
+
+def test_the_counter_counts_a_hand_made_graph() -> None:
+    """Conv 3->8, 3x3, on 1x3x10x12 (pads 1): 2 * 8*10*12 outputs * 3*3*3 = 51,840 FLOPs; MatMul
+    [4,5] x [5,6]: 2 * 24 * 5 = 240."""
+    w = helper.make_tensor("w", TensorProto.FLOAT, [8, 3, 3, 3], np.zeros(216, np.float32))
+    b = helper.make_tensor("b", TensorProto.FLOAT, [5, 6], np.zeros(30, np.float32))
+    nodes = [helper.make_node("Conv", ["x", "w"], ["y"], name="/features/conv/Conv", pads=[1, 1, 1, 1]),
+             helper.make_node("MatMul", ["a", "b"], ["c"], name="/head/MatMul")]
+    graph = helper.make_graph(nodes, "g", [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 3, 10, 12]),
+                                           helper.make_tensor_value_info("a", TensorProto.FLOAT, [4, 5])],
+                              [helper.make_tensor_value_info("y", TensorProto.FLOAT, None),
+                               helper.make_tensor_value_info("c", TensorProto.FLOAT, None)], [w, b])
+    model = helper.make_model(graph, opset_imports=[helper.make_opsetid("", 17)])
+    assert onnx_flops(model) == {"features": 51_840.0, "head": 240.0}
+
+
+def test_outputs_in_training_and_eval() -> None:
+    torch.manual_seed(0)
+    net = build_fast(iters=11)
+    left, right = (torch.randint(0, 256, (2, 3, 64, 128)).float() for _ in range(2))
+    out = net.train()(left, right)
+    assert set(out) == {"refined"} and out["refined"].shape == (2, 64, 128)
+    net.eval()
+    net.return_risk, net.interval = True, 0.9
+    with torch.no_grad():
+        disp, risk, lower, upper = net(left, right)
+    assert all(t.shape == (2, 64, 128) for t in (disp, risk, lower, upper))
+    assert torch.isfinite(disp).all() and (disp >= 0).all() and (disp <= 192).all()
+    assert (lower <= disp + 1e-3).all() and (disp <= upper + 1e-3).all() and (risk >= 0).all()
+
+
+def test_flop_budget_on_the_exported_graph(tmp_path: Path) -> None:
+    from stereorisk.export.benchmark import model_flops
+    from stereorisk.export.pipeline import ExportOptions, export_model
+
+    net = build_fast(iters=11).eval()
+    opts = ExportOptions(formats=("onnx",), out=tmp_path / "fast", height=384, width=1248, dynamic=False, verify=False)
+    stages = onnx_flops(export_model(net, opts, base=tmp_path / "fast").files[0])
+    total = sum(stages.values()) / 1e9
+    assert {"features", "context", "aggregation"} <= set(stages)
+    assert total <= BUDGET_GFLOP, stages
+    assert total == pytest.approx(model_flops(net, 384, 1248) / 1e9, rel=0.02)  # two counters, one graph
+
+
+def test_an_export_with_risk_and_interval_passes_the_gate_and_runs(tmp_path: Path) -> None:
+    from stereorisk.export.pipeline import ExportOptions, export_model
+    from stereorisk.runtime.predict import Predictor
+
+    torch.manual_seed(1)
+    net = build_fast(iters=11).eval()
+    opts = ExportOptions(formats=("onnx",), out=tmp_path / "fast", height=64, width=128, dynamic=True, risk=True,
+                         interval=0.9)
+    result = export_model(net, opts, base=tmp_path / "fast")
+    assert result.passed, result.checks
+    predictor = Predictor.from_path(result.files[0], risk=True, interval="auto")
+    assert predictor.info["arch"] == "fast"
+    rng = np.random.default_rng(0)
+    left = rng.integers(0, 256, (70, 130, 3), dtype=np.uint8)
+    maps = predictor.predict_maps(left, np.roll(left, -3, axis=1))
+    assert maps["disparity"].shape == (70, 130) and np.isfinite(maps["risk"]).all()
