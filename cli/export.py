@@ -207,7 +207,7 @@ def _groups(convs: list[str]) -> dict[str, int]:
 
 @command()
 def benchmark(
-    presets: str = typer.Option("small,paper", "--presets", help="Comma-separated presets to measure: paper, small, tiny, or a published network (acvnet, gwcnet-g, gwcnet-gc)."),
+    presets: str = typer.Option("small,paper", "--presets", help="Comma-separated presets to measure: paper, small, tiny, fast (the CPU-cost network), or a published network (acvnet, gwcnet-g, gwcnet-gc)."),
     sizes: str = typer.Option("kitti,sceneflow", "--sizes", help="kitti (384x1248), sceneflow (544x960), small (256x640) and/or vga (480x640, a robot camera's frame)."),
     repeats: int = typer.Option(3, "--repeats", min=1, help="Timed runs per variant (the paper preset uses a third, at least 1)."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", "-c", help="Weights to measure: a .pt, or ARCH:PATH for official ACVNet/GwcNet weights (default: random weights of each preset)."),
@@ -239,7 +239,7 @@ def benchmark(
     from stereorisk.io import atomic_path
 
     names = [p.strip() for p in presets.split(",") if p.strip()]
-    known = (*PRESETS, *ARCHS)
+    known = (*PRESETS, *ARCHS, "fast")
     bad = [p for p in names if p not in known] + [z for z in sizes.split(",") if z not in SIZES]
     if bad or not names:
         raise typer.BadParameter(f"unknown preset/size {', '.join(bad) or '(none)'}; presets: {', '.join(known)}, "

@@ -188,11 +188,15 @@ def _interleaved(fns: dict[str, Callable[[], object]], repeats: int, warmup: int
 
 
 def _network(preset: str):
-    """Random weights of a Stereo Risk preset or of a published network (ACVNet, GwcNet)."""
+    """Random weights of a Stereo Risk preset, of a published network (ACVNet, GwcNet) or of the
+    ``fast`` network."""
     from stereorisk.config import ARCHS
+    from stereorisk.nn.fast import build_fast
     from stereorisk.nn.official import build_arch
 
     torch.manual_seed(0)
+    if preset == "fast":
+        return build_fast()
     return build_arch(preset) if preset in ARCHS else build_model(preset)
 
 
@@ -200,12 +204,16 @@ def head_timing(preset: str, size: tuple[int, int], repeats: int) -> list[dict]:
     """The heads alone on each stage's real shapes at ``size``; expectation, 11-step bisection and the
     exact solver as the network runs them (ms, medians, interleaved). Stereo Risk: the coarse stage's
     shared grid ``[1, N, H/4, W/4]`` and the refined stage's per-pixel grids ``[1, M, H/2, W/2]``;
-    ACVNet / GwcNet: their one full-resolution volume ``[1, max_disp, H, W]`` (1-px grid)."""
+    ACVNet / GwcNet: their one full-resolution volume ``[1, max_disp, H, W]`` (1-px grid); ``fast``: its
+    1/4-resolution one ``[1, max_disp, H/4, W/4]``."""
     model = _network(preset)
     c = model.cfg
     g = torch.Generator().manual_seed(0)
     rows = []
-    if hasattr(model, "hypotheses"):  # a published network: one stage at full resolution
+    if getattr(c, "arch", "") == "fast":  # one stage at 1/4 resolution over the 1-px hypotheses
+        quarter = torch.softmax(torch.randn(1, int(c.max_disp), size[0] // 4, size[1] // 4, generator=g) * 3.0, dim=1)
+        stages = [("quarter", quarter, torch.arange(int(c.max_disp), dtype=torch.float32))]
+    elif hasattr(model, "hypotheses"):  # a published network: one stage at full resolution
         full = torch.softmax(torch.randn(1, int(c.max_disp), *size, generator=g) * 3.0, dim=1)
         stages = [("full", full, model.hypotheses())]
     else:
