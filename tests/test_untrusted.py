@@ -344,4 +344,4 @@ def test_onnx_contract_is_checked_before_onnxruntime_builds_a_session(files: dic
     with pytest.raises(ContractError, match="'iters'"):
         open_exported(bad)
     assert not built
-    assert open_exported(files["onnx"]).contract["iters"] == 11 and built
+    assert open_exported(files["onnx"]).contract.iters == 11 and built
