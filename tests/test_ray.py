@@ -82,6 +82,23 @@ def test_ray_writes_the_files_a_local_run_writes_and_reports_a_corrupt_pair(loca
     assert sorted(vlocal) == sorted(vray) == [f"sbs/{i:06d}_disp.{e}" for i in range(3) for e in ("pfm", "png")]
     assert all(vray[name] == vlocal[name] for name in vlocal)
 
+    # a ROS 2 bag (issue 55), in ranges of 2 pairs each read from its own stretch of the bag
+    try:
+        from .test_rosbag import _frames, write_bag
+    except pytest.skip.Exception:  # no rosbags here: the image and video parts above still ran
+        return
+    write_bag(tmp_path / "bag", _frames(5))
+    topics = ["--left-topic", "/left/image_rect", "--right-topic", "/right/image_rect", "--model", "sgbm",
+              "--sgbm-range", "16", "--format", "png16,pfm"]
+    code, _, err = run_cli(monkeypatch, capsys, "infer", str(tmp_path / "bag"), *topics, "--out", str(tmp_path / "blocal"))
+    assert code == 0, err
+    code, out, err = run_cli(monkeypatch, capsys, "infer", str(tmp_path / "bag"), *topics, "--out", str(tmp_path / "bray"),
+                             "--ray", "--ray-actors", "2")
+    assert code == 0 and "5 pair(s): 5 done" in " ".join(out.split()), out + err
+    blocal, bray = _files(tmp_path / "blocal"), _files(tmp_path / "bray")
+    assert sorted(blocal) == sorted(bray) and len(blocal) == 10
+    assert all(bray[name] == blocal[name] for name in blocal)
+
 
 def test_a_killed_run_resumes_and_writes_every_output_once(local_ray, tmp_path, monkeypatch, capsys):
     left, right = _pairs(tmp_path, 8, 192, 384)

@@ -146,8 +146,9 @@ def _check_options(req: InferRequest) -> None:
             raise InferUsageError(f"{req.left} is a ROS 2 bag: name its image topics with --left-topic and --right-topic")
         if req.right is not None or req.sbs:
             raise InferUsageError("a bag holds both views: pass it alone as LEFT, with --left-topic and --right-topic")
-        if req.ray is not None:
-            raise InferUsageError("--ray reads image files and videos; run a bag without --ray")
+        if req.ray is not None and req.bag_out is not None:
+            raise InferUsageError("--bag-out writes one bag in stamp order, which a Ray run does not keep; run it "
+                                  "without --ray")
         if req.bag_out is not None:
             _check_bag_out(req)
     elif req.bag_out is not None:

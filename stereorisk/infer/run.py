@@ -181,10 +181,12 @@ def _viewer(plan: InferPlan, processor: PairProcessor):
 
 def _run_ray(plan: InferPlan, settings: InferSettings, report: InferReport, reporter: Reporter) -> None:
     """The pairs through a Ray Data actor pool (the same files as a local run)."""
-    from stereorisk.infer.ray import ClusterJob, image_rows, run_on_ray, video_rows
+    from stereorisk.infer.ray import ClusterJob, bag_rows, image_rows, run_on_ray, video_rows
 
     req = plan.request
-    if plan.load is not None:
+    if plan.bag is not None:
+        rows = bag_rows(plan.bag, req.formats)
+    elif plan.load is not None:
         rows = video_rows(plan.pairs, Path(req.left), Path(req.right) if req.right is not None else None, req.sbs,
                           req.formats)
     else:

@@ -84,6 +84,8 @@ class BagPairs:
     dropped: dict[str, int] = field(default_factory=dict)
     stamps: dict[str, tuple[int, int]] = field(default_factory=dict)
     first: Callable[[], tuple[np.ndarray, np.ndarray]] | None = None  # the first pair, from a reader of its own
+    recorded: dict[str, tuple[int, int]] = field(default_factory=dict)  # {key: the two frames' record times, ns}
+    topics: tuple[str, str] = ("", "")
 
     @property
     def fps(self) -> float:
@@ -119,16 +121,22 @@ def _connection(reader, path: Path, topic: str, types: tuple[str, ...]):
     return found[0]
 
 
-def _messages(reader, connections, typestore, path: Path) -> Iterator[tuple[Any, Any]]:
-    """``(connection, message)`` in bag order; a message too large or not of its type is one line."""
+def _messages(reader, connections, typestore, path: Path, span: tuple[int, int] | None = None,
+              times: dict | None = None) -> Iterator[tuple[Any, Any]]:
+    """``(connection, message)`` in bag order (``span``: only those the bag recorded at ``[start,
+    stop)`` ns; ``times`` receives each message's record time by ``(topic, stamp)``); a message too
+    large or not of its type is one line."""
+    window = {"start": span[0], "stop": span[1]} if span is not None else {}
     try:
-        for conn, _, raw in reader.messages(connections=connections):
+        for conn, t, raw in reader.messages(connections=connections, **window):
             if len(raw) > MAX_FILE_BYTES:
                 raise BagError(f"{path}: a {conn.topic} message of {len(raw) >> 20} MiB; no camera frame is that large")
             try:
                 msg = typestore.deserialize_cdr(raw, conn.msgtype)
             except Exception as exc:  # noqa: BLE001 - a message that does not decode as its type
                 raise BagError(f"{path}: a {conn.topic} message is not a valid {conn.msgtype} ({one_line(exc, 80)})") from None
+            if times is not None:
+                times[(conn.topic, stamp_ns(msg))] = t
             yield conn, msg
     except BagError:
         raise
@@ -243,7 +251,8 @@ def bag_pairs(path: str | Path, left_topic: str, right_topic: str, *, tolerance_
         conns = [_connection(reader, path, t, IMAGE_TYPES) for t in (left_topic, right_topic)]
         stamps: dict[str, list[int]] = {left_topic: [], right_topic: []}
         size = frame_id = None
-        for conn, msg in _messages(reader, conns, typestore, path):
+        recorded: dict[tuple[str, int], int] = {}  # (topic, stamp) -> the bag's record time (ns)
+        for conn, msg in _messages(reader, conns, typestore, path, times=recorded):
             frame = check_frame(msg, conn.topic)
             if size is None:
                 size, frame_id = frame, str(msg.header.frame_id)
@@ -266,6 +275,7 @@ def bag_pairs(path: str | Path, left_topic: str, right_topic: str, *, tolerance_
                        "--stamp-tolerance or the topics of one stereo camera")
     pairs = [Pair(path, path, f"{ls:019d}.png") for ls, _ in matched]
     plan = {p.key: (ls, rs) for p, (ls, rs) in zip(pairs, matched)}
+    record = {p.key: (recorded[(left_topic, ls)], recorded[(right_topic, rs)]) for p, (ls, rs) in zip(pairs, matched)}
     frames = _FrameReader(path, conns, typestore, plan, left_topic)
 
     def first() -> tuple[np.ndarray, np.ndarray]:
@@ -275,15 +285,18 @@ def bag_pairs(path: str | Path, left_topic: str, right_topic: str, *, tolerance_
         finally:
             reader.close()
 
-    return BagPairs(pairs, frames.load, size, frame_id or "", infos[0], infos[1], dropped, plan, first)
+    return BagPairs(pairs, frames.load, size, frame_id or "", infos[0], infos[1], dropped, plan, first, record,
+                    (left_topic, right_topic))
 
 
 class _FrameReader:
     """The planned pairs' frames, read in bag order on demand (frames of later pairs wait in a small
     buffer; frames no pair uses are skipped undecoded)."""
 
-    def __init__(self, path: Path, conns, typestore, plan: dict[str, tuple[int, int]], left_topic: str) -> None:
+    def __init__(self, path: Path, conns, typestore, plan: dict[str, tuple[int, int]], left_topic: str,
+                 span: tuple[int, int] | None = None) -> None:
         self.path, self.conns, self.typestore, self.plan, self.left_topic = path, conns, typestore, plan, left_topic
+        self.span = span
         self.wanted = {(left_topic, ls) for ls, _ in plan.values()} | {(conns[1].topic, rs) for _, rs in plan.values()}
         self.buffer: dict[tuple[str, int], Any] = {}
         self._it, self._closed = None, False
@@ -298,7 +311,7 @@ class _FrameReader:
         keys = ((self.left_topic, ls), (self.conns[1].topic, rs))
         if self._it is None:
             self._reader = _open(self.path)
-            self._it = _messages(self._reader, self.conns, self.typestore, self.path)
+            self._it = _messages(self._reader, self.conns, self.typestore, self.path, self.span)
         while not all(k in self.buffer for k in keys):
             item = next(self._it, None)
             if item is None:
@@ -317,5 +330,20 @@ class _FrameReader:
         return decode_frame(left, keys[0][0]), decode_frame(right, keys[1][0])
 
 
-__all__ = ["BagError", "BagPairs", "CameraModel", "DEFAULT_TOLERANCE_S", "bag_pairs", "decode_frame", "is_bag",
-           "require_rosbags"]
+def bag_range(path: str | Path, topics: tuple[str, str], plan: dict[str, tuple[int, int]],
+              recorded: dict[str, tuple[int, int]]) -> Callable[[Pair], tuple[np.ndarray, np.ndarray]]:
+    """A reader of some of a bag's pairs (``plan``: ``{key: (left stamp, right stamp)}``, in order;
+    ``recorded``: their frames' record times) that reads only the stretch of the bag holding them:
+    what an ``infer --ray`` actor runs on its share of a bag. Returns ``load(pair)``, called in order."""
+    typestore, path = require_rosbags(), Path(path)
+    reader = _open(path)
+    try:
+        conns = [_connection(reader, path, t, IMAGE_TYPES) for t in topics]
+    finally:
+        reader.close()
+    times = [t for k in plan for t in recorded[k]]
+    return _FrameReader(path, conns, typestore, plan, topics[0], (min(times), max(times) + 1)).load
+
+
+__all__ = ["BagError", "BagPairs", "CameraModel", "DEFAULT_TOLERANCE_S", "bag_pairs", "bag_range", "decode_frame",
+           "is_bag", "require_rosbags"]

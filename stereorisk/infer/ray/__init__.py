@@ -32,10 +32,10 @@ from __future__ import annotations
 
 from stereorisk.infer.ray.common import IMAGE_BATCH, MANIFEST, MANIFEST_KIND, ClusterError, is_uri, require_ray
 from stereorisk.infer.ray.driver import Pool, infer_on_ray, pair_rows, plan_pool, run_on_ray
-from stereorisk.infer.ray.job import VIDEO_CHUNK, ClusterJob, image_rows, video_rows
+from stereorisk.infer.ray.job import VIDEO_CHUNK, ClusterJob, bag_rows, image_rows, video_rows
 from stereorisk.infer.ray.manifest import ClusterSummary, Manifest
 from stereorisk.infer.ray.store import STORE_TIMEOUT_S, Store, fetch, uri_pairs
 
 __all__ = ["IMAGE_BATCH", "MANIFEST", "MANIFEST_KIND", "STORE_TIMEOUT_S", "VIDEO_CHUNK", "ClusterError", "ClusterJob",
-           "ClusterSummary", "Manifest", "Pool", "Store", "fetch", "image_rows", "infer_on_ray", "is_uri", "pair_rows",
+           "ClusterSummary", "Manifest", "Pool", "Store", "bag_rows", "fetch", "image_rows", "infer_on_ray", "is_uri", "pair_rows",
            "plan_pool", "require_ray", "run_on_ray", "uri_pairs", "video_rows"]

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import socket
 import tempfile
@@ -52,7 +53,9 @@ class PairActor:
         if images:
             results += self._map([(r["key"], self._missing(_row_targets(r)[r["key"]]), r) for r in images], self._read_images)
         for row in rows:
-            if row["kind"] != "image":
+            if row["kind"] == "bag":
+                results += self._bag(row)
+            elif row["kind"] != "image":
                 results += self._video(row)
         out: dict[str, list] = {"key": [], "status": [], "reason": [], "seconds": [], "span": [], "actor": []}
         for result in results:
@@ -81,6 +84,21 @@ class PairActor:
                              lambda item: frames.next_pair())
         finally:
             frames.close()
+
+    def _bag(self, row: dict) -> list[tuple[str, str, str, float]]:
+        """A row of a ROS 2 bag's pairs: read from the stretch of the bag that holds them
+        (:func:`~stereorisk.pairs.rosbag.bag_range`), in order."""
+        from stereorisk.pairs.rosbag import BagError, bag_range
+
+        targets, frames = _row_targets(row), json.loads(row["frames"])
+        plan = {k: tuple(v[0]) for k, v in frames.items()}
+        try:
+            load = bag_range(row["left"], tuple(json.loads(row["right"])), plan, {k: tuple(v[1]) for k, v in frames.items()})
+        except (BagError, OSError) as exc:
+            return [(key, "failed", one_line(exc), 0.0, [0.0, 0.0]) for key in targets]
+        # every frame is read, complete or not: the bag's reader goes forward only
+        return self._map([(key, self._missing(paths), None) for key, paths in targets.items()],
+                         lambda item: load(Pair(Path(row["left"]), Path(row["left"]), item[0])))
 
     def _map(self, items: list[tuple[str, dict[str, str], Any]], load: Callable) -> list[tuple[str, str, str, float]]:
         """``(key, status, reason, seconds, span)`` for each ``(key, missing files, row)`` (``seconds``

@@ -88,6 +88,22 @@ def video_rows(pairs: list[Pair], left: Path, right: Path | None, sbs: bool, for
     return rows
 
 
+def bag_rows(bag, formats: Iterable[str], chunk: int | None = None) -> list[dict]:
+    """Dataset rows of a ROS 2 bag's pairs (:class:`~stereorisk.pairs.rosbag.BagPairs`), in ranges
+    of ``chunk`` pairs (default :data:`VIDEO_CHUNK`): each row names its pairs' stamps and the record
+    times of their frames, so that an actor reads only that stretch of the bag."""
+    formats = list(formats)
+    chunk = chunk or VIDEO_CHUNK
+    rows = []
+    for start in range(0, len(bag.pairs), chunk):
+        part = bag.pairs[start:start + chunk]
+        rows.append({"kind": "bag", "key": part[0].key, "left": _absolute(part[0].left), "right": json.dumps(bag.topics),
+                     "start": start, "count": len(part),
+                     "targets": json.dumps({p.key: _targets(p.key, formats) for p in part}),
+                     "frames": json.dumps({p.key: [bag.stamps[p.key], bag.recorded[p.key]] for p in part})})
+    return rows
+
+
 def _absolute(path: str | os.PathLike) -> str:
     """A local path made absolute (an actor's working folder is not the driver's on another node); URIs as they are."""
     return str(path) if is_uri(path) else os.path.abspath(path)
