@@ -133,7 +133,10 @@ class BagOut:
             if not self.force:
                 shutil.rmtree(self._dir, ignore_errors=True)
                 raise BagOutError(f"{self.path} appeared while the run wrote its bag; pass --force or choose another --bag-out")
-            shutil.rmtree(self.path)
+            if self.path.is_dir() and not self.path.is_symlink():
+                shutil.rmtree(self.path)
+            else:  # --force over a file or a link: the link goes, never what it points to
+                self.path.unlink()
         os.replace(self._dir / "bag", self.path)
         shutil.rmtree(self._dir, ignore_errors=True)
 
