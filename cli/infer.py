@@ -52,7 +52,7 @@ PARAMETERS = (  # (parameter, annotation, default), in --help order; each is the
     ("ray", Annotated[Optional[str], typer.Option("--ray", metavar="[ADDRESS]", help="Run on Ray Data (the ray extra of the install): an actor pool of models over the pairs, the same files as a local run. ADDRESS: local (a Ray instance on this machine; the default of a bare --ray), auto (the cluster this machine belongs to) or ray://HOST:10001. LEFT, RIGHT and --out may then be URIs (s3://, gs://, file://).")], None),
     ("ray_actors", Annotated[Optional[int], typer.Option("--ray-actors", min=1, max=4096, help="--ray: actors in the pool (default: one per GPU, else the cluster's CPUs / --ray-cpus-per-actor).")], None),
     ("ray_cpus_per_actor", Annotated[float, typer.Option("--ray-cpus-per-actor", min=0.1, max=1024, help="--ray on CPUs: CPUs each actor holds (its runtime's threads).")], 1.0),
-    ("resume", Annotated[bool, typer.Option("--resume", metavar=FLAG, help="--ray: continue the run whose manifest (infer-manifest.json) is in --out, skipping pairs whose outputs are complete.")], False),
+    ("resume", Annotated[bool, typer.Option("--resume", metavar=FLAG, help="--ray: continue the run whose manifest (infer-manifest.json) is in --out, skipping pairs whose outputs are complete; --bag-out: continue its unfinished bag (.OUT.partial), copying the pairs it holds.")], False),
 )
 
 

@@ -259,9 +259,12 @@ def test_bag_out_carries_the_risk_and_the_depth_interval_of_the_shipped_model(tm
     assert both.mean() > 0.5 and (near[both] <= far[both] + 1e-6).all()
 
 
-def test_a_run_that_fails_midway_leaves_no_bag(tmp_path: Path) -> None:
+def test_a_run_that_fails_midway_leaves_an_openable_partial_bag(tmp_path: Path) -> None:
     """A compressed frame whose PNG header is fine and whose body is not passes the first pass and
-    fails when decoded, after a pair was written: neither the bag nor its partial folder remains."""
+    fails when decoded, after a pair was written: no results bag, and the partial one opens with
+    rosbags and holds the finished pair (what --resume continues)."""
+    from rosbags.rosbag2 import Reader
+
     frames = _frames(3)
     ok, png = cv2.imencode(".png", frames[1][0])
     broken = CompressedImage(_header(T0 + 100_000_000), "png", np.frombuffer(png.tobytes()[:60] + bytes(200), np.uint8).copy())
@@ -270,7 +273,54 @@ def test_a_run_that_fails_midway_leaves_no_bag(tmp_path: Path) -> None:
     r = _run("infer", "bag", "--left-topic", "/left/image_rect", "--right-topic", "/right/image_rect", "--model", "sgbm",
              "--out", "o", "--bag-out", "results", cwd=tmp_path)
     assert r.returncode == 1 and "does not decode" in r.stderr and "Traceback" not in r.stderr, r.stdout + r.stderr
-    assert not (tmp_path / "results").exists() and not [p for p in tmp_path.iterdir() if "partial" in p.name]
+    assert not (tmp_path / "results").exists()
+    with Reader(tmp_path / ".results.partial" / "bag") as reader:
+        assert {t for _, t, _ in reader.messages()} == {T0}
+    r = _run("infer", "bag", "--left-topic", "/left/image_rect", "--right-topic", "/right/image_rect", "--model", "sgbm",
+             "--out", "o", "--bag-out", "results", cwd=tmp_path)
+    assert r.returncode == 1 and "--resume to continue" in r.stderr, r.stderr  # never started over silently
+
+
+def _main(monkeypatch, *args: str) -> int:
+    from stereorisk.cli import app as cli
+
+    monkeypatch.setattr(sys, "argv", ["stereorisk", *map(str, args)])
+    with pytest.raises(SystemExit) as exit_:
+        cli.main()
+    return exit_.value.code
+
+
+def test_an_interrupted_bag_run_resumes_to_the_bag_of_an_uninterrupted_one(tmp_path: Path, monkeypatch) -> None:
+    from rosbags.rosbag2 import Reader
+
+    from stereorisk.infer.processing import PairProcessor
+
+    write_bag(tmp_path / "bag", _frames(5), storage=StoragePlugin.MCAP)
+    args = ["infer", tmp_path / "bag", "--left-topic", "/left/image_rect", "--right-topic", "/right/image_rect",
+            "--model", "sgbm", "--sgbm-range", "16", "--format", "pfm,ply"]
+    assert _main(monkeypatch, *args, "--out", tmp_path / "full", "--bag-out", tmp_path / "full.bag") == 0
+    real, calls = PairProcessor.compute, []
+
+    def interrupted(self, left, right):
+        calls.append(1)
+        if len(calls) == 3:  # Ctrl-C while the third pair computes
+            raise KeyboardInterrupt
+        return real(self, left, right)
+
+    monkeypatch.setattr(PairProcessor, "compute", interrupted)
+    assert _main(monkeypatch, *args, "--out", tmp_path / "part", "--bag-out", tmp_path / "part.bag") == 130
+    assert not (tmp_path / "part.bag").exists()
+    monkeypatch.setattr(PairProcessor, "compute", real)
+    assert _main(monkeypatch, *args, "--out", tmp_path / "part", "--bag-out", tmp_path / "part.bag", "--resume") == 0
+
+    def messages(path: Path) -> list:
+        with Reader(path) as reader:
+            return sorted((c.topic, t, bytes(raw)) for c, t, raw in reader.messages())
+
+    assert messages(tmp_path / "part.bag") == messages(tmp_path / "full.bag")  # every pair once, the same bytes
+    assert not (tmp_path / ".part.bag.partial").exists()
+    assert sorted(p.name for p in (tmp_path / "part").iterdir()) == sorted(p.name for p in (tmp_path / "full").iterdir())
+
 
 
 def test_rerun_recording_holds_the_entities_shapes_and_stamps(tmp_path: Path) -> None:

@@ -9,15 +9,18 @@
 - ``/stereorisk/points``: ``sensor_msgs/PointCloud2`` with x, y, z (m), rgb and, with an interval,
   an ``uncertainty`` field (the depth interval's width, m) (``--format ply``).
 
-The bag is written under a temporary name beside ``OUT`` and renamed into place when the run ends:
-an interrupted or failed run leaves no bag that looks complete, and the input bag is never touched.
+The bag is written in ``.OUT.partial/`` beside ``OUT`` and renamed into place when the run ends, so
+no bag that looks complete is ever half-written. A run that stops early (interrupted, or a pair that
+fails) closes what it wrote: ``.OUT.partial/bag`` opens, holding every pair finished so far, and
+``--resume`` continues it (its pairs are copied, not computed again; :func:`partial_done`). The input
+bag is never touched.
 """
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
-import tempfile
 from pathlib import Path
 
 import numpy as np
@@ -38,26 +41,80 @@ class BagOutError(StereoRiskError):
     """A bag that cannot be written where it was asked for; says what to do."""
 
 
+def partial_folder(path: Path) -> Path:
+    """Where a ``--bag-out`` run writes before the bag is complete: ``.NAME.partial`` beside it."""
+    return Path(path).with_name(f".{Path(path).name}.partial")
+
+
+def _topics(maps: set[str]) -> list[str]:
+    return ["disparity", "depth", *(("risk",) if "risk" in maps else ()),
+            *(("depth_lower", "depth_upper") if "interval" in maps else ()), *(("points",) if "points" in maps else ())]
+
+
+def partial_done(path: Path, job: dict) -> set[int]:
+    """The left stamps (ns) of the pairs an earlier, unfinished ``--bag-out`` run wrote completely
+    (a message on every topic of its bag): what ``--resume`` skips. A partial bag of another job
+    (input, topics, maps: ``job``) or one that does not open is a one-line :class:`BagOutError`."""
+    from rosbags.rosbag2 import Reader
+
+    folder = partial_folder(path)
+    try:
+        recorded = json.loads((folder / "job.json").read_text()) if (folder / "job.json").stat().st_size < 65536 else None
+    except (OSError, ValueError):
+        recorded = None
+    if recorded != job:
+        raise BagOutError(f"{folder} is not the unfinished bag of this run (another input, topics or formats); pass "
+                          "--force to start over")
+    stamps: dict[str, set[int]] = {}
+    try:
+        with Reader(folder / "bag") as reader:
+            for conn, t, _ in reader.messages():
+                stamps.setdefault(conn.topic, set()).add(t)
+    except Exception as exc:  # noqa: BLE001 - any reader error means the partial bag cannot be continued
+        raise BagOutError(f"{folder}/bag does not open ({str(exc)[:80]}); pass --force to start over") from None
+    wanted = [TOPICS[k][0] for k in _topics(set(job["maps"]))]
+    return set.intersection(*(stamps.get(t, set()) for t in wanted)) if stamps else set()
+
+
 class BagOut:
     """The results bag of one run: :meth:`add` one pair's maps, :meth:`close` (``ok``: rename into
-    place; else remove the partial bag). ``maps``: which optional topics it holds (``risk``,
-    ``interval``, ``points``); ``max_disp`` (px): the range a DisparityImage declares."""
+    place; else keep what was written as an openable partial bag for ``--resume``). ``maps``: which
+    optional topics it holds (``risk``, ``interval``, ``points``); ``max_disp`` (px): the range a
+    DisparityImage declares; ``job``: what a resumed run must match; ``resume``: continue the
+    partial bag (copying its ``keep`` stamps)."""
 
     def __init__(self, path: Path, calibration: StereoCalibration, frame_id: str, *, maps: set[str], max_disp: float,
-                 max_depth: float = 100.0, max_uncertainty: float | None = None, force: bool = False) -> None:
+                 max_depth: float = 100.0, max_uncertainty: float | None = None, force: bool = False,
+                 job: dict | None = None, resume: bool = False, keep: set[int] = frozenset()) -> None:
         from rosbags.rosbag2 import StoragePlugin, Writer
 
         self.ts = require_rosbags()
         self.path, self.calib, self.frame_id, self.maps = Path(path), calibration, frame_id, maps
         self.max_disp, self.max_depth, self.max_uncertainty, self.force = max_disp, max_depth, max_uncertainty, force
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._dir = Path(tempfile.mkdtemp(prefix=f".{self.path.name}.partial-", dir=self.path.parent))
-        self._writer = Writer(self._dir / "bag", version=9, storage_plugin=StoragePlugin.MCAP)
+        self._dir = partial_folder(self.path)
+        if not resume:  # a new run (--force or nothing there: request.py refused an unfinished one without it)
+            shutil.rmtree(self._dir, ignore_errors=True)
+        self._dir.mkdir(exist_ok=True)
+        shutil.rmtree(self._dir / "next", ignore_errors=True)
+        self._writer = Writer(self._dir / "next", version=9, storage_plugin=StoragePlugin.MCAP)
         self._writer.open()
-        wanted = ["disparity", "depth", *(("risk",) if "risk" in maps else ()),
-                  *(("depth_lower", "depth_upper") if "interval" in maps else ()), *(("points",) if "points" in maps else ())]
-        self._conns = {k: self._writer.add_connection(TOPICS[k][0], TOPICS[k][1], typestore=self.ts) for k in wanted}
+        self._conns = {k: self._writer.add_connection(TOPICS[k][0], TOPICS[k][1], typestore=self.ts) for k in _topics(maps)}
         self.messages = 0
+        if resume:
+            self._copy(keep)
+        (self._dir / "job.json").write_text(json.dumps(job or {}))
+
+    def _copy(self, keep: set[int]) -> None:
+        """The finished pairs of the partial bag, into the bag being written."""
+        from rosbags.rosbag2 import Reader
+
+        by_topic = {TOPICS[k][0]: k for k in self._conns}
+        with Reader(self._dir / "bag") as reader:
+            for conn, t, raw in reader.messages():
+                if t in keep and conn.topic in by_topic:
+                    self._writer.write(self._conns[by_topic[conn.topic]], t, raw)
+                    self.messages += 1
 
     def _header(self, stamp_ns: int):
         t = self.ts.types
@@ -121,17 +178,14 @@ class BagOut:
 
     def close(self, ok: bool = True) -> None:
         """End the bag: renamed into place when ``ok`` (replacing an earlier bag only with ``force``),
-        else removed."""
-        try:
-            self._writer.close()
-        finally:
-            if not ok:
-                shutil.rmtree(self._dir, ignore_errors=True)
+        else kept as the partial bag that ``--resume`` continues (it opens: rosbags closes it whole)."""
+        self._writer.close()
+        shutil.rmtree(self._dir / "bag", ignore_errors=True)
+        os.replace(self._dir / "next", self._dir / "bag")
         if not ok:
             return
         if self.path.exists():
             if not self.force:
-                shutil.rmtree(self._dir, ignore_errors=True)
                 raise BagOutError(f"{self.path} appeared while the run wrote its bag; pass --force or choose another --bag-out")
             if self.path.is_dir() and not self.path.is_symlink():
                 shutil.rmtree(self.path)
@@ -141,4 +195,4 @@ class BagOut:
         shutil.rmtree(self._dir, ignore_errors=True)
 
 
-__all__ = ["TOPICS", "BagOut", "BagOutError"]
+__all__ = ["TOPICS", "BagOut", "BagOutError", "partial_done", "partial_folder"]

@@ -21,7 +21,7 @@ from stereorisk.errors import StereoRiskError
 from stereorisk.infer.outputs import FORMATS, GEOMETRY_FORMATS, check_targets, output_paths
 from stereorisk.infer.ray.common import is_uri, require_ray
 from stereorisk.pairs import Pair, PairError, declared_pair_size, find_pairs, frame_size, is_video, video_pairs
-from stereorisk.pairs.rosbag import DEFAULT_TOLERANCE_S, BagPairs, bag_pairs, is_bag
+from stereorisk.pairs.rosbag import DEFAULT_TOLERANCE_S, BagPairs, bag_pairs, bag_range, is_bag
 from stereorisk.runtime.options import PredictorOptions
 
 FRAME_NOTE = "RECTIFIED.txt"  # beside --rectify's maps: which frame they are in
@@ -83,6 +83,16 @@ class InferRequest:
     def wants_risk(self) -> bool:
         return "risk" in self.formats or self.max_risk is not None
 
+    def bag_maps(self) -> set[str]:
+        """The optional topics of ``--bag-out`` (``risk``, ``interval``, ``points``) the formats ask for."""
+        return {*(("risk",) if self.wants_risk else ()), *(("interval",) if self.wants_interval else ()),
+                *(("points",) if "ply" in self.formats else ())}
+
+    def bag_job(self) -> dict:
+        """What a resumed ``--bag-out`` run must share with the run that began its bag."""
+        return {"input": str(Path(self.left).resolve()), "topics": [self.left_topic, self.right_topic],
+                "maps": sorted(self.bag_maps()), "formats": sorted(self.formats)}
+
     def model_options(self) -> PredictorOptions:
         """``options`` with what the request's formats and flags ask of the model."""
         return self.options.with_(max_disp=self.sgbm_range, quantile=self.quantile, risk=self.wants_risk,
@@ -106,6 +116,7 @@ class InferPlan:
     calib_file: Path | str | None = None
     rectifier: Rectifier | None = None
     bag: BagPairs | None = None
+    bag_keep: set[int] = field(default_factory=set)  # --bag-out --resume: the left stamps already in the partial bag
 
     @property
     def frame_note(self) -> Path:
@@ -118,11 +129,23 @@ def plan_infer(req: InferRequest) -> InferPlan:
     _check_options(req)
     bag = _bag(req) if is_bag(req.left) else None
     pairs, load, fps, remote = (bag.pairs, bag.load, bag.fps, None) if bag is not None else _find(req)
+    keep: set[int] = set()
+    if bag is not None and req.bag_out is not None and req.resume:  # continue an unfinished --bag-out run
+        from stereorisk.infer.bagout import partial_done
+
+        keep = partial_done(req.bag_out, req.bag_job())
+        pairs = [p for p in pairs if bag.stamps[p.key][0] not in keep]
+        if not pairs:
+            raise InferUsageError(f"every pair of {req.left} is in the unfinished bag already; run without --resume "
+                                  "to write the bag again, or pass --force")
+        todo = {p.key: bag.stamps[p.key] for p in pairs}
+        load = bag_range(req.left, bag.topics, todo, bag.recorded)
     out_dir = Path(req.out) if not is_uri(req.out) else None
     targets = {p: output_paths(p, out_dir or Path("."), req.formats) for p in pairs}
     if not any(is_uri(x) for x in (req.left, req.right, req.out) if x is not None):
-        check_targets(pairs, targets, req.force or req.ray is not None)  # --ray: its manifest decides
-    plan = InferPlan(req, pairs, targets, out_dir, load, fps, remote, bag=bag)
+        # --ray: its manifest decides; --resume of a --bag-out run: an unfinished pair's files are that run's
+        check_targets(pairs, targets, req.force or req.ray is not None or req.resume)
+    plan = InferPlan(req, pairs, targets, out_dir, load, fps, remote, bag=bag, bag_keep=keep)
     _geometry(plan)
     if load is None and remote is None:  # image files: their headers, before the model loads
         _check_declared_sizes(plan)
@@ -164,9 +187,11 @@ def _check_options(req: InferRequest) -> None:
         if uris:
             raise InferUsageError(f"{uris[0]}: URIs (s3://, gs://, file://) are read and written by --ray runs; add "
                                   "--ray or pass local paths")
-        if req.resume or req.ray_actors is not None or req.ray_cpus_per_actor != 1.0:
-            raise InferUsageError("--resume, --ray-actors and --ray-cpus-per-actor go with --ray; add --ray (a local "
-                                  "Ray instance: --ray local)")
+        if (req.resume and req.bag_out is None) or req.ray_actors is not None or req.ray_cpus_per_actor != 1.0:
+            raise InferUsageError("--resume, --ray-actors and --ray-cpus-per-actor go with --ray (and --resume with "
+                                  "--bag-out); add --ray (a local Ray instance: --ray local)")
+        if req.resume and req.force:
+            raise InferUsageError("--resume keeps what an earlier run wrote and --force replaces it; pass one of them")
     else:
         _check_ray(req)
     if req.rerun is not None:
@@ -215,6 +240,14 @@ def _check_bag_out(req: InferRequest) -> None:
         raise InferUsageError(f"--bag-out {req.bag_out} is (or holds, or lies in) the input bag; write it elsewhere")
     if (req.bag_out.exists() or req.bag_out.is_symlink()) and not req.force:
         raise InferUsageError(f"--bag-out {req.bag_out} exists already; pass --force to replace it or choose another path")
+    from stereorisk.infer.bagout import partial_folder
+
+    partial = partial_folder(req.bag_out)
+    if req.resume and not (partial / "bag").is_dir():
+        raise InferUsageError(f"--resume: no unfinished bag at {partial} to continue; run without --resume")
+    if partial.exists() and not (req.resume or req.force):
+        raise InferUsageError(f"{partial} holds an unfinished run of --bag-out {req.bag_out}: pass --resume to continue "
+                              "it or --force to start over")
 
 
 def _check_ray(req: InferRequest) -> None:

@@ -110,7 +110,7 @@ def _run_local(plan: InferPlan, processor: PairProcessor, report: InferReport, r
     index = iter(range(len(plan.pairs)))
 
     def sink(pair, maps) -> None:
-        written = processor.write(str(pair.left), maps, plan.targets[pair], exclusive=not req.force)
+        written = processor.write(str(pair.left), maps, plan.targets[pair], exclusive=not (req.force or req.resume))
         if written.density is not None:
             report.densities.append(written.density)
             report.floors.append(written.floor)
@@ -163,11 +163,10 @@ def _bag_out(plan: InferPlan, processor: PairProcessor):
     from stereorisk.infer.bagout import BagOut
 
     req = plan.request
-    maps = {*(("risk",) if req.wants_risk else ()), *(("interval",) if req.wants_interval else ()),
-            *(("points",) if "ply" in req.formats else ())}
     max_disp = float(processor.predictor.info.get("max_disp") or DEFAULT_RANGE)
-    return BagOut(req.bag_out, plan.calibration, plan.bag.frame_id, maps=maps, max_disp=max_disp, max_depth=req.max_depth,
-                  max_uncertainty=req.max_depth_uncertainty, force=req.force)
+    return BagOut(req.bag_out, plan.calibration, plan.bag.frame_id, maps=req.bag_maps(), max_disp=max_disp,
+                  max_depth=req.max_depth, max_uncertainty=req.max_depth_uncertainty, force=req.force, job=req.bag_job(),
+                  resume=req.resume, keep=plan.bag_keep)
 
 
 def _viewer(plan: InferPlan, processor: PairProcessor):
