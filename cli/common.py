@@ -159,9 +159,9 @@ TRUST_HELP = ("Open a TorchScript .ts model, whose loading runs code from the fi
 def load_predictor(model: Optional[Path], options):
     """Open ``model`` (the shipped default when None) with ``options`` (a PredictorOptions) as a
     StereoModel (a StereoRiskError, printed as one line, when it cannot be opened)."""
-    from stereorisk.runtime.predict import Predictor, default_model, running_on
+    from stereorisk.runtime.predict import open_predictor, running_on
 
-    predictor = Predictor.from_path(model if model is not None else default_model(options.precision), options)
+    predictor = open_predictor(model, options)
     if options.device == "auto":  # say what auto picked (on stdout, with the rest of the run's report)
         console.print(running_on(predictor.info))
     return predictor

@@ -155,9 +155,9 @@ def run_eval(req: EvalRequest, reporter: Reporter | None = None) -> EvalReport:
 def _open_model(req: EvalRequest, options: PredictorOptions, reporter: Reporter) -> StereoModel | None:
     if req.predictions is not None:
         return None
-    from stereorisk.runtime.predict import Predictor, default_model, running_on
+    from stereorisk.runtime.predict import open_predictor, running_on
 
-    predictor = Predictor.from_path(req.model if req.model is not None else default_model(options.precision), options)
+    predictor = open_predictor(req.model, options)
     if options.device == "auto":
         reporter.info(running_on(predictor.info))
     return predictor

@@ -60,9 +60,7 @@ def _local_lines(r: InferReport) -> list[tuple[bool, str]]:
                                                f"{r.color_max:g} px (the model's range)" if r.color_max is not None else
                                                "P99 px, each frame's 99th-percentile disparity (--color-max fixes one "
                                                "scale)")))
-    if r.frame_note is not None:
-        out.append((False, f"the maps are in the rectified left view's frame ({req.rectify}: R1, P1), not the raw "
-                           f"image's; wrote {r.frame_note}"))
+    out += _frame_note_line(r)
     out += [(False, f"wrote {p}") for p in r.written] if r.written else [(False, f"wrote {r.files} files to {r.out}")]
     if r.bag_out is not None:
         out.append((False, f"wrote {r.bag_out[0]} (ROS 2 bag, MCAP: {r.bag_out[1]} messages on /stereorisk/*)"))
@@ -80,6 +78,14 @@ def _local_lines(r: InferReport) -> list[tuple[bool, str]]:
     if r.described:  # SGBM: the range it searched
         out.append((False, r.described))
     return out
+
+
+def _frame_note_line(r: InferReport) -> list[tuple[bool, str]]:
+    """--rectify: which frame the maps are in, and the note written beside them."""
+    if r.frame_note is None:
+        return []
+    return [(False, f"the maps are in the rectified left view's frame ({r.request.rectify}: R1, P1), not the raw "
+                    f"image's; wrote {r.frame_note}")]
 
 
 def _density_lines(r: InferReport) -> list[tuple[bool, str]]:
@@ -110,8 +116,6 @@ def _ray_lines(r: InferReport, s: ClusterSummary) -> list[tuple[bool, str]]:
         out += [(False, f"  actor {name}: {n} pair(s), {n / seconds if seconds > 0 else 0:.2f} pairs/s in the model")
                 for name, (n, seconds) in sorted(s.actors.items()) if n]
     out.append((False, f"outputs in {r.request.out}; manifest {Store(r.request.out).path(MANIFEST)}"))
-    if r.frame_note is not None:
-        out.append((False, f"the maps are in the rectified left view's frame ({r.request.rectify}: R1, P1), not the "
-                           f"raw image's; wrote {r.frame_note}"))
+    out += _frame_note_line(r)
     out += [(True, f"failed: {key}: {reason}") for key, reason in list(s.failed.items())[:FAILED_SHOWN]]
     return out

@@ -80,12 +80,12 @@ def run_infer(req: InferRequest, reporter: Reporter | None = None) -> InferRepor
 def open_model(req: InferRequest, reporter: Reporter) -> StereoModel:
     """The request's model with the options its formats need; a Ray run's driver opens it on the
     CPU (it only checks the model and the first pair: the actors run it where the GPUs are)."""
-    from stereorisk.runtime.predict import Predictor, default_model, running_on
+    from stereorisk.runtime.predict import open_predictor, running_on
 
     options = req.model_options()
     if req.ray is not None and options.device in ("cuda", "tensorrt"):
         options = options.with_(device="cpu")
-    predictor = Predictor.from_path(req.model if req.model is not None else default_model(options.precision), options)
+    predictor = open_predictor(req.model, options)
     if options.device == "auto":
         reporter.info(running_on(predictor.info))
     if req.wants_interval and predictor.interval is None:

@@ -17,7 +17,6 @@ localhost, port 9876).
 
 from __future__ import annotations
 
-import os
 from pathlib import Path
 
 import numpy as np
@@ -25,6 +24,7 @@ import numpy as np
 from stereorisk.camera.calibration import StereoCalibration, point_cloud
 from stereorisk.colormap import risk_to_color
 from stereorisk.errors import StereoRiskError
+from stereorisk.io import atomic_path
 
 
 VIEWER = "viewer"  # --rerun without a value: the viewer on localhost
@@ -70,17 +70,18 @@ class RerunLog:
     def __init__(self, target: str | Path, calibration: StereoCalibration | None, *, max_disp: float,
                  max_depth: float = 100.0, exclusive: bool = True) -> None:
         rr = self.rr = require_rerun()
-        self.calib, self.max_disp, self.max_depth, self.exclusive = calibration, max_disp, max_depth, exclusive
+        self.calib, self.max_disp, self.max_depth = calibration, max_disp, max_depth
         self.url = viewer_url(str(target))
         self.rec = rr.RecordingStream("stereorisk")
         if self.url is not None:  # stream to a running viewer
             check_viewer(self.url)
             self.path = self._tmp = None
             self.rec.connect_grpc(self.url)
-        else:
+        else:  # the recording goes to a temporary file that io.atomic_path renames into place
             self.path = Path(target)
             self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._tmp = self.path.with_name(f".{self.path.name}.partial-{os.getpid()}")
+            self._atomic = atomic_path(self.path, exclusive=exclusive)
+            self._tmp = self._atomic.__enter__()
             self.rec.save(str(self._tmp))
         self._camera_logged = False
         self.frames = 0
@@ -148,15 +149,13 @@ class RerunLog:
             self.rec.flush()
             self.rec.disconnect()
         finally:
-            if self._tmp is not None and (not ok or not self.frames):
-                self._tmp.unlink(missing_ok=True)
-        if self._tmp is None or not ok or not self.frames:
-            return
-        if self.exclusive and self.path.exists():
-            self._tmp.unlink(missing_ok=True)
-            raise RerunError(f"{self.path} appeared while the run wrote its recording; pass --force or choose another "
-                             "--rerun")
-        os.replace(self._tmp, self.path)
+            if self._tmp is not None:
+                keep = ok and self.frames
+                try:  # exclusive: a recording that appeared meanwhile is a FileExistsError, never replaced
+                    self._atomic.__exit__(*((None, None, None) if keep else (RuntimeError, RuntimeError("aborted"), None)))
+                except FileExistsError:
+                    raise RerunError(f"{self.path} appeared while the run wrote its recording; pass --force or choose "
+                                     "another --rerun") from None
 
 
 __all__ = ["DEFAULT_URL", "VIEWER", "RerunError", "RerunLog", "check_viewer", "require_rerun", "viewer_url"]

@@ -423,3 +423,9 @@ def running_on(info: dict) -> str:
     reason = info.get("auto_reason")
     return f"running on {info.get('provider', '?')}" + (f": {reason}" if reason else "")
 
+
+def open_predictor(model: str | Path | None, options: PredictorOptions) -> "Predictor | SGBM":
+    """``model`` (a spec as ``--model`` takes it; None: the shipped model in ``options.precision``,
+    :func:`default_model`) opened with ``options``: what infer, eval and submit open."""
+    return Predictor.from_path(model if model is not None else default_model(options.precision), options)
+
