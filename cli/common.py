@@ -16,6 +16,8 @@ from stereorisk.errors import StereoRiskError
 from stereorisk.runtime import DEVICES
 from stereorisk.config import HEADS, KERNELS  # no torch: --help stays fast
 
+from .flags import as_flags
+
 app = typer.Typer(
     name="stereorisk",
     help=(
@@ -48,10 +50,12 @@ def escape_controls(text: str) -> str:
 
 class _Console(Console):
     """A rich Console that renders every string it is given through :func:`escape_controls`
-    (table cells too: rich renders them with ``render_str``); rich's own styling is unaffected."""
+    (table cells too: rich renders them with ``render_str``) and :func:`~cli.flags.as_flags` (the
+    library's messages name parameters; the terminal shows their flags); rich's own styling is
+    unaffected."""
 
     def render_str(self, text: str, **kwargs):
-        return super().render_str(escape_controls(text), **kwargs)
+        return super().render_str(escape_controls(as_flags(text)), **kwargs)
 
 
 console = _Console(width=_WIDTH, markup=False, emoji=False)
@@ -62,7 +66,7 @@ def styled(text: str, style: str):
     """``text`` in a rich ``style`` (the consoles interpret no markup)."""
     from rich.text import Text
 
-    return Text(escape_controls(text), style=style)
+    return Text(escape_controls(as_flags(text)), style=style)
 
 
 def print_error(message: str, debug_hint: bool = True) -> None:
@@ -70,7 +74,7 @@ def print_error(message: str, debug_hint: bool = True) -> None:
     from rich.text import Text
 
     hint = "  (set STEREORISK_DEBUG=1 for a traceback)" if debug_hint else ""
-    err_console.print(Text.assemble(("error:", "bold red"), f" {escape_controls(message)}{hint}"))
+    err_console.print(Text.assemble(("error:", "bold red"), f" {escape_controls(as_flags(message))}{hint}"))
 
 
 class UserError(StereoRiskError):
@@ -230,7 +234,7 @@ def iters_value(value: Optional[str]):
     try:
         return parse_iters(value)
     except StereoRiskError as exc:
-        raise typer.BadParameter(str(exc).replace("--iters must be", "must be")) from None
+        raise typer.BadParameter(as_flags(str(exc)).replace("--iters must be", "must be")) from None
 
 
 def threads_value(value: Optional[int]) -> Optional[int]:

@@ -136,7 +136,7 @@ def _print_scores(report) -> None:
         _print_confidence(result["confidence"], info if info else None)
 
 
-def _extras(result: dict, info: dict) -> list[str]:
+def _extras(result: dict, info) -> list[str]:
     """One line of what the benchmark table does not hold: density, speed, bisection steps, phantoms, own matches."""
     extra = []
     if "density" in result:
@@ -146,7 +146,7 @@ def _extras(result: dict, info: dict) -> list[str]:
     if "iterations" in result:
         it = result["iterations"]
         extra.append(f"adaptive bisection: {it['mean']:.2f} mean, {it['max']} max steps per pixel "
-                     f"(tol {info.get('tol')}, {it['pixel_solves']:,} pixel solves, both stages)")
+                     f"(tol {info.tol if info is not None else None}, {it['pixel_solves']:,} pixel solves, both stages)")
     if result.get("phantoms", {}).get("scored"):
         extra.append(f"phantom near points {result['phantoms']['share']:.3f} % (> 1.25x + 5 px beyond the nearest ground truth)")
     if "own_matches" in result:
@@ -178,8 +178,8 @@ def _print_confidence(conf: dict, info: Optional[dict]) -> None:
             for name, label in (("risk", "risk map"), ("oracle", "oracle"), ("random", "random"))]
     console.print(_table(f"risk map as confidence ({conf['images']} pairs; EPE after removing the riskiest pixels)",
                          ("", "0 %", "10 %", "20 %", "50 %", "90 %", "AUSE px", "AURG px"), rows))
-    scale = info.get("risk_scale", 1.0) if info is not None else None
-    note = "" if scale is None else (", calibrated (risk table)" if info.get("risk_table") else
+    scale = info.risk_scale if info is not None else None
+    note = "" if scale is None else (", calibrated (risk table)" if info.risk_table else
                                      f", risk_scale {scale:.3f}" if scale != 1.0 else ", uncalibrated")
     console.print(f"mean risk {conf['mean_risk_px']:.3f} px, mean |error| {conf['mean_error_px']:.3f} px{note}")
     if conf.get("reliability"):

@@ -65,7 +65,7 @@ def submit(
     except SubmissionError as exc:
         raise UserError(str(exc)) from None
     predictor = load_predictor(model, options)
-    provider = predictor.info.get("provider", "?")
+    provider = predictor.info.provider
     t0 = time.perf_counter()
     with _writing(zip_path, force, bench.name, len(pairs), lambda tmp: SubmissionZip(bench, tmp)) as (archive, advance):
         stats = run_pairs(predictor, pairs, archive.add, progress=advance, check=predictor.check_size)
@@ -74,9 +74,9 @@ def submit(
     table.add_row("pairs", f"{len(pairs)}" + (f" (dry run: --limit {limit}, not uploadable)" if limit and limit < bench.count else ""))
     table.add_row("seconds", f"{seconds:.1f} ({stats.ms_per_frame:.0f} ms/frame in the model)")
     table.add_row("provider", provider)
-    table.add_row("model", str(predictor.info.get("model")))
-    if predictor.info.get("head"):  # which network and head made the maps (SGBM has none)
-        table.add_row("network", f"{predictor.info.get('arch') or 'stereorisk'}, {predictor.info['head']} head")
+    table.add_row("model", predictor.info.model)
+    if predictor.info.head:  # which network and head made the maps (SGBM has none)
+        table.add_row("network", f"{predictor.info.arch or 'stereorisk'}, {predictor.info.head} head")
     table.add_row("zip", str(zip_path))
     table.add_row("upload", bench.upload)
     console.print(table)
@@ -140,7 +140,7 @@ def _submit_leaderboard(benchmark: str, root: Path, out: Optional[Path], limit: 
         raise UserError(str(exc)) from None
     predictor = load_predictor(model, options.with_(risk=max_risk is not None))
     if max_risk is not None and not predictor.risk:
-        raise UserError(f"--max-risk: {predictor.info.get('model')} has no risk map; use a .pt checkpoint or a model exported with --risk")
+        raise UserError(f"--max-risk: {predictor.info.model} has no risk map; use a .pt checkpoint or a model exported with --risk")
     check = predictor.check_size
     total = 0.0
     with _writing(zip_path, force, what, len(scenes), lambda tmp: lb.LeaderboardZip(benchmark, tmp, resolution, alg)) as (archive, advance):
@@ -164,8 +164,8 @@ def _submit_leaderboard(benchmark: str, root: Path, out: Optional[Path], limit: 
     if benchmark == "middlebury":
         table.add_row("resolution, name", f"{resolution}, {alg}" + (f" (dense and sparse: --max-risk {max_risk:g})" if max_risk is not None else ""))
     table.add_row("model time", f"{total:.1f} s ({total / max(len(scenes), 1):.2f} s/scene, in the timing files)")
-    table.add_row("provider", str(predictor.info.get("provider", "?")))
-    table.add_row("model", str(predictor.info.get("model")))
+    table.add_row("provider", str(predictor.info.provider))
+    table.add_row("model", predictor.info.model)
     table.add_row("zip", str(zip_path))
     table.add_row("check", f"stereorisk validate {benchmark} {zip_path} --data {root}")
     console.print(table)

@@ -51,7 +51,7 @@ def train(
     recipe: str = typer.Option("synthetic", "--recipe", "-r", help="Named recipe: sceneflow, kitti15, kitti12, synthetic, default-model, custom (fine-tune on your ROOT/left, right, disp: --data ROOT --init MODEL.pt)."),
     out: Optional[Path] = typer.Option(None, "--out", "-o", help="Run folder for checkpoints and TensorBoard logs (default: runs/RECIPE)."),
     data: Optional[Path] = typer.Option(None, "--data", help="Dataset root for a benchmark recipe."),
-    preset: Optional[str] = typer.Option(None, "--preset", callback=choice("paper", "small", "tiny"), help="Model preset: paper, small, tiny."),
+    preset: Optional[str] = typer.Option(None, "--preset", callback=choice("paper", "small", "tiny", "fast"), help="Model preset: paper, small, tiny (the cascade), fast (the 2-D CPU network)."),
     head: Optional[str] = typer.Option(None, "--head", callback=choice(*HEADS), help="Disparity head: risk, huber (--set beta=...) or expectation."),
     steps: Optional[int] = typer.Option(None, "--steps", min=1, help="Total iterations of the schedule."),
     batch_size: Optional[int] = typer.Option(None, "--batch-size", "-b", min=1, help="Global batch of one optimizer step (all processes and accumulation steps; the learning rates are for the recipe's)."),

@@ -32,7 +32,7 @@ def main() -> None:
     pair = [read_image(ROOT / "samples/synthetic" / side / "0007_000000.png") for side in ("left", "right")]
     predictor = Predictor.from_path(DEFAULT_MODEL, risk=True, interval="auto")
     maps = predictor.predict_maps(*pair)
-    top = predictor.info["max_disp"]
+    top = predictor.info.max_disp
     disparity = disparity_to_color(maps["disparity"], top)
     row = np.concatenate([pair[0], disparity, risk_to_color(maps["risk"])], axis=1)
     assert cv2.imwrite(str(OUT), row[..., ::-1], [cv2.IMWRITE_JPEG_QUALITY, 85])

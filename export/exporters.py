@@ -98,7 +98,7 @@ def export_onnx(model: StereoRisk, path: Path, *, height: int, width: int, dynam
         if dynamic:
             dims = [d for i in proto.graph.input for d in i.type.tensor_type.shape.dim]
             if not all(d.dim_param for k, d in enumerate(dims) if k % 4 in (0, 2, 3)):
-                raise ExportError("the exporter froze a dimension meant to be dynamic; try --exporter legacy")
+                raise ExportError("the exporter froze a dimension meant to be dynamic; try `exporter` legacy")
         del proto.metadata_props[:]
         for k, v in metadata.items():
             proto.metadata_props.add(key=k, value=v)

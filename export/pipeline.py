@@ -73,35 +73,35 @@ class ExportOptions:
         if bad:
             raise StereoRiskError(f"unknown format(s) {', '.join(bad)}; choose from {', '.join(FORMATS)}")
         if not self.formats and not self.weights:
-            raise StereoRiskError("choose at least one format: --onnx, --torchscript, --pt2 or --weights")
+            raise StereoRiskError("choose at least one format: `onnx`, `torchscript`, `pt2` or `weights`")
         if self.height % 32 or self.width % 32:
-            raise StereoRiskError(f"--height/--width must be multiples of 32, got {self.height}x{self.width}")
+            raise StereoRiskError(f"`height`/`width` must be multiples of 32, got {self.height}x{self.width}")
         if self.interval is not None and not (isinstance(self.interval, (int, float)) and 0.0 < self.interval < 1.0):
-            raise StereoRiskError(f"--interval must be a level in (0, 1), e.g. 0.9, got {self.interval!r}")
+            raise StereoRiskError(f"`interval` must be a level in (0, 1), e.g. 0.9, got {self.interval!r}")
         if self.calibrate_interval and self.interval is None:
-            raise StereoRiskError("--calibrate-interval calibrates the --interval outputs; add --interval 0.9 (or another level)")
+            raise StereoRiskError("`calibrate_interval` calibrates the `interval` outputs; add `interval` 0.9 (or another level)")
         if self.exporter not in ("legacy", "dynamo"):
-            raise StereoRiskError(f"--exporter must be legacy or dynamo, got {self.exporter!r}")
+            raise StereoRiskError(f"`exporter` must be legacy or dynamo, got {self.exporter!r}")
         if self.int8 and ("onnx" not in self.formats or self.fp16):
-            raise StereoRiskError("--int8 quantizes the fp32 ONNX export: add --onnx (and drop --fp16)")
+            raise StereoRiskError("`int8` quantizes the fp32 ONNX export: add `onnx` (and drop `fp16`)")
         if not 1 <= self.int8_scenes <= 1024:
-            raise StereoRiskError(f"--int8-scenes must be 1-1024, got {self.int8_scenes}")
+            raise StereoRiskError(f"`int8_scenes` must be 1-1024, got {self.int8_scenes}")
         if self.fp16 and tuple(self.formats) != ("onnx",):
-            raise StereoRiskError("--fp16 applies to ONNX only (the CUDA execution provider); drop --torchscript/--pt2 or run twice")
+            raise StereoRiskError("`fp16` applies to ONNX only (the CUDA execution provider); drop `torchscript`/`pt2` or run twice")
         if self.input_dtype not in ("float32", "uint8"):
-            raise StereoRiskError(f"--input-dtype must be float32 or uint8, got {self.input_dtype!r}")
+            raise StereoRiskError(f"`input_dtype` must be float32 or uint8, got {self.input_dtype!r}")
         if self.head is not None and self.head not in HEADS:
-            raise StereoRiskError(f"--head must be one of {', '.join(HEADS)}, got {self.head!r}")
+            raise StereoRiskError(f"`head` must be one of {', '.join(HEADS)}, got {self.head!r}")
         if self.solver not in ("bisect", "exact"):
-            raise StereoRiskError(f"--solver must be bisect or exact, got {self.solver!r}")
+            raise StereoRiskError(f"`solver` must be bisect or exact, got {self.solver!r}")
         if self.exporter == "legacy" and not 16 <= self.opset <= 20:
-            raise StereoRiskError(f"--opset {self.opset}: the legacy exporter writes opsets 16-20; pass --exporter dynamo for 21-23")
+            raise StereoRiskError(f"`opset` {self.opset}: the legacy exporter writes opsets 16-20; pass `exporter` dynamo for 21-23")
         if not 16 <= self.opset <= 23:
-            raise StereoRiskError(f"--opset must be 16-23, got {self.opset}")
+            raise StereoRiskError(f"`opset` must be 16-23, got {self.opset}")
         if self.range_opening is not None and (self.range_opening % 2 == 0 or not 1 <= self.range_opening <= 15):
-            raise StereoRiskError(f"--range-opening must be odd, 1-15 (1: off), got {self.range_opening}")
+            raise StereoRiskError(f"`range_opening` must be odd, 1-15 (1: off), got {self.range_opening}")
         if not 1 <= self.iters <= 64:
-            raise StereoRiskError(f"--iters must be 1-64, got {self.iters}")
+            raise StereoRiskError(f"`iters` must be 1-64, got {self.iters}")
 
     def sizes(self) -> list[tuple[int, int, int]]:
         """``(batch, height, width)`` to verify: the export size, and for ``dynamic`` a second size at
@@ -151,7 +151,7 @@ def configure(model: StereoRisk, options: ExportOptions) -> StereoRisk:
     model.configure_head(iters=options.iters, solver=options.solver, **overrides)
     if options.range_opening is not None:
         if not hasattr(model.cfg, "range_opening"):
-            raise StereoRiskError(f"--range-opening applies to stereorisk networks, not {type(model).__name__}")
+            raise StereoRiskError(f"`range_opening` applies to stereorisk networks, not {type(model).__name__}")
         model.cfg = model.cfg.replace(range_opening=options.range_opening)  # validated: odd, 1-15
     model.return_risk = options.risk
     model.interval = None if options.interval is None else float(options.interval)
@@ -168,9 +168,9 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
                                                                *(("int8",) if options.int8 else ()))]
     for path in planned:  # before anything is written: a run's last.pt or an earlier export is not ours
         if path.resolve() == checkpoint.resolve():
-            raise StereoRiskError(f"the export would overwrite the checkpoint it reads ({checkpoint}); choose another --out")
+            raise StereoRiskError(f"the export would overwrite the checkpoint it reads ({checkpoint}); choose another `out`")
         if path.exists() and not options.force:
-            raise StereoRiskError(f"{path} exists already; pass --force to overwrite or choose another --out")
+            raise StereoRiskError(f"{path} exists already; pass `force` to overwrite or choose another `out`")
     # tracing and verifying run the network at the export size (and batch 2 at half of it, --dynamic):
     # refuse a size that cannot fit before minutes of tracing end in a MemoryError
     from stereorisk.runtime import available_memory_bytes, pair_memory_bytes
@@ -179,8 +179,8 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
     need = max(pair_memory_bytes(model.cfg.to_dict(), h * batch, w, "torch") for batch, h, w in options.sizes())
     if free is not None and need > free:
         raise StereoRiskError(f"exporting at {options.height}x{options.width} runs the network at that size, which needs about "
-                              f"{need / 1e9:.1f} GB ({free / 1e9:.1f} GB is free); export at a smaller --height/--width "
-                              "(with --dynamic the file runs at any size)")
+                              f"{need / 1e9:.1f} GB ({free / 1e9:.1f} GB is free); export at a smaller `height`/`width` "
+                              "(with `dynamic` the file runs at any size)")
     cal, scales, calibration, fitted = _calibration(model, ckpt, checkpoint, options, progress)
     weights = None
     if options.weights:
@@ -261,7 +261,7 @@ def export_model(model: StereoRisk, options: ExportOptions, *, base: Path, recip
             # torch.export specialises this network's batch and size under symbolic shapes (torch
             # 2.13), so .pt2 programs are static; ONNX and TorchScript cover dynamic sizes.
             result.notes.append(f"{path.name} is static ({o.height}x{o.width}, batch 1): torch.export specialises "
-                                "this network's sizes; use .onnx or .ts for --dynamic")
+                                "this network's sizes; use .onnx or .ts for `dynamic`")
         meta = model_metadata(exported, input_dtype=o.input_dtype, dynamic=o.dynamic and not static_pt2,
                               size=(o.height, o.width), recipe=recipe, step=step, calibration=calibration)
         if progress:
@@ -288,7 +288,7 @@ def export_model(model: StereoRisk, options: ExportOptions, *, base: Path, recip
                 result.checks[path] += verify(path, model, ov_sizes, o.input_dtype, device="openvino")
             if fmt == "onnx" and o.check_bf16:  # the bf16 mode's gate, on scenes (meaningful for trained weights)
                 if not openvino_bf16_available():
-                    raise StereoRiskError("--check-bf16 needs OpenVINO ('stereorisk[openvino]') on a CPU with native bf16")
+                    raise StereoRiskError("`check_bf16` needs OpenVINO ('stereorisk[openvino]') on a CPU with native bf16")
                 if progress:
                     progress(f"verifying {path} on OpenVINO bf16")
                 result.checks[path] += verify_bf16(path, model, o.height, o.width)
@@ -321,4 +321,4 @@ def _write_int8(src: Path, dst: Path, model: StereoRisk, o: ExportOptions, resul
         result.files.remove(dst)
         result.rejected[dst] = checks
         result.notes.append(f"{dst.name} failed the INT8 gate (bad-1px <= {GATE_INT8_BAD1:g} %, EPE at most "
-                            f"+{GATE_INT8_EPE:g} % against fp32): not written; --force keeps it")
+                            f"+{GATE_INT8_EPE:g} % against fp32): not written; `force` keeps it")

@@ -253,8 +253,15 @@ PRESETS: dict[str, ModelConfig] = {
 }
 
 
-def get_config(preset: str = "paper", **overrides: Any) -> ModelConfig:
-    """The named preset's config with ``overrides`` applied (validated)."""
-    if preset not in PRESETS:
-        raise StereoRiskError(f"unknown preset {preset!r}; choose one of {', '.join(PRESETS)}")
-    return PRESETS[preset].replace(**overrides) if overrides else PRESETS[preset]
+# Presets of the other networks a recipe can train: ``fast`` (issue 56, stereorisk.nn.fast), the
+# 2-D network designed for CPU cost, with the L1-risk head and the cascade's 0-192 px range.
+ARCH_PRESETS: dict[str, ArchConfig] = {"fast": ArchConfig(arch="fast", head="risk")}
+
+
+def get_config(preset: str = "paper", **overrides: Any) -> "ModelConfig | ArchConfig":
+    """The named preset's config (:data:`PRESETS`, the cascade's; :data:`ARCH_PRESETS`, another
+    network's) with ``overrides`` applied (validated)."""
+    base = PRESETS.get(preset) or ARCH_PRESETS.get(preset)
+    if base is None:
+        raise StereoRiskError(f"unknown preset {preset!r}; choose one of {', '.join((*PRESETS, *ARCH_PRESETS))}")
+    return base.replace(**overrides) if overrides else base

@@ -3,7 +3,7 @@
 Every error the library raises on purpose (a bad file, a size that does not fit, an unavailable
 device, a model that is not ours) is a :class:`StereoRiskError`; anything else that escapes is a
 bug. The CLI prints a ``StereoRiskError`` as one line (exit 1) and reports any other exception as a
-bug. ``StereoRiskError`` derives from ``StereoRiskError`` so that code written against the releases
+bug. ``StereoRiskError`` derives from ``ValueError`` so that code written against the releases
 before it (``except ValueError``) keeps catching what it caught.
 
 Imports nothing but the standard library, so every layer may use it (the torch-free runtime

@@ -404,13 +404,13 @@ def make_out_dir(path: Path) -> Path:
     """``path`` as an existing, writable folder, created with its missing parents where needed (those
     are removed again by :func:`remove_created_dirs` if the run fails before writing into them)."""
     if path.exists() and not path.is_dir():
-        raise OutDirError(f"--out {path}: exists and is not a folder; choose a folder path")
+        raise OutDirError(f"`out` {path}: exists and is not a folder; choose a folder path")
     missing = [p for p in (path, *path.parents) if not p.exists()]  # deepest first
     try:
         path.mkdir(parents=True, exist_ok=True)
         _CREATED_DIRS.extend(missing)
     except OSError as exc:
-        raise OutDirError(f"--out {path}: cannot create the folder ({exc.strerror}); choose a writable location") from None
+        raise OutDirError(f"`out` {path}: cannot create the folder ({exc.strerror}); choose a writable location") from None
     if not os.access(path, os.W_OK):
-        raise OutDirError(f"--out {path}: the folder is not writable; choose another --out")
+        raise OutDirError(f"`out` {path}: the folder is not writable; choose another `out`")
     return path

@@ -296,5 +296,5 @@ def test_range_opening_exports_as_pooling_and_matches_eager(ckpt: Path, tmp_path
     assert_gate(Predictor.from_path(tmp_path / "o.onnx")(left, right), Predictor.from_path(tmp_path / "o.pt", iters=ITERS)(left, right),
                 "onnx with range_opening 3 vs its checkpoint")
     r = CliRunner().invoke(app, ["export", "--onnx", "--checkpoint", str(ckpt), "--out", str(tmp_path / "e"), "--range-opening", "4"])
-    assert isinstance(r.exception, StereoRiskError) and "--range-opening must be odd" in str(r.exception)
+    assert isinstance(r.exception, StereoRiskError) and "`range_opening` must be odd" in str(r.exception)
     assert not (tmp_path / "e.onnx").exists()

@@ -76,3 +76,39 @@ def test_an_export_with_risk_and_interval_passes_the_gate_and_runs(tmp_path: Pat
     left = rng.integers(0, 256, (70, 130, 3), dtype=np.uint8)
     maps = predictor.predict_maps(left, np.roll(left, -3, axis=1))
     assert maps["disparity"].shape == (70, 130) and np.isfinite(maps["risk"]).all()
+
+
+def test_the_fast_recipe_trains_resumes_and_its_checkpoint_runs(tmp_path: Path) -> None:
+    """Issue 56, point 2's recipe (``fast-model``: preset ``fast``), shrunk to a few steps: the
+    one-stage loss (no coarse term), a bit-exact resume, and a checkpoint the runtime opens as the
+    ``fast`` network whose disparity equals the network's own."""
+    from stereorisk.config import ArchConfig, get_config
+    from stereorisk.nn.checkpoint import load_checkpoint, model_from_checkpoint
+    from stereorisk.nn.fast import FastStereo
+    from stereorisk.runtime.predict import Predictor
+    from stereorisk.train.loop import get_recipe, train
+
+    assert get_config("fast") == ArchConfig(arch="fast", head="risk")
+    small = dict(crop=(64, 128), batch_size=2, workers=0, photo_share=0.0, synthetic_max_disp=32.0, val_samples=2,
+                 val_every=100, ckpt_every=3, expectation_warmup=2, steps=6, log_every=1)
+    recipe = get_recipe("fast-model", **small)
+    assert recipe.preset == "fast" and recipe.zero_shot_aug and get_recipe("fast-model").photo_share == 0.6
+    straight = load_checkpoint(train(recipe, tmp_path / "a"))
+    first = train(recipe, tmp_path / "b", stop_after=3)
+    resumed = load_checkpoint(train(recipe, tmp_path / "b", resume=first))
+    assert straight["step"] == resumed["step"] == 6 and straight["config"]["arch"] == "fast"
+    for k, v in straight["model"].items():
+        assert torch.equal(v, resumed["model"][k]), k
+    model, _ = model_from_checkpoint(tmp_path / "a" / "last.pt")
+    assert isinstance(model, FastStereo) and model.cfg.head == "risk"
+    model.configure_head(iters=11)  # the runtime runs a checkpoint with the export's fixed steps
+    rng = np.random.default_rng(2)
+    left = rng.integers(0, 256, (64, 128, 3), dtype=np.uint8)
+    right = np.roll(left, -4, axis=1)
+    predictor = Predictor.from_path(tmp_path / "a" / "last.pt")
+    assert predictor.info.arch == "fast"
+    with torch.no_grad():
+        want = model.eval()(torch.from_numpy(left).permute(2, 0, 1)[None].float(),
+                            torch.from_numpy(right).permute(2, 0, 1)[None].float())
+    got = predictor(left, right)
+    np.testing.assert_allclose(got, want[0].numpy(), atol=1e-4)

@@ -90,7 +90,7 @@ def test_folders_and_globs_pair_by_name_and_never_overwrite(ckpt: Path, tmp_path
     before = (out / "a_disp.npy").read_bytes()
     code, _, exc = _run("infer", str(tmp_path / "L"), str(tmp_path / "R"), "--model", str(ckpt), "--out", str(out),
                         "--format", "npy")
-    assert code == 1 and isinstance(exc, StereoRiskError) and "--force" in str(exc)
+    assert code == 1 and isinstance(exc, StereoRiskError) and "`force`" in str(exc)
     assert (out / "a_disp.npy").read_bytes() == before
     code, output, exc = _run("infer", str(tmp_path / "L" / "*.png"), str(tmp_path / "R" / "*.png"), "--model", str(ckpt),
                              "--out", str(out), "--format", "npy", "--force")
@@ -181,7 +181,7 @@ def test_submit_writes_the_benchmark_layout(bench: str, count: int, member: str,
             assert np.abs(raw / 256.0 - pred(left, right)).max() <= 0.5 / 256 + 1e-5
     # ROOT may also be the testing/ folder itself; an existing zip is kept without --force
     code, _, exc = _run("submit", bench, str(root / "testing"), "--model", str(onnx_model), "--out", str(zpath), "--limit", "2")
-    assert code == 1 and "--force" in str(exc)
+    assert code == 1 and "`force`" in str(exc)
 
 
 def test_submit_refuses_incomplete_sets_and_leaves_no_zip_when_interrupted(ckpt: Path, tmp_path: Path, monkeypatch) -> None:

@@ -20,9 +20,9 @@ def test_head_options_copies_and_fields() -> None:
 
 
 @pytest.mark.parametrize(("changes", "message"), [
-    ({"interval": 1.5}, "--interval must be a level in"),
-    ({"quantile": 0.0}, "--quantile must be a level in"),
-    ({"precision": "fp8"}, "--precision must be one of"),
+    ({"interval": 1.5}, "`interval` must be a level in"),
+    ({"quantile": 0.0}, "`quantile` must be a level in"),
+    ({"precision": "fp8"}, "`precision` must be one of"),
 ])
 def test_options_are_checked_when_made(changes, message) -> None:
     with pytest.raises(StereoRiskError, match=message):

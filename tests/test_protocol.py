@@ -80,3 +80,38 @@ print(status("VmHWM:") - base, sgbm_memory_bytes("hh", h, w, num_disparities(w, 
     assert min(measured) > 400e6  # the volume really was allocated (1024 x 1024 x 192 x 2 x 2 bytes ~ 800 MB)
     # every run within the estimate, and the estimate not wasteful: at most 2.5x the least it took
     assert max(measured) <= estimate <= 2.5 * min(measured), (measured, estimate)
+
+
+def test_model_info_is_a_typed_value_every_reader_uses_by_attribute() -> None:
+    """Issue 52, point 1: ``Predictor.info`` is a frozen ModelInfo; the shipped model's says what
+    its exported contract says; it still reads as a mapping; no library or CLI code reads it as a
+    dict."""
+    import dataclasses
+    import json
+    import re
+    from pathlib import Path
+
+    from stereorisk.runtime.contract import ModelContract
+    from stereorisk.runtime.info import ModelInfo
+    from stereorisk.runtime.predict import DEFAULT_MODEL, Predictor
+
+    onnx = pytest.importorskip("onnx")
+    meta = {p.key: p.value for p in onnx.load(str(DEFAULT_MODEL), load_external_data=False).metadata_props}
+    contract = ModelContract.from_metadata(meta, DEFAULT_MODEL)
+    info = Predictor.from_path(DEFAULT_MODEL).info
+    assert isinstance(info, ModelInfo) and info.max_disp == contract.max_disp and info.head == contract.head
+    assert info.model == str(DEFAULT_MODEL) and info.format == "onnx" and "CPU" in info.provider
+    assert info["max_disp"] == info.max_disp and dict(info)["provider"] == info.provider and "max_disp" in info
+    json.dumps(dict(info), default=str)  # reports write it
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        info.max_disp = 1.0
+    with pytest.raises(StereoRiskError, match="no field bogus"):
+        ModelInfo.of({"bogus": 1})
+    assert isinstance(SGBM().info, ModelInfo) and SGBM().info.fitted_range and SGBM(max_disp=64).info.max_disp == 64
+    assert isinstance(FunctionModel(lambda left, right: left[..., 0]).info, ModelInfo)
+    root = Path(__file__).resolve().parents[1]
+    dict_reads = re.compile(r"\.info(\.get\(|\[)")
+    for folder in ("stereorisk", "cli", "export"):
+        for path in (root / folder).rglob("*.py"):
+            for n, line in enumerate(path.read_text().splitlines(), 1):
+                assert not dict_reads.search(line.split("#")[0]), f"{path}:{n}: {line.strip()}"

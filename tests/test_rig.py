@@ -271,7 +271,7 @@ def test_a_kalibr_camchain_is_a_rig_for_rectify(tmp_path, monkeypatch, capsys) -
     ya = cv2.undistortPoints(a, rig.K1, rig.D1, R=rig.R1, P=rig.P1)[:, 0]
     yb = cv2.undistortPoints(b, rig.K2, rig.D2, R=rig.R2, P=rig.P2)[:, 0]
     assert np.abs(ya[:, 1] - yb[:, 1]).max() < 0.01
-    with pytest.raises(CalibrationError, match="pass it as --rectify"):
+    with pytest.raises(CalibrationError, match="pass it as `rectify`"):
         read_calibration(tmp_path / "camchain.yaml")
     (tmp_path / "fisheye.yaml").write_text(KALIBR.replace("radtan", "equidistant"))
     (tmp_path / "alias.yaml").write_text(KALIBR.replace("resolution: [752, 480]\n  rostopic: /cam0", "resolution: &r [752, 480]\n  rostopic: /cam0"))
@@ -346,5 +346,5 @@ def test_a_zed_conf_is_a_rig_at_the_pairs_resolution(tmp_path) -> None:
         read_rig(tmp_path / "SN1.conf", size=(1000, 700))
     with pytest.raises(RigError, match="with a FHD section"):
         read_rig(tmp_path / "SN1.conf", size=(1920, 1080))
-    with pytest.raises(CalibrationError, match="pass it as --rectify"):
+    with pytest.raises(CalibrationError, match="pass it as `rectify`"):
         read_calibration(tmp_path / "SN1.conf")

@@ -50,7 +50,8 @@ def _image(img: np.ndarray, t: int, encoding: str):
     elif encoding == "bgr8":
         img = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
     channels = 1 if img.ndim == 2 else 3
-    return Image(_header(t), H, W, encoding, 0, W * channels, img.reshape(-1).copy())
+    h, w = img.shape[:2]
+    return Image(_header(t), h, w, encoding, 0, w * channels, img.reshape(-1).copy())
 
 
 def _compressed(img: np.ndarray, t: int):
@@ -422,3 +423,134 @@ def test_rerun_streams_to_a_running_viewer_and_refuses_when_none_answers(tmp_pat
         receiver.kill()
         receiver.wait()
         log.close()
+
+
+def _maps(folder: Path) -> dict[str, bytes]:
+    return {p.name: p.read_bytes() for p in folder.iterdir() if p.suffix in (".pfm", ".png")}
+
+
+def test_raw_views_in_a_bag_are_rectified_as_raw_files_are(tmp_path: Path) -> None:
+    """--rectify on a bag of a rig's raw views: the maps of the same raw frames as PNG files with
+    --rectify, byte for byte, and the plane's known disparity."""
+    from stereorisk.camera.rig import write_rig
+
+    from . import rig_views
+
+    rect = rig_views.rectified_rig(rig_views.known_rig())
+    write_rig(tmp_path / "rig.yaml", rect)
+    d0 = 12
+    *_, raw_l, raw_r = rig_views.raw_plane(rect, d0)
+    write_bag(tmp_path / "bag", [(raw_l, raw_r)], storage=StoragePlugin.MCAP, info=False)
+    _as_pngs([(0, (raw_l, raw_r))], tmp_path / "png")
+    flags = ("--model", "sgbm", "--sgbm-range", "32", "--format", "pfm,depth", "--rectify", "rig.yaml")
+    r = _run("infer", "bag", "--left-topic", "/left/image_rect", "--right-topic", "/right/image_rect", *flags,
+             "--out", "from_bag", cwd=tmp_path)
+    assert r.returncode == 0 and "rectified left view's frame" in " ".join(r.stdout.split()), r.stdout + r.stderr
+    r2 = _run("infer", "png/L", "png/R", *flags, "--out", "from_png", cwd=tmp_path)
+    assert r2.returncode == 0, r2.stdout + r2.stderr
+    made = _maps(tmp_path / "from_bag")
+    assert made == _maps(tmp_path / "from_png") and len(made) == 3  # disp.pfm, depth.pfm, depth.png
+    disp = read_pfm(tmp_path / "from_bag" / f"{T0:019d}_disp.pfm")[40:-40, 50:-50]
+    assert np.mean(np.abs(disp - d0) < 0.5) > 0.9, np.nanmedian(disp)
+
+
+def test_max_risk_on_a_bag_drops_the_pixels_it_drops_on_files(tmp_path: Path) -> None:
+    """--max-risk on a bag (the shipped model): the PFMs of the same frames as files, NaN where the
+    risk is above the threshold, and the output bag's disparity and risk NaN at those pixels."""
+    from rosbags.rosbag2 import Reader
+
+    frames = _frames(2, seed=3)
+    write_bag(tmp_path / "bag", frames, storage=StoragePlugin.MCAP)
+    _as_pngs(list(enumerate(frames)), tmp_path / "png")
+    r = _run("infer", "png/L", "png/R", "--format", "risk", "--out", "risk", cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    risk = read_pfm(tmp_path / "risk" / f"{T0:019d}_risk.pfm")
+    threshold = float(np.median(risk))  # about half the pixels of the first pair dropped
+    keep = ["--max-risk", f"{threshold:.6f}", "--format", "pfm,risk"]
+    r = _run("infer", "bag", "--left-topic", "/left/image_rect", "--right-topic", "/right/image_rect", *keep,
+             "--out", "from_bag", "--bag-out", "results", cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    r2 = _run("infer", "png/L", "png/R", *keep, "--out", "from_png", cwd=tmp_path)
+    assert r2.returncode == 0, r2.stdout + r2.stderr
+    assert _maps(tmp_path / "from_bag") == _maps(tmp_path / "from_png")
+    disp = read_pfm(tmp_path / "from_bag" / f"{T0:019d}_disp.pfm")
+    want_dropped = read_pfm(tmp_path / "from_bag" / f"{T0:019d}_risk.pfm") > float(f"{threshold:.6f}")
+    assert 0.3 < want_dropped.mean() < 0.7
+    np.testing.assert_array_equal(np.isnan(disp), want_dropped)
+    with Reader(tmp_path / "results") as reader:
+        got = {(conn.topic, t): TS.deserialize_cdr(raw, conn.msgtype) for conn, t, raw in reader.messages()}
+    shown = np.frombuffer(got["/stereorisk/disparity", T0].image.data.tobytes(), "<f4").reshape(H, W)
+    np.testing.assert_array_equal(shown, disp)
+    shown_risk = np.frombuffer(got["/stereorisk/risk", T0].data.tobytes(), "<f4").reshape(H, W)
+    assert np.isnan(shown_risk[want_dropped]).all() and np.isfinite(shown_risk[~want_dropped]).all()
+
+
+def _load_make_bag():
+    import importlib.util
+
+    spec = importlib.util.spec_from_file_location("make_bag", Path(__file__).parents[1] / "samples" / "make_bag.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_the_sample_bag_through_the_docs_commands_decodes_from_its_own_schemas(tmp_path: Path) -> None:
+    """samples/make_bag.py's bag through docs/ros.md's commands (the shipped model): the results bag
+    decoded by the ``mcap`` reader from the schemas stored in the file (as Foxglove reads it, not
+    with rosbags' type store): every topic on every stamp, depth f B / d, the cloud's uncertainty
+    field; the Rerun recording's points coloured by their depth interval's width."""
+    mcap_reader = pytest.importorskip("mcap.reader")
+    mcap_ros2 = pytest.importorskip("mcap_ros2.decoder")
+    chunk = pytest.importorskip("rerun.chunk")
+    make_bag = _load_make_bag()
+    stamps = make_bag.make_bag(tmp_path / "sample_bag")
+    r = subprocess.run([sys.executable, str(Path(__file__).parents[1] / "samples" / "make_bag.py"), "sample_bag"],
+                       capture_output=True, text=True, cwd=tmp_path, timeout=60)
+    assert r.returncode != 0 and "exists already" in r.stderr  # the script never writes over a bag
+    r = _run("infer", "sample_bag", "--left-topic", "/left/image_rect", "--right-topic", "/right/image_rect",
+             "--format", "pfm,risk,interval,ply", "--bag-out", "results", "--rerun", "run.rrd", "--out", "o", cwd=tmp_path)
+    assert r.returncode == 0, r.stdout + r.stderr
+    files = list((tmp_path / "results").glob("*.mcap"))
+    assert len(files) == 1
+    seen: dict[str, list] = {}
+    with files[0].open("rb") as f:
+        reader = mcap_reader.make_reader(f, decoder_factories=[mcap_ros2.DecoderFactory()])
+        for schema, channel, message, decoded in reader.iter_decoded_messages():
+            assert schema.encoding == "ros2msg" and channel.message_encoding == "cdr"
+            seen.setdefault(channel.topic, []).append((message.log_time, schema.name, decoded))
+    assert {t: {m[1] for m in msgs} for t, msgs in seen.items()} == {
+        "/stereorisk/disparity": {"stereo_msgs/msg/DisparityImage"}, "/stereorisk/depth": {"sensor_msgs/msg/Image"},
+        "/stereorisk/risk": {"sensor_msgs/msg/Image"}, "/stereorisk/depth_lower": {"sensor_msgs/msg/Image"},
+        "/stereorisk/depth_upper": {"sensor_msgs/msg/Image"}, "/stereorisk/points": {"sensor_msgs/msg/PointCloud2"}}
+    fb = make_bag.F * make_bag.BASELINE
+    for topic, msgs in seen.items():
+        assert [m[0] for m in msgs] == stamps, topic
+    for (t, _, d), (_, _, z) in zip(seen["/stereorisk/disparity"], seen["/stereorisk/depth"]):
+        assert (d.f, d.t, d.header.frame_id) == (pytest.approx(make_bag.F), pytest.approx(make_bag.BASELINE), "camera_left")
+        disp = np.frombuffer(bytes(d.image.data), "<f4").reshape(d.image.height, d.image.width)
+        np.testing.assert_array_equal(disp, read_pfm(tmp_path / "o" / f"{t:019d}_disp.pfm"))
+        depth = np.frombuffer(bytes(z.data), "<f4").reshape(z.height, z.width)
+        ok = disp > 0
+        np.testing.assert_allclose(depth[ok], fb / disp[ok], rtol=1e-5)
+    cloud = seen["/stereorisk/points"][0][2]
+    assert [f.name for f in cloud.fields] == ["x", "y", "z", "rgb", "uncertainty"] and cloud.width > 1000
+    # the recording: each point of world/points_uncertainty coloured (rel, 1 - rel, 0) by its depth
+    # interval's width relative to its depth, recomputed here from the interval PFMs the run wrote
+    found = {}
+    for c in chunk.RrdReader(tmp_path / "run.rrd").stream().to_chunks():
+        if c.entity_path in ("/world/points", "/world/points_uncertainty"):
+            found.setdefault(c.entity_path, []).append(c.to_record_batch())
+    first = {e: b[0] for e, b in found.items()}
+    assert {b.column("stamp").to_pylist()[0].value for b in first.values()} == {stamps[0]}
+    xyz = np.array(first["/world/points_uncertainty"].column("Points3D:positions").to_pylist()[0], np.float32)
+    colours = np.array(first["/world/points_uncertainty"].column("Points3D:colors").to_pylist()[0], np.uint32)
+    assert len(xyz) == cloud.width and np.array_equal(
+        xyz, np.array(first["/world/points"].column("Points3D:positions").to_pylist()[0], np.float32))
+    rgb = np.stack([(colours >> 24) & 255, (colours >> 16) & 255, (colours >> 8) & 255], 1)
+    u = np.rint(make_bag.F * xyz[:, 0] / xyz[:, 2] + make_bag.CX).astype(int)
+    v = np.rint(make_bag.F * xyz[:, 1] / xyz[:, 2] + make_bag.CY).astype(int)
+    lower = read_pfm(tmp_path / "o" / f"{stamps[0]:019d}_lower.pfm")[v, u]
+    upper = read_pfm(tmp_path / "o" / f"{stamps[0]:019d}_upper.pfm")[v, u]
+    rel = np.clip((fb / lower - fb / upper) / xyz[:, 2], 0, 1)
+    assert np.abs(rgb[:, 0] - rel * 255).max() <= 1.01 and np.abs(rgb[:, 1] - (1 - rel) * 255).max() <= 1.01
+    assert (rgb[:, 2] == 0).all() and np.ptp(rel) > 0.05  # the colours vary with the width

@@ -117,4 +117,4 @@ def test_the_range_is_fitted_to_the_pair_and_printed(tmp_path: Path) -> None:
         assert r.exit_code == 0 and words in r.output, r.output
     r = CliRunner().invoke(app, ["infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--sgbm-range", "64",
                                  "--out", str(tmp_path / "o9")])
-    assert r.exit_code == 1 and "--model sgbm" in str(r.exception)
+    assert r.exit_code == 1 and "`model` sgbm" in str(r.exception)

@@ -22,7 +22,7 @@ SEGMENT=${SEGMENT:-500}
 UNTIL=${UNTIL:-0}
 mkdir -p "$RUN" "$STATE"
 NEW=(--recipe "$RECIPE")
-if [ "$RECIPE" = photo-finetune ] || [ "$RECIPE" = backbone-finetune ]; then
+if [ "$RECIPE" = photo-finetune ] || [ "$RECIPE" = backbone-finetune ] || [ "$RECIPE" = fast-model ]; then
     [ -d runs/photos ] || bash training/install_photos.sh runs/photos
     NEW+=(--set photo_dir=runs/photos)
 fi

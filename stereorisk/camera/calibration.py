@@ -307,7 +307,7 @@ def read_opencv(path: Path) -> StereoCalibration:
         # its P holds the right camera's cx only: doffs = cx_right - cx_left is unknown, and a wrong one
         # is a wrong depth everywhere (doffs 0 put Middlebury's Motorcycle at 4.73 m instead of 2.68)
         raise CalibrationError(f"{path}: a right camera's CameraInfo alone does not say the left camera's cx (doffs = "
-                               "cx_right - cx_left); pass both cameras' files: --calib left.yaml,right.yaml")
+                               "cx_right - cx_left); pass both cameras' files: `calib` left.yaml,right.yaml")
     raise CalibrationError(f"{path}: no Q, P1/P2 or projection_matrix; not an OpenCV stereo or ROS CameraInfo file")
 
 
@@ -373,11 +373,11 @@ def _read_calibration(path: str | Path) -> StereoCalibration:
     text = head.decode("utf-8", "replace")
     whole = path.read_text(errors="replace")  # at most MAX_CALIB_BYTES (checked_file)
     if is_zed(whole):  # ZED SN*.conf: the raw cameras too
-        raise CalibrationError(f"{path} is a ZED factory calibration of the raw cameras: pass it as --rectify {path.name} for "
+        raise CalibrationError(f"{path} is a ZED factory calibration of the raw cameras: pass it as `rectify` {path.name} for "
                                "raw frames; for the ZED SDK's rectified images pass their rectified calibration (e.g. the "
-                               "ROS wrapper's CameraInfo files as --calib left.yaml,right.yaml)")
+                               "ROS wrapper's CameraInfo files as `calib` left.yaml,right.yaml)")
     if is_kalibr(whole):  # Kalibr: the raw cameras, not a rectified pair
-        raise CalibrationError(f"{path} is a Kalibr camchain: it describes the raw cameras; pass it as --rectify {path.name} "
+        raise CalibrationError(f"{path} is a Kalibr camchain: it describes the raw cameras; pass it as `rectify` {path.name} "
                                "(depth then comes from the rectified views)")
     if path.suffix.lower() in (".yaml", ".yml", ".xml") or text.lstrip().startswith(("%YAML", "<?xml")):
         return read_opencv(path)

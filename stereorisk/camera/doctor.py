@@ -79,7 +79,7 @@ def diagnose(left: np.ndarray, right: np.ndarray, max_disp: float = 192.0) -> li
     drift = row_offset_across(m, left.shape[1], left.shape[0])
     bad = dy > MAX_DY or drift > MAX_DY
     checks.append(Check("rectified", f"median vertical offset {dy:.2f} px, {drift:.2f} px across the frame", "fail" if bad else "ok",
-                        ("rectify first: calibrate the rig (stereorisk calibrate), then --rectify rig.yaml; rows must match"
+                        ("rectify first: calibrate the rig (stereorisk calibrate), then `rectify` rig.yaml; rows must match"
                          + ("" if dy > MAX_DY else " across the whole frame (a turned camera or distortion left in)")) if bad else ""))
     rows = np.abs(m[:, 1]) <= max(MAX_DY, 2 * dy)  # the matches consistent with the rows
     if rows.sum() < MIN_MATCHES:  # too few on the rows to tell the views' order or the range
@@ -90,13 +90,13 @@ def diagnose(left: np.ndarray, right: np.ndarray, max_disp: float = 192.0) -> li
     negative = float((dx < -0.5).mean())
     swapped = negative > 0.5
     checks.append(Check("order", f"{100 * negative:.0f} % of matches with negative disparity", "fail" if swapped else "ok",
-                        "the views are swapped: pass --swap (or exchange LEFT and RIGHT)" if swapped else ""))
+                        "the views are swapped: pass `swap` (or exchange LEFT and RIGHT)" if swapped else ""))
     d = -dx if swapped else dx
     lo, mid, hi = (float(np.percentile(d, q)) for q in (1, 50, 99))
     value = f"disparities {lo:.0f}-{hi:.0f} px (1-99 %, median {mid:.0f}), model up to {max_disp:g}"
     if hi > max_disp:
         scale = 2 ** int(np.ceil(np.log2(hi / max_disp)))
-        checks.append(Check("range", value, "fail", f"downscale the pair: --scale {1 / scale:g} brings them to {hi / scale:.0f} px"))
+        checks.append(Check("range", value, "fail", f"downscale the pair: `scale` {1 / scale:g} brings them to {hi / scale:.0f} px"))
     else:
         checks.append(Check("range", value, "ok"))
     return checks

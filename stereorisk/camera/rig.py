@@ -63,17 +63,17 @@ class Board:
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.square) and 0 < self.square <= MAX_SQUARE):
-            raise RigError(f"--square {self.square:g}: a square's side must be positive and at most {MAX_SQUARE:g} m "
+            raise RigError(f"`square` {self.square:g}: a square's side must be positive and at most {MAX_SQUARE:g} m "
                            "(give it in metres, e.g. 0.025 for 25 mm)")
         least = 3 if self.kind == "charuco" else 2
         if min(self.cols, self.rows) < least or max(self.cols, self.rows) > 100:
             what = "squares" if self.kind == "charuco" else "inner corners"
-            raise RigError(f"--board {self.cols}x{self.rows}: expected {least} to 100 {what} a side")
+            raise RigError(f"`board` {self.cols}x{self.rows}: expected {least} to 100 {what} a side")
         if self.kind == "charuco":
             if self.marker is None or not 0 < self.marker < self.square:
-                raise RigError("a ChArUco board needs --marker, the markers' side, smaller than --square")
+                raise RigError("a ChArUco board needs `marker`, the markers' side, smaller than `square`")
             if self.dictionary not in CHARUCO_DICTIONARIES:
-                raise RigError(f"--dictionary {self.dictionary}: expected one of {', '.join(CHARUCO_DICTIONARIES)}")
+                raise RigError(f"`dictionary` {self.dictionary}: expected one of {', '.join(CHARUCO_DICTIONARIES)}")
         elif self.kind != "chessboard":
             raise RigError(f"board kind {self.kind!r}: expected chessboard or charuco")
 
@@ -97,7 +97,7 @@ def parse_board(text: str, square: float, kind: str = "chessboard", marker: floa
     """``"9x6"`` -> :class:`Board` (a one-line :class:`RigError` for anything else)."""
     parts = text.lower().split("x")
     if len(parts) != 2 or not all(p.isdigit() for p in parts):
-        raise RigError(f"--board {text!r}: expected COLSxROWS, e.g. 9x6 (inner corners of a chessboard)")
+        raise RigError(f"`board` {text!r}: expected COLSxROWS, e.g. 9x6 (inner corners of a chessboard)")
     return Board(int(parts[0]), int(parts[1]), float(square), kind, marker, dictionary)
 
 
@@ -224,7 +224,7 @@ def calibrate_rig(views: Iterable[tuple[str, np.ndarray, np.ndarray]], board: Bo
             progress(i + 1, total)
     if len(found) < MIN_VIEWS:
         raise RigError(f"the {board.kind} {board.cols}x{board.rows} was found in both views of {len(found)} of "
-                       f"{total} pair(s); {MIN_VIEWS} are needed (check --board: a chessboard counts its inner "
+                       f"{total} pair(s); {MIN_VIEWS} are needed (check `board`: a chessboard counts its inner "
                        "corners, a 10x7-square board is 9x6; show the whole board to both cameras)")
     poses = distinct_poses([f[2] for f in found])
     if poses < MIN_VIEWS:  # repeated views give a degenerate solve (a focal length of 1e10 px)

@@ -142,7 +142,7 @@ def _video_views(left: Path, right: Path, every: int) -> CalibrationViews:
     kept = range(0, len(pairs), every)
     if len(kept) > MAX_VIEWS:
         raise RigError(f"{len(kept)} frame pairs to calibrate from (every {every}th of {len(pairs)}); at most {MAX_VIEWS}: "
-                       "pass a larger --every")
+                       "pass a larger `every`")
 
     def read() -> Iterator[tuple[str, np.ndarray, np.ndarray]]:
         for i, pair in enumerate(pairs):

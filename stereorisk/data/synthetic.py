@@ -95,7 +95,7 @@ def _photos() -> tuple[np.ndarray, ...]:
         import skimage.data
     except ImportError:
         raise StereoRiskError("the synthetic scenes' photograph textures need scikit-image (no PyTorch): pip install "
-                              "scikit-image, or pass --textures procedural (SyntheticConfig(photos=False))") from None
+                              "scikit-image, or pass `textures` procedural (SyntheticConfig(photos=False))") from None
     out = []
     for name in PHOTOS:
         img = np.asarray(getattr(skimage.data, name)())  # files inside the wheel: nothing is downloaded

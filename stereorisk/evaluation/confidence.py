@@ -230,7 +230,7 @@ def plot_reliability(levels: list[dict] | None, risk_bins: list[dict] | None, pa
 
     panels = [p for p in (("levels", levels), ("risk", risk_bins)) if p[1]]
     if not panels:
-        raise StereoRiskError("--plots: no interval and no finite risk to draw a reliability diagram from")
+        raise StereoRiskError("`plots`: no interval and no finite risk to draw a reliability diagram from")
     fig, axes = plt.subplots(1, len(panels), figsize=(5 * len(panels), 4.2), dpi=120, squeeze=False)
     for ax, (kind, rows) in zip(axes[0], panels):
         if kind == "levels":
@@ -271,7 +271,7 @@ def _pyplot():
         matplotlib.use("Agg")  # files only, never a window
         import matplotlib.pyplot as plt
     except ImportError:
-        raise StereoRiskError(f"--plots needs matplotlib: {PLOTS_EXTRA_HINT}") from None
+        raise StereoRiskError(f"`plots` needs matplotlib: {PLOTS_EXTRA_HINT}") from None
     return plt
 
 

@@ -28,7 +28,7 @@ def open_dataset(name: str, root: str | Path | None, *, split: str | None = None
     from stereorisk.data import ETH3D, KITTI2012, KITTI2015, FolderStereo, Middlebury, SceneFlow, SyntheticStereo
 
     if name != "sceneflow" and sceneflow_pass != "clean":
-        raise StereoRiskError(f"--pass chooses SceneFlow's rendering pass; {name} has none")
+        raise StereoRiskError(f"`sceneflow_pass` chooses SceneFlow's rendering pass; {name} has none")
     if name == "synthetic":
         h, w = size
         return SyntheticStereo(limit or 50, seed=seed, height=h, width=w, max_disp=max_disp, photos=photos)
@@ -242,7 +242,7 @@ def evaluate(name: str, dataset, *, predictor: StereoModel | Callable | None = N
         if "risk_bins" in out:
             score["confidence"]["reliability"] = out["risk_bins"]
     if predictor is not None and predictor.interval is not None:
-        score["interval"] = {"level": float(predictor.interval), "calibrated": bool(predictor.info.get("interval_calibrated")),
+        score["interval"] = {"level": float(predictor.interval), "calibrated": bool(predictor.info.interval_calibrated),
                              **{r: out[f"interval_{r}"] for r in regions}, "levels": out["levels"]}
     score["seconds_per_pair"] = tally["seconds"] / n if predictor is not None and n else None
     return score
@@ -310,7 +310,7 @@ def _consumers(name: str, first: dict, predictor: StereoModel | None, max_disp: 
     if predictor is not None and predictor.interval is not None:
         consumers.update({f"interval_{r}": metrics.interval_coverage for r in regions})
         # the reliability diagram's levels: the model's table (export --calibrate-interval), else its one level
-        table = predictor.info.get("interval_levels") or ((predictor.interval, *predictor.interval_scale),)
+        table = predictor.info.interval_levels or ((predictor.interval, *predictor.interval_scale),)
         ratios = confidence.level_ratios(table, predictor.interval_scale)
         consumers["levels"] = lambda items: metrics.level_coverage(items, ratios)
     if "risk_bins" in first:
@@ -340,7 +340,7 @@ def middlebury_official(root: str | Path, resolution: str = "Q", *, predictor: S
     missing = [f"trainingF/{s.name}/{f}" for s in scenes for f in ("disp0GT.pfm", "mask0nocc.png")
                if not (root / "trainingF" / s.name / f).is_file()]
     if missing:
-        raise StereoRiskError(f"--official scores at full resolution, as the server does: {root} has no {missing[0]} "
+        raise StereoRiskError(f"`official` scores at full resolution, as the server does: {root} has no {missing[0]} "
                               f"({len(missing)} files missing); add MiddEval3-GT0-F.zip's trainingF/ to the tree")
     predictor = as_stereo_model(predictor) if predictor is not None else None
     check = predictor.check_size if predictor is not None else None

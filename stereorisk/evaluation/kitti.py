@@ -70,7 +70,7 @@ def list_test_pairs(bench: Benchmark, root: Path, limit: int | None = None) -> l
                if not (folder / side / n).is_file()]
     if missing:
         raise SubmissionError(f"{bench.name} test set in {folder} is incomplete: {len(missing)} of {2 * len(names)} "
-                           f"images missing (e.g. {', '.join(missing[:3])}); restore them, or pass --limit N for a dry run")
+                           f"images missing (e.g. {', '.join(missing[:3])}); restore them, or pass `limit` N for a dry run")
     return [Pair(folder / bench.left / n, folder / bench.right / n) for n in names]
 
 
@@ -243,7 +243,7 @@ def validate_zip(bench: Benchmark, path: Path, data: Path | None = None) -> list
             findings.append(Finding("image sizes", not bad_size, f"all match {data}" if not bad_size else
                                     f"{len(bad_size)} differ (e.g. {', '.join(bad_size[:2])}); predict at the test image's size"))
         else:
-            findings.append(Finding("image sizes", True, "not checked (pass --data ROOT)", warning=True))
+            findings.append(Finding("image sizes", True, "not checked (pass `data` ROOT)", warning=True))
         if empty:
             findings.append(Finding("valid pixels", True, f"{len(empty)} maps are all 0 (no disparity; the devkit fills "
                                     f"them by interpolation), e.g. {empty[0]}", warning=True))

@@ -104,7 +104,7 @@ def check_official(scenes: list[Scene], training: tuple[str, ...], test: tuple[s
         parts = ([f"{len(missing)} of its {len(want)} scenes missing (e.g. {', '.join(f'{a}/{b}' for a, b in missing[:3])})"]
                  if missing else []) + ([f"{len(extra)} not its own (e.g. {', '.join(f'{a}/{b}' for a, b in extra[:3])})"]
                                         if extra else [])
-        raise SubmissionError(f"not the {what} scene set: {'; '.join(parts)}; restore the dataset, or pass --limit N for "
+        raise SubmissionError(f"not the {what} scene set: {'; '.join(parts)}; restore the dataset, or pass `limit` N for "
                               "a dry run")
 
 
@@ -362,7 +362,7 @@ def _content_findings(benchmark: str, data: Path | None, problems: tuple[list[st
         findings.append(Finding("orientation", not upside, "checked against the training ground truth" if not upside else
                                 f"{len(upside)} maps (e.g. {upside[0]}); PFM stores the bottom row first"))
     else:
-        findings.append(Finding("image sizes", True, "not checked (pass --data ROOT)", warning=True))
+        findings.append(Finding("image sizes", True, "not checked (pass `data` ROOT)", warning=True))
     findings.append(Finding("timing files", not (bad_time or no_time), "all" if not (bad_time or no_time) else
                             "; ".join(([f"{len(no_time)} scenes without one (e.g. {no_time[0]})"] if no_time else [])
                                       + ([f"{len(bad_time)} malformed (e.g. {bad_time[0]})"] if bad_time else []))
@@ -390,5 +390,5 @@ def _training_gt(root: Path, benchmark: str, resolution: str | None, scene: Scen
         gt = parse_pfm(raw)
     except (OSError, ValueError) as exc:
         raise SubmissionError(f"{p}: the training ground truth cannot be read ({exc}); fix or remove it, or validate "
-                              "without --data") from None
+                              "without `data`") from None
     return np.where(np.isfinite(gt), gt, np.nan)

@@ -19,6 +19,7 @@ from typing import Any
 from stereorisk.errors import StereoRiskError
 from stereorisk.reporting import Quiet, Reporter
 from stereorisk.runtime.options import PredictorOptions
+from stereorisk.runtime.info import ModelInfo
 from stereorisk.runtime.protocol import StereoModel
 
 DEFAULT_GT_MAX = 192.0  # px: SceneFlow's customary cut-off, the synthetic scenes' range
@@ -84,7 +85,7 @@ class EvalReport:
     request: EvalRequest
     result: dict[str, Any]
     settings: dict[str, Any]
-    info: dict[str, Any] = field(default_factory=dict)
+    info: ModelInfo | None = None
     described: str = ""
     written: list[Path] = field(default_factory=list)
 
@@ -92,47 +93,47 @@ class EvalReport:
 def check_eval(req: EvalRequest) -> None:
     """Refuse what cannot run or would overwrite, before minutes of evaluation."""
     if req.sceneflow_pass not in PASSES:
-        raise EvalUsageError(f"--pass: choose one of {', '.join(PASSES)}, got {req.sceneflow_pass!r}")
+        raise EvalUsageError(f"`sceneflow_pass`: choose one of {', '.join(PASSES)}, got {req.sceneflow_pass!r}")
     if req.model is not None and req.predictions is not None:
-        raise EvalUsageError("pass one of --model (run a model) or --predictions DIR (score saved maps), not both")
+        raise EvalUsageError("pass one of `model` (run a model) or `predictions` DIR (score saved maps), not both")
     if req.interval is not None and req.predictions is not None:
-        raise EvalUsageError("--interval scores a model's interval maps; pass --model, not --predictions")
+        raise EvalUsageError("`interval` scores a model's interval maps; pass `model`, not `predictions`")
     if req.json_out is not None and req.json_out.exists() and not req.force:
-        raise EvalUsageError(f"--json {req.json_out} exists already; pass --force to overwrite or choose another file")
+        raise EvalUsageError(f"`json_out` {req.json_out} exists already; pass `force` to overwrite or choose another file")
     plots = req.plot_paths()
     # never write into what this run reads (ground truth, saved maps, the model), --force or not
     read_from = [p.resolve() for p in (req.root, req.predictions, req.model) if p is not None and str(p).lower() != "sgbm"]
-    for flag, target in (("--json", req.json_out), *(("--plots", p) for p in plots or ())):
+    for flag, target in (("`json_out`", req.json_out), *(("`plots`", p) for p in plots or ())):
         if target is not None and any(target.resolve() == r or r in target.resolve().parents for r in read_from):
             raise EvalUsageError(f"{flag} {target} lies in what this run reads ({', '.join(map(str, read_from))}); "
                                  "write it elsewhere")
     if plots is not None:
         if req.plots.exists() and not req.plots.is_dir():
-            raise EvalUsageError(f"--plots {req.plots}: exists and is not a folder; choose a folder path")
+            raise EvalUsageError(f"`plots` {req.plots}: exists and is not a folder; choose a folder path")
         for target in plots:
             if target.exists() and not req.force:
-                raise EvalUsageError(f"{target} exists already; pass --force to overwrite or choose another --plots folder")
+                raise EvalUsageError(f"{target} exists already; pass `force` to overwrite or choose another `plots` folder")
         if req.is_sgbm():
-            raise EvalUsageError("--plots draws the risk map's sparsification; --model sgbm has no risk map")
+            raise EvalUsageError("`plots` draws the risk map's sparsification; `model` sgbm has no risk map")
     if req.rerun is not None:
         if req.rerun.suffix.lower() != ".rrd" or req.official:
-            raise EvalUsageError(f"--rerun {req.rerun}: a Rerun recording of the scored pairs, NAME.rrd (not with --official)")
+            raise EvalUsageError(f"`rerun` {req.rerun}: a Rerun recording of the scored pairs, NAME.rrd (not with `official`)")
         if (req.rerun.exists() or req.rerun.is_symlink()) and not req.force:
-            raise EvalUsageError(f"{req.rerun} exists already; pass --force to overwrite or choose another --rerun")
+            raise EvalUsageError(f"{req.rerun} exists already; pass `force` to overwrite or choose another `rerun`")
     if req.predictions is not None and not req.predictions.is_dir():
-        raise EvalUsageError(f"--predictions {req.predictions}: not a folder")
+        raise EvalUsageError(f"`predictions` {req.predictions}: not a folder")
     if req.official:
         _check_official(req)
 
 
 def _check_official(req: EvalRequest) -> None:
     if req.dataset != "middlebury":
-        raise EvalUsageError(f"--official scores Middlebury as its server does; eval {req.dataset} already scores as its "
+        raise EvalUsageError(f"`official` scores Middlebury as its server does; eval {req.dataset} already scores as its "
                              "benchmark does" + (" (ETH3D: its two-view program's metrics)" if req.dataset == "eth3d" else ""))
     if req.root is None:
         raise EvalUsageError("eval middlebury --official needs the MiddEval3 ROOT folder")
     if req.plots is not None or req.rectify is not None:
-        raise EvalUsageError("--official writes the server's table only; drop --plots / --rectify")
+        raise EvalUsageError("`official` writes the server's table only; drop `plots` / `rectify`")
 
 
 def run_eval(req: EvalRequest, reporter: Reporter | None = None) -> EvalReport:
@@ -209,14 +210,14 @@ def _benchmark(req: EvalRequest, reporter: Reporter) -> EvalReport:
         viewer.close()
         report.written.append(req.rerun)
     if predictor is not None:
-        report.info = dict(predictor.info)
-        report.settings.update({k: predictor.info.get(k) for k in SETTINGS_FROM_MODEL})
+        report.info = predictor.info
+        report.settings.update({k: getattr(predictor.info, k) for k in SETTINGS_FROM_MODEL})
         report.described = predictor.describe()
         if report.described:  # SGBM: the ranges it searched
             result["sgbm_ranges"] = list(predictor.ranges)
     if req.plots is not None and result.get("confidence") is None and result.get("interval") is None:
-        raise EvalUsageError("--plots: no risk map or interval came with the predictions (use a .pt checkpoint, a model "
-                             "exported with --risk or --interval, or NAME_risk.pfm files beside --predictions)")
+        raise EvalUsageError("`plots`: no risk map or interval came with the predictions (use a .pt checkpoint, a model "
+                             "exported with `risk` or `interval`, or NAME_risk.pfm files beside `predictions`)")
     return report
 
 
@@ -249,10 +250,10 @@ def _rectifier(req: EvalRequest, ds, reporter: Reporter):
     from stereorisk.camera.rigfiles import read_rig
 
     if req.dataset != "folder":
-        raise EvalUsageError(f"--rectify is for eval folder (raw views of your rig); {req.dataset}'s pairs are rectified "
+        raise EvalUsageError(f"`rectify` is for eval folder (raw views of your rig); {req.dataset}'s pairs are rectified "
                              "already")
     if req.predictions is not None:
-        raise EvalUsageError("--rectify rectifies the views a model runs on; --predictions are maps made already: rectify "
+        raise EvalUsageError("`rectify` rectifies the views a model runs on; `predictions` are maps made already: rectify "
                              "when you make them (infer --rectify)")
     if len(ds) == 0:
         raise EvalUsageError(f"no pairs in {ds.root}")

@@ -64,14 +64,14 @@ def partial_done(path: Path, job: dict) -> set[int]:
         recorded = None
     if recorded != job:
         raise BagOutError(f"{folder} is not the unfinished bag of this run (another input, topics or formats); pass "
-                          "--force to start over")
+                          "`force` to start over")
     stamps: dict[str, set[int]] = {}
     try:
         with Reader(folder / "bag") as reader:
             for conn, t, _ in reader.messages():
                 stamps.setdefault(conn.topic, set()).add(t)
     except Exception as exc:  # noqa: BLE001 - any reader error means the partial bag cannot be continued
-        raise BagOutError(f"{folder}/bag does not open ({str(exc)[:80]}); pass --force to start over") from None
+        raise BagOutError(f"{folder}/bag does not open ({str(exc)[:80]}); pass `force` to start over") from None
     wanted = [TOPICS[k][0] for k in _topics(set(job["maps"]))]
     return set.intersection(*(stamps.get(t, set()) for t in wanted)) if stamps else set()
 
@@ -186,7 +186,7 @@ class BagOut:
             return
         if self.path.exists():
             if not self.force:
-                raise BagOutError(f"{self.path} appeared while the run wrote its bag; pass --force or choose another --bag-out")
+                raise BagOutError(f"{self.path} appeared while the run wrote its bag; pass `force` or choose another `bag_out`")
             if self.path.is_dir() and not self.path.is_symlink():
                 shutil.rmtree(self.path)
             else:  # --force over a file or a link: the link goes, never what it points to

@@ -66,12 +66,12 @@ def check_targets(pairs: list[Pair], targets: dict[Pair, dict[str, Path]], force
     for group in targets.values():
         for path in group.values():
             if path.resolve() in inputs:
-                raise PairError(f"{path} is one of the input images and would be overwritten; choose another --out")
+                raise PairError(f"{path} is one of the input images and would be overwritten; choose another `out`")
     if not force:
         existing = list(iter_existing(targets.values()))
         if existing:
             raise PairError(f"{len(existing)} output file(s) exist already (e.g. {existing[0]}); "
-                            "pass --force to overwrite or choose another --out")
+                            "pass `force` to overwrite or choose another `out`")
 
 
 def iter_existing(paths: Iterable[dict[str, Path]]) -> Iterator[Path]:
@@ -160,7 +160,7 @@ class ColourVideo:
 
     def add(self, disp: np.ndarray) -> None:
         if self._writer is not None and disp.shape != self._shape:  # OpenCV would drop the frame silently
-            raise VideoError(f"--video {self.path}: pair {self.frames + 1} is {disp.shape[1]}x{disp.shape[0]} and the "
+            raise VideoError(f"`video` {self.path}: pair {self.frames + 1} is {disp.shape[1]}x{disp.shape[0]} and the "
                              f"video {self._shape[1]}x{self._shape[0]}; a video holds pairs of one size")
         bgr = cv2.cvtColor(disparity_to_color(disp, self.color_max), cv2.COLOR_RGB2BGR)
         if self._writer is None:

@@ -56,9 +56,9 @@ def _local_lines(r: InferReport) -> list[tuple[bool, str]]:
     if req.video is not None:
         out.append((False, f"wrote {req.video} ({frames} frames, colour scale 0-{r.color_max:g} px)"))
     if "color" in req.formats:
-        out.append((False, "colour maps: 0-" + (f"{r.color_max:g} px (--color-max)" if req.color_max is not None else
+        out.append((False, "colour maps: 0-" + (f"{r.color_max:g} px (`color_max`)" if req.color_max is not None else
                                                f"{r.color_max:g} px (the model's range)" if r.color_max is not None else
-                                               "P99 px, each frame's 99th-percentile disparity (--color-max fixes one "
+                                               "P99 px, each frame's 99th-percentile disparity (`color_max` fixes one "
                                                "scale)")))
     out += _frame_note_line(r)
     out += [(False, f"wrote {p}") for p in r.written] if r.written else [(False, f"wrote {r.files} files to {r.out}")]
@@ -96,8 +96,8 @@ def _density_lines(r: InferReport) -> list[tuple[bool, str]]:
     out = [(False, f"density {mean:.1f} % (pixels with risk <= {max_risk:g} px, {r.calibrated} risk)"
                    + (f"; per pair {min(r.densities):.1f}-{max(r.densities):.1f} %" if len(r.densities) > 1 else ""))]
     if mean < LOW_DENSITY:
-        out.append((True, f"warning: --max-risk {max_risk:g} keeps {mean:.1f} % of the pixels; this model's risk is at "
-                          f"least {min(r.floors):.2f} px here: pass a larger --max-risk"
+        out.append((True, f"warning: `max_risk` {max_risk:g} keeps {mean:.1f} % of the pixels; this model's risk is at "
+                          f"least {min(r.floors):.2f} px here: pass a larger `max_risk`"
                           + ("" if r.calibrated.startswith("calibrated (") else
                              ", or a model calibrated with 'stereorisk export --risk --calibrate-risk 64'")))
     return out

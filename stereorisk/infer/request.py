@@ -136,8 +136,8 @@ def plan_infer(req: InferRequest) -> InferPlan:
         keep = partial_done(req.bag_out, req.bag_job())
         pairs = [p for p in pairs if bag.stamps[p.key][0] not in keep]
         if not pairs:
-            raise InferUsageError(f"every pair of {req.left} is in the unfinished bag already; run without --resume "
-                                  "to write the bag again, or pass --force")
+            raise InferUsageError(f"every pair of {req.left} is in the unfinished bag already; run without `resume` "
+                                  "to write the bag again, or pass `force`")
         todo = {p.key: bag.stamps[p.key] for p in pairs}
         load = bag_range(req.left, bag.topics, todo, bag.recorded)
     out_dir = Path(req.out) if not is_uri(req.out) else None
@@ -151,74 +151,74 @@ def plan_infer(req: InferRequest) -> InferPlan:
         _check_declared_sizes(plan)
     inputs = {q.resolve() for p in pairs for q in (Path(p.left), Path(p.right))}
     rerun_file = Path(req.rerun) if req.rerun is not None and req.rerun.lower().endswith(".rrd") else None
-    for flag, target in (("--video", req.video), ("--rerun", rerun_file)):
+    for flag, target in (("`video`", req.video), ("`rerun`", rerun_file)):
         if target is not None and target.resolve() in inputs:
             raise InferUsageError(f"{flag} {target} is one of the inputs; name it another file")
     if plan.rectifier is not None and plan.frame_note.exists() and not req.force:
-        raise InferUsageError(f"{plan.frame_note} exists already (an earlier --rectify run); pass --force or choose "
-                              "another --out")
+        raise InferUsageError(f"{plan.frame_note} exists already (an earlier `rectify` run); pass `force` or choose "
+                              "another `out`")
     return plan
 
 
 def _check_options(req: InferRequest) -> None:
     """The combinations of flags refused whatever the inputs hold."""
-    topics = [f for f, v in (("--left-topic", req.left_topic), ("--right-topic", req.right_topic),
-                             ("--left-info", req.left_info), ("--right-info", req.right_info)) if v is not None]
+    topics = [f for f, v in (("`left_topic`", req.left_topic), ("`right_topic`", req.right_topic),
+                             ("`left_info`", req.left_info), ("`right_info`", req.right_info)) if v is not None]
     if is_bag(req.left):
         if req.left_topic is None or req.right_topic is None:
-            raise InferUsageError(f"{req.left} is a ROS 2 bag: name its image topics with --left-topic and --right-topic")
+            raise InferUsageError(f"{req.left} is a ROS 2 bag: name its image topics with `left_topic` and `right_topic`")
         if req.right is not None or req.sbs:
-            raise InferUsageError("a bag holds both views: pass it alone as LEFT, with --left-topic and --right-topic")
+            raise InferUsageError("a bag holds both views: pass it alone as LEFT, with `left_topic` and `right_topic`")
         if req.ray is not None and req.bag_out is not None:
-            raise InferUsageError("--bag-out writes one bag in stamp order, which a Ray run does not keep; run it "
-                                  "without --ray")
+            raise InferUsageError("`bag_out` writes one bag in stamp order, which a Ray run does not keep; run it "
+                                  "without `ray`")
         if req.bag_out is not None:
             _check_bag_out(req)
     elif req.bag_out is not None:
-        raise InferUsageError(f"--bag-out writes the results of a ROS 2 bag, stamped as its frames; {req.left} is not a bag")
+        raise InferUsageError(f"`bag_out` writes the results of a ROS 2 bag, stamped as its frames; {req.left} is not a bag")
     elif topics:
         raise InferUsageError(f"{', '.join(topics)} name a ROS 2 bag's topics; LEFT {req.left} is not a bag (a folder with "
                               "metadata.yaml)")
     bad = [f for f in req.formats if f not in FORMATS]
     if bad or not req.formats:
-        raise InferUsageError(f"--format: choose from {', '.join(FORMATS)}, got {', '.join(bad) or 'nothing'}")
+        raise InferUsageError(f"`formats`: choose from {', '.join(FORMATS)}, got {', '.join(bad) or 'nothing'}")
     uris = [x for x in (req.left, req.right, req.out) if x is not None and is_uri(x)]
     if req.ray is None:
         if uris:
-            raise InferUsageError(f"{uris[0]}: URIs (s3://, gs://, file://) are read and written by --ray runs; add "
-                                  "--ray or pass local paths")
+            raise InferUsageError(f"{uris[0]}: URIs (s3://, gs://, file://) are read and written by `ray` runs; add "
+                                  "`ray` or pass local paths")
         if (req.resume and req.bag_out is None) or req.ray_actors is not None or req.ray_cpus_per_actor != 1.0:
-            raise InferUsageError("--resume, --ray-actors and --ray-cpus-per-actor go with --ray (and --resume with "
-                                  "--bag-out); add --ray (a local Ray instance: --ray local)")
+            raise InferUsageError("`resume`, `ray_actors` and `ray_cpus_per_actor` go with `ray` (and `resume` with "
+                                  "`bag_out`); add `ray` (a local Ray instance: `ray` local)")
         if req.resume and req.force:
-            raise InferUsageError("--resume keeps what an earlier run wrote and --force replaces it; pass one of them")
+            raise InferUsageError("`resume` keeps what an earlier run wrote and `force` replaces it; pass one of them")
     else:
         _check_ray(req)
     if req.rerun is not None:
         _check_rerun_file(req.rerun, req.force)
         if req.ray is not None:
-            raise InferUsageError("--rerun records the pairs in order, which a Ray run does not keep; run it without --ray")
+            raise InferUsageError("`rerun` records the pairs in order, which a Ray run does not keep; run it without `ray`")
     if req.video is not None:
         if req.video.suffix.lower() != ".mp4":
-            raise InferUsageError(f"--video {req.video}: the colour video is written as .mp4; name it NAME.mp4")
+            raise InferUsageError(f"`video` {req.video}: the colour video is written as .mp4; name it NAME.mp4")
         if req.video.exists() and not req.force:
-            raise InferUsageError(f"{req.video} exists already; pass --force to overwrite or choose another --video")
+            raise InferUsageError(f"{req.video} exists already; pass `force` to overwrite or choose another `video`")
     if req.rectify is not None:
         if req.swap:
-            raise InferUsageError("--rectify knows which camera is which from the rig: pass the left camera's views "
-                                  "first, without --swap")
+            raise InferUsageError("`rectify` knows which camera is which from the rig: pass the left camera's views "
+                                  "first, without `swap`")
         if req.calib is not None and req.calib.resolve() != req.rectify.resolve():
-            raise InferUsageError(f"--rectify {req.rectify} gives the rectified views' calibration too; drop --calib "
+            raise InferUsageError(f"`rectify` {req.rectify} gives the rectified views' calibration too; drop `calib` "
                                   f"{req.calib}")
     geometry = [f for f in req.formats if f in GEOMETRY_FORMATS]
     if geometry and req.calib is None and req.rectify is None and not is_bag(req.left):
-        raise InferUsageError(f"--format {','.join(geometry)} needs the pair's calibration: pass --calib FILE")
+        raise InferUsageError(f"`formats` {','.join(geometry)} needs the pair's calibration: pass `calib` FILE")
     if req.calib is not None and not geometry and req.rerun is None and req.bag_out is None:
-        raise InferUsageError("--calib is used by --format depth and ply (and --rerun, --bag-out); add one of them")
+        raise InferUsageError("`calib` is used by `formats` depth and ply (and `rerun`, `bag_out`); add one of them")
     if req.interval is not None and not req.wants_interval:
-        raise InferUsageError("--interval sets the level of --format interval; add it (e.g. --format png16,interval)")
+        raise InferUsageError("`interval` sets the level of `formats` interval; add it (e.g. `formats` png16,interval)")
     if req.max_depth_uncertainty is not None and not (req.wants_interval and "ply" in req.formats):
-        raise InferUsageError("--max-depth-uncertainty filters a point cloud by its depth interval: add --format "
+        raise InferUsageError("`max_depth_uncertainty` filters a point cloud by its depth interval: add `formats` "
                               "ply,interval")
 
 
@@ -227,39 +227,39 @@ def _check_rerun_file(target: str, force: bool) -> None:
     if target == "viewer" or target.startswith("rerun+http://"):
         return
     if not target.lower().endswith(".rrd"):
-        raise InferUsageError(f"--rerun {target}: a Rerun recording is written as NAME.rrd (or stream to a viewer: "
-                              "--rerun alone, or --rerun rerun+http://HOST:PORT/proxy)")
+        raise InferUsageError(f"`rerun` {target}: a Rerun recording is written as NAME.rrd (or stream to a viewer: "
+                              "`rerun` alone, or `rerun` rerun+http://HOST:PORT/proxy)")
     if (Path(target).exists() or Path(target).is_symlink()) and not force:
-        raise InferUsageError(f"{target} exists already; pass --force to overwrite or choose another --rerun")
+        raise InferUsageError(f"{target} exists already; pass `force` to overwrite or choose another `rerun`")
 
 
 def _check_bag_out(req: InferRequest) -> None:
     """--bag-out: a new path (or --force), never the input bag or a path inside it."""
     out, src = req.bag_out.resolve(), Path(req.left).resolve()
     if out == src or src in out.parents or out in src.parents:
-        raise InferUsageError(f"--bag-out {req.bag_out} is (or holds, or lies in) the input bag; write it elsewhere")
+        raise InferUsageError(f"`bag_out` {req.bag_out} is (or holds, or lies in) the input bag; write it elsewhere")
     if (req.bag_out.exists() or req.bag_out.is_symlink()) and not req.force:
-        raise InferUsageError(f"--bag-out {req.bag_out} exists already; pass --force to replace it or choose another path")
+        raise InferUsageError(f"`bag_out` {req.bag_out} exists already; pass `force` to replace it or choose another path")
     from stereorisk.infer.bagout import partial_folder
 
     partial = partial_folder(req.bag_out)
     if req.resume and not (partial / "bag").is_dir():
-        raise InferUsageError(f"--resume: no unfinished bag at {partial} to continue; run without --resume")
+        raise InferUsageError(f"`resume`: no unfinished bag at {partial} to continue; run without `resume`")
     if partial.exists() and not (req.resume or req.force):
-        raise InferUsageError(f"{partial} holds an unfinished run of --bag-out {req.bag_out}: pass --resume to continue "
-                              "it or --force to start over")
+        raise InferUsageError(f"{partial} holds an unfinished run of `bag_out` {req.bag_out}: pass `resume` to continue "
+                              "it or `force` to start over")
 
 
 def _check_ray(req: InferRequest) -> None:
     """Options a --ray run cannot take; Ray itself must be installed."""
     address = req.ray
     if address not in ("local", "auto") and not address.startswith("ray://") and ":" not in address:
-        hint = " (it looks like an input: put --ray after the inputs, or write --ray local)" if Path(address).exists() else ""
-        raise InferUsageError(f"--ray {address}: not an address{hint}; use local, auto, HOST:PORT or ray://HOST:10001")
+        hint = " (it looks like an input: put `ray` after the inputs, or write `ray` local)" if Path(address).exists() else ""
+        raise InferUsageError(f"`ray` {address}: not an address{hint}; use local, auto, HOST:PORT or ray://HOST:10001")
     if req.video is not None:
-        raise InferUsageError("--video writes one file in frame order, which a Ray run does not keep; run it without --ray")
+        raise InferUsageError("`video` writes one file in frame order, which a Ray run does not keep; run it without `ray`")
     if req.resume and req.force:
-        raise InferUsageError("--resume keeps what an earlier run wrote and --force replaces it; pass one of them")
+        raise InferUsageError("`resume` keeps what an earlier run wrote and `force` replaces it; pass one of them")
     require_ray()
 
 
@@ -276,9 +276,9 @@ def _find(req: InferRequest) -> tuple[list[Pair], Callable | None, float, list |
         pairs, load, fps = video_pairs(Path(req.left), Path(req.right) if req.right is not None else None, req.sbs)
         return pairs, load, fps, None
     if req.sbs:
-        raise InferUsageError("--sbs reads a side-by-side video file")
+        raise InferUsageError("`sbs` reads a side-by-side video file")
     if req.right is None:
-        raise PairError("pass the right image, folder or glob (or --sbs for a side-by-side video)")
+        raise PairError("pass the right image, folder or glob (or `sbs` for a side-by-side video)")
     pairs = find_pairs(req.left, req.right)
     if req.swap:  # RIGHT holds the true left view: a pair of two files is named after it
         pairs = [Pair(p.left, p.right, p.right.name) if p.key == p.left.name else p for p in pairs]
@@ -308,8 +308,8 @@ def _geometry(plan: InferPlan) -> None:
         left, right = plan.bag.left_info, plan.bag.right_info
         if left is None or right is None:
             wants = ",".join(f for f in req.formats if f in GEOMETRY_FORMATS)
-            raise InferUsageError(f"{'--format ' + wants if wants else '--bag-out'}: {req.left} has no CameraInfo beside "
-                                  "its image topics; name them with --left-info and --right-info or pass --calib FILE")
+            raise InferUsageError(f"{'`formats` ' + wants if wants else '`bag_out`'}: {req.left} has no CameraInfo beside "
+                                  "its image topics; name them with `left_info` and `right_info` or pass `calib` FILE")
         with np.errstate(all="ignore"):  # a zero focal length: refused as non-finite, in one line
             plan.calibration = ros_pair_calibration(left.P, left.size, right.P, right.size, left.topic, right.topic)
         plan.calib_file = f"{left.topic},{right.topic}"

@@ -23,6 +23,7 @@ from stereorisk.infer.request import InferPlan, InferRequest, first_size, plan_i
 from stereorisk.io import atomic_path, make_out_dir
 from stereorisk.pairs import first_frame, read_pair
 from stereorisk.reporting import Quiet, Reporter
+from stereorisk.runtime.info import ModelInfo
 from stereorisk.runtime.protocol import StereoModel
 
 DEFAULT_RANGE = 192.0  # px: the colour scale and range check of a model that declares none
@@ -53,13 +54,13 @@ def run_infer(req: InferRequest, reporter: Reporter | None = None) -> InferRepor
         plan.out_dir = make_out_dir(plan.out_dir)
     predictor = open_model(req, reporter)
     report = InferReport(req, len(plan.pairs), out=str(plan.out_dir) if plan.out_dir is not None else req.out,
-                         provider=str(predictor.info.get("provider", "?")),
+                         provider=predictor.info.provider,
                          interval=predictor.interval if req.wants_interval else None,
                          calibrated=_risk_calibration(predictor.info))
     if req.check and plan.remote is None:
         for line in _first_pair_warnings(plan, predictor):
             reporter.warn(line)
-    model_range = float(predictor.info.get("max_disp") or DEFAULT_RANGE)
+    model_range = float(predictor.info.max_disp or DEFAULT_RANGE)
     report.color_max = req.color_max if req.color_max is not None or req.video is None else model_range
     settings = InferSettings(req.formats, swap=req.swap, scale=req.scale, max_risk=req.max_risk,
                              color_max=report.color_max, max_depth=req.max_depth,
@@ -89,15 +90,15 @@ def open_model(req: InferRequest, reporter: Reporter) -> StereoModel:
     if options.device == "auto":
         reporter.info(running_on(predictor.info))
     if req.wants_interval and predictor.interval is None:
-        raise StereoRiskError(f"--format interval: {Path(str(predictor.info.get('model'))).name} has no interval outputs; "
+        raise StereoRiskError(f"`formats` interval: {Path(predictor.info.model).name} has no interval outputs; "
                               "re-export it with 'stereorisk export --interval 0.9' or pass its .pt checkpoint")
     return predictor
 
 
-def _risk_calibration(info: dict) -> str:
-    if info.get("risk_table"):
+def _risk_calibration(info: ModelInfo) -> str:
+    if info.risk_table:
         return "calibrated (expected |error|)"
-    return "calibrated by one factor" if info.get("risk_scale", 1.0) != 1.0 else "uncalibrated"
+    return "calibrated by one factor" if info.risk_scale != 1.0 else "uncalibrated"
 
 
 def _run_local(plan: InferPlan, processor: PairProcessor, report: InferReport, reporter: Reporter) -> None:
@@ -138,13 +139,13 @@ def _run_local(plan: InferPlan, processor: PairProcessor, report: InferReport, r
             report.rerun, viewer = (viewer.path or viewer.url, viewer.frames), None
     except FileExistsError as exc:
         if "symbolic link" in str(exc.strerror):
-            raise InferOutputError(f"{exc.filename}: {exc.strerror}; remove it or choose another --out") from None
+            raise InferOutputError(f"{exc.filename}: {exc.strerror}; remove it or choose another `out`") from None
         raise InferOutputError(f"{exc.filename}: {exc.strerror}; another run writes into {plan.out_dir}: give each run "
-                               "its own --out") from None
+                               "its own `out`") from None
     except OSError as exc:
         where = f" ({exc.filename})" if exc.filename else ""
         raise InferOutputError(f"cannot write to {plan.out_dir}{where}: {exc.strerror or exc}; free space or choose "
-                               "another --out") from None
+                               "another `out`") from None
     finally:
         if movie is not None:  # an error or interruption: no video that looks complete
             movie.close(ok=False)
@@ -163,7 +164,7 @@ def _bag_out(plan: InferPlan, processor: PairProcessor):
     from stereorisk.infer.bagout import BagOut
 
     req = plan.request
-    max_disp = float(processor.predictor.info.get("max_disp") or DEFAULT_RANGE)
+    max_disp = float(processor.predictor.info.max_disp or DEFAULT_RANGE)
     return BagOut(req.bag_out, plan.calibration, plan.bag.frame_id, maps=req.bag_maps(), max_disp=max_disp,
                   max_depth=req.max_depth, max_uncertainty=req.max_depth_uncertainty, force=req.force, job=req.bag_job(),
                   resume=req.resume, keep=plan.bag_keep)
@@ -174,7 +175,7 @@ def _viewer(plan: InferPlan, processor: PairProcessor):
     from stereorisk.infer.viewer import RerunLog
 
     req = plan.request
-    max_disp = float(processor.predictor.info.get("max_disp") or DEFAULT_RANGE)
+    max_disp = float(processor.predictor.info.max_disp or DEFAULT_RANGE)
     return RerunLog(req.rerun, plan.calibration, max_disp=max_disp, max_depth=req.max_depth, exclusive=not req.force)
 
 
@@ -197,12 +198,12 @@ def _run_ray(plan: InferPlan, settings: InferSettings, report: InferReport, repo
                              resume=req.resume, progress=reporter.progress)
     except OSError as exc:
         raise InferOutputError(f"cannot write to {job.out}: {exc.strerror or exc}; free space or choose another "
-                               "--out") from None
+                               "`out`") from None
     report.ray = summary
     if summary.failed:
         more = len(summary.failed) - 10
         report.failure = (f"{len(summary.failed)} pair(s) failed" + (f" ({more} more in the manifest)" if more > 0 else "")
-                          + "; fix them and pass --resume to write only those")
+                          + "; fix them and pass `resume` to write only those")
 
 
 def _first_pair_warnings(plan: InferPlan, predictor: StereoModel) -> list[str]:
@@ -225,9 +226,9 @@ def _first_pair_warnings(plan: InferPlan, predictor: StereoModel) -> list[str]:
     if req.swap:
         left, right = right, left
     # the model's range at the input's resolution (SGBM fits its own to each pair unless --sgbm-range fixes it)
-    fitted = predictor.info.get("fitted_range", False)
-    limit = float("inf") if fitted else float(predictor.info.get("max_disp") or DEFAULT_RANGE) / req.scale
-    return [f"{pair.key or pair.left.name}: {line} (--no-check skips these checks)"
+    fitted = predictor.info.fitted_range
+    limit = float("inf") if fitted else float(predictor.info.max_disp or DEFAULT_RANGE) / req.scale
+    return [f"{pair.key or pair.left.name}: {line} (`check=False` skips these checks)"
             for line in first_pair_warnings(left, right, max_disp=limit)]
 
 

@@ -47,8 +47,8 @@ def check_viewer(url: str) -> None:
         with socket.create_connection((where.hostname or "127.0.0.1", where.port or 9876), timeout=CONNECT_TIMEOUT_S):
             pass
     except OSError:
-        raise RerunError(f"--rerun: no Rerun viewer answers at {where.hostname}:{where.port or 9876}; start one with "
-                         "'rerun' (pip install 'stereorisk[rerun]') or pass --rerun FILE.rrd") from None
+        raise RerunError(f"`rerun`: no Rerun viewer answers at {where.hostname}:{where.port or 9876}; start one with "
+                         "'rerun' (pip install 'stereorisk[rerun]') or pass `rerun` FILE.rrd") from None
 
 
 class RerunError(StereoRiskError):
@@ -60,7 +60,7 @@ def require_rerun():
     try:
         import rerun
     except ImportError:
-        raise RerunError("--rerun needs the Rerun SDK: pip install 'stereorisk[rerun]'") from None
+        raise RerunError("`rerun` needs the Rerun SDK: pip install 'stereorisk[rerun]'") from None
     return rerun
 
 
@@ -154,8 +154,8 @@ class RerunLog:
                 try:  # exclusive: a recording that appeared meanwhile is a FileExistsError, never replaced
                     self._atomic.__exit__(*((None, None, None) if keep else (RuntimeError, RuntimeError("aborted"), None)))
                 except FileExistsError:
-                    raise RerunError(f"{self.path} appeared while the run wrote its recording; pass --force or choose "
-                                     "another --rerun") from None
+                    raise RerunError(f"{self.path} appeared while the run wrote its recording; pass `force` or choose "
+                                     "another `rerun`") from None
 
 
 __all__ = ["DEFAULT_URL", "VIEWER", "RerunError", "RerunLog", "check_viewer", "require_rerun", "viewer_url"]

@@ -57,7 +57,7 @@ def check_torchscript(path: str | Path, trusted: bool) -> None:
     """Refuse a TorchScript file unless ``trusted`` (see the module docstring)."""
     if not trusted:
         raise ModelFileError(f"{Path(path).name}: a TorchScript file runs code from the file while it loads, which "
-                             "stereorisk cannot rule out; run an .onnx or .pt2 export instead, or pass --trust-model "
+                             "stereorisk cannot rule out; run an .onnx or .pt2 export instead, or pass `trust_model` "
                              "if you made this file")
 
 

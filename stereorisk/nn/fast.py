@@ -98,6 +98,10 @@ class FastStereo(StereoNet):
         self.features = Features(feature_channels)
         self.context = _conv_bn(feature_channels, self.context_channels, 1)
         self.aggregation = Aggregation(self.planes + self.context_channels, self.planes)
+        # logits start ~100x smaller than He init, a flat distribution over the hypotheses: with
+        # full-size logits the softmax saturates on one hypothesis within tens of steps (measured on
+        # the cascade's first run, stereorisk.nn.model.StereoRisk._init_weights)
+        self.aggregation.out.weight.data.mul_(0.01)
 
     def probabilities(self, logits: Tensor) -> Tensor:
         """``[B, D/4, h, w]`` logits -> ``[B, max_disp, h, w]`` softmax over the 1-px hypotheses

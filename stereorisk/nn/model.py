@@ -73,6 +73,23 @@ class StereoNet(nn.Module):
         self.register_buffer("mean", torch.tensor(_MEAN).view(1, 3, 1, 1) * 255.0, persistent=False)
         self.register_buffer("std", torch.tensor(_STD).view(1, 3, 1, 1) * 255.0, persistent=False)
 
+    def load_pretrained_backbone(self, path=None) -> bool:
+        """Load a frozen backbone's ImageNet weights; False: this network has none (training calls
+        it on every new network)."""
+        return False
+
+    @property
+    def activation_checkpointing(self) -> bool:
+        """Recompute the 3-D hourglasses in the backward pass; a network without them has nothing
+        to recompute."""
+        return False
+
+    @activation_checkpointing.setter
+    def activation_checkpointing(self, on: bool) -> None:
+        if on:
+            raise StereoRiskError(f"{type(self).__name__} has no 3-D hourglasses to recompute: "
+                                  "set activation_checkpointing=False")
+
     def configure_head(self, **changes: Any) -> None:
         """Switch ``head``, ``kernel``, ``sigma``, ``tol``, ``iters``, ``solver`` or ``beta`` at test time (same weights)."""
         allowed = {"head", "kernel", "sigma", "tol", "iters", "solver", "beta"}

@@ -62,7 +62,7 @@ def detect_arch(state: dict[str, torch.Tensor], path: str | Path = "checkpoint")
         if key in state:
             return arch
     raise UnknownCheckpoint(path, f"its keys match none of {', '.join(ARCHS)} (first key {next(iter(state))!r}); "
-                                  "pass --model ARCH:PATH for one of these, or a stereorisk checkpoint")
+                                  "pass `model` ARCH:PATH for one of these, or a stereorisk checkpoint")
 
 
 def check_keys(model: nn.Module, state: dict[str, torch.Tensor], arch: str, path: str | Path) -> None:

@@ -243,9 +243,9 @@ def bag_pairs(path: str | Path, left_topic: str, right_topic: str, *, tolerance_
     again, in order, as the run asks for them. Raises :class:`BagError`."""
     typestore, path = require_rosbags(), Path(path)
     if left_topic == right_topic:
-        raise BagError(f"--left-topic and --right-topic are both {left_topic}; pass the two cameras' image topics")
+        raise BagError(f"`left_topic` and `right_topic` are both {left_topic}; pass the two cameras' image topics")
     if not 0 <= tolerance_s <= 1.0:
-        raise BagError(f"--stamp-tolerance {tolerance_s:g}: a tolerance in seconds, 0-1")
+        raise BagError(f"`stamp_tolerance` {tolerance_s:g}: a tolerance in seconds, 0-1")
     reader = _open(path)
     try:
         conns = [_connection(reader, path, t, IMAGE_TYPES) for t in (left_topic, right_topic)]
@@ -272,7 +272,7 @@ def bag_pairs(path: str | Path, left_topic: str, right_topic: str, *, tolerance_
     dropped["frames with a stamp seen before on their topic"] = duplicates
     if not matched:
         raise BagError(f"{path}: no left and right frames within {tolerance_s * 1000:g} ms of each other; pass a larger "
-                       "--stamp-tolerance or the topics of one stereo camera")
+                       "`stamp_tolerance` or the topics of one stereo camera")
     pairs = [Pair(path, path, f"{ls:019d}.png") for ls, _ in matched]
     plan = {p.key: (ls, rs) for p, (ls, rs) in zip(pairs, matched)}
     record = {p.key: (recorded[(left_topic, ls)], recorded[(right_topic, rs)]) for p, (ls, rs) in zip(pairs, matched)}

@@ -77,9 +77,9 @@ class _Reader:
 def _open(left: Path, right: Path | None, sbs: bool) -> list[_Reader]:
     """The checked readers of one stereo recording: two files, or one side-by-side file (``sbs``)."""
     if sbs and right is not None:
-        raise VideoError("--sbs reads both views from one side-by-side video: pass only that file")
+        raise VideoError("`sbs` reads both views from one side-by-side video: pass only that file")
     if not sbs and right is None:
-        raise VideoError(f"{left} is a video: pass the right view's video too, or --sbs for one side-by-side file")
+        raise VideoError(f"{left} is a video: pass the right view's video too, or `sbs` for one side-by-side file")
     if right is not None and not is_video(right):  # OpenCV would open an image as a "video" of -2^63 frames
         raise VideoError(f"{left} is a video and {right} is not ({', '.join(VIDEO_SUFFIXES)}); pass the right view's video")
     readers = [_Reader(left)] + ([_Reader(right)] if right is not None else [])

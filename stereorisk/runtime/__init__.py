@@ -8,6 +8,7 @@ files, which need libtorch anyway, import it when opened; so do ``.pt`` checkpoi
 - :mod:`~stereorisk.runtime.contract`: the metadata contract an exported file carries, written by
   ``stereorisk.export`` and checked before any run.
 - :mod:`~stereorisk.runtime.inputs`: what a pair must be, and the right/bottom replicate padding.
+- :mod:`~stereorisk.runtime.info`: :class:`ModelInfo`, what a predictor says about its model.
 - :mod:`~stereorisk.runtime.devices`: ``auto | cpu | cuda | tensorrt | openvino``, onnxruntime
   sessions and OpenVINO runners (:mod:`~stereorisk.runtime.ov_backend`), checked for the provider
   they really got.
@@ -20,7 +21,7 @@ files, which need libtorch anyway, import it when opened; so do ``.pt`` checkpoi
 May import: the basics (``stereorisk.config``, ``errors``, ``limits``, ``modelfile``, ``io``,
 ``matching``, ``holefill``) at module level; ``nn`` only inside the Predictor's ``.pt`` path, with
 torch. Never ``train``, ``camera``, ``evaluation``, export or cli. Inside the package, each module
-imports only those listed before it here (ov_backend, contract and inputs import none of them;
+imports only those listed before it here (ov_backend, contract, inputs and info import none of them;
 predict imports them all), checked by import-linter.
 """
 
@@ -31,6 +32,7 @@ from stereorisk.runtime.contract import (ARCH_NAMES, EXPORTED_SUFFIXES, FORMAT, 
                                          OUTPUT_NAMES, ContractError, check_contract, contract_metadata,
                                          risk_scale_ok)
 from stereorisk.runtime.inputs import MIN_SIZE, Padding, check_pair  # noqa: F401
+from stereorisk.runtime.info import ModelInfo  # noqa: F401
 from stereorisk.runtime.devices import (CUDA_EXTRA_HINT, CUDA_OPTIONS, DEVICES, OPENVINO_EXTRA_HINT,  # noqa: F401
                                         ORT_WHEELS, PRECISIONS, RUNTIME_EXTRA_HINT, TENSORRT_CACHE, DeviceError, check_device,
                                         cpu_supports_bf16, device_candidates, import_onnxruntime, onnxruntime_wheels,

@@ -47,20 +47,20 @@ class DeviceError(StereoRiskError, RuntimeError):
 
 def check_device(device: str) -> None:
     if device not in DEVICES:
-        raise DeviceError(f"--device must be one of {', '.join(DEVICES)}, got {device!r}")
+        raise DeviceError(f"`device` must be one of {', '.join(DEVICES)}, got {device!r}")
 
 
 def torch_device(device: str):
     """The ``torch.device`` for ``auto|cpu|cuda``; ``cuda`` without a usable GPU is a :class:`DeviceError`."""
     check_device(device)
     if device in ("tensorrt", "openvino"):
-        raise DeviceError(f"--device {device} runs exported .onnx models; export the checkpoint first "
-                          "(stereorisk export --onnx --dynamic) or use --device cpu / cuda")
+        raise DeviceError(f"`device` {device} runs exported .onnx models; export the checkpoint first "
+                          "(stereorisk export --onnx --dynamic) or use `device` cpu / cuda")
     import torch
 
     if device == "cuda" and not torch.cuda.is_available():
-        raise DeviceError("--device cuda: this PyTorch has no usable CUDA GPU (CPU build or no driver); "
-                          "use --device cpu, or install a CUDA build of torch")
+        raise DeviceError("`device` cuda: this PyTorch has no usable CUDA GPU (CPU build or no driver); "
+                          "use `device` cpu, or install a CUDA build of torch")
     return torch.device("cuda" if device != "cpu" and torch.cuda.is_available() else "cpu")
 
 
@@ -173,15 +173,15 @@ def ort_session(model: Path | bytes, device: str = "cpu", threads: int | None = 
         opts.intra_op_num_threads = threads
     available = ort.get_available_providers()
     if device == "tensorrt" and "TensorrtExecutionProvider" not in available:
-        raise DeviceError(f"--device tensorrt: this onnxruntime ({ort.__version__}) has no TensorRT execution provider; "
+        raise DeviceError(f"`device` tensorrt: this onnxruntime ({ort.__version__}) has no TensorRT execution provider; "
                           f"install onnxruntime-gpu in place of onnxruntime, with TensorRT 10 ({CUDA_EXTRA_HINT} "
                           "and the tensorrt wheels), "
-                          "or use --device cuda or --device cpu")
+                          "or use `device` cuda or `device` cpu")
     want_cuda = device in ("cuda", "tensorrt") or (device == "auto" and "CUDAExecutionProvider" in available)
     if device == "cuda" and "CUDAExecutionProvider" not in available:
-        raise DeviceError(f"--device cuda: this onnxruntime ({ort.__version__}) has no CUDA execution provider "
+        raise DeviceError(f"`device` cuda: this onnxruntime ({ort.__version__}) has no CUDA execution provider "
                           f"(the CPU-only build): pip uninstall -y onnxruntime, then {CUDA_EXTRA_HINT} (onnxruntime-gpu "
-                          "and the CUDA libraries, Linux x86-64), or use --device cpu")
+                          "and the CUDA libraries, Linux x86-64), or use `device` cpu")
     providers: list = ["CPUExecutionProvider"]
     if want_cuda:
         providers.insert(0, ("CUDAExecutionProvider", CUDA_OPTIONS))
@@ -214,12 +214,12 @@ def ort_session(model: Path | bytes, device: str = "cpu", threads: int | None = 
         ort.set_default_logger_severity(2)
     got = sess.get_providers()[0]
     if device == "tensorrt" and got != "TensorrtExecutionProvider":
-        raise DeviceError("--device tensorrt: onnxruntime could not start its TensorRT provider (no NVIDIA GPU, or the "
-                          "TensorRT 10 libraries not found); use --device cuda or --device cpu")
+        raise DeviceError("`device` tensorrt: onnxruntime could not start its TensorRT provider (no NVIDIA GPU, or the "
+                          "TensorRT 10 libraries not found); use `device` cuda or `device` cpu")
     if device == "cuda" and got != "CUDAExecutionProvider":
-        raise DeviceError("--device cuda: onnxruntime could not start its CUDA provider (no NVIDIA GPU or driver, "
+        raise DeviceError("`device` cuda: onnxruntime could not start its CUDA provider (no NVIDIA GPU or driver, "
                           f"or CUDA 13 / cuDNN 9 libraries not found: {CUDA_EXTRA_HINT}); "
-                          "use --device cpu or --device auto")
+                          "use `device` cpu or `device` auto")
     return sess, got
 
 
@@ -239,11 +239,11 @@ def openvino_model(data: bytes, precision: str = "fp32", threads: int | None = N
         try:
             import openvino  # noqa: F401
         except ImportError:
-            raise DeviceError(f"--device openvino: OpenVINO is not installed: {OPENVINO_EXTRA_HINT}, "
-                              "or use --device cpu") from None
-        raise DeviceError("--device openvino: OpenVINO sees no CPU device; use --device cpu")
+            raise DeviceError(f"`device` openvino: OpenVINO is not installed: {OPENVINO_EXTRA_HINT}, "
+                              "or use `device` cpu") from None
+        raise DeviceError("`device` openvino: OpenVINO sees no CPU device; use `device` cpu")
     if precision == "bf16" and not openvino_bf16_available():
-        raise DeviceError("--precision bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use --precision fp32")
+        raise DeviceError("`precision` bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use `precision` fp32")
     from stereorisk.runtime.ov_backend import openvino_model as build  # lazily: the runner classes, when used
 
     return build(data, precision, threads)

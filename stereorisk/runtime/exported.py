@@ -56,8 +56,8 @@ def _open_onnx(data: bytes, meta: dict[str, str], contract: ModelContract | None
     An INT8 export runs as what it is, whatever ``precision`` says (``int8`` asks for one)."""
     int8 = contract is not None and contract.precision == "int8"
     if precision == "int8" and not int8:
-        raise DeviceError("--precision int8 runs an INT8 export: write one with 'stereorisk export --onnx --int8' "
-                          "(the shipped model has one: omit --model)")
+        raise DeviceError("`precision` int8 runs an INT8 export: write one with 'stereorisk export --onnx --int8' "
+                          "(the shipped model has one: omit `model`)")
     if int8:
         precision = "int8"
     if device == "openvino":
@@ -83,8 +83,8 @@ def _open_onnx(data: bytes, meta: dict[str, str], contract: ModelContract | None
                 except Exception as exc:  # noqa: BLE001 - OpenVINO raises RuntimeError for every failure
                     raise run_error(exc, w, h, seconds if over else None, limit) from None
             if not auto:
-                raise StereoRiskError(f"--device openvino needs at least {smallest} px per side for this model (its pyramid "
-                                      f"pooling), got {left.shape[-1]}x{left.shape[-2]} padded; use --device cpu or auto")
+                raise StereoRiskError(f"`device` openvino needs at least {smallest} px per side for this model (its pyramid "
+                                      f"pooling), got {left.shape[-1]}x{left.shape[-2]} padded; use `device` cpu or auto")
             if not fallback:  # auto: such a pair runs on onnxruntime's CPU provider instead
                 fallback.append(ort_session(data, "cpu", threads)[0])
             return dict(zip(wanted, fallback[0].run(list(wanted), {"left": left, "right": right})))
@@ -93,7 +93,7 @@ def _open_onnx(data: bytes, meta: dict[str, str], contract: ModelContract | None
             provider += f" (onnxruntime CPU below {smallest} px)"
         return Opened(meta, run_outputs, provider, names, contract)
     if precision not in ("fp32", "int8"):
-        raise DeviceError(f"--precision {precision}: onnxruntime runs an export in the precision it was exported in "
+        raise DeviceError(f"`precision` {precision}: onnxruntime runs an export in the precision it was exported in "
                           "(export --fp16 for CUDA, --int8 for CPUs); bf16 runs .pt checkpoints on a CPU with native bf16")
     sess, provider = ort_session(data, device, threads)
     if int8:
@@ -181,7 +181,7 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
             except DeviceError:
                 if i == len(candidates) - 1:
                     raise
-        raise DeviceError(f"--precision {precision}: no backend here runs it")
+        raise DeviceError(f"`precision` {precision}: no backend here runs it")
     if path.suffix not in EXPORTED_SUFFIXES:
         raise StereoRiskError(f"{path}: unknown exported-model type {path.suffix!r}")
     if path.suffix == ".ts":
@@ -190,8 +190,8 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
 
     extra = {"stereorisk.json": ""}
     if device in ("tensorrt", "openvino") or (precision != "fp32" and path.suffix != ".ts"):
-        raise DeviceError(f"--device {device} / --precision {precision} run .onnx exports (bf16: also .ts); a "
-                          f"{path.suffix} file runs with torch on --device cpu or cuda in fp32")
+        raise DeviceError(f"`device` {device} / `precision` {precision} run .onnx exports (bf16: also .ts); a "
+                          f"{path.suffix} file runs with torch on `device` cpu or cuda in fp32")
     dev = torch_device(device)
     if path.suffix == ".ts":
         with warnings.catch_warnings():  # torch 2.1x warns that TorchScript is deprecated, at every load
@@ -213,7 +213,7 @@ def open_exported(path: str | Path, *, device: str = "cpu", threads: int | None 
 
     bf16 = precision == "bf16"
     if bf16 and dev.type == "cpu" and not cpu_supports_bf16():
-        raise DeviceError("--precision bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use --precision fp32")
+        raise DeviceError("`precision` bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use `precision` fp32")
 
     def run_torch(left: np.ndarray, right: np.ndarray, wanted: tuple[str, ...]) -> dict[str, np.ndarray]:
         # bf16: autocast over the traced graph; its explicit fp32 casts (sampling, softmax, risk head)

@@ -37,11 +37,11 @@ class PredictorOptions:
 
     def __post_init__(self) -> None:
         if self.interval is not None and self.interval != "auto" and not 0.0 < float(self.interval) < 1.0:
-            raise StereoRiskError(f"--interval must be a level in (0, 1), e.g. 0.9, got {self.interval!r}")
+            raise StereoRiskError(f"`interval` must be a level in (0, 1), e.g. 0.9, got {self.interval!r}")
         if self.quantile is not None and not 0.0 < float(self.quantile) < 1.0:
-            raise StereoRiskError(f"--quantile must be a level in (0, 1), e.g. 0.9, got {self.quantile!r}")
+            raise StereoRiskError(f"`quantile` must be a level in (0, 1), e.g. 0.9, got {self.quantile!r}")
         if self.precision not in PRECISIONS:
-            raise StereoRiskError(f"--precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
+            raise StereoRiskError(f"`precision` must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
 
     def with_(self, **changes: Any) -> "PredictorOptions":
         """A copy with ``changes`` (checked again)."""

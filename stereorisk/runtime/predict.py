@@ -18,6 +18,7 @@ from stereorisk.runtime.bounds import check_memory
 from stereorisk.runtime.contract import (EXPORTED_SUFFIXES, MAX_ITERS, ContractError, checkpoint_interval_levels,
                                          checked_interval_scales, checked_risk_scale, checked_risk_table)
 from stereorisk.runtime.devices import DeviceError, cpu_supports_bf16, torch_device
+from stereorisk.runtime.info import ModelInfo
 from stereorisk.runtime.options import PredictorOptions
 from stereorisk.runtime.exported import open_exported
 from stereorisk.runtime.inputs import MIN_SIZE, Padding, check_pair
@@ -69,21 +70,21 @@ def parse_iters(value: str | int | None) -> int | None | str:
     except ValueError:
         n = 0
     if not 1 <= n <= MAX_ITERS:  # 11 steps resolve 192 px to 0.05 px; a huge count only hangs the run
-        raise StereoRiskError(f"--iters must be 1-{MAX_ITERS} bisection steps or 'adaptive', got {value!r}")
+        raise StereoRiskError(f"`iters` must be 1-{MAX_ITERS} bisection steps or 'adaptive', got {value!r}")
     return n
 
 
 # The test-time head options of a checkpoint (an exported model has them built in).
-HEAD_FLAGS = "--head/--iters/--solver/--kernel/--sigma/--tol/--beta"
+HEAD_FLAGS = "`head`/`iters`/`solver`/`kernel`/`sigma`/`tol`/`beta`"
 
 
 def _open_sgbm(opts: PredictorOptions) -> SGBM:
     """``--model sgbm``: OpenCV's StereoSGBM, which has none of a network's head or density options."""
     if opts.head_options() or opts.iters is not None or opts.risk is True or opts.quantile is not None or opts.interval is not None:
-        raise StereoRiskError(f"--model sgbm is OpenCV's StereoSGBM: it has no {HEAD_FLAGS}, no risk map and no "
-                              "density (no --quantile, no intervals)")
+        raise StereoRiskError(f"`model` sgbm is OpenCV's StereoSGBM: it has no {HEAD_FLAGS}, no risk map and no "
+                              "density (no `quantile`, no intervals)")
     if opts.precision != "fp32":
-        raise StereoRiskError("--model sgbm runs in OpenCV's own precision; drop --precision")
+        raise StereoRiskError("`model` sgbm runs in OpenCV's own precision; drop `precision`")
     return SGBM(threads=opts.threads, max_disp=opts.max_disp)
 
 
@@ -95,7 +96,7 @@ def _checked_model_path(spec: str | Path) -> tuple[str | None, Path]:
     if arch is None and sep and len(prefix) > 1 and Path(rest).is_file() and not path.exists():
         from stereorisk.config import ARCHS
 
-        raise StereoRiskError(f"--model {spec}: unknown architecture {prefix!r}; ARCH:PATH takes one of {', '.join(ARCHS)}")
+        raise StereoRiskError(f"`model` {spec}: unknown architecture {prefix!r}; ARCH:PATH takes one of {', '.join(ARCHS)}")
     if path.is_dir():
         raise StereoRiskError(f"{path}: is a folder; pass a model file (.onnx, .pt2, .pt, .ts) or ARCH:PATH")
     if path.suffix not in MODEL_SUFFIXES and arch is None:
@@ -113,13 +114,14 @@ class Predictor:
 
     ``net``: a callable mapping padded float32 numpy arrays ``[1,3,H,W]`` (0-255) to ``[1,H,W]`` (or,
     with ``risk``, to a ``(disparity, risk)`` pair), or a :class:`~stereorisk.nn.model.StereoRisk`
-    network (run with torch on ``device``). ``info`` describes the model (path, format, preset,
-    head, iterations) for reports.
+    network (run with torch on ``device``). ``info`` describes the model
+    (:class:`~stereorisk.runtime.info.ModelInfo`: path, format, provider, range, head,
+    calibration; a mapping of its field names is taken too).
     """
 
     last_matched = None  # a dense network: every pixel is predicted (the StereoModel protocol)
 
-    def __init__(self, net, *, device: Any = "cpu", info: dict[str, Any] | None = None, risk: bool = False,
+    def __init__(self, net, *, device: Any = "cpu", info: ModelInfo | dict[str, Any] | None = None, risk: bool = False,
                  precision: str = "fp32", interval: float | None = None, quantile: float | None = None,
                  outputs: tuple[str, ...] | None = None) -> None:
         if quantile is not None and abs(quantile - 0.5) < 1e-9:
@@ -127,8 +129,8 @@ class Predictor:
         if quantile is not None:  # a quantile is one end of the central interval of level |2 tau - 1|
             ends = abs(2.0 * quantile - 1.0)
             if interval is not None and abs(interval - ends) > 1e-6:
-                raise StereoRiskError(f"--quantile {quantile:g} is an end of the {ends:g} interval, not of --interval "
-                                      f"{interval:g}: pass --interval {ends:g} or drop one of them")
+                raise StereoRiskError(f"`quantile` {quantile:g} is an end of the {ends:g} interval, not of `interval` "
+                                      f"{interval:g}: pass `interval` {ends:g} or drop one of them")
             interval = ends
         self.risk, self.quantile = risk, quantile
         self.interval = interval  # the central level of the lower/upper maps (None: no interval)
@@ -137,17 +139,16 @@ class Predictor:
             net.return_risk, net.interval = risk, interval
             outputs = tuple(net.output_names())
             net, net_info = _torch_runner(net, torch.device(device), precision)
-            info = {**net_info, **(info or {})}
+            info = {**net_info, **dict(info or {})}
         # the maps ``net`` returns, in order
         self.outputs = outputs or (("disparity", "risk") if risk else ("disparity",))
         self.net = net
-        self.info = info or {}
-        if quantile is not None:
-            self.info["quantile"] = quantile
-        scales = self.info.get("interval_scales") or {}
+        info = ModelInfo.of(info)
         # the calibrated widths of this level's two tails (1, 1: the raw density's)
-        self.interval_scale = tuple(scales.get(round(interval, 6), (1.0, 1.0))) if interval is not None else (1.0, 1.0)
-        self.info["interval_calibrated"] = interval is not None and self.interval_scale != (1.0, 1.0)
+        self.interval_scale = (tuple(info.interval_scales.get(round(interval, 6), (1.0, 1.0))) if interval is not None
+                               else (1.0, 1.0))
+        self.info = info.with_(quantile=quantile if quantile is not None else info.quantile,
+                               interval_calibrated=interval is not None and self.interval_scale != (1.0, 1.0))
 
     @classmethod
     def from_path(cls, path: str | Path | None = None, options: PredictorOptions | None = None,
@@ -167,10 +168,10 @@ class Predictor:
         ``head``/``solver``/``kernel``/``sigma``/``tol``/``beta`` (checkpoints): the test-time disparity
         head (risk, huber or expectation) and its settings (default: the checkpoint's; official
         networks: ``expectation``, their own).
-        ``info["provider"]`` says what the model runs on. ``risk``: also return the minimum-risk map
+        ``info.provider`` says what the model runs on. ``risk``: also return the minimum-risk map
         (a checkpoint always can; an exported model needs the output from ``export --risk``);
         ``"auto"``: where the model has one (``predictor.risk`` says). The map is multiplied by the
-        model's calibrated ``risk_scale`` (``info["risk_scale"]``, 1 for uncalibrated models).
+        model's calibrated ``risk_scale`` (``info.risk_scale``, 1 for uncalibrated models).
         ``precision``: ``fp32``, or ``bf16`` for a checkpoint (autocast: convolutions in bf16 where the
         CPU has native bf16 or on CUDA; sampling, softmax and the risk head stay fp32, ``FP32_PARTS``).
         ``device`` ``openvino`` / ``tensorrt`` run ``.onnx`` exports.
@@ -180,7 +181,7 @@ class Predictor:
         ``interval``: also return the ``lower``/``upper`` maps of this central level (e.g. 0.9: the
         density's 5 % and 95 % quantiles; a checkpoint takes any level, an export the one of its
         ``export --interval`` and, where it was calibrated (``--calibrate-interval``), the levels of its
-        calibration's table (``info["interval_levels"]``); ``"auto"``: the export's, where it has one, a checkpoint's
+        calibration's table (``info.interval_levels``); ``"auto"``: the export's, where it has one, a checkpoint's
         :data:`DEFAULT_INTERVAL`). ``quantile``: the density's
         ``quantile`` in place of its median as the disparity (a checkpoint: any level in (0, 1); an
         export: one of its interval's two levels).
@@ -190,7 +191,7 @@ class Predictor:
         if str(path).lower() == SGBM_NAME:  # the classical baseline, not a file
             return _open_sgbm(opts)
         if opts.max_disp is not None:
-            raise StereoRiskError("--sgbm-range sets --model sgbm's search range; a network's range is its own (info: max_disp)")
+            raise StereoRiskError("`sgbm_range` sets `model` sgbm's search range; a network's range is its own (info: max_disp)")
         arch, path = _checked_model_path(path)
         iters = parse_iters(opts.iters)
         if path.suffix in EXPORTED_SUFFIXES and arch is None:
@@ -202,7 +203,7 @@ class Predictor:
         """An ``.onnx`` / ``.pt2`` / ``.ts`` export: its head is built in, so no head options."""
         if opts.head_options() or iters is not None:
             ckpt = path.with_suffix(".pt")  # the shipped model's checkpoint lies beside its ONNX
-            where = f"--model {ckpt}" if ckpt.is_file() else "its .pt checkpoint"
+            where = f"`model` {ckpt}" if ckpt.is_file() else "its .pt checkpoint"
             raise StereoRiskError(f"{HEAD_FLAGS} apply to checkpoints; {path.name} has them built in: "
                                   f"pass {where} (or re-export with other settings)")
         net, info = _load_exported(path, opts.device, opts.threads, opts.risk, opts.precision, opts.trust_model,
@@ -219,12 +220,12 @@ class Predictor:
         from stereorisk.nn.official import load_network
 
         if opts.precision == "int8":
-            raise StereoRiskError(f"--precision int8 runs an INT8 ONNX export; quantize {path.name} with "
+            raise StereoRiskError(f"`precision` int8 runs an INT8 ONNX export; quantize {path.name} with "
                                   f"'stereorisk export --onnx --int8 --checkpoint {path}'")
         dev = torch_device(opts.device)
         if opts.precision == "bf16" and dev.type == "cpu" and not cpu_supports_bf16():
             # emulated bf16 is slower than fp32 and no more accurate
-            raise StereoRiskError("--precision bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use fp32")
+            raise StereoRiskError("`precision` bf16: this CPU has no native bf16 (AMX or AVX512-BF16); use fp32")
         if opts.threads:
             torch.set_num_threads(opts.threads)
         model, ckpt = load_network(path, arch)
@@ -249,16 +250,16 @@ class Predictor:
         static export was made for, and the memory this process can get. Called before a pair is
         decoded (from its files' headers) and again by :meth:`predict`."""
         pad = Padding(height, width)
-        fixed = self.info.get("size")
+        fixed = self.info.size
         if fixed and pad.padded != tuple(fixed):
             hp, wp = pad.padded
-            raise StereoRiskError(f"{self.info.get('model')} was exported for {fixed[0]}x{fixed[1]} inputs only, got a "
+            raise StereoRiskError(f"{self.info.model} was exported for {fixed[0]}x{fixed[1]} inputs only, got a "
                                   f"{height}x{width} pair (padded {hp}x{wp}); "
                                   "export with --dynamic or at this size")
-        config, provider = self.info.get("config"), str(self.info.get("provider", ""))
+        config, provider = self.info.config, self.info.provider
         if config and "CUDA" not in provider and "cuda" not in provider:
             runtime = "torch" if provider.startswith("torch") else "openvino" if provider.startswith("OpenVINO") else "onnxruntime"
-            check_memory(height, width, config, runtime, f"{Path(str(self.info.get('model'))).name}")
+            check_memory(height, width, config, runtime, Path(self.info.model).name)
 
     def __call__(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:
         return self.predict(left, right)[0]
@@ -285,26 +286,26 @@ class Predictor:
         out = self.net(pad.pad(left), pad.pad(right))
         out = out if isinstance(out, tuple) else (out,)
         if len(out) != len(self.outputs):
-            raise StereoRiskError(f"{self.info.get('model')}: returned {len(out)} maps, expected {len(self.outputs)} "
+            raise StereoRiskError(f"{self.info.model}: returned {len(out)} maps, expected {len(self.outputs)} "
                                   f"({', '.join(self.outputs)}); the file is not a working stereorisk model")
         maps = {}
         for name, t in zip(self.outputs, out):
             t = np.asarray(t)
             if t.shape != (1, *pad.padded):  # a model of another contract: never write maps of its size
-                raise StereoRiskError(f"{self.info.get('model')}: its {name} output is {'x'.join(map(str, t.shape))}, expected "
+                raise StereoRiskError(f"{self.info.model}: its {name} output is {'x'.join(map(str, t.shape))}, expected "
                                       f"1x{pad.padded[0]}x{pad.padded[1]} for this pair; the file is not a working stereorisk model")
             maps[name] = np.ascontiguousarray(pad.crop(t)[0], dtype=np.float32)
             bad = int(np.count_nonzero(~np.isfinite(maps[name])))
             if bad:  # NaN/inf never becomes a map: a KITTI PNG would encode it as a plausible value
                 what = "disparities" if name == "disparity" else f"{name} values"
-                raise StereoRiskError(f"{self.info.get('model')} produced {bad} non-finite {what} ({100 * bad / t.size:.1f} % "
+                raise StereoRiskError(f"{self.info.model} produced {bad} non-finite {what} ({100 * bad / t.size:.1f} % "
                                       "of the pair); its weights are broken (NaN) or it is not a stereorisk model; nothing "
                                       "was written for this pair")
-        table = self.info.get("risk_table")
+        table = self.info.risk_table
         if "risk" in maps and table:  # the model's monotone fit raw risk -> expected |error| (export --calibrate-risk)
             maps["risk"] = np.interp(maps["risk"], table[0], table[1]).astype(np.float32)
-        elif "risk" in maps and self.info.get("risk_scale", 1.0) != 1.0:
-            maps["risk"] *= np.float32(self.info["risk_scale"])  # an older calibration: one factor
+        elif "risk" in maps and self.info.risk_scale != 1.0:
+            maps["risk"] *= np.float32(self.info.risk_scale)  # an older calibration: one factor
         if "lower" in maps:
             median = maps["disparity"]
             lo, hi = (np.float32(s) for s in self.interval_scale)
@@ -345,11 +346,11 @@ def default_model(precision: str = "fp32") -> Path:
         int8 = DEFAULT_MODEL.with_suffix(".int8.onnx")
         if not int8.is_file():
             raise StereoRiskError(f"no INT8 default model is installed with this stereorisk ({int8} is missing); pass "
-                                  "--model FILE.int8.onnx (stereorisk export --onnx --int8)")
+                                  "`model` FILE.int8.onnx (stereorisk export --onnx --int8)")
         return int8
     if not DEFAULT_MODEL.is_file():
         raise StereoRiskError(f"no default model is installed with this stereorisk ({DEFAULT_MODEL} is missing); "
-                              "pass --model FILE (a .pt checkpoint or an exported .onnx/.ts/.pt2)")
+                              "pass `model` FILE (a .pt checkpoint or an exported .onnx/.ts/.pt2)")
     return DEFAULT_MODEL
 
 
@@ -390,14 +391,14 @@ def _load_exported(path: Path, device: str, threads: int | None, risk: bool = Fa
         interval = level
     if interval is not None and round(float(interval), 6) not in served:
         have = f"it serves {', '.join(f'{v:g}' for v in served)}" if served else "it has no interval outputs"
-        raise StereoRiskError(f"{path}: --interval {float(interval):g} needs an export with that level ({have}); re-export it "
+        raise StereoRiskError(f"{path}: `interval` {float(interval):g} needs an export with that level ({have}); re-export it "
                               f"with 'stereorisk export --interval {float(interval):g}' or pass the .pt checkpoint")
     if quantile is not None and abs(float(quantile) - 0.5) > 1e-9:
         ends = round(abs(2 * float(quantile) - 1), 6)
         if ends not in served:
             have = (f"it has {', '.join(f'{0.5 * (1 - v):g} and {0.5 * (1 + v):g}' for v in served)}" if served
                     else "it has no interval outputs")
-            raise StereoRiskError(f"{path}: --quantile {float(quantile):g} needs an export holding that quantile ({have}); "
+            raise StereoRiskError(f"{path}: `quantile` {float(quantile):g} needs an export holding that quantile ({have}); "
                                   f"export with --interval {ends:g} or pass the .pt checkpoint")
         interval = ends
     fetch = ("disparity", *(("risk",) if risk else ()), *(("lower", "upper") if interval is not None else ()))
@@ -418,10 +419,10 @@ def _load_exported(path: Path, device: str, threads: int | None, risk: bool = Fa
     return run, info
 
 
-def running_on(info: dict) -> str:
+def running_on(info: ModelInfo) -> str:
     """The line that says which runtime ``--device auto`` chose (and, on a CPU, why)."""
-    reason = info.get("auto_reason")
-    return f"running on {info.get('provider', '?')}" + (f": {reason}" if reason else "")
+    reason = info.auto_reason
+    return f"running on {info.provider}" + (f": {reason}" if reason else "")
 
 
 def open_predictor(model: str | Path | None, options: PredictorOptions) -> "Predictor | SGBM":

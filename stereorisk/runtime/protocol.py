@@ -9,19 +9,22 @@ from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
+from stereorisk.runtime.info import ModelInfo
+
 
 @runtime_checkable
 class StereoModel(Protocol):
     """A stereo predictor on rectified uint8 RGB pairs ``[H,W,3]``.
 
-    - ``info``: what the model is (``model``, ``format``, ``provider``, ``max_disp`` px, ...);
+    - ``info``: what the model is (:class:`~stereorisk.runtime.info.ModelInfo`: ``model``,
+      ``format``, ``provider``, ``max_disp`` px, ...);
     - ``risk``: whether :meth:`predict` returns a risk map; ``interval``: the central level of the
       lower/upper maps it returns, or None;
     - ``last_matched``: a sparse method's raw matches of the last pair (bool ``[H,W]``), None for a
       dense network.
     """
 
-    info: dict[str, Any]
+    info: ModelInfo
     risk: bool
     interval: float | None
     last_matched: np.ndarray | None
@@ -51,8 +54,7 @@ class FunctionModel:
 
     def __init__(self, fn: Any, name: str | None = None) -> None:
         self.fn = fn
-        self.info: dict[str, Any] = {"model": name or getattr(fn, "__name__", "function"), "format": "function",
-                                     "provider": "python", "max_disp": None}
+        self.info = ModelInfo(model=name or getattr(fn, "__name__", "function"), format="function", provider="python")
 
     def check_size(self, height: int, width: int) -> None:
         """No limit of its own."""

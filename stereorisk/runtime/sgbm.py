@@ -24,7 +24,6 @@ would tune in five minutes, not a strawman (issue 34):
 from __future__ import annotations
 
 import math
-from typing import Any
 
 import cv2
 import numpy as np
@@ -33,6 +32,7 @@ from stereorisk.errors import StereoRiskError
 from stereorisk.holefill import kitti_fill_holes
 from stereorisk.matching import MAX_DY, MIN_MATCHES, matches
 from stereorisk.runtime.bounds import available_memory_bytes
+from stereorisk.runtime.info import ModelInfo
 from stereorisk.runtime.inputs import MIN_SIZE, check_pair
 
 NAME = "sgbm"
@@ -95,10 +95,9 @@ class SGBM:
         self.ranges: list[int] = []  # numDisparities of every pair predicted, in order
         if threads:
             cv2.setNumThreads(int(threads))
-        self.info: dict[str, Any] = {"model": NAME, "format": "opencv", "provider": f"OpenCV {cv2.__version__} StereoSGBM",
-                                     "head": None, "iters": None, "solver": None, "max_disp": max_disp or 192.0,
-                                     "preset": None, "recipe": None, "step": None, "sgbm_mode": mode, "sgbm_block": block,
-                                     "fitted_range": max_disp is None}  # the range is found per pair
+        self.info = ModelInfo(model=NAME, format="opencv", provider=f"OpenCV {cv2.__version__} StereoSGBM",
+                              max_disp=max_disp or 192.0, sgbm_mode=mode, sgbm_block=block,
+                              fitted_range=max_disp is None)  # the range is found per pair
 
     def matcher(self, width: int, max_disp: float = 192.0) -> cv2.StereoSGBM:
         """The configured ``cv2.StereoSGBM`` for an image ``width`` px wide searching ``max_disp`` px."""
@@ -131,7 +130,7 @@ class SGBM:
             return ""
         lo, hi = min(self.ranges), max(self.ranges)
         span = f"0-{hi} px" if lo == hi else f"0-{lo} to 0-{hi} px (median 0-{int(np.median(self.ranges))})"
-        how = f"--sgbm-range {self.max_disp:g}" if self.max_disp else "fitted to each pair's feature matches; --sgbm-range fixes it"
+        how = f"`sgbm_range` {self.max_disp:g}" if self.max_disp else "fitted to each pair's feature matches; `sgbm_range` fixes it"
         return f"sgbm ({self.mode}, block {self.block}) searched {span} ({how})"
 
     def __call__(self, left: np.ndarray, right: np.ndarray) -> np.ndarray:

@@ -192,7 +192,7 @@ class Augment:
         ch, cw = self.crop
         h, w = s["left"].shape[:2]
         if h < ch or w < cw:
-            raise StereoRiskError(f"image {h}x{w} is smaller than the crop {ch}x{cw}; choose a smaller --crop")
+            raise StereoRiskError(f"image {h}x{w} is smaller than the crop {ch}x{cw}; choose a smaller `crop`")
 
     def random_crop(self, s: Sample, rng: np.random.Generator) -> Sample:
         """Crop every per-pixel array at one random offset to ``self.crop``."""

@@ -35,7 +35,9 @@ from stereorisk.data.photopairs import PhotoStereo
 from stereorisk.data.base import Sample
 from stereorisk.train.distributed import DistContext, ResumableSampler, parameter_checksum
 from stereorisk.train.loss import stereo_loss, training_mask
-from stereorisk.nn.model import build_model, with_features
+from stereorisk.config import get_config
+from stereorisk.nn.model import with_features
+from stereorisk.nn.networks import network_from_config
 from stereorisk.train.recipes import RECIPES, Recipe, get_recipe
 from stereorisk.runtime import cpu_supports_bf16  # re-exported: the one bf16 capability check
 from stereorisk.train.validation import validate
@@ -134,7 +136,7 @@ def autocast_dtype(amp: str, device: torch.device) -> torch.dtype | None:
         return torch.bfloat16 if amp == "bf16" else torch.float16
     if amp == "fp16":
         # CPU fp16 autocast has no fast kernels and fp16 gradients would need a scaler: refuse.
-        raise StereoRiskError("amp=fp16 needs a CUDA device; on a CPU use --set amp=bf16 or --set amp=off")
+        raise StereoRiskError("amp=fp16 needs a CUDA device; on a CPU use `amp=bf16` or `amp=off`")
     if amp == "auto":
         return torch.bfloat16 if cpu_supports_bf16() else None
     return torch.bfloat16  # bf16 asked for explicitly: honoured even where it is emulated
@@ -224,15 +226,13 @@ def _log_step(writer, console, step: int, recipe: Recipe, terms: dict[str, float
 def _check_init_matches(cfg, recipe: Recipe) -> None:
     """The recipe records its preset and resume rebuilds the network from it: an ``--init``
     checkpoint of another architecture would train one network and record another."""
-    from stereorisk.config import get_config
-
     want = get_config(recipe.preset, **recipe.model_overrides()).to_dict()
     have = cfg.to_dict()
     runtime = {"head", "iters", "solver", "tol", "kernel", "sigma", "beta"}  # head settings, not the architecture
     diff = [k for k, v in want.items() if k not in runtime and have[k] != v]
     if diff:
-        raise StereoRiskError(f"--init {recipe.init} holds a network that is not the recipe's preset '{recipe.preset}' "
-                              f"(differs in {', '.join(diff[:4])}); pass the --preset the checkpoint was trained with")
+        raise StereoRiskError(f"`init` {recipe.init} holds a network that is not the recipe's preset '{recipe.preset}' "
+                              f"(differs in {', '.join(diff[:4])}); pass the `preset` the checkpoint was trained with")
 
 
 # The precision a checkpoint recorded -> the amp setting that reproduces it on any machine.
@@ -276,7 +276,7 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
     step = _restore(state, model, opt, sched, scaler) if state is not None else 0
     end = min(recipe.steps, stop_after) if stop_after else recipe.steps
     if step >= end:  # a finished run, or --stop-after at or below the checkpoint's step
-        why = "the run is complete" if step >= recipe.steps else f"--stop-after {stop_after} is not past it"
+        why = "the run is complete" if step >= recipe.steps else f"`stop_after` {stop_after} is not past it"
         console.print(f"nothing to train: the checkpoint is at step {step} of {recipe.steps} ({why})")
         return Path(resume) if resume is not None else out / "last.pt"
 
@@ -327,7 +327,7 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
             dist.barrier()
     except TrainingDiverged as exc:
         raise TrainingDiverged(f"{exc}; stopped at step {step}, the last good checkpoint ({out / 'last.pt'}) is kept: "
-                               "lower --lr (or --set clip=...) and start again") from None
+                               "lower `lr` (or the gradient clip, `clip`) and start again") from None
     except KeyboardInterrupt:
         checkpoint(metrics, periodic=False)  # resumable from the last completed step
         if ctx.main:
@@ -392,7 +392,7 @@ def _resumed(resume: str | Path, amp: str | None) -> tuple[dict[str, Any], Recip
     missing = [k for k in ("optimizer", "scheduler", "rng", "recipe", "step") if k not in state]
     if missing:
         raise StereoRiskError(f"{resume} holds weights only (no {', '.join(missing)}): it cannot be resumed; start a "
-                              f"new run from its weights with --init {resume}")
+                              f"new run from its weights with `init` {resume}")
     try:
         recipe = Recipe.from_dict(state["recipe"])
     except (TypeError, ValueError) as exc:
@@ -412,7 +412,7 @@ def _network(recipe: Recipe, new_run: bool):
             model = with_features(model, recipe.features)
         _check_init_matches(model.cfg, recipe)
     else:
-        model = build_model(recipe.preset, **recipe.head_settings(), **recipe.model_overrides())
+        model = network_from_config(get_config(recipe.preset, **recipe.head_settings(), **recipe.model_overrides()))
         if new_run:
             model.load_pretrained_backbone()
     model.activation_checkpointing = recipe.activation_checkpointing
@@ -435,7 +435,7 @@ def _run_folder(out: Path, new_run: bool, force: bool, main: bool) -> Path:
     previous = out / "last.pt"
     if new_run and previous.exists() and not force:
         raise StereoRiskError(f"{out} already holds a run ({previous}); continue it with 'stereorisk train --resume "
-                              f"{previous}', start over there with --force, or choose another --out")
+                              f"{previous}', start over there with `force`, or choose another `out`")
     if main:
         out.mkdir(parents=True, exist_ok=True)
     return out

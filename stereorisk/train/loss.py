@@ -17,11 +17,12 @@ def training_mask(gt: torch.Tensor, valid: torch.Tensor, max_disp: float) -> tor
 
 
 def stereo_loss(out: dict[str, torch.Tensor], gt: torch.Tensor, mask: torch.Tensor, recipe: Recipe) -> tuple[torch.Tensor, dict[str, float]]:
-    """``coarse_weight * smoothL1(coarse) + refined_weight * smoothL1(refined)`` (beta 1) over ``mask``."""
+    """``coarse_weight * smoothL1(coarse) + refined_weight * smoothL1(refined)`` (beta 1) over ``mask``
+    (a one-stage network, ``fast``, has no ``coarse`` output: its loss is the refined term)."""
     if not mask.any():  # keep the graph (DDP needs every rank to backward)
         zero = sum(v.sum() for v in out.values()) * 0.0
         return zero, {"loss": 0.0, "loss_coarse": 0.0, "loss_refined": 0.0}
-    lc = F.smooth_l1_loss(out["coarse"][mask], gt[mask], beta=1.0)
     lr = F.smooth_l1_loss(out["refined"][mask], gt[mask], beta=1.0)
+    lc = F.smooth_l1_loss(out["coarse"][mask], gt[mask], beta=1.0) if "coarse" in out else lr.new_zeros(())
     loss = recipe.coarse_weight * lc + recipe.refined_weight * lr
     return loss, {"loss": loss.item(), "loss_coarse": lc.item(), "loss_refined": lr.item()}

@@ -92,7 +92,7 @@ class Recipe:
         if self.sceneflow_pass not in PASS_FOLDERS:
             raise StereoRiskError(f"sceneflow_pass must be {', '.join(PASS_FOLDERS)}, got {self.sceneflow_pass!r}")
         if self.dataset != "synthetic" and not self.data:
-            raise StereoRiskError(f"recipe '{self.name}' trains on {self.dataset}: give its root with --data")
+            raise StereoRiskError(f"recipe '{self.name}' trains on {self.dataset}: give its root with `data`")
         if self.expectation_warmup < 0:
             raise StereoRiskError(f"expectation_warmup must be >= 0, got {self.expectation_warmup}")
         for f in ("steps", "batch_size", "grad_accum", "val_every", "ckpt_every", "log_every"):
@@ -142,8 +142,8 @@ class Recipe:
         per = self.batch_size // (world * self.grad_accum)
         if per < 1 or per * world * self.grad_accum != self.batch_size:
             raise StereoRiskError(f"the global batch {self.batch_size} does not split into {world} process(es) x "
-                                  f"{self.grad_accum} accumulation step(s); choose --batch-size as a multiple of "
-                                  f"{world * self.grad_accum} or change --grad-accum")
+                                  f"{self.grad_accum} accumulation step(s); choose `batch_size` as a multiple of "
+                                  f"{world * self.grad_accum} or change `grad_accum`")
         return per
 
     def to_dict(self) -> dict[str, Any]:
@@ -240,6 +240,17 @@ RECIPES: dict[str, Recipe] = {
                                 occlusion_size=(24, 80), synthetic_max_disp=192.0, photo_share=0.6,
                                 zero_shot_aug=True, val_every=250, ckpt_every=250, val_samples=32, workers=1,
                                 seed=5051, amp="auto"),
+    # The `fast` network (issue 56: stereorisk.nn.fast, ~10 GFLOP at 384x1248 against the small
+    # preset's ~60) trained by the shipped model's recipe: the synthetic scenes and photo pairs
+    # (60 %) with the zero-shot augmentations (the second and third campaigns' data), from scratch
+    # as the first shipped model was (expectation head for the first eighth of the run, then the L1
+    # risk; its peak lr and short warm-up); no init: the cascade's weights have no place in it.
+    # Validation on held-out scenes of both kinds only; a seed of its own.
+    "fast-model": Recipe(name="fast-model", dataset="synthetic", preset="fast", head="risk",
+                         expectation_warmup=2_000, steps=16_000, batch_size=4, crop=(192, 384), lr=1e-3,
+                         final_lr=1e-7, pct_start=0.02, occlusion_size=(24, 80), synthetic_max_disp=192.0,
+                         photo_share=0.6, zero_shot_aug=True, val_every=500, ckpt_every=250, val_samples=32,
+                         workers=1, seed=5656, amp="auto"),
     # Fine-tuning on a user's own data (stereorisk.data.folder: ROOT/left, right, disp; sparse
     # ground truth such as projected LiDAR works): start from a model with --init (the shipped one
     # is the small preset: --init stereorisk/models/default.pt; pass --preset paper for a paper

@@ -31,7 +31,7 @@ def require_ray():
         import ray
         import ray.data  # Ray Data is a part of ray[data]
     except ImportError:
-        raise ClusterError("--ray needs Ray Data, which the base install leaves out: pip install 'stereorisk[ray]'") from None
+        raise ClusterError("`ray` needs Ray Data, which the base install leaves out: pip install 'stereorisk[ray]'") from None
     return ray
 
 

@@ -70,21 +70,21 @@ def run_on_ray(rows: list[dict], job: ClusterJob, *, address: str = "local", act
     listing = store.listing()
     all_targets = {k: t for r in rows for k, t in _row_targets(r).items()}
     if previous is not None and not resume and not job.force:
-        raise ClusterError(f"{store.path(MANIFEST)}: an earlier --ray run's manifest ({len(previous['done'])} of "
-                           f"{_echo(previous['job'].get('pairs', '?'))} pairs done); pass --resume to continue it, --force to start over, "
-                           "or choose another --out")
+        raise ClusterError(f"{store.path(MANIFEST)}: an earlier `ray` run's manifest ({len(previous['done'])} of "
+                           f"{_echo(previous['job'].get('pairs', '?'))} pairs done); pass `resume` to continue it, `force` to start over, "
+                           "or choose another `out`")
     if resume:
         if previous is None:
-            raise ClusterError(f"--resume: no manifest in {job.out} ({MANIFEST}); run without --resume to begin")
+            raise ClusterError(f"`resume`: no manifest in {job.out} ({MANIFEST}); run without `resume` to begin")
         differs = _mismatch(previous.get("job", {}), identity)
         if differs:
-            raise ClusterError(f"--resume: the run in {job.out} was another job (its {differs} differs: "
-                               f"{_echo(previous['job'].get(differs))} then, {_echo(identity[differs])} now); choose another --out")
+            raise ClusterError(f"`resume`: the run in {job.out} was another job (its {differs} differs: "
+                               f"{_echo(previous['job'].get(differs))} then, {_echo(identity[differs])} now); choose another `out`")
     elif not job.force:
         existing = [r for t in all_targets.values() for r in t.values() if r in listing]
         if existing:
             raise ClusterError(f"{len(existing)} output file(s) exist already (e.g. {store.path(existing[0])}); "
-                               "pass --force to overwrite or choose another --out")
+                               "pass `force` to overwrite or choose another `out`")
     if resume:  # what a killed run left half-written: its temporary files, never a final name
         for rel in _leftovers(listing, {**all_targets, "": {"manifest": MANIFEST}}):
             store.delete(rel)
@@ -114,8 +114,8 @@ def run_on_ray(rows: list[dict], job: ClusterJob, *, address: str = "local", act
             with _quiet_stderr():  # it says that it read the level above, on file descriptor 2
                 ray.init(address=address, **kwargs)  # "local": a new instance, even beside a running one
         except Exception as exc:  # noqa: BLE001 - ConnectionError, RuntimeError, ...: one line either way
-            raise ClusterError(f"--ray {address}: cannot start or reach Ray ({one_line(exc)}); "
-                               "start a cluster with 'ray start --head' or pass --ray local") from None
+            raise ClusterError(f"`ray` {address}: cannot start or reach Ray ({one_line(exc)}); "
+                               "start a cluster with 'ray start --head' or pass `ray` local") from None
         started = True
     try:
         return _run(ray, todo, job, manifest, summary, actors, cpus_per_actor, progress)
@@ -161,14 +161,14 @@ def plan_pool(resources: dict[str, float], device: str, actors: int | None, cpus
     gpus = int(resources.get("GPU", 0))
     cpus = float(resources.get("CPU", 0))
     if device in ("cuda", "tensorrt") and gpus == 0:
-        raise ClusterError(f"--device {device}: the Ray cluster has no GPUs; pass --device cpu (or auto)")
+        raise ClusterError(f"`device` {device}: the Ray cluster has no GPUs; pass `device` cpu (or auto)")
     if gpus > 0 and device in ("auto", "cuda", "tensorrt"):
         workers = min(actors or gpus, gpus)
         note = f" ({actors} asked, {gpus} GPU(s) in the cluster)" if actors and actors > gpus else ""
         return Pool(workers, {"num_gpus": 1, "num_cpus": min(cpus_per_actor, max(cpus / gpus, 0.1))},
                     "cuda" if device == "auto" else device, None, f"{workers} actor(s), 1 GPU each{note}")
     if cpus_per_actor > cpus:
-        raise ClusterError(f"--ray-cpus-per-actor {cpus_per_actor:g}: the cluster has {cpus:g} CPUs; ask for at most that")
+        raise ClusterError(f"`ray_cpus_per_actor` {cpus_per_actor:g}: the cluster has {cpus:g} CPUs; ask for at most that")
     fit = max(1, int(cpus // cpus_per_actor))
     workers = min(actors or fit, fit)
     note = f" ({actors} asked, {fit} fit)" if actors and actors > fit else ""
@@ -231,7 +231,7 @@ def _run(ray, rows: list[dict], job: ClusterJob, manifest: Manifest, summary: Cl
             if progress is not None:
                 progress(finished, summary.total)
     except Exception as exc:  # noqa: BLE001 - an actor that cannot start (its model), a lost cluster
-        raise ClusterError(f"the Ray run stopped: {_cause(exc)}; the manifest keeps what was done (--resume)") from None
+        raise ClusterError(f"the Ray run stopped: {_cause(exc)}; the manifest keeps what was done (`resume`)") from None
     finally:
         summary.wall_s = time.perf_counter() - t0
         manifest.close()

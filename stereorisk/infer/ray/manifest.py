@@ -71,7 +71,7 @@ class Manifest:
             data = None
         if not isinstance(data, dict) or data.get("kind") != MANIFEST_KIND or not isinstance(data.get("done"), list) \
                 or not isinstance(data.get("job"), dict):
-            raise ClusterError(f"{store.path(MANIFEST)} is not a manifest stereorisk wrote; choose another --out")
+            raise ClusterError(f"{store.path(MANIFEST)} is not a manifest stereorisk wrote; choose another `out`")
         return data
 
     def record(self, key: str, reason: str | None = None) -> None:
