@@ -108,3 +108,35 @@ def test_tensorrt_engines_are_cached_per_model_bytes(tmp_path) -> None:
     assert tensorrt_cache_dir(a) == tensorrt_cache_dir(tmp_path / "a.onnx")
     assert tensorrt_cache_dir(a) != tensorrt_cache_dir(b)
     assert tensorrt_cache_dir(b) == TENSORRT_CACHE / hashlib.sha256(b).hexdigest()[:32]
+
+
+def test_a_checkpoints_calibration_is_read_checked_and_applied_as_hand_computed() -> None:
+    """Issue 52, point 1: ``Calibration.from_checkpoint`` takes the tables ``export --weights
+    --calibrate-*`` store (refusing a malformed one) and ``apply`` maps raw outputs as the numbers
+    worked out here: the risk through the table's knots (or times the one factor), each interval
+    tail scaled around the median."""
+    from stereorisk.errors import StereoRiskError
+    from stereorisk.runtime.contract import Calibration
+
+    ckpt = {"risk_scale": 2.0, "risk_table": [[0.0, 1.0, 3.0], [0.5, 1.5, 2.0]],
+            "interval_scales": {0.9: [2.0, 0.5], "0.5": [1.0, 1.0]},
+            "interval_calibration": {"level": 0.9, "levels": [[0.5, 1.0, 0.4], [0.9, 2.0, 0.5]]}}
+    cal = Calibration.from_checkpoint(ckpt, "m.pt", 0.9)
+    assert (cal.risk_scale, cal.interval, cal.interval_scale) == (2.0, 0.9, (2.0, 0.5))
+    assert cal.risk_table == ((0.0, 1.0, 3.0), (0.5, 1.5, 2.0)) and cal.interval_levels[1] == (0.9, 2.0, 0.5)
+    assert Calibration.from_checkpoint(ckpt, "m.pt", 0.8).interval_scale is None  # no fit at that level
+    assert Calibration.from_checkpoint({}, "m.pt") == Calibration()
+    maps = {"disparity": np.array([[10.0, 20.0]], np.float32), "risk": np.array([[0.5, 2.0]], np.float32),
+            "lower": np.array([[9.0, 16.0]], np.float32), "upper": np.array([[12.0, 21.0]], np.float32)}
+    out = cal.apply({k: v.copy() for k, v in maps.items()})
+    # risk 0.5 lies halfway from knot 0 to 1: 0.5 + 0.5 * (1.5 - 0.5) = 1.0; 2.0 halfway from 1 to 3: 1.75
+    np.testing.assert_allclose(out["risk"], [[1.0, 1.75]])
+    # lower: median - 2 * (median - lower) = 10 - 2, 20 - 8; upper: median + 0.5 * (upper - median) = 11, 20.5
+    np.testing.assert_allclose(out["lower"], [[8.0, 12.0]])
+    np.testing.assert_allclose(out["upper"], [[11.0, 20.5]])
+    np.testing.assert_array_equal(out["disparity"], maps["disparity"])
+    scaled = Calibration(risk_scale=2.0).apply({"disparity": maps["disparity"], "risk": maps["risk"].copy()})
+    np.testing.assert_allclose(scaled["risk"], [[1.0, 4.0]])  # the older one-factor calibration
+    for bad in ({"risk_table": [[0.0, 1.0], [2.0, 1.0]]}, {"risk_scale": "2"}, {"interval_scales": {1.5: [1.0, 1.0]}}):
+        with pytest.raises(StereoRiskError, match="m.pt"):
+            Calibration.from_checkpoint(bad, "m.pt", 0.9)

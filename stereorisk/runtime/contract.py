@@ -14,6 +14,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from stereorisk.errors import StereoRiskError
 from stereorisk.config import HEADS, NETWORK_ARCHS, PAD_MULTIPLE
 
@@ -47,6 +49,33 @@ class Calibration:
     interval: float | None = None
     interval_scale: tuple[float, float] | None = None
     interval_levels: tuple[tuple[float, float, float], ...] | None = None
+
+    @classmethod
+    def from_checkpoint(cls, ckpt: dict[str, Any], path: str | Path, level: float | None = None) -> "Calibration":
+        """A ``.pt`` checkpoint's calibration (what ``export --weights --calibrate-risk`` /
+        ``--calibrate-interval`` stored in it), for its interval at ``level`` (None: no interval),
+        each table checked; anything malformed is a one-line StereoRiskError."""
+        scales = checked_interval_scales(ckpt.get("interval_scales"), path)
+        return cls(risk_scale=checked_risk_scale(ckpt.get("risk_scale", 1.0), path),
+                   risk_table=checked_risk_table(ckpt.get("risk_table"), path), interval=level,
+                   interval_scale=scales.get(round(level, 6)) if level is not None else None,
+                   interval_levels=checkpoint_interval_levels(ckpt, level, path))
+
+    def apply(self, maps: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        """``maps`` (float32 ``[H,W]`` px: ``disparity``, and ``risk``, ``lower``, ``upper`` where
+        present) calibrated, in place, and returned: the risk through ``risk_table`` (the monotone
+        fit raw risk -> expected |error|), else times ``risk_scale``; each tail of the interval
+        around the median ``disparity`` scaled by ``interval_scale``."""
+        if "risk" in maps and self.risk_table:
+            maps["risk"] = np.interp(maps["risk"], self.risk_table[0], self.risk_table[1]).astype(np.float32)
+        elif "risk" in maps and self.risk_scale != 1.0:
+            maps["risk"] = maps["risk"] * np.float32(self.risk_scale)  # an older calibration: one factor
+        if "lower" in maps and self.interval_scale is not None and tuple(self.interval_scale) != (1.0, 1.0):
+            median = maps["disparity"]
+            lo, hi = (np.float32(s) for s in self.interval_scale)
+            maps["lower"] = median - lo * (median - maps["lower"])
+            maps["upper"] = median + hi * (maps["upper"] - median)
+        return maps
 
 
 @dataclass(frozen=True)

@@ -15,8 +15,7 @@ import numpy as np
 
 from stereorisk.errors import StereoRiskError
 from stereorisk.runtime.bounds import check_memory
-from stereorisk.runtime.contract import (EXPORTED_SUFFIXES, MAX_ITERS, ContractError, checkpoint_interval_levels,
-                                         checked_interval_scales, checked_risk_scale, checked_risk_table)
+from stereorisk.runtime.contract import EXPORTED_SUFFIXES, MAX_ITERS, Calibration, ContractError, checked_interval_scales
 from stereorisk.runtime.devices import DeviceError, cpu_supports_bf16, torch_device
 from stereorisk.runtime.info import ModelInfo
 from stereorisk.runtime.options import PredictorOptions
@@ -149,6 +148,10 @@ class Predictor:
                                else (1.0, 1.0))
         self.info = info.with_(quantile=quantile if quantile is not None else info.quantile,
                                interval_calibrated=interval is not None and self.interval_scale != (1.0, 1.0))
+        # what predict_maps applies to the raw maps
+        self.calibration = Calibration(risk_scale=info.risk_scale, risk_table=info.risk_table, interval=interval,
+                                       interval_scale=self.interval_scale if self.info.interval_calibrated else None,
+                                       interval_levels=info.interval_levels)
 
     @classmethod
     def from_path(cls, path: str | Path | None = None, options: PredictorOptions | None = None,
@@ -236,14 +239,13 @@ class Predictor:
         recipe = ckpt.get("recipe", {})
         interval, quantile = opts.interval, opts.quantile
         level = None if interval is None else (DEFAULT_INTERVAL if quantile is None else None) if interval == "auto" else float(interval)
+        cal = Calibration.from_checkpoint(ckpt, path, level)
         return cls(model, device=dev, risk=bool(opts.risk), precision=opts.precision,
                    interval=level, quantile=None if quantile is None else float(quantile),
                    info={"model": str(path), "format": "checkpoint", "preset": recipe.get("preset"),
-                         "recipe": recipe.get("name"), "step": ckpt.get("step"),
-                         "risk_scale": checked_risk_scale(ckpt.get("risk_scale", 1.0), path),
+                         "recipe": recipe.get("name"), "step": ckpt.get("step"), "risk_scale": cal.risk_scale,
                          "interval_scales": checked_interval_scales(ckpt.get("interval_scales"), path),
-                         "risk_table": checked_risk_table(ckpt.get("risk_table"), path),
-                         "interval_levels": checkpoint_interval_levels(ckpt, level, path)})
+                         "risk_table": cal.risk_table, "interval_levels": cal.interval_levels})
 
     def check_size(self, height: int, width: int) -> None:
         """A ``StereoRiskError`` (one line) unless a ``height`` x ``width`` px pair can run: the size a
@@ -301,19 +303,9 @@ class Predictor:
                 raise StereoRiskError(f"{self.info.model} produced {bad} non-finite {what} ({100 * bad / t.size:.1f} % "
                                       "of the pair); its weights are broken (NaN) or it is not a stereorisk model; nothing "
                                       "was written for this pair")
-        table = self.info.risk_table
-        if "risk" in maps and table:  # the model's monotone fit raw risk -> expected |error| (export --calibrate-risk)
-            maps["risk"] = np.interp(maps["risk"], table[0], table[1]).astype(np.float32)
-        elif "risk" in maps and self.info.risk_scale != 1.0:
-            maps["risk"] *= np.float32(self.info.risk_scale)  # an older calibration: one factor
-        if "lower" in maps:
-            median = maps["disparity"]
-            lo, hi = (np.float32(s) for s in self.interval_scale)
-            if (lo, hi) != (1.0, 1.0):  # each tail's width around the median, fitted on held-out scenes
-                maps["lower"] = median - lo * (median - maps["lower"])
-                maps["upper"] = median + hi * (maps["upper"] - median)
-            if self.quantile is not None:
-                maps["disparity"] = maps["lower" if self.quantile < 0.5 else "upper"]
+        self.calibration.apply(maps)  # risk table or scale; the interval's tails fitted on held-out scenes
+        if "lower" in maps and self.quantile is not None:
+            maps["disparity"] = maps["lower" if self.quantile < 0.5 else "upper"]
         return maps
 
 
