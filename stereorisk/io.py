@@ -221,15 +221,22 @@ def _imread(path: str | os.PathLike, flags: int) -> np.ndarray:
     return img
 
 
+def to_uint8(img: np.ndarray) -> np.ndarray:
+    """An 8- or 16-bit image of any channels as uint8, 16-bit values scaled by 255/65535 (rounded):
+    the one scaling for 16-bit PNGs, videos and ROS ``mono16`` frames."""
+    if img.dtype == np.uint16:
+        return (img.astype(np.float32) * (255.0 / 65535.0) + 0.5).astype(np.uint8)
+    if img.dtype != np.uint8:
+        raise ImageReadError(f"unsupported image dtype {img.dtype}")
+    return img
+
+
 def to_rgb8(img: np.ndarray) -> np.ndarray:
     """Convert an OpenCV-decoded image (gray, BGR, BGRA; 8 or 16 bit) to uint8 RGB ``[H,W,3]``.
 
     Gray is replicated to three channels, alpha is dropped, 16-bit values are scaled by 255/65535.
     """
-    if img.dtype == np.uint16:
-        img = (img.astype(np.float32) * (255.0 / 65535.0) + 0.5).astype(np.uint8)
-    elif img.dtype != np.uint8:
-        raise ImageReadError(f"unsupported image dtype {img.dtype}")
+    img = to_uint8(img)
     if img.ndim == 2:
         return cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
     if img.shape[2] == 4:

@@ -95,6 +95,12 @@ class StereoCalibration:
             z = np.where(np.isfinite(d) & (d > 0), self.f * self.baseline / d, np.nan)
         return z.astype(np.float32)
 
+    def depth_interval(self, lower: np.ndarray, upper: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """``(near, far)`` ``[H,W]`` float32 m of a disparity interval ``lower`` .. ``upper`` ``[H,W]``
+        (px): the near end from the disparity's upper end, the far end from its lower end (NaN where
+        that reaches infinity: no finite far bound)."""
+        return self.depth(upper), self.depth(lower)
+
     def points(self, depth: np.ndarray) -> np.ndarray:
         """``[H,W,3]`` float32 camera-frame points (m) of a depth map ``[H,W]`` (m)."""
         h, w = depth.shape

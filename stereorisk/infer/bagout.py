@@ -149,9 +149,8 @@ class BagOut:
             self._write("risk", stamp_ns, self._image(stamp_ns, np.where(dropped, np.float32(np.nan), risk)))
         near = far = None
         if "depth_lower" in self._conns and lower is not None:
-            with np.errstate(all="ignore"):  # the near end from the disparity's upper end
-                near = np.where(dropped, np.nan, self.calib.depth(upper)).astype(np.float32)
-                far = np.where(dropped, np.nan, self.calib.depth(lower)).astype(np.float32)
+            with np.errstate(all="ignore"):
+                near, far = (np.where(dropped, np.float32(np.nan), end) for end in self.calib.depth_interval(lower, upper))
             self._write("depth_lower", stamp_ns, self._image(stamp_ns, near))
             self._write("depth_upper", stamp_ns, self._image(stamp_ns, far))
         if "points" in self._conns:

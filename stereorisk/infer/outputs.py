@@ -109,10 +109,7 @@ def write_outputs(disp: np.ndarray, paths: dict[str, Path], color_max: float | N
     if any(f in paths for f in (*GEOMETRY_FORMATS, "depth_png")) and geometry is None:
         raise StereoRiskError("the depth and ply formats need the pair's calibration (infer --calib FILE)")
     depth = geometry.calib.depth(disp) if geometry is not None else None
-    # the depth interval (m): the near end from the disparity's upper end, the far end from its
-    # lower end (NaN where that reaches infinity: no finite far bound)
-    near, far = (geometry.calib.depth(interval[1]), geometry.calib.depth(interval[0])) \
-        if geometry is not None and interval is not None else (None, None)
+    near, far = geometry.calib.depth_interval(*interval) if geometry is not None and interval is not None else (None, None)
     writers: dict[str, Callable[[Path], None]] = {
         "png16": lambda p: write_kitti_disparity(p, disp, exclusive),
         "pfm": lambda p: write_pfm(p, disp, exclusive),

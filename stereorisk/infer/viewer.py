@@ -116,7 +116,8 @@ class RerunLog:
             width = None
             if lower is not None:
                 with np.errstate(all="ignore"):
-                    width = (self.calib.depth(lower) - self.calib.depth(upper)).astype(np.float32)
+                    near, far = self.calib.depth_interval(lower, upper)
+                    width = far - near
             points, colours, spread = point_cloud(self.calib, depth, left_rgb, self.max_depth, width)
             rec.log("world/points", rr.Points3D(points, colors=colours))
             if spread is not None:

@@ -23,7 +23,7 @@ import cv2
 import numpy as np
 
 from stereorisk.errors import StereoRiskError, one_line
-from stereorisk.io import MAX_FILE_BYTES, MAX_IMAGE_PIXELS, image_size, to_rgb8
+from stereorisk.io import MAX_FILE_BYTES, MAX_IMAGE_PIXELS, image_size, to_rgb8, to_uint8
 from stereorisk.pairs.files import NoMorePairs, Pair
 
 IMAGE_TYPES = ("sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage")
@@ -194,8 +194,7 @@ def decode_frame(msg, topic: str) -> np.ndarray:
     rows = data[:step * h].reshape(h, step)[:, :row]
     img = np.ascontiguousarray(rows).view(np.dtype(dtype).newbyteorder(">" if msg.is_bigendian else "<"))
     img = img.astype(dtype).reshape(h, w, channels)
-    if dtype == np.uint16:
-        img = (img.astype(np.float32) * (255.0 / 65535.0) + 0.5).astype(np.uint8)
+    img = to_uint8(img)
     img = img[:, :, 0] if channels == 1 else img
     return np.ascontiguousarray(cv2.cvtColor(img, code) if code is not None else img)
 

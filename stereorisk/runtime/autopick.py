@@ -97,11 +97,12 @@ def _pick(ov_ms: float, cpu_ms: float, cached: bool = False) -> Pick:
 def _store(path: Path | None, pick: Pick) -> None:
     if path is None:
         return
+    from stereorisk.io import atomic_path  # here: stereorisk.io imports OpenCV, which `--help` never needs
+
     try:
         path.parent.mkdir(parents=True, exist_ok=True, mode=0o700)
-        tmp = path.with_name(f".{path.name}.{os.getpid()}")
-        tmp.write_text(json.dumps({"device": pick.device, "openvino_ms": pick.openvino_ms, "cpu_ms": pick.cpu_ms}))
-        os.replace(tmp, path)
+        with atomic_path(path) as tmp:  # a reader never sees half an entry
+            tmp.write_text(json.dumps({"device": pick.device, "openvino_ms": pick.openvino_ms, "cpu_ms": pick.cpu_ms}))
     except OSError:  # a read-only cache: measure again next time
         pass
 
