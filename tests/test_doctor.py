@@ -44,8 +44,8 @@ def test_each_problem_is_found_with_its_fix(case):
     else:
         right = (right * 0.6).astype(np.uint8)
     checks = {c.name: c for c in diagnose(left, right, max_disp=max_disp)}
-    name, verdict, words = {"rows": ("rectified", "fail", "rectify first"), "swapped": ("order", "fail", "--swap"),
-                            "range": ("range", "fail", "--scale 0.5"), "size": ("size", "fail", "one size"),
+    name, verdict, words = {"rows": ("rectified", "fail", "rectify first"), "swapped": ("order", "fail", "`swap`"),
+                            "range": ("range", "fail", "`scale` 0.5"), "size": ("size", "fail", "one size"),
                             "gray": ("colour", "warn", "gray"), "exposure": ("exposure", "warn", "exposure")}[case]
     assert checks[name].status == verdict and words in checks[name].fix, checks[name]
     others = [c for c in checks.values() if c.name != name and c.status != "ok"]

@@ -140,8 +140,8 @@ def test_infer_bad_inputs_are_one_line_errors(ckpt: Path, onnx_model: Path, tmp_
         ((str(junk), str(junk)), "not a readable image"),
         ((str(small), str(small)), "smaller than the minimum"),
         ((str(lp), str(rp), "--model", str(bad_contract)), "contract version 99"),
-        ((str(lp), str(rp), "--model", str(onnx_model), "--device", "cuda"), "--device cuda"),
-        ((str(lp), str(rp), "--model", str(ckpt), "--device", "cuda"), "--device cuda"),
+        ((str(lp), str(rp), "--model", str(onnx_model), "--device", "cuda"), "`device` cuda"),
+        ((str(lp), str(rp), "--model", str(ckpt), "--device", "cuda"), "`device` cuda"),
         ((str(lp), str(tmp_path / "R")), "is a folder but"),
     ]
     if torch.cuda.is_available():
@@ -181,7 +181,7 @@ def test_submit_writes_the_benchmark_layout(bench: str, count: int, member: str,
             assert np.abs(raw / 256.0 - pred(left, right)).max() <= 0.5 / 256 + 1e-5
     # ROOT may also be the testing/ folder itself; an existing zip is kept without --force
     code, _, exc = _run("submit", bench, str(root / "testing"), "--model", str(onnx_model), "--out", str(zpath), "--limit", "2")
-    assert code == 1 and "`force`" in str(exc)
+    assert code == 1 and "--force" in str(exc)
 
 
 def test_submit_refuses_incomplete_sets_and_leaves_no_zip_when_interrupted(ckpt: Path, tmp_path: Path, monkeypatch) -> None:

@@ -198,7 +198,7 @@ def test_bf16_training_runs_convolutions_in_bf16_and_the_head_in_fp32(tmp_path: 
     import stereorisk.train.loop as train_mod
 
     seen: dict[str, set] = {"conv3d": set(), "prob": set(), "head": set(), "grid": set()}
-    real_build = train_mod.build_model
+    real_build = train_mod.network_from_config
 
     def build(*a, **kw):
         model = real_build(*a, **kw)
@@ -222,7 +222,7 @@ def test_bf16_training_runs_convolutions_in_bf16_and_the_head_in_fp32(tmp_path: 
         seen["grid"].add((inp.dtype, grid.dtype))
         return real_grid(inp, grid, *a, **kw)
 
-    monkeypatch.setattr(train_mod, "build_model", build)
+    monkeypatch.setattr(train_mod, "network_from_config", build)
     monkeypatch.setattr(torch.nn.functional, "grid_sample", grid_sample)
     train(_recipe(steps=2, val_every=100, ckpt_every=100, amp="bf16"), tmp_path)
     assert seen["conv3d"] == {torch.bfloat16}
