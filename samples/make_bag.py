@@ -23,8 +23,9 @@ F, CX, CY, BASELINE = 400.0, 255.5, 127.5, 0.1  # px, px, px, m: samples/synthet
 T0 = 1_700_000_000 * 10**9  # ns; one frame each 100 ms
 
 
-def make_bag(out: Path, mcap: bool = True, frame_id: str = "camera_left") -> list[int]:
-    """Write the bag; returns the frames' stamps (ns), in order."""
+def make_bag(out: Path, mcap: bool = True, frame_id: str = "camera_left", count: int | None = None) -> list[int]:
+    """Write the bag (the first ``count`` sample pairs; None: all); returns the frames' stamps (ns),
+    in order."""
     from rosbags.rosbag2 import StoragePlugin, Writer
     from rosbags.typesys import Stores, get_typestore
 
@@ -32,7 +33,7 @@ def make_bag(out: Path, mcap: bool = True, frame_id: str = "camera_left") -> lis
     image, info = ts.types["sensor_msgs/msg/Image"], ts.types["sensor_msgs/msg/CameraInfo"]
     header, stamp = ts.types["std_msgs/msg/Header"], ts.types["builtin_interfaces/msg/Time"]
     roi = ts.types["sensor_msgs/msg/RegionOfInterest"]
-    names = sorted(p.name for p in (ROOT / "synthetic" / "left").glob("*.png"))
+    names = sorted(p.name for p in (ROOT / "synthetic" / "left").glob("*.png"))[:count]
     stamps = [T0 + i * 100_000_000 for i in range(len(names))]
     storage = StoragePlugin.MCAP if mcap else StoragePlugin.SQLITE3
     with Writer(out, version=9, storage_plugin=storage) as w:

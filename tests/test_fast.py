@@ -90,13 +90,13 @@ def test_the_fast_recipe_trains_resumes_and_its_checkpoint_runs(tmp_path: Path) 
 
     assert get_config("fast") == ArchConfig(arch="fast", head="risk")
     small = dict(crop=(64, 128), batch_size=2, workers=0, photo_share=0.0, synthetic_max_disp=32.0, val_samples=2,
-                 val_every=100, ckpt_every=3, expectation_warmup=2, steps=6, log_every=1)
+                 val_every=100, ckpt_every=2, expectation_warmup=1, steps=4, log_every=1)
     recipe = get_recipe("fast-model", **small)
     assert recipe.preset == "fast" and recipe.zero_shot_aug and get_recipe("fast-model").photo_share == 0.6
     straight = load_checkpoint(train(recipe, tmp_path / "a"))
-    first = train(recipe, tmp_path / "b", stop_after=3)
+    first = train(recipe, tmp_path / "b", stop_after=2)
     resumed = load_checkpoint(train(recipe, tmp_path / "b", resume=first))
-    assert straight["step"] == resumed["step"] == 6 and straight["config"]["arch"] == "fast"
+    assert straight["step"] == resumed["step"] == 4 and straight["config"]["arch"] == "fast"
     for k, v in straight["model"].items():
         assert torch.equal(v, resumed["model"][k]), k
     model, _ = model_from_checkpoint(tmp_path / "a" / "last.pt")

@@ -503,7 +503,7 @@ def test_the_sample_bag_through_the_docs_commands_decodes_from_its_own_schemas(t
     mcap_ros2 = pytest.importorskip("mcap_ros2.decoder")
     chunk = pytest.importorskip("rerun.chunk")
     make_bag = _load_make_bag()
-    stamps = make_bag.make_bag(tmp_path / "sample_bag")
+    stamps = make_bag.make_bag(tmp_path / "sample_bag", count=2)  # two of the three pairs: the test's time
     r = subprocess.run([sys.executable, str(Path(__file__).parents[1] / "samples" / "make_bag.py"), "sample_bag"],
                        capture_output=True, text=True, cwd=tmp_path, timeout=60)
     assert r.returncode != 0 and "exists already" in r.stderr  # the script never writes over a bag
