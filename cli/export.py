@@ -234,12 +234,12 @@ def benchmark(
 
     require_torch_for("benchmark")
     from stereorisk import PRESETS
-    from stereorisk.config import ARCHS
+    from stereorisk.config import ARCH_PRESETS, ARCHS
     from stereorisk.export.benchmark import SIZES, markdown, run
     from stereorisk.io import atomic_path
 
     names = [p.strip() for p in presets.split(",") if p.strip()]
-    known = (*PRESETS, *ARCHS, "fast")
+    known = (*PRESETS, *ARCH_PRESETS, *ARCHS)
     bad = [p for p in names if p not in known] + [z for z in sizes.split(",") if z not in SIZES]
     if bad or not names:
         raise typer.BadParameter(f"unknown preset/size {', '.join(bad) or '(none)'}; presets: {', '.join(known)}, "

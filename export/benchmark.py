@@ -20,7 +20,7 @@ import numpy as np
 import torch
 
 from stereorisk.train.dryrun import process_memory_kib
-from stereorisk.nn.model import StereoRisk, build_model
+from stereorisk.nn.model import StereoRisk
 from stereorisk.nn.risk import expectation, l1_risk
 
 # padded input sizes; small: a 256x640 crop (quick runs; smaller sizes hit fixed pooling windows)
@@ -188,16 +188,14 @@ def _interleaved(fns: dict[str, Callable[[], object]], repeats: int, warmup: int
 
 
 def _network(preset: str):
-    """Random weights of a Stereo Risk preset, of a published network (ACVNet, GwcNet) or of the
-    ``fast`` network."""
-    from stereorisk.config import ARCHS
-    from stereorisk.nn.fast import build_fast
+    """Random weights of a preset (:func:`~stereorisk.config.get_config`: the Stereo Risk ones and
+    ``fast``) or of a published network (ACVNet, GwcNet)."""
+    from stereorisk.config import ARCHS, get_config
+    from stereorisk.nn.networks import network_from_config
     from stereorisk.nn.official import build_arch
 
     torch.manual_seed(0)
-    if preset == "fast":
-        return build_fast()
-    return build_arch(preset) if preset in ARCHS else build_model(preset)
+    return build_arch(preset) if preset in ARCHS else network_from_config(get_config(preset))
 
 
 def head_timing(preset: str, size: tuple[int, int], repeats: int) -> list[dict]:

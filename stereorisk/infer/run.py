@@ -60,7 +60,7 @@ def run_infer(req: InferRequest, reporter: Reporter | None = None) -> InferRepor
     if req.check and plan.remote is None:
         for line in _first_pair_warnings(plan, predictor):
             reporter.warn(line)
-    model_range = float(predictor.info.max_disp or DEFAULT_RANGE)
+    model_range = _model_range(predictor)
     report.color_max = req.color_max if req.color_max is not None or req.video is None else model_range
     settings = InferSettings(req.formats, swap=req.swap, scale=req.scale, max_risk=req.max_risk,
                              color_max=report.color_max, max_depth=req.max_depth,
@@ -93,6 +93,11 @@ def open_model(req: InferRequest, reporter: Reporter) -> StereoModel:
         raise StereoRiskError(f"`formats` interval: {Path(predictor.info.model).name} has no interval outputs; "
                               "re-export it with 'stereorisk export --interval 0.9' or pass its .pt checkpoint")
     return predictor
+
+
+def _model_range(predictor: StereoModel) -> float:
+    """The model's disparity range (px), :data:`DEFAULT_RANGE` for one that declares none."""
+    return float(predictor.info.max_disp or DEFAULT_RANGE)
 
 
 def _risk_calibration(info: ModelInfo) -> str:
@@ -164,7 +169,7 @@ def _bag_out(plan: InferPlan, processor: PairProcessor):
     from stereorisk.infer.bagout import BagOut
 
     req = plan.request
-    max_disp = float(processor.predictor.info.max_disp or DEFAULT_RANGE)
+    max_disp = _model_range(processor.predictor)
     return BagOut(req.bag_out, plan.calibration, plan.bag.frame_id, maps=req.bag_maps(), max_disp=max_disp,
                   max_depth=req.max_depth, max_uncertainty=req.max_depth_uncertainty, force=req.force, job=req.bag_job(),
                   resume=req.resume, keep=plan.bag_keep)
@@ -175,7 +180,7 @@ def _viewer(plan: InferPlan, processor: PairProcessor):
     from stereorisk.infer.viewer import RerunLog
 
     req = plan.request
-    max_disp = float(processor.predictor.info.max_disp or DEFAULT_RANGE)
+    max_disp = _model_range(processor.predictor)
     return RerunLog(req.rerun, plan.calibration, max_disp=max_disp, max_depth=req.max_depth, exclusive=not req.force)
 
 
@@ -227,7 +232,7 @@ def _first_pair_warnings(plan: InferPlan, predictor: StereoModel) -> list[str]:
         left, right = right, left
     # the model's range at the input's resolution (SGBM fits its own to each pair unless --sgbm-range fixes it)
     fitted = predictor.info.fitted_range
-    limit = float("inf") if fitted else float(predictor.info.max_disp or DEFAULT_RANGE) / req.scale
+    limit = float("inf") if fitted else _model_range(predictor) / req.scale
     return [f"{pair.key or pair.left.name}: {line} (`check=False` skips these checks)"
             for line in first_pair_warnings(left, right, max_disp=limit)]
 

@@ -49,14 +49,12 @@ def dry_run(recipe: Recipe, devices: int = 1, device: str | None = None) -> dict
     weights, runtime), ``step_seconds`` (one micro-batch forward + backward + update) and
     ``parameters``.
     """
-    from stereorisk.config import get_config
     from stereorisk.nn.networks import network_from_config
     from stereorisk.train.loop import _optimisation_step, optimisation
 
     dev = torch.device(device or ("cuda" if torch.cuda.is_available() else "cpu"))
     micro = recipe.per_device_batch(devices)
-    model = network_from_config(get_config(recipe.preset, **recipe.head_settings(), **recipe.model_overrides()))
-    model = model.to(dev).train()
+    model = network_from_config(recipe.model_config()).to(dev).train()
     model.activation_checkpointing = recipe.activation_checkpointing
     opt, sched, amp_dtype, scaler = optimisation(model, recipe, dev)
     h, w = recipe.crop

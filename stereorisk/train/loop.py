@@ -412,7 +412,7 @@ def _network(recipe: Recipe, new_run: bool):
             model = with_features(model, recipe.features)
         _check_init_matches(model.cfg, recipe)
     else:
-        model = network_from_config(get_config(recipe.preset, **recipe.head_settings(), **recipe.model_overrides()))
+        model = network_from_config(recipe.model_config())
         if new_run:
             model.load_pretrained_backbone()
     model.activation_checkpointing = recipe.activation_checkpointing

@@ -125,7 +125,12 @@ class Recipe:
             raise StereoRiskError("need 0 < final_lr < lr")
         if any(c <= 0 for c in self.crop) or not 0 < self.occlusion_size[0] <= self.occlusion_size[1]:
             raise StereoRiskError(f"crop and occlusion_size must be positive sizes, got {self.crop} and {self.occlusion_size}")
-        get_config(self.preset, **self.head_settings(), **self.model_overrides())  # validates preset, head and grid
+        self.model_config()  # validates preset, head and grid
+
+    def model_config(self):
+        """The network this recipe trains: its preset's config with the recipe's head and grid
+        (a :class:`~stereorisk.config.ModelConfig`, or an ``ArchConfig`` for ``fast``)."""
+        return get_config(self.preset, **self.head_settings(), **self.model_overrides())
 
     def model_overrides(self) -> dict[str, Any]:
         """Architecture fields this recipe changes in its preset (the hypothesis grid)."""
