@@ -6,9 +6,17 @@ from __future__ import annotations
 import os
 from pathlib import Path
 
-import pytest
+# The suite runs in pytest-xdist workers (pyproject's addopts: one per CPU, whole modules each, so a
+# module's fixtures are built once): each worker's PyTorch / OpenMP threads get its share of the
+# cores, set before torch is imported, and the commands a test starts inherit it. 2 workers of 1
+# thread beat 1 of 2 on a 2-core machine: much of the suite is Python, process start-up and I/O.
+_workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
+if _workers > 1:
+    os.environ.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // _workers)))
 
-from . import fixtures
+import pytest  # noqa: E402 - after the thread count above
+
+from . import fixtures  # noqa: E402
 
 
 @pytest.fixture(scope="module")

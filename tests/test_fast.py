@@ -60,7 +60,7 @@ def test_flop_budget_on_the_exported_graph(tmp_path: Path) -> None:
     assert total == pytest.approx(model_flops(net, 384, 1248) / 1e9, rel=0.02)  # two counters, one graph
 
 
-def test_an_export_with_risk_and_interval_passes_the_gate_and_runs(tmp_path: Path) -> None:
+def test_an_export_with_risk_and_interval_passes_the_gate_and_runs(tmp_path: Path, monkeypatch) -> None:
     from stereorisk.export.pipeline import ExportOptions, export_model
     from stereorisk.runtime.predict import Predictor
 
@@ -76,6 +76,33 @@ def test_an_export_with_risk_and_interval_passes_the_gate_and_runs(tmp_path: Pat
     left = rng.integers(0, 256, (70, 130, 3), dtype=np.uint8)
     maps = predictor.predict_maps(left, np.roll(left, -3, axis=1))
     assert maps["disparity"].shape == (70, 130) and np.isfinite(maps["risk"]).all()
+    _the_shipped_name_opens_it(result.files[0], left, tmp_path, monkeypatch, maps["disparity"])
+
+
+def _the_shipped_name_opens_it(onnx: Path, left: np.ndarray, tmp_path: Path, monkeypatch, want: np.ndarray) -> None:
+    """Issue 56, point 2: `--model fast` opens the package's fast.onnx (here a folder standing in
+    for stereorisk/models), in the CLI as from Python; a missing one is a one-line error naming it."""
+    import cv2
+    from typer.testing import CliRunner
+
+    from stereorisk.cli.app import app
+    from stereorisk.errors import StereoRiskError
+    from stereorisk.runtime.predict import Predictor
+
+    models = tmp_path / "models"
+    monkeypatch.setattr("stereorisk.runtime.predict.MODELS_DIR", models)
+    with pytest.raises(StereoRiskError, match=r"no fast model is installed .*fast\.onnx is missing"):
+        Predictor.from_path("fast")
+    models.mkdir()
+    (models / "fast.onnx").write_bytes(onnx.read_bytes())
+    assert Predictor.from_path("fast").info.model == str(models / "fast.onnx")
+    for side, img in (("l", left), ("r", np.roll(left, -3, axis=1))):
+        cv2.imwrite(str(tmp_path / f"{side}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
+    r = CliRunner().invoke(app, ["infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "fast",
+                                 "--format", "pfm", "--out", str(tmp_path / "out")])
+    assert r.exit_code == 0, (r.output, r.exception)
+    got = cv2.imread(str(tmp_path / "out" / "l_disp.pfm"), cv2.IMREAD_UNCHANGED)
+    np.testing.assert_allclose(got, want, atol=1e-4)
 
 
 def test_the_fast_recipe_trains_resumes_and_its_checkpoint_runs(tmp_path: Path) -> None:

@@ -154,7 +154,7 @@ def test_infer_bad_inputs_are_one_line_errors(ckpt: Path, onnx_model: Path, tmp_
     assert not out.exists() or not any(out.iterdir())  # nothing half-written
     code, output, _ = _run("infer", str(lp), str(rp), "--model", str(ckpt), "--format", "jpeg")
     assert code == 2 and "--format" in output
-    monkeypatch.setattr("stereorisk.runtime.predict.DEFAULT_MODEL", tmp_path / "none.onnx")
+    monkeypatch.setattr("stereorisk.runtime.predict.MODELS_DIR", tmp_path / "none")
     code, _, exc = _run("infer", str(lp), str(rp), "--out", str(out))
     assert code == 1 and "no default model is installed" in str(exc)
 

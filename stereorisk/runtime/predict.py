@@ -26,8 +26,12 @@ from stereorisk.runtime.sgbm import NAME as SGBM_NAME, SGBM
 # Official ACVNet/GwcNet checkpoints are .ckpt (their main.py), .pth or .tar files (stereorisk.nn.official).
 CHECKPOINT_SUFFIXES = (".pt", ".ckpt", ".pth", ".tar")
 MODEL_SUFFIXES = (*CHECKPOINT_SUFFIXES, *EXPORTED_SUFFIXES)
-# The model that ships inside the package (recipe ``default-model``), used when no model is given.
-DEFAULT_MODEL = Path(__file__).resolve().parents[1] / "models" / "default.onnx"  # stereorisk/models
+# The models that ship inside the package (stereorisk/models/NAME.onnx, each with its card NAME.json),
+# by the names `--model` takes for them: ``default`` (recipe ``default-model``, used when no model is
+# given) and ``fast`` (the 2-D network of recipe ``fast-model``, for real time on a CPU).
+MODELS_DIR = Path(__file__).resolve().parents[1] / "models"
+SHIPPED_MODELS = ("default", "fast")
+DEFAULT_MODEL = MODELS_DIR / "default.onnx"
 # Unrolled bisection steps of an export (``stereorisk export --iters``, 11 resolve 192 px to 0.05 px);
 # a checkpoint runs the same fixed-step head by default, so a .pt and its export agree.
 EXPORT_ITERS = 11
@@ -35,7 +39,7 @@ EXPORT_ITERS = 11
 DEFAULT_INTERVAL = 0.9
 TRAIN_EXTRA_HINT = "pip install 'stereorisk[train]'"
 
-__all__ = ["MIN_SIZE", "ContractError", "DeviceError", "Predictor", "default_model", "require_torch"]
+__all__ = ["MIN_SIZE", "ContractError", "DeviceError", "Predictor", "default_model", "require_torch", "resolve_model"]
 
 
 def require_torch(what: str):
@@ -156,7 +160,8 @@ class Predictor:
     @classmethod
     def from_path(cls, path: str | Path | None = None, options: PredictorOptions | None = None,
                   **changes: Any) -> "Predictor | SGBM":
-        """Load a model file (``path``; default: the shipped model, :data:`DEFAULT_MODEL`): a ``.pt`` checkpoint from ``stereorisk train``, an official ACVNet/GwcNet
+        """Load a model file (``path``; default: the shipped model, :data:`DEFAULT_MODEL`; a name of
+        :data:`SHIPPED_MODELS` such as ``fast``: that shipped model): a ``.pt`` checkpoint from ``stereorisk train``, an official ACVNet/GwcNet
         checkpoint (``acvnet:PATH``, ``gwcnet-g:PATH``, ``gwcnet-gc:PATH``, or a bare path recognised
         from its keys; :mod:`stereorisk.nn.official`), or an exported ``.onnx`` (onnxruntime), ``.ts``
         (TorchScript) or ``.pt2`` (torch.export) from ``stereorisk export``; the word ``sgbm`` gives
@@ -190,7 +195,7 @@ class Predictor:
         export: one of its interval's two levels).
         """
         opts = (options or PredictorOptions()).with_(**changes)
-        path = DEFAULT_MODEL if path is None else path
+        path = resolve_model(path, opts.precision)
         if str(path).lower() == SGBM_NAME:  # the classical baseline, not a file
             return _open_sgbm(opts)
         if opts.max_disp is not None:
@@ -331,19 +336,34 @@ def _torch_runner(model, device, precision: str = "fp32") -> tuple[Callable, dic
                  "config": c.to_dict(), "provider": f"torch {device.type}" + (" bf16" if bf16 else "")}
 
 
-def default_model(precision: str = "fp32") -> Path:
-    """The shipped model's path (``precision`` int8: its INT8 export, ``default.int8.onnx``); a
-    ``StereoRiskError`` saying so when this install has none."""
+def default_model(precision: str = "fp32", name: str = "default") -> Path:
+    """The path of the shipped model ``name`` (:data:`SHIPPED_MODELS`; ``precision`` int8: its INT8
+    export, ``NAME.int8.onnx``); a ``StereoRiskError`` saying so when this install has none."""
+    if name not in SHIPPED_MODELS:
+        raise StereoRiskError(f"`model` {name}: no shipped model has that name; the shipped ones are {', '.join(SHIPPED_MODELS)}")
+    onnx = MODELS_DIR / f"{name}.onnx"
     if precision == "int8":
-        int8 = DEFAULT_MODEL.with_suffix(".int8.onnx")
+        int8 = onnx.with_suffix(".int8.onnx")
         if not int8.is_file():
-            raise StereoRiskError(f"no INT8 default model is installed with this stereorisk ({int8} is missing); pass "
+            raise StereoRiskError(f"no INT8 {name} model is installed with this stereorisk ({int8} is missing); pass "
                                   "`model` FILE.int8.onnx (stereorisk export --onnx --int8)")
         return int8
-    if not DEFAULT_MODEL.is_file():
-        raise StereoRiskError(f"no default model is installed with this stereorisk ({DEFAULT_MODEL} is missing); "
+    if not onnx.is_file():
+        raise StereoRiskError(f"no {name} model is installed with this stereorisk ({onnx} is missing); "
                               "pass `model` FILE (a .pt checkpoint or an exported .onnx/.ts/.pt2)")
-    return DEFAULT_MODEL
+    return onnx
+
+
+def resolve_model(spec: str | Path | None, precision: str = "fp32") -> str | Path:
+    """A ``--model`` spec with the shipped models' names resolved: None -> the default model, a name of
+    :data:`SHIPPED_MODELS` -> that model's file (in ``precision``; :func:`default_model`); any other
+    spec (a path, ``ARCH:PATH``, ``sgbm``) unchanged. A name wins over a file of that name in the
+    working folder, which could not be a model (no model suffix)."""
+    if spec is None:
+        return default_model(precision)
+    if str(spec) in SHIPPED_MODELS:
+        return default_model(precision, str(spec))
+    return spec
 
 
 def _load_exported(path: Path, device: str, threads: int | None, risk: bool = False, precision: str = "fp32",
@@ -420,5 +440,5 @@ def running_on(info: ModelInfo) -> str:
 def open_predictor(model: str | Path | None, options: PredictorOptions) -> "Predictor | SGBM":
     """``model`` (a spec as ``--model`` takes it; None: the shipped model in ``options.precision``,
     :func:`default_model`) opened with ``options``: what infer, eval and submit open."""
-    return Predictor.from_path(model if model is not None else default_model(options.precision), options)
+    return Predictor.from_path(resolve_model(model, options.precision), options)
 

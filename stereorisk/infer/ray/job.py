@@ -21,7 +21,7 @@ VIDEO_CHUNK = 32  # frames per dataset row of a video: each actor decodes its ra
 @dataclass
 class ClusterJob:
     """Everything an actor needs (pickled to each): the model (``model``: a spec as ``infer --model``
-    takes it, None for the shipped one; ``model_bytes``: the file's bytes, shipped through Ray's
+    takes it, None for the shipped default, a shipped model's name becomes its file; ``model_bytes``: the file's bytes, shipped through Ray's
     object store so that nodes need no shared copy), how to open it, the per-pair
     settings, the calibration / rectifier objects (already read and checked by the driver), the
     output root (a path or a URI) and ``force``."""
@@ -34,6 +34,12 @@ class ClusterJob:
     calibration: Any = None
     rectifier: Any = None
     model_bytes: Any = None  # a ray ObjectRef of the file's bytes, or None
+
+    def __post_init__(self) -> None:
+        from stereorisk.runtime.predict import SHIPPED_MODELS, default_model
+
+        if self.model in SHIPPED_MODELS:  # a shipped model by name: its file, shipped to the actors as any file is
+            self.model = str(default_model(self.options.precision, self.model))
 
     def identity(self, rows: list[dict]) -> dict[str, Any]:
         """What a resumed run must share with the run that wrote the manifest."""
