@@ -13,6 +13,12 @@ from pathlib import Path
 _workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "1"))
 if _workers > 1:
     os.environ.setdefault("OMP_NUM_THREADS", str(max(1, (os.cpu_count() or 1) // _workers)))
+if "PYTEST_XDIST_WORKER" in os.environ:
+    # xdist gives its workers COLUMNS=80 / LINES=24, which the CLI honours (cli/common.py): tables
+    # and long paths would wrap as they do in no terminal a user has; without them the CLI prints
+    # as it does to any pipe or file (tests/test_cli_usability.py sets COLUMNS where it tests it)
+    os.environ.pop("COLUMNS", None)
+    os.environ.pop("LINES", None)
 
 import pytest  # noqa: E402 - after the thread count above
 
