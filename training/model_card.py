@@ -265,6 +265,10 @@ def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES
     from stereorisk.nn.checkpoint import load_checkpoint
 
     meta = load_checkpoint(checkpoint)
+    head = (meta.get("config") or {}).get("head")
+    if head != "risk":  # the rows run the checkpoint's own head and are labelled as the L1 risk
+        raise SystemExit(f"{checkpoint}: its head is {head!r}, not the L1 risk the card describes (a checkpoint from "
+                         "an expectation warm-up?); card a checkpoint saved after it")
     recipe = meta.get("recipe") or {}
     data, limits = trained_on(recipe)
     evaluated: dict[str, dict] = {}
