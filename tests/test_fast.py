@@ -33,6 +33,10 @@ def test_the_counter_counts_a_hand_made_graph() -> None:
 
 
 def test_outputs_in_training_and_eval() -> None:
+    from stereorisk.nn.fast import FastStereo
+    from stereorisk.nn.model import StereoRisk, build_model
+
+    assert isinstance(build_model("fast"), FastStereo) and type(build_model("tiny")) is StereoRisk  # one builder for every preset
     torch.manual_seed(0)
     net = build_fast(iters=11)
     left, right = (torch.randint(0, 256, (2, 3, 64, 128)).float() for _ in range(2))

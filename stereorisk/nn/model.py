@@ -241,13 +241,16 @@ def _upsample(disp: Tensor, factor: int) -> Tensor:
                          align_corners=False)[:, 0]  # [:, 0], not squeeze(1): squeeze exports as ONNX If
 
 
-def build_model(preset: str = "paper", **overrides: Any) -> StereoRisk:
-    """Build a Stereo Risk network from a named preset (``paper``, ``small``, ``tiny``).
+def build_model(preset: str = "paper", **overrides: Any) -> StereoNet:
+    """Build a network from a named preset (``paper``, ``small``, ``tiny``: the cascade,
+    :class:`StereoRisk`; ``fast``: :class:`~stereorisk.nn.fast.FastStereo`).
 
     ``overrides`` replace config fields, e.g. ``build_model("small", head="expectation")``.
     Returns an ``nn.Module`` in training mode with random weights.
     """
-    return StereoRisk(get_config(preset, **overrides))
+    from stereorisk.nn.networks import network_from_config  # it imports this module: resolved at call time
+
+    return network_from_config(get_config(preset, **overrides))
 
 
 def with_features(model: StereoRisk, features: str, adaptor_channels: int | None = None) -> StereoRisk:
