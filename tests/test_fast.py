@@ -51,6 +51,30 @@ def test_outputs_in_training_and_eval() -> None:
     assert (lower <= disp + 1e-3).all() and (disp <= upper + 1e-3).all() and (risk >= 0).all()
 
 
+def test_convex_upsampling_against_a_loop_over_pixels() -> None:
+    """Each output pixel (4i+r, 4j+c) is sum_k w[k, 4r+c, i, j] * x[i+di_k, j+dj_k] over the 3x3
+    neighbourhood (edge-replicated), computed here pixel by pixel; the weights sum to 1, so the
+    result lies within each neighbourhood's range."""
+    from stereorisk.nn.fast import ConvexUpsample
+
+    torch.manual_seed(3)
+    up = ConvexUpsample(6, factor=4)
+    guide, x = torch.randn(2, 6, 3, 5), torch.rand(2, 3, 5) * 50
+    w = up(guide)
+    assert w.shape == (2, 9, 16, 3, 5) and torch.allclose(w.sum(1), torch.ones(2, 16, 3, 5))
+    got = up.combine(x, w)
+    want = torch.zeros(2, 12, 20)
+    for b in range(2):
+        for i in range(3):
+            for j in range(5):
+                for r in range(4):
+                    for c in range(4):
+                        for k in range(9):
+                            ii, jj = min(max(i + k // 3 - 1, 0), 2), min(max(j + k % 3 - 1, 0), 4)
+                            want[b, 4 * i + r, 4 * j + c] += w[b, k, 4 * r + c, i, j] * x[b, ii, jj]
+    torch.testing.assert_close(got, want, atol=1e-4, rtol=0)
+
+
 def test_flop_budget_on_the_exported_graph(tmp_path: Path) -> None:
     from stereorisk.export.benchmark import model_flops
     from stereorisk.export.pipeline import ExportOptions, export_model
@@ -59,7 +83,7 @@ def test_flop_budget_on_the_exported_graph(tmp_path: Path) -> None:
     opts = ExportOptions(formats=("onnx",), out=tmp_path / "fast", height=384, width=1248, dynamic=False, verify=False)
     stages = onnx_flops(export_model(net, opts, base=tmp_path / "fast").files[0])
     total = sum(stages.values()) / 1e9
-    assert {"features", "context", "aggregation"} <= set(stages)
+    assert {"features", "context", "aggregation", "upsample"} <= set(stages)
     assert total <= BUDGET_GFLOP, stages
     assert total == pytest.approx(model_flops(net, 384, 1248) / 1e9, rel=0.02)  # two counters, one graph
 

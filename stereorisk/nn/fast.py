@@ -6,12 +6,14 @@ correlation with the disparity hypotheses as channels, ``[B, D/4, H/4, W/4]``, a
 2-D U-Net of inverted-residual blocks (MobileNetV2's: 1x1 expand, 3x3 depthwise, 1x1 project) that
 sees the left image's features as context; its ``D/4`` logits per pixel are interpolated to the
 1-px hypotheses ``0 .. max_disp - 1`` and the disparity is the L1-risk minimiser of their softmax
-(the paper's head, :func:`~stereorisk.nn.risk.disparity_head`), at 1/4 resolution, upsampled.
-The risk and the interval come from the same density (:meth:`StereoNet.head_outputs`).
+(the paper's head, :func:`~stereorisk.nn.risk.disparity_head`), at 1/4 resolution, brought to the
+input's by RAFT's convex upsampling (:class:`ConvexUpsample`, as LightStereo and RAFT-Stereo do).
+The risk and the interval come from the same density (:meth:`StereoNet.head_outputs`) and are
+upsampled with the same weights.
 
 Stages (their names prefix the exported ONNX nodes: ``export.flops`` counts each):
 ``features`` (shared by both views), ``volume`` (correlation, no weights), ``context``,
-``aggregation``, ``head``. Inputs 0-255 RGB ``[B,3,H,W]``, H and W multiples of 32.
+``aggregation``, ``head``, ``upsample``. Inputs 0-255 RGB ``[B,3,H,W]``, H and W multiples of 32.
 """
 
 from __future__ import annotations
@@ -75,13 +77,48 @@ class Aggregation(nn.Module):
         self.dec1 = InvertedResidual(b + a, a, expand=2)
         self.out = nn.Conv2d(a, planes, 3, padding=1)
 
-    def forward(self, x: Tensor) -> Tensor:
+    def forward(self, x: Tensor) -> tuple[Tensor, Tensor]:
+        """``(logits [B, planes, h, w], the last decoder features [B, widths[0], h, w])``."""
         e1 = self.enc1(self.stem(x))
         e2 = self.enc2(e1)
         e3 = self.enc3(e2)
         d2 = self.dec2(torch.cat((F.interpolate(e3, size=e2.shape[-2:], mode="bilinear", align_corners=False), e2), 1))
         d1 = self.dec1(torch.cat((F.interpolate(d2, size=e1.shape[-2:], mode="bilinear", align_corners=False), e1), 1))
-        return self.out(d1)
+        return self.out(d1), d1
+
+
+class ConvexUpsample(nn.Module):
+    """RAFT's convex upsampling (Teed & Deng, ECCV 2020; LightStereo and RAFT-Stereo bring their
+    disparity to full resolution so): each pixel of the ``factor``-times larger map is a convex
+    combination of the 3x3 neighbourhood of its low-resolution pixel, the 9 weights a softmax
+    predicted from guidance features, so that a depth edge stays on the side where it belongs.
+    Bilinear upsampling blurs it: of the ground truth itself, taken to 1/4 resolution and back, 5-8 %
+    of the pixels move by more than 2 px (bad-2) on the card's kinds of scenes
+    (``training/upsampling_floor.py``). The neighbourhood
+    is edge-replicated at the borders, and built from nine slices, which every runtime exports."""
+
+    def __init__(self, cin: int, factor: int = 4, hidden: int = 48) -> None:
+        super().__init__()
+        self.factor = factor
+        self.mask = nn.Sequential(nn.Conv2d(cin, hidden, 3, padding=1), nn.ReLU(inplace=True),
+                                  nn.Conv2d(hidden, 9 * factor * factor, 1))
+
+    def forward(self, guide: Tensor) -> Tensor:
+        """``guide`` ``[B, cin, h, w]`` -> the convex weights ``[B, 9, factor^2, h, w]`` (fp32, sum 1
+        over dim 1), for :meth:`combine` (a module call, so that the export names its nodes ``upsample``)."""
+        m = self.mask(guide).float()
+        b, _, h, w = m.shape
+        return F.softmax(m.view(b, 9, self.factor * self.factor, h, w), dim=1)
+
+    def combine(self, x: Tensor, weights: Tensor) -> Tensor:
+        """``x`` ``[B, h, w]`` (a map in input-resolution units: disparity, risk, bounds) upsampled
+        with ``weights`` (:meth:`forward`'s) -> ``[B, h * factor, w * factor]``."""
+        b, h, w = x.shape
+        f = self.factor
+        p = F.pad(x.float().unsqueeze(1), (1, 1, 1, 1), mode="replicate")[:, 0]
+        around = torch.stack([p[:, i:i + h, j:j + w] for i in range(3) for j in range(3)], 1)  # [B, 9, h, w]
+        out = (weights * around.unsqueeze(2)).sum(1)  # [B, f*f, h, w]: sub-pixel (r, c) at channel r*f + c
+        return out.view(b, f, f, h, w).permute(0, 3, 1, 4, 2).reshape(b, h * f, w * f)
 
 
 class FastStereo(StereoNet):
@@ -98,6 +135,7 @@ class FastStereo(StereoNet):
         self.features = Features(feature_channels)
         self.context = _conv_bn(feature_channels, self.context_channels, 1)
         self.aggregation = Aggregation(self.planes + self.context_channels, self.planes)
+        self.upsample = ConvexUpsample(self.aggregation.out.in_channels, factor=4)
         # logits start ~100x smaller than He init, a flat distribution over the hypotheses: with
         # full-size logits the softmax saturates on one hypothesis within tens of steps (measured on
         # the cascade's first run, stereorisk.nn.model.StereoRisk._init_weights)
@@ -116,13 +154,14 @@ class FastStereo(StereoNet):
         x = ((torch.cat((left, right), 0).float() - self.mean.float()) / self.std.float()).to(self.mean.dtype)
         f = self.features(x)
         volume = gwc_volume(f[:b], f[b:], self.planes, 1)[:, 0]  # [B, D/4, h, w]: the hypotheses as channels
-        logits = self.aggregation(torch.cat((volume, self.context(f[:b])), 1))
+        logits, guide = self.aggregation(torch.cat((volume, self.context(f[:b])), 1))
         prob = self.probabilities(logits)
         disp = torch.arange(int(self.cfg.max_disp), device=left.device, dtype=torch.float32)
         y = disparity_head(prob, disp, self.cfg, uniform=True)  # full-resolution px, at 1/4 of the size
+        weights = self.upsample(guide)
         if self.training:
-            return {"refined": F.interpolate(y.unsqueeze(1), scale_factor=4.0, mode="bilinear", align_corners=False)[:, 0]}
-        return self.head_outputs(y, prob, disp, scale=4)
+            return {"refined": self.upsample.combine(y, weights)}
+        return self.head_outputs(y, prob, disp, upsample=lambda m: self.upsample.combine(m, weights))
 
 
 def build_fast(**head) -> FastStereo:
@@ -131,4 +170,4 @@ def build_fast(**head) -> FastStereo:
     return FastStereo(ArchConfig(arch="fast", **{"head": "risk", **head}))
 
 
-__all__ = ["Aggregation", "FastStereo", "Features", "InvertedResidual", "build_fast"]
+__all__ = ["Aggregation", "ConvexUpsample", "FastStereo", "Features", "InvertedResidual", "build_fast"]

@@ -8,7 +8,7 @@ head -> bilinear upsampling to the input resolution.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Callable
 
 import torch
 import torch.nn.functional as F
@@ -103,10 +103,12 @@ class StereoNet(nn.Module):
         ``upper`` (``interval``)."""
         return ["disparity"] + ["risk"] * bool(self.return_risk) + ["lower", "upper"] * (self.interval is not None)
 
-    def head_outputs(self, y: Tensor, prob: Tensor, disp: Tensor, scale: int = 1) -> Tensor | tuple[Tensor, ...]:
+    def head_outputs(self, y: Tensor, prob: Tensor, disp: Tensor, scale: int = 1,
+                     upsample: Callable[[Tensor], Tensor] | None = None) -> Tensor | tuple[Tensor, ...]:
         """The eval-mode outputs of :meth:`output_names` from the last stage's head: ``y`` ``[B,h,w]``
         the head's output on ``prob`` ``[B,N,h,w]`` over ``disp`` (``[N]`` or ``[B,N,h,w]``), each map
-        upsampled by ``scale`` to the input resolution (px). The risk is the L1 risk at ``y``; the
+        upsampled to the input resolution (px) by ``upsample`` (``[B,h,w]`` -> ``[B,H,W]``) or else
+        bilinearly by ``scale``. The risk is the L1 risk at ``y``; the
         quantiles are the density's (:func:`~stereorisk.nn.risk.quantile`, the head's ``iters``)."""
         c = self.cfg
         level = lambda tau: quantile(prob, disp, tau, sigma=c.sigma, iters=c.iters or None, kernel=c.kernel)  # noqa: E731
@@ -115,7 +117,9 @@ class StereoNet(nn.Module):
             outs.append(risk_value(y, prob, disp, sigma=c.sigma, kernel=c.kernel))
         if self.interval is not None:
             outs += [level(0.5 * (1.0 - self.interval)), level(0.5 * (1.0 + self.interval))]
-        if scale > 1:
+        if upsample is not None:
+            outs = [upsample(o) for o in outs]
+        elif scale > 1:
             outs = [_upsample(o, scale) for o in outs]
         return outs[0] if len(outs) == 1 else tuple(outs)
 
