@@ -16,25 +16,43 @@ from .common import FLAG, HEADS, UserError, workers_value, choice, command, cons
 
 @command()
 def models() -> None:
-    """List the model presets with their parameter counts and hypothesis settings, and the published
-    networks whose official checkpoints load (--model ARCH:PATH).
+    """List the models shipped with this install (--model NAME), the model presets with their
+    parameter counts and hypothesis settings, and the published networks whose official checkpoints
+    load (--model ARCH:PATH).
 
     Example: stereorisk models
     """
-    require_torch_for("models")
-    from stereorisk import PRESETS, model_from_config
-    from stereorisk.config import ARCHS
+    from stereorisk.runtime.predict import shipped_models
+
+    table = Table(title="Shipped models (--model NAME; default: default)")
+    for col in ("name", "file", "installed", "card"):
+        table.add_column(col)
+    for name, path, installed in shipped_models():
+        card = path.with_suffix(".json")
+        table.add_row(name, str(path), "yes" if installed else "no (not in this release)",
+                      str(card) if installed and card.is_file() else "-")
+    console.print(table)
+    try:
+        require_torch_for("models")
+    except StereoRiskError as exc:  # a runtime-only install (.[cpu]) still lists what it can run
+        console.print(f"the presets and the published networks: {one_line(exc)}")
+        return
+    from stereorisk import PRESETS
+    from stereorisk.config import ARCH_PRESETS, ARCHS
+    from stereorisk.nn.networks import network_from_config
     from stereorisk.nn.official import OFFICIAL_PARAMETERS, build_arch
 
-    table = Table(title="Stereo Risk presets")
+    table = Table(title="Model presets (train --preset)")
     for col in ("preset", "parameters", "max disp (px)", "coarse hyp.", "refined hyp.", "hourglasses"):
         table.add_column(col, justify="right" if col != "preset" else "left")
-    for name, cfg in PRESETS.items():
-        n = sum(p.numel() for p in model_from_config(cfg).parameters())
-        table.add_row(
-            name, f"{n:,}", f"{cfg.max_disp:g}", str(cfg.coarse_hypotheses), str(cfg.fine_hypotheses),
-            f"{cfg.coarse_hourglasses}+{cfg.fine_hourglasses}",
-        )
+    for name, cfg in {**PRESETS, **ARCH_PRESETS}.items():
+        net = network_from_config(cfg)
+        n = sum(p.numel() for p in net.parameters())
+        if name in ARCH_PRESETS:  # the 2-D network: one 1/4-resolution volume, the hypotheses as channels
+            hyp, fine, glasses = f"{net.planes} (1/4 res., 2-D)", "-", "- (2-D U-Net)"
+        else:
+            hyp, fine, glasses = str(cfg.coarse_hypotheses), str(cfg.fine_hypotheses), f"{cfg.coarse_hourglasses}+{cfg.fine_hourglasses}"
+        table.add_row(name, f"{n:,}", f"{cfg.max_disp:g}", hyp, fine, glasses)
     console.print(table)
     table = Table(title="Published networks (official checkpoints: --model ARCH:PATH; heads: expectation, risk)")
     for col in ("network", "parameters", "official", "max disp (px)", "hypotheses (full res.)"):

@@ -47,7 +47,22 @@ def test_no_arguments_shows_help() -> None:
     assert "Usage" in result.output and "models" in result.output
 
 
-def test_models_lists_presets_with_parameter_counts() -> None:
+def test_models_lists_presets_with_parameter_counts(tmp_path: Path, monkeypatch) -> None:
+    from stereorisk.nn.model import build_model
+    from stereorisk.runtime.predict import DEFAULT_MODEL
+
     result = CliRunner().invoke(app, ["models"])
     assert result.exit_code == 0
     assert "9,219,984" in result.output and "small" in result.output
+    fast = sum(p.numel() for p in build_model("fast").parameters())
+    def rows(text: str) -> dict[str, str]:
+        return {ln.split("│")[1].strip(): ln for ln in text.splitlines() if ln.count("│") > 3}
+
+    shipped, presets = result.output.split("Model presets")
+    assert f"{fast:,}" in rows(presets)["fast"].split("│")[2]  # the 2-D preset (config.ARCH_PRESETS) too
+    assert ("yes" in rows(shipped)["default"]) == DEFAULT_MODEL.is_file() and str(DEFAULT_MODEL) in rows(shipped)["default"]
+    # the shipped models as --model NAME opens them: a fast.onnx beside default.onnx is listed as installed
+    monkeypatch.setattr("stereorisk.runtime.predict.MODELS_DIR", tmp_path)
+    (tmp_path / "fast.onnx").write_bytes(b"x")
+    shown = rows(CliRunner().invoke(app, ["models"]).output.split("Model presets")[0])
+    assert "yes" in shown["fast"] and "no (" in shown["default"]

@@ -354,6 +354,12 @@ def default_model(precision: str = "fp32", name: str = "default") -> Path:
     return onnx
 
 
+def shipped_models() -> list[tuple[str, Path, bool]]:
+    """``(name, .onnx path, installed)`` of each model of :data:`SHIPPED_MODELS`, in that order; its
+    card, where installed, is the ``.json`` beside it."""
+    return [(name, MODELS_DIR / f"{name}.onnx", (MODELS_DIR / f"{name}.onnx").is_file()) for name in SHIPPED_MODELS]
+
+
 def resolve_model(spec: str | Path | None, precision: str = "fp32") -> str | Path:
     """A ``--model`` spec with the shipped models' names resolved: None -> the default model, a name of
     :data:`SHIPPED_MODELS` -> that model's file (in ``precision``; :func:`default_model`); any other
