@@ -268,7 +268,7 @@ def number_in(lo: float, hi: float):
 
 DEVICE_HELP = "auto (the fastest present: TensorRT, CUDA, OpenVINO, CPU; prints its pick), cpu, cuda, tensorrt, openvino."
 PRECISION_HELP = "fp32, bf16 (layers in bf16; sampling, softmax, risk head in fp32: OpenVINO or a .pt checkpoint) or int8 (an INT8 export, stereorisk export --int8; without --model the shipped one's)."
-MODEL_HELP = "Model: .onnx/.ts/.pt2/.pt, ARCH:PATH for ACVNet/GwcNet weights, or sgbm for OpenCV StereoSGBM (default: the shipped model)."
+MODEL_HELP = "Model: .onnx/.ts/.pt2/.pt, ARCH:PATH for ACVNet/GwcNet weights, sgbm for OpenCV StereoSGBM, or a shipped model's name, as stereorisk models lists them (default: the shipped model)."
 HEAD_HELP = "Test-time head of a checkpoint: risk (L1-risk minimiser), huber (Huber-risk minimiser, --beta) or expectation (soft-argmin); same weights (default: the checkpoint's; ACVNet/GwcNet: expectation)."
 SOLVER_HELP = "L1-risk solver of a checkpoint: bisect (the paper's) or exact (closed form; Laplacian kernel)."
 KERNEL_HELP = "L1-risk interpolation kernel of a checkpoint: laplacian (the paper's) or gaussian."
