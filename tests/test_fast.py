@@ -110,6 +110,8 @@ def test_an_export_with_risk_and_interval_passes_the_gate_and_runs(tmp_path: Pat
 def _the_shipped_name_opens_it(onnx: Path, left: np.ndarray, tmp_path: Path, monkeypatch, want: np.ndarray) -> None:
     """Issue 56, point 2: `--model fast` opens the package's fast.onnx (here a folder standing in
     for stereorisk/models), in the CLI as from Python; a missing one is a one-line error naming it."""
+    import hashlib
+
     import cv2
     from typer.testing import CliRunner
 
@@ -124,6 +126,14 @@ def _the_shipped_name_opens_it(onnx: Path, left: np.ndarray, tmp_path: Path, mon
     models.mkdir()
     (models / "fast.onnx").write_bytes(onnx.read_bytes())
     assert Predictor.from_path("fast").info.model == str(models / "fast.onnx")
+    # an `infer --ray` job carries the file to its actors, as it does any model file
+    from stereorisk.infer.processing import InferSettings
+    from stereorisk.infer.ray.job import ClusterJob
+    from stereorisk.runtime.options import PredictorOptions
+
+    job = ClusterJob("fast", PredictorOptions(), InferSettings(("pfm",)), str(tmp_path / "ray"))
+    assert job.model == str(models / "fast.onnx")
+    assert job.identity([])["model_sha256"] == hashlib.sha256(onnx.read_bytes()).hexdigest()
     for side, img in (("l", left), ("r", np.roll(left, -3, axis=1))):
         cv2.imwrite(str(tmp_path / f"{side}.png"), cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
     r = CliRunner().invoke(app, ["infer", str(tmp_path / "l.png"), str(tmp_path / "r.png"), "--model", "fast",
