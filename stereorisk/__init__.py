@@ -30,7 +30,7 @@ except PackageNotFoundError:  # running from a source tree that is not installed
 
 _LAZY = {  # name -> module that defines it (each imports torch, but Predictor: loaded lazily to keep start-up short)
     "Predictor": "stereorisk.runtime.predict",
-    "StereoRisk": "stereorisk.nn.model", "build_model": "stereorisk.nn.model", "model_from_config": "stereorisk.nn.model",
+    "StereoRisk": "stereorisk.nn.model", "build_model": "stereorisk.nn.networks", "model_from_config": "stereorisk.nn.model",
     "expectation": "stereorisk.nn.risk", "l1_risk": "stereorisk.nn.risk",
 }
 

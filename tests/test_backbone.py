@@ -19,7 +19,8 @@ from stereorisk.cli.app import app
 from stereorisk.config import ModelConfig
 from stereorisk.nn.efficientnet import IMAGENET_MEAN, IMAGENET_STD, lite0_state_dict, lite0_weights_file, pretrained_lite0
 from stereorisk.nn.checkpoint import save_checkpoint
-from stereorisk.nn.model import build_model, with_features
+from stereorisk.nn.model import with_features
+from stereorisk.nn.networks import build_model
 from stereorisk.runtime import cpu_supports_bf16
 
 CATS = set(range(281, 286))  # ImageNet's domestic cats: tabby, tiger cat, Persian, Siamese, Egyptian cat

@@ -34,7 +34,8 @@ def test_the_counter_counts_a_hand_made_graph() -> None:
 
 def test_outputs_in_training_and_eval() -> None:
     from stereorisk.nn.fast import FastStereo
-    from stereorisk.nn.model import StereoRisk, build_model
+    from stereorisk.nn.model import StereoRisk
+    from stereorisk.nn.networks import build_model
 
     assert isinstance(build_model("fast"), FastStereo) and type(build_model("tiny")) is StereoRisk  # one builder for every preset
     torch.manual_seed(0)

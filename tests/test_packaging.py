@@ -48,7 +48,7 @@ def test_no_arguments_shows_help() -> None:
 
 
 def test_models_lists_presets_with_parameter_counts(tmp_path: Path, monkeypatch) -> None:
-    from stereorisk.nn.model import build_model
+    from stereorisk.nn.networks import build_model
     from stereorisk.runtime.predict import DEFAULT_MODEL
 
     result = CliRunner().invoke(app, ["models"])

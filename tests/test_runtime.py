@@ -42,9 +42,14 @@ def test_infer_eval_submit_with_onnx_never_import_torch(tmp_path: Path) -> None:
 
 
 def test_commands_that_need_torch_name_the_extra(tmp_path: Path) -> None:
-    for args in (["train", "--steps", "1"], ["models"], ["export", "--onnx", "--checkpoint", "x.pt"]):
+    for args in (["train", "--steps", "1"], ["export", "--onnx", "--checkpoint", "x.pt"]):
         r = run_without_torch(*args, cwd=tmp_path)
         assert r.returncode == 1 and "stereorisk[train]" in r.stderr and "Traceback" not in r.stderr, (args, r.stderr)
+    # `models` lists the shipped models a runtime-only install runs, then says what the presets need
+    r = run_without_torch("models", cwd=tmp_path)
+    row = next((ln for ln in r.stdout.splitlines() if ln.startswith("│ default ")), "")
+    assert r.returncode == 0 and "Shipped models" in r.stdout and "yes" in row, r.stdout + r.stderr
+    assert "stereorisk[train]" in r.stdout and "Model presets" not in r.stdout and "Traceback" not in r.stderr
     (tmp_path / "m.pt").write_bytes(b"not a checkpoint")
     r = run_without_torch("infer", str(ROOT / "samples/synthetic/left/0007_000000.png"),
                           str(ROOT / "samples/synthetic/right/0007_000000.png"), "--model", str(tmp_path / "m.pt"),

@@ -317,7 +317,7 @@ def _equal_count_batch(n: int, seed: int = 0) -> dict[str, torch.Tensor]:
 
 
 def _grads_after_step(batches: list[dict], recipe: Recipe) -> dict[str, torch.Tensor]:
-    from stereorisk.nn.model import build_model
+    from stereorisk.nn.networks import build_model
     from stereorisk.train.loop import _optimisation_step, _schedule
 
     torch.manual_seed(0)
@@ -355,7 +355,7 @@ def test_global_batch_splits_into_devices_and_accumulation() -> None:
 
 
 def test_activation_checkpointing_changes_neither_gradients_nor_batch_norm_statistics() -> None:
-    from stereorisk.nn.model import build_model
+    from stereorisk.nn.networks import build_model
 
     batch = _equal_count_batch(2, seed=3)
     runs = {}
@@ -459,7 +459,7 @@ def test_photo_pairs_and_zero_shot_augmentation_train_and_validate_per_kind(tmp_
     per scene kind and pool to the overall figures; zero_shot_aug renders frames larger than the
     crop for scale/stretch; the photo-finetune recipe starts from the first shipped model's weights."""
     from stereorisk.data.mixed import MixedScenes
-    from stereorisk.nn.model import build_model
+    from stereorisk.nn.networks import build_model
     from stereorisk.train.loop import build_datasets
     from stereorisk.train.validation import validate
 

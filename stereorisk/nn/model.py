@@ -16,7 +16,7 @@ from torch import Tensor, nn
 
 from stereorisk.errors import StereoRiskError
 from stereorisk.nn.aggregation import CostAggregation
-from stereorisk.config import PAD_MULTIPLE, ModelConfig, get_config
+from stereorisk.config import PAD_MULTIPLE, ModelConfig
 from stereorisk.nn.features import FeatureExtractor
 from stereorisk.nn.risk import disparity_head, quantile, risk_value
 from stereorisk.nn.volume import concat_volume
@@ -243,18 +243,6 @@ def _upsample(disp: Tensor, factor: int) -> Tensor:
     """Bilinear upsampling of a ``[B,h,w]`` map whose values are already in full-resolution pixels."""
     return F.interpolate(disp.unsqueeze(1), scale_factor=float(factor), mode="bilinear",
                          align_corners=False)[:, 0]  # [:, 0], not squeeze(1): squeeze exports as ONNX If
-
-
-def build_model(preset: str = "paper", **overrides: Any) -> StereoNet:
-    """Build a network from a named preset (``paper``, ``small``, ``tiny``: the cascade,
-    :class:`StereoRisk`; ``fast``: :class:`~stereorisk.nn.fast.FastStereo`).
-
-    ``overrides`` replace config fields, e.g. ``build_model("small", head="expectation")``.
-    Returns an ``nn.Module`` in training mode with random weights.
-    """
-    from stereorisk.nn.networks import network_from_config  # it imports this module: resolved at call time
-
-    return network_from_config(get_config(preset, **overrides))
 
 
 def with_features(model: StereoRisk, features: str, adaptor_channels: int | None = None) -> StereoRisk:

@@ -11,7 +11,7 @@ from typing import Any
 from torch import nn
 
 from stereorisk.nn.acvnet import ACVNet
-from stereorisk.config import ArchConfig, ModelConfig, config_from_dict
+from stereorisk.config import ArchConfig, ModelConfig, config_from_dict, get_config
 from stereorisk.nn.fast import FastStereo
 from stereorisk.nn.gwcnet import CostVolumeNet, GwcNet
 from stereorisk.nn.model import StereoRisk
@@ -31,3 +31,13 @@ def network_from_config(cfg: ModelConfig | ArchConfig | dict[str, Any]) -> nn.Mo
     """The network a stored config describes: a :class:`~stereorisk.nn.model.StereoRisk` or a published one."""
     cfg = config_from_dict(cfg) if isinstance(cfg, dict) else cfg
     return NETWORKS[cfg.arch](cfg) if isinstance(cfg, ArchConfig) else StereoRisk(cfg)
+
+
+def build_model(preset: str = "paper", **overrides: Any) -> nn.Module:
+    """Build a network from a named preset (``paper``, ``small``, ``tiny``: the cascade,
+    :class:`~stereorisk.nn.model.StereoRisk`; ``fast``: :class:`~stereorisk.nn.fast.FastStereo`).
+
+    ``overrides`` replace config fields, e.g. ``build_model("small", head="expectation")``.
+    Returns an ``nn.Module`` in training mode with random weights.
+    """
+    return network_from_config(get_config(preset, **overrides))
