@@ -190,12 +190,11 @@ def _interleaved(fns: dict[str, Callable[[], object]], repeats: int, warmup: int
 def _network(preset: str):
     """Random weights of a preset (:func:`~stereorisk.config.get_config`: the Stereo Risk ones and
     ``fast``) or of a published network (ACVNet, GwcNet)."""
-    from stereorisk.config import ARCHS, get_config
-    from stereorisk.nn.networks import network_from_config
-    from stereorisk.nn.official import build_arch
+    from stereorisk.config import ARCHS
+    from stereorisk.nn.networks import build_arch, build_model
 
     torch.manual_seed(0)
-    return build_arch(preset) if preset in ARCHS else network_from_config(get_config(preset))
+    return build_arch(preset) if preset in ARCHS else build_model(preset)
 
 
 def head_timing(preset: str, size: tuple[int, int], repeats: int) -> list[dict]:

@@ -341,7 +341,7 @@ def default_model(precision: str = "fp32", name: str = "default") -> Path:
     export, ``NAME.int8.onnx``); a ``StereoRiskError`` saying so when this install has none."""
     if name not in SHIPPED_MODELS:
         raise StereoRiskError(f"`model` {name}: no shipped model has that name; the shipped ones are {', '.join(SHIPPED_MODELS)}")
-    onnx = MODELS_DIR / f"{name}.onnx"
+    onnx = _shipped_path(name)
     if precision == "int8":
         int8 = onnx.with_suffix(".int8.onnx")
         if not int8.is_file():
@@ -354,10 +354,15 @@ def default_model(precision: str = "fp32", name: str = "default") -> Path:
     return onnx
 
 
+def _shipped_path(name: str) -> Path:
+    """Where the shipped model ``name`` lies, installed or not (read at call time: tests move it)."""
+    return MODELS_DIR / f"{name}.onnx"
+
+
 def shipped_models() -> list[tuple[str, Path, bool]]:
     """``(name, .onnx path, installed)`` of each model of :data:`SHIPPED_MODELS`, in that order; its
     card, where installed, is the ``.json`` beside it."""
-    return [(name, MODELS_DIR / f"{name}.onnx", (MODELS_DIR / f"{name}.onnx").is_file()) for name in SHIPPED_MODELS]
+    return [(name, path, path.is_file()) for name, path in ((n, _shipped_path(n)) for n in SHIPPED_MODELS)]
 
 
 def resolve_model(spec: str | Path | None, precision: str = "fp32") -> str | Path:

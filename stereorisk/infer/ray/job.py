@@ -36,10 +36,10 @@ class ClusterJob:
     model_bytes: Any = None  # a ray ObjectRef of the file's bytes, or None
 
     def __post_init__(self) -> None:
-        from stereorisk.runtime.predict import SHIPPED_MODELS, default_model
+        from stereorisk.runtime.predict import resolve_model
 
-        if self.model in SHIPPED_MODELS:  # a shipped model by name: its file, shipped to the actors as any file is
-            self.model = str(default_model(self.options.precision, self.model))
+        if self.model is not None:  # a shipped model by name: its file, shipped to the actors as any file is
+            self.model = str(resolve_model(self.model, self.options.precision))
 
     def identity(self, rows: list[dict]) -> dict[str, Any]:
         """What a resumed run must share with the run that wrote the manifest."""
