@@ -19,6 +19,9 @@ network at 384x1248 wins. Usage, from the repository root, in the background::
 (STEPS per run, N scenes per set; runs in ``runs/ablation-<features>/``, skipped when their final
 state exists and resumed from a stopped one, also from ``training/ablation/<run>.pt``, where a session
 that ends mid-ablation commits each run's state.) ``THREADS`` (default 2) sets torch's threads for scoring.
+
+``N=30 python training/features_ablation.py --score A.pt B.pt ...`` scores given states on the same
+rule's sets (seed 2028, N of each kind), the follow-up comparison of training/README.md.
 """
 
 from __future__ import annotations
@@ -64,7 +67,18 @@ def run(features: str, steps: int) -> Path:
     return last
 
 
+def score_states(paths: list[str], n: int) -> None:
+    """One JSON line per state: its scores on the rule's sets (``n`` of each kind, seed 2028)."""
+    torch.set_num_threads(int(os.environ.get("THREADS", "2")))
+    sets = held_out_sets(n, ABLATION_SEED)
+    for path in paths:
+        print(json.dumps({"state": path, "step": load_checkpoint(path)["step"], **score(path, sets)}), flush=True)
+
+
 def main() -> None:
+    if sys.argv[1] == "--score":
+        score_states(sys.argv[2:], int(os.environ.get("N", "30")))
+        return
     steps, n = int(sys.argv[1]), int(sys.argv[2])
     if not Path("runs/photos").is_dir():  # the recipe's photographs, as training/run.sh installs them on a new machine
         subprocess.run(["bash", "training/install_photos.sh", "runs/photos"], check=True)

@@ -8,6 +8,9 @@
 # copied back here. Usage, from the repository root, in the background:
 #   RECIPE=photo-finetune nohup bash training/run.sh > runs/train.log 2>&1 &
 # SEGMENT (steps per segment, default 500) and UNTIL (stop at this step, default: the recipe's end).
+# NAME (default: RECIPE) names the run's folders (runs/$NAME, training/$NAME) and SETS adds --set
+# overrides to a new run, for a fork of a recipe: NAME=backbone-finetune-lite0-resnet
+# SETS="features=lite0+resnet" RECIPE=backbone-finetune bash training/run.sh (issue 51's follow-up).
 # AMP (off | bf16 | auto) sets the precision a resumed run continues in; by default it keeps the
 # one its checkpoint recorded (photo-finetune began in fp32: its state before step 270 records none,
 # so pass AMP=off; in bf16 on an AVX512-BF16 CPU it diverged, see docs/amp.md).
@@ -16,8 +19,9 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 RECIPE=${RECIPE:-default-model}
-RUN=runs/$RECIPE
-STATE=training/$RECIPE
+NAME=${NAME:-$RECIPE}
+RUN=runs/$NAME
+STATE=training/$NAME
 SEGMENT=${SEGMENT:-500}
 UNTIL=${UNTIL:-0}
 mkdir -p "$RUN" "$STATE"
@@ -26,6 +30,7 @@ if [ "$RECIPE" = photo-finetune ] || [ "$RECIPE" = backbone-finetune ] || [ "$RE
     [ -d runs/photos ] || bash training/install_photos.sh runs/photos
     NEW+=(--set photo_dir=runs/photos)
 fi
+for kv in ${SETS:-}; do NEW+=(--set "$kv"); done
 
 step_of() {  # the step stored in a checkpoint, 0 if there is none
     [ -f "$1" ] || { echo 0; return; }
