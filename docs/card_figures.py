@@ -1,6 +1,6 @@
-"""Every figure the docs quote about the shipped model, generated from its card
-(``stereorisk/models/default.json``), so that no page can describe another model than the one that
-ships (issue 51, point 6).
+"""Every figure the docs quote about a shipped model, generated from its card
+(``stereorisk/models/<name>.json``: ``default.json``, and ``fast.json`` once the fast model ships),
+so that no page can describe another model than the one that ships (issue 51, point 6).
 
 Each page marks the text this script owns with ``<!-- card:NAME -->`` ... ``<!-- /card -->`` (on
 one line or around a block); everything between the markers is replaced by the region's text made
@@ -8,6 +8,9 @@ from the card. Usage, from the repository root, after a new card::
 
     python docs/card_figures.py            # rewrite the regions of README.md and docs/*.md
     python docs/card_figures.py --check    # exit 1 naming each region that differs (tests/test_docs_card.py)
+
+:data:`PAGES` says which card each page quotes; a card that is not shipped has no pages (a page
+that quotes a missing card is an error).
 """
 
 from __future__ import annotations
@@ -19,11 +22,16 @@ import sys
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
-CARD = ROOT / "stereorisk" / "models" / "default.json"
+MODELS = ROOT / "stereorisk" / "models"
 sys.path.insert(0, str(ROOT / "training"))
 from model_card import metrics_table  # noqa: E402 - the card's own table layout, from training/
 
 REGION = re.compile(r"<!-- card:(?P<name>[a-z0-9-]+) -->(?P<body>.*?)<!-- /card -->", re.S)
+
+
+def _file(card: dict) -> str:
+    """The card's own file name (``default.json``), from the export it describes."""
+    return Path(card["files"]["onnx"]).with_suffix(".json").name
 
 
 def _pct(v: float) -> str:
@@ -156,7 +164,7 @@ def model_card_risk(card: dict) -> str:
     kept = held["max_risk"]
     ts = sorted(kept, key=float)
     photos = f" and {fit['photo_pairs']} photo pairs" if fit.get("photo_pairs") else ""
-    lines = [f"**Its risk map** (`default.json`, `risk`): fitted on {fit['scenes']} held-out synthetic scenes{photos} "
+    lines = [f"**Its risk map** (`{_file(card)}`, `risk`): fitted on {fit['scenes']} held-out synthetic scenes{photos} "
              f"(seed {fit['seed']}, none of training, selection or this card's), where the raw mean risk was "
              f"{fit['mean_risk_raw_px']:.2f} px against a mean error of {fit['mean_error_px']:.2f} px. The export carries "
              f"the strictly increasing map from raw risk to the mean absolute error there ({table['knots']} knots, "
@@ -183,7 +191,7 @@ def model_card_interval(card: dict) -> str:
     raw, lo, hi = fit["raw"], *fit["interval_scale"]
     a = held["all"]
     bands = a.get("bands", {})
-    text = (f"**Its {100 * iv['level']:g} % interval** (outputs `lower`/`upper`, `default.json` `interval`): the raw density's "
+    text = (f"**Its {100 * iv['level']:g} % interval** (outputs `lower`/`upper`, `{_file(card)}` `interval`): the raw density's "
             f"quantiles covered {raw['coverage']:.1f} % of the calibration scenes' ground truth ({raw['below']:.1f} % below, "
             f"{raw['above']:.1f} % above), so the split-conformal fit scales the lower tail x{lo:.2f} and the upper one "
             f"x{hi:.2f}. On this card's {held['scenes']} scenes the calibrated interval covers **{a['coverage']:.1f} %** of "
@@ -201,15 +209,36 @@ def model_card_interval(card: dict) -> str:
     return text + "."
 
 
-REGIONS = {
-    "README.md": {"readme-accuracy": readme_accuracy},
-    "docs/library.md": {"library-threshold": library_threshold},
-    "docs/infer.md": {"infer-levels": infer_levels},
-    "docs/evaluation.md": {"evaluation-levels": evaluation_levels},
-    "docs/model-card.md": {"model-card-synthetic": model_card_synthetic, "model-card-photopairs": model_card_photopairs,
-                           "model-card-real": model_card_real, "model-card-risk": model_card_risk,
-                           "model-card-interval": model_card_interval},
+MODEL_CARD = {"model-card-synthetic": model_card_synthetic, "model-card-photopairs": model_card_photopairs,
+              "model-card-real": model_card_real, "model-card-risk": model_card_risk,
+              "model-card-interval": model_card_interval}  # a model's page: the same regions for every card
+
+# card name (stereorisk/models/<name>.json) -> {page: {region: maker}}
+PAGES: dict[str, dict[str, dict]] = {
+    "default": {"README.md": {"readme-accuracy": readme_accuracy},
+                "docs/library.md": {"library-threshold": library_threshold},
+                "docs/infer.md": {"infer-levels": infer_levels},
+                "docs/evaluation.md": {"evaluation-levels": evaluation_levels},
+                "docs/model-card.md": MODEL_CARD},
+    "fast": {"docs/model-card-fast.md": MODEL_CARD},  # issue 56: written when fast.json ships
 }
+REGIONS = PAGES["default"]  # the default card's pages
+
+
+def shipped_pages(models: Path = MODELS) -> list[tuple[str, dict, dict]]:
+    """``(page, makers, card)`` for every page of every shipped card; a ``SystemExit`` naming a page
+    that quotes a card ``models`` lacks."""
+    out = []
+    for name, pages in PAGES.items():
+        path = models / f"{name}.json"
+        if not path.is_file():
+            quoting = [rel for rel in pages if (ROOT / rel).is_file() and REGION.search((ROOT / rel).read_text())]
+            if quoting:
+                raise SystemExit(f"{', '.join(quoting)} quote {path.name}, which is not in {models}")
+            continue
+        card = json.loads(path.read_text())
+        out += [(rel, makers, card) for rel, makers in pages.items()]
+    return out
 
 
 def render(text: str, makers: dict, card: dict, path: str) -> tuple[str, list[str]]:
@@ -238,11 +267,10 @@ def render(text: str, makers: dict, card: dict, path: str) -> tuple[str, list[st
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--check", action="store_true", help="change nothing; exit 1 when a region differs from the card")
-    ap.add_argument("--card", type=Path, default=CARD)
+    ap.add_argument("--models", type=Path, default=MODELS, help="the folder of the cards (stereorisk/models)")
     args = ap.parse_args(argv)
-    card = json.loads(args.card.read_text())
     stale = []
-    for rel, makers in REGIONS.items():
+    for rel, makers, card in shipped_pages(args.models):
         path = ROOT / rel
         text = path.read_text()
         out, changed = render(text, makers, card, rel)

@@ -11,6 +11,8 @@ import json
 import re
 from pathlib import Path
 
+import pytest
+
 from typer.testing import CliRunner
 
 from stereorisk.cli.app import app
@@ -31,11 +33,31 @@ def _card() -> dict:
 
 def test_every_card_region_of_the_docs_matches_the_card() -> None:
     figures = _figures()
-    card = _card()
-    for rel, makers in figures.REGIONS.items():
+    pages = figures.shipped_pages()
+    assert {rel for rel, _, _ in pages} >= set(figures.PAGES["default"])
+    for rel, makers, card in pages:
         text = (ROOT / rel).read_text()
         _, changed = figures.render(text, makers, card, rel)
         assert not changed, f"{rel}: {changed} differ from the card; run python docs/card_figures.py"
+
+
+def test_a_second_models_page_quotes_its_own_card(tmp_path: Path) -> None:
+    """The fast model's page (issue 56) is made by the same makers from its own card: its file name
+    and figures are that card's, and a page that quotes a card that does not ship is an error."""
+    figures = _figures()
+    fast = copy.deepcopy(_card())
+    fast["files"]["onnx"] = "fast.onnx"
+    fast["eval"]["rows"]["risk"]["metrics"]["all"]["EPE"] = 7.77
+    page = "\n\n".join(f"<!-- card:{name} -->\nold\n<!-- /card -->" for name in figures.MODEL_CARD)
+    out, changed = figures.render(page, figures.PAGES["fast"]["docs/model-card-fast.md"], fast, "fast page")
+    assert sorted(changed) == sorted(figures.MODEL_CARD)
+    assert "`fast.json`, `risk`" in out and "`default.json`" not in out
+    assert "| 7.77 |" in out  # the synthetic table's EPE All is the fast card's
+    (tmp_path / "default.json").write_text(json.dumps(_card()))
+    assert [rel for rel, _, _ in figures.shipped_pages(tmp_path)] == list(figures.PAGES["default"])
+    if (ROOT / "docs" / "model-card-fast.md").is_file():  # once fast ships, its page needs its card
+        with pytest.raises(SystemExit, match="fast.json"):
+            figures.shipped_pages(tmp_path)
 
 
 def test_a_figure_that_differs_from_the_card_is_found() -> None:
