@@ -49,7 +49,8 @@ def models() -> None:
         net = network_from_config(cfg)
         n = sum(p.numel() for p in net.parameters())
         if name in ARCH_PRESETS:  # the 2-D network: one 1/4-resolution volume, the hypotheses as channels
-            hyp, fine, glasses = f"{net.planes} (1/4 res., 2-D)", "-", "- (2-D U-Net)"
+            hyp, fine = f"{net.planes} (1/4 res., 2-D)", "-"
+            glasses = f"- (2-D U-Net, {cfg.cost_filter}-block cost filter)" if cfg.cost_filter else "- (2-D U-Net)"
         else:
             hyp, fine, glasses = str(cfg.coarse_hypotheses), str(cfg.fine_hypotheses), f"{cfg.coarse_hourglasses}+{cfg.fine_hourglasses}"
         table.add_row(name, f"{n:,}", f"{cfg.max_disp:g}", hyp, fine, glasses)

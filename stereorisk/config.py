@@ -179,7 +179,9 @@ class ArchConfig(_Stored):
     results; ``risk`` minimises the continuous L1 risk instead (the paper's test-time swap).
     ``max_disp`` (full-resolution px): the official 192; the networks' 1/4-resolution volumes have
     ``max_disp / 4`` planes, which the hourglasses (GwcNet) and ACVNet's 4x4x4 attention windows
-    at 1/16 resolution divide by 4 and 16.
+    at 1/16 resolution divide by 4 and 16. ``cost_filter`` (the ``fast`` network only, which has
+    no official definition): blocks of its disparity-shared cost filter
+    (:class:`~stereorisk.nn.fast.CostFilter`); 0, the first design, has none.
     """
 
     arch: str = "gwcnet-g"
@@ -191,6 +193,7 @@ class ArchConfig(_Stored):
     iters: int | None = None
     solver: str = "bisect"
     beta: float = 1.0
+    cost_filter: int = 0
 
     def __post_init__(self) -> None:
         def bad(name: str, what: str) -> StereoRiskError:
@@ -198,6 +201,9 @@ class ArchConfig(_Stored):
 
         if self.arch not in NETWORK_ARCHS:
             raise bad("arch", " or ".join(NETWORK_ARCHS))
+        if not isinstance(self.cost_filter, int) or isinstance(self.cost_filter, bool) or \
+                not 0 <= self.cost_filter <= 8 or (self.cost_filter and self.arch != "fast"):
+            raise bad("cost_filter", "0 to 8 blocks, and 0 for every network but fast")
         multiple = 64 if self.arch == "acvnet" else 16
         if not isinstance(self.max_disp, (int, float)) or isinstance(self.max_disp, bool) or \
                 not math.isfinite(self.max_disp) or self.max_disp != int(self.max_disp) or \
@@ -254,8 +260,11 @@ PRESETS: dict[str, ModelConfig] = {
 
 
 # Presets of the other networks a recipe can train: ``fast`` (issue 56, stereorisk.nn.fast), the
-# 2-D network designed for CPU cost, with the L1-risk head and the cascade's 0-192 px range.
-ARCH_PRESETS: dict[str, ArchConfig] = {"fast": ArchConfig(arch="fast", head="risk")}
+# 2-D network designed for CPU cost, with the L1-risk head and the cascade's 0-192 px range;
+# ``fast-filter``, the same with a cost filter shared along the disparity axis before its 2-D
+# aggregation (the second design, compared with the first in training/README.md).
+ARCH_PRESETS: dict[str, ArchConfig] = {"fast": ArchConfig(arch="fast", head="risk"),
+                                       "fast-filter": ArchConfig(arch="fast", head="risk", cost_filter=2)}
 
 
 def get_config(preset: str = "paper", **overrides: Any) -> "ModelConfig | ArchConfig":

@@ -76,15 +76,56 @@ def test_convex_upsampling_against_a_loop_over_pixels() -> None:
     torch.testing.assert_close(got, want, atol=1e-4, rtol=0)
 
 
-def test_flop_budget_on_the_exported_graph(tmp_path: Path) -> None:
+def test_the_cost_filter_is_the_same_at_every_disparity() -> None:
+    """The second design's filter (``fast-filter``) shares its weights along the disparity axis: a
+    volume shifted by k hypotheses gives the filtered cost shifted by k (checked away from the ends
+    of the axis, where the 3-tap convolution sees its zero padding), which a per-hypothesis 2-D
+    network cannot promise; and each block's depthwise kernel is one per channel."""
+    from stereorisk.nn.fast import CostFilter
+
+    torch.manual_seed(4)
+    f = CostFilter(2).eval()
+    for m in f.modules():  # non-trivial statistics, so that eval-mode batch norms do something
+        if isinstance(m, torch.nn.BatchNorm2d):
+            m.running_mean.uniform_(-0.5, 0.5), m.running_var.uniform_(0.5, 2.0)
+    v = torch.randn(1, 4, 24, 6, 7)
+    k, edge = 5, 2 * 2  # 2 blocks of 3 taps: 2 hypotheses of padding reach in from each end
+    with torch.no_grad():
+        a = f(v)
+        b = f(torch.roll(v, k, dims=2))
+    assert a.shape == (1, 24, 6, 7)
+    torch.testing.assert_close(b[:, k + edge:24 - edge], a[:, edge:24 - k - edge], atol=1e-5, rtol=0)
+    assert all(blk.spatial.shape == (4, 1, 3, 3) for blk in f.blocks)
+
+
+def test_a_first_design_config_still_builds_the_first_design() -> None:
+    """Checkpoints of the first fast run store no ``cost_filter``: they rebuild without the filter,
+    with the same tensors; the field is the fast network's only."""
+    from stereorisk.config import ArchConfig
+    from stereorisk.errors import StereoRiskError
+    from stereorisk.nn.networks import build_model, network_from_config
+
+    stored = {k: v for k, v in build_fast().cfg.to_dict().items() if k != "cost_filter"}
+    old = network_from_config(stored)
+    assert old.cost_filter is None and set(old.state_dict()) == set(build_fast().state_dict())
+    new = build_model("fast-filter")
+    assert {k.split(".")[0] for k in set(new.state_dict()) - set(old.state_dict())} == {"cost_filter"}
+    with pytest.raises(StereoRiskError, match="cost_filter"):
+        ArchConfig(arch="gwcnet-g", cost_filter=2)
+
+
+@pytest.mark.parametrize("preset", ["fast", "fast-filter"])
+def test_flop_budget_on_the_exported_graph(tmp_path: Path, preset: str) -> None:
     from stereorisk.export.benchmark import model_flops
     from stereorisk.export.pipeline import ExportOptions, export_model
+    from stereorisk.nn.networks import build_model
 
-    net = build_fast(iters=11).eval()
+    net = build_model(preset, iters=11).eval()
     opts = ExportOptions(formats=("onnx",), out=tmp_path / "fast", height=384, width=1248, dynamic=False, verify=False)
     stages = onnx_flops(export_model(net, opts, base=tmp_path / "fast").files[0])
     total = sum(stages.values()) / 1e9
     assert {"features", "context", "aggregation", "upsample"} <= set(stages)
+    assert ("cost_filter" in stages) == (preset == "fast-filter")
     assert total <= BUDGET_GFLOP, stages
     assert total == pytest.approx(model_flops(net, 384, 1248) / 1e9, rel=0.02)  # two counters, one graph
 

@@ -11,9 +11,17 @@ input's by RAFT's convex upsampling (:class:`ConvexUpsample`, as LightStereo and
 The risk and the interval come from the same density (:meth:`StereoNet.head_outputs`) and are
 upsampled with the same weights.
 
+With ``cost_filter`` blocks (the ``fast-filter`` preset), the volume is a group-wise correlation
+``[B, 4, D/4, H/4, W/4]`` first filtered by :class:`CostFilter`, whose weights are shared along the
+disparity axis, as a 3-D aggregation's are: the 2-D U-Net learns each hypothesis channel on its
+own, and the first design, trained from scratch, predicted nothing above ~125 px after 4,000 steps
+(``training/disparity_reach.py``), where the cascade reaches 170. The filtered volume is both the
+U-Net's input and a residual on its logits, so every hypothesis gets the same matching evidence.
+
 Stages (their names prefix the exported ONNX nodes: ``export.flops`` counts each):
-``features`` (shared by both views), ``volume`` (correlation, no weights), ``context``,
-``aggregation``, ``head``, ``upsample``. Inputs 0-255 RGB ``[B,3,H,W]``, H and W multiples of 32.
+``features`` (shared by both views), ``volume`` (correlation, no weights), ``cost_filter``,
+``context``, ``aggregation``, ``head``, ``upsample``. Inputs 0-255 RGB ``[B,3,H,W]``, H and W
+multiples of 32.
 """
 
 from __future__ import annotations
@@ -87,6 +95,51 @@ class Aggregation(nn.Module):
         return self.out(d1), d1
 
 
+class _FilterBlock(nn.Module):
+    """A separable 3-D block on a volume ``[B, C, D, h, w]`` held as ``[B, C, D, h*w]``: a depthwise 3x3
+    in the image plane (one kernel per channel, the same at every disparity), then a 3-tap
+    convolution along the disparity axis that mixes the channels; residual. Both are 2-D
+    convolutions on reshapes of the same memory: OpenVINO runs a Conv3d with 8 channels ~2x slower."""
+
+    def __init__(self, channels: int) -> None:
+        super().__init__()
+        self.spatial = nn.Parameter(torch.empty(channels, 1, 3, 3))
+        nn.init.kaiming_normal_(self.spatial, mode="fan_out", nonlinearity="relu")
+        self.spatial_bn = nn.BatchNorm2d(channels)
+        self.disparity = nn.Sequential(nn.Conv2d(channels, channels, (3, 1), padding=(1, 0), bias=False),
+                                       nn.BatchNorm2d(channels))
+
+    def forward(self, x: Tensor, h: int, w: int) -> Tensor:
+        b, c, d, _ = x.shape
+        kernel = self.spatial.repeat_interleave(d, 0)  # [C*D, 1, 3, 3]: channel c's kernel at every disparity
+        y = F.conv2d(x.reshape(b, c * d, h, w), kernel, padding=1, groups=c * d).reshape(b, c, d, h * w)
+        y = F.relu(self.spatial_bn(y))
+        return F.relu(x + self.disparity(y))
+
+
+class CostFilter(nn.Module):
+    """A group-wise correlation volume ``[B, groups, D, h, w]`` -> one cost per hypothesis ``[B, D, h, w]``,
+    through ``blocks`` separable 3-D blocks whose weights are the same at every disparity (so a
+    match learnt at one hypothesis is recognised at all): a 1x1x1 stem to ``channels``, the
+    blocks, a 1x1x1 projection (started ~100x smaller than He init, as the U-Net's logits)."""
+
+    def __init__(self, blocks: int, groups: int = 4, channels: int = 4) -> None:
+        super().__init__()
+        self.groups = groups
+        self.stem = nn.Sequential(nn.Conv2d(groups, channels, 1, bias=False), nn.BatchNorm2d(channels),
+                                  nn.ReLU(inplace=True))
+        self.blocks = nn.ModuleList(_FilterBlock(channels) for _ in range(blocks))
+        self.out = nn.Conv2d(channels, 1, 1)
+        self.out.weight.data.mul_(0.01)
+
+    def forward(self, volume: Tensor) -> Tensor:
+        b, g, d, h, w = volume.shape
+        x = self.stem(volume.reshape(b, g, d, h * w))
+        for block in self.blocks:
+            x = block(x, h, w)
+        return self.out(x).reshape(b, d, h, w)
+
+
 class ConvexUpsample(nn.Module):
     """RAFT's convex upsampling (Teed & Deng, ECCV 2020; LightStereo and RAFT-Stereo bring their
     disparity to full resolution so): each pixel of the ``factor``-times larger map is a convex
@@ -133,6 +186,7 @@ class FastStereo(StereoNet):
         super().__init__(cfg)
         self.planes = int(cfg.max_disp) // 4
         self.features = Features(feature_channels)
+        self.cost_filter = CostFilter(cfg.cost_filter) if cfg.cost_filter else None
         self.context = _conv_bn(feature_channels, self.context_channels, 1)
         self.aggregation = Aggregation(self.planes + self.context_channels, self.planes)
         self.upsample = ConvexUpsample(self.aggregation.out.in_channels, factor=4)
@@ -153,8 +207,13 @@ class FastStereo(StereoNet):
         b = left.shape[0]
         x = ((torch.cat((left, right), 0).float() - self.mean.float()) / self.std.float()).to(self.mean.dtype)
         f = self.features(x)
-        volume = gwc_volume(f[:b], f[b:], self.planes, 1)[:, 0]  # [B, D/4, h, w]: the hypotheses as channels
+        if self.cost_filter is None:
+            volume = gwc_volume(f[:b], f[b:], self.planes, 1)[:, 0]  # [B, D/4, h, w]: the hypotheses as channels
+        else:
+            volume = self.cost_filter(gwc_volume(f[:b], f[b:], self.planes, self.cost_filter.groups))
         logits, guide = self.aggregation(torch.cat((volume, self.context(f[:b])), 1))
+        if self.cost_filter is not None:
+            logits = logits + volume  # the disparity-shared evidence reaches every hypothesis's logit
         prob = self.probabilities(logits)
         disp = torch.arange(int(self.cfg.max_disp), device=left.device, dtype=torch.float32)
         y = disparity_head(prob, disp, self.cfg, uniform=True)  # full-resolution px, at 1/4 of the size
@@ -170,4 +229,4 @@ def build_fast(**head) -> FastStereo:
     return FastStereo(ArchConfig(arch="fast", **{"head": "risk", **head}))
 
 
-__all__ = ["Aggregation", "ConvexUpsample", "FastStereo", "Features", "InvertedResidual", "build_fast"]
+__all__ = ["Aggregation", "ConvexUpsample", "CostFilter", "FastStereo", "Features", "InvertedResidual", "build_fast"]
