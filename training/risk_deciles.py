@@ -1,0 +1,45 @@
+"""The calibrated risk against the error, per decile of risk (issue 51, point 5), on a held-out draw.
+
+For a model (default: the shipped one) on ``N`` synthetic scenes and ``N`` photo pairs of ``SEED``
+at 256x512, as ``tests/test_shipped_risk.py`` draws them: per decile of the calibrated risk (1 = the
+lowest), the ratio of its mean risk to its pixels' mean absolute error, per kind and pooled (1.00
+is a calibrated decile). Different seeds show how much a decile moves between draws. Usage::
+
+    python training/risk_deciles.py 4051 24 [MODEL]
+"""
+
+from __future__ import annotations
+
+import sys
+
+import numpy as np
+
+from stereorisk.evaluation.evaluate import open_dataset
+from stereorisk.runtime.predict import DEFAULT_MODEL, Predictor
+
+
+def ratios(err: np.ndarray, risk: np.ndarray) -> list[float]:
+    """Mean risk / mean error in each decile of ``risk`` (1-D arrays over the same pixels)."""
+    return [float(risk[q].mean() / err[q].mean()) for q in np.array_split(np.argsort(risk, kind="stable"), 10)]
+
+
+def main() -> None:
+    seed, n = int(sys.argv[1]), int(sys.argv[2])
+    predictor = Predictor.from_path(sys.argv[3] if len(sys.argv) > 3 else DEFAULT_MODEL, risk=True)
+    kinds = {}
+    for name in ("synthetic", "photopairs"):
+        errs, risks = [], []
+        for s in open_dataset(name, None, limit=n, seed=seed, size=(256, 512)):
+            gt = np.where(s["valid"] > 0, s["disp"], np.nan)
+            disp, risk = predictor.predict(s["left"], s["right"])
+            ok = np.isfinite(gt) & (gt > 0)
+            errs.append(np.abs(disp - gt)[ok]), risks.append(risk[ok])
+        kinds[name] = (np.concatenate(errs), np.concatenate(risks))
+    kinds["pooled"] = tuple(np.concatenate([kinds[k][i] for k in ("synthetic", "photopairs")]) for i in (0, 1))
+    for name, (err, risk) in kinds.items():
+        print(f"{name:10s} " + " ".join(f"{r:.2f}" for r in ratios(err, risk))
+              + f" | mean {risk.mean() / err.mean():.2f}")
+
+
+if __name__ == "__main__":
+    main()
