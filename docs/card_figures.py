@@ -222,7 +222,6 @@ PAGES: dict[str, dict[str, dict]] = {
                 "docs/model-card.md": MODEL_CARD},
     "fast": {"docs/model-card-fast.md": MODEL_CARD},  # issue 56: written when fast.json ships
 }
-REGIONS = PAGES["default"]  # the default card's pages
 
 
 def shipped_pages(models: Path = MODELS) -> list[tuple[str, dict, dict]]:

@@ -68,11 +68,11 @@ def test_a_figure_that_differs_from_the_card_is_found() -> None:
     assert f"{epe:.2f}" in text  # the README quotes the card's synthetic EPE
     other = copy.deepcopy(card)
     other["eval"]["rows"]["risk"]["metrics"]["all"]["EPE"] = epe + 0.5
-    _, changed = figures.render(text, figures.REGIONS["README.md"], other, "README.md")
+    _, changed = figures.render(text, figures.PAGES["default"]["README.md"], other, "README.md")
     assert changed == ["readme-accuracy"]
     # and a region edited by hand is stale against the card it was made from
     edited = re.sub(r"(<!-- card:readme-accuracy -->.*?)\d\.\d\d", r"\g<1>9.99", text, count=1, flags=re.S)
-    assert figures.render(edited, figures.REGIONS["README.md"], card, "README.md")[1] == ["readme-accuracy"]
+    assert figures.render(edited, figures.PAGES["default"]["README.md"], card, "README.md")[1] == ["readme-accuracy"]
 
 
 def test_help_texts_quote_the_shipped_models_range() -> None:

@@ -16,31 +16,24 @@ import json
 import os
 import sys
 
-import numpy as np
 import torch
 
 from stereorisk.evaluation.evaluate import open_dataset
+from stereorisk.evaluation.metrics import by_disparity_band
 from stereorisk.runtime.predict import Predictor
 
 SEED = 2029
-BANDS = ((0, 32), (32, 64), (64, 128), (128, 192))
 
 
 def reach(path: str, scenes: list[dict]) -> dict:
-    """The checkpoint's largest disparity per scene (px) and its EPE / bad-3 per ground-truth band."""
+    """The checkpoint's largest disparity per scene (px) and its EPE / bad-3 per ground-truth band
+    (:func:`~stereorisk.evaluation.metrics.by_disparity_band`, as `stereorisk eval` scores bands)."""
     predictor = Predictor.from_path(path)
-    tops, errs, gts = [], [], []
-    for s in scenes:
-        gt = np.where(s["valid"] > 0, s["disp"], np.nan)
-        disp, _ = predictor.predict(s["left"], s["right"])
-        tops.append(round(float(disp.max()), 1))
-        ok = np.isfinite(gt)
-        errs.append(np.abs(disp - gt)[ok]), gts.append(gt[ok])
-    err, gt = np.concatenate(errs), np.concatenate(gts)
-    bands = {f"{lo}-{hi}": {"share": round(100 * float(m.mean()), 1), "EPE": round(float(err[m].mean()), 2),
-                            "bad-3": round(100 * float((err[m] > 3).mean()), 1)}
-             for lo, hi in BANDS if (m := (gt >= lo) & (gt < hi)).any()}
-    return {"max_disparity": tops, "bands": bands}
+    samples = [{"pred": predictor.predict(s["left"], s["right"])[0], "gt": s["disp"], "mask": s["valid"] > 0}
+               for s in scenes]
+    bands = {name: {"share": round(b["share"], 1), "EPE": round(b["EPE"], 2), "bad-3": round(b["bad-3"], 1)}
+             for name, b in by_disparity_band(samples, thresholds=(3,)).items()}
+    return {"max_disparity": [round(float(s["pred"].max()), 1) for s in samples], "bands": bands}
 
 
 def main() -> None:

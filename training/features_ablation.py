@@ -67,27 +67,26 @@ def run(features: str, steps: int) -> Path:
     return last
 
 
-def score_states(paths: list[str], n: int) -> None:
-    """One JSON line per state: its scores on the rule's sets (``n`` of each kind, seed 2028)."""
+def score_states(rows: dict[str, str], n: int, key: str = "state") -> None:
+    """One JSON line per ``{label: state path}``: its scores on the rule's sets (``n`` of each kind,
+    seed 2028), the label under ``key``."""
     torch.set_num_threads(int(os.environ.get("THREADS", "2")))
     sets = held_out_sets(n, ABLATION_SEED)
-    for path in paths:
-        print(json.dumps({"state": path, "step": load_checkpoint(path)["step"], **score(path, sets)}), flush=True)
+    for label, path in rows.items():
+        extra = {"step": load_checkpoint(path)["step"]} if key == "state" else {}
+        print(json.dumps({key: label, **extra, **score(path, sets)}), flush=True)
 
 
 def main() -> None:
     if sys.argv[1] == "--score":
-        score_states(sys.argv[2:], int(os.environ.get("N", "30")))
+        score_states({path: path for path in sys.argv[2:]}, int(os.environ.get("N", "30")))
         return
     steps, n = int(sys.argv[1]), int(sys.argv[2])
     if not Path("runs/photos").is_dir():  # the recipe's photographs, as training/run.sh installs them on a new machine
         subprocess.run(["bash", "training/install_photos.sh", "runs/photos"], check=True)
     finals = {f: run(f, steps) for f in VARIANTS}
-    torch.set_num_threads(int(os.environ.get("THREADS", "2")))
-    sets = held_out_sets(n, ABLATION_SEED)
     rows = {"shipped (step 0)": "training/photo-finetune/last.pt", **{f: str(p) for f, p in finals.items()}}
-    for name, path in rows.items():
-        print(json.dumps({"variant": name, **score(path, sets)}), flush=True)
+    score_states(rows, n, key="variant")
 
 
 if __name__ == "__main__":
