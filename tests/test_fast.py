@@ -84,7 +84,7 @@ def test_the_cost_filter_is_the_same_at_every_disparity() -> None:
     from stereorisk.nn.fast import CostFilter
 
     torch.manual_seed(4)
-    f = CostFilter(2).eval()
+    f = CostFilter(2, hypotheses=24).eval()
     for m in f.modules():  # non-trivial statistics, so that eval-mode batch norms do something
         if isinstance(m, torch.nn.BatchNorm2d):
             m.running_mean.uniform_(-0.5, 0.5), m.running_var.uniform_(0.5, 2.0)
@@ -130,12 +130,16 @@ def test_flop_budget_on_the_exported_graph(tmp_path: Path, preset: str) -> None:
     assert total == pytest.approx(model_flops(net, 384, 1248) / 1e9, rel=0.02)  # two counters, one graph
 
 
-def test_an_export_with_risk_and_interval_passes_the_gate_and_runs(tmp_path: Path, monkeypatch) -> None:
+@pytest.mark.parametrize("preset", ["fast", "fast-filter"])
+def test_an_export_with_risk_and_interval_passes_the_gate_and_runs(tmp_path: Path, monkeypatch, preset: str) -> None:
+    """Either design may ship (training/README, "The second design"): both export with risk and
+    interval through the gate (onnxruntime and OpenVINO against PyTorch) and run in the runtime."""
     from stereorisk.export.pipeline import ExportOptions, export_model
+    from stereorisk.nn.networks import build_model
     from stereorisk.runtime.predict import Predictor
 
     torch.manual_seed(1)
-    net = build_fast(iters=11).eval()
+    net = build_model(preset, iters=11).eval()
     opts = ExportOptions(formats=("onnx",), out=tmp_path / "fast", height=64, width=128, dynamic=True, risk=True,
                          interval=0.9)
     result = export_model(net, opts, base=tmp_path / "fast")
@@ -146,7 +150,8 @@ def test_an_export_with_risk_and_interval_passes_the_gate_and_runs(tmp_path: Pat
     left = rng.integers(0, 256, (70, 130, 3), dtype=np.uint8)
     maps = predictor.predict_maps(left, np.roll(left, -3, axis=1))
     assert maps["disparity"].shape == (70, 130) and np.isfinite(maps["risk"]).all()
-    _the_shipped_name_opens_it(result.files[0], left, tmp_path, monkeypatch, maps["disparity"])
+    if preset == "fast":  # the name's plumbing is the same for either file
+        _the_shipped_name_opens_it(result.files[0], left, tmp_path, monkeypatch, maps["disparity"])
 
 
 def _the_shipped_name_opens_it(onnx: Path, left: np.ndarray, tmp_path: Path, monkeypatch, want: np.ndarray) -> None:

@@ -99,10 +99,13 @@ class _FilterBlock(nn.Module):
     """A separable 3-D block on a volume ``[B, C, D, h, w]`` held as ``[B, C, D, h*w]``: a depthwise 3x3
     in the image plane (one kernel per channel, the same at every disparity), then a 3-tap
     convolution along the disparity axis that mixes the channels; residual. Both are 2-D
-    convolutions on reshapes of the same memory: OpenVINO runs a Conv3d with 8 channels ~2x slower."""
+    convolutions on reshapes of the same memory: OpenVINO runs a Conv3d with 8 channels ~2x slower.
+    The number of hypotheses is fixed at construction: the depthwise kernel and its group count
+    must be constants of the graph, which a size read from the input is not in a dynamic export."""
 
-    def __init__(self, channels: int) -> None:
+    def __init__(self, channels: int, hypotheses: int) -> None:
         super().__init__()
+        self.hypotheses = hypotheses
         self.spatial = nn.Parameter(torch.empty(channels, 1, 3, 3))
         nn.init.kaiming_normal_(self.spatial, mode="fan_out", nonlinearity="relu")
         self.spatial_bn = nn.BatchNorm2d(channels)
@@ -110,7 +113,7 @@ class _FilterBlock(nn.Module):
                                        nn.BatchNorm2d(channels))
 
     def forward(self, x: Tensor, h: int, w: int) -> Tensor:
-        b, c, d, _ = x.shape
+        b, c, d = x.shape[0], self.spatial.shape[0], self.hypotheses
         kernel = self.spatial.repeat_interleave(d, 0)  # [C*D, 1, 3, 3]: channel c's kernel at every disparity
         y = F.conv2d(x.reshape(b, c * d, h, w), kernel, padding=1, groups=c * d).reshape(b, c, d, h * w)
         y = F.relu(self.spatial_bn(y))
@@ -123,12 +126,12 @@ class CostFilter(nn.Module):
     match learnt at one hypothesis is recognised at all): a 1x1x1 stem to ``channels``, the
     blocks, a 1x1x1 projection (started ~100x smaller than He init, as the U-Net's logits)."""
 
-    def __init__(self, blocks: int, groups: int = 4, channels: int = 4) -> None:
+    def __init__(self, blocks: int, hypotheses: int, groups: int = 4, channels: int = 4) -> None:
         super().__init__()
         self.groups = groups
         self.stem = nn.Sequential(nn.Conv2d(groups, channels, 1, bias=False), nn.BatchNorm2d(channels),
                                   nn.ReLU(inplace=True))
-        self.blocks = nn.ModuleList(_FilterBlock(channels) for _ in range(blocks))
+        self.blocks = nn.ModuleList(_FilterBlock(channels, hypotheses) for _ in range(blocks))
         self.out = nn.Conv2d(channels, 1, 1)
         self.out.weight.data.mul_(0.01)
 
@@ -186,7 +189,7 @@ class FastStereo(StereoNet):
         super().__init__(cfg)
         self.planes = int(cfg.max_disp) // 4
         self.features = Features(feature_channels)
-        self.cost_filter = CostFilter(cfg.cost_filter) if cfg.cost_filter else None
+        self.cost_filter = CostFilter(cfg.cost_filter, self.planes) if cfg.cost_filter else None
         self.context = _conv_bn(feature_channels, self.context_channels, 1)
         self.aggregation = Aggregation(self.planes + self.context_channels, self.planes)
         self.upsample = ConvexUpsample(self.aggregation.out.in_channels, factor=4)
