@@ -207,7 +207,7 @@ def _groups(convs: list[str]) -> dict[str, int]:
 
 @command()
 def benchmark(
-    presets: str = typer.Option("small,paper", "--presets", help="Comma-separated presets to measure: paper, small, tiny, fast (the CPU-cost network), or a published network (acvnet, gwcnet-g, gwcnet-gc)."),
+    presets: str = typer.Option("small,paper", "--presets", help="Comma-separated presets to measure: paper, small, tiny, fast and fast-filter (the CPU-cost networks), or a published network (acvnet, gwcnet-g, gwcnet-gc)."),
     sizes: str = typer.Option("kitti,sceneflow", "--sizes", help="kitti (384x1248), sceneflow (544x960), small (256x640) and/or vga (480x640, a robot camera's frame)."),
     repeats: int = typer.Option(3, "--repeats", min=1, help="Timed runs per variant (the paper preset uses a third, at least 1)."),
     checkpoint: Optional[Path] = typer.Option(None, "--checkpoint", "-c", help="Weights to measure: a .pt, or ARCH:PATH for official ACVNet/GwcNet weights (default: random weights of each preset)."),
@@ -219,7 +219,9 @@ def benchmark(
 ) -> None:
     """Latency (median over repeats), peak memory and achieved GFLOP/s of PyTorch eager, TorchScript,
     onnxruntime (CPU fp32 and INT8; CUDA fp32/fp16 when available) and OpenVINO (fp32, bf16 where the
-    CPU has it, INT8) on the same weights and inputs, with the CPU flags that decide those paths; then
+    CPU has it, INT8) on the same weights and inputs, with the CPU flags that decide those paths, and
+    each one's first frame as a new process meets it (session opened or model compiled, then one
+    frame; OpenVINO also with its compiled model read from the disk cache); then
     what the L1-risk head costs: the whole eager network with the expectation head, the 11-step
     bisection and the exact solver, and the heads alone on both stages' shapes (timed round-robin,
     so compare the ratios).
@@ -263,7 +265,8 @@ def benchmark(
     machine_line, *parts = md.split("\n\n")
     e2e, heads = (parts[0], parts[1:]) if report.rows else ("", parts)  # --heads-only has no end-to-end table
     table = Table(title="stereorisk benchmark (medians; ratios are to eager on the same preset and size)")
-    for col in ("preset", "size", "variant", "ms", "frames/s", "vs eager", "peak RSS MB", "GFLOP/s", "% matmul"):
+    for col in ("preset", "size", "variant", "ms", "frames/s", "first frame ms", "cached first ms", "vs eager",
+                "peak RSS MB", "GFLOP/s", "% matmul"):
         table.add_column(col, justify="left" if col in ("preset", "size", "variant") else "right")
     for line in e2e.splitlines()[2:]:
         table.add_row(*[c.strip() for c in line.strip("|").split("|")])

@@ -2,11 +2,20 @@
 
 The machine this runs on may be shared and noisy, so every number is a median over repeats and the
 variants of one preset and size are measured back to back in one run; compare them as ratios.
+
+Each runtime row also has its first frame (issue 56, point 4): a fresh session or runner opened and
+run once at that size, as a new ``infer`` process waits for its first map (onnxruntime's graph
+optimisation, OpenVINO's compile, TorchScript's first profiling run); for OpenVINO once more with
+the compiled model read from its on-disk cache (:mod:`stereorisk.runtime.ov_cache`), as a second
+``infer`` of the same model and size starts. The benchmark keeps that cache in its own temporary
+folder: the first open is cold whatever ran before, and the user's cache is never written.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
+import os
 import platform
 import statistics
 import tempfile
@@ -14,7 +23,7 @@ import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Callable
+from typing import Any, Callable, Iterator
 
 import numpy as np
 import torch
@@ -38,6 +47,8 @@ class Row:
     peak_rss_mb: float = float("nan")  # process peak during this variant, above the pre-run level
     gflops: float = float("nan")  # achieved, from the model's FLOP count
     note: str = ""
+    first_ms: float = float("nan")  # open a fresh session / runner and run one frame: nothing cached
+    cached_first_ms: float = float("nan")  # OpenVINO: the same, its compiled model read from the disk cache
 
 
 @dataclass
@@ -92,6 +103,42 @@ def _time(fn: Callable[[], object], repeats: int, warmup: int = 1) -> tuple[floa
             fn()
             times.append(time.perf_counter() - t0)
     return statistics.median(times), mem.peak
+
+
+# A runtime as a new process meets it: ``open()`` makes a fresh session or runner and returns
+# ``(run one frame on feeds, the OpenVINO runner or None)``.
+Opener = Callable[[], tuple[Callable[[dict], object], Any]]
+
+
+def _first_frames(open_: Opener, feeds: dict, reopen: bool) -> tuple[Callable[[dict], object], float, float, bool | None]:
+    """``(the runner's frame function, first-frame s, cached first-frame s or nan, cache hit or None)``:
+    ``open_`` timed with its first frame; with ``reopen`` (OpenVINO) a second fresh runner the same
+    way, which reads what the first compiled from the on-disk cache."""
+    t0 = time.perf_counter()
+    fn, runner = open_()
+    fn(feeds)
+    first = time.perf_counter() - t0
+    if not reopen:
+        return fn, first, float("nan"), None
+    t0 = time.perf_counter()
+    fn, runner = open_()
+    fn(feeds)
+    return fn, first, time.perf_counter() - t0, bool(runner.from_cache)
+
+
+@contextlib.contextmanager
+def _private_ov_cache(folder: Path) -> Iterator[None]:
+    """OpenVINO's compiled-model cache in ``folder`` (created 0700) while the benchmark runs."""
+    folder.mkdir(mode=0o700)
+    before = os.environ.get("STEREORISK_OPENVINO_CACHE")
+    os.environ["STEREORISK_OPENVINO_CACHE"] = str(folder)
+    try:
+        yield
+    finally:
+        if before is None:
+            os.environ.pop("STEREORISK_OPENVINO_CACHE", None)
+        else:
+            os.environ["STEREORISK_OPENVINO_CACHE"] = before
 
 
 def matmul_gflops(n: int = 2048, repeats: int = 5) -> float:
@@ -289,18 +336,18 @@ def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkp
         report.heads.extend(head_timing(preset, (h0, w0), max(reps, 5)))
         if heads_only:
             continue
-        with tempfile.TemporaryDirectory() as tmp:
-            sessions, runners, ts = _runtimes(model, preset, Path(tmp), h0, w0, int8=int8, cuda=cuda, fp16=fp16, progress=progress)
+        with tempfile.TemporaryDirectory() as tmp, _private_ov_cache(Path(tmp) / "openvino-cache"):
+            openers, ts = _runtimes(model, preset, Path(tmp), h0, w0, int8=int8, cuda=cuda, fp16=fp16, progress=progress)
             for k, size_name in enumerate(sizes):
-                _time_size(report, preset, size_name, k, model, ts, sessions, runners, reps, warm, progress)
+                _time_size(report, preset, size_name, k, model, ts, openers, reps, warm, progress)
     return report
 
 
 def _runtimes(model: torch.nn.Module, label: str, tmp: Path, h0: int, w0: int, *, int8: bool, cuda: bool, fp16: bool,
-              progress: Callable[[str], None]) -> tuple[dict, dict, Any]:
-    """The network exported into ``tmp`` and opened on every runtime measured: onnxruntime sessions
-    (CPU fp32, INT8; CUDA fp32 / fp16 where present), OpenVINO runners (fp32, bf16 where the CPU has
-    it, INT8) and the TorchScript module."""
+              progress: Callable[[str], None]) -> tuple[dict[str, Opener], Any]:
+    """The network exported into ``tmp``, an :data:`Opener` per runtime measured (onnxruntime: CPU
+    fp32, INT8; CUDA fp32 / fp16 where present; OpenVINO: fp32, bf16 where the CPU has it, INT8),
+    and the TorchScript module."""
     from stereorisk.runtime import DeviceError, openvino_available, openvino_model, ort_session
 
     from .pipeline import ExportOptions, export_model
@@ -309,38 +356,52 @@ def _runtimes(model: torch.nn.Module, label: str, tmp: Path, h0: int, w0: int, *
     t0 = time.perf_counter()
     onnx_path, ts_path = export_model(model, opts, base=tmp / "m").files
     progress(f"{label}: ONNX + TorchScript export {time.perf_counter() - t0:.0f} s")
-    sessions = {"onnxruntime cpu": ort_session(onnx_path, "cpu")[0]}
+    def ort(path: Path, device: str) -> Opener:
+        def open_():
+            session = ort_session(path, device)[0]
+            return (lambda feeds: session.run(["disparity"], feeds)), None
+        return open_
+
+    def ov(data: bytes, precision: str) -> Opener:  # as `--device openvino [--precision bf16]` runs it
+        def open_():
+            runner = openvino_model(data, precision)[0]
+            return (lambda feeds: runner(feeds["left"], feeds["right"], ("disparity",))), runner
+        return open_
+
+    openers = {"onnxruntime cpu": ort(onnx_path, "cpu")}
     int8_path = None
     if int8:
         from .quantize import quantize_int8
 
         int8_path = tmp / "m.int8.onnx"
         quantize_int8(onnx_path, int8_path, scenes=2)
-        sessions["onnxruntime cpu int8"] = ort_session(int8_path, "cpu")[0]
+        openers["onnxruntime cpu int8"] = ort(int8_path, "cpu")
     if cuda:
         try:
-            sessions["onnxruntime cuda fp32"] = ort_session(onnx_path, "cuda")[0]
+            ort_session(onnx_path, "cuda")  # whether the provider opens at all, before any timing
+            openers["onnxruntime cuda fp32"] = ort(onnx_path, "cuda")
             if fp16:
                 f16 = export_model(model, dataclasses.replace(opts, formats=("onnx",), fp16=True), base=tmp / "m").files[0]
-                sessions["onnxruntime cuda fp16"] = ort_session(f16, "cuda")[0]
+                openers["onnxruntime cuda fp16"] = ort(f16, "cuda")
         except Exception as exc:  # noqa: BLE001 - report and measure the rest
             progress(f"CUDA provider unavailable: {str(exc).splitlines()[0]}")
-    runners: dict[str, Callable] = {}
-    if openvino_available():  # the OpenVINO backend, as `--device openvino [--precision bf16]` runs it
+    if openvino_available():
         onnx_bytes = onnx_path.read_bytes()
-        runners["openvino cpu fp32"] = openvino_model(onnx_bytes, "fp32")[0]
+        openers["openvino cpu fp32"] = ov(onnx_bytes, "fp32")
         try:
-            runners["openvino cpu bf16"] = openvino_model(onnx_bytes, "bf16")[0]
-        except DeviceError as exc:  # a CPU without native bf16
+            openvino_model(onnx_bytes, "bf16")  # refused at once on a CPU without native bf16
+            openers["openvino cpu bf16"] = ov(onnx_bytes, "bf16")
+        except DeviceError as exc:
             progress(f"OpenVINO bf16 skipped: {exc}")
         if int8_path is not None:
-            runners["openvino cpu int8"] = openvino_model(int8_path.read_bytes(), "int8")[0]
-    return sessions, runners, torch.jit.load(str(ts_path))  # traced once; the trace is size-generic
+            openers["openvino cpu int8"] = ov(int8_path.read_bytes(), "int8")
+    return openers, torch.jit.load(str(ts_path))  # traced once; the trace is size-generic
 
 
-def _time_size(report: Report, preset: str, size_name: str, k: int, model: torch.nn.Module, ts: Any, sessions: dict,
-               runners: dict, reps: int, warm: int, progress: Callable[[str], None]) -> None:
-    """Every variant at one size on the same random pair (seed ``k``): rows appended to ``report``."""
+def _time_size(report: Report, preset: str, size_name: str, k: int, model: torch.nn.Module, ts: Any,
+               openers: dict[str, Opener], reps: int, warm: int, progress: Callable[[str], None]) -> None:
+    """Every variant at one size on the same random pair (seed ``k``): rows appended to ``report``.
+    The first frame is each variant's warm-up; ``warm`` more calls follow it untimed."""
     from stereorisk.runtime import cpu_supports_bf16
 
     h, w = SIZES[size_name]
@@ -350,22 +411,24 @@ def _time_size(report: Report, preset: str, size_name: str, k: int, model: torch
     flops = model_flops(model, h, w)
     report.flops[preset][size_name] = flops / 1e9
     feeds = {"left": left.numpy(), "right": right.numpy()}
-    variants: list[tuple[str, Callable[[], object]]] = [
-        ("eager", lambda: model(left, right)), ("torchscript", lambda: ts(left, right))]
-    variants += [(name, lambda s=sess: s.run(["disparity"], feeds)) for name, sess in sessions.items()]
-    variants += [(name, lambda r=run_ov: r(feeds["left"], feeds["right"], ("disparity",))) for name, run_ov in runners.items()]
-    if cpu_supports_bf16():  # `--precision bf16`: autocast, FP32_PARTS kept in fp32
-        def eager_bf16():
-            with torch.autocast("cpu", dtype=torch.bfloat16):
-                return model(left, right)
+    def eager_bf16(_feeds):  # `--precision bf16`: autocast, FP32_PARTS kept in fp32
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            return model(left, right)
 
-        variants.append(("eager bf16", eager_bf16))
-    for name, fn in variants:
-        with torch.no_grad():
-            sec, peak = _time(fn, reps, warmup=warm)
-        row = Row(preset, f"{size_name} {h}x{w}", name, 1000 * sec, reps, peak, flops / sec / 1e9)
+    built: dict[str, Opener] = {"eager": lambda: ((lambda _f: model(left, right)), None),
+                                "torchscript": lambda: ((lambda _f: ts(left, right)), None)}
+    if cpu_supports_bf16():
+        built["eager bf16"] = lambda: (eager_bf16, None)
+    for name, open_ in {**built, **openers}.items():
+        with torch.no_grad(), _PeakRSS() as mem:
+            fn, first, cached, hit = _first_frames(open_, feeds, reopen=name.startswith("openvino"))
+            sec, _ = _time(lambda: fn(feeds), reps, warmup=warm)
+        note = "" if hit is None else ("compiled model read from the disk cache" if hit else "disk cache not read")
+        row = Row(preset, f"{size_name} {h}x{w}", name, 1000 * sec, reps, mem.peak, flops / sec / 1e9, note,
+                  1000 * first, 1000 * cached)
         report.rows.append(row)
-        progress(f"{preset} {size_name} {name}: {row.median_ms:.0f} ms")
+        progress(f"{preset} {size_name} {name}: {row.median_ms:.0f} ms (first frame {row.first_ms:.0f} ms"
+                 + ("" if hit is None else f", from the disk cache {row.cached_first_ms:.0f} ms") + ")")
 
 
 def markdown(report: Report) -> str:
@@ -375,8 +438,9 @@ def markdown(report: Report) -> str:
     lines = [f"Machine: {m.get('cpu')}{ident}, {m.get('threads')} torch threads, torch {m.get('torch')}, "
              f"onnxruntime {m.get('onnxruntime', '-')}; fp32 matmul {report.matmul_gflops:.1f} GFLOP/s; "
              f"CPU flags: {' '.join(m.get('cpu_flags') or []) or '-'}.", "",
-             "| preset | size | variant | median ms | frames/s | vs eager | peak RSS MB | GFLOP/s | % of matmul |",
-             "|---|---|---|---:|---:|---:|---:|---:|---:|"]
+             "| preset | size | variant | median ms | frames/s | first frame ms | cached first ms | vs eager | "
+             "peak RSS MB | GFLOP/s | % of matmul |",
+             "|---|---|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
     if not report.rows:  # --heads-only: no end-to-end table (an empty one would render as a stray header)
         lines = lines[:1]
     eager = {(r.preset, r.size): r.median_ms for r in report.rows if r.variant == "eager"}
@@ -384,7 +448,8 @@ def markdown(report: Report) -> str:
         ratio = r.median_ms / eager[(r.preset, r.size)] if (r.preset, r.size) in eager else float("nan")
         frac = 100 * r.gflops / report.matmul_gflops if np.isfinite(r.gflops) else float("nan")
         lines.append(f"| {r.preset} | {r.size} | {r.variant} | {r.median_ms:.0f} | {1000.0 / r.median_ms:.2f} | "
-                     f"{ratio:.2f}x | {r.peak_rss_mb:.0f} | {r.gflops:.1f} | {frac:.0f} % |")
+                     f"{r.first_ms:.0f} | {r.cached_first_ms:.0f} | {ratio:.2f}x | {r.peak_rss_mb:.0f} | "
+                     f"{r.gflops:.1f} | {frac:.0f} % |")
     def head_rows(title: str, entries: list[dict], keys: tuple[str, ...], digits: int) -> list[str]:
         """One table of expectation / bisect-11 / exact times with their ratios to expectation."""
         out = ["", "| " + " | ".join(title.split(",")) + " | expectation ms | bisect-11 ms | ratio | exact ms | ratio |",

@@ -4,6 +4,8 @@ FLOP counting scales with the image area, and the head timings cover the three s
 from __future__ import annotations
 
 import json
+import math
+import os
 import re
 from pathlib import Path
 
@@ -23,14 +25,26 @@ def test_flops_scale_with_pixels_and_match_a_hand_count_of_one_conv() -> None:
     assert model_flops(model, 128, 256) > 2 * 2 * 27 * 8 * 128 * 256
 
 
-def test_benchmark_command_writes_json_and_markdown(tmp_path: Path) -> None:
+def test_benchmark_command_writes_json_and_markdown(tmp_path: Path, monkeypatch) -> None:
     js, md = tmp_path / "b.json", tmp_path / "b.md"
+    user_cache = tmp_path / "user-cache"  # the user's OpenVINO cache: the benchmark keeps its own
+    monkeypatch.setenv("STEREORISK_OPENVINO_CACHE", str(user_cache))
     r = CliRunner().invoke(app, ["benchmark", "--presets", "tiny", "--sizes", "small", "--repeats", "1",
                                  "--device", "cpu", "--json", str(js), "--markdown", str(md)])
     assert r.exit_code == 0, (r.output, r.exception)
     data = json.loads(js.read_text())
     variants = {row["variant"] for row in data["rows"]}
     assert {"eager", "torchscript", "onnxruntime cpu", "onnxruntime cpu int8"} <= variants  # INT8 rows by default
+    # issue 56, point 4: every row's first frame (a fresh session / runner and one frame); OpenVINO's
+    # second fresh runner reads the compiled model its first one wrote, in the benchmark's own cache
+    assert all(math.isfinite(row["first_ms"]) and row["first_ms"] > 0 for row in data["rows"])
+    ov = [row for row in data["rows"] if row["variant"].startswith("openvino")]
+    assert ov and all(row["note"] == "compiled model read from the disk cache" and row["cached_first_ms"] > 0 for row in ov)
+    assert all(math.isnan(row["cached_first_ms"]) for row in data["rows"] if row not in ov)
+    assert not user_cache.exists() and os.environ["STEREORISK_OPENVINO_CACHE"] == str(user_cache)
+    fp32 = next(row for row in ov if row["variant"] == "openvino cpu fp32")
+    assert (f"| tiny | small 256x640 | openvino cpu fp32 | {fp32['median_ms']:.0f} | {1000 / fp32['median_ms']:.2f} | "
+            f"{fp32['first_ms']:.0f} | {fp32['cached_first_ms']:.0f} |") in md.read_text()
     flags = data["machine"]["cpu_flags"]  # which CPU paths exist, as /proc/cpuinfo says
     with open("/proc/cpuinfo") as f:
         listed = next((set(ln.split(":", 1)[1].split()) for ln in f if ln.startswith("flags")), set())
