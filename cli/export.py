@@ -273,8 +273,8 @@ def benchmark(
     console.print(machine_line)
     if report.rows:
         console.print(table)
-    for part in heads:
-        console.print(part)
+    for line in "\n\n".join(heads).splitlines():  # line by line: the console escapes a newline inside a string
+        console.print(line)
     if json_out is not None:
         with atomic_path(json_out) as tmp:
             tmp.write_text(json.dumps(report.to_dict(), indent=2))

@@ -69,6 +69,7 @@ def test_benchmark_command_writes_json_and_markdown(tmp_path: Path, monkeypatch)
     assert "| tiny | small 256x640 | onnxruntime cpu |" in text
     ratio = swap["bisect11_ms"] / swap["expectation_ms"]
     assert f"| tiny | small 256x640 | {swap['expectation_ms']:.0f} | {swap['bisect11_ms']:.0f} | {ratio:.3f}x |" in text
+    assert f"| tiny | small 256x640 | {swap['expectation_ms']:.0f} |" in r.output and "\\n" not in r.output  # lines, not escapes
     bad = CliRunner().invoke(app, ["benchmark", "--presets", "huge"])
     assert bad.exit_code == 2
 
