@@ -76,26 +76,53 @@ def test_convex_upsampling_against_a_loop_over_pixels() -> None:
     torch.testing.assert_close(got, want, atol=1e-4, rtol=0)
 
 
+def test_the_hypotheses_are_interpolated_linearly_along_the_disparity_axis() -> None:
+    """The network's 4-px hypotheses reach the 1-px grid by a fixed 1x1 convolution (one matrix per
+    pixel, for the runtimes' sake): the same as torch's trilinear interpolation along that axis
+    alone (half-pixel centres, ends clamped), then a softmax; the constant is not in checkpoints."""
+    import torch.nn.functional as F
+
+    from stereorisk.nn.networks import build_model
+
+    net = build_model("fast").eval()
+    logits = torch.randn(2, 48, 5, 7) * 3
+    want = F.softmax(F.interpolate(logits.unsqueeze(1), scale_factor=(4.0, 1.0, 1.0), mode="trilinear",
+                                   align_corners=False)[:, 0], dim=1)
+    torch.testing.assert_close(net.probabilities(logits), want, atol=1e-6, rtol=1e-5)
+    assert "to_pixels" not in net.state_dict()
+
+
 def test_the_cost_filter_is_the_same_at_every_disparity() -> None:
     """The second design's filter (``fast-filter``) shares its weights along the disparity axis: a
     volume shifted by k hypotheses gives the filtered cost shifted by k (checked away from the ends
     of the axis, where the 3-tap convolution sees its zero padding), which a per-hypothesis 2-D
-    network cannot promise; and each block's depthwise kernel is one per channel."""
+    network cannot promise; and each block's depthwise kernel is one per channel. Its correlation
+    runs fused with the stem (one 1x1 convolution per plane): equal to GwcNet's group-wise
+    correlation (``gwc_volume``) followed by the stem, as written."""
     from stereorisk.nn.fast import CostFilter
+    from stereorisk.nn.gwcnet import gwc_volume
 
     torch.manual_seed(4)
-    f = CostFilter(2, hypotheses=24).eval()
+    f = CostFilter(2, hypotheses=24, features=16).eval()
     for m in f.modules():  # non-trivial statistics, so that eval-mode batch norms do something
         if isinstance(m, torch.nn.BatchNorm2d):
             m.running_mean.uniform_(-0.5, 0.5), m.running_var.uniform_(0.5, 2.0)
+
+    def from_volume(v: torch.Tensor) -> torch.Tensor:  # [1, 4, 24, 6, 7] -> [1, 24, 6, 7]
+        return f.filtered(f.stem(v.reshape(1, 4, 24, 42)), 6, 7)
+
     v = torch.randn(1, 4, 24, 6, 7)
     k, edge = 5, 2 * 2  # 2 blocks of 3 taps: 2 hypotheses of padding reach in from each end
     with torch.no_grad():
-        a = f(v)
-        b = f(torch.roll(v, k, dims=2))
+        a = from_volume(v)
+        b = from_volume(torch.roll(v, k, dims=2))
+        left, right = torch.randn(2, 16, 6, 30), torch.randn(2, 16, 6, 30)
+        fused, written = f(left, right), f.filtered(f.stem(gwc_volume(left, right, 24, 4).reshape(2, 4, 24, 180)), 6, 30)
     assert a.shape == (1, 24, 6, 7)
     torch.testing.assert_close(b[:, k + edge:24 - edge], a[:, edge:24 - k - edge], atol=1e-5, rtol=0)
     assert all(blk.spatial.shape == (4, 1, 3, 3) for blk in f.blocks)
+    assert fused.shape == (2, 24, 6, 30)
+    torch.testing.assert_close(fused, written, atol=1e-5, rtol=1e-5)
 
 
 def test_a_first_design_config_still_builds_the_first_design() -> None:

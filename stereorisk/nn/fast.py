@@ -12,7 +12,8 @@ The risk and the interval come from the same density (:meth:`StereoNet.head_outp
 upsampled with the same weights.
 
 With ``cost_filter`` blocks (the ``fast-filter`` preset), the volume is a group-wise correlation
-``[B, 4, D/4, H/4, W/4]`` first filtered by :class:`CostFilter`, whose weights are shared along the
+``[B, 4, D/4, H/4, W/4]`` (computed inside ``cost_filter``, fused with its stem) first filtered by
+:class:`CostFilter`, whose weights are shared along the
 disparity axis, as a 3-D aggregation's are: the 2-D U-Net learns each hypothesis channel on its
 own, and the first design, trained from scratch, predicted nothing above ~125 px after 4,000 steps
 (``training/disparity_reach.py``), where the cascade reaches 170. The filtered volume is both the
@@ -31,7 +32,7 @@ import torch.nn.functional as F
 from torch import Tensor, nn
 
 from stereorisk.config import ArchConfig
-from stereorisk.nn.gwcnet import gwc_volume
+from stereorisk.nn.gwcnet import PlaneShifts, gwc_volume
 from stereorisk.nn.model import StereoNet
 from stereorisk.nn.risk import disparity_head
 
@@ -121,26 +122,40 @@ class _FilterBlock(nn.Module):
 
 
 class CostFilter(nn.Module):
-    """A group-wise correlation volume ``[B, groups, D, h, w]`` -> one cost per hypothesis ``[B, D, h, w]``,
-    through ``blocks`` separable 3-D blocks whose weights are the same at every disparity (so a
-    match learnt at one hypothesis is recognised at all): a 1x1x1 stem to ``channels``, the
-    blocks, a 1x1x1 projection (started ~100x smaller than He init, as the U-Net's logits)."""
+    """Left and right features -> one cost per hypothesis ``[B, D, h, w]``: their group-wise
+    correlation ``[B, groups, D, h, w]`` (GwcNet's), through ``blocks`` separable 3-D blocks whose
+    weights are the same at every disparity (so a match learnt at one hypothesis is recognised at
+    all): a 1x1x1 stem to ``channels``, the blocks, a 1x1x1 projection (started ~100x smaller than
+    He init, as the U-Net's logits)."""
 
-    def __init__(self, blocks: int, hypotheses: int, groups: int = 4, channels: int = 4) -> None:
+    def __init__(self, blocks: int, hypotheses: int, features: int = 32, groups: int = 4, channels: int = 4) -> None:
         super().__init__()
-        self.groups = groups
+        # sizes fixed here: a dynamic export cannot make a kernel's shape from the input's
+        self.groups, self.hypotheses, self.features = groups, hypotheses, features
         self.stem = nn.Sequential(nn.Conv2d(groups, channels, 1, bias=False), nn.BatchNorm2d(channels),
                                   nn.ReLU(inplace=True))
         self.blocks = nn.ModuleList(_FilterBlock(channels, hypotheses) for _ in range(blocks))
         self.out = nn.Conv2d(channels, 1, 1)
         self.out.weight.data.mul_(0.01)
 
-    def forward(self, volume: Tensor) -> Tensor:
-        b, g, d, h, w = volume.shape
-        x = self.stem(volume.reshape(b, g, d, h * w))
+    def forward(self, left: Tensor, right: Tensor) -> Tensor:
+        """``left``, ``right`` features ``[B, C, h, w]`` (1/4 resolution) -> ``[B, D, h, w]``."""
+        b, _, h, w = left.shape
+        d, k = self.hypotheses, self.features // self.groups
+        # The correlation's channel-group means and the stem's 1x1 convolution are both linear: one
+        # 1x1 convolution per plane does both (gwc_volume then the stem, to rounding). OpenVINO ran
+        # the means as ReduceMean on a reshape of each plane's product, reordered out of its blocked
+        # layout: 77 of 342 ms at 384x1248 (2-core AMD EPYC); a convolution reads that layout as it is.
+        weight = self.stem[0].weight.repeat_interleave(k, dim=1) / k  # [channels, C, 1, 1]
+        shifts = PlaneShifts(right, d)
+        x = torch.stack([F.conv2d(left * shifts.right(i), weight) for i in range(d)], dim=2)
+        return self.filtered(self.stem[2](self.stem[1](x.reshape(b, -1, d, h * w))), h, w)
+
+    def filtered(self, x: Tensor, h: int, w: int) -> Tensor:
+        """The blocks and the projection: the stem's output ``[B, channels, D, h*w]`` -> ``[B, D, h, w]``."""
         for block in self.blocks:
             x = block(x, h, w)
-        return self.out(x).reshape(b, d, h, w)
+        return self.out(x).reshape(x.shape[0], self.hypotheses, h, w)
 
 
 class ConvexUpsample(nn.Module):
@@ -189,7 +204,7 @@ class FastStereo(StereoNet):
         super().__init__(cfg)
         self.planes = int(cfg.max_disp) // 4
         self.features = Features(feature_channels)
-        self.cost_filter = CostFilter(cfg.cost_filter, self.planes) if cfg.cost_filter else None
+        self.cost_filter = CostFilter(cfg.cost_filter, self.planes, feature_channels) if cfg.cost_filter else None
         self.context = _conv_bn(feature_channels, self.context_channels, 1)
         self.aggregation = Aggregation(self.planes + self.context_channels, self.planes)
         self.upsample = ConvexUpsample(self.aggregation.out.in_channels, factor=4)
@@ -197,13 +212,19 @@ class FastStereo(StereoNet):
         # full-size logits the softmax saturates on one hypothesis within tens of steps (measured on
         # the cascade's first run, stereorisk.nn.model.StereoRisk._init_weights)
         self.aggregation.out.weight.data.mul_(0.01)
+        # Linear interpolation along the disparity axis (4-px hypotheses -> 1-px, half-pixel centres,
+        # clamped at the ends: trilinear with align_corners=False) is one fixed [max_disp, D/4] matrix
+        # per pixel: a 1x1 convolution. OpenVINO ran it as a 5-D Interpolate, 36-43 ms of 226-342 at
+        # 384x1248 (2-core AMD EPYC). Not persistent: checkpoints hold no copy of a constant.
+        eye = torch.eye(self.planes).view(self.planes, 1, self.planes, 1, 1)
+        spread = F.interpolate(eye, scale_factor=(4.0, 1.0, 1.0), mode="trilinear", align_corners=False)
+        self.register_buffer("to_pixels", spread.view(self.planes, -1).t().reshape(-1, self.planes, 1, 1).contiguous(),
+                             persistent=False)
 
     def probabilities(self, logits: Tensor) -> Tensor:
         """``[B, D/4, h, w]`` logits -> ``[B, max_disp, h, w]`` softmax over the 1-px hypotheses
         (linear in the disparity axis), in fp32 (as every head here)."""
-        up = F.interpolate(logits.float().unsqueeze(1), scale_factor=(4.0, 1.0, 1.0), mode="trilinear",
-                           align_corners=False)
-        return F.softmax(up[:, 0], dim=1)
+        return F.softmax(F.conv2d(logits.float(), self.to_pixels.float()), dim=1)
 
     def forward(self, left: Tensor, right: Tensor):
         self._check_inputs(left, right)
@@ -213,7 +234,7 @@ class FastStereo(StereoNet):
         if self.cost_filter is None:
             volume = gwc_volume(f[:b], f[b:], self.planes, 1)[:, 0]  # [B, D/4, h, w]: the hypotheses as channels
         else:
-            volume = self.cost_filter(gwc_volume(f[:b], f[b:], self.planes, self.cost_filter.groups))
+            volume = self.cost_filter(f[:b], f[b:])
         logits, guide = self.aggregation(torch.cat((volume, self.context(f[:b])), 1))
         if self.cost_filter is not None:
             logits = logits + volume  # the disparity-shared evidence reaches every hypothesis's logit

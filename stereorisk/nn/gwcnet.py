@@ -114,7 +114,7 @@ def classifier(c: int) -> nn.Sequential:
     return nn.Sequential(conv_bn(c, c, 3, 1, 1, is_3d=True), nn.ReLU(inplace=True), nn.Conv3d(c, 1, 3, padding=1, bias=False))
 
 
-class _Shifts:
+class PlaneShifts:
     """Right features shifted by ``d`` columns and left-column masks for every plane ``d``, without
     size-dependent branches (exports keep H and W symbolic, and ``d`` may exceed the width of a
     small input, where a plane is all zeros as in the official loops)."""
@@ -137,7 +137,7 @@ def gwc_volume(left: Tensor, right: Tensor, planes: int, groups: int) -> Tensor:
     """Group-wise correlation ``[B,G,planes,H,W]``: plane ``d`` is the channel-group mean of
     ``left * right shifted by d``, zero where ``x < d`` (1/4-resolution px)."""
     b, c, h, w = left.shape
-    shifts = _Shifts(right, planes)
+    shifts = PlaneShifts(right, planes)
     # one plane at a time: the product of all planes at once would hold 48x the features
     planes_ = [(left * shifts.right(d)).view(b, groups, c // groups, h, w).mean(dim=2) for d in range(planes)]
     return torch.stack(planes_, dim=2)
@@ -147,7 +147,7 @@ def concat_volume(left: Tensor, right: Tensor, planes: int, *, mask_left: bool) 
     """Concatenation volume ``[B,2C,planes,H,W]`` of left features and right features shifted by
     ``d`` (zero where ``x < d``). ``mask_left``: zero the left half there too (GwcNet); ACVNet keeps
     the left features everywhere."""
-    shifts = _Shifts(right, planes)
+    shifts = PlaneShifts(right, planes)
     lefts = [left * shifts.valid(d, left.dtype) if mask_left else left for d in range(planes)]
     rights = [shifts.right(d) for d in range(planes)]
     return torch.cat((torch.stack(lefts, dim=2), torch.stack(rights, dim=2)), dim=1)
