@@ -483,3 +483,32 @@ def test_photo_pairs_and_zero_shot_augmentation_train_and_validate_per_kind(tmp_
     assert r.init == "training/default-model/last.pt" and r.photo_share >= 0.5 and r.zero_shot_aug and r.preset == "small"
     first = Path(__file__).resolve().parents[1] / r.init  # the first campaign's final state, committed
     assert load_checkpoint(first)["recipe"]["preset"] == "small" and load_checkpoint(first)["step"] == 24_000
+
+
+def test_a_sigterm_to_the_process_group_interrupts_the_run_resumably(tmp_path: Path) -> None:
+    """A SIGTERM to the whole process group (a scheduler stopping a job, ``kill -- -PGID``) reaches
+    the data worker too: the run must end as terminated (143) with a resumable checkpoint at its
+    last step, not on the worker's death ("Connection reset by peer", or the loader's "worker killed
+    by signal") with the steps since the last checkpoint lost, which it did before the workers
+    ignored the signal."""
+    import signal
+
+    out = tmp_path / "run"
+    exe = Path(sys.executable).with_name("stereorisk")
+    cmd = [str(exe), "train", "--recipe", "synthetic", "--preset", "tiny", "--steps", "500", "--crop", "64x128",
+           "--batch-size", "1", "--workers", "1", "--out", str(out), "--set", "log_every=1", "--set", "val_samples=0",
+           "--set", "ckpt_every=1000"]
+    p = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True)
+    lines = []
+    assert p.stdout is not None
+    for line in p.stdout:  # until the trainer has made a few steps
+        lines.append(line)
+        if "step 3/" in line:
+            break
+    assert Path(f"/proc/{p.pid}/task/{p.pid}/children").read_text().split(), "no data worker running"
+    os.killpg(p.pid, signal.SIGTERM)
+    rest, _ = p.communicate(timeout=120)
+    output = "".join(lines) + rest
+    assert p.returncode == 143, output
+    assert "interrupted at step" in output and "error" not in output and "Traceback" not in output, output
+    assert 3 <= load_checkpoint(out / "last.pt")["step"] < 500
