@@ -16,8 +16,6 @@ import contextlib
 import dataclasses
 import itertools
 import math
-import signal
-import threading
 import time
 from pathlib import Path
 from typing import Any
@@ -41,6 +39,7 @@ from stereorisk.config import get_config
 from stereorisk.nn.model import with_features
 from stereorisk.nn.networks import network_from_config
 from stereorisk.train.recipes import RECIPES, Recipe, get_recipe
+from stereorisk.train.signals import ignore_stop_signals, signals_held
 from stereorisk.runtime import cpu_supports_bf16  # re-exported: the one bf16 capability check
 from stereorisk.train.validation import validate
 
@@ -331,13 +330,10 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
         raise TrainingDiverged(f"{exc}; stopped at step {step}, the last good checkpoint ({out / 'last.pt'}) is kept: "
                                "lower `lr` (or the gradient clip, `clip`) and start again") from None
     except KeyboardInterrupt:
-        with _signals_held() as held:
+        with signals_held():  # a second Ctrl-C / SIGTERM waits until the checkpoint is whole
             checkpoint(metrics, periodic=False)  # resumable from the last completed step
-            if ctx.main:
-                console.print(f"interrupted at step {step}; resume with: stereorisk train --resume {out / 'last.pt'}")
-        for signum in held:  # delivered now: the CLI's SIGTERM handler tells a termination from Ctrl-C
-            signal.raise_signal(signum)
-        raise KeyboardInterrupt from None
+            _say_interrupted(console, ctx.main, step, out)
+        raise
     finally:
         if writer is not None:
             writer.close()
@@ -346,33 +342,9 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
     return out / "last.pt"
 
 
-def _ignore_stop_signals(_worker_id: int) -> None:
-    """A data worker's start: SIGINT and SIGTERM are ignored. A signal to the whole process group
-    (Ctrl-C in a terminal, a scheduler's SIGTERM to a job, as Slurm sends at preemption, ``kill --
-    -PGID``) would otherwise end a worker before the trainer's own handler runs, and the run would
-    fail on the worker's death instead of writing its resumable checkpoint; the trainer stops its
-    workers itself (and they exit when it dies)."""
-    signal.signal(signal.SIGINT, signal.SIG_IGN)
-    signal.signal(signal.SIGTERM, signal.SIG_IGN)
-
-
-@contextlib.contextmanager
-def _signals_held():
-    """SIGINT and SIGTERM that arrive inside the block are collected (yielded list) instead of
-    interrupting it: the interrupt's checkpoint is written whole (in the main thread; elsewhere
-    signals are not ours to handle)."""
-    held: list[int] = []
-    if threading.current_thread() is not threading.main_thread():
-        yield held
-        return
-    before = {s: signal.getsignal(s) for s in (signal.SIGINT, signal.SIGTERM)}
-    for s in before:
-        signal.signal(s, lambda signum, _frame: held.append(signum))
-    try:
-        yield held
-    finally:
-        for s, handler in before.items():
-            signal.signal(s, signal.SIG_DFL if handler is None else handler)  # None: a handler not set from Python
+def _say_interrupted(console, main: bool, step: int, out: Path) -> None:
+    if main:
+        console.print(f"interrupted at step {step}; resume with: stereorisk train --resume {out / 'last.pt'}")
 
 
 def _step_batches(keyed, sampler, recipe: Recipe, micro: int, per_rank: int, per_epoch: int, step: int):
@@ -384,7 +356,7 @@ def _step_batches(keyed, sampler, recipe: Recipe, micro: int, per_rank: int, per
         sampler.start = within * per_rank
         batches = iter(DataLoader(keyed, batch_size=micro, sampler=sampler, drop_last=True,
                                   num_workers=recipe.workers, persistent_workers=False,
-                                  worker_init_fn=_ignore_stop_signals if recipe.workers else None))
+                                  worker_init_fn=ignore_stop_signals if recipe.workers else None))
         while True:
             group = list(itertools.islice(batches, recipe.grad_accum))
             if len(group) < recipe.grad_accum:
