@@ -114,16 +114,17 @@ def _first_frames(open_: Opener, feeds: dict, reopen: bool) -> tuple[Callable[[d
     """``(the runner's frame function, first-frame s, cached first-frame s or nan, cache hit or None)``:
     ``open_`` timed with its first frame; with ``reopen`` (OpenVINO) a second fresh runner the same
     way, which reads what the first compiled from the on-disk cache."""
-    t0 = time.perf_counter()
-    fn, runner = open_()
-    fn(feeds)
-    first = time.perf_counter() - t0
+    def timed_open() -> tuple[Callable[[dict], object], Any, float]:
+        t0 = time.perf_counter()
+        fn, runner = open_()
+        fn(feeds)
+        return fn, runner, time.perf_counter() - t0
+
+    fn, runner, first = timed_open()
     if not reopen:
         return fn, first, float("nan"), None
-    t0 = time.perf_counter()
-    fn, runner = open_()
-    fn(feeds)
-    return fn, first, time.perf_counter() - t0, bool(runner.from_cache)
+    fn, runner, cached = timed_open()
+    return fn, first, cached, bool(runner.from_cache)
 
 
 @contextlib.contextmanager
@@ -348,7 +349,7 @@ def _runtimes(model: torch.nn.Module, label: str, tmp: Path, h0: int, w0: int, *
     """The network exported into ``tmp``, an :data:`Opener` per runtime measured (onnxruntime: CPU
     fp32, INT8; CUDA fp32 / fp16 where present; OpenVINO: fp32, bf16 where the CPU has it, INT8),
     and the TorchScript module."""
-    from stereorisk.runtime import DeviceError, openvino_available, openvino_model, ort_session
+    from stereorisk.runtime import openvino_available, openvino_bf16_available, openvino_model, ort_session
 
     from .pipeline import ExportOptions, export_model
 
@@ -388,11 +389,10 @@ def _runtimes(model: torch.nn.Module, label: str, tmp: Path, h0: int, w0: int, *
     if openvino_available():
         onnx_bytes = onnx_path.read_bytes()
         openers["openvino cpu fp32"] = ov(onnx_bytes, "fp32")
-        try:
-            openvino_model(onnx_bytes, "bf16")  # refused at once on a CPU without native bf16
+        if openvino_bf16_available():
             openers["openvino cpu bf16"] = ov(onnx_bytes, "bf16")
-        except DeviceError as exc:
-            progress(f"OpenVINO bf16 skipped: {exc}")
+        else:
+            progress("OpenVINO bf16 skipped: this CPU has no native bf16 (AMX or AVX512-BF16)")
         if int8_path is not None:
             openers["openvino cpu int8"] = ov(int8_path.read_bytes(), "int8")
     return openers, torch.jit.load(str(ts_path))  # traced once; the trace is size-generic

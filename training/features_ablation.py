@@ -72,9 +72,8 @@ def score_states(rows: dict[str, str], n: int, key: str = "state") -> None:
     seed 2028), the label under ``key``."""
     torch.set_num_threads(int(os.environ.get("THREADS", "2")))
     sets = held_out_sets(n, ABLATION_SEED)
-    for label, path in rows.items():
-        extra = {"step": load_checkpoint(path)["step"]} if key == "state" else {}
-        print(json.dumps({key: label, **extra, **score(path, sets)}), flush=True)
+    for label, path in rows.items():  # score()'s row carries the checkpoint's step
+        print(json.dumps({key: label, **score(path, sets)}), flush=True)
 
 
 def main() -> None:
