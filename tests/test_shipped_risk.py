@@ -9,7 +9,10 @@ once it starts to pass, so the mark is removed with the fix): on the sample pair
 188.6 px, the top of the network's 0-188 px grid, where the distribution piles on its last
 hypothesis: sharp, so low risk, and 4 px short), and per decile of risk on held-out scenes the
 calibrated risk is 32-41 % above the error in deciles 3-5 (photo pairs and synthetic scenes relate
-risk to error differently; one table serves both)."""
+risk to error differently; one table serves both). The second is also a matter of sample size: a
+decile's mean error is dominated by a few per cent of confidently wrong pixels, clustered by scene,
+so on 6 + 6 scenes a scene bootstrap puts each decile's ratio anywhere in about 0.5-2.5x, and on
+24 + 24 in about +-35 % (``python training/risk_deciles.py 4051 24``, its last two rows)."""
 
 from __future__ import annotations
 
