@@ -358,7 +358,10 @@ def _step_batches(keyed, sampler, recipe: Recipe, micro: int, per_rank: int, per
                                   num_workers=recipe.workers, persistent_workers=False,
                                   worker_init_fn=ignore_stop_signals if recipe.workers else None))
         while True:
-            group = list(itertools.islice(batches, recipe.grad_accum))
+            # A stop signal mid-fetch would raise inside the worker's file-descriptor handover and
+            # reset it (the worker then prints a ConnectionResetError traceback): it waits for the batch.
+            with signals_held():
+                group = list(itertools.islice(batches, recipe.grad_accum))
             if len(group) < recipe.grad_accum:
                 break
             yield group
