@@ -21,9 +21,18 @@ from stereorisk.evaluation.evaluate import open_dataset
 from stereorisk.runtime.predict import DEFAULT_MODEL, Predictor
 
 
-def ratios(err: np.ndarray, risk: np.ndarray) -> list[float]:
-    """Mean risk / mean error in each decile of ``risk`` (1-D arrays over the same pixels)."""
-    return [float(risk[q].mean() / err[q].mean()) for q in np.array_split(np.argsort(risk, kind="stable"), 10)]
+def deciles(risk: np.ndarray) -> list[np.ndarray]:
+    """The pixel indices of each decile of ``risk`` (1-D), lowest first."""
+    return np.array_split(np.argsort(risk, kind="stable"), 10)
+
+
+def ratios(err: np.ndarray, risk: np.ndarray, parts: list[np.ndarray] | None = None,
+           weight: np.ndarray | None = None) -> list[float]:
+    """Mean risk / mean error in each decile of ``risk`` (1-D arrays over the same pixels; ``parts``:
+    :func:`deciles`, computed when not given), with per-pixel ``weight`` where given."""
+    parts = deciles(risk) if parts is None else parts
+    w = np.ones_like(err, dtype=np.float64) if weight is None else weight
+    return [float((risk[q] * w[q]).sum() / max((err[q] * w[q]).sum(), 1e-12)) for q in parts]
 
 
 def scene_bootstrap(err: np.ndarray, risk: np.ndarray, scene: np.ndarray, rounds: int = 400,
@@ -33,11 +42,11 @@ def scene_bootstrap(err: np.ndarray, risk: np.ndarray, scene: np.ndarray, rounds
     those of the whole draw."""
     rng = np.random.default_rng(seed)
     n = int(scene.max()) + 1
-    parts = np.array_split(np.argsort(risk, kind="stable"), 10)
+    parts = deciles(risk)
     out = np.empty((rounds, 10))
     for k in range(rounds):
-        w = np.bincount(rng.integers(0, n, n), minlength=n).astype(np.float64)
-        out[k] = [(risk[q] * w[scene[q]]).sum() / max((err[q] * w[scene[q]]).sum(), 1e-12) for q in parts]
+        drawn = np.bincount(rng.integers(0, n, n), minlength=n).astype(np.float64)  # each scene's count
+        out[k] = ratios(err, risk, parts, drawn[scene])
     return np.percentile(out, [5, 95], axis=0)
 
 
