@@ -95,7 +95,9 @@ def run_without_onnxruntime(tmp_path: Path, *args: str) -> subprocess.CompletedP
 
 
 def test_an_install_without_onnxruntime_says_which_extra_to_add(tmp_path: Path) -> None:
-    r = run_without_onnxruntime(tmp_path, "infer", *PAIR, "--out", str(tmp_path / "onnx"))
+    # --device cpu is onnxruntime's CPU provider; auto on an Intel CPU with OpenVINO installed runs
+    # the model there and needs no onnxruntime (the vendor rule, runtime/devices.py)
+    r = run_without_onnxruntime(tmp_path, "infer", *PAIR, "--device", "cpu", "--out", str(tmp_path / "onnx"))
     assert r.returncode == 1 and "Traceback" not in r.stderr, r.stderr[-2000:]
     lines = [ln for ln in (r.stdout + r.stderr).splitlines() if "onnxruntime" in ln]
     assert len(lines) == 1 and "pip install 'stereorisk[cpu]'" in lines[0], r.stdout + r.stderr
