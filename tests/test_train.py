@@ -20,6 +20,14 @@ TINY = dict(preset="tiny", crop=(64, 128), batch_size=2, workers=0, synthetic_ma
             colour_aug=True, occlusion_aug=False, val_samples=2, log_every=5, lr=2e-3, final_lr=2e-7)
 
 
+def _skip_unless_bf16_trains() -> None:
+    """bf16 training is refused where this CPU's bf16 backward fails the probe (train.precision)."""
+    from stereorisk.train.precision import bf16_backward_fault
+
+    if (fault := bf16_backward_fault()) is not None:
+        pytest.skip(f"bf16 training refused here: {fault}")
+
+
 def _recipe(**kw) -> Recipe:
     return get_recipe("synthetic", **{**TINY, **kw})
 
@@ -66,16 +74,25 @@ def test_resume_is_bit_exact(tmp_path: Path) -> None:
 
 def test_resume_keeps_the_recorded_precision_on_a_cpu_that_would_choose_another(tmp_path: Path, monkeypatch) -> None:
     import stereorisk.train.loop as training
+    import stereorisk.train.precision as precision
+    from stereorisk.errors import StereoRiskError
 
-    monkeypatch.setattr(training, "cpu_supports_bf16", lambda: False)  # begun on an AVX2-only CPU
+    fault = precision.bf16_backward_fault()  # this CPU's, measured before the monkeypatches below
+    monkeypatch.setattr(precision, "cpu_supports_bf16", lambda: False)  # begun on an AVX2-only CPU
     first = train(_recipe(steps=4, val_every=100, ckpt_every=100), tmp_path, stop_after=2)
     assert load_checkpoint(first)["precision"] == "fp32"
-    monkeypatch.setattr(training, "cpu_supports_bf16", lambda: True)  # continued where auto means bf16
+    monkeypatch.setattr(precision, "cpu_supports_bf16", lambda: True)  # continued where auto means bf16
+    monkeypatch.setattr(precision, "bf16_backward_fault", lambda: None)
     seen = []
     real = training.optimisation
     monkeypatch.setattr(training, "optimisation", lambda m, r, d: seen.append(real(m, r, d)[2]) or real(m, r, d))
     resumed = load_checkpoint(train(None, tmp_path, resume=first, stop_after=3))
     assert seen == [None] and resumed["precision"] == "fp32" and resumed["recipe"]["amp"] == "off"
+    monkeypatch.setattr(precision, "bf16_backward_fault", lambda: fault)
+    if fault is not None:  # a deliberate switch to bf16 is refused where bf16 gradients are wrong
+        with pytest.raises(StereoRiskError, match="amp=off"):
+            train(None, tmp_path, resume=tmp_path / "last.pt", amp="bf16")
+        return
     switched = load_checkpoint(train(None, tmp_path, resume=tmp_path / "last.pt", amp="bf16"))
     assert seen[-1] == torch.bfloat16 and switched["precision"] == "bf16" and switched["step"] == 4
 
@@ -182,19 +199,82 @@ def test_expectation_warmup_switches_head(tmp_path: Path) -> None:
 
 
 def test_autocast_dtype_rules() -> None:
+    from stereorisk.errors import StereoRiskError
     from stereorisk.train.loop import autocast_dtype, cpu_supports_bf16
+    from stereorisk.train.precision import bf16_backward_fault
 
     cpu = torch.device("cpu")
+    sound = bf16_backward_fault() is None
     assert autocast_dtype("off", cpu) is None
-    assert autocast_dtype("bf16", cpu) is torch.bfloat16
-    assert autocast_dtype("auto", cpu) is (torch.bfloat16 if cpu_supports_bf16() else None)
+    assert autocast_dtype("auto", cpu) is (torch.bfloat16 if cpu_supports_bf16() and sound else None)
+    if sound:
+        assert autocast_dtype("bf16", cpu) is torch.bfloat16
+    else:
+        with pytest.raises(StereoRiskError, match="amp=off"):
+            autocast_dtype("bf16", cpu)
     with pytest.raises(ValueError, match="CUDA"):
         autocast_dtype("fp16", cpu)
+
+
+def _conv3d_weight_grad_reference(x: torch.Tensor, upstream: torch.Tensor) -> torch.Tensor:
+    """dL/dw of a 3x3x3, padding-1 Conv3d by brute force in float64: for each of the 27 kernel
+    offsets, the sum over the volume of upstream gradient times the shifted input."""
+    xp = torch.nn.functional.pad(x.double(), (1, 1, 1, 1, 1, 1))
+    _, _, d, h, w = upstream.shape
+    grad = torch.zeros(upstream.shape[1], x.shape[1], 3, 3, 3, dtype=torch.float64)
+    for a in range(3):
+        for b in range(3):
+            for c in range(3):
+                grad[:, :, a, b, c] = torch.einsum("nozyx,nizyx->oi", upstream.double(), xp[:, :, a:a + d, b:b + h, c:c + w])
+    return grad
+
+
+def test_the_bf16_probe_finds_what_a_sweep_of_conv3d_gradients_finds() -> None:
+    """bf16_backward_fault() reports a fault exactly where the bf16 Conv3d weight gradient of some
+    small volume is wrong against a brute-force float64 sum (on the Zen 4 EPYC, depth-2 volumes: 1e18
+    or NaN; elsewhere none), at this process's thread count."""
+    from stereorisk.train.precision import bf16_backward_fault
+
+    g = torch.Generator().manual_seed(7)
+    wrong = []
+    for cin, cout, d, h, w in [(c, o, d, h, w) for c in (1, 4, 16) for o in (8, 16, 32) for d in (1, 2, 3)
+                               for h, w in ((2, 8), (4, 8), (8, 16))]:
+        x = torch.randn(1, cin, d, h, w, generator=g).bfloat16().float().requires_grad_(True)
+        weight = (torch.randn(cout, cin, 3, 3, 3, generator=g) * 0.1).requires_grad_(True)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            y = torch.nn.functional.conv3d(x, weight, padding=1)
+        upstream = torch.randn(y.shape, generator=g).bfloat16()
+        y.backward(upstream)
+        ref = _conv3d_weight_grad_reference(x.detach(), upstream.float())
+        err = float((weight.grad.double() - ref).abs().max() / ref.abs().max())
+        if not err < 0.05:  # bf16's 8-bit mantissa: a right gradient is within ~0.5 %
+            wrong.append((cin, cout, d, h, w, err))
+    assert (bf16_backward_fault() is not None) == bool(wrong), wrong[:5]
+
+
+def test_auto_trains_in_fp32_and_says_why_where_the_bf16_backward_is_wrong(tmp_path: Path, monkeypatch) -> None:
+    from typer.testing import CliRunner
+
+    import stereorisk.train.precision as precision
+    from stereorisk.cli.app import app
+
+    monkeypatch.setattr(precision, "cpu_supports_bf16", lambda: True)
+    monkeypatch.setattr(precision, "bf16_backward_fault", lambda: "this CPU's bf16 Conv3d weight gradient is wrong")
+    args = ["train", "--recipe", "synthetic", "--preset", "tiny", "--steps", "1", "--crop", "64x128", "--batch-size", "1",
+            "--workers", "0", "--set", "val_samples=1", "--set", "synthetic_max_disp=32", "--out"]
+    r = CliRunner().invoke(app, args + [str(tmp_path / "a")])
+    assert r.exit_code == 0, r.output
+    assert "training in fp32, not bf16: this CPU's bf16 Conv3d weight gradient is wrong" in " ".join(r.output.split())
+    assert load_checkpoint(tmp_path / "a/last.pt")["precision"] == "fp32"
+    r = CliRunner().invoke(app, args + [str(tmp_path / "b"), "--set", "amp=bf16"])
+    assert r.exit_code == 1 and "wrong; train in fp32 with `amp=off`" in str(r.exception)  # main() prints it
+    assert not (tmp_path / "b").exists()  # refused before any folder is made
 
 
 def test_bf16_training_runs_convolutions_in_bf16_and_the_head_in_fp32(tmp_path: Path, monkeypatch) -> None:
     """amp=bf16 on CPU really autocasts (issue 14: it used to be a silent no-op), with the risk layer,
     softmax and sampling positions in fp32 as on CUDA."""
+    _skip_unless_bf16_trains()
     import stereorisk.train.loop as train_mod
 
     seen: dict[str, set] = {"conv3d": set(), "prob": set(), "head": set(), "grid": set()}
@@ -231,6 +311,7 @@ def test_bf16_training_runs_convolutions_in_bf16_and_the_head_in_fp32(tmp_path: 
 
 
 def test_bf16_and_fp32_training_agree_within_noise(tmp_path: Path) -> None:
+    _skip_unless_bf16_trains()
     runs = {}
     for amp in ("off", "bf16"):
         torch.manual_seed(0)

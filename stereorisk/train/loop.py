@@ -41,6 +41,7 @@ from stereorisk.nn.networks import network_from_config
 from stereorisk.train.recipes import RECIPES, Recipe, get_recipe
 from stereorisk.train.signals import ignore_stop_signals, signals_held
 from stereorisk.runtime import cpu_supports_bf16  # re-exported: the one bf16 capability check
+from stereorisk.train.precision import autocast_dtype, precision_note
 from stereorisk.train.validation import validate
 
 __all__ = ["RECIPES", "Recipe", "autocast_dtype", "build_datasets", "cpu_supports_bf16", "get_recipe", "stereo_loss",
@@ -120,28 +121,6 @@ def build_datasets(recipe: Recipe, max_disp: float) -> tuple[Dataset, Dataset]:
 
 
 # --- the loop --------------------------------------------------------------------------------
-
-def autocast_dtype(amp: str, device: torch.device) -> torch.dtype | None:
-    """The autocast dtype for ``amp`` (auto | off | bf16 | fp16) on ``device``; None means fp32.
-
-    ``auto``: bf16 on a CUDA device that has it (else fp16), bf16 on a CPU with native bf16 (AMX /
-    AVX512-BF16: a 2-thread matmul 5x faster than fp32 on this project's CI machine), fp32 on other
-    CPUs (emulated bf16 is slower than fp32). Whatever the dtype, the network keeps sampling
-    positions, softmax and the risk head in fp32 (``model.FP32_PARTS``).
-    """
-    if amp == "off":
-        return None
-    if device.type == "cuda":
-        if amp == "auto":
-            return torch.bfloat16 if torch.cuda.is_bf16_supported() else torch.float16
-        return torch.bfloat16 if amp == "bf16" else torch.float16
-    if amp == "fp16":
-        # CPU fp16 autocast has no fast kernels and fp16 gradients would need a scaler: refuse.
-        raise StereoRiskError("amp=fp16 needs a CUDA device; on a CPU use `amp=bf16` or `amp=off`")
-    if amp == "auto":
-        return torch.bfloat16 if cpu_supports_bf16() else None
-    return torch.bfloat16  # bf16 asked for explicitly: honoured even where it is emulated
-
 
 def _schedule(opt: torch.optim.Optimizer, recipe: Recipe) -> torch.optim.lr_scheduler.OneCycleLR:
     div = 25.0  # OneCycle's start lr = peak / 25, then linear warm-up and linear decay to final_lr
@@ -251,7 +230,8 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
     ``amp``: on resume, the precision to continue in (auto | off | bf16 | fp16; it becomes the run's
     ``recipe.amp``). Without it a resumed run keeps the precision it recorded: ``auto`` resolves
     by CPU kind, and a run begun in fp32 on an AVX2-only CPU and continued in bf16 on one with
-    AVX512-BF16 diverged within 10 steps (issue 34's photo-finetune, training loss 5 -> 65 px).
+    AVX512-BF16 diverged within 10 steps (issue 34's photo-finetune, training loss 5 -> 65 px: that
+    CPU's bf16 Conv3d weight gradient is wrong, and bf16 is now refused there, :mod:`stereorisk.train.precision`).
     ``force``: start a new run in a folder that holds one (its ``last.pt`` is replaced); without it
     that is a ``StereoRiskError``. Non-finite loss or weights stop the run with :class:`TrainingDiverged`
     (the last good ``last.pt`` is kept).
@@ -260,11 +240,7 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
 
     console = console or Console()
     ctx = DistContext.from_env()
-    state = None
-    if resume is not None:
-        state, recipe = _resumed(resume, amp)
-    elif recipe is None:
-        raise StereoRiskError("train() needs a recipe unless it resumes a checkpoint")
+    state, recipe, note = _run_recipe(recipe, resume, amp, ctx.device)
     out = _run_folder(Path(out_dir), new_run=resume is None, force=force, main=ctx.main)
     torch.manual_seed(recipe.seed)
     model = _network(recipe, new_run=state is None).to(ctx.device).train()
@@ -273,6 +249,8 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
     if ctx.world > 1:
         net = torch.nn.parallel.DistributedDataParallel(model, device_ids=[ctx.device.index] if ctx.device.type == "cuda" else None)
     opt, sched, amp_dtype, scaler = optimisation(model, recipe, ctx.device)
+    if ctx.main and note:
+        console.print(note)
     precision = {None: "fp32", torch.bfloat16: "bf16", torch.float16: "fp16"}[amp_dtype]
     step = _restore(state, model, opt, sched, scaler) if state is not None else 0
     end = min(recipe.steps, stop_after) if stop_after else recipe.steps
@@ -393,6 +371,20 @@ def _progress_bar(console, main: bool):
     return Progress(TextColumn("[bold]train[/] step {task.completed}/{task.total}"), BarColumn(),
                     TextColumn("loss {task.fields[loss]:.3f}  EPE {task.fields[epe]:.2f}  {task.fields[ips]:.2f} it/s"),
                     TimeElapsedColumn(), TextColumn("ETA"), TimeRemainingColumn(), console=console, disable=not main)
+
+
+def _run_recipe(recipe: Recipe | None, resume: str | Path | None, amp: str | None,
+                device: torch.device) -> tuple[dict[str, Any] | None, Recipe, str | None]:
+    """``(state or None, recipe, note)``: a resumed run's checkpoint and recipe, else ``recipe``; a
+    precision the device cannot train in is refused here, before any folder exists, and ``note``
+    says why ``amp=auto`` trains in fp32 where the CPU has bf16 (:mod:`stereorisk.train.precision`)."""
+    state = None
+    if resume is not None:
+        state, recipe = _resumed(resume, amp)
+    elif recipe is None:
+        raise StereoRiskError("train() needs a recipe unless it resumes a checkpoint")
+    autocast_dtype(recipe.amp, device)
+    return state, recipe, precision_note(recipe.amp, device)
 
 
 def _resumed(resume: str | Path, amp: str | None) -> tuple[dict[str, Any], Recipe]:

@@ -84,7 +84,7 @@ class Recipe:
     log_every: int = 10
     workers: int = 2
     seed: int = 0
-    amp: str = "auto"  # auto (bf16/fp16 on CUDA, bf16 on CPUs with native bf16) | off | bf16 | fp16
+    amp: str = "auto"  # auto (bf16/fp16 on CUDA, bf16 on CPUs with native bf16 and a right backward) | off | bf16 | fp16
 
     def __post_init__(self) -> None:
         if self.dataset not in TRAIN_DATASETS:
