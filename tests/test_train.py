@@ -367,6 +367,28 @@ def test_weights_that_become_non_finite_are_never_saved(tmp_path: Path, monkeypa
         assert all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point()), ckpt
 
 
+def test_a_non_finite_gradient_stops_training_before_any_weight_moves(tmp_path: Path, monkeypatch) -> None:
+    """A NaN in one gradient (as the oneDNN bf16 Conv3d fault of train.precision writes) would make the
+    clipped step NaN everywhere; the step is refused and the last good state is the one kept."""
+    import stereorisk.train.loop as strain
+    from stereorisk.train.loop import TrainingDiverged
+
+    real, calls = torch.nn.utils.clip_grad_norm_, {"n": 0}
+
+    def nan_gradient_at_step_3(params, *a, **k):
+        params = list(params)
+        calls["n"] += 1
+        if calls["n"] == 3:
+            params[0].grad.view(-1)[0] = float("nan")
+        return real(params, *a, **k)
+
+    monkeypatch.setattr(strain.torch.nn.utils, "clip_grad_norm_", nan_gradient_at_step_3)
+    with pytest.raises(TrainingDiverged, match="gradient became non-finite.*stopped at step 2"):
+        train(_recipe(steps=6, val_every=100, ckpt_every=1), tmp_path)
+    state = load_checkpoint(tmp_path / "last.pt")
+    assert state["step"] == 2 and all(torch.isfinite(v).all() for v in state["model"].values() if v.is_floating_point())
+
+
 def test_init_of_another_architecture_is_refused(tmp_path: Path) -> None:
     from stereorisk import build_model
     from stereorisk.nn.checkpoint import save_checkpoint

@@ -178,6 +178,9 @@ def _optimisation_step(net, model, batches: list[dict[str, torch.Tensor]], recip
     terms = totals
     scaler.unscale_(opt)
     terms["grad_norm"] = float(torch.nn.utils.clip_grad_norm_(model.parameters(), recipe.clip))
+    if not math.isfinite(terms["grad_norm"]) and not scaler.is_enabled():  # fp16's scaler skips such steps itself
+        raise TrainingDiverged(f"the gradient became non-finite (norm {terms['grad_norm']}) at learning rate "
+                               f"{sched.get_last_lr()[0]:.3g}; nothing was stepped")
     scaler.step(opt)
     scaler.update()
     sched.step()
