@@ -85,7 +85,7 @@ def autocast_dtype(amp: str, device: torch.device) -> torch.dtype | None:
         return torch.bfloat16 if cpu_supports_bf16() and bf16_backward_fault() is None else None
     fault = bf16_backward_fault()  # bf16 asked for explicitly: honoured even where it is emulated, if right
     if fault is not None:
-        raise StereoRiskError(f"`amp` bf16: {fault}; train in fp32 with `amp=off`")
+        raise StereoRiskError(f"bf16 training refused: {fault}; train in fp32 with `amp=off`")
     return torch.bfloat16
 
 
