@@ -5,8 +5,8 @@ On a 2-core AMD EPYC with AVX512-BF16 and no AMX (Zen 4), PyTorch 2.13's oneDNN 
 weight gradient is wrong for volumes of depth 2 (a 3x3x3 kernel, padding 1; the deepest level of the
 cascade's hourglasses at a few hypotheses): it reads memory it never wrote, so the gradient is off
 by up to 1e37 times its size or NaN, from run to run, while the forward, the input gradient and the
-same convolution with oneDNN off are right. That is the bf16 divergence of issue 34's photo-finetune
-on that CPU (docs/amp.md) and a flaky one-step training test. A fault that depends on the CPU, the
+same convolution with oneDNN off are right. That is the likeliest cause of the bf16 divergence of issue
+34's photo-finetune on that CPU (docs/amp.md) and a flaky one-step training test. A fault that depends on the CPU, the
 thread count and the library version is measured, not looked up: :func:`bf16_backward_fault` runs a
 few such convolutions against a float64 reference before a bf16 run starts.
 """
@@ -14,6 +14,7 @@ few such convolutions against a float64 reference before a bf16 run starts.
 from __future__ import annotations
 
 import functools
+import math
 
 import torch
 
@@ -43,7 +44,7 @@ def conv3d_weight_grad_error(shape: tuple[int, int, int, int, int], seed: int = 
     ref = torch.nn.grad.conv3d_weight(x.detach().bfloat16().double(), weight.shape,
                                       upstream.bfloat16().double(), padding=1)
     err = float((weight.grad.double() - ref).abs().max() / ref.abs().max())
-    return err if err == err and err != float("inf") else float("inf")
+    return err if math.isfinite(err) else float("inf")
 
 
 @functools.lru_cache(maxsize=None)
@@ -58,7 +59,7 @@ def _fault(threads: int) -> str | None:
 
 def bf16_backward_fault() -> str | None:
     """None when bf16 training's convolution gradients on this CPU match float64 (the probe of
-    :data:`PROBE_SHAPES`, a few milliseconds, once per thread count), else what is wrong, in words."""
+    :data:`PROBE_SHAPES`, 0.7 s on the 2-core AMD EPYC, once per thread count), else what is wrong, in words."""
     return _fault(torch.get_num_threads())
 
 
