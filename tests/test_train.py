@@ -21,10 +21,11 @@ TINY = dict(preset="tiny", crop=(64, 128), batch_size=2, workers=0, synthetic_ma
 
 
 def _skip_unless_bf16_trains() -> None:
-    """bf16 training is refused where this CPU's bf16 backward fails the probe (train.precision)."""
-    from stereorisk.train.precision import bf16_backward_fault
+    """bf16 training is refused where this CPU's bf16 backward fails the probe on deep volumes too
+    (train.precision; a depth-2 fault alone is guarded)."""
+    from stereorisk.train.precision import bf16_deep_fault
 
-    if (fault := bf16_backward_fault()) is not None:
+    if (fault := bf16_deep_fault()) is not None:
         pytest.skip(f"bf16 training refused here: {fault}")
 
 
@@ -201,10 +202,10 @@ def test_expectation_warmup_switches_head(tmp_path: Path) -> None:
 def test_autocast_dtype_rules() -> None:
     from stereorisk.errors import StereoRiskError
     from stereorisk.train.loop import autocast_dtype, cpu_supports_bf16
-    from stereorisk.train.precision import bf16_backward_fault
+    from stereorisk.train.precision import bf16_deep_fault
 
     cpu = torch.device("cpu")
-    sound = bf16_backward_fault() is None
+    sound = bf16_deep_fault() is None
     assert autocast_dtype("off", cpu) is None
     assert autocast_dtype("auto", cpu) is (torch.bfloat16 if cpu_supports_bf16() and sound else None)
     if sound:
@@ -231,13 +232,14 @@ def _conv3d_weight_grad_reference(x: torch.Tensor, upstream: torch.Tensor) -> to
 
 def test_the_bf16_probe_finds_what_a_sweep_of_conv3d_gradients_finds() -> None:
     """bf16_backward_fault() reports a fault exactly where the bf16 Conv3d weight gradient of some
-    small volume is wrong against a brute-force float64 sum (on the Zen 4 EPYC, depth-2 volumes: 1e18
-    or NaN; elsewhere none), at this process's thread count."""
-    from stereorisk.train.precision import bf16_backward_fault
+    small depth-2 volume is wrong against a brute-force float64 sum (on the Zen 4 EPYC: 1e18 or NaN;
+    elsewhere none), and bf16_deep_fault() exactly where one of depth 3 or 4 is, at this process's
+    thread count."""
+    from stereorisk.train.precision import bf16_backward_fault, bf16_deep_fault
 
     g = torch.Generator().manual_seed(7)
     wrong = []
-    for cin, cout, d, h, w in [(c, o, d, h, w) for c in (1, 4, 16) for o in (8, 16, 32) for d in (1, 2, 3)
+    for cin, cout, d, h, w in [(c, o, d, h, w) for c in (1, 4, 16) for o in (8, 16, 32) for d in (1, 2, 3, 4)
                                for h, w in ((2, 8), (4, 8), (8, 16))]:
         x = torch.randn(1, cin, d, h, w, generator=g).bfloat16().float().requires_grad_(True)
         weight = (torch.randn(cout, cin, 3, 3, 3, generator=g) * 0.1).requires_grad_(True)
@@ -249,7 +251,8 @@ def test_the_bf16_probe_finds_what_a_sweep_of_conv3d_gradients_finds() -> None:
         err = float((weight.grad.double() - ref).abs().max() / ref.abs().max())
         if not err < 0.05:  # bf16's 8-bit mantissa: a right gradient is within ~0.5 %
             wrong.append((cin, cout, d, h, w, err))
-    assert (bf16_backward_fault() is not None) == bool(wrong), wrong[:5]
+    assert (bf16_backward_fault() is not None) == any(v[2] <= 2 for v in wrong), wrong[:5]
+    assert (bf16_deep_fault() is not None) == any(v[2] > 2 for v in wrong), wrong[:5]
 
 
 def test_auto_trains_in_fp32_and_says_why_where_the_bf16_backward_is_wrong(tmp_path: Path, monkeypatch) -> None:
@@ -260,22 +263,60 @@ def test_auto_trains_in_fp32_and_says_why_where_the_bf16_backward_is_wrong(tmp_p
 
     monkeypatch.setattr(precision, "cpu_supports_bf16", lambda: True)
     monkeypatch.setattr(precision, "bf16_backward_fault", lambda: "this CPU's bf16 Conv3d weight gradient is wrong")
+    monkeypatch.setattr(precision, "bf16_deep_fault", lambda: "this CPU's bf16 Conv3d weight gradient is wrong deep")
     args = ["train", "--recipe", "synthetic", "--preset", "tiny", "--steps", "1", "--crop", "64x128", "--batch-size", "1",
             "--workers", "0", "--set", "val_samples=1", "--set", "synthetic_max_disp=32", "--out"]
     r = CliRunner().invoke(app, args + [str(tmp_path / "a")])
     assert r.exit_code == 0, r.output
-    assert "training in fp32, not bf16: this CPU's bf16 Conv3d weight gradient is wrong" in " ".join(r.output.split())
+    assert "training in fp32, not bf16: this CPU's bf16 Conv3d weight gradient is wrong deep" in " ".join(r.output.split())
     assert load_checkpoint(tmp_path / "a/last.pt")["precision"] == "fp32"
     r = CliRunner().invoke(app, args + [str(tmp_path / "b"), "--set", "amp=bf16"])
-    assert r.exit_code == 1 and "wrong; train in fp32 with `amp=off`" in str(r.exception)  # main() prints it
+    assert r.exit_code == 1 and "wrong deep; train in fp32 with `amp=off`" in str(r.exception)  # main() prints it
     assert not (tmp_path / "b").exists()  # refused before any folder is made
+    # Depth 2 alone wrong (the Zen 4 EPYC's fault): bf16, those layers guarded, and it says so.
+    monkeypatch.setattr(precision, "bf16_deep_fault", lambda: None)
+    r = CliRunner().invoke(app, args + [str(tmp_path / "c")])
+    assert r.exit_code == 0, r.output
+    assert "training in bf16 with each Conv3d on a volume of depth 2 or less in fp32" in " ".join(r.output.split())
+    assert load_checkpoint(tmp_path / "c/last.pt")["precision"] == "bf16"
+
+
+def test_the_shallow_conv3d_guard_gives_float64_gradients_and_keeps_deep_layers_in_bf16(monkeypatch) -> None:
+    """guard_shallow_conv3d: where the depth-2 fault is reported, a Conv3d on a depth-2 volume runs in
+    fp32 under bf16 autocast (its weight gradient matches a brute-force float64 sum to fp32
+    rounding, on every CPU, the faulty one included), one on a depth-4 volume stays bf16; where no
+    fault is reported, nothing is guarded."""
+    import stereorisk.train.precision as precision
+
+    cpu = torch.device("cpu")
+    monkeypatch.setattr(precision, "bf16_backward_fault", lambda: None)
+    assert precision.guard_shallow_conv3d(torch.nn.Conv3d(4, 8, 3, padding=1), torch.bfloat16, cpu) == 0
+    monkeypatch.setattr(precision, "bf16_backward_fault", lambda: "wrong")
+    net = torch.nn.Sequential(torch.nn.Conv3d(4, 32, 3, padding=1, bias=False))
+    assert precision.guard_shallow_conv3d(net, None, cpu) == 0  # fp32 training: nothing to guard
+    assert precision.guard_shallow_conv3d(net, torch.bfloat16, cpu) == 1
+    g = torch.Generator().manual_seed(3)
+    for depth, dtype in ((2, torch.float32), (4, torch.bfloat16)):
+        for _ in range(5):  # the fault changes from run to run
+            x = torch.randn(1, 4, depth, 4, 8, generator=g)
+            net.zero_grad()
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                y = net(x)
+            assert y.dtype == dtype
+            upstream = torch.randn(y.shape, generator=g)
+            y.backward(upstream.to(y.dtype))
+            ref = _conv3d_weight_grad_reference(x, upstream)
+            err = float((net[0].weight.grad.double() - ref).abs().max() / ref.abs().max())
+            assert err < (1e-5 if depth == 2 else 0.05) or (depth > 2 and precision.bf16_deep_fault()), err
 
 
 def test_bf16_training_runs_convolutions_in_bf16_and_the_head_in_fp32(tmp_path: Path, monkeypatch) -> None:
     """amp=bf16 on CPU really autocasts (issue 14: it used to be a silent no-op), with the risk layer,
-    softmax and sampling positions in fp32 as on CUDA."""
+    softmax and sampling positions in fp32 as on CUDA, and (only) the Conv3d layers on depth-2
+    volumes in fp32 where this CPU's bf16 gradient there is wrong."""
     _skip_unless_bf16_trains()
     import stereorisk.train.loop as train_mod
+    from stereorisk.train.precision import bf16_backward_fault
 
     seen: dict[str, set] = {"conv3d": set(), "prob": set(), "head": set(), "grid": set()}
     real_build = train_mod.network_from_config
@@ -284,7 +325,7 @@ def test_bf16_training_runs_convolutions_in_bf16_and_the_head_in_fp32(tmp_path: 
         model = real_build(*a, **kw)
         for m in model.modules():
             if isinstance(m, torch.nn.Conv3d):
-                m.register_forward_hook(lambda mod, i, o: seen["conv3d"].add(o.dtype) if mod.training else None)
+                m.register_forward_hook(lambda mod, i, o: seen["conv3d"].add((i[0].shape[2] <= 2, o.dtype)) if mod.training else None)
         real_head = model.head
 
         def head(prob, disp):
@@ -305,7 +346,9 @@ def test_bf16_training_runs_convolutions_in_bf16_and_the_head_in_fp32(tmp_path: 
     monkeypatch.setattr(train_mod, "network_from_config", build)
     monkeypatch.setattr(torch.nn.functional, "grid_sample", grid_sample)
     train(_recipe(steps=2, val_every=100, ckpt_every=100, amp="bf16"), tmp_path)
-    assert seen["conv3d"] == {torch.bfloat16}
+    shallow = torch.float32 if bf16_backward_fault() else torch.bfloat16
+    assert {dt for low, dt in seen["conv3d"] if not low} == {torch.bfloat16}
+    assert {dt for low, dt in seen["conv3d"] if low} <= {shallow}
     assert seen["prob"] == {torch.float32} and seen["head"] == {torch.float32}
     assert seen["grid"] == {(torch.float32, torch.float32)}
 

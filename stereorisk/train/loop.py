@@ -41,7 +41,7 @@ from stereorisk.nn.networks import network_from_config
 from stereorisk.train.recipes import RECIPES, Recipe, get_recipe
 from stereorisk.train.signals import ignore_stop_signals, signals_held
 from stereorisk.runtime import cpu_supports_bf16  # re-exported: the one bf16 capability check
-from stereorisk.train.precision import autocast_dtype, precision_note
+from stereorisk.train.precision import autocast_dtype, guard_shallow_conv3d, precision_note
 from stereorisk.train.validation import validate
 
 __all__ = ["RECIPES", "Recipe", "autocast_dtype", "build_datasets", "cpu_supports_bf16", "get_recipe", "stereo_loss",
@@ -134,12 +134,15 @@ def _schedule(opt: torch.optim.Optimizer, recipe: Recipe) -> torch.optim.lr_sche
 
 def optimisation(model: torch.nn.Module, recipe: Recipe, device: torch.device):
     """``(optimizer, scheduler, autocast dtype or None, grad scaler)`` of a recipe: AdamW, the
-    OneCycle schedule, the recipe's autocast on ``device`` and a scaler that is on only for fp16."""
+    OneCycle schedule, the recipe's autocast on ``device`` (bf16 on a CPU whose depth-2 Conv3d
+    gradient is wrong keeps those layers of ``model`` in fp32: ``guard_shallow_conv3d``) and a
+    scaler that is on only for fp16."""
     # Trainable parameters only: a frozen backbone's (requires_grad False) never steps. For a network
     # without one this is every parameter, in the same order, so older optimizer states resume.
     trainable = [p for p in model.parameters() if p.requires_grad]
     opt = torch.optim.AdamW(trainable, lr=recipe.lr, weight_decay=recipe.weight_decay)
     amp_dtype = autocast_dtype(recipe.amp, device)
+    guard_shallow_conv3d(model, amp_dtype, device)
     return opt, _schedule(opt, recipe), amp_dtype, torch.amp.GradScaler("cuda", enabled=amp_dtype == torch.float16)
 
 
@@ -234,7 +237,8 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
     ``recipe.amp``). Without it a resumed run keeps the precision it recorded: ``auto`` resolves
     by CPU kind, and a run begun in fp32 on an AVX2-only CPU and continued in bf16 on one with
     AVX512-BF16 diverged within 10 steps (issue 34's photo-finetune, training loss 5 -> 65 px: that
-    CPU's bf16 Conv3d weight gradient is wrong, and bf16 is now refused there, :mod:`stereorisk.train.precision`).
+    CPU's bf16 Conv3d weight gradient is wrong on depth-2 volumes, which bf16 now runs in fp32 there,
+    :mod:`stereorisk.train.precision`).
     ``force``: start a new run in a folder that holds one (its ``last.pt`` is replaced); without it
     that is a ``StereoRiskError``. Non-finite loss or weights stop the run with :class:`TrainingDiverged`
     (the last good ``last.pt`` is kept).
