@@ -78,18 +78,18 @@ def test_resume_keeps_the_recorded_precision_on_a_cpu_that_would_choose_another(
     import stereorisk.train.precision as precision
     from stereorisk.errors import StereoRiskError
 
-    fault = precision.bf16_backward_fault()  # this CPU's, measured before the monkeypatches below
+    fault = precision.bf16_deep_fault()  # this CPU's, measured before the monkeypatches below
     monkeypatch.setattr(precision, "cpu_supports_bf16", lambda: False)  # begun on an AVX2-only CPU
     first = train(_recipe(steps=4, val_every=100, ckpt_every=100), tmp_path, stop_after=2)
     assert load_checkpoint(first)["precision"] == "fp32"
     monkeypatch.setattr(precision, "cpu_supports_bf16", lambda: True)  # continued where auto means bf16
-    monkeypatch.setattr(precision, "bf16_backward_fault", lambda: None)
+    monkeypatch.setattr(precision, "bf16_deep_fault", lambda: None)
     seen = []
     real = training.optimisation
     monkeypatch.setattr(training, "optimisation", lambda m, r, d: seen.append(real(m, r, d)[2]) or real(m, r, d))
     resumed = load_checkpoint(train(None, tmp_path, resume=first, stop_after=3))
     assert seen == [None] and resumed["precision"] == "fp32" and resumed["recipe"]["amp"] == "off"
-    monkeypatch.setattr(precision, "bf16_backward_fault", lambda: fault)
+    monkeypatch.setattr(precision, "bf16_deep_fault", lambda: fault)
     if fault is not None:  # a deliberate switch to bf16 is refused where bf16 gradients are wrong
         with pytest.raises(StereoRiskError, match="amp=off"):
             train(None, tmp_path, resume=tmp_path / "last.pt", amp="bf16")
