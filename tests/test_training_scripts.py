@@ -34,6 +34,7 @@ def test_card_rows_match_the_library_on_the_same_scenes(tmp_path: Path, capsys) 
     mc.main(["--checkpoint", str(ckpt), "--out", str(out), "--scenes", "2", "--size", "64x128", "--cpu-hours", "1.5",
              "--rows", str(keep)])
     card = json.loads(out.read_text())
+    assert card["name"] == f"stereorisk {ckpt.stem} model"  # the name `--model` takes (default, fast)
     assert card["range_px"] == [0.0, 64.0]  # the tiny preset's grid (64 px); the fixture's recipe does not name it
     assert sorted(p.name for p in keep.iterdir()) == ["expectation.json", "photopairs-risk.json", "photopairs-sgbm.json",
                                                       "risk-adaptive.json", "risk.json", "sgbm.json"]
@@ -112,8 +113,12 @@ def test_card_real_row_and_photo_training(tmp_path: Path) -> None:
     path.write_text(json.dumps({"model": report(1.0, 0.0)}))
     with pytest.raises(SystemExit, match="real_row.py --json"):
         mc.real_section(path)
-    assert mc.trained_on({"photo_share": 0.6})[0].startswith("procedural synthetic") and "60%" in mc.trained_on({"photo_share": 0.6})[0]
-    assert "never seen a real stereo pair" in mc.trained_on({"photo_share": 0.6})[1]
+    tuned = mc.trained_on({"photo_share": 0.6, "init": "stereorisk/models/default.pt"})
+    assert tuned[0].startswith("procedural synthetic") and "fine-tuned" in tuned[0] and "60%" in tuned[0]
+    assert "never seen a real stereo pair" in tuned[1]
+    mixed = mc.trained_on({"photo_share": 0.6, "amp": "off"})  # the fast network: the mix from its first step
+    assert "from the first step" in mixed[0] and "fine-tuned" not in mixed[0] and mixed[0].endswith("fp32")
+    assert mixed[1] == tuned[1]
     assert mc.trained_on({"photo_share": 0.0}) == (mc.TRAINED_ON, mc.LIMITS)
 
 

@@ -45,13 +45,21 @@ TRAINED_ON_PHOTOS = ("procedural synthetic generator (stereorisk.data.synthetic,
 LIMITS_PHOTOS = ("a small demonstration model trained on a 2-core CPU on procedural scenes and pairs made from single "
                  "photographs (0-192 px); not the paper's benchmark weights: it has never seen a real stereo pair or a "
                  "benchmark image")
+# A network trained on that mix from its first step (recipe fast-model, issue 56), not fine-tuned.
+TRAINED_ON_MIX = ("a mix of procedural synthetic scenes (stereorisk.data.synthetic) and photo pairs made from real single "
+                  "photographs (stereorisk.data.photopairs, {share:.0%}) from the first step, CPU, {precision}")
 PHOTO_ROWS = ("risk", "sgbm")  # scored on the photo pairs too: the shipped head and the classical baseline
 
 
 def trained_on(recipe: dict) -> tuple[str, str]:
     """``(trained_on, limits)`` of the card for the recipe stored in the checkpoint."""
     share = float(recipe.get("photo_share") or 0.0)
-    return (TRAINED_ON_PHOTOS.format(share=share), LIMITS_PHOTOS) if share > 0 else (TRAINED_ON, LIMITS)
+    if share <= 0:
+        return TRAINED_ON, LIMITS
+    if recipe.get("init"):
+        return TRAINED_ON_PHOTOS.format(share=share), LIMITS_PHOTOS
+    precision = "fp32" if recipe.get("amp") == "off" else "bf16 autocast where the CPU has it"
+    return TRAINED_ON_MIX.format(share=share, precision=precision), LIMITS_PHOTOS
 
 
 def rows(checkpoint: Path, onnx: Path | None) -> list[tuple[str, str, list[str]]]:
@@ -295,7 +303,7 @@ def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES
         outputs = {p.key: p.value for p in onnx_lib.load(str(onnx), load_external_data=False).metadata_props}["outputs"]
         files.update({"onnx": onnx.name, "onnx_outputs": outputs.split(",")})
     return {
-        "name": "stereorisk default model",
+        "name": f"stereorisk {checkpoint.stem} model",  # default, fast: the name --model takes
         "preset": recipe.get("preset"),
         "recipe": recipe,
         "step": meta.get("step"),
