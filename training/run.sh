@@ -13,7 +13,9 @@
 # SETS="features=lite0+resnet" RECIPE=backbone-finetune bash training/run.sh (issue 51's follow-up).
 # AMP (off | bf16 | auto) sets the precision a resumed run continues in; by default it keeps the
 # one its checkpoint recorded (photo-finetune began in fp32: its state before step 270 records none,
-# so pass AMP=off; in bf16 on an AVX512-BF16 CPU it diverged, see docs/amp.md).
+# so pass AMP=off; in bf16 on an AVX512-BF16 CPU it diverged, see docs/amp.md). AMP=auto: bf16 where
+# the CPU has it and its bf16 backward passes the trainer's probe (on the Zen 4 EPYC with the Conv3d
+# layers on depth-2 volumes in fp32, which fixed that divergence's likeliest cause), fp32 elsewhere.
 # photo-finetune reads its photographs from runs/photos, installed here on a new machine
 # (training/install_photos.sh: the same Debian packages, the same sorted list, on every machine).
 set -euo pipefail
