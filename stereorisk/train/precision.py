@@ -13,8 +13,8 @@ few such convolutions against a float64 reference before a bf16 run starts.
 Only depth 2 is wrong there (a sweep of stride-1, stride-2 and transposed 3x3x3 convolutions on depths
 1-6: every wrong one was a stride-1 convolution of a depth-2 volume), and those are the cascade's smallest
 volumes, so where the fault shows a bf16 run keeps every Conv3d on a volume of depth 2 or less in fp32
-(:func:`guard_shallow_conv3d`) and runs the rest in bf16, 1.8x faster than fp32 per training step of
-the ``small`` preset on that EPYC. Deeper volumes are probed too (:func:`bf16_deep_fault`): where
+(:func:`guard_shallow_conv3d`) and runs the rest in bf16, 1.7x faster than fp32 per training step of
+the ``small`` preset on that EPYC (docs/amp.md). Deeper volumes are probed too (:func:`bf16_deep_fault`): where
 they are wrong as well, bf16 training is refused.
 """
 
@@ -83,7 +83,7 @@ def bf16_deep_fault() -> str | None:
     return _fault(torch.get_num_threads(), True)
 
 
-def _shallow_in_fp32(conv: torch.nn.Conv3d, forward):
+def _shallow_in_fp32(forward):
     def guarded(x: torch.Tensor) -> torch.Tensor:
         if x.shape[2] <= SHALLOW_DEPTH and torch.is_autocast_enabled("cpu"):
             with torch.autocast("cpu", enabled=False):
@@ -101,7 +101,7 @@ def guard_shallow_conv3d(model: torch.nn.Module, dtype: torch.dtype | None, devi
         return 0
     convs = [m for m in model.modules() if isinstance(m, torch.nn.Conv3d)]
     for conv in convs:
-        conv.forward = _shallow_in_fp32(conv, conv.forward)
+        conv.forward = _shallow_in_fp32(conv.forward)
     return len(convs)
 
 
