@@ -181,7 +181,9 @@ class ArchConfig(_Stored):
     ``max_disp / 4`` planes, which the hourglasses (GwcNet) and ACVNet's 4x4x4 attention windows
     at 1/16 resolution divide by 4 and 16. ``cost_filter`` (the ``fast`` network only, which has
     no official definition): blocks of its disparity-shared cost filter
-    (:class:`~stereorisk.nn.fast.CostFilter`); 0, the first design, has none.
+    (:class:`~stereorisk.nn.fast.CostFilter`); 0, the first design, has none. ``cost_width``: that
+    filter's correlation groups and channels (4, 8 or 16; 4 in every checkpoint saved before the
+    field existed).
     """
 
     arch: str = "gwcnet-g"
@@ -194,6 +196,7 @@ class ArchConfig(_Stored):
     solver: str = "bisect"
     beta: float = 1.0
     cost_filter: int = 0
+    cost_width: int = 4
 
     def __post_init__(self) -> None:
         def bad(name: str, what: str) -> StereoRiskError:
@@ -204,6 +207,9 @@ class ArchConfig(_Stored):
         if not isinstance(self.cost_filter, int) or isinstance(self.cost_filter, bool) or \
                 not 0 <= self.cost_filter <= 8 or (self.cost_filter and self.arch != "fast"):
             raise bad("cost_filter", "0 to 8 blocks, and 0 for every network but fast")
+        if self.cost_width not in (4, 8, 16) or isinstance(self.cost_width, bool) or \
+                (self.cost_width != 4 and not self.cost_filter):
+            raise bad("cost_width", "4, 8 or 16 (groups of the 32 feature channels), and 4 without a cost filter")
         multiple = 64 if self.arch == "acvnet" else 16
         if not isinstance(self.max_disp, (int, float)) or isinstance(self.max_disp, bool) or \
                 not math.isfinite(self.max_disp) or self.max_disp != int(self.max_disp) or \

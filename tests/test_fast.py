@@ -92,35 +92,38 @@ def test_the_hypotheses_are_interpolated_linearly_along_the_disparity_axis() -> 
     assert "to_pixels" not in net.state_dict()
 
 
-def test_the_cost_filter_is_the_same_at_every_disparity() -> None:
+@pytest.mark.parametrize("width", [4, 8])
+def test_the_cost_filter_is_the_same_at_every_disparity(width: int) -> None:
     """The second design's filter (``fast-filter``) shares its weights along the disparity axis: a
     volume shifted by k hypotheses gives the filtered cost shifted by k (checked away from the ends
     of the axis, where the 3-tap convolution sees its zero padding), which a per-hypothesis 2-D
     network cannot promise; and each block's depthwise kernel is one per channel. Its correlation
     runs fused with the stem (one 1x1 convolution per plane): equal to GwcNet's group-wise
-    correlation (``gwc_volume``) followed by the stem, as written."""
+    correlation (``gwc_volume``) followed by the stem, as written; at the default 4 groups and
+    channels and at the wider ``cost_width`` 8."""
     from stereorisk.nn.fast import CostFilter
     from stereorisk.nn.gwcnet import gwc_volume
 
     torch.manual_seed(4)
-    f = CostFilter(2, hypotheses=24, features=16).eval()
+    f = CostFilter(2, hypotheses=24, features=16, groups=width, channels=width).eval()
     for m in f.modules():  # non-trivial statistics, so that eval-mode batch norms do something
         if isinstance(m, torch.nn.BatchNorm2d):
             m.running_mean.uniform_(-0.5, 0.5), m.running_var.uniform_(0.5, 2.0)
 
-    def from_volume(v: torch.Tensor) -> torch.Tensor:  # [1, 4, 24, 6, 7] -> [1, 24, 6, 7]
-        return f.filtered(f.stem(v.reshape(1, 4, 24, 42)), 6, 7)
+    def from_volume(v: torch.Tensor) -> torch.Tensor:  # [1, width, 24, 6, 7] -> [1, 24, 6, 7]
+        return f.filtered(f.stem(v.reshape(1, width, 24, 42)), 6, 7)
 
-    v = torch.randn(1, 4, 24, 6, 7)
+    v = torch.randn(1, width, 24, 6, 7)
     k, edge = 5, 2 * 2  # 2 blocks of 3 taps: 2 hypotheses of padding reach in from each end
     with torch.no_grad():
         a = from_volume(v)
         b = from_volume(torch.roll(v, k, dims=2))
         left, right = torch.randn(2, 16, 6, 30), torch.randn(2, 16, 6, 30)
-        fused, written = f(left, right), f.filtered(f.stem(gwc_volume(left, right, 24, 4).reshape(2, 4, 24, 180)), 6, 30)
+        written = f.filtered(f.stem(gwc_volume(left, right, 24, width).reshape(2, width, 24, 180)), 6, 30)
+        fused = f(left, right)
     assert a.shape == (1, 24, 6, 7)
     torch.testing.assert_close(b[:, k + edge:24 - edge], a[:, edge:24 - k - edge], atol=1e-5, rtol=0)
-    assert all(blk.spatial.shape == (4, 1, 3, 3) for blk in f.blocks)
+    assert all(blk.spatial.shape == (width, 1, 3, 3) for blk in f.blocks)
     assert fused.shape == (2, 24, 6, 30)
     torch.testing.assert_close(fused, written, atol=1e-5, rtol=1e-5)
 
@@ -139,6 +142,14 @@ def test_a_first_design_config_still_builds_the_first_design() -> None:
     assert {k.split(".")[0] for k in set(new.state_dict()) - set(old.state_dict())} == {"cost_filter"}
     with pytest.raises(StereoRiskError, match="cost_filter"):
         ArchConfig(arch="gwcnet-g", cost_filter=2)
+    # the filter's width: 4 where a checkpoint has no field (every one before it), 8 builds wider
+    stored = {k: v for k, v in new.cfg.to_dict().items() if k != "cost_width"}
+    assert network_from_config(stored).cost_filter.stem[0].weight.shape == (4, 4, 1, 1)
+    wide = build_model("fast-filter", cost_width=8)
+    assert wide.cost_filter.stem[0].weight.shape == (8, 8, 1, 1) and wide.cfg.cost_width == 8
+    for bad in ({"cost_width": 6}, {"cost_width": True}, {"cost_filter": 0, "cost_width": 8}):
+        with pytest.raises(StereoRiskError, match="cost_width"):
+            ArchConfig(arch="fast", **bad)
 
 
 @pytest.mark.parametrize("preset", ["fast", "fast-filter"])

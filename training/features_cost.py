@@ -1,12 +1,15 @@
-"""Issue 51, point 3: what each feature variant costs at 384x1248 (KITTI size), in one run.
+"""Issue 51, point 3: what each feature variant costs at 384x1248 (KITTI size), in one run; and
+issue 56: what each variant of the ``fast`` network costs against the shipped model.
 
-Each checkpoint is exported to ONNX (dynamic, 11 unrolled bisection steps, not verified: this
+Each checkpoint (or ``PRESET`` / ``PRESET:field=value,...``, the network with random weights:
+the weights do not change the time) is exported to ONNX (dynamic, 11 unrolled bisection steps, not verified: this
 measures speed only) and timed round-robin on onnxruntime's CPU provider and OpenVINO fp32, so a
 slow phase of the shared machine hits every variant alike and the ratios hold; FLOPs are torch's
 counter on the eager network. Run it with nothing else on the CPU (pause a training run with
 SIGSTOP). Usage, from the repository root::
 
     python training/features_cost.py runs/ablation-resnet/last.pt runs/ablation-lite0/last.pt runs/ablation-lite0-resnet/last.pt
+    python training/features_cost.py stereorisk/models/default.pt fast-filter fast-filter:cost_filter=4,cost_width=8
 
 ``REPEATS`` (environment, default 5).
 """
@@ -24,9 +27,21 @@ import torch
 from stereorisk.export.benchmark import _interleaved, cpu_id, model_flops
 from stereorisk.export.pipeline import ExportOptions, export_model
 from stereorisk.nn.checkpoint import model_from_checkpoint
+from stereorisk.nn.networks import build_model
 from stereorisk.runtime import openvino_available, openvino_model, ort_session
 
 H, W = 384, 1248
+
+
+def open_variant(spec: str) -> tuple[torch.nn.Module, str]:
+    """A checkpoint file (named by its features, issue 51's variants) or ``PRESET[:field=value,...]``
+    with random weights (named by the spec)."""
+    if Path(spec).is_file():
+        model = model_from_checkpoint(spec)[0]
+        return model, getattr(model.cfg, "features", None) or Path(spec).stem
+    preset, _, fields = spec.partition(":")
+    overrides = {k: int(v) for k, v in (f.split("=") for f in fields.split(",") if f)}
+    return build_model(preset, **overrides), spec
 
 
 def main() -> None:
@@ -37,10 +52,9 @@ def main() -> None:
     fns, flops = {}, {}
     with tempfile.TemporaryDirectory() as tmp:
         for i, path in enumerate(paths):
-            model, _ = model_from_checkpoint(path)
+            model, name = open_variant(path)
             model.configure_head(iters=11)
             model.eval()
-            name = model.cfg.features
             flops[name] = model_flops(model, H, W) / 1e9
             opts = ExportOptions(formats=("onnx",), out=Path(tmp) / f"m{i}", iters=11, height=256, width=512,
                                  dynamic=True, verify=False)

@@ -204,7 +204,8 @@ class FastStereo(StereoNet):
         super().__init__(cfg)
         self.planes = int(cfg.max_disp) // 4
         self.features = Features(feature_channels)
-        self.cost_filter = CostFilter(cfg.cost_filter, self.planes, feature_channels) if cfg.cost_filter else None
+        self.cost_filter = CostFilter(cfg.cost_filter, self.planes, feature_channels, groups=cfg.cost_width,
+                                      channels=cfg.cost_width) if cfg.cost_filter else None
         self.context = _conv_bn(feature_channels, self.context_channels, 1)
         self.aggregation = Aggregation(self.planes + self.context_channels, self.planes)
         self.upsample = ConvexUpsample(self.aggregation.out.in_channels, factor=4)
