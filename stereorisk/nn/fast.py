@@ -12,7 +12,7 @@ The risk and the interval come from the same density (:meth:`StereoNet.head_outp
 upsampled with the same weights.
 
 With ``cost_filter`` blocks (the ``fast-filter`` preset), the volume is a group-wise correlation
-``[B, 4, D/4, H/4, W/4]`` (computed inside ``cost_filter``, fused with its stem) first filtered by
+``[B, cost_width, D/4, H/4, W/4]`` (4 groups by default; computed inside ``cost_filter``, fused with its stem) first filtered by
 :class:`CostFilter`, whose weights are shared along the
 disparity axis, as a 3-D aggregation's are: the 2-D U-Net learns each hypothesis channel on its
 own, and the first design, trained from scratch, predicted nothing above ~125 px after 4,000 steps
