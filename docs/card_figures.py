@@ -161,7 +161,7 @@ def model_card_real(card: dict) -> str:
 def model_card_risk(card: dict) -> str:
     r = card["risk"]
     fit, held, table = r["fit"], r["held_out"], r["risk_table"]
-    kept = held["max_risk"]
+    kept = held["max_risk"]  # a threshold below every pixel's risk keeps none: no EPE (None), shown as "-"
     ts = sorted(kept, key=float)
     photos = f" and {fit['photo_pairs']} photo pairs" if fit.get("photo_pairs") else ""
     lines = [f"**Its risk map** (`{_file(card)}`, `risk`): fitted on {fit['scenes']} held-out synthetic scenes{photos} "
@@ -176,7 +176,7 @@ def model_card_risk(card: dict) -> str:
              "| `--max-risk` | " + " | ".join(f"{float(t):g} px" for t in ts) + " | (all) |",
              "|---|" + "---:|" * (len(ts) + 1),
              "| pixels kept | " + " | ".join(_pct(kept[t]["density"]) for t in ts) + " | 100 % |",
-             "| EPE of what is kept | " + " | ".join(f"{kept[t]['EPE']:.2f} px" for t in ts)
+             "| EPE of what is kept | " + " | ".join("-" if kept[t]["EPE"] is None else f"{kept[t]['EPE']:.2f} px" for t in ts)
              + f" | {held['mean_error_px']:.2f} px |", ""]
     rel = held.get("reliability") or []
     pairs = ", ".join(f"{b['mean_risk']:.2f} -> {b['mean_error']:.2f}" for b in rel if b.get("pixels"))

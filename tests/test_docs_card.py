@@ -48,16 +48,21 @@ def test_a_second_models_page_quotes_its_own_card(tmp_path: Path) -> None:
     fast = copy.deepcopy(_card())
     fast["files"]["onnx"] = "fast.onnx"
     fast["eval"]["rows"]["risk"]["metrics"]["all"]["EPE"] = 7.77
+    fast["risk"]["held_out"]["max_risk"]["0.5"] = {"density": 0.0, "EPE": None}  # a threshold that keeps no pixel
     page = "\n\n".join(f"<!-- card:{name} -->\nold\n<!-- /card -->" for name in figures.MODEL_CARD)
     out, changed = figures.render(page, figures.PAGES["fast"]["docs/model-card-fast.md"], fast, "fast page")
     assert sorted(changed) == sorted(figures.MODEL_CARD)
     assert "`fast.json`, `risk`" in out and "`default.json`" not in out
     assert "| 7.77 |" in out  # the synthetic table's EPE All is the fast card's
+    assert re.search(r"\| pixels kept \| 0(\.0)? % \|", out) and "| EPE of what is kept | - |" in out
     (tmp_path / "default.json").write_text(json.dumps(_card()))
-    assert [rel for rel, _, _ in figures.shipped_pages(tmp_path)] == list(figures.PAGES["default"])
     if (ROOT / "docs" / "model-card-fast.md").is_file():  # once fast ships, its page needs its card
         with pytest.raises(SystemExit, match="fast.json"):
             figures.shipped_pages(tmp_path)
+        (tmp_path / "fast.json").write_text(json.dumps(fast))
+        assert [rel for rel, _, _ in figures.shipped_pages(tmp_path)] == [*figures.PAGES["default"], "docs/model-card-fast.md"]
+    else:
+        assert [rel for rel, _, _ in figures.shipped_pages(tmp_path)] == list(figures.PAGES["default"])
 
 
 def test_a_figure_that_differs_from_the_card_is_found() -> None:
