@@ -1,5 +1,5 @@
 """Every figure the docs quote about a shipped model, generated from its card
-(``stereorisk/models/<name>.json``: ``default.json``, and ``fast.json`` once the fast model ships),
+(``stereorisk/models/<name>.json``: ``default.json`` and ``fast.json``),
 so that no page can describe another model than the one that ships (issue 51, point 6).
 
 Each page marks the text this script owns with ``<!-- card:NAME -->`` ... ``<!-- /card -->`` (on
@@ -220,7 +220,7 @@ PAGES: dict[str, dict[str, dict]] = {
                 "docs/infer.md": {"infer-levels": infer_levels},
                 "docs/evaluation.md": {"evaluation-levels": evaluation_levels},
                 "docs/model-card.md": MODEL_CARD},
-    "fast": {"docs/model-card-fast.md": MODEL_CARD},  # issue 56: written when fast.json ships
+    "fast": {"docs/model-card-fast.md": MODEL_CARD},  # issue 56: the same regions from fast.json
 }
 
 
