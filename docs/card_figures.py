@@ -209,6 +209,42 @@ def model_card_interval(card: dict) -> str:
     return text + "."
 
 
+def _speed(card: dict) -> tuple[float, float, dict, dict]:
+    """``(lowest, highest ratio to the default model, this model's ms, the default's ms)`` of the card's
+    ``speed`` (``training/model_card.py --speed``), the ms keyed by ``(runtime, size)``."""
+    rows = card["speed"]["rows"]
+    ms = {m: {(r["runtime"], r["size"]): r["ms"] for r in rows if r["model"] == m} for m in ("this", "default")}
+    ratios = [v / ms["default"][k] for k, v in ms["this"].items()]
+    return min(ratios), max(ratios), ms["this"], ms["default"]
+
+
+def _machine(card: dict) -> str:
+    sp = card["speed"]
+    return f"{sp['cores']}-core {sp['cpu_name']}"
+
+
+def readme_fast_speed(card: dict) -> str:
+    lo, hi, this, _ = _speed(card)
+    fps = 1000.0 / this[("openvino fp32", "kitti 384x1248")]
+    return (f"{lo:.2f}-{hi:.2f}x the default model's time with its risk and interval ({fps:.1f} frames/s at "
+            f"384x1248 on OpenVINO, {_machine(card)})")
+
+
+def infer_fast_speed(card: dict) -> str:
+    lo, hi, _, _ = _speed(card)
+    return f"{lo:.2f}-{hi:.2f}x the default's time"
+
+
+def model_card_speed(card: dict) -> str:
+    lo, hi, this, default = _speed(card)
+    sp, k = card["speed"], "kitti 384x1248"
+    return (f"It runs a pair in {lo:.2f}-{hi:.2f}x of the default model's time on the same runtime, its risk "
+            f"and interval included (onnxruntime and OpenVINO fp32 at 384x1248 and 480x640, one run; "
+            f"{_machine(card)}, {sp['cpu']}: at 384x1248 {this[('openvino fp32', k)]:,.0f} against "
+            f"{default[('openvino fp32', k)]:,.0f} ms on OpenVINO fp32, {this[('onnxruntime', k)]:,.0f} against "
+            f"{default[('onnxruntime', k)]:,.0f} ms on onnxruntime; `{sp['command']}`, [benchmark](benchmark.md))")
+
+
 MODEL_CARD = {"model-card-synthetic": model_card_synthetic, "model-card-photopairs": model_card_photopairs,
               "model-card-real": model_card_real, "model-card-risk": model_card_risk,
               "model-card-interval": model_card_interval}  # a model's page: the same regions for every card
@@ -220,7 +256,9 @@ PAGES: dict[str, dict[str, dict]] = {
                 "docs/infer.md": {"infer-levels": infer_levels},
                 "docs/evaluation.md": {"evaluation-levels": evaluation_levels},
                 "docs/model-card.md": MODEL_CARD},
-    "fast": {"docs/model-card-fast.md": MODEL_CARD},  # issue 56: the same regions from fast.json
+    # issue 56: the same regions from fast.json, and its speed against the default model
+    "fast": {"README.md": {"readme-fast-speed": readme_fast_speed}, "docs/infer.md": {"infer-fast-speed": infer_fast_speed},
+             "docs/model-card-fast.md": {**MODEL_CARD, "model-card-speed": model_card_speed}},
 }
 
 
@@ -240,12 +278,20 @@ def shipped_pages(models: Path = MODELS) -> list[tuple[str, dict, dict]]:
     return out
 
 
-def render(text: str, makers: dict, card: dict, path: str) -> tuple[str, list[str]]:
-    """``text`` with each region replaced by its maker's output; the regions that changed."""
+def foreign_regions(page: str, makers: dict) -> frozenset:
+    """The regions of ``page`` that other cards own (README.md quotes both shipped models)."""
+    return frozenset(name for pages in PAGES.values() for name in pages.get(page, {}) if name not in makers)
+
+
+def render(text: str, makers: dict, card: dict, path: str, foreign: frozenset = frozenset()) -> tuple[str, list[str]]:
+    """``text`` with each region replaced by its maker's output; the regions that changed. Regions
+    in ``foreign`` (another card's, on a page both quote) are left as they are."""
     changed, seen = [], set()
 
     def fill(m: re.Match) -> str:
         name, body = m.group("name"), m.group("body")
+        if name in foreign:
+            return m.group(0)
         if name not in makers:
             raise SystemExit(f"{path}: region card:{name} has no maker in docs/card_figures.py")
         seen.add(name)
@@ -272,7 +318,7 @@ def main(argv: list[str] | None = None) -> int:
     for rel, makers, card in shipped_pages(args.models):
         path = ROOT / rel
         text = path.read_text()
-        out, changed = render(text, makers, card, rel)
+        out, changed = render(text, makers, card, rel, foreign_regions(rel, makers))
         stale += [f"{rel}: card:{name}" for name in changed]
         if changed and not args.check:
             path.write_text(out)

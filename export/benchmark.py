@@ -9,6 +9,12 @@ optimisation, OpenVINO's compile, TorchScript's first profiling run); for OpenVI
 the compiled model read from its on-disk cache (:mod:`stereorisk.runtime.ov_cache`), as a second
 ``infer`` of the same model and size starts. The benchmark keeps that cache in its own temporary
 folder: the first open is cold whatever ran before, and the user's cache is never written.
+
+Every variant computes what the shipped exports compute (:data:`SHIPPED_OUTPUTS`): the disparity,
+the risk and the 90 % interval, all fetched. A disparity-only graph hid the interval's cost: on the
+``fast`` network its two quantiles, then a bisection with a pass over 192 hypotheses per step, took
+999 ms of onnxruntime's 384x1248 frame against 358 ms for the disparity alone (2-core AMD EPYC
+Zen 5; now in closed form, :func:`stereorisk.nn.laplace.exact_quantile`).
 """
 
 from __future__ import annotations
@@ -235,6 +241,10 @@ def _interleaved(fns: dict[str, Callable[[], object]], repeats: int, warmup: int
     return {k: statistics.median(v) for k, v in times.items()}
 
 
+# The outputs of the shipped exports (`export --risk --interval 0.9`, stereorisk/models/*.onnx).
+SHIPPED_OUTPUTS = {"risk": True, "interval": 0.9}
+
+
 def _network(preset: str):
     """Random weights of a preset (:func:`~stereorisk.config.get_config`: the Stereo Risk ones and
     ``fast``) or of a published network (ACVNet, GwcNet)."""
@@ -337,6 +347,8 @@ def run(presets: list[str], sizes: list[str], repeats: dict[str, int], *, checkp
         report.heads.extend(head_timing(preset, (h0, w0), max(reps, 5)))
         if heads_only:
             continue
+        # the disparity heads above are compared alone; the runtimes run what ships
+        model.return_risk, model.interval = SHIPPED_OUTPUTS["risk"], SHIPPED_OUTPUTS["interval"]
         with tempfile.TemporaryDirectory() as tmp, _private_ov_cache(Path(tmp) / "openvino-cache"):
             openers, ts = _runtimes(model, preset, Path(tmp), h0, w0, int8=int8, cuda=cuda, fp16=fp16, progress=progress)
             for k, size_name in enumerate(sizes):
@@ -353,20 +365,21 @@ def _runtimes(model: torch.nn.Module, label: str, tmp: Path, h0: int, w0: int, *
 
     from .pipeline import ExportOptions, export_model
 
-    opts = ExportOptions(formats=("onnx", "ts"), out=tmp / "m", iters=11, height=h0, width=w0, dynamic=True, verify=False)
+    opts = ExportOptions(formats=("onnx", "ts"), out=tmp / "m", iters=11, height=h0, width=w0, dynamic=True, verify=False,
+                         **SHIPPED_OUTPUTS)
     t0 = time.perf_counter()
     onnx_path, ts_path = export_model(model, opts, base=tmp / "m").files
     progress(f"{label}: ONNX + TorchScript export {time.perf_counter() - t0:.0f} s")
     def ort(path: Path, device: str) -> Opener:
         def open_():
             session = ort_session(path, device)[0]
-            return (lambda feeds: session.run(["disparity"], feeds)), None
+            return (lambda feeds: session.run(None, feeds)), None  # every output, as `infer` fetches them
         return open_
 
     def ov(data: bytes, precision: str) -> Opener:  # as `--device openvino [--precision bf16]` runs it
         def open_():
-            runner = openvino_model(data, precision)[0]
-            return (lambda feeds: runner(feeds["left"], feeds["right"], ("disparity",))), runner
+            runner, _, names = openvino_model(data, precision)
+            return (lambda feeds: runner(feeds["left"], feeds["right"], names)), runner
         return open_
 
     openers = {"onnxruntime cpu": ort(onnx_path, "cpu")}

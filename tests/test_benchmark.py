@@ -82,3 +82,31 @@ def test_heads_only_skips_exports_and_runtimes(tmp_path: Path) -> None:
     data = json.loads(js.read_text())
     assert data["rows"] == [] and len(data["heads"]) == 2 and len(data["swaps"]) == 1
     assert "TorchScript export" not in r.output
+
+
+def test_every_runtime_computes_what_the_shipped_exports_compute(tmp_path: Path) -> None:
+    # A disparity-only graph hid the interval's cost (the fast network's two quantiles were 60 % of
+    # its onnxruntime frame): each runtime must run, and fetch, the risk and the interval too
+    # (256 px a side: OpenVINO needs that for the pyramid pooling, as infer says).
+    import numpy as np
+    import torch
+
+    from stereorisk.export.benchmark import SHIPPED_OUTPUTS, _runtimes
+
+    model = build_model("tiny").eval()
+    model.return_risk, model.interval = SHIPPED_OUTPUTS["risk"], SHIPPED_OUTPUTS["interval"]
+    openers, ts = _runtimes(model, "tiny", tmp_path, 256, 256, int8=False, cuda=False, fp16=False, progress=lambda _m: None)
+    g = torch.Generator().manual_seed(0)
+    left, right = (torch.randint(0, 256, (1, 3, 256, 256), generator=g).float() for _ in range(2))
+    with torch.no_grad():
+        ref = [t.numpy() for t in model(left, right)]
+    assert len(ref) == 4 and SHIPPED_OUTPUTS == {"risk": True, "interval": 0.9}
+    for name, open_ in openers.items():
+        outs = open_()[0]({"left": left.numpy(), "right": right.numpy()})
+        outs = list(outs.values()) if isinstance(outs, dict) else outs  # OpenVINO's runner: by name, in order
+        assert len(outs) == 4, name  # disparity, risk, lower, upper
+        for got, want in zip(outs, ref):
+            assert got.shape == want.shape and np.isfinite(got).all(), name
+            if "bf16" not in name:  # bf16 is gated by `export --check-bf16`, not to 0.01 px
+                assert np.allclose(got, want, atol=1e-2), name
+    assert len(ts(left, right)) == 4

@@ -41,13 +41,15 @@ def volume(rng: np.random.Generator, n: int = 12, h: int = 3, w: int = 4, shared
     return prob, disp
 
 
-@pytest.mark.parametrize("kernel", ["laplacian", "gaussian"])
-@pytest.mark.parametrize("shared", [True, False])
-def test_quantiles_match_a_float64_brute_force_root(kernel: str, shared: bool) -> None:
-    prob, disp = volume(np.random.default_rng(3), shared=shared)
+@pytest.mark.parametrize("kernel,uniform", [("laplacian", False), ("laplacian", True), ("gaussian", False)])
+@pytest.mark.parametrize("shared,n", [(True, 12), (True, 47), (False, 12)])
+def test_quantiles_match_a_float64_brute_force_root(kernel: str, uniform: bool, shared: bool, n: int) -> None:
+    # uniform: the closed form (stereorisk.nn.laplace.exact_quantile), else the bisection; 47
+    # hypotheses (prime) leave the closed form's last block padded
+    prob, disp = volume(np.random.default_rng(3), n=n, shared=shared)
     dv = disp.view(1, -1, 1, 1).expand_as(prob) if shared else disp
     for tau in TAUS:
-        got = quantile(prob, disp, tau, sigma=SIGMA, kernel=kernel)
+        got = quantile(prob, disp, tau, sigma=SIGMA, kernel=kernel, uniform=uniform)
         assert got.dtype == torch.float32 and got.shape == (1, 3, 4)
         for i in range(3):
             for j in range(4):
@@ -57,29 +59,35 @@ def test_quantiles_match_a_float64_brute_force_root(kernel: str, shared: bool) -
 
 def test_the_median_is_the_l1_risk_minimiser_and_quantiles_are_ordered() -> None:
     prob, disp = volume(np.random.default_rng(4), n=24, h=5, w=6)
-    median = quantile(prob, disp, 0.5, sigma=SIGMA)
-    assert torch.allclose(median, l1_risk(prob, disp, sigma=SIGMA, iters=16), atol=1e-3)
-    qs = torch.stack([quantile(prob, disp, t, sigma=SIGMA) for t in TAUS])
-    assert bool((qs[1:] >= qs[:-1] - 1e-4).all())
+    for uniform in (False, True):
+        median = quantile(prob, disp, 0.5, sigma=SIGMA, uniform=uniform)
+        assert torch.allclose(median, l1_risk(prob, disp, sigma=SIGMA, iters=16), atol=1e-3)
+        qs = torch.stack([quantile(prob, disp, t, sigma=SIGMA, uniform=uniform) for t in TAUS])
+        assert bool((qs[1:] >= qs[:-1] - 1e-4).all())
 
 
-def test_quantiles_reach_beyond_the_hypotheses_into_the_kernel_tails() -> None:
-    # All mass on one hypothesis: the density is the kernel itself, so its quantiles are the kernel's.
-    prob = torch.zeros(1, 8, 1, 1)
-    prob[0, 0] = 1.0
-    disp = torch.arange(8, dtype=torch.float32) + 10.0
-    for tau in (0.05, 0.5, 0.95):
-        assert abs(float(quantile(prob, disp, tau, sigma=SIGMA)) - (10.0 + laplace(scale=SIGMA).ppf(tau))) < 1e-3
+@pytest.mark.parametrize("uniform,n", [(False, 8), (True, 8), (True, 11)])
+def test_quantiles_reach_beyond_the_hypotheses_into_the_kernel_tails(uniform: bool, n: int) -> None:
+    # All mass on one hypothesis: the density is the kernel itself, so its quantiles are the kernel's;
+    # on the first or the last hypothesis, the closed form's two tails (11: its last block padded).
+    disp = torch.arange(n, dtype=torch.float32) + 10.0
+    for node in (0, n - 1, 3):
+        prob = torch.zeros(1, n, 1, 1)
+        prob[0, node] = 1.0
+        for tau in (0.01, 0.05, 0.5, 0.95, 0.99):
+            got = float(quantile(prob, disp, tau, sigma=SIGMA, uniform=uniform))
+            assert abs(got - (10.0 + node + laplace(scale=SIGMA).ppf(tau))) < 1e-3, (node, tau, got)
         assert abs(kernel_quantile(tau, SIGMA, "gaussian") - norm(scale=SIGMA).ppf(tau)) < 1e-9
 
 
-def test_the_quantile_gradient_matches_finite_differences_of_the_float64_root() -> None:
+@pytest.mark.parametrize("uniform", [False, True])
+def test_the_quantile_gradient_matches_finite_differences_of_the_float64_root(uniform: bool) -> None:
     rng = np.random.default_rng(5)
     n = 10
     logits = torch.tensor(rng.normal(0, 1.5, (1, n, 1, 1)), dtype=torch.float32, requires_grad=True)
     disp = torch.linspace(20.0, 32.0, n)
     for tau in (0.1, 0.5, 0.9):
-        y = quantile(torch.softmax(logits, dim=1), disp, tau, sigma=SIGMA)
+        y = quantile(torch.softmax(logits, dim=1), disp, tau, sigma=SIGMA, uniform=uniform)
         (grad,) = torch.autograd.grad(y.sum(), logits)
         base = logits.detach().double().numpy()[0, :, 0, 0]
 

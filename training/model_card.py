@@ -326,6 +326,23 @@ def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES
     }
 
 
+def speed_section(run: dict, onnx: str | None) -> dict:
+    """The card's ``speed``: a ``docs/shipped_speed.py`` run whose first file is the shipped default
+    model and which times this model's shipped ONNX file (``stereorisk/models/`` + ``onnx``) too;
+    only those two files' rows are kept, as ``default`` and ``this``."""
+    specs = dict(a.split("=", 1) for a in (run.get("command") or "").split()[2:] if "=" in a)
+    labels = list(specs)
+    shipped = lambda k, name: Path(specs[k]).as_posix().endswith(f"stereorisk/models/{name}")  # noqa: E731
+    mine = [k for k in labels[1:] if onnx and shipped(k, onnx)]  # the shipped file, not an older copy of it
+    if not labels or not shipped(labels[0], "default.onnx") or len(mine) != 1:
+        raise SystemExit(f"--speed: expected a docs/shipped_speed.py run of default.onnx first and {onnx} among "
+                         f"the others; got {run.get('command')!r}")
+    names = {labels[0]: "default", mine[0]: "this"}
+    keep = [{"model": names[r["model"]], **{k: r[k] for k in ("runtime", "size", "ms")}} for r in run.get("rows") or []
+            if r["model"] in names]
+    return {k: run[k] for k in ("command", "cpu", "cpu_name", "cores", "date", "repeats")} | {"rows": keep}
+
+
 def main(argv: list[str] | None = None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--checkpoint", type=Path, required=True, help="the shipped weights-only .pt (export --weights)")
@@ -337,9 +354,10 @@ def main(argv: list[str] | None = None) -> None:
     ap.add_argument("--cpu-hours", type=float, help="CPU core-hours of training")
     ap.add_argument("--rows", type=Path, help="keep each row's eval JSON in this folder and reuse rows measured before")
     ap.add_argument("--real-row", type=Path, help="training/real_row.py --json output: the card's real-data row")
+    ap.add_argument("--speed", type=Path, help="docs/shipped_speed.py output (this model against the default): the card's speed")
     ap.add_argument("--force", action="store_true", help="replace an existing --out")
     a = ap.parse_args(argv)
-    for p in (a.checkpoint, a.onnx, a.real_row):
+    for p in (a.checkpoint, a.onnx, a.real_row, a.speed):
         if p is not None and not p.is_file():
             raise SystemExit(f"{p}: no such file")
     if a.out.exists() and not a.force:
@@ -347,6 +365,8 @@ def main(argv: list[str] | None = None) -> None:
     training = {k: v for k, v in (("wall_hours", a.wall_hours), ("cpu_hours", a.cpu_hours)) if v is not None}
     card = build_card(a.checkpoint, a.onnx, scenes=a.scenes, size=a.size, training=training, rows_dir=a.rows, real=a.real_row,
                       progress=lambda m: print(m, file=sys.stderr))
+    if a.speed is not None:
+        card["speed"] = speed_section(json.loads(a.speed.read_text()), card["files"].get("onnx"))
     from stereorisk.evaluation.run import json_safe
     from stereorisk.io import atomic_path
 

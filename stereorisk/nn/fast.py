@@ -37,6 +37,15 @@ from stereorisk.nn.model import StereoNet
 from stereorisk.nn.risk import disparity_head
 
 
+def _softmax(x: Tensor, dim: int) -> Tensor:
+    """``softmax(x, dim)``, written out (max, exp, sum, divide): the same values to rounding, but ONNX
+    ``Softmax`` on an axis that is not the last one ran 3.5-4.4x slower on onnxruntime's CPU provider
+    (it transposes the volume) and 1.6-2x slower on OpenVINO, ~110 and ~135 ms of the two at 384x1248
+    (one thread, 2-core AMD EPYC Zen 5)."""
+    e = torch.exp(x - x.amax(dim, keepdim=True))
+    return e / e.sum(dim, keepdim=True)
+
+
 def _conv_bn(cin: int, cout: int, kernel: int = 3, stride: int = 1, groups: int = 1, act: bool = True) -> nn.Sequential:
     layers = [nn.Conv2d(cin, cout, kernel, stride, kernel // 2, groups=groups, bias=False), nn.BatchNorm2d(cout)]
     return nn.Sequential(*layers, nn.ReLU6(inplace=True)) if act else nn.Sequential(*layers)
@@ -179,7 +188,7 @@ class ConvexUpsample(nn.Module):
         over dim 1), for :meth:`combine` (a module call, so that the export names its nodes ``upsample``)."""
         m = self.mask(guide).float()
         b, _, h, w = m.shape
-        return F.softmax(m.view(b, 9, self.factor * self.factor, h, w), dim=1)
+        return _softmax(m.view(b, 9, self.factor * self.factor, h, w), dim=1)
 
     def combine(self, x: Tensor, weights: Tensor) -> Tensor:
         """``x`` ``[B, h, w]`` (a map in input-resolution units: disparity, risk, bounds) upsampled
@@ -225,7 +234,7 @@ class FastStereo(StereoNet):
     def probabilities(self, logits: Tensor) -> Tensor:
         """``[B, D/4, h, w]`` logits -> ``[B, max_disp, h, w]`` softmax over the 1-px hypotheses
         (linear in the disparity axis), in fp32 (as every head here)."""
-        return F.softmax(F.conv2d(logits.float(), self.to_pixels.float()), dim=1)
+        return _softmax(F.conv2d(logits.float(), self.to_pixels.float()), dim=1)
 
     def forward(self, left: Tensor, right: Tensor):
         self._check_inputs(left, right)

@@ -117,10 +117,11 @@ class _Blocks:
                            torch.stack([none, none, torch.exp(-(b - m) * a)], 1)])  # [3b, 3]
         return torch.cat([_inside(a, b), carry], 1)
 
-    def block_of_root(self, r: Tensor) -> Tensor:
-        """Index ``j*`` ``[B,1,HW]`` of the block whose span ``[d_(s-1), d_e]`` holds the root."""
+    def block_of_root(self, r: Tensor, level: Tensor | float = 0.0) -> Tensor:
+        """Index ``j*`` ``[B,1,HW]`` of the block whose span ``[d_(s-1), d_e]`` holds the root of
+        ``M G = level`` (``[B,1,HW]``: ``M`` times the target of :func:`_exact_root`)."""
         g_end = 2.0 * self.c_end - self.mass - self.a_end + r * self.incoming[:, :, 2]  # M G at every block's last node
-        return (g_end <= 0).sum(dim=1, keepdim=True).clamp_max(self.nb - 1)
+        return (g_end <= level).sum(dim=1, keepdim=True).clamp_max(self.nb - 1)
 
     def nodes_in(self, j: Tensor) -> tuple[Tensor, Tensor, Tensor]:
         """``C_k``, ``A_k``, ``B_(k+1)`` for the ``b + 1`` nodes ``k = s-1 .. e`` of block ``j`` ``[B,1,HW]``.
@@ -180,13 +181,13 @@ def _node_sums(p: Tensor, disp: Tensor, r: Tensor, a: Tensor) -> Callable[[Tenso
     return at
 
 
-def _interval_root(c: Tensor, a: Tensor, b_next: Tensor, mass: Tensor, r: Tensor) -> Tensor:
-    """``u`` in ``[r, 1]`` solving ``A u^2 - (2C - M) u - r B = 0`` (``G = 0`` on one interval).
+def _interval_root(c: Tensor, a: Tensor, b_next: Tensor, lin: Tensor, r: Tensor) -> Tensor:
+    """``u`` in ``[r, 1]`` solving ``A u^2 - lin u - r B = 0`` (``M G = target M`` on one interval,
+    ``lin = 2C - M - target M``).
 
-    The positive root in the form without cancellation for either sign of ``2C - M``.
+    The positive root in the form without cancellation for either sign of ``lin``.
     """
     rr = r.expand_as(c)
-    lin = 2.0 * c - mass
     sq = torch.sqrt(lin * lin + 4.0 * a * rr * b_next)
     tiny = torch.finfo(c.dtype).tiny
     u = torch.where(lin >= 0, (lin + sq) / (2.0 * a).clamp_min(tiny), 2.0 * rr * b_next / (sq - lin).clamp_min(tiny))
@@ -207,30 +208,70 @@ def exact_minimiser(p: Tensor, disp: Tensor, sigma: float) -> Tensor:
     volume is read about once; a per-pixel grid counts the nodes with ``G <= 0``. fp32 throughout,
     standard ops only (matmul, gather), so every runtime runs the exported graph.
     """
+    return _exact_root(p, disp, sigma, 0.0)
+
+
+def exact_quantile(p: Tensor, disp: Tensor, sigma: float, tau: float) -> Tensor:
+    """Closed-form ``tau``-quantile ``[B,H,W]`` of the density ``sum_i p_i k(x - d_i)`` (Laplacian
+    kernel, uniform grid, ``p`` normalised, ``0 < tau < 1``): the root of ``G = 2 tau - 1`` found as
+    :func:`exact_minimiser` finds ``G = 0``, plus the two tails, where unlike the median the root
+    may lie: below ``d_0`` every hypothesis is above ``y``, ``G(y) = B_0 e^((y - d_0) / sigma) - 1``;
+    above ``d_(N-1)``, ``G(y) = 1 - A_(N-1) e^(-(y - d_(N-1)) / sigma)``; both invert in closed form.
+
+    The interval outputs used a bisection with a pass over all hypotheses per step instead: on the
+    ``fast`` network's 192 hypotheses at 1/4 resolution the two quantiles cost more than the rest
+    of its L1-risk head and risk (onnxruntime, 384x1248: 999 against 403 ms for the whole network;
+    ``docs/benchmark.md``). The same values to float rounding (``tests/test_quantile.py``).
+    """
+    return _exact_root(p, disp, sigma, 2.0 * float(tau) - 1.0)
+
+
+def _exact_root(p: Tensor, disp: Tensor, sigma: float, target: float) -> Tensor:
+    """The root of ``G(y) = target`` (:func:`exact_minimiser` at 0, :func:`exact_quantile` otherwise)."""
     bsz, n, h, w = p.shape
     d0, step, a, r = _grid(disp, sigma)
     if _is_shared(disp):
         blk = _Blocks(p, a.reshape(()))
         r = r.reshape(1, 1, 1)
-        j = blk.block_of_root(r)
-        c, aa, bn = blk.nodes_in(j)  # nodes s-1 .. e
         mass = blk.mass
+        level = target * mass if target else 0.0  # M target; a literal 0 keeps the median's graph as it was
+        j = blk.block_of_root(r, level)
+        c, aa, bn = blk.nodes_in(j)  # nodes s-1 .. e
         g = 2.0 * c[:, 1:] - mass - aa[:, 1:] + r * bn[:, 1:]  # M G at s .. e
-        k = j * blk.b - 1 + (g <= 0).sum(dim=1, keepdim=True)  # G(d_k) <= 0 < G(d_(k+1))
+        k = j * blk.b - 1 + (g <= level).sum(dim=1, keepdim=True)  # G(d_k) <= target < G(d_(k+1))
         k = k.clamp(0, n - 2)
         t = k - (j * blk.b - 1)
         ck, ak, bk = c.gather(1, t), aa.gather(1, t), bn.gather(1, t)
-        k, ck, ak, bk, mass = (x.view(bsz, 1, h, w) for x in (k, ck, ak, bk, mass))
+        pad = blk.nb * blk.b - n  # zero-probability nodes past the end: A there is A_(N-1) r^pad
+        b0, a_last = blk.b_start[:, :1], blk.a_end[:, -1:] * torch.exp(pad * a.reshape(()))
+        k, ck, ak, bk, mass, b0, a_last = (x.view(bsz, 1, h, w) for x in (k, ck, ak, bk, mass, b0, a_last))
         r = r.view(1, 1, 1, 1)
     else:
         c, aa, bb, mass = _scan_nodes(p, r)
         g = 2.0 * c[:, :-1] - mass - aa[:, :-1] + r * bb[:, 1:]  # M G at nodes 0 .. N-2
-        k = ((g <= 0).sum(dim=1, keepdim=True) - 1).clamp(0, n - 2)
+        k = ((g <= (target * mass if target else 0.0)).sum(dim=1, keepdim=True) - 1).clamp(0, n - 2)
         ck, ak, bk = c.gather(1, k), aa.gather(1, k), bb.gather(1, k + 1)
-    u = _interval_root(ck, ak, bk, mass, r)
+        b0, a_last = bb[:, :1], aa[:, -1:]
+    lin = 2.0 * ck - mass
+    u = _interval_root(ck, ak, bk, lin - target * mass if target else lin, r)
     y = d0 + k.to(p.dtype) * step - sigma * torch.log(u)
+    if target:  # the median's root is always inside [d_0, d_(N-1)]: G(d_0) <= 0 <= G(d_(N-1))
+        y = _tails(b0, a_last, d0 + (n - 1) * step, d0, mass, y, sigma, target)
     middle = d0 + 0.5 * (n - 1) * step
     return torch.where(mass > 0, y, middle)[:, 0]
+
+
+def _tails(b0: Tensor, a_last: Tensor, top: Tensor, d0: Tensor, mass: Tensor, y: Tensor, sigma: float,
+           target: float) -> Tensor:
+    """``y`` ``[B,1,H,W]`` (a root inside the grid) replaced by the tail's closed-form root where
+    ``G(d_0) > target`` (below the grid) or ``G(d_(N-1)) < target`` (above it). ``b0`` is
+    ``B_0 = sum p_i r^i`` and ``a_last`` is ``A_(N-1) = sum p_i r^(N-1-i)``, ``[B,1,H,W]``, from the
+    node sums the root was found with (no further pass over the volume); ``top`` is ``d_(N-1)``."""
+    tiny = torch.finfo(b0.dtype).tiny
+    below = d0 + sigma * torch.log((1.0 + target) * mass / b0.clamp_min(tiny))
+    above = top + sigma * torch.log(a_last.clamp_min(tiny) / ((1.0 - target) * mass).clamp_min(tiny))
+    y = torch.where(b0 > (1.0 + target) * mass, below, y)  # G(d_0) = B_0 / M - 1 > target
+    return torch.where(a_last > (1.0 - target) * mass, above, y)  # G(d_(N-1)) = 1 - A_(N-1) / M < target
 
 
 def fast_g(p: Tensor, disp: Tensor, sigma: float) -> Callable[[Tensor], Tensor]:
@@ -255,4 +296,4 @@ def fast_g(p: Tensor, disp: Tensor, sigma: float) -> Callable[[Tensor], Tensor]:
     return g
 
 
-__all__ = ["exact_minimiser", "fast_g"]
+__all__ = ["exact_minimiser", "exact_quantile", "fast_g"]

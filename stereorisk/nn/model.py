@@ -111,7 +111,8 @@ class StereoNet(nn.Module):
         bilinearly by ``scale``. The risk is the L1 risk at ``y``; the
         quantiles are the density's (:func:`~stereorisk.nn.risk.quantile`, the head's ``iters``)."""
         c = self.cfg
-        level = lambda tau: quantile(prob, disp, tau, sigma=c.sigma, iters=c.iters or None, kernel=c.kernel)  # noqa: E731
+        level = lambda tau: quantile(prob, disp, tau, sigma=c.sigma, iters=c.iters or None, kernel=c.kernel,  # noqa: E731
+                                       uniform=True)  # every network's grid is uniform (disparity_head)
         outs = [y]
         if self.return_risk:
             outs.append(risk_value(y, prob, disp, sigma=c.sigma, kernel=c.kernel))

@@ -47,7 +47,7 @@ from torch import Tensor
 
 from stereorisk.errors import StereoRiskError
 from stereorisk.config import KERNELS  # one list, also used to validate configs
-from stereorisk.nn.laplace import exact_minimiser, fast_g
+from stereorisk.nn.laplace import exact_minimiser, exact_quantile, fast_g
 
 __all__ = ["l1_risk", "huber_risk", "expectation", "disparity_head", "risk_value", "risk_gradient_terms", "KERNELS",
            "SOLVERS", "MAX_ADAPTIVE_ITERS", "count_iterations", "quantile", "kernel_quantile", "QUANTILE_ITERS"]
@@ -272,7 +272,7 @@ class _L1Risk(torch.autograd.Function):
         p, d = _sanitize(prob.detach(), disp.detach())
         d = _as_volume(d, p)
         y = _solve(p, d, sigma, tol, iters, kernel, solver, uniform, beta) if tau == 0.5 else \
-            _quantile_root(p, d, tau, sigma, iters, kernel)
+            _quantile_root(p, d, tau, sigma, iters, kernel, uniform)
         ctx.save_for_backward(y, p, d)
         ctx.cfg = (sigma, kernel, disp.dim(), tuple(disp.shape), beta, tau)
         return y
@@ -387,19 +387,25 @@ def kernel_quantile(tau: float, sigma: float, kernel: str = "laplacian") -> floa
     return sigma * NormalDist().inv_cdf(tau)
 
 
-def _quantile_root(p: Tensor, d: Tensor, tau: float, sigma: float, iters: int | None, kernel: str) -> Tensor:
+def _quantile_root(p: Tensor, d: Tensor, tau: float, sigma: float, iters: int | None, kernel: str,
+                   uniform: bool = False) -> Tensor:
     """The root of ``F(y) = tau`` on sanitised fp32 ``p`` and volume-form ``d``; ``[B,H,W]``.
 
-    ``F(y) = (G(y) + 1) / 2`` is the density's CDF. Since ``CDF_k(y - d_N) <= F(y) <= CDF_k(y - d_1)``,
+    ``uniform`` (the caller guarantees uniformly spaced hypotheses) with the Laplacian kernel: in
+    closed form (:func:`~stereorisk.nn.laplace.exact_quantile`, tails included; ``iters`` unused),
+    at the cost of about one bisection step. Otherwise ``F(y) = (G(y) + 1) / 2`` is the density's CDF.
+    Since ``CDF_k(y - d_N) <= F(y) <= CDF_k(y - d_1)``,
     the root lies in ``[d_1 + q, d_N + q]``, ``q`` the kernel's own ``tau``-quantile: the bisection's
     bracket, so the tails beyond the hypotheses are covered exactly. ``G`` is evaluated directly
-    (a pass over the hypotheses per step): the prefix-sum form holds inside ``[d_1, d_N]`` only."""
+    (a pass over the hypotheses per step)."""
+    if uniform and kernel == "laplacian" and p.shape[1] >= 2:
+        return exact_quantile(p, d, sigma, tau)
     return _bisect(p, d, sigma, 0.0, iters or QUANTILE_ITERS, kernel, target=2.0 * tau - 1.0,
                    shift=kernel_quantile(tau, sigma, kernel))
 
 
 def quantile(prob: Tensor, disp: Tensor, tau: float, *, sigma: float = 1.1, iters: int | None = None,
-             kernel: str = "laplacian") -> Tensor:
+             kernel: str = "laplacian", uniform: bool = False) -> Tensor:
     """The ``tau``-quantile of each pixel's continuous density ``p(x) = sum_i p_i k(x, d_i)``.
 
     ``F(y) = integral_{-inf}^y p(x) dx = (G(y) + 1) / 2`` with :func:`l1_risk`'s ``G``, so the
@@ -415,6 +421,8 @@ def quantile(prob: Tensor, disp: Tensor, tau: float, *, sigma: float = 1.1, iter
         tau: the level, in ``(0, 1)``.
         sigma, kernel: the density's kernel (paper: Laplacian, 1.1 px).
         iters: halvings of the bracket (default :data:`QUANTILE_ITERS`).
+        uniform: the hypotheses are uniformly spaced (shared or per pixel): with the Laplacian
+            kernel the root in closed form instead (:func:`_quantile_root`).
 
     Returns:
         ``[B,H,W]`` fp32, in the unit of ``disp``; may lie outside ``[d_1, d_N]`` (the kernel's tails).
@@ -425,9 +433,9 @@ def quantile(prob: Tensor, disp: Tensor, tau: float, *, sigma: float = 1.1, iter
     tau = float(tau)
     with torch.autocast(device_type=prob.device.type, enabled=False):
         if torch.is_grad_enabled() and (prob.requires_grad or disp.requires_grad):
-            return _L1Risk.apply(prob, disp, float(sigma), 0.0, iters, kernel, "bisect", False, 0.0, tau)
+            return _L1Risk.apply(prob, disp, float(sigma), 0.0, iters, kernel, "bisect", bool(uniform), 0.0, tau)
         p, d = _sanitize(prob, disp)
-        return _quantile_root(p, _as_volume(d, p), tau, float(sigma), iters, kernel)
+        return _quantile_root(p, _as_volume(d, p), tau, float(sigma), iters, kernel, bool(uniform))
 
 
 def disparity_head(prob: Tensor, disp: Tensor, cfg, *, uniform: bool = True) -> Tensor:
