@@ -40,8 +40,9 @@ from stereorisk.nn.risk import disparity_head
 def _softmax(x: Tensor, dim: int) -> Tensor:
     """``softmax(x, dim)``, written out (max, exp, sum, divide): the same values to rounding, but ONNX
     ``Softmax`` on an axis that is not the last one ran 3.5-4.4x slower on onnxruntime's CPU provider
-    (it transposes the volume) and 1.6-2x slower on OpenVINO, ~110 and ~135 ms of the two at 384x1248
-    (one thread, 2-core AMD EPYC Zen 5)."""
+    (it transposes the volume) and 1.6-2x slower on OpenVINO: onnxruntime spent ~110 ms on the
+    hypotheses' softmax and ~135 ms on the convex weights' at 384x1248 (one thread, 2-core AMD EPYC
+    Zen 5), ~30 ms each written out."""
     e = torch.exp(x - x.amax(dim, keepdim=True))
     return e / e.sum(dim, keepdim=True)
 

@@ -219,10 +219,9 @@ def exact_quantile(p: Tensor, disp: Tensor, sigma: float, tau: float) -> Tensor:
     above ``d_(N-1)``, ``G(y) = 1 - A_(N-1) e^(-(y - d_(N-1)) / sigma)``; both invert in closed form.
 
     The interval outputs used a bisection with a pass over all hypotheses per step instead: on the
-    ``fast`` network's 192 hypotheses at 1/4 resolution the two quantiles cost more than the rest
-    of its L1-risk head and risk (onnxruntime, 384x1248: 999 against 403 ms for the whole network;
-    ``docs/benchmark.md``). The same values to float rounding (``tests/test_quantile.py``).
-    """
+    ``fast`` network's 192 hypotheses at 1/4 resolution the whole network took 999 ms with its two
+    quantiles so found against 403 ms without them (onnxruntime, 384x1248, 2-core AMD EPYC Zen 5;
+    ``docs/benchmark.md``). The same values to 1e-4 px (``tests/test_quantile.py``)."""
     return _exact_root(p, disp, sigma, 2.0 * float(tau) - 1.0)
 
 

@@ -393,7 +393,7 @@ def _quantile_root(p: Tensor, d: Tensor, tau: float, sigma: float, iters: int | 
 
     ``uniform`` (the caller guarantees uniformly spaced hypotheses) with the Laplacian kernel: in
     closed form (:func:`~stereorisk.nn.laplace.exact_quantile`, tails included; ``iters`` unused),
-    at the cost of about one bisection step. Otherwise ``F(y) = (G(y) + 1) / 2`` is the density's CDF.
+    at the exact median's cost (a fifth of the 11-step bisection's, docs/benchmark.md). Otherwise ``F(y) = (G(y) + 1) / 2`` is the density's CDF.
     Since ``CDF_k(y - d_N) <= F(y) <= CDF_k(y - d_1)``,
     the root lies in ``[d_1 + q, d_N + q]``, ``q`` the kernel's own ``tau``-quantile: the bisection's
     bracket, so the tails beyond the hypotheses are covered exactly. ``G`` is evaluated directly
