@@ -43,6 +43,7 @@ def test_every_card_region_of_the_docs_matches_the_card() -> None:
 
 # a docs/shipped_speed.py run as training/model_card.py --speed keeps it (default first, ms)
 SPEED = {"command": "python docs/shipped_speed.py default=stereorisk/models/default.onnx fast=stereorisk/models/fast.onnx",
+         "files": {"default": "stereorisk/models/default.onnx", "fast": "stereorisk/models/fast.onnx"},
          "cpu": "AuthenticAMD family 26 model 2 stepping 1", "cpu_name": "AMD EPYC", "cores": 2, "date": "2026-12-25",
          "repeats": 5, "rows": [{"model": m, "runtime": rt, "size": sz, "ms": ms} for m, rt, sz, ms in (
              ("default", "onnxruntime", "kitti 384x1248", 2000.0), ("default", "openvino fp32", "kitti 384x1248", 1000.0),
@@ -69,17 +70,17 @@ def test_the_card_keeps_a_speed_run_of_the_default_and_this_model_only() -> None
     spec = importlib.util.spec_from_file_location("model_card", ROOT / "training" / "model_card.py")
     card = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(card)
-    run = {**SPEED, "command": "python docs/shipped_speed.py default=stereorisk/models/default.onnx old=/tmp/fast.onnx "
-                              "new=stereorisk/models/fast.onnx",
+    run = {**SPEED, "files": {"default": "stereorisk/models/default.onnx", "old": "/tmp/fast.onnx",
+                              "new": "stereorisk/models/fast.onnx"},
            "rows": [{"model": m, "runtime": "onnxruntime", "size": "vga 480x640", "ms": ms, "vs default": ms / 100}
                     for m, ms in (("default", 100.0), ("old", 90.0), ("new", 10.0))]}
     kept = card.speed_section(run, "fast.onnx")
     assert [(r["model"], r["ms"]) for r in kept["rows"]] == [("default", 100.0), ("this", 10.0)]
     assert set(kept["rows"][0]) == {"model", "runtime", "size", "ms"} and kept["cpu"] == SPEED["cpu"]
-    for bad in ("python docs/shipped_speed.py fast=stereorisk/models/fast.onnx default=stereorisk/models/default.onnx",
-                "python docs/shipped_speed.py default=stereorisk/models/default.onnx other=x.onnx"):
+    for bad in ({"fast": "stereorisk/models/fast.onnx", "default": "stereorisk/models/default.onnx"},
+                {"default": "stereorisk/models/default.onnx", "other": "x.onnx"}):
         with pytest.raises(SystemExit, match="--speed"):
-            card.speed_section({**run, "command": bad}, "fast.onnx")
+            card.speed_section({**run, "files": bad}, "fast.onnx")
 
 
 def test_a_second_models_page_quotes_its_own_card(tmp_path: Path) -> None:

@@ -330,13 +330,13 @@ def speed_section(run: dict, onnx: str | None) -> dict:
     """The card's ``speed``: a ``docs/shipped_speed.py`` run whose first file is the shipped default
     model and which times this model's shipped ONNX file (``stereorisk/models/`` + ``onnx``) too;
     only those two files' rows are kept, as ``default`` and ``this``."""
-    specs = dict(a.split("=", 1) for a in (run.get("command") or "").split()[2:] if "=" in a)
+    specs = run.get("files") or {}  # label -> path, in the order timed
     labels = list(specs)
     shipped = lambda k, name: Path(specs[k]).as_posix().endswith(f"stereorisk/models/{name}")  # noqa: E731
     mine = [k for k in labels[1:] if onnx and shipped(k, onnx)]  # the shipped file, not an older copy of it
     if not labels or not shipped(labels[0], "default.onnx") or len(mine) != 1:
         raise SystemExit(f"--speed: expected a docs/shipped_speed.py run of default.onnx first and {onnx} among "
-                         f"the others; got {run.get('command')!r}")
+                         f"the others; got {specs!r}")
     names = {labels[0]: "default", mine[0]: "this"}
     keep = [{"model": names[r["model"]], **{k: r[k] for k in ("runtime", "size", "ms")}} for r in run.get("rows") or []
             if r["model"] in names]

@@ -247,8 +247,9 @@ def _exact_root(p: Tensor, disp: Tensor, sigma: float, target: float) -> Tensor:
         r = r.view(1, 1, 1, 1)
     else:
         c, aa, bb, mass = _scan_nodes(p, r)
+        level = target * mass if target else 0.0
         g = 2.0 * c[:, :-1] - mass - aa[:, :-1] + r * bb[:, 1:]  # M G at nodes 0 .. N-2
-        k = ((g <= (target * mass if target else 0.0)).sum(dim=1, keepdim=True) - 1).clamp(0, n - 2)
+        k = ((g <= level).sum(dim=1, keepdim=True) - 1).clamp(0, n - 2)
         ck, ak, bk = c.gather(1, k), aa.gather(1, k), bb.gather(1, k + 1)
         b0, a_last = bb[:, :1], aa[:, -1:]
     lin = 2.0 * ck - mass
