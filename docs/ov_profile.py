@@ -26,11 +26,12 @@ import numpy as np
 
 def module_of(node: str) -> str:
     """``coarse/reduce`` for ``/coarse/reduce/reduce.0/conv/Conv``, ``features`` for a feature node,
-    ``other`` for what lies outside the network's modules."""
+    ``cost_filter`` for the fast network's ``/cost_filter/blocks.0/...``, ``other`` for what lies
+    outside the network's modules (a graph-level node such as ``/MatMul_4``)."""
     parts = node.split("/")
-    if len(parts) < 3 or parts[1] not in ("features", "coarse", "fine"):
+    if len(parts) < 3:
         return "other"
-    return parts[1] if parts[1] == "features" else f"{parts[1]}/{parts[2]}"
+    return f"{parts[1]}/{parts[2]}" if parts[1] in ("coarse", "fine") else parts[1]
 
 
 def profile(path: str, height: int, width: int, threads: int | None = None) -> list[tuple[str, str, str, float]]:

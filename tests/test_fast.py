@@ -100,7 +100,9 @@ def test_the_cost_filter_is_the_same_at_every_disparity(width: int) -> None:
     network cannot promise; and each block's depthwise kernel is one per channel. Its correlation
     runs fused with the stem (one 1x1 convolution per plane): equal to GwcNet's group-wise
     correlation (``gwc_volume``) followed by the stem, as written; at the default 4 groups and
-    channels and at the wider ``cost_width`` 8."""
+    channels and at the wider ``cost_width`` 8. In eval mode the filter runs disparity-major with its
+    batch norms folded and a banded 1x1 convolution along the disparity axis (``_planes_major``, what
+    exports run): ``f(left, right)`` takes that path, the reference below the layers as trained."""
     from stereorisk.nn.fast import CostFilter
     from stereorisk.nn.gwcnet import gwc_volume
 

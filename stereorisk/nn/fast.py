@@ -47,6 +47,12 @@ def _softmax(x: Tensor, dim: int) -> Tensor:
     return e / e.sum(dim, keepdim=True)
 
 
+def _eval_affine(bn: nn.BatchNorm2d) -> tuple[Tensor, Tensor]:
+    """An eval-mode batch norm as ``x * scale + shift``, each ``[C]``: folded into the convolution before it."""
+    scale = bn.weight / torch.sqrt(bn.running_var + bn.eps)
+    return scale, bn.bias - bn.running_mean * scale
+
+
 def _conv_bn(cin: int, cout: int, kernel: int = 3, stride: int = 1, groups: int = 1, act: bool = True) -> nn.Sequential:
     layers = [nn.Conv2d(cin, cout, kernel, stride, kernel // 2, groups=groups, bias=False), nn.BatchNorm2d(cout)]
     return nn.Sequential(*layers, nn.ReLU6(inplace=True)) if act else nn.Sequential(*layers)
@@ -130,6 +136,26 @@ class _FilterBlock(nn.Module):
         y = F.relu(self.spatial_bn(y))
         return F.relu(x + self.disparity(y))
 
+    def planes_major(self, x: Tensor) -> Tensor:
+        """Eval mode: :meth:`forward` on the volume held disparity-major, ``[B, D*C, h, w]`` (channel
+        ``d*C + c``), with both batch norms folded into the convolutions and the 3-tap convolution
+        along the disparity axis as one 1x1 convolution by a banded ``[D*C, D*C]`` matrix (zero off
+        the three diagonals of blocks). The same function to rounding (``tests/test_fast.py``): no
+        reshape between the two convolutions, so OpenVINO keeps the volume in one blocked layout,
+        where the reshapes cost 48-84 of 310-430 ms in reorders at 480x640 (one thread, 2-core AMD
+        EPYC Zen 5); the band's 4.4 GFLOP at 384x1248 (docs/network.md) cost less than those."""
+        d = self.hypotheses
+        scale, shift = _eval_affine(self.spatial_bn)
+        kernel = (self.spatial * scale.view(-1, 1, 1, 1)).repeat(d, 1, 1, 1)  # channel c's kernel at every d
+        y = F.relu(F.conv2d(x, kernel, shift.repeat(d), padding=1, groups=kernel.shape[0]))
+        scale, shift = _eval_affine(self.disparity[1])
+        taps = self.disparity[0].weight[..., 0] * scale.view(-1, 1, 1)  # [C_out, C_in, 3]: tap t reads d + t - 1
+        i = torch.arange(d, device=x.device)
+        reads = (i.view(1, -1) - i.view(-1, 1)).to(taps.dtype)  # [D, D]: source plane minus output plane
+        band = sum((reads == t - 1).to(taps.dtype)[:, None, :, None] * taps[None, :, None, :, t]
+                   for t in range(3))  # [D, C_out, D, C_in]
+        return F.relu(x + F.conv2d(y, band.reshape(x.shape[1], x.shape[1], 1, 1), shift.repeat(d)))
+
 
 class CostFilter(nn.Module):
     """Left and right features -> one cost per hypothesis ``[B, D, h, w]``: their group-wise
@@ -158,8 +184,23 @@ class CostFilter(nn.Module):
         # layout: 77 of 342 ms at 384x1248 (2-core AMD EPYC); a convolution reads that layout as it is.
         weight = self.stem[0].weight.repeat_interleave(k, dim=1) / k  # [channels, C, 1, 1]
         shifts = PlaneShifts(right, d)
+        if not self.training:
+            return self._planes_major(left, shifts, weight)
         x = torch.stack([F.conv2d(left * shifts.right(i), weight) for i in range(d)], dim=2)
         return self.filtered(self.stem[2](self.stem[1](x.reshape(b, -1, d, h * w))), h, w)
+
+    def _planes_major(self, left: Tensor, shifts: PlaneShifts, weight: Tensor) -> Tensor:
+        """Eval mode (inference, exports): :meth:`forward` with the volume disparity-major ``[B, D*channels,
+        h, w]`` from the stem to the projection (:meth:`_FilterBlock.planes_major`), the stem's batch
+        norm folded into its per-plane convolution and the projection one grouped 1x1 convolution."""
+        d, c = self.hypotheses, weight.shape[0]
+        scale, shift = _eval_affine(self.stem[1])
+        weight = weight * scale.view(-1, 1, 1, 1)
+        x = F.relu(torch.cat([F.conv2d(left * shifts.right(i), weight, shift) for i in range(d)], 1))
+        for block in self.blocks:
+            x = block.planes_major(x)
+        out = self.out.weight.reshape(1, c).repeat(d, 1).view(d, c, 1, 1)  # plane d's projection reads channels d*c ..
+        return F.conv2d(x, out, self.out.bias.repeat(d), groups=d)
 
     def filtered(self, x: Tensor, h: int, w: int) -> Tensor:
         """The blocks and the projection: the stem's output ``[B, channels, D, h*w]`` -> ``[B, D, h, w]``."""
