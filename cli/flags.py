@@ -41,7 +41,7 @@ FLAGS: dict[str, str] = {
     # train (train.Recipe fields; those without a flag of their own are set with --set)
     "preset": "--preset", "init": "--init", "lr": "--lr", "batch_size": "--batch-size", "grad_accum": "--grad-accum",
     "crop": "--crop", "stop_after": "--stop-after", "clip": "--set clip", "amp=bf16": "--set amp=bf16",
-    "amp=off": "--set amp=off",
+    "amp=off": "--set amp=off", "teacher": "--set teacher",
 }
 
 _NAMED = re.compile(r"(?<!`)`([a-z][a-z0-9_]*(?:=[A-Za-z0-9]+)?)`(?!`)")

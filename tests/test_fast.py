@@ -42,7 +42,9 @@ def test_outputs_in_training_and_eval() -> None:
     net = build_fast(iters=11)
     left, right = (torch.randint(0, 256, (2, 3, 64, 128)).float() for _ in range(2))
     out = net.train()(left, right)
-    assert set(out) == {"refined"} and out["refined"].shape == (2, 64, 128)
+    assert set(out) == {"refined", "log_probability"} and out["refined"].shape == (2, 64, 128)
+    assert out["log_probability"].shape == (2, 192, 16, 32)  # the 1-px hypotheses at 1/4 resolution
+    torch.testing.assert_close(out["log_probability"].exp().sum(1), torch.ones(2, 16, 32))
     net.eval()
     net.return_risk, net.interval = True, 0.9
     with torch.no_grad():

@@ -202,3 +202,25 @@ def test_average_weights_is_the_mean_of_the_states(tmp_path: Path) -> None:
         average_weights([paths[0], bad], tmp_path / "x.pt")
     with pytest.raises(CheckpointError, match="at least two"):
         average_weights(paths[:1], tmp_path / "y.pt")
+
+
+def test_the_coarse_stage_alone_is_the_cascades_own_coarse_output(tmp_path: Path) -> None:
+    """``training/coarse_stage.py`` scores the cascade's coarse stage by ``coarse_probabilities``:
+    the same map as the ``coarse`` output of the network's training-mode forward (batch norms on
+    their running statistics, so the two compute alike)."""
+    import torch
+
+    from stereorisk.nn.checkpoint import model_from_checkpoint
+
+    model, _ = model_from_checkpoint(fixtures.tiny_checkpoint(tmp_path / "tiny.pt"))
+    model.train()
+    for m in model.modules():
+        if isinstance(m, (torch.nn.BatchNorm2d, torch.nn.BatchNorm3d)):
+            m.eval()
+    rng = np.random.default_rng(3)
+    left = torch.from_numpy(rng.integers(0, 256, (1, 3, 64, 128)).astype(np.float32))
+    right = torch.roll(left, -6, dims=3)
+    with torch.no_grad():
+        want = model(left, right)["coarse"]
+        got = _script("coarse_stage").coarse_disparity(model, left, right)
+    torch.testing.assert_close(got, want)

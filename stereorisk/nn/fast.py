@@ -245,11 +245,13 @@ class ConvexUpsample(nn.Module):
 
 class FastStereo(StereoNet):
     """``ArchConfig(arch="fast")``: see the module docstring. ``forward(left, right)``: in training
-    mode ``{"refined": [B,H,W]}`` (px), in eval mode the disparity ``[B,H,W]`` or the outputs of
+    mode ``{"refined": [B,H,W]}`` (px) and ``"log_probability"`` ``[B, max_disp, H/4, W/4]`` (the
+    1-px hypotheses' log-softmax), in eval mode the disparity ``[B,H,W]`` or the outputs of
     :meth:`output_names` (risk, interval)."""
 
     cfg: ArchConfig
     context_channels = 16
+    distillable_outputs = ("log_probability",)  # training mode: a teacher's distribution can be compared
 
     def __init__(self, cfg: ArchConfig, feature_channels: int = 32) -> None:
         super().__init__(cfg)
@@ -273,10 +275,14 @@ class FastStereo(StereoNet):
         self.register_buffer("to_pixels", spread.view(self.planes, -1).t().reshape(-1, self.planes, 1, 1).contiguous(),
                              persistent=False)
 
+    def pixel_logits(self, logits: Tensor) -> Tensor:
+        """``[B, D/4, h, w]`` logits -> ``[B, max_disp, h, w]`` logits of the 1-px hypotheses (linear in
+        the disparity axis), in fp32 (as every head here)."""
+        return F.conv2d(logits.float(), self.to_pixels.float())
+
     def probabilities(self, logits: Tensor) -> Tensor:
-        """``[B, D/4, h, w]`` logits -> ``[B, max_disp, h, w]`` softmax over the 1-px hypotheses
-        (linear in the disparity axis), in fp32 (as every head here)."""
-        return _softmax(F.conv2d(logits.float(), self.to_pixels.float()), dim=1)
+        """``[B, D/4, h, w]`` logits -> ``[B, max_disp, h, w]`` softmax over the 1-px hypotheses."""
+        return _softmax(self.pixel_logits(logits), dim=1)
 
     def forward(self, left: Tensor, right: Tensor):
         self._check_inputs(left, right)
@@ -290,12 +296,13 @@ class FastStereo(StereoNet):
         logits, guide = self.aggregation(torch.cat((volume, self.context(f[:b])), 1))
         if self.cost_filter is not None:
             logits = logits + volume  # the disparity-shared evidence reaches every hypothesis's logit
-        prob = self.probabilities(logits)
+        pixel = self.pixel_logits(logits)
+        prob = _softmax(pixel, dim=1)
         disp = torch.arange(int(self.cfg.max_disp), device=left.device, dtype=torch.float32)
         y = disparity_head(prob, disp, self.cfg, uniform=True)  # full-resolution px, at 1/4 of the size
         weights = self.upsample(guide)
-        if self.training:
-            return {"refined": self.upsample.combine(y, weights)}
+        if self.training:  # the log-distribution is what a teacher's is compared with (stereorisk.train.distill)
+            return {"refined": self.upsample.combine(y, weights), "log_probability": torch.log_softmax(pixel, dim=1)}
         return self.head_outputs(y, prob, disp, upsample=lambda m: self.upsample.combine(m, weights))
 
 

@@ -212,19 +212,29 @@ class StereoRisk(StereoNet):
         steps = (steps / (c.fine_hypotheses - 1)).view(1, -1, 1, 1)
         return (centre - half).unsqueeze(1) + (2.0 * half).unsqueeze(1) * steps
 
-    def forward(self, left: Tensor, right: Tensor) -> Tensor | dict[str, Tensor]:
-        self._check_inputs(left, right)
+    def _coarse_stage(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        """``(prob4, hyp4, l2, r2)``: the coarse distribution ``[B,N,H/4,W/4]`` (fp32) over ``hyp4``
+        ``[N]`` (full-resolution px) and both views' 1/2-resolution features."""
         b = left.shape[0]
         # The network computes in its parameters' dtype (fp16 after ``.half()``, the --fp16 export);
         # sampling positions, softmax and the disparity head always run in fp32 (see FP32_PARTS).
         x = ((torch.cat([left, right], dim=0).float() - self.mean.float()) / self.std.float()).to(self.mean.dtype)
         f4, f2 = self.features(x)
-        l4, r4 = f4[:b], f4[b:]
-        l2, r2 = f2[:b], f2[b:]
-
         hyp4 = self.coarse_hypotheses(left.device)
-        cost4 = self.coarse(concat_volume(l4, r4, hyp4.view(1, -1, 1, 1) / 4.0))
-        coarse = self.head(F.softmax(cost4.float(), dim=1), hyp4)  # [B,H/4,W/4], full-res px
+        cost4 = self.coarse(concat_volume(f4[:b], f4[b:], hyp4.view(1, -1, 1, 1) / 4.0))
+        return F.softmax(cost4.float(), dim=1), hyp4, f2[:b], f2[b:]
+
+    def coarse_probabilities(self, left: Tensor, right: Tensor) -> tuple[Tensor, Tensor]:
+        """The coarse stage alone: its distribution ``[B,N,H/4,W/4]`` (fp32, sums to 1 over dim 1) over
+        the hypotheses ``[N]`` (full-resolution px, ``i * max_disp / N``); a distillation target."""
+        self._check_inputs(left, right)
+        prob4, hyp4, _, _ = self._coarse_stage(left, right)
+        return prob4, hyp4
+
+    def forward(self, left: Tensor, right: Tensor) -> Tensor | dict[str, Tensor]:
+        self._check_inputs(left, right)
+        prob4, hyp4, l2, r2 = self._coarse_stage(left, right)
+        coarse = self.head(prob4, hyp4)  # [B,H/4,W/4], full-res px
 
         # Hypotheses are built from a detached coarse map, as in cascade stereo networks: the
         # coarse stage learns from its own loss term, not through the sampling positions.

@@ -33,6 +33,7 @@ from stereorisk.data import DATASETS, SyntheticStereo
 from stereorisk.data.mixed import MixedScenes
 from stereorisk.data.photopairs import PhotoStereo
 from stereorisk.data.base import Sample
+from stereorisk.train.distill import Teacher, teacher_for
 from stereorisk.train.distributed import DistContext, ResumableSampler, parameter_checksum
 from stereorisk.train.loss import stereo_loss, training_mask
 from stereorisk.config import get_config
@@ -147,7 +148,7 @@ def optimisation(model: torch.nn.Module, recipe: Recipe, device: torch.device):
 
 
 def _optimisation_step(net, model, batches: list[dict[str, torch.Tensor]], recipe: Recipe, device: torch.device,
-                       amp_dtype: torch.dtype | None, opt, scaler, sched) -> dict[str, float]:
+                       amp_dtype: torch.dtype | None, opt, scaler, sched, teacher: Teacher | None = None) -> dict[str, float]:
     """One optimizer step over ``batches`` (``grad_accum`` micro-batches of the per-device batch):
     forward (under autocast), loss, backward of each (gradients summed, each loss divided by their
     number, so the step equals one of the whole batch up to batch-norm statistics), then clipping,
@@ -169,6 +170,8 @@ def _optimisation_step(net, model, batches: list[dict[str, torch.Tensor]], recip
             with torch.autocast(device.type, dtype=amp_dtype or torch.float32, enabled=amp_dtype is not None):
                 out_maps = net(left, right)
             loss, terms = stereo_loss(out_maps, gt, mask, recipe)
+            if teacher is not None:  # the KL to the teacher's distribution, at every pixel
+                loss, terms = teacher.add_term(loss, terms, out_maps, left, right, recipe.distill_weight)
             if not math.isfinite(terms["loss"]):  # stop before a NaN update reaches the weights
                 raise TrainingDiverged(f"the loss became non-finite ({terms['loss']}) at learning rate "
                                        f"{sched.get_last_lr()[0]:.3g}")
@@ -202,8 +205,9 @@ def _weights_finite(model: torch.nn.Module) -> bool:
 def _log_step(writer, console, step: int, recipe: Recipe, terms: dict[str, float], lr: float,
               samples_per_s: float, ips: float) -> None:
     """TensorBoard scalars ``train/*`` and one console line."""
-    for k in ("loss", "loss_coarse", "loss_refined", "epe", "grad_norm"):
-        writer.add_scalar(f"train/{k}", terms[k], step)
+    for k in ("loss", "loss_coarse", "loss_refined", "loss_distill", "epe", "grad_norm"):
+        if k in terms:  # loss_distill: a run with a teacher
+            writer.add_scalar(f"train/{k}", terms[k], step)
     writer.add_scalar("train/lr", lr, step)
     writer.add_scalar("train/samples_per_s", samples_per_s, step)
     console.log(f"step {step}/{recipe.steps} loss {terms['loss']:.4f} epe {terms['epe']:.3f} lr {lr:.2e} {ips:.2f} it/s")
@@ -239,18 +243,18 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
     AVX512-BF16 diverged within 10 steps (issue 34's photo-finetune, training loss 5 -> 65 px: that
     CPU's bf16 Conv3d weight gradient is wrong on depth-2 volumes, which bf16 now runs in fp32 there,
     :mod:`stereorisk.train.precision`).
-    ``force``: start a new run in a folder that holds one (its ``last.pt`` is replaced); without it
-    that is a ``StereoRiskError``. Non-finite loss or weights stop the run with :class:`TrainingDiverged`
-    (the last good ``last.pt`` is kept).
+    ``force``: start a new run in a folder that holds one (its ``last.pt`` is replaced; without it a
+    ``StereoRiskError``). Non-finite loss or weights stop it with :class:`TrainingDiverged` (last good ``last.pt`` kept).
     """
     from rich.console import Console
 
     console = console or Console()
     ctx = DistContext.from_env()
     state, recipe, note = _run_recipe(recipe, resume, amp, ctx.device)
-    out = _run_folder(Path(out_dir), new_run=resume is None, force=force, main=ctx.main)
     torch.manual_seed(recipe.seed)
     model = _network(recipe, new_run=state is None).to(ctx.device).train()
+    teacher, recipe = teacher_for(recipe, model, ctx.device)  # the recipe pins the teacher's SHA-256
+    out = _run_folder(Path(out_dir), new_run=resume is None, force=force, main=ctx.main)  # after what can fail
     micro, cfg = recipe.per_device_batch(ctx.world), model.cfg
     net: torch.nn.Module = model
     if ctx.world > 1:
@@ -289,7 +293,7 @@ def train(recipe: Recipe | None, out_dir: str | Path, *, resume: str | Path | No
             task = progress.add_task("train", total=end, completed=step, loss=float("nan"), epe=float("nan"), ips=0.0)
             for group in _step_batches(keyed, sampler, recipe, micro, per_rank, per_epoch, step):
                 model.configure_head(head="expectation" if step < recipe.expectation_warmup else recipe.head)
-                terms = _optimisation_step(net, model, group, recipe, ctx.device, amp_dtype, opt, scaler, sched)
+                terms = _optimisation_step(net, model, group, recipe, ctx.device, amp_dtype, opt, scaler, sched, teacher)
                 step += 1
                 steps_since += 1
                 now = time.perf_counter()

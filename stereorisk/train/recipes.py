@@ -47,6 +47,11 @@ class Recipe:
     # converges faster from scratch; the calibration run in the project notes).
     expectation_warmup: int = 0
     init: str | None = None  # checkpoint whose weights start the run (fine-tuning)
+    # Distillation (stereorisk.train.distill; the fast presets only): a cascade checkpoint whose
+    # frozen coarse distribution is a soft target, and the weight of its KL term (nats) in the loss.
+    teacher: str | None = None
+    distill_weight: float = 1.0
+    teacher_sha256: str | None = None  # set when the run begins: a resume refuses another teacher file
     steps: int = 200_000
     # The global batch of one optimizer step: processes x per-device batch x grad_accum. Each
     # process runs batch_size / (processes * grad_accum) samples per forward pass; batch-norm
@@ -117,7 +122,7 @@ class Recipe:
             v = getattr(self, f)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or not lo < v <= hi:
                 raise StereoRiskError(f"{f} must be a number in ({lo:g}, {hi:g}], got {v!r}")
-        for f in ("weight_decay", "coarse_weight", "refined_weight"):
+        for f in ("weight_decay", "coarse_weight", "refined_weight", "distill_weight"):
             v = getattr(self, f)
             if not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0:
                 raise StereoRiskError(f"{f} must be a finite number >= 0, got {v!r}")
@@ -256,6 +261,19 @@ RECIPES: dict[str, Recipe] = {
                          final_lr=1e-7, pct_start=0.02, occlusion_size=(24, 80), synthetic_max_disp=192.0,
                          photo_share=0.6, zero_shot_aug=True, val_every=500, ckpt_every=250, val_samples=32,
                          workers=1, seed=5656, amp="auto"),
+    # Distilling the cascade into the fast network (issue 56: its synthetic bad-2 is 1.87x the default
+    # model's; stereorisk.train.distill): from the shipped fast model, the same data and
+    # augmentations, plus the KL to the shipped default model's coarse distribution at every pixel
+    # (that stage alone has 12.8 % bad-2 on held-out synthetic scenes, the fast model 29.5 %). The
+    # L1-risk head's gradient reaches only the hypotheses near each pixel's median, so a wrong mode
+    # far from the truth is slow to move; the KL's reaches all of them. About a third of the first
+    # run's peak lr (a fine-tune), fp32 as that run (its bf16 gradients were 31-48 % off), a new
+    # seed. `distill_weight=0` is the control run of the same schedule (training/README.md).
+    "fast-distill": Recipe(name="fast-distill", dataset="synthetic", preset="fast-filter", head="risk",
+                           init="stereorisk/models/fast.pt", teacher="stereorisk/models/default.pt", distill_weight=1.0,
+                           steps=4_000, batch_size=4, crop=(192, 384), lr=3e-4, final_lr=3e-8, pct_start=0.05,
+                           occlusion_size=(24, 80), synthetic_max_disp=192.0, photo_share=0.6, zero_shot_aug=True,
+                           val_every=250, ckpt_every=250, val_samples=32, workers=1, seed=5858, amp="off"),
     # Fine-tuning on a user's own data (stereorisk.data.folder: ROOT/left, right, disp; sparse
     # ground truth such as projected LiDAR works): start from a model with --init (the shipped one
     # is the small preset: --init stereorisk/models/default.pt; pass --preset paper for a paper
