@@ -27,9 +27,11 @@ import numpy as np
 def module_of(node: str) -> str:
     """``coarse/reduce`` for ``/coarse/reduce/reduce.0/conv/Conv``, ``features`` for a feature node,
     ``cost_filter`` for the fast network's ``/cost_filter/blocks.0/...``, ``other`` for what lies
-    outside the network's modules (a graph-level node such as ``/MatMul_4``)."""
+    outside the network's modules (a graph-level node such as ``/MatMul_4``, or a reorder that
+    OpenVINO names after the graph-level node it follows, ``/Div_abcd_acdb_/features/...``: module
+    names are lower case, ONNX operators' are not)."""
     parts = node.split("/")
-    if len(parts) < 3:
+    if len(parts) < 3 or not parts[1][:1].islower():
         return "other"
     return f"{parts[1]}/{parts[2]}" if parts[1] in ("coarse", "fine") else parts[1]
 

@@ -142,3 +142,19 @@ def test_openvino_runs_the_quantized_convolutions_as_int8_kernels(exported) -> N
     assert q and set(q) == set(f)
     assert all(("I8" in k) != bool(FP32_CONVS.search(n)) for n, k in q.items()), q
     assert not any("I8" in k for k in f.values())
+
+
+def test_the_profile_names_each_networks_modules_and_leaves_graph_level_nodes_to_other() -> None:
+    """``docs/ov_profile.py``'s module of an OpenVINO node name: the cascade's two-level stages, the
+    fast network's modules, and ``other`` for graph-level nodes and the reorders OpenVINO names
+    after them (``/Div_abcd_acdb_/features/...`` follows the graph-level ``/Div``)."""
+    import importlib.util
+    from pathlib import Path
+
+    spec = importlib.util.spec_from_file_location("ov_profile", Path(__file__).resolve().parents[1] / "docs" / "ov_profile.py")
+    ov_profile = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(ov_profile)
+    cases = {"/coarse/reduce/reduce.0/conv/Conv": "coarse/reduce", "/features/net/net.0/Conv/WithoutBiases": "features",
+             "/cost_filter/blocks.0/Conv": "cost_filter", "/aggregation/dec1/block/Conv": "aggregation",
+             "/MatMul_4": "other", "/Div_abcd_acdb_/features/net/net.0/Conv/WithoutBiases": "other", "Parameter_1": "other"}
+    assert {name: ov_profile.module_of(name) for name in cases} == cases

@@ -28,10 +28,11 @@ SEGMENT=${SEGMENT:-500}
 UNTIL=${UNTIL:-0}
 mkdir -p "$RUN" "$STATE"
 NEW=(--recipe "$RECIPE")
-if [ "$RECIPE" = photo-finetune ] || [ "$RECIPE" = backbone-finetune ] || [ "$RECIPE" = fast-model ]; then
-    [ -d runs/photos ] || bash training/install_photos.sh runs/photos
-    NEW+=(--set photo_dir=runs/photos)
-fi
+case "$RECIPE" in  # the recipes that mix photo pairs in
+    photo-finetune|backbone-finetune|fast-model|fast-distill)
+        [ -d runs/photos ] || bash training/install_photos.sh runs/photos
+        NEW+=(--set photo_dir=runs/photos) ;;
+esac
 for kv in ${SETS:-}; do NEW+=(--set "$kv"); done
 
 step_of() {  # the step stored in a checkpoint, 0 if there is none
