@@ -103,7 +103,8 @@ def test_card_real_row_and_photo_training(tmp_path: Path) -> None:
                                        "phantoms": {"share": share, "pixels": 3}, **kw}
     path = tmp_path / "row.json"
     path.write_text(json.dumps({"model": report(2.25, 0.125), "sgbm": report(1.75, 0.0, sgbm_ranges=[80])}))
-    real = mc.real_section(path)
+    real = mc.real_section(path, Path("stereorisk/models/fast.pt"))
+    assert "--model stereorisk/models/fast.pt --json" in real["how"]  # the model the card describes, not the default
     assert real["model"] == {"EPE": 2.25, "bad-1": 20.0, "bad-2": 12.5, "bad-3": 9.0, "phantom_pct": 0.125}
     assert real["sgbm"]["sgbm_ranges"] == [80]
     card = {"eval": {"rows": {}}, "real": real}
@@ -112,7 +113,7 @@ def test_card_real_row_and_photo_training(tmp_path: Path) -> None:
     assert "| this model | 2.25 | 20.0 % | 12.5 % | 9.0 % | 0.12 % |" in md and "0-80 px" in md
     path.write_text(json.dumps({"model": report(1.0, 0.0)}))
     with pytest.raises(SystemExit, match="real_row.py --json"):
-        mc.real_section(path)
+        mc.real_section(path, Path("stereorisk/models/fast.pt"))
     tuned = mc.trained_on({"photo_share": 0.6, "init": "stereorisk/models/default.pt"})
     assert tuned[0].startswith("procedural synthetic") and "fine-tuned" in tuned[0] and "60%" in tuned[0]
     assert "never seen a real stereo pair" in tuned[1]

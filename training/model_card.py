@@ -235,15 +235,16 @@ def record(label: str, cmd: str, result: dict) -> dict:
                if "confidence" in result else {})}
 
 
-def real_section(path: Path) -> dict:
+def real_section(path: Path, model: Path) -> dict:
     """The card's independent real-data row from ``training/real_row.py --json`` (model and SGBM on
-    Motorcycle): EPE, bad-1/2/3 over every pixel with ground truth and the phantom share of each."""
+    Motorcycle): EPE, bad-1/2/3 over every pixel with ground truth and the phantom share of each.
+    ``model``: the checkpoint the row was run on (the one the card describes), named in its command."""
     rows = json.loads(path.read_text())
     if set(rows) != {"model", "sgbm"}:
         raise SystemExit(f"{path}: not a training/real_row.py --json file (want its 'model' and 'sgbm' rows)")
     keep = ("EPE", "bad-1", "bad-2", "bad-3")
     return {"pair": "scikit-image stereo_motorcycle (Middlebury 2014 Motorcycle, 741x500)",
-            "how": "python training/real_row.py --model stereorisk/models/default.pt --json ROW; computed once, on the "
+            "how": f"python training/real_row.py --model {model.as_posix()} --json ROW; computed once, on the "
                    "model that ships, never used to train, validate or choose anything",
             **{name: {**{m: r["metrics"]["all"][m] for m in keep}, "phantom_pct": r["phantoms"]["share"],
                       **({"sgbm_ranges": r["sgbm_ranges"]} if "sgbm_ranges" in r else {})}
@@ -317,7 +318,7 @@ def build_card(checkpoint: Path, onnx: Path | None, *, scenes: int = CARD_SCENES
                  "max_disp": 192.0, "rows": evaluated},
         **({"eval_photopairs": {"dataset": "photopairs", "seed": CARD_SEED, "scenes": scenes, "size": size,
                                 "max_disp": 192.0, "rows": photo_rows}} if photo_rows else {}),
-        **({"real": real_section(real)} if real is not None else {}),
+        **({"real": real_section(real, checkpoint)} if real is not None else {}),
         "risk_on_pairs": risk_on_pairs(onnx if onnx is not None else checkpoint),
         "limits": limits,
         **backbone_section(meta["config"]),
