@@ -37,6 +37,7 @@ PARAMETERS = (  # (parameter, annotation, default), in --help order; the ExportO
     ("sigma", SigmaOption, None),
     ("beta", BetaOption, None),
     ("range_opening", Annotated[Optional[int], typer.Option("--range-opening", min=1, max=15, help="Refined range from the coarse map's grey opening and closing with this odd square (1/2-res px; 1: off, as trained): coarse outliers smaller than it no longer stretch their neighbours' ranges (fewer phantom near points; docs/network.md). Stored in the export's config and in --weights.")], None),
+    ("risk_edge", Annotated[Optional[float], typer.Option("--risk-edge", min=0.0, max=1024.0, help="With --risk: add this many px times the last stage's mass on its last hypothesis to the risk (mass piled there: the truth may lie beyond the refined window; 16 in the shipped model, docs/evaluation.md). Stored in the export's config and in --weights.")], None),
     ("fp16", Annotated[bool, typer.Option("--fp16", metavar=FLAG, help="ONNX in fp16 for the CUDA provider (sampling, softmax and risk head stay fp32); writes NAME-fp16.onnx.")], False),
     ("risk", Annotated[bool, typer.Option("--risk", metavar=FLAG, help="Second output 'risk' (B x H x W): the refined stage's minimum L1 risk per pixel (px; a confidence map).")], False),
     ("interval", Annotated[Optional[float], typer.Option("--interval", callback=number_in(0.01, 0.99), help="Outputs 'lower' and 'upper' (B x H x W, px): the density's central interval of this level, e.g. 0.9 (its 5 % and 95 % quantiles).")], None),

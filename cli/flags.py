@@ -34,7 +34,7 @@ FLAGS: dict[str, str] = {
     # export (stereorisk.export.ExportConfig; `onnx`, `torchscript`, `pt2`: its formats)
     "onnx": "--onnx", "torchscript": "--torchscript", "pt2": "--pt2", "weights": "--weights", "height": "--height",
     "width": "--width", "dynamic": "--dynamic", "opset": "--opset", "exporter": "--exporter",
-    "input_dtype": "--input-dtype", "range_opening": "--range-opening", "fp16": "--fp16", "int8": "--int8",
+    "input_dtype": "--input-dtype", "range_opening": "--range-opening", "risk_edge": "--risk-edge", "fp16": "--fp16", "int8": "--int8",
     "int8_scenes": "--int8-scenes", "check_bf16": "--check-bf16", "calibrate_interval": "--calibrate-interval",
     # calibrate (camera.rig.Board, calibration_views)
     "board": "--board", "square": "--square", "marker": "--marker", "dictionary": "--dictionary", "every": "--every",

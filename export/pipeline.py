@@ -12,7 +12,7 @@ the CLI turns them into one-line messages.
 from __future__ import annotations
 
 import json
-
+import math
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -57,6 +57,7 @@ class ExportOptions:
     sigma: float | None = None  # override the checkpoint's kernel bandwidth (px)
     beta: float | None = None  # override the checkpoint's Huber threshold (px; head huber)
     range_opening: int | None = None  # override the checkpoint's range_opening (odd; 1 = off; stereorisk networks)
+    risk_edge: float | None = None  # override the checkpoint's risk_edge (px; with risk)
     fp16: bool = False  # ONNX only: convolutions in fp16 for the CUDA provider
     risk: bool = False  # second output: the minimum L1 risk per pixel
     interval: float | None = None  # outputs lower/upper: the density's central interval of this level (e.g. 0.9)
@@ -100,6 +101,8 @@ class ExportOptions:
             raise StereoRiskError(f"`opset` must be 16-23, got {self.opset}")
         if self.range_opening is not None and (self.range_opening % 2 == 0 or not 1 <= self.range_opening <= 15):
             raise StereoRiskError(f"`range_opening` must be odd, 1-15 (1: off), got {self.range_opening}")
+        if self.risk_edge is not None and (not self.risk or not math.isfinite(self.risk_edge) or not 0 <= self.risk_edge <= 1024):
+            raise StereoRiskError(f"`risk_edge` is a term of the risk output, 0-1024 px: add `risk` (got {self.risk_edge})")
         if not 1 <= self.iters <= 64:
             raise StereoRiskError(f"`iters` must be 1-64, got {self.iters}")
 
@@ -147,7 +150,7 @@ class ExportResult:
 
 def configure(model: StereoRisk, options: ExportOptions) -> StereoRisk:
     """Set the export's head on ``model`` (fixed steps, solver, head, risk and interval outputs) in eval mode."""
-    overrides = {k: getattr(options, k) for k in ("head", "kernel", "sigma", "beta") if getattr(options, k) is not None}
+    overrides = {k: getattr(options, k) for k in ("head", "kernel", "sigma", "beta", "risk_edge") if getattr(options, k) is not None}
     model.configure_head(iters=options.iters, solver=options.solver, **overrides)
     if options.range_opening is not None:
         if not hasattr(model.cfg, "range_opening"):
@@ -191,8 +194,10 @@ def export_checkpoint(checkpoint: str | Path, options: ExportOptions,
         if fitted:
             extra = {**(extra or {}), "interval_scales": {k: list(v) for k, v in scales.items()},
                      "interval_calibration": fitted}
-        if options.range_opening is not None and isinstance(ckpt.get("config"), dict):  # only that field: not the export's head
-            extra = {**(extra or {}), "config": {**ckpt["config"], "range_opening": options.range_opening}}
+        # only the fields that change what the weights predict, not the export's head (iters, solver)
+        switched = {k: getattr(options, k) for k in ("range_opening", "risk_edge") if getattr(options, k) is not None}
+        if switched and isinstance(ckpt.get("config"), dict):
+            extra = {**(extra or {}), "config": {**ckpt["config"], **switched}}
         if extra:  # plain Python numbers only: torch.load(weights_only=True) refuses numpy scalars
             extra = json.loads(json.dumps(extra, default=float))
             if "interval_scales" in extra:  # JSON made the levels strings

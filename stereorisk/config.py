@@ -97,6 +97,10 @@ class ModelConfig(_Stored):
     iters: int | None = None  # None: adaptive bisection; K: exactly K steps (exported models)
     solver: str = "bisect"  # bisect: Algorithm 1 (the paper's); exact: closed-form minimiser (no iterations)
     beta: float = 1.0  # Huber threshold of head "huber", px (the paper's loss ablation: 1, 4, 10)
+    # Not in the paper: the risk output adds risk_edge px x the last stage's mass on its last (highest)
+    # hypothesis. Mass piled there says the truth may lie beyond the refined window, where the L1 risk
+    # of the distribution reads it as sharp, so safe (issue 51; training/README.md). 0: off, as trained.
+    risk_edge: float = 0.0
 
     def __post_init__(self) -> None:
         self._check_types_and_ranges()
@@ -143,7 +147,7 @@ class ModelConfig(_Stored):
 
 
 def check_head(cfg: Any) -> None:
-    """The head fields every network config shares: head, kernel, solver, iters, sigma, tol, beta."""
+    """The head fields every network config shares: head, kernel, solver, iters, sigma, tol, beta, risk_edge."""
     def bad(name: str, what: str) -> StereoRiskError:
         return StereoRiskError(f"config field {name} is {getattr(cfg, name)!r}, expected {what}")
 
@@ -159,6 +163,9 @@ def check_head(cfg: Any) -> None:
             raise bad(name, f"a number in (0, {hi:g}]")
     if cfg.iters is not None and (not isinstance(cfg.iters, int) or isinstance(cfg.iters, bool) or not 1 <= cfg.iters <= 64):
         raise bad("iters", "None (adaptive) or an integer 1-64")
+    v = cfg.risk_edge
+    if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v) or not 0 <= v <= 1024:
+        raise bad("risk_edge", "a number in [0, 1024] (px)")
     if cfg.head == "huber" and cfg.solver != "bisect":
         raise StereoRiskError("the Huber head has no closed-form solver: use solver bisect")
 
@@ -195,6 +202,7 @@ class ArchConfig(_Stored):
     iters: int | None = None
     solver: str = "bisect"
     beta: float = 1.0
+    risk_edge: float = 0.0  # as ModelConfig's: the risk's term for mass on the last hypothesis (px)
     cost_filter: int = 0
     cost_width: int = 4
 

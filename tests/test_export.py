@@ -298,3 +298,24 @@ def test_range_opening_exports_as_pooling_and_matches_eager(ckpt: Path, tmp_path
     r = CliRunner().invoke(app, ["export", "--onnx", "--checkpoint", str(ckpt), "--out", str(tmp_path / "e"), "--range-opening", "4"])
     assert isinstance(r.exception, StereoRiskError) and "`range_opening` must be odd" in str(r.exception)
     assert not (tmp_path / "e.onnx").exists()
+
+
+def test_risk_edge_is_stored_and_exported_risk_matches_eager(ckpt: Path, tmp_path: Path) -> None:
+    """``export --risk --risk-edge 16``: the config of the file and of its --weights record it, the ONNX
+    risk passes the gate against that checkpoint's eager risk and lies above the plain export's by at
+    most 16 px (the disparity the same); without --risk the flag is refused before anything is written."""
+    _export(ckpt, tmp_path / "e", "--onnx", "--weights", "--risk", "--risk-edge", "16")
+    _export(ckpt, tmp_path / "p", "--onnx", "--risk")
+    assert json.loads(read_metadata(tmp_path / "e.onnx")["config"])["risk_edge"] == 16.0
+    assert torch.load(tmp_path / "e.pt", weights_only=True)["config"]["risk_edge"] == 16.0
+    left = np.random.default_rng(6).integers(0, 256, (64, 128, 3), dtype=np.uint8)
+    right = np.roll(left, -4, axis=1)
+    (d_e, r_e), (d_w, r_w), (d_p, r_p) = (Predictor.from_path(tmp_path / name, risk=True, **kw).predict(left, right)
+                                          for name, kw in (("e.onnx", {}), ("e.pt", {"iters": ITERS}), ("p.onnx", {})))
+    assert_gate(r_e, r_w, "onnx risk with risk_edge 16 vs its checkpoint")
+    assert_gate(d_e, d_p, "disparity with and without risk_edge")
+    lift = r_e - r_p
+    assert lift.min() >= -1e-3 and 0 < lift.max() <= 16.0 + 1e-3, (lift.min(), lift.max())
+    r = CliRunner().invoke(app, ["export", "--onnx", "--checkpoint", str(ckpt), "--out", str(tmp_path / "n"), "--risk-edge", "16"])
+    assert isinstance(r.exception, StereoRiskError) and "add `risk`" in str(r.exception)
+    assert not (tmp_path / "n.onnx").exists()

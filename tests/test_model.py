@@ -247,3 +247,49 @@ def test_range_opening_drops_a_lone_near_spot_and_keeps_a_near_object() -> None:
     for bad in (2, 0, 17):
         with pytest.raises(ValueError, match="range_opening"):
             build_model("tiny", range_opening=bad)
+
+
+def test_risk_edge_adds_its_px_times_the_mass_on_the_last_hypothesis() -> None:
+    """``risk_edge``: the risk output gains risk_edge px x the mass on the last hypothesis, checked
+    against a brute-force integral of |y - x| under the Laplacian-smoothed density; the disparity
+    and every pixel without mass there are unchanged."""
+    model = build_model("tiny", risk_edge=16.0)
+    model.eval()
+    model.return_risk = True
+    disp = torch.arange(8, dtype=torch.float32)  # hypotheses 0..7 px
+    prob = torch.zeros(1, 8, 1, 3)
+    prob[0, 3, 0, 0] = 1.0  # one mode inside the range
+    prob[0, 7, 0, 1] = 1.0  # all mass on the last hypothesis
+    prob[0, 3, 0, 2] = prob[0, 7, 0, 2] = 0.5  # half there
+    y = torch.tensor([[[3.0, 7.0, 5.0]]])
+    out_y, risk = model.head_outputs(y, prob, disp)
+    x = np.linspace(-40.0, 50.0, 180001)
+    sigma = model.cfg.sigma
+    for j in range(3):
+        density = sum(float(p) * np.exp(-np.abs(x - float(d)) / sigma) / (2 * sigma) for p, d in zip(prob[0, :, 0, j], disp))
+        reference = np.trapezoid(np.abs(float(y[0, 0, j]) - x) * density, x) + 16.0 * float(prob[0, 7, 0, j])
+        assert float(risk[0, 0, j]) == pytest.approx(reference, abs=1e-3)
+    assert torch.equal(out_y, y)
+    plain = build_model("tiny")
+    plain.eval()
+    plain.return_risk = True
+    assert float(plain.head_outputs(y, prob, disp)[1][0, 0, 0]) == pytest.approx(float(risk[0, 0, 0]))
+    for bad in (-1.0, float("nan"), 2000.0):
+        with pytest.raises(ValueError, match="risk_edge"):
+            build_model("tiny", risk_edge=bad)
+
+
+def test_risk_edge_moves_the_risk_up_only_and_never_the_disparity() -> None:
+    """In the cascade's forward pass the switch changes nothing but the risk, raised by at most risk_edge px."""
+    torch.manual_seed(0)
+    model = build_model("tiny")
+    model.eval()
+    model.return_risk = True
+    left, right = torch.rand(1, 3, 64, 128) * 255, torch.rand(1, 3, 64, 128) * 255
+    with torch.no_grad():
+        d0, r0 = model(left, right)
+        model.configure_head(risk_edge=16.0)
+        d1, r1 = model(left, right)
+    assert torch.equal(d0, d1)
+    lift = r1 - r0
+    assert float(lift.min()) >= -1e-5 and float(lift.max()) <= 16.0 + 1e-4 and float(lift.max()) > 0

@@ -91,8 +91,8 @@ class StereoNet(nn.Module):
                                   "set activation_checkpointing=False")
 
     def configure_head(self, **changes: Any) -> None:
-        """Switch ``head``, ``kernel``, ``sigma``, ``tol``, ``iters``, ``solver`` or ``beta`` at test time (same weights)."""
-        allowed = {"head", "kernel", "sigma", "tol", "iters", "solver", "beta"}
+        """Switch ``head``, ``kernel``, ``sigma``, ``tol``, ``iters``, ``solver``, ``beta`` or ``risk_edge`` at test time (same weights)."""
+        allowed = {"head", "kernel", "sigma", "tol", "iters", "solver", "beta", "risk_edge"}
         bad = set(changes) - allowed
         if bad:
             raise StereoRiskError(f"only {sorted(allowed)} can change after building, not {sorted(bad)}")
@@ -108,14 +108,17 @@ class StereoNet(nn.Module):
         """The eval-mode outputs of :meth:`output_names` from the last stage's head: ``y`` ``[B,h,w]``
         the head's output on ``prob`` ``[B,N,h,w]`` over ``disp`` (``[N]`` or ``[B,N,h,w]``), each map
         upsampled to the input resolution (px) by ``upsample`` (``[B,h,w]`` -> ``[B,H,W]``) or else
-        bilinearly by ``scale``. The risk is the L1 risk at ``y``; the
+        bilinearly by ``scale``. The risk is the L1 risk at ``y``, plus ``risk_edge`` px times the
+        mass on the last hypothesis where the config sets it (the truth may lie beyond it); the
         quantiles are the density's (:func:`~stereorisk.nn.risk.quantile`, the head's ``iters``)."""
         c = self.cfg
         level = lambda tau: quantile(prob, disp, tau, sigma=c.sigma, iters=c.iters or None, kernel=c.kernel,  # noqa: E731
                                        uniform=True)  # every network's grid is uniform (disparity_head)
         outs = [y]
         if self.return_risk:
-            outs.append(risk_value(y, prob, disp, sigma=c.sigma, kernel=c.kernel))
+            risk = risk_value(y, prob, disp, sigma=c.sigma, kernel=c.kernel)
+            edge = float(getattr(c, "risk_edge", 0.0))
+            outs.append(risk + edge * prob[:, -1].float() if edge else risk)  # 0: the graph as before
         if self.interval is not None:
             outs += [level(0.5 * (1.0 - self.interval)), level(0.5 * (1.0 + self.interval))]
         if upsample is not None:
