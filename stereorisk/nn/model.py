@@ -117,8 +117,7 @@ class StereoNet(nn.Module):
         outs = [y]
         if self.return_risk:
             risk = risk_value(y, prob, disp, sigma=c.sigma, kernel=c.kernel)
-            edge = float(getattr(c, "risk_edge", 0.0))
-            outs.append(risk + edge * prob[:, -1].float() if edge else risk)  # 0: the graph as before
+            outs.append(risk + c.risk_edge * prob[:, -1] if c.risk_edge else risk)  # 0: the graph as before
         if self.interval is not None:
             outs += [level(0.5 * (1.0 - self.interval)), level(0.5 * (1.0 + self.interval))]
         if upsample is not None:
