@@ -5,16 +5,16 @@ half is at least twice as accurate as the whole map.
 
 Two of the issue's targets the calibrated risk does not reach, kept as strict xfails (each fails
 once it starts to pass, so the mark is removed with the fix). On the sample pair the EPE of what
-``--max-risk 1, 2, 3`` keeps does not rise with T: 0.40, 0.30 and 0.32 px, where ``--max-risk 1``
-keeps 0.14 % of the pixels (the export's ``risk_edge`` 16 moved the pair's former lowest-risk
-pixels, wrong by ~3 px where the refined window ended below the truth, to the top of the map; the
-lower-risk half's EPE went from 0.25x to 0.10x the map's). And per decile of risk on held-out
-scenes the calibrated risk is not within 15 % of the mean error: on this draw (6 + 6 scenes) the
-pooled ratios are 0.79-2.01, deciles 2-8 conservative (photo pairs and synthetic scenes relate
-risk to error differently; one table serves both). That is also a matter of sample size: a
-decile's mean error is dominated by a few per cent of confidently wrong pixels, clustered by scene,
-so on 6 + 6 scenes a scene bootstrap puts each decile's ratio anywhere in about 0.6-3x
-(``python training/risk_deciles.py 4051 6``, its last two rows), and on 24 + 24 in about +-35 %."""
+``--max-risk 1, 2, 3`` keeps does not rise with T: 0.26, 0.25 and 0.29 px (the third campaign's
+model), where ``--max-risk 1`` keeps 0.09 % of the pixels, a patch of ~120 px (the export's
+``risk_edge`` 16 moved the pair's former lowest-risk pixels, wrong by ~3 px where the refined window
+ended below the truth, to the top of the map; the lower-risk half's EPE is 0.09x the map's). And per
+decile of risk on held-out scenes the calibrated risk is not within 15 % of the mean error: on this
+draw (6 + 6 scenes) the pooled ratios are 0.69-2.15, deciles 2-8 conservative (photo pairs and
+synthetic scenes relate risk to error differently; one table serves both). That is also a matter of
+sample size: a decile's mean error is dominated by a few per cent of confidently wrong pixels,
+clustered by scene, so on 6 + 6 scenes a scene bootstrap puts each decile's ratio anywhere in about
+0.6-3x (``python training/risk_deciles.py 4051 6``, its last two rows), and on 24 + 24 in about +-35 %."""
 
 from __future__ import annotations
 
@@ -94,14 +94,14 @@ def test_the_risk_map_ranks_held_out_scenes_and_its_mean_is_the_error(held_out) 
     assert kept[0] < kept[1] < kept[2] < err.mean(), kept
 
 
-@pytest.mark.xfail(strict=True, reason="issue 51: --max-risk 1 keeps 0.14 % of the sample pair at 0.40 px, 2 keeps 18 % at 0.30 px")
+@pytest.mark.xfail(strict=True, reason="issue 51: --max-risk 1 keeps 0.09 % of the sample pair at 0.26 px, 2 keeps 48 % at 0.25 px")
 def test_what_max_risk_keeps_on_the_sample_pair_grows_in_epe(predictor: Predictor) -> None:
     err, risk, _ = _sample(predictor)
     kept = _kept_epe(err, risk)
     assert kept[0] < kept[1] < kept[2] < err.mean(), kept
 
 
-@pytest.mark.xfail(strict=True, reason="issue 51: deciles 2-8 are 21-101 % conservative on 6 + 6 scenes (one table for photo pairs and scenes)")
+@pytest.mark.xfail(strict=True, reason="issue 51: deciles 2-8 are 28-115 % conservative on 6 + 6 scenes (one table for photo pairs and scenes)")
 def test_the_calibrated_risk_is_the_mean_error_per_decile_on_held_out_scenes(held_out) -> None:
     err, risk = held_out
     for i, part in enumerate(np.array_split(np.argsort(risk, kind="stable"), 10)):
